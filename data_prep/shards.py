@@ -1,0 +1,397 @@
+"""The jaxgest shard format: writer and the shared conversion driver (offline, JAX-free).
+
+A dataset is a directory::
+
+    manifest.json           format, version, classes, streams, splits, rejected, shards, provenance
+    shard-00000.npz         samples 0..n-1 of shard 0, ragged along time (see docs/FORMAT.md)
+    shard-00000.json        the shard's sidecar: ids, metadata, rejected, sha256 (what resume reads)
+    ...
+
+Every file is written atomically (temp file in the same directory, fsync, rename). A
+converter splits its sorted input list into fixed shards; shard k is finished when its
+``.npz`` and sidecar exist and the sha256 matches, so re-running skips finished shards. The
+manifest is written last, from the sidecars; a directory without ``manifest.json`` is an
+unfinished conversion, never a dataset.
+
+Every converter (synthetic, NTU, OpenPose, ChaLearn, arrays) goes through ``convert``.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import datetime
+import hashlib
+import io
+import json
+import os
+import platform
+import sys
+import tempfile
+from collections.abc import Callable, Iterable, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+FORMAT_NAME = "jaxgest-shards"
+FORMAT_VERSION = 1
+MANIFEST = "manifest.json"
+PROGRESS = "progress.json"
+
+
+class ShardError(ValueError):
+    """A dataset directory or shard that is corrupt, mismatched or not writable."""
+
+
+class RejectSample(Exception):
+    """Raised by a converter's per-item function: the item is skipped and reported with this reason."""
+
+
+@dataclasses.dataclass
+class Sample:
+    """One sample: ragged streams (each (T, ...) with the same T) plus metadata."""
+
+    id: str
+    label: int
+    streams: dict[str, np.ndarray]
+    meta: dict[str, Any] = dataclasses.field(default_factory=dict)
+
+    @property
+    def length(self) -> int:
+        return int(next(iter(self.streams.values())).shape[0])
+
+
+@dataclasses.dataclass(frozen=True)
+class StreamSpec:
+    """A stream's per-frame shape (without T) and dtype."""
+
+    shape: tuple[int, ...]
+    dtype: str = "float32"
+
+    def to_json(self) -> dict[str, Any]:
+        return {"shape": [None, *self.shape], "dtype": self.dtype}
+
+    @staticmethod
+    def from_json(d: dict[str, Any]) -> "StreamSpec":
+        return StreamSpec(tuple(int(s) for s in d["shape"][1:]), str(d["dtype"]))
+
+
+# --------------------------------------------------------------------------- atomic I/O
+
+
+def sha256_file(path: Path, chunk: int = 1 << 20) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        while block := f.read(chunk):
+            h.update(block)
+    return h.hexdigest()
+
+
+def atomic_write_bytes(path: Path, data: bytes) -> None:
+    """Write ``data`` to ``path`` so that readers see either the old file or the whole new one."""
+    path = Path(path)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        with contextlib.suppress(FileNotFoundError):
+            os.unlink(tmp)
+        raise
+
+
+def atomic_write_json(path: Path, obj: Any) -> None:
+    atomic_write_bytes(path, (json.dumps(obj, indent=1, sort_keys=False) + "\n").encode())
+
+
+def _meta_array(values: list[Any]) -> np.ndarray:
+    """Metadata column as a numpy array: ints, floats, or unicode strings."""
+    if all(isinstance(v, (bool, np.bool_)) for v in values):
+        return np.asarray(values, dtype=bool)
+    if all(isinstance(v, (int, np.integer)) and not isinstance(v, bool) for v in values):
+        return np.asarray(values, dtype=np.int64)
+    if all(isinstance(v, (int, float, np.integer, np.floating)) for v in values):
+        return np.asarray(values, dtype=np.float64)
+    return np.asarray([str(v) for v in values], dtype=str)
+
+
+def encode_shard(samples: Sequence[Sample], streams: dict[str, StreamSpec]) -> bytes:
+    """The ``.npz`` bytes of one shard: per stream the samples concatenated along T, plus offsets."""
+    lengths = np.asarray([s.length for s in samples], dtype=np.int64)
+    arrays: dict[str, np.ndarray] = {
+        "ids": np.asarray([s.id for s in samples], dtype=str),
+        "labels": np.asarray([s.label for s in samples], dtype=np.int64),
+        "offsets": np.concatenate([[0], np.cumsum(lengths)]).astype(np.int64),
+    }
+    for name, spec in streams.items():
+        parts = []
+        for s in samples:
+            if name not in s.streams:
+                raise ShardError(f"sample {s.id!r} has no stream {name!r}")
+            a = np.asarray(s.streams[name])
+            if a.shape[1:] != spec.shape or a.shape[0] != s.length:
+                raise ShardError(
+                    f"sample {s.id!r} stream {name!r} has shape {a.shape}, expected (T={s.length}, *{spec.shape})"
+                )
+            parts.append(a.astype(spec.dtype, copy=False))
+        empty = np.zeros((0, *spec.shape), spec.dtype)
+        arrays[f"stream/{name}"] = np.concatenate(parts) if parts else empty
+    keys = sorted({k for s in samples for k in s.meta})
+    for k in keys:
+        missing = [s.id for s in samples if k not in s.meta]
+        if missing:
+            raise ShardError(f"metadata field {k!r} missing for samples {missing[:3]}")
+        arrays[f"meta/{k}"] = _meta_array([s.meta[k] for s in samples])
+    buf = io.BytesIO()
+    np.savez(buf, **arrays)  # uncompressed: the reader memory-maps nothing but loads fast
+    return buf.getvalue()
+
+
+# --------------------------------------------------------------------------- writer
+
+
+def _provenance(command: Sequence[str] | None) -> dict[str, Any]:
+    versions = {"python": platform.python_version(), "numpy": np.__version__}
+    with contextlib.suppress(Exception):
+        import jaxgest
+
+        versions["jaxgest"] = jaxgest.__version__
+    return {
+        "command": list(command if command is not None else sys.argv),
+        "versions": versions,
+        "created": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+    }
+
+
+class DatasetWriter:
+    """Writes shards and the manifest of one dataset directory, resumably.
+
+    ``fingerprint`` identifies what is being converted (source, arguments that change the
+    output, converter version). Re-opening a directory written with another fingerprint is
+    an error, so a resumed run never mixes two conversions.
+    """
+
+    def __init__(
+        self,
+        out_dir: str | os.PathLike,
+        *,
+        name: str,
+        classes: Sequence[str],
+        streams: dict[str, StreamSpec],
+        fingerprint: dict[str, Any],
+        command: Sequence[str] | None = None,
+    ):
+        self.out = Path(out_dir)
+        self.name = name
+        self.classes = [str(c) for c in classes]
+        self.streams = dict(streams)
+        self.fingerprint = json.loads(json.dumps(fingerprint, sort_keys=True, default=str))
+        self.command = command
+        try:
+            self.out.mkdir(parents=True, exist_ok=True)
+            probe = self.out / ".write-test"
+            probe.write_bytes(b"")
+            probe.unlink()
+        except OSError as e:
+            raise ShardError(f"output directory {self.out} is not writable: {e}") from e
+        self._check_progress()
+
+    def _check_progress(self) -> None:
+        path = self.out / PROGRESS
+        record = {
+            "format": FORMAT_NAME,
+            "version": FORMAT_VERSION,
+            "name": self.name,
+            "fingerprint": self.fingerprint,
+            "streams": {k: v.to_json() for k, v in self.streams.items()},
+        }
+        if path.exists():
+            try:
+                old = json.loads(path.read_text())
+            except (OSError, json.JSONDecodeError) as e:
+                raise ShardError(f"{path}: unreadable progress record: {e}") from e
+            if old != record:
+                raise ShardError(
+                    f"{self.out} holds a conversion with different source or arguments "
+                    f"(see {path}); use another --out or delete it"
+                )
+        elif (self.out / MANIFEST).exists() or any(self.out.glob("shard-*.npz")):
+            raise ShardError(f"{self.out} already holds a dataset that this run did not start; use another --out")
+        else:
+            atomic_write_json(path, record)
+
+    @staticmethod
+    def shard_name(index: int) -> str:
+        return f"shard-{index:05d}"
+
+    def read_sidecar(self, index: int) -> dict[str, Any] | None:
+        """The finished shard's sidecar, or None if shard ``index`` is not (validly) finished."""
+        stem = self.shard_name(index)
+        npz, side = self.out / f"{stem}.npz", self.out / f"{stem}.json"
+        if not side.exists():
+            return None
+        try:
+            record = json.loads(side.read_text())
+        except (OSError, json.JSONDecodeError):
+            return None
+        if record.get("samples") and (not npz.exists() or sha256_file(npz) != record.get("sha256")):
+            return None
+        return record
+
+    def write_shard(self, index: int, samples: Sequence[Sample], rejected: Sequence[dict[str, str]]) -> dict[str, Any]:
+        """Write shard ``index`` (npz first, then its sidecar; both atomic) and return the sidecar."""
+        stem = self.shard_name(index)
+        record: dict[str, Any] = {
+            "file": f"{stem}.npz" if samples else None,
+            "index": index,
+            "samples": len(samples),
+            "frames": int(sum(s.length for s in samples)),
+            "ids": [s.id for s in samples],
+            "labels": [int(s.label) for s in samples],
+            "lengths": [s.length for s in samples],
+            "meta": {k: [_jsonable(s.meta.get(k)) for s in samples] for k in sorted({k for s in samples for k in s.meta})},
+            "rejected": list(rejected),
+            "sha256": None,
+        }
+        for s in samples:
+            if not 0 <= int(s.label) < len(self.classes):
+                raise ShardError(f"sample {s.id!r}: label {s.label} outside 0..{len(self.classes) - 1}")
+        if samples:
+            data = encode_shard(samples, self.streams)
+            atomic_write_bytes(self.out / f"{stem}.npz", data)
+            record["sha256"] = hashlib.sha256(data).hexdigest()
+        atomic_write_json(self.out / f"{stem}.json", record)
+        return record
+
+    def finalize(
+        self,
+        num_shards: int,
+        splits: dict[str, list[str]] | Callable[[list[dict[str, Any]]], dict[str, list[str]]],
+        extra_rejected: Iterable[dict[str, str]] = (),
+        info: dict[str, Any] | None = None,
+    ) -> dict[str, Any]:
+        """Assemble the manifest from the sidecars of shards 0..num_shards-1 and write it last.
+
+        ``splits`` is a mapping, or a function of the per-sample records
+        ``{"id", "label", "length", **meta}`` that returns one.
+        """
+        sidecars = []
+        for i in range(num_shards):
+            rec = self.read_sidecar(i)
+            if rec is None:
+                raise ShardError(f"{self.out}: shard {i} is not finished; cannot write the manifest")
+            sidecars.append(rec)
+        records = []
+        for rec in sidecars:
+            for j, sid in enumerate(rec["ids"]):
+                r = {"id": sid, "label": rec["labels"][j], "length": rec["lengths"][j]}
+                r.update({k: v[j] for k, v in rec["meta"].items()})
+                records.append(r)
+        ids = [r["id"] for r in records]
+        if len(set(ids)) != len(ids):
+            dup = sorted({i for i in ids if ids.count(i) > 1})[:5]
+            raise ShardError(f"{self.out}: duplicate sample ids {dup}")
+        split_map = splits(records) if callable(splits) else splits
+        known = set(ids)
+        for split, members in split_map.items():
+            unknown = [m for m in members if m not in known]
+            if unknown:
+                raise ShardError(f"split {split!r} names unknown samples {unknown[:5]}")
+        rejected = [r for rec in sidecars for r in rec["rejected"]] + list(extra_rejected)
+        manifest = {
+            "format": FORMAT_NAME,
+            "version": FORMAT_VERSION,
+            "name": self.name,
+            "classes": self.classes,
+            "streams": {k: v.to_json() for k, v in self.streams.items()},
+            "num_samples": len(records),
+            "num_frames": int(sum(r["length"] for r in records)),
+            "splits": {k: list(v) for k, v in split_map.items()},
+            "rejected": rejected,
+            "shards": [
+                {"file": rec["file"], "sha256": rec["sha256"], "samples": rec["samples"], "frames": rec["frames"]}
+                for rec in sidecars
+                if rec["samples"]
+            ],
+            "info": info or {},
+            "fingerprint": self.fingerprint,
+            "provenance": _provenance(self.command),
+        }
+        atomic_write_json(self.out / MANIFEST, manifest)
+        return manifest
+
+
+def _jsonable(v: Any) -> Any:
+    if isinstance(v, np.generic):
+        return v.item()
+    return v
+
+
+# --------------------------------------------------------------------------- conversion driver
+
+
+def _convert_one(args: tuple[Callable[[Any], Sample], Any, str]) -> tuple[Sample | None, dict[str, str] | None]:
+    fn, item, item_id = args
+    try:
+        return fn(item), None
+    except RejectSample as e:
+        return None, {"id": item_id, "reason": str(e)}
+    except (ValueError, OSError, KeyError, IndexError, UnicodeDecodeError) as e:
+        return None, {"id": item_id, "reason": f"{type(e).__name__}: {e}"}
+
+
+def convert(
+    items: Sequence[Any],
+    fn: Callable[[Any], Sample],
+    writer: DatasetWriter,
+    *,
+    splits: dict[str, list[str]] | Callable[[list[dict[str, Any]]], dict[str, list[str]]],
+    item_id: Callable[[Any], str] = str,
+    shard_size: int = 1000,
+    workers: int = 1,
+    extra_rejected: Iterable[dict[str, str]] = (),
+    info: dict[str, Any] | None = None,
+    progress: bool = True,
+    desc: str = "converting",
+) -> dict[str, Any]:
+    """Convert ``items`` with ``fn`` into shards of ``shard_size``, skipping finished shards.
+
+    ``fn`` must be picklable for ``workers > 1`` (a module-level function or a
+    ``functools.partial`` of one). It returns a ``Sample`` or raises ``RejectSample`` (or a
+    ``ValueError``/``OSError``): the item is then recorded in ``rejected`` with the reason
+    and the run goes on. Memory holds one shard at a time.
+    """
+    from tqdm.auto import tqdm
+
+    num_shards = max(1, -(-len(items) // shard_size))
+    todo = [i for i in range(num_shards) if writer.read_sidecar(i) is None]
+    done_items = sum(len(items[i * shard_size : (i + 1) * shard_size]) for i in range(num_shards) if i not in set(todo))
+    bar = tqdm(total=len(items), initial=done_items, desc=desc, unit="file", disable=not progress, dynamic_ncols=True)
+    pool = None
+    if workers > 1 and todo:
+        import multiprocessing as mp
+
+        pool = mp.get_context("spawn" if sys.platform == "darwin" else "fork").Pool(workers)
+    try:
+        for index in todo:
+            chunk = items[index * shard_size : (index + 1) * shard_size]
+            jobs = [(fn, it, item_id(it)) for it in chunk]
+            results = pool.imap(_convert_one, jobs, chunksize=max(1, len(jobs) // (4 * workers))) if pool else map(_convert_one, jobs)
+            samples, rejected = [], []
+            for sample, rej in results:
+                if sample is not None:
+                    samples.append(sample)
+                else:
+                    rejected.append(rej)
+                bar.update(1)
+            writer.write_shard(index, samples, rejected)
+    finally:
+        bar.close()
+        if pool is not None:
+            pool.close()
+            pool.join()
+    return writer.finalize(num_shards, splits, extra_rejected=extra_rejected, info=info)

@@ -85,3 +85,119 @@ NUM_ONLINE_KEYPOINTS = NUM_UPPER_BODY + 2 * HAND21.num_joints  # 50 keypoints ->
 def flatten_frames(x_T: np.ndarray) -> np.ndarray:
     """(T, ...) -> (T, F): a stream of any per-frame shape as a feature vector per frame."""
     return x_T.reshape(x_T.shape[0], -1)
+
+
+# --------------------------------------------------------------------------- online OpenPose features
+#
+# The thesis's online recogniser reads, per frame, OpenPose keypoints 0-7 (nose, neck,
+# shoulders, elbows, wrists; identical in BODY_25 and COCO-18) plus both 21-point hands:
+# the (T, 50, 3) ``openpose`` stream (x, y, confidence in pixels; undetected = (0, 0, 0)).
+# ``openpose_features`` turns it into 100 normalised (x, y) values per frame, see
+# docs/OPENPOSE.md. Everything here is per frame, so one frame (T=1) gives the same
+# values inside a long sequence and in the streaming recogniser.
+
+NECK = 1
+R_SHOULDER = 2
+L_SHOULDER = 5
+NUM_ONLINE_FEATURES = 2 * NUM_ONLINE_KEYPOINTS  # 100 (x, y); 150 with the 50 confidences
+
+
+def assemble_openpose(body_TK3: np.ndarray, left_hand_T21_3: np.ndarray, right_hand_T21_3: np.ndarray) -> np.ndarray:
+    """(T, 50, 3) ``openpose`` stream: body keypoints 0-7, then the left hand, then the right hand."""
+    body_TK3, left_T21_3, right_T21_3 = (np.asarray(a, np.float32) for a in (body_TK3, left_hand_T21_3, right_hand_T21_3))
+    if body_TK3.ndim != 3 or body_TK3.shape[1] < NUM_UPPER_BODY or body_TK3.shape[2] != 3:
+        raise ValueError(f"body must be (T, K>=8, 3), got {body_TK3.shape}")
+    for name, hand in (("left_hand", left_T21_3), ("right_hand", right_T21_3)):
+        if hand.shape != (body_TK3.shape[0], HAND21.num_joints, 3):
+            raise ValueError(f"{name} must be (T={body_TK3.shape[0]}, 21, 3), got {hand.shape}")
+    return np.concatenate([body_TK3[:, :NUM_UPPER_BODY], left_T21_3, right_T21_3], axis=1)
+
+
+def openpose_reference(kp_T50_3: np.ndarray, *, min_confidence: float = 0.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per-frame centre (T, 2), scale (T,) and validity (T,) of the normalisation (see openpose_features)."""
+    xy_T50_2 = kp_T50_3[..., :2]
+    det_T50 = kp_T50_3[..., 2] > min_confidence
+    neck, rs, ls = det_T50[:, NECK], det_T50[:, R_SHOULDER], det_T50[:, L_SHOULDER]
+    p_neck, p_rs, p_ls = xy_T50_2[:, NECK], xy_T50_2[:, R_SHOULDER], xy_T50_2[:, L_SHOULDER]
+    both = rs & ls
+    # the neck is the centre; without it the shoulder midpoint (the neck's position in BODY_25)
+    centre_T2 = np.where(neck[:, None], p_neck, np.where(both[:, None], 0.5 * (p_rs + p_ls), 0.0))
+    has_centre = neck | both
+    # shoulder width; with one shoulder missing, twice the neck-shoulder distance
+    width = np.select(
+        [both, neck & rs, neck & ls],
+        [
+            np.linalg.norm(p_rs - p_ls, axis=-1),
+            2 * np.linalg.norm(p_neck - p_rs, axis=-1),
+            2 * np.linalg.norm(p_neck - p_ls, axis=-1),
+        ],
+        0.0,
+    )
+    valid_T = has_centre & (width > 1e-6)
+    scale_T = np.where(valid_T, width, 1.0)
+    return centre_T2.astype(np.float32), scale_T.astype(np.float32), valid_T
+
+
+def openpose_features(kp_T50_3: np.ndarray, *, confidence: bool = False, min_confidence: float = 0.0) -> np.ndarray:
+    """(T, 50, 3) keypoints in pixels -> (T, 100) normalised (x, y) per frame, (T, 150) with the confidences.
+
+    Per frame: centre on the neck (shoulder midpoint if the neck is undetected), divide by
+    the shoulder width (twice the neck-shoulder distance if one shoulder is undetected).
+    A keypoint with confidence <= ``min_confidence`` is undetected: its (x, y) are exactly 0
+    and its confidence output is 0. A frame without a reference (no neck and not both
+    shoulders, or zero width) is all zeros, confidences included. Values are interleaved
+    (x0, y0, x1, y1, ...); the confidences follow in keypoint order. A single frame
+    (50, 3) gives (100,) / (150,).
+    """
+    kp = np.asarray(kp_T50_3, dtype=np.float32)
+    if kp.ndim == 2:
+        return openpose_features(kp[None], confidence=confidence, min_confidence=min_confidence)[0]
+    if kp.ndim != 3 or kp.shape[1:] != (NUM_ONLINE_KEYPOINTS, 3):
+        raise ValueError(f"openpose keypoints must be (T, {NUM_ONLINE_KEYPOINTS}, 3), got {kp.shape}")
+    centre_T2, scale_T, valid_T = openpose_reference(kp, min_confidence=min_confidence)
+    keep_T50 = (kp[..., 2] > min_confidence) & valid_T[:, None]
+    xy_T50_2 = (kp[..., :2] - centre_T2[:, None, :]) / scale_T[:, None, None]
+    xy_T50_2 = np.where(keep_T50[..., None], xy_T50_2, np.float32(0))
+    feats_TF = xy_T50_2.reshape(kp.shape[0], NUM_ONLINE_FEATURES)
+    if confidence:
+        conf_T50 = np.where(keep_T50, kp[..., 2], np.float32(0))
+        feats_TF = np.concatenate([feats_TF, conf_T50], axis=1)
+    return feats_TF.astype(np.float32, copy=False)
+
+
+def interpolate_missing(frames_T: np.ndarray, *values_T: np.ndarray, keypoints: bool = False) -> tuple[np.ndarray, ...]:
+    """Put (T, ...) arrays sampled at increasing frame numbers onto the uniform grid first..last by linear interpolation.
+
+    Returns ``(grid_T', *values_T')``; existing frames are copied exactly. With
+    ``keypoints=True`` each array's last axis is (x, y, confidence) and an interpolated
+    point whose neighbour on either side is undetected (confidence 0) stays (0, 0, 0),
+    so no keypoint is dragged towards the image origin.
+    """
+    frames = np.asarray(frames_T)
+    if frames.ndim != 1 or frames.size == 0 or not np.issubdtype(frames.dtype, np.integer):
+        raise ValueError(f"frames must be a non-empty 1-D integer array, got {frames.dtype} {frames.shape}")
+    if np.any(np.diff(frames) <= 0):
+        raise ValueError("frames must be strictly increasing")
+    for k, v in enumerate(values_T):
+        if np.shape(v)[:1] != frames.shape:
+            raise ValueError(f"values[{k}] has shape {np.shape(v)}, expected first dim {frames.size}")
+        if keypoints and np.shape(v)[-1] != 3:
+            raise ValueError(f"values[{k}] has shape {np.shape(v)}; keypoints=True needs a last axis (x, y, confidence)")
+    grid = np.arange(frames[0], frames[-1] + 1, dtype=frames.dtype)
+    if grid.size == frames.size:
+        return (grid, *(np.array(v) for v in values_T))
+    i = np.clip(np.searchsorted(frames, grid, side="right") - 1, 0, frames.size - 2)
+    w = (grid - frames[i]) / (frames[i + 1] - frames[i])
+    exact = np.isin(grid, frames)
+    out = [grid]
+    for v in values_T:
+        v = np.asarray(v)
+        dtype = v.dtype if np.issubdtype(v.dtype, np.floating) else np.float64
+        wb = w.reshape(-1, *([1] * (v.ndim - 1))).astype(dtype)
+        v0, v1 = v[i].astype(dtype), v[i + 1].astype(dtype)
+        res = (1 - wb) * v0 + wb * v1  # exact at w = 0 and w = 1
+        if keypoints:
+            keep = exact.reshape(-1, *([1] * (v.ndim - 2))) | ((v0[..., 2] > 0) & (v1[..., 2] > 0))
+            res = np.where(keep[..., None], res, 0).astype(dtype)
+        out.append(res)
+    return tuple(out)

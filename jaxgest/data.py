@@ -1,0 +1,420 @@
+"""Reader for the shard format (docs/FORMAT.md), batching with padding + masks, prefetch.
+
+Host side and numpy only. ``open_dataset`` validates the manifest and every shard (sha256,
+ids, stream shapes) and raises ``DatasetError`` naming the file on any mismatch.
+``load_split`` puts the requested streams of one split in memory as ragged arrays of
+per-frame feature vectors; ``train_batches`` / ``eval_batches`` turn those into fixed-shape
+batches::
+
+    {stream: (B, T, F) float32, "mask": (B, T) float32, "label": (B,) int32,
+     "weight": (B,) float32 (0 for evaluation padding), "index": (B,) int32}
+
+Training order is a pure function of (seed, step): batch s takes positions
+s*B .. (s+1)*B of the concatenated per-epoch permutations, epoch e shuffled by
+``np.random.default_rng((seed, e))``. A resumed run therefore sees the same batches.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import queue
+import threading
+import zipfile
+from collections.abc import Callable, Iterator, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+FORMAT_NAME = "jaxgest-shards"
+SUPPORTED_VERSIONS = (1,)
+
+Batch = dict[str, np.ndarray]
+
+
+class DatasetError(ValueError):
+    """A dataset directory, manifest or shard that is missing, corrupt or inconsistent."""
+
+
+@dataclasses.dataclass(frozen=True)
+class Ragged:
+    """Variable-length sequences stored flat: sample i is ``values[offsets[i]:offsets[i+1]]``."""
+
+    values: np.ndarray  # (sum T, F)
+    offsets: np.ndarray  # (N + 1,) int64
+
+    def __len__(self) -> int:
+        return len(self.offsets) - 1
+
+    @property
+    def lengths(self) -> np.ndarray:
+        return np.diff(self.offsets)
+
+    def __getitem__(self, i: int) -> np.ndarray:
+        return self.values[self.offsets[i] : self.offsets[i + 1]]
+
+
+@dataclasses.dataclass(frozen=True)
+class Dataset:
+    """An opened dataset: its manifest and per-sample index (ids, labels, lengths, metadata)."""
+
+    path: Path
+    manifest: dict[str, Any]
+    ids: np.ndarray
+    labels: np.ndarray
+    lengths: np.ndarray
+    meta: dict[str, np.ndarray]
+    shard_of: np.ndarray  # (N,) which shard holds sample i
+    row_of: np.ndarray  # (N,) its row inside that shard
+
+    @property
+    def classes(self) -> list[str]:
+        return list(self.manifest["classes"])
+
+    @property
+    def splits(self) -> dict[str, list[str]]:
+        return self.manifest["splits"]
+
+    @property
+    def streams(self) -> dict[str, dict[str, Any]]:
+        return self.manifest["streams"]
+
+    def split_indices(self, split: str) -> np.ndarray:
+        """Sample indices of a split, in manifest order."""
+        if split not in self.splits:
+            raise DatasetError(f"{self.path / 'manifest.json'}: no split {split!r}; available: {sorted(self.splits)}")
+        index = {sid: i for i, sid in enumerate(self.ids)}
+        missing = [s for s in self.splits[split] if s not in index]
+        if missing:
+            raise DatasetError(f"{self.path / 'manifest.json'}: split {split!r} names unknown samples {missing[:5]}")
+        return np.asarray([index[s] for s in self.splits[split]], dtype=np.int64)
+
+
+def _load_npz(path: Path) -> np.lib.npyio.NpzFile:
+    try:
+        return np.load(path, allow_pickle=False)
+    except (OSError, ValueError, zipfile.BadZipFile, EOFError) as e:
+        raise DatasetError(f"{path}: unreadable shard: {e}") from e
+
+
+def _sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        while block := f.read(1 << 20):
+            h.update(block)
+    return h.hexdigest()
+
+
+def open_dataset(path: str | Path, *, verify: bool = True) -> Dataset:
+    """Open a dataset directory; with ``verify`` check each shard's sha256 against the manifest."""
+    path = Path(path)
+    mpath = path / "manifest.json"
+    if not mpath.exists():
+        hint = " (an unfinished conversion: re-run the converter)" if (path / "progress.json").exists() else ""
+        raise DatasetError(f"{mpath}: no manifest{hint}")
+    try:
+        manifest = json.loads(mpath.read_text())
+    except (OSError, json.JSONDecodeError) as e:
+        raise DatasetError(f"{mpath}: unreadable manifest: {e}") from e
+    if manifest.get("format") != FORMAT_NAME or manifest.get("version") not in SUPPORTED_VERSIONS:
+        raise DatasetError(
+            f"{mpath}: format {manifest.get('format')!r} version {manifest.get('version')!r}, "
+            f"expected {FORMAT_NAME!r} version in {SUPPORTED_VERSIONS}"
+        )
+    for key in ("classes", "splits", "streams", "shards"):
+        if key not in manifest:
+            raise DatasetError(f"{mpath}: manifest lacks {key!r}")
+    ids, labels, lengths, shard_of, row_of = [], [], [], [], []
+    meta: dict[str, list[np.ndarray]] = {}
+    for k, shard in enumerate(manifest["shards"]):
+        spath = path / shard["file"]
+        if not spath.exists():
+            raise DatasetError(f"{spath}: shard listed in the manifest is missing")
+        if verify and _sha256(spath) != shard["sha256"]:
+            raise DatasetError(f"{spath}: sha256 does not match the manifest (corrupt or replaced shard)")
+        with _load_npz(spath) as z:
+            try:
+                sid, lab, off = z["ids"], z["labels"], z["offsets"]
+                for name, spec in manifest["streams"].items():
+                    # shape check without loading the data: the .npy header is enough
+                    shape = _npz_shape(z, f"stream/{name}")
+                    if list(shape[1:]) != list(spec["shape"][1:]) or shape[0] != off[-1]:
+                        raise DatasetError(
+                            f"{spath}: stream {name!r} has shape {shape}, manifest says (T={off[-1]}, *{spec['shape'][1:]})"
+                        )
+                fields = [f for f in z.files if f.startswith("meta/")]
+                for f in fields:
+                    meta.setdefault(f[5:], []).append(z[f])
+            except KeyError as e:
+                raise DatasetError(f"{spath}: missing array {e}") from e
+        if len(sid) != shard["samples"] or len(off) != len(sid) + 1:
+            raise DatasetError(f"{spath}: holds {len(sid)} samples, manifest says {shard['samples']}")
+        ids.append(sid)
+        labels.append(lab)
+        lengths.append(np.diff(off))
+        shard_of.append(np.full(len(sid), k, np.int64))
+        row_of.append(np.arange(len(sid), dtype=np.int64))
+    cat = lambda xs, dt: np.concatenate(xs) if xs else np.zeros((0,), dt)
+    n = sum(len(s) for s in ids)
+    meta_cat = {k: np.concatenate(v) for k, v in meta.items() if sum(len(a) for a in v) == n}
+    ds = Dataset(
+        path=path,
+        manifest=manifest,
+        ids=cat(ids, str),
+        labels=cat(labels, np.int64),
+        lengths=cat(lengths, np.int64),
+        meta=meta_cat,
+        shard_of=cat(shard_of, np.int64),
+        row_of=cat(row_of, np.int64),
+    )
+    if len(set(ds.ids.tolist())) != len(ds.ids):
+        raise DatasetError(f"{mpath}: duplicate sample ids across shards")
+    bad = (ds.labels < 0) | (ds.labels >= len(manifest["classes"]))
+    if bad.any():
+        raise DatasetError(f"{mpath}: sample {ds.ids[bad][0]!r} has label outside the {len(manifest['classes'])} classes")
+    return ds
+
+
+def _npz_shape(z: np.lib.npyio.NpzFile, key: str) -> tuple[int, ...]:
+    with z.zip.open(key + ".npy") as f:
+        version = np.lib.format.read_magic(f)
+        shape, _, _ = np.lib.format._read_array_header(f, version)
+    return tuple(shape)
+
+
+# --------------------------------------------------------------------------- features
+
+
+def default_features(stream: str) -> Callable[[np.ndarray], np.ndarray]:
+    """Per-frame feature function for a stream: OpenPose keypoints get the thesis's normalised
+    100-value vector (jaxgest.skeleton.openpose_features); every other stream is flattened."""
+    if stream == "openpose":
+        from jaxgest import skeleton
+
+        return skeleton.openpose_features
+    return lambda x: x.reshape(x.shape[0], -1)
+
+
+def load_split(
+    ds: Dataset,
+    split: str | None,
+    streams: Sequence[str],
+    *,
+    features: dict[str, Callable[[np.ndarray], np.ndarray]] | None = None,
+) -> tuple[dict[str, Ragged], np.ndarray, np.ndarray]:
+    """The streams of one split (None: all samples) as ragged (sum T, F) float32 arrays.
+
+    Returns (streams, labels (N,), dataset indices (N,)). Shards are read one at a time.
+    """
+    for s in streams:
+        if s not in ds.streams:
+            raise DatasetError(f"{ds.path / 'manifest.json'}: no stream {s!r}; available: {sorted(ds.streams)}")
+    idx = ds.split_indices(split) if split is not None else np.arange(len(ds.ids))
+    features = features or {}
+    fns = {s: features.get(s) or default_features(s) for s in streams}
+    lengths = ds.lengths[idx]
+    offsets = np.concatenate([[0], np.cumsum(lengths)]).astype(np.int64)
+    out: dict[str, np.ndarray | None] = {s: None for s in streams}
+    for k in np.unique(ds.shard_of[idx]):
+        spath = ds.path / ds.manifest["shards"][k]["file"]
+        pos = np.nonzero(ds.shard_of[idx] == k)[0]
+        with _load_npz(spath) as z:
+            off = z["offsets"]
+            for s in streams:
+                data = z[f"stream/{s}"]
+                for p in pos:
+                    r = ds.row_of[idx[p]]
+                    seq = fns[s](np.asarray(data[off[r] : off[r + 1]], np.float32))
+                    if out[s] is None:
+                        out[s] = np.zeros((offsets[-1], seq.shape[1]), np.float32)
+                    out[s][offsets[p] : offsets[p + 1]] = seq
+    result = {s: Ragged(v if v is not None else np.zeros((0, 0), np.float32), offsets) for s, v in out.items()}
+    return result, ds.labels[idx].astype(np.int32), idx
+
+
+# --------------------------------------------------------------------------- normalisation
+
+
+@dataclasses.dataclass(frozen=True)
+class Normalizer:
+    """Per-feature standardisation ``(x - mean) / std`` with statistics of the training frames."""
+
+    mean_F: np.ndarray
+    std_F: np.ndarray
+
+    @staticmethod
+    def fit(r: Ragged, eps: float = 1e-6) -> "Normalizer":
+        v = r.values.astype(np.float64)
+        mean = v.mean(0) if len(v) else np.zeros(v.shape[1])
+        std = v.std(0) if len(v) else np.ones(v.shape[1])
+        return Normalizer(mean.astype(np.float32), np.maximum(std, eps).astype(np.float32))
+
+    @staticmethod
+    def identity(num_features: int) -> "Normalizer":
+        return Normalizer(np.zeros(num_features, np.float32), np.ones(num_features, np.float32))
+
+    def __call__(self, x_TF: np.ndarray) -> np.ndarray:
+        return ((x_TF - self.mean_F) / self.std_F).astype(np.float32)
+
+    def to_dict(self) -> dict[str, list[float]]:
+        return {"mean": self.mean_F.tolist(), "std": self.std_F.tolist()}
+
+    @staticmethod
+    def from_dict(d: dict[str, Any]) -> "Normalizer":
+        return Normalizer(np.asarray(d["mean"], np.float32), np.asarray(d["std"], np.float32))
+
+
+def normalize(r: Ragged, norm: Normalizer) -> Ragged:
+    """A new ragged array with every frame standardised."""
+    return Ragged(norm(r.values), r.offsets)
+
+
+# --------------------------------------------------------------------------- batching
+
+
+def _crop_start(length: int, frames: int, mode: str, rng: np.random.Generator | None) -> int:
+    if length <= frames or mode == "start":
+        return 0
+    if mode == "center":
+        return (length - frames) // 2
+    if mode == "random":
+        assert rng is not None
+        return int(rng.integers(0, length - frames + 1))
+    raise ValueError(f"unknown crop mode {mode!r} (start, center, random)")
+
+
+def make_batch(
+    streams: dict[str, Ragged],
+    labels: np.ndarray,
+    positions: np.ndarray,
+    frames: int,
+    *,
+    valid: np.ndarray | None = None,
+    crop: str = "start",
+    rng: np.random.Generator | None = None,
+) -> Batch:
+    """Gather samples ``positions`` into a fixed (B, T) batch: zero-pad or crop to ``frames``."""
+    b = len(positions)
+    first = next(iter(streams.values()))
+    lengths = first.lengths[positions]
+    starts = np.asarray([_crop_start(int(l), frames, crop, rng) for l in lengths])
+    used = np.minimum(lengths, frames)
+    mask = (np.arange(frames)[None, :] < used[:, None]).astype(np.float32)
+    batch: Batch = {"mask": mask}
+    for name, r in streams.items():
+        x = np.zeros((b, frames, r.values.shape[1]), np.float32)
+        for i, p in enumerate(positions):
+            s = r.offsets[p] + starts[i]
+            x[i, : used[i]] = r.values[s : s + used[i]]
+        batch[name] = x
+    batch["label"] = labels[positions].astype(np.int32)
+    batch["weight"] = np.ones(b, np.float32) if valid is None else valid.astype(np.float32)
+    batch["index"] = positions.astype(np.int32)
+    if valid is not None:
+        batch["mask"] = batch["mask"] * batch["weight"][:, None]
+    return batch
+
+
+def epoch_order(n: int, seed: int, epoch: int) -> np.ndarray:
+    """The permutation of epoch ``epoch``: a pure function of (seed, epoch)."""
+    return np.random.default_rng((seed, epoch)).permutation(n)
+
+
+def train_positions(n: int, batch_size: int, seed: int, step: int) -> np.ndarray:
+    """Sample positions of training batch ``step`` (epochs concatenated, no sample dropped)."""
+    start = step * batch_size
+    out = []
+    while len(out) < batch_size:
+        epoch, offset = divmod(start + len(out), n)
+        order = epoch_order(n, seed, epoch)
+        take = min(batch_size - len(out), n - offset)
+        out.extend(order[offset : offset + take])
+    return np.asarray(out, np.int64)
+
+
+def train_batches(
+    streams: dict[str, Ragged],
+    labels: np.ndarray,
+    *,
+    batch_size: int,
+    frames: int,
+    seed: int,
+    start_step: int = 0,
+    num_steps: int | None = None,
+    crop: str = "random",
+    augment: Callable[[Batch, np.random.Generator], Batch] | None = None,
+) -> Iterator[Batch]:
+    """Training batches from ``start_step`` on; batch s depends only on (seed, s)."""
+    n = len(labels)
+    if n == 0:
+        raise DatasetError("training split is empty")
+    step = start_step
+    while num_steps is None or step < start_step + num_steps:
+        rng = np.random.default_rng((seed, 1 << 20, step))
+        batch = make_batch(streams, labels, train_positions(n, batch_size, seed, step), frames, crop=crop, rng=rng)
+        if augment is not None:
+            batch = augment(batch, rng)
+        yield batch
+        step += 1
+
+
+def eval_batches(streams: dict[str, Ragged], labels: np.ndarray, *, batch_size: int, frames: int, crop: str = "start") -> Iterator[Batch]:
+    """Every sample once, in order; the last batch is padded with weight-0 copies (same shape)."""
+    n = len(labels)
+    for start in range(0, n, batch_size):
+        pos = np.arange(start, min(start + batch_size, n))
+        valid = np.ones(batch_size, bool)
+        if len(pos) < batch_size:
+            valid[len(pos) :] = False
+            pos = np.concatenate([pos, np.full(batch_size - len(pos), pos[0] if len(pos) else 0)])
+        yield make_batch(streams, labels, pos, frames, valid=valid, crop=crop)
+
+
+def num_eval_batches(n: int, batch_size: int) -> int:
+    return -(-n // batch_size)
+
+
+class Prefetch:
+    """Runs an iterator in a background thread, ``depth`` items ahead; errors surface in the consumer."""
+
+    _END = object()
+
+    def __init__(self, it: Iterator[Any], depth: int = 4):
+        self._q: queue.Queue = queue.Queue(maxsize=depth)
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, args=(it,), daemon=True)
+        self._thread.start()
+
+    def _run(self, it: Iterator[Any]) -> None:
+        try:
+            for item in it:
+                while not self._stop.is_set():
+                    try:
+                        self._q.put(item, timeout=0.1)
+                        break
+                    except queue.Full:
+                        continue
+                if self._stop.is_set():
+                    return
+            self._q.put(self._END)
+        except BaseException as e:  # re-raised in the consumer thread
+            self._q.put(e)
+
+    def __iter__(self) -> "Prefetch":
+        return self
+
+    def __next__(self) -> Any:
+        item = self._q.get()
+        if item is self._END:
+            raise StopIteration
+        if isinstance(item, BaseException):
+            raise item
+        return item
+
+    def close(self) -> None:
+        self._stop.set()
+        while not self._q.empty():
+            self._q.get_nowait()
+        self._thread.join(timeout=1.0)

@@ -1,0 +1,149 @@
+"""Res-TCN (Kim & Reiter 2017): a stem conv, 9 pre-activation residual units, BN-ReLU, GAP, Dense.
+
+Variable length is handled with a frame mask, never by truncation: padded frames are
+zeroed before every convolution (exactly what 'same' zero padding does at the end of a
+shorter sequence), batch statistics and the global average pool count valid frames only,
+so the logits of a sequence do not depend on how much padding follows it.
+
+Interface shared by every model module: a frozen ``Config``, a Flax module built from it
+(``Model(config)``), ``__call__(x_BTF, mask_BT, *, train)`` and ``task(config)`` for the
+training loop.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+
+UNITS_DEFAULT: tuple[tuple[int, int], ...] = (
+    (64, 1), (64, 1), (64, 1), (128, 2), (128, 1), (128, 1), (256, 2), (256, 1), (256, 1),
+)
+
+
+@dataclasses.dataclass(frozen=True)
+class ResTCNConfig:
+    """Res-TCN hyperparameters; defaults are DESIGN.md section 2 (Keras BN defaults)."""
+
+    num_classes: int = 60
+    stem_filters: int = 64
+    kernel_size: int = 8
+    units: tuple[tuple[int, int], ...] = UNITS_DEFAULT
+    dropout: float = 0.5
+    bn_momentum: float = 0.99
+    bn_epsilon: float = 1e-3
+    split_residual: bool = False  # thesis option: a unit's residual as two parallel half-width convs, concatenated
+    dtype: str = "float32"  # compute dtype ("bfloat16" on GPU); parameters stay float32
+
+    @property
+    def layer_names(self) -> tuple[str, ...]:
+        """Names selectable as the capture layer: each unit's output, then the pre-pool activation."""
+        return tuple(f"unit{i}" for i in range(len(self.units))) + ("final",)
+
+
+def downsample_mask(mask_BT: jax.Array, stride: int) -> jax.Array:
+    """Mask after a 'same' conv of this stride: output frame i reads input frame i*stride."""
+    return mask_BT[:, ::stride]
+
+
+class ResidualUnit(nn.Module):
+    """Pre-activation unit: BN -> ReLU -> Dropout -> Conv1D; identity or 1x1-conv shortcut."""
+
+    filters: int
+    stride: int
+    config: ResTCNConfig
+
+    @nn.compact
+    def __call__(self, x_BTC: jax.Array, mask_BT1: jax.Array, *, train: bool) -> jax.Array:
+        cfg, dtype = self.config, jnp.dtype(self.config.dtype)
+        h = nn.BatchNorm(
+            use_running_average=not train, momentum=cfg.bn_momentum, epsilon=cfg.bn_epsilon, dtype=dtype, name="bn"
+        )(x_BTC, mask=mask_BT1.astype(bool))
+        h = nn.relu(h)
+        h = nn.Dropout(cfg.dropout, deterministic=not train)(h)
+        h = h * mask_BT1.astype(h.dtype)  # what 'same' zero padding would see past the end
+        conv = lambda f, name: nn.Conv(f, (cfg.kernel_size,), (self.stride,), "SAME", dtype=dtype, name=name)
+        if cfg.split_residual:
+            h = jnp.concatenate([conv(self.filters // 2, "conv_a")(h), conv(self.filters - self.filters // 2, "conv_b")(h)], -1)
+        else:
+            h = conv(self.filters, "conv")(h)
+        shortcut = x_BTC
+        if x_BTC.shape[-1] != self.filters or self.stride != 1:
+            shortcut = nn.Conv(self.filters, (1,), (self.stride,), "SAME", dtype=dtype, name="shortcut")(x_BTC)
+        return shortcut + h
+
+
+class ResTCN(nn.Module):
+    """Res-TCN classifier: (B, T, F) frames and a (B, T) mask -> (B, K) logits."""
+
+    config: ResTCNConfig
+
+    @nn.compact
+    def __call__(
+        self, x_BTF: jax.Array, mask_BT: jax.Array, *, train: bool = False, capture: str | None = None
+    ) -> jax.Array | tuple[jax.Array, tuple[jax.Array, jax.Array]]:
+        """Logits; with ``capture`` (a name in ``config.layer_names``) also (activation_BTC, mask_BT) there."""
+        cfg, dtype = self.config, jnp.dtype(self.config.dtype)
+        if capture is not None and capture not in cfg.layer_names:
+            raise ValueError(f"capture layer {capture!r} not in {cfg.layer_names}")
+        mask_BT = mask_BT.astype(dtype)
+        x = (x_BTF * mask_BT[..., None]).astype(dtype)
+        x = nn.Conv(cfg.stem_filters, (cfg.kernel_size,), 1, "SAME", dtype=dtype, name="stem")(x)
+        captured = None
+        for i, (filters, stride) in enumerate(cfg.units):
+            x = ResidualUnit(filters, stride, cfg, name=f"unit{i}")(x, mask_BT[..., None], train=train)
+            mask_BT = downsample_mask(mask_BT, stride)
+            x = x * mask_BT[..., None]
+            if capture == f"unit{i}":
+                captured = (x, mask_BT)
+        x = nn.BatchNorm(
+            use_running_average=not train, momentum=cfg.bn_momentum, epsilon=cfg.bn_epsilon, dtype=dtype, name="bn"
+        )(x, mask=mask_BT[..., None].astype(bool))
+        x = nn.relu(x) * mask_BT[..., None]
+        if capture == "final":
+            captured = (x, mask_BT)
+        pooled_BC = x.sum(1) / jnp.maximum(mask_BT.sum(1, keepdims=True), 1.0)
+        logits_BK = nn.Dense(cfg.num_classes, dtype=dtype, name="head")(pooled_BC).astype(jnp.float32)
+        return logits_BK if capture is None else (logits_BK, captured)
+
+
+def l1_mask(params: Any) -> Any:
+    """True for every conv kernel (stem, units' convs and shortcuts): the leaves the L1 term covers."""
+    def is_conv_kernel(path, _):
+        names = [getattr(k, "key", str(k)) for k in path]
+        return names[-1] == "kernel" and "head" not in names
+    return jax.tree_util.tree_map_with_path(is_conv_kernel, params)
+
+
+def count_params(params: Any) -> int:
+    """Number of trainable scalars."""
+    return sum(int(p.size) for p in jax.tree_util.tree_leaves(params))
+
+
+def task(config: ResTCNConfig, stream: str = "x3d", l1_weight: float = 1e-4):
+    """Res-TCN on one stream: masked cross-entropy + l1 * sum|conv kernels| (the weight is a step argument)."""
+    from jaxgest import losses
+    from jaxgest.train import Task
+
+    def loss_fn(logits_BK, batch, params, weights):
+        ce = losses.cross_entropy(logits_BK, batch["label"], batch["weight"])
+        reg = losses.l1(params, l1_mask(params))
+        acc = losses.accuracy(logits_BK, batch["label"], batch["weight"])
+        return ce + weights["l1"] * reg, {"ce": ce, "l1": reg, "accuracy": acc}
+
+    def predict_fn(logits_BK, batch):
+        return {"restcn": logits_BK.argmax(-1)}
+
+    return Task(
+        name="restcn",
+        model=ResTCN(config),
+        streams=(stream,),
+        loss_fn=loss_fn,
+        predict_fn=predict_fn,
+        primary="restcn",
+        weights={"l1": jnp.asarray(l1_weight, jnp.float32)},
+        config=config,
+    )

@@ -1,0 +1,170 @@
+"""The one place where CLI flags become frozen configs (ModelConfig, TrainConfig, DataConfig) and a Task.
+
+Every experiment script shares these flags; ``build(args)`` converts them once, and
+``task_from_record(run_record)`` rebuilds the same Task from a workdir's run.json.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+from pathlib import Path
+from typing import Any, Callable
+
+from jaxgest.train import DataConfig, Task, TrainConfig
+
+SYNTHETIC = "synthetic"
+
+# Per-model defaults that differ from TrainConfig's (the Res-TCN recipe).
+MODEL_TRAIN_DEFAULTS: dict[str, dict[str, Any]] = {
+    "restcn": {},
+    "hallucination": {"learning_rate": 1e-3, "nesterov": False, "weight_decay": 5e-4},
+    "lstm": {"optimizer": "adam", "learning_rate": 1e-3, "crop": "start"},
+}
+MODEL_STREAM_DEFAULTS = {"restcn": ("x3d",), "hallucination": ("x2d", "x3d"), "lstm": ("openpose",)}
+
+
+def add_flags(p: argparse.ArgumentParser) -> None:
+    """Flags shared by train / sweep: model, data, loop."""
+    g = p.add_argument_group("model")
+    g.add_argument("--model", default="restcn", choices=sorted(MODEL_STREAM_DEFAULTS), help="recogniser to train")
+    g.add_argument("--dropout", type=float, default=None, help="dropout rate (Res-TCN default 0.5)")
+    g.add_argument("--l1", type=float, default=1e-4, help="L1 weight on conv kernels (Res-TCN)")
+    g.add_argument("--split_residual", action="store_true", help="Res-TCN units with two parallel half-width branches")
+    g.add_argument("--dtype", default="float32", choices=["float32", "bfloat16"], help="compute dtype (params stay float32)")
+    g.add_argument("--hidden", type=int, default=128, help="LSTM hidden size")
+    g.add_argument("--layers", type=int, default=1, help="LSTM layers")
+    g.add_argument("--loss_weights", default="", help="hallucination loss weights, e.g. a=5,b=1,g=1,d=1,p=2,e=2")
+    g.add_argument("--hal_layer", default="final", help="hallucination loss layer: final or unit0..unit8")
+    g.add_argument("--init_2d", default=None, help="workdir of a trained 2D Res-TCN (hallucination stage 2)")
+    g.add_argument("--init_3d", default=None, help="workdir of a trained 3D Res-TCN (hallucination stage 2)")
+    g.add_argument("--freeze", default=None, help="comma-separated parameter prefixes that do not train")
+
+    g = p.add_argument_group("data")
+    g.add_argument("--data", default=SYNTHETIC, help="'synthetic' (built-in, cached on first use) or a shard dataset directory")
+    g.add_argument("--synthetic_samples", type=int, default=1800, help="size of the built-in synthetic set")
+    g.add_argument("--synthetic_seed", type=int, default=0, help="seed of the built-in synthetic set")
+    g.add_argument("--stream", default=None, help="input stream(s), comma-separated (default per model: x3d / x2d,x3d / openpose)")
+    g.add_argument("--train_split", default=None, help="default xsub_train (synthetic) or the dataset's first *train split")
+    g.add_argument("--test_split", default=None, help="default the matching *test split")
+    g.add_argument("--val_split", default=None, help="split that drives reduce-on-plateau (default: the test split)")
+    g.add_argument("--frames", type=int, default=None, help="T: pad/crop every sequence to this many frames (default 128 synthetic, 300 otherwise)")
+    g.add_argument("--no_standardize", action="store_true", help="feed raw features (no per-feature standardisation)")
+
+    g = p.add_argument_group("training")
+    g.add_argument("--steps", type=int, default=1200, help="training steps")
+    g.add_argument("--batch_size", type=int, default=64)
+    g.add_argument("--seed", type=int, default=0)
+    g.add_argument("--optimizer", default=None, choices=["sgd", "adam"])
+    g.add_argument("--lr", type=float, default=None, help="initial learning rate")
+    g.add_argument("--weight_decay", type=float, default=None)
+    g.add_argument("--eval_every", type=int, default=200, help="evaluate + checkpoint every N steps")
+    g.add_argument("--log_every", type=int, default=50)
+    g.add_argument("--data_parallel", action="store_true", help="shard each batch over all devices (jax.sharding Mesh)")
+    g.add_argument("--no_progress", action="store_true", help="no progress bar")
+
+
+def resolve_data_path(args: argparse.Namespace) -> Path:
+    """The dataset directory; builds (once) and caches the synthetic set."""
+    if args.data == SYNTHETIC:
+        from jaxgest import synthetic
+
+        return synthetic.ensure_dataset(num_samples=args.synthetic_samples, seed=args.synthetic_seed, progress=not args.no_progress)
+    path = Path(args.data)
+    if not (path / "manifest.json").exists():
+        raise SystemExit(f"--data {path}: not a dataset directory (no manifest.json); convert with python -m data_prep.*")
+    return path
+
+
+def _default_split(splits: list[str], kind: str) -> str:
+    for preferred in (f"xsub_{kind}", kind):
+        if preferred in splits:
+            return preferred
+    matches = [s for s in splits if s.endswith(kind)]
+    if not matches:
+        raise SystemExit(f"no *{kind} split in the dataset (splits: {splits}); pass --{kind}_split")
+    return matches[0]
+
+
+def build(args: argparse.Namespace) -> tuple[Task, DataConfig, TrainConfig]:
+    """Flags -> (Task, DataConfig, TrainConfig), converted once."""
+    path = resolve_data_path(args)
+    manifest = json.loads((path / "manifest.json").read_text())
+    streams = tuple(args.stream.split(",")) if args.stream else MODEL_STREAM_DEFAULTS[args.model]
+    splits = list(manifest["splits"])
+    data_cfg = DataConfig(
+        path=str(path),
+        streams=streams,
+        train_split=args.train_split or _default_split(splits, "train"),
+        test_split=args.test_split or _default_split(splits, "test"),
+        val_split=args.val_split,
+        standardize=not args.no_standardize,
+    )
+    overrides = dict(MODEL_TRAIN_DEFAULTS[args.model])
+    for flag, field in (("optimizer", "optimizer"), ("lr", "learning_rate"), ("weight_decay", "weight_decay")):
+        if getattr(args, flag) is not None:
+            overrides[field] = getattr(args, flag)
+    if args.freeze is not None:
+        overrides["freeze"] = tuple(f for f in args.freeze.split(",") if f)
+    frames = args.frames or (128 if args.data == SYNTHETIC else 300)
+    train_cfg = TrainConfig(
+        steps=args.steps, batch_size=args.batch_size, frames=frames, seed=args.seed, eval_every=args.eval_every,
+        log_every=args.log_every, data_parallel=args.data_parallel, **overrides,
+    )
+    features = {s: _feature_size(manifest, s) for s in streams}
+    task = MODEL_BUILDERS[args.model](args, len(manifest["classes"]), streams, features)
+    if args.model == "hallucination" and "freeze" not in overrides:
+        train_cfg = dataclasses.replace(train_cfg, freeze=tuple(getattr(task.config, "default_freeze", ())))
+    return task, data_cfg, train_cfg
+
+
+def _feature_size(manifest: dict[str, Any], stream: str) -> int:
+    shape = manifest["streams"][stream]["shape"][1:]
+    if stream == "openpose":
+        return 100
+    n = 1
+    for s in shape:
+        n *= int(s)
+    return n
+
+
+def _restcn(args: argparse.Namespace, num_classes: int, streams: tuple[str, ...], features: dict[str, int]) -> Task:
+    from jaxgest.models import res_tcn
+
+    cfg = res_tcn.ResTCNConfig(
+        num_classes=num_classes,
+        dropout=0.5 if args.dropout is None else args.dropout,
+        split_residual=args.split_residual,
+        dtype=args.dtype,
+    )
+    return res_tcn.task(cfg, streams[0], l1_weight=args.l1)
+
+
+MODEL_BUILDERS: dict[str, Callable[..., Task]] = {"restcn": _restcn}
+
+
+def task_from_record(record: dict[str, Any]) -> Task:
+    """Rebuild the Task of a finished or running workdir from its run.json."""
+    name = record["task"]
+    if name == "restcn":
+        from jaxgest.models import res_tcn
+
+        mc = dict(record["model_config"])
+        mc["units"] = tuple(tuple(u) for u in mc["units"])
+        return res_tcn.task(res_tcn.ResTCNConfig(**mc), record["data_config"]["streams"][0], l1_weight=record["weights"]["l1"])
+    if name in RECORD_BUILDERS:
+        return RECORD_BUILDERS[name](record)
+    raise ValueError(f"run.json names unknown task {name!r}")
+
+
+RECORD_BUILDERS: dict[str, Callable[[dict[str, Any]], Task]] = {}
+
+# model name -> function(args) returning an ``init_params(variables) -> variables`` hook or None
+INIT_BUILDERS: dict[str, Callable[[argparse.Namespace], Any]] = {}
+
+
+def init_params_for(args: argparse.Namespace):
+    """Stage-wise initialisation hook for train_and_evaluate (e.g. hallucination from trained runs)."""
+    builder = INIT_BUILDERS.get(args.model)
+    return builder(args) if builder else None

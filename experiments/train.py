@@ -1,0 +1,47 @@
+"""Train a recogniser and evaluate it on every test sample.
+
+    python -m experiments.train                                   # Res-TCN, 3D, synthetic xsub
+    python -m experiments.train --stream x2d --train_split xview_train --test_split xview_test
+    python -m experiments.train --data /data/ntu60 --frames 300 --steps 40000 --workdir runs/ntu_xsub
+
+Re-running with the same --workdir resumes from its latest checkpoint (and may extend --steps).
+Writes WORKDIR/{run.json, metrics.jsonl, checkpoints/, results.json, predictions.npz}.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+
+from experiments import configs
+from jaxgest import train
+
+
+def main(argv: list[str] | None = None) -> dict:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--workdir", default=None, help="run directory (default runs/<model>-<stream>-<train split>-s<seed>)")
+    configs.add_flags(p)
+    args = p.parse_args(argv)
+    t0 = time.perf_counter()
+    task, data_cfg, train_cfg = configs.build(args)
+    workdir = args.workdir or f"runs/{args.model}-{'+'.join(data_cfg.streams)}-{data_cfg.train_split}-s{args.seed}"
+    try:
+        results = train.train_and_evaluate(
+            task, data_cfg, train_cfg, workdir, init_params=configs.init_params_for(args), progress=not args.no_progress
+        )
+    except (train.NonFiniteLossError, train.CheckpointMismatchError, ValueError) as e:
+        sys.exit(f"error: {e}")
+    results["wall_s"] = time.perf_counter() - t0
+    print(json.dumps({k: results[k] for k in ("test_accuracy", "test_samples", "steps", "train_samples_per_s")}))
+    print(
+        f"{task.name} on {data_cfg.test_split} ({'+'.join(data_cfg.streams)}): test accuracy "
+        f"{results['test_accuracy']:.4f} over {results['test_samples']} samples, "
+        f"{results['steps']} steps, {results['wall_s']:.0f} s -> {workdir}/results.json"
+    )
+    return results
+
+
+if __name__ == "__main__":
+    main()

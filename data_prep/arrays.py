@@ -1,0 +1,213 @@
+"""Custom datasets from arrays in one ``.npz`` into shards (offline, JAX-free).
+
+    python -m data_prep.arrays --npz FILE --out DIR [--test_fraction F] [--seed S] [--name NAME]
+
+Keys of the ``.npz`` (N samples, padded to T frames):
+
+    x         (N, T, ...) float   per-frame values of any shape, e.g. (N, T, 20, 3) joints x xyz
+    y         (N,) int            labels 0..K-1
+    lengths   (N,) int, optional  valid frames per sample (1..T); the padding is not stored
+    split     (N,) str, optional  split name per sample; without it all go to 'train' and
+                                  --test_fraction holds out a seeded, per-class test split
+    classes   (K,) str, optional  class names (default '0'..'K-1' with K = max(y) + 1)
+    ids       (N,) str, optional  unique sample ids (default the row number)
+    meta_<f>  (N,) int/float/str  optional per-sample metadata field <f> (e.g. meta_subject)
+    rejected_ids, rejected_reasons (R,) str, optional: samples the producer dropped, copied
+                                  into the manifest's rejected list
+
+Output: stream ``x`` with per-frame shape x.shape[2:], float32, ragged by ``lengths``.
+Disagreeing shapes, labels outside the classes, NaN/inf inside the valid frames and unknown
+keys are errors naming the key. docs/OPENPOSE.md shows MSR Action3D as a worked example.
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import sys
+import zipfile
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from data_prep.openpose import holdout_split, print_summary
+from data_prep.shards import DatasetWriter, Sample, StreamSpec, convert, sha256_file
+
+CONVERTER_VERSION = 1
+KEYS = ("x", "y", "lengths", "split", "classes", "ids", "rejected_ids", "rejected_reasons")
+
+
+class ArraysError(ValueError):
+    """A custom-arrays ``.npz`` with a missing, mis-shaped or invalid key (the message names file and key)."""
+
+
+def _strings(path: Path, key: str, a: np.ndarray, n: int) -> list[str]:
+    if a.shape != (n,) or a.dtype.kind not in "US":
+        raise ArraysError(f"{path}: '{key}' must be ({n},) strings, got {a.dtype} {a.shape}")
+    return [str(v) for v in a]
+
+
+def load_arrays(path: str | Path) -> dict[str, Any]:
+    """Read and validate a custom-arrays ``.npz``; returns plain, checked fields."""
+    path = Path(path)
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            raw = {k: z[k] for k in z.files}
+    except (OSError, ValueError, zipfile.BadZipFile, EOFError) as e:
+        raise ArraysError(f"{path}: not a readable .npz without pickled objects: {e}") from e
+    unknown = [k for k in raw if k not in KEYS and not (k.startswith("meta_") and len(k) > 5)]
+    if unknown:
+        raise ArraysError(f"{path}: unknown keys {unknown}; allowed: {', '.join(KEYS)}, meta_<field>")
+    for key in ("x", "y"):
+        if key not in raw:
+            raise ArraysError(f"{path}: missing key '{key}'")
+    x = raw["x"]
+    if x.dtype.kind not in "fiu" or x.ndim < 2:
+        raise ArraysError(f"{path}: 'x' must be a numeric (N, T, ...) array, got {x.dtype} {x.shape}")
+    n, t = x.shape[:2]
+    if n == 0 or t == 0:
+        raise ArraysError(f"{path}: 'x' {x.shape} holds no samples or no frames")
+    y = raw["y"]
+    if y.shape != (n,) or y.dtype.kind not in "iu":
+        raise ArraysError(f"{path}: 'y' must be ({n},) integers to match 'x' {x.shape}, got {y.dtype} {y.shape}")
+    if "lengths" in raw:
+        lengths = raw["lengths"]
+        if lengths.shape != (n,) or lengths.dtype.kind not in "iu":
+            raise ArraysError(f"{path}: 'lengths' must be ({n},) integers, got {lengths.dtype} {lengths.shape}")
+        bad = np.flatnonzero((lengths < 1) | (lengths > t))
+        if bad.size:
+            raise ArraysError(f"{path}: 'lengths'[{bad[0]}] = {lengths[bad[0]]} outside 1..{t} (the T of 'x')")
+    else:
+        lengths = np.full(n, t, np.int64)
+    if "classes" in raw:
+        c = raw["classes"]
+        if c.ndim != 1 or c.size == 0 or c.dtype.kind not in "US":
+            raise ArraysError(f"{path}: 'classes' must be (K,) strings, got {c.dtype} {c.shape}")
+        classes = [str(v) for v in c]
+        if len(set(classes)) != len(classes):
+            raise ArraysError(f"{path}: 'classes' has duplicate names")
+    else:
+        classes = [str(k) for k in range(max(int(y.max()), 0) + 1)]
+    bad = np.flatnonzero((y < 0) | (y >= len(classes)))
+    if bad.size:
+        raise ArraysError(f"{path}: 'y'[{bad[0]}] = {y[bad[0]]} outside the classes 0..{len(classes) - 1}")
+    ids = _strings(path, "ids", raw["ids"], n) if "ids" in raw else [f"{i:0{len(str(max(n - 1, 0)))}d}" for i in range(n)]
+    if len(set(ids)) != n:
+        dup = sorted({i for i in ids if ids.count(i) > 1})[:3]
+        raise ArraysError(f"{path}: 'ids' not unique, e.g. {dup}")
+    split = _strings(path, "split", raw["split"], n) if "split" in raw else None
+    if split is not None and any(not s for s in split):
+        raise ArraysError(f"{path}: 'split' has empty names")
+    valid_NT = np.arange(t)[None, :] < lengths[:, None]
+    x32 = x.astype(np.float32, copy=False)
+    bad_NT = ~np.isfinite(x32.reshape(n, t, -1)).all(-1) & valid_NT  # padding may hold anything
+    bad = np.flatnonzero(bad_NT.any(1))
+    if bad.size:
+        i = int(bad[0])
+        frame = int(np.flatnonzero(bad_NT[i])[0])
+        raise ArraysError(f"{path}: 'x' has NaN or inf (as float32) in sample {i} ({ids[i]!r}) frame {frame}"
+                          f" and {bad.size - 1} more samples")
+    meta = {}
+    for key in sorted(k for k in raw if k.startswith("meta_")):
+        a = raw[key]
+        if a.shape != (n,) or a.dtype.kind not in "biufUS":
+            raise ArraysError(f"{path}: '{key}' must be ({n},) numbers or strings, got {a.dtype} {a.shape}")
+        meta[key[5:]] = a.tolist()
+    if "index" in meta:
+        raise ArraysError(f"{path}: 'meta_index' is reserved (the converter writes each sample's row)")
+    rejected = []
+    if "rejected_ids" in raw or "rejected_reasons" in raw:
+        if "rejected_ids" not in raw or "rejected_reasons" not in raw:
+            raise ArraysError(f"{path}: 'rejected_ids' and 'rejected_reasons' go together")
+        r = len(raw["rejected_ids"]) if raw["rejected_ids"].ndim == 1 else -1
+        rej_ids = _strings(path, "rejected_ids", raw["rejected_ids"], r)
+        reasons = _strings(path, "rejected_reasons", raw["rejected_reasons"], r)
+        rejected = [{"id": i, "reason": why} for i, why in zip(rej_ids, reasons)]
+    return {"x": x32, "y": y.astype(np.int64), "lengths": lengths.astype(np.int64), "classes": classes,
+            "ids": ids, "split": split, "meta": meta, "rejected": rejected}
+
+
+def _row_sample(index: int, data: dict[str, Any]) -> Sample:
+    meta = {k: v[index] for k, v in data["meta"].items()}
+    meta["index"] = index
+    x = data["x"][index, : data["lengths"][index]]
+    return Sample(id=data["ids"][index], label=int(data["y"][index]), streams={"x": x}, meta=meta)
+
+
+def convert_arrays(
+    npz: str | Path,
+    out: str | Path,
+    *,
+    test_fraction: float | None = None,
+    seed: int = 0,
+    name: str | None = None,
+    shard_size: int = 4096,
+    progress: bool = True,
+    command: list[str] | None = None,
+) -> dict[str, Any]:
+    """Convert a custom-arrays ``.npz`` (see the module docstring) into a shard dataset; returns the manifest."""
+    npz = Path(npz)
+    data = load_arrays(npz)
+    ids = data["ids"]
+    if data["split"] is not None:
+        if test_fraction is not None:
+            raise ArraysError(f"{npz}: has 'split'; --test_fraction applies only without it")
+        splits: dict[str, list[str]] = {}
+        for i, s in zip(ids, data["split"]):
+            splits.setdefault(s, []).append(i)
+        splits = dict(sorted(splits.items()))
+    elif test_fraction:
+        splits = holdout_split(ids, data["y"].tolist(), test_fraction, seed)
+    else:
+        splits = {"train": list(ids)}
+    writer = DatasetWriter(
+        out,
+        name=name or npz.stem,
+        classes=data["classes"],
+        streams={"x": StreamSpec(tuple(int(s) for s in data["x"].shape[2:]))},
+        fingerprint={
+            "converter": "arrays",
+            "version": CONVERTER_VERSION,
+            "npz": str(npz.resolve()),
+            "sha256": sha256_file(npz),
+            "test_fraction": test_fraction,
+            "seed": seed,
+        },
+        command=command,
+    )
+    digest = hashlib.sha256("\n".join(ids).encode()).hexdigest()[:16]
+    rows = list(range(len(ids)))
+    return convert(
+        rows, lambda i: _row_sample(i, data), writer, splits=splits, item_id=lambda i: ids[i],
+        shard_size=shard_size, workers=1, extra_rejected=data["rejected"],
+        info={"source": str(npz), "ids_sha256_16": digest, "test_fraction": test_fraction, "seed": seed},
+        progress=progress, desc="arrays",
+    )
+
+
+def main(argv: list[str] | None = None) -> None:
+    ap = argparse.ArgumentParser(
+        prog="python -m data_prep.arrays",
+        description="Convert a custom skeleton dataset given as arrays in one .npz (x, y, optional "
+                    "lengths / split / classes / ids / meta_<field>) into a jaxgest shard dataset.",
+    )
+    ap.add_argument("--npz", required=True, help="the .npz file (keys: see python -m data_prep.arrays's docs)")
+    ap.add_argument("--out", required=True, help="output dataset directory (created; resumable)")
+    ap.add_argument("--test_fraction", type=float, default=None,
+                    help="without a 'split' key: fraction of each class held out as split 'test' (seeded)")
+    ap.add_argument("--seed", type=int, default=0, help="seed of the --test_fraction split")
+    ap.add_argument("--name", help="dataset name in the manifest (default: the .npz file's stem)")
+    ap.add_argument("--shard_size", type=int, default=4096, help="samples per shard")
+    ap.add_argument("--no_progress", action="store_true", help="no progress bar")
+    args = ap.parse_args(argv)
+    manifest = convert_arrays(
+        args.npz, args.out, test_fraction=args.test_fraction, seed=args.seed, name=args.name,
+        shard_size=args.shard_size, progress=not args.no_progress,
+        command=["python", "-m", "data_prep.arrays", *(argv or sys.argv[1:])],
+    )
+    print_summary(manifest, args.out)
+
+
+if __name__ == "__main__":
+    main()

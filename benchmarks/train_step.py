@@ -1,0 +1,118 @@
+"""Train-step speed of a recogniser at the torch reference's shapes; prints one JSON line.
+
+    python -m benchmarks.train_step --model restcn --batch 64 --steps 10
+    python ../shared/bench/torch_reference.py --model restcn --batch 64 --steps 10            # peer, separate process
+    python ../shared/bench/torch_reference.py --model restcn --batch 64 --steps 10 --compile
+
+Fields: samples_per_s, step_ms, flops_per_sample (XLA cost analysis of the compiled step),
+achieved_flops_per_s, matmul_flops_per_s (this machine's FP32 matmul rate, measured in the
+same process) and their ratio, device.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from collections.abc import Callable
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jaxgest import train
+
+
+def _restcn(batch: int, dtype: str):
+    from jaxgest.models import res_tcn
+
+    task = res_tcn.task(res_tcn.ResTCNConfig(num_classes=60, dtype=dtype), "x3d")
+    return task, {"x3d": (300, 150)}, 60, train.TrainConfig(batch_size=batch, frames=300)
+
+
+# model -> (batch, dtype) -> (task, {stream: (T, F)}, K, TrainConfig); other models register here
+BENCH_TASKS: dict[str, Callable] = {"restcn": _restcn}
+
+
+def random_batch(streams: dict[str, tuple[int, int]], batch: int, classes: int, seed: int = 0) -> dict[str, np.ndarray]:
+    """A full-length random batch with the given stream shapes (all frames valid)."""
+    rng = np.random.default_rng(seed)
+    t = next(iter(streams.values()))[0]
+    out = {s: rng.standard_normal((batch, tf[0], tf[1]), dtype=np.float32) for s, tf in streams.items()}
+    out.update(mask=np.ones((batch, t), np.float32), label=rng.integers(0, classes, batch).astype(np.int32),
+               weight=np.ones(batch, np.float32), index=np.arange(batch, dtype=np.int32))
+    return out
+
+
+def matmul_flops_per_s(n: int = 2048, reps: int = 10) -> float:
+    """This machine's FP32 matmul rate through XLA: the ceiling the train step is compared with."""
+    a = jnp.asarray(np.random.default_rng(0).standard_normal((n, n), dtype=np.float32))
+    f = jax.jit(lambda x: x @ x)
+    f(a).block_until_ready()
+    t0 = time.perf_counter()
+    for _ in range(reps):
+        out = f(a)
+    out.block_until_ready()
+    return 2 * n**3 * reps / (time.perf_counter() - t0)
+
+
+def time_step(step: Callable, state, batch, weights, steps: int, warmup: int) -> tuple[float, object]:
+    """Seconds per step after warm-up (state threaded through, as in training)."""
+    for _ in range(warmup):
+        state, m = step(state, batch, weights)
+    jax.block_until_ready(state)
+    t0 = time.perf_counter()
+    for _ in range(steps):
+        state, m = step(state, batch, weights)
+    jax.block_until_ready(state)
+    return (time.perf_counter() - t0) / steps, state
+
+
+def main(argv: list[str] | None = None) -> dict:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--model", default="restcn", choices=sorted(BENCH_TASKS))
+    p.add_argument("--batch", type=int, default=64)
+    p.add_argument("--steps", type=int, default=10)
+    p.add_argument("--warmup", type=int, default=3)
+    p.add_argument("--dtype", default="float32", choices=["float32", "bfloat16"])
+    p.add_argument("--no_matmul", action="store_true", help="skip measuring the matmul ceiling")
+    args = p.parse_args(argv)
+
+    task, streams, classes, cfg = BENCH_TASKS[args.model](args.batch, args.dtype)
+    batch = {k: jnp.asarray(v) for k, v in random_batch(streams, args.batch, classes).items()}
+    variables = train.init_variables(task, batch, 0)
+    tx = train.make_optimizer(cfg)
+    state = train.create_state(task, variables, cfg, tx)
+    weights = jax.tree_util.tree_map(jnp.asarray, task.weights)
+    step = jax.jit(train.make_train_step(task, tx, cfg.freeze), donate_argnums=0)
+    t0 = time.perf_counter()
+    compiled = step.lower(state, batch, weights).compile()
+    compile_s = time.perf_counter() - t0
+    cost = compiled.cost_analysis()
+    cost = cost[0] if isinstance(cost, (list, tuple)) else cost
+    flops = float(cost.get("flops", float("nan"))) if cost else float("nan")
+    seconds, _ = time_step(step, state, batch, weights, args.steps, args.warmup)
+    out = {
+        "impl": "jax",
+        "jax": jax.__version__,
+        "model": args.model,
+        "batch": args.batch,
+        "steps": args.steps,
+        "dtype": args.dtype,
+        "samples_per_s": args.batch / seconds,
+        "step_ms": 1e3 * seconds,
+        "compile_s": compile_s,
+        "flops_per_sample": flops / args.batch,
+        "achieved_flops_per_s": flops / seconds,
+        "device": str(jax.devices()[0].device_kind),
+        "platform": jax.default_backend(),
+    }
+    if not args.no_matmul:
+        peak = matmul_flops_per_s()
+        out.update(matmul_flops_per_s=peak, fraction_of_matmul=out["achieved_flops_per_s"] / peak)
+    print(json.dumps(out))
+    return out
+
+
+if __name__ == "__main__":
+    main()

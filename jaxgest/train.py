@@ -571,3 +571,37 @@ def _log_train(log: MetricsLog, bar, step: int, metrics: dict, workdir: Path, mg
         )
     log.write({"event": "train", "step": step, **values})
     bar.set_postfix({k: f"{v:.4g}" for k, v in values.items() if k in ("loss", "accuracy", "learning_rate")}, refresh=False)
+
+
+# --------------------------------------------------------------------------- restoring a finished run
+
+
+def read_run(workdir: str | Path) -> dict[str, Any]:
+    """WORKDIR/run.json: the configs, classes and normalisers of a run."""
+    path = Path(workdir) / "run.json"
+    if not path.exists():
+        raise FileNotFoundError(f"{path}: not a jaxgest run directory (no run.json)")
+    return json.loads(path.read_text())
+
+
+def restore_state(task: Task, workdir: str | Path, record: dict[str, Any] | None = None, step: int | None = None) -> TrainState:
+    """The state of a run's latest (or given) checkpoint, validated against ``task``'s model."""
+    workdir = Path(workdir)
+    record = record or read_run(workdir)
+    cfg_fields = {f.name for f in dataclasses.fields(TrainConfig)}
+    cfg = TrainConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in record["train_config"].items() if k in cfg_fields})
+    frames = cfg.frames
+    example = {s: np.zeros((1, frames, len(record["normalizers"][s]["mean"])), np.float32) for s in task.streams}
+    example["mask"] = np.ones((1, frames), np.float32)
+    state = create_state(task, init_variables(task, example, cfg.seed), cfg, make_optimizer(cfg))
+    mgr = _checkpoint_manager(workdir, cfg.keep_checkpoints)
+    try:
+        if mgr.latest_step() is None:
+            raise FileNotFoundError(f"{workdir / 'checkpoints'}: no checkpoint")
+        return restore_checkpoint(mgr, state, step)
+    finally:
+        mgr.close()
+
+
+def normalizers_of(record: dict[str, Any]) -> dict[str, data_lib.Normalizer]:
+    return {s: data_lib.Normalizer.from_dict(d) for s, d in record["normalizers"].items()}

@@ -1,0 +1,87 @@
+"""Evaluate a trained run: accuracy on a split, confusion matrix, per-class accuracy, curves.
+
+    python -m experiments.evaluate --workdir runs/restcn-x3d-xsub_train-s0
+    python -m experiments.evaluate --workdir W --data /data/ntu60 --split xview_test
+
+Writes into WORKDIR/eval-<split>/: metrics.json (accuracy of every head, per-class accuracy),
+confusion.png, and WORKDIR/training_curves.png from metrics.jsonl.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from experiments import configs
+from jaxgest import data as data_lib
+from jaxgest import report, train
+
+
+def evaluate_run(workdir: Path, data_path: str | None = None, split: str | None = None, batch_size: int = 64) -> dict:
+    """Restore the run's latest checkpoint and evaluate it on every sample of ``split``."""
+    import jax
+
+    record = train.read_run(workdir)
+    task = configs.task_from_record(record)
+    state = train.restore_state(task, workdir, record)
+    data_cfg = record["data_config"]
+    data_path = data_path or data_cfg["path"]
+    split = split or data_cfg["test_split"]
+    ds = data_lib.open_dataset(data_path)
+    if ds.classes != record["classes"]:
+        raise SystemExit(f"--data {data_path}: classes differ from the run's ({len(ds.classes)} vs {len(record['classes'])})")
+    streams, labels, idx = data_lib.load_split(ds, split, task.streams)
+    norms = train.normalizers_of(record)
+    streams = {s: data_lib.normalize(r, norms[s]) for s, r in streams.items()}
+    weights = jax.tree_util.tree_map(np.asarray, record["weights"])
+    eval_step = jax.jit(train.make_eval_step(task))
+    metrics, preds = train.evaluate(
+        eval_step, state, streams, labels, weights, batch_size=batch_size, frames=record["train_config"]["frames"]
+    )
+    out_dir = workdir / f"eval-{split}"
+    out_dir.mkdir(exist_ok=True)
+    cm = report.confusion_matrix(labels, preds[task.primary], len(ds.classes))
+    result = {
+        "workdir": str(workdir),
+        "data": str(data_path),
+        "split": split,
+        "accuracy": metrics[f"accuracy/{task.primary}"],
+        "samples": metrics["samples"],
+        "accuracies": {k.split("/", 1)[1]: v for k, v in metrics.items() if k.startswith("accuracy/")},
+        "loss": metrics["loss"],
+        "per_class_accuracy": report.per_class_accuracy(cm, ds.classes),
+        "confusion": cm.tolist(),
+    }
+    (out_dir / "metrics.json").write_text(json.dumps(result, indent=1))
+    report.plot_confusion(cm, ds.classes, out_dir / "confusion.png", f"{task.name} on {split}: {result['accuracy']:.3f}")
+    if (workdir / "metrics.jsonl").exists():
+        report.plot_training_curves(report.read_metrics(workdir / "metrics.jsonl"), workdir / "training_curves.png", str(workdir))
+    return result
+
+
+def main(argv: list[str] | None = None) -> dict:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--workdir", required=True, help="a run directory written by experiments.train")
+    p.add_argument("--data", default=None, help="dataset directory (default: the run's)")
+    p.add_argument("--split", default=None, help="split to evaluate (default: the run's test split)")
+    p.add_argument("--batch_size", type=int, default=64)
+    args = p.parse_args(argv)
+    workdir = Path(args.workdir)
+    try:
+        result = evaluate_run(workdir, args.data, args.split, args.batch_size)
+    except (FileNotFoundError, ValueError) as e:
+        sys.exit(f"error: {e}")
+    print(f"{result['split']}: accuracy {result['accuracy']:.4f} over {result['samples']} samples")
+    for name, acc in result["per_class_accuracy"].items():
+        print(f"  {name:24s} {'-' if acc is None else f'{acc:.3f}'}")
+    print(f"wrote {workdir / ('eval-' + result['split'])}/{{metrics.json,confusion.png}} and {workdir / 'training_curves.png'}")
+    return result
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,92 @@
+"""Evaluation reports: confusion matrix, per-class accuracy, training curves (matplotlib, Agg)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+
+def _pyplot():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def confusion_matrix(labels_N: np.ndarray, preds_N: np.ndarray, num_classes: int) -> np.ndarray:
+    """(K, K) counts: row = true class, column = predicted class."""
+    cm = np.zeros((num_classes, num_classes), np.int64)
+    np.add.at(cm, (labels_N, preds_N), 1)
+    return cm
+
+
+def per_class_accuracy(cm_KK: np.ndarray, classes: list[str]) -> dict[str, float | None]:
+    """Recall of each class (None for a class without test samples)."""
+    totals = cm_KK.sum(1)
+    return {c: (float(cm_KK[i, i] / totals[i]) if totals[i] else None) for i, c in enumerate(classes)}
+
+
+def plot_confusion(cm_KK: np.ndarray, classes: list[str], path: Path, title: str = "") -> None:
+    """Row-normalised confusion matrix as a PNG (counts printed where the matrix is small)."""
+    plt = _pyplot()
+    k = len(classes)
+    norm = cm_KK / np.maximum(cm_KK.sum(1, keepdims=True), 1)
+    size = max(5.0, 0.32 * k + 2)
+    fig, ax = plt.subplots(figsize=(size, size))
+    im = ax.imshow(norm, cmap="Blues", vmin=0, vmax=1)
+    ax.set_xlabel("predicted")
+    ax.set_ylabel("true")
+    ax.set_title(title)
+    if k <= 30:
+        ax.set_xticks(range(k), classes, rotation=60, ha="right", fontsize=8)
+        ax.set_yticks(range(k), classes, fontsize=8)
+        for i in range(k):
+            for j in range(k):
+                if cm_KK[i, j]:
+                    ax.text(j, i, str(cm_KK[i, j]), ha="center", va="center", fontsize=7,
+                            color="white" if norm[i, j] > 0.5 else "black")
+    fig.colorbar(im, ax=ax, fraction=0.046, pad=0.04)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def read_metrics(path: Path) -> list[dict[str, Any]]:
+    return [json.loads(line) for line in Path(path).read_text().splitlines() if line.strip()]
+
+
+def plot_training_curves(metrics: list[dict[str, Any]], path: Path, title: str = "") -> None:
+    """Train loss, eval loss and eval accuracy against step, and the learning rate."""
+    plt = _pyplot()
+    train = [m for m in metrics if m.get("event") == "train"]
+    evals = [m for m in metrics if m.get("event") == "eval"]
+    fig, (ax_loss, ax_acc) = plt.subplots(1, 2, figsize=(11, 4))
+    if train:
+        ax_loss.plot([m["step"] for m in train], [m["loss"] for m in train], label="train loss", lw=1)
+    if evals:
+        ax_loss.plot([m["step"] for m in evals], [m["loss"] for m in evals], "o-", label="eval loss", ms=3)
+        for key in sorted({k for m in evals for k in m if k.startswith("accuracy/")}):
+            ax_acc.plot([m["step"] for m in evals], [m.get(key) for m in evals], "o-", ms=3, label=key.split("/", 1)[1])
+    if train and "accuracy" in train[0]:
+        ax_acc.plot([m["step"] for m in train], [m["accuracy"] for m in train], lw=1, alpha=0.5, label="train batch")
+    ax_loss.set_yscale("log")
+    ax_loss.set_xlabel("step")
+    ax_loss.legend()
+    ax_acc.set_xlabel("step")
+    ax_acc.set_ylabel("accuracy")
+    ax_acc.set_ylim(0, 1)
+    ax_acc.legend()
+    if train and "learning_rate" in train[0]:
+        lr = ax_loss.twinx()
+        lr.plot([m["step"] for m in train], [m["learning_rate"] for m in train], "k:", lw=1)
+        lr.set_ylabel("learning rate (dotted)")
+        lr.set_yscale("log")
+    fig.suptitle(title)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)

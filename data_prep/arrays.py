@@ -100,7 +100,8 @@ def load_arrays(path: str | Path) -> dict[str, Any]:
     if split is not None and any(not s for s in split):
         raise ArraysError(f"{path}: 'split' has empty names")
     valid_NT = np.arange(t)[None, :] < lengths[:, None]
-    x32 = x.astype(np.float32, copy=False)
+    with np.errstate(over="ignore"):  # values beyond float32 become inf and are reported below
+        x32 = x.astype(np.float32, copy=False)
     bad_NT = ~np.isfinite(x32.reshape(n, t, -1)).all(-1) & valid_NT  # padding may hold anything
     bad = np.flatnonzero(bad_NT.any(1))
     if bad.size:

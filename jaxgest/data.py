@@ -99,6 +99,16 @@ def _load_npz(path: Path) -> np.lib.npyio.NpzFile:
         raise DatasetError(f"{path}: unreadable shard: {e}") from e
 
 
+def _read(z: np.lib.npyio.NpzFile, key: str, path: Path) -> np.ndarray:
+    """One array of a shard; a damaged member is a DatasetError naming the shard."""
+    try:
+        return z[key]
+    except KeyError as e:
+        raise DatasetError(f"{path}: missing array {key!r}") from e
+    except (OSError, ValueError, zipfile.BadZipFile, EOFError) as e:
+        raise DatasetError(f"{path}: corrupt array {key!r}: {e}") from e
+
+
 def _sha256(path: Path) -> str:
     h = hashlib.sha256()
     with open(path, "rb") as f:
@@ -136,7 +146,7 @@ def open_dataset(path: str | Path, *, verify: bool = True) -> Dataset:
             raise DatasetError(f"{spath}: sha256 does not match the manifest (corrupt or replaced shard)")
         with _load_npz(spath) as z:
             try:
-                sid, lab, off = z["ids"], z["labels"], z["offsets"]
+                sid, lab, off = (_read(z, k, spath) for k in ("ids", "labels", "offsets"))
                 for name, spec in manifest["streams"].items():
                     # shape check without loading the data: the .npy header is enough
                     shape = _npz_shape(z, f"stream/{name}")
@@ -146,7 +156,7 @@ def open_dataset(path: str | Path, *, verify: bool = True) -> Dataset:
                         )
                 fields = [f for f in z.files if f.startswith("meta/")]
                 for f in fields:
-                    meta.setdefault(f[5:], []).append(z[f])
+                    meta.setdefault(f[5:], []).append(_read(z, f, spath))
             except KeyError as e:
                 raise DatasetError(f"{spath}: missing array {e}") from e
         if len(sid) != shard["samples"] or len(off) != len(sid) + 1:
@@ -179,8 +189,9 @@ def open_dataset(path: str | Path, *, verify: bool = True) -> Dataset:
 
 def _npz_shape(z: np.lib.npyio.NpzFile, key: str) -> tuple[int, ...]:
     with z.zip.open(key + ".npy") as f:
-        version = np.lib.format.read_magic(f)
-        shape, _, _ = np.lib.format._read_array_header(f, version)
+        major, _ = np.lib.format.read_magic(f)
+        read = np.lib.format.read_array_header_1_0 if major == 1 else np.lib.format.read_array_header_2_0
+        shape, _, _ = read(f)
     return tuple(shape)
 
 
@@ -221,9 +232,9 @@ def load_split(
         spath = ds.path / ds.manifest["shards"][k]["file"]
         pos = np.nonzero(ds.shard_of[idx] == k)[0]
         with _load_npz(spath) as z:
-            off = z["offsets"]
+            off = _read(z, "offsets", spath)
             for s in streams:
-                data = z[f"stream/{s}"]
+                data = _read(z, f"stream/{s}", spath)
                 for p in pos:
                     r = ds.row_of[idx[p]]
                     seq = fns[s](np.asarray(data[off[r] : off[r + 1]], np.float32))

@@ -1,0 +1,128 @@
+"""The shard format: round trip, ragged lengths, atomic and resumable writes, corruption errors."""
+
+import json
+
+import numpy as np
+import pytest
+
+from data_prep import shards
+from jaxgest import data
+
+from conftest import make_tiny_dataset
+
+
+def _writer(path, **kw):
+    return shards.DatasetWriter(path, name="t", classes=["a", "b"], streams={"x": shards.StreamSpec((2, 3))},
+                                fingerprint=kw.pop("fingerprint", {"v": 1}), **kw)
+
+
+def _sample(i, length):
+    return shards.Sample(f"id{i}", i % 2, {"x": np.arange(length * 6, dtype=np.float32).reshape(length, 2, 3) + i},
+                         {"subject": i, "name": f"n{i}"})
+
+
+def test_round_trip_ragged(tmp_path):
+    lengths = [1, 7, 3, 12, 5]
+    samples = {f"id{i}": _sample(i, l) for i, l in enumerate(lengths)}
+    m = shards.convert(list(range(5)), lambda i: samples[f"id{i}"], _writer(tmp_path), item_id=lambda i: f"id{i}",
+                       splits={"train": ["id0", "id3"], "test": ["id1", "id2", "id4"]}, shard_size=2, progress=False)
+    assert m["num_samples"] == 5 and len(m["shards"]) == 3 and m["num_frames"] == sum(lengths)
+    ds = data.open_dataset(tmp_path)
+    assert list(ds.ids) == [f"id{i}" for i in range(5)]
+    assert list(ds.lengths) == lengths and list(ds.meta["subject"]) == [0, 1, 2, 3, 4]
+    assert list(ds.meta["name"]) == [f"n{i}" for i in range(5)]
+    streams, labels, idx = data.load_split(ds, "test", ["x"])
+    assert list(idx) == [1, 2, 4] and list(labels) == [1, 0, 0]
+    for pos, i in enumerate(idx):
+        np.testing.assert_array_equal(streams["x"][pos], samples[f"id{i}"].streams["x"].reshape(lengths[i], 6))
+
+
+def test_rejected_and_manifest_fields(tmp_path):
+    def fn(i):
+        if i == 2:
+            raise shards.RejectSample("broken on purpose")
+        if i == 3:
+            raise ValueError("cannot parse")
+        return _sample(i, 4)
+
+    m = shards.convert(list(range(5)), fn, _writer(tmp_path, command=["python", "-m", "x"]), item_id=lambda i: f"id{i}",
+                       splits=lambda recs: {"all": [r["id"] for r in recs]}, progress=False)
+    assert m["rejected"] == [{"id": "id2", "reason": "broken on purpose"}, {"id": "id3", "reason": "ValueError: cannot parse"}]
+    assert m["splits"]["all"] == ["id0", "id1", "id4"]
+    assert m["provenance"]["command"] == ["python", "-m", "x"] and "numpy" in m["provenance"]["versions"]
+    assert m["streams"] == {"x": {"shape": [None, 2, 3], "dtype": "float32"}}
+    assert all(len(s["sha256"]) == 64 for s in m["shards"])
+    assert not list(tmp_path.glob("*.tmp"))
+
+
+def test_resume_skips_finished_shards(tmp_path):
+    calls = []
+
+    def fn(i):
+        calls.append(i)
+        if i == 4 and len(calls) < 10:
+            raise KeyboardInterrupt  # the run dies in shard 2
+        return _sample(i, 3)
+
+    with pytest.raises(KeyboardInterrupt):
+        shards.convert(list(range(6)), fn, _writer(tmp_path), splits={}, item_id=lambda i: f"id{i}", shard_size=2, progress=False)
+    assert not (tmp_path / "manifest.json").exists()
+    with pytest.raises(data.DatasetError, match="unfinished conversion"):
+        data.open_dataset(tmp_path)
+    calls.clear()
+    calls.extend([None] * 10)  # let item 4 through now
+    m = shards.convert(list(range(6)), fn, _writer(tmp_path), splits={}, item_id=lambda i: f"id{i}", shard_size=2, progress=False)
+    assert calls[10:] == [4, 5]  # shards 0 and 1 were not converted again
+    assert m["num_samples"] == 6
+
+
+def test_other_arguments_in_out_dir_is_an_error(tmp_path):
+    shards.convert([0], lambda i: _sample(i, 2), _writer(tmp_path), splits={}, item_id=lambda i: f"id{i}", progress=False)
+    with pytest.raises(shards.ShardError, match="different source or arguments"):
+        _writer(tmp_path, fingerprint={"v": 2})
+
+
+def test_atomic_rewrite_leaves_whole_file(tmp_path):
+    target = tmp_path / "f.bin"
+    shards.atomic_write_bytes(target, b"old")
+
+    with pytest.raises(TypeError):
+        shards.atomic_write_bytes(target, object())  # fails mid-write
+    assert target.read_bytes() == b"old"
+    assert [p.name for p in tmp_path.iterdir()] == ["f.bin"]  # no temp file left behind
+    shards.atomic_write_bytes(target, b"new")
+    assert target.read_bytes() == b"new"
+
+
+def test_corrupt_shard_is_named(tmp_path):
+    make_tiny_dataset(tmp_path, n=20)
+    shard = tmp_path / "shard-00000.npz"
+    raw = bytearray(shard.read_bytes())
+    raw[len(raw) // 2] ^= 0xFF
+    shard.write_bytes(bytes(raw))
+    with pytest.raises(data.DatasetError, match="shard-00000.npz.*sha256"):
+        data.open_dataset(tmp_path)
+    with pytest.raises(data.DatasetError, match="shard-00000.npz"):
+        ds = data.open_dataset(tmp_path, verify=False)
+        data.load_split(ds, "train", ["x3d"])
+
+
+def test_manifest_mismatch_is_named(tmp_path):
+    make_tiny_dataset(tmp_path, n=20)
+    mpath = tmp_path / "manifest.json"
+    m = json.loads(mpath.read_text())
+    m["streams"]["x3d"]["shape"] = [None, 2, 25, 3]
+    mpath.write_text(json.dumps(m))
+    with pytest.raises(data.DatasetError, match=r"shard-00000.npz: stream 'x3d' has shape"):
+        data.open_dataset(tmp_path)
+    m["streams"]["x3d"]["shape"] = [None, 1, 4, 3]
+    m["shards"][1]["file"] = "shard-00009.npz"
+    mpath.write_text(json.dumps(m))
+    with pytest.raises(data.DatasetError, match="shard-00009.npz: shard listed in the manifest is missing"):
+        data.open_dataset(tmp_path)
+
+
+def test_unknown_split_lists_available(tiny_dataset):
+    ds = data.open_dataset(tiny_dataset)
+    with pytest.raises(data.DatasetError, match=r"no split 'xsub_train'; available: \['test', 'train'\]"):
+        ds.split_indices("xsub_train")

@@ -334,10 +334,10 @@ def recording_sample(rec: Recording, *, body_layout: str | None = None, interpol
 
 
 def items_digest(items: SequenceABC[Recording]) -> str:
-    """sha256 of the item list (ids, directories, labels): part of a conversion's fingerprint."""
+    """sha256 of the item list (ids, labels; the root directory is fingerprinted apart, resolved)."""
     h = hashlib.sha256()
     for rec in items:
-        h.update(f"{rec.id}\t{rec.directory}\t{rec.label}\n".encode())
+        h.update(f"{rec.id}\t{rec.label}\n".encode())
     return h.hexdigest()
 
 

@@ -37,6 +37,8 @@ def add_flags(p: argparse.ArgumentParser) -> None:
     g.add_argument("--layers", type=int, default=1, help="LSTM layers")
     g.add_argument("--loss_weights", default="", help="hallucination loss weights, e.g. a=5,b=1,g=1,d=1,p=2,e=2")
     g.add_argument("--hal_layer", default="final", help="hallucination loss layer: final or unit0..unit8")
+    g.add_argument("--hal_reduction", default="frame_mean", choices=["frame_mean", "sum"],
+                   help="hallucination loss: squared norm per frame averaged over frames, or summed (torch reference)")
     g.add_argument("--init_2d", default=None, help="workdir of a trained 2D Res-TCN (hallucination stage 2)")
     g.add_argument("--init_3d", default=None, help="workdir of a trained 3D Res-TCN (hallucination stage 2)")
     g.add_argument("--freeze", default=None, help="comma-separated parameter prefixes that do not train")
@@ -141,7 +143,16 @@ def _restcn(args: argparse.Namespace, num_classes: int, streams: tuple[str, ...]
     return res_tcn.task(cfg, streams[0], l1_weight=args.l1)
 
 
-MODEL_BUILDERS: dict[str, Callable[..., Task]] = {"restcn": _restcn}
+def _hallucination_config(name: str) -> Callable:
+    """A hook of experiments/hallucination_config.py, imported on first use."""
+    def call(*a):
+        from experiments import hallucination_config
+
+        return getattr(hallucination_config, name)(*a)
+    return call
+
+
+MODEL_BUILDERS: dict[str, Callable[..., Task]] = {"restcn": _restcn, "hallucination": _hallucination_config("build_task")}
 
 
 def task_from_record(record: dict[str, Any]) -> Task:
@@ -158,10 +169,10 @@ def task_from_record(record: dict[str, Any]) -> Task:
     raise ValueError(f"run.json names unknown task {name!r}")
 
 
-RECORD_BUILDERS: dict[str, Callable[[dict[str, Any]], Task]] = {}
+RECORD_BUILDERS: dict[str, Callable[[dict[str, Any]], Task]] = {"hallucination": _hallucination_config("task_from_record")}
 
 # model name -> function(args) returning an ``init_params(variables) -> variables`` hook or None
-INIT_BUILDERS: dict[str, Callable[[argparse.Namespace], Any]] = {}
+INIT_BUILDERS: dict[str, Callable[[argparse.Namespace], Any]] = {"hallucination": _hallucination_config("init_params")}
 
 
 def init_params_for(args: argparse.Namespace):

@@ -42,3 +42,87 @@ def accuracy(logits_BK: jax.Array, labels_B: jax.Array, weight_B: jax.Array | No
     """Fraction of correctly classified samples with nonzero weight."""
     correct_B = (logits_BK.argmax(-1) == labels_B).astype(jnp.float32)
     return correct_B.mean() if weight_B is None else _weighted_mean(correct_B, weight_B.astype(jnp.float32))
+
+
+# --------------------------------------------------------------------------- modality hallucination (DESIGN.md section 2)
+
+from typing import NamedTuple  # noqa: E402  (this section's own import)
+
+
+class LossWeights(NamedTuple):
+    """Weights of the six-term loss; a pytree, passed to the step as an argument (a sweep vmaps over it)."""
+
+    a: Any = 5.0  # hallucination loss
+    b: Any = 1.0  # CE of the 2D stream
+    g: Any = 1.0  # CE of the hallucination stream
+    d: Any = 1.0  # CE of the 3D stream
+    p: Any = 2.0  # CE of the fused (hallucination + 2D) logits: what runs at test time
+    e: Any = 2.0  # CE of the fused (2D + 3D) logits
+
+
+def as_loss_weights(weights: Any) -> LossWeights:
+    """LossWeights from a LossWeights, a {name: value} dict or a 6-sequence (as run.json stores a NamedTuple)."""
+    if isinstance(weights, LossWeights):
+        return weights
+    if isinstance(weights, dict):
+        unknown = sorted(set(weights) - set(LossWeights._fields))
+        if unknown:
+            raise ValueError(f"unknown loss weights {unknown}; the six-term loss has {list(LossWeights._fields)}")
+        return LossWeights(**weights)
+    weights = tuple(weights)
+    if len(weights) != len(LossWeights._fields):
+        raise ValueError(f"expected {len(LossWeights._fields)} loss weights {list(LossWeights._fields)}, got {len(weights)}")
+    return LossWeights(*weights)
+
+
+HAL_REDUCTIONS = ("frame_mean", "sum")
+
+
+def hallucination_loss(act_hal_BTC: jax.Array, act_3d_BTC: jax.Array, mask_BT: jax.Array, reduction: str = "frame_mean") -> jax.Array:
+    """||sigmoid(A_hal) - sigmoid(A_3d)||^2 per sample, averaged over the samples that have a valid frame.
+
+    ``frame_mean`` (default): the squared norm over channels, averaged over the sample's valid
+    frames, so the term does not grow with the layer's length (about the size of a CE term at
+    the pre-pool layer, which is what makes the default a=5 mean "5x a CE term").
+    ``sum``: summed over channels and valid frames (what ../shared/bench/torch_reference.py computes).
+    """
+    if reduction not in HAL_REDUCTIONS:
+        raise ValueError(f"unknown hallucination loss reduction {reduction!r} {HAL_REDUCTIONS}")
+    m_BT = mask_BT.astype(jnp.float32)
+    diff_BTC = jax.nn.sigmoid(act_hal_BTC.astype(jnp.float32)) - jax.nn.sigmoid(act_3d_BTC.astype(jnp.float32))
+    per_frame_BT = (diff_BTC**2).sum(-1) * m_BT
+    frames_B = m_BT.sum(1)
+    per_sample_B = per_frame_BT.sum(1)
+    if reduction == "frame_mean":
+        per_sample_B = per_sample_B / jnp.maximum(frames_B, 1.0)
+    return _weighted_mean(per_sample_B, (frames_B > 0).astype(jnp.float32))
+
+
+def six_term_loss(
+    logits_2d_BK: jax.Array,
+    logits_hal_BK: jax.Array,
+    logits_3d_BK: jax.Array,
+    act_hal_BTC: jax.Array,
+    act_3d_BTC: jax.Array,
+    act_mask_BT: jax.Array,
+    labels_B: jax.Array,
+    weight_B: jax.Array | None,
+    weights: Any,
+    reduction: str = "frame_mean",
+) -> tuple[jax.Array, dict[str, jax.Array]]:
+    """a*L_hal + b*CE(2D) + g*CE(Hal) + d*CE(3D) + p*CE((Hal+2D)/2) + e*CE((2D+3D)/2); returns (total, every term)."""
+    w = as_loss_weights(weights)
+    ce = lambda logits_BK: cross_entropy(logits_BK, labels_B, weight_B)
+    terms = {
+        "hal": hallucination_loss(act_hal_BTC, act_3d_BTC, act_mask_BT, reduction),
+        "ce_2d": ce(logits_2d_BK),
+        "ce_hal": ce(logits_hal_BK),
+        "ce_3d": ce(logits_3d_BK),
+        "ce_hal_2d": ce((logits_hal_BK + logits_2d_BK) / 2),
+        "ce_2d_3d": ce((logits_2d_BK + logits_3d_BK) / 2),
+    }
+    total = (
+        w.a * terms["hal"] + w.b * terms["ce_2d"] + w.g * terms["ce_hal"] + w.d * terms["ce_3d"]
+        + w.p * terms["ce_hal_2d"] + w.e * terms["ce_2d_3d"]
+    )
+    return total, terms

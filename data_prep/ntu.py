@@ -237,12 +237,18 @@ def _assemble(
         t_O, m_O = np.asarray(occ_frame), np.asarray(occ_slot)
         full_TMJF[t_O, m_O] = values_O25F
         present_TM[t_O, m_O] = True
+    if not np.isfinite(full_TMJF).all():
+        t, m, j, k = (int(i) for i in np.argwhere(~np.isfinite(full_TMJF))[0])
+        raise SkeletonFormatError(
+            source, f"body {body_ids[m]} joint {j + 1} field {k + 1} ({_FIELDS[k]}) is beyond the float32 range",
+            frame=f"{t + 1}/{num_frames}",
+        )
     trk = full_TMJF[..., 11]
     bad = (trk != 0) & (trk != 1) & (trk != 2)
     if bad.any():
         t, m, j = (int(i) for i in np.argwhere(bad)[0])
         raise SkeletonFormatError(
-            source, f"body {body_ids[m]} joint {j + 1}: trackingState {trk[t, m, j]!r} is not 0, 1 or 2",
+            source, f"body {body_ids[m]} joint {j + 1}: trackingState {float(trk[t, m, j]):g} is not 0, 1 or 2",
             frame=f"{t + 1}/{num_frames}",
         )
     return Skeleton(
@@ -287,7 +293,8 @@ def _parse_lines(data: bytes, source: str) -> Skeleton:
             toks = raw.split()
             if toks:
                 if len(toks) != expect:
-                    raise fail(f"{what} has {len(toks)} fields, expected {expect}", pos)
+                    cut = " (the file ends inside this line: truncated)" if pos == len(lines) else ""
+                    raise fail(f"{what} has {len(toks)} fields, expected {expect}{cut}", pos)
                 return pos, toks
         if frame is None:
             raise fail("file is empty" if not data.strip() else f"unexpected end of file reading {what}")
@@ -346,7 +353,8 @@ def _parse_lines(data: bytes, source: str) -> Skeleton:
                 "(the header frame count does not match the file)", pos,
             )
     # float64 then float32: the same rounding as the fast path
-    values_O25F = np.asarray(blocks, np.float64).astype(np.float32).reshape(-1, NUM_JOINTS, len(_FIELDS))
+    with np.errstate(over="ignore"):  # beyond float32: inf, reported by _assemble
+        values_O25F = np.asarray(blocks, np.float64).astype(np.float32).reshape(-1, NUM_JOINTS, len(_FIELDS))
     return _assemble(source, num_frames, occ_frame, occ_id, values_O25F)
 
 
@@ -466,20 +474,13 @@ def _parse_fast(buf: bytearray, source: str) -> Skeleton | None:
     count_per_line = np.diff(np.flatnonzero(line_end), prepend=-1)
 
     value, q1, ndl, neg, Lp = _decimal_tokens(buf, b, starts, ends)
-    odd = (ndl > 1) | (Lp > 15)  # exponents, long digit strings: converted one by one below
-    odd_idx = np.flatnonzero(odd).tolist()
-    # file-wide counts prove every other token is -?digits[.digits]: each '-' leads a token,
-    # each '.' is the one non-digit of its token, and nothing else (e, E, +, ',', '/') is left
-    in_odd = {c: sum(buf.count(c, int(starts[i]), int(ends[i])) for i in odd_idx) for c in (b"-", b".")}
-    plain = ~odd
-    one = plain & (ndl == 1)
-    if int(np.count_nonzero(b == 46)) != int(np.count_nonzero(one)) + in_odd[b"."]:
-        return None
-    if int(np.count_nonzero(b == 45)) != int(np.count_nonzero(neg & plain)) + in_odd[b"-"]:
-        return None
-    if int(np.count_nonzero(ndl[plain])) != int(np.count_nonzero(one & (q1 > 0))):
-        return None
-    integer = plain & (q1 == 0) & ~neg
+    # Every alphabet byte other than a digit has bit 4 clear, so ndl == 0 is all digits and
+    # ndl == 1 is a plain decimal iff that byte is the dot; the rest (exponents, '+', long
+    # digit strings, stray signs) is converted one by one below or left to the strict parser.
+    odd = (ndl > 1) | (Lp > 15) | (Lp <= ndl)
+    one = ndl == 1
+    odd[one] |= b[ends[one] - q1[one]] != 46
+    integer = ~odd & (ndl == 0) & ~neg
 
     # the structure: header; per frame a body count; per body info (10), joint count, 25 rows of 12
     cnt = count_per_line.tolist()
@@ -522,7 +523,8 @@ def _parse_fast(buf: bytearray, source: str) -> Skeleton | None:
         if v is None:
             return None
         value[i] = v
-    value32 = value.astype(np.float32)
+    with np.errstate(over="ignore"):  # beyond float32: inf, reported by _assemble
+        value32 = value.astype(np.float32)
     idx = (ids[:, None] + np.arange(_INFO_FIELDS + 1, per_body)).ravel()
     values_OJF = value32[idx].reshape(-1, NUM_JOINTS, len(_FIELDS))
     return _assemble(source, num_frames, occ_frame, occ_id, values_OJF)

@@ -1,0 +1,185 @@
+"""NTU conversion speed: the CLI (1 and 2 workers) against plain line-by-line Python readers.
+
+Command::
+
+    python -m benchmarks.ntu_convert --src ../shared/fixtures/ntu --copies 100
+
+copies every ``*.skeleton`` under ``--src`` ``--copies`` times under fresh, valid NTU names
+(other subjects / replications, none on the missing-skeleton list) into a temporary
+directory, then, interleaved over ``--repeats`` rounds in this one process:
+
+- ``plain_reader``: line by line, one ``float()`` per token, nested lists (the lean core of
+  the common public scripts, e.g. ST-GCN's ``read_skeleton`` without its dicts)
+- ``public_reader``: the same with a dict per joint and the xyz copied into a numpy array,
+  as ST-GCN / 2s-AGCN's ``read_skeleton`` + ``read_xyz`` do (skipped with ``--no-public``)
+- ``jaxgest_reader``: ``data_prep.ntu.read_skeleton`` on every file (parsing only)
+- ``jaxgest_cli``: ``python -m data_prep.ntu --src TMP --out NEW`` run through its ``main``
+  with ``--workers 1`` and ``--workers 2``: parse, select bodies, write and hash shards
+
+and prints one JSON line per variant (median and best of the rounds) and a summary line
+with the ratios to the plain reader and a projection for the 56,880 files of NTU-60.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shutil
+import statistics
+import tempfile
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+
+from data_prep import ntu
+
+NTU60_FILES = 56_880
+
+
+def plain_read(path: str) -> list:
+    """Line by line, one float() per token (body IDs kept as strings)."""
+    with open(path) as f:
+        frames = []
+        for _ in range(int(f.readline())):
+            bodies = []
+            for _ in range(int(f.readline())):
+                info = f.readline().split()
+                info_values = [float(v) for v in info[1:]]
+                joints = [[float(v) for v in f.readline().split()] for _ in range(int(f.readline()))]
+                bodies.append((info[0], info_values, joints))
+            frames.append(bodies)
+    return frames
+
+
+_BODY_KEYS = ("bodyID", "clipedEdges", "handLeftConfidence", "handLeftState", "handRightConfidence",
+              "handRightState", "isResticted", "leanX", "leanY", "trackingState")
+_JOINT_KEYS = ("x", "y", "z", "depthX", "depthY", "colorX", "colorY", "orientationW", "orientationX",
+               "orientationY", "orientationZ", "trackingState")
+
+
+def public_read(path: str, max_body: int = 2) -> np.ndarray:
+    """The public-script style: a dict per body and per joint, then xyz into a (3, T, 25, M) array."""
+    with open(path) as f:
+        seq = {"numFrame": int(f.readline()), "frameInfo": []}
+        for _ in range(seq["numFrame"]):
+            frame = {"numBody": int(f.readline()), "bodyInfo": []}
+            for _ in range(frame["numBody"]):
+                vals = f.readline().split()
+                body = {"bodyID": vals[0], **{k: float(v) for k, v in zip(_BODY_KEYS[1:], vals[1:])}}
+                body["numJoint"] = int(f.readline())
+                body["jointInfo"] = [
+                    {k: float(v) for k, v in zip(_JOINT_KEYS, f.readline().split())} for _ in range(body["numJoint"])
+                ]
+                frame["bodyInfo"].append(body)
+            seq["frameInfo"].append(frame)
+    data = np.zeros((3, seq["numFrame"], 25, max_body))
+    for n, frame in enumerate(seq["frameInfo"]):
+        for m, body in enumerate(frame["bodyInfo"][:max_body]):
+            for j, v in enumerate(body["jointInfo"]):
+                data[:, n, j, m] = [v["x"], v["y"], v["z"]]
+    return data
+
+
+def make_copies(src: Path, dst: Path, copies: int) -> list[Path]:
+    """``copies`` renamed copies of each ``*.skeleton`` under ``src``, under unused valid NTU names."""
+    originals = sorted(src.rglob("*.skeleton"))
+    if not originals:
+        raise SystemExit(f"error: no *.skeleton files under {src}")
+    out, used = [], set()
+    for f in originals:
+        name = ntu.NtuName.parse(f.stem)
+        data = f.read_bytes()
+        k = 0
+        for _ in range(copies):
+            while True:  # subjects 1-40 x replications 1-999, skipping taken and missing-list names
+                subject, replication = 1 + k % 40, 1 + k // 40
+                k += 1
+                new = (f"S{name.setup:03d}C{name.camera:03d}P{subject:03d}R{replication:03d}"
+                       f"A{name.action:03d}")
+                if new not in used and new not in ntu.MISSING_SKELETONS_120:
+                    break
+            used.add(new)
+            path = dst / f"{new}.skeleton"
+            path.write_bytes(data)
+            out.append(path)
+    return out
+
+
+def _timed(fn: Callable[[], object]) -> float:
+    t0 = time.perf_counter()
+    fn()
+    return time.perf_counter() - t0
+
+
+def main(argv: list[str] | None = None) -> None:
+    p = argparse.ArgumentParser(prog="python -m benchmarks.ntu_convert", description=__doc__.split("\n")[0])
+    p.add_argument("--src", required=True, help="directory with .skeleton files (e.g. ../shared/fixtures/ntu)")
+    p.add_argument("--copies", type=int, default=100, help="renamed copies of each file (default 100)")
+    p.add_argument("--repeats", type=int, default=3, help="interleaved rounds; median and best reported")
+    p.add_argument("--workers", type=int, nargs="+", default=[1, 2], help="CLI worker counts (default 1 2)")
+    p.add_argument("--no-public", action="store_true", help="skip the slower public-script reader")
+    args = p.parse_args(argv)
+    ntu._tune_malloc()  # what the CLI does, so every variant runs with the same allocator settings
+
+    tmp = Path(tempfile.mkdtemp(prefix="ntu_bench_"))
+    try:
+        src = tmp / "src"
+        src.mkdir()
+        files = [str(f) for f in make_copies(Path(args.src), src, args.copies)]
+        mb = sum(os.path.getsize(f) for f in files) / 1e6
+        for f in files:  # warm the page cache for everyone
+            Path(f).read_bytes()
+        variants: dict[str, Callable[[], object]] = {"plain_reader": lambda: [plain_read(f) for f in files]}
+        if not args.no_public:
+            variants["public_reader"] = lambda: [public_read(f) for f in files]
+        variants["jaxgest_reader"] = lambda: [ntu.read_skeleton(f) for f in files]
+        runs = iter(range(10**6))
+        for w in args.workers:
+            def cli(w: int = w) -> None:
+                out = tmp / f"out{next(runs)}"
+                rc = ntu.main(["--src", str(src), "--out", str(out), "--workers", str(w), "--no-progress"])
+                if rc != 0:
+                    raise SystemExit(f"error: the CLI exited {rc}")
+                shutil.rmtree(out)
+            variants[f"jaxgest_cli_w{w}"] = cli
+        times: dict[str, list[float]] = {k: [] for k in variants}
+        for _ in range(args.repeats):
+            for k, fn in variants.items():
+                times[k].append(_timed(fn))
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+
+    rows = {}
+    for k, ts in times.items():
+        med, best = statistics.median(ts), min(ts)
+        impl, _, w = k.partition("_cli_w")
+        row = {
+            "bench": "ntu_convert", "impl": impl + ("_cli" if w else ""), "workers": int(w) if w else 1,
+            "files": len(files), "mb": round(mb, 2), "seconds": round(med, 4), "seconds_best": round(best, 4),
+            "files_per_s": round(len(files) / med, 1), "mb_per_s": round(mb / med, 2),
+        }
+        rows[k] = row
+        print(json.dumps(row))
+    base = rows["plain_reader"]["files_per_s"]
+    summary = {
+        "bench": "ntu_convert", "summary": True,
+        "ratio_to_plain_reader": {k: round(r["files_per_s"] / base, 2) for k, r in rows.items() if k != "plain_reader"},
+        "projection_ntu60_minutes": {
+            k: round(NTU60_FILES / r["files_per_s"] / 60, 1) for k, r in rows.items() if "cli" in k
+        },
+        "projection_basis": f"{NTU60_FILES} files at this run's files/s (mean file {1e3 * mb / len(files):.0f} kB)",
+        "cpus": os.cpu_count(), "load_avg_1m": round(os.getloadavg()[0], 2),
+    }
+    if "public_reader" in rows:
+        summary["ratio_to_public_reader"] = {
+            k: round(r["files_per_s"] / rows["public_reader"]["files_per_s"], 2)
+            for k, r in rows.items() if k not in ("plain_reader", "public_reader")
+        }
+    print(json.dumps(summary))
+
+
+if __name__ == "__main__":
+    main()

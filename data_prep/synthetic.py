@@ -1,0 +1,127 @@
+"""Write the built-in synthetic helicopter-marshalling dataset, or check how hard it is.
+
+    python -m data_prep.synthetic --out data/synthetic                 # 1800 samples, seed 0
+    python -m data_prep.synthetic --out DIR --samples 900 --seed 3 --workers 2
+    python -m data_prep.synthetic --baseline DIR                       # linear baselines (difficulty check)
+    python -m data_prep.synthetic --figure docs/synthetic_classes.png  # one stick figure per class
+
+``--out`` writes a dataset in the shard format (docs/FORMAT.md): ``manifest.json`` plus
+``shard-*.npz`` files with the paired streams ``x3d`` (T, 1, 25, 3) metres, ``x2d``
+(T, 1, 25, 2) colour pixels, ``tracking`` (T, 1, 25) and ``openpose`` (T, 50, 3), labels
+over the 9 classes of ``jaxgest.synthetic.CLASSES``, per-sample metadata (subject, view,
+yaw_deg, seed, ...) and the splits ``xsub_train/xsub_test`` (by subject),
+``xview_train/xview_test`` (by camera) and ``all``. Re-running the same command resumes
+(finished shards are kept). The training CLI builds the same data itself on first use
+(``--data synthetic``, cached under $JAXGEST_CACHE or ~/.cache/jaxgest). See docs/SYNTHETIC.md.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from data_prep.shards import ShardError
+from jaxgest import synthetic
+
+
+def print_baseline(dataset_dir: Path, streams: list[str], as_json: bool) -> list[dict]:
+    """Print the linear mean-pose / temporal-feature accuracies of each stream and protocol."""
+    rows = synthetic.baseline_report(dataset_dir, streams)
+    if as_json:
+        for r in rows:
+            print(json.dumps(r))
+        return rows
+    print(f"linear classifier (softmax regression) test accuracy on {dataset_dir}")
+    print(f"{'stream':10s} {'protocol':8s} {'mean pose':>10s} {'temporal':>10s}")
+    for stream in streams:
+        for proto in synthetic.BASELINE_PROTOCOLS:
+            acc = {r["features"]: r["accuracy"] for r in rows if r["stream"] == stream and r["protocol"] == proto}
+            print(f"{stream:10s} {proto:8s} {acc['mean']:10.3f} {acc['temporal']:10.3f}")
+    return rows
+
+
+def plot_classes(path: Path, seed: int = 0, frames: int = 7) -> None:
+    """A PNG with one sample per class: front and side views of the noise-free skeleton over time."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from jaxgest import skeleton
+
+    k = len(synthetic.CLASSES)
+    fig, axes = plt.subplots(3, 6, figsize=(12, 7.2), dpi=80)
+    hand_bones = skeleton.HAND21.bones
+    for label in range(k):
+        _, clean = synthetic.generate(label, seed=seed, num_samples=k)
+        body = clean.ntu_body - clean.ntu_body[:1, :1] * np.array([1.0, 0.0, 1.0])  # pelvis over the origin
+        hands = clean.hands_body - clean.ntu_body[:1, :1, None] * np.array([1.0, 0.0, 1.0])
+        motion = np.linalg.norm(np.diff(body, axis=0), axis=(1, 2))
+        active = np.nonzero(motion > 0.2 * motion.max())[0]
+        ts = np.linspace(active[0], active[-1], frames).round().astype(int) if len(active) else [0]
+        row, col = divmod(label, 3)
+        for view, (ax, (a, b), sign) in enumerate(zip(axes[row, 2 * col : 2 * col + 2], ((0, 1), (2, 1)), (-1.0, 1.0))):
+            for n, t in enumerate(ts):
+                colour = plt.cm.viridis(n / max(len(ts) - 1, 1))
+                alpha = 0.35 + 0.65 * n / max(len(ts) - 1, 1)
+                for j, p in skeleton.NTU25.bones:
+                    ax.plot(sign * body[t, [j, p], a], body[t, [j, p], b], color=colour, alpha=alpha, lw=1.2)
+                for h in range(2):
+                    for j, p in hand_bones:
+                        ax.plot(sign * hands[t, h, [j, p], a], hands[t, h, [j, p], b], color=colour, alpha=alpha, lw=0.5)
+            ax.set_aspect("equal")
+            ax.set_xlim(-1.0, 1.0)
+            ax.set_ylim(0.0, 2.3)
+            ax.set_xticks([])
+            ax.set_yticks([])
+            ax.set_title(f"{synthetic.CLASSES[label]} ({'front' if view == 0 else 'side'})", fontsize=8)
+    fig.suptitle("jaxgest.synthetic: one sample per class, noise-free skeleton over the gesture (light -> dark = time)", fontsize=9)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path)
+    plt.close(fig)
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(
+        prog="python -m data_prep.synthetic", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    task = p.add_mutually_exclusive_group(required=True)
+    task.add_argument("--out", type=Path, help="write the dataset into this directory (resumes if it is unfinished)")
+    task.add_argument("--baseline", type=Path, metavar="DIR", help="report linear-classifier accuracies on the dataset in DIR")
+    task.add_argument("--figure", type=Path, metavar="PNG", help="draw one sample per class into this PNG")
+    p.add_argument("--samples", type=int, default=1800, help="number of samples (default 1800: 40 subjects x 9 classes x 5)")
+    p.add_argument("--seed", type=int, default=0, help="generator seed (default 0)")
+    p.add_argument("--workers", type=int, default=1, help="worker processes (default 1)")
+    p.add_argument("--streams", default="x3d,x2d,openpose", help="--baseline: comma-separated streams (default x3d,x2d,openpose)")
+    p.add_argument("--json", action="store_true", help="--baseline: one JSON line per result")
+    p.add_argument("--no_progress", action="store_true", help="no progress bar")
+    args = p.parse_args(argv)
+    try:
+        if args.figure:
+            plot_classes(args.figure, seed=args.seed)
+            print(f"wrote {args.figure}")
+        elif args.baseline:
+            print_baseline(args.baseline, [s for s in args.streams.split(",") if s], args.json)
+        else:
+            t0 = time.perf_counter()
+            manifest = synthetic.write_dataset(
+                args.out, num_samples=args.samples, seed=args.seed, workers=args.workers,
+                progress=not args.no_progress, command=["python", "-m", "data_prep.synthetic", *(argv if argv is not None else sys.argv[1:])],
+            )  # fmt: skip
+            sizes = ", ".join(f"{k} {len(v)}" for k, v in manifest["splits"].items())
+            print(f"wrote {manifest['num_samples']} samples ({manifest['num_frames']} frames) to {args.out} "
+                  f"in {time.perf_counter() - t0:.1f} s; splits: {sizes}")  # fmt: skip
+    except (ShardError, ValueError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 1
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -13,8 +13,9 @@ directory, then, interleaved over ``--repeats`` rounds in this one process:
 - ``public_reader``: the same with a dict per joint and the xyz copied into a numpy array,
   as ST-GCN / 2s-AGCN's ``read_skeleton`` + ``read_xyz`` do (skipped with ``--no-public``)
 - ``jaxgest_reader``: ``data_prep.ntu.read_skeleton`` on every file (parsing only)
-- ``jaxgest_cli``: ``python -m data_prep.ntu --src TMP --out NEW`` run through its ``main``
-  with ``--workers 1`` and ``--workers 2``: parse, select bodies, write and hash shards
+- ``jaxgest_cli``: ``python -m data_prep.ntu --src TMP --out NEW --workers W`` as a
+  subprocess (interpreter start included), W = 1 and 2: parse, select bodies, write and
+  hash shards
 
 and prints one JSON line per variant (median and best of the rounds) and a summary line
 with the ratios to the plain reader and a projection for the 56,880 files of NTU-60.
@@ -25,8 +26,11 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import resource
 import shutil
 import statistics
+import subprocess
+import sys
 import tempfile
 import time
 from collections.abc import Callable
@@ -108,10 +112,17 @@ def make_copies(src: Path, dst: Path, copies: int) -> list[Path]:
     return out
 
 
-def _timed(fn: Callable[[], object]) -> float:
-    t0 = time.perf_counter()
+def _cpu() -> float:
+    """CPU seconds of this process and its finished children (the CLI's worker processes)."""
+    me, kids = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
+    return me.ru_utime + me.ru_stime + kids.ru_utime + kids.ru_stime
+
+
+def _timed(fn: Callable[[], object]) -> tuple[float, float]:
+    """(wall seconds, CPU seconds) of one call."""
+    c0, t0 = _cpu(), time.perf_counter()
     fn()
-    return time.perf_counter() - t0
+    return time.perf_counter() - t0, _cpu() - c0
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -122,7 +133,7 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--workers", type=int, nargs="+", default=[1, 2], help="CLI worker counts (default 1 2)")
     p.add_argument("--no-public", action="store_true", help="skip the slower public-script reader")
     args = p.parse_args(argv)
-    ntu._tune_malloc()  # what the CLI does, so every variant runs with the same allocator settings
+    ntu._tune_malloc()  # what the CLI does, so the in-process reader runs as it does there
 
     tmp = Path(tempfile.mkdtemp(prefix="ntu_bench_"))
     try:
@@ -140,12 +151,12 @@ def main(argv: list[str] | None = None) -> None:
         for w in args.workers:
             def cli(w: int = w) -> None:
                 out = tmp / f"out{next(runs)}"
-                rc = ntu.main(["--src", str(src), "--out", str(out), "--workers", str(w), "--no-progress"])
-                if rc != 0:
-                    raise SystemExit(f"error: the CLI exited {rc}")
+                cmd = [sys.executable, "-m", "data_prep.ntu", "--src", str(src), "--out", str(out),
+                       "--workers", str(w), "--no-progress"]
+                subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL)
                 shutil.rmtree(out)
             variants[f"jaxgest_cli_w{w}"] = cli
-        times: dict[str, list[float]] = {k: [] for k in variants}
+        times: dict[str, list[tuple[float, float]]] = {k: [] for k in variants}
         for _ in range(args.repeats):
             for k, fn in variants.items():
                 times[k].append(_timed(fn))
@@ -154,12 +165,14 @@ def main(argv: list[str] | None = None) -> None:
 
     rows = {}
     for k, ts in times.items():
-        med, best = statistics.median(ts), min(ts)
+        wall = [t for t, _ in ts]
+        med, best, cpu = statistics.median(wall), min(wall), statistics.median(c for _, c in ts)
         impl, _, w = k.partition("_cli_w")
         row = {
             "bench": "ntu_convert", "impl": impl + ("_cli" if w else ""), "workers": int(w) if w else 1,
             "files": len(files), "mb": round(mb, 2), "seconds": round(med, 4), "seconds_best": round(best, 4),
             "files_per_s": round(len(files) / med, 1), "mb_per_s": round(mb / med, 2),
+            "cpu_ms_per_file": round(1e3 * cpu / len(files), 2),
         }
         rows[k] = row
         print(json.dumps(row))
@@ -167,6 +180,10 @@ def main(argv: list[str] | None = None) -> None:
     summary = {
         "bench": "ntu_convert", "summary": True,
         "ratio_to_plain_reader": {k: round(r["files_per_s"] / base, 2) for k, r in rows.items() if k != "plain_reader"},
+        "cpu_ratio_to_plain_reader": {  # CPU per file: less sensitive to other jobs taking the cores
+            k: round(rows["plain_reader"]["cpu_ms_per_file"] / r["cpu_ms_per_file"], 2)
+            for k, r in rows.items() if k != "plain_reader"
+        },
         "projection_ntu60_minutes": {
             k: round(NTU60_FILES / r["files_per_s"] / 60, 1) for k, r in rows.items() if "cli" in k
         },

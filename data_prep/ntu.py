@@ -35,11 +35,10 @@ import argparse
 import dataclasses
 import functools
 import hashlib
-import json
 import os
 import re
 import sys
-from collections.abc import Iterable, Sequence
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -53,7 +52,9 @@ NUM_JOINTS = 25
 MAX_BODIES = 2
 _FIELDS = ("x", "y", "z", "depthX", "depthY", "colorX", "colorY",
            "orientationW", "orientationX", "orientationY", "orientationZ", "trackingState")
-_INFO_FIELDS = 10  # bodyID clippedEdges handLeft{Confidence,State} handRight{Confidence,State} isRestricted leanX leanY trackingState
+# bodyID clippedEdges handLeftConfidence handLeftState handRightConfidence handRightState
+# isRestricted leanX leanY trackingState
+_INFO_FIELDS = 10
 
 NTU120_CLASSES = (
     "drink water", "eat meal/snack", "brushing teeth", "brushing hair", "drop", "pickup", "throw",
@@ -370,7 +371,7 @@ def _parse_lines(data: bytes, source: str) -> Skeleton:
 _PAD = 16
 _U64 = np.uint64
 _C = {k: _U64(v) for k, v in {
-    "0f": 0x0F0F0F0F0F0F0F0F, "10": 0x1010101010101010, "ff00": 0x00FF00FF00FF00FF,
+    "30": 0x3030303030303030, "0f": 0x0F0F0F0F0F0F0F0F, "10": 0x1010101010101010, "ff00": 0x00FF00FF00FF00FF,
     "ffff": 0x0000FFFF0000FFFF, "m1": 10 * 256 + 1, "m2": 100 * 65536 + 1, "m3": 10000 * 2**32 + 1,
 }.items()}
 # q1 = decimals + 1 for a dot in byte k: word 0 -> 16 - k, word 1 -> 8 - k (read as the top nibble of dot * CQ)
@@ -381,41 +382,42 @@ def _tables() -> dict[str, np.ndarray]:
     keep = np.zeros((17, 16), np.uint8)
     for n in range(17):
         keep[n, 16 - n :] = 0xFF  # the last n bytes of the window are the token
-    fill = np.where(keep == 0xFF, 0, 0x30).astype(np.uint8)
     words = lambda a: np.ascontiguousarray(a.view("<u8").astype(_U64).T)  # noqa: E731  (2, 17)
     q1 = np.arange(17)
     p0 = np.where(q1 > 0, 10.0 ** np.maximum(q1 - 1, 0), 1.0)  # 10**decimals
     p1 = np.where(q1 > 0, 10.0**q1, 1.0)  # 10**(decimals + 1), the dot counted as a digit
     dotw = np.where(q1 > 0, 14.0 * p0, 0.0)  # what the dot byte (0x2e & 0x0f = 14) added
-    return {"keep": words(keep), "fill": words(fill), "p1": p1, "dotw": dotw,
-            "p0s": np.concatenate([p0, -p0])}  # indexed by q1 + 17 * negative: the sign rides on the divisor
+    return {"keep": words(keep), "p0": p0, "p1": p1, "dotw": dotw}
 
 
 _T = _tables()
 
 
 def _decimal_tokens(buf: bytearray, b: np.ndarray, starts: np.ndarray, ends: np.ndarray):
-    """(value_N float64, q1_N, ndl_N, neg_N, Lp_N) for tokens of the form ``-?digits[.digits]``.
+    """(value_N float32, q1_N, ndl_N, neg_N, Lp_N) for tokens of the form ``-?digits[.digits]``.
 
-    ``q1`` is decimals + 1 (0 without a dot), ``ndl`` counts non-digit bytes ('.', '-', '+',
-    ',', '/', 'e', 'E': bit 4 clear) after the sign. Values are exact where ndl <= 1 and that
-    byte is the dot and Lp <= 15; the caller checks that with file-wide counts.
+    ``q1`` is decimals + 1 (0 without a dot) read from the first non-digit byte; ``ndl``
+    counts the non-digit bytes after the sign (every non-digit of the alphabet has bit 4
+    clear). Values are exact where Lp <= 15 and the token is all digits or has one non-digit
+    which is the dot; the caller checks that.
     """
     n = len(starts)
     neg = b[starts] == 45
-    Lp = ends - starts - neg  # the sign is masked away like the bytes before the token
+    Lp = ends - starts
+    Lp -= neg  # the sign is masked away like the bytes before the token
     Lc = np.minimum(Lp, 16)
     win = np.ndarray((len(buf) - 15,), dtype="V16", buffer=buf, strides=(1,))[ends - 16]
     W = np.ascontiguousarray(np.frombuffer(win, dtype=_U64).reshape(n, 2).T)  # (2, n)
+    W ^= _C["30"]  # bytes before the token -> '0': W = '0' ^ ((W ^ '0') & keep)
     W &= np.take(_T["keep"], Lc, axis=1)
-    W |= np.take(_T["fill"], Lc, axis=1)
+    W ^= _C["30"]
     dl = W & _C["10"]  # digits and the '0' fill have bit 4 set; '.', '-', '+', 'e', 'E' have not
     dl ^= _C["10"]
     ndl = np.bitwise_count(dl)
     ndl = ndl[0] + ndl[1]
     dl *= _CQ
     dl >>= _U64(60)
-    q1 = ((dl[0] + dl[1]) & _U64(15)).astype(np.intp)  # meaningful when the only non-digit is a dot
+    q1 = ((dl[0] + dl[1]) & _U64(15)).astype(np.intp)
     W &= _C["0f"]
     W *= _C["m1"]
     W >>= _U64(8)
@@ -425,61 +427,64 @@ def _decimal_tokens(buf: bytearray, b: np.ndarray, starts: np.ndarray, ends: np.
     W &= _C["ffff"]
     W *= _C["m3"]
     W >>= _U64(32)
-    Wf = W.astype(np.float64)
-    S = Wf[0] * 1e8
-    S += Wf[1]
+    W[0] *= _U64(10**8)
+    W[0] += W[1]  # all 16 columns as one integer (< 10**15 for Lp <= 15), the dot as a digit 14
+    S = W[0].astype(np.float64)
     S -= _T["dotw"][q1]
     p1 = _T["p1"][q1]
     hi = S / p1
-    np.floor(hi, out=hi)
+    np.floor(hi, out=hi)  # exact: S / p1 has a fraction < 0.1
     S -= hi * p1  # the digits after the dot
-    p0 = _T["p0s"][q1 + 17 * neg]
-    hi *= np.abs(p0)
-    hi += S  # the mantissa: an integer < 2**53, exact
-    hi /= p0
-    return hi, q1, ndl, neg, Lp
+    p0 = _T["p0"][q1]
+    hi *= p0
+    hi += S  # the mantissa without the dot: an integer < 2**53, exact
+    hi /= p0  # the one rounding: the correctly rounded float64 of the text
+    value = hi.astype(np.float32)
+    value.view(np.uint32)[...] |= neg.astype(np.uint32) << np.uint32(31)  # the sign bit ("-0" is -0.0)
+    return value, q1, ndl, neg, Lp
 
 
-def _is_alphabet(b: np.ndarray) -> bool:
-    """Every byte is a digit, one of ``+,-./eE``, a space, CR or LF."""
+def _is_alphabet(b: np.ndarray, nonspace: np.ndarray) -> bool:
+    """Every token byte is a digit or one of ``+,-./eE`` (the bytes between tokens are checked apart)."""
     ok = (b - np.uint8(0x2B)) <= 14
-    ok |= b == 32
-    ok |= b == 10
-    ok |= b == 13
     ok |= (b | np.uint8(0x20)) == 0x65
+    ok |= ~nonspace
     return bool(ok.all())
 
 
 def _parse_fast(buf: bytearray, source: str) -> Skeleton | None:
     """Vectorised parse of a buffer padded with _PAD spaces each side; None if not plainly well-formed."""
     b = np.frombuffer(buf, np.uint8)
-    if len(b) <= 2 * _PAD or not _is_alphabet(b):
-        return None
     nonspace = b > 32
-    edges = np.flatnonzero(nonspace[1:] != nonspace[:-1])
+    if len(b) <= 2 * _PAD or not _is_alphabet(b, nonspace):
+        return None
+    edges = np.flatnonzero(nonspace[1:] != nonspace[:-1])  # token starts and ends, alternating
     edges += 1
     if len(edges) == 0 or len(edges) % 2:
         return None
     starts, ends = edges[0::2], edges[1::2]
     n = len(starts)
-    # between tokens exactly one ' ', '\n' or '\r\n'; a token followed by a line break ends a row
-    sep = b[ends]
+    # between tokens exactly one ' ', '\n' or '\r\n', and only CR/LF/space before and after them;
+    # a token followed by a line break ends a row
+    sep, nxt = b[ends], b[ends + 1]
     gap = starts[1:] - ends[:-1]
     single = (gap == 1) & ((sep[:-1] == 32) | (sep[:-1] == 10))
-    crlf = (gap == 2) & (sep[:-1] == 13)
-    if not (single | crlf).all() or not (b[ends[:-1][crlf] + 1] == 10).all():
+    single |= (gap == 2) & (sep[:-1] == 13) & (nxt[:-1] == 10)
+    if not single.all() or buf[_PAD : starts[0]].strip(b" \r\n") or buf[ends[-1] : -_PAD].strip(b" \r\n"):
         return None
     line_end = sep != 32
     line_end[-1] = True
-    count_per_line = np.diff(np.flatnonzero(line_end), prepend=-1)
+    last = np.flatnonzero(line_end)
+    count_per_line = np.empty_like(last)
+    count_per_line[0] = last[0] + 1
+    np.subtract(last[1:], last[:-1], out=count_per_line[1:])
 
     value, q1, ndl, neg, Lp = _decimal_tokens(buf, b, starts, ends)
     # Every alphabet byte other than a digit has bit 4 clear, so ndl == 0 is all digits and
     # ndl == 1 is a plain decimal iff that byte is the dot; the rest (exponents, '+', long
     # digit strings, stray signs) is converted one by one below or left to the strict parser.
     odd = (ndl > 1) | (Lp > 15) | (Lp <= ndl)
-    one = ndl == 1
-    odd[one] |= b[ends[one] - q1[one]] != 46
+    odd |= (ndl == 1) & (b[ends - q1] != 46)
     integer = ~odd & (ndl == 0) & ~neg
 
     # the structure: header; per frame a body count; per body info (10), joint count, 25 rows of 12
@@ -522,11 +527,10 @@ def _parse_fast(buf: bytearray, source: str) -> Skeleton | None:
         v = _number(bytes(buf[starts[i] : ends[i]]))
         if v is None:
             return None
-        value[i] = v
-    with np.errstate(over="ignore"):  # beyond float32: inf, reported by _assemble
-        value32 = value.astype(np.float32)
+        with np.errstate(over="ignore"):  # beyond float32: inf, reported by _assemble
+            value[i] = np.float32(v)
     idx = (ids[:, None] + np.arange(_INFO_FIELDS + 1, per_body)).ravel()
-    values_OJF = value32[idx].reshape(-1, NUM_JOINTS, len(_FIELDS))
+    values_OJF = value[idx].reshape(-1, NUM_JOINTS, len(_FIELDS))
     return _assemble(source, num_frames, occ_frame, occ_id, values_OJF)
 
 
@@ -539,14 +543,14 @@ def body_energy(skel: Skeleton, frames_TM: np.ndarray | None = None) -> np.ndarr
     ``frames_TM`` restricts the frames (default: where the body is present); a body seen in
     fewer than 2 of them has energy 0.
     """
-    w_TM = skel.present if frames_TM is None else frames_TM & skel.present
-    n_M = w_TM.sum(0)
-    x_TMJD = skel.xyz.astype(np.float64)
-    w = w_TM[:, :, None, None]
-    denom = np.maximum(n_M, 1)[:, None, None]
-    mean_MJD = (x_TMJD * w).sum(0) / denom
-    var_MJD = (((x_TMJD - mean_MJD) ** 2) * w).sum(0) / denom
-    return np.where(n_M >= 2, var_MJD.sum((1, 2)), 0.0)
+    use_TM = skel.present if frames_TM is None else frames_TM & skel.present
+    energy_M = np.zeros(skel.num_bodies)
+    for m in range(skel.num_bodies):
+        rows = use_TM[:, m]
+        x_TJD = skel.xyz[:, m] if rows.all() else skel.xyz[rows, m]
+        if len(x_TJD) >= 2:
+            energy_M[m] = x_TJD.var(axis=0, dtype=np.float64).sum()
+    return energy_M
 
 
 def denoise_bodies(skel: Skeleton) -> tuple[list[int], list[tuple[str, str]], np.ndarray]:
@@ -686,7 +690,7 @@ def plan_conversion(
         "src": str(src.resolve()),
         "files": {"count": len(files), "sha256": listing.hexdigest()},
         "classes": classes,
-        "missing": {"list": missing_desc, "sha256": hashlib.sha256("\n".join(sorted(missing_set)).encode()).hexdigest()},
+        "missing": {"list": missing_desc, "sha256": hashlib.sha256(" ".join(sorted(missing_set)).encode()).hexdigest()},
     }
     return items, rejected, fingerprint
 

@@ -156,6 +156,9 @@ def main(argv: list[str] | None = None) -> None:
                 subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL)
                 shutil.rmtree(out)
             variants[f"jaxgest_cli_w{w}"] = cli
+        if args.workers:  # what a CLI run pays before its first file: interpreter start and imports
+            variants["cli_startup"] = lambda: subprocess.run(
+                [sys.executable, "-c", "import data_prep.ntu, data_prep.shards, tqdm.auto"], check=True)
         times: dict[str, list[tuple[float, float]]] = {k: [] for k in variants}
         for _ in range(args.repeats):
             for k, fn in variants.items():
@@ -163,6 +166,8 @@ def main(argv: list[str] | None = None) -> None:
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
 
+    startup = times.pop("cli_startup", [(0.0, 0.0)])
+    startup_s, startup_cpu = statistics.median(t for t, _ in startup), statistics.median(c for _, c in startup)
     rows = {}
     for k, ts in times.items():
         wall = [t for t, _ in ts]
@@ -174,19 +179,26 @@ def main(argv: list[str] | None = None) -> None:
             "files_per_s": round(len(files) / med, 1), "mb_per_s": round(mb / med, 2),
             "cpu_ms_per_file": round(1e3 * cpu / len(files), 2),
         }
+        if w:  # the same without the one-off start, as it amortises over the 56,880 files of NTU-60
+            row["files_per_s_after_startup"] = round(len(files) / max(med - startup_s, 1e-9), 1)
+            row["cpu_ms_per_file_after_startup"] = round(1e3 * (cpu - startup_cpu) / len(files), 2)
         rows[k] = row
         print(json.dumps(row))
     base = rows["plain_reader"]["files_per_s"]
     summary = {
         "bench": "ntu_convert", "summary": True,
         "ratio_to_plain_reader": {k: round(r["files_per_s"] / base, 2) for k, r in rows.items() if k != "plain_reader"},
+        "ratio_to_plain_reader_after_startup": {
+            k: round(r["files_per_s_after_startup"] / base, 2) for k, r in rows.items() if "cli" in k
+        },
         "cpu_ratio_to_plain_reader": {  # CPU per file: less sensitive to other jobs taking the cores
             k: round(rows["plain_reader"]["cpu_ms_per_file"] / r["cpu_ms_per_file"], 2)
             for k, r in rows.items() if k != "plain_reader"
         },
         "projection_ntu60_minutes": {
-            k: round(NTU60_FILES / r["files_per_s"] / 60, 1) for k, r in rows.items() if "cli" in k
+            k: round(NTU60_FILES / r["files_per_s_after_startup"] / 60, 1) for k, r in rows.items() if "cli" in k
         },
+        "cli_startup_s": round(startup_s, 3),
         "projection_basis": f"{NTU60_FILES} files at this run's files/s (mean file {1e3 * mb / len(files):.0f} kB)",
         "cpus": os.cpu_count(), "load_avg_1m": round(os.getloadavg()[0], 2),
     }

@@ -417,7 +417,10 @@ def _decimal_tokens(buf: bytearray, b: np.ndarray, starts: np.ndarray, ends: np.
     ndl = ndl[0] + ndl[1]
     dl *= _CQ
     dl >>= _U64(60)
-    q1 = ((dl[0] + dl[1]) & _U64(15)).astype(np.intp)
+    q1 = dl[0]
+    q1 += dl[1]
+    q1 &= _U64(15)
+    q1 = q1.view(np.intp)
     W &= _C["0f"]
     W *= _C["m1"]
     W >>= _U64(8)
@@ -440,7 +443,7 @@ def _decimal_tokens(buf: bytearray, b: np.ndarray, starts: np.ndarray, ends: np.
     hi += S  # the mantissa without the dot: an integer < 2**53, exact
     hi /= p0  # the one rounding: the correctly rounded float64 of the text
     value = hi.astype(np.float32)
-    value.view(np.uint32)[...] |= neg.astype(np.uint32) << np.uint32(31)  # the sign bit ("-0" is -0.0)
+    value.view(np.uint32)[...] |= np.multiply(neg, np.uint32(1 << 31), dtype=np.uint32)  # sign bit; "-0" is -0.0
     return value, q1, ndl, neg, Lp
 
 
@@ -610,10 +613,12 @@ def skeleton_to_sample(skel: Skeleton, sample_id: str, *, denoise: bool = False)
     x3d = np.zeros((T, MAX_BODIES, NUM_JOINTS, 3), np.float32)
     x2d = np.zeros((T, MAX_BODIES, NUM_JOINTS, 2), np.float32)
     trk = np.zeros((T, MAX_BODIES, NUM_JOINTS), np.int8)
-    x3d[:, : len(chosen)] = skel.xyz[:, chosen]
-    x2d[:, : len(chosen)] = skel.color_xy[:, chosen]
-    trk[:, : len(chosen)] = skel.tracking[:, chosen]
-    meta: dict[str, Any] = name.as_meta()
+    for slot, m in enumerate(chosen):
+        x3d[:, slot] = skel.xyz[:, m]
+        x2d[:, slot] = skel.color_xy[:, m]
+        trk[:, slot] = skel.tracking[:, m]
+    meta: dict[str, Any] = {"setup": name.setup, "camera": name.camera, "subject": name.subject,
+                            "replication": name.replication, "action": name.action}
     meta |= {
         "bodies": skel.num_bodies,
         "body_ids": " ".join(skel.body_ids[m] for m in chosen),

@@ -496,7 +496,7 @@ def _parse_fast(buf: bytearray, source: str) -> Skeleton | None:
     if cnt[0] != 1 or not integer[0]:
         return None
     num_frames = int(value[0])
-    header_lines, id_toks, occ_frame = [0], [], []
+    header_lines, header_counts, id_toks, occ_frame = [0], [1], [], []
     li = ti = 1
     per_body = _INFO_FIELDS + 1 + NUM_JOINTS * len(_FIELDS)
     for t in range(num_frames):
@@ -504,15 +504,17 @@ def _parse_fast(buf: bytearray, source: str) -> Skeleton | None:
             return None
         nb = int(value[ti])
         header_lines.append(li)
+        header_counts.append(1)
         li, ti = li + 1, ti + 1
         if li + (2 + NUM_JOINTS) * nb > nlines:
             return None
         for _ in range(nb):
-            header_lines += (li, li + 1)
+            header_lines += (li, li + 1)  # the body info line and the joint count line
+            header_counts += (_INFO_FIELDS, 1)
             id_toks.append(ti)
             occ_frame.append(t)
             li, ti = li + 2 + NUM_JOINTS, ti + per_body
-    if li != nlines:
+    if li != nlines or not np.array_equal(count_per_line[header_lines], header_counts):
         return None
     row_is_joint = np.ones(nlines, bool)
     row_is_joint[header_lines] = False

@@ -235,6 +235,21 @@ def test_malformed_wrong_field_count():
     assert e.line == 3 and "info line has 9 fields, expected 10" in str(e)
 
 
+def test_malformed_counts_that_keep_the_token_total():
+    lines = _lines()
+    info = lines[2].split()
+    lines[2] = " ".join(info[:9])  # the info line loses its last field to the joint count line:
+    lines[3] = f"{info[9]} 25"  # the same tokens in the same order, only the line break moved
+    raw = "\r\n".join(lines).encode()
+    assert ntu._parse_fast(bytearray(b" " * ntu._PAD) + raw + b" " * ntu._PAD, "t") is None
+    e = _error("\r\n".join(lines))
+    assert e.line == 3 and "info line has 9 fields, expected 10" in str(e)
+    lines = _lines()
+    lines[3] = "25 0"  # the joint count line with two fields, the next row with one less
+    lines[4] = " ".join(lines[4].split()[1:])
+    assert "joint count line has 2 fields, expected 1" in str(_error("\r\n".join(lines)))
+
+
 def test_malformed_non_numeric():
     lines = _lines()
     toks = lines[33].split()  # frame 2 (lines 30..57), joint 2

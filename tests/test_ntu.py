@@ -109,17 +109,14 @@ def test_every_value_is_the_decimal_text_as_float32(path):
     for t, body_id, toks in occ:
         want = np.array([np.float32(float(tok)) for tok in toks], np.float32).reshape(25, FIELDS)
         assert np.array_equal(got[t, slot[body_id]].view(np.uint32), want.view(np.uint32)), (t, body_id)
-    # and within 1 ulp of the correctly rounded float32 (exact rational arithmetic), on a sample
+    # and within 1 ulp of the exact decimal (so of the correctly rounded float32), on a sample
     rng = random.Random(0)
     for t, body_id, toks in rng.sample(occ, 5):
         values = got[t, slot[body_id]].reshape(-1)
         for k in rng.sample(range(len(toks)), 40):
             v, exact = values[k], Fraction(toks[k])
-            near = [np.nextafter(v, np.float32(-np.inf)), v, np.nextafter(v, np.float32(np.inf))]
-            nearest = min(near, key=lambda c: abs(Fraction(float(c)) - exact))
-            assert nearest in near  # the correctly rounded float32 is v or a neighbour of it
-            assert abs(Fraction(float(v)) - exact) <= abs(Fraction(float(near[0])) - exact) or \
-                abs(Fraction(float(v)) - exact) <= abs(Fraction(float(near[2])) - exact)
+            below, above = np.nextafter(v, np.float32(-np.inf)), np.nextafter(v, np.float32(np.inf))
+            assert Fraction(float(below)) <= exact <= Fraction(float(above)), (toks[k], v)
 
 
 def test_fast_path_handles_the_real_files_and_agrees_with_the_strict_parser():

@@ -194,8 +194,8 @@ def _timeline(label: int, subj: Subject, rng: np.random.Generator) -> _Timeline:
     """Rest, ramp in, the gesture (held, repeated, or circles + throw), ramp out, rest."""
     name = CLASSES[label]
     tempo = subj.tempo * rng.uniform(0.92, 1.08)
-    rest_pre = rng.uniform(0.1, 2.0)
-    rest_post = rng.uniform(0.0, 1.5)
+    rest_pre = rng.uniform(0.05, 1.1)
+    rest_post = rng.uniform(0.0, 0.7)
     ramp_in = rng.uniform(0.3, 0.5) / tempo
     ramp_out = rng.uniform(0.3, 0.5) / tempo
     budget = MAX_FRAMES / FPS - ramp_in - ramp_out - 0.2
@@ -203,7 +203,7 @@ def _timeline(label: int, subj: Subject, rng: np.random.Generator) -> _Timeline:
     freq = 0.0
     if name in _REPETITIVE_FREQ_HZ:
         freq = _REPETITIVE_FREQ_HZ[name] * tempo
-        cycles = float(rng.choice([2, 3, 4], p=[0.4, 0.4, 0.2]))
+        cycles = float(rng.choice([2, 3, 4], p=[0.45, 0.4, 0.15]))
         while cycles > 2 and cycles / freq > budget:
             cycles -= 1
         freq = max(freq, cycles / budget)
@@ -217,7 +217,7 @@ def _timeline(label: int, subj: Subject, rng: np.random.Generator) -> _Timeline:
         active = cycles / freq + throw + hold
     else:  # held signals
         cycles = 0.0
-        active = rng.uniform(1.2, 3.0)  # as long as the repeated signals: duration is no cue
+        active = rng.uniform(1.0, 2.6)  # about as long as the repeated signals: duration is no cue
     spare = MAX_FRAMES / FPS - (ramp_in + active + ramp_out)
     rest_pre, rest_post = (r * min(1.0, max(spare, 0.0) / (rest_pre + rest_post)) for r in (rest_pre, rest_post))
     total = rest_pre + ramp_in + active + ramp_out + rest_post

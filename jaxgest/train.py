@@ -330,7 +330,9 @@ def evaluate(
 ) -> tuple[dict[str, float], dict[str, np.ndarray]]:
     """Loss and accuracy of every prediction head over every sample (last batch padded and masked).
 
-    Returns (metrics, predictions): predictions[name] is (N,) in sample order.
+    Returns (metrics, predictions): predictions[name] is (N,) in sample order. A pair of float
+    outputs ``<name>/correct`` and ``<name>/count`` (per-sample sums, e.g. over frames) gives
+    ``accuracy/<name>`` = sum(correct) / sum(count) instead.
     """
     loss_sum, weight_sum, preds = 0.0, 0.0, {}
     for batch in data_lib.eval_batches(streams, labels, batch_size=batch_size, frames=frames):
@@ -343,7 +345,10 @@ def evaluate(
     preds = {k: np.concatenate(v) for k, v in preds.items()}
     metrics = {"loss": loss_sum / max(weight_sum, 1.0), "samples": int(weight_sum)}
     for k, p in preds.items():
-        metrics[f"accuracy/{k}"] = float((p == labels).mean()) if len(labels) else 0.0
+        if k.endswith("/correct") and f"{k[:-8]}/count" in preds:
+            metrics[f"accuracy/{k[:-8]}"] = float(p.sum() / max(preds[f"{k[:-8]}/count"].sum(), 1.0))
+        elif not (k.endswith("/count") and f"{k[:-6]}/correct" in preds):
+            metrics[f"accuracy/{k}"] = float((p == labels).mean()) if len(labels) else 0.0
     return metrics, preds
 
 

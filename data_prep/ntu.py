@@ -554,7 +554,9 @@ def body_energy(skel: Skeleton, frames_TM: np.ndarray | None = None) -> np.ndarr
         rows = use_TM[:, m]
         x_TJD = skel.xyz[:, m] if rows.all() else skel.xyz[rows, m]
         if len(x_TJD) >= 2:
-            energy_M[m] = x_TJD.var(axis=0, dtype=np.float64).sum()
+            c_TF = x_TJD.reshape(len(x_TJD), -1).astype(np.float64)
+            c_TF -= c_TF.mean(axis=0)
+            energy_M[m] = np.einsum("tf,tf->", c_TF, c_TF) / len(c_TF)  # = sum of np.var over time
     return energy_M
 
 

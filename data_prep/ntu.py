@@ -379,6 +379,7 @@ _CQ = np.array([[0x100F0E0D0C0B0A09], [0x0807060504030201]], dtype=_U64)
 
 
 def _tables() -> dict[str, np.ndarray]:
+    """Lookup tables of the fast path: window masks by token length, powers of ten by q1."""
     keep = np.zeros((17, 16), np.uint8)
     for n in range(17):
         keep[n, 16 - n :] = 0xFF  # the last n bytes of the window are the token
@@ -393,7 +394,9 @@ def _tables() -> dict[str, np.ndarray]:
 _T = _tables()
 
 
-def _decimal_tokens(buf: bytearray, b: np.ndarray, starts: np.ndarray, ends: np.ndarray):
+def _decimal_tokens(
+    buf: bytearray, b: np.ndarray, starts: np.ndarray, ends: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """(value_N float32, q1_N, ndl_N, neg_N, Lp_N) for tokens of the form ``-?digits[.digits]``.
 
     ``q1`` is decimals + 1 (0 without a dot) read from the first non-digit byte; ``ndl``

@@ -29,7 +29,7 @@ def add_flags(p: argparse.ArgumentParser) -> None:
     """Flags shared by train / sweep: model, data, loop."""
     g = p.add_argument_group("model")
     g.add_argument("--model", default="restcn", choices=sorted(MODEL_STREAM_DEFAULTS), help="recogniser to train")
-    g.add_argument("--dropout", type=float, default=None, help="dropout rate (Res-TCN default 0.5)")
+    g.add_argument("--dropout", type=float, default=None, help="dropout rate (Res-TCN default 0.5, LSTM 0)")
     g.add_argument("--l1", type=float, default=1e-4, help="L1 weight on conv kernels (Res-TCN)")
     g.add_argument("--split_residual", action="store_true", help="Res-TCN units with two parallel half-width branches")
     g.add_argument("--dtype", default="float32", choices=["float32", "bfloat16"], help="compute dtype (params stay float32)")
@@ -152,7 +152,18 @@ def _hallucination_config(name: str) -> Callable:
     return call
 
 
-MODEL_BUILDERS: dict[str, Callable[..., Task]] = {"restcn": _restcn, "hallucination": _hallucination_config("build_task")}
+def _lstm_config(name: str) -> Callable:
+    """A hook of experiments/lstm_config.py, imported on first use."""
+    def call(*a):
+        from experiments import lstm_config
+
+        return getattr(lstm_config, name)(*a)
+    return call
+
+
+MODEL_BUILDERS: dict[str, Callable[..., Task]] = {
+    "restcn": _restcn, "hallucination": _hallucination_config("build_task"), "lstm": _lstm_config("build_task"),
+}
 
 
 def task_from_record(record: dict[str, Any]) -> Task:
@@ -169,7 +180,9 @@ def task_from_record(record: dict[str, Any]) -> Task:
     raise ValueError(f"run.json names unknown task {name!r}")
 
 
-RECORD_BUILDERS: dict[str, Callable[[dict[str, Any]], Task]] = {"hallucination": _hallucination_config("task_from_record")}
+RECORD_BUILDERS: dict[str, Callable[[dict[str, Any]], Task]] = {
+    "hallucination": _hallucination_config("task_from_record"), "lstm": _lstm_config("task_from_record"),
+}
 
 # model name -> function(args) returning an ``init_params(variables) -> variables`` hook or None
 INIT_BUILDERS: dict[str, Callable[[argparse.Namespace], Any]] = {"hallucination": _hallucination_config("init_params")}

@@ -1,0 +1,232 @@
+"""Streaming recogniser: a trained LSTM run one frame at a time, and a command filter for robot control.
+
+    rec = online.load_recogniser("runs/lstm")            # or Recogniser.create(config, params, normalizer)
+    state = rec.init_state()
+    for keypoints_50_3 in frames:                        # one OpenPose frame (50, 3), or any stream's frame
+        state, probs_K = rec.step(state, rec.features(keypoints_50_3))
+        command = command_filter.update(np.asarray(probs_K))   # a class name, or None ("none")
+
+``step`` is one jitted program whose carry (``(layers, 2, hidden)`` float32) is donated, so
+the steady state allocates no new device buffers and never recompiles. The feature
+normalisation is the training run's (WORKDIR/run.json "normalizers"), applied inside the
+step with the same float32 arithmetic as ``jaxgest.data.Normalizer``; ``features`` applies
+the stream's per-frame feature function first (``skeleton.openpose_features`` for
+``openpose``), exactly as ``jaxgest.data.load_split`` does for training. The per-frame
+outputs equal the full-sequence model's (tests/test_online.py).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jaxgest import data as data_lib
+from jaxgest.models import lstm
+
+
+class RunError(ValueError):
+    """A workdir that cannot drive the streaming recogniser (names the file and the problem)."""
+
+
+@dataclasses.dataclass(frozen=True)
+class Recogniser:
+    """A trained LSTM as a per-frame function ``step(state, features_F) -> (state, probs_K)``."""
+
+    config: lstm.LSTMConfig
+    classes: tuple[str, ...]
+    stream: str
+    num_features: int
+    step: Callable[[jax.Array, Any], tuple[jax.Array, jax.Array]]
+    feature_fn: Callable[[np.ndarray], np.ndarray]
+
+    @staticmethod
+    def create(
+        config: lstm.LSTMConfig,
+        params: Any,
+        normalizer: data_lib.Normalizer,
+        *,
+        classes: Sequence[str] | None = None,
+        stream: str = "openpose",
+    ) -> "Recogniser":
+        """Jit the one-frame step for these parameters and this training normaliser."""
+        model = lstm.LSTM(config)
+        params = jax.tree_util.tree_map(jnp.asarray, params)
+        mean_F, std_F = jnp.asarray(normalizer.mean_F, jnp.float32), jnp.asarray(normalizer.std_F, jnp.float32)
+        layers = config.layers
+
+        def step(carry_L2H: jax.Array, x_F: jax.Array) -> tuple[jax.Array, jax.Array]:
+            x_1F = ((jnp.asarray(x_F, jnp.float32) - mean_F) / std_F)[None]
+            carry = tuple((carry_L2H[l, 0][None], carry_L2H[l, 1][None]) for l in range(layers))
+            carry, logits_1K = model.apply({"params": params}, carry, x_1F, method="step")
+            new_L2H = jnp.stack([jnp.stack([h[0], c[0]]) for h, c in carry])
+            return new_L2H, jax.nn.softmax(logits_1K[0])
+
+        classes = tuple(classes) if classes is not None else tuple(f"class{k}" for k in range(config.num_classes))
+        if len(classes) != config.num_classes:
+            raise ValueError(f"{len(classes)} class names for a {config.num_classes}-class model")
+        per_frame = data_lib.default_features(stream)
+        return Recogniser(
+            config=config,
+            classes=classes,
+            stream=stream,
+            num_features=int(mean_F.shape[0]),
+            step=jax.jit(step, donate_argnums=0),
+            feature_fn=lambda frame: per_frame(np.asarray(frame, np.float32)[None])[0],
+        )
+
+    def init_state(self) -> jax.Array:
+        """The all-zero carry of a new stream, (layers, 2, hidden) float32 (h and c per layer)."""
+        return jnp.zeros((self.config.layers, 2, self.config.hidden), jnp.float32)
+
+    def features(self, frame: np.ndarray) -> np.ndarray:
+        """One raw frame of the stream (e.g. (50, 3) OpenPose keypoints) -> its (F,) float32 features."""
+        x_F = self.feature_fn(frame)
+        if x_F.shape != (self.num_features,):
+            raise ValueError(f"frame of shape {np.shape(frame)} gives {x_F.shape} features, the run has {self.num_features}")
+        return x_F
+
+    def warm_up(self) -> None:
+        """Compile the step now, so the first real frame is not timed with the compilation."""
+        jax.block_until_ready(self.step(self.init_state(), np.zeros(self.num_features, np.float32)))
+
+    def run(self, features_TF: np.ndarray) -> np.ndarray:
+        """(T, F) features of one stream -> (T, K) probabilities, frame by frame through ``step``."""
+        state, out = self.init_state(), []
+        for x_F in np.asarray(features_TF, np.float32):
+            state, probs = self.step(state, x_F)
+            out.append(probs)
+        return np.asarray(jnp.stack(out)) if out else np.zeros((0, self.config.num_classes), np.float32)
+
+
+def load_recogniser(workdir: str | Path, step: int | None = None) -> Recogniser:
+    """The streaming recogniser of a finished LSTM run (its latest or given checkpoint)."""
+    from jaxgest import train
+
+    workdir = Path(workdir)
+    record = train.read_run(workdir)
+    if record.get("task") != "lstm":
+        raise RunError(f"{workdir / 'run.json'}: a {record.get('task')!r} run; the streaming recogniser needs an LSTM run")
+    (stream,) = record["data_config"]["streams"]
+    config = lstm.LSTMConfig(**record["model_config"])
+    state = train.restore_state(lstm.task(config, stream), workdir, record, step)
+    norm = train.normalizers_of(record)[stream]
+    return Recogniser.create(config, state.params, norm, classes=record["classes"], stream=stream)
+
+
+# --------------------------------------------------------------------------- command filter
+
+
+@dataclasses.dataclass(frozen=True)
+class FilterConfig:
+    """When a stream of class probabilities becomes a command.
+
+    A command is emitted when one class has probability >= ``threshold`` for ``frames``
+    consecutive frames. It then stays latched (no new command of any class) until its
+    probability falls below ``release`` (hysteresis, release <= threshold), and no command
+    follows within ``refractory`` frames of the last one. Classes in ``ignore`` (e.g. an
+    idle/rest class) never become commands.
+    """
+
+    threshold: float = 0.8
+    frames: int = 5
+    release: float = 0.5
+    refractory: int = 15
+    ignore: tuple[str, ...] = ()
+
+    def __post_init__(self):
+        if not 0.0 <= self.release <= self.threshold <= 1.0:
+            raise ValueError(f"need 0 <= release ({self.release}) <= threshold ({self.threshold}) <= 1")
+        if self.frames < 1 or self.refractory < 0:
+            raise ValueError(f"need frames >= 1 and refractory >= 0, got {self.frames}, {self.refractory}")
+
+
+class CommandFilter:
+    """Turns per-frame probabilities into rare, stable commands (see FilterConfig); host side, O(K) per frame."""
+
+    def __init__(self, classes: Sequence[str], config: FilterConfig = FilterConfig()):
+        unknown = set(config.ignore) - set(classes)
+        if unknown:
+            raise ValueError(f"ignore names unknown classes {sorted(unknown)}; classes: {list(classes)}")
+        self.classes, self.config = tuple(classes), config
+        self.reset()
+
+    def reset(self) -> None:
+        self.latched: int | None = None  # class of the last command while it still holds
+        self.candidate: int | None = None
+        self.run = 0  # consecutive frames the candidate has held >= threshold
+        self.since_command: int | None = None  # frames since the last command
+
+    def update(self, probs_K: np.ndarray) -> str | None:
+        """The command this frame emits (a class name), or None."""
+        cfg = self.config
+        p = np.asarray(probs_K)
+        if self.since_command is not None:
+            self.since_command += 1
+        if self.latched is not None and p[self.latched] < cfg.release:
+            self.latched = None
+        k = int(p.argmax())
+        if p[k] >= cfg.threshold and self.classes[k] not in cfg.ignore:
+            self.run = self.run + 1 if k == self.candidate else 1
+            self.candidate = k
+        else:
+            self.run, self.candidate = 0, None
+        ready = self.run >= cfg.frames and self.latched is None
+        if ready and (self.since_command is None or self.since_command > cfg.refractory):
+            self.latched, self.since_command, self.run = k, 0, 0
+            return self.classes[k]
+        return None
+
+
+def filter_stream(probs_TK: np.ndarray, classes: Sequence[str], config: FilterConfig = FilterConfig()) -> list[str | None]:
+    """The command (or None) of every frame of a probability stream."""
+    f = CommandFilter(classes, config)
+    return [f.update(p) for p in np.asarray(probs_TK)]
+
+
+# --------------------------------------------------------------------------- person selection
+
+
+class PersonTracker:
+    """Causal main-person choice for live OpenPose frames (the offline rule needs the whole sequence).
+
+    A lone detected person is the main person; among several, the one nearest to the last
+    choice (mean of the detected body keypoints), or, with no earlier choice, the one with the
+    largest upper-body (keypoints 0-7) confidence.
+    """
+
+    def __init__(self):
+        self.pos_2: np.ndarray | None = None
+
+    def select(self, body_PK3: np.ndarray) -> int | None:
+        """Index of the main person among this frame's (P, K, 3) bodies, or None."""
+        body_PK3 = np.asarray(body_PK3, np.float32)
+        if body_PK3.shape[0] == 0:
+            return None
+        det_PK = body_PK3[..., 2] > 0
+        seen_P = det_PK.any(1)
+        if not seen_P.any():
+            return None
+        pos_P2 = (body_PK3[..., :2] * det_PK[..., None]).sum(1) / np.maximum(det_PK.sum(1), 1)[:, None]
+        if seen_P.sum() == 1:
+            p = int(seen_P.argmax())
+        elif self.pos_2 is None:
+            p = int(np.where(seen_P, body_PK3[:, :8, 2].sum(1), -1.0).argmax())
+        else:
+            p = int(np.where(seen_P, np.linalg.norm(pos_P2 - self.pos_2, axis=-1), np.inf).argmin())
+        self.pos_2 = pos_P2[p]
+        return p
+
+
+def latency_summary(seconds: Sequence[float]) -> dict[str, float]:
+    """p50 / p99 / max / mean of per-frame times, in milliseconds."""
+    ms = 1e3 * np.asarray(seconds, np.float64)
+    if ms.size == 0:
+        return {"n": 0}
+    return {"n": int(ms.size), "p50_ms": float(np.percentile(ms, 50)), "p99_ms": float(np.percentile(ms, 99)),
+            "max_ms": float(ms.max()), "mean_ms": float(ms.mean())}

@@ -44,6 +44,16 @@ def random_batch(streams: dict[str, tuple[int, int]], batch: int, classes: int, 
     return out
 
 
+def _lstm(batch: int, dtype: str):
+    from jaxgest.models import lstm
+
+    task = lstm.task(lstm.LSTMConfig(num_classes=9, hidden=128, dtype=dtype), "openpose")  # the peer: T=64, F=100
+    return task, {"openpose": (64, 100)}, 9, train.TrainConfig(batch_size=batch, frames=64, optimizer="adam", learning_rate=1e-3)
+
+
+BENCH_TASKS["lstm"] = _lstm
+
+
 def matmul_flops_per_s(n: int = 2048, reps: int = 10) -> float:
     """This machine's FP32 matmul rate through XLA: the ceiling the train step is compared with."""
     a = jnp.asarray(np.random.default_rng(0).standard_normal((n, n), dtype=np.float32))

@@ -2,9 +2,11 @@
 
     python -m experiments.evaluate --workdir runs/restcn-x3d-xsub_train-s0
     python -m experiments.evaluate --workdir W --data /data/ntu60 --split xview_test
+    python -m experiments.evaluate --workdir runs/lstm --early --compare runs/restcn-x2d
 
 Writes into WORKDIR/eval-<split>/: metrics.json (accuracy of every head, per-class accuracy),
-confusion.png, and WORKDIR/training_curves.png from metrics.jsonl.
+confusion.png, and WORKDIR/training_curves.png from metrics.jsonl. With --early (and
+--compare RUN ...) also early.json / early.png: accuracy vs observed fraction (jaxgest.early).
 """
 
 from __future__ import annotations
@@ -70,10 +72,22 @@ def main(argv: list[str] | None = None) -> dict:
     p.add_argument("--data", default=None, help="dataset directory (default: the run's)")
     p.add_argument("--split", default=None, help="split to evaluate (default: the run's test split)")
     p.add_argument("--batch_size", type=int, default=64)
+    p.add_argument("--early", action="store_true",
+                   help="also early detection: accuracy vs observed fraction of each sequence -> early.json, early.png")
+    p.add_argument("--compare", nargs="*", default=[], help="with --early: more runs on the same curves (e.g. a Res-TCN run)")
     args = p.parse_args(argv)
     workdir = Path(args.workdir)
     try:
         result = evaluate_run(workdir, args.data, args.split, args.batch_size)
+        if args.early:
+            from jaxgest import early
+
+            curves = early.evaluate_runs([workdir, *args.compare], configs.task_from_record, data_path=args.data,
+                                         split=result["split"], batch_size=args.batch_size)
+            paths = early.write_report(curves, workdir / f"eval-{result['split']}")
+            result["early"] = curves
+            print(early.format_table(curves))
+            print(f"wrote {paths[0]} and {paths[1]}")
     except (FileNotFoundError, ValueError) as e:
         sys.exit(f"error: {e}")
     print(f"{result['split']}: accuracy {result['accuracy']:.4f} over {result['samples']} samples")

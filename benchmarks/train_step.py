@@ -30,8 +30,17 @@ def _restcn(batch: int, dtype: str):
     return task, {"x3d": (300, 150)}, 60, train.TrainConfig(batch_size=batch, frames=300)
 
 
+def _hallucination(batch: int, dtype: str):
+    from jaxgest.models import hallucination, res_tcn
+
+    net = res_tcn.ResTCNConfig(num_classes=60, dtype=dtype)
+    task = hallucination.task(hallucination.HallucinationConfig(net2d=net, net3d=net))  # one stage: all streams train, as the peer
+    cfg = train.TrainConfig(batch_size=batch, frames=300, learning_rate=1e-3, nesterov=False, weight_decay=5e-4)
+    return task, {"x2d": (300, 100), "x3d": (300, 150)}, 60, cfg
+
+
 # model -> (batch, dtype) -> (task, {stream: (T, F)}, K, TrainConfig); other models register here
-BENCH_TASKS: dict[str, Callable] = {"restcn": _restcn}
+BENCH_TASKS: dict[str, Callable] = {"restcn": _restcn, "hallucination": _hallucination}
 
 
 def random_batch(streams: dict[str, tuple[int, int]], batch: int, classes: int, seed: int = 0) -> dict[str, np.ndarray]:

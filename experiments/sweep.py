@@ -30,6 +30,8 @@ def main(argv: list[str] | None = None) -> dict:
     p.add_argument("--grid", action="append", default=[], metavar="NAME=V1,V2,...", help="one axis of a grid (repeatable)")
     p.add_argument("--setting", action="append", default=[], metavar="NAME=V,...", help="one setting (repeatable); instead of --grid")
     p.add_argument("--no_export_best", action="store_true", help="do not write WORKDIR/best")
+    p.add_argument("--conv_batching", default=None, choices=sweep.CONV_BATCHING,
+                   help="how the K settings' convolutions run: unroll (K plain convs; default on CPU) or vmap (one grouped conv)")
     configs.add_flags(p)
     args = p.parse_args(argv)
     if bool(args.grid) == bool(args.setting):
@@ -41,7 +43,7 @@ def main(argv: list[str] | None = None) -> dict:
         workdir = args.workdir or f"runs/sweep-{args.model}-{data_cfg.train_split}-s{args.seed}"
         results = sweep.sweep_and_evaluate(
             task, data_cfg, train_cfg, workdir, settings, init_params=configs.init_params_for(args),
-            progress=not args.no_progress, export_best=not args.no_export_best,
+            progress=not args.no_progress, export_best=not args.no_export_best, conv_batching=args.conv_batching,
         )
     except (train.CheckpointMismatchError, ValueError) as e:
         sys.exit(f"error: {e}")

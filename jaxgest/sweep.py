@@ -106,15 +106,90 @@ def stack_weights(task: Task, settings: Sequence[dict[str, float]]) -> Any:
 
 # --------------------------------------------------------------------------- steps
 
-
-def make_sweep_train_step(task: Task, tx, freeze: tuple[str, ...] = ()) -> Callable:
-    """``sweep_step(state_K, batch, weights_K) -> (state_K, metrics_K)``: the generic step vmapped; batch shared."""
-    return jax.vmap(train.make_train_step(task, tx, freeze), in_axes=(0, None, 0))
+CONV_BATCHING = ("unroll", "vmap")
 
 
-def make_sweep_eval_step(task: Task) -> Callable:
+def _unrolled_conv(params: dict[str, Any]) -> Callable:
+    """conv_general_dilated whose vmap over (inputs, kernels) is K plain convolutions, not one grouped one."""
+    from jax.custom_batching import custom_vmap
+
+    plain = lambda lhs, rhs: jax.lax.conv_general_dilated_p.bind(lhs, rhs, **params)
+    conv = custom_vmap(plain)
+
+    @conv.def_vmap
+    def rule(axis_size, in_batched, lhs, rhs):
+        lhs_b, rhs_b = in_batched
+        if lhs_b and rhs_b:
+            return jnp.stack([plain(lhs[i], rhs[i]) for i in range(axis_size)]), True
+        # one side shared (e.g. the first layer reads the shared batch): XLA's rule folds K into N or O, which is fast
+        return jax.vmap(plain, in_axes=(0 if lhs_b else None, 0 if rhs_b else None))(lhs, rhs), True
+
+    return conv
+
+
+def _eval_unrolling_convs(jaxpr, consts, *args) -> list[Any]:
+    """Evaluate a jaxpr, binding every convolution (also inside nested jits) through ``_unrolled_conv``."""
+    from jax.extend import core
+
+    env: dict[Any, Any] = {}
+    read = lambda v: v.val if isinstance(v, core.Literal) else env[v]
+    env.update(zip(jaxpr.constvars, consts))
+    env.update(zip(jaxpr.invars, args))
+    for eqn in jaxpr.eqns:
+        invals = [read(v) for v in eqn.invars]
+        if eqn.primitive is jax.lax.conv_general_dilated_p:
+            outvals = [_unrolled_conv(eqn.params)(*invals)]
+        elif eqn.primitive.name in ("jit", "pjit"):
+            inner = eqn.params["jaxpr"]
+            outvals = _eval_unrolling_convs(inner.jaxpr, inner.consts, *invals)
+        else:  # other higher-order primitives (scan, cond, custom_jvp) keep XLA's batching for what they hold
+            with eqn.ctx.manager:
+                outvals = eqn.primitive.bind(*invals, **eqn.primitive.get_bind_params(eqn.params))
+            outvals = outvals if eqn.primitive.multiple_results else [outvals]
+        env.update(zip(eqn.outvars, outvals))
+    return [read(v) for v in jaxpr.outvars]
+
+
+def unroll_convolutions(fn: Callable) -> Callable:
+    """``fn`` with the same values, whose convolutions a surrounding ``jax.vmap`` batches as K plain ones.
+
+    Vmapping a convolution over inputs *and* kernels gives one grouped convolution
+    (feature_group_count=K), which XLA:CPU runs 1.4-3x slower than K separate convolutions
+    (measured on the Res-TCN's layer shapes, forward and both gradients). The gradient is taken
+    inside ``fn`` (the train step), so the traced program already holds every backward
+    convolution and this rewrite covers them too.
+    """
+
+    def wrapped(*args):
+        closed, out_shape = jax.make_jaxpr(fn, return_shape=True)(*args)
+        out = _eval_unrolling_convs(closed.jaxpr, closed.consts, *jax.tree_util.tree_leaves(args))
+        return jax.tree_util.tree_unflatten(jax.tree_util.tree_structure(out_shape), out)
+
+    return wrapped
+
+
+def _default_conv_batching() -> str:
+    return "unroll" if jax.default_backend() == "cpu" else "vmap"
+
+
+def _vmap_settings(fn: Callable, conv_batching: str | None) -> Callable:
+    conv_batching = conv_batching or _default_conv_batching()
+    if conv_batching not in CONV_BATCHING:
+        raise ValueError(f"conv_batching {conv_batching!r} not in {CONV_BATCHING}")
+    return jax.vmap(unroll_convolutions(fn) if conv_batching == "unroll" else fn, in_axes=(0, None, 0))
+
+
+def make_sweep_train_step(task: Task, tx, freeze: tuple[str, ...] = (), conv_batching: str | None = None) -> Callable:
+    """``sweep_step(state_K, batch, weights_K) -> (state_K, metrics_K)``: the generic step vmapped; batch shared.
+
+    ``conv_batching``: "unroll" (default on CPU, see ``unroll_convolutions``) or "vmap" (XLA's grouped convolutions).
+    """
+    return _vmap_settings(train.make_train_step(task, tx, freeze), conv_batching)
+
+
+def make_sweep_eval_step(task: Task, conv_batching: str | None = None) -> Callable:
     """``sweep_eval(state_K, batch, weights_K) -> {"loss_sum": (K,), "weight_sum": (K,), name: (K, B)}``."""
-    return jax.vmap(train.make_eval_step(task), in_axes=(0, None, 0))
+    return _vmap_settings(train.make_eval_step(task), conv_batching)
 
 
 def evaluate_sweep(
@@ -218,6 +293,7 @@ def sweep_and_evaluate(
     init_params: Callable[[dict[str, Any]], dict[str, Any]] | None = None,
     progress: bool = True,
     export_best: bool = True,
+    conv_batching: str | None = None,
 ) -> dict[str, Any]:
     """Train ``len(settings)`` weight settings of ``task`` in one vmapped program; evaluate each; rank them.
 
@@ -258,8 +334,8 @@ def sweep_and_evaluate(
         state = train.restore_checkpoint(mgr, state)
     state = train.replicate(state, mesh)
     weights = train.replicate(stack(weights_list), mesh)
-    sweep_step = jax.jit(make_sweep_train_step(task, tx, train_cfg.freeze), donate_argnums=0)
-    eval_step = jax.jit(make_sweep_eval_step(task))
+    sweep_step = jax.jit(make_sweep_train_step(task, tx, train_cfg.freeze, conv_batching), donate_argnums=0)
+    eval_step = jax.jit(make_sweep_eval_step(task, conv_batching))
     log = train.MetricsLog(workdir / "metrics.jsonl")
     start = int(np.asarray(state.step)[0])
     diverged: list[int | None] = [None] * k

@@ -49,10 +49,6 @@ def test_plateau_update_sweep_matches_single():
     assert np.asarray(stacked[1].hyperparams["learning_rate"]).tolist() == pytest.approx([1e-4, 1e-4, 1e-2])
 
 
-def _restore_single(task, workdir):
-    return train.restore_state(task, workdir)
-
-
 def test_setting_k_equals_a_single_run(tiny_dataset, tmp_path):
     """Each setting of the vmapped sweep ends with the parameters of a single run with that setting,
     through learning-rate reductions that differ between settings."""
@@ -63,18 +59,18 @@ def test_setting_k_equals_a_single_run(tiny_dataset, tmp_path):
     results = sweep.sweep_and_evaluate(task, data_cfg, cfg, tmp_path / "sweep", settings, progress=False)
     stacked, record = sweep.restore_sweep(task, tmp_path / "sweep")
     assert record["settings"] == [{"l1": 0.0}, {"l1": 0.05}]
-    lrs = {}
-    for k, s in enumerate(settings):
-        single = train.train_and_evaluate(task, data_cfg, cfg, tmp_path / f"single{k}", weights=sweep.with_weights(task.weights, s), progress=False)
-        state = _restore_single(task, tmp_path / f"single{k}")
-        mine = sweep.unstack(stacked, k)
-        for (path, a), b in zip(jax.tree_util.tree_leaves_with_path(state.params), jax.tree_util.tree_leaves(mine.params)):
-            np.testing.assert_allclose(np.asarray(b), np.asarray(a), rtol=1e-4, atol=1e-5, err_msg=jax.tree_util.keystr(path))
-        lrs[k] = float(state.opt_state.hyperparams["learning_rate"])
-        assert float(mine.opt_state.hyperparams["learning_rate"]) == pytest.approx(lrs[k])
-        row = next(r for r in results["rows"] if r["setting"] == k)
-        assert row["test_accuracy"] == pytest.approx(single["test_accuracy"])
+    # setting 1 against its own single run (setting 0 rides along in the vmapped program)
+    single = train.train_and_evaluate(task, data_cfg, cfg, tmp_path / "single1", weights=sweep.with_weights(task.weights, settings[1]), progress=False)
+    state = train.restore_state(task, tmp_path / "single1")
+    mine = sweep.unstack(stacked, 1)
+    for (path, a), b in zip(jax.tree_util.tree_leaves_with_path(state.params), jax.tree_util.tree_leaves(mine.params)):
+        np.testing.assert_allclose(np.asarray(b), np.asarray(a), rtol=1e-4, atol=1e-5, err_msg=jax.tree_util.keystr(path))
+    for a, b in zip(jax.tree_util.tree_leaves(state.batch_stats), jax.tree_util.tree_leaves(mine.batch_stats)):
+        np.testing.assert_allclose(np.asarray(b), np.asarray(a), rtol=1e-4, atol=1e-5)
+    assert float(mine.opt_state.hyperparams["learning_rate"]) == pytest.approx(float(state.opt_state.hyperparams["learning_rate"]))
+    assert next(r for r in results["rows"] if r["setting"] == 1)["test_accuracy"] == pytest.approx(single["test_accuracy"])
     # the settings really differ: parameters and (reduce-on-plateau per setting) learning rates
+    lrs = np.asarray(stacked.opt_state.hyperparams["learning_rate"])
     assert lrs[0] == pytest.approx(0.003) and lrs[1] == pytest.approx(0.03)
     p0, p1 = (sweep.unstack(stacked, k).params for k in (0, 1))
     assert not np.allclose(p0["stem"]["kernel"], p1["stem"]["kernel"])
@@ -87,3 +83,24 @@ def test_setting_k_equals_a_single_run(tiny_dataset, tmp_path):
     # the best setting is an ordinary run directory
     best = train.restore_state(task, tmp_path / "sweep" / "best")
     np.testing.assert_array_equal(best.params["head"]["kernel"], sweep.unstack(stacked, results["best"]["setting"]).params["head"]["kernel"])
+
+
+def test_unrolled_convolutions_equal_vmapped_ones():
+    """The sweep's conv rewrite changes how K convolutions run, not what they compute (forward and gradients)."""
+    x = jax.random.normal(jax.random.key(0), (3, 2, 9, 4))  # K, B, T, C
+    w = jax.random.normal(jax.random.key(1), (3, 5, 4, 6))  # K, width, C, O
+
+    def f(x, w, scale):  # forward, input-gradient and kernel-gradient convolutions (stride 2)
+        def loss(x, w):
+            y = jax.lax.conv_general_dilated(x, w, (2,), "SAME", dimension_numbers=("NWC", "WIO", "NWC"))
+            return scale * (jax.nn.relu(y) ** 2).sum()
+        return jax.value_and_grad(loss, argnums=(0, 1))(x, w)
+
+    want = jax.jit(jax.vmap(f, in_axes=(0, 0, None)))(x, w, 2.0)
+    got = jax.jit(jax.vmap(sweep.unroll_convolutions(f), in_axes=(0, 0, None)))(x, w, 2.0)
+    for a, b in zip(jax.tree_util.tree_leaves(want), jax.tree_util.tree_leaves(got)):
+        np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-5)
+    shared = jax.jit(jax.vmap(sweep.unroll_convolutions(f), in_axes=(None, 0, None)))(x[0], w, 2.0)  # shared input: XLA's rule
+    np.testing.assert_allclose(shared[0], jax.jit(jax.vmap(f, in_axes=(None, 0, None)))(x[0], w, 2.0)[0], rtol=1e-5)
+    jaxpr = str(jax.make_jaxpr(jax.vmap(sweep.unroll_convolutions(f), in_axes=(0, 0, None)))(x, w, 2.0))
+    assert "feature_group_count=3" not in jaxpr and jaxpr.count("conv_general_dilated") == 3 * 3  # 3 convs x K

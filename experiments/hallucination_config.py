@@ -89,6 +89,8 @@ def build_task(args: argparse.Namespace, num_classes: int, streams: tuple[str, .
     def stream_config(workdir: str | None, flag: str, stream: str) -> res_tcn.ResTCNConfig:
         if workdir:
             cfg = _restcn_config(read_init_run(workdir, flag, stream, num_classes)["model_config"])
+            # the run fixes the architecture; dropout and the compute dtype do not change the parameters
+            cfg = dataclasses.replace(cfg, dtype=args.dtype)
             return cfg if args.dropout is None else dataclasses.replace(cfg, dropout=args.dropout)
         return res_tcn.ResTCNConfig(
             num_classes=num_classes, dropout=0.5 if args.dropout is None else args.dropout,

@@ -380,7 +380,10 @@ def convert(
     if workers > 1 and todo:
         import multiprocessing as mp
 
-        pool = mp.get_context("spawn" if sys.platform == "darwin" else "fork").Pool(workers)
+        # fork is fastest, but forking a process that runs JAX threads can deadlock: then use
+        # a forkserver (a clean process that forks the workers).
+        method = "fork" if sys.platform == "linux" and "jax" not in sys.modules else "forkserver" if sys.platform != "win32" else "spawn"
+        pool = mp.get_context(method).Pool(workers)
     try:
         for index in todo:
             chunk = items[index * shard_size : (index + 1) * shard_size]

@@ -82,8 +82,8 @@ def hallucination_loss(act_hal_BTC: jax.Array, act_3d_BTC: jax.Array, mask_BT: j
     """||sigmoid(A_hal) - sigmoid(A_3d)||^2 per sample, averaged over the samples that have a valid frame.
 
     ``frame_mean`` (default): the squared norm over channels, averaged over the sample's valid
-    frames, so the term does not grow with the layer's length (about the size of a CE term at
-    the pre-pool layer, which is what makes the default a=5 mean "5x a CE term").
+    frames, so the term does not grow with the layer's length (a few CE terms' size at the
+    256-channel pre-pool layer; docs/HALLUCINATION.md has measured values).
     ``sum``: summed over channels and valid frames (what ../shared/bench/torch_reference.py computes).
     """
     if reduction not in HAL_REDUCTIONS:

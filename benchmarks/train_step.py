@@ -6,13 +6,16 @@
 
 Fields: samples_per_s, step_ms, flops_per_sample (XLA cost analysis of the compiled step),
 achieved_flops_per_s, matmul_flops_per_s (this machine's FP32 matmul rate, measured in the
-same process) and their ratio, device.
+same process) and their ratio, device; cores (CPUs this process may use), cpu_defaults and
+xla_flags (what jaxgest.cpu.configure applied; --no_cpu_defaults measures without it).
+See benchmarks/README.md.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import time
 from collections.abc import Callable
 
@@ -20,7 +23,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxgest import train
+from jaxgest import cpu, train
 
 
 def _restcn(batch: int, dtype: str):
@@ -95,7 +98,9 @@ def main(argv: list[str] | None = None) -> dict:
     p.add_argument("--warmup", type=int, default=3)
     p.add_argument("--dtype", default="float32", choices=["float32", "bfloat16"])
     p.add_argument("--no_matmul", action="store_true", help="skip measuring the matmul ceiling")
+    p.add_argument("--no_cpu_defaults", action="store_true", help="measure without jaxgest.cpu.configure() (the baseline)")
     args = p.parse_args(argv)
+    setup = {"cpu_defaults": False, "xla_flags": os.environ.get("XLA_FLAGS", "")} if args.no_cpu_defaults else cpu.configure()
 
     task, streams, classes, cfg = BENCH_TASKS[args.model](args.batch, args.dtype)
     batch = {k: jnp.asarray(v) for k, v in random_batch(streams, args.batch, classes).items()}
@@ -125,6 +130,9 @@ def main(argv: list[str] | None = None) -> dict:
         "achieved_flops_per_s": flops / seconds,
         "device": str(jax.devices()[0].device_kind),
         "platform": jax.default_backend(),
+        "cores": len(os.sched_getaffinity(0)),
+        "cpu_defaults": setup["cpu_defaults"],
+        "xla_flags": setup["xla_flags"],
     }
     if not args.no_matmul:
         peak = matmul_flops_per_s()

@@ -49,6 +49,32 @@ def downsample_mask(mask_BT: jax.Array, stride: int) -> jax.Array:
     return mask_BT[:, ::stride]
 
 
+def _materialize(x: jax.Array) -> jax.Array:
+    """``x`` unchanged, computed once: stops XLA from re-deriving it inside each consumer (see jaxgest.cpu).
+
+    Without this, XLA:CPU folds the residual stream (and backwards its gradient chain, and
+    each dropout mask's Threefry hash) into every consumer fusion, so deeper units recompute
+    all the earlier adds; effective where ``jaxgest.cpu.configure()`` keeps barriers alive.
+    """
+    return jax.lax.optimization_barrier(x)
+
+
+class _Dropout(nn.Module):
+    """``nn.Dropout`` with the keep mask computed once (same name, rng stream and values as flax's)."""
+
+    rate: float
+
+    @nn.compact
+    def __call__(self, x: jax.Array, *, deterministic: bool) -> jax.Array:
+        if self.rate == 0.0 or deterministic:
+            return x
+        if self.rate == 1.0:
+            return jnp.zeros_like(x)
+        keep = 1.0 - self.rate
+        keep_mask = _materialize(jax.random.bernoulli(self.make_rng("dropout"), keep, x.shape))
+        return jax.lax.select(keep_mask, x / keep, jnp.zeros_like(x))
+
+
 class ResidualUnit(nn.Module):
     """Pre-activation unit: BN -> ReLU -> Dropout -> Conv1D; identity or 1x1-conv shortcut."""
 
@@ -63,8 +89,8 @@ class ResidualUnit(nn.Module):
             use_running_average=not train, momentum=cfg.bn_momentum, epsilon=cfg.bn_epsilon, dtype=dtype, name="bn"
         )(x_BTC, mask=mask_BT1.astype(bool))
         h = nn.relu(h)
-        h = nn.Dropout(cfg.dropout, deterministic=not train)(h)
-        h = h * mask_BT1.astype(h.dtype)  # what 'same' zero padding would see past the end
+        h = _Dropout(cfg.dropout, name="Dropout_0")(h, deterministic=not train)
+        h = _materialize(h * mask_BT1.astype(h.dtype))  # what 'same' zero padding would see past the end
         conv = lambda f, name: nn.Conv(f, (cfg.kernel_size,), (self.stride,), "SAME", dtype=dtype, name=name)
         if cfg.split_residual:
             h = jnp.concatenate([conv(self.filters // 2, "conv_a")(h), conv(self.filters - self.filters // 2, "conv_b")(h)], -1)
@@ -96,7 +122,7 @@ class ResTCN(nn.Module):
         for i, (filters, stride) in enumerate(cfg.units):
             x = ResidualUnit(filters, stride, cfg, name=f"unit{i}")(x, mask_BT[..., None], train=train)
             mask_BT = downsample_mask(mask_BT, stride)
-            x = x * mask_BT[..., None]
+            x = _materialize(x * mask_BT[..., None])  # the residual stream, and backwards its gradient
             if capture == f"unit{i}":
                 captured = (x, mask_BT)
         x = nn.BatchNorm(

@@ -1,0 +1,75 @@
+"""CPU speed defaults for jaxgest programs: two XLA/JAX settings that change speed, never values.
+
+``configure()`` must run before JAX initialises its backend (the first array or device
+query); the CLIs and benchmarks call it first thing. It applies:
+
+- ``--xla_disable_hlo_passes=cse_barrier_expander`` in ``XLA_FLAGS``. XLA:CPU normally strips
+  ``lax.optimization_barrier`` before fusion, so it re-computes the whole residual stream
+  (and, backwards, its gradient chain) inside every consumer fusion, including a transposed
+  copy per weight-gradient convolution. With the pass disabled the barriers that
+  ``jaxgest.models.res_tcn`` puts on unit outputs, conv inputs and dropout masks survive,
+  and each of those tensors is computed once. Only the order and number of evaluations
+  changes, not the arithmetic. Skipped when ``XLA_FLAGS`` already names
+  ``--xla_disable_hlo_passes`` (the user's value wins).
+- The unrolled Threefry lowering on CPU (the one GPU and TPU use): JAX lowers Threefry on CPU
+  as a rolled 5-iteration loop, about 6x slower for dropout masks; the bits are identical.
+
+``JAXGEST_CPU_DEFAULTS=0`` in the environment turns both off.
+"""
+
+from __future__ import annotations
+
+import os
+import warnings
+
+XLA_DEFAULTS: tuple[str, ...] = ("--xla_disable_hlo_passes=cse_barrier_expander",)
+ENV_SWITCH = "JAXGEST_CPU_DEFAULTS"
+
+
+def _flag_name(flag: str) -> str:
+    return flag.split("=", 1)[0]
+
+
+def merged_xla_flags(user_flags: str, defaults: tuple[str, ...] = XLA_DEFAULTS) -> str:
+    """``user_flags`` plus each default whose flag name the user did not set."""
+    given = {_flag_name(f) for f in user_flags.split()}
+    extra = [f for f in defaults if _flag_name(f) not in given]
+    return " ".join([user_flags.strip(), *extra]).strip()
+
+
+def _backend_initialized() -> bool:
+    try:
+        from jax._src import xla_bridge
+
+        return bool(xla_bridge.backends_are_initialized())
+    except (ImportError, AttributeError):  # private API moved: assume not started yet
+        return False
+
+
+def use_unrolled_threefry(enable: bool = True) -> bool:
+    """Lower Threefry on CPU unrolled (True) or as JAX's rolled loop (False); False if JAX's internals moved."""
+    try:
+        from jax._src.interpreters import mlir
+        from jax._src.random import threefry2x32 as tf
+
+        rule = tf._threefry2x32_lowering_rule if enable else tf._threefry2x32_cpu_lowering_rule
+        mlir.register_lowering(tf.threefry2x32_p, rule, platform="cpu")
+        return True
+    except (ImportError, AttributeError) as e:
+        warnings.warn(f"jaxgest.cpu: cannot switch the Threefry lowering ({e}); dropout stays slower on CPU")
+        return False
+
+
+def configure() -> dict[str, object]:
+    """Apply the CPU defaults (see module docstring); returns what was applied, for benchmark records."""
+    if os.environ.get(ENV_SWITCH, "1") == "0":
+        return {"cpu_defaults": False, "xla_flags": os.environ.get("XLA_FLAGS", "")}
+    before = os.environ.get("XLA_FLAGS", "")
+    merged = merged_xla_flags(before)
+    if merged != before.strip():
+        if _backend_initialized():
+            warnings.warn("jaxgest.cpu.configure() ran after JAX started its backend; XLA_FLAGS defaults not applied")
+        else:
+            os.environ["XLA_FLAGS"] = merged
+    threefry = use_unrolled_threefry(True)
+    return {"cpu_defaults": True, "xla_flags": os.environ.get("XLA_FLAGS", ""), "unrolled_threefry": threefry}

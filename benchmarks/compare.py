@@ -1,0 +1,155 @@
+"""JAX train step vs the PyTorch peer (eager and torch.compile), one subprocess each, run one after another.
+
+    python -m benchmarks.compare --model restcn --batch 64 --steps 10
+    python -m benchmarks.compare --model lstm --repeats 3 --out results.jsonl
+    python -m benchmarks.compare --model restcn --jax_args=--no_cpu_defaults    # the JAX baseline
+
+Each run prints its JSON line (benchmarks.train_step, ../shared/bench/torch_reference.py) with
+``repeat`` and the 1-minute load average before it added; the last line is the summary:
+the best samples/s of each implementation over the repeats, ``ratio`` = JAX / the faster torch
+variant, the DESIGN.md section 5 target and whether it is met. The peer needs torch in the
+interpreter given by --torch_python (``pip install torch==2.13.0``); without it the torch
+runs record an error and ``ratio`` is null. See benchmarks/README.md.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+from tqdm import tqdm
+
+REPO = Path(__file__).resolve().parents[1]
+TORCH_SCRIPT = REPO.parent / "shared" / "bench" / "torch_reference.py"
+TARGET_RATIO = {"restcn": 2.0, "hallucination": 2.0, "lstm": 1.5}  # DESIGN.md section 5
+TARGET_MATMUL_FRACTION = {"restcn": 0.6}
+IMPLS = ("jax", "torch-eager", "torch-compile")
+
+
+def commands(args: argparse.Namespace) -> dict[str, list[str]]:
+    """The command line of each implementation's benchmark at the same model and shapes."""
+    common = ["--model", args.model, "--batch", str(args.batch), "--steps", str(args.steps), "--warmup", str(args.warmup)]
+    torch = [args.torch_python, str(args.torch_script), *common]
+    cmds = {
+        "jax": [sys.executable, "-m", "benchmarks.train_step", *common, *args.jax_args.split()],
+        "torch-eager": torch,
+        "torch-compile": [*torch, "--compile"],
+    }
+    return {k: cmds[k] for k in IMPLS if k not in args.skip}
+
+
+def last_json(text: str) -> dict | None:
+    """The last line of ``text`` that is a JSON object."""
+    for line in reversed(text.strip().splitlines()):
+        try:
+            value = json.loads(line)
+        except json.JSONDecodeError:
+            continue
+        if isinstance(value, dict):
+            return value
+    return None
+
+
+def _affinity(cpus: set[int] | None):
+    return None if cpus is None else (lambda: os.sched_setaffinity(0, cpus))
+
+
+def run_json(impl: str, cmd: list[str], timeout: float, cpus: set[int] | None = None) -> dict:
+    """Run one benchmark in its own process; its JSON line, or ``{"impl", "error"}`` saying why there is none."""
+    try:
+        proc = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, timeout=timeout, preexec_fn=_affinity(cpus))
+    except subprocess.TimeoutExpired:
+        return {"impl": impl, "error": f"timed out after {timeout:.0f} s: {' '.join(cmd)}"}
+    except OSError as e:
+        return {"impl": impl, "error": f"cannot run {cmd[0]}: {e}"}
+    record = last_json(proc.stdout) if proc.returncode == 0 else None
+    if record is None:
+        tail = (proc.stderr or proc.stdout).strip().splitlines()[-3:]
+        hint = " (install the peer: pip install torch==2.13.0)" if "No module named 'torch'" in proc.stderr else ""
+        return {"impl": impl, "error": f"exit {proc.returncode}{hint}: {' | '.join(tail)}"}
+    return record
+
+
+def summarize(records: list[dict], model: str, batch: int) -> dict:
+    """Best samples/s per implementation, JAX over the faster torch variant, and the targets."""
+    best: dict[str, dict] = {}
+    for r in records:
+        if "samples_per_s" in r and r["samples_per_s"] > best.get(r["impl"], {}).get("samples_per_s", -1.0):
+            best[r["impl"]] = r
+    torch_best = max((best[k] for k in ("torch-eager", "torch-compile") if k in best), key=lambda r: r["samples_per_s"], default=None)
+    jax_best = best.get("jax")
+    ratio = jax_best["samples_per_s"] / torch_best["samples_per_s"] if jax_best and torch_best else None
+    out = {
+        "impl": "summary",
+        "model": model,
+        "batch": batch,
+        **{f"{k.replace('-', '_')}_samples_per_s": best[k]["samples_per_s"] if k in best else None for k in IMPLS},
+        "faster_torch": torch_best["impl"] if torch_best else None,
+        "ratio": ratio,
+        "target_ratio": TARGET_RATIO.get(model),
+        "meets_ratio": None if ratio is None or model not in TARGET_RATIO else ratio >= TARGET_RATIO[model],
+        "fraction_of_matmul": jax_best.get("fraction_of_matmul") if jax_best else None,
+        "target_fraction_of_matmul": TARGET_MATMUL_FRACTION.get(model),
+        "jax_cores": jax_best.get("cores") if jax_best else None,
+        "torch_threads": torch_best.get("threads") if torch_best else None,
+        "loadavg_1m": [r.get("loadavg_1m") for r in records],
+        "errors": {r["impl"]: r["error"] for r in records if "error" in r} or None,
+    }
+    frac, target = out["fraction_of_matmul"], out["target_fraction_of_matmul"]
+    out["meets_fraction_of_matmul"] = None if frac is None or target is None else frac >= target
+    return out
+
+
+def _commit() -> str | None:
+    try:
+        return subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=REPO, capture_output=True, text=True).stdout.strip() or None
+    except OSError:
+        return None
+
+
+def main(argv: list[str] | None = None) -> dict:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--model", default="restcn", choices=sorted(TARGET_RATIO))
+    p.add_argument("--batch", type=int, default=64)
+    p.add_argument("--steps", type=int, default=10, help="timed steps per run (after --warmup)")
+    p.add_argument("--warmup", type=int, default=3)
+    p.add_argument("--repeats", type=int, default=1, help="rounds of (jax, eager, compile); the summary keeps each one's best")
+    p.add_argument("--skip", nargs="*", default=[], choices=IMPLS, help="implementations not to run")
+    p.add_argument("--jax_args", default="", help="extra flags for benchmarks.train_step, e.g. --jax_args=--no_cpu_defaults")
+    p.add_argument("--torch_python", default=sys.executable, help="interpreter that has torch (default: this one)")
+    p.add_argument("--torch_script", type=Path, default=TORCH_SCRIPT)
+    p.add_argument("--cpus", default=None, help="comma-separated CPU ids every run is pinned to (default: inherit)")
+    p.add_argument("--timeout", type=float, default=1800.0, help="seconds per run")
+    p.add_argument("--out", type=Path, default=None, help="append every JSON line to this file")
+    args = p.parse_args(argv)
+    if "torch-eager" not in args.skip or "torch-compile" not in args.skip:
+        if not args.torch_script.is_file():
+            p.error(f"--torch_script {args.torch_script} does not exist")
+    cpus = {int(c) for c in args.cpus.split(",")} if args.cpus else None
+
+    plan = [(r, impl, cmd) for r in range(args.repeats) for impl, cmd in commands(args).items()]
+    records = []
+    for repeat, impl, cmd in tqdm(plan, desc=f"compare {args.model}", file=sys.stderr):
+        load = os.getloadavg()[0]
+        record = {**run_json(impl, cmd, args.timeout, cpus), "repeat": repeat, "loadavg_1m": round(load, 2)}
+        records.append(record)
+        _emit(record, args.out)
+    summary = {**summarize(records, args.model, args.batch), "commit": _commit(), "cpus": len(cpus or os.sched_getaffinity(0))}
+    _emit(summary, args.out)
+    return summary
+
+
+def _emit(record: dict, out: Path | None) -> None:
+    line = json.dumps(record)
+    print(line, flush=True)
+    if out is not None:
+        with out.open("a") as f:
+            f.write(line + "\n")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,85 @@
+"""jaxgest.cpu: the CPU defaults keep the user's XLA_FLAGS, change no values, and really take effect."""
+
+import json
+import os
+import subprocess
+import sys
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jaxgest import cpu
+
+_DISABLE = "--xla_disable_hlo_passes=cse_barrier_expander"
+
+
+def test_merged_flags_add_defaults_and_keep_the_users():
+    assert cpu.merged_xla_flags("") == _DISABLE
+    assert cpu.merged_xla_flags("--xla_force_host_platform_device_count=4") == f"--xla_force_host_platform_device_count=4 {_DISABLE}"
+    user = "--xla_disable_hlo_passes=foo --xla_cpu_enable_fast_math=false"
+    assert cpu.merged_xla_flags(user) == user  # the user's value of the same flag wins
+    assert cpu.merged_xla_flags(_DISABLE) == _DISABLE
+
+
+def test_switch_off(monkeypatch):
+    monkeypatch.setenv(cpu.ENV_SWITCH, "0")
+    monkeypatch.setenv("XLA_FLAGS", "--xla_cpu_enable_fast_math=false")
+    assert cpu.configure() == {"cpu_defaults": False, "xla_flags": "--xla_cpu_enable_fast_math=false"}
+    assert os.environ["XLA_FLAGS"] == "--xla_cpu_enable_fast_math=false"
+
+
+def test_unrolled_threefry_gives_the_same_bits():
+    key = jax.random.key(7)
+    draw = lambda k: (jax.random.bits(k, (3, 1001)), jax.random.bernoulli(k, 0.7, (5, 17)), jax.random.normal(k, (9,)))
+    try:
+        assert cpu.use_unrolled_threefry(False)
+        rolled = jax.jit(lambda k: draw(k))(key)  # a fresh function is lowered with the rule in force now
+        assert cpu.use_unrolled_threefry(True)
+        unrolled = jax.jit(lambda k: draw(k))(key)
+    finally:
+        cpu.use_unrolled_threefry(False)
+    for a, b in zip(rolled, unrolled):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
+_STEP_SCRIPT = r"""
+import json, sys
+from jaxgest import cpu
+info = cpu.configure()
+import jax, jax.numpy as jnp, numpy as np
+from jaxgest import train
+from jaxgest.models import res_tcn
+task = res_tcn.task(res_tcn.ResTCNConfig(num_classes=3, stem_filters=8, units=((8, 1), (16, 2))), "x3d")
+rng = np.random.default_rng(0)
+mask = (np.arange(16)[None] < rng.integers(5, 17, 4)[:, None]).astype(np.float32)
+batch = {"x3d": rng.standard_normal((4, 16, 12)).astype(np.float32), "mask": mask,
+         "label": rng.integers(0, 3, 4).astype(np.int32), "weight": np.ones(4, np.float32), "index": np.arange(4, dtype=np.int32)}
+cfg = train.TrainConfig(batch_size=4, frames=16)
+tx = train.make_optimizer(cfg)
+state = train.create_state(task, train.init_variables(task, batch, 0), cfg, tx)
+step = jax.jit(train.make_train_step(task, tx))
+hlo = step.lower(state, batch, task.weights).compile().as_text()
+losses = []
+for _ in range(3):
+    state, m = step(state, batch, task.weights)
+    losses.append(float(m["loss"]))
+kernel = np.asarray(state.params["unit1"]["conv"]["kernel"]).ravel()[:8].tolist()
+print(json.dumps({"info": info, "barriers": hlo.count("opt-barrier"), "losses": losses, "kernel": kernel}))
+"""
+
+
+def _run_step(defaults: str) -> dict:
+    env = {**os.environ, cpu.ENV_SWITCH: defaults}
+    out = subprocess.run([sys.executable, "-c", _STEP_SCRIPT], env=env, capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr[-2000:]
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def test_defaults_keep_barriers_and_training_values():
+    fast, plain = _run_step("1"), _run_step("0")
+    assert fast["info"]["cpu_defaults"] and _DISABLE in fast["info"]["xla_flags"]
+    assert fast["barriers"] > 0, "optimization barriers were stripped: the CPU defaults did not take effect"
+    assert plain["barriers"] == 0
+    np.testing.assert_allclose(fast["losses"], plain["losses"], rtol=1e-5)
+    np.testing.assert_allclose(fast["kernel"], plain["kernel"], rtol=1e-5, atol=1e-7)

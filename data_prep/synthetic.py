@@ -36,12 +36,13 @@ def print_baseline(dataset_dir: Path, streams: list[str], as_json: bool) -> list
         for r in rows:
             print(json.dumps(r))
         return rows
-    print(f"linear classifier (softmax regression) test accuracy on {dataset_dir}")
-    print(f"{'stream':10s} {'protocol':8s} {'mean pose':>10s} {'temporal':>10s}")
+    print(f"linear classifiers, test accuracy on {dataset_dir}")
+    cols = [f"{f} ({'softmax' if m == 'logistic' else 'ridge'})" for f, m in synthetic.BASELINE_MODELS]
+    print(f"{'stream':10s} {'protocol':8s} " + " ".join(f"{c:>18s}" for c in cols))
     for stream in streams:
         for proto in synthetic.BASELINE_PROTOCOLS:
-            acc = {r["features"]: r["accuracy"] for r in rows if r["stream"] == stream and r["protocol"] == proto}
-            print(f"{stream:10s} {proto:8s} {acc['mean']:10.3f} {acc['temporal']:10.3f}")
+            acc = {(r["features"], r["method"]): r["accuracy"] for r in rows if r["stream"] == stream and r["protocol"] == proto}
+            print(f"{stream:10s} {proto:8s} " + " ".join(f"{acc[k]:18.3f}" for k in synthetic.BASELINE_MODELS))
     return rows
 
 
@@ -74,6 +75,9 @@ def plot_classes(path: Path, seed: int = 0, frames: int = 7) -> None:
                 for h in range(2):
                     for j, p in hand_bones:
                         ax.plot(sign * hands[t, h, [j, p], a], hands[t, h, [j, p], b], color=colour, alpha=alpha, lw=0.5)
+            if view == 0:  # the performer faces us: their right arm is on the image's left
+                r = body[ts[0], synthetic._J["ShoulderRight"]]
+                ax.text(sign * r[0] - 0.12, r[1] + 0.12, "R", fontsize=7, color="0.4")
             ax.set_aspect("equal")
             ax.set_xlim(-1.0, 1.0)
             ax.set_ylim(0.0, 2.3)

@@ -71,8 +71,8 @@ _SUBJECT_STREAM, _SAMPLE_STREAM = 0x5B1EC7, 0x5A4B1E
 
 
 # arms at the sides, hands together in front, hands behind the back, hands on the hips
-_REST_STYLES = ("hanging", "clasped", "behind", "hips")
-_REST_STYLE_P = (0.5, 0.2, 0.15, 0.15)
+_REST_STYLES = ("hanging", "clasped", "behind", "hips", "folded")
+_REST_STYLE_P = (0.4, 0.2, 0.15, 0.15, 0.1)
 
 
 class SyntheticError(ValueError):
@@ -176,7 +176,9 @@ def _smoothstep(x: np.ndarray) -> np.ndarray:
     return x * x * (3.0 - 2.0 * x)
 
 
-def _wobble(rng: np.random.Generator, t_T: np.ndarray, scale: float, shape: tuple[int, ...] = (), fmax: float = 1.0) -> np.ndarray:
+def _wobble(
+    rng: np.random.Generator, t_T: np.ndarray, scale: float, shape: tuple[int, ...] = (), fmax: float = 1.0
+) -> np.ndarray:
     """Smooth random drift (sum of 3 random sinusoids per channel) with std about ``scale``."""
     n = 3
     f = rng.uniform(0.15, fmax, (n, *shape))
@@ -187,7 +189,9 @@ def _wobble(rng: np.random.Generator, t_T: np.ndarray, scale: float, shape: tupl
     return s * (scale * np.sqrt(2.0 / n))
 
 
-_REPETITIVE_FREQ_HZ = {"MoveDownward": 1.2, "MoveUpward": 1.2, "MoveForward": 1.0, "MoveLeft": 0.9, "MoveRight": 0.9, "ReleaseSlingLoad": 1.1}
+_REPETITIVE_FREQ_HZ = {
+    "MoveDownward": 1.2, "MoveUpward": 1.2, "MoveForward": 1.0, "MoveLeft": 1.0, "MoveRight": 1.0, "ReleaseSlingLoad": 1.1,
+}  # fmt: skip
 
 
 def _timeline(label: int, subj: Subject, rng: np.random.Generator) -> _Timeline:
@@ -217,7 +221,7 @@ def _timeline(label: int, subj: Subject, rng: np.random.Generator) -> _Timeline:
         active = cycles / freq + throw + hold
     else:  # held signals
         cycles = 0.0
-        active = rng.uniform(1.0, 2.6)  # about as long as the repeated signals: duration is no cue
+        active = rng.uniform(1.3, 2.9)  # about as long as the repeated signals: duration is no cue
     spare = MAX_FRAMES / FPS - (ramp_in + active + ramp_out)
     rest_pre, rest_post = (r * min(1.0, max(spare, 0.0) / (rest_pre + rest_post)) for r in (rest_pre, rest_post))
     total = rest_pre + ramp_in + active + ramp_out + rest_post
@@ -225,7 +229,6 @@ def _timeline(label: int, subj: Subject, rng: np.random.Generator) -> _Timeline:
     t = np.arange(T) / FPS
     a0, a1 = rest_pre, rest_pre + ramp_in
     b0 = a1 + active
-    b1 = b0 + ramp_out
     act = _smoothstep((t - a0) / ramp_in) * (1.0 - _smoothstep((t - b0) / ramp_out))
     # tempo drifts a little within a performance; phase still ends at exactly `cycles` turns
     rep_end = b0 - throw - hold
@@ -251,16 +254,19 @@ def _arm(T: int, e1, a1, e2, a2, palm, w, c) -> np.ndarray:
 
 
 def _rest_arms(tl: _Timeline, subj: Subject, rng: np.random.Generator) -> np.ndarray:
-    """(T, 2, 9) the subject's relaxed pose before and after the signal (their own rest style)."""
+    """(T, 2, 9) the relaxed pose before and after the signal: usually the subject's own rest style."""
     T = len(tl.t_T)
     arms = []
+    style = subj.rest_style if rng.random() < 0.5 else str(rng.choice(_REST_STYLES))
     for side in (_R, _L):
         wob = _wobble(rng, tl.t_T, 2.0 * subj.sloppiness, (4,), fmax=0.6)
-        if subj.rest_style == "clasped":
+        if style == "folded":
+            pose = (-62.0, 75.0, 5.0 + (4.0 if side == _R else -4.0), 172.0, (0.0, 0.0, -1.0), 0.0, 0.5)
+        elif style == "clasped":
             pose = (-72.0, 40.0, -30.0, 150.0, (-0.3, 0.0, -1.0), 0.0, 0.5)
-        elif subj.rest_style == "hips":
+        elif style == "hips":
             pose = (-55.0, -25.0, -45.0, 150.0, (-1.0, 0.0, 0.0), 0.0, 0.2)
-        elif subj.rest_style == "behind":
+        elif style == "behind":
             pose = (-75.0, -30.0, -40.0, -130.0, (0.0, 0.0, 1.0), 0.0, 0.4)
         else:
             pose = (-90.0 + subj.rest_abduction, 8.0, -80.0, 40.0, (-1.0, 0.0, 0.15), 0.0, 0.35)
@@ -294,12 +300,14 @@ def _saw(phase: np.ndarray, stroke: float = 0.3) -> np.ndarray:
     return _smoothstep(u / stroke) * (1.0 - _smoothstep((u - stroke) / (1.0 - stroke)))
 
 
-def _gesture_arms(label: int, tl: _Timeline, subj: Subject, amp: float, rng: np.random.Generator) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+def _gesture_arms(
+    label: int, tl: _Timeline, subj: Subject, amp: float, rng: np.random.Generator
+) -> tuple[np.ndarray, dict[str, np.ndarray]]:
     """(T, 2, 9) arm parameters of the gesture itself, and torso offsets (lean, twist) in degrees."""
     name = CLASSES[label]
     T = len(tl.t_T)
     # habits: the subject's own offsets, their way of doing this signal, and this take's
-    style = np.random.default_rng([subj.seed, _SUBJECT_STREAM, subj.id, label]).normal(0.0, 14.0, 2)
+    style = np.random.default_rng([subj.seed, _SUBJECT_STREAM, subj.id, label]).normal(0.0, 12.0, 2)
     eo = np.asarray(subj.elev_offset) + style[0] + rng.normal(0.0, 4.0, 2)
     ao = np.asarray(subj.azim_offset) + style[1] + rng.normal(0.0, 4.0, 2)
     jit = _wobble(rng, tl.t_T, 2.5 * subj.sloppiness, (2, 4), fmax=1.2)  # execution wobble per arm and angle
@@ -310,7 +318,8 @@ def _gesture_arms(label: int, tl: _Timeline, subj: Subject, amp: float, rng: np.
 
     def put(side: int, e1, a1, e2, a2, palm, w, c) -> None:
         j = jit[:, side]
-        arms[:, side] = _arm(T, e1 + eo[side] + j[:, 0], a1 + ao[side] + j[:, 1], e2 + eo[side] + j[:, 2], a2 + ao[side] + j[:, 3], palm, w, c)
+        e, a = eo[side], ao[side]
+        arms[:, side] = _arm(T, e1 + e + j[:, 0], a1 + a + j[:, 1], e2 + e + j[:, 2], a2 + a + j[:, 3], palm, w, c)
 
     if name == "HoldOver":  # arms extended sideways, fists closed, held
         for s in (_R, _L):
@@ -327,8 +336,8 @@ def _gesture_arms(label: int, tl: _Timeline, subj: Subject, amp: float, rng: np.
         sign = 1.0 if name == "MoveUpward" else -1.0
         for s in (_R, _L):
             ph = tl.phase_T2[:, s]
-            e1 = 50.0 * amp * (_saw(sign * ph) - 0.5)
-            e2 = 50.0 * amp * (_saw(sign * (ph - 0.5)) - 0.5) + 3.0 * sign  # the forearm trails the stroke
+            e1 = 60.0 * amp * (_saw(sign * ph) - 0.5)
+            e2 = 60.0 * amp * (_saw(sign * (ph - 0.5)) - 0.5) + 3.0 * sign  # the forearm trails the stroke
             flex = 25.0 * (_saw(sign * (ph - 0.8)) - 0.5)
             put(s, e1, 8.0, e2, 8.0, (0.0, sign, 0.0), flex, 0.15)
     elif name == "MoveForward":  # arms a little forward-aside, palms back, forearms beckon up and back
@@ -468,7 +477,9 @@ def _rotate_y(p: np.ndarray, deg_T: np.ndarray) -> np.ndarray:
     return np.stack([x * np.cos(a) - z * np.sin(a), p[..., 1], x * np.sin(a) + z * np.cos(a)], axis=-1)
 
 
-def _body(arms_T2P: np.ndarray, torso: dict[str, np.ndarray], subj: Subject, t_T: np.ndarray, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def _body(
+    arms_T2P: np.ndarray, torso: dict[str, np.ndarray], subj: Subject, t_T: np.ndarray, rng: np.random.Generator
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Body-frame keypoints (x right, y up, z forward, origin on the floor below the pelvis).
 
     Returns NTU-25 (T, 25, 3), the OpenPose nose (T, 3) and hands (T, 2, 21, 3) as (left, right).
@@ -650,10 +661,10 @@ def _kinect_hand_tips(x: np.ndarray, rng: np.random.Generator) -> np.ndarray:
     """
     T = x.shape[0]
     for hand, tip, thumb in _TIP_THUMB.values():
-        x[:, tip] += rng.normal(0.0, 0.03, 3)
-        x[:, thumb] += rng.normal(0.0, 0.03, 3)
-        flipped = _episodes(rng, T, rng.uniform(0.0, 0.6))
-        collapsed = _episodes(rng, T, rng.uniform(0.0, 0.4))  # the tip found at the palm: hand "closed"
+        x[:, tip] += rng.normal(0.0, 0.035, 3)
+        x[:, thumb] += rng.normal(0.0, 0.035, 3)
+        flipped = _episodes(rng, T, rng.uniform(0.0, 0.3))
+        collapsed = _episodes(rng, T, rng.uniform(0.0, 0.2))  # the tip found at the palm: hand "closed"
         x[:, tip] = np.where(collapsed[:, None], x[:, hand] + 0.35 * (x[:, tip] - x[:, hand]), x[:, tip])
         axis = _normalize(x[:, tip] - x[:, hand])
         rel = x[:, thumb] - x[:, hand]
@@ -689,10 +700,20 @@ def _kinect(true_cam: np.ndarray, occluded_T25: np.ndarray, rng: np.random.Gener
     return x, tracking
 
 
-_OP_BODY_FROM_NTU = [_J[n] for n in ("SpineShoulder", "ShoulderRight", "ElbowRight", "WristRight", "ShoulderLeft", "ElbowLeft", "WristLeft")]
+# BODY_25 keypoints 1-7 from NTU joints (OpenPose's neck is the shoulder midpoint: Kinect's SpineShoulder)
+_OP_BODY_FROM_NTU = [
+    _J[n] for n in ("SpineShoulder", "ShoulderRight", "ElbowRight", "WristRight", "ShoulderLeft", "ElbowLeft", "WristLeft")
+]
 
 
-def _openpose(body8_cam: np.ndarray, hands_cam: np.ndarray, body_occ: np.ndarray, hands_occ: np.ndarray, palm_n_cam: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+def _openpose(
+    body8_cam: np.ndarray,
+    hands_cam: np.ndarray,
+    body_occ: np.ndarray,
+    hands_occ: np.ndarray,
+    palm_n_cam: np.ndarray,
+    rng: np.random.Generator,
+) -> np.ndarray:
     """OpenPose-like (T, 50, 3) detections from true camera-frame points: jitter, confidences, misses.
 
     body8_cam (T, 8, 3) in BODY_25 order 0-7; hands_cam (T, 2, 21, 3) as (left, right);
@@ -837,7 +858,12 @@ def splits_for(records: Sequence[dict[str, Any]]) -> dict[str, list[str]]:
 
 def fingerprint(num_samples: int, seed: int) -> dict[str, Any]:
     """What identifies a synthetic dataset: generator version, seed and size."""
-    return {"source": "jaxgest.synthetic", "generator_version": GENERATOR_VERSION, "seed": int(seed), "num_samples": int(num_samples)}
+    return {
+        "source": "jaxgest.synthetic",
+        "generator_version": GENERATOR_VERSION,
+        "seed": int(seed),
+        "num_samples": int(num_samples),
+    }
 
 
 def _info() -> dict[str, Any]:
@@ -871,7 +897,12 @@ def write_dataset(
     """Generate the dataset into ``out_dir`` in the shard format (resumable) and return its manifest."""
     _check_args(0, seed, num_samples)
     writer = DatasetWriter(
-        out_dir, name=DATASET_NAME, classes=CLASSES, streams=STREAMS, fingerprint=fingerprint(num_samples, seed), command=command
+        out_dir,
+        name=DATASET_NAME,
+        classes=CLASSES,
+        streams=STREAMS,
+        fingerprint=fingerprint(num_samples, seed),
+        command=command,
     )
     manifest = convert(
         list(range(num_samples)),
@@ -886,7 +917,8 @@ def write_dataset(
         desc="synthesizing",
     )
     if manifest["rejected"]:  # the generator never rejects: a rejected sample is a bug, not data
-        raise SyntheticError(f"{out_dir}: generator failed on {len(manifest['rejected'])} samples, e.g. {manifest['rejected'][0]}")
+        rejected = manifest["rejected"]
+        raise SyntheticError(f"{out_dir}: generator failed on {len(rejected)} samples, e.g. {rejected[0]}")
     return manifest
 
 
@@ -920,7 +952,9 @@ def _build_lock(path: Path) -> Iterator[None]:
             fcntl.flock(f, fcntl.LOCK_UN)
 
 
-def ensure_dataset(num_samples: int = 1800, seed: int = 0, cache_dir: str | os.PathLike | None = None, progress: bool = True) -> Path:
+def ensure_dataset(
+    num_samples: int = 1800, seed: int = 0, cache_dir: str | os.PathLike | None = None, progress: bool = True
+) -> Path:
     """The cached dataset for (generator version, seed, size), built on first use.
 
     The build runs in a temporary sibling directory that is renamed into place when
@@ -943,7 +977,8 @@ def ensure_dataset(num_samples: int = 1800, seed: int = 0, cache_dir: str | os.P
             shutil.rmtree(stale, ignore_errors=True)
         tmp = Path(tempfile.mkdtemp(prefix=f".{final.name}.tmp-", dir=root))
         try:
-            write_dataset(tmp, num_samples=num_samples, seed=seed, progress=progress, command=["jaxgest.synthetic.ensure_dataset", f"num_samples={num_samples}", f"seed={seed}"])
+            command = ["jaxgest.synthetic.ensure_dataset", f"num_samples={num_samples}", f"seed={seed}"]
+            write_dataset(tmp, num_samples=num_samples, seed=seed, progress=progress, command=command)
             os.rename(tmp, final)
         except BaseException:
             shutil.rmtree(tmp, ignore_errors=True)
@@ -968,7 +1003,9 @@ def _sequence_features(seq_TF: np.ndarray, kind: str, bins: int = 4) -> np.ndarr
     return np.concatenate(parts)
 
 
-def _softmax_regression(x_NF: np.ndarray, y_N: np.ndarray, k: int, l2: float, steps: int = 500) -> tuple[np.ndarray, np.ndarray]:
+def _softmax_regression(
+    x_NF: np.ndarray, y_N: np.ndarray, k: int, l2: float, steps: int = 500
+) -> tuple[np.ndarray, np.ndarray]:
     """Multinomial logistic regression by full-batch Nesterov gradient descent (convex, deterministic)."""
     n, f = x_NF.shape
     w, b = np.zeros((f, k)), np.zeros(k)
@@ -1033,14 +1070,17 @@ def linear_baseline(
 
 
 BASELINE_PROTOCOLS = {"xsub": ("xsub_train", "xsub_test"), "xview": ("xview_train", "xview_test")}
+BASELINE_MODELS = (("mean", "logistic"), ("mean", "lstsq"), ("temporal", "logistic"))
 
 
-def baseline_report(dataset_dir: str | os.PathLike, streams: Sequence[str] = ("x3d", "x2d", "openpose")) -> list[dict[str, Any]]:
-    """Linear accuracies for each stream x protocol x feature set (mean pose and temporal)."""
+def baseline_report(
+    dataset_dir: str | os.PathLike, streams: Sequence[str] = ("x3d", "x2d", "openpose")
+) -> list[dict[str, Any]]:
+    """Linear accuracies for each stream x protocol x (features, method) in BASELINE_MODELS."""
     rows = []
     for stream in streams:
         for proto, (tr, te) in BASELINE_PROTOCOLS.items():
-            for feats in ("mean", "temporal"):
-                acc = linear_baseline(dataset_dir, stream, tr, te, features=feats)
-                rows.append({"stream": stream, "protocol": proto, "features": feats, "accuracy": acc})
+            for feats, method in BASELINE_MODELS:
+                acc = linear_baseline(dataset_dir, stream, tr, te, features=feats, method=method)
+                rows.append({"stream": stream, "protocol": proto, "features": feats, "method": method, "accuracy": acc})
     return rows

@@ -271,7 +271,9 @@ def test_linear_baseline_and_cli(dataset, tmp_path, capsys):
     assert 0.0 <= synthetic.linear_baseline(out, "x2d", "xview_train", "xview_test", method="lstsq") <= 1.0
     assert synthetic_cli.main(["--baseline", str(out), "--streams", "x2d", "--json"]) == 0
     rows = [json.loads(line) for line in capsys.readouterr().out.splitlines()]
-    assert {(r["protocol"], r["features"]) for r in rows} == {(p, f) for p in ("xsub", "xview") for f in ("mean", "temporal")}
+    assert {(r["protocol"], r["features"], r["method"]) for r in rows} == {
+        (p, f, m) for p in ("xsub", "xview") for f, m in synthetic.BASELINE_MODELS
+    }
     cli_out = tmp_path / "cli"
     assert synthetic_cli.main(["--out", str(cli_out), "--samples", "9", "--seed", "2", "--no_progress"]) == 0
     assert json.loads((cli_out / "manifest.json").read_text())["fingerprint"]["seed"] == 2

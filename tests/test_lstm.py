@@ -117,7 +117,7 @@ def test_custom_backward_matches_autodiff():
         return f
 
     reference = lambda w, xw, h0, c0: lstm._forward(lstm.split_gates(w), lstm.split_gates(xw), m, h0, c0, 1)[0]
-    custom = lambda w, xw, h0, c0: lstm.recurrence(w, xw, m, h0, c0)
+    custom = lambda w, xw, h0, c0: lstm.recurrence(lstm.split_gates(w), lstm.split_gates(xw), m, h0, c0)
     np.testing.assert_allclose(jax.jit(reference)(w, xw, h0, c0)[0], jax.jit(custom)(w, xw, h0, c0)[0], atol=1e-6)
     g_ref = jax.jit(jax.grad(objective(reference), argnums=(0, 1, 2, 3)))(w, xw, h0, c0)
     g_new = jax.jit(jax.grad(objective(custom), argnums=(0, 1, 2, 3)))(w, xw, h0, c0)

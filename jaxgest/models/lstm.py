@@ -57,18 +57,16 @@ def lstm_gates(w4_HH: Gates, xw: Gates, h_BH: jax.Array) -> Gates:
     return jax.nn.sigmoid(i), jax.nn.sigmoid(f), jnp.tanh(g), jax.nn.sigmoid(o)
 
 
-def lstm_update(gates: Gates, c_BH: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
-    """New (h, c, tanh c) from activated gates and the previous cell state."""
+def lstm_update(gates: Gates, c_BH: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """New (h, c) from activated gates and the previous cell state."""
     i, f, g, o = gates
     c_BH = f * c_BH + i * g
-    tanh_c = jnp.tanh(c_BH)
-    return o * tanh_c, c_BH, tanh_c
+    return o * jnp.tanh(c_BH), c_BH
 
 
-def lstm_cell(w_H4H: jax.Array, xw_B4H: jax.Array, h_BH: jax.Array, c_BH: jax.Array) -> tuple[jax.Array, jax.Array]:
-    """One LSTM step given the recurrent kernel and the input projection ``xw = x @ W_in + b``."""
-    h_BH, c_BH, _ = lstm_update(lstm_gates(split_gates(w_H4H), split_gates(xw_B4H), h_BH), c_BH)
-    return h_BH, c_BH
+def lstm_cell(w4_HH: Gates, xw: Gates, h_BH: jax.Array, c_BH: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """One LSTM step given the per-gate recurrent kernels and input projections ``x @ W_in + b``."""
+    return lstm_update(lstm_gates(w4_HH, xw, h_BH), c_BH)
 
 
 def _forward(w4_HH: Gates, xw: Gates, m_TB, h0_BH, c0_BH, unroll):
@@ -78,13 +76,13 @@ def _forward(w4_HH: Gates, xw: Gates, m_TB, h0_BH, c0_BH, unroll):
         h, c = carry
         xw_t, m_B = inputs
         gates = lstm_gates(w4_HH, xw_t, h)
-        h_new, c_new, tanh_c = lstm_update(gates, c)
+        h_new, c_new = lstm_update(gates, c)
         keep = m_B[:, None] > 0
         h, c = jnp.where(keep, h_new, h), jnp.where(keep, c_new, c)
-        return (h, c), (h, c, gates, tanh_c)
+        return (h, c), (h, c, gates)
 
-    (h_T, c_T), (h_TBH, c_TBH, gates_T, tanh_TBH) = jax.lax.scan(body, (h0_BH, c0_BH), (xw, m_TB), unroll=unroll)
-    return (h_TBH, h_T, c_T), (h_TBH, c_TBH, gates_T, tanh_TBH)
+    (h_T, c_T), (h_TBH, c_TBH, gates_T) = jax.lax.scan(body, (h0_BH, c0_BH), (xw, m_TB), unroll=unroll)
+    return (h_TBH, h_T, c_T), (h_TBH, c_TBH, gates_T)
 
 
 @functools.partial(jax.custom_vjp, nondiff_argnums=(5,))
@@ -93,21 +91,21 @@ def _recurrence(w4_HH, xw, m_TB, h0_BH, c0_BH, unroll):
 
 
 def _recurrence_fwd(w4_HH, xw, m_TB, h0_BH, c0_BH, unroll):
-    out, (h_TBH, c_TBH, gates, tanh_c) = _forward(w4_HH, xw, m_TB, h0_BH, c0_BH, unroll)
-    h_prev = jnp.concatenate([h0_BH[None], h_TBH[:-1]], 0)
-    c_prev = jnp.concatenate([c0_BH[None], c_TBH[:-1]], 0)
-    return out, (w4_HH, m_TB, h_prev, c_prev, gates, tanh_c)
+    out, (h_TBH, c_TBH, gates) = _forward(w4_HH, xw, m_TB, h0_BH, c0_BH, unroll)
+    return out, (w4_HH, m_TB, h0_BH, c0_BH, h_TBH, c_TBH, gates)
 
 
 def _recurrence_bwd(unroll, res, cotangents):
-    w4_HH, m_TB, h_prev, c_prev, gates, tanh_c = res
+    w4_HH, m_TB, h0_BH, c0_BH, h_TBH, c_TBH, gates = res
     dh_TBH, dh_T, dc_T = cotangents
     w4_T = tuple(w.T for w in w4_HH)
+    c_prev = jnp.concatenate([c0_BH[None], c_TBH[:-1]], 0)
 
     def body(carry, inputs):
         dh_next, dc_next = carry
-        dout, m_B, c0, (i, f, g, o), tc = inputs
+        dout, m_B, c0, c1, (i, f, g, o) = inputs
         m = m_B[:, None].astype(jnp.float32)
+        tc = jnp.tanh(c1)  # recomputed: cheaper than a stored (T, B, H) residual (exact at valid frames)
         dh = dout + dh_next
         dc = dc_next + dh * o * (1 - tc * tc)
         dz = (m * dc * g * i * (1 - i), m * dc * c0 * f * (1 - f), m * dc * i * (1 - g * g), m * dh * tc * o * (1 - o))
@@ -118,9 +116,10 @@ def _recurrence_bwd(unroll, res, cotangents):
         return (dh_prev, dc_prev), dz
 
     (dh0, dc0), dz = jax.lax.scan(
-        body, (dh_T.astype(jnp.float32), dc_T.astype(jnp.float32)), (dh_TBH, m_TB, c_prev, gates, tanh_c),
+        body, (dh_T.astype(jnp.float32), dc_T.astype(jnp.float32)), (dh_TBH, m_TB, c_prev, c_TBH, gates),
         reverse=True, unroll=unroll,
     )
+    h_prev = jnp.concatenate([h0_BH[None], h_TBH[:-1]], 0)
     # the recurrent kernels' gradients: one (H, T*B) x (T*B, H) matmul per gate, outside the loop
     dw4 = tuple(jnp.einsum("tbh,tbg->hg", h_prev, d, preferred_element_type=jnp.float32).astype(w.dtype) for d, w in zip(dz, w4_HH))
     dxw = tuple(d.astype(x.dtype) for d, x in zip(dz, gates))
@@ -130,14 +129,14 @@ def _recurrence_bwd(unroll, res, cotangents):
 _recurrence.defvjp(_recurrence_fwd, _recurrence_bwd)
 
 
-def recurrence(w_H4H: jax.Array, xw_TB4H: jax.Array, m_TB: jax.Array, h0_BH: jax.Array, c0_BH: jax.Array, unroll: int = 1):
+def recurrence(w4_HH: Gates, xw: Gates, m_TB: jax.Array, h0_BH: jax.Array, c0_BH: jax.Array, unroll: int = 1):
     """Masked LSTM recurrence over time-major inputs: (h_TBH at every frame, final h_BH, final c_BH).
 
     At a frame with mask 0 the carry is kept. The hand-written backward pass keeps only the
     per-frame (B, 4H) x (4H, H) product inside its scan; the recurrent kernel's gradient is
     one matmul over all T*B rows after it, instead of T small ones inside the loop.
     """
-    return _recurrence(split_gates(w_H4H), split_gates(xw_TB4H), m_TB, h0_BH, c0_BH, unroll)
+    return _recurrence(tuple(w4_HH), tuple(xw), m_TB, h0_BH, c0_BH, unroll)
 
 
 def _bias_init(hidden: int, forget_bias: float):
@@ -147,8 +146,28 @@ def _bias_init(hidden: int, forget_bias: float):
     return init
 
 
+class Projection(nn.Module):
+    """The input projection ``x @ kernel + bias`` (kernel (F, 4H)), computed gate by gate."""
+
+    hidden: int
+    forget_bias: float = 1.0
+    dtype: str = "float32"
+
+    @nn.compact
+    def __call__(self, x_NF: jax.Array) -> Gates:
+        """(..., F) -> four (..., H) float32 arrays: one dot per gate, so no (..., 4H) array is sliced."""
+        kernel = self.param("kernel", nn.initializers.lecun_normal(), (x_NF.shape[-1], 4 * self.hidden))
+        bias = self.param("bias", _bias_init(self.hidden, self.forget_bias), (4 * self.hidden,))
+        dtype = jnp.dtype(self.dtype)
+        x = x_NF.astype(dtype)
+        return tuple(
+            jnp.dot(x, k.astype(dtype), preferred_element_type=jnp.float32) + b
+            for k, b in zip(split_gates(kernel), split_gates(bias))
+        )
+
+
 class LSTMLayer(nn.Module):
-    """One recurrent layer: input kernel + bias (F, 4H), recurrent kernel (H, 4H)."""
+    """One recurrent layer: input kernel + bias (F, 4H), recurrent kernel (H, 4H); gate order i, f, g, o."""
 
     hidden: int
     forget_bias: float = 1.0
@@ -156,22 +175,21 @@ class LSTMLayer(nn.Module):
 
     def setup(self):
         h = self.hidden
-        self.input = nn.Dense(
-            4 * h, dtype=jnp.dtype(self.dtype), bias_init=_bias_init(h, self.forget_bias), name="input"
-        )
+        self.input = Projection(h, self.forget_bias, self.dtype)
         self.recurrent = self.param("recurrent", nn.initializers.orthogonal(), (h, 4 * h))
 
-    def project(self, x_BTF: jax.Array) -> jax.Array:
-        """Input projection of every frame at once: (..., F) -> (..., 4H) float32."""
-        return self.input(x_BTF).astype(jnp.float32)
+    def project(self, x_NF: jax.Array) -> Gates:
+        """Input projection of every frame at once: (..., F) -> four (..., H) float32 arrays."""
+        return self.input(x_NF)
 
-    def kernel(self) -> jax.Array:
-        return self.recurrent.astype(jnp.dtype(self.dtype))
+    def kernel(self) -> Gates:
+        """The recurrent kernel per gate, four (H, H), in the compute dtype."""
+        return split_gates(self.recurrent.astype(jnp.dtype(self.dtype)))
 
-    def scan(self, xw_TB4H: jax.Array, mask_TB: jax.Array, carry: tuple[jax.Array, jax.Array], unroll: int):
+    def scan(self, xw: Gates, mask_TB: jax.Array, carry: tuple[jax.Array, jax.Array], unroll: int):
         """The recurrence over time-major inputs: (h_TBH at every frame, final (h, c))."""
-        unroll = max(1, min(unroll, xw_TB4H.shape[0]))
-        h_TBH, h_BH, c_BH = recurrence(self.kernel(), xw_TB4H, mask_TB, *carry, unroll)
+        unroll = max(1, min(unroll, mask_TB.shape[0]))
+        h_TBH, h_BH, c_BH = recurrence(self.kernel(), xw, mask_TB, *carry, unroll)
         return h_TBH, (h_BH, c_BH)
 
 

@@ -55,7 +55,7 @@ def add_flags(p: argparse.ArgumentParser) -> None:
     g.add_argument("--no_standardize", action="store_true", help="feed raw features (no per-feature standardisation)")
 
     g = p.add_argument_group("training")
-    g.add_argument("--steps", type=int, default=1200, help="training steps")
+    g.add_argument("--steps", type=int, default=800, help="training steps (800: the quick start, ~0.9+ on synthetic xsub)")
     g.add_argument("--batch_size", type=int, default=64)
     g.add_argument("--seed", type=int, default=0)
     g.add_argument("--optimizer", default=None, choices=["sgd", "adam"])

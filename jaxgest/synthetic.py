@@ -706,6 +706,41 @@ _OP_BODY_FROM_NTU = [
 ]
 
 
+def _hand_detector_errors(
+    hands_px: np.ndarray, rng: np.random.Generator
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Systematic errors of OpenPose's hand keypoints on (T, 2, 21, 2) true pixels (left, right).
+
+    Per hand and take a detection quality (resolution, light, motion: 0.3..1); stretches
+    of frames where the hand is read mirrored about its axis (palm and back of a hand look
+    alike in 2D, so the thumb lands on the wrong side) and, more so for poor quality, where
+    the fingers collapse into the palm; per-take offsets of the hand box and of each
+    keypoint. Unlike white jitter these do not average out over a take.
+
+    Returns the distorted pixels, the hand length in pixels (T, 2), the quality (2,) and
+    (T, 2) whether a frame is mirrored or collapsed.
+    """
+    T = hands_px.shape[0]
+    out = hands_px.copy()
+    size = np.linalg.norm(hands_px[:, :, 9] - hands_px[:, :, 0], axis=-1) / 0.44  # wrist to middle MCP ~0.44 H
+    quality = rng.uniform(0.3, 1.0, 2)
+    unsure = np.zeros((T, 2), bool)
+    for k in (0, 1):
+        wrist = out[:, k, :1]
+        axis = _normalize(out[:, k, 9:10] - wrist)
+        rel = out[:, k] - wrist
+        mirrored = wrist + 2 * (rel * axis).sum(-1, keepdims=True) * axis - rel
+        flip = _episodes(rng, T, rng.uniform(0.0, 0.4))
+        out[:, k] = np.where(flip[:, None, None], mirrored, out[:, k])
+        centre = out[:, k, [0, 5, 9, 13, 17]].mean(1, keepdims=True)
+        collapse = _episodes(rng, T, rng.uniform(0.0, 0.5) * (1.0 - quality[k]))
+        out[:, k] = np.where(collapse[:, None, None], centre + 0.5 * (out[:, k] - centre), out[:, k])
+        bias = rng.normal(0.0, 0.06, 2) + rng.normal(0.0, 0.04 + 0.06 * (1.0 - quality[k]), (21, 2))
+        out[:, k] += bias * size[:, k, None, None]
+        unsure[:, k] = flip | collapse
+    return out, size, quality, unsure
+
+
 def _openpose(
     body8_cam: np.ndarray,
     hands_cam: np.ndarray,
@@ -728,12 +763,13 @@ def _openpose(
     # detections: jitter grows with motion blur; occluded joints are displaced more
     sig_b = 0.012 * scale_px + 0.12 * speed_b + 6.0 * body_occ
     body = body_px + sig_b[..., None] * rng.standard_normal((T, 8, 2))
-    sig_h = 0.008 * scale_px[:, :, None] + 0.10 * speed_h[:, :, None] + 3.0 * hands_occ
+    hands_px, size_h, q_h, unsure = _hand_detector_errors(hands_px, rng)
+    sig_h = (0.03 + 0.10 * (1.0 - q_h))[None, :, None] * size_h[:, :, None] + 0.10 * speed_h[:, :, None] + 3.0 * hands_occ
     hands = hands_px + sig_h[..., None] * rng.standard_normal((T, 2, 21, 2))
     conf_b = np.clip(0.86 - 0.35 * body_occ - 0.008 * speed_b + 0.06 * rng.standard_normal((T, 8)), 0.05, 0.99)
     view_dir = _normalize(hands_cam[:, :, 0])
     edge_on = 1.0 - np.abs((palm_n_cam * view_dir).sum(-1))  # (T, 2): 1 when the palm is seen edge-on
-    quality = 0.72 - 0.25 * edge_on - 0.006 * speed_h - 0.3 * hands_occ.mean(-1)
+    quality = 0.35 + 0.4 * q_h - 0.25 * edge_on - 0.006 * speed_h - 0.3 * hands_occ.mean(-1) - 0.15 * unsure
     conf_h = np.clip(quality[..., None] + 0.08 * rng.standard_normal((T, 2, 21)), 0.05, 0.95)
     # misses: occluded joints mostly; elbows and wrists in fast motion; random dropouts
     p_miss_b = 0.01 + 0.6 * body_occ + np.where(np.isin(np.arange(8), [3, 4, 6, 7]), 0.002 * speed_b, 0.0)

@@ -118,9 +118,9 @@ def test_openpose_hands_are_left_then_right(samples):
         kp = s.streams["openpose"]
         both = (kp[:, 7, 2] > 0) & (kp[:, 8, 2] > 0) & (kp[:, 4, 2] > 0) & (kp[:, 29, 2] > 0)
         # hand-21 point 0 is the wrist: the left hand's follows BODY_25 LWrist (7), the right's RWrist (4)
-        left = np.linalg.norm(kp[both, 8, :2] - kp[both, 7, :2], axis=-1)
-        right = np.linalg.norm(kp[both, 29, :2] - kp[both, 4, :2], axis=-1)
-        assert np.median(left) < 15 and np.median(right) < 15
+        own = lambda hand, wrist: np.median(np.linalg.norm(kp[both, hand, :2] - kp[both, wrist, :2], axis=-1))
+        assert own(8, 7) < 30 and own(29, 4) < 30
+        assert own(8, 7) < 0.5 * own(8, 4) and own(29, 4) < 0.5 * own(29, 7)
 
 
 def test_camera_yaw_changes_the_2d_view():

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import time
 
 import jax
@@ -22,7 +23,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from benchmarks.train_step import BENCH_TASKS, random_batch
-from jaxgest import sweep, train
+from jaxgest import cpu, sweep, train
 
 
 def _settings(task, k: int) -> list[dict[str, float]]:
@@ -55,8 +56,10 @@ def main(argv: list[str] | None = None) -> dict:
     p.add_argument("--batch", type=int, default=64)
     p.add_argument("--dtype", default="float32", choices=["float32", "bfloat16"])
     p.add_argument("--conv_batching", default=None, choices=sweep.CONV_BATCHING, help="default: unroll on CPU, vmap elsewhere")
+    p.add_argument("--no_cpu_defaults", action="store_true", help="measure without jaxgest.cpu.configure() (as benchmarks.train_step)")
     p.add_argument("--no_progress", action="store_true")
     args = p.parse_args(argv)
+    setup = {"cpu_defaults": False, "xla_flags": os.environ.get("XLA_FLAGS", "")} if args.no_cpu_defaults else cpu.configure()
     from tqdm.auto import tqdm
 
     task, streams, classes, cfg = BENCH_TASKS[args.model](args.batch, args.dtype)
@@ -103,6 +106,9 @@ def main(argv: list[str] | None = None) -> dict:
         "max_param_diff": max(diffs),
         "device": str(jax.devices()[0].device_kind),
         "platform": jax.default_backend(),
+        "cores": len(os.sched_getaffinity(0)),
+        "cpu_defaults": setup["cpu_defaults"],
+        "xla_flags": setup["xla_flags"],
     }
     print(json.dumps(out))
     return out

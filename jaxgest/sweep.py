@@ -90,8 +90,8 @@ def parse_setting(spec: str) -> dict[str, float]:
 
 
 def stack(trees: Sequence[Any]) -> Any:
-    """K pytrees of the same structure -> one pytree with a leading K axis."""
-    return jax.tree_util.tree_map(lambda *xs: jnp.stack([jnp.asarray(x) for x in xs]), *trees)
+    """K pytrees of the same structure -> one pytree with a leading K axis (stacked on the host: no per-shape compiles)."""
+    return jax.tree_util.tree_map(lambda *xs: jnp.asarray(np.stack([np.asarray(x) for x in jax.device_get(xs)])), *trees)
 
 
 def unstack(tree: Any, k: int) -> Any:

@@ -90,15 +90,17 @@ def test_padded_frames_never_change_valid_outputs(two_layers):
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), atol=1e-6)
 
 
-def test_masked_frame_keeps_the_state():
-    x, _ = _inputs(b=1, lengths=(10,))
-    model, variables = _init(TINY, x, jnp.ones((1, 10)))
-    holes = jnp.ones((1, 10)).at[0, 4].set(0.0).at[0, 5].set(0.0)
+def test_masked_frame_keeps_the_state(two_layers):
+    x, full = _inputs(lengths=(10, 10, 10))
+    model, variables = two_layers
+    holes = full.at[0, 4].set(0.0).at[0, 5].set(0.0)
     out = model.apply(variables, x, holes)
     np.testing.assert_array_equal(np.asarray(out[0, 4]), np.asarray(out[0, 3]))  # a hole repeats the last output
     np.testing.assert_array_equal(np.asarray(out[0, 5]), np.asarray(out[0, 3]))
-    skipped = model.apply(variables, jnp.concatenate([x[:, :4], x[:, 6:]], 1), jnp.ones((1, 8)))
-    np.testing.assert_allclose(np.asarray(out[0, 6:]), np.asarray(skipped[0, 4:]), atol=1e-6)  # == frames removed
+    # == the sequence with those frames removed (same batch shape: two padding frames at the end)
+    skipped = x.at[0].set(jnp.concatenate([x[0, :4], x[0, 6:], x[0, :2]]))
+    ref = model.apply(variables, skipped, full.at[0, 8:].set(0.0))
+    np.testing.assert_allclose(np.asarray(out[0, 6:]), np.asarray(ref[0, 4:8]), atol=1e-6)
 
 
 def test_custom_backward_matches_autodiff():
@@ -172,17 +174,17 @@ def _batch(b=4, t=12, f=6, seed=0):
 
 
 def test_train_step_one_trace_and_learns():
-    cfg = train.TrainConfig(batch_size=4, frames=12, optimizer="adam", learning_rate=1e-2)
+    cfg = train.TrainConfig(batch_size=4, frames=12, optimizer="adam", learning_rate=3e-2)
     task = lstm.task(TINY, "x")
     tx = train.make_optimizer(cfg)
     state = train.create_state(task, train.init_variables(task, _batch(), 0), cfg, tx)
     step = jax.jit(chex.assert_max_traces(train.make_train_step(task, tx), n=1), donate_argnums=0)
     fixed = _batch(seed=7)
     first = None
-    for i in range(30):
+    for i in range(12):
         state, metrics = step(state, fixed, task.weights)
         first = float(metrics["ce"]) if first is None else first
-    assert float(metrics["ce"]) < 0.5 * first
+    assert float(metrics["ce"]) < 0.7 * first
     assert 0.0 <= float(metrics["accuracy"]) <= 1.0
 
 

@@ -30,9 +30,9 @@ def _random_recogniser(cfg, f=6, seed=0):
     return model, variables, norm, online.Recogniser.create(cfg, variables["params"], norm, stream="x")
 
 
-@pytest.mark.parametrize("layers", [1, 2])
-def test_streaming_equals_full_sequence(layers):
-    cfg = lstm.LSTMConfig(num_classes=4, hidden=16, layers=layers)
+def test_streaming_equals_full_sequence():
+    # two layers (the one-layer model is checked against the offline model in the CLI test below)
+    cfg = lstm.LSTMConfig(num_classes=4, hidden=16, layers=2)
     model, variables, norm, rec = _random_recogniser(cfg)
     raw_TF = 3 * np.random.default_rng(1).standard_normal((40, 6)).astype(np.float32) + 1
     # the training path: numpy normaliser, whole (padded) sequence in one batch
@@ -63,7 +63,9 @@ def test_step_is_one_program_with_a_donated_carry():
 def test_openpose_features_are_applied_per_frame_as_in_training():
     seq = openpose.read_sequence(FIXTURE).openpose()
     cfg = lstm.LSTMConfig(num_classes=3, hidden=8)
-    rec = online.Recogniser.create(cfg, _random_recogniser(cfg, f=100)[1]["params"], data.Normalizer.identity(100))
+    shapes = jax.eval_shape(lstm.LSTM(cfg).init, jax.random.key(0), jnp.zeros((1, 2, 100)), jnp.ones((1, 2)))
+    params = jax.tree_util.tree_map(lambda s: jnp.zeros(s.shape, s.dtype), shapes["params"])
+    rec = online.Recogniser.create(cfg, params, data.Normalizer.identity(100))
     expected = skeleton.openpose_features(seq)
     for t in (0, 17, len(seq) - 1):
         np.testing.assert_array_equal(rec.features(seq[t]), expected[t])

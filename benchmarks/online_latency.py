@@ -4,8 +4,9 @@
     python -m benchmarks.online_latency --workdir runs/lstm   # a trained run's model and normaliser
 
 Times ``state, probs = rec.step(state, x_F); np.asarray(probs)`` per frame (host features in,
-host probabilities out: what the online CLI does per frame) after ``--warmup`` frames.
-Fields: p50_ms, p99_ms, max_ms, mean_ms, frames, hidden, layers, device. Target (DESIGN.md
+host probabilities out: what the online CLI does per frame) after ``--warmup`` frames, with
+synchronous CPU dispatch as the online CLI uses it (``--async_dispatch``: JAX's default).
+Fields: p50_ms, p99_ms, max_ms, mean_ms, frames, hidden, layers, synchronous_dispatch, device. Target (DESIGN.md
 section 5): p99 <= 0.5 ms on CPU.
 """
 
@@ -51,13 +52,15 @@ def main(argv: list[str] | None = None) -> dict:
     p.add_argument("--classes", type=int, default=9)
     p.add_argument("--frames", type=int, default=10_000)
     p.add_argument("--warmup", type=int, default=500)
+    p.add_argument("--async_dispatch", action="store_true", help="keep JAX's default asynchronous CPU dispatch")
     args = p.parse_args(argv)
+    sync = False if args.async_dispatch else online.synchronous_dispatch()
     rec = online.load_recogniser(args.workdir) if args.workdir else random_recogniser(args.hidden, args.layers, args.features, args.classes)
     rec.warm_up()
     summary = online.latency_summary(measure(rec, args.frames, args.warmup))
     out = {"impl": "jax", "jax": jax.__version__, "benchmark": "online_latency", "frames": summary.pop("n"), **summary,
            "hidden": rec.config.hidden, "layers": rec.config.layers, "features": rec.num_features,
-           "steps_compiled": rec.step._cache_size(), "device": str(jax.devices()[0].device_kind), "platform": jax.default_backend()}
+           "steps_compiled": rec.step._cache_size(), "synchronous_dispatch": sync, "device": str(jax.devices()[0].device_kind), "platform": jax.default_backend()}
     print(json.dumps(out))
     return out
 

@@ -86,6 +86,7 @@ def main(argv: list[str] | None = None) -> dict:
     p.add_argument("--ignore", default="", help="comma-separated classes that never become commands")
     p.add_argument("--quiet", action="store_true", help="print only frames with a command, and the summary")
     args = p.parse_args(argv)
+    online.synchronous_dispatch()  # before the first JAX computation: the step runs on this thread
     directory = Path(args.keypoints)
     poll = 1.0 / args.fps if args.fps else 0.02
 

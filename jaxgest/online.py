@@ -13,6 +13,10 @@ step with the same float32 arithmetic as ``jaxgest.data.Normalizer``; ``features
 the stream's per-frame feature function first (``skeleton.openpose_features`` for
 ``openpose``), exactly as ``jaxgest.data.load_split`` does for training. The per-frame
 outputs equal the full-sequence model's (tests/test_online.py).
+
+Latency: call ``synchronous_dispatch()`` before the first JAX computation of a live
+process. JAX's default CPU dispatch hands every call to a worker thread; on a busy machine
+that handoff, not the arithmetic, decides the tail (p99 1-4 ms instead of < 0.1 ms).
 """
 
 from __future__ import annotations
@@ -28,6 +32,18 @@ import numpy as np
 
 from jaxgest import data as data_lib
 from jaxgest.models import lstm
+
+
+def synchronous_dispatch() -> bool:
+    """Run CPU computations on the calling thread; True if it took effect (only before JAX starts its backend)."""
+    try:
+        from jax._src import xla_bridge
+
+        started = bool(xla_bridge.backends_are_initialized())
+    except (ImportError, AttributeError):  # private API moved: assume not started yet
+        started = False
+    jax.config.update("jax_cpu_enable_async_dispatch", False)
+    return not started
 
 
 class RunError(ValueError):

@@ -4,7 +4,6 @@ the run's test accuracy, and `experiments.evaluate --early --compare` writing ea
 import json
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 import pytest
 

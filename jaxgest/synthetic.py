@@ -4,7 +4,7 @@ An articulated 3D skeleton (NTU-25 body plus a 21-point hand per side) performs 
 helicopter marshalling signals of DESIGN.md section 4, seen by a Kinect-like depth camera
 and an OpenPose-like colour detector. Each sample holds paired streams:
 
-    x3d       (T, 1, 25, 3) float32  camera-frame metres, Kinect noise and tracking loss
+    x3d       (T, 1, 25, 3) float32  Kinect camera-frame metres, with Kinect noise and tracking loss
     x2d       (T, 1, 25, 2) float32  x3d projected into the 1920x1080 colour image (pixels)
     tracking  (T, 1, 25)    int8     Kinect tracking state: 2 tracked, 1 inferred, 0 lost
     openpose  (T, 50, 3)    float32  body keypoints 0-7, left hand 21, right hand 21 (x, y, conf);
@@ -69,8 +69,7 @@ _NUM_ARM_PARAMS = 9
 # rng stream tags, so subject, sample and noise draws never share a seed
 _SUBJECT_STREAM, _SAMPLE_STREAM = 0x5B1EC7, 0x5A4B1E
 
-
-# arms at the sides, hands together in front, hands behind the back, hands on the hips
+# arms at the sides, hands together in front, behind the back, on the hips, arms folded
 _REST_STYLES = ("hanging", "clasped", "behind", "hips", "folded")
 _REST_STYLE_P = (0.4, 0.2, 0.15, 0.15, 0.1)
 
@@ -764,7 +763,8 @@ def _openpose(
     sig_b = 0.012 * scale_px + 0.12 * speed_b + 6.0 * body_occ
     body = body_px + sig_b[..., None] * rng.standard_normal((T, 8, 2))
     hands_px, size_h, q_h, unsure = _hand_detector_errors(hands_px, rng)
-    sig_h = (0.03 + 0.10 * (1.0 - q_h))[None, :, None] * size_h[:, :, None] + 0.10 * speed_h[:, :, None] + 3.0 * hands_occ
+    sig_h = (0.03 + 0.10 * (1.0 - q_h))[None, :, None] * size_h[:, :, None]
+    sig_h = sig_h + 0.10 * speed_h[:, :, None] + 3.0 * hands_occ
     hands = hands_px + sig_h[..., None] * rng.standard_normal((T, 2, 21, 2))
     conf_b = np.clip(0.86 - 0.35 * body_occ - 0.008 * speed_b + 0.06 * rng.standard_normal((T, 8)), 0.05, 0.99)
     view_dir = _normalize(hands_cam[:, :, 0])
@@ -838,7 +838,8 @@ def generate(index: int, *, seed: int, num_samples: int) -> tuple[Sample, Clean]
     hands_cam = to_camera(hands_body, cam)
     nose_cam = to_camera(nose_body, cam)
     torso_cam = ntu_cam[:, [_J["SpineShoulder"], _J["SpineMid"], _J["SpineBase"]]]
-    torso_half = subj.shoulder_half * 0.9 * abs(np.cos(np.radians(cam.yaw_deg))) + 0.11 * abs(np.sin(np.radians(cam.yaw_deg)))
+    yaw = np.radians(cam.yaw_deg)
+    torso_half = 0.9 * subj.shoulder_half * abs(np.cos(yaw)) + 0.11 * abs(np.sin(yaw))  # apparent trunk half-width
     occ_ntu = _occluded(ntu_cam, torso_cam, torso_half) & _OCCLUDABLE
     x3d, tracking = _kinect(ntu_cam, occ_ntu, rng)
     lost = tracking == 0

@@ -38,7 +38,7 @@ CLASSES = (
     "HoldOver", "Land", "LiftOff", "MoveDownward", "MoveForward",
     "MoveLeft", "MoveRight", "MoveUpward", "ReleaseSlingLoad",
 )  # fmt: skip
-GENERATOR_VERSION = 1  # bump whenever the output of make_sample changes
+GENERATOR_VERSION = 2  # bump whenever the output of make_sample changes (v1: development builds)
 DATASET_NAME = "synthetic-marshalling"
 
 FPS = 30.0

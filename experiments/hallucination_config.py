@@ -35,16 +35,9 @@ class InitRunError(ValueError):
 
 def parse_assignments(text: str, flag: str = "--loss_weights") -> dict[str, float]:
     """'a=5,b=1' -> {'a': 5.0, 'b': 1.0}."""
-    out: dict[str, float] = {}
-    for item in filter(None, (s.strip() for s in text.split(","))):
-        name, sep, value = item.partition("=")
-        try:
-            if not sep:
-                raise ValueError
-            out[name.strip()] = float(value)
-        except ValueError:
-            raise ValueError(f"{flag} {text!r}: expected NAME=NUMBER[,NAME=NUMBER...], got {item!r}") from None
-    return out
+    from jaxgest import sweep
+
+    return sweep.parse_setting(text, flag)
 
 
 def loss_weights_from_flag(text: str) -> losses.LossWeights:

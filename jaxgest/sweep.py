@@ -75,8 +75,8 @@ def parse_grid(specs: Sequence[str]) -> list[dict[str, float]]:
     return [dict(zip(axes, combo)) for combo in itertools.product(*axes.values())]
 
 
-def parse_setting(spec: str) -> dict[str, float]:
-    """'a=5,p=1' -> {'a': 5.0, 'p': 1.0}: one setting of a list-form sweep."""
+def parse_setting(spec: str, flag: str = "--setting") -> dict[str, float]:
+    """'a=5,p=1' -> {'a': 5.0, 'p': 1.0}: one setting of a list-form sweep (or of ``flag``)."""
     out = {}
     for item in filter(None, (s.strip() for s in spec.split(","))):
         name, sep, value = item.partition("=")
@@ -85,7 +85,7 @@ def parse_setting(spec: str) -> dict[str, float]:
                 raise ValueError
             out[name.strip()] = float(value)
         except ValueError:
-            raise ValueError(f"--setting {spec!r}: expected NAME=V[,NAME=V...], got {item!r}") from None
+            raise ValueError(f"{flag} {spec!r}: expected NAME=V[,NAME=V...], got {item!r}") from None
     return out
 
 

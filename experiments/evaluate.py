@@ -21,7 +21,7 @@ import numpy as np
 
 from experiments import configs
 from jaxgest import data as data_lib
-from jaxgest import report, train
+from jaxgest import cpu, report, train
 
 
 def evaluate_run(workdir: Path, data_path: str | None = None, split: str | None = None, batch_size: int = 64) -> dict:
@@ -76,6 +76,7 @@ def main(argv: list[str] | None = None) -> dict:
                    help="also early detection: accuracy vs observed fraction of each sequence -> early.json, early.png")
     p.add_argument("--compare", nargs="*", default=[], help="with --early: more runs on the same curves (e.g. a Res-TCN run)")
     args = p.parse_args(argv)
+    cpu.configure()  # before JAX starts its backend: CPU speed settings that never change values
     workdir = Path(args.workdir)
     try:
         result = evaluate_run(workdir, args.data, args.split, args.batch_size)

@@ -26,6 +26,7 @@ from pathlib import Path
 
 from experiments import sweep as sweep_cli
 from experiments import train as train_cli
+from jaxgest import cpu
 
 
 def main(argv: list[str] | None = None) -> dict:
@@ -41,6 +42,7 @@ def main(argv: list[str] | None = None) -> dict:
     p.add_argument("--grid", action="append", default=None, help="sweep axes (default: a=1,5,10 and p=1,2)")
     p.add_argument("--no_progress", action="store_true")
     args = p.parse_args(argv)
+    cpu.configure()  # before JAX starts its backend: CPU speed settings that never change values
     root = Path(args.workdir)
     s, f = args.steps, args.finetune
     common = ["--data", args.data, "--train_split", args.train_split, "--test_split", args.test_split,

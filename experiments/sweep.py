@@ -21,7 +21,7 @@ import sys
 import time
 
 from experiments import configs
-from jaxgest import sweep, train
+from jaxgest import cpu, sweep, train
 
 
 def main(argv: list[str] | None = None) -> dict:
@@ -34,6 +34,7 @@ def main(argv: list[str] | None = None) -> dict:
                    help="how the K settings' convolutions run: unroll (K plain convs; default on CPU) or vmap (one grouped conv)")
     configs.add_flags(p)
     args = p.parse_args(argv)
+    cpu.configure()  # before JAX starts its backend: CPU speed settings that never change values
     if bool(args.grid) == bool(args.setting):
         p.error("give either --grid (one or more) or --setting (one or more)")
     try:

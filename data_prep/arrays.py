@@ -31,7 +31,8 @@ from typing import Any
 
 import numpy as np
 
-from data_prep.openpose import holdout_split, print_summary
+from data_prep import cli
+from data_prep.openpose import holdout_split
 from data_prep.shards import DatasetWriter, Sample, StreamSpec, convert, sha256_file
 
 CONVERTER_VERSION = 1
@@ -187,7 +188,7 @@ def convert_arrays(
     )
 
 
-def main(argv: list[str] | None = None) -> None:
+def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(
         prog="python -m data_prep.arrays",
         description="Convert a custom skeleton dataset given as arrays in one .npz (x, y, optional "
@@ -202,13 +203,11 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--shard_size", type=int, default=4096, help="samples per shard")
     ap.add_argument("--no_progress", action="store_true", help="no progress bar")
     args = ap.parse_args(argv)
-    manifest = convert_arrays(
+    return cli.run_converter(lambda: convert_arrays(
         args.npz, args.out, test_fraction=args.test_fraction, seed=args.seed, name=args.name,
-        shard_size=args.shard_size, progress=not args.no_progress,
-        command=["python", "-m", "data_prep.arrays", *(argv or sys.argv[1:])],
-    )
-    print_summary(manifest, args.out)
+        shard_size=args.shard_size, progress=not args.no_progress, command=cli.command("data_prep.arrays", argv),
+    ), args.out)
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())

@@ -28,13 +28,13 @@ from typing import Any
 from data_prep.openpose import (
     CONVERTER_VERSION,
     Recording,
-    print_summary,
     add_common_args,
     items_digest,
     recording_id,
     recording_sample,
     streams_for,
 )
+from data_prep import cli
 from data_prep.shards import DatasetWriter, convert
 
 SPLITS = ("train", "valid", "test")
@@ -186,7 +186,7 @@ def convert_chalearn(
     )
 
 
-def main(argv: list[str] | None = None) -> None:
+def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(
         prog="python -m data_prep.chalearn",
         description="Convert ChaLearn LAP IsoGD (list files + per-video OpenPose keypoint "
@@ -198,13 +198,12 @@ def main(argv: list[str] | None = None) -> None:
                                       "0..K-1 in file order (default: all 249, named by id)")
     add_common_args(ap)
     args = ap.parse_args(argv)
-    manifest = convert_chalearn(
+    return cli.run_converter(lambda: convert_chalearn(
         args.lists, args.keypoints, args.out, classes=args.classes, body_layout=args.body,
         interpolate=args.interpolate, workers=args.workers, shard_size=args.shard_size,
-        progress=not args.no_progress, command=["python", "-m", "data_prep.chalearn", *(argv or sys.argv[1:])],
-    )
-    print_summary(manifest, args.out)
+        progress=not args.no_progress, command=cli.command("data_prep.chalearn", argv),
+    ), args.out)
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())

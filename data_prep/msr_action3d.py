@@ -23,6 +23,8 @@ from pathlib import Path
 
 import numpy as np
 
+from data_prep import cli
+
 NUM_JOINTS = 20
 # joint order of the dataset's skeleton files (Kinect v1 tracker used by MSR)
 JOINTS = (
@@ -131,7 +133,23 @@ def build_arrays(
     }
 
 
-def main(argv: list[str] | None = None) -> None:
+def _write_npz(args: argparse.Namespace) -> cli.Report:
+    """Read the sequences named by the CLI flags and save them as one custom-arrays .npz."""
+    data = build_arrays(
+        args.src, file_list=None if args.file_list == "none" else args.file_list, min_frames=args.min_frames,
+        keep_zero_frames=args.keep_zero_frames, centre=not args.no_centre,
+    )
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    np.savez(out, **data)
+    n_train = int((data["split"] == "train").sum())
+    skipped = [{"id": i, "reason": why} for i, why in zip(data["rejected_ids"], data["rejected_reasons"])]
+    summary = (f"{out}: {len(data['ids'])} sequences (train {n_train}, test {len(data['ids']) - n_train}), "
+               f"T max {data['x'].shape[1]}, {int(data['lengths'].sum())} frames; {len(skipped)} skipped")  # fmt: skip
+    return cli.Report(summary, skipped, "skipped", f"'rejected_ids' of {out}")
+
+
+def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(
         prog="python -m data_prep.msr_action3d",
         description="Read MSR Action3D skeleton files into a custom-arrays .npz (cross-subject split) "
@@ -145,20 +163,8 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--keep_zero_frames", action="store_true", help="keep all-zero (untracked) frames")
     ap.add_argument("--no_centre", action="store_true", help="keep camera coordinates (no hip-centre shift)")
     args = ap.parse_args(argv)
-    data = build_arrays(
-        args.src, file_list=None if args.file_list == "none" else args.file_list, min_frames=args.min_frames,
-        keep_zero_frames=args.keep_zero_frames, centre=not args.no_centre,
-    )
-    out = Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    np.savez(out, **data)
-    n_train = int((data["split"] == "train").sum())
-    print(f"{out}: {len(data['ids'])} sequences (train {n_train}, test {len(data['ids']) - n_train}), "
-          f"T max {data['x'].shape[1]}, {int(data['lengths'].sum())} frames; {len(data['rejected_ids'])} skipped",
-          file=sys.stderr)
-    for i, why in zip(data["rejected_ids"], data["rejected_reasons"]):
-        print(f"  skipped {i}: {why}", file=sys.stderr)
+    return cli.run(lambda: _write_npz(args))
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())

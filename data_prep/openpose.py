@@ -30,6 +30,7 @@ from typing import Any
 
 import numpy as np
 
+from data_prep import cli
 from data_prep.shards import DatasetWriter, RejectSample, Sample, StreamSpec, convert
 from jaxgest import skeleton
 
@@ -466,7 +467,7 @@ def convert_folders(
     )
 
 
-def main(argv: list[str] | None = None) -> None:
+def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(
         prog="python -m data_prep.openpose",
         description="Convert OpenPose keypoints, one folder per class and one subfolder of "
@@ -480,21 +481,12 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--seed", type=int, default=0, help="seed of the --test_fraction split")
     add_common_args(ap)
     args = ap.parse_args(argv)
-    manifest = convert_folders(
+    return cli.run_converter(lambda: convert_folders(
         args.src, args.out, test_fraction=args.test_fraction, split_file=args.split_file, seed=args.seed,
         body_layout=args.body, interpolate=args.interpolate, workers=args.workers, shard_size=args.shard_size,
-        progress=not args.no_progress, command=["python", "-m", "data_prep.openpose", *(argv or sys.argv[1:])],
-    )
-    print_summary(manifest, args.out)
-
-
-def print_summary(manifest: dict[str, Any], out: str) -> None:
-    splits = ", ".join(f"{k} {len(v)}" for k, v in manifest["splits"].items())
-    print(f"{out}: {manifest['num_samples']} samples, {manifest['num_frames']} frames, "
-          f"{len(manifest['classes'])} classes ({splits}); {len(manifest['rejected'])} rejected")
-    for r in manifest["rejected"][:10]:
-        print(f"  rejected {r['id']}: {r['reason']}")
+        progress=not args.no_progress, command=cli.command("data_prep.openpose", argv),
+    ), args.out)
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())

@@ -1,0 +1,79 @@
+"""The end of every converter CLI run: one summary line, the rejected samples, an exit status (JAX-free).
+
+    return cli.run_converter(lambda: convert_x(...), args.out)        # a shard converter's main()
+    return cli.run(lambda: cli.Report(summary, rejected, verb="skipped"))  # any other producer
+
+Exit status: 0 done (rejected samples do not fail a run), 1 the output dataset is corrupt,
+mismatched or not writable (``ShardError``), 2 the source cannot be read (a converter's own
+``ValueError`` subclass, e.g. ``ChaLearnError``, ``NtuSourceError``). Errors go to stderr as one
+``error: ...`` line naming the file, never as a traceback.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import sys
+from collections.abc import Callable, Mapping, Sequence
+from pathlib import Path
+from typing import Any, TextIO
+
+from data_prep.shards import MANIFEST, ShardError
+
+EXIT_OK = 0
+EXIT_DATASET_ERROR = 1
+EXIT_SOURCE_ERROR = 2
+SHOW_REJECTED = 10
+
+
+@dataclasses.dataclass(frozen=True)
+class Report:
+    """What a finished run prints: a summary line and the samples it left out ({id, reason} each)."""
+
+    summary: str
+    rejected: Sequence[Mapping[str, str]] = ()
+    verb: str = "rejected"
+    where: str | None = None  # where the full list is kept, named when it is cut
+
+
+def manifest_report(manifest: Mapping[str, Any], out: str | Path) -> Report:
+    """The report of a shard dataset written to ``out``: samples, frames, classes, split sizes, rejected."""
+    splits = ", ".join(f"{k} {len(v)}" for k, v in manifest["splits"].items())
+    rejected = manifest["rejected"]
+    summary = (f"{out}: {manifest['num_samples']} samples, {manifest['num_frames']} frames, "
+               f"{len(manifest['classes'])} classes ({splits}); {len(rejected)} rejected")  # fmt: skip
+    return Report(summary, rejected, "rejected", f"'rejected' in {Path(out) / MANIFEST}")
+
+
+def print_report(report: Report, *, limit: int = SHOW_REJECTED, file: TextIO | None = None) -> None:
+    """Print the summary line and the first ``limit`` left-out samples with their reasons."""
+    file = file or sys.stdout
+    print(report.summary, file=file)
+    for r in report.rejected[:limit]:
+        print(f"  {report.verb} {r['id']}: {r['reason']}", file=file)
+    more = len(report.rejected) - limit
+    if more > 0:
+        print(f"  ... and {more} more" + (f" (all in {report.where})" if report.where else ""), file=file)
+
+
+def run(job: Callable[[], Report], *, limit: int = SHOW_REJECTED) -> int:
+    """Run ``job``, print its report; a dataset or source error becomes one stderr line and exit status 1 / 2."""
+    try:
+        report = job()
+    except ShardError as e:  # before ValueError: ShardError is one
+        print(f"error: {e}", file=sys.stderr)
+        return EXIT_DATASET_ERROR
+    except ValueError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return EXIT_SOURCE_ERROR
+    print_report(report, limit=limit)
+    return EXIT_OK
+
+
+def run_converter(convert: Callable[[], Mapping[str, Any]], out: str | Path, *, limit: int = SHOW_REJECTED) -> int:
+    """``run`` for a shard converter: ``convert()`` returns the manifest written to ``out``."""
+    return run(lambda: manifest_report(convert(), out), limit=limit)
+
+
+def command(module: str, argv: Sequence[str] | None) -> list[str]:
+    """The command line recorded in the manifest: ``python -m MODULE ARGS`` (``argv`` None: this process's)."""
+    return ["python", "-m", module, *(sys.argv[1:] if argv is None else argv)]

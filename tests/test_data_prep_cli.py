@@ -1,0 +1,66 @@
+"""The shared end of the converter CLIs (data_prep.cli): summary, rejected samples, exit status."""
+
+from __future__ import annotations
+
+import io
+
+import numpy as np
+import pytest
+
+from data_prep import arrays, chalearn, cli, msr_action3d, openpose
+
+
+def _npz(tmp_path, n: int = 14, rejected: int = 12):
+    rng = np.random.default_rng(0)
+    path = tmp_path / "d.npz"
+    np.savez(path, x=rng.normal(size=(n, 5, 2)).astype(np.float32), y=np.arange(n) % 2,
+             rejected_ids=np.array([f"gone{i:02d}" for i in range(rejected)]),
+             rejected_reasons=np.array([f"reason {i}" for i in range(rejected)]))
+    return path
+
+
+def test_converter_exit_status_summary_and_rejected(tmp_path, capsys):
+    path, out = _npz(tmp_path), tmp_path / "out"
+    assert arrays.main(["--npz", str(path), "--out", str(out), "--test_fraction", "0.5", "--no_progress"]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    assert lines[0] == f"{out}: 14 samples, 70 frames, 2 classes (train 6, test 8); 12 rejected"
+    assert lines[1:11] == [f"  rejected gone{i:02d}: reason {i}" for i in range(10)]
+    assert lines[11] == f"  ... and 2 more (all in 'rejected' in {out / 'manifest.json'})" and len(lines) == 12
+    # another split rule into the same directory: a dataset error, status 1, one line on stderr
+    assert arrays.main(["--npz", str(path), "--out", str(out), "--test_fraction", "0.25", "--no_progress"]) == 1
+    captured = capsys.readouterr()
+    assert captured.out == "" and captured.err.startswith(f"error: {out}") and len(captured.err.splitlines()) == 1
+    # an unreadable source: status 2, the message names the file
+    (tmp_path / "bad.npz").write_bytes(b"not a zip")
+    assert arrays.main(["--npz", str(tmp_path / "bad.npz"), "--out", str(tmp_path / "o2"), "--no_progress"]) == 2
+    assert f"error: {tmp_path / 'bad.npz'}: not a readable .npz" in capsys.readouterr().err
+
+
+def test_every_converter_reports_source_errors_as_status_2(tmp_path, capsys):
+    (tmp_path / "lists").mkdir()
+    (tmp_path / "lists" / "train_list.txt").write_text("only_one_field\n")
+    assert chalearn.main(["--lists", str(tmp_path / "lists"), "--keypoints", str(tmp_path), "--out",
+                          str(tmp_path / "o1"), "--no_progress"]) == 2
+    assert "train_list.txt:1: expected" in capsys.readouterr().err
+    (tmp_path / "empty").mkdir()
+    assert openpose.main(["--src", str(tmp_path / "empty"), "--out", str(tmp_path / "o2"), "--no_progress"]) == 2
+    assert "no <class>/<recording>/ folders" in capsys.readouterr().err
+    assert msr_action3d.main(["--src", str(tmp_path / "empty"), "--out", str(tmp_path / "m.npz")]) == 2
+    assert "error: " in capsys.readouterr().err
+
+
+def test_report_limit_and_other_errors_propagate():
+    buf = io.StringIO()
+    rows = [{"id": "a", "reason": "x"}, {"id": "b", "reason": "y"}]
+    cli.print_report(cli.Report("2 items", rows, "skipped"), limit=1, file=buf)
+    assert buf.getvalue() == "2 items\n  skipped a: x\n  ... and 1 more\n"
+    buf = io.StringIO()
+    cli.print_report(cli.Report("none"), file=buf)
+    assert buf.getvalue() == "none\n"
+
+    def broken() -> cli.Report:
+        raise KeyError("a bug, not bad input")
+
+    with pytest.raises(KeyError):  # only bad input becomes an exit status; bugs keep their traceback
+        cli.run(broken)
+    assert cli.command("data_prep.arrays", []) == ["python", "-m", "data_prep.arrays"]

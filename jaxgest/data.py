@@ -17,7 +17,6 @@ s*B .. (s+1)*B of the concatenated per-epoch permutations, epoch e shuffled by
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 import json
 import queue
 import threading
@@ -28,8 +27,7 @@ from typing import Any
 
 import numpy as np
 
-FORMAT_NAME = "jaxgest-shards"
-SUPPORTED_VERSIONS = (1,)
+from jaxgest.format import FORMAT_NAME, MANIFEST, PROGRESS, SUPPORTED_VERSIONS, sha256_file
 
 Batch = dict[str, np.ndarray]
 
@@ -109,20 +107,12 @@ def _read(z: np.lib.npyio.NpzFile, key: str, path: Path) -> np.ndarray:
         raise DatasetError(f"{path}: corrupt array {key!r}: {e}") from e
 
 
-def _sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        while block := f.read(1 << 20):
-            h.update(block)
-    return h.hexdigest()
-
-
 def open_dataset(path: str | Path, *, verify: bool = True) -> Dataset:
     """Open a dataset directory; with ``verify`` check each shard's sha256 against the manifest."""
     path = Path(path)
-    mpath = path / "manifest.json"
+    mpath = path / MANIFEST
     if not mpath.exists():
-        hint = " (an unfinished conversion: re-run the converter)" if (path / "progress.json").exists() else ""
+        hint = " (an unfinished conversion: re-run the converter)" if (path / PROGRESS).exists() else ""
         raise DatasetError(f"{mpath}: no manifest{hint}")
     try:
         manifest = json.loads(mpath.read_text())
@@ -142,7 +132,7 @@ def open_dataset(path: str | Path, *, verify: bool = True) -> Dataset:
         spath = path / shard["file"]
         if not spath.exists():
             raise DatasetError(f"{spath}: shard listed in the manifest is missing")
-        if verify and _sha256(spath) != shard["sha256"]:
+        if verify and sha256_file(spath) != shard["sha256"]:
             raise DatasetError(f"{spath}: sha256 does not match the manifest (corrupt or replaced shard)")
         with _load_npz(spath) as z:
             try:

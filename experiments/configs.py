@@ -9,6 +9,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import sys
 from pathlib import Path
 from typing import Any, Callable
 
@@ -51,7 +52,10 @@ def add_flags(p: argparse.ArgumentParser) -> None:
     g.add_argument("--train_split", default=None, help="default xsub_train (synthetic) or the dataset's first *train split")
     g.add_argument("--test_split", default=None, help="default the matching *test split")
     g.add_argument("--val_split", default=None, help="split that drives reduce-on-plateau (default: the test split)")
-    g.add_argument("--frames", type=int, default=None, help="T: pad/crop every sequence to this many frames (default 128 synthetic, 300 otherwise)")
+    g.add_argument("--frames", type=int, default=None,
+                   help="T: pad/crop every sequence to this many frames (default: the dataset manifest's "
+                        "info.frames (its maximum if a [min, max] range), else 128 for the built-in synthetic set, "
+                        "300 otherwise)")
     g.add_argument("--no_standardize", action="store_true", help="feed raw features (no per-feature standardisation)")
 
     g = p.add_argument_group("training")
@@ -109,7 +113,10 @@ def build(args: argparse.Namespace) -> tuple[Task, DataConfig, TrainConfig]:
             overrides[field] = getattr(args, flag)
     if args.freeze is not None:
         overrides["freeze"] = tuple(f for f in args.freeze.split(",") if f)
-    frames = args.frames or (128 if args.data == SYNTHETIC else 300)
+    frames, why = (args.frames, "--frames") if args.frames is not None else default_frames(manifest, args.data == SYNTHETIC)
+    if frames < 1:
+        raise SystemExit(f"--frames must be >= 1, got {frames}")
+    print(f"T = {frames} frames ({why})", file=sys.stderr)  # also in WORKDIR/run.json as train_config.frames
     train_cfg = TrainConfig(
         steps=args.steps, batch_size=args.batch_size, frames=frames, seed=args.seed, eval_every=args.eval_every,
         log_every=args.log_every, data_parallel=args.data_parallel, **overrides,
@@ -119,6 +126,19 @@ def build(args: argparse.Namespace) -> tuple[Task, DataConfig, TrainConfig]:
     if args.model == "hallucination" and "freeze" not in overrides:
         train_cfg = dataclasses.replace(train_cfg, freeze=tuple(getattr(task.config, "default_freeze", ())))
     return task, data_cfg, train_cfg
+
+
+def default_frames(manifest: dict[str, Any], builtin_synthetic: bool) -> tuple[int, str]:
+    """T when --frames is not given, and why: the manifest's ``info.frames`` hint (int, or the max of [min, max])."""
+    hint = manifest.get("info", {}).get("frames")
+    count = lambda v: type(v) is int and v >= 1  # not bool, not float
+    if count(hint):
+        return hint, "the manifest's info.frames"
+    if isinstance(hint, list) and len(hint) == 2 and all(map(count, hint)) and hint[0] <= hint[1]:
+        return hint[1], f"the longest of the manifest's info.frames {hint}"
+    if builtin_synthetic:
+        return 128, "the built-in synthetic set's default"
+    return 300, "the default for real data, as in Kim & Reiter"
 
 
 def _feature_size(manifest: dict[str, Any], stream: str) -> int:

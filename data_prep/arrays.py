@@ -193,14 +193,18 @@ def main(argv: list[str] | None = None) -> int:
         prog="python -m data_prep.arrays",
         description="Convert a custom skeleton dataset given as arrays in one .npz (x, y, optional "
                     "lengths / split / classes / ids / meta_<field>) into a jaxgest shard dataset.",
+        epilog=cli.EPILOG,
     )
-    ap.add_argument("--npz", required=True, help="the .npz file (keys: see python -m data_prep.arrays's docs)")
-    ap.add_argument("--out", required=True, help="output dataset directory (created; resumable)")
-    ap.add_argument("--test_fraction", type=float, default=None,
-                    help="without a 'split' key: fraction of each class held out as split 'test' (seeded)")
-    ap.add_argument("--seed", type=int, default=0, help="seed of the --test_fraction split")
+    ap.add_argument("--npz", required=True, metavar="FILE",
+                    help="the .npz: x (N, T, ...), y (N,) and optional lengths, split, classes, ids, meta_<field>, "
+                         "rejected_ids/rejected_reasons (see docs/OPENPOSE.md)")
+    ap.add_argument("--out", required=True, metavar="DIR", help="output dataset directory (created; re-running resumes)")
+    ap.add_argument("--test_fraction", type=float, default=None, metavar="F",
+                    help="without a 'split' key: fraction of each class held out as split 'test' (seeded; "
+                         "default: none, all samples in split 'train')")
+    ap.add_argument("--seed", type=int, default=0, help="seed of the --test_fraction split (default %(default)s)")
     ap.add_argument("--name", help="dataset name in the manifest (default: the .npz file's stem)")
-    ap.add_argument("--shard_size", type=int, default=4096, help="samples per shard")
+    ap.add_argument("--shard_size", type=int, default=4096, metavar="N", help="samples per shard (default %(default)s)")
     ap.add_argument("--no_progress", action="store_true", help="no progress bar")
     args = ap.parse_args(argv)
     return cli.run_converter(lambda: convert_arrays(

@@ -191,10 +191,11 @@ def main(argv: list[str] | None = None) -> int:
         prog="python -m data_prep.chalearn",
         description="Convert ChaLearn LAP IsoGD (list files + per-video OpenPose keypoint "
                     "directories KEYPOINTS/<split>/<dir>/M_xxxxx/) into a jaxgest shard dataset.",
+        epilog=cli.EPILOG,
     )
-    ap.add_argument("--lists", required=True, help="directory with train_list.txt / valid_list.txt / test_list.txt")
-    ap.add_argument("--keypoints", required=True, help="root of the OpenPose output, KEYPOINTS/train/001/M_00001/")
-    ap.add_argument("--classes", help="'<IsoGD label id> <name>' per line: keep these classes, relabelled "
+    ap.add_argument("--lists", required=True, metavar="DIR", help="directory with train_list.txt / valid_list.txt / test_list.txt")
+    ap.add_argument("--keypoints", required=True, metavar="DIR", help="root of the OpenPose output, KEYPOINTS/train/001/M_00001/")
+    ap.add_argument("--classes", metavar="FILE", help="'<IsoGD label id> <name>' per line: keep these classes, relabelled "
                                       "0..K-1 in file order (default: all 249, named by id)")
     add_common_args(ap)
     args = ap.parse_args(argv)

@@ -23,6 +23,8 @@ EXIT_OK = 0
 EXIT_DATASET_ERROR = 1
 EXIT_SOURCE_ERROR = 2
 SHOW_REJECTED = 10
+EPILOG = ("Exit status: 0 done (rejected samples are listed with reasons and kept in the output), "
+          "1 the output is not writable or holds another conversion, 2 unreadable source or bad arguments.")
 
 
 @dataclasses.dataclass(frozen=True)

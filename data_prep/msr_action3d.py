@@ -140,6 +140,7 @@ def _write_npz(args: argparse.Namespace) -> cli.Report:
         keep_zero_frames=args.keep_zero_frames, centre=not args.no_centre,
     )
     out = Path(args.out)
+    out = out if out.suffix == ".npz" else out.with_name(out.name + ".npz")  # what np.savez writes
     out.parent.mkdir(parents=True, exist_ok=True)
     np.savez(out, **data)
     n_train = int((data["split"] == "train").sum())
@@ -154,12 +155,15 @@ def main(argv: list[str] | None = None) -> int:
         prog="python -m data_prep.msr_action3d",
         description="Read MSR Action3D skeleton files into a custom-arrays .npz (cross-subject split) "
                     "for python -m data_prep.arrays.",
+        epilog="Exit status: 0 done (skipped files are listed with reasons and kept in the .npz), "
+               "2 unreadable source or bad arguments.",
     )
-    ap.add_argument("--src", required=True, help="directory of aAA_sSS_eEE_skeleton3D.txt files")
-    ap.add_argument("--out", required=True, help="the .npz to write")
-    ap.add_argument("--file_list", default="default",
+    ap.add_argument("--src", required=True, metavar="DIR", help="directory of aAA_sSS_eEE_skeleton3D.txt files")
+    ap.add_argument("--out", required=True, metavar="FILE", help="the .npz to write (input of python -m data_prep.arrays)")
+    ap.add_argument("--file_list", default="default", metavar="FILE",
                     help=f"ids to use, whitespace-separated (default: SRC/{FILE_LIST} if present; 'none': all files)")
-    ap.add_argument("--min_frames", type=int, default=10, help="skip sequences with fewer tracked frames")
+    ap.add_argument("--min_frames", type=int, default=10, metavar="N",
+                    help="skip sequences with fewer tracked frames (default %(default)s)")
     ap.add_argument("--keep_zero_frames", action="store_true", help="keep all-zero (untracked) frames")
     ap.add_argument("--no_centre", action="store_true", help="keep camera coordinates (no hip-centre shift)")
     args = ap.parse_args(argv)

@@ -344,14 +344,14 @@ def items_digest(items: SequenceABC[Recording]) -> str:
 
 def add_common_args(ap: argparse.ArgumentParser) -> None:
     """Arguments shared by the OpenPose-based CLIs."""
-    ap.add_argument("--out", required=True, help="output dataset directory (created; resumable)")
+    ap.add_argument("--out", required=True, metavar="DIR", help="output dataset directory (created; re-running resumes)")
     ap.add_argument("--body", nargs="?", const="BODY_25", choices=sorted(NUM_BODY), default=None,
                     help="also write the full body stream (T, K, 3) in this layout (default BODY_25); "
                          "sequences in another layout are rejected")
     ap.add_argument("--interpolate", action="store_true",
                     help="fill missing frame numbers by linear interpolation (uniform time grid); off by default")
-    ap.add_argument("--workers", type=int, default=1, help="parallel reader processes")
-    ap.add_argument("--shard_size", type=int, default=1000, help="recordings per shard")
+    ap.add_argument("--workers", type=int, default=1, metavar="N", help="parallel reader processes (default %(default)s)")
+    ap.add_argument("--shard_size", type=int, default=1000, metavar="N", help="recordings per shard (default %(default)s)")
     ap.add_argument("--no_progress", action="store_true", help="no progress bar")
 
 
@@ -472,13 +472,16 @@ def main(argv: list[str] | None = None) -> int:
         prog="python -m data_prep.openpose",
         description="Convert OpenPose keypoints, one folder per class and one subfolder of "
                     "*_keypoints.json per recording, into a jaxgest shard dataset.",
+        epilog=cli.EPILOG,
     )
-    ap.add_argument("--src", required=True, help="ROOT with ROOT/<class>/<recording>/*_keypoints.json")
+    ap.add_argument("--src", required=True, metavar="ROOT", help="ROOT with ROOT/<class>/<recording>/*_keypoints.json")
     group = ap.add_mutually_exclusive_group()
-    group.add_argument("--test_fraction", type=float, default=0.2,
-                       help="fraction of each class's recordings for split 'test' (seeded; default 0.2)")
-    group.add_argument("--split_file", help="lines '<class>/<recording> <split>' naming every recording")
-    ap.add_argument("--seed", type=int, default=0, help="seed of the --test_fraction split")
+    group.add_argument("--test_fraction", type=float, default=0.2, metavar="F",
+                       help="fraction of each class's recordings for split 'test', the rest 'train' "
+                            "(seeded; default %(default)s)")
+    group.add_argument("--split_file", metavar="FILE",
+                       help="lines '<class>/<recording> <split>' naming every recording (instead of --test_fraction)")
+    ap.add_argument("--seed", type=int, default=0, help="seed of the --test_fraction split (default %(default)s)")
     add_common_args(ap)
     args = ap.parse_args(argv)
     return cli.run_converter(lambda: convert_folders(

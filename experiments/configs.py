@@ -26,47 +26,61 @@ MODEL_TRAIN_DEFAULTS: dict[str, dict[str, Any]] = {
 MODEL_STREAM_DEFAULTS = {"restcn": ("x3d",), "hallucination": ("x2d", "x3d"), "lstm": ("openpose",)}
 
 
+def _per_model(field: str) -> str:
+    """'restcn 0.01, hallucination 0.001, lstm 0.001': a TrainConfig field's default for each model."""
+    base = getattr(TrainConfig(), field)
+    return ", ".join(f"{m} {MODEL_TRAIN_DEFAULTS[m].get(field, base)}" for m in MODEL_TRAIN_DEFAULTS)
+
+
 def add_flags(p: argparse.ArgumentParser) -> None:
     """Flags shared by train / sweep: model, data, loop."""
     g = p.add_argument_group("model")
-    g.add_argument("--model", default="restcn", choices=sorted(MODEL_STREAM_DEFAULTS), help="recogniser to train")
-    g.add_argument("--dropout", type=float, default=None, help="dropout rate (Res-TCN default 0.5, LSTM 0)")
-    g.add_argument("--l1", type=float, default=1e-4, help="L1 weight on conv kernels (Res-TCN)")
+    g.add_argument("--model", default="restcn", choices=sorted(MODEL_STREAM_DEFAULTS), help="recogniser to train (default %(default)s)")
+    g.add_argument("--dropout", type=float, default=None, help="dropout rate (default: Res-TCN and hallucination 0.5, LSTM 0)")
+    g.add_argument("--l1", type=float, default=1e-4, help="L1 weight on conv kernels, not biases (Res-TCN; default %(default)s)")
     g.add_argument("--split_residual", action="store_true", help="Res-TCN units with two parallel half-width branches")
-    g.add_argument("--dtype", default="float32", choices=["float32", "bfloat16"], help="compute dtype (params stay float32)")
-    g.add_argument("--hidden", type=int, default=128, help="LSTM hidden size")
-    g.add_argument("--layers", type=int, default=1, help="LSTM layers")
-    g.add_argument("--loss_weights", default="", help="hallucination loss weights, e.g. a=5,b=1,g=1,d=1,p=2,e=2")
-    g.add_argument("--hal_layer", default="final", help="hallucination loss layer: final or unit0..unit8")
+    g.add_argument("--dtype", default="float32", choices=["float32", "bfloat16"],
+                   help="compute dtype; parameters stay float32 (default %(default)s; bfloat16 is for GPUs)")
+    g.add_argument("--hidden", type=int, default=128, metavar="H", help="LSTM hidden size (default %(default)s)")
+    g.add_argument("--layers", type=int, default=1, metavar="N", help="LSTM layers (default %(default)s)")
+    g.add_argument("--loss_weights", default="", metavar="NAME=V,...",
+                   help="hallucination loss weights over the defaults a=5,b=1,g=1,d=1,p=2,e=2, e.g. a=10,p=1")
+    g.add_argument("--hal_layer", default="final", help="hallucination loss layer: final or unit0..unit8 (default %(default)s)")
     g.add_argument("--hal_reduction", default="frame_mean", choices=["frame_mean", "sum"],
-                   help="hallucination loss: squared norm per frame averaged over frames, or summed (torch reference)")
-    g.add_argument("--init_2d", default=None, help="workdir of a trained 2D Res-TCN (hallucination stage 2)")
-    g.add_argument("--init_3d", default=None, help="workdir of a trained 3D Res-TCN (hallucination stage 2)")
-    g.add_argument("--freeze", default=None, help="comma-separated parameter prefixes that do not train")
+                   help="hallucination loss: squared norm per frame averaged over frames, or summed as the torch "
+                        "reference does (default %(default)s)")
+    g.add_argument("--init_2d", default=None, metavar="WORKDIR", help="run of a trained 2D Res-TCN: initialises net2d and hal")
+    g.add_argument("--init_3d", default=None, metavar="WORKDIR", help="run of a trained 3D Res-TCN: initialises net3d")
+    g.add_argument("--freeze", default=None, metavar="PREFIX,...",
+                   help="comma-separated parameter path prefixes that do not train, e.g. net3d or net3d/unit0 "
+                        "(default: net3d for hallucination with --init_3d, else nothing)")
 
     g = p.add_argument_group("data")
-    g.add_argument("--data", default=SYNTHETIC, help="'synthetic' (built-in, cached on first use) or a shard dataset directory")
-    g.add_argument("--synthetic_samples", type=int, default=1800, help="size of the built-in synthetic set")
-    g.add_argument("--synthetic_seed", type=int, default=0, help="seed of the built-in synthetic set")
-    g.add_argument("--stream", default=None, help="input stream(s), comma-separated (default per model: x3d / x2d,x3d / openpose)")
-    g.add_argument("--train_split", default=None, help="default xsub_train (synthetic) or the dataset's first *train split")
-    g.add_argument("--test_split", default=None, help="default the matching *test split")
-    g.add_argument("--val_split", default=None, help="split that drives reduce-on-plateau (default: the test split)")
-    g.add_argument("--frames", type=int, default=None,
-                   help="T: pad/crop every sequence to this many frames (default: the dataset manifest's "
-                        "info.frames (its maximum if a [min, max] range), else 128 for the built-in synthetic set, "
-                        "300 otherwise)")
+    g.add_argument("--data", default=SYNTHETIC, metavar="synthetic|DIR",
+                   help="'synthetic' (built-in, built and cached on first use) or a shard dataset directory (default %(default)s)")
+    g.add_argument("--synthetic_samples", type=int, default=1800, metavar="N", help="size of the built-in synthetic set (default %(default)s)")
+    g.add_argument("--synthetic_seed", type=int, default=0, metavar="S", help="seed of the built-in synthetic set (default %(default)s)")
+    g.add_argument("--stream", default=None,
+                   help="input stream(s), comma-separated (default per model: restcn x3d, hallucination x2d,x3d, lstm openpose)")
+    g.add_argument("--train_split", default=None, metavar="SPLIT",
+                   help="default: xsub_train, else train, else the dataset's first *train split")
+    g.add_argument("--test_split", default=None, metavar="SPLIT", help="default: xsub_test, else test, else the first *test split")
+    g.add_argument("--val_split", default=None, metavar="SPLIT", help="split that drives reduce-on-plateau (default: the test split)")
+    g.add_argument("--frames", type=int, default=None, metavar="T",
+                   help="pad/crop every sequence to T frames (default: the dataset manifest's info.frames, the longest if "
+                        "it is a [min, max] range; else 128 for the built-in synthetic set, 300 otherwise)")
     g.add_argument("--no_standardize", action="store_true", help="feed raw features (no per-feature standardisation)")
 
     g = p.add_argument_group("training")
-    g.add_argument("--steps", type=int, default=800, help="training steps (800: the quick start, ~0.9+ on synthetic xsub)")
-    g.add_argument("--batch_size", type=int, default=64)
-    g.add_argument("--seed", type=int, default=0)
-    g.add_argument("--optimizer", default=None, choices=["sgd", "adam"])
-    g.add_argument("--lr", type=float, default=None, help="initial learning rate")
-    g.add_argument("--weight_decay", type=float, default=None)
-    g.add_argument("--eval_every", type=int, default=200, help="evaluate + checkpoint every N steps")
-    g.add_argument("--log_every", type=int, default=50)
+    g.add_argument("--steps", type=int, default=800, help="training steps (default %(default)s: the quick start, ~0.9+ on synthetic xsub)")
+    g.add_argument("--batch_size", type=int, default=64, metavar="B", help="training batch size (default %(default)s)")
+    g.add_argument("--seed", type=int, default=0, help="seed of initialisation, data order and dropout (default %(default)s)")
+    g.add_argument("--optimizer", default=None, choices=["sgd", "adam"], help=f"default per model: {_per_model('optimizer')}")
+    g.add_argument("--lr", type=float, default=None,
+                   help=f"initial learning rate, cut x0.1 on plateau (default per model: {_per_model('learning_rate')})")
+    g.add_argument("--weight_decay", type=float, default=None, help=f"default per model: {_per_model('weight_decay')}")
+    g.add_argument("--eval_every", type=int, default=200, metavar="N", help="evaluate + checkpoint every N steps (default %(default)s)")
+    g.add_argument("--log_every", type=int, default=50, metavar="N", help="append to metrics.jsonl every N steps (default %(default)s)")
     g.add_argument("--data_parallel", action="store_true", help="shard each batch over all devices (jax.sharding Mesh)")
     g.add_argument("--no_progress", action="store_true", help="no progress bar")
 

@@ -55,3 +55,15 @@ def test_train_cli_records_the_chosen_T(tmp_path, tiny_dataset, capsys):
     assert "T = 12 frames (the manifest's info.frames)" in capsys.readouterr().err
     record = json.loads((tmp_path / "run" / "run.json").read_text())
     assert record["train_config"]["frames"] == 12
+
+
+def test_every_shared_flag_has_help_that_names_its_default():
+    p = argparse.ArgumentParser()
+    configs.add_flags(p)
+    for action in p._actions:
+        if action.dest == "help":
+            continue
+        assert action.help, action.option_strings
+        if action.default not in (None, False):  # store_true flags are off unless given
+            assert "default" in action.help, (action.option_strings, action.help)
+    p.format_help()  # every %(default)s expands

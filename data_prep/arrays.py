@@ -15,7 +15,8 @@ Keys of the ``.npz`` (N samples, padded to T frames):
     rejected_ids, rejected_reasons (R,) str, optional: samples the producer dropped, copied
                                   into the manifest's rejected list
 
-Output: stream ``x`` with per-frame shape x.shape[2:], float32, ragged by ``lengths``.
+Output: stream ``x`` with per-frame shape x.shape[2:], float32, ragged by ``lengths``; the
+manifest's ``info.frames`` is [shortest, longest] length (the training CLI's default T is the longest).
 Disagreeing shapes, labels outside the classes, NaN/inf inside the valid frames and unknown
 keys are errors naming the key. docs/OPENPOSE.md shows MSR Action3D as a worked example.
 """
@@ -183,7 +184,9 @@ def convert_arrays(
     return convert(
         rows, lambda i: _row_sample(i, data), writer, splits=splits, item_id=lambda i: ids[i],
         shard_size=shard_size, workers=1, extra_rejected=data["rejected"],
-        info={"source": str(npz), "ids_sha256_16": digest, "test_fraction": test_fraction, "seed": seed},
+        info={"source": str(npz), "ids_sha256_16": digest, "test_fraction": test_fraction, "seed": seed,
+              # shortest and longest sample: training pads/crops to the longest unless --frames says otherwise
+              "frames": [int(data["lengths"].min()), int(data["lengths"].max())]},
         progress=progress, desc="arrays",
     )
 

@@ -58,6 +58,7 @@ def test_convert_with_splits_and_meta(tmp_path):
     assert m["splits"]["test"] == [f"seq{i:02d}" for i in range(0, 12, 3)] and len(m["splits"]["train"]) == 8
     assert m["rejected"] == [{"id": "seq99", "reason": "broken file"}]
     assert m["num_frames"] == int(d["lengths"].sum())  # ragged: the padding is stripped
+    assert m["info"]["frames"] == [int(d["lengths"].min()), int(d["lengths"].max())]  # the training CLI's T hint
     stored = _stored(out)
     for i in range(12):
         np.testing.assert_array_equal(stored[f"seq{i:02d}"], d["x"][i, : d["lengths"][i]])

@@ -23,7 +23,6 @@ keys are errors naming the key. docs/OPENPOSE.md shows MSR Action3D as a worked 
 
 from __future__ import annotations
 
-import argparse
 import hashlib
 import sys
 import zipfile
@@ -192,11 +191,10 @@ def convert_arrays(
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(
-        prog="python -m data_prep.arrays",
-        description="Convert a custom skeleton dataset given as arrays in one .npz (x, y, optional "
-                    "lengths / split / classes / ids / meta_<field>) into a jaxgest shard dataset.",
-        epilog=cli.EPILOG,
+    ap = cli.parser(
+        "data_prep.arrays",
+        "Convert a custom skeleton dataset given as arrays in one .npz (x, y, optional "
+        "lengths / split / classes / ids / meta_<field>) into a jaxgest shard dataset.",
     )
     ap.add_argument("--npz", required=True, metavar="FILE",
                     help="the .npz: x (N, T, ...), y (N,) and optional lengths, split, classes, ids, meta_<field>, "

@@ -18,24 +18,13 @@ unreadable sequences and unlabelled lines are rejected with reasons; the run goe
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
-import functools
 import sys
 from pathlib import Path
 from typing import Any
 
-from data_prep.openpose import (
-    CONVERTER_VERSION,
-    Recording,
-    add_common_args,
-    items_digest,
-    recording_id,
-    recording_sample,
-    streams_for,
-)
 from data_prep import cli
-from data_prep.shards import DatasetWriter, convert
+from data_prep.openpose import Recording, add_common_args, convert_recordings
 
 SPLITS = ("train", "valid", "test")
 NUM_ISOGD_LABELS = 249
@@ -162,36 +151,21 @@ def convert_chalearn(
     def split_fn(records: list[dict[str, Any]]) -> dict[str, list[str]]:
         return {s: [r["id"] for r in records if r["split"] == s] for s in present}
 
-    writer = DatasetWriter(
-        out,
-        name="chalearn-isogd",
-        classes=names,
-        streams=streams_for(body_layout),
-        fingerprint={
-            "converter": "chalearn-isogd",
-            "version": CONVERTER_VERSION,
-            "lists": str(Path(lists).resolve()),
-            "keypoints": str(Path(keypoints).resolve()),
-            "classes": names,
-            "items": items_digest(items),
-            "body": body_layout,
-            "interpolate": interpolate,
-        },
-        command=command,
-    )
-    fn = functools.partial(recording_sample, body_layout=body_layout, interpolate=interpolate)
-    return convert(
-        items, fn, writer, splits=split_fn, item_id=recording_id, shard_size=shard_size, workers=workers,
-        extra_rejected=unlabelled, info={"source": "ChaLearn LAP IsoGD", **info}, progress=progress, desc="chalearn",
+    return convert_recordings(
+        items, out, name="chalearn-isogd", classes=names,
+        fingerprint={"converter": "chalearn-isogd", "lists": str(Path(lists).resolve()),
+                     "keypoints": str(Path(keypoints).resolve()), "classes": names},
+        splits=split_fn, body_layout=body_layout, interpolate=interpolate, workers=workers, shard_size=shard_size,
+        extra_rejected=unlabelled, info={"source": "ChaLearn LAP IsoGD", **info}, progress=progress, command=command,
+        desc="chalearn",
     )
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(
-        prog="python -m data_prep.chalearn",
-        description="Convert ChaLearn LAP IsoGD (list files + per-video OpenPose keypoint "
-                    "directories KEYPOINTS/<split>/<dir>/M_xxxxx/) into a jaxgest shard dataset.",
-        epilog=cli.EPILOG,
+    ap = cli.parser(
+        "data_prep.chalearn",
+        "Convert ChaLearn LAP IsoGD (list files + per-video OpenPose keypoint "
+        "directories KEYPOINTS/<split>/<dir>/M_xxxxx/) into a jaxgest shard dataset.",
     )
     ap.add_argument("--lists", required=True, metavar="DIR", help="directory with train_list.txt / valid_list.txt / test_list.txt")
     ap.add_argument("--keypoints", required=True, metavar="DIR", help="root of the OpenPose output, KEYPOINTS/train/001/M_00001/")

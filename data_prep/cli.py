@@ -1,5 +1,6 @@
 """The end of every converter CLI run: one summary line, the rejected samples, an exit status (JAX-free).
 
+    ap = cli.parser("data_prep.x", "Convert ... into a jaxgest shard dataset.")
     return cli.run_converter(lambda: convert_x(...), args.out)        # a shard converter's main()
     return cli.run(lambda: cli.Report(summary, rejected, verb="skipped"))  # any other producer
 
@@ -11,6 +12,7 @@ mismatched or not writable (``ShardError``), 2 the source cannot be read (a conv
 
 from __future__ import annotations
 
+import argparse
 import dataclasses
 import sys
 from collections.abc import Callable, Mapping, Sequence
@@ -74,6 +76,11 @@ def run(job: Callable[[], Report], *, limit: int = SHOW_REJECTED) -> int:
 def run_converter(convert: Callable[[], Mapping[str, Any]], out: str | Path, *, limit: int = SHOW_REJECTED) -> int:
     """``run`` for a shard converter: ``convert()`` returns the manifest written to ``out``."""
     return run(lambda: manifest_report(convert(), out), limit=limit)
+
+
+def parser(module: str, description: str, epilog: str = EPILOG) -> argparse.ArgumentParser:
+    """A converter's argument parser: usage names ``python -m MODULE``, the epilog its exit status."""
+    return argparse.ArgumentParser(prog=f"python -m {module}", description=description, epilog=epilog)
 
 
 def command(module: str, argv: Sequence[str] | None) -> list[str]:

@@ -342,6 +342,41 @@ def items_digest(items: SequenceABC[Recording]) -> str:
     return h.hexdigest()
 
 
+def convert_recordings(
+    items: SequenceABC[Recording],
+    out: str | Path,
+    *,
+    name: str,
+    classes: SequenceABC[str],
+    fingerprint: dict[str, Any],
+    splits: Any,
+    body_layout: str | None = None,
+    interpolate: bool = False,
+    workers: int = 1,
+    shard_size: int = 1000,
+    extra_rejected: SequenceABC[dict[str, str]] = (),
+    info: dict[str, Any] | None = None,
+    progress: bool = True,
+    command: list[str] | None = None,
+    desc: str = "openpose",
+) -> dict[str, Any]:
+    """Recordings -> a shard dataset (``openpose`` stream, ``body`` with ``body_layout``); returns the manifest.
+
+    ``fingerprint`` names the source; the converter version, the recordings' digest and the
+    reading options are added, so a resumed run must match all of them.
+    """
+    writer = DatasetWriter(
+        out, name=name, classes=list(classes), streams=streams_for(body_layout), command=command,
+        fingerprint={**fingerprint, "version": CONVERTER_VERSION, "items": items_digest(items),
+                     "body": body_layout, "interpolate": interpolate},
+    )
+    fn = functools.partial(recording_sample, body_layout=body_layout, interpolate=interpolate)
+    return convert(
+        items, fn, writer, splits=splits, item_id=recording_id, shard_size=shard_size, workers=workers,
+        extra_rejected=extra_rejected, info=info, progress=progress, desc=desc,
+    )
+
+
 def add_common_args(ap: argparse.ArgumentParser) -> None:
     """Arguments shared by the OpenPose-based CLIs."""
     ap.add_argument("--out", required=True, metavar="DIR", help="output dataset directory (created; re-running resumes)")
@@ -444,35 +479,19 @@ def convert_folders(
             # split over the converted samples so a rejected recording does not shift the others
             return holdout_split([r["id"] for r in records], [r["label"] for r in records], test_fraction, seed)
 
-    writer = DatasetWriter(
-        out,
-        name=Path(src).resolve().name,
-        classes=classes,
-        streams=streams_for(body_layout),
-        fingerprint={
-            "converter": "openpose-folders",
-            "version": CONVERTER_VERSION,
-            "src": str(Path(src).resolve()),
-            "items": items_digest(items),
-            "body": body_layout,
-            "interpolate": interpolate,
-            **split_rule,
-        },
-        command=command,
-    )
-    fn = functools.partial(recording_sample, body_layout=body_layout, interpolate=interpolate)
-    return convert(
-        items, fn, writer, splits=split_fn, item_id=recording_id, shard_size=shard_size, workers=workers,
-        info={"source": "openpose class folders", **split_rule}, progress=progress, desc="openpose",
+    return convert_recordings(
+        items, out, name=Path(src).resolve().name, classes=classes,
+        fingerprint={"converter": "openpose-folders", "src": str(Path(src).resolve()), **split_rule},
+        splits=split_fn, body_layout=body_layout, interpolate=interpolate, workers=workers, shard_size=shard_size,
+        info={"source": "openpose class folders", **split_rule}, progress=progress, command=command, desc="openpose",
     )
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(
-        prog="python -m data_prep.openpose",
-        description="Convert OpenPose keypoints, one folder per class and one subfolder of "
-                    "*_keypoints.json per recording, into a jaxgest shard dataset.",
-        epilog=cli.EPILOG,
+    ap = cli.parser(
+        "data_prep.openpose",
+        "Convert OpenPose keypoints, one folder per class and one subfolder of "
+        "*_keypoints.json per recording, into a jaxgest shard dataset.",
     )
     ap.add_argument("--src", required=True, metavar="ROOT", help="ROOT with ROOT/<class>/<recording>/*_keypoints.json")
     group = ap.add_mutually_exclusive_group()

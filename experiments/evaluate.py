@@ -66,12 +66,17 @@ def evaluate_run(workdir: Path, data_path: str | None = None, split: str | None 
     return result
 
 
+
+class _HelpFormatter(argparse.RawDescriptionHelpFormatter, argparse.ArgumentDefaultsHelpFormatter):
+    """Keeps the docstring's layout and shows every flag's default."""
+
+
 def main(argv: list[str] | None = None) -> dict:
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = argparse.ArgumentParser(prog="python -m experiments.evaluate", description=__doc__, formatter_class=_HelpFormatter)
     p.add_argument("--workdir", required=True, help="a run directory written by experiments.train")
     p.add_argument("--data", default=None, help="dataset directory (default: the run's)")
     p.add_argument("--split", default=None, help="split to evaluate (default: the run's test split)")
-    p.add_argument("--batch_size", type=int, default=64)
+    p.add_argument("--batch_size", type=int, default=64, help="evaluation batch size (speed only; every sample is evaluated)")
     p.add_argument("--early", action="store_true",
                    help="also early detection: accuracy vs observed fraction of each sequence -> early.json, early.png")
     p.add_argument("--compare", nargs="*", default=[], help="with --early: more runs on the same curves (e.g. a Res-TCN run)")

@@ -29,18 +29,23 @@ from experiments import train as train_cli
 from jaxgest import cpu
 
 
+
+class _HelpFormatter(argparse.RawDescriptionHelpFormatter, argparse.ArgumentDefaultsHelpFormatter):
+    """Keeps the docstring's layout and shows every flag's default."""
+
+
 def main(argv: list[str] | None = None) -> dict:
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--workdir", default="runs/hal_study")
+    p = argparse.ArgumentParser(prog="python -m experiments.hallucination_study", description=__doc__, formatter_class=_HelpFormatter)
+    p.add_argument("--workdir", default="runs/hal_study", help="root directory: one run directory per row, plus study.json/study.md")
     p.add_argument("--data", default="synthetic", help="a dataset with paired x2d/x3d streams and xview splits")
-    p.add_argument("--train_split", default="xview_train")
-    p.add_argument("--test_split", default="xview_test")
+    p.add_argument("--train_split", default="xview_train", help="training split of every run")
+    p.add_argument("--test_split", default="xview_test", help="test split of every run")
     p.add_argument("--steps", type=int, default=1200, help="S: stage-1 steps")
     p.add_argument("--finetune", type=int, default=600, help="F: hallucination fine-tune steps")
-    p.add_argument("--batch_size", type=int, default=64)
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--batch_size", type=int, default=64, help="batch size of every run")
+    p.add_argument("--seed", type=int, default=0, help="seed of every run (initialisation, batch order, dropout)")
     p.add_argument("--grid", action="append", default=None, help="sweep axes (default: a=1,5,10 and p=1,2)")
-    p.add_argument("--no_progress", action="store_true")
+    p.add_argument("--no_progress", action="store_true", help="no progress bars (for logs)")
     args = p.parse_args(argv)
     cpu.configure()  # before JAX starts its backend: CPU speed settings that never change values
     root = Path(args.workdir)

@@ -72,8 +72,13 @@ def keypoints_of(frame: openpose.Frame, person: int | None) -> np.ndarray:
                                       frame.right_hand[person : person + 1])[0]
 
 
+
+class _HelpFormatter(argparse.RawDescriptionHelpFormatter, argparse.ArgumentDefaultsHelpFormatter):
+    """Keeps the docstring's layout and shows every flag's default."""
+
+
 def main(argv: list[str] | None = None) -> dict:
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = argparse.ArgumentParser(prog="python -m experiments.online", description=__doc__, formatter_class=_HelpFormatter)
     p.add_argument("--workdir", required=True, help="a finished LSTM run (experiments.train --model lstm)")
     p.add_argument("--keypoints", required=True, help="OpenPose --write_json directory")
     p.add_argument("--follow", action="store_true", help="keep watching the directory for new frames")

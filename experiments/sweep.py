@@ -25,7 +25,7 @@ from jaxgest import cpu, sweep, train
 
 
 def main(argv: list[str] | None = None) -> dict:
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = argparse.ArgumentParser(prog="python -m experiments.sweep", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--workdir", default=None, help="sweep directory (default runs/sweep-<model>-<train split>-s<seed>)")
     p.add_argument("--grid", action="append", default=[], metavar="NAME=V1,V2,...", help="one axis of a grid (repeatable)")
     p.add_argument("--setting", action="append", default=[], metavar="NAME=V,...", help="one setting (repeatable); instead of --grid")

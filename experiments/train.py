@@ -20,7 +20,7 @@ from jaxgest import cpu, train
 
 
 def main(argv: list[str] | None = None) -> dict:
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = argparse.ArgumentParser(prog="python -m experiments.train", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--workdir", default=None, help="run directory (default runs/<model>-<stream>-<train split>-s<seed>)")
     configs.add_flags(p)
     args = p.parse_args(argv)

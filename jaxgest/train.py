@@ -543,7 +543,8 @@ def train_and_evaluate(
         bar.close()
         batches.close()
     elapsed = time.perf_counter() - timed_since if timed_since else float("nan")
-    samples_per_s = (timed_steps - 1) * bs / elapsed if timed_since and timed_steps > 1 else float("nan")
+    # None (JSON null, not a bare NaN token) when too few steps ran after the compile to time any
+    samples_per_s = (timed_steps - 1) * bs / elapsed if timed_since and timed_steps > 1 else None
 
     # ---- final evaluation on every test sample
     test_metrics, preds = evaluate(eval_step, state, data.test, data.test_labels, weights, batch_size=eval_bs, frames=frames, mesh=mesh)

@@ -225,7 +225,8 @@ def _parse(buf: bytearray, source: str) -> Skeleton:
 
 
 def _assemble(
-    source: str, num_frames: int, occ_frame: list[int], occ_id: list[str], values_O25F: np.ndarray
+    source: str, num_frames: int, occ_frame: list[int], occ_id: list[str], values_O25F: np.ndarray,
+    *, check_finite: bool = True,
 ) -> Skeleton:
     """Scatter per-occurrence joint blocks (O, 25, 12) into per-body (T, M, ...) arrays."""
     slot_of: dict[str, int] = {}
@@ -238,7 +239,7 @@ def _assemble(
         t_O, m_O = np.asarray(occ_frame), np.asarray(occ_slot)
         full_TMJF[t_O, m_O] = values_O25F
         present_TM[t_O, m_O] = True
-    if not np.isfinite(full_TMJF).all():
+    if check_finite and not np.isfinite(full_TMJF).all():
         t, m, j, k = (int(i) for i in np.argwhere(~np.isfinite(full_TMJF))[0])
         raise SkeletonFormatError(
             source, f"body {body_ids[m]} joint {j + 1} field {k + 1} ({_FIELDS[k]}) is beyond the float32 range",
@@ -379,16 +380,16 @@ _CQ = np.array([[0x100F0E0D0C0B0A09], [0x0807060504030201]], dtype=_U64)
 
 
 def _tables() -> dict[str, np.ndarray]:
-    """Lookup tables of the fast path: window masks by token length, powers of ten by q1."""
+    """Lookup tables of the fast path: window masks by token length, powers of ten by q1 = decimals + 1."""
     keep = np.zeros((17, 16), np.uint8)
     for n in range(17):
         keep[n, 16 - n :] = 0xFF  # the last n bytes of the window are the token
-    words = lambda a: np.ascontiguousarray(a.view("<u8").astype(_U64).T)  # noqa: E731  (2, 17)
+    words = keep.view("<u8").astype(_U64)  # (17, 2): word 0 = bytes 0-7, word 1 = bytes 8-15
     q1 = np.arange(17)
     p0 = np.where(q1 > 0, 10.0 ** np.maximum(q1 - 1, 0), 1.0)  # 10**decimals
     p1 = np.where(q1 > 0, 10.0**q1, 1.0)  # 10**(decimals + 1), the dot counted as a digit
     dotw = np.where(q1 > 0, 14.0 * p0, 0.0)  # what the dot byte (0x2e & 0x0f = 14) added
-    return {"keep": words(keep), "p0": p0, "p1": p1, "dotw": dotw}
+    return {"keep0": words[:, 0].copy(), "keep1": words[:, 1].copy(), "p0": p0, "p1": p1, "dotw": dotw}
 
 
 _T = _tables()
@@ -408,11 +409,12 @@ def _decimal_tokens(
     neg = b[starts] == 45
     Lp = ends - starts
     Lp -= neg  # the sign is masked away like the bytes before the token
-    Lc = np.minimum(Lp, 16)
     win = np.ndarray((len(buf) - 15,), dtype="V16", buffer=buf, strides=(1,))[ends - 16]
     W = np.ascontiguousarray(np.frombuffer(win, dtype=_U64).reshape(n, 2).T)  # (2, n)
+    Lc = np.minimum(Lp, 16)
     W ^= _C["30"]  # bytes before the token -> '0': W = '0' ^ ((W ^ '0') & keep)
-    W &= np.take(_T["keep"], Lc, axis=1)
+    W[0] &= _T["keep0"][Lc]  # (1-D lookups: much cheaper than a take along axis 1)
+    W[1] &= _T["keep1"][Lc]
     W ^= _C["30"]
     dl = W & _C["10"]  # digits and the '0' fill have bit 4 set; '.', '-', '+', 'e', 'E' have not
     dl ^= _C["10"]
@@ -435,13 +437,14 @@ def _decimal_tokens(
     W >>= _U64(32)
     W[0] *= _U64(10**8)
     W[0] += W[1]  # all 16 columns as one integer (< 10**15 for Lp <= 15), the dot as a digit 14
-    S = W[0].astype(np.float64)
-    S -= _T["dotw"][q1]
-    p1 = _T["p1"][q1]
+    S = W[0].view(np.int64).astype(np.float64)  # (the signed cast is the fast one; S < 2**63)
+    S -= _T["dotw"].take(q1)  # (take: cheaper than [] for a small table)
+    p0 = _T["p0"].take(q1)
+    p1 = _T["p1"].take(q1)
     hi = S / p1
     np.floor(hi, out=hi)  # exact: S / p1 has a fraction < 0.1
-    S -= hi * p1  # the digits after the dot
-    p0 = _T["p0"][q1]
+    p1 *= hi
+    S -= p1  # the digits after the dot
     hi *= p0
     hi += S  # the mantissa without the dot: an integer < 2**53, exact
     hi /= p0  # the one rounding: the correctly rounded float64 of the text
@@ -452,10 +455,12 @@ def _decimal_tokens(
 
 def _is_alphabet(b: np.ndarray, nonspace: np.ndarray) -> bool:
     """Every token byte is a digit or one of ``+,-./eE`` (the bytes between tokens are checked apart)."""
-    ok = (b - np.uint8(0x2B)) <= 14
-    ok |= (b | np.uint8(0x20)) == 0x65
-    ok |= ~nonspace
-    return bool(ok.all())
+    plain = (b - np.uint8(0x2B)) <= 14  # + , - . / and the digits (all > 32)
+    if np.count_nonzero(plain) == np.count_nonzero(nonspace):
+        return True  # the usual file: no exponent anywhere
+    plain |= (b | np.uint8(0x20)) == 0x65
+    plain |= ~nonspace
+    return bool(plain.all())
 
 
 def _parse_fast(buf: bytearray, source: str) -> Skeleton | None:
@@ -468,8 +473,8 @@ def _parse_fast(buf: bytearray, source: str) -> Skeleton | None:
     edges += 1
     if len(edges) == 0 or len(edges) % 2:
         return None
-    starts, ends = edges[0::2], edges[1::2]
-    n = len(starts)
+    edges = edges.reshape(-1, 2).T.copy()  # contiguous starts and ends
+    starts, ends = edges[0], edges[1]
     # between tokens exactly one ' ', '\n' or '\r\n', and only CR/LF/space before and after them;
     # a token followed by a line break ends a row
     sep, nxt = b[ends], b[ends + 1]
@@ -480,10 +485,12 @@ def _parse_fast(buf: bytearray, source: str) -> Skeleton | None:
         return None
     line_end = sep != 32
     line_end[-1] = True
-    last = np.flatnonzero(line_end)
-    count_per_line = np.empty_like(last)
-    count_per_line[0] = last[0] + 1
-    np.subtract(last[1:], last[:-1], out=count_per_line[1:])
+    last = np.flatnonzero(line_end)  # the last token of each line
+    cnt = np.empty_like(last)  # tokens per line
+    cnt[0] = last[0] + 1
+    np.subtract(last[1:], last[:-1], out=cnt[1:])
+    first = last - cnt + 1  # the first token of each line
+    nlines = len(cnt)
 
     value, q1, ndl, neg, Lp = _decimal_tokens(buf, b, starts, ends)
     # Every alphabet byte other than a digit has bit 4 clear, so ndl == 0 is all digits and
@@ -491,55 +498,56 @@ def _parse_fast(buf: bytearray, source: str) -> Skeleton | None:
     # digit strings, stray signs) is converted one by one below or left to the strict parser.
     odd = (ndl > 1) | (Lp > 15) | (Lp <= ndl)
     odd |= (ndl == 1) & (b[ends - q1] != 46)
-    integer = ~odd & (ndl == 0) & ~neg
 
-    # the structure: header; per frame a body count; per body info (10), joint count, 25 rows of 12
-    cnt = count_per_line.tolist()
-    nlines = len(cnt)
-    if cnt[0] != 1 or not integer[0]:
+    def integers(i: np.ndarray | int) -> bool:  # plain non-negative integer tokens (exact in value)
+        return bool(np.all(~odd[i] & (ndl[i] == 0) & ~neg[i]))
+
+    # The structure: header; per frame a body count; per body info (10), joint count, 25 rows of
+    # 12. Guess the body count lines (one-token lines other than the header and the joint count
+    # lines), then require the file to be exactly what those counts describe.
+    if cnt[0] != 1 or not integers(0):
         return None
     num_frames = int(value[0])
-    header_lines, header_counts, id_toks, occ_frame = [0], [1], [], []
-    li = ti = 1
-    per_body = _INFO_FIELDS + 1 + NUM_JOINTS * len(_FIELDS)
-    for t in range(num_frames):
-        if li >= nlines or cnt[li] != 1 or not integer[ti]:
-            return None
-        nb = int(value[ti])
-        header_lines.append(li)
-        header_counts.append(1)
-        li, ti = li + 1, ti + 1
-        if li + (2 + NUM_JOINTS) * nb > nlines:
-            return None
-        for _ in range(nb):
-            header_lines += (li, li + 1)  # the body info line and the joint count line
-            header_counts += (_INFO_FIELDS, 1)
-            id_toks.append(ti)
-            occ_frame.append(t)
-            li, ti = li + 2 + NUM_JOINTS, ti + per_body
-    if li != nlines or not np.array_equal(count_per_line[header_lines], header_counts):
+    one = cnt == 1
+    one[0] = False
+    one[1:] &= cnt[:-1] != _INFO_FIELDS
+    count_lines = np.flatnonzero(one)
+    if len(count_lines) != num_frames or not integers(first[count_lines]):
         return None
-    row_is_joint = np.ones(nlines, bool)
-    row_is_joint[header_lines] = False
-    if not (count_per_line[row_is_joint] == len(_FIELDS)).all():
+    per_frame = value[first[count_lines]].astype(np.intp)  # bodies in each frame
+    frame_end = np.cumsum(1 + (2 + NUM_JOINTS) * per_frame) + 1  # the line after each frame
+    if (frame_end[-1] if num_frames else 1) != nlines or not np.array_equal(count_lines[1:], frame_end[:-1]):
         return None
-    ids = np.asarray(id_toks, dtype=np.intp)
+    occ_frame = np.repeat(np.arange(num_frames), per_frame)  # per body occurrence
+    nth = np.arange(len(occ_frame)) - np.repeat(np.cumsum(per_frame) - per_frame, per_frame)
+    info_lines = count_lines[occ_frame] + 1 + (2 + NUM_JOINTS) * nth
+    expect = np.full(nlines, len(_FIELDS))
+    expect[0] = 1
+    expect[count_lines] = 1
+    expect[info_lines] = _INFO_FIELDS
+    expect[info_lines + 1] = 1
+    if not np.array_equal(cnt, expect):
+        return None
+    ids = first[info_lines]
     jc = ids + _INFO_FIELDS
-    if not (integer[jc].all() and (value[jc] == NUM_JOINTS).all()):
+    if not (integers(jc) and (value[jc] == NUM_JOINTS).all()):
         return None
-    occ_id = [buf[starts[i] : ends[i]].decode("ascii") for i in id_toks]
-    if not all(s.isdigit() for s in occ_id) or len(set(zip(occ_frame, occ_id))) != len(occ_id):
+    occ_id = [buf[i:j].decode("ascii") for i, j in zip(starts[ids].tolist(), ends[ids].tolist())]
+    frames = occ_frame.tolist()
+    if not all(s.isdigit() for s in occ_id) or len(set(zip(frames, occ_id))) != len(occ_id):
         return None
     odd[ids] = False  # body IDs stay strings
-    for i in np.flatnonzero(odd).tolist():
+    odd_i = np.flatnonzero(odd).tolist()
+    for i in odd_i:
         v = _number(bytes(buf[starts[i] : ends[i]]))
         if v is None:
             return None
         with np.errstate(over="ignore"):  # beyond float32: inf, reported by _assemble
             value[i] = np.float32(v)
-    idx = (ids[:, None] + np.arange(_INFO_FIELDS + 1, per_body)).ravel()
+    idx = (ids[:, None] + np.arange(_INFO_FIELDS + 1, _INFO_FIELDS + 1 + NUM_JOINTS * len(_FIELDS))).ravel()
     values_OJF = value[idx].reshape(-1, NUM_JOINTS, len(_FIELDS))
-    return _assemble(source, num_frames, occ_frame, occ_id, values_OJF)
+    # a plain decimal of <= 15 characters is always finite in float32: only odd tokens can overflow
+    return _assemble(source, num_frames, frames, occ_id, values_OJF, check_finite=bool(odd_i))
 
 
 # --------------------------------------------------------------------------- sample assembly

@@ -34,10 +34,7 @@ from typing import Any
 
 import numpy as np
 
-FORMAT_NAME = "jaxgest-shards"
-FORMAT_VERSION = 1
-MANIFEST = "manifest.json"
-PROGRESS = "progress.json"
+from jaxgest.format import FORMAT_NAME, FORMAT_VERSION, MANIFEST, PROGRESS, sha256_file  # noqa: F401 (re-exported)
 
 
 class ShardError(ValueError):
@@ -80,14 +77,6 @@ class StreamSpec:
 # --------------------------------------------------------------------------- atomic I/O
 
 
-def sha256_file(path: Path, chunk: int = 1 << 20) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        while block := f.read(chunk):
-            h.update(block)
-    return h.hexdigest()
-
-
 _UMASK = os.umask(0)
 os.umask(_UMASK)
 
@@ -124,8 +113,8 @@ def _meta_array(values: list[Any]) -> np.ndarray:
     return np.asarray([str(v) for v in values], dtype=str)
 
 
-def encode_shard(samples: Sequence[Sample], streams: dict[str, StreamSpec]) -> bytes:
-    """The ``.npz`` bytes of one shard: per stream the samples concatenated along T, plus offsets."""
+def _shard_arrays(samples: Sequence[Sample], streams: dict[str, StreamSpec]) -> dict[str, np.ndarray]:
+    """The arrays of one shard's ``.npz``: per stream the samples concatenated along T, plus offsets."""
     lengths = np.asarray([s.length for s in samples], dtype=np.int64)
     arrays: dict[str, np.ndarray] = {
         "ids": np.asarray([s.id for s in samples], dtype=str),
@@ -142,18 +131,50 @@ def encode_shard(samples: Sequence[Sample], streams: dict[str, StreamSpec]) -> b
                 raise ShardError(
                     f"sample {s.id!r} stream {name!r} has shape {a.shape}, expected (T={s.length}, *{spec.shape})"
                 )
-            parts.append(a.astype(spec.dtype, copy=False))
-        empty = np.zeros((0, *spec.shape), spec.dtype)
-        arrays[f"stream/{name}"] = np.concatenate(parts) if parts else empty
+            parts.append(a)
+        out = np.empty((int(lengths.sum()), *spec.shape), spec.dtype)
+        if parts:
+            np.concatenate(parts, out=out, casting="unsafe")  # as astype: one copy, into the result
+        arrays[f"stream/{name}"] = out
     keys = sorted({k for s in samples for k in s.meta})
     for k in keys:
         missing = [s.id for s in samples if k not in s.meta]
         if missing:
             raise ShardError(f"metadata field {k!r} missing for samples {missing[:3]}")
         arrays[f"meta/{k}"] = _meta_array([s.meta[k] for s in samples])
+    return arrays
+
+
+def encode_shard(samples: Sequence[Sample], streams: dict[str, StreamSpec]) -> bytes:
+    """The ``.npz`` bytes of one shard (what ``DatasetWriter.write_shard`` writes to disk)."""
     buf = io.BytesIO()
-    np.savez(buf, **arrays)  # uncompressed: the reader memory-maps nothing but loads fast
+    np.savez(buf, **_shard_arrays(samples, streams))  # uncompressed: loads fast
     return buf.getvalue()
+
+
+def atomic_write_npz(path: Path, arrays: dict[str, np.ndarray]) -> str:
+    """``np.savez`` straight into a temp file, fsync, rename; returns the file's sha256.
+
+    No in-memory copy of the archive: the arrays go to the file once, and the hash is read
+    back from the page cache (zipfile patches each member's header after writing it, so the
+    bytes cannot be hashed on the way out).
+    """
+    path = Path(path)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        os.fchmod(fd, 0o666 & ~_UMASK)
+        with os.fdopen(fd, "w+b") as f:
+            np.savez(f, **arrays)  # uncompressed: the reader loads it fast
+            f.flush()
+            os.fsync(f.fileno())
+            f.seek(0)
+            digest = hashlib.file_digest(f, "sha256").hexdigest()
+        os.replace(tmp, path)
+    except BaseException:
+        with contextlib.suppress(FileNotFoundError):
+            os.unlink(tmp)
+        raise
+    return digest
 
 
 # --------------------------------------------------------------------------- writer
@@ -266,9 +287,7 @@ class DatasetWriter:
             if not 0 <= int(s.label) < len(self.classes):
                 raise ShardError(f"sample {s.id!r}: label {s.label} outside 0..{len(self.classes) - 1}")
         if samples:
-            data = encode_shard(samples, self.streams)
-            atomic_write_bytes(self.out / f"{stem}.npz", data)
-            record["sha256"] = hashlib.sha256(data).hexdigest()
+            record["sha256"] = atomic_write_npz(self.out / f"{stem}.npz", _shard_arrays(samples, self.streams))
         atomic_write_json(self.out / f"{stem}.json", record)
         return record
 
@@ -278,15 +297,20 @@ class DatasetWriter:
         splits: dict[str, list[str]] | Callable[[list[dict[str, Any]]], dict[str, list[str]]],
         extra_rejected: Iterable[dict[str, str]] = (),
         info: dict[str, Any] | None = None,
+        sidecars: Sequence[dict[str, Any] | None] | None = None,
     ) -> dict[str, Any]:
         """Assemble the manifest from the sidecars of shards 0..num_shards-1 and write it last.
 
         ``splits`` is a mapping, or a function of the per-sample records
-        ``{"id", "label", "length", **meta}`` that returns one.
+        ``{"id", "label", "length", **meta}`` that returns one. ``sidecars`` are records this
+        process already holds (from ``write_shard`` or a verified ``read_sidecar``); shards
+        without one are read and verified (sha256) from disk.
         """
+        given = list(sidecars or [])[:num_shards]
+        given += [None] * (num_shards - len(given))
         sidecars = []
         for i in range(num_shards):
-            rec = self.read_sidecar(i)
+            rec = given[i] if given[i] is not None else self.read_sidecar(i)
             if rec is None:
                 raise ShardError(f"{self.out}: shard {i} is not finished; cannot write the manifest")
             sidecars.append(rec)
@@ -370,12 +394,16 @@ def convert(
     ``ValueError``/``OSError``): the item is then recorded in ``rejected`` with the reason
     and the run goes on. Memory holds one shard at a time.
     """
-    from tqdm.auto import tqdm
-
     num_shards = max(1, -(-len(items) // shard_size))
-    todo = [i for i in range(num_shards) if writer.read_sidecar(i) is None]
-    done_items = sum(len(items[i * shard_size : (i + 1) * shard_size]) for i in range(num_shards) if i not in set(todo))
-    bar = tqdm(total=len(items), initial=done_items, desc=desc, unit="file", disable=not progress, dynamic_ncols=True)
+    sidecars = [writer.read_sidecar(i) for i in range(num_shards)]  # verified once, reused by finalize
+    todo = [i for i in range(num_shards) if sidecars[i] is None]
+    done_items = sum(len(items[i * shard_size : (i + 1) * shard_size]) for i in range(num_shards) if sidecars[i])
+    if progress:
+        from tqdm.auto import tqdm  # imported only when shown (its import is a tenth of a second)
+
+        bar = tqdm(total=len(items), initial=done_items, desc=desc, unit="file", dynamic_ncols=True)
+    else:
+        bar = None
     pool = None
     if workers > 1 and todo:
         import multiprocessing as mp
@@ -388,18 +416,22 @@ def convert(
         for index in todo:
             chunk = items[index * shard_size : (index + 1) * shard_size]
             jobs = [(fn, it, item_id(it)) for it in chunk]
-            results = pool.imap(_convert_one, jobs, chunksize=max(1, len(jobs) // (4 * workers))) if pool else map(_convert_one, jobs)
+            # small chunks keep both workers busy to the end of a shard; each result is one sample
+            results = pool.imap(_convert_one, jobs, chunksize=max(1, min(16, len(jobs) // (4 * workers)))) if pool else map(_convert_one, jobs)
             samples, rejected = [], []
             for sample, rej in results:
                 if sample is not None:
                     samples.append(sample)
                 else:
                     rejected.append(rej)
-                bar.update(1)
-            writer.write_shard(index, samples, rejected)
+                if bar is not None:
+                    bar.update(1)
+            sidecars[index] = writer.write_shard(index, samples, rejected)
+            del samples  # one shard in memory at a time
     finally:
-        bar.close()
+        if bar is not None:
+            bar.close()
         if pool is not None:
             pool.close()
             pool.join()
-    return writer.finalize(num_shards, splits, extra_rejected=extra_rejected, info=info)
+    return writer.finalize(num_shards, splits, extra_rejected=extra_rejected, info=info, sidecars=sidecars)

@@ -28,7 +28,8 @@ import os
 import platform
 import sys
 import tempfile
-from collections.abc import Callable, Iterable, Sequence
+import threading
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -392,7 +393,8 @@ def convert(
     ``fn`` must be picklable for ``workers > 1`` (a module-level function or a
     ``functools.partial`` of one). It returns a ``Sample`` or raises ``RejectSample`` (or a
     ``ValueError``/``OSError``): the item is then recorded in ``rejected`` with the reason
-    and the run goes on. Memory holds one shard at a time.
+    and the run goes on. Memory holds the shard being collected (with workers, at most one
+    more shard's samples arrive meanwhile).
     """
     num_shards = max(1, -(-len(items) // shard_size))
     sidecars = [writer.read_sidecar(i) for i in range(num_shards)]  # verified once, reused by finalize
@@ -412,14 +414,36 @@ def convert(
         # a forkserver (a clean process that forks the workers).
         method = "fork" if sys.platform == "linux" and "jax" not in sys.modules else "forkserver" if sys.platform != "win32" else "spawn"
         pool = mp.get_context(method).Pool(workers)
+
+    def shard_jobs(index: int) -> list[tuple[Callable[[Any], Sample], Any, str]]:
+        return [(fn, it, item_id(it)) for it in items[index * shard_size : (index + 1) * shard_size]]
+
+    ahead = threading.Semaphore(shard_size)  # jobs handed to the pool and not yet collected here
+    stop = threading.Event()
+
+    def bounded(jobs: Iterable[Any]) -> Iterator[Any]:
+        # the pool's feeder thread pulls jobs from this; it waits while a shard's worth is in flight
+        for job in jobs:
+            while not ahead.acquire(timeout=0.1):
+                if stop.is_set():
+                    return
+            yield job
+
+    ok = False
     try:
+        all_jobs = (job for index in todo for job in shard_jobs(index))
+        if pool is not None:
+            # One stream of jobs over all unfinished shards: the workers go on with the next shard
+            # while this process writes the last one, at most one shard ahead (memory: two shards).
+            chunksize = max(1, min(16, shard_size // (4 * workers)))
+            results = pool.imap(_convert_one, bounded(all_jobs), chunksize=chunksize)
+        else:
+            results = map(_convert_one, all_jobs)
         for index in todo:
-            chunk = items[index * shard_size : (index + 1) * shard_size]
-            jobs = [(fn, it, item_id(it)) for it in chunk]
-            # small chunks keep both workers busy to the end of a shard; each result is one sample
-            results = pool.imap(_convert_one, jobs, chunksize=max(1, min(16, len(jobs) // (4 * workers)))) if pool else map(_convert_one, jobs)
             samples, rejected = [], []
-            for sample, rej in results:
+            for _ in range(len(items[index * shard_size : (index + 1) * shard_size])):
+                sample, rej = next(results)
+                ahead.release()
                 if sample is not None:
                     samples.append(sample)
                 else:
@@ -427,11 +451,16 @@ def convert(
                 if bar is not None:
                     bar.update(1)
             sidecars[index] = writer.write_shard(index, samples, rejected)
-            del samples  # one shard in memory at a time
+            del samples  # one shard in this process at a time
+        ok = True
     finally:
+        stop.set()
         if bar is not None:
             bar.close()
         if pool is not None:
-            pool.close()
+            if ok:
+                pool.close()
+            else:
+                pool.terminate()  # an error or ^C: do not wait for the jobs still queued
             pool.join()
     return writer.finalize(num_shards, splits, extra_rejected=extra_rejected, info=info, sidecars=sidecars)

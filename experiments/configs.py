@@ -70,6 +70,9 @@ def add_flags(p: argparse.ArgumentParser) -> None:
                    help="pad/crop every sequence to T frames (default: the dataset manifest's info.frames, the longest if "
                         "it is a [min, max] range; else 128 for the built-in synthetic set, 300 otherwise)")
     g.add_argument("--no_standardize", action="store_true", help="feed raw features (no per-feature standardisation)")
+    g.add_argument("--align_3d", action="store_true",
+                   help="rotate (T, M, 25, 3) NTU-25 3D streams into each sample's body-centred frame, the usual NTU "
+                        "view normalisation (jaxgest.skeleton.align_view; default off)")
 
     g = p.add_argument_group("training")
     g.add_argument("--steps", type=int, default=800, help="training steps (default %(default)s: the quick start, ~0.9+ on synthetic xsub)")
@@ -120,6 +123,7 @@ def build(args: argparse.Namespace) -> tuple[Task, DataConfig, TrainConfig]:
         test_split=args.test_split or _default_split(splits, "test"),
         val_split=args.val_split,
         standardize=not args.no_standardize,
+        align_3d=args.align_3d,
     )
     overrides = dict(MODEL_TRAIN_DEFAULTS[args.model])
     for flag, field in (("optimizer", "optimizer"), ("lr", "learning_rate"), ("weight_decay", "weight_decay")):

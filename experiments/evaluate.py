@@ -37,9 +37,7 @@ def evaluate_run(workdir: Path, data_path: str | None = None, split: str | None 
     ds = data_lib.open_dataset(data_path)
     if ds.classes != record["classes"]:
         raise SystemExit(f"--data {data_path}: classes differ from the run's ({len(ds.classes)} vs {len(record['classes'])})")
-    streams, labels, idx = data_lib.load_split(ds, split, task.streams)
-    norms = train.normalizers_of(record)
-    streams = {s: data_lib.normalize(r, norms[s]) for s, r in streams.items()}
+    streams, labels, idx = train.load_split_for_run(record, ds, split, task.streams)
     weights = jax.tree_util.tree_map(np.asarray, record["weights"])
     eval_step = jax.jit(train.make_eval_step(task))
     metrics, preds = train.evaluate(

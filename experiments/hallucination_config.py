@@ -122,14 +122,21 @@ def task_from_record(record: dict[str, Any]) -> train.Task:
     return hallucination.task(config_from_record(record["model_config"]), tuple(record["data_config"]["streams"]), record["weights"])
 
 
-def _check_same_data(record: dict[str, Any], flag: str, workdir: str, data_path: Path, train_split: str, standardize: bool) -> None:
-    """The init run's input normalisers are fitted on its training split: it must be this run's."""
+def _check_same_data(
+    record: dict[str, Any], flag: str, workdir: str, data_path: Path, train_split: str, standardize: bool, align_3d: bool
+) -> None:
+    """The init run's input features and normalisers come from its training split: it must be this run's.
+
+    ``align_3d`` is this run's view alignment of its stream (False for a stream it does not apply to).
+    """
     dc = record["data_config"]
-    same = Path(dc["path"]).resolve() == data_path.resolve() and dc["train_split"] == train_split and dc["standardize"] == standardize
-    if not same:
+    theirs = (dc["train_split"], dc["standardize"], dc.get("align_3d", False))
+    ours = (train_split, standardize, align_3d)
+    if Path(dc["path"]).resolve() != data_path.resolve() or theirs != ours:
         raise InitRunError(
-            f"{flag} {workdir}: trained on {dc['path']} split {dc['train_split']!r} (standardize={dc['standardize']}); "
-            f"this run uses {data_path} split {train_split!r} (standardize={standardize}): the input normalisers would differ"
+            f"{flag} {workdir}: trained on {dc['path']} split {theirs[0]!r} (standardize={theirs[1]}, align_3d={theirs[2]}); "
+            f"this run uses {data_path} split {train_split!r} (standardize={standardize}, align_3d={align_3d}): "
+            "the input features or normalisers would differ"
         )
 
 
@@ -147,7 +154,8 @@ def init_params(args: argparse.Namespace) -> Callable[[dict[str, Any]], dict[str
     for flag, workdir, stream, targets in (("--init_2d", args.init_2d, streams[0], ("net2d", "hal")), ("--init_3d", args.init_3d, streams[1], ("net3d",))):
         if workdir:
             record = read_init_run(workdir, flag, stream, len(manifest["classes"]))
-            _check_same_data(record, flag, workdir, data_path, train_split, not args.no_standardize)
+            aligned = args.align_3d and tuple(manifest["streams"][stream]["shape"][-2:]) == (25, 3)
+            _check_same_data(record, flag, workdir, data_path, train_split, not args.no_standardize, aligned)
             runs[flag] = (workdir, record, targets)
 
     def hook(variables: dict[str, Any]) -> dict[str, Any]:

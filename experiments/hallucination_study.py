@@ -46,6 +46,7 @@ def main(argv: list[str] | None = None) -> dict:
     p.add_argument("--seed", type=int, default=0, help="seed of every run (initialisation, batch order, dropout)")
     p.add_argument("--grid", action="append", default=None, help="sweep axes (default: a=1,5,10 and p=1,2)")
     p.add_argument("--no_progress", action="store_true", help="no progress bars (for logs)")
+    p.add_argument("--align_3d", action="store_true", help="view-align the 3D stream (experiments.train --align_3d) in every run that reads it")
     args = p.parse_args(argv)
     cpu.configure()  # before JAX starts its backend: CPU speed settings that never change values
     root = Path(args.workdir)
@@ -53,14 +54,15 @@ def main(argv: list[str] | None = None) -> dict:
     common = ["--data", args.data, "--train_split", args.train_split, "--test_split", args.test_split,
               "--batch_size", str(args.batch_size), "--seed", str(args.seed)]
     common += ["--no_progress"] if args.no_progress else []
+    align = ["--align_3d"] if args.align_3d else []
     every = lambda n: ["--eval_every", str(max(1, n // 6)), "--log_every", str(max(1, n // 12))]
     runs = {
         "restcn-2d": ["--model", "restcn", "--stream", "x2d", "--steps", str(s), *every(s)],
-        "restcn-3d": ["--model", "restcn", "--stream", "x3d", "--steps", str(s), *every(s)],
+        "restcn-3d": ["--model", "restcn", "--stream", "x3d", "--steps", str(s), *every(s), *align],
         "restcn-2d-long": ["--model", "restcn", "--stream", "x2d", "--steps", str(s + f), *every(s + f)],
         "hal-staged": ["--model", "hallucination", "--init_2d", str(root / "restcn-2d"), "--init_3d", str(root / "restcn-3d"),
-                       "--steps", str(f), *every(f)],
-        "hal-onestage": ["--model", "hallucination", "--steps", str(s + f), *every(s + f)],
+                       "--steps", str(f), *every(f), *align],
+        "hal-onestage": ["--model", "hallucination", "--steps", str(s + f), *every(s + f), *align],
     }
     rows = {}
     for name, flags in runs.items():

@@ -88,13 +88,11 @@ def evaluate_runs(
         task = task_from_record(record)
         state = train.restore_state(task, workdir, record)
         ds = data_lib.open_dataset(path)
-        streams, labels, idx = data_lib.load_split(ds, split, task.streams)
+        streams, labels, idx = train.load_split_for_run(record, ds, split, task.streams)
         if ids0 is None:
             ids0, out["data"], out["samples"] = ds.ids[idx], str(path), int(len(labels))
         elif not np.array_equal(ds.ids[idx], ids0):
             raise EarlyDetectionError(f"{workdir}: split {split!r} of {path} holds other samples than {out['data']}'s")
-        norms = train.normalizers_of(record)
-        streams = {s: data_lib.normalize(r, norms[s]) for s, r in streams.items()}
         weights = jax.tree_util.tree_map(np.asarray, record["weights"])
         curve = early_curve(jax.jit(train.make_eval_step(task)), state, streams, labels, weights, batch_size=batch_size,
                             frames=record["train_config"]["frames"], fractions=fractions)

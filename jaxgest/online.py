@@ -129,6 +129,11 @@ def load_recogniser(workdir: str | Path, step: int | None = None) -> Recogniser:
     if record.get("task") != "lstm":
         raise RunError(f"{workdir / 'run.json'}: a {record.get('task')!r} run; the streaming recogniser needs an LSTM run")
     (stream,) = record["data_config"]["streams"]
+    if record["data_config"].get("align_3d"):
+        raise RunError(
+            f"{workdir / 'run.json'}: trained with align_3d, whose body frame comes from the whole sequence; "
+            "a live stream cannot be aligned frame by frame"
+        )
     config = lstm.LSTMConfig(**record["model_config"])
     state = train.restore_state(lstm.task(config, stream), workdir, record, step)
     norm = train.normalizers_of(record)[stream]

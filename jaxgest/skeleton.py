@@ -201,3 +201,63 @@ def interpolate_missing(frames_T: np.ndarray, *values_T: np.ndarray, keypoints: 
             res = np.where(keep[..., None], res, 0).astype(dtype)
         out.append(res)
     return tuple(out)
+
+
+# --------------------------------------------------------------------------- view alignment of 3D skeletons
+#
+# The usual NTU preprocessing (e.g. Shahroudy et al. 2016; the pre_normalization step of the
+# 2s-AGCN / CTR-GCN line): express every body of a sample in one body-centred frame, so that
+# the camera's position no longer matters. We take the frame from the first body over its
+# valid frames (robust to Kinect noise in any one frame): origin at its mean SpineMid, y along
+# SpineBase -> SpineShoulder ("up"), x along ShoulderRight -> ShoulderLeft made orthogonal to
+# y, z = x cross y. One rotation per sample (not per frame), so the sample's own motion,
+# turning included, is kept. Only possible in 3D: a 2D projection cannot be rotated back.
+
+
+class AlignmentError(ValueError):
+    """A stream that is not (T, M, J, 3) over a layout with the joints the alignment needs."""
+
+
+def view_frame(x_TMJ3: np.ndarray, layout: Layout = NTU25) -> tuple[np.ndarray, np.ndarray] | None:
+    """(origin (3,), rotation (3, 3) with columns x, y, z) of the sample's body frame, or None if undefined."""
+    up0, up1 = layout.index("SpineBase"), layout.index("SpineShoulder")
+    right, left, centre = layout.index("ShoulderRight"), layout.index("ShoulderLeft"), layout.index("SpineMid")
+    body_TJ3 = np.asarray(x_TMJ3[:, 0], np.float64)
+    valid_T = np.all(np.any(body_TJ3[:, [up0, up1, right, left, centre]] != 0, axis=-1), axis=-1)
+    if not valid_T.any():
+        return None
+    b = body_TJ3[valid_T]
+    up = (b[:, up1] - b[:, up0]).mean(0)
+    side = (b[:, left] - b[:, right]).mean(0)
+    if np.linalg.norm(up) < 1e-8:
+        return None
+    y = up / np.linalg.norm(up)
+    side = side - (side @ y) * y
+    if np.linalg.norm(side) < 1e-8:
+        return None
+    x = side / np.linalg.norm(side)
+    return b[:, centre].mean(0), np.stack([x, y, np.cross(x, y)], axis=1)
+
+
+def align_view(x_TMJ3: np.ndarray, layout: Layout = NTU25) -> np.ndarray:
+    """3D joints of every body in the sample's body-centred frame (see above); float32, same shape.
+
+    Missing joints ((0, 0, 0): absent bodies, frames, or untracked points) stay exactly zero; the
+    frame comes from the first body's frames that have all five joints it needs; a sample where
+    it is undefined (no such frame, or degenerate shoulders/spine) is returned unchanged.
+    """
+    x = np.asarray(x_TMJ3)
+    if x.ndim != 4 or x.shape[-1] != 3 or x.shape[2] != layout.num_joints:
+        raise AlignmentError(f"view alignment needs (T, M, {layout.num_joints}, 3) {layout.name} joints, got shape {x.shape}")
+    frame = view_frame(x, layout)
+    if frame is None:
+        return x.astype(np.float32)
+    origin, rot = frame
+    present_TMJ1 = np.any(x != 0, axis=-1, keepdims=True)
+    out = (x.astype(np.float64) - origin) @ rot
+    return np.where(present_TMJ1, out, 0.0).astype(np.float32)
+
+
+def view_aligned_features(x_TMJ3: np.ndarray) -> np.ndarray:
+    """(T, M, 25, 3) NTU-25 joints -> (T, F) features in the body-centred frame."""
+    return flatten_frames(align_view(x_TMJ3))

@@ -16,7 +16,7 @@ import hashlib
 import json
 import math
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -79,6 +79,20 @@ class DataConfig:
     test_split: str
     val_split: str | None = None  # drives reduce-on-plateau; None: the test split
     standardize: bool = True
+    align_3d: bool = False  # express (T, M, 25, 3) NTU-25 streams in a body-centred frame (skeleton.align_view)
+
+    def feature_fns(self, ds: data_lib.Dataset) -> dict[str, Callable[[np.ndarray], np.ndarray]]:
+        """Per-stream feature functions for ``data_lib.load_split`` (the default ones where empty)."""
+        if not self.align_3d:
+            return {}
+        from jaxgest import skeleton
+
+        aligned = {s for s in self.streams if tuple(ds.streams[s]["shape"][-2:]) == (skeleton.NTU25.num_joints, 3)}
+        if not aligned:
+            raise data_lib.DatasetError(
+                f"{ds.path / 'manifest.json'}: align_3d needs a (T, M, 25, 3) NTU-25 stream among {list(self.streams)}"
+            )
+        return {s: skeleton.view_aligned_features for s in aligned}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -275,8 +289,9 @@ class PreparedData:
 def prepare_data(cfg: DataConfig, normalizers: dict[str, data_lib.Normalizer] | None = None) -> PreparedData:
     """Open the dataset, load the splits' streams, fit (or reuse) the per-feature normalisers."""
     ds = data_lib.open_dataset(cfg.path)
-    train, train_labels, _ = data_lib.load_split(ds, cfg.train_split, cfg.streams)
-    test, test_labels, test_idx = data_lib.load_split(ds, cfg.test_split, cfg.streams)
+    features = cfg.feature_fns(ds)
+    train, train_labels, _ = data_lib.load_split(ds, cfg.train_split, cfg.streams, features=features)
+    test, test_labels, test_idx = data_lib.load_split(ds, cfg.test_split, cfg.streams, features=features)
     if normalizers is None:
         normalizers = {
             s: data_lib.Normalizer.fit(r) if cfg.standardize else data_lib.Normalizer.identity(r.values.shape[1])
@@ -285,7 +300,7 @@ def prepare_data(cfg: DataConfig, normalizers: dict[str, data_lib.Normalizer] | 
     norm = lambda streams: {s: data_lib.normalize(r, normalizers[s]) for s, r in streams.items()}
     train, test = norm(train), norm(test)
     if cfg.val_split and cfg.val_split != cfg.test_split:
-        val, val_labels, _ = data_lib.load_split(ds, cfg.val_split, cfg.streams)
+        val, val_labels, _ = data_lib.load_split(ds, cfg.val_split, cfg.streams, features=features)
         val = norm(val)
     else:
         val, val_labels = test, test_labels
@@ -611,3 +626,20 @@ def restore_state(task: Task, workdir: str | Path, record: dict[str, Any] | None
 
 def normalizers_of(record: dict[str, Any]) -> dict[str, data_lib.Normalizer]:
     return {s: data_lib.Normalizer.from_dict(d) for s, d in record["normalizers"].items()}
+
+
+def data_config_of(record: dict[str, Any]) -> DataConfig:
+    """The run's DataConfig (fields a run.json predates take their defaults)."""
+    dc = record["data_config"]
+    known = {f.name for f in dataclasses.fields(DataConfig)}
+    return DataConfig(**{k: tuple(v) if k == "streams" else v for k, v in dc.items() if k in known})
+
+
+def load_split_for_run(
+    record: dict[str, Any], ds: data_lib.Dataset, split: str, streams: Sequence[str]
+) -> tuple[dict[str, data_lib.Ragged], np.ndarray, np.ndarray]:
+    """A split of ``ds`` as the run's model saw its data: the run's features and input normalisers."""
+    features = dataclasses.replace(data_config_of(record), streams=tuple(streams)).feature_fns(ds)
+    raw, labels, idx = data_lib.load_split(ds, split, streams, features=features)
+    norms = normalizers_of(record)
+    return {s: data_lib.normalize(r, norms[s]) for s, r in raw.items()}, labels, idx

@@ -13,12 +13,16 @@ directory, then, interleaved over ``--repeats`` rounds in this one process:
 - ``public_reader``: the same with a dict per joint and the xyz copied into a numpy array,
   as ST-GCN / 2s-AGCN's ``read_skeleton`` + ``read_xyz`` do (skipped with ``--no-public``)
 - ``jaxgest_reader``: ``data_prep.ntu.read_skeleton`` on every file (parsing only)
+- ``jaxgest_sample``: ``data_prep.ntu.ntu_sample`` on every file (parse + body selection:
+  the per-file job of a worker, without writing)
 - ``jaxgest_cli``: ``python -m data_prep.ntu --src TMP --out NEW --workers W`` as a
-  subprocess (interpreter start included), W = 1 and 2: parse, select bodies, write and
-  hash shards
+  subprocess (interpreter start included), W from ``--workers`` (default 1 and 2): parse,
+  select bodies, write and hash shards
 
-and prints one JSON line per variant (median and best of the rounds) and a summary line
-with the ratios to the plain reader and a projection for the 56,880 files of NTU-60.
+Every in-process reader drops each file's result before the next file (as a converter
+does), so no variant pays for garbage collection over results it keeps. Prints one JSON
+line per variant (median and best of the rounds) and a summary line with the ratios to the
+plain reader and a projection for the 56,880 files of NTU-60.
 """
 
 from __future__ import annotations
@@ -130,7 +134,8 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--src", required=True, help="directory with .skeleton files (e.g. ../shared/fixtures/ntu)")
     p.add_argument("--copies", type=int, default=100, help="renamed copies of each file (default 100)")
     p.add_argument("--repeats", type=int, default=3, help="interleaved rounds; median and best reported")
-    p.add_argument("--workers", type=int, nargs="+", default=[1, 2], help="CLI worker counts (default 1 2)")
+    p.add_argument("--workers", type=int, nargs="*", default=[1, 2],
+                   help="CLI worker counts, each timed as its own subprocess run (default: 1 2; none: skip the CLI)")
     p.add_argument("--no-public", action="store_true", help="skip the slower public-script reader")
     args = p.parse_args(argv)
     ntu._tune_malloc()  # what the CLI does, so the in-process reader runs as it does there
@@ -143,10 +148,17 @@ def main(argv: list[str] | None = None) -> None:
         mb = sum(os.path.getsize(f) for f in files) / 1e6
         for f in files:  # warm the page cache for everyone
             Path(f).read_bytes()
-        variants: dict[str, Callable[[], object]] = {"plain_reader": lambda: [plain_read(f) for f in files]}
+        def each(read: Callable[[str], object]) -> Callable[[], None]:
+            def run() -> None:
+                for f in files:
+                    read(f)  # the result is dropped, as in a converter
+            return run
+
+        variants: dict[str, Callable[[], object]] = {"plain_reader": each(plain_read)}
         if not args.no_public:
-            variants["public_reader"] = lambda: [public_read(f) for f in files]
-        variants["jaxgest_reader"] = lambda: [ntu.read_skeleton(f) for f in files]
+            variants["public_reader"] = each(public_read)
+        variants["jaxgest_reader"] = each(ntu.read_skeleton)
+        variants["jaxgest_sample"] = each(ntu.ntu_sample)
         runs = iter(range(10**6))
         for w in args.workers:
             def cli(w: int = w) -> None:
@@ -158,7 +170,7 @@ def main(argv: list[str] | None = None) -> None:
             variants[f"jaxgest_cli_w{w}"] = cli
         if args.workers:  # what a CLI run pays before its first file: interpreter start and imports
             variants["cli_startup"] = lambda: subprocess.run(
-                [sys.executable, "-c", "import data_prep.ntu, data_prep.shards, tqdm.auto"], check=True)
+                [sys.executable, "-c", "import data_prep.ntu"], check=True)  # what the CLI imports (--no-progress)
         times: dict[str, list[tuple[float, float]]] = {k: [] for k in variants}
         for _ in range(args.repeats):
             for k, fn in variants.items():
@@ -194,6 +206,10 @@ def main(argv: list[str] | None = None) -> None:
         "cpu_ratio_to_plain_reader": {  # CPU per file: less sensitive to other jobs taking the cores
             k: round(rows["plain_reader"]["cpu_ms_per_file"] / r["cpu_ms_per_file"], 2)
             for k, r in rows.items() if k != "plain_reader"
+        },
+        "cpu_ratio_to_plain_reader_after_startup": {
+            k: round(rows["plain_reader"]["cpu_ms_per_file"] / max(r["cpu_ms_per_file_after_startup"], 1e-9), 2)
+            for k, r in rows.items() if "cli" in k
         },
         "projection_ntu60_minutes": {
             k: round(NTU60_FILES / r["files_per_s_after_startup"] / 60, 1) for k, r in rows.items() if "cli" in k

@@ -540,3 +540,16 @@ def test_resume_after_an_interrupted_run(tmp_path, monkeypatch):
     b, _, _ = data.load_split(dsf, "xsub_train", ["x3d"])
     np.testing.assert_array_equal(a["x3d"].values, b["x3d"].values)
     assert os.listdir(out) and not [f for f in os.listdir(out) if f.endswith(".tmp")]
+
+
+def test_two_workers_over_many_shards_give_the_same_dataset(tmp_path):
+    src = _src(tmp_path)
+    one = ntu.convert_ntu(src, tmp_path / "w1", shard_size=1, progress=False)
+    two = ntu.convert_ntu(src, tmp_path / "w2", shard_size=1, workers=2, progress=False)
+    assert two["splits"] == one["splits"] and two["rejected"] == one["rejected"] and len(two["shards"]) == 4
+    a, b = data.open_dataset(tmp_path / "w1"), data.open_dataset(tmp_path / "w2")
+    assert a.ids.tolist() == b.ids.tolist()
+    x, _, _ = data.load_split(a, "xview_test", ["x3d", "x2d", "tracking"])
+    y, _, _ = data.load_split(b, "xview_test", ["x3d", "x2d", "tracking"])
+    for k in x:
+        np.testing.assert_array_equal(x[k].values, y[k].values)

@@ -126,3 +126,39 @@ def test_unknown_split_lists_available(tiny_dataset):
     ds = data.open_dataset(tiny_dataset)
     with pytest.raises(data.DatasetError, match=r"no split 'xsub_train'; available: \['test', 'train'\]"):
         ds.split_indices("xsub_train")
+
+
+def test_each_shard_is_hashed_once_per_run(tmp_path, monkeypatch):
+    hashed = []
+    real = shards.atomic_write_npz
+
+    def spy_sha(path, *a, **k):
+        hashed.append(("read", path.name))
+        return shards.sha256_file.__wrapped__(path, *a, **k)
+
+    spy_sha.__wrapped__ = shards.sha256_file
+    monkeypatch.setattr(shards, "sha256_file", spy_sha)
+    monkeypatch.setattr(shards, "atomic_write_npz", lambda p, arrays: hashed.append(("write", p.name)) or real(p, arrays))
+    samples = {f"id{i}": _sample(i, 3 + i) for i in range(5)}
+    kw = dict(item_id=lambda i: f"id{i}", splits={}, shard_size=2, progress=False)
+    m = shards.convert(list(range(5)), lambda i: samples[f"id{i}"], _writer(tmp_path), **kw)
+    assert hashed == [("write", f"shard-0000{i}.npz") for i in range(3)]  # finalize re-reads nothing
+    assert [s["sha256"] for s in m["shards"]] == [shards.sha256_file.__wrapped__(tmp_path / s["file"]) for s in m["shards"]]
+    (tmp_path / "manifest.json").unlink()
+    (tmp_path / "shard-00002.json").unlink()  # resume: shard 2 again, shards 0 and 1 verified once each
+    hashed.clear()
+    shards.convert(list(range(5)), lambda i: samples[f"id{i}"], _writer(tmp_path), **kw)
+    assert sorted(hashed) == [("read", "shard-00000.npz"), ("read", "shard-00001.npz"), ("write", "shard-00002.npz")]
+    ds = data.open_dataset(tmp_path)
+    assert list(ds.lengths) == [3, 4, 5, 6, 7]
+
+
+def test_npz_written_to_disk_is_encode_shard(tmp_path):
+    samples = [_sample(i, 2 + i) for i in range(4)]
+    spec = {"x": shards.StreamSpec((2, 3))}
+    digest = shards.atomic_write_npz(tmp_path / "a.npz", shards._shard_arrays(samples, spec))
+    raw = (tmp_path / "a.npz").read_bytes()
+    assert digest == shards.sha256_file(tmp_path / "a.npz")
+    with np.load(tmp_path / "a.npz") as z, np.load(__import__("io").BytesIO(shards.encode_shard(samples, spec))) as y:
+        assert sorted(z.files) == sorted(y.files) and all(np.array_equal(z[k], y[k]) for k in z.files)
+    assert len(raw) == len(shards.encode_shard(samples, spec))

@@ -99,15 +99,25 @@ def main(argv: list[str] | None = None) -> dict:
     p.add_argument("--dtype", default="float32", choices=["float32", "bfloat16"])
     p.add_argument("--no_matmul", action="store_true", help="skip measuring the matmul ceiling")
     p.add_argument("--no_cpu_defaults", action="store_true", help="measure without jaxgest.cpu.configure() (the baseline)")
+    p.add_argument("--host_devices", type=int, default=1,
+                   help="data parallel over N forced host CPU devices (batch split over a Mesh, as TrainConfig.data_parallel); "
+                        "1 = one device, the default. Recorded as host_devices")
     args = p.parse_args(argv)
+    if args.host_devices > 1:  # must precede backend start; the record's xla_flags shows it
+        force = f"--xla_force_host_platform_device_count={args.host_devices}"
+        os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {force}".strip()
     setup = {"cpu_defaults": False, "xla_flags": os.environ.get("XLA_FLAGS", "")} if args.no_cpu_defaults else cpu.configure()
 
     task, streams, classes, cfg = BENCH_TASKS[args.model](args.batch, args.dtype)
-    batch = {k: jnp.asarray(v) for k, v in random_batch(streams, args.batch, classes).items()}
-    variables = train.init_variables(task, batch, 0)
+    mesh = train.data_mesh() if args.host_devices > 1 else None
+    if mesh is not None and (mesh.size != args.host_devices or args.batch % mesh.size):
+        p.error(f"--host_devices {args.host_devices}: got {mesh.size} devices; the batch {args.batch} must divide over them")
+    host_batch = random_batch(streams, args.batch, classes)
+    batch = train.shard_batch(host_batch, mesh)
+    variables = train.init_variables(task, {k: jnp.asarray(v) for k, v in host_batch.items()}, 0)
     tx = train.make_optimizer(cfg)
-    state = train.create_state(task, variables, cfg, tx)
-    weights = jax.tree_util.tree_map(jnp.asarray, task.weights)
+    state = train.replicate(train.create_state(task, variables, cfg, tx), mesh)
+    weights = train.replicate(jax.tree_util.tree_map(jnp.asarray, task.weights), mesh)
     step = jax.jit(train.make_train_step(task, tx, cfg.freeze), donate_argnums=0)
     t0 = time.perf_counter()
     compiled = step.lower(state, batch, weights).compile()
@@ -115,6 +125,7 @@ def main(argv: list[str] | None = None) -> dict:
     cost = compiled.cost_analysis()
     cost = cost[0] if isinstance(cost, (list, tuple)) else cost
     flops = float(cost.get("flops", float("nan"))) if cost else float("nan")
+    flops *= args.host_devices  # a partitioned program's cost analysis is per device
     seconds, _ = time_step(step, state, batch, weights, args.steps, args.warmup)
     out = {
         "impl": "jax",
@@ -131,6 +142,7 @@ def main(argv: list[str] | None = None) -> dict:
         "device": str(jax.devices()[0].device_kind),
         "platform": jax.default_backend(),
         "cores": len(os.sched_getaffinity(0)),
+        "host_devices": args.host_devices,
         "cpu_defaults": setup["cpu_defaults"],
         "xla_flags": setup["xla_flags"],
     }

@@ -179,12 +179,64 @@ def _vmap_settings(fn: Callable, conv_batching: str | None) -> Callable:
     return jax.vmap(unroll_convolutions(fn) if conv_batching == "unroll" else fn, in_axes=(0, None, 0))
 
 
+def _split_shared(state: TrainState, freeze: tuple[str, ...], share_stats: bool) -> tuple[TrainState, dict[str, Any]]:
+    """(state without the parts every setting has in common, those parts): step, key, frozen params (and their stats)."""
+    from flax import traverse_util
+
+    _, frozen = train.partition(state.params, freeze)
+    params = {k: v for k, v in traverse_util.flatten_dict(state.params).items() if k not in frozen}
+    stats = traverse_util.flatten_dict(state.batch_stats) if state.batch_stats else {}
+    shared_stats = {k: v for k, v in stats.items() if share_stats and any(train._matches(k, f) for f in freeze)}
+    rest = state.replace(step=None, key=None, params=params, batch_stats={k: v for k, v in stats.items() if k not in shared_stats})
+    return rest, {"step": state.step, "key": state.key, "params": frozen, "batch_stats": shared_stats}
+
+
+def _join_shared(rest: TrainState, shared: dict[str, Any], had_stats: bool) -> TrainState:
+    from flax import traverse_util
+
+    stats = traverse_util.unflatten_dict({**rest.batch_stats, **shared["batch_stats"]}) if had_stats else rest.batch_stats
+    return rest.replace(step=shared["step"], key=shared["key"], params=train.merge(rest.params, shared["params"]), batch_stats=stats)
+
+
 def make_sweep_train_step(task: Task, tx, freeze: tuple[str, ...] = (), conv_batching: str | None = None) -> Callable:
     """``sweep_step(state_K, batch, weights_K) -> (state_K, metrics_K)``: the generic step vmapped; batch shared.
 
+    What every setting has in common is computed once, not K times: the step counter and the
+    dropout key (so the dropout masks), the frozen parameters and, where they do not depend on a
+    setting's parameters (a frozen stream: the 3D net of a staged hallucination sweep), their
+    batch statistics, so that stream's forward pass runs once per batch. These parts are read
+    from setting 0: the sweep starts every setting from one state, and none of them moves apart.
     ``conv_batching``: "unroll" (default on CPU, see ``unroll_convolutions``) or "vmap" (XLA's grouped convolutions).
     """
-    return _vmap_settings(train.make_train_step(task, tx, freeze), conv_batching)
+    conv_batching = conv_batching or _default_conv_batching()
+    if conv_batching not in CONV_BATCHING:
+        raise ValueError(f"conv_batching {conv_batching!r} not in {CONV_BATCHING}")
+    step = train.make_train_step(task, tx, freeze)
+
+    def sweep_step(state_K: TrainState, batch, weights_K):
+        k = jax.tree_util.tree_leaves(state_K.params)[0].shape[0]
+        had_stats = bool(state_K.batch_stats)
+
+        def mapped(share_stats: bool):
+            def one(rest, shared, batch, weights):
+                new, metrics = step(_join_shared(rest, shared, had_stats), batch, weights)
+                return (*_split_shared(new, freeze, share_stats), metrics)
+
+            one = unroll_convolutions(one) if conv_batching == "unroll" else one
+            rest_K, shared_K = _split_shared(state_K, freeze, share_stats)
+            shared = jax.tree_util.tree_map(lambda x: x[0], shared_K)
+            return jax.vmap(one, in_axes=(0, None, None, 0), out_axes=(0, None, 0))(rest_K, shared, batch, weights_K)
+
+        try:
+            rest, shared, metrics = mapped(share_stats=True)
+        except ValueError as e:  # a frozen layer's statistics depend on trainable ones (its input moves): keep them per setting
+            if "out_axes" not in str(e) and "mapped output" not in str(e):
+                raise
+            rest, shared, metrics = mapped(share_stats=False)
+        shared = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (k, *x.shape)), shared)
+        return _join_shared(rest, shared, had_stats), metrics
+
+    return sweep_step
 
 
 def make_sweep_eval_step(task: Task, conv_batching: str | None = None) -> Callable:

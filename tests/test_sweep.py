@@ -104,3 +104,50 @@ def test_unrolled_convolutions_equal_vmapped_ones():
     np.testing.assert_allclose(shared[0], jax.jit(jax.vmap(f, in_axes=(None, 0, None)))(x[0], w, 2.0)[0], rtol=1e-5)
     jaxpr = str(jax.make_jaxpr(jax.vmap(sweep.unroll_convolutions(f), in_axes=(0, 0, None)))(x, w, 2.0))
     assert "feature_group_count=3" not in jaxpr and jaxpr.count("conv_general_dilated") == 3 * 3  # 3 convs x K
+
+
+def _random_batch(rng, b=4, t=16, streams=(("x2d", 6), ("x3d", 9)), classes=3):
+    batch = {s: rng.standard_normal((b, t, f)).astype(np.float32) for s, f in streams}
+    mask = np.ones((b, t), np.float32)
+    mask[0, 11:] = 0.0  # a shorter sequence: masking goes through the shared parts too
+    return {**batch, "mask": mask, "label": rng.integers(0, classes, b).astype(np.int32), "weight": np.ones(b, np.float32)}
+
+
+@pytest.mark.parametrize("case", ["hallucination_frozen_3d", "restcn_frozen_unit1"])
+def test_sweep_step_shares_common_parts_exactly(case):
+    """The sweep step computes the step, key, frozen parameters (and a frozen stream) once; setting k still
+    equals a single run, also where a frozen layer's statistics depend on trainable layers (unit1 after the stem)."""
+    from jaxgest.models import hallucination
+
+    if case == "hallucination_frozen_3d":
+        net = res_tcn.ResTCNConfig(num_classes=3, stem_filters=8, units=((8, 1), (16, 2)), dropout=0.3)
+        hcfg = hallucination.HallucinationConfig(net2d=net, net3d=net, inference_streams=("net3d",))
+        task, freeze, settings = hallucination.task(hcfg), ("net3d",), [{"a": 1.0}, {"a": 5.0, "p": 0.5}, {"a": 0.0}]
+        streams = (("x2d", 6), ("x3d", 9))
+    else:
+        task, freeze, settings = res_tcn.task(dataclasses.replace(SMALL, dropout=0.3), "x3d"), ("unit1",), [{"l1": 0.0}, {"l1": 0.05}]
+        streams = (("x3d", 9),)
+    rng = np.random.default_rng(0)
+    batches = [_random_batch(rng, streams=streams) for _ in range(3)]
+    cfg = train.TrainConfig(learning_rate=0.1, freeze=freeze)
+    tx = train.make_optimizer(cfg)
+    state = train.create_state(task, train.init_variables(task, batches[0], 0), cfg, tx)
+    weights = [sweep.with_weights(task.weights, s) for s in settings]
+    single = jax.jit(train.make_train_step(task, tx, freeze))
+    swept = jax.jit(sweep.make_sweep_train_step(task, tx, freeze))
+    stacked = sweep.stack([state] * len(settings))
+    singles = [state] * len(settings)
+    for batch in batches:
+        stacked, metrics = swept(stacked, batch, sweep.stack(weights))
+        singles = [single(s, batch, w)[0] for s, w in zip(singles, weights)]
+    for k, one in enumerate(singles):
+        for (path, a), b in zip(jax.tree_util.tree_leaves_with_path(one), jax.tree_util.tree_leaves(sweep.unstack(stacked, k))):
+            np.testing.assert_allclose(np.asarray(b), np.asarray(a), rtol=1e-5, atol=1e-6, err_msg=f"setting {k} {jax.tree_util.keystr(path)}")
+    assert np.asarray(stacked.step).tolist() == [3] * len(settings)
+    p = [sweep.unstack(stacked.params, k) for k in range(len(settings))]
+    assert not np.allclose(p[0]["stem"]["kernel"] if "stem" in p[0] else p[0]["hal"]["stem"]["kernel"],
+                           p[1]["stem"]["kernel"] if "stem" in p[1] else p[1]["hal"]["stem"]["kernel"])
+    if case == "hallucination_frozen_3d":  # the frozen 3D stream's forward convolutions are in the program once, not K times
+        count = lambda fn: str(jax.make_jaxpr(fn)(stacked, batches[0], sweep.stack(weights))).count("conv_general_dilated")
+        plain = sweep._vmap_settings(train.make_train_step(task, tx, freeze), None)
+        assert count(sweep.make_sweep_train_step(task, tx, freeze)) < count(plain)

@@ -44,8 +44,9 @@ from typing import Any
 
 import numpy as np
 
+from data_prep import cli
 from data_prep.ntu_missing import MISSING_SKELETONS_120
-from data_prep.shards import DatasetWriter, RejectSample, Sample, ShardError, StreamSpec, convert
+from data_prep.shards import DatasetWriter, RejectSample, Sample, StreamSpec, convert
 
 CONVERTER_VERSION = 1
 NUM_JOINTS = 25
@@ -815,23 +816,14 @@ def main(argv: Sequence[str] | None = None) -> int:
         print("error: --workers and --shard-size must be >= 1", file=sys.stderr)
         return 2
     _tune_malloc()
-    command = ["python", "-m", "data_prep.ntu", *(sys.argv[1:] if argv is None else argv)]
-    try:
-        manifest = convert_ntu(
+    return cli.run_converter(
+        lambda: convert_ntu(
             args.src, args.out, workers=args.workers, denoise=args.denoise,
             missing=None if args.missing == "none" else args.missing, classes=args.classes,
-            shard_size=args.shard_size, progress=not args.no_progress, command=command,
-        )
-    except NtuSourceError as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
-    except ShardError as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 1
-    rej = manifest["rejected"]
-    print(f"{manifest['num_samples']} samples, {manifest['num_frames']} frames in {len(manifest['shards'])} "
-          f"shard(s); {len(rej)} rejected (see 'rejected' in {Path(args.out) / 'manifest.json'})")
-    return 0
+            shard_size=args.shard_size, progress=not args.no_progress, command=cli.command("data_prep.ntu", argv),
+        ),
+        args.out,
+    )
 
 
 if __name__ == "__main__":

@@ -11,6 +11,11 @@ query); the CLIs and benchmarks call it first thing. It applies:
   and each of those tensors is computed once. Only the order and number of evaluations
   changes, not the arithmetic. Skipped when ``XLA_FLAGS`` already names
   ``--xla_disable_hlo_passes`` (the user's value wins).
+- ``--xla_cpu_scheduler_type=CPU_SCHEDULER_TYPE_MEMORY_OPTIMIZED`` (jaxlib >= 0.10, where it
+  was measured; XLA aborts on a flag it does not know, so older jaxlibs do not get it). XLA:CPU's
+  default concurrency-optimised scheduler keeps more temporaries alive; the memory-optimised
+  order measured faster on the 2-core VM: LSTM step 1,219 -> 1,414 samples/s, Res-TCN
+  104 -> 111, hallucination 36.4 -> 38.0 (batch 64, quiet machine).
 - The unrolled Threefry lowering on CPU (the one GPU and TPU use): JAX lowers Threefry on CPU
   as a rolled 5-iteration loop, about 6x slower for dropout masks; the bits are identical.
 
@@ -23,6 +28,19 @@ import os
 import warnings
 
 XLA_DEFAULTS: tuple[str, ...] = ("--xla_disable_hlo_passes=cse_barrier_expander",)
+SCHEDULER_DEFAULT = "--xla_cpu_scheduler_type=CPU_SCHEDULER_TYPE_MEMORY_OPTIMIZED"
+SCHEDULER_MIN_JAXLIB = (0, 10)
+
+
+def default_flags() -> tuple[str, ...]:
+    """The XLA_FLAGS defaults for the installed jaxlib."""
+    try:
+        import jaxlib
+
+        version = tuple(int(p) for p in jaxlib.__version__.split(".")[:2])
+    except (ImportError, ValueError):
+        version = (0, 0)
+    return XLA_DEFAULTS + ((SCHEDULER_DEFAULT,) if version >= SCHEDULER_MIN_JAXLIB else ())
 ENV_SWITCH = "JAXGEST_CPU_DEFAULTS"
 
 
@@ -65,7 +83,7 @@ def configure() -> dict[str, object]:
     if os.environ.get(ENV_SWITCH, "1") == "0":
         return {"cpu_defaults": False, "xla_flags": os.environ.get("XLA_FLAGS", "")}
     before = os.environ.get("XLA_FLAGS", "")
-    merged = merged_xla_flags(before)
+    merged = merged_xla_flags(before, default_flags())
     if merged != before.strip():
         if _backend_initialized():
             warnings.warn("jaxgest.cpu.configure() ran after JAX started its backend; XLA_FLAGS defaults not applied")

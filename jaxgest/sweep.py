@@ -449,7 +449,7 @@ def sweep_and_evaluate(
         bar.close()
         batches.close()
     elapsed = time.perf_counter() - timed_since if timed_since else float("nan")
-    samples_per_s = (timed_steps - 1) * bs * k / elapsed if timed_since and timed_steps > 1 else float("nan")
+    samples_per_s = (timed_steps - 1) * bs * k / elapsed if timed_since and timed_steps > 1 else None  # JSON null, as in train.py
 
     # ---- final evaluation of every setting on every test sample; the table
     test, preds = evaluate_sweep(eval_step, state, data.test, data.test_labels, weights, batch_size=eval_bs, frames=frames, mesh=mesh)

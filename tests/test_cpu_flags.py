@@ -22,6 +22,17 @@ def test_merged_flags_add_defaults_and_keep_the_users():
     assert cpu.merged_xla_flags(_DISABLE) == _DISABLE
 
 
+def test_scheduler_default_only_where_measured(monkeypatch):
+    import jaxlib
+
+    flags = cpu.default_flags()
+    assert flags[: len(cpu.XLA_DEFAULTS)] == cpu.XLA_DEFAULTS
+    monkeypatch.setattr(jaxlib, "__version__", "0.9.2")
+    assert cpu.default_flags() == cpu.XLA_DEFAULTS  # an older jaxlib may not know the flag: XLA would abort
+    monkeypatch.setattr(jaxlib, "__version__", "0.10.2")
+    assert cpu.default_flags() == (*cpu.XLA_DEFAULTS, cpu.SCHEDULER_DEFAULT)
+
+
 def test_switch_off(monkeypatch):
     monkeypatch.setenv(cpu.ENV_SWITCH, "0")
     monkeypatch.setenv("XLA_FLAGS", "--xla_cpu_enable_fast_math=false")

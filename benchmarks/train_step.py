@@ -5,7 +5,8 @@
     python ../shared/bench/torch_reference.py --model restcn --batch 64 --steps 10 --compile
 
 Fields: samples_per_s, step_ms, flops_per_sample (XLA cost analysis of the compiled step),
-achieved_flops_per_s, matmul_flops_per_s (this machine's FP32 matmul rate, measured in the
+cpu_ms and minor_faults_per_step (process CPU time and page faults per
+step: robust to other jobs on a shared machine), achieved_flops_per_s, matmul_flops_per_s (this machine's FP32 matmul rate, measured in the
 same process) and their ratio, device; cores (CPUs this process may use), cpu_defaults and
 xla_flags (what jaxgest.cpu.configure applied; --no_cpu_defaults measures without it).
 See benchmarks/README.md.
@@ -16,6 +17,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import resource
 import time
 from collections.abc import Callable
 
@@ -78,16 +80,19 @@ def matmul_flops_per_s(n: int = 2048, reps: int = 10) -> float:
     return 2 * n**3 * reps / (time.perf_counter() - t0)
 
 
-def time_step(step: Callable, state, batch, weights, steps: int, warmup: int) -> tuple[float, object]:
-    """Seconds per step after warm-up (state threaded through, as in training)."""
+def time_step(step: Callable, state, batch, weights, steps: int, warmup: int) -> tuple[float, object, dict[str, float]]:
+    """Seconds per step after warm-up (state threaded through, as in training), the state, and per-step
+    process CPU time and minor page faults (less sensitive to other jobs on a shared machine than wall time)."""
     for _ in range(warmup):
         state, m = step(state, batch, weights)
     jax.block_until_ready(state)
-    t0 = time.perf_counter()
+    r0, t0 = resource.getrusage(resource.RUSAGE_SELF), time.perf_counter()
     for _ in range(steps):
         state, m = step(state, batch, weights)
     jax.block_until_ready(state)
-    return (time.perf_counter() - t0) / steps, state
+    seconds, r1 = (time.perf_counter() - t0) / steps, resource.getrusage(resource.RUSAGE_SELF)
+    cpu_s = (r1.ru_utime - r0.ru_utime) + (r1.ru_stime - r0.ru_stime)
+    return seconds, state, {"cpu_ms": 1e3 * cpu_s / steps, "minor_faults_per_step": (r1.ru_minflt - r0.ru_minflt) / steps}
 
 
 def main(argv: list[str] | None = None) -> dict:
@@ -126,7 +131,7 @@ def main(argv: list[str] | None = None) -> dict:
     cost = cost[0] if isinstance(cost, (list, tuple)) else cost
     flops = float(cost.get("flops", float("nan"))) if cost else float("nan")
     flops *= args.host_devices  # a partitioned program's cost analysis is per device
-    seconds, _ = time_step(step, state, batch, weights, args.steps, args.warmup)
+    seconds, _, usage = time_step(step, state, batch, weights, args.steps, args.warmup)
     out = {
         "impl": "jax",
         "jax": jax.__version__,
@@ -137,6 +142,7 @@ def main(argv: list[str] | None = None) -> dict:
         "samples_per_s": args.batch / seconds,
         "step_ms": 1e3 * seconds,
         "compile_s": compile_s,
+        **usage,
         "flops_per_sample": flops / args.batch,
         "achieved_flops_per_s": flops / seconds,
         "device": str(jax.devices()[0].device_kind),

@@ -442,6 +442,8 @@ def _run_record(task: Task, train_cfg: TrainConfig, data_cfg: DataConfig, data: 
 def _check_resume_record(path: Path, record: dict[str, Any]) -> None:
     """A workdir may be resumed (and extended with more steps) only by the same experiment."""
     old = json.loads(path.read_text())
+    # a field that a run.json predates counts as its default (the run was made with it)
+    old["data_config"] = _jsonable(dataclasses.asdict(data_config_of(old)))
     ignore = {"steps", "eval_every", "log_every", "keep_checkpoints"}
     strip = lambda r: {**r, "train_config": {k: v for k, v in r["train_config"].items() if k not in ignore}, "normalizers": None}
     if strip(old) != strip(record):

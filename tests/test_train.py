@@ -1,5 +1,6 @@
 """The training stack: golden step, no recompilation, resume == uninterrupted, NaN handling, data parallel."""
 
+import dataclasses
 import json
 
 import chex
@@ -128,3 +129,17 @@ def test_data_parallel_matches_single_device():
     np.testing.assert_allclose(float(m1["loss"]), float(m4["loss"]), rtol=1e-5)
     for a, b in zip(jax.tree_util.tree_leaves(single.params), jax.tree_util.tree_leaves(multi.params)):
         np.testing.assert_allclose(a, b, atol=1e-5)
+
+
+def test_resume_check_fills_fields_an_older_run_json_lacks(tmp_path):
+    dc = train.DataConfig("/data/x", ("x3d",), "train", "test")
+    record = {"task": "restcn", "train_config": {"steps": 10}, "data_config": train._jsonable(dataclasses.asdict(dc)),
+              "normalizers": {}}
+    old = json.loads(json.dumps(record))
+    del old["data_config"]["align_3d"]  # written before the field existed
+    path = tmp_path / "run.json"
+    path.write_text(json.dumps(old))
+    train._check_resume_record(path, record)  # same experiment: no error
+    other = {**record, "data_config": train._jsonable(dataclasses.asdict(dataclasses.replace(dc, align_3d=True)))}
+    with pytest.raises(ValueError, match="data_config"):
+        train._check_resume_record(path, other)

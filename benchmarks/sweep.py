@@ -59,7 +59,7 @@ def main(argv: list[str] | None = None) -> dict:
     p.add_argument("--no_cpu_defaults", action="store_true", help="measure without jaxgest.cpu.configure() (as benchmarks.train_step)")
     p.add_argument("--no_progress", action="store_true")
     args = p.parse_args(argv)
-    setup = {"cpu_defaults": False, "xla_flags": os.environ.get("XLA_FLAGS", "")} if args.no_cpu_defaults else cpu.configure()
+    setup = cpu.configure(enable=not args.no_cpu_defaults)
     from tqdm.auto import tqdm
 
     task, streams, classes, cfg = BENCH_TASKS[args.model](args.batch, args.dtype)

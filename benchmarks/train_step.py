@@ -111,7 +111,7 @@ def main(argv: list[str] | None = None) -> dict:
     if args.host_devices > 1:  # must precede backend start; the record's xla_flags shows it
         force = f"--xla_force_host_platform_device_count={args.host_devices}"
         os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {force}".strip()
-    setup = {"cpu_defaults": False, "xla_flags": os.environ.get("XLA_FLAGS", "")} if args.no_cpu_defaults else cpu.configure()
+    setup = cpu.configure(enable=not args.no_cpu_defaults)
 
     task, streams, classes, cfg = BENCH_TASKS[args.model](args.batch, args.dtype)
     mesh = train.data_mesh() if args.host_devices > 1 else None

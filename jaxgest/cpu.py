@@ -28,6 +28,7 @@ import os
 import warnings
 
 XLA_DEFAULTS: tuple[str, ...] = ("--xla_disable_hlo_passes=cse_barrier_expander",)
+ENV_SWITCH = "JAXGEST_CPU_DEFAULTS"
 SCHEDULER_DEFAULT = "--xla_cpu_scheduler_type=CPU_SCHEDULER_TYPE_MEMORY_OPTIMIZED"
 SCHEDULER_MIN_JAXLIB = (0, 10)
 
@@ -41,7 +42,6 @@ def default_flags() -> tuple[str, ...]:
     except (ImportError, ValueError):
         version = (0, 0)
     return XLA_DEFAULTS + ((SCHEDULER_DEFAULT,) if version >= SCHEDULER_MIN_JAXLIB else ())
-ENV_SWITCH = "JAXGEST_CPU_DEFAULTS"
 
 
 def _flag_name(flag: str) -> str:
@@ -55,7 +55,8 @@ def merged_xla_flags(user_flags: str, defaults: tuple[str, ...] = XLA_DEFAULTS) 
     return " ".join([user_flags.strip(), *extra]).strip()
 
 
-def _backend_initialized() -> bool:
+def backend_initialized() -> bool:
+    """Whether JAX has started its backends (after which XLA_FLAGS and dispatch settings no longer apply)."""
     try:
         from jax._src import xla_bridge
 
@@ -78,14 +79,17 @@ def use_unrolled_threefry(enable: bool = True) -> bool:
         return False
 
 
-def configure() -> dict[str, object]:
-    """Apply the CPU defaults (see module docstring); returns what was applied, for benchmark records."""
-    if os.environ.get(ENV_SWITCH, "1") == "0":
+def configure(enable: bool = True) -> dict[str, object]:
+    """Apply the CPU defaults (see module docstring); returns what was applied, for benchmark records.
+
+    ``enable=False`` (a benchmark's baseline) or ``JAXGEST_CPU_DEFAULTS=0`` applies nothing and says so.
+    """
+    if not enable or os.environ.get(ENV_SWITCH, "1") == "0":
         return {"cpu_defaults": False, "xla_flags": os.environ.get("XLA_FLAGS", "")}
     before = os.environ.get("XLA_FLAGS", "")
     merged = merged_xla_flags(before, default_flags())
     if merged != before.strip():
-        if _backend_initialized():
+        if backend_initialized():
             warnings.warn("jaxgest.cpu.configure() ran after JAX started its backend; XLA_FLAGS defaults not applied")
         else:
             os.environ["XLA_FLAGS"] = merged

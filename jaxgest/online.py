@@ -30,18 +30,14 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jaxgest import cpu
 from jaxgest import data as data_lib
 from jaxgest.models import lstm
 
 
 def synchronous_dispatch() -> bool:
     """Run CPU computations on the calling thread; True if it took effect (only before JAX starts its backend)."""
-    try:
-        from jax._src import xla_bridge
-
-        started = bool(xla_bridge.backends_are_initialized())
-    except (ImportError, AttributeError):  # private API moved: assume not started yet
-        started = False
+    started = cpu.backend_initialized()
     jax.config.update("jax_cpu_enable_async_dispatch", False)
     return not started
 

@@ -38,6 +38,9 @@ def test_switch_off(monkeypatch):
     monkeypatch.setenv("XLA_FLAGS", "--xla_cpu_enable_fast_math=false")
     assert cpu.configure() == {"cpu_defaults": False, "xla_flags": "--xla_cpu_enable_fast_math=false"}
     assert os.environ["XLA_FLAGS"] == "--xla_cpu_enable_fast_math=false"
+    monkeypatch.delenv(cpu.ENV_SWITCH)
+    assert cpu.configure(enable=False) == {"cpu_defaults": False, "xla_flags": "--xla_cpu_enable_fast_math=false"}
+    assert os.environ["XLA_FLAGS"] == "--xla_cpu_enable_fast_math=false"  # a benchmark's baseline: nothing applied
 
 
 def test_unrolled_threefry_gives_the_same_bits():

@@ -11,7 +11,6 @@ confusion.png, and WORKDIR/training_curves.png from metrics.jsonl. With --early 
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import json
 import sys
@@ -19,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from experiments import configs
+from experiments import cli, configs
 from jaxgest import data as data_lib
 from jaxgest import cpu, report, train
 
@@ -64,13 +63,8 @@ def evaluate_run(workdir: Path, data_path: str | None = None, split: str | None 
     return result
 
 
-
-class _HelpFormatter(argparse.RawDescriptionHelpFormatter, argparse.ArgumentDefaultsHelpFormatter):
-    """Keeps the docstring's layout and shows every flag's default."""
-
-
 def main(argv: list[str] | None = None) -> dict:
-    p = argparse.ArgumentParser(prog="python -m experiments.evaluate", description=__doc__, formatter_class=_HelpFormatter)
+    p = cli.parser("experiments.evaluate", __doc__, show_defaults=True)
     p.add_argument("--workdir", required=True, help="a run directory written by experiments.train")
     p.add_argument("--data", default=None, help="dataset directory (default: the run's)")
     p.add_argument("--split", default=None, help="split to evaluate (default: the run's test split)")

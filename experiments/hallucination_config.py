@@ -25,7 +25,7 @@ import jax
 import jax.numpy as jnp
 
 from jaxgest import data as data_lib
-from jaxgest import losses, train
+from jaxgest import losses, skeleton, train
 from jaxgest.models import hallucination, res_tcn
 
 
@@ -154,7 +154,7 @@ def init_params(args: argparse.Namespace) -> Callable[[dict[str, Any]], dict[str
     for flag, workdir, stream, targets in (("--init_2d", args.init_2d, streams[0], ("net2d", "hal")), ("--init_3d", args.init_3d, streams[1], ("net3d",))):
         if workdir:
             record = read_init_run(workdir, flag, stream, len(manifest["classes"]))
-            aligned = args.align_3d and tuple(manifest["streams"][stream]["shape"][-2:]) == (25, 3)
+            aligned = args.align_3d and skeleton.alignable(manifest["streams"][stream]["shape"])
             _check_same_data(record, flag, workdir, data_path, train_split, not args.no_standardize, aligned)
             runs[flag] = (workdir, record, targets)
 

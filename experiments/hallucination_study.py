@@ -20,22 +20,17 @@ the table goes to WORKDIR/study.{json,md} and is printed.
 
 from __future__ import annotations
 
-import argparse
 import json
 from pathlib import Path
 
+from experiments import cli
 from experiments import sweep as sweep_cli
 from experiments import train as train_cli
 from jaxgest import cpu
 
 
-
-class _HelpFormatter(argparse.RawDescriptionHelpFormatter, argparse.ArgumentDefaultsHelpFormatter):
-    """Keeps the docstring's layout and shows every flag's default."""
-
-
 def main(argv: list[str] | None = None) -> dict:
-    p = argparse.ArgumentParser(prog="python -m experiments.hallucination_study", description=__doc__, formatter_class=_HelpFormatter)
+    p = cli.parser("experiments.hallucination_study", __doc__, show_defaults=True)
     p.add_argument("--workdir", default="runs/hal_study", help="root directory: one run directory per row, plus study.json/study.md")
     p.add_argument("--data", default="synthetic", help="a dataset with paired x2d/x3d streams and xview splits")
     p.add_argument("--train_split", default="xview_train", help="training split of every run")

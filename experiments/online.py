@@ -17,7 +17,6 @@ p50/p99 of the jitted per-frame step and of the whole per-frame processing.
 
 from __future__ import annotations
 
-import argparse
 import json
 import sys
 import time
@@ -27,6 +26,7 @@ from pathlib import Path
 import numpy as np
 
 from data_prep import openpose
+from experiments import cli
 from jaxgest import online, skeleton
 
 
@@ -72,13 +72,8 @@ def keypoints_of(frame: openpose.Frame, person: int | None) -> np.ndarray:
                                       frame.right_hand[person : person + 1])[0]
 
 
-
-class _HelpFormatter(argparse.RawDescriptionHelpFormatter, argparse.ArgumentDefaultsHelpFormatter):
-    """Keeps the docstring's layout and shows every flag's default."""
-
-
 def main(argv: list[str] | None = None) -> dict:
-    p = argparse.ArgumentParser(prog="python -m experiments.online", description=__doc__, formatter_class=_HelpFormatter)
+    p = cli.parser("experiments.online", __doc__, show_defaults=True)
     p.add_argument("--workdir", required=True, help="a finished LSTM run (experiments.train --model lstm)")
     p.add_argument("--keypoints", required=True, help="OpenPose --write_json directory")
     p.add_argument("--follow", action="store_true", help="keep watching the directory for new frames")

@@ -15,17 +15,16 @@ best/}; WORKDIR/best is an ordinary run directory (python -m experiments.evaluat
 
 from __future__ import annotations
 
-import argparse
 import json
 import sys
 import time
 
-from experiments import configs
+from experiments import cli, configs
 from jaxgest import cpu, sweep, train
 
 
 def main(argv: list[str] | None = None) -> dict:
-    p = argparse.ArgumentParser(prog="python -m experiments.sweep", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = cli.parser("experiments.sweep", __doc__)
     p.add_argument("--workdir", default=None, help="sweep directory (default runs/sweep-<model>-<train split>-s<seed>)")
     p.add_argument("--grid", action="append", default=[], metavar="NAME=V1,V2,...", help="one axis of a grid (repeatable)")
     p.add_argument("--setting", action="append", default=[], metavar="NAME=V,...", help="one setting (repeatable); instead of --grid")

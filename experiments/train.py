@@ -10,17 +10,16 @@ Writes WORKDIR/{run.json, metrics.jsonl, checkpoints/, results.json, predictions
 
 from __future__ import annotations
 
-import argparse
 import json
 import sys
 import time
 
-from experiments import configs
+from experiments import cli, configs
 from jaxgest import cpu, train
 
 
 def main(argv: list[str] | None = None) -> dict:
-    p = argparse.ArgumentParser(prog="python -m experiments.train", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = cli.parser("experiments.train", __doc__)
     p.add_argument("--workdir", default=None, help="run directory (default runs/<model>-<stream>-<train split>-s<seed>)")
     configs.add_flags(p)
     args = p.parse_args(argv)

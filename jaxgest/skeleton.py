@@ -218,6 +218,11 @@ class AlignmentError(ValueError):
     """A stream that is not (T, M, J, 3) over a layout with the joints the alignment needs."""
 
 
+def alignable(shape: tuple[int | None, ...] | list[int | None], layout: Layout = NTU25) -> bool:
+    """Whether a stream of this shape (a manifest's [None, M, J, 3]) holds ``layout``'s 3D joints, so it can be aligned."""
+    return tuple(shape[-2:]) == (layout.num_joints, 3)
+
+
 def view_frame(x_TMJ3: np.ndarray, layout: Layout = NTU25) -> tuple[np.ndarray, np.ndarray] | None:
     """(origin (3,), rotation (3, 3) with columns x, y, z) of the sample's body frame, or None if undefined."""
     up0, up1 = layout.index("SpineBase"), layout.index("SpineShoulder")

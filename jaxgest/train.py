@@ -87,10 +87,10 @@ class DataConfig:
             return {}
         from jaxgest import skeleton
 
-        aligned = {s for s in self.streams if tuple(ds.streams[s]["shape"][-2:]) == (skeleton.NTU25.num_joints, 3)}
+        aligned = {s for s in self.streams if skeleton.alignable(ds.streams[s]["shape"])}
         if not aligned:
             raise data_lib.DatasetError(
-                f"{ds.path / 'manifest.json'}: align_3d needs a (T, M, 25, 3) NTU-25 stream among {list(self.streams)}"
+                f"{ds.path / data_lib.MANIFEST}: align_3d needs a (T, M, 25, 3) NTU-25 stream among {list(self.streams)}"
             )
         return {s: skeleton.view_aligned_features for s in aligned}
 

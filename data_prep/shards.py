@@ -31,7 +31,7 @@ import tempfile
 import threading
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from pathlib import Path
-from typing import Any
+from typing import Any, BinaryIO
 
 import numpy as np
 
@@ -82,14 +82,16 @@ _UMASK = os.umask(0)
 os.umask(_UMASK)
 
 
-def atomic_write_bytes(path: Path, data: bytes) -> None:
-    """Write ``data`` to ``path`` so that readers see either the old file or the whole new one."""
+@contextlib.contextmanager
+def _atomic_file(path: Path) -> Iterator[BinaryIO]:
+    """A temp file beside ``path``; when the block ends without error it is fsynced and renamed onto ``path``,
+    so readers see either the old file or the whole new one. On an error the temp file is removed."""
     path = Path(path)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     try:
         os.fchmod(fd, 0o666 & ~_UMASK)  # mkstemp makes 0600 files; a dataset is for every user
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
+        with os.fdopen(fd, "w+b") as f:
+            yield f
             f.flush()
             os.fsync(f.fileno())
         os.replace(tmp, path)
@@ -97,6 +99,12 @@ def atomic_write_bytes(path: Path, data: bytes) -> None:
         with contextlib.suppress(FileNotFoundError):
             os.unlink(tmp)
         raise
+
+
+def atomic_write_bytes(path: Path, data: bytes) -> None:
+    """Write ``data`` to ``path`` so that readers see either the old file or the whole new one."""
+    with _atomic_file(path) as f:
+        f.write(data)
 
 
 def atomic_write_json(path: Path, obj: Any) -> None:
@@ -154,28 +162,16 @@ def encode_shard(samples: Sequence[Sample], streams: dict[str, StreamSpec]) -> b
 
 
 def atomic_write_npz(path: Path, arrays: dict[str, np.ndarray]) -> str:
-    """``np.savez`` straight into a temp file, fsync, rename; returns the file's sha256.
+    """``np.savez`` straight into an atomic file (no in-memory copy of the archive); returns its sha256.
 
-    No in-memory copy of the archive: the arrays go to the file once, and the hash is read
-    back from the page cache (zipfile patches each member's header after writing it, so the
-    bytes cannot be hashed on the way out).
+    The hash is read back from the page cache: zipfile patches each member's header after
+    writing it, so the bytes cannot be hashed on the way out.
     """
-    path = Path(path)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        os.fchmod(fd, 0o666 & ~_UMASK)
-        with os.fdopen(fd, "w+b") as f:
-            np.savez(f, **arrays)  # uncompressed: the reader loads it fast
-            f.flush()
-            os.fsync(f.fileno())
-            f.seek(0)
-            digest = hashlib.file_digest(f, "sha256").hexdigest()
-        os.replace(tmp, path)
-    except BaseException:
-        with contextlib.suppress(FileNotFoundError):
-            os.unlink(tmp)
-        raise
-    return digest
+    with _atomic_file(path) as f:
+        np.savez(f, **arrays)  # uncompressed: the reader loads it fast
+        f.flush()
+        f.seek(0)
+        return hashlib.file_digest(f, "sha256").hexdigest()
 
 
 # --------------------------------------------------------------------------- writer
@@ -399,7 +395,8 @@ def convert(
     num_shards = max(1, -(-len(items) // shard_size))
     sidecars = [writer.read_sidecar(i) for i in range(num_shards)]  # verified once, reused by finalize
     todo = [i for i in range(num_shards) if sidecars[i] is None]
-    done_items = sum(len(items[i * shard_size : (i + 1) * shard_size]) for i in range(num_shards) if sidecars[i])
+    shard_items = lambda i: items[i * shard_size : (i + 1) * shard_size]  # noqa: E731
+    done_items = sum(len(shard_items(i)) for i in range(num_shards) if sidecars[i])
     if progress:
         from tqdm.auto import tqdm  # imported only when shown (its import is a tenth of a second)
 
@@ -416,7 +413,7 @@ def convert(
         pool = mp.get_context(method).Pool(workers)
 
     def shard_jobs(index: int) -> list[tuple[Callable[[Any], Sample], Any, str]]:
-        return [(fn, it, item_id(it)) for it in items[index * shard_size : (index + 1) * shard_size]]
+        return [(fn, it, item_id(it)) for it in shard_items(index)]
 
     ahead = threading.Semaphore(shard_size)  # jobs handed to the pool and not yet collected here
     stop = threading.Event()
@@ -441,7 +438,7 @@ def convert(
             results = map(_convert_one, all_jobs)
         for index in todo:
             samples, rejected = [], []
-            for _ in range(len(items[index * shard_size : (index + 1) * shard_size])):
+            for _ in range(len(shard_items(index))):
                 sample, rej = next(results)
                 ahead.release()
                 if sample is not None:

@@ -179,16 +179,42 @@ def _vmap_settings(fn: Callable, conv_batching: str | None) -> Callable:
     return jax.vmap(unroll_convolutions(fn) if conv_batching == "unroll" else fn, in_axes=(0, None, 0))
 
 
-def _split_shared(state: TrainState, freeze: tuple[str, ...], share_stats: bool) -> tuple[TrainState, dict[str, Any]]:
-    """(state without the parts every setting has in common, those parts): step, key, frozen params (and their stats)."""
+def _split_shared(state: TrainState, freeze: tuple[str, ...], shared_stats: frozenset = frozenset()) -> tuple[TrainState, dict[str, Any]]:
+    """(state without the parts every setting has in common, those parts): step, key, frozen params, ``shared_stats``."""
     from flax import traverse_util
 
     _, frozen = train.partition(state.params, freeze)
     params = {k: v for k, v in traverse_util.flatten_dict(state.params).items() if k not in frozen}
     stats = traverse_util.flatten_dict(state.batch_stats) if state.batch_stats else {}
-    shared_stats = {k: v for k, v in stats.items() if share_stats and any(train._matches(k, f) for f in freeze)}
     rest = state.replace(step=None, key=None, params=params, batch_stats={k: v for k, v in stats.items() if k not in shared_stats})
-    return rest, {"step": state.step, "key": state.key, "params": frozen, "batch_stats": shared_stats}
+    return rest, {"step": state.step, "key": state.key, "params": frozen, "batch_stats": {k: stats[k] for k in shared_stats}}
+
+
+def _frozen_stats(state: TrainState, freeze: tuple[str, ...]) -> frozenset:
+    """The flat keys of the batch statistics that belong to frozen layers."""
+    from flax import traverse_util
+
+    stats = traverse_util.flatten_dict(state.batch_stats) if state.batch_stats else {}
+    return frozenset(k for k in stats if any(train._matches(k, f) for f in freeze))
+
+
+def _tainted_outputs(jaxpr, tainted_in: Sequence[bool]) -> list[bool]:
+    """Which outputs of ``jaxpr`` depend on the inputs flagged in ``tainted_in`` (nested jits followed exactly;
+    any other primitive conservatively makes all its outputs depend on each of its inputs)."""
+    from jax.extend import core
+
+    hit = lambda v: not isinstance(v, core.Literal) and v in tainted
+    tainted = {v for v, t in zip(jaxpr.invars, tainted_in) if t}
+    for eqn in jaxpr.eqns:
+        ins = [hit(v) for v in eqn.invars]
+        if not any(ins):
+            continue
+        if eqn.primitive.name in ("jit", "pjit"):
+            outs = _tainted_outputs(eqn.params["jaxpr"].jaxpr, ins)
+        else:
+            outs = [True] * len(eqn.outvars)
+        tainted.update(v for v, t in zip(eqn.outvars, outs) if t)
+    return [hit(v) for v in jaxpr.outvars]
 
 
 def _join_shared(rest: TrainState, shared: dict[str, Any], had_stats: bool) -> TrainState:
@@ -217,22 +243,32 @@ def make_sweep_train_step(task: Task, tx, freeze: tuple[str, ...] = (), conv_bat
         k = jax.tree_util.tree_leaves(state_K.params)[0].shape[0]
         had_stats = bool(state_K.batch_stats)
 
-        def mapped(share_stats: bool):
+        def one_step(shared_stats: frozenset) -> Callable:
             def one(rest, shared, batch, weights):
                 new, metrics = step(_join_shared(rest, shared, had_stats), batch, weights)
-                return (*_split_shared(new, freeze, share_stats), metrics)
+                return (*_split_shared(new, freeze, shared_stats), metrics)
 
-            one = unroll_convolutions(one) if conv_batching == "unroll" else one
-            rest_K, shared_K = _split_shared(state_K, freeze, share_stats)
-            shared = jax.tree_util.tree_map(lambda x: x[0], shared_K)
-            return jax.vmap(one, in_axes=(0, None, None, 0), out_axes=(0, None, 0))(rest_K, shared, batch, weights_K)
+            return one
 
-        try:
-            rest, shared, metrics = mapped(share_stats=True)
-        except ValueError as e:  # a frozen layer's statistics depend on trainable ones (its input moves): keep them per setting
-            if "out_axes" not in str(e) and "mapped output" not in str(e):
-                raise
-            rest, shared, metrics = mapped(share_stats=False)
+        # A frozen layer's new statistics are shared only where they do not depend on a setting's own
+        # state or weights (a frozen layer whose input comes from trainable layers moves per setting):
+        # found by following the dependencies through the step's jaxpr for setting 0.
+        candidates = _frozen_stats(state_K, freeze)
+        rest_0, shared_0 = _split_shared(unstack(state_K, 0), freeze, candidates)
+        weights_0 = unstack(weights_K, 0)
+        closed, out_shape = jax.make_jaxpr(one_step(candidates), return_shape=True)(rest_0, shared_0, batch, weights_0)
+        per_setting = [jax.tree_util.tree_map(lambda _: True, rest_0), jax.tree_util.tree_map(lambda _: False, shared_0),
+                       jax.tree_util.tree_map(lambda _: False, batch), jax.tree_util.tree_map(lambda _: True, weights_0)]
+        moved = jax.tree_util.tree_unflatten(
+            jax.tree_util.tree_structure(out_shape), _tainted_outputs(closed.jaxpr, jax.tree_util.tree_leaves(per_setting))
+        )[1]
+        shared_stats = frozenset(key for key in candidates if not moved["batch_stats"][key])
+
+        one = one_step(shared_stats)
+        one = unroll_convolutions(one) if conv_batching == "unroll" else one
+        rest_K, shared_K = _split_shared(state_K, freeze, shared_stats)
+        shared = jax.tree_util.tree_map(lambda x: x[0], shared_K)
+        rest, shared, metrics = jax.vmap(one, in_axes=(0, None, None, 0), out_axes=(0, None, 0))(rest_K, shared, batch, weights_K)
         shared = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (k, *x.shape)), shared)
         return _join_shared(rest, shared, had_stats), metrics
 

@@ -4,6 +4,7 @@ import dataclasses
 import json
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -151,3 +152,15 @@ def test_sweep_step_shares_common_parts_exactly(case):
         count = lambda fn: str(jax.make_jaxpr(fn)(stacked, batches[0], sweep.stack(weights))).count("conv_general_dilated")
         plain = sweep._vmap_settings(train.make_train_step(task, tx, freeze), None)
         assert count(sweep.make_sweep_train_step(task, tx, freeze)) < count(plain)
+
+
+def test_tainted_outputs_follows_nested_jits_exactly():
+    """The sweep shares a frozen layer's statistics only if they do not depend on a setting's own inputs."""
+
+    def f(a, b, c):
+        inner = jax.jit(lambda x, y: (x + 1.0, y * 3.0))(b, a)
+        return a * 2.0, inner[0], inner[1], c, b + jnp.sum(c)
+
+    jaxpr = jax.make_jaxpr(f)(1.0, 2.0, jnp.ones(3)).jaxpr
+    assert sweep._tainted_outputs(jaxpr, [True, False, False]) == [True, False, True, False, False]
+    assert sweep._tainted_outputs(jaxpr, [False, False, True]) == [False, False, False, True, True]

@@ -2,20 +2,23 @@
 
     python -m experiments.hallucination_study --workdir runs/hal_study                    # S=1200, F=600
     python -m experiments.hallucination_study --workdir runs/hal_study_quick --steps 60 --finetune 30 --batch_size 32
+    python -m experiments.hallucination_study --align_3d --seed 1 --skip hal-onestage,sweep   # the four core rows only
 
 Trains on two camera yaws (xview_train) and tests on the third (xview_test):
 
     restcn-2d        Res-TCN on x2d, S steps                      (stage 1; the 2D baseline)
     restcn-3d        Res-TCN on x3d, S steps                      (stage 1; the teacher, the upper reference)
-    restcn-2d-long   Res-TCN on x2d, S + F steps                  (the 2D baseline at the hallucination's budget)
     hal-staged       --init_2d restcn-2d --init_3d restcn-3d, F fine-tune steps, 3D frozen (2D-only inference)
+    restcn-2d-long   Res-TCN on x2d, S + F steps                  (the 2D baseline at the hallucination's budget)
     hal-onestage     all three streams from scratch, S + F steps, six-term loss (2D-only inference)
     sweep            hal-staged's F steps for every --grid setting in one vmapped program; its best setting
 
 The claim to check: hal-staged (and the best sweep setting) beats restcn-2d-long and closes part
 of the gap to restcn-3d. The sweep ranks by test accuracy (the synthetic set has no validation
-split), so its best row is optimistic. Each run is an ordinary workdir under --workdir (resumable);
-the table goes to WORKDIR/study.{json,md} and is printed.
+split), so its best row is optimistic. ``--skip`` leaves rows out (the staged comparison needs
+restcn-2d, restcn-3d, hal-staged and restcn-2d-long; they run first, in that order). Each run is
+an ordinary workdir under --workdir (resumable); the table goes to WORKDIR/study.{json,md} and is
+printed.
 """
 
 from __future__ import annotations
@@ -27,6 +30,9 @@ from experiments import cli
 from experiments import sweep as sweep_cli
 from experiments import train as train_cli
 from jaxgest import cpu
+
+
+ROWS = ("restcn-2d", "restcn-3d", "hal-staged", "restcn-2d-long", "hal-onestage", "sweep")
 
 
 def main(argv: list[str] | None = None) -> dict:
@@ -41,8 +47,14 @@ def main(argv: list[str] | None = None) -> dict:
     p.add_argument("--seed", type=int, default=0, help="seed of every run (initialisation, batch order, dropout)")
     p.add_argument("--grid", action="append", default=None, help="sweep axes (default: a=1,5,10 and p=1,2)")
     p.add_argument("--no_progress", action="store_true", help="no progress bars (for logs)")
+    p.add_argument("--skip", default="", metavar="ROW,...", help=f"rows to leave out, of: {', '.join(ROWS)}")
     p.add_argument("--align_3d", action="store_true", help="view-align the 3D stream (experiments.train --align_3d) in every run that reads it")
     args = p.parse_args(argv)
+    skip = {x for x in args.skip.split(",") if x}
+    if skip - set(ROWS):
+        p.error(f"--skip: unknown rows {sorted(skip - set(ROWS))}; choose from {', '.join(ROWS)}")
+    if "hal-staged" not in skip and skip & {"restcn-2d", "restcn-3d"}:
+        p.error("--skip: hal-staged starts from restcn-2d and restcn-3d; skip it too")
     cpu.configure()  # before JAX starts its backend: CPU speed settings that never change values
     root = Path(args.workdir)
     s, f = args.steps, args.finetune
@@ -54,24 +66,27 @@ def main(argv: list[str] | None = None) -> dict:
     runs = {
         "restcn-2d": ["--model", "restcn", "--stream", "x2d", "--steps", str(s), *every(s)],
         "restcn-3d": ["--model", "restcn", "--stream", "x3d", "--steps", str(s), *every(s), *align],
-        "restcn-2d-long": ["--model", "restcn", "--stream", "x2d", "--steps", str(s + f), *every(s + f)],
         "hal-staged": ["--model", "hallucination", "--init_2d", str(root / "restcn-2d"), "--init_3d", str(root / "restcn-3d"),
                        "--steps", str(f), *every(f), *align],
+        "restcn-2d-long": ["--model", "restcn", "--stream", "x2d", "--steps", str(s + f), *every(s + f)],
         "hal-onestage": ["--model", "hallucination", "--steps", str(s + f), *every(s + f), *align],
     }
     rows = {}
     for name, flags in runs.items():
+        if name in skip:
+            continue
         print(f"== {name}", flush=True)
         r = train_cli.main([*flags, *common, "--workdir", str(root / name)])
         rows[name] = {"test_accuracy": r["test_accuracy"], "accuracies": r["accuracies"], "steps": r["steps"]}
-    print("== sweep", flush=True)
-    grid = args.grid or ["a=1,5,10", "p=1,2"]
-    sw = sweep_cli.main([*runs["hal-staged"], *common, *[x for g in grid for x in ("--grid", g)], "--workdir", str(root / "sweep")])
-    rows["sweep-best"] = {"test_accuracy": sw["best"]["test_accuracy"], "accuracies": sw["best"]["accuracies"],
-                          "steps": sw["steps"], "weights": sw["best"]["weights"]}
+    if "sweep" not in skip and "hal-staged" not in skip:
+        print("== sweep", flush=True)
+        grid = args.grid or ["a=1,5,10", "p=1,2"]
+        sw = sweep_cli.main([*runs["hal-staged"], *common, *[x for g in grid for x in ("--grid", g)], "--workdir", str(root / "sweep")])
+        rows["sweep-best"] = {"test_accuracy": sw["best"]["test_accuracy"], "accuracies": sw["best"]["accuracies"],
+                              "steps": sw["steps"], "weights": sw["best"]["weights"]}
     table = _markdown(rows, s, f)
     study = {"steps": s, "finetune": f, "batch_size": args.batch_size, "data": args.data, "train_split": args.train_split,
-             "test_split": args.test_split, "rows": rows}
+             "test_split": args.test_split, "seed": args.seed, "align_3d": args.align_3d, "skipped": sorted(skip), "rows": rows}
     (root / "study.json").write_text(json.dumps(study, indent=1))
     (root / "study.md").write_text(table)
     print(table, end="")

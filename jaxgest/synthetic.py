@@ -38,7 +38,7 @@ CLASSES = (
     "HoldOver", "Land", "LiftOff", "MoveDownward", "MoveForward",
     "MoveLeft", "MoveRight", "MoveUpward", "ReleaseSlingLoad",
 )  # fmt: skip
-GENERATOR_VERSION = 2  # bump whenever the output of make_sample changes (v1: development builds)
+GENERATOR_VERSION = 3  # bump whenever the output of make_sample changes (v1: development builds; v3: palms-only Up/Down)
 DATASET_NAME = "synthetic-marshalling"
 
 FPS = 30.0
@@ -329,16 +329,21 @@ def _gesture_arms(
             put(s, -50.0, 105.0 + front, -36.0, 153.0, (0.0, 0.3, -1.0), 0.0, 0.25)
         lean += 4.0
     elif name in ("MoveUpward", "MoveDownward"):  # arms sideways, palms up / down, beckoning up / down
-        # the same up-and-down movement around horizontal, but the stroke (fast) goes up in
-        # MoveUpward and down in MoveDownward: one is the other played backwards, so the two
-        # have the same average pose and only the motion and the palms tell them apart
+        # v3: the signals differ in the palms (FM 21-60: "palms up" / "palms down"). With the arms
+        # sideways the palm shows as the thumb behind / in front of the hand, a depth cue: a camera
+        # facing the performer sees it hardly at all in 2D. The up-and-down movement is the same
+        # in both; its asymmetry (which stroke is the quick one) is the take's own habit and only
+        # weakly follows the signal (v2 tied it to the class, a cue every view shows in 2D).
         sign = 1.0 if name == "MoveUpward" else -1.0
+        stroke = float(np.clip(0.5 - 0.05 * sign + rng.normal(0.0, 0.12), 0.25, 0.75))
         for s in (_R, _L):
             ph = tl.phase_T2[:, s]
-            e1 = 60.0 * amp * (_saw(sign * ph) - 0.5)
-            e2 = 60.0 * amp * (_saw(sign * (ph - 0.5)) - 0.5) + 3.0 * sign  # the forearm trails the stroke
-            flex = 25.0 * (_saw(sign * (ph - 0.8)) - 0.5)
-            put(s, e1, 8.0, e2, 8.0, (0.0, sign, 0.0), flex, 0.15)
+            e1 = 60.0 * amp * (_saw(ph, stroke) - 0.5)
+            e2 = 60.0 * amp * (_saw(ph - 0.5, stroke) - 0.5)  # the forearm trails the stroke
+            # the relaxed hand trails the arm the same way in the world whichever way the palm faces
+            # (flexion bends towards the palm, so its sign follows the palm)
+            bend = 15.0 * (_saw(ph - 0.8, stroke) - 0.5)
+            put(s, e1, 3.0, e2, 3.0, (0.0, sign, 0.0), sign * bend, 0.05)  # flat open hands
     elif name == "MoveForward":  # arms a little forward-aside, palms back, forearms beckon up and back
         for s in (_R, _L):
             w = _beat(tl.phase_T2[:, s])

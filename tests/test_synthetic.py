@@ -194,19 +194,26 @@ def test_move_left_and_right_are_mirror_images():
             assert (side * m[:, 0]).min() < -0.5  # ... from its own side
 
 
-def test_upward_and_downward_strokes_go_opposite_ways():
-    """Same range of motion, but the fast stroke goes up in MoveUpward and down in MoveDownward."""
+def test_upward_and_downward_differ_in_the_palms_not_the_movement():
+    """v3: the same up-and-down movement; which stroke is the quick one is the take's habit, weakly tied to the signal."""
     J = synthetic._J
-    skew = {}
+    skew, height = {}, {}
     for name in ("MoveUpward", "MoveDownward"):
-        vals = []
-        for subject in range(3):
+        vals, ys = [], []
+        for subject in range(40):
             c = _clean(synthetic.CLASSES.index(name), subject)
-            act = _active(c, "WristRight")
+            out = c.ntu_body[:, J["WristRight"], 0] - c.ntu_body[:, J["ShoulderRight"], 0]
+            act = out > 0.25  # the arm is out sideways: the signal, not the rest pose
+            assert act.sum() > 20
             v = np.diff(c.ntu_body[:, J["WristRight"], 1])[act[1:]]
-            vals.append(v.max() + v.min())  # > 0: faster upwards than downwards
-        skew[name] = np.mean(vals)
-    assert skew["MoveUpward"] > 0 > skew["MoveDownward"]
+            vals.append((v.max() + v.min()) / (v.max() - v.min()))  # > 0: the quick stroke goes up
+            ys.append(np.median(c.ntu_body[act, J["WristRight"], 1] - c.ntu_body[act, J["ShoulderRight"], 1]))
+        skew[name], height[name] = np.array(vals), np.array(ys)
+    for v in skew.values():  # both habits occur in both signals: the asymmetry is no class label
+        assert (v > 0).mean() > 0.15 and (v < 0).mean() > 0.15
+    assert skew["MoveUpward"].mean() > skew["MoveDownward"].mean()  # ... only a weak bias
+    # the same average arm height: no static cue but the palms
+    assert abs(height["MoveUpward"].mean() - height["MoveDownward"].mean()) < 0.03
 
 
 # --------------------------------------------------------------------------- dataset, splits

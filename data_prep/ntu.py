@@ -22,11 +22,11 @@ Exit status: 0 when the run completed (rejected samples are reported, not fatal)
 a bad argument or a missing or empty ``--src``; 1 when ``--out`` is not writable or
 holds a conversion of another source or other arguments.
 
-Parsing is exact and fast: the whole file is tokenised and converted with vectorised
-numpy (SWAR digit arithmetic), values equal ``np.float32(float(token))`` bit for bit,
-body IDs stay strings. Anything the fast path does not recognise is re-read by a strict
-line-by-line parser, which either returns the same result or raises
-``SkeletonFormatError`` naming the file, frame, line and what is wrong.
+Parsing is exact and fast: a numba-compiled scanner (``data_prep.ntu_scan``) walks the
+file's bytes once, values equal ``np.float32(float(token))`` bit for bit, body IDs stay
+strings. Anything the scanner does not vouch for is re-read by a strict line-by-line
+parser, which either returns the same result or raises ``SkeletonFormatError`` naming the
+file, frame, line and what is wrong.
 """
 
 from __future__ import annotations
@@ -38,6 +38,7 @@ import hashlib
 import os
 import re
 import sys
+import warnings
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -207,27 +208,64 @@ def read_skeleton(path: str | os.PathLike) -> Skeleton:
     """Read one NTU RGB+D ``.skeleton`` file (CRLF or LF); raises ``SkeletonFormatError`` if malformed."""
     with open(path, "rb") as f:
         size = os.fstat(f.fileno()).st_size
-        buf = bytearray(b" ") * (size + 2 * _PAD)  # read straight into the padded buffer: no copy
-        got = f.readinto(memoryview(buf)[_PAD : _PAD + size])
+        buf = np.empty(size + _PAD, np.uint8)  # read straight into the padded buffer: no copy
+        got = f.readinto(buf[:size])
     if got != size:
         raise OSError(f"{path}: short read ({got} of {size} bytes)")
-    return _parse(buf, str(path))
+    buf[size:] = 32
+    return _parse(buf, size, str(path))
 
 
 def parse_skeleton(data: bytes, source: str = "<bytes>") -> Skeleton:
     """Parse the bytes of a ``.skeleton`` file; ``source`` names it in error messages."""
-    return _parse(bytearray(b" " * _PAD) + data + b" " * _PAD, source)
+    buf = np.full(len(data) + _PAD, 32, np.uint8)
+    buf[: len(data)] = np.frombuffer(data, np.uint8)
+    return _parse(buf, len(data), source)
 
 
-def _parse(buf: bytearray, source: str) -> Skeleton:
-    """Fast path first; the strict line parser decides whatever the fast path does not vouch for."""
-    fast = _parse_fast(buf, source) if sys.byteorder == "little" else None
-    return fast if fast is not None else _parse_lines(bytes(buf[_PAD:-_PAD]), source)
+_PAD = 16  # spaces after the file's bytes (the compiled scanner's word loads read past the last token)
+
+
+@functools.cache
+def _scanner() -> Any:
+    """The compiled scanner (data_prep.ntu_scan), or None without numba: then the strict parser reads every file."""
+    try:
+        from data_prep import ntu_scan
+    except ImportError:
+        warnings.warn("numba is not installed: NTU files are read by the strict line parser (about 5x slower)",
+                      RuntimeWarning, stacklevel=3)
+        return None
+    assert ntu_scan.PAD == _PAD
+    return ntu_scan.scan_skeleton
+
+
+def _parse(buf: np.ndarray, size: int, source: str) -> Skeleton:
+    """Compiled scanner first; the strict line parser decides whatever the scanner does not vouch for."""
+    fast = _parse_fast(buf, size, source)
+    return fast if fast is not None else _parse_lines(buf[:size].tobytes(), source)
+
+
+def _parse_fast(buf: np.ndarray, size: int, source: str) -> Skeleton | None:
+    """The compiled scanner over ``buf`` (``size`` bytes of file, then _PAD spaces); None if it declines."""
+    scan = _scanner()
+    if scan is None:
+        return None
+    words = np.ndarray((len(buf) - 7,), dtype="<u8", buffer=buf, strides=(1,))  # unaligned words: a view
+    status, num_frames, full_TMJF, present_TM, id_span_M2, odd_K3 = scan(buf, words, size)
+    if status:
+        return None
+    body_ids = [buf[i:j].tobytes().decode("ascii") for i, j in id_span_M2.tolist()]
+    if len(odd_K3):  # valid numbers outside the scanner's exact range: float() them
+        flat = full_TMJF.reshape(-1)
+        with np.errstate(over="ignore"):  # beyond float32: inf, reported by _skeleton
+            for k, i, j in odd_K3.tolist():
+                flat[k] = np.float32(float(buf[i:j].tobytes()))
+    # the scanner checked trackingState; plain decimals of its range are finite in float32
+    return _skeleton(source, body_ids, full_TMJF, present_TM, check=bool(len(odd_K3)))
 
 
 def _assemble(
-    source: str, num_frames: int, occ_frame: list[int], occ_id: list[str], values_O25F: np.ndarray,
-    *, check_finite: bool = True,
+    source: str, num_frames: int, occ_frame: list[int], occ_id: list[str], values_O25F: np.ndarray
 ) -> Skeleton:
     """Scatter per-occurrence joint blocks (O, 25, 12) into per-body (T, M, ...) arrays."""
     slot_of: dict[str, int] = {}
@@ -240,15 +278,23 @@ def _assemble(
         t_O, m_O = np.asarray(occ_frame), np.asarray(occ_slot)
         full_TMJF[t_O, m_O] = values_O25F
         present_TM[t_O, m_O] = True
-    if check_finite and not np.isfinite(full_TMJF).all():
+    return _skeleton(source, body_ids, full_TMJF, present_TM)
+
+
+def _skeleton(
+    source: str, body_ids: list[str], full_TMJF: np.ndarray, present_TM: np.ndarray, *, check: bool = True
+) -> Skeleton:
+    """The Skeleton of (T, M, 25, 12) values; ``check``: raise on non-finite values or a bad trackingState."""
+    num_frames = full_TMJF.shape[0]
+    trk = full_TMJF[..., 11]
+    if check and not np.isfinite(full_TMJF).all():
         t, m, j, k = (int(i) for i in np.argwhere(~np.isfinite(full_TMJF))[0])
         raise SkeletonFormatError(
             source, f"body {body_ids[m]} joint {j + 1} field {k + 1} ({_FIELDS[k]}) is beyond the float32 range",
             frame=f"{t + 1}/{num_frames}",
         )
-    trk = full_TMJF[..., 11]
-    bad = (trk != 0) & (trk != 1) & (trk != 2)
-    if bad.any():
+    bad = ((trk != 0) & (trk != 1) & (trk != 2)) if check else None
+    if bad is not None and bad.any():
         t, m, j = (int(i) for i in np.argwhere(bad)[0])
         raise SkeletonFormatError(
             source, f"body {body_ids[m]} joint {j + 1}: trackingState {float(trk[t, m, j]):g} is not 0, 1 or 2",
@@ -359,196 +405,6 @@ def _parse_lines(data: bytes, source: str) -> Skeleton:
     with np.errstate(over="ignore"):  # beyond float32: inf, reported by _assemble
         values_O25F = np.asarray(blocks, np.float64).astype(np.float32).reshape(-1, NUM_JOINTS, len(_FIELDS))
     return _assemble(source, num_frames, occ_frame, occ_id, values_O25F)
-
-
-# ---- fast path: whole-file vectorised tokenising and decimal conversion
-#
-# Each token is read from the 16-byte window that ends at its last byte, as two
-# little-endian uint64 words; bytes before the token are masked to ASCII '0'. Digits are
-# combined 8 at a time with SWAR multiplies (as in simdjson), the dot's column gives the
-# number of decimals, and the mantissa (<= 15 digits, < 2**53, exact in float64) is divided
-# once by a power of ten: the correctly rounded float64 of the text, then cast to float32,
-# i.e. bit for bit np.float32(float(token)).
-
-_PAD = 16
-_U64 = np.uint64
-_C = {k: _U64(v) for k, v in {
-    "30": 0x3030303030303030, "0f": 0x0F0F0F0F0F0F0F0F, "10": 0x1010101010101010, "ff00": 0x00FF00FF00FF00FF,
-    "ffff": 0x0000FFFF0000FFFF, "m1": 10 * 256 + 1, "m2": 100 * 65536 + 1, "m3": 10000 * 2**32 + 1,
-}.items()}
-# q1 = decimals + 1 for a dot in byte k: word 0 -> 16 - k, word 1 -> 8 - k (read as the top nibble of dot * CQ)
-_CQ = np.array([[0x100F0E0D0C0B0A09], [0x0807060504030201]], dtype=_U64)
-
-
-def _tables() -> dict[str, np.ndarray]:
-    """Lookup tables of the fast path: window masks by token length, powers of ten by q1 = decimals + 1."""
-    keep = np.zeros((17, 16), np.uint8)
-    for n in range(17):
-        keep[n, 16 - n :] = 0xFF  # the last n bytes of the window are the token
-    words = keep.view("<u8").astype(_U64)  # (17, 2): word 0 = bytes 0-7, word 1 = bytes 8-15
-    q1 = np.arange(17)
-    p0 = np.where(q1 > 0, 10.0 ** np.maximum(q1 - 1, 0), 1.0)  # 10**decimals
-    p1 = np.where(q1 > 0, 10.0**q1, 1.0)  # 10**(decimals + 1), the dot counted as a digit
-    dotw = np.where(q1 > 0, 14.0 * p0, 0.0)  # what the dot byte (0x2e & 0x0f = 14) added
-    return {"keep0": words[:, 0].copy(), "keep1": words[:, 1].copy(), "p0": p0, "p1": p1, "dotw": dotw}
-
-
-_T = _tables()
-
-
-def _decimal_tokens(
-    buf: bytearray, b: np.ndarray, starts: np.ndarray, ends: np.ndarray
-) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """(value_N float32, q1_N, ndl_N, neg_N, Lp_N) for tokens of the form ``-?digits[.digits]``.
-
-    ``q1`` is decimals + 1 (0 without a dot) read from the first non-digit byte; ``ndl``
-    counts the non-digit bytes after the sign (every non-digit of the alphabet has bit 4
-    clear). Values are exact where Lp <= 15 and the token is all digits or has one non-digit
-    which is the dot; the caller checks that.
-    """
-    n = len(starts)
-    neg = b[starts] == 45
-    Lp = ends - starts
-    Lp -= neg  # the sign is masked away like the bytes before the token
-    win = np.ndarray((len(buf) - 15,), dtype="V16", buffer=buf, strides=(1,))[ends - 16]
-    W = np.ascontiguousarray(np.frombuffer(win, dtype=_U64).reshape(n, 2).T)  # (2, n)
-    Lc = np.minimum(Lp, 16)
-    W ^= _C["30"]  # bytes before the token -> '0': W = '0' ^ ((W ^ '0') & keep)
-    W[0] &= _T["keep0"][Lc]  # (1-D lookups: much cheaper than a take along axis 1)
-    W[1] &= _T["keep1"][Lc]
-    W ^= _C["30"]
-    dl = W & _C["10"]  # digits and the '0' fill have bit 4 set; '.', '-', '+', 'e', 'E' have not
-    dl ^= _C["10"]
-    ndl = np.bitwise_count(dl)
-    ndl = ndl[0] + ndl[1]
-    dl *= _CQ
-    dl >>= _U64(60)
-    q1 = dl[0]
-    q1 += dl[1]
-    q1 &= _U64(15)
-    q1 = q1.view(np.intp)
-    W &= _C["0f"]
-    W *= _C["m1"]
-    W >>= _U64(8)
-    W &= _C["ff00"]
-    W *= _C["m2"]
-    W >>= _U64(16)
-    W &= _C["ffff"]
-    W *= _C["m3"]
-    W >>= _U64(32)
-    W[0] *= _U64(10**8)
-    W[0] += W[1]  # all 16 columns as one integer (< 10**15 for Lp <= 15), the dot as a digit 14
-    S = W[0].view(np.int64).astype(np.float64)  # (the signed cast is the fast one; S < 2**63)
-    S -= _T["dotw"].take(q1)  # (take: cheaper than [] for a small table)
-    p0 = _T["p0"].take(q1)
-    p1 = _T["p1"].take(q1)
-    hi = S / p1
-    np.floor(hi, out=hi)  # exact: S / p1 has a fraction < 0.1
-    p1 *= hi
-    S -= p1  # the digits after the dot
-    hi *= p0
-    hi += S  # the mantissa without the dot: an integer < 2**53, exact
-    hi /= p0  # the one rounding: the correctly rounded float64 of the text
-    value = hi.astype(np.float32)
-    value.view(np.uint32)[...] |= np.multiply(neg, np.uint32(1 << 31), dtype=np.uint32)  # sign bit; "-0" is -0.0
-    return value, q1, ndl, neg, Lp
-
-
-def _is_alphabet(b: np.ndarray, nonspace: np.ndarray) -> bool:
-    """Every token byte is a digit or one of ``+,-./eE`` (the bytes between tokens are checked apart)."""
-    plain = (b - np.uint8(0x2B)) <= 14  # + , - . / and the digits (all > 32)
-    if np.count_nonzero(plain) == np.count_nonzero(nonspace):
-        return True  # the usual file: no exponent anywhere
-    plain |= (b | np.uint8(0x20)) == 0x65
-    plain |= ~nonspace
-    return bool(plain.all())
-
-
-def _parse_fast(buf: bytearray, source: str) -> Skeleton | None:
-    """Vectorised parse of a buffer padded with _PAD spaces each side; None if not plainly well-formed."""
-    b = np.frombuffer(buf, np.uint8)
-    nonspace = b > 32
-    if len(b) <= 2 * _PAD or not _is_alphabet(b, nonspace):
-        return None
-    edges = np.flatnonzero(nonspace[1:] != nonspace[:-1])  # token starts and ends, alternating
-    edges += 1
-    if len(edges) == 0 or len(edges) % 2:
-        return None
-    edges = edges.reshape(-1, 2).T.copy()  # contiguous starts and ends
-    starts, ends = edges[0], edges[1]
-    # between tokens exactly one ' ', '\n' or '\r\n', and only CR/LF/space before and after them;
-    # a token followed by a line break ends a row
-    sep, nxt = b[ends], b[ends + 1]
-    gap = starts[1:] - ends[:-1]
-    single = (gap == 1) & ((sep[:-1] == 32) | (sep[:-1] == 10))
-    single |= (gap == 2) & (sep[:-1] == 13) & (nxt[:-1] == 10)
-    if not single.all() or buf[_PAD : starts[0]].strip(b" \r\n") or buf[ends[-1] : -_PAD].strip(b" \r\n"):
-        return None
-    line_end = sep != 32
-    line_end[-1] = True
-    last = np.flatnonzero(line_end)  # the last token of each line
-    cnt = np.empty_like(last)  # tokens per line
-    cnt[0] = last[0] + 1
-    np.subtract(last[1:], last[:-1], out=cnt[1:])
-    first = last - cnt + 1  # the first token of each line
-    nlines = len(cnt)
-
-    value, q1, ndl, neg, Lp = _decimal_tokens(buf, b, starts, ends)
-    # Every alphabet byte other than a digit has bit 4 clear, so ndl == 0 is all digits and
-    # ndl == 1 is a plain decimal iff that byte is the dot; the rest (exponents, '+', long
-    # digit strings, stray signs) is converted one by one below or left to the strict parser.
-    odd = (ndl > 1) | (Lp > 15) | (Lp <= ndl)
-    odd |= (ndl == 1) & (b[ends - q1] != 46)
-
-    def integers(i: np.ndarray | int) -> bool:  # plain non-negative integer tokens (exact in value)
-        return bool(np.all(~odd[i] & (ndl[i] == 0) & ~neg[i]))
-
-    # The structure: header; per frame a body count; per body info (10), joint count, 25 rows of
-    # 12. Guess the body count lines (one-token lines other than the header and the joint count
-    # lines), then require the file to be exactly what those counts describe.
-    if cnt[0] != 1 or not integers(0):
-        return None
-    num_frames = int(value[0])
-    one = cnt == 1
-    one[0] = False
-    one[1:] &= cnt[:-1] != _INFO_FIELDS
-    count_lines = np.flatnonzero(one)
-    if len(count_lines) != num_frames or not integers(first[count_lines]):
-        return None
-    per_frame = value[first[count_lines]].astype(np.intp)  # bodies in each frame
-    frame_end = np.cumsum(1 + (2 + NUM_JOINTS) * per_frame) + 1  # the line after each frame
-    if (frame_end[-1] if num_frames else 1) != nlines or not np.array_equal(count_lines[1:], frame_end[:-1]):
-        return None
-    occ_frame = np.repeat(np.arange(num_frames), per_frame)  # per body occurrence
-    nth = np.arange(len(occ_frame)) - np.repeat(np.cumsum(per_frame) - per_frame, per_frame)
-    info_lines = count_lines[occ_frame] + 1 + (2 + NUM_JOINTS) * nth
-    expect = np.full(nlines, len(_FIELDS))
-    expect[0] = 1
-    expect[count_lines] = 1
-    expect[info_lines] = _INFO_FIELDS
-    expect[info_lines + 1] = 1
-    if not np.array_equal(cnt, expect):
-        return None
-    ids = first[info_lines]
-    jc = ids + _INFO_FIELDS
-    if not (integers(jc) and (value[jc] == NUM_JOINTS).all()):
-        return None
-    occ_id = [buf[i:j].decode("ascii") for i, j in zip(starts[ids].tolist(), ends[ids].tolist())]
-    frames = occ_frame.tolist()
-    if not all(s.isdigit() for s in occ_id) or len(set(zip(frames, occ_id))) != len(occ_id):
-        return None
-    odd[ids] = False  # body IDs stay strings
-    odd_i = np.flatnonzero(odd).tolist()
-    for i in odd_i:
-        v = _number(bytes(buf[starts[i] : ends[i]]))
-        if v is None:
-            return None
-        with np.errstate(over="ignore"):  # beyond float32: inf, reported by _assemble
-            value[i] = np.float32(v)
-    idx = (ids[:, None] + np.arange(_INFO_FIELDS + 1, _INFO_FIELDS + 1 + NUM_JOINTS * len(_FIELDS))).ravel()
-    values_OJF = value[idx].reshape(-1, NUM_JOINTS, len(_FIELDS))
-    # a plain decimal of <= 15 characters is always finite in float32: only odd tokens can overflow
-    return _assemble(source, num_frames, frames, occ_id, values_OJF, check_finite=bool(odd_i))
 
 
 # --------------------------------------------------------------------------- sample assembly

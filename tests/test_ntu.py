@@ -18,6 +18,7 @@ NTU = DATA / "ntu"
 ONE = NTU / "S001C001P001R001A011.skeleton"  # 82 frames, 1 body
 TWO = NTU / "S001C003P008R002A058.skeleton"  # 70 frames, 2 bodies
 FIELDS = 12
+NUM_JOINTS = 25
 
 
 def reference_read(text: str) -> tuple[int, list[tuple[int, str, list[str]]]]:
@@ -60,6 +61,15 @@ def assert_same(a: ntu.Skeleton, b: ntu.Skeleton) -> None:
         x, y = getattr(a, k), getattr(b, k)
         assert x.dtype == y.dtype and x.shape == y.shape, k
         assert np.array_equal(x.view(np.uint8), y.view(np.uint8)), k  # bit for bit (signed zeros too)
+
+
+def fast(raw: bytes, source: str = "t") -> ntu.Skeleton | None:
+    """The compiled scanner's result (None: it leaves the file to the strict parser)."""
+    if ntu._scanner() is None:
+        pytest.skip("numba is not installed")
+    buf = np.full(len(raw) + ntu._PAD, 32, np.uint8)
+    buf[: len(raw)] = np.frombuffer(raw, np.uint8)
+    return ntu._parse_fast(buf, len(raw), source)
 
 
 def stacked(s: ntu.Skeleton) -> np.ndarray:
@@ -122,9 +132,9 @@ def test_every_value_is_the_decimal_text_as_float32(path):
 def test_fast_path_handles_the_real_files_and_agrees_with_the_strict_parser():
     for path in (ONE, TWO):
         raw = path.read_bytes()
-        fast = ntu._parse_fast(bytearray(b" " * ntu._PAD) + raw + b" " * ntu._PAD, str(path))
-        assert fast is not None  # the real files take the vectorised path
-        assert_same(fast, ntu._parse_lines(raw, str(path)))
+        got = fast(raw, str(path))
+        assert got is not None  # the real files take the compiled path
+        assert_same(got, ntu._parse_lines(raw, str(path)))
 
 
 def test_crlf_lf_mixed_and_no_final_newline_read_the_same():
@@ -165,12 +175,12 @@ def test_fast_path_is_exact_on_unusual_numbers():
             lines[i] = " ".join(toks)
     text = "\r\n".join(lines)
     raw = text.encode()
-    fast = ntu._parse_fast(bytearray(b" " * ntu._PAD) + raw + b" " * ntu._PAD, "t")
-    assert fast is not None
+    got = fast(raw)
+    assert got is not None
     strict = ntu._parse_lines(raw, "t")
-    assert_same(fast, strict)
+    assert_same(got, strict)
     _, occ = reference_read(text)
-    got = stacked(fast)
+    got = stacked(got)
     for t, _, toks in occ:
         want = np.array([np.float32(float(tok)) for tok in toks], np.float32).reshape(25, FIELDS)
         assert np.array_equal(got[t, 0].view(np.uint32), want.view(np.uint32))
@@ -189,15 +199,84 @@ def test_random_edits_never_give_the_fast_path_a_different_answer():
             strict = ntu._parse_lines(raw, "t")
         except ntu.SkeletonFormatError as e:
             try:
-                fast = ntu._parse_fast(bytearray(b" " * ntu._PAD) + raw + b" " * ntu._PAD, "t")
+                got = fast(raw)
             except ntu.SkeletonFormatError as e2:
                 assert str(e2) == str(e)  # e.g. a value beyond float32: both report it alike
                 continue
-            assert fast is None, "the fast path accepted a file the strict parser rejects"
+            assert got is None, "the fast path accepted a file the strict parser rejects"
             continue
-        fast = ntu._parse_fast(bytearray(b" " * ntu._PAD) + raw + b" " * ntu._PAD, "t")
-        if fast is not None:
-            assert_same(fast, strict)
+        got = fast(raw)
+        if got is not None:
+            assert_same(got, strict)
+
+
+def _random_number(rng: random.Random) -> str:
+    """A decimal in one of the spellings a writer might use (Kinect's C# ToString, printf, repr, ...)."""
+    x = rng.choice([-1, 1]) * rng.random() * 10.0 ** rng.randint(-9, 5)
+    kind = rng.randrange(12)
+    if kind == 0:
+        return rng.choice(["0", "-0", "-0.0", "0.0", "2", "-1", "5.", ".5", "-.25", "+1.5", "007", "1e3"])
+    if kind == 1:
+        return str(rng.randint(-2000, 2000))  # integers without a dot
+    if kind == 2:
+        return f"{x:E}" if rng.random() < 0.5 else f"{x:.{rng.randint(0, 8)}e}"
+    if kind == 3:
+        return repr(x)  # up to 17 significant digits: some left to float()
+    if kind == 4:
+        return f"{x:.{rng.randint(9, 16)}f}"  # many decimals
+    return f"{x:.{rng.randint(0, 8)}f}" if kind < 8 else f"{x:.7g}"  # the usual NTU spellings
+
+
+def _random_file(rng: random.Random) -> bytes:
+    """A valid .skeleton text: random frame / body counts and IDs, CRLF or LF, odd spacing now and then."""
+    newline = rng.choice(["\r\n", "\n"])
+    ids = [str(rng.randrange(10**15, 10**18)) for _ in range(4)]
+    num_frames = rng.randint(0, 5)
+    lines = [str(num_frames)]
+    for _ in range(num_frames):
+        bodies = rng.sample(ids, rng.randint(0, 3))
+        lines.append(str(len(bodies)))
+        for bid in bodies:
+            lines.append(" ".join([bid] + [_random_number(rng) for _ in range(8)] + [str(rng.randint(0, 2))]))
+            lines.append("25")
+            for _ in range(NUM_JOINTS):
+                toks = [_random_number(rng) for _ in range(FIELDS - 1)] + [rng.choice(["0", "1", "2", "2.0", "-0"])]
+                lines.append(" ".join(toks))
+    if rng.random() < 0.3:  # spacing the strict parser accepts too: tabs, double spaces, blank lines
+        i = rng.randrange(len(lines))
+        lines[i] = rng.choice(["  ", "\t", " \x0b"]).join(lines[i].split(" ")) + rng.choice(["", " ", "\t"])
+        lines.insert(rng.randrange(len(lines) + 1), rng.choice(["", "  ", "\t"]))
+    return (newline.join(lines) + (newline if rng.random() < 0.8 else "")).encode()
+
+
+def test_compiled_scanner_equals_the_strict_parser_on_random_files():
+    rng = random.Random(3)
+    for i in range(60):
+        raw = _random_file(rng)
+        got = fast(raw)
+        assert got is not None, (i, raw[:200])  # every file here is valid: the scanner takes them all
+        assert_same(got, ntu._parse_lines(raw, "t"))
+    # and on the real files with every token re-spelled at random (same values, other text)
+    lines = head(TWO, 4, "\n").split("\n")
+    for _ in range(3):
+        out = []
+        for ln in lines:
+            toks = ln.split()
+            if len(toks) == FIELDS:
+                toks = [rng.choice([t, repr(float(t)), f"{float(t):E}", f"{float(t):.12f}"]) for t in toks[:-1]] + toks[-1:]
+            out.append(" ".join(toks))
+        raw = "\r\n".join(out).encode()
+        assert_same(fast(raw), ntu._parse_lines(raw, "t"))
+
+
+def test_signed_zeros_and_integers_keep_their_bits():
+    lines = _lines(ONE, 1)
+    toks = lines[4].split()
+    toks[:6] = ["-0", "-0.0", "0", "12", "-7", "+0.5"]
+    lines[4] = " ".join(toks)
+    s = fast("\r\n".join(lines).encode())
+    want = np.array([-0.0, -0.0, 0.0, 12.0, -7.0, 0.5], np.float32)
+    assert np.array_equal(stacked(s)[0, 0, 0, :6].view(np.uint32), want.view(np.uint32))
 
 
 # --------------------------------------------------------------------------- malformed files
@@ -238,7 +317,7 @@ def test_malformed_counts_that_keep_the_token_total():
     lines[2] = " ".join(info[:9])  # the info line loses its last field to the joint count line:
     lines[3] = f"{info[9]} 25"  # the same tokens in the same order, only the line break moved
     raw = "\r\n".join(lines).encode()
-    assert ntu._parse_fast(bytearray(b" " * ntu._PAD) + raw + b" " * ntu._PAD, "t") is None
+    assert fast(raw) is None
     e = _error("\r\n".join(lines))
     assert e.line == 3 and "info line has 9 fields, expected 10" in str(e)
     lines = _lines()

@@ -9,7 +9,9 @@ Each run prints its JSON line (benchmarks.train_step, ../shared/bench/torch_refe
 the best samples/s of each implementation over the repeats, ``ratio`` = JAX / the faster torch
 variant, the DESIGN.md section 5 target and whether it is met. The peer needs torch in the
 interpreter given by --torch_python (``pip install torch==2.13.0``); without it the torch
-runs record an error and ``ratio`` is null. See benchmarks/README.md.
+runs record an error and ``ratio`` is null. Every run inherits this process's environment, so
+the huge-page setting of ``jaxgest.cpu.ensure_hugepages`` applies to JAX and torch alike
+(``JAXGEST_CPU_DEFAULTS=0`` runs both without it). See benchmarks/README.md.
 """
 
 from __future__ import annotations
@@ -22,6 +24,8 @@ import sys
 from pathlib import Path
 
 from tqdm import tqdm
+
+from jaxgest import cpu
 
 REPO = Path(__file__).resolve().parents[1]
 TORCH_SCRIPT = REPO.parent / "shared" / "bench" / "torch_reference.py"
@@ -97,6 +101,7 @@ def summarize(records: list[dict], model: str, batch: int) -> dict:
         "jax_cores": jax_best.get("cores") if jax_best else None,
         "torch_threads": torch_best.get("threads") if torch_best else None,
         "loadavg_1m": [r.get("loadavg_1m") for r in records],
+        "glibc_tunables": os.environ.get("GLIBC_TUNABLES", ""),  # every run inherits it, torch's too
         "errors": {r["impl"]: r["error"] for r in records if "error" in r} or None,
     }
     frac, target = out["fraction_of_matmul"], out["target_fraction_of_matmul"]
@@ -152,4 +157,5 @@ def _emit(record: dict, out: Path | None) -> None:
 
 
 if __name__ == "__main__":
+    cpu.ensure_hugepages()  # restarts once, before anything runs (see jaxgest.cpu)
     main()

@@ -8,7 +8,8 @@ Fields: samples_per_s, step_ms, flops_per_sample (XLA cost analysis of the compi
 cpu_ms and minor_faults_per_step (process CPU time and page faults per
 step: robust to other jobs on a shared machine), achieved_flops_per_s, matmul_flops_per_s (this machine's FP32 matmul rate, measured in the
 same process) and their ratio, device; cores (CPUs this process may use), cpu_defaults and
-xla_flags (what jaxgest.cpu.configure applied; --no_cpu_defaults measures without it).
+xla_flags (what jaxgest.cpu.configure applied; --no_cpu_defaults measures without it), glibc_tunables
+(the huge-page restart of jaxgest.cpu.ensure_hugepages; JAXGEST_CPU_DEFAULTS=0 skips it).
 See benchmarks/README.md.
 """
 
@@ -151,6 +152,7 @@ def main(argv: list[str] | None = None) -> dict:
         "host_devices": args.host_devices,
         "cpu_defaults": setup["cpu_defaults"],
         "xla_flags": setup["xla_flags"],
+        "glibc_tunables": setup["glibc_tunables"],
     }
     if not args.no_matmul:
         peak = matmul_flops_per_s()
@@ -160,4 +162,5 @@ def main(argv: list[str] | None = None) -> dict:
 
 
 if __name__ == "__main__":
+    cpu.ensure_hugepages()  # restarts once, before anything runs (see jaxgest.cpu)
     main()

@@ -36,10 +36,12 @@ def test_scheduler_default_only_where_measured(monkeypatch):
 def test_switch_off(monkeypatch):
     monkeypatch.setenv(cpu.ENV_SWITCH, "0")
     monkeypatch.setenv("XLA_FLAGS", "--xla_cpu_enable_fast_math=false")
-    assert cpu.configure() == {"cpu_defaults": False, "xla_flags": "--xla_cpu_enable_fast_math=false"}
+    monkeypatch.setenv("GLIBC_TUNABLES", "glibc.malloc.hugetlb=0")
+    off = {"cpu_defaults": False, "xla_flags": "--xla_cpu_enable_fast_math=false", "glibc_tunables": "glibc.malloc.hugetlb=0"}
+    assert cpu.configure() == off
     assert os.environ["XLA_FLAGS"] == "--xla_cpu_enable_fast_math=false"
     monkeypatch.delenv(cpu.ENV_SWITCH)
-    assert cpu.configure(enable=False) == {"cpu_defaults": False, "xla_flags": "--xla_cpu_enable_fast_math=false"}
+    assert cpu.configure(enable=False) == off
     assert os.environ["XLA_FLAGS"] == "--xla_cpu_enable_fast_math=false"  # a benchmark's baseline: nothing applied
 
 
@@ -97,3 +99,35 @@ def test_defaults_keep_barriers_and_training_values():
     assert plain["barriers"] == 0
     np.testing.assert_allclose(fast["losses"], plain["losses"], rtol=1e-5)
     np.testing.assert_allclose(fast["kernel"], plain["kernel"], rtol=1e-5, atol=1e-7)
+
+
+def test_ensure_hugepages_restarts_once_with_the_tunable_and_respects_the_user(monkeypatch):
+    calls = []
+    monkeypatch.setattr(cpu.os, "execve", lambda exe, argv, env: calls.append((exe, argv, env)))
+    monkeypatch.setattr(cpu, "hugepages_available", lambda: True)
+    monkeypatch.delenv(cpu.ENV_SWITCH, raising=False)
+    monkeypatch.setenv("GLIBC_TUNABLES", "glibc.malloc.arena_max=2")
+    cpu.ensure_hugepages()
+    (exe, argv, env), = calls
+    assert exe == sys.executable and argv == sys.orig_argv
+    assert env["GLIBC_TUNABLES"] == "glibc.malloc.arena_max=2:glibc.malloc.hugetlb=1"  # the user's tunables kept
+    for user in ("glibc.malloc.hugetlb=0", "glibc.malloc.hugetlb=1:glibc.malloc.arena_max=2"):
+        monkeypatch.setenv("GLIBC_TUNABLES", user)  # named already (also what the restarted process sees): no restart
+        cpu.ensure_hugepages()
+    monkeypatch.delenv("GLIBC_TUNABLES")
+    monkeypatch.setenv(cpu.ENV_SWITCH, "0")
+    cpu.ensure_hugepages()
+    monkeypatch.delenv(cpu.ENV_SWITCH)
+    monkeypatch.setattr(cpu, "hugepages_available", lambda: False)
+    cpu.ensure_hugepages()
+    assert len(calls) == 1
+
+
+def test_ensure_hugepages_really_restarts_the_program():
+    code = "from jaxgest import cpu; print('start', flush=True); cpu.ensure_hugepages(); import os; print(os.environ.get('GLIBC_TUNABLES'))"
+    env = {k: v for k, v in os.environ.items() if k not in ("GLIBC_TUNABLES", cpu.ENV_SWITCH)}
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True).stdout.split()
+    if cpu.hugepages_available():
+        assert out == ["start", "start", cpu.HUGEPAGE_TUNABLE]  # ran twice: the restart, then no more
+    else:
+        assert out == ["start", "None"]

@@ -109,10 +109,7 @@ def main(argv: list[str] | None = None) -> dict:
                    help="data parallel over N forced host CPU devices (batch split over a Mesh, as TrainConfig.data_parallel); "
                         "1 = one device, the default. Recorded as host_devices")
     args = p.parse_args(argv)
-    if args.host_devices > 1:  # must precede backend start; the record's xla_flags shows it
-        force = f"--xla_force_host_platform_device_count={args.host_devices}"
-        os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {force}".strip()
-    setup = cpu.configure(enable=not args.no_cpu_defaults)
+    setup = cpu.configure(enable=not args.no_cpu_defaults, host_devices=args.host_devices)  # the record's xla_flags shows it
 
     task, streams, classes, cfg = BENCH_TASKS[args.model](args.batch, args.dtype)
     mesh = train.data_mesh() if args.host_devices > 1 else None

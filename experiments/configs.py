@@ -85,6 +85,9 @@ def add_flags(p: argparse.ArgumentParser) -> None:
     g.add_argument("--eval_every", type=int, default=200, metavar="N", help="evaluate + checkpoint every N steps (default %(default)s)")
     g.add_argument("--log_every", type=int, default=50, metavar="N", help="append to metrics.jsonl every N steps (default %(default)s)")
     g.add_argument("--data_parallel", action="store_true", help="shard each batch over all devices (jax.sharding Mesh)")
+    g.add_argument("--host_devices", type=int, default=1, metavar="N",
+                   help="on CPU: split the machine into N XLA devices and shard each batch over them (implies "
+                        "--data_parallel; one per core is fastest for the LSTM, see docs/ONLINE.md) (default %(default)s)")
     g.add_argument("--no_progress", action="store_true", help="no progress bar")
 
 
@@ -137,7 +140,7 @@ def build(args: argparse.Namespace) -> tuple[Task, DataConfig, TrainConfig]:
     print(f"T = {frames} frames ({why})", file=sys.stderr)  # also in WORKDIR/run.json as train_config.frames
     train_cfg = TrainConfig(
         steps=args.steps, batch_size=args.batch_size, frames=frames, seed=args.seed, eval_every=args.eval_every,
-        log_every=args.log_every, data_parallel=args.data_parallel, **overrides,
+        log_every=args.log_every, data_parallel=args.data_parallel or args.host_devices > 1, **overrides,
     )
     features = {s: _feature_size(manifest, s) for s in streams}
     task = MODEL_BUILDERS[args.model](args, len(manifest["classes"]), streams, features)

@@ -33,7 +33,7 @@ def main(argv: list[str] | None = None) -> dict:
                    help="how the K settings' convolutions run: unroll (K plain convs; default on CPU) or vmap (one grouped conv)")
     configs.add_flags(p)
     args = p.parse_args(argv)
-    cpu.configure()  # before JAX starts its backend: CPU speed settings that never change values
+    cpu.configure(host_devices=args.host_devices)  # before JAX starts its backend: CPU speed settings that never change values
     if bool(args.grid) == bool(args.setting):
         p.error("give either --grid (one or more) or --setting (one or more)")
     try:

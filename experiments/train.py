@@ -23,7 +23,7 @@ def main(argv: list[str] | None = None) -> dict:
     p.add_argument("--workdir", default=None, help="run directory (default runs/<model>-<stream>-<train split>-s<seed>)")
     configs.add_flags(p)
     args = p.parse_args(argv)
-    cpu.configure()  # before JAX starts its backend: CPU speed settings that never change values
+    cpu.configure(host_devices=args.host_devices)  # before JAX starts its backend: CPU speed settings that never change values
     t0 = time.perf_counter()
     task, data_cfg, train_cfg = configs.build(args)
     workdir = args.workdir or f"runs/{args.model}-{'+'.join(data_cfg.streams)}-{data_cfg.train_split}-s{args.seed}"

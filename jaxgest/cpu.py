@@ -121,20 +121,33 @@ def use_unrolled_threefry(enable: bool = True) -> bool:
         return False
 
 
-def configure(enable: bool = True) -> dict[str, object]:
-    """Apply the CPU defaults (see module docstring); returns what was applied, for benchmark records.
+HOST_DEVICES_FLAG = "--xla_force_host_platform_device_count"
 
-    ``enable=False`` (a benchmark's baseline) or ``JAXGEST_CPU_DEFAULTS=0`` applies nothing and says so.
-    """
-    if not enable or os.environ.get(ENV_SWITCH, "1") == "0":
-        return {"cpu_defaults": False, "xla_flags": os.environ.get("XLA_FLAGS", ""), "glibc_tunables": os.environ.get("GLIBC_TUNABLES", "")}
+
+def _set_xla_flags(flags: tuple[str, ...]) -> None:
     before = os.environ.get("XLA_FLAGS", "")
-    merged = merged_xla_flags(before, default_flags())
+    merged = merged_xla_flags(before, flags)
     if merged != before.strip():
         if backend_initialized():
-            warnings.warn("jaxgest.cpu.configure() ran after JAX started its backend; XLA_FLAGS defaults not applied")
+            warnings.warn(f"jaxgest.cpu.configure() ran after JAX started its backend; XLA_FLAGS {list(flags)} not applied")
         else:
             os.environ["XLA_FLAGS"] = merged
+
+
+def configure(enable: bool = True, host_devices: int = 1) -> dict[str, object]:
+    """Apply the CPU defaults (see module docstring); returns what was applied, for benchmark records.
+
+    ``host_devices > 1`` also splits the CPU into that many XLA devices (``HOST_DEVICES_FLAG``) for
+    data-parallel training over a Mesh, with or without the defaults; the user's XLA_FLAGS value wins.
+    ``enable=False`` (a benchmark's baseline) or ``JAXGEST_CPU_DEFAULTS=0`` applies no defaults and says so.
+    """
+    if host_devices < 1:
+        raise ValueError(f"host_devices must be >= 1, got {host_devices}")
+    if host_devices > 1:
+        _set_xla_flags((f"{HOST_DEVICES_FLAG}={host_devices}",))
+    if not enable or os.environ.get(ENV_SWITCH, "1") == "0":
+        return {"cpu_defaults": False, "xla_flags": os.environ.get("XLA_FLAGS", ""), "glibc_tunables": os.environ.get("GLIBC_TUNABLES", "")}
+    _set_xla_flags(default_flags())
     threefry = use_unrolled_threefry(True)
     return {
         "cpu_defaults": True,

@@ -43,6 +43,11 @@ def test_a_written_synthetic_set_gets_its_own_T(tmp_path, tiny_dataset, capsys):
         configs.build(_args("--data", str(tiny_dataset), "--frames", "0"))
 
 
+def test_host_devices_imply_data_parallel(tiny_dataset):
+    assert not configs.build(_args("--data", str(tiny_dataset)))[2].data_parallel
+    assert configs.build(_args("--data", str(tiny_dataset), "--host_devices", "2"))[2].data_parallel
+
+
 @pytest.mark.filterwarnings("ignore:jaxgest.cpu.configure")  # in-process CLI: JAX already started
 def test_train_cli_records_the_chosen_T(tmp_path, tiny_dataset, capsys):
     data = tmp_path / "hinted"

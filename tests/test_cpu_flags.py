@@ -8,6 +8,7 @@ import sys
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 from jaxgest import cpu
 
@@ -131,3 +132,15 @@ def test_ensure_hugepages_really_restarts_the_program():
         assert out == ["start", "start", cpu.HUGEPAGE_TUNABLE]  # ran twice: the restart, then no more
     else:
         assert out == ["start", "None"]
+
+
+def test_host_devices_flag_is_added_once_and_the_users_value_wins(monkeypatch):
+    monkeypatch.setattr(cpu, "backend_initialized", lambda: False)
+    monkeypatch.setenv("XLA_FLAGS", "--xla_cpu_enable_fast_math=false")
+    cpu.configure(enable=False, host_devices=4)
+    assert os.environ["XLA_FLAGS"] == "--xla_cpu_enable_fast_math=false --xla_force_host_platform_device_count=4"
+    monkeypatch.setenv("XLA_FLAGS", "--xla_force_host_platform_device_count=2")
+    cpu.configure(enable=False, host_devices=4)
+    assert os.environ["XLA_FLAGS"] == "--xla_force_host_platform_device_count=2"
+    with pytest.raises(ValueError, match="host_devices"):
+        cpu.configure(host_devices=0)

@@ -168,9 +168,10 @@ def main(argv: list[str] | None = None) -> None:
                 subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL)
                 shutil.rmtree(out)
             variants[f"jaxgest_cli_w{w}"] = cli
-        if args.workers:  # what a CLI run pays before its first file: interpreter start and imports
+        if args.workers:  # what a CLI run pays before its first file: interpreter start, imports, the
+            # compiled scanner loaded from numba's cache (parse one empty file)
             variants["cli_startup"] = lambda: subprocess.run(
-                [sys.executable, "-c", "import data_prep.ntu"], check=True)  # what the CLI imports (--no-progress)
+                [sys.executable, "-c", "import data_prep.ntu as n; n.parse_skeleton(b'0')"], check=True)
         times: dict[str, list[tuple[float, float]]] = {k: [] for k in variants}
         for _ in range(args.repeats):
             for k, fn in variants.items():

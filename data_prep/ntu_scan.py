@@ -168,6 +168,7 @@ _ZEROS = _U(0x3030303030303030)
 _HIGH = _U(0x8080808080808080)
 _GE30 = _U(0x5050505050505050)  # + (0x80 - 0x30): high bit iff byte >= '0'
 _GE3A = _U(0x4646464646464646)  # + (0x80 - 0x3A): high bit iff byte > '9'
+_GE21 = _U(0x5F5F5F5F5F5F5F5F)  # + (0x80 - 0x21): high bit iff byte > ' ' (not whitespace)
 _BYTE_INDEX = _U(0x0001020304050607)  # (1 << 8i) * this has i in its top byte
 _M8 = (_U(0x00FF00FF00FF00FF), _U(0x0000FFFF0000FFFF), _U(0x00000000FFFFFFFF))
 # k digits in the low k bytes -> moved to the top, '0' below: (w << SHIFT[k]) & KEEP[k] | FILL[k]
@@ -178,14 +179,23 @@ _P10I = np.array([10**k for k in range(9)], np.uint64)
 
 
 @_inline
+def _nondigit(w):  # noqa: ANN001, ANN202
+    """The high bit of each byte of w that is not 0-9."""
+    return _HIGH ^ ((w + _GE30) & _HIGH & ~((w + _GE3A) & _HIGH))
+
+
+@_inline
+def _first_high(x):  # noqa: ANN001, ANN202
+    """Byte index (0-7) of the first byte of x with its high bit set, 8 if none."""
+    low = x & (~x + _U(1))
+    i = np.int64(((low >> _U(7)) * _BYTE_INDEX) >> _U(56))
+    return np.int64(8) if x == 0 else i
+
+
+@_inline
 def _first_nondigit(w):  # noqa: ANN001, ANN202
     """Byte index (0-7) of the first non-digit of w, or 8 if all are digits."""
-    ge0 = (w + _GE30) & _HIGH
-    gt9 = (w + _GE3A) & _HIGH
-    nd = _HIGH ^ (ge0 & ~gt9)
-    low = nd & (~nd + _U(1))  # 0 if all are digits
-    i = np.int64(((low >> _U(7)) * _BYTE_INDEX) >> _U(56))
-    return np.int64(8) if nd == 0 else i
+    return _first_high(_nondigit(w))
 
 
 @_inline
@@ -281,20 +291,24 @@ def _walk(b, w8, n, vals, occ_t, occ_m, id_span, odd):  # noqa: ANN001, ANN202
             occ_m[O] = slot
             for j in range(NUM_JOINTS):
                 for k in range(NUM_FIELDS):
-                    # The usual token -?d{1,7}(.d{0,8})? from two unaligned word loads, without
-                    # data-dependent branches (a mispredicted token boundary costs more than the
-                    # parse); anything else goes through _number.
-                    neg = b[p] == 45
+                    # The usual token -?d{1,7}(.d{0,8})? from unaligned word loads, without
+                    # data-dependent branches. The next token's start depends only on the
+                    # first whitespace byte in the 16 bytes from p (a short dependency chain);
+                    # the digits are read beside it. Anything else goes through _number.
+                    w0 = w8[p]
+                    w1 = w8[p + 8]
+                    l0 = _first_high(_HIGH ^ ((w0 + _GE21) & _HIGH))  # first byte <= 0x20
+                    l1 = _first_high(_HIGH ^ ((w1 + _GE21) & _HIGH))
+                    end = p + (l0 if l0 < 8 else 8 + l1)  # p + 16: no whitespace in 16 bytes
+                    neg = (w0 & _U(0xFF)) == _U(45)
                     q = p + np.int64(neg)
-                    w0 = w8[q]
-                    i = _first_nondigit(w0)
+                    wi = w8[q]
+                    i = _first_high(_nondigit(wi))
                     dot = b[q + i] == 46
-                    w1 = w8[q + i + 1]
-                    f = _first_nondigit(w1)
-                    f = f if dot else np.int64(0)
-                    end = q + i + (f + 1 if dot else np.int64(0))
-                    mant = _digits8(w0, i) * _P10I[f] + _digits8(w1, f)
-                    if i == 8 or b[end] > 32 or i + f == 0 or end > n:
+                    wf = w8[q + i + 1]
+                    f = _first_high(_nondigit(wf)) if dot else np.int64(0)
+                    mant = _digits8(wi, i) * _P10I[f] + _digits8(wf, f)
+                    if q + i + (f + 1 if dot else np.int64(0)) != end or end - p == 16 or i == 8 or i + f == 0:
                         s = p
                         p, v, kind = _number(b, p, n)
                         if kind == 1:
@@ -311,7 +325,7 @@ def _walk(b, w8, n, vals, occ_t, occ_m, id_span, odd):  # noqa: ANN001, ANN202
                     else:
                         p = end
                         kind = 0
-                        v = float(mant) / _P10[f]
+                        v = float(np.int64(mant)) / _P10[f]
                         v = -v if neg else v
                     v32 = np.float32(v)
                     if k == NUM_FIELDS - 1 and kind == 0 and not (v32 == 0 or v32 == 1 or v32 == 2):

@@ -417,14 +417,20 @@ def body_energy(skel: Skeleton, frames_TM: np.ndarray | None = None) -> np.ndarr
     fewer than 2 of them has energy 0.
     """
     use_TM = skel.present if frames_TM is None else frames_TM & skel.present
-    energy_M = np.zeros(skel.num_bodies)
-    for m in range(skel.num_bodies):
-        rows = use_TM[:, m]
-        x_TJD = skel.xyz[:, m] if rows.all() else skel.xyz[rows, m]
+    T, M = use_TM.shape
+    energy_M = np.zeros(M)
+    every_M = use_TM.all(0) if T >= 2 else np.zeros(M, bool)
+    if every_M.any():  # the usual case: the bodies seen in every frame, in one pass
+        x_TMJD = skel.xyz if every_M.all() else skel.xyz[:, every_M]
+        c_TMF = np.ascontiguousarray(x_TMJD, dtype=np.float64).reshape(T, -1, NUM_JOINTS * 3)
+        c_TMF -= c_TMF.mean(axis=0)
+        energy_M[every_M] = np.einsum("tmf,tmf->m", c_TMF, c_TMF) / T  # = sum of np.var over time
+    for m in np.flatnonzero(~every_M).tolist():
+        x_TJD = skel.xyz[use_TM[:, m], m]
         if len(x_TJD) >= 2:
             c_TF = x_TJD.reshape(len(x_TJD), -1).astype(np.float64)
             c_TF -= c_TF.mean(axis=0)
-            energy_M[m] = np.einsum("tf,tf->", c_TF, c_TF) / len(c_TF)  # = sum of np.var over time
+            energy_M[m] = np.einsum("tf,tf->", c_TF, c_TF) / len(c_TF)
     return energy_M
 
 
@@ -502,7 +508,7 @@ def skeleton_to_sample(skel: Skeleton, sample_id: str, *, denoise: bool = False)
 
 def ntu_sample(path: str, *, denoise: bool = False) -> Sample:
     """Read one ``.skeleton`` file and assemble its sample (the per-file job of the converter)."""
-    return skeleton_to_sample(read_skeleton(path), Path(path).stem, denoise=denoise)
+    return skeleton_to_sample(read_skeleton(path), _sample_id(path), denoise=denoise)
 
 
 # --------------------------------------------------------------------------- the conversion
@@ -513,7 +519,7 @@ class NtuSourceError(ValueError):
 
 
 def _sample_id(path: str) -> str:
-    return Path(path).stem
+    return os.path.splitext(os.path.basename(path))[0]  # = Path(path).stem, without building a Path per file
 
 
 def plan_conversion(
@@ -590,6 +596,7 @@ def convert_ntu(
     list), a list file, or None (keep those samples).
     """
     items, rejected, fingerprint = plan_conversion(src, classes=classes, missing=missing)
+    parse_skeleton(b"0")  # load the compiled scanner here, so forked workers start with it (~0.8 s each)
     fingerprint |= {"denoise": bool(denoise), "shard_size": int(shard_size)}
     writer = DatasetWriter(
         out,

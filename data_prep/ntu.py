@@ -250,8 +250,7 @@ def _parse_fast(buf: np.ndarray, size: int, source: str) -> Skeleton | None:
     scan = _scanner()
     if scan is None:
         return None
-    words = np.ndarray((len(buf) - 7,), dtype="<u8", buffer=buf, strides=(1,))  # unaligned words: a view
-    status, num_frames, full_TMJF, present_TM, id_span_M2, odd_K3 = scan(buf, words, size)
+    status, num_frames, full_TMJF, present_TM, id_span_M2, odd_K3 = scan(buf, size)
     if status:
         return None
     body_ids = [buf[i:j].tobytes().decode("ascii") for i, j in id_span_M2.tolist()]

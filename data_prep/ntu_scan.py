@@ -1,27 +1,36 @@
 """The compiled fast path of the NTU ``.skeleton`` reader (numba; used by ``data_prep.ntu``).
 
-``scan_skeleton(b)`` walks the file's bytes once: the header frame count, per frame a body
+``scan_skeleton(b, n)`` walks the file's bytes once: the header frame count, per frame a body
 count, per body a 10-field info line (the body ID kept as its byte span), a joint count of 25
 and 25 rows of 12 numbers, with the line structure the strict parser requires (every line
 holds exactly its fields; blank lines and any ASCII whitespace are allowed where
-``bytes.split`` allows them). Decimals are converted exactly: the digits form an integer
-mantissa m < 2**53 and the value is m / 10**k or m * 10**k for |k| <= 22 (k = decimals -
-exponent) in float64, one correctly rounded operation on exact operands (Clinger's fast
-path), then cast to float32: bit for bit ``np.float32(float(token))``. A valid number outside
-that range (more than 17 significant digits, a large exponent) is returned as an "odd" token
-for the caller to convert with ``float``; anything else unusual (a non-number, a wrong
-field count, a joint count other than 25, a duplicate body in a frame, a trackingState other
-than 0/1/2, a wrong frame count, trailing content) returns a non-zero status, and the caller
-hands the file to the strict line parser, which raises the exact error.
+``bytes.split`` allows them).
 
-Compiled on first use and cached next to this file (``cache=True``); where no cache
-directory is writable it compiles in memory.
+Numbers are exact: the digits form an integer mantissa m and the value is m / 10**k or
+m * 10**k (k = decimals - exponent) in float64, one correctly rounded operation on exact
+operands while m <= 2**53 and |k| <= 22 (Clinger's fast path), then cast to float32: bit
+for bit ``np.float32(float(token))``. The usual joint value ``-?d{1,7}(.d{0,8})?`` is read
+without per-byte loops: two unaligned 8-byte loads at the token give its end (the first
+whitespace byte) and its digits (SWAR: 8 digits combined with 3 multiplies). A valid number
+outside the exact range is returned as an "odd" token for the caller to convert with
+``float``; anything else (a byte that is not printable ASCII or whitespace, a non-number, a
+wrong field count, a joint count other than 25, a duplicate body in a frame, a
+trackingState other than 0/1/2, a wrong frame count, trailing content) returns a non-zero
+status, and the caller hands the file to the strict line parser, which raises the exact
+error.
+
+Compiled on first use (~13 s on one core) and cached in ``__pycache__`` beside this file
+(``cache=True``; loading it takes ~0.5 s per process); where no cache directory is
+writable numba compiles in memory instead.
 """
 
 from __future__ import annotations
 
 import numba
 import numpy as np
+from llvmlite import ir
+from numba.core import types
+from numba.extending import intrinsic
 
 NUM_JOINTS = 25
 NUM_FIELDS = 12
@@ -32,7 +41,7 @@ _P10 = np.array([float(10**k) for k in range(23)])  # exact in float64 (5**22 < 
 _M_LIMIT = 10**17  # mantissa digits are accumulated while m < this (int64-safe)
 _EXACT = 2**53
 
-PAD = 16  # spaces after the file's bytes: the 8-byte word loads may read past a token at the end
+PAD = 16  # spaces after the file's bytes: the 8-byte word loads read up to 15 bytes past a token's start
 
 OK = 0
 (FAIL_EMPTY, FAIL_HEADER, FAIL_COUNT, FAIL_ID, FAIL_NUMBER, FAIL_LINE, FAIL_JOINTS, FAIL_DUPLICATE,
@@ -161,6 +170,27 @@ def _number(b: np.ndarray, p: int, n: int) -> tuple[int, float, int]:
     return q, -v if neg else v, 0
 
 
+@intrinsic
+def _word(typingctx, arr, idx):  # noqa: ANN001, ANN202
+    """The little-endian uint64 at byte ``idx`` of a uint8 array: one unaligned load (no index arithmetic)."""
+    def codegen(context, builder, signature, args):  # noqa: ANN001, ANN202
+        ary = context.make_array(signature.args[0])(context, builder, args[0])
+        ptr = builder.bitcast(builder.gep(ary.data, [args[1]]), ir.IntType(64).as_pointer())
+        return builder.load(ptr, align=1)
+
+    return types.uint64(arr, idx), codegen
+
+
+@intrinsic
+def _byte(typingctx, arr, idx):  # noqa: ANN001, ANN202
+    """``arr[idx]`` for an index known to be in range (no negative-index wraparound code)."""
+    def codegen(context, builder, signature, args):  # noqa: ANN001, ANN202
+        ary = context.make_array(signature.args[0])(context, builder, args[0])
+        return builder.load(builder.gep(ary.data, [args[1]]))
+
+    return types.uint8(arr, idx), codegen
+
+
 # SWAR over unaligned 8-byte words (little-endian: the token's first byte is the lowest):
 # per byte the high bit of NONDIGIT(w) says "not 0-9" (every byte is < 0x80: checked first).
 _U = np.uint64
@@ -210,7 +240,7 @@ def _digits8(w, k):  # noqa: ANN001, ANN202
 
 
 @_jit
-def _walk(b, w8, n, vals, occ_t, occ_m, id_span, odd):  # noqa: ANN001, ANN202
+def _walk(b, n, vals, occ_t, occ_m, id_span, odd):  # noqa: ANN001, ANN202
     """Fill the per-occurrence buffers; returns (status, T, occurrences, distinct bodies, odd tokens)."""
     cap = vals.shape[0]
     bad = False
@@ -295,17 +325,17 @@ def _walk(b, w8, n, vals, occ_t, occ_m, id_span, odd):  # noqa: ANN001, ANN202
                     # data-dependent branches. The next token's start depends only on the
                     # first whitespace byte in the 16 bytes from p (a short dependency chain);
                     # the digits are read beside it. Anything else goes through _number.
-                    w0 = w8[p]
-                    w1 = w8[p + 8]
+                    w0 = _word(b, p)
+                    w1 = _word(b, p + 8)
                     l0 = _first_high(_HIGH ^ ((w0 + _GE21) & _HIGH))  # first byte <= 0x20
                     l1 = _first_high(_HIGH ^ ((w1 + _GE21) & _HIGH))
                     end = p + (l0 if l0 < 8 else 8 + l1)  # p + 16: no whitespace in 16 bytes
                     neg = (w0 & _U(0xFF)) == _U(45)
                     q = p + np.int64(neg)
-                    wi = w8[q]
+                    wi = _word(b, q)
                     i = _first_high(_nondigit(wi))
-                    dot = b[q + i] == 46
-                    wf = w8[q + i + 1]
+                    dot = _byte(b, q + i) == 46
+                    wf = _word(b, q + i + 1)
                     f = _first_high(_nondigit(wf)) if dot else np.int64(0)
                     mant = _digits8(wi, i) * _P10I[f] + _digits8(wf, f)
                     if q + i + (f + 1 if dot else np.int64(0)) != end or end - p == 16 or i == 8 or i + f == 0:
@@ -331,17 +361,17 @@ def _walk(b, w8, n, vals, occ_t, occ_m, id_span, odd):  # noqa: ANN001, ANN202
                     if k == NUM_FIELDS - 1 and kind == 0 and not (v32 == 0 or v32 == 1 or v32 == 2):
                         return FAIL_TRACKING, T, O, M, K  # as _assemble checks it: on the float32 (odd: the caller)
                     vals[O, j, k] = v32
-                    c = b[p]
+                    c = _byte(b, p)
                     if k < NUM_FIELDS - 1:
-                        if c == 32 and b[p + 1] > 32:  # the usual single space inside a row
+                        if c == 32 and _byte(b, p + 1) > 32:  # the usual single space inside a row
                             p += 1
                         else:
                             p, nl = _skip(b, p, n)
                             if nl != 0 or p == n:
                                 return FAIL_LINE, T, O, M, K
-                    elif c == 13 and b[p + 1] == 10 and b[p + 2] > 32:  # the usual CRLF
+                    elif c == 13 and _byte(b, p + 1) == 10 and _byte(b, p + 2) > 32:  # the usual CRLF
                         p += 2
-                    elif c == 10 and b[p + 1] > 32:
+                    elif c == 10 and _byte(b, p + 1) > 32:
                         p += 1
                     else:
                         p, nl = _skip(b, p, n)
@@ -354,12 +384,11 @@ def _walk(b, w8, n, vals, occ_t, occ_m, id_span, odd):  # noqa: ANN001, ANN202
 
 
 @_jit
-def scan_skeleton(b, w8, n):  # noqa: ANN001, ANN201
+def scan_skeleton(b, n):  # noqa: ANN001, ANN201
     """Parse a ``.skeleton`` file: (status, T, full (T, M, 25, 12) float32, present (T, M) bool,
     body ID byte spans (M, 2), odd tokens (K, 3): flat index into full, start, end).
 
-    ``b`` (uint8) holds the file's n bytes followed by at least ``PAD`` spaces; ``w8`` is
-    ``words(b)``. Status 0 is a well-formed file (odd tokens are 0 in ``full`` until the
+    ``b`` (uint8) holds the file's n bytes followed by at least ``PAD`` spaces. Status 0 is a well-formed file (odd tokens are 0 in ``full`` until the
     caller converts them); any other status leaves the file to the strict parser (the arrays
     are then empty).
     """
@@ -369,7 +398,7 @@ def scan_skeleton(b, w8, n):  # noqa: ANN001, ANN201
     occ_m = np.empty(cap, np.int64)
     id_span = np.empty((cap, 2), np.int64)
     odd = np.empty((MAX_ODD, 4), np.int64)
-    status, T, O, M, K = _walk(b, w8, n, vals, occ_t, occ_m, id_span, odd)
+    status, T, O, M, K = _walk(b, n, vals, occ_t, occ_m, id_span, odd)
     if status != OK:
         T = M = O = K = 0
     full = np.zeros((T, M, NUM_JOINTS, NUM_FIELDS), np.float32)
@@ -384,11 +413,6 @@ def scan_skeleton(b, w8, n):  # noqa: ANN001, ANN201
         flat[i, 1] = odd[i, 2]
         flat[i, 2] = odd[i, 3]
     return status, T, full, present, id_span[:M].copy(), flat
-
-
-def words(b: np.ndarray) -> np.ndarray:
-    """The unaligned little-endian uint64 at every byte offset of ``b`` (a view: no copy)."""
-    return np.ndarray((len(b) - 7,), dtype="<u8", buffer=b, strides=(1,))
 
 
 def padded(data: bytes) -> tuple[np.ndarray, int]:

@@ -15,9 +15,9 @@ directory, then, interleaved over ``--repeats`` rounds in this one process:
 - ``jaxgest_reader``: ``data_prep.ntu.read_skeleton`` on every file (parsing only)
 - ``jaxgest_sample``: ``data_prep.ntu.ntu_sample`` on every file (parse + body selection:
   the per-file job of a worker, without writing)
-- ``jaxgest_cli``: ``python -m data_prep.ntu --src TMP --out NEW --workers W`` as a
-  subprocess (interpreter start included), W from ``--workers`` (default 1 and 2): parse,
-  select bodies, write and hash shards
+- ``jaxgest_cli``: ``python -m data_prep.ntu --src TMP --out NEW --workers W --shard-size S``
+  as a subprocess (interpreter start included), W from ``--workers`` (default 1 and 2), S
+  from ``--shard-size`` (default 200): parse, select bodies, write and hash shards
 
 Every in-process reader drops each file's result before the next file (as a converter
 does), so no variant pays for garbage collection over results it keeps. Prints one JSON
@@ -137,8 +137,12 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--workers", type=int, nargs="*", default=[1, 2],
                    help="CLI worker counts, each timed as its own subprocess run (default: 1 2; none: skip the CLI)")
     p.add_argument("--no-public", action="store_true", help="skip the slower public-script reader")
+    p.add_argument("--shard-size", type=int, default=200,
+                   help="the CLI's --shard-size (default 200: with 2 x 400 copies, 4 shards, so 2 workers take "
+                   "whole shards as they do on NTU-60's 57 shards of 1000)")
     args = p.parse_args(argv)
     ntu._tune_malloc()  # what the CLI does, so the in-process reader runs as it does there
+    ntu.parse_skeleton(b"0")  # load the compiled scanner before timing (the CLI rows count it in cli_startup)
 
     tmp = Path(tempfile.mkdtemp(prefix="ntu_bench_"))
     try:
@@ -164,7 +168,7 @@ def main(argv: list[str] | None = None) -> None:
             def cli(w: int = w) -> None:
                 out = tmp / f"out{next(runs)}"
                 cmd = [sys.executable, "-m", "data_prep.ntu", "--src", str(src), "--out", str(out),
-                       "--workers", str(w), "--no-progress"]
+                       "--workers", str(w), "--shard-size", str(args.shard_size), "--no-progress"]
                 subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL)
                 shutil.rmtree(out)
             variants[f"jaxgest_cli_w{w}"] = cli

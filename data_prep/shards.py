@@ -370,6 +370,32 @@ def _convert_one(args: tuple[Callable[[Any], Sample], Any, str]) -> tuple[Sample
         return None, {"id": item_id, "reason": f"{type(e).__name__}: {e}"}
 
 
+_progress: Any = None  # in a shard-level worker: the shared count of finished items (multiprocessing.Value)
+
+
+def _init_shard_worker(counter: Any) -> None:
+    global _progress
+    _progress = counter
+
+
+def _convert_shard(
+    args: tuple[Callable[[Any], Sample], "DatasetWriter", int, Sequence[Any], Sequence[str]],
+) -> tuple[int, dict[str, Any]]:
+    """A worker's whole shard: convert its items, write the shard, return (index, sidecar)."""
+    fn, writer, index, items, ids = args
+    samples, rejected = [], []
+    for item, iid in zip(items, ids):
+        sample, rej = _convert_one((fn, item, iid))
+        if sample is not None:
+            samples.append(sample)
+        else:
+            rejected.append(rej)
+        if _progress is not None:
+            with _progress.get_lock():
+                _progress.value += 1
+    return index, writer.write_shard(index, samples, rejected)
+
+
 def convert(
     items: Sequence[Any],
     fn: Callable[[Any], Sample],
@@ -389,8 +415,13 @@ def convert(
     ``fn`` must be picklable for ``workers > 1`` (a module-level function or a
     ``functools.partial`` of one). It returns a ``Sample`` or raises ``RejectSample`` (or a
     ``ValueError``/``OSError``): the item is then recorded in ``rejected`` with the reason
-    and the run goes on. Memory holds the shard being collected (with workers, at most one
-    more shard's samples arrive meanwhile).
+    and the run goes on.
+
+    With ``workers > 1`` and at least 2 unfinished shards per worker, each worker converts
+    and writes whole shards (nothing but the sidecar comes back: no samples through pipes,
+    no serial writer; memory: one shard per worker). With fewer shards the items are spread
+    over the workers and this process writes each shard (memory: the shard being collected
+    plus at most one more shard's samples arriving meanwhile).
     """
     num_shards = max(1, -(-len(items) // shard_size))
     sidecars = [writer.read_sidecar(i) for i in range(num_shards)]  # verified once, reused by finalize
@@ -404,13 +435,19 @@ def convert(
     else:
         bar = None
     pool = None
+    shard_level = workers > 1 and len(todo) >= 2 * workers
     if workers > 1 and todo:
         import multiprocessing as mp
 
         # fork is fastest, but forking a process that runs JAX threads can deadlock: then use
         # a forkserver (a clean process that forks the workers).
         method = "fork" if sys.platform == "linux" and "jax" not in sys.modules else "forkserver" if sys.platform != "win32" else "spawn"
-        pool = mp.get_context(method).Pool(workers)
+        ctx = mp.get_context(method)
+        if shard_level:
+            counter = ctx.Value("q", 0)
+            pool = ctx.Pool(workers, initializer=_init_shard_worker, initargs=(counter,))
+        else:
+            pool = ctx.Pool(workers)
 
     def shard_jobs(index: int) -> list[tuple[Callable[[Any], Sample], Any, str]]:
         return [(fn, it, item_id(it)) for it in shard_items(index)]
@@ -428,27 +465,42 @@ def convert(
 
     ok = False
     try:
-        all_jobs = (job for index in todo for job in shard_jobs(index))
-        if pool is not None:
-            # One stream of jobs over all unfinished shards: the workers go on with the next shard
-            # while this process writes the last one, at most one shard ahead (memory: two shards).
-            chunksize = max(1, min(16, shard_size // (4 * workers)))
-            results = pool.imap(_convert_one, bounded(all_jobs), chunksize=chunksize)
-        else:
-            results = map(_convert_one, all_jobs)
-        for index in todo:
-            samples, rejected = [], []
-            for _ in range(len(shard_items(index))):
-                sample, rej = next(results)
-                ahead.release()
-                if sample is not None:
-                    samples.append(sample)
-                else:
-                    rejected.append(rej)
+        if shard_level:
+            jobs = ((fn, writer, i, shard_items(i), [item_id(it) for it in shard_items(i)]) for i in todo)
+            results = pool.imap_unordered(_convert_shard, jobs)
+            for _ in todo:
+                while True:
+                    try:
+                        index, record = results.next(timeout=0.2)
+                        break
+                    except mp.TimeoutError:  # a shard is still running: show the items done so far
+                        if bar is not None:
+                            bar.update(done_items + counter.value - bar.n)
+                sidecars[index] = record
                 if bar is not None:
-                    bar.update(1)
-            sidecars[index] = writer.write_shard(index, samples, rejected)
-            del samples  # one shard in this process at a time
+                    bar.update(done_items + counter.value - bar.n)
+        else:
+            all_jobs = (job for index in todo for job in shard_jobs(index))
+            if pool is not None:
+                # One stream of jobs over all unfinished shards: the workers go on with the next shard
+                # while this process writes the last one, at most one shard ahead (memory: two shards).
+                chunksize = max(1, min(16, shard_size // (4 * workers)))
+                results = pool.imap(_convert_one, bounded(all_jobs), chunksize=chunksize)
+            else:
+                results = map(_convert_one, all_jobs)
+            for index in todo:
+                samples, rejected = [], []
+                for _ in range(len(shard_items(index))):
+                    sample, rej = next(results)
+                    ahead.release()
+                    if sample is not None:
+                        samples.append(sample)
+                    else:
+                        rejected.append(rej)
+                    if bar is not None:
+                        bar.update(1)
+                sidecars[index] = writer.write_shard(index, samples, rejected)
+                del samples  # one shard in this process at a time
         ok = True
     finally:
         stop.set()

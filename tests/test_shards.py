@@ -162,3 +162,22 @@ def test_npz_written_to_disk_is_encode_shard(tmp_path):
     with np.load(tmp_path / "a.npz") as z, np.load(__import__("io").BytesIO(shards.encode_shard(samples, spec))) as y:
         assert sorted(z.files) == sorted(y.files) and all(np.array_equal(z[k], y[k]) for k in z.files)
     assert len(raw) == len(shards.encode_shard(samples, spec))
+
+
+def _picklable_job(i):
+    """A module-level per-item function (worker processes receive it by reference)."""
+    if i == 5:
+        raise shards.RejectSample("broken on purpose")
+    return _sample(i, 2 + i % 4)
+
+
+@pytest.mark.parametrize("shard_size", [2, 6], ids=["shard_level", "item_level"])  # 6 shards / 2 for 2 workers
+def test_two_workers_write_the_same_dataset_as_one(tmp_path, shard_size):
+    kw = dict(item_id=lambda i: f"id{i}", splits=lambda recs: {"all": [r["id"] for r in recs]}, shard_size=shard_size)
+    one = shards.convert(list(range(12)), _picklable_job, _writer(tmp_path / "w1"), progress=False, **kw)
+    two = shards.convert(list(range(12)), _picklable_job, _writer(tmp_path / "w2"), workers=2, progress=True, **kw)
+    assert two["shards"] == one["shards"] and two["rejected"] == one["rejected"] == [
+        {"id": "id5", "reason": "broken on purpose"}]
+    assert two["splits"] == one["splits"] and len(one["shards"]) == 12 // shard_size
+    for rec in one["shards"]:
+        assert (tmp_path / "w1" / rec["file"]).read_bytes() == (tmp_path / "w2" / rec["file"]).read_bytes()

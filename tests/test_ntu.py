@@ -632,3 +632,10 @@ def test_two_workers_over_many_shards_give_the_same_dataset(tmp_path):
     y, _, _ = data.load_split(b, "xview_test", ["x3d", "x2d", "tracking"])
     for k in x:
         np.testing.assert_array_equal(x[k].values, y[k].values)
+
+
+def test_without_numba_the_strict_parser_reads_every_file(monkeypatch):
+    compiled = ntu.read_skeleton(TWO)
+    monkeypatch.setattr(ntu, "_scanner", lambda: None)  # what _scanner() returns when numba is missing
+    assert_same(ntu.read_skeleton(TWO), compiled)
+    assert "truncated" in str(_error("\r\n".join(_lines()[:40])))

@@ -223,12 +223,6 @@ def _first_high(x):  # noqa: ANN001, ANN202
 
 
 @_inline
-def _first_nondigit(w):  # noqa: ANN001, ANN202
-    """Byte index (0-7) of the first non-digit of w, or 8 if all are digits."""
-    return _first_high(_nondigit(w))
-
-
-@_inline
 def _digits8(w, k):  # noqa: ANN001, ANN202
     """The value of the k (0-8) ASCII digits in the low bytes of w."""
     v = ((w << _SHIFT[k]) & _KEEP[k]) | _FILL[k]
@@ -414,9 +408,3 @@ def scan_skeleton(b, n):  # noqa: ANN001, ANN201
         flat[i, 2] = odd[i, 3]
     return status, T, full, present, id_span[:M].copy(), flat
 
-
-def padded(data: bytes) -> tuple[np.ndarray, int]:
-    """(buffer, n): ``data`` followed by PAD spaces, as scan_skeleton reads it."""
-    b = np.full(len(data) + PAD, 32, np.uint8)
-    b[: len(data)] = np.frombuffer(data, np.uint8)
-    return b, len(data)

@@ -407,4 +407,3 @@ def scan_skeleton(b, n):  # noqa: ANN001, ANN201
         flat[i, 1] = odd[i, 2]
         flat[i, 2] = odd[i, 3]
     return status, T, full, present, id_span[:M].copy(), flat
-

@@ -232,7 +232,7 @@ def _scanner() -> Any:
     try:
         from data_prep import ntu_scan
     except ImportError:
-        warnings.warn("numba is not installed: NTU files are read by the strict line parser (about 5x slower)",
+        warnings.warn("numba is not installed: NTU files are read by the strict line parser (about 25x slower)",
                       RuntimeWarning, stacklevel=3)
         return None
     assert ntu_scan.PAD == _PAD

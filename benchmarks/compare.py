@@ -9,9 +9,9 @@ Each run prints its JSON line (benchmarks.train_step, ../shared/bench/torch_refe
 the best samples/s of each implementation over the repeats, ``ratio`` = JAX / the faster torch
 variant, the DESIGN.md section 5 target and whether it is met. The peer needs torch in the
 interpreter given by --torch_python (``pip install torch==2.13.0``); without it the torch
-runs record an error and ``ratio`` is null. Every run inherits this process's environment, so
-the huge-page setting of ``jaxgest.cpu.ensure_hugepages`` applies to JAX and torch alike
-(``JAXGEST_CPU_DEFAULTS=0`` runs both without it). See benchmarks/README.md.
+runs record an error and ``ratio`` is null. Every run inherits this process's environment
+(``GLIBC_TUNABLES`` too, recorded in the summary), so JAX and torch run under the same settings.
+See benchmarks/README.md.
 """
 
 from __future__ import annotations
@@ -25,7 +25,6 @@ from pathlib import Path
 
 from tqdm import tqdm
 
-from jaxgest import cpu
 
 REPO = Path(__file__).resolve().parents[1]
 TORCH_SCRIPT = REPO.parent / "shared" / "bench" / "torch_reference.py"
@@ -157,5 +156,4 @@ def _emit(record: dict, out: Path | None) -> None:
 
 
 if __name__ == "__main__":
-    cpu.ensure_hugepages()  # restarts once, before anything runs (see jaxgest.cpu)
     main()

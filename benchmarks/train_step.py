@@ -9,7 +9,7 @@ cpu_ms and minor_faults_per_step (process CPU time and page faults per
 step: robust to other jobs on a shared machine), achieved_flops_per_s, matmul_flops_per_s (this machine's FP32 matmul rate, measured in the
 same process) and their ratio, device; cores (CPUs this process may use), cpu_defaults and
 xla_flags (what jaxgest.cpu.configure applied; --no_cpu_defaults measures without it), glibc_tunables
-(the huge-page restart of jaxgest.cpu.ensure_hugepages; JAXGEST_CPU_DEFAULTS=0 skips it).
+(the process's GLIBC_TUNABLES: see jaxgest.cpu on glibc.malloc.hugetlb).
 See benchmarks/README.md.
 """
 
@@ -159,5 +159,4 @@ def main(argv: list[str] | None = None) -> dict:
 
 
 if __name__ == "__main__":
-    cpu.ensure_hugepages()  # restarts once, before anything runs (see jaxgest.cpu)
     main()

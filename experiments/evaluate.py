@@ -96,5 +96,4 @@ def main(argv: list[str] | None = None) -> dict:
 
 
 if __name__ == "__main__":
-    cpu.ensure_hugepages()  # restarts once, before anything runs (see jaxgest.cpu)
     main()

@@ -19,23 +19,19 @@ query); the CLIs and benchmarks call it first thing. It applies:
 - The unrolled Threefry lowering on CPU (the one GPU and TPU use): JAX lowers Threefry on CPU
   as a rolled 5-iteration loop, about 6x slower for dropout masks; the bits are identical.
 
-``JAXGEST_CPU_DEFAULTS=0`` in the environment turns all of them off, and ``ensure_hugepages`` below.
+``JAXGEST_CPU_DEFAULTS=0`` in the environment turns all of them off.
 
-``ensure_hugepages()``, called by the command-line entry points (``python -m experiments.train``,
-the benchmarks) before anything else, restarts the program once with
-``GLIBC_TUNABLES=glibc.malloc.hugetlb=1``: glibc then asks for transparent huge pages for the
-memory it maps, which XLA's per-step buffers (tens to hundreds of MB, freed and re-mapped every
-step) sit in. Measured on the 2-core VM (1 core, batch 32, pairs interleaved): Res-TCN step
-+12-19%, page faults per step 15,441 -> 111; torch's step +3-4% under the same setting. glibc
-reads tunables only at process start, hence the restart; library code that imports jaxgest is
-never restarted. A ``GLIBC_TUNABLES`` that already names ``glibc.malloc.hugetlb`` wins.
+Not applied, measured: ``GLIBC_TUNABLES=glibc.malloc.hugetlb=1`` (set before Python starts;
+glibc reads tunables only then) backs XLA's per-step buffers with transparent huge pages: page
+faults per Res-TCN step at batch 64 fall from ~30,500 to ~700. On one core with another job on
+the other core it made the step 12-19% faster (3 interleaved pairs; torch +3-4%); on the quiet
+2-core VM it changed nothing (3 pairs: 114.0 vs 114.5 samples/s). Worth setting for pinned
+single-core jobs on a shared machine; benchmarks record the value as ``glibc_tunables``.
 """
 
 from __future__ import annotations
 
 import os
-import platform
-import sys
 import warnings
 
 XLA_DEFAULTS: tuple[str, ...] = ("--xla_disable_hlo_passes=cse_barrier_expander",)
@@ -64,37 +60,6 @@ def merged_xla_flags(user_flags: str, defaults: tuple[str, ...] = XLA_DEFAULTS) 
     given = {_flag_name(f) for f in user_flags.split()}
     extra = [f for f in defaults if _flag_name(f) not in given]
     return " ".join([user_flags.strip(), *extra]).strip()
-
-
-HUGEPAGE_TUNABLE = "glibc.malloc.hugetlb=1"
-HUGEPAGE_MIN_GLIBC = (2, 35)  # the first glibc with the hugetlb tunable
-THP_SETTING = "/sys/kernel/mm/transparent_hugepage/enabled"
-
-
-def hugepages_available() -> bool:
-    """glibc >= 2.35 and the kernel's transparent huge pages not set to [never]."""
-    lib, version = platform.libc_ver()
-    try:
-        glibc = lib == "glibc" and tuple(int(p) for p in version.split(".")[:2]) >= HUGEPAGE_MIN_GLIBC
-        with open(THP_SETTING) as f:
-            return glibc and "[never]" not in f.read()
-    except (OSError, ValueError):
-        return False
-
-
-def ensure_hugepages() -> None:
-    """Restart this program (same interpreter, same argv) with glibc's huge-page tunable, unless set or unavailable.
-
-    For a ``__main__`` block only: it replaces the process (``os.execve``), so nothing may have run yet.
-    """
-    tunables = os.environ.get("GLIBC_TUNABLES", "")
-    named = {t.split("=", 1)[0] for t in tunables.split(":") if t}
-    if os.environ.get(ENV_SWITCH, "1") == "0" or _flag_name(HUGEPAGE_TUNABLE) in named or not hugepages_available():
-        return
-    env = dict(os.environ, GLIBC_TUNABLES=":".join(filter(None, (tunables, HUGEPAGE_TUNABLE))))
-    sys.stdout.flush()
-    sys.stderr.flush()
-    os.execve(sys.executable, sys.orig_argv, env)
 
 
 def backend_initialized() -> bool:

@@ -102,38 +102,6 @@ def test_defaults_keep_barriers_and_training_values():
     np.testing.assert_allclose(fast["kernel"], plain["kernel"], rtol=1e-5, atol=1e-7)
 
 
-def test_ensure_hugepages_restarts_once_with_the_tunable_and_respects_the_user(monkeypatch):
-    calls = []
-    monkeypatch.setattr(cpu.os, "execve", lambda exe, argv, env: calls.append((exe, argv, env)))
-    monkeypatch.setattr(cpu, "hugepages_available", lambda: True)
-    monkeypatch.delenv(cpu.ENV_SWITCH, raising=False)
-    monkeypatch.setenv("GLIBC_TUNABLES", "glibc.malloc.arena_max=2")
-    cpu.ensure_hugepages()
-    (exe, argv, env), = calls
-    assert exe == sys.executable and argv == sys.orig_argv
-    assert env["GLIBC_TUNABLES"] == "glibc.malloc.arena_max=2:glibc.malloc.hugetlb=1"  # the user's tunables kept
-    for user in ("glibc.malloc.hugetlb=0", "glibc.malloc.hugetlb=1:glibc.malloc.arena_max=2"):
-        monkeypatch.setenv("GLIBC_TUNABLES", user)  # named already (also what the restarted process sees): no restart
-        cpu.ensure_hugepages()
-    monkeypatch.delenv("GLIBC_TUNABLES")
-    monkeypatch.setenv(cpu.ENV_SWITCH, "0")
-    cpu.ensure_hugepages()
-    monkeypatch.delenv(cpu.ENV_SWITCH)
-    monkeypatch.setattr(cpu, "hugepages_available", lambda: False)
-    cpu.ensure_hugepages()
-    assert len(calls) == 1
-
-
-def test_ensure_hugepages_really_restarts_the_program():
-    code = "from jaxgest import cpu; print('start', flush=True); cpu.ensure_hugepages(); import os; print(os.environ.get('GLIBC_TUNABLES'))"
-    env = {k: v for k, v in os.environ.items() if k not in ("GLIBC_TUNABLES", cpu.ENV_SWITCH)}
-    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True).stdout.split()
-    if cpu.hugepages_available():
-        assert out == ["start", "start", cpu.HUGEPAGE_TUNABLE]  # ran twice: the restart, then no more
-    else:
-        assert out == ["start", "None"]
-
-
 def test_host_devices_flag_is_added_once_and_the_users_value_wins(monkeypatch):
     monkeypatch.setattr(cpu, "backend_initialized", lambda: False)
     monkeypatch.setenv("XLA_FLAGS", "--xla_cpu_enable_fast_math=false")

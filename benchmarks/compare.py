@@ -25,7 +25,6 @@ from pathlib import Path
 
 from tqdm import tqdm
 
-
 REPO = Path(__file__).resolve().parents[1]
 TORCH_SCRIPT = REPO.parent / "shared" / "bench" / "torch_reference.py"
 TARGET_RATIO = {"restcn": 2.0, "hallucination": 2.0, "lstm": 1.5}  # DESIGN.md section 5

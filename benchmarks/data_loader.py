@@ -27,29 +27,21 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import subprocess
 import sys
 import time
 from pathlib import Path
 
+from benchmarks import compare
 
 # model -> (streams, frames): the shapes benchmarks.train_step times
 MODEL_INPUTS = {"restcn": (("x3d",), 300), "hallucination": (("x2d", "x3d"), 300), "lstm": (("openpose",), 64)}
 TARGET_RATIO = 20.0  # DESIGN.md section 5
-REPO = Path(__file__).resolve().parents[1]
 
 
 def train_step_rate(model: str, batch: int, steps: int, timeout: float) -> dict:
-    """samples/s of ``benchmarks.train_step`` in its own process (its JSON line), or an error."""
+    """``benchmarks.train_step``'s JSON line from its own process, or ``{"impl", "error"}``."""
     cmd = [sys.executable, "-m", "benchmarks.train_step", "--model", model, "--batch", str(batch), "--steps", str(steps), "--no_matmul"]
-    try:
-        proc = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, timeout=timeout)
-    except subprocess.TimeoutExpired:
-        return {"error": f"timed out after {timeout:.0f} s: {' '.join(cmd)}"}
-    lines = [line for line in proc.stdout.splitlines() if line.startswith("{")]
-    if proc.returncode or not lines:
-        return {"error": f"exit {proc.returncode}: {' | '.join((proc.stderr or proc.stdout).strip().splitlines()[-3:])}"}
-    return json.loads(lines[-1])
+    return compare.run_json("jax", cmd, timeout)
 
 
 def main(argv: list[str] | None = None) -> dict:
@@ -82,8 +74,9 @@ def main(argv: list[str] | None = None) -> dict:
         path = Path(args.data)
     splits = data_lib.open_dataset(path, verify=False).splits
     train_split = args.train_split or ("xsub_train" if "xsub_train" in splits else next(iter(splits)))
-    test_split = next((s for s in (train_split.replace("_train", "_test"),) if s in splits and s != train_split), None)
-    cfg = train.DataConfig(path=str(path), streams=streams, train_split=train_split, test_split=test_split or train_split)
+    test_split = train_split.replace("_train", "_test")
+    test_split = test_split if test_split in splits else train_split
+    cfg = train.DataConfig(path=str(path), streams=streams, train_split=train_split, test_split=test_split)
 
     t0 = time.perf_counter()
     prepared = train.prepare_data(cfg)

@@ -23,6 +23,7 @@ import dataclasses
 import datetime
 import hashlib
 import io
+import itertools
 import json
 import os
 import platform
@@ -370,6 +371,20 @@ def _convert_one(args: tuple[Callable[[Any], Sample], Any, str]) -> tuple[Sample
         return None, {"id": item_id, "reason": f"{type(e).__name__}: {e}"}
 
 
+def _collect(
+    results: Iterable[tuple[Sample | None, dict[str, str] | None]], on_item: Callable[[], None]
+) -> tuple[list[Sample], list[dict[str, str]]]:
+    """Converted items split into (samples, rejected records); ``on_item`` runs after each item."""
+    samples, rejected = [], []
+    for sample, rej in results:
+        if sample is not None:
+            samples.append(sample)
+        else:
+            rejected.append(rej)
+        on_item()
+    return samples, rejected
+
+
 _progress: Any = None  # in a shard-level worker: the shared count of finished items (multiprocessing.Value)
 
 
@@ -378,21 +393,16 @@ def _init_shard_worker(counter: Any) -> None:
     _progress = counter
 
 
-def _convert_shard(
-    args: tuple[Callable[[Any], Sample], "DatasetWriter", int, Sequence[Any], Sequence[str]],
-) -> tuple[int, dict[str, Any]]:
-    """A worker's whole shard: convert its items, write the shard, return (index, sidecar)."""
-    fn, writer, index, items, ids = args
-    samples, rejected = [], []
-    for item, iid in zip(items, ids):
-        sample, rej = _convert_one((fn, item, iid))
-        if sample is not None:
-            samples.append(sample)
-        else:
-            rejected.append(rej)
-        if _progress is not None:
-            with _progress.get_lock():
-                _progress.value += 1
+def _count_item() -> None:
+    if _progress is not None:
+        with _progress.get_lock():
+            _progress.value += 1
+
+
+def _convert_shard(args: tuple["DatasetWriter", int, list[tuple[Callable[[Any], Sample], Any, str]]]) -> tuple[int, dict[str, Any]]:
+    """A worker's whole shard: convert its jobs, write the shard, return (index, sidecar)."""
+    writer, index, jobs = args
+    samples, rejected = _collect(map(_convert_one, jobs), _count_item)
     return index, writer.write_shard(index, samples, rejected)
 
 
@@ -466,19 +476,21 @@ def convert(
     ok = False
     try:
         if shard_level:
-            jobs = ((fn, writer, i, shard_items(i), [item_id(it) for it in shard_items(i)]) for i in todo)
-            results = pool.imap_unordered(_convert_shard, jobs)
+            results = pool.imap_unordered(_convert_shard, ((writer, i, shard_jobs(i)) for i in todo))
+
+            def show_count() -> None:
+                if bar is not None:
+                    bar.update(done_items + counter.value - bar.n)
+
             for _ in todo:
                 while True:
                     try:
                         index, record = results.next(timeout=0.2)
                         break
                     except mp.TimeoutError:  # a shard is still running: show the items done so far
-                        if bar is not None:
-                            bar.update(done_items + counter.value - bar.n)
+                        show_count()
                 sidecars[index] = record
-                if bar is not None:
-                    bar.update(done_items + counter.value - bar.n)
+                show_count()
         else:
             all_jobs = (job for index in todo for job in shard_jobs(index))
             if pool is not None:
@@ -488,17 +500,14 @@ def convert(
                 results = pool.imap(_convert_one, bounded(all_jobs), chunksize=chunksize)
             else:
                 results = map(_convert_one, all_jobs)
+
+            def collected() -> None:
+                ahead.release()
+                if bar is not None:
+                    bar.update(1)
+
             for index in todo:
-                samples, rejected = [], []
-                for _ in range(len(shard_items(index))):
-                    sample, rej = next(results)
-                    ahead.release()
-                    if sample is not None:
-                        samples.append(sample)
-                    else:
-                        rejected.append(rej)
-                    if bar is not None:
-                        bar.update(1)
+                samples, rejected = _collect(itertools.islice(results, len(shard_items(index))), collected)
                 sidecars[index] = writer.write_shard(index, samples, rejected)
                 del samples  # one shard in this process at a time
         ok = True

@@ -142,7 +142,7 @@ def main(argv: list[str] | None = None) -> None:
                    "whole shards as they do on NTU-60's 57 shards of 1000)")
     args = p.parse_args(argv)
     ntu._tune_malloc()  # what the CLI does, so the in-process reader runs as it does there
-    ntu.parse_skeleton(b"0")  # load the compiled scanner before timing (the CLI rows count it in cli_startup)
+    ntu.load_scanner()  # before timing (the CLI rows count it in cli_startup)
 
     tmp = Path(tempfile.mkdtemp(prefix="ntu_bench_"))
     try:
@@ -173,9 +173,9 @@ def main(argv: list[str] | None = None) -> None:
                 shutil.rmtree(out)
             variants[f"jaxgest_cli_w{w}"] = cli
         if args.workers:  # what a CLI run pays before its first file: interpreter start, imports, the
-            # compiled scanner loaded from numba's cache (parse one empty file)
+            # compiled scanner loaded from numba's cache
             variants["cli_startup"] = lambda: subprocess.run(
-                [sys.executable, "-c", "import data_prep.ntu as n; n.parse_skeleton(b'0')"], check=True)
+                [sys.executable, "-c", "import data_prep.ntu as n; n.load_scanner()"], check=True)
         times: dict[str, list[tuple[float, float]]] = {k: [] for k in variants}
         for _ in range(args.repeats):
             for k, fn in variants.items():

@@ -239,6 +239,11 @@ def _scanner() -> Any:
     return ntu_scan.scan_skeleton
 
 
+def load_scanner() -> None:
+    """Load (or compile, the first time) the compiled scanner now rather than at the first file."""
+    parse_skeleton(b"0")  # a file of 0 frames: goes through the scanner
+
+
 def _parse(buf: np.ndarray, size: int, source: str) -> Skeleton:
     """Compiled scanner first; the strict line parser decides whatever the scanner does not vouch for."""
     fast = _parse_fast(buf, size, source)
@@ -286,19 +291,20 @@ def _skeleton(
     """The Skeleton of (T, M, 25, 12) values; ``check``: raise on non-finite values or a bad trackingState."""
     num_frames = full_TMJF.shape[0]
     trk = full_TMJF[..., 11]
-    if check and not np.isfinite(full_TMJF).all():
-        t, m, j, k = (int(i) for i in np.argwhere(~np.isfinite(full_TMJF))[0])
-        raise SkeletonFormatError(
-            source, f"body {body_ids[m]} joint {j + 1} field {k + 1} ({_FIELDS[k]}) is beyond the float32 range",
-            frame=f"{t + 1}/{num_frames}",
-        )
-    bad = ((trk != 0) & (trk != 1) & (trk != 2)) if check else None
-    if bad is not None and bad.any():
-        t, m, j = (int(i) for i in np.argwhere(bad)[0])
-        raise SkeletonFormatError(
-            source, f"body {body_ids[m]} joint {j + 1}: trackingState {float(trk[t, m, j]):g} is not 0, 1 or 2",
-            frame=f"{t + 1}/{num_frames}",
-        )
+    if check:
+        if not np.isfinite(full_TMJF).all():
+            t, m, j, k = (int(i) for i in np.argwhere(~np.isfinite(full_TMJF))[0])
+            raise SkeletonFormatError(
+                source, f"body {body_ids[m]} joint {j + 1} field {k + 1} ({_FIELDS[k]}) is beyond the float32 range",
+                frame=f"{t + 1}/{num_frames}",
+            )
+        bad = (trk != 0) & (trk != 1) & (trk != 2)
+        if bad.any():
+            t, m, j = (int(i) for i in np.argwhere(bad)[0])
+            raise SkeletonFormatError(
+                source, f"body {body_ids[m]} joint {j + 1}: trackingState {float(trk[t, m, j]):g} is not 0, 1 or 2",
+                frame=f"{t + 1}/{num_frames}",
+            )
     return Skeleton(
         body_ids=body_ids,
         xyz=full_TMJF[..., 0:3],
@@ -595,7 +601,7 @@ def convert_ntu(
     list), a list file, or None (keep those samples).
     """
     items, rejected, fingerprint = plan_conversion(src, classes=classes, missing=missing)
-    parse_skeleton(b"0")  # load the compiled scanner here, so forked workers start with it (~0.8 s each)
+    load_scanner()  # here, so forked workers start with it (~0.8 s each)
     fingerprint |= {"denoise": bool(denoise), "shard_size": int(shard_size)}
     writer = DatasetWriter(
         out,

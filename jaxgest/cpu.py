@@ -110,13 +110,10 @@ def configure(enable: bool = True, host_devices: int = 1) -> dict[str, object]:
         raise ValueError(f"host_devices must be >= 1, got {host_devices}")
     if host_devices > 1:
         _set_xla_flags((f"{HOST_DEVICES_FLAG}={host_devices}",))
-    if not enable or os.environ.get(ENV_SWITCH, "1") == "0":
-        return {"cpu_defaults": False, "xla_flags": os.environ.get("XLA_FLAGS", ""), "glibc_tunables": os.environ.get("GLIBC_TUNABLES", "")}
-    _set_xla_flags(default_flags())
-    threefry = use_unrolled_threefry(True)
-    return {
-        "cpu_defaults": True,
-        "xla_flags": os.environ.get("XLA_FLAGS", ""),
-        "glibc_tunables": os.environ.get("GLIBC_TUNABLES", ""),
-        "unrolled_threefry": threefry,
+    record = lambda on: {  # noqa: E731
+        "cpu_defaults": on, "xla_flags": os.environ.get("XLA_FLAGS", ""), "glibc_tunables": os.environ.get("GLIBC_TUNABLES", ""),
     }
+    if not enable or os.environ.get(ENV_SWITCH, "1") == "0":
+        return record(False)
+    _set_xla_flags(default_flags())
+    return record(True) | {"unrolled_threefry": use_unrolled_threefry(True)}

@@ -172,10 +172,16 @@ def _default_conv_batching() -> str:
     return "unroll" if jax.default_backend() == "cpu" else "vmap"
 
 
-def _vmap_settings(fn: Callable, conv_batching: str | None) -> Callable:
+def _conv_batching(conv_batching: str | None) -> str:
+    """The given convolution batching, or the backend's default; a ValueError for an unknown one."""
     conv_batching = conv_batching or _default_conv_batching()
     if conv_batching not in CONV_BATCHING:
         raise ValueError(f"conv_batching {conv_batching!r} not in {CONV_BATCHING}")
+    return conv_batching
+
+
+def _vmap_settings(fn: Callable, conv_batching: str | None) -> Callable:
+    conv_batching = _conv_batching(conv_batching)
     return jax.vmap(unroll_convolutions(fn) if conv_batching == "unroll" else fn, in_axes=(0, None, 0))
 
 
@@ -234,9 +240,7 @@ def make_sweep_train_step(task: Task, tx, freeze: tuple[str, ...] = (), conv_bat
     from setting 0: the sweep starts every setting from one state, and none of them moves apart.
     ``conv_batching``: "unroll" (default on CPU, see ``unroll_convolutions``) or "vmap" (XLA's grouped convolutions).
     """
-    conv_batching = conv_batching or _default_conv_batching()
-    if conv_batching not in CONV_BATCHING:
-        raise ValueError(f"conv_batching {conv_batching!r} not in {CONV_BATCHING}")
+    conv_batching = _conv_batching(conv_batching)
     step = train.make_train_step(task, tx, freeze)
 
     def sweep_step(state_K: TrainState, batch, weights_K):

@@ -1,0 +1,13 @@
+"""The one base class of errors a user can fix: bad input, bad flags, a mismatched run (standard library only).
+
+Every CLI catches ``UserError`` alone and prints its message as one line with what to do;
+any other exception is a bug and keeps its traceback. Library modules raise a subclass
+named after what is wrong (``DatasetError``, ``ShardError``, ``CheckpointMismatchError``, ...).
+``UserError`` is a ``ValueError``, so code that caught ``ValueError`` before still works.
+"""
+
+from __future__ import annotations
+
+
+class UserError(ValueError):
+    """Something the user gave (a file, a flag, a run directory) is wrong; the message says what and where."""

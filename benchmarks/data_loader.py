@@ -5,7 +5,7 @@
     python -m benchmarks.data_loader --model hallucination --data /data/ntu60
     python -m benchmarks.data_loader --step_samples_per_s 110         # no train-step run: compare with this rate
 
-Measures in this process, with the code a training run uses (``jaxgest.train.prepare_data``,
+Measures in this process, with the code a training run uses (``jaxgest.data.prepare_data``,
 ``jaxgest.data.train_batches`` with random crops, through ``jaxgest.data.Prefetch``):
 
 - ``load_*``: opening the dataset (sha256 of every shard), reading the train and test splits,
@@ -61,7 +61,6 @@ def main(argv: list[str] | None = None) -> dict:
     args = p.parse_args(argv)
 
     from jaxgest import data as data_lib
-    from jaxgest import train
 
     streams, frames = MODEL_INPUTS[args.model]
     streams = tuple(args.streams.split(",")) if args.streams else streams
@@ -76,10 +75,10 @@ def main(argv: list[str] | None = None) -> dict:
     train_split = args.train_split or ("xsub_train" if "xsub_train" in splits else next(iter(splits)))
     test_split = train_split.replace("_train", "_test")
     test_split = test_split if test_split in splits else train_split
-    cfg = train.DataConfig(path=str(path), streams=streams, train_split=train_split, test_split=test_split)
+    cfg = data_lib.DataConfig(path=str(path), streams=streams, train_split=train_split, test_split=test_split)
 
     t0 = time.perf_counter()
-    prepared = train.prepare_data(cfg)
+    prepared = data_lib.prepare_data(cfg)
     load_s = time.perf_counter() - t0
     loaded = len(prepared.train_labels) + len(prepared.test_labels)
     load_bytes = sum(r.values.nbytes for part in (prepared.train, prepared.test) for r in part.values())

@@ -23,7 +23,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from benchmarks.train_step import BENCH_TASKS, random_batch
-from jaxgest import cpu, sweep, train
+from jaxgest import cpu, steps, sweep
 
 
 def _settings(task, k: int) -> list[dict[str, float]]:
@@ -34,13 +34,13 @@ def _settings(task, k: int) -> list[dict[str, float]]:
 def _run(make_step, task, cfg, batch, weights, steps: int, stacked: int | None = None):
     """(state after ``steps``, init_s, compile_s, steps_s) of one program."""
     t0 = time.perf_counter()
-    tx = train.make_optimizer(cfg)
-    state = train.create_state(task, train.init_variables(task, batch, 0), cfg, tx)
+    tx = steps.make_optimizer(cfg)
+    state = steps.create_state(task, steps.init_variables(task, batch, 0), cfg, tx)
     if stacked is not None:
         state = sweep.stack([state] * stacked)
     jax.block_until_ready(state)
     t1 = time.perf_counter()
-    step = jax.jit(make_step(task, tx, cfg.freeze), donate_argnums=0).lower(state, batch, weights).compile()
+    step = cpu.jit(make_step(task, tx, cfg.freeze), donate_argnums=0).lower(state, batch, weights).compile()
     t2 = time.perf_counter()
     for _ in range(steps):
         state, metrics = step(state, batch, weights)
@@ -67,7 +67,7 @@ def main(argv: list[str] | None = None) -> dict:
     settings = _settings(task, args.settings)
 
     t0 = time.perf_counter()
-    train.init_variables(task, batch, 0)  # warm the eager kernels of initialisation for both sides alike
+    steps.init_variables(task, batch, 0)  # warm the eager kernels of initialisation for both sides alike
     make_sweep = lambda task, tx, freeze: sweep.make_sweep_train_step(task, tx, freeze, args.conv_batching)
     sw_state, sw_init, sw_compile, sw_steps = _run(
         make_sweep, task, cfg, batch, sweep.stack_weights(task, settings), args.steps, stacked=args.settings
@@ -78,7 +78,7 @@ def main(argv: list[str] | None = None) -> dict:
     t0 = time.perf_counter()
     for k, s in enumerate(tqdm(settings, desc="single runs", disable=args.no_progress)):
         task_k = BENCH_TASKS[args.model](args.batch, args.dtype)[0]  # a fresh task: its own closures, its own compile
-        state, *times = _run(train.make_train_step, task_k, cfg, batch, sweep.with_weights(task_k.weights, s), args.steps)
+        state, *times = _run(steps.make_train_step, task_k, cfg, batch, sweep.with_weights(task_k.weights, s), args.steps)
         singles.append(times)
         mine = sweep.unstack(sw_state.params, k)
         diffs.append(max(float(jnp.abs(a - b).max()) for a, b in zip(jax.tree_util.tree_leaves(state.params), jax.tree_util.tree_leaves(mine))))

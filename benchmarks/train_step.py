@@ -7,9 +7,9 @@
 Fields: samples_per_s, step_ms, flops_per_sample (XLA cost analysis of the compiled step),
 cpu_ms and minor_faults_per_step (process CPU time and page faults per
 step: robust to other jobs on a shared machine), achieved_flops_per_s, matmul_flops_per_s (this machine's FP32 matmul rate, measured in the
-same process) and their ratio, device; cores (CPUs this process may use), cpu_defaults and
-xla_flags (what jaxgest.cpu.configure applied; --no_cpu_defaults measures without it), glibc_tunables
-(the process's GLIBC_TUNABLES: see jaxgest.cpu on glibc.malloc.hugetlb).
+same process) and their ratio, device; cores (CPUs this process may use), cpu_defaults,
+compiler_options and xla_flags (what jaxgest.cpu applied; --no_cpu_defaults measures without it), glibc_tunables
+(the process's GLIBC_TUNABLES: see benchmarks/README.md on glibc.malloc.hugetlb).
 See benchmarks/README.md.
 """
 
@@ -26,27 +26,32 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxgest import cpu, train
+from jaxgest import cpu, models, steps
+from jaxgest import data as data_lib
 
 
-def _restcn(batch: int, dtype: str):
-    from jaxgest.models import res_tcn
+def _bench_task(model: str, batch: int, dtype: str):
+    """(task, {stream: (T, F)}, K, TrainConfig) of ``model`` at the torch reference's shapes, with its own recipe."""
+    module = models.get(model)
+    shapes = BENCH_SHAPES[model]
+    classes = 9 if model == "lstm" else 60
+    if model == "hallucination":  # one stage: all three streams train, as the peer
+        net = module.res_tcn.ResTCNConfig(num_classes=classes, dtype=dtype)
+        config = module.HallucinationConfig(net2d=net, net3d=net)
+    else:
+        config = module.Config(num_classes=classes, dtype=dtype)
+    task = module.task(config, tuple(shapes))
+    frames = next(iter(shapes.values()))[0]
+    return task, shapes, classes, steps.TrainConfig(batch_size=batch, frames=frames, **module.train_defaults(config))
 
-    task = res_tcn.task(res_tcn.ResTCNConfig(num_classes=60, dtype=dtype), "x3d")
-    return task, {"x3d": (300, 150)}, 60, train.TrainConfig(batch_size=batch, frames=300)
 
-
-def _hallucination(batch: int, dtype: str):
-    from jaxgest.models import hallucination, res_tcn
-
-    net = res_tcn.ResTCNConfig(num_classes=60, dtype=dtype)
-    task = hallucination.task(hallucination.HallucinationConfig(net2d=net, net3d=net))  # one stage: all streams train, as the peer
-    cfg = train.TrainConfig(batch_size=batch, frames=300, learning_rate=1e-3, nesterov=False, weight_decay=5e-4)
-    return task, {"x2d": (300, 100), "x3d": (300, 150)}, 60, cfg
-
-
-# model -> (batch, dtype) -> (task, {stream: (T, F)}, K, TrainConfig); other models register here
-BENCH_TASKS: dict[str, Callable] = {"restcn": _restcn, "hallucination": _hallucination}
+# model -> {stream: (T, F)}: the shapes of ../shared/bench/torch_reference.py
+BENCH_SHAPES: dict[str, dict[str, tuple[int, int]]] = {
+    "restcn": {"x3d": (300, 150)},
+    "hallucination": {"x2d": (300, 100), "x3d": (300, 150)},
+    "lstm": {"openpose": (64, 100)},  # T=64, F=100, hidden 128
+}
+BENCH_TASKS: dict[str, Callable] = {m: (lambda b, d, m=m: _bench_task(m, b, d)) for m in BENCH_SHAPES}
 
 
 def random_batch(streams: dict[str, tuple[int, int]], batch: int, classes: int, seed: int = 0) -> dict[str, np.ndarray]:
@@ -57,16 +62,6 @@ def random_batch(streams: dict[str, tuple[int, int]], batch: int, classes: int, 
     out.update(mask=np.ones((batch, t), np.float32), label=rng.integers(0, classes, batch).astype(np.int32),
                weight=np.ones(batch, np.float32), index=np.arange(batch, dtype=np.int32))
     return out
-
-
-def _lstm(batch: int, dtype: str):
-    from jaxgest.models import lstm
-
-    task = lstm.task(lstm.LSTMConfig(num_classes=9, hidden=128, dtype=dtype), "openpose")  # the peer: T=64, F=100
-    return task, {"openpose": (64, 100)}, 9, train.TrainConfig(batch_size=batch, frames=64, optimizer="adam", learning_rate=1e-3)
-
-
-BENCH_TASKS["lstm"] = _lstm
 
 
 def matmul_flops_per_s(n: int = 2048, reps: int = 10) -> float:
@@ -112,16 +107,16 @@ def main(argv: list[str] | None = None) -> dict:
     setup = cpu.configure(enable=not args.no_cpu_defaults, host_devices=args.host_devices)  # the record's xla_flags shows it
 
     task, streams, classes, cfg = BENCH_TASKS[args.model](args.batch, args.dtype)
-    mesh = train.data_mesh() if args.host_devices > 1 else None
+    mesh = data_lib.data_mesh() if args.host_devices > 1 else None
     if mesh is not None and (mesh.size != args.host_devices or args.batch % mesh.size):
         p.error(f"--host_devices {args.host_devices}: got {mesh.size} devices; the batch {args.batch} must divide over them")
     host_batch = random_batch(streams, args.batch, classes)
-    batch = train.shard_batch(host_batch, mesh)
-    variables = train.init_variables(task, {k: jnp.asarray(v) for k, v in host_batch.items()}, 0)
-    tx = train.make_optimizer(cfg)
-    state = train.replicate(train.create_state(task, variables, cfg, tx), mesh)
-    weights = train.replicate(jax.tree_util.tree_map(jnp.asarray, task.weights), mesh)
-    step = jax.jit(train.make_train_step(task, tx, cfg.freeze), donate_argnums=0)
+    batch = data_lib.shard_batch(host_batch, mesh)
+    variables = steps.init_variables(task, {k: jnp.asarray(v) for k, v in host_batch.items()}, 0)
+    tx = steps.make_optimizer(cfg)
+    state = data_lib.replicate(steps.create_state(task, variables, cfg, tx), mesh)
+    weights = data_lib.replicate(jax.tree_util.tree_map(jnp.asarray, task.weights), mesh)
+    step = cpu.jit(steps.make_train_step(task, tx, cfg.freeze), donate_argnums=0)
     t0 = time.perf_counter()
     compiled = step.lower(state, batch, weights).compile()
     compile_s = time.perf_counter() - t0
@@ -148,6 +143,7 @@ def main(argv: list[str] | None = None) -> dict:
         "cores": len(os.sched_getaffinity(0)),
         "host_devices": args.host_devices,
         "cpu_defaults": setup["cpu_defaults"],
+        "compiler_options": cpu.compiler_options(),
         "xla_flags": setup["xla_flags"],
         "glibc_tunables": setup["glibc_tunables"],
     }

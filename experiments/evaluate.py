@@ -18,29 +18,30 @@ from pathlib import Path
 
 import numpy as np
 
-from experiments import cli, configs
+from experiments import cli
+from jaxgest import checkpoint, cpu, models, report, steps, train
 from jaxgest import data as data_lib
-from jaxgest import cpu, report, train
+from jaxgest.errors import UserError
 
 
 def evaluate_run(workdir: Path, data_path: str | None = None, split: str | None = None, batch_size: int = 64) -> dict:
     """Restore the run's latest checkpoint and evaluate it on every sample of ``split``."""
     import jax
 
-    record = train.read_run(workdir)
-    task = configs.task_from_record(record)
-    state = train.restore_state(task, workdir, record)
-    data_cfg = record["data_config"]
-    data_path = data_path or data_cfg["path"]
-    split = split or data_cfg["test_split"]
+    record = checkpoint.read_run(workdir)
+    task = models.task_from_record(record)
+    state = checkpoint.restore_state(task, workdir, record)
+    data_cfg = checkpoint.data_config_of(record)
+    data_path = data_path or data_cfg.path
+    split = split or data_cfg.test_split
     ds = data_lib.open_dataset(data_path)
     if ds.classes != record["classes"]:
-        raise SystemExit(f"--data {data_path}: classes differ from the run's ({len(ds.classes)} vs {len(record['classes'])})")
-    streams, labels, idx = train.load_split_for_run(record, ds, split, task.streams)
+        raise UserError(f"--data {data_path}: classes differ from the run's ({len(ds.classes)} vs {len(record['classes'])})")
+    streams, labels, idx = data_lib.load_split_normalized(data_cfg, ds, split, checkpoint.normalizers_of(record), task.streams)
     weights = jax.tree_util.tree_map(np.asarray, record["weights"])
-    eval_step = jax.jit(train.make_eval_step(task))
+    eval_step = cpu.jit(steps.make_eval_step(task))
     metrics, preds = train.evaluate(
-        eval_step, state, streams, labels, weights, batch_size=batch_size, frames=record["train_config"]["frames"]
+        eval_step, state, streams, labels, weights, batch_size=batch_size, frames=record["train_config"]["frames"], progress=True
     )
     out_dir = workdir / f"eval-{split}"
     out_dir.mkdir(exist_ok=True)
@@ -51,7 +52,7 @@ def evaluate_run(workdir: Path, data_path: str | None = None, split: str | None 
         "split": split,
         "accuracy": metrics[f"accuracy/{task.primary}"],
         "samples": metrics["samples"],
-        "accuracies": {k.split("/", 1)[1]: v for k, v in metrics.items() if k.startswith("accuracy/")},
+        "accuracies": train.accuracies(metrics),
         "loss": metrics["loss"],
         "per_class_accuracy": report.per_class_accuracy(cm, ds.classes),
         "confusion": cm.tolist(),
@@ -80,13 +81,13 @@ def main(argv: list[str] | None = None) -> dict:
         if args.early:
             from jaxgest import early
 
-            curves = early.evaluate_runs([workdir, *args.compare], configs.task_from_record, data_path=args.data,
+            curves = early.evaluate_runs([workdir, *args.compare], data_path=args.data,
                                          split=result["split"], batch_size=args.batch_size)
             paths = early.write_report(curves, workdir / f"eval-{result['split']}")
             result["early"] = curves
             print(early.format_table(curves))
             print(f"wrote {paths[0]} and {paths[1]}")
-    except (FileNotFoundError, ValueError) as e:
+    except UserError as e:
         sys.exit(f"error: {e}")
     print(f"{result['split']}: accuracy {result['accuracy']:.4f} over {result['samples']} samples")
     for name, acc in result["per_class_accuracy"].items():

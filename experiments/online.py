@@ -27,7 +27,8 @@ import numpy as np
 
 from data_prep import openpose
 from experiments import cli
-from jaxgest import online, skeleton
+from jaxgest import cpu, online, skeleton
+from jaxgest.errors import UserError
 
 
 def frame_source(directory: Path, *, follow: bool, idle: float | None, poll: float) -> Iterator[tuple[int, Path]]:
@@ -86,7 +87,7 @@ def main(argv: list[str] | None = None) -> dict:
     p.add_argument("--ignore", default="", help="comma-separated classes that never become commands")
     p.add_argument("--quiet", action="store_true", help="print only frames with a command, and the summary")
     args = p.parse_args(argv)
-    online.synchronous_dispatch()  # before the first JAX computation: the step runs on this thread
+    cpu.synchronous_dispatch()  # before the first JAX computation: the step runs on this thread
     directory = Path(args.keypoints)
     poll = 1.0 / args.fps if args.fps else 0.02
 
@@ -96,7 +97,7 @@ def main(argv: list[str] | None = None) -> dict:
             raise online.RunError(f"{args.workdir}: trained on stream {rec.stream!r}; OpenPose JSON feeds the 'openpose' stream")
         filt = online.CommandFilter(rec.classes, online.FilterConfig(
             args.threshold, args.hold, args.release, args.refractory, tuple(c for c in args.ignore.split(",") if c)))
-    except (FileNotFoundError, ValueError) as e:
+    except UserError as e:
         sys.exit(f"error: {e}")
     rec.warm_up()
     tracker, state = online.PersonTracker(), rec.init_state()

@@ -20,7 +20,8 @@ import sys
 import time
 
 from experiments import cli, configs
-from jaxgest import cpu, sweep, train
+from jaxgest import cpu, sweep
+from jaxgest.errors import UserError
 
 
 def main(argv: list[str] | None = None) -> dict:
@@ -33,19 +34,20 @@ def main(argv: list[str] | None = None) -> dict:
                    help="how the K settings' convolutions run: unroll (K plain convs; default on CPU) or vmap (one grouped conv)")
     configs.add_flags(p)
     args = p.parse_args(argv)
-    cpu.configure(host_devices=args.host_devices)  # before JAX starts its backend: CPU speed settings that never change values
     if bool(args.grid) == bool(args.setting):
         p.error("give either --grid (one or more) or --setting (one or more)")
     try:
+        cpu.configure(host_devices=configs.host_devices(args))  # before JAX starts its backend: speed, never values
         settings = sweep.parse_grid(args.grid) if args.grid else [sweep.parse_setting(s) for s in args.setting]
         t0 = time.perf_counter()
-        task, data_cfg, train_cfg = configs.build(args)
+        exp = configs.build(args)
+        task, data_cfg = exp.task, exp.data
         workdir = args.workdir or f"runs/sweep-{args.model}-{data_cfg.train_split}-s{args.seed}"
         results = sweep.sweep_and_evaluate(
-            task, data_cfg, train_cfg, workdir, settings, init_params=configs.init_params_for(args),
+            task, data_cfg, exp.train, workdir, settings, init_params=exp.init_params,
             progress=not args.no_progress, export_best=not args.no_export_best, conv_batching=args.conv_batching,
         )
-    except (train.CheckpointMismatchError, ValueError) as e:
+    except UserError as e:
         sys.exit(f"error: {e}")
     results["wall_s"] = time.perf_counter() - t0
     print(sweep.results_markdown(results["rows"], results["primary"]), end="")

@@ -16,22 +16,23 @@ import time
 
 from experiments import cli, configs
 from jaxgest import cpu, train
+from jaxgest.errors import UserError
 
 
 def main(argv: list[str] | None = None) -> dict:
     p = cli.parser("experiments.train", __doc__)
-    p.add_argument("--workdir", default=None, help="run directory (default runs/<model>-<stream>-<train split>-s<seed>)")
+    p.add_argument("--workdir", default=None, help="run directory (default: runs/<model>-<stream>-<train split>-s<seed>)")
     configs.add_flags(p)
     args = p.parse_args(argv)
-    cpu.configure(host_devices=args.host_devices)  # before JAX starts its backend: CPU speed settings that never change values
     t0 = time.perf_counter()
-    task, data_cfg, train_cfg = configs.build(args)
-    workdir = args.workdir or f"runs/{args.model}-{'+'.join(data_cfg.streams)}-{data_cfg.train_split}-s{args.seed}"
     try:
-        results = train.train_and_evaluate(
-            task, data_cfg, train_cfg, workdir, init_params=configs.init_params_for(args), progress=not args.no_progress
-        )
-    except (train.NonFiniteLossError, train.CheckpointMismatchError, ValueError) as e:
+        cpu.configure(host_devices=configs.host_devices(args))  # before JAX starts its backend: speed, never values
+        exp = configs.build(args)
+        task, data_cfg = exp.task, exp.data
+        workdir = args.workdir or f"runs/{args.model}-{'+'.join(data_cfg.streams)}-{data_cfg.train_split}-s{args.seed}"
+        results = train.train_and_evaluate(task, data_cfg, exp.train, workdir, init_params=exp.init_params,
+                                           progress=not args.no_progress)
+    except UserError as e:
         sys.exit(f"error: {e}")
     results["wall_s"] = time.perf_counter() - t0
     print(json.dumps({k: results[k] for k in ("test_accuracy", "test_samples", "steps", "train_samples_per_s")}))

@@ -1,71 +1,97 @@
-"""CPU speed defaults for jaxgest programs: two XLA/JAX settings that change speed, never values.
+"""Process and compiler settings for jaxgest on CPU: speed only, never values. The one module for them.
 
-``configure()`` must run before JAX initialises its backend (the first array or device
-query); the CLIs and benchmarks call it first thing. It applies:
+Scoped where JAX allows it:
 
-- ``--xla_disable_hlo_passes=cse_barrier_expander`` in ``XLA_FLAGS``. XLA:CPU normally strips
-  ``lax.optimization_barrier`` before fusion, so it re-computes the whole residual stream
-  (and, backwards, its gradient chain) inside every consumer fusion, including a transposed
-  copy per weight-gradient convolution. With the pass disabled the barriers that
-  ``jaxgest.models.res_tcn`` puts on unit outputs, conv inputs and dropout masks survive,
-  and each of those tensors is computed once. Only the order and number of evaluations
-  changes, not the arithmetic. Skipped when ``XLA_FLAGS`` already names
-  ``--xla_disable_hlo_passes`` (the user's value wins).
-- ``--xla_cpu_scheduler_type=CPU_SCHEDULER_TYPE_MEMORY_OPTIMIZED`` (jaxlib >= 0.10, where it
-  was measured; XLA aborts on a flag it does not know, so older jaxlibs do not get it). XLA:CPU's
-  default concurrency-optimised scheduler keeps more temporaries alive; the memory-optimised
-  order measured faster on the 2-core VM: LSTM step 1,219 -> 1,414 samples/s, Res-TCN
-  104 -> 111, hallucination 36.4 -> 38.0 (batch 64, quiet machine).
-- The unrolled Threefry lowering on CPU (the one GPU and TPU use): JAX lowers Threefry on CPU
-  as a rolled 5-iteration loop, about 6x slower for dropout masks; the bits are identical.
+- ``jit(fn, ...)``: ``jax.jit`` with ``compiler_options()`` when the computation compiles for the
+  CPU backend (nothing on GPU/TPU). The options:
+  - ``xla_disable_hlo_passes=cse_barrier_expander``: XLA:CPU normally strips
+    ``lax.optimization_barrier`` before fusion and re-computes the whole residual stream (and,
+    backwards, its gradient chain) inside every consumer fusion. With the pass disabled, the
+    barriers that ``jaxgest.models.res_tcn`` puts on unit outputs, conv inputs and dropout masks
+    survive and each of those tensors is computed once. Only the order and number of
+    evaluations changes, not the arithmetic.
+  - ``xla_cpu_scheduler_type=CPU_SCHEDULER_TYPE_MEMORY_OPTIMIZED`` (jaxlib >= 0.10, where it was
+    measured; older ones may not know it): the memory-optimised order keeps fewer temporaries alive
+    and measured faster for all three models (benchmarks/README.md).
+  The training loop, evaluation, the sweep, early detection, streaming and the benchmarks jit
+  through it, so the barriers pay off without any process-wide setting.
 
-``JAXGEST_CPU_DEFAULTS=0`` in the environment turns all of them off.
+Process-wide, because they can only be (``configure()``, before JAX starts its backend):
 
-Not applied, measured: ``GLIBC_TUNABLES=glibc.malloc.hugetlb=1`` (set before Python starts;
-glibc reads tunables only then) backs XLA's per-step buffers with transparent huge pages: page
-faults per Res-TCN step at batch 64 fall from ~30,500 to ~700. On one core with another job on
-the other core it made the step 12-19% faster (3 interleaved pairs; torch +3-4%); on the quiet
-2-core VM it changed nothing (3 pairs: 114.0 vs 114.5 samples/s). Worth setting for pinned
-single-core jobs on a shared machine; benchmarks record the value as ``glibc_tunables``.
+- ``host_devices=N``: split the CPU into N XLA devices (``--xla_force_host_platform_device_count``
+  in ``XLA_FLAGS``) for data-parallel training over a Mesh; the user's own value wins.
+  ``devices_per_core(batch)`` is the default the CLIs use for models that declare
+  ``DEVICE_PER_CORE`` (the LSTM: its many small per-step dots are fastest one device per core).
+- the unrolled Threefry lowering on CPU (the one GPU and TPU use; registered for the CPU
+  platform only): JAX lowers Threefry on CPU as a rolled loop, about 6x slower for dropout
+  masks; the bits are identical.
+- ``synchronous_dispatch()``: run CPU computations on the calling thread (the live recogniser:
+  the thread handoff, not the arithmetic, decides its latency tail on a busy machine).
+
+``JAXGEST_CPU_DEFAULTS=0`` in the environment, or ``configure(enable=False)``, turns the
+compiler options and the Threefry lowering off (a benchmark's baseline).
 """
 
 from __future__ import annotations
 
 import os
 import warnings
+from collections.abc import Callable
+from typing import Any
 
-XLA_DEFAULTS: tuple[str, ...] = ("--xla_disable_hlo_passes=cse_barrier_expander",)
-ENV_SWITCH = "JAXGEST_CPU_DEFAULTS"
-SCHEDULER_DEFAULT = "--xla_cpu_scheduler_type=CPU_SCHEDULER_TYPE_MEMORY_OPTIMIZED"
+from jaxgest.errors import UserError
+
+COMPILER_DEFAULTS: dict[str, str] = {"xla_disable_hlo_passes": "cse_barrier_expander"}
+SCHEDULER_DEFAULT: dict[str, str] = {"xla_cpu_scheduler_type": "CPU_SCHEDULER_TYPE_MEMORY_OPTIMIZED"}
 SCHEDULER_MIN_JAXLIB = (0, 10)
+ENV_SWITCH = "JAXGEST_CPU_DEFAULTS"
+HOST_DEVICES_FLAG = "--xla_force_host_platform_device_count"
+
+_state = {"enabled": True}
 
 
-def default_flags() -> tuple[str, ...]:
-    """The XLA_FLAGS defaults for the installed jaxlib."""
+def enabled() -> bool:
+    """Whether the CPU defaults are on (not switched off by ``configure(enable=False)`` or the environment)."""
+    return _state["enabled"] and os.environ.get(ENV_SWITCH, "1") != "0"
+
+
+def _jaxlib_version() -> tuple[int, ...]:
     try:
         import jaxlib
 
-        version = tuple(int(p) for p in jaxlib.__version__.split(".")[:2])
+        return tuple(int(p) for p in jaxlib.__version__.split(".")[:2])
     except (ImportError, ValueError):
-        version = (0, 0)
-    return XLA_DEFAULTS + ((SCHEDULER_DEFAULT,) if version >= SCHEDULER_MIN_JAXLIB else ())
+        return (0, 0)
 
 
-def _flag_name(flag: str) -> str:
-    return flag.split("=", 1)[0]
+def default_compiler_options() -> dict[str, str]:
+    """The CPU compiler options for the installed jaxlib."""
+    return {**COMPILER_DEFAULTS, **(SCHEDULER_DEFAULT if _jaxlib_version() >= SCHEDULER_MIN_JAXLIB else {})}
 
 
-def merged_xla_flags(user_flags: str, defaults: tuple[str, ...] = XLA_DEFAULTS) -> str:
-    """``user_flags`` plus each default whose flag name the user did not set."""
-    given = {_flag_name(f) for f in user_flags.split()}
-    extra = [f for f in defaults if _flag_name(f) not in given]
-    return " ".join([user_flags.strip(), *extra]).strip()
+def compiler_options(backend: str | None = None) -> dict[str, str]:
+    """The options ``jit`` adds: the defaults on the CPU backend while enabled, else none."""
+    if not enabled():
+        return {}
+    if backend is None:
+        import jax
+
+        backend = jax.default_backend()
+    return default_compiler_options() if backend == "cpu" else {}
+
+
+def jit(fn: Callable, **kwargs: Any) -> Callable:
+    """``jax.jit(fn, **kwargs)`` with this module's compiler options on CPU."""
+    import jax
+
+    options = compiler_options()
+    return jax.jit(fn, **kwargs, compiler_options=options) if options else jax.jit(fn, **kwargs)
 
 
 def backend_initialized() -> bool:
     """Whether JAX has started its backends (after which XLA_FLAGS and dispatch settings no longer apply)."""
     try:
-        from jax._src import xla_bridge
+        from jax._src import xla_bridge  # no public API says whether the backends have started
 
         return bool(xla_bridge.backends_are_initialized())
     except (ImportError, AttributeError):  # private API moved: assume not started yet
@@ -86,7 +112,11 @@ def use_unrolled_threefry(enable: bool = True) -> bool:
         return False
 
 
-HOST_DEVICES_FLAG = "--xla_force_host_platform_device_count"
+def merged_xla_flags(user_flags: str, flags: tuple[str, ...]) -> str:
+    """``user_flags`` plus each of ``flags`` whose flag name the user did not set."""
+    name = lambda f: f.split("=", 1)[0]  # noqa: E731
+    given = {name(f) for f in user_flags.split()}
+    return " ".join([user_flags.strip(), *[f for f in flags if name(f) not in given]]).strip()
 
 
 def _set_xla_flags(flags: tuple[str, ...]) -> None:
@@ -99,21 +129,35 @@ def _set_xla_flags(flags: tuple[str, ...]) -> None:
             os.environ["XLA_FLAGS"] = merged
 
 
-def configure(enable: bool = True, host_devices: int = 1) -> dict[str, object]:
-    """Apply the CPU defaults (see module docstring); returns what was applied, for benchmark records.
+def devices_per_core(batch_size: int, cores: int | None = None) -> int:
+    """One XLA device per core where the batch divides over them, else 1 (never more devices than cores)."""
+    cores = cores or len(os.sched_getaffinity(0))
+    return cores if cores > 1 and batch_size % cores == 0 else 1
 
-    ``host_devices > 1`` also splits the CPU into that many XLA devices (``HOST_DEVICES_FLAG``) for
-    data-parallel training over a Mesh, with or without the defaults; the user's XLA_FLAGS value wins.
-    ``enable=False`` (a benchmark's baseline) or ``JAXGEST_CPU_DEFAULTS=0`` applies no defaults and says so.
+
+def configure(enable: bool = True, host_devices: int = 1) -> dict[str, object]:
+    """Apply the process-wide CPU settings (see module docstring); returns what is in force, for benchmark records.
+
+    ``host_devices > 1`` splits the CPU into that many XLA devices, with or without the defaults.
+    ``enable=False`` (a benchmark's baseline) or ``JAXGEST_CPU_DEFAULTS=0`` applies no defaults,
+    ``jit`` included, and says so.
     """
     if host_devices < 1:
-        raise ValueError(f"host_devices must be >= 1, got {host_devices}")
+        raise UserError(f"host_devices must be >= 1, got {host_devices}")
     if host_devices > 1:
         _set_xla_flags((f"{HOST_DEVICES_FLAG}={host_devices}",))
-    record = lambda on: {  # noqa: E731
-        "cpu_defaults": on, "xla_flags": os.environ.get("XLA_FLAGS", ""), "glibc_tunables": os.environ.get("GLIBC_TUNABLES", ""),
-    }
-    if not enable or os.environ.get(ENV_SWITCH, "1") == "0":
-        return record(False)
-    _set_xla_flags(default_flags())
-    return record(True) | {"unrolled_threefry": use_unrolled_threefry(True)}
+    _state["enabled"] = enable
+    record = {"cpu_defaults": enabled(), "compiler_options": default_compiler_options() if enabled() else {},
+              "xla_flags": os.environ.get("XLA_FLAGS", ""), "glibc_tunables": os.environ.get("GLIBC_TUNABLES", "")}
+    if not enabled():
+        return record
+    return record | {"unrolled_threefry": use_unrolled_threefry(True)}
+
+
+def synchronous_dispatch() -> bool:
+    """Run CPU computations on the calling thread; True if it took effect (only before JAX starts its backend)."""
+    import jax
+
+    started = backend_initialized()
+    jax.config.update("jax_cpu_enable_async_dispatch", False)
+    return not started

@@ -1,6 +1,7 @@
-"""Reader for the shard format (docs/FORMAT.md), batching with padding + masks, prefetch.
+"""The input pipeline: the shard reader (docs/FORMAT.md), a run's data config, batching with padding +
+masks, prefetch, and device placement over a mesh.
 
-Host side and numpy only. ``open_dataset`` validates the manifest and every shard (sha256,
+Host side and numpy only, except the device placement at the end (``shard_batch``). ``open_dataset`` validates the manifest and every shard (sha256,
 ids, stream shapes) and raises ``DatasetError`` naming the file on any mismatch.
 ``load_split`` puts the requested streams of one split in memory as ragged arrays of
 per-frame feature vectors; ``train_batches`` / ``eval_batches`` turn those into fixed-shape
@@ -27,12 +28,13 @@ from typing import Any
 
 import numpy as np
 
+from jaxgest.errors import UserError
 from jaxgest.format import FORMAT_NAME, MANIFEST, PROGRESS, SUPPORTED_VERSIONS, sha256_file
 
 Batch = dict[str, np.ndarray]
 
 
-class DatasetError(ValueError):
+class DatasetError(UserError):
     """A dataset directory, manifest or shard that is missing, corrupt or inconsistent."""
 
 
@@ -272,6 +274,77 @@ def normalize(r: Ragged, norm: Normalizer) -> Ragged:
     return Ragged(norm(r.values), r.offsets)
 
 
+# --------------------------------------------------------------------------- a run's data
+
+
+@dataclasses.dataclass(frozen=True)
+class DataConfig:
+    """Where a run's data comes from and how it becomes (B, T, F) batches."""
+
+    path: str
+    streams: tuple[str, ...]
+    train_split: str
+    test_split: str
+    val_split: str | None = None  # drives reduce-on-plateau; None: the test split
+    standardize: bool = True
+    align_3d: bool = False  # express (T, M, 25, 3) NTU-25 streams in a body-centred frame (skeleton.align_view)
+
+    def feature_fns(self, ds: Dataset) -> dict[str, Callable[[np.ndarray], np.ndarray]]:
+        """Per-stream feature functions for ``load_split`` (the default ones where empty)."""
+        if not self.align_3d:
+            return {}
+        from jaxgest import skeleton
+
+        aligned = {s for s in self.streams if skeleton.alignable(ds.streams[s]["shape"])}
+        if not aligned:
+            raise DatasetError(f"{ds.path / MANIFEST}: align_3d needs a (T, M, 25, 3) NTU-25 stream among {list(self.streams)}")
+        return {s: skeleton.view_aligned_features for s in aligned}
+
+
+@dataclasses.dataclass
+class PreparedData:
+    """In-memory, standardised train, validation and test streams of one run."""
+
+    classes: list[str]
+    train: dict[str, Ragged]
+    train_labels: np.ndarray
+    test: dict[str, Ragged]
+    test_labels: np.ndarray
+    val: dict[str, Ragged]
+    val_labels: np.ndarray
+    normalizers: dict[str, Normalizer]
+    test_ids: np.ndarray
+
+
+def load_split_normalized(
+    cfg: DataConfig, ds: Dataset, split: str, normalizers: dict[str, Normalizer], streams: Sequence[str] | None = None
+) -> tuple[dict[str, Ragged], np.ndarray, np.ndarray]:
+    """A split as a run's model sees it: the run's feature functions, then its input normalisers."""
+    streams = tuple(streams or cfg.streams)
+    features = dataclasses.replace(cfg, streams=streams).feature_fns(ds)
+    raw, labels, idx = load_split(ds, split, streams, features=features)
+    return {s: normalize(r, normalizers[s]) for s, r in raw.items()}, labels, idx
+
+
+def prepare_data(cfg: DataConfig, normalizers: dict[str, Normalizer] | None = None) -> PreparedData:
+    """Open the dataset, load the splits' streams, fit (or reuse) the per-feature normalisers."""
+    ds = open_dataset(cfg.path)
+    features = cfg.feature_fns(ds)
+    train, train_labels, _ = load_split(ds, cfg.train_split, cfg.streams, features=features)
+    if normalizers is None:
+        normalizers = {
+            s: Normalizer.fit(r) if cfg.standardize else Normalizer.identity(r.values.shape[1]) for s, r in train.items()
+        }
+    train = {s: normalize(r, normalizers[s]) for s, r in train.items()}
+    split = lambda name: load_split_normalized(cfg, ds, name, normalizers)
+    test, test_labels, test_idx = split(cfg.test_split)
+    if cfg.val_split and cfg.val_split != cfg.test_split:
+        val, val_labels, _ = split(cfg.val_split)
+    else:
+        val, val_labels = test, test_labels
+    return PreparedData(ds.classes, train, train_labels, test, test_labels, val, val_labels, normalizers, ds.ids[test_idx])
+
+
 # --------------------------------------------------------------------------- batching
 
 
@@ -283,7 +356,7 @@ def _crop_start(length: int, frames: int, mode: str, rng: np.random.Generator | 
     if mode == "random":
         assert rng is not None
         return int(rng.integers(0, length - frames + 1))
-    raise ValueError(f"unknown crop mode {mode!r} (start, center, random)")
+    raise UserError(f"unknown crop mode {mode!r} (start, center, random)")
 
 
 def make_batch(
@@ -419,3 +492,33 @@ class Prefetch:
         while not self._q.empty():
             self._q.get_nowait()
         self._thread.join(timeout=1.0)
+
+
+# --------------------------------------------------------------------------- devices
+
+
+def data_mesh():
+    """A 1-D ``jax.sharding.Mesh`` over every device, axis 'data'."""
+    import jax
+
+    return jax.sharding.Mesh(np.asarray(jax.devices()), ("data",))
+
+
+def shard_batch(batch: Batch, mesh=None) -> dict[str, Any]:
+    """Put a host batch on device(s): split along B over the mesh's 'data' axis (one device without a mesh)."""
+    import jax
+    import jax.numpy as jnp
+
+    if mesh is None:
+        return {k: jnp.asarray(v) for k, v in batch.items()}
+    sharding = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("data"))
+    return {k: jax.device_put(v, sharding) for k, v in batch.items()}
+
+
+def replicate(tree: Any, mesh=None) -> Any:
+    """``tree`` on every device of the mesh (unchanged without one)."""
+    import jax
+
+    if mesh is None:
+        return tree
+    return jax.device_put(tree, jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec()))

@@ -20,13 +20,14 @@ from typing import Any
 
 import numpy as np
 
+from jaxgest import checkpoint, cpu, models, steps, train
 from jaxgest import data as data_lib
-from jaxgest import train
+from jaxgest.errors import UserError
 
 FRACTIONS: tuple[float, ...] = tuple(round(0.1 * k, 1) for k in range(1, 11))
 
 
-class EarlyDetectionError(ValueError):
+class EarlyDetectionError(UserError):
     """Runs that cannot be compared on one split (the message names them)."""
 
 
@@ -38,7 +39,7 @@ def observed_length(length: int, fraction: float) -> int:
 def prefix(r: data_lib.Ragged, fraction: float) -> data_lib.Ragged:
     """Every sequence of ``r`` cut to its first ``observed_length`` frames."""
     if not 0.0 < fraction <= 1.0:
-        raise ValueError(f"fraction must be in (0, 1], got {fraction}")
+        raise UserError(f"fraction must be in (0, 1], got {fraction}")
     keep = np.asarray([observed_length(int(n), fraction) for n in r.lengths], np.int64)
     offsets = np.concatenate([[0], np.cumsum(keep)]).astype(np.int64)
     rows = np.concatenate([np.arange(s, s + k) for s, k in zip(r.offsets[:-1], keep)]) if len(keep) else np.zeros(0, np.int64)
@@ -47,7 +48,7 @@ def prefix(r: data_lib.Ragged, fraction: float) -> data_lib.Ragged:
 
 def early_curve(
     eval_step: Callable,
-    state: train.TrainState,
+    state: steps.TrainState,
     streams: dict[str, data_lib.Ragged],
     labels: np.ndarray,
     weights: Any,
@@ -69,7 +70,6 @@ def early_curve(
 
 def evaluate_runs(
     workdirs: Sequence[str | Path],
-    task_from_record: Callable[[dict[str, Any]], train.Task],
     *,
     data_path: str | None = None,
     split: str | None = None,
@@ -79,22 +79,23 @@ def evaluate_runs(
     """The early-detection curves of trained runs on one split (default: the first run's data and test split)."""
     import jax
 
-    records = [train.read_run(w) for w in workdirs]
+    records = [checkpoint.read_run(w) for w in workdirs]
     split = split or records[0]["data_config"]["test_split"]
     out: dict[str, Any] = {"split": split, "fractions": list(fractions), "runs": []}
     ids0 = None
     for workdir, record in zip(workdirs, records):
         path = data_path or record["data_config"]["path"]
-        task = task_from_record(record)
-        state = train.restore_state(task, workdir, record)
+        task = models.task_from_record(record)
+        state = checkpoint.restore_state(task, workdir, record)
         ds = data_lib.open_dataset(path)
-        streams, labels, idx = train.load_split_for_run(record, ds, split, task.streams)
+        streams, labels, idx = data_lib.load_split_normalized(checkpoint.data_config_of(record), ds, split,
+                                                              checkpoint.normalizers_of(record), task.streams)
         if ids0 is None:
             ids0, out["data"], out["samples"] = ds.ids[idx], str(path), int(len(labels))
         elif not np.array_equal(ds.ids[idx], ids0):
             raise EarlyDetectionError(f"{workdir}: split {split!r} of {path} holds other samples than {out['data']}'s")
         weights = jax.tree_util.tree_map(np.asarray, record["weights"])
-        curve = early_curve(jax.jit(train.make_eval_step(task)), state, streams, labels, weights, batch_size=batch_size,
+        curve = early_curve(cpu.jit(steps.make_eval_step(task)), state, streams, labels, weights, batch_size=batch_size,
                             frames=record["train_config"]["frames"], fractions=fractions)
         out["runs"].append({"workdir": str(workdir), "task": task.name, "streams": list(task.streams),
                             "primary": task.primary, "frames": record["train_config"]["frames"], "accuracy": curve})

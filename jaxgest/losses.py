@@ -48,6 +48,26 @@ def accuracy(logits_BK: jax.Array, labels_B: jax.Array, weight_B: jax.Array | No
 
 from typing import NamedTuple  # noqa: E402  (this section's own import)
 
+from jaxgest.errors import UserError  # noqa: E402
+
+
+class LossWeightError(UserError):
+    """Loss weights that do not parse or name no weight of the loss."""
+
+
+def parse_weights(text: str, flag: str = "--loss_weights") -> dict[str, float]:
+    """'a=5,p=1' -> {'a': 5.0, 'p': 1.0} (``flag`` names the option in the error)."""
+    out = {}
+    for item in filter(None, (s.strip() for s in text.split(","))):
+        name, sep, value = item.partition("=")
+        try:
+            if not sep:
+                raise ValueError
+            out[name.strip()] = float(value)
+        except ValueError:
+            raise LossWeightError(f"{flag} {text!r}: expected NAME=V[,NAME=V...], got {item!r}") from None
+    return out
+
 
 class LossWeights(NamedTuple):
     """Weights of the six-term loss; a pytree, passed to the step as an argument (a sweep vmaps over it)."""
@@ -67,11 +87,11 @@ def as_loss_weights(weights: Any) -> LossWeights:
     if isinstance(weights, dict):
         unknown = sorted(set(weights) - set(LossWeights._fields))
         if unknown:
-            raise ValueError(f"unknown loss weights {unknown}; the six-term loss has {list(LossWeights._fields)}")
+            raise LossWeightError(f"unknown loss weights {unknown}; the six-term loss has {list(LossWeights._fields)}")
         return LossWeights(**weights)
     weights = tuple(weights)
     if len(weights) != len(LossWeights._fields):
-        raise ValueError(f"expected {len(LossWeights._fields)} loss weights {list(LossWeights._fields)}, got {len(weights)}")
+        raise LossWeightError(f"expected {len(LossWeights._fields)} loss weights {list(LossWeights._fields)}, got {len(weights)}")
     return LossWeights(*weights)
 
 
@@ -87,7 +107,7 @@ def hallucination_loss(act_hal_BTC: jax.Array, act_3d_BTC: jax.Array, mask_BT: j
     ``sum``: summed over channels and valid frames (what ../shared/bench/torch_reference.py computes).
     """
     if reduction not in HAL_REDUCTIONS:
-        raise ValueError(f"unknown hallucination loss reduction {reduction!r} {HAL_REDUCTIONS}")
+        raise LossWeightError(f"unknown hallucination loss reduction {reduction!r} {HAL_REDUCTIONS}")
     m_BT = mask_BT.astype(jnp.float32)
     diff_BTC = jax.nn.sigmoid(act_hal_BTC.astype(jnp.float32)) - jax.nn.sigmoid(act_3d_BTC.astype(jnp.float32))
     per_frame_BT = (diff_BTC**2).sum(-1) * m_BT

@@ -14,7 +14,7 @@ the stream's per-frame feature function first (``skeleton.openpose_features`` fo
 ``openpose``), exactly as ``jaxgest.data.load_split`` does for training. The per-frame
 outputs equal the full-sequence model's (tests/test_online.py).
 
-Latency: call ``synchronous_dispatch()`` before the first JAX computation of a live
+Latency: call ``jaxgest.cpu.synchronous_dispatch()`` before the first JAX computation of a live
 process. JAX's default CPU dispatch hands every call to a worker thread; on a busy machine
 that handoff, not the arithmetic, decides the tail (p99 1-4 ms instead of < 0.1 ms).
 """
@@ -30,19 +30,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxgest import cpu
+from jaxgest import checkpoint, cpu
 from jaxgest import data as data_lib
+from jaxgest.errors import UserError
 from jaxgest.models import lstm
 
 
-def synchronous_dispatch() -> bool:
-    """Run CPU computations on the calling thread; True if it took effect (only before JAX starts its backend)."""
-    started = cpu.backend_initialized()
-    jax.config.update("jax_cpu_enable_async_dispatch", False)
-    return not started
-
-
-class RunError(ValueError):
+class RunError(UserError):
     """A workdir that cannot drive the streaming recogniser (names the file and the problem)."""
 
 
@@ -81,14 +75,14 @@ class Recogniser:
 
         classes = tuple(classes) if classes is not None else tuple(f"class{k}" for k in range(config.num_classes))
         if len(classes) != config.num_classes:
-            raise ValueError(f"{len(classes)} class names for a {config.num_classes}-class model")
+            raise UserError(f"{len(classes)} class names for a {config.num_classes}-class model")
         per_frame = data_lib.default_features(stream)
         return Recogniser(
             config=config,
             classes=classes,
             stream=stream,
             num_features=int(mean_F.shape[0]),
-            step=jax.jit(step, donate_argnums=0),
+            step=cpu.jit(step, donate_argnums=0),
             feature_fn=lambda frame: per_frame(np.asarray(frame, np.float32)[None])[0],
         )
 
@@ -100,7 +94,7 @@ class Recogniser:
         """One raw frame of the stream (e.g. (50, 3) OpenPose keypoints) -> its (F,) float32 features."""
         x_F = self.feature_fn(frame)
         if x_F.shape != (self.num_features,):
-            raise ValueError(f"frame of shape {np.shape(frame)} gives {x_F.shape} features, the run has {self.num_features}")
+            raise UserError(f"frame of shape {np.shape(frame)} gives {x_F.shape} features, the run has {self.num_features}")
         return x_F
 
     def warm_up(self) -> None:
@@ -118,10 +112,8 @@ class Recogniser:
 
 def load_recogniser(workdir: str | Path, step: int | None = None) -> Recogniser:
     """The streaming recogniser of a finished LSTM run (its latest or given checkpoint)."""
-    from jaxgest import train
-
     workdir = Path(workdir)
-    record = train.read_run(workdir)
+    record = checkpoint.read_run(workdir)
     if record.get("task") != "lstm":
         raise RunError(f"{workdir / 'run.json'}: a {record.get('task')!r} run; the streaming recogniser needs an LSTM run")
     (stream,) = record["data_config"]["streams"]
@@ -130,9 +122,9 @@ def load_recogniser(workdir: str | Path, step: int | None = None) -> Recogniser:
             f"{workdir / 'run.json'}: trained with align_3d, whose body frame comes from the whole sequence; "
             "a live stream cannot be aligned frame by frame"
         )
-    config = lstm.LSTMConfig(**record["model_config"])
-    state = train.restore_state(lstm.task(config, stream), workdir, record, step)
-    norm = train.normalizers_of(record)[stream]
+    config = lstm.config_from_dict(record["model_config"])
+    state = checkpoint.restore_state(lstm.task(config, stream), workdir, record, step)
+    norm = checkpoint.normalizers_of(record)[stream]
     return Recogniser.create(config, state.params, norm, classes=record["classes"], stream=stream)
 
 
@@ -158,9 +150,9 @@ class FilterConfig:
 
     def __post_init__(self):
         if not 0.0 <= self.release <= self.threshold <= 1.0:
-            raise ValueError(f"need 0 <= release ({self.release}) <= threshold ({self.threshold}) <= 1")
+            raise UserError(f"need 0 <= release ({self.release}) <= threshold ({self.threshold}) <= 1")
         if self.frames < 1 or self.refractory < 0:
-            raise ValueError(f"need frames >= 1 and refractory >= 0, got {self.frames}, {self.refractory}")
+            raise UserError(f"need frames >= 1 and refractory >= 0, got {self.frames}, {self.refractory}")
 
 
 class CommandFilter:
@@ -169,7 +161,7 @@ class CommandFilter:
     def __init__(self, classes: Sequence[str], config: FilterConfig = FilterConfig()):
         unknown = set(config.ignore) - set(classes)
         if unknown:
-            raise ValueError(f"ignore names unknown classes {sorted(unknown)}; classes: {list(classes)}")
+            raise UserError(f"ignore names unknown classes {sorted(unknown)}; classes: {list(classes)}")
         self.classes, self.config = tuple(classes), config
         self.reset()
 

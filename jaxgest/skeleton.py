@@ -10,6 +10,8 @@ import dataclasses
 
 import numpy as np
 
+from jaxgest.errors import UserError
+
 
 @dataclasses.dataclass(frozen=True)
 class Layout:
@@ -106,10 +108,10 @@ def assemble_openpose(body_TK3: np.ndarray, left_hand_T21_3: np.ndarray, right_h
     """(T, 50, 3) ``openpose`` stream: body keypoints 0-7, then the left hand, then the right hand."""
     body_TK3, left_T21_3, right_T21_3 = (np.asarray(a, np.float32) for a in (body_TK3, left_hand_T21_3, right_hand_T21_3))
     if body_TK3.ndim != 3 or body_TK3.shape[1] < NUM_UPPER_BODY or body_TK3.shape[2] != 3:
-        raise ValueError(f"body must be (T, K>=8, 3), got {body_TK3.shape}")
+        raise UserError(f"body must be (T, K>=8, 3), got {body_TK3.shape}")
     for name, hand in (("left_hand", left_T21_3), ("right_hand", right_T21_3)):
         if hand.shape != (body_TK3.shape[0], HAND21.num_joints, 3):
-            raise ValueError(f"{name} must be (T={body_TK3.shape[0]}, 21, 3), got {hand.shape}")
+            raise UserError(f"{name} must be (T={body_TK3.shape[0]}, 21, 3), got {hand.shape}")
     return np.concatenate([body_TK3[:, :NUM_UPPER_BODY], left_T21_3, right_T21_3], axis=1)
 
 
@@ -153,7 +155,7 @@ def openpose_features(kp_T50_3: np.ndarray, *, confidence: bool = False, min_con
     if kp.ndim == 2:
         return openpose_features(kp[None], confidence=confidence, min_confidence=min_confidence)[0]
     if kp.ndim != 3 or kp.shape[1:] != (NUM_ONLINE_KEYPOINTS, 3):
-        raise ValueError(f"openpose keypoints must be (T, {NUM_ONLINE_KEYPOINTS}, 3), got {kp.shape}")
+        raise UserError(f"openpose keypoints must be (T, {NUM_ONLINE_KEYPOINTS}, 3), got {kp.shape}")
     centre_T2, scale_T, valid_T = openpose_reference(kp, min_confidence=min_confidence)
     keep_T50 = (kp[..., 2] > min_confidence) & valid_T[:, None]
     xy_T50_2 = (kp[..., :2] - centre_T2[:, None, :]) / scale_T[:, None, None]
@@ -175,14 +177,14 @@ def interpolate_missing(frames_T: np.ndarray, *values_T: np.ndarray, keypoints: 
     """
     frames = np.asarray(frames_T)
     if frames.ndim != 1 or frames.size == 0 or not np.issubdtype(frames.dtype, np.integer):
-        raise ValueError(f"frames must be a non-empty 1-D integer array, got {frames.dtype} {frames.shape}")
+        raise UserError(f"frames must be a non-empty 1-D integer array, got {frames.dtype} {frames.shape}")
     if np.any(np.diff(frames) <= 0):
-        raise ValueError("frames must be strictly increasing")
+        raise UserError("frames must be strictly increasing")
     for k, v in enumerate(values_T):
         if np.shape(v)[:1] != frames.shape:
-            raise ValueError(f"values[{k}] has shape {np.shape(v)}, expected first dim {frames.size}")
+            raise UserError(f"values[{k}] has shape {np.shape(v)}, expected first dim {frames.size}")
         if keypoints and np.shape(v)[-1] != 3:
-            raise ValueError(f"values[{k}] has shape {np.shape(v)}; keypoints=True needs a last axis (x, y, confidence)")
+            raise UserError(f"values[{k}] has shape {np.shape(v)}; keypoints=True needs a last axis (x, y, confidence)")
     grid = np.arange(frames[0], frames[-1] + 1, dtype=frames.dtype)
     if grid.size == frames.size:
         return (grid, *(np.array(v) for v in values_T))
@@ -214,7 +216,7 @@ def interpolate_missing(frames_T: np.ndarray, *values_T: np.ndarray, keypoints: 
 # turning included, is kept. Only possible in 3D: a 2D projection cannot be rotated back.
 
 
-class AlignmentError(ValueError):
+class AlignmentError(UserError):
     """A stream that is not (T, M, J, 3) over a layout with the joints the alignment needs."""
 
 

@@ -65,17 +65,17 @@ import json, sys
 from jaxgest import cpu
 info = cpu.configure()
 import jax, jax.numpy as jnp, numpy as np
-from jaxgest import train
+from jaxgest import cpu, steps
 from jaxgest.models import res_tcn
 task = res_tcn.task(res_tcn.ResTCNConfig(num_classes=3, stem_filters=8, units=((8, 1), (16, 2))), "x3d")
 rng = np.random.default_rng(0)
 mask = (np.arange(16)[None] < rng.integers(5, 17, 4)[:, None]).astype(np.float32)
 batch = {"x3d": rng.standard_normal((4, 16, 12)).astype(np.float32), "mask": mask,
          "label": rng.integers(0, 3, 4).astype(np.int32), "weight": np.ones(4, np.float32), "index": np.arange(4, dtype=np.int32)}
-cfg = train.TrainConfig(batch_size=4, frames=16)
-tx = train.make_optimizer(cfg)
-state = train.create_state(task, train.init_variables(task, batch, 0), cfg, tx)
-step = jax.jit(train.make_train_step(task, tx))
+cfg = steps.TrainConfig(batch_size=4, frames=16)
+tx = steps.make_optimizer(cfg)
+state = steps.create_state(task, steps.init_variables(task, batch, 0), cfg, tx)
+step = jax.jit(steps.make_train_step(task, tx))
 hlo = step.lower(state, batch, task.weights).compile().as_text()
 losses = []
 for _ in range(3):

@@ -9,7 +9,7 @@ import pytest
 
 from experiments import configs
 from experiments import evaluate as evaluate_cli
-from jaxgest import data, early, train
+from jaxgest import data, early, steps, train
 from jaxgest.models import lstm, res_tcn
 
 
@@ -33,11 +33,11 @@ def test_lstm_prefix_answer_is_its_streaming_answer():
     r = data.Ragged(rng.standard_normal((offsets[-1], 4)).astype(np.float32), offsets)
     labels = rng.integers(0, 3, len(lengths)).astype(np.int32)
     task = lstm.task(lstm.LSTMConfig(num_classes=3, hidden=8), "x")
-    cfg = train.TrainConfig(batch_size=4, frames=24)
+    cfg = steps.TrainConfig(batch_size=4, frames=24)
     batch = data.make_batch({"x": r}, labels, np.arange(len(lengths)), 24)
-    state = train.create_state(task, train.init_variables(task, batch, 0), cfg, train.make_optimizer(cfg))
+    state = steps.create_state(task, steps.init_variables(task, batch, 0), cfg, steps.make_optimizer(cfg))
     per_frame = np.asarray(jax.jit(task.model.apply)({"params": state.params}, batch["x"], batch["mask"])).argmax(-1)
-    eval_step = jax.jit(train.make_eval_step(task))
+    eval_step = jax.jit(steps.make_eval_step(task))
     for f in (0.2, 0.5, 0.9):
         _, preds = train.evaluate(eval_step, state, {"x": early.prefix(r, f)}, labels, {}, batch_size=4, frames=24)
         streaming = [per_frame[i, early.observed_length(n, f) - 1] for i, n in enumerate(lengths)]
@@ -45,8 +45,8 @@ def test_lstm_prefix_answer_is_its_streaming_answer():
 
 
 def _train(dataset, workdir, task):
-    cfg = train.TrainConfig(steps=4, batch_size=4, frames=16, optimizer="adam", learning_rate=1e-2, eval_every=4, log_every=2)
-    return train.train_and_evaluate(task, train.DataConfig(str(dataset), task.streams, "train", "test"), cfg, workdir,
+    cfg = steps.TrainConfig(steps=4, batch_size=4, frames=16, optimizer="adam", learning_rate=1e-2, eval_every=4, log_every=2)
+    return train.train_and_evaluate(task, data.DataConfig(str(dataset), task.streams, "train", "test"), cfg, workdir,
                                     progress=False)
 
 

@@ -9,8 +9,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from experiments import configs, hallucination_config
-from jaxgest import losses, sweep, train
+from experiments import configs
+from jaxgest import checkpoint, data, losses, steps, sweep, train
 from jaxgest.models import hallucination as hal_lib
 from jaxgest.models import res_tcn
 
@@ -141,11 +141,11 @@ def test_frozen_stream_is_bit_for_bit_unchanged_and_no_recompilation():
     cfg = hal_lib.HallucinationConfig(net2d=SMALL, net3d=SMALL, inference_streams=("net3d",), freeze=("net3d",))
     task = hal_lib.task(cfg)
     rng = np.random.default_rng(0)
-    tcfg = train.TrainConfig(learning_rate=0.1, momentum=0.9, nesterov=False, weight_decay=5e-4, freeze=("net3d",))
-    tx = train.make_optimizer(tcfg)
-    state = train.create_state(task, train.init_variables(task, _batch(rng), 0), tcfg, tx)
+    tcfg = steps.TrainConfig(learning_rate=0.1, momentum=0.9, nesterov=False, weight_decay=5e-4, freeze=("net3d",))
+    tx = steps.make_optimizer(tcfg)
+    state = steps.create_state(task, steps.init_variables(task, _batch(rng), 0), tcfg, tx)
     before = jax.device_get((state.params, state.batch_stats))
-    step = jax.jit(chex.assert_max_traces(train.make_train_step(task, tx, tcfg.freeze), n=1))
+    step = jax.jit(chex.assert_max_traces(steps.make_train_step(task, tx, tcfg.freeze), n=1))
     weights = task.weights
     for i in range(3):  # new data and new weight values each step: one trace
         weights = sweep.with_weights(task.weights, {"a": float(i + 1)})
@@ -173,18 +173,18 @@ def _flags(*argv):
 def _write_restcn_run(workdir, dataset, stream, seed):
     """A Res-TCN run directory as experiments.train writes it (run.json + orbax checkpoint), weights at init + noise."""
     task = res_tcn.task(SMALL, stream)
-    cfg = train.TrainConfig(steps=1, batch_size=4, frames=16, seed=seed)
-    data_cfg = train.DataConfig(str(dataset), (stream,), "train", "test")
-    data = train.prepare_data(data_cfg)
+    cfg = steps.TrainConfig(steps=1, batch_size=4, frames=16, seed=seed)
+    data_cfg = data.DataConfig(str(dataset), (stream,), "train", "test")
+    data = data.prepare_data(data_cfg)
     example = {stream: np.zeros((1, 16, data.train[stream].values.shape[1]), np.float32), "mask": np.ones((1, 16), np.float32)}
-    state = train.create_state(task, train.init_variables(task, example, seed), cfg, train.make_optimizer(cfg))
+    state = steps.create_state(task, steps.init_variables(task, example, seed), cfg, steps.make_optimizer(cfg))
     noise = lambda x: x + 0.01 * jax.random.normal(jax.random.key(seed), x.shape)  # "trained": not the init of any seed
     state = state.replace(step=state.step + 1, params=jax.tree_util.tree_map(noise, state.params),
                           batch_stats=jax.tree_util.tree_map(noise, state.batch_stats))
     workdir.mkdir(parents=True)
-    (workdir / "run.json").write_text(json.dumps(train._run_record(task, cfg, data_cfg, data)))
-    mgr = train._checkpoint_manager(workdir, 1)
-    train.save_checkpoint(mgr, state)
+    (workdir / "run.json").write_text(json.dumps(train.run_record(task, cfg, data_cfg, data)))
+    mgr = checkpoint.manager(workdir, 1)
+    checkpoint.save(mgr, state, int(state.step))
     mgr.close()
 
 
@@ -205,9 +205,9 @@ def test_stage_init_copies_the_trained_nets(tiny_dataset, stage1):
     assert train_cfg.learning_rate == 1e-3 and train_cfg.weight_decay == 5e-4 and train_cfg.momentum == 0.9
     assert task.config.net2d == SMALL  # the streams take the runs' architectures
     example = {"x2d": np.zeros((1, 16, 8), np.float32), "x3d": np.zeros((1, 16, 12), np.float32), "mask": np.ones((1, 16), np.float32)}
-    variables = configs.init_params_for(args)(train.init_variables(task, example, 0))
-    r2d = train.restore_state(res_tcn.task(SMALL, "x2d"), stage1 / "x2d")
-    r3d = train.restore_state(res_tcn.task(SMALL, "x3d"), stage1 / "x3d")
+    variables = configs.init_params_for(args)(steps.init_variables(task, example, 0))
+    r2d = checkpoint.restore_state(res_tcn.task(SMALL, "x2d"), stage1 / "x2d")
+    r3d = checkpoint.restore_state(res_tcn.task(SMALL, "x3d"), stage1 / "x3d")
     for stream, run in (("net2d", r2d), ("hal", r2d), ("net3d", r3d)):
         for col, ref in (("params", run.params), ("batch_stats", run.batch_stats)):
             for a, b in zip(jax.tree_util.tree_leaves(ref), jax.tree_util.tree_leaves(variables[col][stream])):
@@ -233,12 +233,12 @@ def test_staged_training_cli_freezes_3d_and_reports_2d_only(tiny_dataset, stage1
     ])
     assert set(results["accuracies"]) == {"2d_only", "net2d", "hal", "net3d"}
     assert results["test_accuracy"] == results["accuracies"]["2d_only"]
-    record = train.read_run(tmp_path / "hal")
+    record = checkpoint.read_run(tmp_path / "hal")
     task = configs.task_from_record(record)
     assert losses.as_loss_weights(record["weights"]) == (2.0, 1.0, 1.0, 1.0, 3.0, 2.0)
-    state = train.restore_state(task, tmp_path / "hal", record)
-    r3d = train.restore_state(res_tcn.task(SMALL, "x3d"), stage1 / "x3d")
-    r2d = train.restore_state(res_tcn.task(SMALL, "x2d"), stage1 / "x2d")
+    state = checkpoint.restore_state(task, tmp_path / "hal", record)
+    r3d = checkpoint.restore_state(res_tcn.task(SMALL, "x3d"), stage1 / "x3d")
+    r2d = checkpoint.restore_state(res_tcn.task(SMALL, "x2d"), stage1 / "x2d")
     for a, b in zip(jax.tree_util.tree_leaves((r3d.params, r3d.batch_stats)), jax.tree_util.tree_leaves((state.params["net3d"], state.batch_stats["net3d"]))):
         np.testing.assert_array_equal(a, b)  # frozen: bit for bit
     assert not np.array_equal(r2d.params["stem"]["kernel"], state.params["hal"]["stem"]["kernel"])  # the others trained
@@ -249,7 +249,7 @@ def test_staged_training_cli_freezes_3d_and_reports_2d_only(tiny_dataset, stage1
 
     ds = data_lib.open_dataset(tiny_dataset)
     streams, labels, _ = data_lib.load_split(ds, "test", ("x2d",))
-    x2 = data_lib.normalize(streams["x2d"], train.normalizers_of(record)["x2d"])
+    x2 = data_lib.normalize(streams["x2d"], checkpoint.normalizers_of(record)["x2d"])
     batch = data_lib.make_batch({"x2d": x2}, labels, np.arange(len(labels)), 16)
     probs = hal_lib.predictor_2d(task.config, {"params": state.params, "batch_stats": state.batch_stats})(batch["x2d"], batch["mask"])
     saved = np.load(tmp_path / "hal" / "predictions.npz")
@@ -271,12 +271,12 @@ def test_sweep_cli_over_hallucination_weights(tiny_dataset, stage1, tmp_path, ca
     assert "| rank | setting | a | b | g | d | p | e | acc 2d_only |" in out
     task = configs.task_from_record(json.loads((tmp_path / "sw" / "sweep.json").read_text()))
     stacked, _ = sweep.restore_sweep(task, tmp_path / "sw")
-    r3d = train.restore_state(res_tcn.task(SMALL, "x3d"), stage1 / "x3d")
+    r3d = checkpoint.restore_state(res_tcn.task(SMALL, "x3d"), stage1 / "x3d")
     for k in (0, 1):
         mine = sweep.unstack(stacked, k)
         for a, b in zip(jax.tree_util.tree_leaves((r3d.params, r3d.batch_stats)), jax.tree_util.tree_leaves((mine.params["net3d"], mine.batch_stats["net3d"]))):
             np.testing.assert_array_equal(a, b)
     p0, p1 = (sweep.unstack(stacked, k).params["hal"]["unit1"]["conv"]["kernel"] for k in (0, 1))
     assert not np.allclose(p0, p1)  # a=0 vs a=20: the hallucination loss moved the hal stream
-    best = train.read_run(tmp_path / "sw" / "best")  # the winner as an ordinary run
+    best = checkpoint.read_run(tmp_path / "sw" / "best")  # the winner as an ordinary run
     assert losses.as_loss_weights(best["weights"]).a == results["best"]["weights"]["a"]

@@ -10,8 +10,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from experiments import configs, lstm_config
-from jaxgest import losses, train
+from experiments import configs
+from jaxgest import checkpoint, losses, models, steps, train
 from jaxgest.models import lstm
 
 TINY = lstm.LSTMConfig(num_classes=3, hidden=8)
@@ -174,11 +174,11 @@ def _batch(b=4, t=12, f=6, seed=0):
 
 
 def test_train_step_one_trace_and_learns():
-    cfg = train.TrainConfig(batch_size=4, frames=12, optimizer="adam", learning_rate=3e-2)
+    cfg = steps.TrainConfig(batch_size=4, frames=12, optimizer="adam", learning_rate=3e-2)
     task = lstm.task(TINY, "x")
-    tx = train.make_optimizer(cfg)
-    state = train.create_state(task, train.init_variables(task, _batch(), 0), cfg, tx)
-    step = jax.jit(chex.assert_max_traces(train.make_train_step(task, tx), n=1), donate_argnums=0)
+    tx = steps.make_optimizer(cfg)
+    state = steps.create_state(task, steps.init_variables(task, _batch(), 0), cfg, tx)
+    step = jax.jit(chex.assert_max_traces(steps.make_train_step(task, tx), n=1), donate_argnums=0)
     fixed = _batch(seed=7)
     first = None
     for i in range(12):
@@ -203,11 +203,11 @@ def test_train_cli_path_end_to_end(tiny_dataset, tmp_path):
     results = train.train_and_evaluate(task, data_cfg, train_cfg, tmp_path / "w", progress=False)
     assert set(results["accuracies"]) == {"last", "majority", "frame"}
     assert results["test_accuracy"] == results["accuracies"]["last"]
-    record = train.read_run(tmp_path / "w")
+    record = checkpoint.read_run(tmp_path / "w")
     rebuilt = configs.task_from_record(record)
     assert rebuilt.config == task.config and rebuilt.streams == ("x3d",)
-    state = train.restore_state(rebuilt, tmp_path / "w", record)
-    assert int(state.step) == 6 and train.params_sha256(state.params) == results["params_sha256"]
+    state = checkpoint.restore_state(rebuilt, tmp_path / "w", record)
+    assert int(state.step) == 6 and checkpoint.params_sha256(state.params) == results["params_sha256"]
     with np.load(tmp_path / "w" / "predictions.npz") as z:
         assert z["frame/count"].sum() > 0
     json.dumps(results)

@@ -15,7 +15,7 @@ import pytest
 
 from data_prep import openpose, shards
 from experiments import online as online_cli
-from jaxgest import data, online, skeleton, train
+from jaxgest import checkpoint, cpu, data, online, skeleton, steps, train
 from jaxgest.models import lstm
 
 FIXTURE = Path(__file__).parent / "data" / "openpose" / "psl_good"
@@ -170,9 +170,9 @@ def tiny_run(tmp_path_factory) -> Path:
     root = tmp_path_factory.mktemp("online")
     dataset = _fixture_dataset(root / "data")
     task = lstm.task(lstm.LSTMConfig(num_classes=2, hidden=8), "openpose")
-    cfg = train.TrainConfig(steps=4, batch_size=4, frames=64, optimizer="adam", learning_rate=1e-2,
+    cfg = steps.TrainConfig(steps=4, batch_size=4, frames=64, optimizer="adam", learning_rate=1e-2,
                             eval_every=4, log_every=2, crop="start")
-    train.train_and_evaluate(task, train.DataConfig(str(dataset), ("openpose",), "train", "test"), cfg, root / "run",
+    train.train_and_evaluate(task, data.DataConfig(str(dataset), ("openpose",), "train", "test"), cfg, root / "run",
                              progress=False)
     return root / "run"
 
@@ -193,10 +193,10 @@ def test_online_cli_on_the_real_fixture_equals_the_offline_model(tiny_run, capsy
     assert {"p50_ms", "p99_ms"} <= set(summary["step"]) and summary["step"]["n"] == 115
     assert all(l["command"] == "none" or l["command"] in ("left", "right") for l in lines)
     # the probabilities are those of the trained model on the whole sequence (training's features and normaliser)
-    record = train.read_run(tiny_run)
+    record = checkpoint.read_run(tiny_run)
     task = lstm.task(lstm.LSTMConfig(**record["model_config"]), "openpose")
-    state = train.restore_state(task, tiny_run, record)
-    x_TF = train.normalizers_of(record)["openpose"](skeleton.openpose_features(openpose.read_sequence(FIXTURE).openpose()))
+    state = checkpoint.restore_state(task, tiny_run, record)
+    x_TF = checkpoint.normalizers_of(record)["openpose"](skeleton.openpose_features(openpose.read_sequence(FIXTURE).openpose()))
     logits = task.model.apply({"params": state.params}, x_TF[None], np.ones((1, len(x_TF)), np.float32))
     probs_TK = np.asarray(jax.nn.softmax(logits))[0]
     top = probs_TK.argmax(-1)

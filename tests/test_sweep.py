@@ -8,7 +8,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxgest import sweep, train
+from jaxgest import checkpoint, data, steps, sweep, train
 from jaxgest.models import res_tcn
 
 SMALL = res_tcn.ResTCNConfig(num_classes=3, stem_filters=8, units=((8, 1), (16, 2)))
@@ -33,17 +33,17 @@ def test_with_weights_by_name():
         sweep.with_weights({"l1": 1e-4}, {"a": 1.0})
 
 
-def test_plateau_update_sweep_matches_single():
-    cfg = train.TrainConfig(plateau_patience=2, plateau_factor=0.1, min_learning_rate=1e-4, learning_rate=0.01)
-    tx = train.make_optimizer(cfg)
+def test_plateau_update_of_a_stacked_state_matches_single_runs():
+    cfg = steps.TrainConfig(plateau_patience=2, plateau_factor=0.1, min_learning_rate=1e-4, learning_rate=0.01)
+    tx = steps.make_optimizer(cfg)
     params = {"w": np.zeros(3, np.float32)}
-    singles = [(train.Plateau.create(), tx.init(params)) for _ in range(3)]
+    singles = [(steps.Plateau.create(), tx.init(params)) for _ in range(3)]
     stacked = (sweep.stack([s[0] for s in singles]), sweep.stack([s[1] for s in singles]))
     # columns: flat, rising, falling with one bump (never `patience` bad evaluations in a row)
     losses = np.asarray([[3.0, 2.0, 1.0], [3.0, 3.0, 0.9], [3.0, 4.0, 0.8], [3.0, 5.0, 0.7], [3.0, 6.0, 0.75], [3.0, 7.0, 0.6]])
     for row in losses:
-        singles = [train.plateau_update(*jax.device_get(s), float(v), cfg, cfg.learning_rate) for s, v in zip(singles, row)]
-        stacked = sweep.plateau_update_sweep(*jax.device_get(stacked), row, cfg, cfg.learning_rate)
+        singles = [steps.plateau_update(*jax.device_get(s), float(v), cfg, cfg.learning_rate) for s, v in zip(singles, row)]
+        stacked = steps.plateau_update(*jax.device_get(stacked), row, cfg, cfg.learning_rate)
         for k, (p, o) in enumerate(singles):
             for a, b in zip(jax.tree_util.tree_leaves((p, o.hyperparams)), jax.tree_util.tree_leaves(sweep.unstack((stacked[0], stacked[1].hyperparams), k))):
                 np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
@@ -53,16 +53,16 @@ def test_plateau_update_sweep_matches_single():
 def test_setting_k_equals_a_single_run(tiny_dataset, tmp_path):
     """Each setting of the vmapped sweep ends with the parameters of a single run with that setting,
     through learning-rate reductions that differ between settings."""
-    task = res_tcn.task(SMALL, "x3d", l1_weight=1e-4)
-    data_cfg = train.DataConfig(str(tiny_dataset), ("x3d",), "train", "test")
-    cfg = train.TrainConfig(steps=6, batch_size=4, frames=16, eval_every=2, log_every=2, plateau_patience=1, learning_rate=0.3)
+    task = res_tcn.task(SMALL, "x3d", {"l1": 1e-4})
+    data_cfg = data.DataConfig(str(tiny_dataset), ("x3d",), "train", "test")
+    cfg = steps.TrainConfig(steps=6, batch_size=4, frames=16, eval_every=2, log_every=2, plateau_patience=1, learning_rate=0.3)
     settings = [{"l1": 0.0}, {"l1": 0.05}]
     results = sweep.sweep_and_evaluate(task, data_cfg, cfg, tmp_path / "sweep", settings, progress=False)
     stacked, record = sweep.restore_sweep(task, tmp_path / "sweep")
     assert record["settings"] == [{"l1": 0.0}, {"l1": 0.05}]
     # setting 1 against its own single run (setting 0 rides along in the vmapped program)
     single = train.train_and_evaluate(task, data_cfg, cfg, tmp_path / "single1", weights=sweep.with_weights(task.weights, settings[1]), progress=False)
-    state = train.restore_state(task, tmp_path / "single1")
+    state = checkpoint.restore_state(task, tmp_path / "single1")
     mine = sweep.unstack(stacked, 1)
     for (path, a), b in zip(jax.tree_util.tree_leaves_with_path(state.params), jax.tree_util.tree_leaves(mine.params)):
         np.testing.assert_allclose(np.asarray(b), np.asarray(a), rtol=1e-4, atol=1e-5, err_msg=jax.tree_util.keystr(path))
@@ -82,29 +82,8 @@ def test_setting_k_equals_a_single_run(tiny_dataset, tmp_path):
     assert saved["rows"][0]["setting"] == results["best"]["setting"]
     assert (tmp_path / "sweep" / "results.md").read_text().count("\n") == 2 + len(settings)
     # the best setting is an ordinary run directory
-    best = train.restore_state(task, tmp_path / "sweep" / "best")
+    best = checkpoint.restore_state(task, tmp_path / "sweep" / "best")
     np.testing.assert_array_equal(best.params["head"]["kernel"], sweep.unstack(stacked, results["best"]["setting"]).params["head"]["kernel"])
-
-
-def test_unrolled_convolutions_equal_vmapped_ones():
-    """The sweep's conv rewrite changes how K convolutions run, not what they compute (forward and gradients)."""
-    x = jax.random.normal(jax.random.key(0), (3, 2, 9, 4))  # K, B, T, C
-    w = jax.random.normal(jax.random.key(1), (3, 5, 4, 6))  # K, width, C, O
-
-    def f(x, w, scale):  # forward, input-gradient and kernel-gradient convolutions (stride 2)
-        def loss(x, w):
-            y = jax.lax.conv_general_dilated(x, w, (2,), "SAME", dimension_numbers=("NWC", "WIO", "NWC"))
-            return scale * (jax.nn.relu(y) ** 2).sum()
-        return jax.value_and_grad(loss, argnums=(0, 1))(x, w)
-
-    want = jax.jit(jax.vmap(f, in_axes=(0, 0, None)))(x, w, 2.0)
-    got = jax.jit(jax.vmap(sweep.unroll_convolutions(f), in_axes=(0, 0, None)))(x, w, 2.0)
-    for a, b in zip(jax.tree_util.tree_leaves(want), jax.tree_util.tree_leaves(got)):
-        np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-5)
-    shared = jax.jit(jax.vmap(sweep.unroll_convolutions(f), in_axes=(None, 0, None)))(x[0], w, 2.0)  # shared input: XLA's rule
-    np.testing.assert_allclose(shared[0], jax.jit(jax.vmap(f, in_axes=(None, 0, None)))(x[0], w, 2.0)[0], rtol=1e-5)
-    jaxpr = str(jax.make_jaxpr(jax.vmap(sweep.unroll_convolutions(f), in_axes=(0, 0, None)))(x, w, 2.0))
-    assert "feature_group_count=3" not in jaxpr and jaxpr.count("conv_general_dilated") == 3 * 3  # 3 convs x K
 
 
 def _random_batch(rng, b=4, t=16, streams=(("x2d", 6), ("x3d", 9)), classes=3):
@@ -130,11 +109,11 @@ def test_sweep_step_shares_common_parts_exactly(case):
         streams = (("x3d", 9),)
     rng = np.random.default_rng(0)
     batches = [_random_batch(rng, streams=streams) for _ in range(3)]
-    cfg = train.TrainConfig(learning_rate=0.1, freeze=freeze)
-    tx = train.make_optimizer(cfg)
-    state = train.create_state(task, train.init_variables(task, batches[0], 0), cfg, tx)
+    cfg = steps.TrainConfig(learning_rate=0.1, freeze=freeze)
+    tx = steps.make_optimizer(cfg)
+    state = steps.create_state(task, steps.init_variables(task, batches[0], 0), cfg, tx)
     weights = [sweep.with_weights(task.weights, s) for s in settings]
-    single = jax.jit(train.make_train_step(task, tx, freeze))
+    single = jax.jit(steps.make_train_step(task, tx, freeze))
     swept = jax.jit(sweep.make_sweep_train_step(task, tx, freeze))
     stacked = sweep.stack([state] * len(settings))
     singles = [state] * len(settings)
@@ -150,17 +129,5 @@ def test_sweep_step_shares_common_parts_exactly(case):
                            p[1]["stem"]["kernel"] if "stem" in p[1] else p[1]["hal"]["stem"]["kernel"])
     if case == "hallucination_frozen_3d":  # the frozen 3D stream's forward convolutions are in the program once, not K times
         count = lambda fn: str(jax.make_jaxpr(fn)(stacked, batches[0], sweep.stack(weights))).count("conv_general_dilated")
-        plain = sweep._vmap_settings(train.make_train_step(task, tx, freeze), None)
+        plain = sweep._vmap_settings(steps.make_train_step(task, tx, freeze), None)
         assert count(sweep.make_sweep_train_step(task, tx, freeze)) < count(plain)
-
-
-def test_tainted_outputs_follows_nested_jits_exactly():
-    """The sweep shares a frozen layer's statistics only if they do not depend on a setting's own inputs."""
-
-    def f(a, b, c):
-        inner = jax.jit(lambda x, y: (x + 1.0, y * 3.0))(b, a)
-        return a * 2.0, inner[0], inner[1], c, b + jnp.sum(c)
-
-    jaxpr = jax.make_jaxpr(f)(1.0, 2.0, jnp.ones(3)).jaxpr
-    assert sweep._tainted_outputs(jaxpr, [True, False, False]) == [True, False, True, False, False]
-    assert sweep._tainted_outputs(jaxpr, [False, False, True]) == [False, False, False, True, True]

@@ -9,7 +9,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxgest import data, train
+from jaxgest import checkpoint, data, train
+from jaxgest import record as record_lib
+from jaxgest import steps as steps_lib
 from jaxgest.models import res_tcn
 
 TINY = res_tcn.ResTCNConfig(num_classes=3, stem_filters=8, units=((8, 1), (16, 2)))
@@ -27,17 +29,17 @@ def _batch(b=4, t=16, f=12, seed=0):
     }
 
 
-def _setup(cfg=train.TrainConfig(batch_size=4, frames=16)):
+def _setup(cfg=steps_lib.TrainConfig(batch_size=4, frames=16)):
     task = res_tcn.task(TINY, "x3d")
     batch = _batch()
-    tx = train.make_optimizer(cfg)
-    state = train.create_state(task, train.init_variables(task, batch, 0), cfg, tx)
+    tx = steps_lib.make_optimizer(cfg)
+    state = steps_lib.create_state(task, steps_lib.init_variables(task, batch, 0), cfg, tx)
     return task, tx, state, batch
 
 
 def test_golden_train_step():
     task, tx, state, batch = _setup()
-    step = jax.jit(train.make_train_step(task, tx))
+    step = jax.jit(steps_lib.make_train_step(task, tx))
     new, metrics = step(state, batch, task.weights)
     # Values of this exact configuration, seed and batch (CPU, float32).
     np.testing.assert_allclose(float(metrics["ce"]), GOLDEN["ce"], rtol=1e-4)
@@ -55,7 +57,7 @@ GOLDEN = {"ce": 1.3009302616119385, "l1": 257.0278015136719, "param_delta": 1.41
 
 def test_train_step_never_recompiles():
     task, tx, state, batch = _setup()
-    step = jax.jit(chex.assert_max_traces(train.make_train_step(task, tx), n=1), donate_argnums=0)
+    step = jax.jit(chex.assert_max_traces(steps_lib.make_train_step(task, tx), n=1), donate_argnums=0)
     for i in range(3):  # new batches, new loss weights and a new learning rate: one trace
         weights = {"l1": jnp.asarray(1e-4 * (i + 1), jnp.float32)}
         state, _ = step(state, _batch(seed=i), weights)
@@ -64,21 +66,21 @@ def test_train_step_never_recompiles():
 
 
 def test_frozen_parameters_do_not_change():
-    cfg = train.TrainConfig(batch_size=4, frames=16, freeze=("stem", "unit0"))
+    cfg = steps_lib.TrainConfig(batch_size=4, frames=16, freeze=("stem", "unit0"))
     task, tx, state, batch = _setup(cfg)
-    step = jax.jit(train.make_train_step(task, tx, cfg.freeze))
+    step = jax.jit(steps_lib.make_train_step(task, tx, cfg.freeze))
     new, _ = step(state, batch, task.weights)
     for name in ("stem", "unit0"):
         for a, b in zip(jax.tree_util.tree_leaves(state.params[name]), jax.tree_util.tree_leaves(new.params[name])):
             np.testing.assert_array_equal(a, b)
     assert not np.array_equal(state.params["unit1"]["conv"]["kernel"], new.params["unit1"]["conv"]["kernel"])
     with pytest.raises(ValueError, match="matches no parameter"):
-        train.partition(state.params, ("net3d",))
+        steps_lib.partition(state.params, ("net3d",))
 
 
 def _run(dataset, workdir, steps, **kw):
-    cfg = train.TrainConfig(steps=steps, batch_size=4, frames=16, eval_every=4, log_every=2, **kw)
-    dc = train.DataConfig(str(dataset), ("x3d",), "train", "test")
+    cfg = steps_lib.TrainConfig(steps=steps, batch_size=4, frames=16, eval_every=4, log_every=2, **kw)
+    dc = data.DataConfig(str(dataset), ("x3d",), "train", "test")
     return train.train_and_evaluate(res_tcn.task(TINY, "x3d"), dc, cfg, workdir, progress=False)
 
 
@@ -100,12 +102,12 @@ def test_resume_equals_uninterrupted(tiny_dataset, tmp_path):
 def test_non_finite_loss_stops_and_keeps_last_good_checkpoint(tiny_dataset, tmp_path):
     _run(tiny_dataset, tmp_path / "w", 4)  # a good checkpoint at step 4
     with pytest.raises(train.NonFiniteLossError, match="(?i)last good checkpoint kept at step 4"):
-        cfg = train.TrainConfig(steps=12, batch_size=4, frames=16, eval_every=4, log_every=2)
-        dc = train.DataConfig(str(tiny_dataset), ("x3d",), "train", "test")
+        cfg = steps_lib.TrainConfig(steps=12, batch_size=4, frames=16, eval_every=4, log_every=2)
+        dc = data.DataConfig(str(tiny_dataset), ("x3d",), "train", "test")
         train.train_and_evaluate(res_tcn.task(TINY, "x3d"), dc, cfg, tmp_path / "w",
                                  weights={"l1": jnp.asarray(jnp.nan)}, progress=False)
     task = res_tcn.task(TINY, "x3d")
-    state = train.restore_state(task, tmp_path / "w")
+    state = checkpoint.restore_state(task, tmp_path / "w")
     assert int(state.step) == 4
     assert all(bool(jnp.isfinite(p).all()) for p in jax.tree_util.tree_leaves(state.params))
 
@@ -113,33 +115,33 @@ def test_non_finite_loss_stops_and_keeps_last_good_checkpoint(tiny_dataset, tmp_
 def test_checkpoint_of_another_model_is_refused(tiny_dataset, tmp_path):
     _run(tiny_dataset, tmp_path / "w", 2)
     other = res_tcn.task(res_tcn.ResTCNConfig(num_classes=3, stem_filters=8, units=((8, 1), (32, 2))), "x3d")
-    with pytest.raises(train.CheckpointMismatchError):
-        train.restore_state(other, tmp_path / "w")
+    with pytest.raises(checkpoint.CheckpointMismatchError):
+        checkpoint.restore_state(other, tmp_path / "w")
 
 
 def test_data_parallel_matches_single_device():
     assert jax.device_count() == 4, "conftest forces 4 host devices"
     task, tx, state, batch = _setup()
-    step = jax.jit(train.make_train_step(task, tx))
+    step = jax.jit(steps_lib.make_train_step(task, tx))
     single, m1 = step(state, batch, task.weights)
-    mesh = train.data_mesh()
-    sharded_batch = train.shard_batch(batch, mesh)
+    mesh = data.data_mesh()
+    sharded_batch = data.shard_batch(batch, mesh)
     assert sharded_batch["x3d"].sharding.spec == jax.sharding.PartitionSpec("data")
-    multi, m4 = step(train.replicate(state, mesh), sharded_batch, train.replicate(task.weights, mesh))
+    multi, m4 = step(data.replicate(state, mesh), sharded_batch, data.replicate(task.weights, mesh))
     np.testing.assert_allclose(float(m1["loss"]), float(m4["loss"]), rtol=1e-5)
     for a, b in zip(jax.tree_util.tree_leaves(single.params), jax.tree_util.tree_leaves(multi.params)):
         np.testing.assert_allclose(a, b, atol=1e-5)
 
 
 def test_resume_check_fills_fields_an_older_run_json_lacks(tmp_path):
-    dc = train.DataConfig("/data/x", ("x3d",), "train", "test")
-    record = {"task": "restcn", "train_config": {"steps": 10}, "data_config": train._jsonable(dataclasses.asdict(dc)),
+    dc = data.DataConfig("/data/x", ("x3d",), "train", "test")
+    record = {"task": "restcn", "train_config": {"steps": 10}, "data_config": record_lib.jsonable(dc),
               "normalizers": {}}
     old = json.loads(json.dumps(record))
     del old["data_config"]["align_3d"]  # written before the field existed
     path = tmp_path / "run.json"
     path.write_text(json.dumps(old))
-    train._check_resume_record(path, record)  # same experiment: no error
-    other = {**record, "data_config": train._jsonable(dataclasses.asdict(dataclasses.replace(dc, align_3d=True)))}
+    train.check_resume_record(path, record)  # same experiment: no error
+    other = {**record, "data_config": record_lib.jsonable(dataclasses.replace(dc, align_3d=True))}
     with pytest.raises(ValueError, match="data_config"):
-        train._check_resume_record(path, other)
+        train.check_resume_record(path, other)

@@ -1,0 +1,48 @@
+"""The model registry: name -> model module (``jaxgest/models/<module>.py``), each with the interface of ``base``.
+
+    from jaxgest import models
+    models.names()                       # ('hallucination', 'lstm', 'restcn')
+    module = models.get("restcn")        # jaxgest.models.res_tcn
+    task = models.task_from_record(run_record)
+
+Adding a model is one module and one line in ``REGISTRY`` (docs/CONTRIBUTING.md).
+"""
+
+from __future__ import annotations
+
+import importlib
+from types import ModuleType
+from typing import Any
+
+from jaxgest.errors import UserError
+from jaxgest.models.base import Flag  # noqa: F401 (the type model modules declare their flags with)
+
+REGISTRY: dict[str, str] = {
+    "restcn": "jaxgest.models.res_tcn",
+    "hallucination": "jaxgest.models.hallucination",
+    "lstm": "jaxgest.models.lstm",
+}
+
+
+class UnknownModelError(UserError):
+    """A model name that is not registered."""
+
+
+def names() -> tuple[str, ...]:
+    """The registered model names, sorted."""
+    return tuple(sorted(REGISTRY))
+
+
+def get(name: str) -> ModuleType:
+    """The module of model ``name`` (imported on first use)."""
+    if name not in REGISTRY:
+        raise UnknownModelError(f"unknown model {name!r}; registered: {', '.join(names())}")
+    return importlib.import_module(REGISTRY[name])
+
+
+def task_from_record(record: dict[str, Any]):
+    """The Task of a run (its run.json): the model's config, the run's streams and loss weights."""
+    name = record.get("task")
+    module = get(name)
+    config = module.config_from_dict(record["model_config"])
+    return module.task(config, tuple(record["data_config"]["streams"]), record.get("weights"))

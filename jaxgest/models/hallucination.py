@@ -6,24 +6,44 @@ The 2D net (``net2d``) and the hallucination net (``hal``) read the 2D skeleton;
 input alone gives the softmax of the fused (2D + Hal) logits: ``predict_2d`` / ``export_2d``
 never touch the 3D net or a 3D input.
 
-Same interface as every model module: a frozen ``HallucinationConfig``, ``Hallucination(config)``
-with ``__call__(x2d_BTF, x3d_BTF, mask_BT, *, train)`` and ``task(config)`` for the training loop.
-Top-level parameter names are the stream names, so ``--freeze net3d`` (or ``net3d/unit0``)
-selects by path prefix.
+Registered as ``hallucination`` (the interface of ``jaxgest.models.base``): ``HallucinationConfig``,
+``Hallucination(config)`` with ``__call__(x2d_BTF, x3d_BTF, mask_BT, *, train)``, its flags, ``task``
+and ``init_params``. Top-level parameter names are the stream names, so ``--freeze net3d`` (or
+``net3d/unit0``) selects by path prefix.
+
+Staged training (DESIGN.md section 2)::
+
+    python -m experiments.train --model restcn --stream x2d --workdir runs/r2d      # stage 1, 2D
+    python -m experiments.train --model restcn --stream x3d --workdir runs/r3d      # stage 1, 3D
+    python -m experiments.train --model hallucination --init_2d runs/r2d --init_3d runs/r3d --workdir runs/hal
+
+``--init_2d`` sets net2d *and* hal from the 2D run, ``--init_3d`` sets net3d; the streams take
+the runs' architectures. ``--freeze`` defaults to ``net3d`` when ``--init_3d`` is given (nothing
+otherwise: without init runs all three streams train from scratch, in one stage). A stream that
+is frozen whole also runs in inference mode while training (BN running averages, no dropout),
+so its parameters *and* batch statistics stay bit for bit as restored.
 """
 
 from __future__ import annotations
 
 import dataclasses
-from typing import Any, NamedTuple
+from pathlib import Path
+from typing import Any, Callable, NamedTuple
 
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
+from jaxgest import checkpoint, losses, skeleton
+from jaxgest import data as data_lib
+from jaxgest import record as record_lib
+from jaxgest.errors import UserError
+from jaxgest.models import res_tcn
+from jaxgest.models.base import Flag
 from jaxgest.models.res_tcn import ResTCN, ResTCNConfig
+from jaxgest.task import Task
 
-STREAMS = ("net2d", "hal", "net3d")
+NETS = ("net2d", "hal", "net3d")
 PREDICTIONS = ("2d_only", "net2d", "hal", "net3d")  # "2d_only": argmax of the fused 2D + Hal logits (test time)
 
 
@@ -42,31 +62,25 @@ class HallucinationConfig:
     init_3d: str | None = None
 
     def __post_init__(self):
-        from jaxgest.losses import HAL_REDUCTIONS
-
         if self.net2d.num_classes != self.net3d.num_classes:
-            raise ValueError(f"2D and 3D streams have {self.net2d.num_classes} vs {self.net3d.num_classes} classes")
+            raise UserError(f"2D and 3D streams have {self.net2d.num_classes} vs {self.net3d.num_classes} classes")
         for name, cfg in (("net2d", self.net2d), ("net3d", self.net3d)):
             if self.hal_layer not in cfg.layer_names:
-                raise ValueError(f"hal_layer {self.hal_layer!r} is not a layer of {name}: {cfg.layer_names}")
+                raise UserError(f"hal_layer {self.hal_layer!r} is not a layer of {name}: {cfg.layer_names}")
         if _layer_geometry(self.net2d, self.hal_layer) != _layer_geometry(self.net3d, self.hal_layer):
-            raise ValueError(
+            raise UserError(
                 f"hal_layer {self.hal_layer!r}: 2D and 3D activations differ in (channels, stride) "
                 f"{_layer_geometry(self.net2d, self.hal_layer)} vs {_layer_geometry(self.net3d, self.hal_layer)}"
             )
-        unknown = sorted(set(self.inference_streams) - set(STREAMS))
+        unknown = sorted(set(self.inference_streams) - set(NETS))
         if unknown:
-            raise ValueError(f"inference_streams {unknown} are not streams {STREAMS}")
-        if self.hal_reduction not in HAL_REDUCTIONS:
-            raise ValueError(f"hal_reduction {self.hal_reduction!r} not in {HAL_REDUCTIONS}")
+            raise UserError(f"inference_streams {unknown} are not streams {NETS}")
+        if self.hal_reduction not in losses.HAL_REDUCTIONS:
+            raise UserError(f"hal_reduction {self.hal_reduction!r} not in {losses.HAL_REDUCTIONS}")
 
     @property
     def num_classes(self) -> int:
         return self.net2d.num_classes
-
-    @property
-    def default_freeze(self) -> tuple[str, ...]:
-        return self.freeze
 
 
 def _layer_geometry(cfg: ResTCNConfig, layer: str) -> tuple[int, int]:
@@ -144,13 +158,10 @@ def export_2d(config: HallucinationConfig, variables: dict[str, Any], features: 
     )
 
 
-def task(config: HallucinationConfig, streams: tuple[str, str] = ("x2d", "x3d"), weights: Any = None):
+def task(config: HallucinationConfig, streams: tuple[str, str] = ("x2d", "x3d"), weights: Any = None) -> Task:
     """The six-term loss on (2D stream, 3D stream); the LossWeights are a step argument, default a=5 b=g=d=1 p=e=2."""
-    from jaxgest import losses
-    from jaxgest.train import Task
-
     if len(streams) != 2:
-        raise ValueError(f"the hallucination net reads two streams (2D, 3D), got {streams}")
+        raise UserError(f"the hallucination net reads two streams (2D, 3D), got {streams}")
 
     def loss_fn(out: HallucinationOutputs, batch, params, weights):
         total, terms = losses.six_term_loss(
@@ -177,7 +188,7 @@ def task(config: HallucinationConfig, streams: tuple[str, str] = ("x2d", "x3d"),
 
     default = losses.LossWeights() if weights is None else losses.as_loss_weights(weights)
     return Task(
-        name="hallucination",
+        name=NAME,
         model=Hallucination(config),
         streams=tuple(streams),
         loss_fn=loss_fn,
@@ -186,3 +197,146 @@ def task(config: HallucinationConfig, streams: tuple[str, str] = ("x2d", "x3d"),
         weights=losses.LossWeights(*(jnp.asarray(w, jnp.float32) for w in default)),
         config=config,
     )
+
+
+# --------------------------------------------------------------------------- registry interface
+
+NAME = "hallucination"
+Config = HallucinationConfig
+STREAMS = ("x2d", "x3d")
+FLAGS = (
+    Flag("dropout", float, None, "dropout rate of the three streams (default 0.5, or the --init runs' own)"),
+    Flag("split_residual", bool, False, "residual units with two parallel half-width branches (streams without an --init run)"),
+    Flag("dtype", str, "float32", "compute dtype; parameters stay float32 (bfloat16 is for GPUs)", choices=res_tcn.DTYPES),
+    Flag("loss_weights", str, "", "loss weights over the defaults a=5,b=1,g=1,d=1,p=2,e=2, e.g. a=10,p=1", metavar="NAME=V,..."),
+    Flag("hal_layer", str, "final", "layer of the hallucination loss: final (pre-pool) or unit0..unit8"),
+    Flag("hal_reduction", str, "frame_mean", "hallucination loss: squared norm per frame averaged over frames, or summed "
+         "as the torch reference does", choices=losses.HAL_REDUCTIONS),
+    Flag("init_2d", str, None, "run of a trained 2D Res-TCN: initialises net2d and hal", metavar="WORKDIR"),
+    Flag("init_3d", str, None, "run of a trained 3D Res-TCN: initialises net3d (and freezes it unless --freeze says otherwise)",
+         metavar="WORKDIR"),
+)
+
+
+class InitRunError(UserError):
+    """An --init_2d / --init_3d workdir that cannot initialise this hallucination run."""
+
+
+def config_from_dict(d: dict[str, Any]) -> HallucinationConfig:
+    """run.json's model_config (nested dicts, lists for tuples) back into a HallucinationConfig."""
+    return record_lib.from_dict(HallucinationConfig, d, what="hallucination model_config")
+
+
+def read_init_run(workdir: str, flag: str, stream: str, num_classes: int | None = None) -> dict[str, Any]:
+    """The run.json of a Res-TCN run, checked to be usable as the ``stream`` net of this run."""
+    try:
+        record = checkpoint.read_run(workdir)
+    except UserError as e:
+        raise InitRunError(f"{flag} {workdir}: {e}") from e
+    if record.get("task") != res_tcn.NAME:
+        raise InitRunError(f"{flag} {workdir}: is a {record.get('task')!r} run; a Res-TCN run is needed")
+    run_streams = tuple(record["data_config"]["streams"])
+    if run_streams != (stream,):
+        raise InitRunError(f"{flag} {workdir}: trained on stream {run_streams}, this run's stream there is {stream!r}")
+    if num_classes is not None and record["model_config"]["num_classes"] != num_classes:
+        raise InitRunError(f"{flag} {workdir}: has {record['model_config']['num_classes']} classes, the dataset {num_classes}")
+    return record
+
+
+def build(options: dict[str, Any], *, num_classes: int, streams: tuple[str, ...], freeze: tuple[str, ...] | None = None) -> Task:
+    """The three streams' configs (from the init runs where given) and the loss weights, from the flags' values."""
+    if len(streams) != 2:
+        raise UserError(f"--stream: the hallucination net reads a 2D and a 3D stream, e.g. x2d,x3d; got {','.join(streams)}")
+    dropout = options["dropout"]
+
+    def stream_config(workdir: str | None, flag: str, stream: str) -> ResTCNConfig:
+        if workdir:
+            cfg = res_tcn.config_from_dict(read_init_run(workdir, flag, stream, num_classes)["model_config"])
+            # the run fixes the architecture; dropout and the compute dtype do not change the parameters
+            cfg = dataclasses.replace(cfg, dtype=options["dtype"])
+            return cfg if dropout is None else dataclasses.replace(cfg, dropout=dropout)
+        return ResTCNConfig(num_classes=num_classes, dropout=0.5 if dropout is None else dropout,
+                            split_residual=options["split_residual"], dtype=options["dtype"])
+
+    if freeze is None:
+        freeze = ("net3d",) if options["init_3d"] else ()
+    absolute = lambda w: str(Path(w).absolute()) if w else None  # noqa: E731
+    cfg = HallucinationConfig(
+        net2d=stream_config(options["init_2d"], "--init_2d", streams[0]),
+        net3d=stream_config(options["init_3d"], "--init_3d", streams[1]),
+        hal_layer=options["hal_layer"],
+        hal_reduction=options["hal_reduction"],
+        inference_streams=tuple(s for s in NETS if s in freeze),
+        freeze=tuple(freeze),
+        init_2d=absolute(options["init_2d"]),
+        init_3d=absolute(options["init_3d"]),
+    )
+    weights = losses.as_loss_weights({**losses.LossWeights()._asdict(), **losses.parse_weights(options["loss_weights"])})
+    return task(cfg, streams, weights)
+
+
+def train_defaults(config: HallucinationConfig) -> dict[str, Any]:
+    """The fine-tune recipe (SGD 1e-3, momentum 0.9, weight decay 5e-4) and the config's frozen streams."""
+    return {"learning_rate": 1e-3, "nesterov": False, "weight_decay": 5e-4, "freeze": config.freeze}
+
+
+def _check_same_data(record: dict[str, Any], flag: str, workdir: str, data_cfg: data_lib.DataConfig, align_3d: bool) -> None:
+    """The init run's input features and normalisers come from its training split: it must be this run's.
+
+    ``align_3d`` is this run's view alignment of its stream (False for a stream it does not apply to).
+    """
+    dc = record["data_config"]
+    theirs = (dc["train_split"], dc["standardize"], dc.get("align_3d", False))
+    ours = (data_cfg.train_split, data_cfg.standardize, align_3d)
+    if Path(dc["path"]).resolve() != Path(data_cfg.path).resolve() or theirs != ours:
+        raise InitRunError(
+            f"{flag} {workdir}: trained on {dc['path']} split {theirs[0]!r} (standardize={theirs[1]}, align_3d={theirs[2]}); "
+            f"this run uses {data_cfg.path} split {ours[0]!r} (standardize={ours[1]}, align_3d={ours[2]}): "
+            "the input features or normalisers would differ"
+        )
+
+
+def init_params(config: HallucinationConfig, data_cfg: data_lib.DataConfig) -> Callable[[dict[str, Any]], dict[str, Any]] | None:
+    """A hook that puts the trained Res-TCN runs (``config.init_2d`` / ``init_3d``) into the fresh variables."""
+    if not (config.init_2d or config.init_3d):
+        return None
+    manifest = data_lib.open_dataset(data_cfg.path, verify=False).manifest
+    runs = {}
+    for flag, workdir, stream, targets in (("--init_2d", config.init_2d, data_cfg.streams[0], ("net2d", "hal")),
+                                           ("--init_3d", config.init_3d, data_cfg.streams[1], ("net3d",))):
+        if workdir:
+            record = read_init_run(workdir, flag, stream, len(manifest["classes"]))
+            aligned = data_cfg.align_3d and skeleton.alignable(manifest["streams"][stream]["shape"])
+            _check_same_data(record, flag, workdir, data_cfg, aligned)
+            runs[flag] = (workdir, record, targets)
+
+    def hook(variables: dict[str, Any]) -> dict[str, Any]:
+        for flag, (workdir, record, targets) in runs.items():
+            restored = restore_restcn(workdir, record)
+            for target in targets:
+                variables = put_stream(variables, target, restored, f"{flag} {workdir}")
+        return variables
+
+    return hook
+
+
+def restore_restcn(workdir: str, record: dict[str, Any]) -> dict[str, Any]:
+    """{'params', 'batch_stats'} of a Res-TCN run's latest checkpoint (validated against a fresh Res-TCN)."""
+    config = res_tcn.config_from_dict(record["model_config"])
+    state = checkpoint.restore_state(res_tcn.task(config, tuple(record["data_config"]["streams"]), record["weights"]), workdir, record)
+    return {"params": state.params, "batch_stats": state.batch_stats}
+
+
+def put_stream(variables: dict[str, Any], stream: str, restcn_vars: dict[str, Any], source: str) -> dict[str, Any]:
+    """``variables`` with stream ``stream`` (net2d / hal / net3d) replaced by a Res-TCN's variables (copied)."""
+    out = {}
+    for col, tree in variables.items():
+        fresh, new = tree[stream], restcn_vars.get(col, {})
+        if jax.tree_util.tree_structure(fresh) != jax.tree_util.tree_structure(new):
+            raise InitRunError(f"{source}: its {col} do not have the structure of stream {stream}")
+        for (path, a), b in zip(jax.tree_util.tree_leaves_with_path(fresh), jax.tree_util.tree_leaves(new)):
+            if a.shape != b.shape:
+                raise InitRunError(f"{source}: {col} {stream}{jax.tree_util.keystr(path)} is {b.shape}, the stream needs {a.shape}")
+        # a copy: net2d and hal start equal but must not share buffers (the train step donates its state)
+        out[col] = {**tree, stream: jax.tree_util.tree_map(lambda x: jnp.array(x, copy=True), new)}
+    return out

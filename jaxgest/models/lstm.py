@@ -6,8 +6,8 @@ time loop; only the recurrent (B, H) x (H, 4H) product and the gate arithmetic r
 the carry is kept unchanged (and so is the output), so padded frames never affect valid
 outputs, and a missing frame in the middle of a stream is simply "state carried".
 
-Interface shared by every model module: a frozen ``Config``, ``Model(config)`` with
-``__call__(x_BTF, mask_BT, *, train)`` and ``task(config, stream)``. Streaming adds
+Registered as ``lstm`` (the interface of ``jaxgest.models.base``): ``LSTMConfig``, ``LSTM(config)``
+with ``__call__(x_BTF, mask_BT, *, train)``, its flags, and ``task``. Streaming adds
 ``initial_carry(batch)`` and ``step(carry, x_BF) -> (carry, logits_BK)``
 (call through ``model.apply(variables, ..., method="step")``), used by ``jaxgest.online``.
 """
@@ -21,6 +21,12 @@ from typing import Any
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
+
+from jaxgest import losses
+from jaxgest import record as record_lib
+from jaxgest.errors import UserError
+from jaxgest.models.base import Flag
+from jaxgest.task import Task
 
 # Per layer (h_BH, c_BH); a tuple over layers.
 Carry = tuple[tuple[jax.Array, jax.Array], ...]
@@ -201,7 +207,7 @@ class LSTM(nn.Module):
     def setup(self):
         cfg = self.config
         if cfg.layers < 1 or cfg.hidden < 1:
-            raise ValueError(f"LSTM needs layers >= 1 and hidden >= 1, got {cfg.layers} x {cfg.hidden}")
+            raise UserError(f"LSTM needs layers >= 1 and hidden >= 1, got {cfg.layers} x {cfg.hidden}")
         self.layer = [LSTMLayer(cfg.hidden, cfg.forget_bias, cfg.dtype) for _ in range(cfg.layers)]
         self.head = nn.Dense(cfg.num_classes, dtype=jnp.dtype(cfg.dtype))
         self.drop = nn.Dropout(cfg.dropout)
@@ -264,15 +270,48 @@ def frame_correct(logits_BTK: jax.Array, labels_B: jax.Array, mask_BT: jax.Array
     return (hit_BT * mask_BT).sum(1), mask_BT.sum(1)
 
 
-def task(config: LSTMConfig, stream: str = "openpose"):
+# --------------------------------------------------------------------------- registry interface
+
+NAME = "lstm"
+Config = LSTMConfig
+STREAMS = ("openpose",)
+DEVICE_PER_CORE = True  # on CPU: 1.00x torch one device per core vs 0.59x on one device (benchmarks/README.md)
+FLAGS = (
+    Flag("hidden", int, 128, "hidden size", metavar="H"),
+    Flag("layers", int, 1, "stacked recurrent layers", metavar="N"),
+    Flag("dropout", float, 0.0, "dropout between layers and before the head"),
+    Flag("dtype", str, "float32", "compute dtype of the matmuls; the carry and gates stay float32",
+         choices=("float32", "bfloat16")),
+)
+
+
+def config_from_dict(d: dict[str, Any]) -> LSTMConfig:
+    """run.json's model_config back into an LSTMConfig."""
+    return record_lib.from_dict(LSTMConfig, d, what="LSTM model_config")
+
+
+def build(options: dict[str, Any], *, num_classes: int, streams: tuple[str, ...], freeze: tuple[str, ...] | None = None) -> Task:
+    """The Task of the flags' values (``FLAGS`` names) on the first of ``streams`` (any stream: frames flattened to F)."""
+    cfg = LSTMConfig(num_classes=num_classes, hidden=options["hidden"], layers=options["layers"],
+                     dropout=options["dropout"], dtype=options["dtype"])
+    return task(cfg, streams)
+
+
+def train_defaults(config: LSTMConfig) -> dict[str, Any]:
+    """The thesis's online recogniser trains with Adam 1e-3 and sees each sequence from its start."""
+    return {"optimizer": "adam", "learning_rate": 1e-3, "crop": "start"}
+
+
+def task(config: LSTMConfig, streams: str | tuple[str, ...] = STREAMS, weights: Any = None) -> Task:
     """LSTM on one stream: per-frame cross-entropy against the sequence label over valid frames.
 
     Predictions: ``last`` (last valid frame, what a stream reports at its end; the primary),
     ``majority`` (vote over valid frames) and ``frame`` (per-frame accuracy, through the
     ``frame/correct`` and ``frame/count`` sums that ``jaxgest.train.evaluate`` pools over frames).
     """
-    from jaxgest import losses
-    from jaxgest.train import Task
+    streams = (streams,) if isinstance(streams, str) else tuple(streams)
+    if len(streams) != 1:
+        raise UserError(f"the LSTM reads one stream (its frames are flattened to F), got {','.join(streams)}")
 
     def loss_fn(logits_BTK, batch, params, weights):
         mask_BT = batch["mask"]
@@ -291,9 +330,9 @@ def task(config: LSTMConfig, stream: str = "openpose"):
         }
 
     return Task(
-        name="lstm",
+        name=NAME,
         model=LSTM(config),
-        streams=(stream,),
+        streams=streams,
         loss_fn=loss_fn,
         predict_fn=predict_fn,
         primary="last",

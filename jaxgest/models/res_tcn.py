@@ -5,9 +5,8 @@ zeroed before every convolution (exactly what 'same' zero padding does at the en
 shorter sequence), batch statistics and the global average pool count valid frames only,
 so the logits of a sequence do not depend on how much padding follows it.
 
-Interface shared by every model module: a frozen ``Config``, a Flax module built from it
-(``Model(config)``), ``__call__(x_BTF, mask_BT, *, train)`` and ``task(config)`` for the
-training loop.
+Registered as ``restcn`` (the interface of ``jaxgest.models.base``): ``ResTCNConfig``, the Flax
+module ``ResTCN(config)`` with ``__call__(x_BTF, mask_BT, *, train)``, its flags, and ``task``.
 """
 
 from __future__ import annotations
@@ -18,6 +17,12 @@ from typing import Any
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
+
+from jaxgest import losses
+from jaxgest import record as record_lib
+from jaxgest.errors import UserError
+from jaxgest.models.base import Flag
+from jaxgest.task import Task
 
 UNITS_DEFAULT: tuple[tuple[int, int], ...] = (
     (64, 1), (64, 1), (64, 1), (128, 2), (128, 1), (128, 1), (256, 2), (256, 1), (256, 1),
@@ -114,7 +119,7 @@ class ResTCN(nn.Module):
         """Logits; with ``capture`` (a name in ``config.layer_names``) also (activation_BTC, mask_BT) there."""
         cfg, dtype = self.config, jnp.dtype(self.config.dtype)
         if capture is not None and capture not in cfg.layer_names:
-            raise ValueError(f"capture layer {capture!r} not in {cfg.layer_names}")
+            raise UserError(f"capture layer {capture!r} not in {cfg.layer_names}")
         mask_BT = mask_BT.astype(dtype)
         x = (x_BTF * mask_BT[..., None]).astype(dtype)
         x = nn.Conv(cfg.stem_filters, (cfg.kernel_size,), 1, "SAME", dtype=dtype, name="stem")(x)
@@ -149,10 +154,43 @@ def count_params(params: Any) -> int:
     return sum(int(p.size) for p in jax.tree_util.tree_leaves(params))
 
 
-def task(config: ResTCNConfig, stream: str = "x3d", l1_weight: float = 1e-4):
+# --------------------------------------------------------------------------- registry interface
+
+NAME = "restcn"
+Config = ResTCNConfig
+STREAMS = ("x3d",)
+DTYPES = ("float32", "bfloat16")
+FLAGS = (
+    Flag("dropout", float, 0.5, "dropout rate before every residual conv"),
+    Flag("l1", float, 1e-4, "L1 weight on the conv kernels, not biases (a loss weight: sweepable as l1)"),
+    Flag("split_residual", bool, False, "residual units with two parallel half-width branches (thesis option)"),
+    Flag("dtype", str, "float32", "compute dtype; parameters stay float32 (bfloat16 is for GPUs)", choices=DTYPES),
+)
+
+
+def config_from_dict(d: dict[str, Any]) -> ResTCNConfig:
+    """run.json's model_config back into a ResTCNConfig."""
+    return record_lib.from_dict(ResTCNConfig, d, what="Res-TCN model_config")
+
+
+def build(options: dict[str, Any], *, num_classes: int, streams: tuple[str, ...], freeze: tuple[str, ...] | None = None) -> Task:
+    """The Task of the flags' values (``FLAGS`` names) for a dataset of ``num_classes`` classes."""
+    cfg = ResTCNConfig(num_classes=num_classes, dropout=options["dropout"], split_residual=options["split_residual"],
+                       dtype=options["dtype"])
+    return task(cfg, streams, {"l1": options["l1"]})
+
+
+def train_defaults(config: ResTCNConfig) -> dict[str, Any]:
+    """TrainConfig fields that differ from TrainConfig's defaults: none (they are Kim & Reiter's recipe)."""
+    return {}
+
+
+def task(config: ResTCNConfig, streams: str | tuple[str, ...] = STREAMS, weights: Any = None) -> Task:
     """Res-TCN on one stream: masked cross-entropy + l1 * sum|conv kernels| (the weight is a step argument)."""
-    from jaxgest import losses
-    from jaxgest.train import Task
+    streams = (streams,) if isinstance(streams, str) else tuple(streams)
+    if len(streams) != 1:
+        raise UserError(f"Res-TCN reads one stream, got {','.join(streams)}")
+    l1_weight = (weights or {}).get("l1", 1e-4)
 
     def loss_fn(logits_BK, batch, params, weights):
         ce = losses.cross_entropy(logits_BK, batch["label"], batch["weight"])
@@ -164,9 +202,9 @@ def task(config: ResTCNConfig, stream: str = "x3d", l1_weight: float = 1e-4):
         return {"restcn": logits_BK.argmax(-1)}
 
     return Task(
-        name="restcn",
+        name=NAME,
         model=ResTCN(config),
-        streams=(stream,),
+        streams=streams,
         loss_fn=loss_fn,
         predict_fn=predict_fn,
         primary="restcn",

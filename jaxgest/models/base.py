@@ -1,0 +1,37 @@
+"""What every registered model module declares for the CLI layer: its flags, as data (no argparse here).
+
+A model module (``jaxgest/models/<name>.py``) exposes the same names::
+
+    NAME = "restcn"                      # the registry key, and the ``task`` field of run.json
+    Config                               # its frozen config dataclass
+    STREAMS = ("x3d",)                   # default input streams
+    FLAGS = (Flag(...), ...)             # its own command-line options
+    config_from_dict(d) -> Config        # run.json's model_config back into a Config
+    build(options, *, num_classes, streams, freeze) -> Task   # from its flags' values
+    task(config, streams, weights=None) -> Task
+    train_defaults(config) -> dict       # TrainConfig fields that differ from TrainConfig's defaults
+
+and optionally ``init_params(config, data_config) -> hook | None`` (stage-wise initialisation) and
+``DEVICE_PER_CORE = True`` (on a multi-core CPU the step is fastest with one XLA device per core).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any
+
+
+@dataclasses.dataclass(frozen=True)
+class Flag:
+    """One command-line option of a model: ``--name`` of ``type`` with ``default``."""
+
+    name: str
+    type: Any  # float, int, str, or bool (a switch: off unless given)
+    default: Any
+    help: str
+    choices: tuple[Any, ...] | None = None
+    metavar: str | None = None
+
+    @property
+    def option(self) -> str:
+        return "--" + self.name

@@ -33,7 +33,8 @@ import numpy as np
 
 from data_prep import cli
 from data_prep.openpose import holdout_split
-from data_prep.shards import DatasetWriter, Sample, StreamSpec, convert, sha256_file
+from jaxgest.format import sha256_file
+from jaxgest.shards import DatasetWriter, Sample, StreamSpec, convert
 
 CONVERTER_VERSION = 1
 KEYS = ("x", "y", "lengths", "split", "classes", "ids", "rejected_ids", "rejected_reasons")

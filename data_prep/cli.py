@@ -19,7 +19,8 @@ from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any, TextIO
 
-from data_prep.shards import MANIFEST, ShardError
+from jaxgest.format import MANIFEST
+from jaxgest.shards import ShardError
 
 EXIT_OK = 0
 EXIT_DATASET_ERROR = 1

@@ -47,7 +47,7 @@ import numpy as np
 
 from data_prep import cli
 from data_prep.ntu_missing import MISSING_SKELETONS_120
-from data_prep.shards import DatasetWriter, RejectSample, Sample, StreamSpec, convert
+from jaxgest.shards import DatasetWriter, RejectSample, Sample, StreamSpec, convert
 
 CONVERTER_VERSION = 1
 NUM_JOINTS = 25

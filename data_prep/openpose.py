@@ -31,8 +31,8 @@ from typing import Any
 import numpy as np
 
 from data_prep import cli
-from data_prep.shards import DatasetWriter, RejectSample, Sample, StreamSpec, convert
 from jaxgest import skeleton
+from jaxgest.shards import DatasetWriter, RejectSample, Sample, StreamSpec, convert
 
 CONVERTER_VERSION = 1
 LAYOUT_BY_COUNT = {25: "BODY_25", 18: "COCO"}

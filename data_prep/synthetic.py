@@ -25,8 +25,8 @@ from pathlib import Path
 
 import numpy as np
 
-from data_prep.shards import ShardError
 from jaxgest import synthetic
+from jaxgest.shards import ShardError
 
 
 def print_baseline(dataset_dir: Path, streams: list[str], as_json: bool) -> list[dict]:

@@ -1,6 +1,6 @@
-"""What the shard writer (data_prep.shards) and the reader (jaxgest.data) must agree on (docs/FORMAT.md).
+"""What the shard writer (jaxgest.shards) and the reader (jaxgest.data) must agree on (docs/FORMAT.md).
 
-Standard library only, so that JAX-free ``data_prep`` and the reader import the same names:
+Standard library only, so that the JAX-free writer and the reader import the same names:
 ``from jaxgest.format import FORMAT_NAME, sha256_file`` (``import jaxgest`` does not import JAX).
 """
 

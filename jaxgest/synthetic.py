@@ -31,8 +31,9 @@ from typing import Any
 
 import numpy as np
 
-from data_prep.shards import MANIFEST, DatasetWriter, Sample, StreamSpec, convert
 from jaxgest import skeleton
+from jaxgest.format import MANIFEST
+from jaxgest.shards import DatasetWriter, Sample, StreamSpec, convert
 
 CLASSES = (
     "HoldOver", "Land", "LiftOff", "MoveDownward", "MoveForward",

@@ -17,7 +17,7 @@ DATA = Path(__file__).parent / "data"
 def make_tiny_dataset(path: Path, n: int = 40, classes: int = 3, seed: int = 0, shard_size: int = 16,
                       min_len: int = 6, max_len: int = 30) -> dict:
     """A small ragged dataset whose class shows in the mean and the motion of its frames."""
-    from data_prep import shards
+    from jaxgest import shards
 
     rng = np.random.default_rng(seed)
     writer = shards.DatasetWriter(

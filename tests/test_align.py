@@ -3,8 +3,7 @@
 import numpy as np
 import pytest
 
-from jaxgest import skeleton, train
-from data_prep import shards
+from jaxgest import shards, skeleton, train
 
 
 def _rotation(yaw: float, pitch: float) -> np.ndarray:

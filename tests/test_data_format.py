@@ -6,8 +6,7 @@ import hashlib
 import subprocess
 import sys
 
-from data_prep import shards
-from jaxgest import data
+from jaxgest import data, shards
 from jaxgest.format import FORMAT_NAME, FORMAT_VERSION, MANIFEST, PROGRESS, SUPPORTED_VERSIONS, sha256_file
 
 

@@ -9,8 +9,8 @@ from fractions import Fraction
 import numpy as np
 import pytest
 
-from data_prep import ntu, shards
-from jaxgest import data
+from data_prep import ntu
+from jaxgest import data, shards
 
 from conftest import DATA
 

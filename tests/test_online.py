@@ -13,9 +13,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from data_prep import openpose, shards
+from data_prep import openpose
 from experiments import online as online_cli
-from jaxgest import data, online, skeleton, train
+from jaxgest import data, online, shards, skeleton, train
 from jaxgest.models import lstm
 
 FIXTURE = Path(__file__).parent / "data" / "openpose" / "psl_good"

@@ -5,8 +5,7 @@ import json
 import numpy as np
 import pytest
 
-from data_prep import shards
-from jaxgest import data
+from jaxgest import data, shards
 
 from conftest import make_tiny_dataset
 

@@ -1,4 +1,4 @@
-"""The jaxgest shard format: writer and the shared conversion driver (offline, JAX-free).
+"""The jaxgest shard format's writer and the shared conversion driver (standard library + numpy, JAX-free).
 
 A dataset is a directory::
 
@@ -13,7 +13,8 @@ converter splits its sorted input list into fixed shards; shard k is finished wh
 manifest is written last, from the sidecars; a directory without ``manifest.json`` is an
 unfinished conversion, never a dataset.
 
-Every converter (synthetic, NTU, OpenPose, ChaLearn, arrays) goes through ``convert``.
+Every converter (synthetic, NTU, OpenPose, ChaLearn, arrays) goes through ``convert``; the
+format's names come from ``jaxgest.format``, and ``jaxgest.data`` is the reading half.
 """
 
 from __future__ import annotations
@@ -36,7 +37,8 @@ from typing import Any, BinaryIO
 
 import numpy as np
 
-from jaxgest.format import FORMAT_NAME, FORMAT_VERSION, MANIFEST, PROGRESS, sha256_file  # noqa: F401 (re-exported)
+from jaxgest import __version__
+from jaxgest.format import FORMAT_NAME, FORMAT_VERSION, MANIFEST, PROGRESS, sha256_file
 
 
 class ShardError(ValueError):
@@ -179,11 +181,7 @@ def atomic_write_npz(path: Path, arrays: dict[str, np.ndarray]) -> str:
 
 
 def _provenance(command: Sequence[str] | None) -> dict[str, Any]:
-    versions = {"python": platform.python_version(), "numpy": np.__version__}
-    with contextlib.suppress(Exception):
-        import jaxgest
-
-        versions["jaxgest"] = jaxgest.__version__
+    versions = {"python": platform.python_version(), "numpy": np.__version__, "jaxgest": __version__}
     return {
         "command": list(command if command is not None else sys.argv),
         "versions": versions,

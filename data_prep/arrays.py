@@ -32,9 +32,9 @@ from typing import Any
 import numpy as np
 
 from data_prep import cli
-from data_prep.openpose import holdout_split
 from jaxgest.format import sha256_file
 from jaxgest.shards import DatasetWriter, Sample, StreamSpec, convert
+from jaxgest.splits import holdout_split, splits_by_name
 
 CONVERTER_VERSION = 1
 KEYS = ("x", "y", "lengths", "split", "classes", "ids", "rejected_ids", "rejected_reasons")
@@ -156,10 +156,7 @@ def convert_arrays(
     if data["split"] is not None:
         if test_fraction is not None:
             raise ArraysError(f"{npz}: has 'split'; --test_fraction applies only without it")
-        splits: dict[str, list[str]] = {}
-        for i, s in zip(ids, data["split"]):
-            splits.setdefault(s, []).append(i)
-        splits = dict(sorted(splits.items()))
+        splits = dict(sorted(splits_by_name(ids, data["split"]).items()))
     elif test_fraction:
         splits = holdout_split(ids, data["y"].tolist(), test_fraction, seed)
     else:

@@ -33,6 +33,7 @@ import numpy as np
 from data_prep import cli
 from jaxgest import skeleton
 from jaxgest.shards import DatasetWriter, RejectSample, Sample, StreamSpec, convert
+from jaxgest.splits import holdout_split, splits_by_name
 
 CONVERTER_VERSION = 1
 LAYOUT_BY_COUNT = {25: "BODY_25", 18: "COCO"}
@@ -393,19 +394,6 @@ def add_common_args(ap: argparse.ArgumentParser) -> None:
 # --------------------------------------------------------------------------- class-folder datasets
 
 
-def holdout_split(ids: SequenceABC[str], labels: SequenceABC[int], fraction: float, seed: int) -> dict[str, list[str]]:
-    """Deterministic stratified train/test split: per class, round(fraction * n) sorted-then-shuffled ids to test."""
-    if not 0 <= fraction < 1:
-        raise ValueError(f"test fraction must be in [0, 1), got {fraction}")
-    rng = np.random.default_rng(seed)
-    test: set[str] = set()
-    for label in sorted(set(int(v) for v in labels)):
-        members = sorted(i for i, v in zip(ids, labels) if int(v) == label)
-        n_test = int(round(fraction * len(members)))
-        test.update(members[j] for j in rng.permutation(len(members))[:n_test])
-    return {"train": [i for i in ids if i not in test], "test": [i for i in ids if i in test]}
-
-
 def find_recordings(src: str | Path) -> tuple[list[str], list[Recording]]:
     """Classes (sorted folder names) and recordings (``<class>/<recording>``) under ``src``."""
     src = Path(src)
@@ -441,10 +429,7 @@ def read_split_file(path: str | Path, ids: SequenceABC[str]) -> dict[str, list[s
     missing = [i for i in ids if i not in assigned]
     if missing:
         raise OpenPoseError(f"{path}: no split for {len(missing)} recordings, e.g. {missing[:3]}")
-    splits: dict[str, list[str]] = {}
-    for i in ids:
-        splits.setdefault(assigned[i], []).append(i)
-    return splits
+    return splits_by_name(ids, [assigned[i] for i in ids])
 
 
 def convert_folders(

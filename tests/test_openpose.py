@@ -400,15 +400,3 @@ def test_convert_folders_split_file_interpolate_and_reader(tmp_path):
     (tmp_path / "bad.txt").write_text("good/nope test\n")
     with pytest.raises(OpenPoseError, match="bad.txt:1: unknown recording"):
         openpose.convert_folders(root, tmp_path / "o4", split_file=tmp_path / "bad.txt", progress=False)
-
-
-def test_holdout_split_is_stratified_and_seeded():
-    ids = [f"s{i}" for i in range(40)]
-    labels = [i % 4 for i in range(40)]
-    a = openpose.holdout_split(ids, labels, 0.3, seed=1)
-    assert a == openpose.holdout_split(ids, labels, 0.3, seed=1)
-    assert a != openpose.holdout_split(ids, labels, 0.3, seed=2)
-    assert len(a["test"]) == 12 and sorted(a["train"] + a["test"]) == sorted(ids)
-    assert all(sum(int(i[1:]) % 4 == k for i in a["test"]) == 3 for k in range(4))
-    with pytest.raises(ValueError, match="test fraction"):
-        openpose.holdout_split(ids, labels, 1.0, seed=0)

@@ -21,28 +21,127 @@ import argparse
 import json
 import sys
 import time
+from collections.abc import Sequence
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
+from jaxgest import data as data_lib
 from jaxgest import synthetic
 from jaxgest.shards import ShardError
 
 
+# --------------------------------------------------------------------------- difficulty checks
+
+
+def _sequence_features(seq_TF: np.ndarray, kind: str, bins: int = 4) -> np.ndarray:
+    """Per-sample features: 'mean' pose, or 'temporal' (mean, std, bin means, mean |velocity|)."""
+    if kind == "mean":
+        return seq_TF.mean(0)
+    if kind != "temporal":
+        raise synthetic.SyntheticError(f"features must be 'mean' or 'temporal', got {kind!r}")
+    parts = [seq_TF.mean(0), seq_TF.std(0)]
+    parts += [chunk.mean(0) for chunk in np.array_split(seq_TF, bins)]
+    parts.append(np.abs(np.diff(seq_TF, axis=0)).mean(0))
+    return np.concatenate(parts)
+
+
+def _softmax_regression(
+    x_NF: np.ndarray, y_N: np.ndarray, k: int, l2: float, steps: int = 500
+) -> tuple[np.ndarray, np.ndarray]:
+    """Multinomial logistic regression by full-batch Nesterov gradient descent (convex, deterministic)."""
+    n, f = x_NF.shape
+    w, b = np.zeros((f, k)), np.zeros(k)
+    vw, vb = np.zeros_like(w), np.zeros_like(b)
+    onehot = np.eye(k)[y_N]
+    lr = 0.5 / (1.0 + np.mean((x_NF**2).sum(1)) / f)
+    for _ in range(steps):
+        wl, bl = w + 0.9 * vw, b + 0.9 * vb
+        z = x_NF @ wl + bl
+        z -= z.max(1, keepdims=True)
+        p = np.exp(z)
+        p /= p.sum(1, keepdims=True)
+        g = (p - onehot) / n
+        vw = 0.9 * vw - lr * (x_NF.T @ g + l2 * wl)
+        vb = 0.9 * vb - lr * g.sum(0)
+        w, b = w + vw, b + vb
+    return w, b
+
+
+def linear_baseline(
+    dataset_dir: str | Path,
+    stream: str = "x3d",
+    train_split: str = "xsub_train",
+    test_split: str = "xsub_test",
+    *,
+    features: str = "mean",
+    method: str = "logistic",
+    l2: float = 1e-3,
+) -> float:
+    """Test accuracy of a linear classifier on per-sample pooled features of one stream.
+
+    ``features='mean'`` is the mean pose over all frames (the difficulty baseline of
+    DESIGN.md section 4); ``'temporal'`` adds the std, 4 temporal-bin means and the mean
+    absolute velocity (a cheap learnability check). ``method`` is 'logistic' (softmax
+    regression) or 'lstsq' (ridge least squares on one-hot targets). Features are
+    standardised with training statistics.
+    """
+    ds = data_lib.open_dataset(dataset_dir, verify=False)
+    sets = []
+    for split in (train_split, test_split):
+        ragged, labels, _ = data_lib.load_split(ds, split, [stream])
+        r = ragged[stream]
+        sets.append((np.stack([_sequence_features(r[i].astype(np.float64), features) for i in range(len(r))]), labels))
+    (xtr, ytr), (xte, yte) = sets
+    mu, sd = xtr.mean(0), xtr.std(0) + 1e-8
+    xtr, xte = (xtr - mu) / sd, (xte - mu) / sd
+    k = len(ds.classes)
+    if method == "logistic":
+        w, b = _softmax_regression(xtr, ytr, k, l2)
+    elif method == "lstsq":
+        a = np.concatenate([xtr, np.ones((len(xtr), 1))], axis=1)
+        reg = l2 * len(xtr) * np.eye(a.shape[1])
+        reg[-1, -1] = 0.0
+        coef = np.linalg.solve(a.T @ a + reg, a.T @ np.eye(k)[ytr])
+        w, b = coef[:-1], coef[-1]
+    else:
+        raise synthetic.SyntheticError(f"method must be 'logistic' or 'lstsq', got {method!r}")
+    pred = np.argmax(xte @ w + b, axis=1)
+    return float(np.mean(pred == yte))
+
+
+BASELINE_PROTOCOLS = {"xsub": ("xsub_train", "xsub_test"), "xview": ("xview_train", "xview_test")}
+BASELINE_MODELS = (("mean", "logistic"), ("mean", "lstsq"), ("temporal", "logistic"))
+
+
+def baseline_report(
+    dataset_dir: str | Path, streams: Sequence[str] = ("x3d", "x2d", "openpose")
+) -> list[dict[str, Any]]:
+    """Linear accuracies for each stream x protocol x (features, method) in BASELINE_MODELS."""
+    rows = []
+    for stream in streams:
+        for proto, (tr, te) in BASELINE_PROTOCOLS.items():
+            for feats, method in BASELINE_MODELS:
+                acc = linear_baseline(dataset_dir, stream, tr, te, features=feats, method=method)
+                rows.append({"stream": stream, "protocol": proto, "features": feats, "method": method, "accuracy": acc})
+    return rows
+
+
 def print_baseline(dataset_dir: Path, streams: list[str], as_json: bool) -> list[dict]:
     """Print the linear mean-pose / temporal-feature accuracies of each stream and protocol."""
-    rows = synthetic.baseline_report(dataset_dir, streams)
+    rows = baseline_report(dataset_dir, streams)
     if as_json:
         for r in rows:
             print(json.dumps(r))
         return rows
     print(f"linear classifiers, test accuracy on {dataset_dir}")
-    cols = [f"{f} ({'softmax' if m == 'logistic' else 'ridge'})" for f, m in synthetic.BASELINE_MODELS]
+    cols = [f"{f} ({'softmax' if m == 'logistic' else 'ridge'})" for f, m in BASELINE_MODELS]
     print(f"{'stream':10s} {'protocol':8s} " + " ".join(f"{c:>18s}" for c in cols))
     for stream in streams:
-        for proto in synthetic.BASELINE_PROTOCOLS:
+        for proto in BASELINE_PROTOCOLS:
             acc = {(r["features"], r["method"]): r["accuracy"] for r in rows if r["stream"] == stream and r["protocol"] == proto}
-            print(f"{stream:10s} {proto:8s} " + " ".join(f"{acc[k]:18.3f}" for k in synthetic.BASELINE_MODELS))
+            print(f"{stream:10s} {proto:8s} " + " ".join(f"{acc[k]:18.3f}" for k in BASELINE_MODELS))
     return rows
 
 

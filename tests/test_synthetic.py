@@ -273,13 +273,13 @@ def test_dataset_reads_back_with_the_loader(dataset, samples):
 def test_linear_baseline_and_cli(dataset, tmp_path, capsys):
     out, _ = dataset
     for feats in ("mean", "temporal"):
-        acc = synthetic.linear_baseline(out, "x3d", "xsub_train", "xsub_test", features=feats)
+        acc = synthetic_cli.linear_baseline(out, "x3d", "xsub_train", "xsub_test", features=feats)
         assert 0.0 <= acc <= 1.0
-    assert 0.0 <= synthetic.linear_baseline(out, "x2d", "xview_train", "xview_test", method="lstsq") <= 1.0
+    assert 0.0 <= synthetic_cli.linear_baseline(out, "x2d", "xview_train", "xview_test", method="lstsq") <= 1.0
     assert synthetic_cli.main(["--baseline", str(out), "--streams", "x2d", "--json"]) == 0
     rows = [json.loads(line) for line in capsys.readouterr().out.splitlines()]
     assert {(r["protocol"], r["features"], r["method"]) for r in rows} == {
-        (p, f, m) for p in ("xsub", "xview") for f, m in synthetic.BASELINE_MODELS
+        (p, f, m) for p in ("xsub", "xview") for f, m in synthetic_cli.BASELINE_MODELS
     }
     cli_out = tmp_path / "cli"
     assert synthetic_cli.main(["--out", str(cli_out), "--samples", "9", "--seed", "2", "--no_progress"]) == 0

@@ -26,12 +26,14 @@ from __future__ import annotations
 import hashlib
 import sys
 import zipfile
+import zlib
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from data_prep import cli
+from jaxgest.errors import UserError
 from jaxgest.format import sha256_file
 from jaxgest.shards import DatasetWriter, Sample, StreamSpec, convert
 from jaxgest.splits import holdout_split, splits_by_name
@@ -40,7 +42,7 @@ CONVERTER_VERSION = 1
 KEYS = ("x", "y", "lengths", "split", "classes", "ids", "rejected_ids", "rejected_reasons")
 
 
-class ArraysError(ValueError):
+class ArraysError(UserError):
     """A custom-arrays ``.npz`` with a missing, mis-shaped or invalid key (the message names file and key)."""
 
 
@@ -54,10 +56,16 @@ def load_arrays(path: str | Path) -> dict[str, Any]:
     """Read and validate a custom-arrays ``.npz``; returns plain, checked fields."""
     path = Path(path)
     try:
-        with np.load(path, allow_pickle=False) as z:
-            raw = {k: z[k] for k in z.files}
-    except (OSError, ValueError, zipfile.BadZipFile, EOFError) as e:
+        loaded = np.load(path, allow_pickle=False)
+        if isinstance(loaded, np.lib.npyio.NpzFile):
+            with loaded as z:
+                raw = {k: z[k] for k in z.files}
+        else:
+            raw = None  # a .npy file: one array
+    except (OSError, ValueError, zipfile.BadZipFile, EOFError, zlib.error) as e:
         raise ArraysError(f"{path}: not a readable .npz without pickled objects: {e}") from e
+    if raw is None:
+        raise ArraysError(f"{path}: a single .npy array, not an .npz archive with the keys x, y, ...")
     unknown = [k for k in raw if k not in KEYS and not (k.startswith("meta_") and len(k) > 5)]
     if unknown:
         raise ArraysError(f"{path}: unknown keys {unknown}; allowed: {', '.join(KEYS)}, meta_<field>")

@@ -25,12 +25,13 @@ from typing import Any
 
 from data_prep import cli
 from data_prep.openpose import Recording, add_common_args, convert_recordings
+from jaxgest.errors import UserError
 
 SPLITS = ("train", "valid", "test")
 NUM_ISOGD_LABELS = 249
 
 
-class ChaLearnError(ValueError):
+class ChaLearnError(UserError):
     """A ChaLearn list or class file that cannot be read (the message names file and line)."""
 
 
@@ -48,7 +49,7 @@ def read_list(path: str | Path) -> list[ListEntry]:
     """Entries of one IsoGD list file (``rgb depth [label]`` per line)."""
     path = Path(path)
     entries, seen = [], {}
-    for n, line in enumerate(path.read_text().splitlines(), 1):
+    for n, line in enumerate(cli.read_text(path, ChaLearnError).splitlines(), 1):
         parts = line.split()
         if not parts:
             continue
@@ -74,7 +75,7 @@ def read_classes(path: str | Path | None) -> tuple[list[int], list[str]]:
         return ids, [str(i) for i in ids]
     path = Path(path)
     ids, names = [], []
-    for n, line in enumerate(path.read_text().splitlines(), 1):
+    for n, line in enumerate(cli.read_text(path, ChaLearnError).splitlines(), 1):
         line = line.split("#", 1)[0].strip()
         if not line:
             continue

@@ -5,9 +5,10 @@
     return cli.run(lambda: cli.Report(summary, rejected, verb="skipped"))  # any other producer
 
 Exit status: 0 done (rejected samples do not fail a run), 1 the output dataset is corrupt,
-mismatched or not writable (``ShardError``), 2 the source cannot be read (a converter's own
-``ValueError`` subclass, e.g. ``ChaLearnError``, ``NtuSourceError``). Errors go to stderr as one
-``error: ...`` line naming the file, never as a traceback.
+mismatched or not writable (``ShardError``), 2 the source or an argument is wrong (any other
+``UserError``: a converter's own error, e.g. ``ChaLearnError``, ``NtuSourceError``). Those go to
+stderr as one ``error: ...`` line naming the file; any other exception is a bug and keeps its
+traceback.
 """
 
 from __future__ import annotations
@@ -19,6 +20,7 @@ from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any, TextIO
 
+from jaxgest.errors import UserError
 from jaxgest.format import MANIFEST
 from jaxgest.shards import ShardError
 
@@ -64,10 +66,10 @@ def run(job: Callable[[], Report], *, limit: int = SHOW_REJECTED) -> int:
     """Run ``job``, print its report; a dataset or source error becomes one stderr line and exit status 1 / 2."""
     try:
         report = job()
-    except ShardError as e:  # before ValueError: ShardError is one
+    except ShardError as e:  # before UserError: ShardError is one
         print(f"error: {e}", file=sys.stderr)
         return EXIT_DATASET_ERROR
-    except ValueError as e:
+    except UserError as e:
         print(f"error: {e}", file=sys.stderr)
         return EXIT_SOURCE_ERROR
     print_report(report, limit=limit)
@@ -77,6 +79,14 @@ def run(job: Callable[[], Report], *, limit: int = SHOW_REJECTED) -> int:
 def run_converter(convert: Callable[[], Mapping[str, Any]], out: str | Path, *, limit: int = SHOW_REJECTED) -> int:
     """``run`` for a shard converter: ``convert()`` returns the manifest written to ``out``."""
     return run(lambda: manifest_report(convert(), out), limit=limit)
+
+
+def read_text(path: str | Path, error: type[UserError]) -> str:
+    """The text of a file the user named (a list, split or class file); a read failure raises ``error`` naming it."""
+    try:
+        return Path(path).read_text()
+    except (OSError, UnicodeDecodeError) as e:
+        raise error(f"{path}: cannot read: {e}") from e
 
 
 def parser(module: str, description: str, epilog: str = EPILOG) -> argparse.ArgumentParser:

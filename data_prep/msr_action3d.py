@@ -24,6 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from data_prep import cli
+from jaxgest.errors import UserError
 
 NUM_JOINTS = 20
 # joint order of the dataset's skeleton files (Kinect v1 tracker used by MSR)
@@ -42,7 +43,7 @@ FILE_LIST = "files_used_in_cvpr12_paper.txt"
 _NAME_RE = re.compile(r"^a(\d\d)_s(\d\d)_e(\d\d)_skeleton3D\.txt$")
 
 
-class MSRError(ValueError):
+class MSRError(UserError):
     """An MSR Action3D skeleton file that cannot be used (the message names it)."""
 
 
@@ -50,7 +51,11 @@ def read_skeleton(path: str | Path) -> np.ndarray:
     """(T, 20, 4) x y z c of one ``*_skeleton3D.txt``."""
     path = Path(path)
     try:
-        values = np.array(path.read_bytes().split(), dtype=np.float64)
+        raw = path.read_bytes()
+    except OSError as e:
+        raise MSRError(f"{path}: cannot read: {e}") from e
+    try:
+        values = np.array(raw.split(), dtype=np.float64)
     except ValueError as e:
         raise MSRError(f"{path}: non-numeric value: {e}") from e
     if values.size == 0 or values.size % (NUM_JOINTS * 4):
@@ -85,7 +90,7 @@ def build_arrays(
         raise MSRError(f"{src}: no aAA_sSS_eEE_skeleton3D.txt files")
     if file_list == "default":
         file_list = src / FILE_LIST if (src / FILE_LIST).exists() else None
-    wanted = set(Path(file_list).read_text().split()) if file_list is not None else None
+    wanted = set(cli.read_text(file_list, MSRError).split()) if file_list is not None else None
     seqs, ids, ys, subjects, episodes, rej_ids, reasons = [], [], [], [], [], [], []
     for path in files:
         a, s, e = (int(g) for g in _NAME_RE.match(path.name).groups())

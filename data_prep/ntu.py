@@ -47,6 +47,7 @@ import numpy as np
 
 from data_prep import cli
 from data_prep.ntu_missing import MISSING_SKELETONS_120
+from jaxgest.errors import UserError
 from jaxgest.shards import DatasetWriter, RejectSample, Sample, StreamSpec, convert
 
 CONVERTER_VERSION = 1
@@ -116,7 +117,7 @@ NOISE_SPREAD_RATIO = 0.8  # a frame is noisy if x-spread > 0.8 * y-spread (a per
 NOISE_SPREAD_FRAMES = 0.69754  # a body with >= this fraction of noisy frames is noise
 
 
-class SkeletonFormatError(ValueError):
+class SkeletonFormatError(UserError):
     """A ``.skeleton`` file that does not follow the NTU format; the message names file, frame and line."""
 
     def __init__(self, path: str, what: str, *, line: int | None = None, frame: str | None = None):
@@ -125,7 +126,7 @@ class SkeletonFormatError(ValueError):
         self.path, self.line, self.frame, self.what = path, line, frame, what
 
 
-class NtuNameError(ValueError):
+class NtuNameError(UserError):
     """A file name that is not ``SsssCcccPpppRrrrAaaa``."""
 
 
@@ -519,7 +520,7 @@ def ntu_sample(path: str, *, denoise: bool = False) -> Sample:
 # --------------------------------------------------------------------------- the conversion
 
 
-class NtuSourceError(ValueError):
+class NtuSourceError(UserError):
     """A missing or empty ``--src``, duplicate sample names, or an unreadable ``--missing`` list."""
 
 

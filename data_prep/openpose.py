@@ -32,6 +32,7 @@ import numpy as np
 
 from data_prep import cli
 from jaxgest import skeleton
+from jaxgest.errors import UserError
 from jaxgest.shards import DatasetWriter, RejectSample, Sample, StreamSpec, convert
 from jaxgest.splits import holdout_split, splits_by_name
 
@@ -46,7 +47,7 @@ _FRAME_RE = re.compile(r"(?:^|_)(\d{12})_keypoints\.json$")
 SUFFIX = "_keypoints.json"
 
 
-class OpenPoseError(ValueError):
+class OpenPoseError(UserError):
     """An OpenPose file or directory that cannot be read as keypoints (the message names it)."""
 
 
@@ -107,7 +108,7 @@ def _keypoints(person: dict, keys: tuple[str, ...], path: Path, p: int) -> tuple
                 raise OpenPoseError(f"{path}: person {p}: {key} is not a list")
             try:
                 arr = np.asarray(value, dtype=np.float64)
-            except (TypeError, ValueError) as e:
+            except (TypeError, ValueError, OverflowError) as e:
                 raise OpenPoseError(f"{path}: person {p}: {key} holds non-numbers ({e})") from e
             if arr.ndim != 1:
                 raise OpenPoseError(f"{path}: person {p}: {key} is not a flat list of numbers")
@@ -132,7 +133,7 @@ def read_frame(path: str | Path) -> Frame:
     try:
         with open(path, "rb") as f:
             doc = json.load(f)
-    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+    except (ValueError, RecursionError) as e:  # bad JSON or UTF-8, an over-long integer, too deep nesting
         raise OpenPoseError(f"{path}: malformed JSON: {e}") from e
     except OSError as e:
         raise OpenPoseError(f"{path}: cannot read: {e}") from e
@@ -413,7 +414,7 @@ def read_split_file(path: str | Path, ids: SequenceABC[str]) -> dict[str, list[s
     """Splits from lines ``<class>/<recording> <split>``; every recording must be named exactly once."""
     path = Path(path)
     known, assigned = set(ids), {}
-    for n, line in enumerate(path.read_text().splitlines(), 1):
+    for n, line in enumerate(cli.read_text(path, OpenPoseError).splitlines(), 1):
         line = line.split("#", 1)[0].strip()
         if not line:
             continue

@@ -29,7 +29,7 @@ import numpy as np
 
 from jaxgest import data as data_lib
 from jaxgest import synthetic
-from jaxgest.shards import ShardError
+from jaxgest.errors import UserError
 
 
 # --------------------------------------------------------------------------- difficulty checks
@@ -220,7 +220,7 @@ def main(argv: list[str] | None = None) -> int:
             sizes = ", ".join(f"{k} {len(v)}" for k, v in manifest["splits"].items())
             print(f"wrote {manifest['num_samples']} samples ({manifest['num_frames']} frames) to {args.out} "
                   f"in {time.perf_counter() - t0:.1f} s; splits: {sizes}")  # fmt: skip
-    except (ShardError, ValueError) as e:
+    except (UserError, data_lib.DatasetError) as e:  # a bad --out / --baseline DIR; anything else is a bug
         print(f"error: {e}", file=sys.stderr)
         return 1
     return 0

@@ -38,15 +38,22 @@ from typing import Any, BinaryIO
 import numpy as np
 
 from jaxgest import __version__
+from jaxgest.errors import UserError
 from jaxgest.format import FORMAT_NAME, FORMAT_VERSION, MANIFEST, PROGRESS, sha256_file
 
 
-class ShardError(ValueError):
+class ShardError(UserError):
     """A dataset directory or shard that is corrupt, mismatched or not writable."""
 
 
 class RejectSample(Exception):
     """Raised by a converter's per-item function: the item is skipped and reported with this reason."""
+
+
+# What a per-item function may raise for an item that is the input's fault (its reason is recorded,
+# the run goes on): a converter's format error, an unreadable file, bytes that are not text.
+# Anything else (KeyError, IndexError, a plain ValueError or TypeError) is a bug and propagates.
+INPUT_ERRORS = (UserError, OSError, UnicodeDecodeError)
 
 
 @dataclasses.dataclass
@@ -365,7 +372,7 @@ def _convert_one(args: tuple[Callable[[Any], Sample], Any, str]) -> tuple[Sample
         return fn(item), None
     except RejectSample as e:
         return None, {"id": item_id, "reason": str(e)}
-    except (ValueError, OSError, KeyError, IndexError, UnicodeDecodeError) as e:
+    except INPUT_ERRORS as e:
         return None, {"id": item_id, "reason": f"{type(e).__name__}: {e}"}
 
 
@@ -421,9 +428,11 @@ def convert(
     """Convert ``items`` with ``fn`` into shards of ``shard_size``, skipping finished shards.
 
     ``fn`` must be picklable for ``workers > 1`` (a module-level function or a
-    ``functools.partial`` of one). It returns a ``Sample`` or raises ``RejectSample`` (or a
-    ``ValueError``/``OSError``): the item is then recorded in ``rejected`` with the reason
-    and the run goes on.
+    ``functools.partial`` of one). It returns a ``Sample`` or raises ``RejectSample`` or one
+    of ``INPUT_ERRORS`` (a ``UserError`` such as a converter's format error, ``OSError``,
+    ``UnicodeDecodeError``): the item is then recorded in ``rejected`` with the reason and
+    the run goes on. Any other exception is a bug in ``fn``: it propagates with its
+    traceback; finished shards stay finished (re-running resumes), no shard is half written.
 
     With ``workers > 1`` and at least 2 unfinished shards per worker, each worker converts
     and writes whole shards (nothing but the sidecar comes back: no samples through pipes,

@@ -32,6 +32,7 @@ from typing import Any
 import numpy as np
 
 from jaxgest import skeleton
+from jaxgest.errors import UserError
 from jaxgest.format import MANIFEST
 from jaxgest.shards import DatasetWriter, Sample, StreamSpec, convert
 
@@ -75,7 +76,7 @@ _REST_STYLES = ("hanging", "clasped", "behind", "hips", "folded")
 _REST_STYLE_P = (0.4, 0.2, 0.15, 0.15, 0.1)
 
 
-class SyntheticError(ValueError):
+class SyntheticError(UserError):
     """Bad arguments to the generator, or a cache directory that is not a dataset of it."""
 
 

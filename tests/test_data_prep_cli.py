@@ -3,11 +3,15 @@
 from __future__ import annotations
 
 import io
+from collections.abc import Callable
 
 import numpy as np
 import pytest
 
-from data_prep import arrays, chalearn, cli, msr_action3d, openpose
+from data_prep import arrays, chalearn, cli, msr_action3d, ntu, openpose
+from jaxgest import splits, synthetic
+from jaxgest.errors import UserError
+from jaxgest.shards import ShardError
 
 
 def _npz(tmp_path, n: int = 14, rejected: int = 12):
@@ -58,9 +62,34 @@ def test_report_limit_and_other_errors_propagate():
     cli.print_report(cli.Report("none"), file=buf)
     assert buf.getvalue() == "none\n"
 
-    def broken() -> cli.Report:
-        raise KeyError("a bug, not bad input")
+    def broken(exc: Exception) -> Callable[[], cli.Report]:
+        def job() -> cli.Report:
+            raise exc
 
-    with pytest.raises(KeyError):  # only bad input becomes an exit status; bugs keep their traceback
-        cli.run(broken)
+        return job
+
+    for bug in (KeyError("a bug, not bad input"), ValueError("a plain ValueError is a bug too")):
+        with pytest.raises(type(bug)):  # only bad input becomes an exit status; bugs keep their traceback
+            cli.run(broken(bug))
+    assert cli.run(broken(UserError("bad flag"))) == cli.EXIT_SOURCE_ERROR
+    assert cli.run(broken(ShardError("bad --out"))) == cli.EXIT_DATASET_ERROR
     assert cli.command("data_prep.arrays", []) == ["python", "-m", "data_prep.arrays"]
+
+
+@pytest.mark.parametrize("error", [
+    ShardError, openpose.OpenPoseError, ntu.SkeletonFormatError, ntu.NtuNameError, ntu.NtuSourceError,
+    chalearn.ChaLearnError, arrays.ArraysError, msr_action3d.MSRError, synthetic.SyntheticError, splits.SplitError,
+], ids=lambda e: e.__name__)
+def test_every_format_error_is_a_user_error(error):
+    assert issubclass(error, UserError)  # what cli.run and the shard writer's per-item handler catch
+
+
+def test_unreadable_files_the_user_names_are_source_errors(tmp_path, capsys):
+    (tmp_path / "lists").mkdir()
+    (tmp_path / "lists" / "train_list.txt").write_text("train/001/M_00001.avi train/001/K_00001.avi 1\n")
+    assert chalearn.main(["--lists", str(tmp_path / "lists"), "--keypoints", str(tmp_path), "--out", str(tmp_path / "o"),
+                          "--classes", str(tmp_path / "nope.txt"), "--no_progress"]) == 2
+    assert f"error: {tmp_path / 'nope.txt'}: cannot read" in capsys.readouterr().err
+    np.save(tmp_path / "one.npy", np.zeros((2, 3)))
+    assert arrays.main(["--npz", str(tmp_path / "one.npy"), "--out", str(tmp_path / "o2"), "--no_progress"]) == 2
+    assert "a single .npy array, not an .npz archive" in capsys.readouterr().err

@@ -400,3 +400,20 @@ def test_convert_folders_split_file_interpolate_and_reader(tmp_path):
     (tmp_path / "bad.txt").write_text("good/nope test\n")
     with pytest.raises(OpenPoseError, match="bad.txt:1: unknown recording"):
         openpose.convert_folders(root, tmp_path / "o4", split_file=tmp_path / "bad.txt", progress=False)
+
+
+@pytest.mark.parametrize("doc, reason", [
+    ({"version": 1.3}, "no 'people' list"),
+    ({"people": [{"pose_keypoints_2d": [1.0, 2.0, 0.9] * 24 + [1.0]}]}, "pose_keypoints_2d has 73 values"),
+    ({"people": [{"pose_keypoints_2d": [1.0, 2.0, 0.9] * 25, "hand_left_keypoints_2d": [0.5] * 60}]},
+     "hand_left_keypoints_2d has 60 values"),
+], ids=["no_people", "truncated_pose", "truncated_hand"])
+def test_malformed_frame_is_a_rejected_sample_naming_the_file(tmp_path, doc, reason):
+    root = tmp_path / "src"
+    _make_tree(root)
+    broken = sorted((root / "good" / "rec1").glob("*_keypoints.json"))[2]
+    broken.write_text(json.dumps(doc))
+    m = openpose.convert_folders(root, tmp_path / "out", progress=False)
+    rejected = {r["id"]: r["reason"] for r in m["rejected"]}
+    assert set(rejected) == {"good/rec1", "wave/rec3"} and m["num_samples"] == 6
+    assert rejected["good/rec1"].startswith(f"OpenPoseError: {broken}: ") and reason in rejected["good/rec1"]

@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from jaxgest import data, shards
+from jaxgest.errors import UserError
 
 from conftest import make_tiny_dataset
 
@@ -41,12 +42,12 @@ def test_rejected_and_manifest_fields(tmp_path):
         if i == 2:
             raise shards.RejectSample("broken on purpose")
         if i == 3:
-            raise ValueError("cannot parse")
+            raise UserError("cannot parse")  # a converter's format error
         return _sample(i, 4)
 
     m = shards.convert(list(range(5)), fn, _writer(tmp_path, command=["python", "-m", "x"]), item_id=lambda i: f"id{i}",
                        splits=lambda recs: {"all": [r["id"] for r in recs]}, progress=False)
-    assert m["rejected"] == [{"id": "id2", "reason": "broken on purpose"}, {"id": "id3", "reason": "ValueError: cannot parse"}]
+    assert m["rejected"] == [{"id": "id2", "reason": "broken on purpose"}, {"id": "id3", "reason": "UserError: cannot parse"}]
     assert m["splits"]["all"] == ["id0", "id1", "id4"]
     assert m["provenance"]["command"] == ["python", "-m", "x"] and "numpy" in m["provenance"]["versions"]
     assert m["streams"] == {"x": {"shape": [None, 2, 3], "dtype": "float32"}}
@@ -73,6 +74,47 @@ def test_resume_skips_finished_shards(tmp_path):
     m = shards.convert(list(range(6)), fn, _writer(tmp_path), splits={}, item_id=lambda i: f"id{i}", shard_size=2, progress=False)
     assert calls[10:] == [4, 5]  # shards 0 and 1 were not converted again
     assert m["num_samples"] == 6
+
+
+def _buggy_job(i):
+    """A per-item function with a bug at item 4 (module level: worker processes receive it by reference)."""
+    if i == 4:
+        return {}["missing"]  # KeyError: the converter's fault, not the input's
+    return _sample(i, 3)
+
+
+@pytest.mark.parametrize("workers, shard_size", [(1, 2), (2, 1), (2, 3)], ids=["in_process", "shard_level", "item_level"])
+def test_a_converter_bug_propagates_and_keeps_finished_shards(tmp_path, workers, shard_size):
+    kw = dict(item_id=lambda i: f"id{i}", splits={}, shard_size=shard_size, workers=workers, progress=False)
+    with pytest.raises(KeyError, match="missing"):
+        shards.convert(list(range(6)), _buggy_job, _writer(tmp_path), **kw)
+    assert not (tmp_path / "manifest.json").exists()
+    bad = 4 // shard_size  # the shard holding the bug: never written, not even in part
+    assert not list(tmp_path.glob(f"shard-{bad:05d}.*"))
+    for side in tmp_path.glob("shard-*.json"):  # whatever finished is whole and verified
+        assert _writer(tmp_path).read_sidecar(int(side.stem[6:])) is not None
+    if workers == 1:
+        assert sorted(p.name for p in tmp_path.glob("shard-*.npz")) == ["shard-00000.npz", "shard-00001.npz"]
+
+
+@pytest.mark.parametrize("bug", [KeyError("k"), IndexError("i"), ValueError("v"), TypeError("t")], ids=repr)
+def test_only_input_errors_become_rejected_samples(tmp_path, bug):
+    def fn(i):
+        if i == 1:
+            raise bug
+        return _sample(i, 2)
+
+    with pytest.raises(type(bug)):
+        shards.convert(list(range(3)), fn, _writer(tmp_path), item_id=lambda i: f"id{i}", splits={}, progress=False)
+    inputs = [shards.RejectSample("r"), UserError("u"), FileNotFoundError("f"), UnicodeDecodeError("ascii", b"\xff", 0, 1, "x")]
+
+    def bad_input(i):
+        raise inputs[i]
+
+    m = shards.convert(list(range(4)), bad_input, _writer(tmp_path / "ok"), item_id=lambda i: f"id{i}", splits={},
+                       progress=False)
+    assert [r["reason"].split(":")[0] for r in m["rejected"]] == ["r", "UserError", "FileNotFoundError", "UnicodeDecodeError"]
+    assert issubclass(shards.ShardError, UserError)
 
 
 def test_other_arguments_in_out_dir_is_an_error(tmp_path):

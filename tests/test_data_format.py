@@ -16,6 +16,13 @@ def test_format_module_imports_neither_jax_nor_numpy():
     assert out.stdout.strip() == "[]"
 
 
+def test_writer_imports_neither_jax_nor_the_converters():
+    code = ("import sys, jaxgest.shards, jaxgest.splits, jaxgest.synthetic; "
+            "print(sorted({m.split('.')[0] for m in sys.modules} & {'jax', 'flax', 'data_prep', 'tqdm'}))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "[]"  # dependencies run one way: data_prep -> jaxgest, never back
+
+
 def test_writer_and_reader_agree(tmp_path):
     assert FORMAT_VERSION in SUPPORTED_VERSIONS and data.FORMAT_NAME == FORMAT_NAME
     assert (shards.FORMAT_NAME, shards.MANIFEST, shards.PROGRESS) == (FORMAT_NAME, MANIFEST, PROGRESS)

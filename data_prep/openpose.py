@@ -31,8 +31,10 @@ from typing import Any
 import numpy as np
 
 from data_prep import cli
-from data_prep.shards import DatasetWriter, RejectSample, Sample, StreamSpec, convert
 from jaxgest import skeleton
+from jaxgest.errors import UserError
+from jaxgest.shards import DatasetWriter, RejectSample, Sample, StreamSpec, convert
+from jaxgest.splits import holdout_split, splits_by_name
 
 CONVERTER_VERSION = 1
 LAYOUT_BY_COUNT = {25: "BODY_25", 18: "COCO"}
@@ -45,7 +47,7 @@ _FRAME_RE = re.compile(r"(?:^|_)(\d{12})_keypoints\.json$")
 SUFFIX = "_keypoints.json"
 
 
-class OpenPoseError(ValueError):
+class OpenPoseError(UserError):
     """An OpenPose file or directory that cannot be read as keypoints (the message names it)."""
 
 
@@ -106,7 +108,7 @@ def _keypoints(person: dict, keys: tuple[str, ...], path: Path, p: int) -> tuple
                 raise OpenPoseError(f"{path}: person {p}: {key} is not a list")
             try:
                 arr = np.asarray(value, dtype=np.float64)
-            except (TypeError, ValueError) as e:
+            except (TypeError, ValueError, OverflowError) as e:
                 raise OpenPoseError(f"{path}: person {p}: {key} holds non-numbers ({e})") from e
             if arr.ndim != 1:
                 raise OpenPoseError(f"{path}: person {p}: {key} is not a flat list of numbers")
@@ -131,7 +133,7 @@ def read_frame(path: str | Path) -> Frame:
     try:
         with open(path, "rb") as f:
             doc = json.load(f)
-    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+    except (ValueError, RecursionError) as e:  # bad JSON or UTF-8, an over-long integer, too deep nesting
         raise OpenPoseError(f"{path}: malformed JSON: {e}") from e
     except OSError as e:
         raise OpenPoseError(f"{path}: cannot read: {e}") from e
@@ -393,19 +395,6 @@ def add_common_args(ap: argparse.ArgumentParser) -> None:
 # --------------------------------------------------------------------------- class-folder datasets
 
 
-def holdout_split(ids: SequenceABC[str], labels: SequenceABC[int], fraction: float, seed: int) -> dict[str, list[str]]:
-    """Deterministic stratified train/test split: per class, round(fraction * n) sorted-then-shuffled ids to test."""
-    if not 0 <= fraction < 1:
-        raise ValueError(f"test fraction must be in [0, 1), got {fraction}")
-    rng = np.random.default_rng(seed)
-    test: set[str] = set()
-    for label in sorted(set(int(v) for v in labels)):
-        members = sorted(i for i, v in zip(ids, labels) if int(v) == label)
-        n_test = int(round(fraction * len(members)))
-        test.update(members[j] for j in rng.permutation(len(members))[:n_test])
-    return {"train": [i for i in ids if i not in test], "test": [i for i in ids if i in test]}
-
-
 def find_recordings(src: str | Path) -> tuple[list[str], list[Recording]]:
     """Classes (sorted folder names) and recordings (``<class>/<recording>``) under ``src``."""
     src = Path(src)
@@ -425,7 +414,7 @@ def read_split_file(path: str | Path, ids: SequenceABC[str]) -> dict[str, list[s
     """Splits from lines ``<class>/<recording> <split>``; every recording must be named exactly once."""
     path = Path(path)
     known, assigned = set(ids), {}
-    for n, line in enumerate(path.read_text().splitlines(), 1):
+    for n, line in enumerate(cli.read_text(path, OpenPoseError).splitlines(), 1):
         line = line.split("#", 1)[0].strip()
         if not line:
             continue
@@ -441,10 +430,7 @@ def read_split_file(path: str | Path, ids: SequenceABC[str]) -> dict[str, list[s
     missing = [i for i in ids if i not in assigned]
     if missing:
         raise OpenPoseError(f"{path}: no split for {len(missing)} recordings, e.g. {missing[:3]}")
-    splits: dict[str, list[str]] = {}
-    for i in ids:
-        splits.setdefault(assigned[i], []).append(i)
-    return splits
+    return splits_by_name(ids, [assigned[i] for i in ids])
 
 
 def convert_folders(

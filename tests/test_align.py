@@ -3,8 +3,7 @@
 import numpy as np
 import pytest
 
-from jaxgest import data, skeleton, train
-from data_prep import shards
+from jaxgest import data, shards, skeleton, train
 
 
 def _rotation(yaw: float, pitch: float) -> np.ndarray:

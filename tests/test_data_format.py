@@ -6,8 +6,7 @@ import hashlib
 import subprocess
 import sys
 
-from data_prep import shards
-from jaxgest import data
+from jaxgest import data, shards
 from jaxgest.format import FORMAT_NAME, FORMAT_VERSION, MANIFEST, PROGRESS, SUPPORTED_VERSIONS, sha256_file
 
 
@@ -15,6 +14,13 @@ def test_format_module_imports_neither_jax_nor_numpy():
     code = "import sys, jaxgest.format; print(sorted(m for m in ('jax', 'numpy', 'flax') if m in sys.modules))"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "[]"
+
+
+def test_writer_imports_neither_jax_nor_the_converters():
+    code = ("import sys, jaxgest.shards, jaxgest.splits, jaxgest.synthetic; "
+            "print(sorted({m.split('.')[0] for m in sys.modules} & {'jax', 'flax', 'data_prep', 'tqdm'}))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "[]"  # dependencies run one way: data_prep -> jaxgest, never back
 
 
 def test_writer_and_reader_agree(tmp_path):

@@ -71,9 +71,9 @@ def test_align_3d_reaches_the_training_data(tmp_path):
         item_id=lambda i: f"s{i}", progress=False,
     )
     cfg = data.DataConfig(str(tmp_path / "ds"), ("x3d", "x2d"), "train", "test", standardize=False, align_3d=True)
-    data = data.prepare_data(cfg)
-    last = slice(data.test["x3d"].offsets[1], None)
-    np.testing.assert_allclose(data.test["x3d"].values[last], skeleton.align_view(samples[5]).reshape(12, -1), atol=1e-6)
-    np.testing.assert_array_equal(data.test["x2d"].values[last], samples[5][..., :2].reshape(12, -1))  # 2D untouched
+    prepared = data.prepare_data(cfg)
+    last = slice(prepared.test["x3d"].offsets[1], None)
+    np.testing.assert_allclose(prepared.test["x3d"].values[last], skeleton.align_view(samples[5]).reshape(12, -1), atol=1e-6)
+    np.testing.assert_array_equal(prepared.test["x2d"].values[last], samples[5][..., :2].reshape(12, -1))  # 2D untouched
     with pytest.raises(ValueError, match="align_3d needs"):
         data.prepare_data(data.DataConfig(str(tmp_path / "ds"), ("x2d",), "train", "test", align_3d=True))

@@ -32,20 +32,20 @@ def test_default_frames_rules():
 
 def test_a_written_synthetic_set_gets_its_own_T(tmp_path, tiny_dataset, capsys):
     synthetic.write_dataset(tmp_path / "syn", num_samples=9, progress=False)
-    _, _, cfg = configs.build(_args("--data", str(tmp_path / "syn")))
+    cfg = configs.build(_args("--data", str(tmp_path / "syn"))).train
     assert cfg.frames == synthetic.MAX_FRAMES == 128
     assert "T = 128 frames (the longest of the manifest's info.frames [40, 128])" in capsys.readouterr().err
-    _, _, cfg = configs.build(_args("--data", str(tmp_path / "syn"), "--frames", "20"))
+    cfg = configs.build(_args("--data", str(tmp_path / "syn"), "--frames", "20")).train
     assert cfg.frames == 20 and "T = 20 frames (--frames)" in capsys.readouterr().err
-    _, _, cfg = configs.build(_args("--data", str(tiny_dataset)))  # no hint in its manifest: real-data default
+    cfg = configs.build(_args("--data", str(tiny_dataset))).train  # no hint in its manifest: real-data default
     assert cfg.frames == 300
-    with pytest.raises(SystemExit, match="--frames must be >= 1"):
+    with pytest.raises(configs.FlagError, match="--frames must be >= 1"):
         configs.build(_args("--data", str(tiny_dataset), "--frames", "0"))
 
 
 def test_host_devices_imply_data_parallel(tiny_dataset):
-    assert not configs.build(_args("--data", str(tiny_dataset)))[2].data_parallel
-    assert configs.build(_args("--data", str(tiny_dataset), "--host_devices", "2"))[2].data_parallel
+    assert not configs.build(_args("--data", str(tiny_dataset))).train.data_parallel
+    assert configs.build(_args("--data", str(tiny_dataset), "--host_devices", "2")).train.data_parallel
 
 
 @pytest.mark.filterwarnings("ignore:jaxgest.cpu.configure")  # in-process CLI: JAX already started

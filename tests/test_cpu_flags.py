@@ -12,38 +12,51 @@ import pytest
 
 from jaxgest import cpu
 
-_DISABLE = "--xla_disable_hlo_passes=cse_barrier_expander"
-
-
-def test_merged_flags_add_defaults_and_keep_the_users():
-    assert cpu.merged_xla_flags("") == _DISABLE
-    assert cpu.merged_xla_flags("--xla_force_host_platform_device_count=4") == f"--xla_force_host_platform_device_count=4 {_DISABLE}"
-    user = "--xla_disable_hlo_passes=foo --xla_cpu_enable_fast_math=false"
-    assert cpu.merged_xla_flags(user) == user  # the user's value of the same flag wins
-    assert cpu.merged_xla_flags(_DISABLE) == _DISABLE
+def test_merged_flags_keep_the_users_value():
+    host = "--xla_force_host_platform_device_count=4"
+    assert cpu.merged_xla_flags("", (host,)) == host
+    assert cpu.merged_xla_flags("--xla_cpu_enable_fast_math=false", (host,)) == f"--xla_cpu_enable_fast_math=false {host}"
+    assert cpu.merged_xla_flags("--xla_force_host_platform_device_count=2", (host,)) == "--xla_force_host_platform_device_count=2"
 
 
 def test_scheduler_default_only_where_measured(monkeypatch):
     import jaxlib
 
-    flags = cpu.default_flags()
-    assert flags[: len(cpu.XLA_DEFAULTS)] == cpu.XLA_DEFAULTS
+    assert cpu.default_compiler_options().items() >= cpu.COMPILER_DEFAULTS.items()
     monkeypatch.setattr(jaxlib, "__version__", "0.9.2")
-    assert cpu.default_flags() == cpu.XLA_DEFAULTS  # an older jaxlib may not know the flag: XLA would abort
+    assert cpu.default_compiler_options() == cpu.COMPILER_DEFAULTS  # an older jaxlib may not know the option
     monkeypatch.setattr(jaxlib, "__version__", "0.10.2")
-    assert cpu.default_flags() == (*cpu.XLA_DEFAULTS, cpu.SCHEDULER_DEFAULT)
+    assert cpu.default_compiler_options() == {**cpu.COMPILER_DEFAULTS, **cpu.SCHEDULER_DEFAULT}
 
 
-def test_switch_off(monkeypatch):
+def test_compiler_options_only_on_the_cpu_backend_and_only_while_enabled(monkeypatch):
+    assert cpu.compiler_options("cpu") == cpu.default_compiler_options()
+    assert cpu.compiler_options("gpu") == {} and cpu.compiler_options("tpu") == {}
+    monkeypatch.setenv(cpu.ENV_SWITCH, "0")
+    assert cpu.compiler_options("cpu") == {}
+
+
+def test_switch_off_changes_no_process_setting(monkeypatch):
     monkeypatch.setenv(cpu.ENV_SWITCH, "0")
     monkeypatch.setenv("XLA_FLAGS", "--xla_cpu_enable_fast_math=false")
     monkeypatch.setenv("GLIBC_TUNABLES", "glibc.malloc.hugetlb=0")
-    off = {"cpu_defaults": False, "xla_flags": "--xla_cpu_enable_fast_math=false", "glibc_tunables": "glibc.malloc.hugetlb=0"}
+    off = {"cpu_defaults": False, "compiler_options": {}, "xla_flags": "--xla_cpu_enable_fast_math=false",
+           "glibc_tunables": "glibc.malloc.hugetlb=0"}
     assert cpu.configure() == off
     assert os.environ["XLA_FLAGS"] == "--xla_cpu_enable_fast_math=false"
     monkeypatch.delenv(cpu.ENV_SWITCH)
-    assert cpu.configure(enable=False) == off
-    assert os.environ["XLA_FLAGS"] == "--xla_cpu_enable_fast_math=false"  # a benchmark's baseline: nothing applied
+    try:
+        assert cpu.configure(enable=False) == off  # a benchmark's baseline: nothing applied, jit adds no options
+        assert cpu.compiler_options("cpu") == {}
+    finally:
+        cpu.configure(enable=True)
+    assert os.environ["XLA_FLAGS"] == "--xla_cpu_enable_fast_math=false"  # the compiler options never go to XLA_FLAGS
+
+
+def test_devices_per_core_only_where_the_batch_divides():
+    assert cpu.devices_per_core(64, cores=2) == 2
+    assert cpu.devices_per_core(63, cores=2) == 1
+    assert cpu.devices_per_core(64, cores=1) == 1
 
 
 def test_unrolled_threefry_gives_the_same_bits():
@@ -65,7 +78,7 @@ import json, sys
 from jaxgest import cpu
 info = cpu.configure()
 import jax, jax.numpy as jnp, numpy as np
-from jaxgest import cpu, steps
+from jaxgest import steps
 from jaxgest.models import res_tcn
 task = res_tcn.task(res_tcn.ResTCNConfig(num_classes=3, stem_filters=8, units=((8, 1), (16, 2))), "x3d")
 rng = np.random.default_rng(0)
@@ -75,7 +88,7 @@ batch = {"x3d": rng.standard_normal((4, 16, 12)).astype(np.float32), "mask": mas
 cfg = steps.TrainConfig(batch_size=4, frames=16)
 tx = steps.make_optimizer(cfg)
 state = steps.create_state(task, steps.init_variables(task, batch, 0), cfg, tx)
-step = jax.jit(steps.make_train_step(task, tx))
+step = cpu.jit(steps.make_train_step(task, tx))
 hlo = step.lower(state, batch, task.weights).compile().as_text()
 losses = []
 for _ in range(3):
@@ -95,7 +108,8 @@ def _run_step(defaults: str) -> dict:
 
 def test_defaults_keep_barriers_and_training_values():
     fast, plain = _run_step("1"), _run_step("0")
-    assert fast["info"]["cpu_defaults"] and _DISABLE in fast["info"]["xla_flags"]
+    assert fast["info"]["cpu_defaults"] and fast["info"]["compiler_options"]["xla_disable_hlo_passes"] == "cse_barrier_expander"
+    assert "cse_barrier_expander" not in fast["info"]["xla_flags"]  # scoped to the jit, not the process
     assert fast["barriers"] > 0, "optimization barriers were stripped: the CPU defaults did not take effect"
     assert plain["barriers"] == 0
     np.testing.assert_allclose(fast["losses"], plain["losses"], rtol=1e-5)

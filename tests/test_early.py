@@ -61,7 +61,7 @@ def two_runs(tiny_dataset, tmp_path_factory):
 
 def test_full_fraction_is_the_test_accuracy(two_runs):
     lstm_dir, lstm_res, tcn_dir, tcn_res = two_runs
-    result = early.evaluate_runs([lstm_dir, tcn_dir], configs.task_from_record, fractions=(0.3, 1.0))
+    result = early.evaluate_runs([lstm_dir, tcn_dir], fractions=(0.3, 1.0))
     (lstm_run, tcn_run) = result["runs"]
     assert set(lstm_run["accuracy"]) == {"last", "majority", "frame"} and set(tcn_run["accuracy"]) == {"restcn"}
     for head, acc in lstm_run["accuracy"].items():

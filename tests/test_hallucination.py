@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from experiments import configs
-from jaxgest import checkpoint, data, losses, steps, sweep, train
+from jaxgest import checkpoint, data, losses, models, steps, sweep, train
 from jaxgest.models import hallucination as hal_lib
 from jaxgest.models import res_tcn
 
@@ -175,14 +175,14 @@ def _write_restcn_run(workdir, dataset, stream, seed):
     task = res_tcn.task(SMALL, stream)
     cfg = steps.TrainConfig(steps=1, batch_size=4, frames=16, seed=seed)
     data_cfg = data.DataConfig(str(dataset), (stream,), "train", "test")
-    data = data.prepare_data(data_cfg)
-    example = {stream: np.zeros((1, 16, data.train[stream].values.shape[1]), np.float32), "mask": np.ones((1, 16), np.float32)}
+    prepared = data.prepare_data(data_cfg)
+    example = {stream: np.zeros((1, 16, prepared.train[stream].values.shape[1]), np.float32), "mask": np.ones((1, 16), np.float32)}
     state = steps.create_state(task, steps.init_variables(task, example, seed), cfg, steps.make_optimizer(cfg))
     noise = lambda x: x + 0.01 * jax.random.normal(jax.random.key(seed), x.shape)  # "trained": not the init of any seed
     state = state.replace(step=state.step + 1, params=jax.tree_util.tree_map(noise, state.params),
                           batch_stats=jax.tree_util.tree_map(noise, state.batch_stats))
     workdir.mkdir(parents=True)
-    (workdir / "run.json").write_text(json.dumps(train.run_record(task, cfg, data_cfg, data)))
+    (workdir / "run.json").write_text(json.dumps(train.run_record(task, cfg, data_cfg, prepared)))
     mgr = checkpoint.manager(workdir, 1)
     checkpoint.save(mgr, state, int(state.step))
     mgr.close()
@@ -200,12 +200,13 @@ def stage1(tiny_dataset, tmp_path_factory):
 def test_stage_init_copies_the_trained_nets(tiny_dataset, stage1):
     args = _flags("--model", "hallucination", "--data", str(tiny_dataset), "--frames", "16",
                   "--init_2d", str(stage1 / "x2d"), "--init_3d", str(stage1 / "x3d"))
-    task, _, train_cfg = configs.build(args)
+    exp = configs.build(args)
+    task, train_cfg = exp.task, exp.train
     assert train_cfg.freeze == ("net3d",) and task.config.inference_streams == ("net3d",)  # default: the 3D stream
     assert train_cfg.learning_rate == 1e-3 and train_cfg.weight_decay == 5e-4 and train_cfg.momentum == 0.9
     assert task.config.net2d == SMALL  # the streams take the runs' architectures
     example = {"x2d": np.zeros((1, 16, 8), np.float32), "x3d": np.zeros((1, 16, 12), np.float32), "mask": np.ones((1, 16), np.float32)}
-    variables = configs.init_params_for(args)(steps.init_variables(task, example, 0))
+    variables = exp.init_params(steps.init_variables(task, example, 0))
     r2d = checkpoint.restore_state(res_tcn.task(SMALL, "x2d"), stage1 / "x2d")
     r3d = checkpoint.restore_state(res_tcn.task(SMALL, "x3d"), stage1 / "x3d")
     for stream, run in (("net2d", r2d), ("hal", r2d), ("net3d", r3d)):
@@ -213,14 +214,14 @@ def test_stage_init_copies_the_trained_nets(tiny_dataset, stage1):
             for a, b in zip(jax.tree_util.tree_leaves(ref), jax.tree_util.tree_leaves(variables[col][stream])):
                 np.testing.assert_array_equal(a, b)
     # runs that do not fit are refused with the reason
-    with pytest.raises(hallucination_config.InitRunError, match="stream"):
+    with pytest.raises(hal_lib.InitRunError, match="stream"):
         configs.build(_flags("--model", "hallucination", "--data", str(tiny_dataset), "--init_2d", str(stage1 / "x3d")))
-    with pytest.raises(hallucination_config.InitRunError, match="normalisers"):
-        configs.init_params_for(_flags("--model", "hallucination", "--data", str(tiny_dataset), "--train_split", "test",
-                                       "--init_2d", str(stage1 / "x2d")))
+    with pytest.raises(hal_lib.InitRunError, match="normalisers"):
+        configs.build(_flags("--model", "hallucination", "--data", str(tiny_dataset), "--train_split", "test",
+                             "--init_2d", str(stage1 / "x2d"), "--init_3d", str(stage1 / "x3d")))
     # without init runs nothing is frozen: all three streams train from scratch, in one stage
-    task0, _, cfg0 = configs.build(_flags("--model", "hallucination", "--data", str(tiny_dataset)))
-    assert cfg0.freeze == () and task0.config.inference_streams == () and configs.init_params_for(_flags("--model", "hallucination")) is None
+    exp0 = configs.build(_flags("--model", "hallucination", "--data", str(tiny_dataset)))
+    assert exp0.train.freeze == () and exp0.task.config.inference_streams == () and exp0.init_params is None
 
 
 def test_staged_training_cli_freezes_3d_and_reports_2d_only(tiny_dataset, stage1, tmp_path, capsys):
@@ -234,7 +235,7 @@ def test_staged_training_cli_freezes_3d_and_reports_2d_only(tiny_dataset, stage1
     assert set(results["accuracies"]) == {"2d_only", "net2d", "hal", "net3d"}
     assert results["test_accuracy"] == results["accuracies"]["2d_only"]
     record = checkpoint.read_run(tmp_path / "hal")
-    task = configs.task_from_record(record)
+    task = models.task_from_record(record)
     assert losses.as_loss_weights(record["weights"]) == (2.0, 1.0, 1.0, 1.0, 3.0, 2.0)
     state = checkpoint.restore_state(task, tmp_path / "hal", record)
     r3d = checkpoint.restore_state(res_tcn.task(SMALL, "x3d"), stage1 / "x3d")
@@ -269,7 +270,7 @@ def test_sweep_cli_over_hallucination_weights(tiny_dataset, stage1, tmp_path, ca
     assert all(set(r["accuracies"]) == {"2d_only", "net2d", "hal", "net3d"} for r in results["rows"])
     out = capsys.readouterr().out
     assert "| rank | setting | a | b | g | d | p | e | acc 2d_only |" in out
-    task = configs.task_from_record(json.loads((tmp_path / "sw" / "sweep.json").read_text()))
+    task = models.task_from_record(json.loads((tmp_path / "sw" / "sweep.json").read_text()))
     stacked, _ = sweep.restore_sweep(task, tmp_path / "sw")
     r3d = checkpoint.restore_state(res_tcn.task(SMALL, "x3d"), stage1 / "x3d")
     for k in (0, 1):

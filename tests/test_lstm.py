@@ -12,6 +12,7 @@ import pytest
 
 from experiments import configs
 from jaxgest import checkpoint, losses, models, steps, train
+from jaxgest.errors import UserError
 from jaxgest.models import lstm
 
 TINY = lstm.LSTMConfig(num_classes=3, hidden=8)
@@ -198,13 +199,14 @@ def test_train_cli_path_end_to_end(tiny_dataset, tmp_path):
     """configs.build -> train_and_evaluate -> results with every head -> rebuilt from run.json and restored."""
     args = _args("no_progress", model="lstm", data=str(tiny_dataset), stream="x3d", hidden=8, steps=6, batch_size=4,
                  frames=16, eval_every=3, log_every=3)
-    task, data_cfg, train_cfg = configs.build(args)
+    exp = configs.build(args)
+    task, data_cfg, train_cfg = exp.task, exp.data, exp.train
     assert train_cfg.optimizer == "adam" and task.config.hidden == 8 and task.config.num_classes == 3
     results = train.train_and_evaluate(task, data_cfg, train_cfg, tmp_path / "w", progress=False)
     assert set(results["accuracies"]) == {"last", "majority", "frame"}
     assert results["test_accuracy"] == results["accuracies"]["last"]
     record = checkpoint.read_run(tmp_path / "w")
-    rebuilt = configs.task_from_record(record)
+    rebuilt = models.task_from_record(record)
     assert rebuilt.config == task.config and rebuilt.streams == ("x3d",)
     state = checkpoint.restore_state(rebuilt, tmp_path / "w", record)
     assert int(state.step) == 6 and checkpoint.params_sha256(state.params) == results["params_sha256"]
@@ -214,8 +216,9 @@ def test_train_cli_path_end_to_end(tiny_dataset, tmp_path):
 
 
 def test_lstm_config_refuses_several_streams_and_unknown_fields():
-    with pytest.raises(ValueError, match="one stream"):
-        lstm_config.build_task(_args(model="lstm"), 3, ("x2d", "x3d"), {"x2d": 8, "x3d": 12})
-    record = {"model_config": {"hidden": 4, "bogus": 1}, "data_config": {"streams": ["x"]}}
-    with pytest.raises(ValueError, match="bogus"):
-        lstm_config.task_from_record(record)
+    options = {f.name: f.default for f in lstm.FLAGS}
+    with pytest.raises(UserError, match="one stream"):
+        lstm.build(options, num_classes=3, streams=("x2d", "x3d"))
+    record = {"task": "lstm", "model_config": {"hidden": 4, "bogus": 1}, "data_config": {"streams": ["x"]}}
+    with pytest.raises(UserError, match="bogus"):
+        models.task_from_record(record)

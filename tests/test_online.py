@@ -241,6 +241,6 @@ def test_online_cli_follows_a_directory_being_written(tiny_run, tmp_path, capsys
 
 
 def test_online_cli_refuses_a_non_lstm_run(tmp_path):
-    (tmp_path / "run.json").write_text(json.dumps({"task": "restcn"}))
+    (tmp_path / "run.json").write_text(json.dumps({"task": "restcn", "train_config": {}, "data_config": {}, "normalizers": {}}))
     with pytest.raises(SystemExit, match="LSTM run"):
         online_cli.main(["--workdir", str(tmp_path), "--keypoints", str(FIXTURE)])

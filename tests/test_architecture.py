@@ -1,0 +1,189 @@
+"""The project's shape: dependencies run one way, no import cycles, a model registry, flags owned by their models."""
+
+from __future__ import annotations
+
+import argparse
+import ast
+import dataclasses
+import json
+import shutil
+from pathlib import Path
+
+import pytest
+
+from experiments import configs
+from jaxgest import models, record
+from jaxgest.errors import UserError
+from jaxgest.models.base import Flag
+from jaxgest.task import Task
+
+ROOT = Path(__file__).resolve().parents[1]
+PACKAGES = ("jaxgest", "data_prep", "experiments", "benchmarks")
+
+
+def _modules() -> dict[str, Path]:
+    out = {}
+    for pkg in PACKAGES:
+        for path in sorted((ROOT / pkg).rglob("*.py")):
+            parts = path.relative_to(ROOT).with_suffix("").parts
+            out[".".join(parts[:-1] if parts[-1] == "__init__" else parts)] = path
+    return out
+
+
+def _imports(name: str, path: Path, known: set[str]) -> set[str]:
+    """Project modules that ``name`` imports anywhere in its file (function-level imports included)."""
+    package = name if path.name == "__init__.py" else name.rpartition(".")[0]
+    out = set()
+    for node in ast.walk(ast.parse(path.read_text())):
+        if isinstance(node, ast.Import):
+            targets = [a.name for a in node.names]
+        elif isinstance(node, ast.ImportFrom):
+            base = node.module or ""
+            if node.level:
+                base = ".".join(package.split(".")[: len(package.split(".")) - node.level + 1] + ([base] if base else []))
+            targets = [f"{base}.{a.name}" if f"{base}.{a.name}" in known else base for a in node.names]
+        else:
+            continue
+        out.update(t for t in targets if t in known and t != name)
+    return out
+
+
+GRAPH = {n: _imports(n, p, set(_modules())) for n, p in _modules().items()}
+
+
+def test_the_library_imports_no_script_or_converter_package():
+    bad = {n: sorted(d for d in deps if d.split(".")[0] != "jaxgest") for n, deps in GRAPH.items() if n.startswith("jaxgest")}
+    assert {n: d for n, d in bad.items() if d} == {}
+
+
+def test_no_import_cycle_between_any_modules():
+    index, low, stack, on_stack, cycles = {}, {}, [], set(), []
+
+    def visit(v):  # Tarjan's strongly connected components
+        index[v] = low[v] = len(index)
+        stack.append(v)
+        on_stack.add(v)
+        for w in GRAPH[v]:
+            if w not in index:
+                visit(w)
+                low[v] = min(low[v], low[w])
+            elif w in on_stack:
+                low[v] = min(low[v], index[w])
+        if low[v] == index[v]:
+            comp = []
+            while True:
+                w = stack.pop()
+                on_stack.discard(w)
+                comp.append(w)
+                if w == v:
+                    break
+            if len(comp) > 1:
+                cycles.append(sorted(comp))
+
+    for v in GRAPH:
+        if v not in index:
+            visit(v)
+    assert cycles == []
+
+
+def test_no_model_module_imports_the_training_loop():
+    loop = {"jaxgest.train", "jaxgest.sweep"}
+    for name, deps in GRAPH.items():
+        if name.startswith("jaxgest.models"):
+            assert not deps & loop, (name, deps & loop)
+
+
+def test_registry_lists_the_models_and_each_has_the_interface():
+    assert models.names() == ("hallucination", "lstm", "restcn")
+    for name in models.names():
+        module = models.get(name)
+        assert module.NAME == name
+        assert all(isinstance(f, Flag) for f in module.FLAGS) and len({f.name for f in module.FLAGS}) == len(module.FLAGS)
+        options = {f.name: f.default for f in module.FLAGS}
+        task = module.build(options, num_classes=4, streams=tuple(module.STREAMS))
+        assert isinstance(task, Task) and task.name == name and task.streams == tuple(module.STREAMS)
+        rebuilt = module.config_from_dict(json.loads(json.dumps(record.jsonable(task.config))))
+        assert rebuilt == task.config  # run.json round trip, nested configs and tuples included
+        assert isinstance(module.train_defaults(task.config), dict)
+    with pytest.raises(models.UnknownModelError, match="registered: hallucination, lstm, restcn"):
+        models.get("stgcn")
+
+
+def _parse(*argv: str) -> argparse.Namespace:
+    p = argparse.ArgumentParser()
+    configs.add_flags(p)
+    return p.parse_args(list(argv))
+
+
+@pytest.mark.parametrize("model, flag", [("restcn", "--hidden=4"), ("hallucination", "--l1=0"), ("lstm", "--init_2d=runs/x")])
+def test_a_flag_of_another_model_is_an_error_naming_both(tiny_dataset, model, flag):
+    with pytest.raises(configs.FlagError, match=f"{flag.split('=')[0]} is not a flag of --model {model}"):
+        configs.build(_parse("--model", model, "--data", str(tiny_dataset), flag))
+
+
+def test_model_flags_take_the_models_defaults(tiny_dataset):
+    assert configs.build(_parse("--data", str(tiny_dataset))).task.config.dropout == 0.5
+    lstm_exp = configs.build(_parse("--model", "lstm", "--data", str(tiny_dataset), "--stream", "x3d", "--host_devices", "1"))
+    assert lstm_exp.task.config.dropout == 0.0 and lstm_exp.train.optimizer == "adam"
+    assert configs.build(_parse("--data", str(tiny_dataset), "--dropout", "0.2")).task.config.dropout == 0.2
+    assert float(configs.build(_parse("--data", str(tiny_dataset), "--l1", "0.5")).task.weights["l1"]) == 0.5
+
+
+def test_streams_are_checked_against_the_dataset(tiny_dataset, tmp_path, capsys):
+    with pytest.raises(configs.FlagError, match="no stream 'bogus'; its streams: x3d, x2d"):
+        configs.build(_parse("--data", str(tiny_dataset), "--stream", "bogus"))
+    with pytest.raises(configs.FlagError, match="--model lstm's default streams: .* no stream 'openpose'"):
+        configs.build(_parse("--model", "lstm", "--data", str(tiny_dataset)))
+    one = tmp_path / "one"  # a dataset with one stream that is not the model's default: that stream is used
+    shutil.copytree(tiny_dataset, one)
+    manifest = json.loads((one / "manifest.json").read_text())
+    manifest["streams"] = {"x2d": manifest["streams"]["x2d"]}
+    (one / "manifest.json").write_text(json.dumps(manifest))
+    assert configs.build(_parse("--data", str(one))).data.streams == ("x2d",)
+    assert "the dataset's only one" in capsys.readouterr().err
+
+
+@dataclasses.dataclass(frozen=True)
+class Inner:
+    units: tuple[tuple[int, int], ...] = ((1, 2),)
+
+
+@dataclasses.dataclass(frozen=True)
+class Outer:
+    inner: Inner = Inner()
+    names: tuple[str, ...] = ()
+    path: str | None = None
+
+
+def test_record_round_trip_and_unknown_fields():
+    value = Outer(Inner(((3, 4), (5, 6))), ("a", "b"), None)
+    assert record.from_dict(Outer, json.loads(json.dumps(record.jsonable(value)))) == value
+    assert record.from_dict(Outer, {}) == Outer()  # fields an older record lacks take their defaults
+    with pytest.raises(record.RecordError, match=r"unknown fields \['bogus'\]"):
+        record.from_dict(Outer, {"bogus": 1})
+
+
+def test_cli_prints_a_user_error_as_one_line_and_lets_bugs_through(tiny_dataset, tmp_path, monkeypatch):
+    from experiments import train as train_cli
+    from jaxgest import train
+
+    with pytest.raises(SystemExit, match="^error: --stream: .* no stream 'nope'"):
+        train_cli.main(["--data", str(tiny_dataset), "--stream", "nope", "--workdir", str(tmp_path / "w"), "--no_progress"])
+
+    def bug(*a, **k):
+        raise KeyError("a bug")
+
+    monkeypatch.setattr(train, "train_and_evaluate", bug)
+    with pytest.raises(KeyError, match="a bug"):
+        train_cli.main(["--data", str(tiny_dataset), "--workdir", str(tmp_path / "w"), "--no_progress", "--frames", "8"])
+
+
+def test_every_user_error_class_is_a_user_error():
+    from jaxgest import checkpoint, data, early, losses, online, shards, steps, sweep, synthetic, train
+    from jaxgest.models import hallucination
+
+    for cls in (checkpoint.CheckpointMismatchError, checkpoint.RunDirectoryError, data.DatasetError, early.EarlyDetectionError,
+                losses.LossWeightError, online.RunError, shards.ShardError, steps.FreezeError, sweep.SweepError,
+                synthetic.SyntheticError, train.NonFiniteLossError, train.ResumeMismatchError, hallucination.InitRunError,
+                configs.FlagError, record.RecordError, models.UnknownModelError):
+        assert issubclass(cls, UserError), cls

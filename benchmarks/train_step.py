@@ -100,10 +100,14 @@ def main(argv: list[str] | None = None) -> dict:
     p.add_argument("--dtype", default="float32", choices=["float32", "bfloat16"])
     p.add_argument("--no_matmul", action="store_true", help="skip measuring the matmul ceiling")
     p.add_argument("--no_cpu_defaults", action="store_true", help="measure without jaxgest.cpu.configure() (the baseline)")
-    p.add_argument("--host_devices", type=int, default=1,
+    p.add_argument("--host_devices", type=int, default=None,
                    help="data parallel over N forced host CPU devices (batch split over a Mesh, as TrainConfig.data_parallel); "
-                        "1 = one device, the default. Recorded as host_devices")
+                        "default: what experiments.train uses, one per core for the LSTM when the batch divides, else 1. "
+                        "Recorded as host_devices")
     args = p.parse_args(argv)
+    if args.host_devices is None:
+        per_core = getattr(models.get(args.model), "DEVICE_PER_CORE", False)
+        args.host_devices = cpu.devices_per_core(args.batch) if per_core else 1
     setup = cpu.configure(enable=not args.no_cpu_defaults, host_devices=args.host_devices)  # the record's xla_flags shows it
 
     task, streams, classes, cfg = BENCH_TASKS[args.model](args.batch, args.dtype)

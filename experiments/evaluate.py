@@ -11,7 +11,6 @@ confusion.png, and WORKDIR/training_curves.png from metrics.jsonl. With --early 
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import sys
 from pathlib import Path

@@ -1,7 +1,7 @@
 """A run directory's persistent parts: run.json (the record) and the orbax checkpoints of its state.
 
     WORKDIR/run.json        model/train/data configs, classes, input normalisers, loss weights
-    WORKDIR/checkpoints/    orbax CheckpointManager: the TrainState (one run's, or a sweep's stacked K)
+    WORKDIR/checkpoints/    orbax CheckpointManager: the TrainState (one run's, or a sweep's S stacked)
 
 Restoring validates the tree structure and every shape and dtype against the model (orbax can
 restore a mismatched tree silently) and says which leaf differs.
@@ -111,12 +111,12 @@ def restore(mgr, target: TrainState, step: int | None = None) -> TrainState:
 
 
 def stack(trees: list[Any]) -> Any:
-    """K pytrees of the same structure -> one pytree with a leading K axis (stacked on the host: no per-shape compiles)."""
+    """S pytrees of the same structure -> one pytree with a leading S axis (stacked on the host: no per-shape compiles)."""
     return jax.tree_util.tree_map(lambda *xs: jnp.asarray(np.stack([np.asarray(x) for x in jax.device_get(xs)])), *trees)
 
 
 def template_state(task: Task, record: dict[str, Any], settings: int | None = None) -> TrainState:
-    """A fresh state of the run's model and optimizer (K stacked copies for a sweep): what a checkpoint restores into."""
+    """A fresh state of the run's model and optimizer (S stacked copies for a sweep): what a checkpoint restores into."""
     cfg = train_config_of(record)
     example = steps.example_batch({s: len(record["normalizers"][s]["mean"]) for s in task.streams}, cfg.frames)
     state = steps.create_state(task, steps.init_variables(task, example, cfg.seed), cfg, steps.make_optimizer(cfg))
@@ -126,7 +126,7 @@ def template_state(task: Task, record: dict[str, Any], settings: int | None = No
 def restore_state(
     task: Task, workdir: str | Path, record: dict[str, Any] | None = None, step: int | None = None, *, settings: int | None = None
 ) -> TrainState:
-    """The state of a run's latest (or given) checkpoint, validated against ``task``'s model (``settings``: a sweep's K)."""
+    """The state of a run's latest (or given) checkpoint, validated against ``task``'s model (``settings``: a sweep's S)."""
     workdir = Path(workdir)
     record = record or read_run(workdir)
     state = template_state(task, record, settings)

@@ -213,7 +213,7 @@ class PersonTracker:
         self.pos_2: np.ndarray | None = None
 
     def select(self, body_PK3: np.ndarray) -> int | None:
-        """Index of the main person among this frame's (P, K, 3) bodies, or None."""
+        """Index of the main person among this frame's (P, J, 3) bodies, or None."""
         body_PK3 = np.asarray(body_PK3, np.float32)
         if body_PK3.shape[0] == 0:
             return None

@@ -23,7 +23,6 @@ import contextlib
 import dataclasses
 import datetime
 import hashlib
-import io
 import itertools
 import json
 import os
@@ -162,13 +161,6 @@ def _shard_arrays(samples: Sequence[Sample], streams: dict[str, StreamSpec]) -> 
             raise ShardError(f"metadata field {k!r} missing for samples {missing[:3]}")
         arrays[f"meta/{k}"] = _meta_array([s.meta[k] for s in samples])
     return arrays
-
-
-def encode_shard(samples: Sequence[Sample], streams: dict[str, StreamSpec]) -> bytes:
-    """The ``.npz`` bytes of one shard (what ``DatasetWriter.write_shard`` writes to disk)."""
-    buf = io.BytesIO()
-    np.savez(buf, **_shard_arrays(samples, streams))  # uncompressed: loads fast
-    return buf.getvalue()
 
 
 def atomic_write_npz(path: Path, arrays: dict[str, np.ndarray]) -> str:

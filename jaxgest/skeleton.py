@@ -104,15 +104,15 @@ L_SHOULDER = 5
 NUM_ONLINE_FEATURES = 2 * NUM_ONLINE_KEYPOINTS  # 100 (x, y); 150 with the 50 confidences
 
 
-def assemble_openpose(body_TK3: np.ndarray, left_hand_T21_3: np.ndarray, right_hand_T21_3: np.ndarray) -> np.ndarray:
+def assemble_openpose(body_TJ3: np.ndarray, left_hand_T21_3: np.ndarray, right_hand_T21_3: np.ndarray) -> np.ndarray:
     """(T, 50, 3) ``openpose`` stream: body keypoints 0-7, then the left hand, then the right hand."""
-    body_TK3, left_T21_3, right_T21_3 = (np.asarray(a, np.float32) for a in (body_TK3, left_hand_T21_3, right_hand_T21_3))
-    if body_TK3.ndim != 3 or body_TK3.shape[1] < NUM_UPPER_BODY or body_TK3.shape[2] != 3:
-        raise UserError(f"body must be (T, K>=8, 3), got {body_TK3.shape}")
+    body_TJ3, left_T21_3, right_T21_3 = (np.asarray(a, np.float32) for a in (body_TJ3, left_hand_T21_3, right_hand_T21_3))
+    if body_TJ3.ndim != 3 or body_TJ3.shape[1] < NUM_UPPER_BODY or body_TJ3.shape[2] != 3:
+        raise UserError(f"body must be (T, J>=8, 3), got {body_TJ3.shape}")
     for name, hand in (("left_hand", left_T21_3), ("right_hand", right_T21_3)):
-        if hand.shape != (body_TK3.shape[0], HAND21.num_joints, 3):
-            raise UserError(f"{name} must be (T={body_TK3.shape[0]}, 21, 3), got {hand.shape}")
-    return np.concatenate([body_TK3[:, :NUM_UPPER_BODY], left_T21_3, right_T21_3], axis=1)
+        if hand.shape != (body_TJ3.shape[0], HAND21.num_joints, 3):
+            raise UserError(f"{name} must be (T={body_TJ3.shape[0]}, 21, 3), got {hand.shape}")
+    return np.concatenate([body_TJ3[:, :NUM_UPPER_BODY], left_T21_3, right_T21_3], axis=1)
 
 
 def openpose_reference(kp_T50_3: np.ndarray, *, min_confidence: float = 0.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

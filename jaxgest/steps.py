@@ -2,7 +2,7 @@
 
 Generic over a ``Task``, so Res-TCN, the hallucination network and the LSTM share one step.
 Nothing here runs a loop, touches files or reads flags; ``jaxgest.train`` runs the loop and
-``jaxgest.sweep`` vmaps these same steps over K loss-weight settings.
+``jaxgest.sweep`` vmaps these same steps over S loss-weight settings.
 """
 
 from __future__ import annotations
@@ -193,7 +193,7 @@ def make_eval_step(task: Task):
 def plateau_update(plateau: Plateau, opt_state, val_loss: Any, cfg: TrainConfig, lr0: float):
     """One evaluation's reduce-on-plateau bookkeeping (host side, between steps).
 
-    ``val_loss`` is a scalar for one run or a (K,) array for a sweep's stacked state, where every
+    ``val_loss`` is a scalar for one run or an (S,) array for a sweep's stacked state, where every
     setting keeps its own best loss, counter and learning rate.
     """
     val = np.asarray(val_loss, np.float64)

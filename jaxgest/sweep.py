@@ -1,4 +1,4 @@
-"""Vmapped loss-weight sweeps: K settings trained in ONE compiled program.
+"""Vmapped loss-weight sweeps: S settings trained in ONE compiled program.
 
 ``jax.vmap(train_step, in_axes=(0, None, 0))`` maps the generic train step over a stacked
 state (every setting its own parameters, batch statistics, optimizer state, learning rate and
@@ -18,7 +18,6 @@ A setting whose loss becomes non-finite does not stop the sweep: it is reported 
 
 from __future__ import annotations
 
-import dataclasses
 import itertools
 import json
 import math
@@ -142,7 +141,7 @@ def _join_shared(rest: TrainState, shared: dict[str, Any], had_stats: bool) -> T
 
 
 def make_sweep_train_step(task: Task, tx, freeze: tuple[str, ...] = (), conv_batching: str | None = None) -> Callable:
-    """``sweep_step(state_K, batch, weights_K) -> (state_K, metrics_K)``: the generic step vmapped; batch shared.
+    """``sweep_step(state_S, batch, weights_S) -> (state_S, metrics_S)``: the generic step vmapped; batch shared.
 
     What every setting has in common is computed once, not K times: the step counter and the
     dropout key (so the dropout masks), the frozen parameters and, where they do not depend on a
@@ -154,9 +153,9 @@ def make_sweep_train_step(task: Task, tx, freeze: tuple[str, ...] = (), conv_bat
     conv_batching = _conv_batching(conv_batching)
     step = steps.make_train_step(task, tx, freeze)
 
-    def sweep_step(state_K: TrainState, batch, weights_K):
-        k = jax.tree_util.tree_leaves(state_K.params)[0].shape[0]
-        had_stats = bool(state_K.batch_stats)
+    def sweep_step(state_S: TrainState, batch, weights_S):
+        k = jax.tree_util.tree_leaves(state_S.params)[0].shape[0]
+        had_stats = bool(state_S.batch_stats)
 
         def one_step(shared_stats: frozenset) -> Callable:
             def one(rest, shared, batch, weights):
@@ -168,9 +167,9 @@ def make_sweep_train_step(task: Task, tx, freeze: tuple[str, ...] = (), conv_bat
         # A frozen layer's new statistics are shared only where they do not depend on a setting's own
         # state or weights (a frozen layer whose input comes from trainable layers moves per setting):
         # found by following the dependencies through the step's jaxpr for setting 0.
-        candidates = _frozen_stats(state_K, freeze)
-        rest_0, shared_0 = _split_shared(unstack(state_K, 0), freeze, candidates)
-        weights_0 = unstack(weights_K, 0)
+        candidates = _frozen_stats(state_S, freeze)
+        rest_0, shared_0 = _split_shared(unstack(state_S, 0), freeze, candidates)
+        weights_0 = unstack(weights_S, 0)
         closed, out_shape = jax.make_jaxpr(one_step(candidates), return_shape=True)(rest_0, shared_0, batch, weights_0)
         per_setting = [jax.tree_util.tree_map(lambda _: True, rest_0), jax.tree_util.tree_map(lambda _: False, shared_0),
                        jax.tree_util.tree_map(lambda _: False, batch), jax.tree_util.tree_map(lambda _: True, weights_0)]
@@ -181,9 +180,9 @@ def make_sweep_train_step(task: Task, tx, freeze: tuple[str, ...] = (), conv_bat
 
         one = one_step(shared_stats)
         one = transforms.unroll_convolutions(one) if conv_batching == "unroll" else one
-        rest_K, shared_K = _split_shared(state_K, freeze, shared_stats)
-        shared = jax.tree_util.tree_map(lambda x: x[0], shared_K)
-        rest, shared, metrics = jax.vmap(one, in_axes=(0, None, None, 0), out_axes=(0, None, 0))(rest_K, shared, batch, weights_K)
+        rest_S, shared_S = _split_shared(state_S, freeze, shared_stats)
+        shared = jax.tree_util.tree_map(lambda x: x[0], shared_S)
+        rest, shared, metrics = jax.vmap(one, in_axes=(0, None, None, 0), out_axes=(0, None, 0))(rest_S, shared, batch, weights_S)
         shared = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (k, *x.shape)), shared)
         return _join_shared(rest, shared, had_stats), metrics
 
@@ -191,13 +190,13 @@ def make_sweep_train_step(task: Task, tx, freeze: tuple[str, ...] = (), conv_bat
 
 
 def make_sweep_eval_step(task: Task, conv_batching: str | None = None) -> Callable:
-    """``sweep_eval(state_K, batch, weights_K) -> {"loss_sum": (K,), "weight_sum": (K,), name: (K, B)}``."""
+    """``sweep_eval(state_S, batch, weights_S) -> {"loss_sum": (S,), "weight_sum": (S,), name: (S, B)}``."""
     return _vmap_settings(steps.make_eval_step(task), conv_batching)
 
 
 def sweep_program(task: Task, tx: optax.GradientTransformation, freeze: tuple[str, ...], settings: int,
                   conv_batching: str | None = None) -> train.Program:
-    """The loop's program for K stacked settings: the vmapped train and eval steps."""
+    """The loop's program for S stacked settings: the vmapped train and eval steps."""
     return train.Program(make_sweep_train_step(task, tx, freeze, conv_batching), make_sweep_eval_step(task, conv_batching), settings)
 
 

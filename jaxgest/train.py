@@ -1,7 +1,7 @@
-"""The training loop: one loop for a single run and for a sweep of K loss-weight settings.
+"""The training loop: one loop for a single run and for a sweep of S loss-weight settings.
 
 A ``Program`` says what the loop runs: the pure steps of ``jaxgest.steps`` over one state
-(``single_program``), or the same steps vmapped over K stacked states (``jaxgest.sweep``).
+(``single_program``), or the same steps vmapped over S stacked states (``jaxgest.sweep``).
 Everything else (data, resume, evaluation, reduce-on-plateau, checkpoints, logging, timing)
 is this module's ``fit``, written once::
 
@@ -49,7 +49,7 @@ class ResumeMismatchError(UserError):
 @dataclasses.dataclass(frozen=True)
 class Program:
     """What the loop runs: ``train_step(state, batch, weights) -> (state, metrics)`` and ``eval_step``
-    over one state (``settings`` None) or over K stacked states sharing each batch (``settings`` K)."""
+    over one state (``settings`` None) or over S stacked states sharing each batch (``settings`` S)."""
 
     train_step: Callable
     eval_step: Callable
@@ -100,8 +100,8 @@ def evaluate(
 ) -> tuple[Any, dict[str, np.ndarray]]:
     """Loss and accuracy of every prediction head over every sample (last batch padded and masked).
 
-    Returns (metrics, predictions): predictions[name] is (N,) in sample order ((K, N) for K
-    stacked ``settings``, whose metrics are then a list of K dicts). A pair of float outputs
+    Returns (metrics, predictions): predictions[name] is (N,) in sample order ((S, N) for S
+    stacked ``settings``, whose metrics are then a list of S dicts). A pair of float outputs
     ``<name>/correct`` and ``<name>/count`` (per-sample sums, e.g. over frames) gives
     ``accuracy/<name>`` = sum(correct) / sum(count) instead.
     """
@@ -176,7 +176,7 @@ class Fitted:
     state: TrainState
     data: data_lib.PreparedData
     test_metrics: list[dict[str, float]]  # one per setting (one for a single run)
-    predictions: dict[str, np.ndarray]  # (N,) or (K, N)
+    predictions: dict[str, np.ndarray]  # (N,) or (S, N)
     resumed_from: int | None
     samples_per_s: float | None  # summed over settings; None when too few steps were timed
     diverged: list[int | None]  # per setting: the step its loss stopped being finite
@@ -204,7 +204,7 @@ def fit(
 ) -> Fitted:
     """Train ``make_program(tx)`` on ``data_cfg``, evaluating and checkpointing; resume if ``workdir`` holds the run.
 
-    ``weights`` are the loss weights the program's steps take (stacked for K settings);
+    ``weights`` are the loss weights the program's steps take (stacked for S settings);
     ``record(data)`` is the run record written to ``record_name``; ``init_params`` may replace
     freshly initialised variables (stage-wise training). One run stops on a non-finite loss; a
     setting of a sweep that diverges is marked and the others go on.
@@ -221,7 +221,7 @@ def fit(
         check_resume_record(record_path, rec)
     record_path.write_text(json.dumps(rec, indent=1))
 
-    # ---- state: init (K copies of one initialisation for a sweep), or resume from the latest checkpoint
+    # ---- state: init (S copies of one initialisation for a sweep), or resume from the latest checkpoint
     frames, bs = train_cfg.frames, train_cfg.batch_size
     eval_bs = train_cfg.eval_batch_size or bs
     mesh = data_lib.data_mesh() if train_cfg.data_parallel else None
@@ -250,8 +250,8 @@ def fit(
     diverged: list[int | None] = [None] * (k or 1)
     tag = (lambda i: {}) if k is None else (lambda i: {"setting": i})
 
-    def check_finite(loss_K: Any, step: int, what: str) -> None:
-        for i, v in enumerate(np.atleast_1d(np.asarray(loss_K, np.float64))):
+    def check_finite(loss_S: Any, step: int, what: str) -> None:
+        for i, v in enumerate(np.atleast_1d(np.asarray(loss_S, np.float64))):
             if not math.isfinite(v):
                 if k is None:
                     raise NonFiniteLossError(f"step {step}: {what} loss is {v}; stopped. {_latest(mgr).capitalize()} "

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from jaxgest import data, shards, skeleton, train
+from jaxgest import data, shards, skeleton
 
 
 def _rotation(yaw: float, pitch: float) -> np.ndarray:

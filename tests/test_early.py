@@ -7,7 +7,6 @@ import jax
 import numpy as np
 import pytest
 
-from experiments import configs
 from experiments import evaluate as evaluate_cli
 from jaxgest import data, early, steps, train
 from jaxgest.models import lstm, res_tcn

@@ -15,7 +15,7 @@ import pytest
 
 from data_prep import openpose
 from experiments import online as online_cli
-from jaxgest import checkpoint, cpu, data, online, shards, skeleton, steps, train
+from jaxgest import checkpoint, data, online, shards, skeleton, steps, train
 from jaxgest.models import lstm
 
 FIXTURE = Path(__file__).parent / "data" / "openpose" / "psl_good"

@@ -1,5 +1,6 @@
 """The shard format: round trip, ragged lengths, atomic and resumable writes, corruption errors."""
 
+import io
 import json
 
 import numpy as np
@@ -194,15 +195,22 @@ def test_each_shard_is_hashed_once_per_run(tmp_path, monkeypatch):
     assert list(ds.lengths) == [3, 4, 5, 6, 7]
 
 
-def test_npz_written_to_disk_is_encode_shard(tmp_path):
+def _encode_shard(samples, streams) -> bytes:
+    """The .npz bytes of one shard as np.savez writes them in memory."""
+    buf = io.BytesIO()
+    np.savez(buf, **shards._shard_arrays(samples, streams))
+    return buf.getvalue()
+
+
+def test_npz_written_to_disk_is_the_in_memory_archive(tmp_path):
     samples = [_sample(i, 2 + i) for i in range(4)]
     spec = {"x": shards.StreamSpec((2, 3))}
     digest = shards.atomic_write_npz(tmp_path / "a.npz", shards._shard_arrays(samples, spec))
     raw = (tmp_path / "a.npz").read_bytes()
     assert digest == shards.sha256_file(tmp_path / "a.npz")
-    with np.load(tmp_path / "a.npz") as z, np.load(__import__("io").BytesIO(shards.encode_shard(samples, spec))) as y:
+    with np.load(tmp_path / "a.npz") as z, np.load(__import__("io").BytesIO(_encode_shard(samples, spec))) as y:
         assert sorted(z.files) == sorted(y.files) and all(np.array_equal(z[k], y[k]) for k in z.files)
-    assert len(raw) == len(shards.encode_shard(samples, spec))
+    assert len(raw) == len(_encode_shard(samples, spec))
 
 
 def _picklable_job(i):

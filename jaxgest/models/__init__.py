@@ -15,7 +15,9 @@ from types import ModuleType
 from typing import Any
 
 from jaxgest.errors import UserError
-from jaxgest.models.base import Flag  # noqa: F401 (the type model modules declare their flags with)
+from jaxgest.models.base import Flag
+
+__all__ = ["REGISTRY", "Flag", "UnknownModelError", "get", "names", "task_from_record"]
 
 REGISTRY: dict[str, str] = {
     "restcn": "jaxgest.models.res_tcn",

@@ -44,7 +44,6 @@ from jaxgest.models.res_tcn import ResTCN, ResTCNConfig
 from jaxgest.task import Task
 
 NETS = ("net2d", "hal", "net3d")
-PREDICTIONS = ("2d_only", "net2d", "hal", "net3d")  # "2d_only": argmax of the fused 2D + Hal logits (test time)
 
 
 @dataclasses.dataclass(frozen=True)

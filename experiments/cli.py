@@ -17,3 +17,25 @@ def parser(module: str, doc: str | None, *, show_defaults: bool = False) -> argp
     """
     fmt = _ShowDefaults if show_defaults else argparse.RawDescriptionHelpFormatter
     return argparse.ArgumentParser(prog=f"python -m {module}", description=doc, formatter_class=fmt)
+
+
+# --------------------------------------------------------------------------- console scripts (pyproject [project.scripts])
+# ``main()`` of an experiment returns its results (for tests and notebooks); a console script's exit
+# status must not be that dict, so each entry point calls ``main()`` and returns None (exit 0).
+
+
+def _script(module: str):
+    def run() -> None:
+        import importlib
+
+        importlib.import_module(module).main()
+
+    run.__doc__ = f"Console entry point: python -m {module}."
+    return run
+
+
+train = _script("experiments.train")
+sweep = _script("experiments.sweep")
+evaluate = _script("experiments.evaluate")
+online = _script("experiments.online")
+hallucination_study = _script("experiments.hallucination_study")

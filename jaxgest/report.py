@@ -50,7 +50,8 @@ def plot_confusion(cm_KK: np.ndarray, classes: list[str], path: Path, title: str
                 if cm_KK[i, j]:
                     ax.text(j, i, str(cm_KK[i, j]), ha="center", va="center", fontsize=7,
                             color="white" if norm[i, j] > 0.5 else "black")
-    fig.colorbar(im, ax=ax, fraction=0.046, pad=0.04)
+    bar = fig.colorbar(im, ax=ax, fraction=0.046, pad=0.04)
+    bar.set_label("fraction of the true class's samples")
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
@@ -60,33 +61,62 @@ def read_metrics(path: Path) -> list[dict[str, Any]]:
     return [json.loads(line) for line in Path(path).read_text().splitlines() if line.strip()]
 
 
+def _series(ax, steps: list[int], values: list[float], label: str, **kw) -> None:
+    """One curve; with few points a marker on each, so a single evaluation is visible too."""
+    marker = "o" if len(steps) <= 30 else None
+    ax.plot(steps, values, marker=marker, ms=3, label=label, **kw)
+
+
 def plot_training_curves(metrics: list[dict[str, Any]], path: Path, title: str = "") -> None:
-    """Train loss, eval loss and eval accuracy against step, and the learning rate."""
+    """Cross-entropy, the regulariser, accuracy and the learning rate against step, every axis labelled.
+
+    The training loss is split into its cross-entropy (``ce``) and the L1 term (``l1``, unweighted)
+    where the run logs them, so the curve shows what the classifier does and not the regulariser's
+    size; evaluations are labelled with their split.
+    """
+    from matplotlib.ticker import MaxNLocator
+
     plt = _pyplot()
-    train = [m for m in metrics if m.get("event") == "train"]
-    evals = [m for m in metrics if m.get("event") == "eval"]
-    fig, (ax_loss, ax_acc) = plt.subplots(1, 2, figsize=(11, 4))
+    train = [m for m in metrics if m.get("event") == "train" and "setting" not in m]
+    evals = [m for m in metrics if m.get("event") == "eval" and "setting" not in m]
+    split = evals[0].get("split", "eval") if evals else "eval"
+    has_reg = bool(train) and "l1" in train[0]
+    fig, axes = plt.subplots(1, 3 if has_reg else 2, figsize=(15 if has_reg else 11, 4))
+    ax_loss, ax_acc = axes[0], axes[-1]
     if train:
-        ax_loss.plot([m["step"] for m in train], [m["loss"] for m in train], label="train loss", lw=1)
+        key = "ce" if "ce" in train[0] else "loss"
+        _series(ax_loss, [m["step"] for m in train], [m[key] for m in train],
+                "train cross-entropy" if key == "ce" else "train loss", lw=1)
     if evals:
-        ax_loss.plot([m["step"] for m in evals], [m["loss"] for m in evals], "o-", label="eval loss", ms=3)
+        _series(ax_loss, [m["step"] for m in evals], [m["loss"] for m in evals], f"{split} loss (with the regulariser)")
         for key in sorted({k for m in evals for k in m if k.startswith("accuracy/")}):
-            ax_acc.plot([m["step"] for m in evals], [m.get(key) for m in evals], "o-", ms=3, label=key.split("/", 1)[1])
+            _series(ax_acc, [m["step"] for m in evals], [m.get(key) for m in evals], f"{split} {key.split('/', 1)[1]}")
     if train and "accuracy" in train[0]:
-        ax_acc.plot([m["step"] for m in train], [m["accuracy"] for m in train], lw=1, alpha=0.5, label="train batch")
+        ax_acc.plot([m["step"] for m in train], [m["accuracy"] for m in train], lw=1, alpha=0.5, label="train (one batch)")
     ax_loss.set_yscale("log")
-    ax_loss.set_xlabel("step")
-    ax_loss.legend()
-    ax_acc.set_xlabel("step")
+    ax_loss.set_ylabel("loss")
     ax_acc.set_ylabel("accuracy")
     ax_acc.set_ylim(0, 1)
-    ax_acc.legend()
+    if has_reg:
+        _series(axes[1], [m["step"] for m in train], [m["l1"] for m in train], "L1 of the conv kernels", lw=1, color="tab:purple")
+        axes[1].set_ylabel("regulariser (unweighted sum |w|)")
+        axes[1].legend(loc="upper right", fontsize=8)
     if train and "learning_rate" in train[0]:
         lr = ax_loss.twinx()
-        lr.plot([m["step"] for m in train], [m["learning_rate"] for m in train], "k:", lw=1)
+        lr.plot([m["step"] for m in train], [m["learning_rate"] for m in train], "k:", lw=1, label="learning rate")
         lr.set_ylabel("learning rate (dotted)")
         lr.set_yscale("log")
-    fig.suptitle(title)
+        lr.legend(loc="lower left", fontsize=8)
+    steps = [m["step"] for m in train + evals]
+    lo, hi = (min(steps), max(steps)) if steps else (0, 1)
+    for ax in axes:
+        ax.set_xlabel("step")
+        ax.set_xlim(lo - max(1, 0.02 * (hi - lo)), hi + max(1, 0.02 * (hi - lo)))  # a lone point stays in view
+        ax.xaxis.set_major_locator(MaxNLocator(integer=True))
+        ax.grid(alpha=0.3)
+    ax_loss.legend(loc="upper right", fontsize=8)
+    ax_acc.legend(loc="lower right", fontsize=8)
+    fig.suptitle(Path(title).name if "/" in title else title)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)

@@ -216,7 +216,9 @@ def build(args: argparse.Namespace) -> Experiment:
         align_3d=args.align_3d,
     )
     freeze = tuple(f for f in args.freeze.split(",") if f) if args.freeze is not None else None
-    task = module.build(options, num_classes=len(manifest["classes"]), streams=data_cfg.streams, freeze=freeze)
+    frame_shapes = {s: tuple(manifest["streams"][s]["shape"][1:]) for s in data_cfg.streams}
+    task = module.build(options, num_classes=len(manifest["classes"]), streams=data_cfg.streams, freeze=freeze,
+                        frame_shapes=frame_shapes)
     overrides = dict(module.train_defaults(task.config))
     for flag, field in (("optimizer", "optimizer"), ("lr", "learning_rate"), ("weight_decay", "weight_decay")):
         if getattr(args, flag) is not None:

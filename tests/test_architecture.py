@@ -94,7 +94,7 @@ def test_no_model_module_imports_the_training_loop():
 
 
 def test_registry_lists_the_models_and_each_has_the_interface():
-    assert models.names() == ("hallucination", "lstm", "restcn")
+    assert models.names() == ("hallucination", "lstm", "restcn", "stgcn")
     for name in models.names():
         module = models.get(name)
         assert module.NAME == name
@@ -105,8 +105,8 @@ def test_registry_lists_the_models_and_each_has_the_interface():
         rebuilt = module.config_from_dict(json.loads(json.dumps(record.jsonable(task.config))))
         assert rebuilt == task.config  # run.json round trip, nested configs and tuples included
         assert isinstance(module.train_defaults(task.config), dict)
-    with pytest.raises(models.UnknownModelError, match="registered: hallucination, lstm, restcn"):
-        models.get("stgcn")
+    with pytest.raises(models.UnknownModelError, match="registered: hallucination, lstm, restcn, stgcn"):
+        models.get("ctrgcn")
 
 
 def _parse(*argv: str) -> argparse.Namespace:

@@ -1,7 +1,7 @@
 """The model registry: name -> model module (``jaxgest/models/<module>.py``), each with the interface of ``base``.
 
     from jaxgest import models
-    models.names()                       # ('hallucination', 'lstm', 'restcn')
+    models.names()                       # ('hallucination', 'lstm', 'restcn', 'stgcn')
     module = models.get("restcn")        # jaxgest.models.res_tcn
     task = models.task_from_record(run_record)
 
@@ -23,6 +23,7 @@ REGISTRY: dict[str, str] = {
     "restcn": "jaxgest.models.res_tcn",
     "hallucination": "jaxgest.models.hallucination",
     "lstm": "jaxgest.models.lstm",
+    "stgcn": "jaxgest.models.st_gcn",
 }
 
 

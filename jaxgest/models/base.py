@@ -7,7 +7,8 @@ A model module (``jaxgest/models/<name>.py``) exposes the same names::
     STREAMS = ("x3d",)                   # default input streams
     FLAGS = (Flag(...), ...)             # its own command-line options
     config_from_dict(d) -> Config        # run.json's model_config back into a Config
-    build(options, *, num_classes, streams, freeze) -> Task   # from its flags' values
+    build(options, *, num_classes, streams, freeze, frame_shapes) -> Task   # from its flags' values
+                                         # (frame_shapes: the manifest's per-frame shape of each stream)
     task(config, streams, weights=None) -> Task
     train_defaults(config) -> dict       # TrainConfig fields that differ from TrainConfig's defaults
 

@@ -242,7 +242,8 @@ def read_init_run(workdir: str, flag: str, stream: str, num_classes: int | None 
     return record
 
 
-def build(options: dict[str, Any], *, num_classes: int, streams: tuple[str, ...], freeze: tuple[str, ...] | None = None) -> Task:
+def build(options: dict[str, Any], *, num_classes: int, streams: tuple[str, ...], freeze: tuple[str, ...] | None = None,
+          frame_shapes: dict[str, tuple[int, ...]] | None = None) -> Task:
     """The three streams' configs (from the init runs where given) and the loss weights, from the flags' values."""
     if len(streams) != 2:
         raise UserError(f"--stream: the hallucination net reads a 2D and a 3D stream, e.g. x2d,x3d; got {','.join(streams)}")

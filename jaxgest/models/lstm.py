@@ -290,7 +290,8 @@ def config_from_dict(d: dict[str, Any]) -> LSTMConfig:
     return record_lib.from_dict(LSTMConfig, d, what="LSTM model_config")
 
 
-def build(options: dict[str, Any], *, num_classes: int, streams: tuple[str, ...], freeze: tuple[str, ...] | None = None) -> Task:
+def build(options: dict[str, Any], *, num_classes: int, streams: tuple[str, ...], freeze: tuple[str, ...] | None = None,
+          frame_shapes: dict[str, tuple[int, ...]] | None = None) -> Task:
     """The Task of the flags' values (``FLAGS`` names) on the first of ``streams`` (any stream: frames flattened to F)."""
     cfg = LSTMConfig(num_classes=num_classes, hidden=options["hidden"], layers=options["layers"],
                      dropout=options["dropout"], dtype=options["dtype"])

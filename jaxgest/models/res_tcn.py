@@ -173,7 +173,8 @@ def config_from_dict(d: dict[str, Any]) -> ResTCNConfig:
     return record_lib.from_dict(ResTCNConfig, d, what="Res-TCN model_config")
 
 
-def build(options: dict[str, Any], *, num_classes: int, streams: tuple[str, ...], freeze: tuple[str, ...] | None = None) -> Task:
+def build(options: dict[str, Any], *, num_classes: int, streams: tuple[str, ...], freeze: tuple[str, ...] | None = None,
+          frame_shapes: dict[str, tuple[int, ...]] | None = None) -> Task:
     """The Task of the flags' values (``FLAGS`` names) for a dataset of ``num_classes`` classes."""
     cfg = ResTCNConfig(num_classes=num_classes, dropout=options["dropout"], split_residual=options["split_residual"],
                        dtype=options["dtype"])

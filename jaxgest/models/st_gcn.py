@@ -1,0 +1,303 @@
+"""ST-GCN++ (Duan et al. 2022, PYSKL's "Towards Good Practices for Skeleton Action Recognition"), for (B, T, F) frames.
+
+What each number is, from PYSKL's model code (``pyskl/models/gcns/stgcn.py``, ``utils/gcn_utils.py``)
+and its ST-GCN++ configs (``configs/stgcn++/*/j.py``: ``gcn_adaptive='init'``, ``gcn_with_res=True``,
+``tcn_type='mstcn'``, ``graph_cfg=dict(layout=..., mode='spatial')``):
+
+- input: F = M*J*D per frame, read as M persons x J joints x D coordinates; first a BatchNorm over
+  the J*D features whose statistics pool frames, samples and persons (``data_bn_type='VC'``, the
+  default: ``BatchNorm1d(D * J)`` over ``(N*M, J*D, T)``);
+- 10 blocks, channels 64 x4, 128 x3, 256 x3 (``base_channels=64``, ``ch_ratio=2``,
+  ``inflate_stages=[5, 8]``), temporal stride 2 at blocks 5 and 8 (``down_stages=[5, 8]``); the
+  first block has no residual;
+- block = ``unit_gcn`` -> ``mstcn`` -> + residual -> ReLU. ``unit_gcn``: a 1x1 conv to 3 x C_out
+  channels, one per subset of the spatial adjacency (self, inward, outward; ``jaxgest.graphs``),
+  mixed over joints by a learnable (3, J, J) adjacency initialised from the skeleton graph
+  (``adaptive='init'``), BatchNorm, + a residual (identity, or 1x1 conv + BN where the channels
+  change), ReLU. ``mstcn``: six branches of C_out/6 channels (the first takes the remainder):
+  1x1 conv + BN + ReLU then a 3-frame temporal conv with dilation 1, 2, 3 or 4; 1x1 conv + BN +
+  ReLU + 3-frame max pool; a plain strided 1x1 conv; concatenated, BN + ReLU + 1x1 conv, BN.
+  The block residual: identity, or a strided 1x1 conv + BN;
+- head: global average pool over frames and joints, mean over persons, Linear (``GCNHead``).
+
+BatchNorm as PyTorch's (momentum 0.1, eps 1e-5); convs initialised Kaiming-normal (fan out) as
+PYSKL's ``conv_init``. Variable length through the frame mask, as in Res-TCN: padded frames are
+zeroed before every temporal convolution (what zero padding sees past a sequence's end), excluded
+from every BatchNorm's statistics, from the max pool (as -inf, PyTorch's pad value) and from the
+pool of the head, so a sequence's logits do not depend on the padding after it. Temporal
+convolutions pad symmetrically (PyTorch's ``padding=d``), so output frame i is centred on input
+frame i * stride, and the mask is downsampled the same way.
+
+Registered as ``stgcn`` (the interface of ``jaxgest.models.base``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jaxgest import graphs, losses
+from jaxgest import record as record_lib
+from jaxgest.errors import UserError
+from jaxgest.models.base import Flag
+from jaxgest.task import Task
+
+BLOCKS_DEFAULT: tuple[tuple[int, int], ...] = (
+    (64, 1), (64, 1), (64, 1), (64, 1), (128, 2), (128, 1), (128, 1), (256, 2), (256, 1), (256, 1),
+)
+MSTCN_BRANCHES: tuple[tuple[str, int], ...] = (("conv", 1), ("conv", 2), ("conv", 3), ("conv", 4), ("max", 0), ("1x1", 0))
+
+
+@dataclasses.dataclass(frozen=True)
+class STGCNConfig:
+    """ST-GCN++ hyperparameters; defaults are PYSKL's for NTU-60 joints (2 persons x 25 joints x 3)."""
+
+    num_classes: int = 60
+    persons: int = 2  # M
+    joints: int = 25  # J
+    coords: int = 3  # D
+    adjacency: tuple[tuple[tuple[float, ...], ...], ...] | None = None  # (3, J, J) initial adjacency; None: graph below
+    graph: str = "ntu25"  # layout name of jaxgest.graphs, or "custom" with parents
+    parents: tuple[int, ...] | None = None  # a custom layout's parent list
+    blocks: tuple[tuple[int, int], ...] = BLOCKS_DEFAULT  # (channels, temporal stride) per block
+    temporal_kernel: int = 3
+    dropout: float = 0.0  # before the head (GCNHead's default)
+    bn_momentum: float = 0.9  # flax convention: PyTorch's momentum 0.1
+    bn_epsilon: float = 1e-5
+    dtype: str = "float32"  # compute dtype ("bfloat16" on GPU); parameters stay float32
+
+    def __post_init__(self):
+        if self.persons < 1 or self.joints < 1 or self.coords < 1:
+            raise UserError(f"ST-GCN++ needs persons, joints, coords >= 1, got {self.persons}, {self.joints}, {self.coords}")
+        if self.graph_adjacency().shape != (3, self.joints, self.joints):
+            raise UserError(f"graph {self.graph!r} has {self.graph_adjacency().shape[1]} joints, the input {self.joints}")
+
+    def graph_adjacency(self) -> np.ndarray:
+        """(3, J, J) initial adjacency: given, or the spatial partition of the layout's graph."""
+        if self.adjacency is not None:
+            return np.asarray(self.adjacency, np.float32)
+        graph = graphs.from_parents(self.parents, "custom") if self.parents is not None else graphs.layout_graph(self.graph)
+        return graphs.spatial_adjacency(graph)
+
+
+_conv_init = nn.initializers.variance_scaling(2.0, "fan_out", "normal")
+
+
+def downsample_mask(mask_BT: jax.Array, stride: int) -> jax.Array:
+    """Mask after a temporal conv of this stride: output frame i is centred on input frame i*stride."""
+    return mask_BT[:, ::stride]
+
+
+class _BatchNorm(nn.Module):
+    """BatchNorm over the last axis with statistics of valid frames only (``mask`` broadcast to x)."""
+
+    config: STGCNConfig
+
+    @nn.compact
+    def __call__(self, x: jax.Array, mask: jax.Array, *, train: bool) -> jax.Array:
+        cfg = self.config
+        return nn.BatchNorm(use_running_average=not train, momentum=cfg.bn_momentum, epsilon=cfg.bn_epsilon,
+                            dtype=jnp.dtype(cfg.dtype), name="bn")(x, mask=jnp.broadcast_to(mask, x.shape).astype(bool))
+
+
+class _Conv(nn.Module):
+    """A (kernel, 1) convolution over (frames, joints), stride and dilation in time, PyTorch's symmetric padding."""
+
+    features: int
+    kernel: int = 1
+    stride: int = 1
+    dilation: int = 1
+    dtype: str = "float32"
+
+    @nn.compact
+    def __call__(self, x_NTVC: jax.Array) -> jax.Array:
+        pad = (self.kernel + (self.kernel - 1) * (self.dilation - 1) - 1) // 2
+        return nn.Conv(self.features, (self.kernel, 1), (self.stride, 1), padding=((pad, pad), (0, 0)),
+                       kernel_dilation=(self.dilation, 1), kernel_init=_conv_init, dtype=jnp.dtype(self.dtype),
+                       name="conv")(x_NTVC)
+
+
+class GraphConv(nn.Module):
+    """``unit_gcn``: 1x1 conv to 3 subsets, joint mixing by a learnable adjacency, BN, residual, ReLU."""
+
+    features: int
+    config: STGCNConfig
+
+    @nn.compact
+    def __call__(self, x_NTVC: jax.Array, m_NT11: jax.Array, *, train: bool) -> jax.Array:
+        cfg = self.config
+        a_KVW = self.param("adjacency", lambda key: jnp.asarray(cfg.graph_adjacency()))
+        k = a_KVW.shape[0]
+        if x_NTVC.shape[-1] == self.features:
+            res = x_NTVC
+        else:
+            res = _BatchNorm(cfg, name="down_bn")(_Conv(self.features, dtype=cfg.dtype, name="down")(x_NTVC), m_NT11, train=train)
+        y = _Conv(self.features * k, dtype=cfg.dtype, name="conv")(x_NTVC)
+        y = y.reshape(*y.shape[:-1], k, self.features)
+        y = jnp.einsum("ntvkc,kvw->ntwc", y, a_KVW.astype(y.dtype))
+        return nn.relu(_BatchNorm(cfg, name="bn")(y, m_NT11, train=train) + res)
+
+
+class MultiScaleTCN(nn.Module):
+    """``mstcn``: six temporal branches (dilations 1-4, max pool, 1x1), concatenated, BN-ReLU-1x1 conv, BN."""
+
+    features: int
+    stride: int
+    config: STGCNConfig
+
+    @nn.compact
+    def __call__(self, x_NTVC: jax.Array, m_NT11: jax.Array, *, train: bool) -> jax.Array:
+        cfg = self.config
+        n = len(MSTCN_BRANCHES)
+        mid = self.features // n
+        m_out = downsample_mask(m_NT11, self.stride)
+        outs = []
+        for i, (kind, dilation) in enumerate(MSTCN_BRANCHES):
+            c = self.features - mid * (n - 1) if i == 0 else mid
+            if kind == "1x1":
+                outs.append(_Conv(c, stride=self.stride, dtype=cfg.dtype, name=f"branch{i}_conv")(x_NTVC))
+                continue
+            h = _Conv(c, dtype=cfg.dtype, name=f"branch{i}_in")(x_NTVC)
+            h = nn.relu(_BatchNorm(cfg, name=f"branch{i}_bn")(h, m_NT11, train=train))
+            if kind == "conv":
+                h = _Conv(c, cfg.temporal_kernel, self.stride, dilation, cfg.dtype, name=f"branch{i}_tcn")(h * m_NT11)
+            else:  # padded frames never win the max (PyTorch pads max pools with -inf)
+                h = jnp.where(m_NT11 > 0, h, -jnp.inf)
+                h = nn.max_pool(h, (3, 1), (self.stride, 1), padding=((1, 1), (0, 0)))
+                h = jnp.where(m_out > 0, h, 0.0)  # a window of padded frames only: -inf, back to the padding's zero
+            outs.append(h)
+        y = jnp.concatenate(outs, -1) * m_out
+        y = nn.relu(_BatchNorm(cfg, name="transform_bn")(y, m_out, train=train))
+        y = _Conv(self.features, dtype=cfg.dtype, name="transform")(y)
+        return _BatchNorm(cfg, name="bn")(y, m_out, train=train)
+
+
+class Block(nn.Module):
+    """``STGCNBlock``: graph conv -> multi-scale temporal conv -> + residual -> ReLU."""
+
+    features: int
+    stride: int
+    residual: bool
+    config: STGCNConfig
+
+    @nn.compact
+    def __call__(self, x_NTVC: jax.Array, m_NT11: jax.Array, *, train: bool) -> jax.Array:
+        cfg = self.config
+        y = MultiScaleTCN(self.features, self.stride, cfg, name="tcn")(
+            GraphConv(self.features, cfg, name="gcn")(x_NTVC, m_NT11, train=train) * m_NT11, m_NT11, train=train)
+        if not self.residual:
+            res = 0.0
+        elif x_NTVC.shape[-1] == self.features and self.stride == 1:
+            res = x_NTVC
+        else:
+            m_out = downsample_mask(m_NT11, self.stride)
+            res = _BatchNorm(cfg, name="res_bn")(_Conv(self.features, stride=self.stride, dtype=cfg.dtype, name="res")(x_NTVC),
+                                                 m_out, train=train)
+        return nn.relu(y + res)
+
+
+class STGCN(nn.Module):
+    """ST-GCN++ classifier: (B, T, F) frames (F = M*J*D) and a (B, T) mask -> (B, K) logits."""
+
+    config: STGCNConfig
+
+    @nn.compact
+    def __call__(self, x_BTF: jax.Array, mask_BT: jax.Array, *, train: bool = False, capture: str | None = None):
+        """Logits; with ``capture="final"`` also (activation (B, T', M*J*C), mask (B, T')) before the pool."""
+        cfg, dtype = self.config, jnp.dtype(self.config.dtype)
+        if capture not in (None, "final"):
+            raise UserError(f"capture layer {capture!r}: ST-GCN++ captures 'final' only")
+        b, t, f = x_BTF.shape
+        m, j, d = cfg.persons, cfg.joints, cfg.coords
+        if f != m * j * d:
+            raise UserError(f"ST-GCN++ configured for {m} x {j} x {d} = {m * j * d} features per frame, the input has {f}")
+        mask_BT = mask_BT.astype(dtype)
+        x = (x_BTF * mask_BT[..., None]).astype(dtype).reshape(b, t, m, j * d)
+        x = _BatchNorm(cfg, name="data_bn")(x, mask_BT[..., None, None], train=train)  # J*D features, persons pooled ('VC')
+        x = x.reshape(b, t, m, j, d).transpose(0, 2, 1, 3, 4).reshape(b * m, t, j, d)
+        mask_NT11 = jnp.repeat(mask_BT, m, axis=0)[:, :, None, None]
+        for i, (features, stride) in enumerate(cfg.blocks):
+            x = Block(features, stride, i > 0, cfg, name=f"block{i}")(x * mask_NT11, mask_NT11, train=train)
+            mask_NT11 = downsample_mask(mask_NT11, stride)
+            x = x * mask_NT11
+        t_out, c = x.shape[1], x.shape[-1]
+        mask_out_BT = mask_NT11[::m, :, 0, 0]
+        frames = jnp.maximum(mask_out_BT.sum(1), 1.0)[:, None]
+        pooled_BMC = x.reshape(b, m, t_out, j, c).sum((2, 3)) / (frames[:, None] * j)
+        pooled_BC = nn.Dropout(cfg.dropout, deterministic=not train)(pooled_BMC.mean(1))
+        logits_BK = nn.Dense(cfg.num_classes, dtype=dtype, name="head")(pooled_BC).astype(jnp.float32)
+        if capture is None:
+            return logits_BK
+        act = x.reshape(b, m, t_out, j, c).transpose(0, 2, 1, 3, 4).reshape(b, t_out, m * j * c)
+        return logits_BK, (act, mask_out_BT)
+
+
+def count_params(params: Any) -> int:
+    """Number of trainable scalars."""
+    return sum(int(p.size) for p in jax.tree_util.tree_leaves(params))
+
+
+# --------------------------------------------------------------------------- registry interface
+
+NAME = "stgcn"
+Config = STGCNConfig
+STREAMS = ("x3d",)
+FLAGS = (
+    Flag("dropout", float, 0.0, "dropout before the classifier"),
+    Flag("graph", str, "auto", "skeleton graph: auto (from the stream's shape), or a layout of jaxgest.graphs",
+         choices=("auto", *graphs.LAYOUT_NAMES)),
+    Flag("graph_parents", str, None, "a custom layout's parent list, comma-separated (parents[j] = the joint j hangs "
+         "from; the root is its own parent)", metavar="P0,P1,..."),
+    Flag("dtype", str, "float32", "compute dtype; parameters stay float32 (bfloat16 is for GPUs)", choices=("float32", "bfloat16")),
+)
+
+
+def config_from_dict(d: dict[str, Any]) -> STGCNConfig:
+    """run.json's model_config back into an STGCNConfig."""
+    return record_lib.from_dict(STGCNConfig, d, what="ST-GCN++ model_config")
+
+
+def build(options: dict[str, Any], *, num_classes: int, streams: tuple[str, ...], freeze: tuple[str, ...] | None = None,
+          frame_shapes: dict[str, tuple[int, ...]] | None = None) -> Task:
+    """The Task of the flags' values; the graph and (M, J, D) from the stream's frame shape in the manifest."""
+    if len(streams) != 1:
+        raise UserError(f"ST-GCN++ reads one stream, got {','.join(streams)}")
+    (stream,) = streams
+    shape = (frame_shapes or {}).get(stream, (2, 25, 3))
+    m, j, d = graphs.feature_shape(stream, shape)
+    parents = None
+    if options["graph_parents"] is not None:
+        parents = tuple(int(p) for p in options["graph_parents"].split(",") if p.strip())
+        layout = "custom"
+    else:
+        layout = graphs.infer_layout(stream, shape) if options["graph"] == "auto" else options["graph"]
+    cfg = STGCNConfig(num_classes=num_classes, persons=m, joints=j, coords=d, graph=layout, parents=parents,
+                      dropout=options["dropout"], dtype=options["dtype"])
+    return task(cfg, streams)
+
+
+def train_defaults(config: STGCNConfig) -> dict[str, Any]:
+    """PYSKL's ST-GCN++ optimiser: SGD, momentum 0.9, Nesterov, lr 0.1, weight decay 5e-4."""
+    return {"learning_rate": 0.1, "weight_decay": 5e-4}
+
+
+def task(config: STGCNConfig, streams: str | tuple[str, ...] = STREAMS, weights: Any = None) -> Task:
+    """ST-GCN++ on one stream: masked cross-entropy (weight decay comes from the optimiser)."""
+    streams = (streams,) if isinstance(streams, str) else tuple(streams)
+    if len(streams) != 1:
+        raise UserError(f"ST-GCN++ reads one stream, got {','.join(streams)}")
+
+    def loss_fn(logits_BK, batch, params, weights):
+        ce = losses.cross_entropy(logits_BK, batch["label"], batch["weight"])
+        return ce, {"ce": ce, "accuracy": losses.accuracy(logits_BK, batch["label"], batch["weight"])}
+
+    def predict_fn(logits_BK, batch):
+        return {NAME: logits_BK.argmax(-1)}
+
+    return Task(name=NAME, model=STGCN(config), streams=streams, loss_fn=loss_fn, predict_fn=predict_fn,
+                primary=NAME, weights={}, config=config)

@@ -1,0 +1,101 @@
+"""ST-GCN++: the graphs, the pinned parameter count, padding invariance, and training through the generic CLI."""
+
+import json
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jaxgest import checkpoint, graphs, models
+from jaxgest.models import st_gcn
+
+TINY = st_gcn.STGCNConfig(num_classes=3, persons=2, joints=4, coords=3, parents=(0, 0, 1, 1), graph="custom",
+                          blocks=((8, 1), (12, 2), (12, 1)))
+
+# PYSKL's nturgb+d graph (pyskl/utils/graph.py): inward pairs, 1-indexed, each towards joint 21 (SpineShoulder)
+PYSKL_NTU_INWARD = [(1, 2), (2, 21), (3, 21), (4, 3), (5, 21), (6, 5), (7, 6), (8, 7), (9, 21), (10, 9), (11, 10),
+                    (12, 11), (13, 1), (14, 13), (15, 14), (16, 15), (17, 1), (18, 17), (19, 18), (20, 19), (22, 8),
+                    (23, 8), (24, 12), (25, 12)]
+
+
+def test_ntu_graph_is_pyskls_spatial_graph():
+    inward = [(i - 1, j - 1) for i, j in PYSKL_NTU_INWARD]
+    assert sorted(graphs.layout_graph("ntu25").inward()) == sorted(inward)
+    a = graphs.spatial_adjacency(graphs.layout_graph("ntu25"))
+    assert a.shape == (3, 25, 25)
+    np.testing.assert_array_equal(a[0], np.eye(25))
+    for k, links in ((1, inward), (2, [(j, i) for i, j in inward])):  # edge2mat + normalize_digraph, by hand
+        m = np.zeros((25, 25))
+        for i, j in links:
+            m[j, i] = 1
+        deg = m.sum(0)
+        np.testing.assert_allclose(a[k], m / np.where(deg > 0, deg, 1), rtol=1e-6)
+
+
+@pytest.mark.parametrize("name, joints", [("ntu25", 25), ("kinect20", 20), ("body25", 25), ("coco18", 18), ("openpose50", 50)])
+def test_every_layout_is_a_connected_tree(name, joints):
+    g = graphs.layout_graph(name)
+    assert g.num_joints == joints and len(g.inward()) == joints - 1  # a tree: every joint but the centre one step in
+    a = graphs.spatial_adjacency(g)
+    assert np.allclose(a[1].sum(0)[a[1].sum(0) > 0], 1.0) and np.allclose(a[2].sum(0)[a[2].sum(0) > 0], 1.0)
+
+
+def test_layouts_inferred_from_the_streams_and_custom_parents_checked():
+    assert graphs.infer_layout("x3d", (2, 25, 3)) == "ntu25" and graphs.feature_shape("x3d", (2, 25, 3)) == (2, 25, 3)
+    assert graphs.infer_layout("x", (20, 3)) == "kinect20" and graphs.feature_shape("x", (20, 3)) == (1, 20, 3)
+    assert graphs.infer_layout("openpose", (50, 3)) == "openpose50" and graphs.feature_shape("openpose", (50, 3)) == (1, 50, 2)
+    with pytest.raises(graphs.GraphError, match="no known layout has 4 joints"):
+        graphs.infer_layout("x3d", (1, 4, 3))
+    with pytest.raises(graphs.GraphError, match="one root"):
+        graphs.from_parents([1, 0, 1])
+    with pytest.raises(graphs.GraphError, match="not connected"):
+        graphs.Graph("broken", 3, ((1, 0),), 0).inward()
+
+
+def test_parameter_count_is_pinned():
+    """NTU-60 joints (2 x 25 x 3, 60 classes): 1,403,144 trainable scalars (convs with biases, BN scales and
+    offsets, the ten learnable (3, 25, 25) adjacencies, the head), the count of PYSKL's ST-GCN++ module tree."""
+    shapes = jax.eval_shape(lambda: st_gcn.STGCN(st_gcn.STGCNConfig()).init(jax.random.key(0), jnp.zeros((1, 8, 150)),
+                                                                             jnp.ones((1, 8))))
+    assert st_gcn.count_params(shapes["params"]) == 1_403_144
+    assert shapes["params"]["block0"]["gcn"]["adjacency"].shape == (3, 25, 25)
+
+
+def test_padded_frames_do_not_change_the_logits():
+    model = st_gcn.STGCN(TINY)
+    rng = np.random.default_rng(0)
+    x = jnp.asarray(rng.standard_normal((3, 9, 24)), jnp.float32)
+    variables = model.init(jax.random.key(0), x, jnp.ones((3, 9)))
+    padded = jnp.concatenate([x, jnp.asarray(rng.standard_normal((3, 7, 24)), jnp.float32)], 1)  # junk after the end
+    mask = jnp.concatenate([jnp.ones((3, 9)), jnp.zeros((3, 7))], 1)
+    np.testing.assert_allclose(model.apply(variables, padded, mask), model.apply(variables, x, jnp.ones((3, 9))), atol=1e-5)
+    kw = dict(train=True, mutable=["batch_stats"])
+    (a, sa), (b, sb) = model.apply(variables, padded, mask, **kw), model.apply(variables, x, jnp.ones((3, 9)), **kw)
+    np.testing.assert_allclose(a, b, atol=1e-4)  # and the batch statistics count valid frames only
+    for u, v in zip(jax.tree_util.tree_leaves(sa), jax.tree_util.tree_leaves(sb)):
+        np.testing.assert_allclose(u, v, atol=1e-4)
+
+
+def test_capture_gives_the_pre_pool_activation():
+    model = st_gcn.STGCN(TINY)
+    x, mask = jnp.ones((2, 8, 24)), jnp.ones((2, 8))
+    variables = model.init(jax.random.key(0), x, mask)
+    logits, (act, act_mask) = model.apply(variables, x, mask, capture="final")
+    assert logits.shape == (2, 3) and act.shape == (2, 4, 2 * 4 * 12) and act_mask.shape == (2, 4)
+
+
+@pytest.mark.filterwarnings("ignore:jaxgest.cpu.configure")  # in-process CLI: JAX already started
+def test_training_through_the_generic_cli_with_a_custom_graph(tiny_dataset, tmp_path):
+    from experiments import train as train_cli
+
+    results = train_cli.main(["--model", "stgcn", "--data", str(tiny_dataset), "--graph_parents", "0,0,1,2",
+                              "--frames", "16", "--steps", "3", "--batch_size", "4", "--eval_every", "3",
+                              "--workdir", str(tmp_path / "w"), "--no_progress"])
+    assert set(results["accuracies"]) == {"stgcn"} and results["test_samples"] > 0
+    record = checkpoint.read_run(tmp_path / "w")
+    task = models.task_from_record(record)
+    assert task.config.parents == (0, 0, 1, 2) and task.config.graph == "custom" and task.config.joints == 4
+    state = checkpoint.restore_state(task, tmp_path / "w", record)
+    assert checkpoint.params_sha256(state.params) == results["params_sha256"]
+    json.dumps(results)

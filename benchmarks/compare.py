@@ -27,15 +27,17 @@ from tqdm import tqdm
 
 REPO = Path(__file__).resolve().parents[1]
 TORCH_SCRIPT = REPO.parent / "shared" / "bench" / "torch_reference.py"
-TARGET_RATIO = {"restcn": 2.0, "hallucination": 2.0, "lstm": 1.5}  # DESIGN.md section 5
+TARGET_RATIO = {"restcn": 2.0, "hallucination": 2.0, "lstm": 1.5, "stgcn": 1.0}  # DESIGN.md section 5 ("ahead of torch")
 TARGET_MATMUL_FRACTION = {"restcn": 0.6}
+PEER_SCRIPTS = {"stgcn": REPO / "benchmarks" / "torch_stgcn.py"}  # models the shared reference does not have
 IMPLS = ("jax", "torch-eager", "torch-compile")
 
 
 def commands(args: argparse.Namespace) -> dict[str, list[str]]:
     """The command line of each implementation's benchmark at the same model and shapes."""
     common = ["--model", args.model, "--batch", str(args.batch), "--steps", str(args.steps), "--warmup", str(args.warmup)]
-    torch = [args.torch_python, str(args.torch_script), *common]
+    script = PEER_SCRIPTS.get(args.model, args.torch_script) if args.torch_script == TORCH_SCRIPT else args.torch_script
+    torch = [args.torch_python, str(script), *common]
     cmds = {
         "jax": [sys.executable, "-m", "benchmarks.train_step", *common, *args.jax_args.split()],
         "torch-eager": torch,

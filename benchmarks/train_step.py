@@ -38,7 +38,7 @@ def _bench_task(model: str, batch: int, dtype: str):
     if model == "hallucination":  # one stage: all three streams train, as the peer
         net = module.res_tcn.ResTCNConfig(num_classes=classes, dtype=dtype)
         config = module.HallucinationConfig(net2d=net, net3d=net)
-    else:
+    else:  # Res-TCN, the LSTM; ST-GCN++'s defaults are NTU-60 joints (2 x 25 x 3)
         config = module.Config(num_classes=classes, dtype=dtype)
     task = module.task(config, tuple(shapes))
     frames = next(iter(shapes.values()))[0]
@@ -50,6 +50,7 @@ BENCH_SHAPES: dict[str, dict[str, tuple[int, int]]] = {
     "restcn": {"x3d": (300, 150)},
     "hallucination": {"x2d": (300, 100), "x3d": (300, 150)},
     "lstm": {"openpose": (64, 100)},  # T=64, F=100, hidden 128
+    "stgcn": {"x3d": (100, 150)},  # benchmarks/torch_stgcn.py: 2 persons x 25 joints x 3, PYSKL's 100-frame clips
 }
 BENCH_TASKS: dict[str, Callable] = {m: (lambda b, d, m=m: _bench_task(m, b, d)) for m in BENCH_SHAPES}
 

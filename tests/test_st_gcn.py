@@ -99,3 +99,25 @@ def test_training_through_the_generic_cli_with_a_custom_graph(tiny_dataset, tmp_
     state = checkpoint.restore_state(task, tmp_path / "w", record)
     assert checkpoint.params_sha256(state.params) == results["params_sha256"]
     json.dumps(results)
+
+
+def test_hallucination_over_the_graph_backbone():
+    """The six-term loss reads ST-GCN++'s pre-pool activations; a run.json round trip keeps the backbone."""
+    from jaxgest import record, steps
+    from jaxgest.models import hallucination
+
+    small = dict(persons=1, joints=25, blocks=((8, 1), (8, 2)), num_classes=3)
+    cfg = hallucination.HallucinationConfig(net2d=st_gcn.STGCNConfig(coords=2, **small), net3d=st_gcn.STGCNConfig(coords=3, **small),
+                                            backbone="stgcn")
+    assert hallucination.config_from_dict(json.loads(json.dumps(record.jsonable(cfg)))) == cfg
+    task = hallucination.task(cfg)
+    rng = np.random.default_rng(0)
+    batch = {"x2d": rng.standard_normal((2, 8, 50)).astype(np.float32), "x3d": rng.standard_normal((2, 8, 75)).astype(np.float32),
+             "mask": np.ones((2, 8), np.float32), "label": np.asarray([0, 2], np.int32), "weight": np.ones(2, np.float32)}
+    tc = steps.TrainConfig(batch_size=2, frames=8, learning_rate=1e-3)
+    tx = steps.make_optimizer(tc)
+    state = steps.create_state(task, steps.init_variables(task, batch, 0), tc, tx)
+    _, metrics = jax.jit(steps.make_train_step(task, tx))(state, batch, task.weights)
+    assert np.isfinite(float(metrics["loss"])) and float(metrics["hal"]) > 0
+    with pytest.raises(Exception, match="needs two STGCNConfigs"):
+        hallucination.HallucinationConfig(backbone="stgcn")

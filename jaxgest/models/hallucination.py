@@ -38,21 +38,24 @@ from jaxgest import checkpoint, losses, skeleton
 from jaxgest import data as data_lib
 from jaxgest import record as record_lib
 from jaxgest.errors import UserError
-from jaxgest.models import res_tcn
+from jaxgest.models import res_tcn, st_gcn
 from jaxgest.models.base import Flag
-from jaxgest.models.res_tcn import ResTCN, ResTCNConfig
+from jaxgest.models.res_tcn import ResTCNConfig
+from jaxgest.models.st_gcn import STGCNConfig
 from jaxgest.task import Task
 
 NETS = ("net2d", "hal", "net3d")
+BACKBONES = {"restcn": res_tcn, "stgcn": st_gcn}  # model modules whose Model can capture a pre-pool activation
 
 
 @dataclasses.dataclass(frozen=True)
 class HallucinationConfig:
-    """Three Res-TCNs: ``net2d`` is the architecture of the 2D and the hallucination streams."""
+    """Three nets of one backbone: ``net2d`` is the architecture of the 2D and the hallucination streams."""
 
-    net2d: ResTCNConfig = ResTCNConfig(num_classes=60)
-    net3d: ResTCNConfig = ResTCNConfig(num_classes=60)
-    hal_layer: str = "final"  # "final" (pre-pooling activation) or "unit0".."unit8" (a unit's output)
+    net2d: ResTCNConfig | STGCNConfig = ResTCNConfig(num_classes=60)
+    net3d: ResTCNConfig | STGCNConfig = ResTCNConfig(num_classes=60)
+    backbone: str = "restcn"  # a name of BACKBONES: Res-TCN, or ST-GCN++
+    hal_layer: str = "final"  # "final" (pre-pooling activation) or, for Res-TCN, "unit0".."unit8" (a unit's output)
     hal_reduction: str = "frame_mean"  # see jaxgest.losses.hallucination_loss
     detach_3d: bool = True  # the 3D activations are the target: the hallucination loss does not move the 3D net
     inference_streams: tuple[str, ...] = ()  # streams run with BN running averages and no dropout in training (frozen ones)
@@ -61,16 +64,21 @@ class HallucinationConfig:
     init_3d: str | None = None
 
     def __post_init__(self):
+        if self.backbone not in BACKBONES:
+            raise UserError(f"backbone {self.backbone!r} not in {sorted(BACKBONES)}")
+        want = BACKBONES[self.backbone].Config
+        if not (isinstance(self.net2d, want) and isinstance(self.net3d, want)):
+            raise UserError(f"backbone {self.backbone!r} needs two {want.__name__}s, got "
+                            f"{type(self.net2d).__name__} and {type(self.net3d).__name__}")
         if self.net2d.num_classes != self.net3d.num_classes:
             raise UserError(f"2D and 3D streams have {self.net2d.num_classes} vs {self.net3d.num_classes} classes")
         for name, cfg in (("net2d", self.net2d), ("net3d", self.net3d)):
             if self.hal_layer not in cfg.layer_names:
                 raise UserError(f"hal_layer {self.hal_layer!r} is not a layer of {name}: {cfg.layer_names}")
-        if _layer_geometry(self.net2d, self.hal_layer) != _layer_geometry(self.net3d, self.hal_layer):
-            raise UserError(
-                f"hal_layer {self.hal_layer!r}: 2D and 3D activations differ in (channels, stride) "
-                f"{_layer_geometry(self.net2d, self.hal_layer)} vs {_layer_geometry(self.net3d, self.hal_layer)}"
-            )
+        geometry = [cfg.activation_geometry(self.hal_layer) for cfg in (self.net2d, self.net3d)]
+        if geometry[0] != geometry[1]:
+            raise UserError(f"hal_layer {self.hal_layer!r}: 2D and 3D activations differ in (channels, stride) "
+                            f"{geometry[0]} vs {geometry[1]}")
         unknown = sorted(set(self.inference_streams) - set(NETS))
         if unknown:
             raise UserError(f"inference_streams {unknown} are not streams {NETS}")
@@ -80,15 +88,6 @@ class HallucinationConfig:
     @property
     def num_classes(self) -> int:
         return self.net2d.num_classes
-
-
-def _layer_geometry(cfg: ResTCNConfig, layer: str) -> tuple[int, int]:
-    """(channels, total stride) of a capture layer: what must agree between the 2D and 3D streams."""
-    units = cfg.units if layer == "final" else cfg.units[: int(layer.removeprefix("unit")) + 1]
-    stride = 1
-    for _, s in units:
-        stride *= s
-    return units[-1][0], stride
 
 
 class HallucinationOutputs(NamedTuple):
@@ -108,9 +107,10 @@ class Hallucination(nn.Module):
     config: HallucinationConfig
 
     def setup(self):
-        self.net2d = ResTCN(self.config.net2d)
-        self.hal = ResTCN(self.config.net2d)
-        self.net3d = ResTCN(self.config.net3d)
+        model = BACKBONES[self.config.backbone].Model
+        self.net2d = model(self.config.net2d)
+        self.hal = model(self.config.net2d)
+        self.net3d = model(self.config.net3d)
 
     def __call__(self, x2d_BTF: jax.Array, x3d_BTF: jax.Array, mask_BT: jax.Array, *, train: bool = False) -> HallucinationOutputs:
         cfg = self.config
@@ -147,7 +147,7 @@ def export_2d(config: HallucinationConfig, variables: dict[str, Any], features: 
     and no 3D weights are in it. ``exported.serialize()`` gives bytes (needs the flatbuffers
     package); ``jax.export.deserialize(blob)`` loads them without the Python model code.
     """
-    stride = _layer_geometry(config.net2d, "final")[1]
+    stride = config.net2d.activation_geometry("final")[1]
     if frames is None:
         b, t = jax.export.symbolic_shape(f"B, {stride}*t")
     else:
@@ -204,16 +204,18 @@ NAME = "hallucination"
 Config = HallucinationConfig
 STREAMS = ("x2d", "x3d")
 FLAGS = (
-    Flag("dropout", float, None, "dropout rate of the three streams (default 0.5, or the --init runs' own)"),
-    Flag("split_residual", bool, False, "residual units with two parallel half-width branches (streams without an --init run)"),
+    Flag("backbone", str, "restcn", "the network of the three streams (a registered model that captures its pre-pool "
+         "activation)", choices=tuple(BACKBONES)),
+    Flag("dropout", float, None, "dropout rate of the three streams (default Res-TCN 0.5, ST-GCN++ 0, or the --init runs' own)"),
+    Flag("split_residual", bool, False, "Res-TCN streams without an --init run: residual units with two half-width branches"),
     Flag("dtype", str, "float32", "compute dtype; parameters stay float32 (bfloat16 is for GPUs)", choices=res_tcn.DTYPES),
     Flag("loss_weights", str, "", "loss weights over the defaults a=5,b=1,g=1,d=1,p=2,e=2, e.g. a=10,p=1", metavar="NAME=V,..."),
-    Flag("hal_layer", str, "final", "layer of the hallucination loss: final (pre-pool) or unit0..unit8"),
+    Flag("hal_layer", str, "final", "layer of the hallucination loss: final (pre-pool), or for Res-TCN unit0..unit8"),
     Flag("hal_reduction", str, "frame_mean", "hallucination loss: squared norm per frame averaged over frames, or summed "
          "as the torch reference does", choices=losses.HAL_REDUCTIONS),
-    Flag("init_2d", str, None, "run of a trained 2D Res-TCN: initialises net2d and hal", metavar="WORKDIR"),
-    Flag("init_3d", str, None, "run of a trained 3D Res-TCN: initialises net3d (and freezes it unless --freeze says otherwise)",
-         metavar="WORKDIR"),
+    Flag("init_2d", str, None, "run of a trained 2D net of the backbone: initialises net2d and hal", metavar="WORKDIR"),
+    Flag("init_3d", str, None, "run of a trained 3D net of the backbone: initialises net3d (and freezes it unless --freeze "
+         "says otherwise)", metavar="WORKDIR"),
 )
 
 
@@ -223,17 +225,23 @@ class InitRunError(UserError):
 
 def config_from_dict(d: dict[str, Any]) -> HallucinationConfig:
     """run.json's model_config (nested dicts, lists for tuples) back into a HallucinationConfig."""
-    return record_lib.from_dict(HallucinationConfig, d, what="hallucination model_config")
+    if not isinstance(d, dict):
+        raise record_lib.RecordError(f"hallucination model_config: expected an object, got {type(d).__name__}")
+    backbone = BACKBONES.get(d.get("backbone", "restcn"))
+    if backbone is None:
+        raise record_lib.RecordError(f"hallucination model_config: unknown backbone {d.get('backbone')!r}")
+    nets = {k: backbone.config_from_dict(d[k]) for k in ("net2d", "net3d") if k in d}
+    return record_lib.from_dict(HallucinationConfig, {**d, **nets}, what="hallucination model_config")
 
 
-def read_init_run(workdir: str, flag: str, stream: str, num_classes: int | None = None) -> dict[str, Any]:
-    """The run.json of a Res-TCN run, checked to be usable as the ``stream`` net of this run."""
+def read_init_run(workdir: str, flag: str, stream: str, num_classes: int | None = None, backbone: str = "restcn") -> dict[str, Any]:
+    """The run.json of a run of the backbone model, checked to be usable as the ``stream`` net of this run."""
     try:
         record = checkpoint.read_run(workdir)
     except UserError as e:
         raise InitRunError(f"{flag} {workdir}: {e}") from e
-    if record.get("task") != res_tcn.NAME:
-        raise InitRunError(f"{flag} {workdir}: is a {record.get('task')!r} run; a Res-TCN run is needed")
+    if record.get("task") != backbone:
+        raise InitRunError(f"{flag} {workdir}: is a {record.get('task')!r} run; a {backbone!r} run is needed (--backbone)")
     run_streams = tuple(record["data_config"]["streams"])
     if run_streams != (stream,):
         raise InitRunError(f"{flag} {workdir}: trained on stream {run_streams}, this run's stream there is {stream!r}")
@@ -247,16 +255,21 @@ def build(options: dict[str, Any], *, num_classes: int, streams: tuple[str, ...]
     """The three streams' configs (from the init runs where given) and the loss weights, from the flags' values."""
     if len(streams) != 2:
         raise UserError(f"--stream: the hallucination net reads a 2D and a 3D stream, e.g. x2d,x3d; got {','.join(streams)}")
-    dropout = options["dropout"]
+    dropout, name = options["dropout"], options["backbone"]
+    backbone = BACKBONES[name]
 
-    def stream_config(workdir: str | None, flag: str, stream: str) -> ResTCNConfig:
+    def stream_config(workdir: str | None, flag: str, stream: str) -> ResTCNConfig | STGCNConfig:
         if workdir:
-            cfg = res_tcn.config_from_dict(read_init_run(workdir, flag, stream, num_classes)["model_config"])
+            cfg = backbone.config_from_dict(read_init_run(workdir, flag, stream, num_classes, name)["model_config"])
             # the run fixes the architecture; dropout and the compute dtype do not change the parameters
             cfg = dataclasses.replace(cfg, dtype=options["dtype"])
             return cfg if dropout is None else dataclasses.replace(cfg, dropout=dropout)
-        return ResTCNConfig(num_classes=num_classes, dropout=0.5 if dropout is None else dropout,
-                            split_residual=options["split_residual"], dtype=options["dtype"])
+        defaults = {f.name: f.default for f in backbone.FLAGS}
+        own = {"dtype": options["dtype"], **({} if dropout is None else {"dropout": dropout})}
+        if name == "restcn":
+            own["split_residual"] = options["split_residual"]
+        return backbone.build({**defaults, **own}, num_classes=num_classes, streams=(stream,),
+                              frame_shapes=frame_shapes).config
 
     if freeze is None:
         freeze = ("net3d",) if options["init_3d"] else ()
@@ -264,6 +277,7 @@ def build(options: dict[str, Any], *, num_classes: int, streams: tuple[str, ...]
     cfg = HallucinationConfig(
         net2d=stream_config(options["init_2d"], "--init_2d", streams[0]),
         net3d=stream_config(options["init_3d"], "--init_3d", streams[1]),
+        backbone=name,
         hal_layer=options["hal_layer"],
         hal_reduction=options["hal_reduction"],
         inference_streams=tuple(s for s in NETS if s in freeze),
@@ -297,7 +311,7 @@ def _check_same_data(record: dict[str, Any], flag: str, workdir: str, data_cfg: 
 
 
 def init_params(config: HallucinationConfig, data_cfg: data_lib.DataConfig) -> Callable[[dict[str, Any]], dict[str, Any]] | None:
-    """A hook that puts the trained Res-TCN runs (``config.init_2d`` / ``init_3d``) into the fresh variables."""
+    """A hook that puts the trained backbone runs (``config.init_2d`` / ``init_3d``) into the fresh variables."""
     if not (config.init_2d or config.init_3d):
         return None
     manifest = data_lib.open_dataset(data_cfg.path, verify=False).manifest
@@ -305,14 +319,14 @@ def init_params(config: HallucinationConfig, data_cfg: data_lib.DataConfig) -> C
     for flag, workdir, stream, targets in (("--init_2d", config.init_2d, data_cfg.streams[0], ("net2d", "hal")),
                                            ("--init_3d", config.init_3d, data_cfg.streams[1], ("net3d",))):
         if workdir:
-            record = read_init_run(workdir, flag, stream, len(manifest["classes"]))
+            record = read_init_run(workdir, flag, stream, len(manifest["classes"]), config.backbone)
             aligned = data_cfg.align_3d and skeleton.alignable(manifest["streams"][stream]["shape"])
             _check_same_data(record, flag, workdir, data_cfg, aligned)
             runs[flag] = (workdir, record, targets)
 
     def hook(variables: dict[str, Any]) -> dict[str, Any]:
         for flag, (workdir, record, targets) in runs.items():
-            restored = restore_restcn(workdir, record)
+            restored = restore_backbone(workdir, record, config.backbone)
             for target in targets:
                 variables = put_stream(variables, target, restored, f"{flag} {workdir}")
         return variables
@@ -320,18 +334,19 @@ def init_params(config: HallucinationConfig, data_cfg: data_lib.DataConfig) -> C
     return hook
 
 
-def restore_restcn(workdir: str, record: dict[str, Any]) -> dict[str, Any]:
-    """{'params', 'batch_stats'} of a Res-TCN run's latest checkpoint (validated against a fresh Res-TCN)."""
-    config = res_tcn.config_from_dict(record["model_config"])
-    state = checkpoint.restore_state(res_tcn.task(config, tuple(record["data_config"]["streams"]), record["weights"]), workdir, record)
+def restore_backbone(workdir: str, record: dict[str, Any], backbone: str = "restcn") -> dict[str, Any]:
+    """{'params', 'batch_stats'} of a backbone run's latest checkpoint (validated against a fresh net of its config)."""
+    module = BACKBONES[backbone]
+    task_ = module.task(module.config_from_dict(record["model_config"]), tuple(record["data_config"]["streams"]), record["weights"])
+    state = checkpoint.restore_state(task_, workdir, record)
     return {"params": state.params, "batch_stats": state.batch_stats}
 
 
-def put_stream(variables: dict[str, Any], stream: str, restcn_vars: dict[str, Any], source: str) -> dict[str, Any]:
-    """``variables`` with stream ``stream`` (net2d / hal / net3d) replaced by a Res-TCN's variables (copied)."""
+def put_stream(variables: dict[str, Any], stream: str, net_vars: dict[str, Any], source: str) -> dict[str, Any]:
+    """``variables`` with stream ``stream`` (net2d / hal / net3d) replaced by a trained net's variables (copied)."""
     out = {}
     for col, tree in variables.items():
-        fresh, new = tree[stream], restcn_vars.get(col, {})
+        fresh, new = tree[stream], net_vars.get(col, {})
         if jax.tree_util.tree_structure(fresh) != jax.tree_util.tree_structure(new):
             raise InitRunError(f"{source}: its {col} do not have the structure of stream {stream}")
         for (path, a), b in zip(jax.tree_util.tree_leaves_with_path(fresh), jax.tree_util.tree_leaves(new)):

@@ -48,6 +48,14 @@ class ResTCNConfig:
         """Names selectable as the capture layer: each unit's output, then the pre-pool activation."""
         return tuple(f"unit{i}" for i in range(len(self.units))) + ("final",)
 
+    def activation_geometry(self, layer: str) -> tuple[int, int]:
+        """(channels, total temporal stride) of a capture layer's activation."""
+        units = self.units if layer == "final" else self.units[: int(layer.removeprefix("unit")) + 1]
+        stride = 1
+        for _, s in units:
+            stride *= s
+        return units[-1][0], stride
+
 
 def downsample_mask(mask_BT: jax.Array, stride: int) -> jax.Array:
     """Mask after a 'same' conv of this stride: output frame i reads input frame i*stride."""
@@ -158,6 +166,7 @@ def count_params(params: Any) -> int:
 
 NAME = "restcn"
 Config = ResTCNConfig
+Model = ResTCN
 STREAMS = ("x3d",)
 DTYPES = ("float32", "bfloat16")
 FLAGS = (

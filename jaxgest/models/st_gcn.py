@@ -77,6 +77,18 @@ class STGCNConfig:
         if self.graph_adjacency().shape != (3, self.joints, self.joints):
             raise UserError(f"graph {self.graph!r} has {self.graph_adjacency().shape[1]} joints, the input {self.joints}")
 
+    @property
+    def layer_names(self) -> tuple[str, ...]:
+        """Capture layers: the pre-pool activation."""
+        return ("final",)
+
+    def activation_geometry(self, layer: str) -> tuple[int, int]:
+        """(channels, total temporal stride) of the captured activation: M * J * C_last per frame."""
+        stride = 1
+        for _, s in self.blocks:
+            stride *= s
+        return self.persons * self.joints * self.blocks[-1][0], stride
+
     def graph_adjacency(self) -> np.ndarray:
         """(3, J, J) initial adjacency: given, or the spatial partition of the layout's graph."""
         if self.adjacency is not None:
@@ -246,6 +258,7 @@ def count_params(params: Any) -> int:
 
 NAME = "stgcn"
 Config = STGCNConfig
+Model = STGCN
 STREAMS = ("x3d",)
 FLAGS = (
     Flag("dropout", float, 0.0, "dropout before the classifier"),

@@ -1,0 +1,150 @@
+"""The PyTorch speed peer of ST-GCN++ (the same network as jaxgest.models.st_gcn, PYSKL's structure), one JSON line.
+
+    python benchmarks/torch_stgcn.py --batch 64 --steps 10            # eager
+    python benchmarks/torch_stgcn.py --batch 64 --steps 10 --compile  # torch.compile of forward + loss
+
+Shapes: NTU-60 joints, 2 persons x 25 joints x 3, T = 100 frames (PYSKL's clip length), 60 classes;
+SGD momentum 0.9 Nesterov, weight decay 5e-4, cross-entropy. Needs torch (``pip install torch==2.13.0``,
+the CPU build); not part of the library. Prints {"impl", "model", "batch", "steps", "samples_per_s", "step_ms", ...}.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import torch
+import torch.nn as nn
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # the adjacency comes from jaxgest.graphs (numpy only)
+from jaxgest import graphs  # noqa: E402
+
+FRAMES, PERSONS, JOINTS, COORDS, CLASSES = 100, 2, 25, 3, 60
+BLOCKS = ((64, 1), (64, 1), (64, 1), (64, 1), (128, 2), (128, 1), (128, 1), (256, 2), (256, 1), (256, 1))
+
+
+class TemporalConv(nn.Sequential):
+    def __init__(self, cin, cout, kernel=1, stride=1, dilation=1, bn=True):
+        pad = (kernel + (kernel - 1) * (dilation - 1) - 1) // 2
+        layers = [nn.Conv2d(cin, cout, (kernel, 1), (stride, 1), (pad, 0), (dilation, 1))]
+        super().__init__(*layers, *([nn.BatchNorm2d(cout)] if bn else []))
+
+
+class GraphConv(nn.Module):
+    def __init__(self, cin, cout, a):
+        super().__init__()
+        self.a = nn.Parameter(a.clone())
+        self.conv = nn.Conv2d(cin, cout * a.shape[0], 1)
+        self.down = TemporalConv(cin, cout) if cin != cout else nn.Identity()
+        self.bn, self.k = nn.BatchNorm2d(cout), a.shape[0]
+
+    def forward(self, x):
+        n, _, t, v = x.shape
+        y = self.conv(x).view(n, self.k, -1, t, v)
+        return torch.relu(self.bn(torch.einsum("nkctv,kvw->nctw", y, self.a)) + self.down(x))
+
+
+class MultiScaleTCN(nn.Module):
+    def __init__(self, cin, cout, stride):
+        super().__init__()
+        mid = cout // 6
+        branches = []
+        for i, cfg in enumerate([(3, 1), (3, 2), (3, 3), (3, 4), "max", "1x1"]):
+            c = cout - 5 * mid if i == 0 else mid
+            if cfg == "1x1":
+                branches.append(nn.Conv2d(cin, c, 1, (stride, 1)))
+            elif cfg == "max":
+                branches.append(nn.Sequential(nn.Conv2d(cin, c, 1), nn.BatchNorm2d(c), nn.ReLU(),
+                                              nn.MaxPool2d((3, 1), (stride, 1), (1, 0))))
+            else:
+                branches.append(nn.Sequential(nn.Conv2d(cin, c, 1), nn.BatchNorm2d(c), nn.ReLU(),
+                                              TemporalConv(c, c, cfg[0], stride, cfg[1], bn=False)))
+        self.branches = nn.ModuleList(branches)
+        self.transform = nn.Sequential(nn.BatchNorm2d(cout), nn.ReLU(), nn.Conv2d(cout, cout, 1))
+        self.bn = nn.BatchNorm2d(cout)
+
+    def forward(self, x):
+        return self.bn(self.transform(torch.cat([b(x) for b in self.branches], 1)))
+
+
+class Block(nn.Module):
+    def __init__(self, cin, cout, stride, a, residual=True):
+        super().__init__()
+        self.gcn, self.tcn = GraphConv(cin, cout, a), MultiScaleTCN(cout, cout, stride)
+        if not residual:
+            self.res = None
+        elif cin == cout and stride == 1:
+            self.res = nn.Identity()
+        else:
+            self.res = TemporalConv(cin, cout, 1, stride)
+
+    def forward(self, x):
+        y = self.tcn(self.gcn(x))
+        return torch.relu(y if self.res is None else y + self.res(x))
+
+
+class STGCN(nn.Module):
+    def __init__(self):
+        super().__init__()
+        a = torch.tensor(graphs.spatial_adjacency(graphs.layout_graph("ntu25")))
+        self.data_bn = nn.BatchNorm1d(COORDS * JOINTS)
+        blocks, cin = [], COORDS
+        for i, (cout, stride) in enumerate(BLOCKS):
+            blocks.append(Block(cin, cout, stride, a, residual=i > 0))
+            cin = cout
+        self.blocks = nn.Sequential(*blocks)
+        self.head = nn.Linear(cin, CLASSES)
+
+    def forward(self, x):  # (N, M, T, V, C)
+        n, m, t, v, c = x.shape
+        x = self.data_bn(x.permute(0, 1, 3, 4, 2).reshape(n * m, v * c, t))
+        x = x.view(n, m, v, c, t).permute(0, 1, 3, 4, 2).reshape(n * m, c, t, v)
+        x = self.blocks(x)
+        return self.head(x.mean((2, 3)).view(n, m, -1).mean(1))
+
+
+def make_step(batch: int, compile_loss: bool):
+    model = STGCN()
+    opt = torch.optim.SGD(model.parameters(), lr=0.1, momentum=0.9, nesterov=True, weight_decay=5e-4)
+    x = torch.randn(batch, PERSONS, FRAMES, JOINTS, COORDS)
+    y = torch.randint(0, CLASSES, (batch,))
+    loss = lambda: nn.functional.cross_entropy(model(x), y)  # noqa: E731
+    model.train()
+    if compile_loss:
+        loss = torch.compile(loss)
+
+    def step():
+        opt.zero_grad(set_to_none=True)
+        value = loss()
+        value.backward()
+        opt.step()
+        return value
+
+    return step, sum(p.numel() for p in model.parameters())
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--model", choices=["stgcn"], default="stgcn")
+    ap.add_argument("--batch", type=int, default=64)
+    ap.add_argument("--steps", type=int, default=10)
+    ap.add_argument("--warmup", type=int, default=3)
+    ap.add_argument("--compile", action="store_true", help="torch.compile the forward and loss")
+    args = ap.parse_args()
+    step, params = make_step(args.batch, args.compile)
+    for _ in range(args.warmup):
+        step()
+    t0 = time.perf_counter()
+    for _ in range(args.steps):
+        step()
+    dt = time.perf_counter() - t0
+    print(json.dumps({"impl": "torch-compile" if args.compile else "torch-eager", "torch": torch.__version__,
+                      "threads": torch.get_num_threads(), "model": args.model, "batch": args.batch, "steps": args.steps,
+                      "params": params, "samples_per_s": args.steps * args.batch / dt, "step_ms": 1e3 * dt / args.steps}))
+
+
+if __name__ == "__main__":
+    main()

@@ -4,7 +4,7 @@
     python -m benchmarks.compare --model lstm --repeats 3 --out results.jsonl
     python -m benchmarks.compare --model restcn --jax_args=--no_cpu_defaults    # the JAX baseline
 
-Each run prints its JSON line (benchmarks.train_step, ../shared/bench/torch_reference.py) with
+Each run prints its JSON line (benchmarks.train_step, benchmarks/torch_reference.py) with
 ``repeat`` and the 1-minute load average before it added; the last line is the summary:
 the best samples/s of each implementation over the repeats, ``ratio`` = JAX / the faster torch
 variant, the DESIGN.md section 5 target and whether it is met. The peer needs torch in the
@@ -25,11 +25,13 @@ from pathlib import Path
 
 from tqdm import tqdm
 
+from experiments import cli
+
 REPO = Path(__file__).resolve().parents[1]
-TORCH_SCRIPT = REPO.parent / "shared" / "bench" / "torch_reference.py"
+TORCH_SCRIPT = REPO / "benchmarks" / "torch_reference.py"  # the PyTorch peers of DESIGN.md's three recognisers
 TARGET_RATIO = {"restcn": 2.0, "hallucination": 2.0, "lstm": 1.5, "stgcn": 1.0}  # DESIGN.md section 5 ("ahead of torch")
 TARGET_MATMUL_FRACTION = {"restcn": 0.6}
-PEER_SCRIPTS = {"stgcn": REPO / "benchmarks" / "torch_stgcn.py"}  # models the shared reference does not have
+PEER_SCRIPTS = {"stgcn": REPO / "benchmarks" / "torch_stgcn.py"}  # models torch_reference.py does not have
 IMPLS = ("jax", "torch-eager", "torch-compile")
 
 
@@ -117,17 +119,19 @@ def _commit() -> str | None:
 
 
 def main(argv: list[str] | None = None) -> dict:
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--model", default="restcn", choices=sorted(TARGET_RATIO))
-    p.add_argument("--batch", type=int, default=64)
+    p = cli.parser("benchmarks.compare", __doc__, show_defaults=True)
+    p.add_argument("--model", default="restcn", choices=sorted(TARGET_RATIO), help="recogniser to time")
+    p.add_argument("--batch_size", "--batch", dest="batch", type=int, default=64, help="batch size of every run")
     p.add_argument("--steps", type=int, default=10, help="timed steps per run (after --warmup)")
-    p.add_argument("--warmup", type=int, default=3)
+    p.add_argument("--warmup", type=int, default=3, help="steps before timing")
     p.add_argument("--repeats", type=int, default=1, help="rounds of (jax, eager, compile); the summary keeps each one's best")
     p.add_argument("--skip", nargs="*", default=[], choices=IMPLS, help="implementations not to run")
     p.add_argument("--jax_args", default="", help="extra flags for benchmarks.train_step, e.g. --jax_args=--no_cpu_defaults")
     p.add_argument("--torch_python", default=sys.executable, help="interpreter that has torch (default: this one)")
-    p.add_argument("--torch_script", type=Path, default=TORCH_SCRIPT)
-    p.add_argument("--cpus", default=None, help="comma-separated CPU ids every run is pinned to (default: inherit)")
+    p.add_argument("--torch_script", type=Path, default=TORCH_SCRIPT,
+                   help="the PyTorch peer (default: the reference implementation the project is timed against; "
+                        "benchmarks/torch_stgcn.py for stgcn)")
+    p.add_argument("--cpus", default=None, help="comma-separated CPU ids every run is pinned to (default: inherit this process's)")
     p.add_argument("--timeout", type=float, default=1800.0, help="seconds per run")
     p.add_argument("--out", type=Path, default=None, help="append every JSON line to this file")
     args = p.parse_args(argv)

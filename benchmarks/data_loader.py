@@ -52,7 +52,7 @@ def main(argv: list[str] | None = None) -> dict:
     p.add_argument("--streams", default=None, help="comma-separated streams (default: the model's, e.g. x3d)")
     p.add_argument("--frames", type=int, default=None, help="T (default: the model's benchmark shape, 300 or 64)")
     p.add_argument("--train_split", default=None, help="default: xsub_train (or the dataset's first split)")
-    p.add_argument("--batch", type=int, default=64, help="default %(default)s")
+    p.add_argument("--batch_size", "--batch", dest="batch", type=int, default=64, help="batch size (default %(default)s)")
     p.add_argument("--steps", type=int, default=300, help="training batches timed (default %(default)s)")
     p.add_argument("--warmup", type=int, default=10, help="batches before timing (default %(default)s)")
     p.add_argument("--step_samples_per_s", type=float, default=None, help="the train step's rate; skips running benchmarks.train_step")

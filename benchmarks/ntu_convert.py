@@ -2,7 +2,7 @@
 
 Command::
 
-    python -m benchmarks.ntu_convert --src ../shared/fixtures/ntu --copies 100
+    python -m benchmarks.ntu_convert --src tests/data/ntu --copies 100
 
 copies every ``*.skeleton`` under ``--src`` ``--copies`` times under fresh, valid NTU names
 (other subjects / replications, none on the missing-skeleton list) into a temporary
@@ -11,13 +11,13 @@ directory, then, interleaved over ``--repeats`` rounds in this one process:
 - ``plain_reader``: line by line, one ``float()`` per token, nested lists (the lean core of
   the common public scripts, e.g. ST-GCN's ``read_skeleton`` without its dicts)
 - ``public_reader``: the same with a dict per joint and the xyz copied into a numpy array,
-  as ST-GCN / 2s-AGCN's ``read_skeleton`` + ``read_xyz`` do (skipped with ``--no-public``)
+  as ST-GCN / 2s-AGCN's ``read_skeleton`` + ``read_xyz`` do (skipped with ``--no_public``)
 - ``jaxgest_reader``: ``data_prep.ntu.read_skeleton`` on every file (parsing only)
 - ``jaxgest_sample``: ``data_prep.ntu.ntu_sample`` on every file (parse + body selection:
   the per-file job of a worker, without writing)
 - ``jaxgest_cli``: ``python -m data_prep.ntu --src TMP --out NEW --workers W --shard-size S``
   as a subprocess (interpreter start included), W from ``--workers`` (default 1 and 2), S
-  from ``--shard-size`` (default 200): parse, select bodies, write and hash shards
+  from ``--shard_size`` (default 200): parse, select bodies, write and hash shards
 
 Every in-process reader drops each file's result before the next file (as a converter
 does), so no variant pays for garbage collection over results it keeps. Prints one JSON
@@ -27,7 +27,6 @@ plain reader and a projection for the 56,880 files of NTU-60.
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import resource
@@ -43,6 +42,7 @@ from pathlib import Path
 import numpy as np
 
 from data_prep import ntu
+from experiments import cli
 
 NTU60_FILES = 56_880
 
@@ -130,15 +130,15 @@ def _timed(fn: Callable[[], object]) -> tuple[float, float]:
 
 
 def main(argv: list[str] | None = None) -> None:
-    p = argparse.ArgumentParser(prog="python -m benchmarks.ntu_convert", description=__doc__.split("\n")[0])
-    p.add_argument("--src", required=True, help="directory with .skeleton files (e.g. ../shared/fixtures/ntu)")
-    p.add_argument("--copies", type=int, default=100, help="renamed copies of each file (default 100)")
+    p = cli.parser("benchmarks.ntu_convert", __doc__, show_defaults=True)
+    p.add_argument("--src", required=True, help="directory with a few real NTU RGB+D .skeleton files (copied under new names)")
+    p.add_argument("--copies", type=int, default=100, help="renamed copies of each file")
     p.add_argument("--repeats", type=int, default=3, help="interleaved rounds; median and best reported")
     p.add_argument("--workers", type=int, nargs="*", default=[1, 2],
                    help="CLI worker counts, each timed as its own subprocess run (default: 1 2; none: skip the CLI)")
-    p.add_argument("--no-public", action="store_true", help="skip the slower public-script reader")
-    p.add_argument("--shard-size", type=int, default=200,
-                   help="the CLI's --shard-size (default 200: with 2 x 400 copies, 4 shards, so 2 workers take "
+    p.add_argument("--no_public", "--no-public", action="store_true", help="skip the slower public-script reader")
+    p.add_argument("--shard_size", "--shard-size", type=int, default=200,
+                   help="the CLI's --shard_size (200: with 2 x 400 copies, 4 shards, so 2 workers take "
                    "whole shards as they do on NTU-60's 57 shards of 1000)")
     args = p.parse_args(argv)
     ntu._tune_malloc()  # what the CLI does, so the in-process reader runs as it does there
@@ -165,13 +165,13 @@ def main(argv: list[str] | None = None) -> None:
         variants["jaxgest_sample"] = each(ntu.ntu_sample)
         runs = iter(range(10**6))
         for w in args.workers:
-            def cli(w: int = w) -> None:
+            def run_cli(w: int = w) -> None:
                 out = tmp / f"out{next(runs)}"
                 cmd = [sys.executable, "-m", "data_prep.ntu", "--src", str(src), "--out", str(out),
                        "--workers", str(w), "--shard-size", str(args.shard_size), "--no-progress"]
                 subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL)
                 shutil.rmtree(out)
-            variants[f"jaxgest_cli_w{w}"] = cli
+            variants[f"jaxgest_cli_w{w}"] = run_cli
         if args.workers:  # what a CLI run pays before its first file: interpreter start, imports, the
             # compiled scanner loaded from numba's cache
             variants["cli_startup"] = lambda: subprocess.run(

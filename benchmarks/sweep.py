@@ -13,7 +13,6 @@ single run k (a check that both trained the same thing).
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import time
@@ -23,6 +22,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from benchmarks.train_step import BENCH_TASKS, random_batch
+from experiments import cli
 from jaxgest import cpu, steps, sweep
 
 
@@ -49,15 +49,15 @@ def _run(make_step, task, cfg, batch, weights, steps: int, stacked: int | None =
 
 
 def main(argv: list[str] | None = None) -> dict:
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--model", default="hallucination", choices=sorted(BENCH_TASKS))
-    p.add_argument("--settings", type=int, default=8, help="K")
+    p = cli.parser("benchmarks.sweep", __doc__, show_defaults=True)
+    p.add_argument("--model", default="hallucination", choices=sorted(BENCH_TASKS), help="recogniser whose loss weights are swept")
+    p.add_argument("--settings", type=int, default=8, help="S, the number of loss-weight settings")
     p.add_argument("--steps", type=int, default=5, help="training steps of every setting")
-    p.add_argument("--batch", type=int, default=64)
-    p.add_argument("--dtype", default="float32", choices=["float32", "bfloat16"])
+    p.add_argument("--batch_size", "--batch", dest="batch", type=int, default=64, help="batch size")
+    p.add_argument("--dtype", default="float32", choices=["float32", "bfloat16"], help="compute dtype (bfloat16 is for GPUs)")
     p.add_argument("--conv_batching", default=None, choices=sweep.CONV_BATCHING, help="default: unroll on CPU, vmap elsewhere")
     p.add_argument("--no_cpu_defaults", action="store_true", help="measure without jaxgest.cpu.configure() (as benchmarks.train_step)")
-    p.add_argument("--no_progress", action="store_true")
+    p.add_argument("--no_progress", action="store_true", help="no progress bar")
     args = p.parse_args(argv)
     setup = cpu.configure(enable=not args.no_cpu_defaults)
     from tqdm.auto import tqdm

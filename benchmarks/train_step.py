@@ -1,8 +1,8 @@
 """Train-step speed of a recogniser at the torch reference's shapes; prints one JSON line.
 
     python -m benchmarks.train_step --model restcn --batch 64 --steps 10
-    python ../shared/bench/torch_reference.py --model restcn --batch 64 --steps 10            # peer, separate process
-    python ../shared/bench/torch_reference.py --model restcn --batch 64 --steps 10 --compile
+    python benchmarks/torch_reference.py --model restcn --batch 64 --steps 10            # peer, separate process
+    python benchmarks/torch_reference.py --model restcn --batch 64 --steps 10 --compile
 
 Fields: samples_per_s, step_ms, flops_per_sample (XLA cost analysis of the compiled step),
 cpu_ms and minor_faults_per_step (process CPU time and page faults per
@@ -15,7 +15,6 @@ See benchmarks/README.md.
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import resource
@@ -26,6 +25,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from experiments import cli
 from jaxgest import cpu, models, steps
 from jaxgest import data as data_lib
 
@@ -45,7 +45,7 @@ def _bench_task(model: str, batch: int, dtype: str):
     return task, shapes, classes, steps.TrainConfig(batch_size=batch, frames=frames, **module.train_defaults(config))
 
 
-# model -> {stream: (T, F)}: the shapes of ../shared/bench/torch_reference.py
+# model -> {stream: (T, F)}: the shapes of the PyTorch peers (benchmarks/torch_reference.py, torch_stgcn.py)
 BENCH_SHAPES: dict[str, dict[str, tuple[int, int]]] = {
     "restcn": {"x3d": (300, 150)},
     "hallucination": {"x2d": (300, 100), "x3d": (300, 150)},
@@ -93,12 +93,12 @@ def time_step(step: Callable, state, batch, weights, steps: int, warmup: int) ->
 
 
 def main(argv: list[str] | None = None) -> dict:
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--model", default="restcn", choices=sorted(BENCH_TASKS))
-    p.add_argument("--batch", type=int, default=64)
-    p.add_argument("--steps", type=int, default=10)
-    p.add_argument("--warmup", type=int, default=3)
-    p.add_argument("--dtype", default="float32", choices=["float32", "bfloat16"])
+    p = cli.parser("benchmarks.train_step", __doc__, show_defaults=True)
+    p.add_argument("--model", default="restcn", choices=sorted(BENCH_TASKS), help="recogniser at the torch reference's shapes")
+    p.add_argument("--batch_size", "--batch", dest="batch", type=int, default=64, help="batch size")
+    p.add_argument("--steps", type=int, default=10, help="timed steps (after --warmup)")
+    p.add_argument("--warmup", type=int, default=3, help="steps before timing")
+    p.add_argument("--dtype", default="float32", choices=["float32", "bfloat16"], help="compute dtype (bfloat16 is for GPUs)")
     p.add_argument("--no_matmul", action="store_true", help="skip measuring the matmul ceiling")
     p.add_argument("--no_cpu_defaults", action="store_true", help="measure without jaxgest.cpu.configure() (the baseline)")
     p.add_argument("--host_devices", type=int, default=None,

@@ -104,7 +104,7 @@ def hallucination_loss(act_hal_BTC: jax.Array, act_3d_BTC: jax.Array, mask_BT: j
     ``frame_mean`` (default): the squared norm over channels, averaged over the sample's valid
     frames, so the term does not grow with the layer's length (a few CE terms' size at the
     256-channel pre-pool layer; docs/HALLUCINATION.md has measured values).
-    ``sum``: summed over channels and valid frames (what ../shared/bench/torch_reference.py computes).
+    ``sum``: summed over channels and valid frames (what the PyTorch peer benchmarks/torch_reference.py computes).
     """
     if reduction not in HAL_REDUCTIONS:
         raise LossWeightError(f"unknown hallucination loss reduction {reduction!r} {HAL_REDUCTIONS}")

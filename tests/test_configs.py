@@ -72,3 +72,15 @@ def test_every_shared_flag_has_help_that_names_its_default():
         if action.default not in (None, False):  # store_true flags are off unless given
             assert "default" in action.help, (action.option_strings, action.help)
     p.format_help()  # every %(default)s expands
+
+
+def test_the_lstm_defaults_to_one_device_per_core(monkeypatch):
+    from jaxgest import cpu
+
+    monkeypatch.setattr(cpu, "devices_per_core", lambda batch, cores=None: 2 if batch % 2 == 0 else 1)
+    assert configs.host_devices(_args("--model", "lstm")) == 2  # the fastest measured CPU layout for it
+    assert configs.host_devices(_args("--model", "lstm", "--batch_size", "63")) == 1  # the batch must divide
+    assert configs.host_devices(_args("--model", "restcn")) == 1  # the convolution nets lose 1-8% with it
+    assert configs.host_devices(_args("--model", "lstm", "--host_devices", "1")) == 1  # the user's value wins
+    with pytest.raises(configs.FlagError, match="--host_devices must be >= 1"):
+        configs.host_devices(_args("--host_devices", "0"))

@@ -36,8 +36,9 @@ def main(argv: list[str] | None = None) -> dict:
         sys.exit(f"error: {e}")
     results["wall_s"] = time.perf_counter() - t0
     print(json.dumps({k: results[k] for k in ("test_accuracy", "test_samples", "steps", "train_samples_per_s")}))
+    head = "" if task.primary == task.name else f" ({task.primary.replace('_', '-')} prediction)"  # e.g. hallucination: 2D only
     print(
-        f"{task.name} on {data_cfg.test_split} ({'+'.join(data_cfg.streams)}): test accuracy "
+        f"{task.name} on {data_cfg.test_split} ({'+'.join(data_cfg.streams)}): test accuracy{head} "
         f"{results['test_accuracy']:.4f} over {results['test_samples']} samples, "
         f"{results['steps']} steps, {results['wall_s']:.0f} s -> {workdir}/results.json"
     )

@@ -27,6 +27,7 @@ so its parameters *and* batch statistics stay bit for bit as restored.
 from __future__ import annotations
 
 import dataclasses
+import sys
 from pathlib import Path
 from typing import Any, Callable, NamedTuple
 
@@ -329,6 +330,10 @@ def init_params(config: HallucinationConfig, data_cfg: data_lib.DataConfig) -> C
             restored = restore_backbone(workdir, record, config.backbone)
             for target in targets:
                 variables = put_stream(variables, target, restored, f"{flag} {workdir}")
+        done = [f"{'+'.join(targets)} from {flag} {workdir}" for flag, (workdir, _, targets) in runs.items()]
+        fresh = [n for n in NETS if not any(n in targets for _, _, targets in runs.values())]
+        done += [f"{'+'.join(fresh)} fresh"] if fresh else []
+        print(f"initialised {'; '.join(done)}; frozen: {', '.join(config.freeze) or 'nothing'}", file=sys.stderr)
         return variables
 
     return hook

@@ -1,0 +1,42 @@
+"""Export a trained run to ONNX: graphs plus a JSON sidecar that run without JAX (docs/DEPLOY.md).
+
+    python -m experiments.export --workdir runs/restcn --format onnx --out deploy/restcn.onnx
+    python -m experiments.export --workdir runs/lstm --format onnx --out deploy/lstm.onnx
+        # deploy/lstm.onnx (whole sequences), deploy/lstm.step.onnx (one streaming frame), deploy/lstm.json
+
+Res-TCN and the hallucination net give x (B, T, F), mask (B, T) -> probs (B, K) (the hallucination
+net's 2D-only predictor, no 3D weights in the file); the LSTM gives per-frame probs (B, T, K) and a
+streaming step x (B, F), state (L, 2, B, H) -> probs (B, K), state_out. The input normaliser is
+inside the graphs; the sidecar names the stream's feature function, classes and evaluation window.
+Needs the export extra: pip install -e '.[export]'. Exit status: 0 written, 1 a user error (one
+"error:" line), anything else a bug.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+
+from experiments import cli
+from jaxgest.errors import UserError
+
+
+def main(argv: list[str] | None = None) -> list[str]:
+    p = cli.parser("experiments.export", __doc__, show_defaults=True)
+    p.add_argument("--workdir", required=True, help="a finished run (experiments.train)")
+    p.add_argument("--format", default="onnx", choices=("onnx",), help="export format")
+    p.add_argument("--out", default=None, help="the .onnx file to write (default: WORKDIR/export/model.onnx)")
+    p.add_argument("--step", type=int, default=None, help="checkpoint step (default: the latest)")
+    args = p.parse_args(argv)
+    from jaxgest import export
+
+    try:
+        written = [str(f) for f in export.export_run(args.workdir, args.out, args.step)]
+    except UserError as e:
+        sys.exit(f"error: {e}")
+    print(json.dumps({"written": written}))
+    return written
+
+
+if __name__ == "__main__":
+    main()

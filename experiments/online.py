@@ -1,6 +1,7 @@
 """Run a trained LSTM live on an OpenPose output directory: one JSON line per frame, then a latency summary.
 
     python -m experiments.online --workdir runs/lstm --keypoints /data/op/video1
+    python -m experiments.online --model deploy/lstm.onnx --keypoints /data/op/video1   # no JAX: onnxruntime
     openpose.bin --write_json /tmp/live ... &                 # OpenPose writing frames live
     python -m experiments.online --workdir runs/lstm --keypoints /tmp/live --follow --idle 5
 
@@ -12,7 +13,10 @@ picked up as OpenPose writes them (a file still being written is retried) until 
 
 Each line: {"frame", "label", "probability", "command" (a class or "none"), "people",
 "gap" (missing frames just before), "step_ms"}; the last line: {"summary": {...}} with
-p50/p99 of the jitted per-frame step and of the whole per-frame processing.
+p50/p99 of the per-frame step and of the whole per-frame processing. ``--model`` runs the
+exported step (experiments.export; FILE.onnx or FILE.step.onnx with FILE.json beside it) with
+numpy and onnxruntime only: this process then never imports JAX, and prints the same lines.
+Exit status: 0 done, 1 a user error (one "error:" line), anything else a bug.
 """
 
 from __future__ import annotations
@@ -27,8 +31,20 @@ import numpy as np
 
 from data_prep import openpose
 from experiments import cli
-from jaxgest import cpu, online, skeleton
+from jaxgest import commands, skeleton
 from jaxgest.errors import UserError
+
+
+def load(args) -> object:
+    """The recogniser of ``--model`` (onnxruntime, no JAX import) or ``--workdir`` (JAX, synchronous dispatch)."""
+    if args.model:
+        from jaxgest import runtime
+
+        return runtime.load_recogniser(args.model)
+    from jaxgest import cpu, online
+
+    cpu.synchronous_dispatch()  # before the first JAX computation: the step runs on this thread
+    return online.load_recogniser(args.workdir)
 
 
 def frame_source(directory: Path, *, follow: bool, idle: float | None, poll: float) -> Iterator[tuple[int, Path]]:
@@ -75,7 +91,9 @@ def keypoints_of(frame: openpose.Frame, person: int | None) -> np.ndarray:
 
 def main(argv: list[str] | None = None) -> dict:
     p = cli.parser("experiments.online", __doc__, show_defaults=True)
-    p.add_argument("--workdir", required=True, help="a finished LSTM run (experiments.train --model lstm)")
+    source = p.add_mutually_exclusive_group(required=True)
+    source.add_argument("--workdir", help="a finished LSTM run (experiments.train --model lstm)")
+    source.add_argument("--model", help="an exported LSTM (experiments.export): runs with onnxruntime, without JAX")
     p.add_argument("--keypoints", required=True, help="OpenPose --write_json directory")
     p.add_argument("--follow", action="store_true", help="keep watching the directory for new frames")
     p.add_argument("--idle", type=float, default=None, help="with --follow: stop after this many seconds without a new file")
@@ -87,21 +105,20 @@ def main(argv: list[str] | None = None) -> dict:
     p.add_argument("--ignore", default="", help="comma-separated classes that never become commands")
     p.add_argument("--quiet", action="store_true", help="print only frames with a command, and the summary")
     args = p.parse_args(argv)
-    cpu.synchronous_dispatch()  # before the first JAX computation: the step runs on this thread
     directory = Path(args.keypoints)
     poll = 1.0 / args.fps if args.fps else 0.02
 
     try:
-        rec = online.load_recogniser(args.workdir)
+        rec = load(args)
         if rec.stream != "openpose":
-            raise online.RunError(f"{args.workdir}: trained on stream {rec.stream!r}; OpenPose JSON feeds the 'openpose' stream")
-        filt = online.CommandFilter(rec.classes, online.FilterConfig(
+            raise UserError(f"{args.model or args.workdir}: trained on stream {rec.stream!r}; OpenPose JSON feeds the 'openpose' stream")
+        filt = commands.CommandFilter(rec.classes, commands.FilterConfig(
             args.threshold, args.hold, args.release, args.refractory, tuple(c for c in args.ignore.split(",") if c)))
     except UserError as e:
         sys.exit(f"error: {e}")
     rec.warm_up()
-    tracker, state = online.PersonTracker(), rec.init_state()
-    step_s, frame_s, commands = [], [], []
+    tracker, state = commands.PersonTracker(), rec.init_state()
+    step_s, frame_s, fired = [], [], []
     counts = {"frames": 0, "missing": 0, "no_person": 0, "unreadable": 0}
     last, t_start = None, time.perf_counter()
     try:
@@ -131,7 +148,7 @@ def main(argv: list[str] | None = None) -> dict:
             counts["frames"] += 1
             top = int(probs.argmax())
             if command:
-                commands.append({"frame": n, "command": command})
+                fired.append({"frame": n, "command": command})
             if not args.quiet or command:
                 line = {"frame": n, "label": rec.classes[top], "probability": round(float(probs[top]), 5),
                         "command": command or "none", "people": frame.num_people, "gap": gap,
@@ -141,8 +158,8 @@ def main(argv: list[str] | None = None) -> dict:
         pass
     except openpose.OpenPoseError as e:
         sys.exit(f"error: {e}")
-    summary = {**counts, "commands": commands, "step": online.latency_summary(step_s),
-               "per_frame": online.latency_summary(frame_s)}
+    summary = {**counts, "commands": fired, "step": commands.latency_summary(step_s),
+               "per_frame": commands.latency_summary(frame_s)}
     print(json.dumps({"summary": summary}), flush=True)
     return summary
 

@@ -25,9 +25,10 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+import jax
 import numpy as np
 
-from jaxgest import __version__, checkpoint, models, runtime
+from jaxgest import __version__, checkpoint, inference, runtime
 from jaxgest.errors import UserError
 from jaxgest.models import hallucination, lstm, res_tcn
 
@@ -258,33 +259,13 @@ def graphs_of(task_name: str, config: Any, variables: dict, normalizer: Any) -> 
     return out
 
 
-def sidecar(record: dict[str, Any], files: dict[str, str], workdir: str) -> dict[str, Any]:
-    """The JSON written beside the graphs: everything ``jaxgest.runtime`` applies around them."""
-    streams = tuple(record["data_config"]["streams"])
-    stream = streams[0]  # the 2D-only hallucination predictor reads the first (2D) stream
-    meta = {"format": runtime.SIDECAR_FORMAT, "version": runtime.SIDECAR_VERSION, "task": record["task"], "classes": list(record["classes"]),
-            "stream": stream, "num_features": len(record["normalizers"][stream]["mean"]),
-            "features": "openpose_features" if stream == "openpose" else "flatten",
-            "align_3d": bool(record["data_config"].get("align_3d", False)),
-            "normalizer": "inside the graphs (x - mean) / std", "frames": int(record["train_config"]["frames"]),
-            "graphs": files, "opset": OPSET, "jaxgest": __version__, "exported_from": str(Path(workdir).absolute())}
-    if record["task"] == lstm.NAME:
-        cfg = lstm.config_from_dict(record["model_config"])
-        meta["state_shape"] = [cfg.layers, 2, 1, cfg.hidden]
-    return meta
-
-
 def export_run(workdir: str | Path, out: str | Path | None = None, step: int | None = None) -> list[Path]:
     """Write a run's graphs and sidecar (default ``WORKDIR/export/model.onnx``); returns the files written."""
     onnx = _onnx()
     workdir = Path(workdir)
-    record = checkpoint.read_run(workdir)
-    task = models.task_from_record(record)
-    state = checkpoint.restore_state(task, workdir, record, step)
-    variables = {"params": state.params, "batch_stats": state.batch_stats}
-    variables = {k: _to_numpy(v) for k, v in variables.items()}
-    stream = record["data_config"]["streams"][0]
-    norm = checkpoint.normalizers_of(record)[stream]
+    record, task, variables = inference.restore(workdir, step)
+    variables = jax.tree_util.tree_map(np.asarray, variables)
+    norm = checkpoint.normalizers_of(record)[record["data_config"]["streams"][0]]
     out = Path(out) if out else workdir / "export" / "model.onnx"
     if out.suffix != ".onnx":
         raise ExportError(f"--out {out}: the file name must end in .onnx")
@@ -297,11 +278,6 @@ def export_run(workdir: str | Path, out: str | Path | None = None, step: int | N
         onnx.save_model(model, str(path))
         written.append(path)
     side = runtime.sidecar_path(out)
-    side.write_text(json.dumps(sidecar(record, files, str(workdir)), indent=1) + "\n")
+    meta = {**runtime.model_meta(record, files, workdir), "opset": OPSET, "jaxgest": __version__}
+    side.write_text(json.dumps(meta, indent=1) + "\n")
     return [*written, side]
-
-
-def _to_numpy(tree: Any) -> Any:
-    if isinstance(tree, dict) or hasattr(tree, "items"):
-        return {k: _to_numpy(v) for k, v in tree.items()}
-    return np.asarray(tree)

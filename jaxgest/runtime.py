@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -51,6 +51,20 @@ def read_sidecar(model: str | Path) -> dict[str, Any]:
         raise ModelFileError(f"{path}: the sidecar JSON of {model} is missing or unreadable ({e}); ship it beside the .onnx") from e
     if not isinstance(meta, dict) or meta.get("format") != SIDECAR_FORMAT or meta.get("version") != SIDECAR_VERSION:
         raise ModelFileError(f"{path}: not a {SIDECAR_FORMAT} v{SIDECAR_VERSION} sidecar (re-export with experiments.export)")
+    return meta
+
+
+def model_meta(record: dict[str, Any], graphs: dict[str, str], workdir: str | Path) -> dict[str, Any]:
+    """The sidecar of a run's export (``graphs``: kind -> file name): everything applied around the graphs."""
+    stream = record["data_config"]["streams"][0]  # the 2D-only hallucination predictor reads the first (2D) stream
+    meta = {"format": SIDECAR_FORMAT, "version": SIDECAR_VERSION, "task": record["task"], "classes": list(record["classes"]),
+            "stream": stream, "num_features": len(record["normalizers"][stream]["mean"]),
+            "features": "openpose_features" if stream == "openpose" else "flatten",
+            "align_3d": bool(record["data_config"].get("align_3d", False)),
+            "normalizer": "inside the graphs: (x - mean) / std", "frames": int(record["train_config"]["frames"]),
+            "graphs": dict(graphs), "exported_from": str(Path(workdir).absolute())}
+    if "step" in graphs:
+        meta["state_shape"] = [record["model_config"]["layers"], 2, 1, record["model_config"]["hidden"]]
     return meta
 
 
@@ -98,10 +112,14 @@ def last_valid(probs_BTK: np.ndarray, mask_BT: np.ndarray) -> np.ndarray:
 
 @dataclasses.dataclass
 class Classifier:
-    """A whole-recording classifier from an exported sequence graph: ``probabilities(raws) -> (N, K)``."""
+    """A whole-recording classifier: ``probabilities(raws) -> (N, K)`` around ``forward(x_BTF, mask_BT)``.
+
+    ``forward`` is an exported sequence graph in onnxruntime (``load_classifier``) or the JAX model
+    (``jaxgest.inference.load_classifier``); it returns (B, K), or (B, T, K) per frame for the LSTM.
+    """
 
     meta: dict[str, Any]
-    session: Any
+    forward: Callable[[np.ndarray, np.ndarray], np.ndarray]
 
     @property
     def classes(self) -> tuple[str, ...]:
@@ -119,10 +137,6 @@ class Classifier:
                             f"the model reads {self.meta['num_features']} per frame of stream {self.stream!r}")
         return x_TF
 
-    def forward(self, x_BTF: np.ndarray, mask_BT: np.ndarray) -> np.ndarray:
-        """The graph's probabilities: (B, K), or (B, T, K) for the LSTM."""
-        return self.session.run(["probs"], {"x": x_BTF, "mask": mask_BT})[0]
-
     def probabilities(self, raws: Sequence[np.ndarray]) -> np.ndarray:
         """Class probabilities (N, K) of raw recordings (the LSTM's at the last frame of the window)."""
         x, mask = prepare([self.features(r) for r in raws], self.meta["frames"])
@@ -133,7 +147,8 @@ class Classifier:
 def load_classifier(model: str | Path, threads: int | None = None) -> Classifier:
     """The sequence graph of an export (FILE.onnx, or FILE.step.onnx's sibling) and its sidecar."""
     meta = read_sidecar(model)
-    return Classifier(meta, _session(Path(model).with_name(meta["graphs"]["sequence"]), threads))
+    session = _session(Path(model).with_name(meta["graphs"]["sequence"]), threads)
+    return Classifier(meta, lambda x_BTF, mask_BT: session.run(["probs"], {"x": x_BTF, "mask": mask_BT})[0])
 
 
 @dataclasses.dataclass

@@ -47,3 +47,104 @@ def tiny_dataset(tmp_path_factory) -> Path:
     path = tmp_path_factory.mktemp("tiny")
     make_tiny_dataset(path)
     return path
+
+
+OPENPOSE_FIXTURE = DATA / "openpose" / "psl_good"
+NTU_FIXTURES = (DATA / "ntu" / "S001C001P001R001A011.skeleton", DATA / "ntu" / "S001C003P008R002A058.skeleton")
+
+
+def make_openpose_dataset(path: Path) -> Path:
+    """A tiny 2-class openpose dataset made from the real fixture: class 1 is the sequence mirrored."""
+    from data_prep import openpose
+    from jaxgest import shards
+
+    seq = openpose.read_sequence(OPENPOSE_FIXTURE).openpose()
+    rng = np.random.default_rng(0)
+    writer = shards.DatasetWriter(path, name="fixture", classes=["left", "right"],
+                                  streams={"openpose": shards.StreamSpec((50, 3))}, fingerprint={"fixture": 1})
+
+    def sample(i):
+        kp = seq[rng.integers(0, 20):].copy()
+        det = kp[..., 2] > 0
+        kp[..., :2] += rng.normal(scale=3.0, size=kp[..., :2].shape)
+        if i % 2:
+            kp[..., 0] = 1920 - kp[..., 0]
+        kp[~det] = 0
+        return shards.Sample(f"f{i:02d}", i % 2, {"openpose": kp.astype(np.float32)}, {"subject": i % 4})
+
+    def splits(records):
+        return {"train": [r["id"] for r in records if r["subject"] < 3], "test": [r["id"] for r in records if r["subject"] == 3]}
+
+    shards.convert(list(range(12)), sample, writer, splits=splits, item_id=lambda i: f"f{i:02d}", shard_size=8, progress=False)
+    return path
+
+
+def make_ntu_dataset(path: Path) -> Path:
+    """A tiny 2-class NTU-shaped dataset (x3d (2, 25, 3), x2d (2, 25, 2)) from the two real .skeleton fixtures."""
+    from data_prep import ntu
+    from jaxgest import shards
+
+    samples = [ntu.ntu_sample(str(p)) for p in NTU_FIXTURES]
+    rng = np.random.default_rng(0)
+    writer = shards.DatasetWriter(path, name="ntu_fixture", classes=["a011", "a058"],
+                                  streams={"x3d": shards.StreamSpec((2, 25, 3)), "x2d": shards.StreamSpec((2, 25, 2))},
+                                  fingerprint={"ntu_fixture": 1})
+
+    def sample(i):
+        src = samples[i % 2]
+        start = int(rng.integers(0, 10))
+        streams = {s: (src.streams[s][start:] + rng.normal(scale=0.01, size=src.streams[s][start:].shape)).astype(np.float32)
+                   for s in ("x3d", "x2d")}
+        return shards.Sample(f"n{i:02d}", i % 2, streams, {"subject": i % 4})
+
+    def splits(records):
+        return {"train": [r["id"] for r in records if r["subject"] < 3], "test": [r["id"] for r in records if r["subject"] == 3]}
+
+    shards.convert(list(range(8)), sample, writer, splits=splits, item_id=lambda i: f"n{i:02d}", shard_size=8, progress=False)
+    return path
+
+
+def _train(task, dataset: Path, streams: tuple[str, ...], workdir: Path, frames: int, **kw) -> Path:
+    from jaxgest import data, steps, train
+
+    cfg = steps.TrainConfig(steps=4, batch_size=4, frames=frames, eval_every=4, log_every=2, **kw)
+    train.train_and_evaluate(task, data.DataConfig(str(dataset), streams, "train", "test"), cfg, workdir, progress=False)
+    return workdir
+
+
+@pytest.fixture(scope="session")
+def tiny_lstm_run(tmp_path_factory) -> Path:
+    """A 1 x 8 LSTM trained 4 steps on the OpenPose fixture (stream openpose, 2 classes)."""
+    from jaxgest.models import lstm
+
+    root = tmp_path_factory.mktemp("lstm_run")
+    task = lstm.task(lstm.LSTMConfig(num_classes=2, hidden=8), "openpose")
+    return _train(task, make_openpose_dataset(root / "data"), ("openpose",), root / "run", 64,
+                  optimizer="adam", learning_rate=1e-2, crop="start")
+
+
+TINY_UNITS = ((8, 1), (16, 2), (16, 1))
+
+
+@pytest.fixture(scope="session")
+def ntu_dataset(tmp_path_factory) -> Path:
+    return make_ntu_dataset(tmp_path_factory.mktemp("ntu_data"))
+
+
+@pytest.fixture(scope="session")
+def tiny_restcn_run(tmp_path_factory, ntu_dataset) -> Path:
+    """A three-unit Res-TCN trained 4 steps on the NTU fixture's x3d stream."""
+    from jaxgest.models import res_tcn
+
+    cfg = res_tcn.ResTCNConfig(num_classes=2, stem_filters=8, units=TINY_UNITS)
+    return _train(res_tcn.task(cfg, "x3d"), ntu_dataset, ("x3d",), tmp_path_factory.mktemp("restcn_run"), 40)
+
+
+@pytest.fixture(scope="session")
+def tiny_hallucination_run(tmp_path_factory, ntu_dataset) -> Path:
+    """A hallucination net of three-unit Res-TCNs trained 4 steps (from scratch) on the NTU fixture's x2d, x3d."""
+    from jaxgest.models import hallucination, res_tcn
+
+    net = res_tcn.ResTCNConfig(num_classes=2, stem_filters=8, units=TINY_UNITS)
+    task = hallucination.task(hallucination.HallucinationConfig(net2d=net, net3d=net))
+    return _train(task, ntu_dataset, ("x2d", "x3d"), tmp_path_factory.mktemp("hal_run"), 40)

@@ -105,6 +105,7 @@ def test_registry_lists_the_models_and_each_has_the_interface():
         rebuilt = module.config_from_dict(json.loads(json.dumps(record.jsonable(task.config))))
         assert rebuilt == task.config  # run.json round trip, nested configs and tuples included
         assert isinstance(module.train_defaults(task.config), dict)
+        assert callable(module.predictor)  # inference (experiments.predict) on the first stream
     with pytest.raises(models.UnknownModelError, match="registered: hallucination, lstm, restcn"):
         models.get("stgcn")
 

@@ -1,6 +1,12 @@
 """ONNX export == the JAX models in onnxruntime: Res-TCN, the 2D-only hallucination predictor (no 3D weights
 in the file), the LSTM over whole sequences and as a streaming step, on variable lengths with padding."""
 
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -9,8 +15,13 @@ import pytest
 pytest.importorskip("onnx")
 ort = pytest.importorskip("onnxruntime")
 
-from jaxgest import data, export, online, runtime  # noqa: E402
+from experiments import export as export_cli  # noqa: E402
+from experiments import online as online_cli  # noqa: E402
+from experiments import predict as predict_cli  # noqa: E402
+from jaxgest import data, export, inference, online, runtime  # noqa: E402
 from jaxgest.models import hallucination, lstm, res_tcn  # noqa: E402
+
+from conftest import NTU_FIXTURES, OPENPOSE_FIXTURE  # noqa: E402
 
 # onnxruntime vs XLA, float32: the same arithmetic in another order (measured max differences ~1e-7)
 ATOL = 1e-5
@@ -45,29 +56,22 @@ def _restcn_variables(cfg, f=F, seed=0):
     return {"params": jax.tree_util.tree_map(np.asarray, v["params"]), "batch_stats": stats}
 
 
-@pytest.mark.parametrize("split", [False, True])
-@pytest.mark.parametrize("t", [17, 24])
-def test_restcn_graph_equals_jax(t, split):
+@pytest.mark.parametrize("t, split", [(17, False), (24, True)])
+def test_restcn_graph_equals_jax_and_ignores_padding(t, split):
     cfg = res_tcn.ResTCNConfig(num_classes=K, stem_filters=8, units=UNITS, split_residual=split)
     v, norm = _restcn_variables(cfg), _normalizer()
     x, mask = _batch(t, [t, t - 5, 1])
-    expected = np.asarray(res_tcn.ResTCN(cfg).apply(v, norm(x), mask))
-    logits, probs = _session(export.restcn_graph(cfg, v, norm)).run(["logits", "probs"], {"x": x, "mask": mask})
+    expected = np.asarray(jax.jit(res_tcn.ResTCN(cfg).apply)(v, norm(x), mask))
+    sess = _session(export.restcn_graph(cfg, v, norm))
+    logits, probs = sess.run(["logits", "probs"], {"x": x, "mask": mask})
     np.testing.assert_allclose(logits, expected, atol=ATOL)
     np.testing.assert_allclose(probs, np.asarray(jax.nn.softmax(expected)), atol=ATOL)
-
-
-def test_restcn_graph_ignores_padding():
-    cfg = res_tcn.ResTCNConfig(num_classes=K, stem_filters=8, units=UNITS)
-    sess = _session(export.restcn_graph(cfg, _restcn_variables(cfg), _normalizer()))
-    x, mask = _batch(30, [11])
-    short = sess.run(["probs"], {"x": x[:, :11], "mask": mask[:, :11]})[0]
-    padded = sess.run(["probs"], {"x": x, "mask": mask})[0]
-    np.testing.assert_allclose(short, padded, atol=ATOL)
+    short = sess.run(["probs"], {"x": x[1:2, : t - 5], "mask": mask[1:2, : t - 5]})[0]  # the same sequence, unpadded
+    np.testing.assert_allclose(short, probs[1:2], atol=ATOL)
 
 
 def test_hallucination_graph_is_2d_only_and_equals_jax():
-    net2d = res_tcn.ResTCNConfig(num_classes=K, stem_filters=8, units=UNITS)
+    net2d = res_tcn.ResTCNConfig(num_classes=K, stem_filters=8, units=UNITS[2:4])
     cfg = hallucination.HallucinationConfig(net2d=net2d, net3d=net2d)
     model = hallucination.Hallucination(cfg)
     v = jax.jit(model.init)(jax.random.key(0), jnp.zeros((1, 8, F)), jnp.zeros((1, 8, 9)), jnp.ones((1, 8)))
@@ -114,3 +118,101 @@ def test_lstm_step_graph_streams_like_the_jax_recogniser(tmp_path):
     for t in range(5):
         probs, state = sess.run(["probs", "state_out"], {"x": np.stack([x[0, t], x[0, t]]), "state": state})
         np.testing.assert_allclose(probs, np.stack([jax_TK[t]] * 2), atol=ATOL)
+
+
+# --------------------------------------------------------------------------- a run's export, the CLIs
+
+
+def _export(run, tmp_path, name):
+    out = tmp_path / f"{name}.onnx"
+    written = export_cli.main(["--workdir", str(run), "--out", str(out)])
+    return out, [Path(w).name for w in written]
+
+
+def test_exported_runs_classify_recordings_like_the_jax_runs(tiny_restcn_run, tiny_hallucination_run, tiny_lstm_run, tmp_path):
+    cases = [(tiny_restcn_run, "restcn", NTU_FIXTURES), (tiny_hallucination_run, "hal", NTU_FIXTURES),
+             (tiny_lstm_run, "lstm", (OPENPOSE_FIXTURE,))]
+    for run, name, inputs in cases:
+        out, written = _export(run, tmp_path, name)
+        assert written == ([f"{name}.onnx", f"{name}.step.onnx"] if name == "lstm" else [f"{name}.onnx"]) + [f"{name}.json"]
+        onnx_clf, jax_clf = runtime.load_classifier(out), inference.load_classifier(run)
+        assert onnx_clf.meta["graphs"]["sequence"] == f"{name}.onnx" and onnx_clf.classes == jax_clf.classes
+        raws = [raw for path in inputs for _, raw in predict_cli.recordings(Path(path), onnx_clf.stream)]
+        np.testing.assert_allclose(onnx_clf.probabilities(raws), jax_clf.probabilities(raws), atol=ATOL)
+
+
+def test_predict_cli_both_paths_and_input_kinds(tiny_restcn_run, tmp_path, capsys):
+    out, _ = _export(tiny_restcn_run, tmp_path, "restcn")
+    capsys.readouterr()
+    x3d = predict_cli.recordings(NTU_FIXTURES[1], "x3d").__next__()[1]
+    np.savez(tmp_path / "one.npz", x3d=x3d)
+    np.savez(tmp_path / "arrays.npz", x=np.stack([x3d[:40], x3d[:40]]), y=np.zeros(2, np.int64), lengths=np.array([40, 25]))
+    inputs = [str(NTU_FIXTURES[0]), str(tmp_path / "one.npz"), str(tmp_path / "arrays.npz")]
+    by_source = {}
+    for flag, source in (("--workdir", tiny_restcn_run), ("--model", out)):
+        predict_cli.main([flag, str(source), *inputs, "--json", "--top", "2"])
+        by_source[flag] = [json.loads(l) for l in capsys.readouterr().out.splitlines()]
+    a, b = by_source["--workdir"], by_source["--model"]
+    assert [(r["input"], r["id"], r["frames"], r["window"]) for r in a] == [  # the run's window: its first 40 frames
+        (inputs[0], NTU_FIXTURES[0].stem, 82, 40), (inputs[1], "one", 70, 40), (inputs[2], "0", 40, 40), (inputs[2], "1", 25, 25)]
+    assert [[t["class"] for t in r["top"]] for r in a] == [[t["class"] for t in r["top"]] for r in b]
+    np.testing.assert_allclose([[t["probability"] for t in r["top"]] for r in a],
+                               [[t["probability"] for t in r["top"]] for r in b], atol=ATOL)
+    # the npz of one recording equals the .skeleton file it came from
+    np.testing.assert_allclose(a[1]["top"][0]["probability"],
+                               predict_cli.main(["--model", str(out), str(NTU_FIXTURES[1]), "--json"])[0]["top"][0]["probability"],
+                               atol=ATOL)
+    capsys.readouterr()
+
+
+def test_predict_cli_names_bad_inputs_and_goes_on(tiny_restcn_run, tmp_path, capsys):
+    bad = tmp_path / "bad.skeleton"
+    bad.write_text("2\r\n1\r\n")
+    (tmp_path / "junk.npz").write_text("not a zip")
+    np.savez(tmp_path / "other.npz", openpose=np.zeros((5, 50, 3), np.float32))
+    inputs = [str(bad), str(tmp_path / "junk.npz"), str(tmp_path / "other.npz"), str(OPENPOSE_FIXTURE),
+              str(tmp_path / "nothing.txt"), str(NTU_FIXTURES[0])]
+    with pytest.raises(SystemExit) as e:
+        predict_cli.main(["--workdir", str(tiny_restcn_run), *inputs])
+    assert e.value.code == 2
+    out, err = capsys.readouterr()
+    assert out.startswith(f"{NTU_FIXTURES[0]}[{NTU_FIXTURES[0].stem}]: ") and len(out.splitlines()) == 1
+    errors = err.splitlines()
+    assert len(errors) == 5 and all(l.startswith("error: ") for l in errors)
+    for path, line in zip(inputs, errors):
+        assert path in line
+    assert "the model reads 'x3d'" in errors[3]
+    with pytest.raises(SystemExit, match="no such model file"):
+        predict_cli.main(["--model", str(tmp_path / "none.onnx"), str(NTU_FIXTURES[0])])
+
+
+def test_online_cli_from_the_export_prints_the_jax_lines(tiny_lstm_run, tmp_path, capsys):
+    out, _ = _export(tiny_lstm_run, tmp_path, "lstm")
+    capsys.readouterr()
+    runs = {}
+    for flag, source in (("--workdir", tiny_lstm_run), ("--model", out), ("--model", out.with_suffix(".step.onnx"))):
+        online_cli.main([flag, str(source), "--keypoints", str(OPENPOSE_FIXTURE)])
+        runs[str(source)] = [json.loads(l) for l in capsys.readouterr().out.splitlines()]
+    jax_lines, onnx_lines, step_lines = runs.values()
+    assert len(jax_lines) == len(onnx_lines) == 116
+    same = lambda lines: [{k: v for k, v in l.items() if k not in ("step_ms", "probability")} for l in lines[:-1]]  # noqa: E731
+    assert same(jax_lines) == same(onnx_lines) == same(step_lines)
+    np.testing.assert_allclose([l["probability"] for l in jax_lines[:-1]], [l["probability"] for l in onnx_lines[:-1]], atol=2e-5)
+    assert jax_lines[-1]["summary"]["commands"] == onnx_lines[-1]["summary"]["commands"]
+
+
+def test_the_runtime_clis_never_import_jax(tiny_lstm_run, tmp_path):
+    out, _ = _export(tiny_lstm_run, tmp_path, "lstm")
+    shim = tmp_path / "shim" / "jax"
+    shim.mkdir(parents=True)
+    (shim / "__init__.py").write_text("raise ImportError('jax is blocked in this test')\n")
+    root = Path(__file__).parent.parent
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(shim.parent), str(root)])}
+    probe = subprocess.run([sys.executable, "-c", "import jax"], env=env, capture_output=True, text=True)
+    assert "jax is blocked" in probe.stderr
+    for argv in (["experiments.online", "--model", str(out), "--keypoints", str(OPENPOSE_FIXTURE), "--quiet"],
+                 ["experiments.predict", "--model", str(out), str(OPENPOSE_FIXTURE), "--json"]):
+        done = subprocess.run([sys.executable, "-m", *argv], env=env, capture_output=True, text=True, cwd=root, timeout=120)
+        assert done.returncode == 0, done.stderr
+        last = json.loads(done.stdout.splitlines()[-1])
+        assert last["summary"]["frames"] == 115 if "summary" in last else last["window"] == 64

@@ -15,10 +15,11 @@ import pytest
 
 from data_prep import openpose
 from experiments import online as online_cli
-from jaxgest import checkpoint, data, online, shards, skeleton, steps, train
+from jaxgest import checkpoint, data, online, skeleton
 from jaxgest.models import lstm
 
-FIXTURE = Path(__file__).parent / "data" / "openpose" / "psl_good"
+from conftest import OPENPOSE_FIXTURE as FIXTURE
+
 MISSING = [10, 59, 78, 86, 89, 93, 94, 95, 96, 104, 106, 114, 122, 123]
 
 
@@ -142,39 +143,9 @@ def test_person_tracker_follows_the_main_person():
 # --------------------------------------------------------------------------- the online CLI
 
 
-def _fixture_dataset(path: Path) -> Path:
-    """A tiny 2-class openpose dataset made from the real fixture: class 1 is the sequence mirrored."""
-    seq = openpose.read_sequence(FIXTURE).openpose()
-    rng = np.random.default_rng(0)
-    writer = shards.DatasetWriter(path, name="fixture", classes=["left", "right"],
-                                  streams={"openpose": shards.StreamSpec((50, 3))}, fingerprint={"fixture": 1})
-
-    def sample(i):
-        kp = seq[rng.integers(0, 20):].copy()
-        det = kp[..., 2] > 0
-        kp[..., :2] += rng.normal(scale=3.0, size=kp[..., :2].shape)
-        if i % 2:
-            kp[..., 0] = 1920 - kp[..., 0]
-        kp[~det] = 0
-        return shards.Sample(f"f{i:02d}", i % 2, {"openpose": kp.astype(np.float32)}, {"subject": i % 4})
-
-    def splits(records):
-        return {"train": [r["id"] for r in records if r["subject"] < 3], "test": [r["id"] for r in records if r["subject"] == 3]}
-
-    shards.convert(list(range(12)), sample, writer, splits=splits, item_id=lambda i: f"f{i:02d}", shard_size=8, progress=False)
-    return path
-
-
 @pytest.fixture(scope="module")
-def tiny_run(tmp_path_factory) -> Path:
-    root = tmp_path_factory.mktemp("online")
-    dataset = _fixture_dataset(root / "data")
-    task = lstm.task(lstm.LSTMConfig(num_classes=2, hidden=8), "openpose")
-    cfg = steps.TrainConfig(steps=4, batch_size=4, frames=64, optimizer="adam", learning_rate=1e-2,
-                            eval_every=4, log_every=2, crop="start")
-    train.train_and_evaluate(task, data.DataConfig(str(dataset), ("openpose",), "train", "test"), cfg, root / "run",
-                             progress=False)
-    return root / "run"
+def tiny_run(tiny_lstm_run) -> Path:
+    return tiny_lstm_run
 
 
 def _lines(capsys):

@@ -11,8 +11,10 @@ A model module (``jaxgest/models/<name>.py``) exposes the same names::
     task(config, streams, weights=None) -> Task
     train_defaults(config) -> dict       # TrainConfig fields that differ from TrainConfig's defaults
 
-and optionally ``init_params(config, data_config) -> hook | None`` (stage-wise initialisation) and
-``DEVICE_PER_CORE = True`` (on a multi-core CPU the step is fastest with one XLA device per core).
+and optionally ``init_params(config, data_config) -> hook | None`` (stage-wise initialisation),
+``DEVICE_PER_CORE = True`` (on a multi-core CPU the step is fastest with one XLA device per core) and
+``predictor(config, variables) -> fn(x_BTF, mask_BT) -> probs_BK`` (or per frame, ``probs_BTK``) on the
+run's first stream, which ``jaxgest.inference`` and ``experiments.predict`` use.
 """
 
 from __future__ import annotations

@@ -139,6 +139,9 @@ def predictor_2d(config: HallucinationConfig, variables: dict[str, Any]):
     return jax.jit(lambda x2d_BTF, mask_BT: model.apply(v2d, x2d_BTF, mask_BT, method=Hallucination.predict_2d))
 
 
+predictor = predictor_2d  # the registry's inference interface: the first (2D) stream only
+
+
 def export_2d(config: HallucinationConfig, variables: dict[str, Any], features: int, frames: int | None = None) -> jax.export.Exported:
     """The 2D-only predictor as a ``jax.export`` artefact (StableHLO + weights), batch size symbolic.
 

@@ -243,6 +243,12 @@ class LSTM(nn.Module):
         return tuple(new), self.head(h.astype(jnp.dtype(cfg.dtype))).astype(jnp.float32)
 
 
+def predictor(config: LSTMConfig, variables: dict[str, Any]):
+    """A jitted ``(x_BTF, mask_BT) -> probs_BTK``: the per-frame softmax (a sequence's answer is its last valid frame)."""
+    model, params = LSTM(config), {"params": variables["params"]}
+    return jax.jit(lambda x_BTF, mask_BT: jax.nn.softmax(model.apply(params, x_BTF, mask_BT), -1))
+
+
 def count_params(params: Any) -> int:
     """Number of trainable scalars."""
     return sum(int(p.size) for p in jax.tree_util.tree_leaves(params))

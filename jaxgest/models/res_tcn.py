@@ -149,6 +149,12 @@ def l1_mask(params: Any) -> Any:
     return jax.tree_util.tree_map_with_path(is_conv_kernel, params)
 
 
+def predictor(config: ResTCNConfig, variables: dict[str, Any]):
+    """A jitted ``(x_BTF, mask_BT) -> probs_BK`` (inference mode: BN running averages, no dropout)."""
+    model = ResTCN(config)
+    return jax.jit(lambda x_BTF, mask_BT: jax.nn.softmax(model.apply(variables, x_BTF, mask_BT), -1))
+
+
 def count_params(params: Any) -> int:
     """Number of trainable scalars."""
     return sum(int(p.size) for p in jax.tree_util.tree_leaves(params))

@@ -6,6 +6,9 @@
         state, probs_K = rec.step(state, rec.features(keypoints_50_3))
         command = command_filter.update(np.asarray(probs_K))   # a class name, or None ("none")
 
+The command filter, ``FilterConfig`` and ``PersonTracker`` live in ``jaxgest.commands`` (numpy only, so
+the exported recogniser of ``jaxgest.runtime`` uses them without JAX) and are importable from here.
+
 ``step`` is one jitted program whose carry (``(layers, 2, hidden)`` float32) is donated, so
 the steady state allocates no new device buffers and never recompiles. The feature
 normalisation is the training run's (WORKDIR/run.json "normalizers"), applied inside the

@@ -68,7 +68,9 @@ def model_meta(record: dict[str, Any], graphs: dict[str, str], workdir: str | Pa
     return meta
 
 
-def _session(path: Path, threads: int | None = None):
+def session(source: str | Path | bytes, threads: int | None = None):
+    """An onnxruntime CPU session of a model file (or its bytes); ``threads`` caps its thread pools."""
+    path = "<bytes>" if isinstance(source, bytes) else source
     try:
         import onnxruntime as ort
     except ImportError as e:
@@ -77,7 +79,7 @@ def _session(path: Path, threads: int | None = None):
     if threads:
         opts.intra_op_num_threads = opts.inter_op_num_threads = threads
     try:
-        return ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
+        return ort.InferenceSession(source if isinstance(source, bytes) else str(source), opts, providers=["CPUExecutionProvider"])
     except Exception as e:  # onnxruntime raises its own exception types for a bad file
         raise ModelFileError(f"{path}: onnxruntime cannot load it: {e}") from e
 
@@ -110,53 +112,10 @@ def last_valid(probs_BTK: np.ndarray, mask_BT: np.ndarray) -> np.ndarray:
     return probs_BTK[np.arange(len(last_B)), last_B]
 
 
-@dataclasses.dataclass
-class Classifier:
-    """A whole-recording classifier: ``probabilities(raws) -> (N, K)`` around ``forward(x_BTF, mask_BT)``.
-
-    ``forward`` is an exported sequence graph in onnxruntime (``load_classifier``) or the JAX model
-    (``jaxgest.inference.load_classifier``); it returns (B, K), or (B, T, K) per frame for the LSTM.
-    """
+class _Described:
+    """What the sidecar says about a model: its classes, its stream and F."""
 
     meta: dict[str, Any]
-    forward: Callable[[np.ndarray, np.ndarray], np.ndarray]
-
-    @property
-    def classes(self) -> tuple[str, ...]:
-        return tuple(self.meta["classes"])
-
-    @property
-    def stream(self) -> str:
-        return self.meta["stream"]
-
-    def features(self, raw_T: np.ndarray) -> np.ndarray:
-        """(T, ...) raw recording -> (T, F) features, checked against the model's F."""
-        x_TF = sequence_features(raw_T, self.stream, self.meta["align_3d"])
-        if x_TF.ndim != 2 or x_TF.shape[1] != self.meta["num_features"]:
-            raise UserError(f"a recording of shape {np.shape(raw_T)} gives features {x_TF.shape}; "
-                            f"the model reads {self.meta['num_features']} per frame of stream {self.stream!r}")
-        return x_TF
-
-    def probabilities(self, raws: Sequence[np.ndarray]) -> np.ndarray:
-        """Class probabilities (N, K) of raw recordings (the LSTM's at the last frame of the window)."""
-        x, mask = prepare([self.features(r) for r in raws], self.meta["frames"])
-        probs = self.forward(x, mask)
-        return last_valid(probs, mask) if probs.ndim == 3 else probs
-
-
-def load_classifier(model: str | Path, threads: int | None = None) -> Classifier:
-    """The sequence graph of an export (FILE.onnx, or FILE.step.onnx's sibling) and its sidecar."""
-    meta = read_sidecar(model)
-    session = _session(Path(model).with_name(meta["graphs"]["sequence"]), threads)
-    return Classifier(meta, lambda x_BTF, mask_BT: session.run(["probs"], {"x": x_BTF, "mask": mask_BT})[0])
-
-
-@dataclasses.dataclass
-class Recogniser:
-    """The exported LSTM step as ``step(state, x_F) -> (state, probs_K)``: ``jaxgest.online.Recogniser``'s interface."""
-
-    meta: dict[str, Any]
-    session: Any
 
     @property
     def classes(self) -> tuple[str, ...]:
@@ -169,6 +128,47 @@ class Recogniser:
     @property
     def num_features(self) -> int:
         return int(self.meta["num_features"])
+
+
+@dataclasses.dataclass
+class Classifier(_Described):
+    """A whole-recording classifier: ``probabilities(raws) -> (N, K)`` around ``forward(x_BTF, mask_BT)``.
+
+    ``forward`` is an exported sequence graph in onnxruntime (``load_classifier``) or the JAX model
+    (``jaxgest.inference.load_classifier``); it returns (B, K), or (B, T, K) per frame for the LSTM.
+    """
+
+    meta: dict[str, Any]
+    forward: Callable[[np.ndarray, np.ndarray], np.ndarray]
+
+    def features(self, raw_T: np.ndarray) -> np.ndarray:
+        """(T, ...) raw recording -> (T, F) features, checked against the model's F."""
+        x_TF = sequence_features(raw_T, self.stream, self.meta["align_3d"])
+        if x_TF.ndim != 2 or x_TF.shape[1] != self.num_features:
+            raise UserError(f"a recording of shape {np.shape(raw_T)} gives features {x_TF.shape}; "
+                            f"the model reads {self.num_features} per frame of stream {self.stream!r}")
+        return x_TF
+
+    def probabilities(self, raws: Sequence[np.ndarray]) -> np.ndarray:
+        """Class probabilities (N, K) of raw recordings (the LSTM's at the last frame of the window)."""
+        x, mask = prepare([self.features(r) for r in raws], self.meta["frames"])
+        probs = self.forward(x, mask)
+        return last_valid(probs, mask) if probs.ndim == 3 else probs
+
+
+def load_classifier(model: str | Path, threads: int | None = None) -> Classifier:
+    """The sequence graph of an export (FILE.onnx, or FILE.step.onnx's sibling) and its sidecar."""
+    meta = read_sidecar(model)
+    sess = session(Path(model).with_name(meta["graphs"]["sequence"]), threads)
+    return Classifier(meta, lambda x_BTF, mask_BT: sess.run(["probs"], {"x": x_BTF, "mask": mask_BT})[0])
+
+
+@dataclasses.dataclass
+class Recogniser(_Described):
+    """The exported LSTM step as ``step(state, x_F) -> (state, probs_K)``: ``jaxgest.online.Recogniser``'s interface."""
+
+    meta: dict[str, Any]
+    session: Any
 
     def init_state(self) -> np.ndarray:
         """The all-zero carry of a new stream, (layers, 2, 1, hidden) float32."""
@@ -202,4 +202,4 @@ def load_recogniser(model: str | Path) -> Recogniser:
     meta = read_sidecar(model)
     if "step" not in meta["graphs"]:
         raise ModelFileError(f"{model}: a {meta['task']!r} export has no streaming step; the online recogniser needs an LSTM")
-    return Recogniser(meta, _session(Path(model).with_name(meta["graphs"]["step"]), threads=1))
+    return Recogniser(meta, session(Path(model).with_name(meta["graphs"]["step"]), threads=1))

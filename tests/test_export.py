@@ -216,3 +216,13 @@ def test_the_runtime_clis_never_import_jax(tiny_lstm_run, tmp_path):
         assert done.returncode == 0, done.stderr
         last = json.loads(done.stdout.splitlines()[-1])
         assert last["summary"]["frames"] == 115 if "summary" in last else last["window"] == 64
+
+
+def test_latency_benchmark_runs_both_paths():
+    from benchmarks import online_latency
+
+    lines = online_latency.main(["--frames", "5", "--warmup", "1", "--hidden", "8", "--window", "16", "--window_calls", "1",
+                                 "--async_dispatch"])
+    assert [(l["benchmark"], l["impl"]) for l in lines] == [
+        ("online_latency", "jax"), ("online_latency", "onnxruntime"), ("restcn_window", "jax"), ("restcn_window", "onnxruntime")]
+    assert all(l["frames"] >= 1 and l["p99_ms"] > 0 for l in lines)

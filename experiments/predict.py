@@ -58,7 +58,7 @@ def _skeleton(path: Path, stream: str) -> Iterator[tuple[str, np.ndarray]]:
         name = NEUTRAL_NTU_NAME
     try:
         sample = ntu.skeleton_to_sample(ntu.read_skeleton(path), name)
-    except RejectSample as e:
+    except (RejectSample, OSError) as e:  # the converter's reasons for skipping a file; an unreadable file
         raise InputError(f"{path}: {e}") from e
     if stream not in sample.streams:
         raise InputError(f"{path}: an NTU .skeleton file gives the streams {sorted(sample.streams)}; the model reads {stream!r}")
@@ -86,14 +86,14 @@ def _npz(path: Path, stream: str) -> Iterator[tuple[str, np.ndarray]]:
 
 def recordings(path: Path, stream: str) -> Iterator[tuple[str, np.ndarray]]:
     """(id, raw (T, ...) array of ``stream``) of every recording in one input."""
+    if not path.exists():
+        raise InputError(f"{path}: no such file or folder")
     if path.is_dir():
         return _openpose(path, stream)
     if path.suffix == ".skeleton":
         return _skeleton(path, stream)
     if path.suffix == ".npz":
         return _npz(path, stream)
-    if not path.exists():
-        raise InputError(f"{path}: no such file or folder")
     raise InputError(f"{path}: not an OpenPose folder, an NTU .skeleton file or an .npz")
 
 

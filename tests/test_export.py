@@ -170,15 +170,16 @@ def test_predict_cli_names_bad_inputs_and_goes_on(tiny_restcn_run, tmp_path, cap
     bad.write_text("2\r\n1\r\n")
     (tmp_path / "junk.npz").write_text("not a zip")
     np.savez(tmp_path / "other.npz", openpose=np.zeros((5, 50, 3), np.float32))
+    (tmp_path / "empty").mkdir()
     inputs = [str(bad), str(tmp_path / "junk.npz"), str(tmp_path / "other.npz"), str(OPENPOSE_FIXTURE),
-              str(tmp_path / "nothing.txt"), str(NTU_FIXTURES[0])]
+              str(tmp_path / "nothing.txt"), str(tmp_path / "gone.skeleton"), str(tmp_path / "empty"), str(NTU_FIXTURES[0])]
     with pytest.raises(SystemExit) as e:
         predict_cli.main(["--workdir", str(tiny_restcn_run), *inputs])
     assert e.value.code == 2
     out, err = capsys.readouterr()
     assert out.startswith(f"{NTU_FIXTURES[0]}[{NTU_FIXTURES[0].stem}]: ") and len(out.splitlines()) == 1
     errors = err.splitlines()
-    assert len(errors) == 5 and all(l.startswith("error: ") for l in errors)
+    assert len(errors) == 7 and all(l.startswith("error: ") for l in errors)
     for path, line in zip(inputs, errors):
         assert path in line
     assert "the model reads 'x3d'" in errors[3]

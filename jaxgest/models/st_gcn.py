@@ -249,6 +249,12 @@ class STGCN(nn.Module):
         return logits_BK, (act, mask_out_BT)
 
 
+def predictor(config: STGCNConfig, variables: dict[str, Any]):
+    """A jitted ``(x_BTF, mask_BT) -> probs_BK`` (inference mode: BN running averages, no dropout)."""
+    model = STGCN(config)
+    return jax.jit(lambda x_BTF, mask_BT: jax.nn.softmax(model.apply(variables, x_BTF, mask_BT), -1))
+
+
 def count_params(params: Any) -> int:
     """Number of trainable scalars."""
     return sum(int(p.size) for p in jax.tree_util.tree_leaves(params))

@@ -33,6 +33,7 @@ from typing import Any
 import numpy as np
 
 from data_prep import cli
+from jaxgest import argtypes
 from jaxgest.errors import UserError
 from jaxgest.format import sha256_file
 from jaxgest.shards import DatasetWriter, Sample, StreamSpec, convert
@@ -46,15 +47,42 @@ class ArraysError(UserError):
     """A custom-arrays ``.npz`` with a missing, mis-shaped or invalid key (the message names file and key)."""
 
 
+MAX_UNNAMED_CLASSES = 10_000  # without 'classes', K = max(y) + 1 names '0'..'K-1' are made up: beyond this, a mistake
+
+
 def _strings(path: Path, key: str, a: np.ndarray, n: int) -> list[str]:
     if a.shape != (n,) or a.dtype.kind not in "US":
         raise ArraysError(f"{path}: '{key}' must be ({n},) strings, got {a.dtype} {a.shape}")
+    if a.dtype.kind == "S":  # bytes: decoded, never stored as "b'...'"
+        try:
+            return [bytes(v).decode("utf-8") for v in a]
+        except UnicodeDecodeError as e:
+            raise ArraysError(f"{path}: '{key}' holds bytes that are not UTF-8 text ({e})") from e
     return [str(v) for v in a]
+
+
+def _kind_of_file(path: Path) -> str | None:
+    """None for a zip (an .npz); else what the file looks like, for the message."""
+    try:
+        with open(path, "rb") as f:
+            head = f.read(8)
+    except OSError:
+        return None  # np.load says why
+    if head.startswith(b"PK"):
+        return None
+    if head.startswith(b"\x93NUMPY"):
+        return "a single .npy array, not an .npz archive with the keys x, y, ..."
+    if not head:
+        return "not a readable .npz: the file is empty"
+    return f"not a readable .npz: it starts with {head!r} (a text file? an .npz is a zip archive)"
 
 
 def load_arrays(path: str | Path) -> dict[str, Any]:
     """Read and validate a custom-arrays ``.npz``; returns plain, checked fields."""
     path = Path(path)
+    kind = _kind_of_file(path)
+    if kind is not None:
+        raise ArraysError(f"{path}: {kind}")
     try:
         loaded = np.load(path, allow_pickle=False)
         if isinstance(loaded, np.lib.npyio.NpzFile):
@@ -78,6 +106,8 @@ def load_arrays(path: str | Path) -> dict[str, Any]:
     n, t = x.shape[:2]
     if n == 0 or t == 0:
         raise ArraysError(f"{path}: 'x' {x.shape} holds no samples or no frames")
+    if 0 in x.shape[2:]:
+        raise ArraysError(f"{path}: 'x' {x.shape} has a per-frame axis of size 0 (no values per frame)")
     y = raw["y"]
     if y.shape != (n,) or y.dtype.kind not in "iu":
         raise ArraysError(f"{path}: 'y' must be ({n},) integers to match 'x' {x.shape}, got {y.dtype} {y.shape}")
@@ -94,10 +124,14 @@ def load_arrays(path: str | Path) -> dict[str, Any]:
         c = raw["classes"]
         if c.ndim != 1 or c.size == 0 or c.dtype.kind not in "US":
             raise ArraysError(f"{path}: 'classes' must be (K,) strings, got {c.dtype} {c.shape}")
-        classes = [str(v) for v in c]
+        classes = _strings(path, "classes", c, c.size)
         if len(set(classes)) != len(classes):
             raise ArraysError(f"{path}: 'classes' has duplicate names")
     else:
+        if int(y.max()) >= MAX_UNNAMED_CLASSES:
+            raise ArraysError(f"{path}: 'y' has label {int(y.max())} but no 'classes' key: that makes "
+                              f"{int(y.max()) + 1:,} classes; give 'classes' (names) or labels 0..K-1 "
+                              f"(at most {MAX_UNNAMED_CLASSES:,} without names)")
         classes = [str(k) for k in range(max(int(y.max()), 0) + 1)]
     bad = np.flatnonzero((y < 0) | (y >= len(classes)))
     if bad.size:
@@ -206,12 +240,12 @@ def main(argv: list[str] | None = None) -> int:
                     help="the .npz: x (N, T, ...), y (N,) and optional lengths, split, classes, ids, meta_<field>, "
                          "rejected_ids/rejected_reasons (see docs/OPENPOSE.md)")
     ap.add_argument("--out", required=True, metavar="DIR", help="output dataset directory (created; re-running resumes)")
-    ap.add_argument("--test_fraction", type=float, default=None, metavar="F",
+    ap.add_argument("--test_fraction", type=argtypes.fraction, default=None, metavar="F",
                     help="without a 'split' key: fraction of each class held out as split 'test' (seeded; "
                          "default: none, all samples in split 'train')")
     ap.add_argument("--seed", type=int, default=0, help="seed of the --test_fraction split (default %(default)s)")
     ap.add_argument("--name", help="dataset name in the manifest (default: the .npz file's stem)")
-    ap.add_argument("--shard_size", type=int, default=4096, metavar="N", help="samples per shard (default %(default)s)")
+    ap.add_argument("--shard_size", type=argtypes.positive_int, default=4096, metavar="N", help="samples per shard (default %(default)s)")
     ap.add_argument("--no_progress", action="store_true", help="no progress bar")
     args = ap.parse_args(argv)
     return cli.run_converter(lambda: convert_arrays(

@@ -16,11 +16,12 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import sys
+import warnings
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any, TextIO
 
-from jaxgest.errors import UserError
+from jaxgest.errors import DatasetWarning, UserError
 from jaxgest.format import MANIFEST
 from jaxgest.shards import ShardError
 
@@ -28,8 +29,10 @@ EXIT_OK = 0
 EXIT_DATASET_ERROR = 1
 EXIT_SOURCE_ERROR = 2
 SHOW_REJECTED = 10
-EPILOG = ("Exit status: 0 done (rejected samples are listed with reasons and kept in the output), "
-          "1 the output is not writable or holds another conversion, 2 unreadable source or bad arguments.")
+EPILOG = ("Exit status: 0 done (rejected samples are listed with reasons and kept in the output; a split "
+          "that looks wrong, e.g. a class without training samples, is a 'warning:' line), 1 the output is not "
+          "writable or holds another conversion, 2 unreadable source or bad arguments (a flag out of range "
+          "is refused before anything is read).")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -63,9 +66,19 @@ def print_report(report: Report, *, limit: int = SHOW_REJECTED, file: TextIO | N
 
 
 def run(job: Callable[[], Report], *, limit: int = SHOW_REJECTED) -> int:
-    """Run ``job``, print its report; a dataset or source error becomes one stderr line and exit status 1 / 2."""
+    """Run ``job``, print its report; a dataset or source error becomes one stderr line and exit status 1 / 2.
+
+    A ``DatasetWarning`` (a class without training samples, an empty test split) is one ``warning: ...`` line.
+    """
     try:
-        report = job()
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always", DatasetWarning)
+            report = job()
+        for w in caught:
+            if issubclass(w.category, DatasetWarning):
+                print(f"warning: {w.message}", file=sys.stderr)
+            else:
+                warnings.showwarning(w.message, w.category, w.filename, w.lineno)
     except ShardError as e:  # before UserError: ShardError is one
         print(f"error: {e}", file=sys.stderr)
         return EXIT_DATASET_ERROR

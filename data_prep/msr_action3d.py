@@ -24,6 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from data_prep import cli
+from jaxgest import argtypes
 from jaxgest.errors import UserError
 
 NUM_JOINTS = 20
@@ -167,7 +168,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--out", required=True, metavar="FILE", help="the .npz to write (input of python -m data_prep.arrays)")
     ap.add_argument("--file_list", default="default", metavar="FILE",
                     help=f"ids to use, whitespace-separated (default: SRC/{FILE_LIST} if present; 'none': all files)")
-    ap.add_argument("--min_frames", type=int, default=10, metavar="N",
+    ap.add_argument("--min_frames", type=argtypes.positive_int, default=10, metavar="N",
                     help="skip sequences with fewer tracked frames (default %(default)s)")
     ap.add_argument("--keep_zero_frames", action="store_true", help="keep all-zero (untracked) frames")
     ap.add_argument("--no_centre", action="store_true", help="keep camera coordinates (no hip-centre shift)")

@@ -47,8 +47,9 @@ import numpy as np
 
 from data_prep import cli
 from data_prep.ntu_missing import MISSING_SKELETONS_120
+from jaxgest import argtypes
 from jaxgest.errors import UserError
-from jaxgest.shards import DatasetWriter, RejectSample, Sample, StreamSpec, convert
+from jaxgest.shards import DatasetWriter, RejectSample, Sample, StreamSpec, convert, display_name
 
 CONVERTER_VERSION = 1
 NUM_JOINTS = 25
@@ -225,6 +226,21 @@ def parse_skeleton(data: bytes, source: str = "<bytes>") -> Skeleton:
 
 
 _PAD = 16  # spaces after the file's bytes (the compiled scanner's word loads read past the last token)
+# A file's dense (T, M, 25, 12) float32 grid may take max(DENSE_FLOOR_BYTES, DENSE_PER_FILE_BYTE * its size)
+# bytes (real files: about their own size); a file claiming more frames x distinct bodies is rejected
+# before anything that size is allocated (as data_prep.ntu_scan checks it: FAIL_DENSE).
+DENSE_FLOOR_BYTES = 64 << 20
+DENSE_PER_FILE_BYTE = 64
+_FAIL_DENSE = 13
+
+
+def _check_dense(source: str, num_frames: int, num_bodies: int, size: int) -> None:
+    need = num_frames * num_bodies * NUM_JOINTS * len(_FIELDS) * 4
+    if need > max(DENSE_FLOOR_BYTES, DENSE_PER_FILE_BYTE * size):
+        raise SkeletonFormatError(
+            source, f"{num_frames} frames x {num_bodies} distinct bodies would take {need / 2**20:,.0f} MiB for a "
+            f"{size:,}-byte file (the limit is {DENSE_PER_FILE_BYTE}x the file's size, at least "
+            f"{DENSE_FLOOR_BYTES >> 20} MiB): not a recording")
 
 
 @functools.cache
@@ -236,7 +252,8 @@ def _scanner() -> Any:
         warnings.warn("numba is not installed: NTU files are read by the strict line parser (about 25x slower)",
                       RuntimeWarning, stacklevel=3)
         return None
-    assert ntu_scan.PAD == _PAD
+    assert ntu_scan.PAD == _PAD and ntu_scan.FAIL_DENSE == _FAIL_DENSE
+    assert (ntu_scan.DENSE_FLOOR_BYTES, ntu_scan.DENSE_PER_FILE_BYTE) == (DENSE_FLOOR_BYTES, DENSE_PER_FILE_BYTE)
     return ntu_scan.scan_skeleton
 
 
@@ -257,6 +274,8 @@ def _parse_fast(buf: np.ndarray, size: int, source: str) -> Skeleton | None:
     if scan is None:
         return None
     status, num_frames, full_TMJF, present_TM, id_span_M2, odd_K3 = scan(buf, size)
+    if status == _FAIL_DENSE:
+        _check_dense(source, int(id_span_M2[0, 0]), int(id_span_M2[0, 1]), size)
     if status:
         return None
     body_ids = [buf[i:j].tobytes().decode("ascii") for i, j in id_span_M2.tolist()]
@@ -270,13 +289,14 @@ def _parse_fast(buf: np.ndarray, size: int, source: str) -> Skeleton | None:
 
 
 def _assemble(
-    source: str, num_frames: int, occ_frame: list[int], occ_id: list[str], values_O25F: np.ndarray
+    source: str, num_frames: int, occ_frame: list[int], occ_id: list[str], values_O25F: np.ndarray, size: int
 ) -> Skeleton:
     """Scatter per-occurrence joint blocks (O, 25, 12) into per-body (T, M, ...) arrays."""
     slot_of: dict[str, int] = {}
     occ_slot = [slot_of.setdefault(b, len(slot_of)) for b in occ_id]
     body_ids = list(slot_of)
     M = len(body_ids)
+    _check_dense(source, num_frames, M, size)
     full_TMJF = np.zeros((num_frames, M, NUM_JOINTS, len(_FIELDS)), np.float32)
     present_TM = np.zeros((num_frames, M), bool)
     if occ_frame:
@@ -410,7 +430,7 @@ def _parse_lines(data: bytes, source: str) -> Skeleton:
     # float64 then float32: the same rounding as the fast path
     with np.errstate(over="ignore"):  # beyond float32: inf, reported by _assemble
         values_O25F = np.asarray(blocks, np.float64).astype(np.float32).reshape(-1, NUM_JOINTS, len(_FIELDS))
-    return _assemble(source, num_frames, occ_frame, occ_id, values_O25F)
+    return _assemble(source, num_frames, occ_frame, occ_id, values_O25F, len(data))
 
 
 # --------------------------------------------------------------------------- sample assembly
@@ -559,13 +579,20 @@ def plan_conversion(
     rejected: list[dict[str, str]] = []
     listing = hashlib.sha256()
     for f in files:
-        listing.update(f"{f.relative_to(src)}\0{f.stat().st_size}\n".encode())
+        try:  # a dangling symlink or a symlink loop is one rejected file, not the end of the run
+            size = f.stat().st_size
+        except OSError as e:
+            rejected.append({"id": display_name(f.stem), "reason": f"cannot read: {e.strerror}"})
+            continue
+        listing.update(os.fsencode(f.relative_to(src)) + f"\0{size}\n".encode())
         try:
             name = NtuName.parse(f.stem)
         except NtuNameError as e:
-            rejected.append({"id": f.stem, "reason": str(e)})
+            rejected.append({"id": display_name(f.stem), "reason": display_name(str(e))})
             continue
-        if f.stem in missing_set:
+        if name.action < 1:
+            rejected.append({"id": f.stem, "reason": "action A000: NTU actions are numbered from A001 (label = action - 1)"})
+        elif f.stem in missing_set:
             rejected.append({"id": f.stem, "reason": "on the official list of samples with missing skeletons"})
         elif classes == 60 and name.action > 60:
             rejected.append({"id": f.stem, "reason": f"action A{name.action:03d} is NTU-120 only; use --classes 120"})
@@ -666,7 +693,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--src", required=True, help="directory searched recursively for *.skeleton files")
     p.add_argument("--out", required=True, help="dataset directory to write (manifest.json + shards)")
-    p.add_argument("--workers", type=int, default=1, help="parallel worker processes (default 1)")
+    p.add_argument("--workers", type=argtypes.positive_int, default=1, help="parallel worker processes (default 1)")
     p.add_argument("--denoise", action="store_true",
                    help="drop spurious bodies (length / spread rules of the public NTU preprocessing)")
     p.add_argument("--missing", default="official", metavar="FILE",
@@ -674,7 +701,7 @@ def build_parser() -> argparse.ArgumentParser:
                    "'none' keeps them)")
     p.add_argument("--classes", type=int, choices=(60, 120), default=60,
                    help="60: NTU RGB+D (actions > 60 and setups > 17 rejected); 120: NTU RGB+D 120")
-    p.add_argument("--shard-size", type=int, default=1000, help="samples per shard (default 1000)")
+    p.add_argument("--shard-size", type=argtypes.positive_int, default=1000, help="samples per shard (default 1000)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     return p
 

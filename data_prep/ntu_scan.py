@@ -43,9 +43,15 @@ _EXACT = 2**53
 
 PAD = 16  # spaces after the file's bytes: the 8-byte word loads read up to 15 bytes past a token's start
 
+# The dense (T, M, 25, 12) float32 grid of a file may take this many bytes, or this many times the
+# file's size, whichever is more (a real NTU file: about its own size); beyond it the file is refused
+# (FAIL_DENSE: T and M are returned for the message, the arrays are empty), never allocated.
+DENSE_FLOOR_BYTES = 64 << 20
+DENSE_PER_FILE_BYTE = 64
+
 OK = 0
 (FAIL_EMPTY, FAIL_HEADER, FAIL_COUNT, FAIL_ID, FAIL_NUMBER, FAIL_LINE, FAIL_JOINTS, FAIL_DUPLICATE,
- FAIL_TRACKING, FAIL_TRAILING, FAIL_CAPACITY, FAIL_BYTES) = range(1, 13)
+ FAIL_TRACKING, FAIL_TRAILING, FAIL_CAPACITY, FAIL_BYTES, FAIL_DENSE) = range(1, 14)
 
 
 def _jit(fn=None, **kw):
@@ -393,6 +399,12 @@ def scan_skeleton(b, n):  # noqa: ANN001, ANN201
     id_span = np.empty((cap, 2), np.int64)
     odd = np.empty((MAX_ODD, 4), np.int64)
     status, T, O, M, K = _walk(b, n, vals, occ_t, occ_m, id_span, odd)
+    if status == OK and T * M * (NUM_JOINTS * NUM_FIELDS * 4) > max(DENSE_FLOOR_BYTES, DENSE_PER_FILE_BYTE * n):
+        claimed = np.empty((1, 2), np.int64)  # (frames, bodies) for the caller's message
+        claimed[0, 0] = T
+        claimed[0, 1] = M
+        return (FAIL_DENSE, 0, np.zeros((0, 0, NUM_JOINTS, NUM_FIELDS), np.float32), np.zeros((0, 0), np.bool_),
+                claimed, np.empty((0, 3), np.int64))
     if status != OK:
         T = M = O = K = 0
     full = np.zeros((T, M, NUM_JOINTS, NUM_FIELDS), np.float32)

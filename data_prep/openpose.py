@@ -22,6 +22,7 @@ import dataclasses
 import functools
 import hashlib
 import json
+import os
 import re
 import sys
 from collections.abc import Sequence as SequenceABC
@@ -31,9 +32,9 @@ from typing import Any
 import numpy as np
 
 from data_prep import cli
-from jaxgest import skeleton
+from jaxgest import argtypes, skeleton
 from jaxgest.errors import UserError
-from jaxgest.shards import DatasetWriter, RejectSample, Sample, StreamSpec, convert
+from jaxgest.shards import DatasetWriter, RejectSample, Sample, StreamSpec, convert, display_name
 from jaxgest.splits import holdout_split, splits_by_name
 
 CONVERTER_VERSION = 1
@@ -99,6 +100,20 @@ class Sequence:
 # --------------------------------------------------------------------------- frame files
 
 
+FLOAT32_MAX = float(np.finfo(np.float32).max)
+MAX_FRAME_BYTES = 16 << 20  # a frame of 100 people with face and hands is < 1 MB
+_NUMBERS = object()
+
+
+def _json_kind(value: Any) -> str:
+    """How a JSON value that is not a number reads in a message (never recursing into it)."""
+    if value is None or isinstance(value, bool):
+        return json.dumps(value)
+    if isinstance(value, str):
+        return f"the string {json.dumps(value[:20])}"
+    return "a list" if isinstance(value, list) else "an object"
+
+
 def _keypoints(person: dict, keys: tuple[str, ...], path: Path, p: int) -> tuple[str | None, np.ndarray]:
     """The first of ``keys`` present in ``person`` as a flat float array (empty when absent)."""
     for key in keys:
@@ -106,14 +121,17 @@ def _keypoints(person: dict, keys: tuple[str, ...], path: Path, p: int) -> tuple
             value = person[key]
             if not isinstance(value, list):
                 raise OpenPoseError(f"{path}: person {p}: {key} is not a list")
+            odd = next((v for v in value if type(v) is not float and type(v) is not int), _NUMBERS)  # not bool, not "1"
+            if odd is None:
+                raise OpenPoseError(f"{path}: person {p}: {key} holds NaN, inf or null")
+            if odd is not _NUMBERS:
+                raise OpenPoseError(f"{path}: person {p}: {key} holds {_json_kind(odd)}, not a number")
             try:
                 arr = np.asarray(value, dtype=np.float64)
-            except (TypeError, ValueError, OverflowError) as e:
-                raise OpenPoseError(f"{path}: person {p}: {key} holds non-numbers ({e})") from e
-            if arr.ndim != 1:
-                raise OpenPoseError(f"{path}: person {p}: {key} is not a flat list of numbers")
-            if not np.all(np.isfinite(arr)):
-                raise OpenPoseError(f"{path}: person {p}: {key} holds NaN, inf or null")
+            except OverflowError as e:  # an integer beyond float64
+                raise OpenPoseError(f"{path}: person {p}: {key} holds a number beyond float32 ({e})") from e
+            if not np.all(np.abs(arr) <= FLOAT32_MAX):
+                raise OpenPoseError(f"{path}: person {p}: {key} holds NaN, inf or a number beyond float32")
             return key, arr
     return None, np.zeros(0)
 
@@ -132,6 +150,10 @@ def read_frame(path: str | Path) -> Frame:
     path = Path(path)
     try:
         with open(path, "rb") as f:
+            size = os.fstat(f.fileno()).st_size
+            if size > MAX_FRAME_BYTES:
+                raise OpenPoseError(f"{path}: {size:,} bytes; an OpenPose frame file is at most {MAX_FRAME_BYTES:,} "
+                                    "(MAX_FRAME_BYTES)")
             doc = json.load(f)
     except (ValueError, RecursionError) as e:  # bad JSON or UTF-8, an over-long integer, too deep nesting
         raise OpenPoseError(f"{path}: malformed JSON: {e}") from e
@@ -340,7 +362,7 @@ def items_digest(items: SequenceABC[Recording]) -> str:
     """sha256 of the item list (ids, labels; the root directory is fingerprinted apart, resolved)."""
     h = hashlib.sha256()
     for rec in items:
-        h.update(f"{rec.id}\t{rec.label}\n".encode())
+        h.update(f"{rec.id}\t{rec.label}\n".encode("utf-8", "surrogateescape"))  # a name need not be UTF-8
     return h.hexdigest()
 
 
@@ -387,8 +409,8 @@ def add_common_args(ap: argparse.ArgumentParser) -> None:
                          "sequences in another layout are rejected")
     ap.add_argument("--interpolate", action="store_true",
                     help="fill missing frame numbers by linear interpolation (uniform time grid); off by default")
-    ap.add_argument("--workers", type=int, default=1, metavar="N", help="parallel reader processes (default %(default)s)")
-    ap.add_argument("--shard_size", type=int, default=1000, metavar="N", help="recordings per shard (default %(default)s)")
+    ap.add_argument("--workers", type=argtypes.positive_int, default=1, metavar="N", help="parallel reader processes (default %(default)s)")
+    ap.add_argument("--shard_size", type=argtypes.positive_int, default=1000, metavar="N", help="recordings per shard (default %(default)s)")
     ap.add_argument("--no_progress", action="store_true", help="no progress bar")
 
 
@@ -403,7 +425,13 @@ def find_recordings(src: str | Path) -> tuple[list[str], list[Recording]]:
     classes = sorted(p.name for p in src.iterdir() if p.is_dir() and not p.name.startswith("."))
     items = []
     for label, name in enumerate(classes):
-        for rec in sorted(p for p in (src / name).iterdir() if p.is_dir() and not p.name.startswith(".")):
+        if display_name(name) != name:  # a class name goes into the manifest: it must be text
+            raise OpenPoseError(f"{src / display_name(name)}: class folder name is not valid UTF-8; rename it")
+        try:
+            recordings = sorted(p for p in (src / name).iterdir() if p.is_dir() and not p.name.startswith("."))
+        except OSError as e:
+            raise OpenPoseError(f"{src / name}: cannot list the class folder: {e.strerror}") from e
+        for rec in recordings:
             items.append(Recording(id=f"{name}/{rec.name}", directory=str(rec), label=label))
     if not items:
         raise OpenPoseError(f"{src}: no <class>/<recording>/ folders")
@@ -481,7 +509,7 @@ def main(argv: list[str] | None = None) -> int:
     )
     ap.add_argument("--src", required=True, metavar="ROOT", help="ROOT with ROOT/<class>/<recording>/*_keypoints.json")
     group = ap.add_mutually_exclusive_group()
-    group.add_argument("--test_fraction", type=float, default=0.2, metavar="F",
+    group.add_argument("--test_fraction", type=argtypes.fraction, default=0.2, metavar="F",
                        help="fraction of each class's recordings for split 'test', the rest 'train' "
                             "(seeded; default %(default)s)")
     group.add_argument("--split_file", metavar="FILE",

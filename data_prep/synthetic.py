@@ -27,6 +27,7 @@ from typing import Any
 
 import numpy as np
 
+from jaxgest import argtypes
 from jaxgest import data as data_lib
 from jaxgest import synthetic
 from jaxgest.errors import UserError
@@ -198,9 +199,9 @@ def main(argv: list[str] | None = None) -> int:
     task.add_argument("--out", type=Path, help="write the dataset into this directory (resumes if it is unfinished)")
     task.add_argument("--baseline", type=Path, metavar="DIR", help="report linear-classifier accuracies on the dataset in DIR")
     task.add_argument("--figure", type=Path, metavar="PNG", help="draw one sample per class into this PNG")
-    p.add_argument("--samples", type=int, default=1800, help="number of samples (default 1800: 40 subjects x 9 classes x 5)")
+    p.add_argument("--samples", type=argtypes.positive_int, default=1800, help="number of samples (default 1800: 40 subjects x 9 classes x 5)")
     p.add_argument("--seed", type=int, default=0, help="generator seed (default 0)")
-    p.add_argument("--workers", type=int, default=1, help="worker processes (default 1)")
+    p.add_argument("--workers", type=argtypes.positive_int, default=1, help="worker processes (default 1)")
     p.add_argument("--streams", default="x3d,x2d,openpose", help="--baseline: comma-separated streams (default x3d,x2d,openpose)")
     p.add_argument("--json", action="store_true", help="--baseline: one JSON line per result")
     p.add_argument("--no_progress", action="store_true", help="no progress bar")

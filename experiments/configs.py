@@ -16,7 +16,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-from jaxgest import models
+from jaxgest import argtypes, models
 from jaxgest.data import DataConfig
 from jaxgest.errors import UserError
 from jaxgest.steps import TrainConfig
@@ -82,7 +82,7 @@ def add_flags(p: argparse.ArgumentParser) -> None:
     g = p.add_argument_group("data")
     g.add_argument("--data", default=SYNTHETIC, metavar="synthetic|DIR",
                    help="'synthetic' (built-in, built and cached on first use) or a shard dataset directory (default: %(default)s)")
-    g.add_argument("--synthetic_samples", type=int, default=1800, metavar="N", help="size of the built-in synthetic set (default: %(default)s)")
+    g.add_argument("--synthetic_samples", type=argtypes.positive_int, default=1800, metavar="N", help="size of the built-in synthetic set (default: %(default)s)")
     g.add_argument("--synthetic_seed", type=int, default=0, metavar="S", help="seed of the built-in synthetic set (default: %(default)s)")
     streams = ", ".join(f"{m} {','.join(models.get(m).STREAMS)}" for m in models.names())
     g.add_argument("--stream", default=None,
@@ -100,17 +100,17 @@ def add_flags(p: argparse.ArgumentParser) -> None:
                         "view normalisation (jaxgest.skeleton.align_view; default: off)")
 
     g = p.add_argument_group("training")
-    g.add_argument("--steps", type=int, default=800, help="training steps (default: %(default)s, the quick start)")
-    g.add_argument("--batch_size", type=int, default=64, metavar="B", help="training batch size (default: %(default)s)")
+    g.add_argument("--steps", type=argtypes.positive_int, default=800, help="training steps (default: %(default)s, the quick start)")
+    g.add_argument("--batch_size", type=argtypes.positive_int, default=64, metavar="B", help="training batch size (default: %(default)s)")
     g.add_argument("--seed", type=int, default=0, help="seed of initialisation, data order and dropout (default: %(default)s)")
     g.add_argument("--optimizer", default=None, choices=["sgd", "adam"], help=f"default per model: {_per_model_default('optimizer')}")
-    g.add_argument("--lr", type=float, default=None,
+    g.add_argument("--lr", type=argtypes.positive_float, default=None,
                    help=f"initial learning rate, cut x0.1 on plateau (default per model: {_per_model_default('learning_rate')})")
-    g.add_argument("--weight_decay", type=float, default=None, help=f"default per model: {_per_model_default('weight_decay')}")
-    g.add_argument("--eval_every", type=int, default=200, metavar="N", help="evaluate + checkpoint every N steps (default: %(default)s)")
-    g.add_argument("--log_every", type=int, default=50, metavar="N", help="append to metrics.jsonl every N steps (default: %(default)s)")
+    g.add_argument("--weight_decay", type=argtypes.nonnegative_float, default=None, help=f"default per model: {_per_model_default('weight_decay')}")
+    g.add_argument("--eval_every", type=argtypes.positive_int, default=200, metavar="N", help="evaluate + checkpoint every N steps (default: %(default)s)")
+    g.add_argument("--log_every", type=argtypes.positive_int, default=50, metavar="N", help="append to metrics.jsonl every N steps (default: %(default)s)")
     g.add_argument("--data_parallel", action="store_true", help="shard each batch over all devices (jax.sharding Mesh)")
-    g.add_argument("--host_devices", type=int, default=None, metavar="N",
+    g.add_argument("--host_devices", type=argtypes.positive_int, default=None, metavar="N",
                    help="on CPU: split the machine into N XLA devices and shard each batch over them (implies "
                         "--data_parallel) (default: one per core for the LSTM when the batch divides, else 1)")
     g.add_argument("--no_progress", action="store_true", help="no progress bar")

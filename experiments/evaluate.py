@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from experiments import cli
-from jaxgest import checkpoint, cpu, models, report, steps, train
+from jaxgest import argtypes, checkpoint, cpu, models, report, steps, train
 from jaxgest import data as data_lib
 from jaxgest.errors import UserError
 
@@ -68,7 +68,7 @@ def main(argv: list[str] | None = None) -> dict:
     p.add_argument("--workdir", required=True, help="a run directory written by experiments.train")
     p.add_argument("--data", default=None, help="dataset directory (default: the run's)")
     p.add_argument("--split", default=None, help="split to evaluate (default: the run's test split)")
-    p.add_argument("--batch_size", type=int, default=64, help="evaluation batch size (speed only; every sample is evaluated)")
+    p.add_argument("--batch_size", type=argtypes.positive_int, default=64, help="evaluation batch size (speed only; every sample is evaluated)")
     p.add_argument("--early", action="store_true",
                    help="also early detection: accuracy vs observed fraction of each sequence -> early.json, early.png")
     p.add_argument("--compare", nargs="*", default=[], help="with --early: more runs on the same curves (e.g. a Res-TCN run)")

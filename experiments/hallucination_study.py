@@ -29,7 +29,7 @@ from pathlib import Path
 from experiments import cli
 from experiments import sweep as sweep_cli
 from experiments import train as train_cli
-from jaxgest import cpu
+from jaxgest import argtypes, cpu
 
 
 ROWS = ("restcn-2d", "restcn-3d", "hal-staged", "restcn-2d-long", "hal-onestage", "sweep")
@@ -41,9 +41,9 @@ def main(argv: list[str] | None = None) -> dict:
     p.add_argument("--data", default="synthetic", help="a dataset with paired x2d/x3d streams and xview splits")
     p.add_argument("--train_split", default="xview_train", help="training split of every run")
     p.add_argument("--test_split", default="xview_test", help="test split of every run")
-    p.add_argument("--steps", type=int, default=1200, help="S: stage-1 steps")
-    p.add_argument("--finetune", type=int, default=600, help="F: hallucination fine-tune steps")
-    p.add_argument("--batch_size", type=int, default=64, help="batch size of every run")
+    p.add_argument("--steps", type=argtypes.positive_int, default=1200, help="S: stage-1 steps")
+    p.add_argument("--finetune", type=argtypes.positive_int, default=600, help="F: hallucination fine-tune steps")
+    p.add_argument("--batch_size", type=argtypes.positive_int, default=64, help="batch size of every run")
     p.add_argument("--seed", type=int, default=0, help="seed of every run (initialisation, batch order, dropout)")
     p.add_argument("--grid", action="append", default=None, help="sweep axes (default: a=1,5,10 and p=1,2)")
     p.add_argument("--no_progress", action="store_true", help="no progress bars (for logs)")

@@ -27,7 +27,7 @@ import numpy as np
 
 from data_prep import openpose
 from experiments import cli
-from jaxgest import cpu, online, skeleton
+from jaxgest import argtypes, cpu, online, skeleton
 from jaxgest.errors import UserError
 
 
@@ -78,12 +78,12 @@ def main(argv: list[str] | None = None) -> dict:
     p.add_argument("--workdir", required=True, help="a finished LSTM run (experiments.train --model lstm)")
     p.add_argument("--keypoints", required=True, help="OpenPose --write_json directory")
     p.add_argument("--follow", action="store_true", help="keep watching the directory for new frames")
-    p.add_argument("--idle", type=float, default=None, help="with --follow: stop after this many seconds without a new file")
-    p.add_argument("--fps", type=float, default=None, help="pace frames at this rate (default: as fast as they come)")
-    p.add_argument("--threshold", type=float, default=0.8, help="command when a class holds probability >= this ...")
-    p.add_argument("--hold", type=int, default=5, help="... for this many consecutive frames")
-    p.add_argument("--release", type=float, default=0.5, help="a command re-arms once its probability drops below this")
-    p.add_argument("--refractory", type=int, default=15, help="frames after a command in which no other fires")
+    p.add_argument("--idle", type=argtypes.nonnegative_float, default=None, help="with --follow: stop after this many seconds without a new file")
+    p.add_argument("--fps", type=argtypes.positive_float, default=None, help="pace frames at this rate (default: as fast as they come)")
+    p.add_argument("--threshold", type=argtypes.probability, default=0.8, help="command when a class holds probability >= this ...")
+    p.add_argument("--hold", type=argtypes.positive_int, default=5, help="... for this many consecutive frames")
+    p.add_argument("--release", type=argtypes.probability, default=0.5, help="a command re-arms once its probability drops below this")
+    p.add_argument("--refractory", type=argtypes.nonnegative_int, default=15, help="frames after a command in which no other fires")
     p.add_argument("--ignore", default="", help="comma-separated classes that never become commands")
     p.add_argument("--quiet", action="store_true", help="print only frames with a command, and the summary")
     args = p.parse_args(argv)

@@ -11,3 +11,8 @@ from __future__ import annotations
 
 class UserError(ValueError):
     """Something the user gave (a file, a flag, a run directory) is wrong; the message says what and where."""
+
+
+class DatasetWarning(UserWarning):
+    """Something legal but probably a mistake in a dataset (a class without training samples, an empty
+    test split, a sample in both training and test): converters and the reader warn, and go on."""

@@ -30,6 +30,7 @@ import platform
 import sys
 import tempfile
 import threading
+import warnings
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from pathlib import Path
 from typing import Any, BinaryIO
@@ -37,7 +38,8 @@ from typing import Any, BinaryIO
 import numpy as np
 
 from jaxgest import __version__
-from jaxgest.errors import UserError
+from jaxgest import splits as splits_lib
+from jaxgest.errors import DatasetWarning, UserError
 from jaxgest.format import FORMAT_NAME, FORMAT_VERSION, MANIFEST, PROGRESS, sha256_file
 
 
@@ -50,9 +52,29 @@ class RejectSample(Exception):
 
 
 # What a per-item function may raise for an item that is the input's fault (its reason is recorded,
-# the run goes on): a converter's format error, an unreadable file, bytes that are not text.
-# Anything else (KeyError, IndexError, a plain ValueError or TypeError) is a bug and propagates.
-INPUT_ERRORS = (UserError, OSError, UnicodeDecodeError)
+# the run goes on): a converter's format error, an unreadable file, bytes that are not text, a file
+# nested too deeply or claiming more memory than there is. Anything else (KeyError, IndexError, a
+# plain ValueError or TypeError) is a bug and propagates.
+INPUT_ERRORS = (UserError, OSError, UnicodeDecodeError, RecursionError, MemoryError)
+
+
+def display_name(name: str) -> str:
+    """``name`` as valid text: a file name's undecodable bytes (surrogate escapes) become ``\\xNN``."""
+    try:
+        name.encode("utf-8")
+        return name
+    except UnicodeEncodeError:
+        return name.encode("utf-8", "surrogateescape").decode("utf-8", "backslashreplace")
+
+
+def text(value: Any, what: str) -> str:
+    """A name (id, class) as ``str``: bytes are decoded as UTF-8, never stored as ``"b'...'"``."""
+    if isinstance(value, (bytes, np.bytes_)):
+        try:
+            return bytes(value).decode("utf-8")
+        except UnicodeDecodeError as e:
+            raise ShardError(f"{what} {bytes(value)!r} is not UTF-8 text") from e
+    return str(value)
 
 
 @dataclasses.dataclass
@@ -208,8 +230,11 @@ class DatasetWriter:
     ):
         self.out = Path(out_dir)
         self.name = name
-        self.classes = [str(c) for c in classes]
+        self.classes = [text(c, "class name") for c in classes]
         self.streams = dict(streams)
+        for stream, spec in self.streams.items():
+            if any(int(d) < 1 for d in spec.shape):
+                raise ShardError(f"stream {stream!r} has per-frame shape {spec.shape}: every axis needs a size >= 1")
         self.fingerprint = json.loads(json.dumps(fingerprint, sort_keys=True, default=str))
         self.command = command
         try:
@@ -266,6 +291,9 @@ class DatasetWriter:
     def write_shard(self, index: int, samples: Sequence[Sample], rejected: Sequence[dict[str, str]]) -> dict[str, Any]:
         """Write shard ``index`` (npz first, then its sidecar; both atomic) and return the sidecar."""
         stem = self.shard_name(index)
+        samples, rejected = self._in_range(samples, rejected)
+        retry = [r["id"] for r in rejected if r.get("retry")]
+        rejected = [{k: v for k, v in r.items() if k != "retry"} for r in rejected]
         record: dict[str, Any] = {
             "file": f"{stem}.npz" if samples else None,
             "index": index,
@@ -278,13 +306,24 @@ class DatasetWriter:
             "rejected": list(rejected),
             "sha256": None,
         }
-        for s in samples:
-            if not 0 <= int(s.label) < len(self.classes):
-                raise ShardError(f"sample {s.id!r}: label {s.label} outside 0..{len(self.classes) - 1}")
+        if retry:  # rejected for a reason of the environment (an OSError): the next run tries these again
+            record["retry"] = retry
         if samples:
             record["sha256"] = atomic_write_npz(self.out / f"{stem}.npz", _shard_arrays(samples, self.streams))
         atomic_write_json(self.out / f"{stem}.json", record)
         return record
+
+    def _in_range(self, samples: Sequence[Sample], rejected: Sequence[dict[str, Any]]) -> tuple[list[Sample], list[dict[str, Any]]]:
+        """Samples whose label is a class; the others join ``rejected`` (a label comes from the input, e.g. a name)."""
+        ok, rejected = [], list(rejected)
+        for s in samples:
+            if not isinstance(s.id, str):
+                raise ShardError(f"sample id {s.id!r} is {type(s.id).__name__}, not str")
+            if isinstance(s.label, (int, np.integer)) and not isinstance(s.label, bool) and 0 <= s.label < len(self.classes):
+                ok.append(s)
+            else:
+                rejected.append({"id": s.id, "reason": f"label {s.label!r} outside the classes 0..{len(self.classes) - 1}"})
+        return ok, rejected
 
     def finalize(
         self,
@@ -326,6 +365,8 @@ class DatasetWriter:
             if unknown:
                 raise ShardError(f"split {split!r} names unknown samples {unknown[:5]}")
         rejected = [r for rec in sidecars for r in rec["rejected"]] + list(extra_rejected)
+        for message in splits_lib.split_warnings(split_map, {r["id"]: r["label"] for r in records}, self.classes):
+            warnings.warn(f"{self.out}: {message}", DatasetWarning, stacklevel=3)
         manifest = {
             "format": FORMAT_NAME,
             "version": FORMAT_VERSION,
@@ -358,14 +399,22 @@ def _jsonable(v: Any) -> Any:
 # --------------------------------------------------------------------------- conversion driver
 
 
-def _convert_one(args: tuple[Callable[[Any], Sample], Any, str]) -> tuple[Sample | None, dict[str, str] | None]:
+def _convert_one(args: tuple[Callable[[Any], Sample], Any, str]) -> tuple[Sample | None, dict[str, Any] | None]:
     fn, item, item_id = args
+    shown = display_name(item_id)
+    if shown != item_id:
+        return None, {"id": shown, "reason": "the name is not valid UTF-8 (rename it)"}
     try:
         return fn(item), None
     except RejectSample as e:
-        return None, {"id": item_id, "reason": str(e)}
+        return None, {"id": item_id, "reason": display_name(str(e))}
     except INPUT_ERRORS as e:
-        return None, {"id": item_id, "reason": f"{type(e).__name__}: {e}"}
+        reason = {"id": item_id, "reason": display_name(f"{type(e).__name__}: {e}")}
+        if isinstance(e, RecursionError):
+            reason["reason"] = "RecursionError: nested too deeply"
+        elif isinstance(e, OSError) and not isinstance(e, UserError):
+            reason["retry"] = True  # permissions, a file being replaced, ...: not a verdict on the input
+        return None, reason
 
 
 def _collect(
@@ -432,8 +481,11 @@ def convert(
     over the workers and this process writes each shard (memory: the shard being collected
     plus at most one more shard's samples arriving meanwhile).
     """
+    if shard_size < 1 or workers < 1:
+        raise ShardError(f"shard_size and workers must be >= 1, got {shard_size} and {workers}")
     num_shards = max(1, -(-len(items) // shard_size))
     sidecars = [writer.read_sidecar(i) for i in range(num_shards)]  # verified once, reused by finalize
+    sidecars = [None if rec is not None and rec.get("retry") else rec for rec in sidecars]  # OSError rejections: again
     todo = [i for i in range(num_shards) if sidecars[i] is None]
     shard_items = lambda i: items[i * shard_size : (i + 1) * shard_size]  # noqa: E731
     done_items = sum(len(shard_items(i)) for i in range(num_shards) if sidecars[i])

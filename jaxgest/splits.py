@@ -7,7 +7,8 @@ their converter; the rules here know nothing of a dataset.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections import Counter
+from collections.abc import Mapping, Sequence
 
 import numpy as np
 
@@ -37,3 +38,28 @@ def splits_by_name(ids: Sequence[str], names: Sequence[str]) -> dict[str, list[s
     for i, name in zip(ids, names, strict=True):
         splits.setdefault(name, []).append(i)
     return splits
+
+
+def split_warnings(splits: Mapping[str, Sequence[str]], label_of: Mapping[str, int], classes: Sequence[str]) -> list[str]:
+    """What looks wrong in a split map: per ``<p>train`` / ``<p>test`` pair, an empty test split, a class with
+    samples but none in training, a sample in both; any split naming a sample twice."""
+    out = []
+    present = set(label_of.values())
+    for name, members in splits.items():
+        if len(set(members)) != len(members):
+            dup = sorted(m for m, c in Counter(members).items() if c > 1)[:3]
+            out.append(f"split {name!r} names samples more than once, e.g. {dup}")
+    for train in (s for s in splits if s.endswith("train")):
+        test = train[: -len("train")] + "test"
+        if test not in splits:
+            continue
+        if not splits[test]:
+            out.append(f"split {test!r} is empty")
+        missing = sorted(present - {label_of[i] for i in splits[train] if i in label_of})
+        if missing:
+            names = [classes[k] if 0 <= k < len(classes) else str(k) for k in missing[:5]]
+            out.append(f"split {train!r} has no sample of {len(missing)} class(es) that the dataset has, e.g. {names}")
+        both = sorted(set(splits[train]) & set(splits[test]))
+        if both:
+            out.append(f"splits {train!r} and {test!r} share {len(both)} samples, e.g. {both[:3]}")
+    return out

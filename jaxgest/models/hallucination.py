@@ -34,7 +34,7 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
-from jaxgest import checkpoint, losses, skeleton
+from jaxgest import argtypes, checkpoint, losses, skeleton
 from jaxgest import data as data_lib
 from jaxgest import record as record_lib
 from jaxgest.errors import UserError
@@ -204,7 +204,7 @@ NAME = "hallucination"
 Config = HallucinationConfig
 STREAMS = ("x2d", "x3d")
 FLAGS = (
-    Flag("dropout", float, None, "dropout rate of the three streams (default 0.5, or the --init runs' own)"),
+    Flag("dropout", argtypes.fraction, None, "dropout rate of the three streams (default 0.5, or the --init runs' own)"),
     Flag("split_residual", bool, False, "residual units with two parallel half-width branches (streams without an --init run)"),
     Flag("dtype", str, "float32", "compute dtype; parameters stay float32 (bfloat16 is for GPUs)", choices=res_tcn.DTYPES),
     Flag("loss_weights", str, "", "loss weights over the defaults a=5,b=1,g=1,d=1,p=2,e=2, e.g. a=10,p=1", metavar="NAME=V,..."),

@@ -22,7 +22,7 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
-from jaxgest import losses
+from jaxgest import argtypes, losses
 from jaxgest import record as record_lib
 from jaxgest.errors import UserError
 from jaxgest.models.base import Flag
@@ -277,9 +277,9 @@ Config = LSTMConfig
 STREAMS = ("openpose",)
 DEVICE_PER_CORE = True  # on CPU: 1.00x torch one device per core vs 0.59x on one device (benchmarks/README.md)
 FLAGS = (
-    Flag("hidden", int, 128, "hidden size", metavar="H"),
-    Flag("layers", int, 1, "stacked recurrent layers", metavar="N"),
-    Flag("dropout", float, 0.0, "dropout between layers and before the head"),
+    Flag("hidden", argtypes.positive_int, 128, "hidden size", metavar="H"),
+    Flag("layers", argtypes.positive_int, 1, "stacked recurrent layers", metavar="N"),
+    Flag("dropout", argtypes.fraction, 0.0, "dropout between layers and before the head"),
     Flag("dtype", str, "float32", "compute dtype of the matmuls; the carry and gates stay float32",
          choices=("float32", "bfloat16")),
 )

@@ -18,7 +18,7 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
-from jaxgest import losses
+from jaxgest import argtypes, losses
 from jaxgest import record as record_lib
 from jaxgest.errors import UserError
 from jaxgest.models.base import Flag
@@ -161,8 +161,8 @@ Config = ResTCNConfig
 STREAMS = ("x3d",)
 DTYPES = ("float32", "bfloat16")
 FLAGS = (
-    Flag("dropout", float, 0.5, "dropout rate before every residual conv"),
-    Flag("l1", float, 1e-4, "L1 weight on the conv kernels, not biases (a loss weight: sweepable as l1)"),
+    Flag("dropout", argtypes.fraction, 0.5, "dropout rate before every residual conv"),
+    Flag("l1", argtypes.nonnegative_float, 1e-4, "L1 weight on the conv kernels, not biases (a loss weight: sweepable as l1)"),
     Flag("split_residual", bool, False, "residual units with two parallel half-width branches (thesis option)"),
     Flag("dtype", str, "float32", "compute dtype; parameters stay float32 (bfloat16 is for GPUs)", choices=DTYPES),
 )

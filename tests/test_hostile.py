@@ -1,0 +1,161 @@
+"""Malformed inputs, flags, files and faults (issue 17): one representative per mechanism, tiny generated inputs.
+
+Each test names the mechanism it guards: a bad file never ends a conversion (1), values outside
+float32 or not numbers (2), the manifest is input (3), flags range-checked at parse time (4), work
+directories (5), checkpoints (6), converter conveniences that hide mistakes (7), the online CLI (8).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import warnings
+
+import numpy as np
+import pytest
+
+from data_prep import arrays, ntu, openpose
+from jaxgest import shards
+from jaxgest.errors import DatasetWarning
+
+from conftest import DATA
+
+NTU_FILE = DATA / "ntu" / "S001C001P001R001A011.skeleton"
+
+
+def _ntu_body(body_id: int) -> str:
+    return f"{body_id} 0 1 1 1 1 0 0.1 0.2 2\n25\n" + "0.1 0.2 3.0 200 200 900 500 0.1 0.2 0.3 0.4 2\n" * 25
+
+
+# --------------------------------------------------------------------------- 1. one bad file never ends a conversion
+
+
+def test_bad_files_are_rejected_and_the_conversion_goes_on(tmp_path):
+    src = tmp_path / "src"
+    src.mkdir()
+    os.symlink(NTU_FILE.resolve(), src / NTU_FILE.name)  # the one good file
+    os.symlink("nowhere", src / "S001C001P001R001A002.skeleton")  # dangling
+    os.symlink("S001C001P001R001A003.skeleton", src / "S001C001P001R001A003.skeleton")  # a loop
+    (src / "S001C001P001R001A000.skeleton").write_text("1\n1\n" + _ntu_body(7))  # action 0: label -1
+    (src / os.fsdecode(b"S001C001P001R001A\xff04.skeleton")).write_text("0\n")  # not UTF-8
+    # 3,000 frames, 200 distinct bodies: a dense grid of 3000 x 200 x 25 x 12 float32 (720 MB) for a 0.5 MB file
+    frames = ["1\n" + _ntu_body(10**15 + t) if t < 200 else "0\n" for t in range(3000)]
+    dense = src / "S001C001P001R001A005.skeleton"
+    dense.write_text("3000\n" + "".join(frames))
+    assert 3000 * 200 * 1200 > max(ntu.DENSE_FLOOR_BYTES, ntu.DENSE_PER_FILE_BYTE * dense.stat().st_size)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", DatasetWarning)
+        manifest = ntu.convert_ntu(src, tmp_path / "out", missing=None, progress=False)
+    assert manifest["num_samples"] == 1
+    reasons = {r["id"]: r["reason"] for r in manifest["rejected"]}
+    assert "No such file" in reasons["S001C001P001R001A002"]
+    assert "symbolic links" in reasons["S001C001P001R001A003"]
+    assert "numbered from A001" in reasons["S001C001P001R001A000"]
+    assert "S001C001P001R001A\\xff04" in reasons
+    assert "3000 frames x 200 distinct bodies" in reasons["S001C001P001R001A005"]
+    json.dumps(manifest, ensure_ascii=False).encode()  # every id and reason is text
+
+
+def test_deep_nesting_and_memory_errors_are_rejections(tmp_path):
+    (tmp_path / "deep_000000000000_keypoints.json").write_text("[" * 100_000 + "]" * 100_000)
+    with pytest.raises(openpose.OpenPoseError, match="malformed JSON"):
+        openpose.read_frame(tmp_path / "deep_000000000000_keypoints.json")
+
+    def fn(i):  # whatever a per-item function does, a RecursionError / MemoryError is the item's
+        raise (RecursionError if i else MemoryError)()
+
+    writer = shards.DatasetWriter(tmp_path / "out", name="t", classes=["a"], streams={"x": shards.StreamSpec((1,))},
+                                  fingerprint={})
+    manifest = shards.convert([0, 1], fn, writer, splits={}, progress=False)
+    assert [r["reason"] for r in manifest["rejected"]] == ["MemoryError: ", "RecursionError: nested too deeply"]
+
+
+# --------------------------------------------------------------------------- 2. values outside float32, non-numbers
+
+
+@pytest.mark.parametrize("value, message", [
+    (1e39, "beyond float32"), (True, "holds true, not a number"), ("1.5", 'the string "1.5"'), ([1], "a list"),
+])
+def test_openpose_values_must_be_float32_numbers(tmp_path, value, message):
+    path = tmp_path / "v_000000000000_keypoints.json"
+    path.write_text(json.dumps({"people": [{"pose_keypoints_2d": [1.0] * 74 + [value]}]}))
+    with pytest.raises(openpose.OpenPoseError, match=message) as e:
+        openpose.read_frame(path)
+    assert str(path) in str(e.value) and "pose_keypoints_2d" in str(e.value)
+
+
+# --------------------------------------------------------------------------- 4. flags
+
+
+@pytest.mark.parametrize("argv, flag", [
+    (["--batch_size", "0"], "--batch_size"), (["--eval_every", "0"], "--eval_every"), (["--lr", "-1"], "--lr"),
+    (["--model", "lstm", "--dropout", "1"], "--dropout"), (["--host_devices", "0"], "--host_devices"),
+    (["--steps", "-5"], "--steps"), (["--synthetic_samples", "0"], "--synthetic_samples"),
+])
+def test_flags_are_range_checked_at_parse_time(argv, flag, capsys):
+    from experiments import train
+
+    with pytest.raises(SystemExit) as e:
+        train.main(argv)
+    assert e.value.code == 2
+    assert f"argument {flag}: must be" in capsys.readouterr().err
+
+
+def test_converter_shard_size_is_checked(tmp_path, capsys):
+    with pytest.raises(SystemExit):
+        arrays.main(["--npz", "x.npz", "--out", str(tmp_path), "--shard_size", "0"])
+    assert "argument --shard_size: must be an integer >= 1" in capsys.readouterr().err
+
+
+# --------------------------------------------------------------------------- 7. conveniences that hide mistakes
+
+
+def _npz(path, **arrays_):
+    np.savez(path, **arrays_)
+    return path
+
+
+def test_arrays_inputs_that_hide_mistakes(tmp_path):
+    x = np.zeros((4, 3, 2), np.float32)
+    y = np.arange(4) % 2
+    cases = [
+        (tmp_path / "a.npy", "a single .npy array"),
+        (tmp_path / "t.npz", "not a readable .npz: it starts with b'x,y"),
+        (_npz(tmp_path / "big.npz", x=x, y=np.array([0, 1, 0, 10**7])), "10,000,001 classes"),
+        (_npz(tmp_path / "w.npz", x=np.zeros((4, 3, 0)), y=y), "per-frame axis of size 0"),
+        (_npz(tmp_path / "b.npz", x=x, y=y, ids=np.array([b"a", b"b", b"\xff", b"d"])), "not UTF-8"),
+    ]
+    np.save(cases[0][0], x)
+    cases[1][0].write_text("x,y\n1,2\n")
+    for path, message in cases:
+        with pytest.raises(arrays.ArraysError, match=message.replace("(", r"\(").replace(")", r"\)")):
+            arrays.load_arrays(path)
+    ok = arrays.load_arrays(_npz(tmp_path / "ok.npz", x=x, y=y, ids=np.array([b"a", b"b", b"c", b"d"]),
+                                 classes=np.array([b"left", b"right"])))
+    assert ok["ids"] == ["a", "b", "c", "d"] and ok["classes"] == ["left", "right"]
+
+
+def test_split_that_looks_wrong_warns_and_oserror_rejections_are_retried(tmp_path):
+    broken = {"s1"}
+
+    def fn(i):
+        if f"s{i}" in broken:
+            raise PermissionError(13, "Permission denied", f"s{i}")
+        return shards.Sample(f"s{i}", i % 2, {"x": np.zeros((2, 1), np.float32)})
+
+    def run():
+        writer = shards.DatasetWriter(tmp_path / "out", name="t", classes=["a", "b"],
+                                      streams={"x": shards.StreamSpec((1,))}, fingerprint={})
+        return shards.convert([0, 1, 2, 3], fn, writer, item_id=lambda i: f"s{i}", progress=False,
+                              splits=lambda recs: {"train": [r["id"] for r in recs if r["label"] == 0], "test": []})
+
+    with pytest.warns(DatasetWarning) as caught:
+        first = run()
+    messages = " ".join(str(w.message) for w in caught)
+    assert "split 'test' is empty" in messages and "no sample of 1 class" in messages and "['b']" in messages
+    assert [r["id"] for r in first["rejected"]] == ["s1"]
+    broken.clear()  # the permissions are fixed: the re-run tries s1 again
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", DatasetWarning)
+        second = run()
+    assert second["num_samples"] == 4 and second["rejected"] == []

@@ -10,14 +10,13 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 import sys
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
 from jaxgest import argtypes, models
-from jaxgest.data import DataConfig
+from jaxgest.data import DataConfig, read_manifest
 from jaxgest.errors import UserError
 from jaxgest.steps import TrainConfig
 from jaxgest.task import Task
@@ -204,7 +203,7 @@ def build(args: argparse.Namespace) -> Experiment:
     module = models.get(args.model)
     options = model_options(args)
     path = resolve_data_path(args)
-    manifest = json.loads((path / "manifest.json").read_text())
+    manifest = read_manifest(path)
     splits = list(manifest["splits"])
     data_cfg = DataConfig(
         path=str(path),

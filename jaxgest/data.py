@@ -21,6 +21,7 @@ import dataclasses
 import json
 import queue
 import threading
+import warnings
 import zipfile
 from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
@@ -28,7 +29,7 @@ from typing import Any
 
 import numpy as np
 
-from jaxgest.errors import UserError
+from jaxgest.errors import DatasetWarning, UserError
 from jaxgest.format import FORMAT_NAME, MANIFEST, PROGRESS, SUPPORTED_VERSIONS, sha256_file
 
 Batch = dict[str, np.ndarray]
@@ -109,8 +110,54 @@ def _read(z: np.lib.npyio.NpzFile, key: str, path: Path) -> np.ndarray:
         raise DatasetError(f"{path}: corrupt array {key!r}: {e}") from e
 
 
-def open_dataset(path: str | Path, *, verify: bool = True) -> Dataset:
-    """Open a dataset directory; with ``verify`` check each shard's sha256 against the manifest."""
+def _is_int(v: Any) -> bool:
+    return isinstance(v, int) and not isinstance(v, bool)
+
+
+def _is_str_list(v: Any) -> bool:
+    return isinstance(v, list) and all(isinstance(x, str) for x in v)
+
+
+def _check_manifest(m: Any, mpath: Path) -> None:
+    """The manifest's schema (docs/FORMAT.md): every key the reader uses, with its type; the error names the key."""
+    def need(ok: bool, key: str, what: str) -> None:
+        if not ok:
+            raise DatasetError(f"{mpath}: {key} must be {what}")
+
+    need(isinstance(m, dict), "the manifest", "a JSON object")
+    if m.get("format") != FORMAT_NAME or m.get("version") not in SUPPORTED_VERSIONS:
+        raise DatasetError(
+            f"{mpath}: format {m.get('format')!r} version {m.get('version')!r}, "
+            f"expected {FORMAT_NAME!r} version in {SUPPORTED_VERSIONS}"
+        )
+    for key in ("classes", "splits", "streams", "shards"):
+        if key not in m:
+            raise DatasetError(f"{mpath}: manifest lacks {key!r}")
+    need(_is_str_list(m["classes"]) and len(m["classes"]) > 0, "'classes'", "a non-empty list of names")
+    need(isinstance(m["splits"], dict), "'splits'", "an object {split: [sample ids]}")
+    for name, members in m["splits"].items():
+        need(_is_str_list(members), f"'splits.{name}'", "a list of sample ids")
+        if len(set(members)) != len(members):
+            raise DatasetError(f"{mpath}: 'splits.{name}' lists a sample more than once")
+    need(isinstance(m["streams"], dict) and len(m["streams"]) > 0, "'streams'", "a non-empty object {name: spec}")
+    for name, spec in m["streams"].items():
+        shape = spec.get("shape") if isinstance(spec, dict) else None
+        need(isinstance(shape, list) and len(shape) >= 1 and shape[0] is None
+             and all(_is_int(d) and d >= 1 for d in shape[1:]),
+             f"'streams.{name}.shape'", "a list [null, sizes >= 1 ...]")
+        need(isinstance(spec.get("dtype"), str), f"'streams.{name}.dtype'", "a dtype name")
+    need(isinstance(m["shards"], list), "'shards'", "a list")
+    for k, shard in enumerate(m["shards"]):
+        need(isinstance(shard, dict), f"'shards[{k}]'", "an object")
+        need(isinstance(shard.get("file"), str) and shard["file"] != "", f"'shards[{k}].file'", "a file name")
+        need(isinstance(shard.get("sha256"), str), f"'shards[{k}].sha256'", "a hex digest")
+        need(_is_int(shard.get("samples")) and shard["samples"] >= 0, f"'shards[{k}].samples'", "an integer >= 0")
+    need(isinstance(m.get("info", {}), dict), "'info'", "an object")
+    need(isinstance(m.get("rejected", []), list), "'rejected'", "a list")
+
+
+def read_manifest(path: str | Path) -> dict[str, Any]:
+    """A dataset directory's manifest, checked against its schema (the shards are not opened)."""
     path = Path(path)
     mpath = path / MANIFEST
     if not mpath.exists():
@@ -118,27 +165,51 @@ def open_dataset(path: str | Path, *, verify: bool = True) -> Dataset:
         raise DatasetError(f"{mpath}: no manifest{hint}")
     try:
         manifest = json.loads(mpath.read_text())
-    except (OSError, json.JSONDecodeError) as e:
+    except (OSError, UnicodeDecodeError, RecursionError, json.JSONDecodeError) as e:
         raise DatasetError(f"{mpath}: unreadable manifest: {e}") from e
-    if manifest.get("format") != FORMAT_NAME or manifest.get("version") not in SUPPORTED_VERSIONS:
-        raise DatasetError(
-            f"{mpath}: format {manifest.get('format')!r} version {manifest.get('version')!r}, "
-            f"expected {FORMAT_NAME!r} version in {SUPPORTED_VERSIONS}"
-        )
-    for key in ("classes", "splits", "streams", "shards"):
-        if key not in manifest:
-            raise DatasetError(f"{mpath}: manifest lacks {key!r}")
+    _check_manifest(manifest, mpath)
+    return manifest
+
+
+def _shard_path(path: Path, file: str, mpath: Path) -> Path:
+    """A shard named by the manifest: a regular file inside the dataset directory (never ``/abs`` or ``../..``)."""
+    spath = path / file
+    root = path.resolve()
+    real = spath.resolve()
+    if Path(file).is_absolute() or ".." in Path(file).parts or root not in real.parents:
+        raise DatasetError(f"{mpath}: shard file {file!r} is outside the dataset directory {path}")
+    if not spath.exists():
+        raise DatasetError(f"{spath}: shard listed in the manifest is missing")
+    if not real.is_file():
+        raise DatasetError(f"{spath}: shard listed in the manifest is not a regular file")
+    return spath
+
+
+def _check_index(spath: Path, sid: np.ndarray, lab: np.ndarray, off: np.ndarray) -> None:
+    """A shard's ids, labels and offsets: strings, integers, offsets from 0 and never decreasing."""
+    if sid.dtype.kind != "U" or sid.ndim != 1:
+        raise DatasetError(f"{spath}: 'ids' must be (n,) strings, got {sid.dtype} {sid.shape}")
+    if lab.dtype.kind not in "iu" or lab.shape != sid.shape:
+        raise DatasetError(f"{spath}: 'labels' must be (n,) integers, got {lab.dtype} {lab.shape}")
+    if off.dtype.kind not in "iu" or off.ndim != 1 or len(off) == 0 or off[0] != 0 or (np.diff(off) < 0).any():
+        raise DatasetError(f"{spath}: 'offsets' must be integers from 0, never decreasing, got {off[:8].tolist()}...")
+
+
+def open_dataset(path: str | Path, *, verify: bool = True) -> Dataset:
+    """Open a dataset directory; with ``verify`` check each shard's sha256 against the manifest."""
+    path = Path(path)
+    mpath = path / MANIFEST
+    manifest = read_manifest(path)
     ids, labels, lengths, shard_of, row_of = [], [], [], [], []
     meta: dict[str, list[np.ndarray]] = {}
     for k, shard in enumerate(manifest["shards"]):
-        spath = path / shard["file"]
-        if not spath.exists():
-            raise DatasetError(f"{spath}: shard listed in the manifest is missing")
+        spath = _shard_path(path, shard["file"], mpath)
         if verify and sha256_file(spath) != shard["sha256"]:
             raise DatasetError(f"{spath}: sha256 does not match the manifest (corrupt or replaced shard)")
         with _load_npz(spath) as z:
             try:
                 sid, lab, off = (_read(z, k, spath) for k in ("ids", "labels", "offsets"))
+                _check_index(spath, sid, lab, off)
                 for name, spec in manifest["streams"].items():
                     # shape check without loading the data: the .npy header is enough
                     shape = _npz_shape(z, f"stream/{name}")
@@ -175,7 +246,7 @@ def open_dataset(path: str | Path, *, verify: bool = True) -> Dataset:
         raise DatasetError(f"{mpath}: duplicate sample ids across shards")
     bad = (ds.labels < 0) | (ds.labels >= len(manifest["classes"]))
     if bad.any():
-        raise DatasetError(f"{mpath}: sample {ds.ids[bad][0]!r} has label outside the {len(manifest['classes'])} classes")
+        raise DatasetError(f"{mpath}: sample {str(ds.ids[bad][0])!r} has label outside the {len(manifest['classes'])} classes")
     return ds
 
 
@@ -229,7 +300,12 @@ def load_split(
                 data = _read(z, f"stream/{s}", spath)
                 for p in pos:
                     r = ds.row_of[idx[p]]
-                    seq = fns[s](np.asarray(data[off[r] : off[r + 1]], np.float32))
+                    with np.errstate(over="ignore"):  # beyond float32: inf, refused below
+                        frames = np.asarray(data[off[r] : off[r + 1]], np.float32)
+                    if not np.isfinite(frames).all():
+                        raise DatasetError(f"{spath}: stream {s!r} of sample {str(ds.ids[idx[p]])!r} holds NaN or inf "
+                                           "(or a value beyond float32); fix the source and convert again")
+                    seq = fns[s](frames)
                     if out[s] is None:
                         out[s] = np.zeros((offsets[-1], seq.shape[1]), np.float32)
                     out[s][offsets[p] : offsets[p + 1]] = seq
@@ -336,6 +412,7 @@ def prepare_data(cfg: DataConfig, normalizers: dict[str, Normalizer] | None = No
             s: Normalizer.fit(r) if cfg.standardize else Normalizer.identity(r.values.shape[1]) for s, r in train.items()
         }
     train = {s: normalize(r, normalizers[s]) for s, r in train.items()}
+    _warn_overlap(ds, cfg)
     split = lambda name: load_split_normalized(cfg, ds, name, normalizers)
     test, test_labels, test_idx = split(cfg.test_split)
     if cfg.val_split and cfg.val_split != cfg.test_split:
@@ -343,6 +420,16 @@ def prepare_data(cfg: DataConfig, normalizers: dict[str, Normalizer] | None = No
     else:
         val, val_labels = test, test_labels
     return PreparedData(ds.classes, train, train_labels, test, test_labels, val, val_labels, normalizers, ds.ids[test_idx])
+
+
+def _warn_overlap(ds: Dataset, cfg: DataConfig) -> None:
+    """A sample in both the training split and the test (or validation) split is a warning: the score is not a test."""
+    train = set(ds.splits.get(cfg.train_split, ()))
+    for other in dict.fromkeys(s for s in (cfg.test_split, cfg.val_split) if s and s != cfg.train_split):
+        both = train & set(ds.splits.get(other, ()))
+        if both:
+            warnings.warn(f"{ds.path / MANIFEST}: splits {cfg.train_split!r} and {other!r} share {len(both)} samples, "
+                          f"e.g. {sorted(both)[:3]}", DatasetWarning, stacklevel=3)
 
 
 # --------------------------------------------------------------------------- batching

@@ -364,6 +364,8 @@ class DatasetWriter:
             unknown = [m for m in members if m not in known]
             if unknown:
                 raise ShardError(f"split {split!r} names unknown samples {unknown[:5]}")
+            if len(set(members)) != len(members):
+                raise ShardError(f"split {split!r} names a sample more than once")
         rejected = [r for rec in sidecars for r in rec["rejected"]] + list(extra_rejected)
         for message in splits_lib.split_warnings(split_map, {r["id"]: r["label"] for r in records}, self.classes):
             warnings.warn(f"{self.out}: {message}", DatasetWarning, stacklevel=3)

@@ -7,7 +7,6 @@ their converter; the rules here know nothing of a dataset.
 
 from __future__ import annotations
 
-from collections import Counter
 from collections.abc import Mapping, Sequence
 
 import numpy as np
@@ -42,13 +41,9 @@ def splits_by_name(ids: Sequence[str], names: Sequence[str]) -> dict[str, list[s
 
 def split_warnings(splits: Mapping[str, Sequence[str]], label_of: Mapping[str, int], classes: Sequence[str]) -> list[str]:
     """What looks wrong in a split map: per ``<p>train`` / ``<p>test`` pair, an empty test split, a class with
-    samples but none in training, a sample in both; any split naming a sample twice."""
+    samples but none in training, a sample in both."""
     out = []
     present = set(label_of.values())
-    for name, members in splits.items():
-        if len(set(members)) != len(members):
-            dup = sorted(m for m, c in Counter(members).items() if c > 1)[:3]
-            out.append(f"split {name!r} names samples more than once, e.g. {dup}")
     for train in (s for s in splits if s.endswith("train")):
         test = train[: -len("train")] + "test"
         if test not in splits:

@@ -159,3 +159,96 @@ def test_split_that_looks_wrong_warns_and_oserror_rejections_are_retried(tmp_pat
         warnings.simplefilter("ignore", DatasetWarning)
         second = run()
     assert second["num_samples"] == 4 and second["rejected"] == []
+
+
+# --------------------------------------------------------------------------- 3. the manifest is input
+
+
+def _dataset(tmp_path, x=None):
+    """A 4-sample, 1-shard dataset (train s0 s1, test s2 s3); ``x`` replaces the (8, 2) stream values."""
+    out = tmp_path / "ds"
+    writer = shards.DatasetWriter(out, name="t", classes=["a", "b"], streams={"x": shards.StreamSpec((2,))},
+                                  fingerprint={})
+    values = np.arange(16, dtype=np.float32).reshape(8, 2) if x is None else x
+    shards.convert(range(4), lambda i: shards.Sample(f"s{i}", i % 2, {"x": values[2 * i : 2 * i + 2]}), writer,
+                   item_id=lambda i: f"s{i}", progress=False,
+                   splits={"train": ["s0", "s1"], "test": ["s2", "s3"]})
+    return out
+
+
+def _tamper_manifest(ds, edit):
+    m = json.loads((ds / "manifest.json").read_text())
+    m = edit(m)
+    (ds / "manifest.json").write_text(m if isinstance(m, str) else json.dumps(m))
+
+
+def _tamper_shard(ds, **arrays_):
+    from jaxgest.format import sha256_file
+
+    path = ds / "shard-00000.npz"
+    with np.load(path) as z:
+        content = {k: z[k] for k in z.files}
+    np.savez(path, **{**content, **arrays_})
+    _tamper_manifest(ds, lambda m: {**m, "shards": [{**m["shards"][0], "sha256": sha256_file(path)}]})
+
+
+@pytest.mark.parametrize("edit, message", [
+    (lambda m: "{", "unreadable manifest"),
+    (lambda m: [m], "the manifest must be a JSON object"),
+    (lambda m: {k: v for k, v in m.items() if k != "splits"}, "lacks 'splits'"),
+    (lambda m: {**m, "splits": {"train": "s0"}}, "'splits.train' must be a list"),
+    (lambda m: {**m, "splits": {"train": ["s0", "s0"]}}, "'splits.train' lists a sample more than once"),
+    (lambda m: {**m, "streams": {"x": {"shape": 2, "dtype": "float32"}}}, "'streams.x.shape' must be"),
+    (lambda m: {**m, "shards": [{k: v for k, v in m["shards"][0].items() if k != "sha256"}]}, "'shards[0].sha256'"),
+    (lambda m: {**m, "shards": [{**m["shards"][0], "file": "/etc/passwd"}]}, "outside the dataset directory"),
+    (lambda m: {**m, "shards": [{**m["shards"][0], "file": "../../x.npz"}]}, "outside the dataset directory"),
+    (lambda m: {**m, "shards": [{**m["shards"][0], "file": "sub"}]}, "not a regular file"),
+])
+def test_manifest_is_validated(tmp_path, edit, message):
+    from experiments import configs
+    from jaxgest import data
+
+    ds = _dataset(tmp_path)
+    (ds / "sub").mkdir()
+    _tamper_manifest(ds, edit)
+    with pytest.raises(data.DatasetError, match=message.replace("[", r"\[").replace("(", r"\(")) as e:
+        data.open_dataset(ds)
+    assert str(ds) in str(e.value)
+    if "shards" not in message and "outside" not in message and "regular" not in message:
+        with pytest.raises(data.DatasetError):  # the training CLI reads the manifest through the same checks
+            configs.build(configs_args(configs, ds))
+
+
+def configs_args(configs, ds):
+    import argparse
+
+    p = argparse.ArgumentParser()
+    configs.add_flags(p)
+    return p.parse_args(["--data", str(ds), "--stream", "x"])
+
+
+@pytest.mark.parametrize("arrays_, message", [
+    ({"offsets": np.array([0, 4, 2, 6, 8])}, "'offsets' must be integers from 0, never decreasing"),
+    ({"labels": np.array([0.0, 1.5, 0.0, 1.0])}, "'labels' must be \\(n,\\) integers"),
+])
+def test_shard_index_is_validated(tmp_path, arrays_, message):
+    from jaxgest import data
+
+    ds = _dataset(tmp_path)
+    _tamper_shard(ds, **arrays_)
+    with pytest.raises(data.DatasetError, match=message):
+        data.open_dataset(ds)
+
+
+def test_reader_refuses_non_finite_values_and_warns_on_shared_samples(tmp_path):
+    from jaxgest import data
+
+    x = np.zeros((8, 2), np.float32)
+    x[5, 1] = np.inf  # sample s2, a valid frame
+    ds = _dataset(tmp_path, x)
+    with pytest.raises(data.DatasetError, match="stream 'x' of sample 's2' holds NaN or inf"):
+        data.load_split(data.open_dataset(ds), "test", ["x"])
+    ok = _dataset(tmp_path / "ok")
+    _tamper_manifest(ok, lambda m: {**m, "splits": {"train": ["s0", "s1", "s2"], "test": ["s2", "s3"]}})
+    with pytest.warns(DatasetWarning, match="share 1 samples"):
+        data.prepare_data(data.DataConfig(str(ok), ("x",), "train", "test"))

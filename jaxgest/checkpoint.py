@@ -3,14 +3,24 @@
     WORKDIR/run.json        model/train/data configs, classes, input normalisers, loss weights
     WORKDIR/checkpoints/    orbax CheckpointManager: the TrainState (one run's, or a sweep's S stacked)
 
+    WORKDIR/checkpoint_digests.json   sha256 of every kept checkpoint's files, written after each save
+    WORKDIR/.lock           held (fcntl) by the run using the directory: a second run on it is refused
+
 Restoring validates the tree structure and every shape and dtype against the model (orbax can
-restore a mismatched tree silently) and says which leaf differs.
+restore a mismatched tree silently) and says which leaf differs. The latest checkpoint is verified
+against its digest first; one that is unreadable or fails verification is reported and the newest
+good one is restored instead.
 """
 
 from __future__ import annotations
 
+import contextlib
+import fcntl
 import hashlib
 import json
+import os
+import sys
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -22,11 +32,15 @@ from flax import traverse_util
 from jaxgest import data as data_lib
 from jaxgest import record as record_lib
 from jaxgest import steps
+from jaxgest.shards import atomic_write_json
 from jaxgest.errors import UserError
 from jaxgest.steps import TrainConfig, TrainState
 from jaxgest.task import Params, Task
 
 RUN_RECORD = "run.json"
+DIGESTS = "checkpoint_digests.json"
+LOCK = ".lock"
+SET_ASIDE = "checkpoints-failed"  # where checkpoints that failed verification or restore are moved
 
 
 class CheckpointMismatchError(UserError):
@@ -35,6 +49,10 @@ class CheckpointMismatchError(UserError):
 
 class RunDirectoryError(UserError):
     """A directory that is not (or not yet) the run it is used as."""
+
+
+class CheckpointCorruptError(CheckpointMismatchError):
+    """A checkpoint whose files no longer match the digest recorded when it was saved."""
 
 
 # --------------------------------------------------------------------------- run.json
@@ -47,8 +65,9 @@ def read_run(workdir: str | Path, name: str = RUN_RECORD) -> dict[str, Any]:
         raise RunDirectoryError(f"{path}: not a jaxgest run directory (no {name})")
     try:
         record = json.loads(path.read_text())
-    except (OSError, json.JSONDecodeError) as e:
-        raise RunDirectoryError(f"{path}: unreadable run record: {e}") from e
+    except (OSError, UnicodeDecodeError, RecursionError, json.JSONDecodeError) as e:
+        hint = " (empty or cut short: a run killed while writing it; delete the workdir or use another)"
+        raise RunDirectoryError(f"{path}: unreadable run record: {e}{hint}") from e
     if not isinstance(record, dict) or not {"task", "train_config", "data_config", "normalizers"} <= set(record):
         raise RunDirectoryError(f"{path}: not a run record (needs task, train_config, data_config, normalizers)")
     return record
@@ -68,6 +87,37 @@ def normalizers_of(record: dict[str, Any]) -> dict[str, data_lib.Normalizer]:
     return {s: data_lib.Normalizer.from_dict(d) for s, d in record["normalizers"].items()}
 
 
+# --------------------------------------------------------------------------- the run directory
+
+
+@contextlib.contextmanager
+def workdir_lock(workdir: str | Path) -> Iterator[Path]:
+    """Create ``workdir`` if needed and hold WORKDIR/.lock while the block runs; a second holder is refused."""
+    workdir = Path(workdir)
+    if workdir.exists() and not workdir.is_dir():
+        raise RunDirectoryError(f"--workdir {workdir} is a file, not a directory")
+    try:
+        workdir.mkdir(parents=True, exist_ok=True)
+        fd = os.open(workdir / LOCK, os.O_RDWR | os.O_CREAT, 0o666)
+    except OSError as e:
+        raise RunDirectoryError(f"--workdir {workdir}: cannot create or write it: {e.strerror}") from e
+    try:
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            holder = os.pread(fd, 64, 0).decode(errors="replace").strip() or "unknown"
+            raise RunDirectoryError(f"--workdir {workdir} is in use by another run (pid {holder}); wait for it "
+                                    "to finish or use another --workdir") from None
+        try:
+            os.ftruncate(fd, 0)
+            os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
+        except OSError as e:
+            raise RunDirectoryError(f"--workdir {workdir} is not writable: {e.strerror}") from e
+        yield workdir
+    finally:
+        os.close(fd)  # releases the lock
+
+
 # --------------------------------------------------------------------------- checkpoints
 
 
@@ -79,25 +129,113 @@ def manager(workdir: Path, keep: int):
     return ocp.CheckpointManager((Path(workdir) / "checkpoints").absolute(), options=options)
 
 
+def _step_digest(step_dir: Path) -> str:
+    """sha256 over a checkpoint directory's files (relative paths and bytes, in sorted order)."""
+    h = hashlib.sha256()
+    for f in sorted(p for p in step_dir.rglob("*") if p.is_file()):
+        h.update(str(f.relative_to(step_dir)).encode() + b"\0")
+        with open(f, "rb") as fh:
+            h.update(hashlib.file_digest(fh, "sha256").digest())
+    return h.hexdigest()
+
+
+def _digests_path(mgr) -> Path:
+    return Path(mgr.directory).parent / DIGESTS
+
+
+def _read_digests(mgr) -> dict[str, str]:
+    try:
+        digests = json.loads(_digests_path(mgr).read_text())
+    except (OSError, ValueError):
+        return {}  # none yet (or a run from before digests): checkpoints are then restored unverified
+    return digests if isinstance(digests, dict) else {}
+
+
 def save(mgr, state: TrainState, step: int) -> None:
-    """Write ``state`` (one run's, or stacked) as checkpoint ``step`` and wait for it."""
+    """Write ``state`` (one run's, or stacked) as checkpoint ``step``, wait for it, and record its digest."""
     import orbax.checkpoint as ocp
 
     mgr.save(step, args=ocp.args.StandardSave(jax.device_get(state)), force=True)
     mgr.wait_until_finished()
+    kept = {str(s) for s in mgr.all_steps()}
+    digests = {k: v for k, v in _read_digests(mgr).items() if k in kept}
+    digests[str(step)] = _step_digest(Path(mgr.directory) / str(step))
+    atomic_write_json(_digests_path(mgr), digests)
 
 
-def restore(mgr, target: TrainState, step: int | None = None) -> TrainState:
-    """Restore into the structure of ``target``, checking tree structure and every shape/dtype."""
+def restore(mgr, target: TrainState, step: int | None = None, *, set_aside: bool = False) -> TrainState:
+    """Restore checkpoint ``step`` (None: the newest good one) into the structure of ``target``, verified.
+
+    With ``step`` None a checkpoint that fails its digest or cannot be read is reported on stderr and
+    the next older one is tried; when none restores, the newest one's error is raised. ``set_aside``
+    (a run that resumes and will save those steps again): the failed newer ones are moved out.
+    """
+    if step is not None:
+        _verify(mgr, step)
+        return _restore_step(mgr, target, step)
+    steps_desc = sorted(mgr.all_steps(), reverse=True)
+    first_error: UserError | None = None
+    for i, s in enumerate(steps_desc):
+        intact = False
+        try:
+            intact = _verify(mgr, s)
+            state = _restore_step(mgr, target, s)
+        except UserError as e:
+            if isinstance(e, CheckpointMismatchError) and not isinstance(e, CheckpointCorruptError) and intact:
+                raise  # the files are as saved: the model differs, an older checkpoint would not fit either
+            first_error = first_error or e
+            if i + 1 < len(steps_desc):
+                print(f"warning: {e}; trying checkpoint {steps_desc[i + 1]}", file=sys.stderr)
+            continue
+        if i:
+            if set_aside:
+                _set_aside(mgr, steps_desc[:i])
+            where = f"; the newer ones are in {Path(mgr.directory).parent / SET_ASIDE}" if set_aside else ""
+            print(f"warning: restored checkpoint {s}, the newest good one{where}", file=sys.stderr)
+        return state
+    if first_error is None:
+        raise RunDirectoryError(f"{mgr.directory}: no checkpoint")
+    raise first_error
+
+
+def _set_aside(mgr, bad_steps: list[int]) -> None:
+    """Move checkpoints that failed out of the manager's directory (the resumed run saves those steps again)."""
+    aside = Path(mgr.directory).parent / SET_ASIDE
+    aside.mkdir(exist_ok=True)
+    for step in bad_steps:
+        target = aside / str(step)
+        k = 0
+        while target.exists():
+            k += 1
+            target = aside / f"{step}.{k}"
+        os.replace(Path(mgr.directory) / str(step), target)
+    mgr.reload()
+
+
+def _verify(mgr, step: int) -> bool:
+    """True when checkpoint ``step`` matches its recorded digest, False when none is recorded; else an error."""
+    want = _read_digests(mgr).get(str(step))
+    if want is None:
+        return False
+    if _step_digest(Path(mgr.directory) / str(step)) != want:
+        raise CheckpointCorruptError(f"{mgr.directory}/{step}: checkpoint files differ from their digest in "
+                                     f"{_digests_path(mgr)} (corrupt or modified)")
+    return True
+
+
+def _restore_step(mgr, target: TrainState, step: int) -> TrainState:
+    """Checkpoint ``step`` restored and checked against ``target``'s tree structure, shapes and dtypes."""
     import orbax.checkpoint as ocp
 
-    step = mgr.latest_step() if step is None else step
     target_host = jax.device_get(target)
     abstract = jax.tree_util.tree_map(ocp.utils.to_shape_dtype_struct, target_host)
     try:
         restored = mgr.restore(step, args=ocp.args.StandardRestore(abstract))
     except Exception as e:  # orbax raises several types for a mismatched tree
-        raise CheckpointMismatchError(f"{mgr.directory}/{step}: cannot restore into this model: {e}") from e
+        why = str(e).splitlines()[0] if str(e) else type(e).__name__
+        why = why if len(why) <= 300 else why[:300] + " ..."  # tensorstore appends its whole spec
+        raise CheckpointMismatchError(f"{mgr.directory}/{step}: cannot restore into this model (a checkpoint of "
+                                      f"another model, or unreadable): {why}") from e
     want, got = jax.tree_util.tree_structure(target_host), jax.tree_util.tree_structure(restored)
     if want != got:
         raise CheckpointMismatchError(f"{mgr.directory}/{step}: tree structure differs from the model's")

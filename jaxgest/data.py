@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import os
 import queue
 import threading
 import warnings
@@ -420,6 +421,23 @@ def prepare_data(cfg: DataConfig, normalizers: dict[str, Normalizer] | None = No
     else:
         val, val_labels = test, test_labels
     return PreparedData(ds.classes, train, train_labels, test, test_labels, val, val_labels, normalizers, ds.ids[test_idx])
+
+
+def check_batch_memory(streams: dict[str, Ragged], batch_size: int, frames: int, *, in_flight: int = 8) -> None:
+    """Refuse, before allocating, a (batch, frames) whose host batches alone would not fit in this machine's memory.
+
+    ``in_flight``: batches alive at once (the prefetch queue, the one being built, the one on device).
+    """
+    features = sum(int(r.values.shape[1]) for r in streams.values()) + 2  # + mask, weight (per frame, roughly)
+    need = in_flight * batch_size * frames * features * 4
+    try:
+        have = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+    except (ValueError, OSError, AttributeError):
+        return
+    if need > have:
+        raise UserError(f"--batch_size {batch_size} x --frames {frames} x {features - 2} features needs about "
+                        f"{need / 2**30:,.1f} GiB of host batches ({in_flight} in flight), more than this machine's "
+                        f"{have / 2**30:,.1f} GiB; lower --batch_size or --frames")
 
 
 def _warn_overlap(ds: Dataset, cfg: DataConfig) -> None:

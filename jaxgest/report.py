@@ -8,6 +8,8 @@ from typing import Any
 
 import numpy as np
 
+from jaxgest.errors import UserError
+
 
 def _pyplot():
     import matplotlib
@@ -56,8 +58,25 @@ def plot_confusion(cm_KK: np.ndarray, classes: list[str], path: Path, title: str
     plt.close(fig)
 
 
+class MetricsLogError(UserError):
+    """A metrics.jsonl with a damaged line that is not the last one."""
+
+
 def read_metrics(path: Path) -> list[dict[str, Any]]:
-    return [json.loads(line) for line in Path(path).read_text().splitlines() if line.strip()]
+    """The records of a metrics.jsonl; a torn last line (a run killed while writing it) is left out."""
+    lines = [(n, line) for n, line in enumerate(Path(path).read_text(errors="replace").splitlines(), 1) if line.strip()]
+    records = []
+    for k, (n, line) in enumerate(lines):
+        try:
+            record = json.loads(line)
+            if not isinstance(record, dict):
+                raise ValueError("not a JSON object")
+        except ValueError as e:
+            if k == len(lines) - 1:
+                break  # torn by a kill mid-write: the run that resumes rewrites it
+            raise MetricsLogError(f"{path}:{n}: damaged record ({e})") from e
+        records.append(record)
+    return records
 
 
 def plot_training_curves(metrics: list[dict[str, Any]], path: Path, title: str = "") -> None:

@@ -15,6 +15,7 @@ is this module's ``fit``, written once::
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import math
 import time
@@ -27,7 +28,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from jaxgest import checkpoint, cpu, steps
+from jaxgest import checkpoint, cpu, report, shards, steps
 from jaxgest import data as data_lib
 from jaxgest import record as record_lib
 from jaxgest.errors import UserError
@@ -145,7 +146,7 @@ RESUMABLE_FIELDS = frozenset({"steps", "eval_every", "log_every", "keep_checkpoi
 
 def check_resume_record(path: Path, record: dict[str, Any]) -> None:
     """A workdir may be resumed (and extended with more steps) only by the same experiment."""
-    old = json.loads(path.read_text())
+    old = checkpoint.read_run(Path(path).parent, Path(path).name)
     # a field that a run.json predates counts as its default (the run was made with it)
     old["data_config"] = record_lib.jsonable(checkpoint.data_config_of(old))
     strip = lambda r: {**r, "train_config": {k: v for k, v in r["train_config"].items() if k not in RESUMABLE_FIELDS},
@@ -156,10 +157,18 @@ def check_resume_record(path: Path, record: dict[str, Any]) -> None:
 
 
 class MetricsLog:
-    """Appends JSON lines to WORKDIR/metrics.jsonl."""
+    """Appends JSON lines to WORKDIR/metrics.jsonl.
 
-    def __init__(self, path: Path):
+    ``resume_step``: the step the run goes on from; lines the killed run wrote after it (they are
+    written again) and a torn last line are dropped first, so the log reads as one uninterrupted run.
+    """
+
+    def __init__(self, path: Path, resume_step: int = 0):
         self.path = path
+        if path.exists():
+            kept = [r for r in report.read_metrics(path) if not (isinstance(r.get("step"), int) and r["step"] > resume_step)]
+            if len(kept) != len(path.read_text().splitlines()):
+                shards.atomic_write_bytes(path, "".join(json.dumps(r) + "\n" for r in kept).encode())
 
     def write(self, record: dict[str, Any]) -> None:
         with open(self.path, "a") as f:
@@ -188,6 +197,17 @@ def _latest(mgr) -> str:
     return "no checkpoint was written yet" if step is None else f"last good checkpoint kept at step {step}"
 
 
+def _holding_workdir(fit_fn: Callable[..., "Fitted"]) -> Callable[..., "Fitted"]:
+    """``fit`` with WORKDIR/.lock held (jaxgest.checkpoint.workdir_lock): one run per workdir at a time."""
+    @functools.wraps(fit_fn)
+    def locked(task: Task, data_cfg: data_lib.DataConfig, train_cfg: TrainConfig, workdir: str | Path, *args, **kw):
+        with checkpoint.workdir_lock(workdir):
+            return fit_fn(task, data_cfg, train_cfg, workdir, *args, **kw)
+
+    return locked
+
+
+@_holding_workdir
 def fit(
     task: Task,
     data_cfg: data_lib.DataConfig,
@@ -212,14 +232,13 @@ def fit(
     from tqdm.auto import tqdm
 
     workdir = Path(workdir)
-    workdir.mkdir(parents=True, exist_ok=True)
     record_path = workdir / record_name
-    old_norm = checkpoint.normalizers_of(json.loads(record_path.read_text())) if record_path.exists() else None
+    old_norm = checkpoint.normalizers_of(checkpoint.read_run(workdir, record_name)) if record_path.exists() else None
     data = data_lib.prepare_data(data_cfg, old_norm)
     rec = record(data)
     if record_path.exists():
         check_resume_record(record_path, rec)
-    record_path.write_text(json.dumps(rec, indent=1))
+    shards.atomic_write_bytes(record_path, json.dumps(rec, indent=1).encode())  # a kill never leaves half a run.json
 
     # ---- state: init (S copies of one initialisation for a sweep), or resume from the latest checkpoint
     frames, bs = train_cfg.frames, train_cfg.batch_size
@@ -227,6 +246,7 @@ def fit(
     mesh = data_lib.data_mesh() if train_cfg.data_parallel else None
     if mesh is not None and (bs % mesh.size or eval_bs % mesh.size):
         raise UserError(f"batch sizes {bs}/{eval_bs} must divide over {mesh.size} devices")
+    data_lib.check_batch_memory(data.train, max(bs, eval_bs), frames)
     example = data_lib.make_batch(data.train, data.train_labels, np.arange(1), frames)
     variables = steps.init_variables(task, example, train_cfg.seed)
     if init_params is not None:
@@ -240,13 +260,18 @@ def fit(
     mgr = checkpoint.manager(workdir, train_cfg.keep_checkpoints)
     resumed_from = mgr.latest_step()
     if resumed_from is not None:
-        state = checkpoint.restore(mgr, state)
+        try:
+            state = checkpoint.restore(mgr, state, set_aside=True)
+        except BaseException:
+            mgr.close()  # before the error reaches the CLI: no orbax thread left to fail at exit
+            raise
+        resumed_from = int(np.asarray(jax.device_get(state.step)).reshape(-1)[0])  # the newest good one
     state = data_lib.replicate(state, mesh)
     weights = data_lib.replicate(jax.tree_util.tree_map(jnp.asarray, weights), mesh)
     train_step = cpu.jit(program.train_step, donate_argnums=0)
     eval_step = cpu.jit(program.eval_step)
-    log = MetricsLog(workdir / "metrics.jsonl")
     start = int(np.asarray(state.step).reshape(-1)[0])
+    log = MetricsLog(workdir / "metrics.jsonl", resume_step=start)
     diverged: list[int | None] = [None] * (k or 1)
     tag = (lambda i: {}) if k is None else (lambda i: {"setting": i})
 

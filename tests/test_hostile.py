@@ -252,3 +252,78 @@ def test_reader_refuses_non_finite_values_and_warns_on_shared_samples(tmp_path):
     _tamper_manifest(ok, lambda m: {**m, "splits": {"train": ["s0", "s1", "s2"], "test": ["s2", "s3"]}})
     with pytest.warns(DatasetWarning, match="share 1 samples"):
         data.prepare_data(data.DataConfig(str(ok), ("x",), "train", "test"))
+
+
+# --------------------------------------------------------------------------- 5. work directories
+
+
+def test_workdir_lock_file_and_record_errors(tmp_path):
+    from jaxgest import checkpoint
+
+    with checkpoint.workdir_lock(tmp_path / "w"):
+        with pytest.raises(checkpoint.RunDirectoryError, match=f"in use by another run \\(pid {os.getpid()}\\)"):
+            with checkpoint.workdir_lock(tmp_path / "w"):
+                pass
+    with checkpoint.workdir_lock(tmp_path / "w"):  # released when the first run ends
+        pass
+    (tmp_path / "f").write_text("")
+    with pytest.raises(checkpoint.RunDirectoryError, match="is a file, not a directory"):
+        with checkpoint.workdir_lock(tmp_path / "f"):
+            pass
+    for content in ("", '{"task": "restcn", "train_c', "{}"):
+        (tmp_path / "w" / "run.json").write_text(content)
+        with pytest.raises(checkpoint.RunDirectoryError, match=str(tmp_path / "w" / "run.json")):
+            checkpoint.read_run(tmp_path / "w")
+
+
+def test_torn_metrics_line_is_tolerated_and_repaired(tmp_path):
+    from jaxgest import report, train
+
+    path = tmp_path / "metrics.jsonl"
+    lines = [{"event": "train", "step": s, "loss": 1.0} for s in (2, 4, 6)]
+    path.write_text("".join(json.dumps(r) + "\n" for r in lines) + '{"event": "train", "st')
+    assert report.read_metrics(path) == lines  # the torn last line is left out
+    train.MetricsLog(path, resume_step=4)  # resuming from step 4: step 6 and the torn line go
+    assert report.read_metrics(path) == lines[:2] and path.read_text().endswith("}\n")
+    path.write_text('{"a": 1}\n{broken\n{"b": 2}\n')
+    with pytest.raises(report.MetricsLogError, match="metrics.jsonl:2"):
+        report.read_metrics(path)
+
+
+# --------------------------------------------------------------------------- 6. checkpoints
+
+
+def test_corrupt_latest_checkpoint_falls_back_to_the_newest_good_one(tiny_dataset, tmp_path, capsys):
+    from jaxgest import checkpoint, data, steps, train
+    from jaxgest.models import res_tcn
+
+    task = res_tcn.task(res_tcn.ResTCNConfig(num_classes=3, stem_filters=4, units=((4, 1),)), "x3d")
+    cfg = steps.TrainConfig(steps=4, batch_size=4, frames=8, eval_every=2, log_every=2)
+    dc = data.DataConfig(str(tiny_dataset), ("x3d",), "train", "test")
+    train.train_and_evaluate(task, dc, cfg, tmp_path / "w", progress=False)
+    at_2 = checkpoint.restore_state(task, tmp_path / "w", step=2)
+    blob = max((tmp_path / "w" / "checkpoints" / "4").rglob("d/*"), key=lambda p: p.stat().st_size)
+    raw = bytearray(blob.read_bytes())
+    raw[len(raw) // 2] ^= 0xFF  # two flipped bytes
+    raw[len(raw) // 2 + 1] ^= 0xFF
+    blob.write_bytes(bytes(raw))
+    capsys.readouterr()
+    state = checkpoint.restore_state(task, tmp_path / "w")
+    err = capsys.readouterr().err
+    assert "checkpoints/4: checkpoint files differ from their digest" in err and "restored checkpoint 2" in err
+    assert int(state.step) == 2 and checkpoint.params_sha256(state.params) == checkpoint.params_sha256(at_2.params)
+    result = train.train_and_evaluate(task, dc, dataclasses_replace(cfg, steps=6), tmp_path / "w", progress=False)
+    assert result["resumed_from"] == 2 and result["steps"] == 6  # the bad step 4 is set aside and written again
+    assert (tmp_path / "w" / checkpoint.SET_ASIDE / "4").is_dir()
+    steps_logged = [r["step"] for r in json_lines(tmp_path / "w" / "metrics.jsonl") if r["event"] == "eval"]
+    assert steps_logged == [2, 4, 6]  # records past the resumed step are not duplicated
+
+
+def dataclasses_replace(cfg, **kw):
+    import dataclasses
+
+    return dataclasses.replace(cfg, **kw)
+
+
+def json_lines(path):
+    return [json.loads(line) for line in path.read_text().splitlines()]

@@ -189,21 +189,34 @@ def read_frame(path: str | Path) -> Frame:
     )
 
 
-def frame_files(directory: str | Path) -> list[tuple[int, Path]]:
-    """(frame number, path) of every ``*_keypoints.json`` in ``directory``, sorted by frame number."""
+def frame_files(directory: str | Path, *, odd: list[OpenPoseError] | None = None) -> list[tuple[int, Path]]:
+    """(frame number, path) of every ``*_keypoints.json`` in ``directory``, sorted by frame number.
+
+    A name without a frame number, or a second file of a frame number, is an ``OpenPoseError``; with
+    ``odd`` (a live stream) it is appended there instead and the file left out.
+    """
     directory = Path(directory)
     if not directory.is_dir():
         raise OpenPoseError(f"{directory}: not a directory")
     found: dict[int, Path] = {}
-    for path in directory.iterdir():
+
+    def bad(error: OpenPoseError) -> None:
+        if odd is None:
+            raise error
+        odd.append(error)
+
+    for path in sorted(directory.iterdir()):
         if not path.name.endswith(SUFFIX):
             continue
         m = _FRAME_RE.search(path.name)
         if m is None:
-            raise OpenPoseError(f"{path}: no 12-digit frame number before {SUFFIX}")
+            bad(OpenPoseError(f"{display_name(str(path))}: no 12-digit frame number before {SUFFIX}"))
+            continue
         n = int(m.group(1))
         if n in found:
-            raise OpenPoseError(f"{path}: frame {n} also in {found[n].name} (two videos in one directory?)")
+            bad(OpenPoseError(f"{display_name(str(path))}: frame {n} also in {display_name(found[n].name)} "
+                              "(two videos in one directory?)"))
+            continue
         found[n] = path
     if not found:
         raise OpenPoseError(f"{directory}: no *{SUFFIX} files")

@@ -33,14 +33,19 @@ from jaxgest.errors import UserError
 
 def frame_source(directory: Path, *, follow: bool, idle: float | None, poll: float) -> Iterator[tuple[int, Path]]:
     """(frame number, path) in numeric order; with ``follow`` keep polling for new files."""
-    last, quiet_since = -1, time.monotonic()
+    last, quiet_since, reported = -1, time.monotonic(), set()
     while True:
+        odd: list[openpose.OpenPoseError] = []
         try:
-            files = [(n, p) for n, p in openpose.frame_files(directory) if n > last]
+            files = [(n, p) for n, p in openpose.frame_files(directory, odd=odd if follow else None) if n > last]
         except openpose.OpenPoseError:
             if not follow or not directory.is_dir():
                 raise
             files = []  # OpenPose has not written its first frame yet
+        for e in odd:  # an odd name is reported once and left out; the frames around it go on
+            if str(e) not in reported:
+                reported.add(str(e))
+                print(json.dumps({"error": str(e)}), flush=True)
         for n, p in files:
             yield n, p
             last = n
@@ -114,13 +119,13 @@ def main(argv: list[str] | None = None) -> dict:
             last = n
             try:
                 frame = read_live_frame(path, follow=args.follow, retries=10, poll=poll)
-            except openpose.OpenPoseError as e:  # a broken file is a missing frame, never a crash
+                person = tracker.select(frame.body)
+                x_F = rec.features(keypoints_of(frame, person))  # refuses non-finite features: the state stays finite
+            except UserError as e:  # a broken file is a missing frame, never a crash
                 counts["unreadable"] += 1
                 print(json.dumps({"frame": n, "error": str(e), "gap": gap}), flush=True)
                 continue
-            person = tracker.select(frame.body)
             counts["no_person"] += person is None
-            x_F = rec.features(keypoints_of(frame, person))
             t1 = time.perf_counter()
             state, probs = rec.step(state, x_F)
             probs = np.asarray(probs)

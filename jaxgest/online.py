@@ -95,6 +95,8 @@ class Recogniser:
         x_F = self.feature_fn(frame)
         if x_F.shape != (self.num_features,):
             raise UserError(f"frame of shape {np.shape(frame)} gives {x_F.shape} features, the run has {self.num_features}")
+        if not np.isfinite(x_F).all():  # a NaN fed to the step would stay in the carried state for good
+            raise UserError("frame gives NaN or inf features (values beyond float32?); it is left out")
         return x_F
 
     def warm_up(self) -> None:

@@ -327,3 +327,34 @@ def dataclasses_replace(cfg, **kw):
 
 def json_lines(path):
     return [json.loads(line) for line in path.read_text().splitlines()]
+
+
+# --------------------------------------------------------------------------- 8. the online CLI under --follow
+
+
+def test_follow_reports_odd_names_once_and_goes_on(tmp_path, capsys):
+    from experiments import online as online_cli
+
+    frame = json.dumps({"people": []})
+    for name in ("v_000000000000_keypoints.json", "v_keypoints.json", "w_000000000001_keypoints.json",
+                 "v_000000000001_keypoints.json", "v_000000000002_keypoints.json"):
+        (tmp_path / name).write_text(frame)
+    (tmp_path / "v_000000000003_keypoints.json").write_text("[" * 100_000)  # deeply nested: an error line
+    got = [n for n, _ in online_cli.frame_source(tmp_path, follow=True, idle=0.1, poll=0.02)]
+    assert got == [0, 1, 2, 3]  # the odd names stop nothing
+    errors = [json.loads(line)["error"] for line in capsys.readouterr().out.splitlines()]
+    assert len(errors) == 2 and "no 12-digit frame number" in errors[0] and "frame 1 also in" in errors[1]
+    with pytest.raises(openpose.OpenPoseError, match="malformed JSON"):
+        online_cli.read_live_frame(tmp_path / "v_000000000003_keypoints.json", follow=True, retries=1, poll=0.0)
+
+
+def test_recogniser_never_takes_a_non_finite_frame():
+    from jaxgest import data, online
+    from jaxgest.errors import UserError
+    from jaxgest.models import lstm
+
+    cfg = lstm.LSTMConfig(num_classes=2, hidden=4)
+    params = lstm.LSTM(cfg).init(__import__("jax").random.key(0), np.zeros((1, 2, 3), np.float32), np.ones((1, 2)))
+    rec = online.Recogniser.create(cfg, params["params"], data.Normalizer.identity(3), stream="x")
+    with pytest.raises(UserError, match="NaN or inf"):
+        rec.features(np.array([1.0, np.inf, 0.0], np.float32))

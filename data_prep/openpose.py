@@ -151,14 +151,13 @@ def read_frame(path: str | Path) -> Frame:
     try:
         with open(path, "rb") as f:
             size = os.fstat(f.fileno()).st_size
-            if size > MAX_FRAME_BYTES:
-                raise OpenPoseError(f"{path}: {size:,} bytes; an OpenPose frame file is at most {MAX_FRAME_BYTES:,} "
-                                    "(MAX_FRAME_BYTES)")
-            doc = json.load(f)
+            doc = json.load(f) if size <= MAX_FRAME_BYTES else None
     except (ValueError, RecursionError) as e:  # bad JSON or UTF-8, an over-long integer, too deep nesting
         raise OpenPoseError(f"{path}: malformed JSON: {e}") from e
     except OSError as e:
         raise OpenPoseError(f"{path}: cannot read: {e}") from e
+    if size > MAX_FRAME_BYTES:
+        raise OpenPoseError(f"{path}: {size:,} bytes; an OpenPose frame file is at most {MAX_FRAME_BYTES:,} (MAX_FRAME_BYTES)")
     people = doc.get("people") if isinstance(doc, dict) else None
     if not isinstance(people, list):
         raise OpenPoseError(f"{path}: not an OpenPose keypoint file (no 'people' list)")

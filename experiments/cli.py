@@ -1,19 +1,46 @@
-"""The argument parser every experiment CLI starts from (argparse only: cheap to import, e.g. for the live CLI)."""
+"""The argument parser every experiment CLI starts from (argparse only: cheap to import, e.g. for the live CLI).
+
+Its epilog states the exit status; a ``DatasetWarning`` prints as one ``warning: ...`` line.
+"""
 
 from __future__ import annotations
 
 import argparse
+import sys
+import textwrap
+import warnings
+
+from jaxgest.errors import DatasetWarning
 
 
 class _ShowDefaults(argparse.RawDescriptionHelpFormatter, argparse.ArgumentDefaultsHelpFormatter):
     """Keeps the docstring's layout and appends every flag's default."""
 
 
+EXIT_STATUS = textwrap.fill(
+    "Exit status: 0 done; 1 an input, dataset or run directory that is wrong (one 'error: ...' line that "
+    "names the file: a malformed dataset or manifest, a workdir in use by another run, a cut run.json, "
+    "a checkpoint of another model); 2 a flag that is unknown or out of range (refused before anything "
+    "runs). A traceback is a bug. Warnings (a corrupt checkpoint passed over, a sample in both training "
+    "and test) are 'warning: ...' lines on stderr.", width=79
+)
+_show_warning = warnings.showwarning
+
+
+def _warning_line(message, category, filename, lineno, file=None, line=None):  # noqa: ANN001, ANN202
+    """A DatasetWarning as one ``warning: ...`` line (the others as Python shows them)."""
+    if issubclass(category, DatasetWarning):
+        print(f"warning: {message}", file=sys.stderr)
+    else:
+        _show_warning(message, category, filename, lineno, file, line)
+
+
 def parser(module: str, doc: str | None, *, show_defaults: bool = False) -> argparse.ArgumentParser:
-    """Usage names ``python -m MODULE``, the description is the module docstring as written.
+    """Usage names ``python -m MODULE``, the description is the module docstring as written, the epilog the exit status.
 
     ``show_defaults`` appends "(default: X)" to every flag's help; leave it off where the help
     texts already name their defaults (the shared training flags of ``experiments.configs``).
     """
     fmt = _ShowDefaults if show_defaults else argparse.RawDescriptionHelpFormatter
-    return argparse.ArgumentParser(prog=f"python -m {module}", description=doc, formatter_class=fmt)
+    warnings.showwarning = _warning_line  # the CLI's DatasetWarnings read like its errors
+    return argparse.ArgumentParser(prog=f"python -m {module}", description=doc, formatter_class=fmt, epilog=EXIT_STATUS)

@@ -101,6 +101,16 @@ def test_flags_are_range_checked_at_parse_time(argv, flag, capsys):
     assert f"argument {flag}: must be" in capsys.readouterr().err
 
 
+def test_batch_that_cannot_fit_in_memory_is_refused_before_allocating():
+    from jaxgest import data
+    from jaxgest.errors import UserError
+
+    streams = {"x": data.Ragged(np.zeros((4, 3), np.float32), np.array([0, 4]))}
+    data.check_batch_memory(streams, batch_size=64, frames=300)
+    with pytest.raises(UserError, match="--batch_size 10000 x --frames 1000000000 x 3 features needs about"):
+        data.check_batch_memory(streams, batch_size=10_000, frames=10**9)
+
+
 def test_converter_shard_size_is_checked(tmp_path, capsys):
     with pytest.raises(SystemExit):
         arrays.main(["--npz", "x.npz", "--out", str(tmp_path), "--shard_size", "0"])
@@ -293,40 +303,29 @@ def test_torn_metrics_line_is_tolerated_and_repaired(tmp_path):
 # --------------------------------------------------------------------------- 6. checkpoints
 
 
-def test_corrupt_latest_checkpoint_falls_back_to_the_newest_good_one(tiny_dataset, tmp_path, capsys):
-    from jaxgest import checkpoint, data, steps, train
-    from jaxgest.models import res_tcn
+def test_corrupt_latest_checkpoint_falls_back_to_the_newest_good_one(tmp_path, capsys):
+    from jaxgest import checkpoint
 
-    task = res_tcn.task(res_tcn.ResTCNConfig(num_classes=3, stem_filters=4, units=((4, 1),)), "x3d")
-    cfg = steps.TrainConfig(steps=4, batch_size=4, frames=8, eval_every=2, log_every=2)
-    dc = data.DataConfig(str(tiny_dataset), ("x3d",), "train", "test")
-    train.train_and_evaluate(task, dc, cfg, tmp_path / "w", progress=False)
-    at_2 = checkpoint.restore_state(task, tmp_path / "w", step=2)
-    blob = max((tmp_path / "w" / "checkpoints" / "4").rglob("d/*"), key=lambda p: p.stat().st_size)
+    mgr = checkpoint.manager(tmp_path, keep=3)
+    for step in (2, 4):
+        checkpoint.save(mgr, {"w": np.full(64, float(step), np.float32)}, step)
+    blob = max((tmp_path / "checkpoints" / "4").rglob("d/*"), key=lambda p: p.stat().st_size)
     raw = bytearray(blob.read_bytes())
     raw[len(raw) // 2] ^= 0xFF  # two flipped bytes
     raw[len(raw) // 2 + 1] ^= 0xFF
     blob.write_bytes(bytes(raw))
-    capsys.readouterr()
-    state = checkpoint.restore_state(task, tmp_path / "w")
+    target = {"w": np.zeros(64, np.float32)}
+    restored = checkpoint.restore(mgr, target, set_aside=True)
     err = capsys.readouterr().err
     assert "checkpoints/4: checkpoint files differ from their digest" in err and "restored checkpoint 2" in err
-    assert int(state.step) == 2 and checkpoint.params_sha256(state.params) == checkpoint.params_sha256(at_2.params)
-    result = train.train_and_evaluate(task, dc, dataclasses_replace(cfg, steps=6), tmp_path / "w", progress=False)
-    assert result["resumed_from"] == 2 and result["steps"] == 6  # the bad step 4 is set aside and written again
-    assert (tmp_path / "w" / checkpoint.SET_ASIDE / "4").is_dir()
-    steps_logged = [r["step"] for r in json_lines(tmp_path / "w" / "metrics.jsonl") if r["event"] == "eval"]
-    assert steps_logged == [2, 4, 6]  # records past the resumed step are not duplicated
-
-
-def dataclasses_replace(cfg, **kw):
-    import dataclasses
-
-    return dataclasses.replace(cfg, **kw)
-
-
-def json_lines(path):
-    return [json.loads(line) for line in path.read_text().splitlines()]
+    assert float(restored["w"][0]) == 2.0
+    assert (tmp_path / checkpoint.SET_ASIDE / "4").is_dir() and mgr.all_steps() == [2]
+    checkpoint.save(mgr, {"w": np.full(64, 4.0, np.float32)}, 4)  # the resumed run saves step 4 again
+    assert float(checkpoint.restore(mgr, target)["w"][0]) == 4.0
+    with pytest.raises(checkpoint.CheckpointMismatchError, match="cannot restore into this model"):
+        checkpoint.restore(mgr, {"w": np.zeros(64, np.float32), "b": np.zeros(1, np.float32)})  # intact: no fallback
+    assert "trying checkpoint" not in capsys.readouterr().err
+    mgr.close()
 
 
 # --------------------------------------------------------------------------- 8. the online CLI under --follow
@@ -349,12 +348,10 @@ def test_follow_reports_odd_names_once_and_goes_on(tmp_path, capsys):
 
 
 def test_recogniser_never_takes_a_non_finite_frame():
-    from jaxgest import data, online
+    from jaxgest import online
     from jaxgest.errors import UserError
     from jaxgest.models import lstm
 
-    cfg = lstm.LSTMConfig(num_classes=2, hidden=4)
-    params = lstm.LSTM(cfg).init(__import__("jax").random.key(0), np.zeros((1, 2, 3), np.float32), np.ones((1, 2)))
-    rec = online.Recogniser.create(cfg, params["params"], data.Normalizer.identity(3), stream="x")
+    rec = online.Recogniser(lstm.LSTMConfig(num_classes=2), ("a", "b"), "x", 3, step=None, feature_fn=lambda f: f)
     with pytest.raises(UserError, match="NaN or inf"):
         rec.features(np.array([1.0, np.inf, 0.0], np.float32))

@@ -98,6 +98,8 @@ def workdir_lock(workdir: str | Path) -> Iterator[Path]:
         raise RunDirectoryError(f"--workdir {workdir} is a file, not a directory")
     try:
         workdir.mkdir(parents=True, exist_ok=True)
+        if not os.access(workdir, os.W_OK | os.X_OK):  # a .lock left there would still open
+            raise PermissionError(13, "Permission denied (read-only)")
         fd = os.open(workdir / LOCK, os.O_RDWR | os.O_CREAT, 0o666)
     except OSError as e:
         raise RunDirectoryError(f"--workdir {workdir}: cannot create or write it: {e.strerror}") from e

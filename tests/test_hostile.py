@@ -61,13 +61,16 @@ def test_deep_nesting_and_memory_errors_are_rejections(tmp_path):
     with pytest.raises(openpose.OpenPoseError, match="malformed JSON"):
         openpose.read_frame(tmp_path / "deep_000000000000_keypoints.json")
 
-    def fn(i):  # whatever a per-item function does, a RecursionError / MemoryError is the item's
+    def fn(i):  # whatever a per-item function does, a RecursionError / MemoryError / bad label is the item's
+        if i == 2:
+            return shards.Sample("2", 5, {"x": np.zeros((1, 1), np.float32)})
         raise (RecursionError if i else MemoryError)()
 
     writer = shards.DatasetWriter(tmp_path / "out", name="t", classes=["a"], streams={"x": shards.StreamSpec((1,))},
                                   fingerprint={})
-    manifest = shards.convert([0, 1], fn, writer, splits={}, progress=False)
-    assert [r["reason"] for r in manifest["rejected"]] == ["MemoryError: ", "RecursionError: nested too deeply"]
+    manifest = shards.convert([0, 1, 2], fn, writer, splits={}, progress=False)
+    assert [r["reason"] for r in manifest["rejected"]] == [
+        "MemoryError: ", "RecursionError: nested too deeply", "label 5 outside the classes 0..0"]
 
 
 # --------------------------------------------------------------------------- 2. values outside float32, non-numbers

@@ -123,12 +123,38 @@ def workdir_lock(workdir: str | Path) -> Iterator[Path]:
 # --------------------------------------------------------------------------- checkpoints
 
 
-def manager(workdir: Path, keep: int):
-    """The orbax CheckpointManager of WORKDIR/checkpoints."""
+def manager(workdir: Path, keep: int, *, set_aside: bool = False):
+    """The orbax CheckpointManager of WORKDIR/checkpoints.
+
+    When orbax cannot open the directory (a step's metadata is damaged) that is one error line; with
+    ``set_aside`` (a run that resumes) the steps that fail their digest are moved out and it tries again.
+    """
     import orbax.checkpoint as ocp
 
     options = ocp.CheckpointManagerOptions(max_to_keep=keep, create=True)
-    return ocp.CheckpointManager((Path(workdir) / "checkpoints").absolute(), options=options)
+    directory = (Path(workdir) / "checkpoints").absolute()
+    try:
+        return ocp.CheckpointManager(directory, options=options)
+    except Exception as e:  # orbax reads every step's metadata when it opens the directory
+        bad = [s for s, want in _read_digests_at(Path(workdir)).items()
+               if (directory / s).is_dir() and _step_digest(directory / s) != want]
+        if bad and set_aside:
+            aside = Path(workdir) / SET_ASIDE
+            aside.mkdir(exist_ok=True)
+            for step in bad:
+                os.replace(directory / step, _free_name(aside, step))
+            print(f"warning: {directory}: checkpoint {', '.join(bad)} failed its digest and was moved to {aside}",
+                  file=sys.stderr)
+            return manager(workdir, keep)
+        where = f"checkpoint {', '.join(bad)} fails its digest" if bad else "a checkpoint's metadata is damaged"
+        raise CheckpointCorruptError(f"{directory}: orbax cannot open the checkpoints ({_one_line(e)}): {where}; "
+                                     f"move that step directory out of {directory} to resume from an older one") from e
+
+
+def _one_line(e: BaseException, limit: int = 300) -> str:
+    """The first line of an exception's message, cut to ``limit`` characters (tensorstore appends its spec)."""
+    why = str(e).splitlines()[0] if str(e) else type(e).__name__
+    return why if len(why) <= limit else why[:limit] + " ..."
 
 
 def _step_digest(step_dir: Path) -> str:
@@ -146,8 +172,12 @@ def _digests_path(mgr) -> Path:
 
 
 def _read_digests(mgr) -> dict[str, str]:
+    return _read_digests_at(Path(mgr.directory).parent)
+
+
+def _read_digests_at(workdir: Path) -> dict[str, str]:
     try:
-        digests = json.loads(_digests_path(mgr).read_text())
+        digests = json.loads((workdir / DIGESTS).read_text())
     except (OSError, ValueError):
         return {}  # none yet (or a run from before digests): checkpoints are then restored unverified
     return digests if isinstance(digests, dict) else {}
@@ -205,13 +235,17 @@ def _set_aside(mgr, bad_steps: list[int]) -> None:
     aside = Path(mgr.directory).parent / SET_ASIDE
     aside.mkdir(exist_ok=True)
     for step in bad_steps:
-        target = aside / str(step)
-        k = 0
-        while target.exists():
-            k += 1
-            target = aside / f"{step}.{k}"
-        os.replace(Path(mgr.directory) / str(step), target)
+        os.replace(Path(mgr.directory) / str(step), _free_name(aside, str(step)))
     mgr.reload()
+
+
+def _free_name(directory: Path, name: str) -> Path:
+    """``directory/name``, or ``name.1``, ``name.2``, ... when taken."""
+    target, k = directory / name, 0
+    while target.exists():
+        k += 1
+        target = directory / f"{name}.{k}"
+    return target
 
 
 def _verify(mgr, step: int) -> bool:
@@ -234,10 +268,8 @@ def _restore_step(mgr, target: TrainState, step: int) -> TrainState:
     try:
         restored = mgr.restore(step, args=ocp.args.StandardRestore(abstract))
     except Exception as e:  # orbax raises several types for a mismatched tree
-        why = str(e).splitlines()[0] if str(e) else type(e).__name__
-        why = why if len(why) <= 300 else why[:300] + " ..."  # tensorstore appends its whole spec
         raise CheckpointMismatchError(f"{mgr.directory}/{step}: cannot restore into this model (a checkpoint of "
-                                      f"another model, or unreadable): {why}") from e
+                                      f"another model, or unreadable): {_one_line(e)}") from e
     want, got = jax.tree_util.tree_structure(target_host), jax.tree_util.tree_structure(restored)
     if want != got:
         raise CheckpointMismatchError(f"{mgr.directory}/{step}: tree structure differs from the model's")

@@ -257,7 +257,7 @@ def fit(
     state = steps.create_state(task, variables, train_cfg, tx)
     if k is not None:
         state = checkpoint.stack([state] * k)
-    mgr = checkpoint.manager(workdir, train_cfg.keep_checkpoints)
+    mgr = checkpoint.manager(workdir, train_cfg.keep_checkpoints, set_aside=True)
     resumed_from = mgr.latest_step()
     if resumed_from is not None:
         try:

@@ -358,3 +358,19 @@ def test_recogniser_never_takes_a_non_finite_frame():
     rec = online.Recogniser(lstm.LSTMConfig(num_classes=2), ("a", "b"), "x", 3, step=None, feature_fn=lambda f: f)
     with pytest.raises(UserError, match="NaN or inf"):
         rec.features(np.array([1.0, np.inf, 0.0], np.float32))
+
+
+def test_garbage_orbax_metadata_is_one_line_and_set_aside_on_resume(tmp_path, capsys):
+    from jaxgest import checkpoint
+
+    mgr = checkpoint.manager(tmp_path, keep=3)
+    for step in (2, 4):
+        checkpoint.save(mgr, {"w": np.full(8, float(step), np.float32)}, step)
+    mgr.close()
+    (tmp_path / "checkpoints" / "4" / "_CHECKPOINT_METADATA").write_text("[]")
+    with pytest.raises(checkpoint.CheckpointCorruptError, match="orbax cannot open the checkpoints .*checkpoint 4 fails"):
+        checkpoint.manager(tmp_path, keep=3)
+    mgr = checkpoint.manager(tmp_path, keep=3, set_aside=True)  # what a resuming run does
+    assert "checkpoint 4 failed its digest and was moved" in capsys.readouterr().err
+    assert float(checkpoint.restore(mgr, {"w": np.zeros(8, np.float32)})["w"][0]) == 2.0
+    mgr.close()

@@ -61,8 +61,8 @@ def read_skeleton(path: str | Path) -> np.ndarray:
         raise MSRError(f"{path}: non-numeric value: {e}") from e
     if values.size == 0 or values.size % (NUM_JOINTS * 4):
         raise MSRError(f"{path}: {values.size} values, not a whole number of frames of 20 joints x 4")
-    if not np.all(np.isfinite(values)):
-        raise MSRError(f"{path}: NaN or inf values")
+    if not np.all(np.abs(values) <= np.finfo(np.float32).max):  # NaN fails this too
+        raise MSRError(f"{path}: NaN, inf or values beyond float32")
     return values.reshape(-1, NUM_JOINTS, 4)
 
 

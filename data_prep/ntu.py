@@ -588,7 +588,9 @@ def plan_conversion(
         try:
             name = NtuName.parse(f.stem)
         except NtuNameError as e:
-            rejected.append({"id": display_name(f.stem), "reason": display_name(str(e))})
+            shown = display_name(f.stem)
+            reason = str(e) if shown == f.stem else f"'{shown}' is not an NTU sample name (nor valid UTF-8)"
+            rejected.append({"id": shown, "reason": reason})
             continue
         if name.action < 1:
             rejected.append({"id": f.stem, "reason": "action A000: NTU actions are numbered from A001 (label = action - 1)"})

@@ -24,6 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from data_prep import cli
+from jaxgest import argtypes
 from jaxgest.errors import UserError
 
 NUM_JOINTS = 20
@@ -60,8 +61,8 @@ def read_skeleton(path: str | Path) -> np.ndarray:
         raise MSRError(f"{path}: non-numeric value: {e}") from e
     if values.size == 0 or values.size % (NUM_JOINTS * 4):
         raise MSRError(f"{path}: {values.size} values, not a whole number of frames of 20 joints x 4")
-    if not np.all(np.isfinite(values)):
-        raise MSRError(f"{path}: NaN or inf values")
+    if not np.all(np.abs(values) <= np.finfo(np.float32).max):  # NaN fails this too
+        raise MSRError(f"{path}: NaN, inf or values beyond float32")
     return values.reshape(-1, NUM_JOINTS, 4)
 
 
@@ -167,7 +168,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--out", required=True, metavar="FILE", help="the .npz to write (input of python -m data_prep.arrays)")
     ap.add_argument("--file_list", default="default", metavar="FILE",
                     help=f"ids to use, whitespace-separated (default: SRC/{FILE_LIST} if present; 'none': all files)")
-    ap.add_argument("--min_frames", type=int, default=10, metavar="N",
+    ap.add_argument("--min_frames", type=argtypes.positive_int, default=10, metavar="N",
                     help="skip sequences with fewer tracked frames (default %(default)s)")
     ap.add_argument("--keep_zero_frames", action="store_true", help="keep all-zero (untracked) frames")
     ap.add_argument("--no_centre", action="store_true", help="keep camera coordinates (no hip-centre shift)")

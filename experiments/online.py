@@ -31,7 +31,7 @@ import numpy as np
 
 from data_prep import openpose
 from experiments import cli
-from jaxgest import commands, skeleton
+from jaxgest import argtypes, commands, skeleton
 from jaxgest.errors import UserError
 
 
@@ -49,14 +49,19 @@ def load(args) -> object:
 
 def frame_source(directory: Path, *, follow: bool, idle: float | None, poll: float) -> Iterator[tuple[int, Path]]:
     """(frame number, path) in numeric order; with ``follow`` keep polling for new files."""
-    last, quiet_since = -1, time.monotonic()
+    last, quiet_since, reported = -1, time.monotonic(), set()
     while True:
+        odd: list[openpose.OpenPoseError] = []
         try:
-            files = [(n, p) for n, p in openpose.frame_files(directory) if n > last]
+            files = [(n, p) for n, p in openpose.frame_files(directory, odd=odd if follow else None) if n > last]
         except openpose.OpenPoseError:
             if not follow or not directory.is_dir():
                 raise
             files = []  # OpenPose has not written its first frame yet
+        for e in odd:  # an odd name is reported once and left out; the frames around it go on
+            if str(e) not in reported:
+                reported.add(str(e))
+                print(json.dumps({"error": str(e)}), flush=True)
         for n, p in files:
             yield n, p
             last = n
@@ -96,12 +101,12 @@ def main(argv: list[str] | None = None) -> dict:
     source.add_argument("--model", help="an exported LSTM (experiments.export): runs with onnxruntime, without JAX")
     p.add_argument("--keypoints", required=True, help="OpenPose --write_json directory")
     p.add_argument("--follow", action="store_true", help="keep watching the directory for new frames")
-    p.add_argument("--idle", type=float, default=None, help="with --follow: stop after this many seconds without a new file")
-    p.add_argument("--fps", type=float, default=None, help="pace frames at this rate (default: as fast as they come)")
-    p.add_argument("--threshold", type=float, default=0.8, help="command when a class holds probability >= this ...")
-    p.add_argument("--hold", type=int, default=5, help="... for this many consecutive frames")
-    p.add_argument("--release", type=float, default=0.5, help="a command re-arms once its probability drops below this")
-    p.add_argument("--refractory", type=int, default=15, help="frames after a command in which no other fires")
+    p.add_argument("--idle", type=argtypes.nonnegative_float, default=None, help="with --follow: stop after this many seconds without a new file")
+    p.add_argument("--fps", type=argtypes.positive_float, default=None, help="pace frames at this rate (default: as fast as they come)")
+    p.add_argument("--threshold", type=argtypes.probability, default=0.8, help="command when a class holds probability >= this ...")
+    p.add_argument("--hold", type=argtypes.positive_int, default=5, help="... for this many consecutive frames")
+    p.add_argument("--release", type=argtypes.probability, default=0.5, help="a command re-arms once its probability drops below this")
+    p.add_argument("--refractory", type=argtypes.nonnegative_int, default=15, help="frames after a command in which no other fires")
     p.add_argument("--ignore", default="", help="comma-separated classes that never become commands")
     p.add_argument("--quiet", action="store_true", help="print only frames with a command, and the summary")
     args = p.parse_args(argv)
@@ -131,13 +136,13 @@ def main(argv: list[str] | None = None) -> dict:
             last = n
             try:
                 frame = read_live_frame(path, follow=args.follow, retries=10, poll=poll)
-            except openpose.OpenPoseError as e:  # a broken file is a missing frame, never a crash
+                person = tracker.select(frame.body)
+                x_F = rec.features(keypoints_of(frame, person))  # refuses non-finite features: the state stays finite
+            except UserError as e:  # a broken file is a missing frame, never a crash
                 counts["unreadable"] += 1
                 print(json.dumps({"frame": n, "error": str(e), "gap": gap}), flush=True)
                 continue
-            person = tracker.select(frame.body)
             counts["no_person"] += person is None
-            x_F = rec.features(keypoints_of(frame, person))
             t1 = time.perf_counter()
             state, probs = rec.step(state, x_F)
             probs = np.asarray(probs)

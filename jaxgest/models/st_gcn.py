@@ -41,7 +41,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxgest import graphs, losses
+from jaxgest import argtypes, graphs, losses
 from jaxgest import record as record_lib
 from jaxgest.errors import UserError
 from jaxgest.models.base import Flag
@@ -267,7 +267,7 @@ Config = STGCNConfig
 Model = STGCN
 STREAMS = ("x3d",)
 FLAGS = (
-    Flag("dropout", float, 0.0, "dropout before the classifier"),
+    Flag("dropout", argtypes.fraction, 0.0, "dropout before the classifier"),
     Flag("graph", str, "auto", "skeleton graph: auto (from the stream's shape), or a layout of jaxgest.graphs",
          choices=("auto", *graphs.LAYOUT_NAMES)),
     Flag("graph_parents", str, None, "a custom layout's parent list, comma-separated (parents[j] = the joint j hangs "

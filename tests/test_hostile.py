@@ -1,0 +1,376 @@
+"""Malformed inputs, flags, files and faults (issue 17): one representative per mechanism, tiny generated inputs.
+
+Each test names the mechanism it guards: a bad file never ends a conversion (1), values outside
+float32 or not numbers (2), the manifest is input (3), flags range-checked at parse time (4), work
+directories (5), checkpoints (6), converter conveniences that hide mistakes (7), the online CLI (8).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import warnings
+
+import numpy as np
+import pytest
+
+from data_prep import arrays, ntu, openpose
+from jaxgest import shards
+from jaxgest.errors import DatasetWarning
+
+from conftest import DATA
+
+NTU_FILE = DATA / "ntu" / "S001C001P001R001A011.skeleton"
+
+
+def _ntu_body(body_id: int) -> str:
+    return f"{body_id} 0 1 1 1 1 0 0.1 0.2 2\n25\n" + "0.1 0.2 3.0 200 200 900 500 0.1 0.2 0.3 0.4 2\n" * 25
+
+
+# --------------------------------------------------------------------------- 1. one bad file never ends a conversion
+
+
+def test_bad_files_are_rejected_and_the_conversion_goes_on(tmp_path):
+    src = tmp_path / "src"
+    src.mkdir()
+    os.symlink(NTU_FILE.resolve(), src / NTU_FILE.name)  # the one good file
+    os.symlink("nowhere", src / "S001C001P001R001A002.skeleton")  # dangling
+    os.symlink("S001C001P001R001A003.skeleton", src / "S001C001P001R001A003.skeleton")  # a loop
+    (src / "S001C001P001R001A000.skeleton").write_text("1\n1\n" + _ntu_body(7))  # action 0: label -1
+    (src / os.fsdecode(b"S001C001P001R001A\xff04.skeleton")).write_text("0\n")  # not UTF-8
+    # 3,000 frames, 200 distinct bodies: a dense grid of 3000 x 200 x 25 x 12 float32 (720 MB) for a 0.5 MB file
+    frames = ["1\n" + _ntu_body(10**15 + t) if t < 200 else "0\n" for t in range(3000)]
+    dense = src / "S001C001P001R001A005.skeleton"
+    dense.write_text("3000\n" + "".join(frames))
+    assert 3000 * 200 * 1200 > max(ntu.DENSE_FLOOR_BYTES, ntu.DENSE_PER_FILE_BYTE * dense.stat().st_size)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", DatasetWarning)
+        manifest = ntu.convert_ntu(src, tmp_path / "out", missing=None, progress=False)
+    assert manifest["num_samples"] == 1
+    reasons = {r["id"]: r["reason"] for r in manifest["rejected"]}
+    assert "No such file" in reasons["S001C001P001R001A002"]
+    assert "symbolic links" in reasons["S001C001P001R001A003"]
+    assert "numbered from A001" in reasons["S001C001P001R001A000"]
+    assert "S001C001P001R001A\\xff04" in reasons
+    assert "3000 frames x 200 distinct bodies" in reasons["S001C001P001R001A005"]
+    json.dumps(manifest, ensure_ascii=False).encode()  # every id and reason is text
+
+
+def test_deep_nesting_and_memory_errors_are_rejections(tmp_path):
+    (tmp_path / "deep_000000000000_keypoints.json").write_text("[" * 100_000 + "]" * 100_000)
+    with pytest.raises(openpose.OpenPoseError, match="malformed JSON"):
+        openpose.read_frame(tmp_path / "deep_000000000000_keypoints.json")
+
+    def fn(i):  # whatever a per-item function does, a RecursionError / MemoryError / bad label is the item's
+        if i == 2:
+            return shards.Sample("2", 5, {"x": np.zeros((1, 1), np.float32)})
+        raise (RecursionError if i else MemoryError)()
+
+    writer = shards.DatasetWriter(tmp_path / "out", name="t", classes=["a"], streams={"x": shards.StreamSpec((1,))},
+                                  fingerprint={})
+    manifest = shards.convert([0, 1, 2], fn, writer, splits={}, progress=False)
+    assert [r["reason"] for r in manifest["rejected"]] == [
+        "MemoryError: ", "RecursionError: nested too deeply", "label 5 outside the classes 0..0"]
+
+
+# --------------------------------------------------------------------------- 2. values outside float32, non-numbers
+
+
+@pytest.mark.parametrize("value, message", [
+    (1e39, "beyond float32"), (True, "holds true, not a number"), ("1.5", 'the string "1.5"'), ([1], "a list"),
+])
+def test_openpose_values_must_be_float32_numbers(tmp_path, value, message):
+    path = tmp_path / "v_000000000000_keypoints.json"
+    path.write_text(json.dumps({"people": [{"pose_keypoints_2d": [1.0] * 74 + [value]}]}))
+    with pytest.raises(openpose.OpenPoseError, match=message) as e:
+        openpose.read_frame(path)
+    assert str(path) in str(e.value) and "pose_keypoints_2d" in str(e.value)
+
+
+# --------------------------------------------------------------------------- 4. flags
+
+
+@pytest.mark.parametrize("argv, flag", [
+    (["--batch_size", "0"], "--batch_size"), (["--eval_every", "0"], "--eval_every"), (["--lr", "-1"], "--lr"),
+    (["--model", "lstm", "--dropout", "1"], "--dropout"), (["--host_devices", "0"], "--host_devices"),
+    (["--steps", "-5"], "--steps"), (["--synthetic_samples", "0"], "--synthetic_samples"),
+])
+def test_flags_are_range_checked_at_parse_time(argv, flag, capsys):
+    from experiments import train
+
+    with pytest.raises(SystemExit) as e:
+        train.main(argv)
+    assert e.value.code == 2
+    assert f"argument {flag}: must be" in capsys.readouterr().err
+
+
+def test_batch_that_cannot_fit_in_memory_is_refused_before_allocating():
+    from jaxgest import data
+    from jaxgest.errors import UserError
+
+    streams = {"x": data.Ragged(np.zeros((4, 3), np.float32), np.array([0, 4]))}
+    data.check_batch_memory(streams, batch_size=64, frames=300)
+    with pytest.raises(UserError, match="--batch_size 10000 x --frames 1000000000 x 3 features needs about"):
+        data.check_batch_memory(streams, batch_size=10_000, frames=10**9)
+
+
+def test_converter_shard_size_is_checked(tmp_path, capsys):
+    with pytest.raises(SystemExit):
+        arrays.main(["--npz", "x.npz", "--out", str(tmp_path), "--shard_size", "0"])
+    assert "argument --shard_size: must be an integer >= 1" in capsys.readouterr().err
+
+
+# --------------------------------------------------------------------------- 7. conveniences that hide mistakes
+
+
+def _npz(path, **arrays_):
+    np.savez(path, **arrays_)
+    return path
+
+
+def test_arrays_inputs_that_hide_mistakes(tmp_path):
+    x = np.zeros((4, 3, 2), np.float32)
+    y = np.arange(4) % 2
+    cases = [
+        (tmp_path / "a.npy", "a single .npy array"),
+        (tmp_path / "t.npz", "not a readable .npz: it starts with b'x,y"),
+        (_npz(tmp_path / "big.npz", x=x, y=np.array([0, 1, 0, 10**7])), "10,000,001 classes"),
+        (_npz(tmp_path / "w.npz", x=np.zeros((4, 3, 0)), y=y), "per-frame axis of size 0"),
+        (_npz(tmp_path / "b.npz", x=x, y=y, ids=np.array([b"a", b"b", b"\xff", b"d"])), "not UTF-8"),
+    ]
+    np.save(cases[0][0], x)
+    cases[1][0].write_text("x,y\n1,2\n")
+    for path, message in cases:
+        with pytest.raises(arrays.ArraysError, match=message.replace("(", r"\(").replace(")", r"\)")):
+            arrays.load_arrays(path)
+    ok = arrays.load_arrays(_npz(tmp_path / "ok.npz", x=x, y=y, ids=np.array([b"a", b"b", b"c", b"d"]),
+                                 classes=np.array([b"left", b"right"])))
+    assert ok["ids"] == ["a", "b", "c", "d"] and ok["classes"] == ["left", "right"]
+
+
+def test_split_that_looks_wrong_warns_and_oserror_rejections_are_retried(tmp_path):
+    broken = {"s1"}
+
+    def fn(i):
+        if f"s{i}" in broken:
+            raise PermissionError(13, "Permission denied", f"s{i}")
+        return shards.Sample(f"s{i}", i % 2, {"x": np.zeros((2, 1), np.float32)})
+
+    def run():
+        writer = shards.DatasetWriter(tmp_path / "out", name="t", classes=["a", "b"],
+                                      streams={"x": shards.StreamSpec((1,))}, fingerprint={})
+        return shards.convert([0, 1, 2, 3], fn, writer, item_id=lambda i: f"s{i}", progress=False,
+                              splits=lambda recs: {"train": [r["id"] for r in recs if r["label"] == 0], "test": []})
+
+    with pytest.warns(DatasetWarning) as caught:
+        first = run()
+    messages = " ".join(str(w.message) for w in caught)
+    assert "split 'test' is empty" in messages and "no sample of 1 class" in messages and "['b']" in messages
+    assert [r["id"] for r in first["rejected"]] == ["s1"]
+    broken.clear()  # the permissions are fixed: the re-run tries s1 again
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", DatasetWarning)
+        second = run()
+    assert second["num_samples"] == 4 and second["rejected"] == []
+
+
+# --------------------------------------------------------------------------- 3. the manifest is input
+
+
+def _dataset(tmp_path, x=None):
+    """A 4-sample, 1-shard dataset (train s0 s1, test s2 s3); ``x`` replaces the (8, 2) stream values."""
+    out = tmp_path / "ds"
+    writer = shards.DatasetWriter(out, name="t", classes=["a", "b"], streams={"x": shards.StreamSpec((2,))},
+                                  fingerprint={})
+    values = np.arange(16, dtype=np.float32).reshape(8, 2) if x is None else x
+    shards.convert(range(4), lambda i: shards.Sample(f"s{i}", i % 2, {"x": values[2 * i : 2 * i + 2]}), writer,
+                   item_id=lambda i: f"s{i}", progress=False,
+                   splits={"train": ["s0", "s1"], "test": ["s2", "s3"]})
+    return out
+
+
+def _tamper_manifest(ds, edit):
+    m = json.loads((ds / "manifest.json").read_text())
+    m = edit(m)
+    (ds / "manifest.json").write_text(m if isinstance(m, str) else json.dumps(m))
+
+
+def _tamper_shard(ds, **arrays_):
+    from jaxgest.format import sha256_file
+
+    path = ds / "shard-00000.npz"
+    with np.load(path) as z:
+        content = {k: z[k] for k in z.files}
+    np.savez(path, **{**content, **arrays_})
+    _tamper_manifest(ds, lambda m: {**m, "shards": [{**m["shards"][0], "sha256": sha256_file(path)}]})
+
+
+@pytest.mark.parametrize("edit, message", [
+    (lambda m: "{", "unreadable manifest"),
+    (lambda m: [m], "the manifest must be a JSON object"),
+    (lambda m: {k: v for k, v in m.items() if k != "splits"}, "lacks 'splits'"),
+    (lambda m: {**m, "splits": {"train": "s0"}}, "'splits.train' must be a list"),
+    (lambda m: {**m, "splits": {"train": ["s0", "s0"]}}, "'splits.train' lists a sample more than once"),
+    (lambda m: {**m, "streams": {"x": {"shape": 2, "dtype": "float32"}}}, "'streams.x.shape' must be"),
+    (lambda m: {**m, "shards": [{k: v for k, v in m["shards"][0].items() if k != "sha256"}]}, "'shards[0].sha256'"),
+    (lambda m: {**m, "shards": [{**m["shards"][0], "file": "/etc/passwd"}]}, "outside the dataset directory"),
+    (lambda m: {**m, "shards": [{**m["shards"][0], "file": "../../x.npz"}]}, "outside the dataset directory"),
+    (lambda m: {**m, "shards": [{**m["shards"][0], "file": "sub"}]}, "not a regular file"),
+])
+def test_manifest_is_validated(tmp_path, edit, message):
+    from experiments import configs
+    from jaxgest import data
+
+    ds = _dataset(tmp_path)
+    (ds / "sub").mkdir()
+    _tamper_manifest(ds, edit)
+    with pytest.raises(data.DatasetError, match=message.replace("[", r"\[").replace("(", r"\(")) as e:
+        data.open_dataset(ds)
+    assert str(ds) in str(e.value)
+    if "shards" not in message and "outside" not in message and "regular" not in message:
+        with pytest.raises(data.DatasetError):  # the training CLI reads the manifest through the same checks
+            configs.build(configs_args(configs, ds))
+
+
+def configs_args(configs, ds):
+    import argparse
+
+    p = argparse.ArgumentParser()
+    configs.add_flags(p)
+    return p.parse_args(["--data", str(ds), "--stream", "x"])
+
+
+@pytest.mark.parametrize("arrays_, message", [
+    ({"offsets": np.array([0, 4, 2, 6, 8])}, "'offsets' must be integers from 0, never decreasing"),
+    ({"labels": np.array([0.0, 1.5, 0.0, 1.0])}, "'labels' must be \\(n,\\) integers"),
+])
+def test_shard_index_is_validated(tmp_path, arrays_, message):
+    from jaxgest import data
+
+    ds = _dataset(tmp_path)
+    _tamper_shard(ds, **arrays_)
+    with pytest.raises(data.DatasetError, match=message):
+        data.open_dataset(ds)
+
+
+def test_reader_refuses_non_finite_values_and_warns_on_shared_samples(tmp_path):
+    from jaxgest import data
+
+    x = np.zeros((8, 2), np.float32)
+    x[5, 1] = np.inf  # sample s2, a valid frame
+    ds = _dataset(tmp_path, x)
+    with pytest.raises(data.DatasetError, match="stream 'x' of sample 's2' holds NaN or inf"):
+        data.load_split(data.open_dataset(ds), "test", ["x"])
+    ok = _dataset(tmp_path / "ok")
+    _tamper_manifest(ok, lambda m: {**m, "splits": {"train": ["s0", "s1", "s2"], "test": ["s2", "s3"]}})
+    with pytest.warns(DatasetWarning, match="share 1 samples"):
+        data.prepare_data(data.DataConfig(str(ok), ("x",), "train", "test"))
+
+
+# --------------------------------------------------------------------------- 5. work directories
+
+
+def test_workdir_lock_file_and_record_errors(tmp_path):
+    from jaxgest import checkpoint
+
+    with checkpoint.workdir_lock(tmp_path / "w"):
+        with pytest.raises(checkpoint.RunDirectoryError, match=f"in use by another run \\(pid {os.getpid()}\\)"):
+            with checkpoint.workdir_lock(tmp_path / "w"):
+                pass
+    with checkpoint.workdir_lock(tmp_path / "w"):  # released when the first run ends
+        pass
+    (tmp_path / "f").write_text("")
+    with pytest.raises(checkpoint.RunDirectoryError, match="is a file, not a directory"):
+        with checkpoint.workdir_lock(tmp_path / "f"):
+            pass
+    for content in ("", '{"task": "restcn", "train_c', "{}"):
+        (tmp_path / "w" / "run.json").write_text(content)
+        with pytest.raises(checkpoint.RunDirectoryError, match=str(tmp_path / "w" / "run.json")):
+            checkpoint.read_run(tmp_path / "w")
+
+
+def test_torn_metrics_line_is_tolerated_and_repaired(tmp_path):
+    from jaxgest import report, train
+
+    path = tmp_path / "metrics.jsonl"
+    lines = [{"event": "train", "step": s, "loss": 1.0} for s in (2, 4, 6)]
+    path.write_text("".join(json.dumps(r) + "\n" for r in lines) + '{"event": "train", "st')
+    assert report.read_metrics(path) == lines  # the torn last line is left out
+    train.MetricsLog(path, resume_step=4)  # resuming from step 4: step 6 and the torn line go
+    assert report.read_metrics(path) == lines[:2] and path.read_text().endswith("}\n")
+    path.write_text('{"a": 1}\n{broken\n{"b": 2}\n')
+    with pytest.raises(report.MetricsLogError, match="metrics.jsonl:2"):
+        report.read_metrics(path)
+
+
+# --------------------------------------------------------------------------- 6. checkpoints
+
+
+def test_corrupt_latest_checkpoint_falls_back_to_the_newest_good_one(tmp_path, capsys):
+    from jaxgest import checkpoint
+
+    mgr = checkpoint.manager(tmp_path, keep=3)
+    for step in (2, 4):
+        checkpoint.save(mgr, {"w": np.full(64, float(step), np.float32)}, step)
+    blob = max((tmp_path / "checkpoints" / "4").rglob("d/*"), key=lambda p: p.stat().st_size)
+    raw = bytearray(blob.read_bytes())
+    raw[len(raw) // 2] ^= 0xFF  # two flipped bytes
+    raw[len(raw) // 2 + 1] ^= 0xFF
+    blob.write_bytes(bytes(raw))
+    target = {"w": np.zeros(64, np.float32)}
+    restored = checkpoint.restore(mgr, target, set_aside=True)
+    err = capsys.readouterr().err
+    assert "checkpoints/4: checkpoint files differ from their digest" in err and "restored checkpoint 2" in err
+    assert float(restored["w"][0]) == 2.0
+    assert (tmp_path / checkpoint.SET_ASIDE / "4").is_dir() and mgr.all_steps() == [2]
+    checkpoint.save(mgr, {"w": np.full(64, 4.0, np.float32)}, 4)  # the resumed run saves step 4 again
+    assert float(checkpoint.restore(mgr, target)["w"][0]) == 4.0
+    with pytest.raises(checkpoint.CheckpointMismatchError, match="cannot restore into this model"):
+        checkpoint.restore(mgr, {"w": np.zeros(64, np.float32), "b": np.zeros(1, np.float32)})  # intact: no fallback
+    assert "trying checkpoint" not in capsys.readouterr().err
+    mgr.close()
+
+
+# --------------------------------------------------------------------------- 8. the online CLI under --follow
+
+
+def test_follow_reports_odd_names_once_and_goes_on(tmp_path, capsys):
+    from experiments import online as online_cli
+
+    frame = json.dumps({"people": []})
+    for name in ("v_000000000000_keypoints.json", "v_keypoints.json", "w_000000000001_keypoints.json",
+                 "v_000000000001_keypoints.json", "v_000000000002_keypoints.json"):
+        (tmp_path / name).write_text(frame)
+    (tmp_path / "v_000000000003_keypoints.json").write_text("[" * 100_000)  # deeply nested: an error line
+    got = [n for n, _ in online_cli.frame_source(tmp_path, follow=True, idle=0.1, poll=0.02)]
+    assert got == [0, 1, 2, 3]  # the odd names stop nothing
+    errors = [json.loads(line)["error"] for line in capsys.readouterr().out.splitlines()]
+    assert len(errors) == 2 and "no 12-digit frame number" in errors[0] and "frame 1 also in" in errors[1]
+    with pytest.raises(openpose.OpenPoseError, match="malformed JSON"):
+        online_cli.read_live_frame(tmp_path / "v_000000000003_keypoints.json", follow=True, retries=1, poll=0.0)
+
+
+def test_recogniser_never_takes_a_non_finite_frame():
+    from jaxgest import online
+    from jaxgest.errors import UserError
+    from jaxgest.models import lstm
+
+    rec = online.Recogniser(lstm.LSTMConfig(num_classes=2), ("a", "b"), "x", 3, step=None, feature_fn=lambda f: f)
+    with pytest.raises(UserError, match="NaN or inf"):
+        rec.features(np.array([1.0, np.inf, 0.0], np.float32))
+
+
+def test_garbage_orbax_metadata_is_one_line_and_set_aside_on_resume(tmp_path, capsys):
+    from jaxgest import checkpoint
+
+    mgr = checkpoint.manager(tmp_path, keep=3)
+    for step in (2, 4):
+        checkpoint.save(mgr, {"w": np.full(8, float(step), np.float32)}, step)
+    mgr.close()
+    (tmp_path / "checkpoints" / "4" / "_CHECKPOINT_METADATA").write_text("[]")
+    with pytest.raises(checkpoint.CheckpointCorruptError, match="orbax cannot open the checkpoints .*checkpoint 4 fails"):
+        checkpoint.manager(tmp_path, keep=3)
+    mgr = checkpoint.manager(tmp_path, keep=3, set_aside=True)  # what a resuming run does
+    assert "checkpoint 4 failed its digest and was moved" in capsys.readouterr().err
+    assert float(checkpoint.restore(mgr, {"w": np.zeros(8, np.float32)})["w"][0]) == 2.0
+    mgr.close()

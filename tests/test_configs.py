@@ -82,5 +82,5 @@ def test_the_lstm_defaults_to_one_device_per_core(monkeypatch):
     assert configs.host_devices(_args("--model", "lstm", "--batch_size", "63")) == 1  # the batch must divide
     assert configs.host_devices(_args("--model", "restcn")) == 1  # the convolution nets lose 1-8% with it
     assert configs.host_devices(_args("--model", "lstm", "--host_devices", "1")) == 1  # the user's value wins
-    with pytest.raises(configs.FlagError, match="--host_devices must be >= 1"):
-        configs.host_devices(_args("--host_devices", "0"))
+    with pytest.raises(SystemExit):  # refused at parse time, naming the flag
+        _args("--host_devices", "0")

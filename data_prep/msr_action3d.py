@@ -24,14 +24,12 @@ from pathlib import Path
 import numpy as np
 
 from data_prep import cli
+from jaxgest import skeleton
 from jaxgest.errors import UserError
 
 NUM_JOINTS = 20
-# joint order of the dataset's skeleton files (Kinect v1 tracker used by MSR)
-JOINTS = (
-    "RShoulder", "LShoulder", "Neck", "Spine", "RHip", "LHip", "HipCenter", "RElbow", "LElbow", "RWrist",
-    "LWrist", "RHand", "LHand", "RKnee", "LKnee", "RAnkle", "LAnkle", "RFoot", "LFoot", "Head",
-)
+# joint order of the dataset's skeleton files (Kinect v1 tracker used by MSR): the library's MSR20 layout
+JOINTS = skeleton.MSR20.joints
 HIP_CENTER = JOINTS.index("HipCenter")
 ACTIONS = (
     "high arm wave", "horizontal arm wave", "hammer", "hand catch", "forward punch", "high throw",

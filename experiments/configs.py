@@ -11,10 +11,13 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import math
 import sys
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
+
+import numpy as np
 
 from jaxgest import models
 from jaxgest.data import DataConfig
@@ -23,6 +26,23 @@ from jaxgest.steps import TrainConfig
 from jaxgest.task import Task
 
 SYNTHETIC = "synthetic"
+
+# Named recipes: the values of flags a command line does not give (a given flag always wins).
+# "common" applies to every model; a model's own entry (its registry name) on top of it.
+# thesis: DESIGN.md's Kim & Reiter / thesis settings, exactly what this CLI did before recipes
+# (SGD Nesterov lr 0.01, reduce-on-plateau on the test split, dataset-wide standardisation, no
+# augmentation, 800 steps). default: chosen by the measurements in docs/RECIPES.md.
+RECIPES: dict[str, dict[str, dict[str, Any]]] = {
+    "thesis": {"common": {"steps": 800}},
+    "default": {
+        "common": {"center": "sample", "body_scale": True, "standardize": False, "augment": "default",
+                   "val_fraction": 0.2, "epochs": 100},
+        "restcn": {"optimizer": "sgd", "lr": 0.01, "schedule": "cosine", "warmup_steps": 100, "label_smoothing": 0.1},
+    },
+}
+# what a flag means when neither the command line nor the recipe gives it
+BASE = {"steps": None, "epochs": None, "center": "none", "body_rotate": False, "body_scale": False, "standardize": True,
+        "augment": "none", "val_split": None, "val_fraction": 0.0}
 
 
 class FlagError(UserError):
@@ -64,6 +84,9 @@ def _per_model_default(field: str) -> str:
 
 def add_flags(p: argparse.ArgumentParser) -> None:
     """Flags shared by train / sweep: model (each model's own), data, loop."""
+    p.add_argument("--recipe", default="default", choices=sorted(RECIPES),
+                   help="named settings for every flag not given: 'thesis' (DESIGN.md's Kim & Reiter recipe, exactly) or "
+                        "'default' (the measured winner, docs/RECIPES.md) (default: %(default)s)")
     g = p.add_argument_group("model", "flags after --model belong to the models named in their help; another model's flag is an error")
     g.add_argument("--model", default="restcn", choices=models.names(), help="recogniser to train (default: %(default)s)")
     for name, owners in _model_flags().items():
@@ -90,20 +113,61 @@ def add_flags(p: argparse.ArgumentParser) -> None:
     g.add_argument("--train_split", default=None, metavar="SPLIT",
                    help="default: xsub_train, else train, else the dataset's first *train split")
     g.add_argument("--test_split", default=None, metavar="SPLIT", help="default: xsub_test, else test, else the first *test split")
-    g.add_argument("--val_split", default=None, metavar="SPLIT", help="split that drives reduce-on-plateau (default: the test split)")
+    g.add_argument("--val_split", default=None, metavar="SPLIT",
+                   help="a split for validation (reduce-on-plateau, the best checkpoint, a sweep's ranking); 'test': the test "
+                        "split, labelled so in the results (default: carved out of the training split, --val_fraction; "
+                        "recipe thesis: test)")
+    g.add_argument("--val_fraction", type=float, default=None, metavar="F",
+                   help="fraction of the training split held out for validation: whole subjects when the samples have a "
+                        "subject field, else per class; seeded by --val_seed (default: recipe default 0.2)")
+    g.add_argument("--val_by", default="auto", choices=["auto", "subject", "class"], help="how to carve it (default: %(default)s)")
+    g.add_argument("--val_seed", type=int, default=0, metavar="S", help="seed of the carved validation split (default: %(default)s)")
     g.add_argument("--frames", type=int, default=None, metavar="T",
                    help="pad/crop every sequence to T frames (default: the dataset manifest's info.frames, the longest if "
                         "it is a [min, max] range; else 128 for the built-in synthetic set, 300 otherwise)")
-    g.add_argument("--no_standardize", action="store_true", help="feed raw features (no per-feature standardisation)")
+    g.add_argument("--no_standardize", dest="standardize", action="store_false", default=None,
+                   help="feed the features without the dataset-wide per-feature standardisation (recipe default)")
+    g.add_argument("--standardize", dest="standardize", action="store_true", default=None,
+                   help="standardise every feature with the training split's mean and std (recipe thesis)")
+    g.add_argument("--center", default=None, choices=["none", "sample", "frame"],
+                   help="centre each sample on its root joint: its mean over the sample, or per frame (default: recipe "
+                        "default sample, thesis none)")
+    g.add_argument("--body_rotate", dest="body_rotate", action="store_true", default=None,
+                   help="rotate each sample into its body frame (3D: up and side bones; 2D: shoulders horizontal) (default: off)")
+    g.add_argument("--no_body_rotate", dest="body_rotate", action="store_false", default=None, help="do not")
+    g.add_argument("--body_scale", dest="body_scale", action="store_true", default=None,
+                   help="divide each sample by its scale bone's mean length (recipe default)")
+    g.add_argument("--no_body_scale", dest="body_scale", action="store_false", default=None, help="do not (recipe thesis)")
+    g.add_argument("--layout", default=None, metavar="NAME",
+                   help="joint layout of the stream (NTU25, MSR20, BODY_25, COCO, OPENPOSE50, HAND21) for the normalisation "
+                        "and flip (default: the manifest's layout hint, else by joint count)")
+    g.add_argument("--root", type=int, default=None, metavar="J", help="root joint index (default: the layout's)")
+    for bone in ("up", "side", "scale"):
+        g.add_argument(f"--{bone}_bone", default=None, metavar="A,B", help=f"the {bone} bone, from joint A to B (default: the layout's)")
     g.add_argument("--align_3d", action="store_true",
                    help="rotate (T, M, 25, 3) NTU-25 3D streams into each sample's body-centred frame, the usual NTU "
                         "view normalisation (jaxgest.skeleton.align_view; default: off)")
 
     g = p.add_argument_group("training")
-    g.add_argument("--steps", type=int, default=800, help="training steps (default: %(default)s, the quick start)")
+    g.add_argument("--steps", type=int, default=None, help="training steps (default: --epochs if given, else 800)")
+    g.add_argument("--epochs", type=float, default=None, metavar="E",
+                   help="training budget in epochs of the (validation-carved) training split (default: recipe default 100)")
     g.add_argument("--batch_size", type=int, default=64, metavar="B", help="training batch size (default: %(default)s)")
     g.add_argument("--seed", type=int, default=0, help="seed of initialisation, data order and dropout (default: %(default)s)")
-    g.add_argument("--optimizer", default=None, choices=["sgd", "adam"], help=f"default per model: {_per_model_default('optimizer')}")
+    g.add_argument("--optimizer", default=None, choices=["sgd", "adam", "adamw"], help=f"default per model: {_per_model_default('optimizer')}")
+    g.add_argument("--schedule", default=None, choices=["plateau", "cosine", "step", "constant"],
+                   help="learning-rate schedule: reduce-on-plateau, per-step cosine, step decay at --decay_steps, constant "
+                        "(default: recipe default cosine for restcn, else plateau)")
+    g.add_argument("--warmup_steps", type=int, default=None, metavar="N", help="linear warmup steps (default: recipe default 100 for restcn, else 0)")
+    g.add_argument("--decay_steps", default=None, metavar="S,S", help="step schedule: steps where the lr is multiplied by 0.1 (default: none)")
+    g.add_argument("--clip_norm", type=float, default=None, metavar="N", help="clip gradients to this global norm (default: off)")
+    g.add_argument("--plateau_patience", type=int, default=None, metavar="N", help="evaluations without improvement before x0.1 (default: 10)")
+    g.add_argument("--plateau_patience_epochs", type=float, default=None, metavar="E",
+                   help="the same patience in epochs instead (default: off)")
+    g.add_argument("--augment", default=None, metavar="OPS",
+                   help="augmentation inside the train step: comma-separated from rotate, scale, shear, translate, jitter, "
+                        "crop_resize, joint_drop, flip; 'default' (3D: rotate,scale; 2D: rotate,scale,translate,joint_drop) or "
+                        "'none' (default: recipe default 'default', thesis none)")
     g.add_argument("--lr", type=float, default=None,
                    help=f"initial learning rate, cut x0.1 on plateau (default per model: {_per_model_default('learning_rate')})")
     g.add_argument("--weight_decay", type=float, default=None, help=f"default per model: {_per_model_default('weight_decay')}")
@@ -199,28 +263,113 @@ def resolve_streams(args: argparse.Namespace, manifest: dict[str, Any], path: Pa
 # --------------------------------------------------------------------------- the experiment
 
 
+def apply_recipe(args: argparse.Namespace) -> argparse.Namespace:
+    """``args`` with every flag that the command line did not give set from ``--recipe`` (then ``BASE``)."""
+    recipe = {**RECIPES[args.recipe].get("common", {}), **RECIPES[args.recipe].get(args.model, {})}
+    out = argparse.Namespace(**vars(args))
+    model_flags = {f.name for f in models.get(args.model).FLAGS}
+    if args.steps is not None or args.epochs is not None:  # a budget on the command line replaces the recipe's
+        recipe = {k: v for k, v in recipe.items() if k not in ("steps", "epochs")}
+    for name, value in recipe.items():
+        if name in model_flags:
+            if not hasattr(out, name):
+                setattr(out, name, value)
+        elif getattr(out, name, None) is None:
+            setattr(out, name, value)
+    for name, value in BASE.items():
+        if getattr(out, name, None) is None and name not in model_flags:
+            setattr(out, name, value)
+    return out
+
+
+def _pair(text: str | None, flag: str) -> tuple[int, int] | None:
+    if text is None:
+        return None
+    try:
+        a, b = (int(v) for v in text.split(","))
+    except ValueError:
+        raise FlagError(f"--{flag} takes two joint indices A,B, got {text!r}") from None
+    return a, b
+
+
+def augment_ops(text: str, dims: set[int]) -> tuple[str, ...]:
+    """--augment's ops: 'none', 'default' (per stream kind) or a comma-separated list."""
+    from jaxgest import augment
+
+    if text == "none":
+        return ()
+    if text == "default":
+        return augment.default_ops(dims)
+    ops = tuple(o for o in text.split(",") if o)
+    unknown = [o for o in ops if o not in augment.OPS]
+    if unknown:
+        raise FlagError(f"--augment: unknown {unknown} (known: {', '.join(augment.OPS)}, or default / none)")
+    return ops
+
+
+def budget_steps(args: argparse.Namespace, data_cfg: DataConfig) -> int:
+    """--steps, else --epochs over the training split left after carving the validation."""
+    if args.steps is not None or args.epochs is None:
+        return args.steps if args.steps is not None else 800
+    from jaxgest import data as data_lib
+
+    ds = data_lib.open_dataset(data_cfg.path, verify=False)
+    train_idx = ds.split_indices(data_cfg.train_split)
+    if data_cfg.val_split is None and data_cfg.val_fraction > 0:
+        val_idx, _ = data_lib.carve_validation(ds, train_idx, data_cfg)
+        train_idx = train_idx[~np.isin(train_idx, val_idx)]
+    return max(1, math.ceil(args.epochs * len(train_idx) / args.batch_size))
+
+
 def build(args: argparse.Namespace) -> Experiment:
-    """Flags -> Experiment (Task, DataConfig, TrainConfig, init hook), converted once."""
+    """Flags -> Experiment (Task, DataConfig, TrainConfig, init hook), converted once; ``--recipe`` fills the rest."""
+    from jaxgest import augment, data as data_lib
+
+    args = apply_recipe(args)
     module = models.get(args.model)
     options = model_options(args)
     path = resolve_data_path(args)
     manifest = json.loads((path / "manifest.json").read_text())
     splits = list(manifest["splits"])
+    test_split = args.test_split or default_split(splits, "test")
+    val_split = test_split if args.val_split == "test" and "test" not in splits else args.val_split
+    if val_split is not None and val_split not in splits:
+        raise FlagError(f"--val_split {val_split!r}: no such split (splits: {', '.join(splits)}; or 'test')")
     data_cfg = DataConfig(
         path=str(path),
         streams=resolve_streams(args, manifest, path),
         train_split=args.train_split or default_split(splits, "train"),
-        test_split=args.test_split or default_split(splits, "test"),
-        val_split=args.val_split,
-        standardize=not args.no_standardize,
+        test_split=test_split,
+        val_split=val_split,
+        standardize=args.standardize,
         align_3d=args.align_3d,
+        center="none" if args.align_3d else args.center,
+        rotate=args.body_rotate and not args.align_3d,
+        scale=args.body_scale and not args.align_3d,
+        layout=args.layout,
+        root=args.root,
+        up_bone=_pair(args.up_bone, "up_bone"),
+        side_bone=_pair(args.side_bone, "side_bone"),
+        scale_bone=_pair(args.scale_bone, "scale_bone"),
+        val_fraction=args.val_fraction,
+        val_by=args.val_by,
+        val_seed=args.val_seed,
     )
+    ds = data_lib.open_dataset(path, verify=False)
+    dims = {shape[-1] for s in data_cfg.streams if (shape := data_lib.point_shape(ds, s))}
     freeze = tuple(f for f in args.freeze.split(",") if f) if args.freeze is not None else None
     task = module.build(options, num_classes=len(manifest["classes"]), streams=data_cfg.streams, freeze=freeze)
     overrides = dict(module.train_defaults(task.config))
-    for flag, field in (("optimizer", "optimizer"), ("lr", "learning_rate"), ("weight_decay", "weight_decay")):
+    for flag, field in (("optimizer", "optimizer"), ("lr", "learning_rate"), ("weight_decay", "weight_decay"),
+                        ("schedule", "schedule"), ("warmup_steps", "warmup_steps"), ("clip_norm", "clip_norm"),
+                        ("plateau_patience", "plateau_patience"), ("plateau_patience_epochs", "plateau_patience_epochs")):
         if getattr(args, flag) is not None:
             overrides[field] = getattr(args, flag)
+    if args.decay_steps is not None:
+        overrides["decay_steps"] = tuple(int(v) for v in args.decay_steps.split(",") if v)
+    ops = augment_ops(args.augment, dims)
+    if ops:
+        overrides["augment"] = augment.AugmentConfig(ops=ops)
     if freeze is not None:
         overrides["freeze"] = freeze
     frames, why = (args.frames, "--frames") if args.frames is not None else default_frames(manifest, args.data == SYNTHETIC)
@@ -228,7 +377,7 @@ def build(args: argparse.Namespace) -> Experiment:
         raise FlagError(f"--frames must be >= 1, got {frames}")
     print(f"T = {frames} frames ({why})", file=sys.stderr)  # also in WORKDIR/run.json as train_config.frames
     parallel = args.data_parallel or host_devices(args) > 1
-    train_cfg = TrainConfig(steps=args.steps, batch_size=args.batch_size, frames=frames, seed=args.seed,
+    train_cfg = TrainConfig(steps=budget_steps(args, data_cfg), batch_size=args.batch_size, frames=frames, seed=args.seed,
                             eval_every=args.eval_every, log_every=args.log_every, data_parallel=parallel, **overrides)
     init = getattr(module, "init_params", None)
     return Experiment(task, data_cfg, train_cfg, init(task.config, data_cfg) if init else None)

@@ -58,7 +58,7 @@ def main(argv: list[str] | None = None) -> dict:
     cpu.configure()  # before JAX starts its backend: CPU speed settings that never change values
     root = Path(args.workdir)
     s, f = args.steps, args.finetune
-    common = ["--data", args.data, "--train_split", args.train_split, "--test_split", args.test_split,
+    common = ["--recipe", "thesis", "--data", args.data, "--train_split", args.train_split, "--test_split", args.test_split,
               "--batch_size", str(args.batch_size), "--seed", str(args.seed)]
     common += ["--no_progress"] if args.no_progress else []
     align = ["--align_3d"] if args.align_3d else []

@@ -18,6 +18,7 @@ s*B .. (s+1)*B of the concatenated per-epoch permutations, epoch e shuffled by
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import queue
 import threading
@@ -206,15 +207,19 @@ def load_split(
     streams: Sequence[str],
     *,
     features: dict[str, Callable[[np.ndarray], np.ndarray]] | None = None,
+    indices: np.ndarray | None = None,
 ) -> tuple[dict[str, Ragged], np.ndarray, np.ndarray]:
-    """The streams of one split (None: all samples) as ragged (sum T, F) float32 arrays.
+    """The streams of one split (None: all samples; or the dataset ``indices``) as ragged (sum T, F) float32 arrays.
 
     Returns (streams, labels (N,), dataset indices (N,)). Shards are read one at a time.
     """
     for s in streams:
         if s not in ds.streams:
             raise DatasetError(f"{ds.path / 'manifest.json'}: no stream {s!r}; available: {sorted(ds.streams)}")
-    idx = ds.split_indices(split) if split is not None else np.arange(len(ds.ids))
+    if indices is not None:
+        idx = np.asarray(indices, np.int64)
+    else:
+        idx = ds.split_indices(split) if split is not None else np.arange(len(ds.ids))
     features = features or {}
     fns = {s: features.get(s) or default_features(s) for s in streams}
     lengths = ds.lengths[idx]
@@ -277,6 +282,10 @@ def normalize(r: Ragged, norm: Normalizer) -> Ragged:
 # --------------------------------------------------------------------------- a run's data
 
 
+SPATIAL_CENTERS = ("none", "sample", "frame")
+VAL_BY = ("auto", "subject", "class")
+
+
 @dataclasses.dataclass(frozen=True)
 class DataConfig:
     """Where a run's data comes from and how it becomes (B, T, F) batches."""
@@ -285,20 +294,137 @@ class DataConfig:
     streams: tuple[str, ...]
     train_split: str
     test_split: str
-    val_split: str | None = None  # drives reduce-on-plateau; None: the test split
+    val_split: str | None = None  # a named split (or the test split itself); None: carved (val_fraction) or the test split
     standardize: bool = True
     align_3d: bool = False  # express (T, M, 25, 3) NTU-25 streams in a body-centred frame (skeleton.align_view)
+    # per-sample spatial normalisation (skeleton.normalize_body) of every point stream but 'openpose'
+    # (whose features are already neck-centred and shoulder-scaled per frame); a stream of no known
+    # layout is centred on its mean body position and scaled / rotated only by the bones given
+    center: str = "none"  # none | sample (the root's mean) | frame (the root per frame)
+    rotate: bool = False  # into the body frame (3D: up and side bones; 2D: side bone horizontal)
+    scale: bool = False  # divide by the scale bone's mean length
+    layout: str | None = None  # skeleton.LAYOUTS name; None: the manifest's hint, else by joint count
+    root: int | None = None  # overrides of the layout's references (skeleton.BODY_REFS): joint indices
+    up_bone: tuple[int, int] | None = None
+    side_bone: tuple[int, int] | None = None
+    scale_bone: tuple[int, int] | None = None
+    # validation carved out of the training split when val_split is None and val_fraction > 0
+    val_fraction: float = 0.0
+    val_by: str = "auto"  # auto (subject when the samples have one, else class) | subject | class
+    val_seed: int = 0
+
+    @property
+    def spatial(self) -> bool:
+        return self.center != "none" or self.rotate or self.scale
 
     def feature_fns(self, ds: Dataset) -> dict[str, Callable[[np.ndarray], np.ndarray]]:
         """Per-stream feature functions for ``load_split`` (the default ones where empty)."""
-        if not self.align_3d:
-            return {}
         from jaxgest import skeleton
 
+        if self.center not in SPATIAL_CENTERS:
+            raise DatasetError(f"unknown centring {self.center!r} ({', '.join(SPATIAL_CENTERS)})")
+        if self.align_3d and self.spatial:
+            raise DatasetError("align_3d and the spatial normalisation (center/rotate/scale) both move the body: choose one")
+        if self.spatial:
+            fns = {}
+            for s in self.streams:
+                shape = point_shape(ds, s)
+                if s == "openpose" or shape is None:
+                    continue
+                ref = self.body_ref(ds, s)
+                if self.rotate and shape[-1] == 3 and (ref.up is None or ref.side is None):
+                    raise DatasetError(f"rotate in 3D needs up and side bones; stream {s!r} has {ref}")
+                fns[s] = functools.partial(_normalized_features, shape=shape, ref=ref, center=self.center,
+                                           rotate=self.rotate, scale=self.scale)
+            return fns
+        if not self.align_3d:
+            return {}
         aligned = {s for s in self.streams if skeleton.alignable(ds.streams[s]["shape"])}
         if not aligned:
             raise DatasetError(f"{ds.path / MANIFEST}: align_3d needs a (T, M, 25, 3) NTU-25 stream among {list(self.streams)}")
         return {s: skeleton.view_aligned_features for s in aligned}
+
+    def body_ref(self, ds: Dataset, stream: str):
+        """The stream's skeleton.BodyRef: its layout's, with this config's overrides."""
+        from jaxgest import skeleton
+
+        layout = stream_layout(ds, stream, self.layout)
+        if layout is not None and layout.num_joints != point_shape(ds, stream)[1]:
+            raise DatasetError(f"layout {layout.name} has {layout.num_joints} joints; stream {stream!r} has "
+                               f"{point_shape(ds, stream)[1]}")
+        # an unknown layout: the mean body position, no bones unless given
+        ref = skeleton.BODY_REFS.get(layout.name) if layout is not None else None
+        ref = ref or skeleton.BodyRef(root=None)
+        given = {"root": self.root, "up": self.up_bone, "side": self.side_bone, "scale": self.scale_bone}
+        return dataclasses.replace(ref, **{k: tuple(v) if isinstance(v, list) else v for k, v in given.items() if v is not None})
+
+
+def _normalized_features(x_T: np.ndarray, *, shape: tuple[int, int, int], ref: Any, center: str, rotate: bool,
+                         scale: bool) -> np.ndarray:
+    from jaxgest import skeleton
+
+    x_TMJD = x_T.reshape(x_T.shape[0], *shape)
+    return skeleton.flatten_frames(skeleton.normalize_body(x_TMJD, ref, center=center, rotate=rotate, scale=scale))
+
+
+def point_shape(ds: Dataset, stream: str) -> tuple[int, int, int] | None:
+    """(M, J, D) of the stream's frames as the model sees them (None: not points): 'openpose' -> (1, 50, 2)."""
+    if stream == "openpose":
+        return (1, 50, 2)
+    shape = [int(v) for v in ds.streams[stream]["shape"][1:]]
+    if len(shape) == 2 and shape[-1] in (2, 3):
+        return (1, *shape)
+    if len(shape) == 3 and shape[-1] in (2, 3):
+        return tuple(shape)
+    return None
+
+
+def stream_layout(ds: Dataset, stream: str, name: str | None = None):
+    """The stream's skeleton.Layout: ``name``, else the manifest's hint (streams[s].layout or info.layout),
+    else by its joint count (25: NTU-25); None when unknown."""
+    from jaxgest import skeleton
+
+    if name is None:
+        hint = ds.streams[stream].get("layout") or ds.manifest.get("info", {}).get("layout")
+        name = hint.get(stream) if isinstance(hint, dict) else hint
+    if name is not None:
+        if name not in skeleton.LAYOUTS:
+            raise DatasetError(f"unknown layout {name!r} for stream {stream!r} (known: {', '.join(skeleton.LAYOUTS)})")
+        return skeleton.LAYOUTS[name]
+    shape = point_shape(ds, stream)
+    return skeleton.OPENPOSE50 if stream == "openpose" else skeleton.infer_layout(shape[1]) if shape else None
+
+
+def carve_validation(ds: Dataset, train_idx: np.ndarray, cfg: DataConfig) -> tuple[np.ndarray, dict[str, Any]]:
+    """(dataset indices, record) of the validation samples carved out of the training split: whole subjects
+    when the samples have a subject field (val_by auto/subject), else stratified per class; seeded."""
+    by = cfg.val_by
+    if by not in VAL_BY:
+        raise DatasetError(f"unknown val_by {by!r} ({', '.join(VAL_BY)})")
+    if not 0.0 < cfg.val_fraction < 1.0:
+        raise DatasetError(f"val_fraction must lie in (0, 1), got {cfg.val_fraction}")
+    rng = np.random.default_rng((cfg.val_seed, 0x5A1))
+    subjects = ds.meta.get("subject")
+    if by == "auto":
+        by = "subject" if subjects is not None and len(np.unique(subjects[train_idx])) >= 2 else "class"
+    if by == "subject":
+        if subjects is None:
+            raise DatasetError(f"{ds.path / MANIFEST}: val_by subject, but the samples have no subject field")
+        pool = np.unique(subjects[train_idx])
+        n = min(len(pool) - 1, max(1, round(cfg.val_fraction * len(pool))))
+        chosen = np.sort(rng.choice(pool, n, replace=False)) if n > 0 else pool[:0]
+        val = train_idx[np.isin(subjects[train_idx], chosen)]
+        info = {"by": "subject", "subjects": chosen.tolist()}
+    else:
+        val = []
+        for c in np.unique(ds.labels[train_idx]):
+            members = train_idx[ds.labels[train_idx] == c]
+            k = min(len(members) - 1, max(1, round(cfg.val_fraction * len(members))))
+            val.extend(rng.permutation(members)[:k])
+        val = np.sort(np.asarray(val, np.int64))
+        info = {"by": "class"}
+    return val, {"split": f"carved from {cfg.train_split}", **info, "fraction": cfg.val_fraction, "seed": cfg.val_seed,
+                 "samples": int(len(val))}
 
 
 @dataclasses.dataclass
@@ -314,6 +440,10 @@ class PreparedData:
     val_labels: np.ndarray
     normalizers: dict[str, Normalizer]
     test_ids: np.ndarray
+    validation: dict[str, Any] = dataclasses.field(default_factory=dict)  # where val came from (run.json)
+    point_shapes: dict[str, tuple[int, int, int] | None] = dataclasses.field(default_factory=dict)  # (M, J, D)
+    mirrors: dict[str, tuple[int, ...] | None] = dataclasses.field(default_factory=dict)  # left-right joint swap
+    train_standardized: bool = True  # False: train holds unstandardised features (an augmenting step standardises)
 
 
 def load_split_normalized(
@@ -326,23 +456,51 @@ def load_split_normalized(
     return {s: normalize(r, normalizers[s]) for s, r in raw.items()}, labels, idx
 
 
-def prepare_data(cfg: DataConfig, normalizers: dict[str, Normalizer] | None = None) -> PreparedData:
-    """Open the dataset, load the splits' streams, fit (or reuse) the per-feature normalisers."""
+def prepare_data(cfg: DataConfig, normalizers: dict[str, Normalizer] | None = None, *,
+                 standardize_train: bool = True) -> PreparedData:
+    """Open the dataset, load the splits' streams, fit (or reuse) the per-feature normalisers.
+
+    Validation: ``cfg.val_split`` (a split; the test split itself is allowed and labelled so), else
+    carved out of the training split when ``cfg.val_fraction`` > 0, else the test split.
+    ``standardize_train=False`` keeps the training features unstandardised (an augmenting step
+    standardises them on device after augmenting).
+    """
+    from jaxgest import skeleton
+
     ds = open_dataset(cfg.path)
     features = cfg.feature_fns(ds)
-    train, train_labels, _ = load_split(ds, cfg.train_split, cfg.streams, features=features)
+    train_idx = ds.split_indices(cfg.train_split)
+    val_idx, validation = None, {"split": cfg.val_split}
+    if cfg.val_split is None and cfg.val_fraction > 0:
+        val_idx, validation = carve_validation(ds, train_idx, cfg)
+        train_idx = train_idx[~np.isin(train_idx, val_idx)]
+        if len(val_idx) == 0:  # a class or subject with one sample each: nothing to hold out
+            val_idx, validation = None, {"split": cfg.test_split, "note": f"too few samples to carve a validation "
+                                         f"split out of {cfg.train_split!r}: the test split"}
+    elif cfg.val_split is None or cfg.val_split == cfg.test_split:
+        validation = {"split": cfg.test_split, "note": "the test split (a literal reproduction, not held-out validation)"}
+    train, train_labels, _ = load_split(ds, None, cfg.streams, features=features, indices=train_idx)
     if normalizers is None:
         normalizers = {
             s: Normalizer.fit(r) if cfg.standardize else Normalizer.identity(r.values.shape[1]) for s, r in train.items()
         }
-    train = {s: normalize(r, normalizers[s]) for s, r in train.items()}
+    if standardize_train:
+        train = {s: normalize(r, normalizers[s]) for s, r in train.items()}
     split = lambda name: load_split_normalized(cfg, ds, name, normalizers)
     test, test_labels, test_idx = split(cfg.test_split)
-    if cfg.val_split and cfg.val_split != cfg.test_split:
+    if val_idx is not None:
+        raw, val_labels, _ = load_split(ds, None, cfg.streams, features=features, indices=val_idx)
+        val = {s: normalize(r, normalizers[s]) for s, r in raw.items()}
+    elif cfg.val_split and cfg.val_split != cfg.test_split:
         val, val_labels, _ = split(cfg.val_split)
     else:
         val, val_labels = test, test_labels
-    return PreparedData(ds.classes, train, train_labels, test, test_labels, val, val_labels, normalizers, ds.ids[test_idx])
+    shapes = {s: point_shape(ds, s) for s in cfg.streams}
+    layouts = {s: stream_layout(ds, s, cfg.layout) if shapes[s] else None for s in cfg.streams}
+    mirrors = {s: skeleton.mirror_map(l) if l is not None and l.num_joints == shapes[s][1] else None
+               for s, l in layouts.items()}
+    return PreparedData(ds.classes, train, train_labels, test, test_labels, val, val_labels, normalizers, ds.ids[test_idx],
+                        validation, shapes, mirrors, standardize_train)
 
 
 # --------------------------------------------------------------------------- batching

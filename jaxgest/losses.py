@@ -17,9 +17,14 @@ def _weighted_mean(values: jax.Array, weights: jax.Array) -> jax.Array:
     return (values * weights).sum() / jnp.maximum(weights.sum(), 1.0)
 
 
-def cross_entropy(logits_BK: jax.Array, labels_B: jax.Array, weight_B: jax.Array | None = None) -> jax.Array:
-    """Mean softmax cross-entropy over samples with nonzero weight."""
-    ce_B = optax.softmax_cross_entropy_with_integer_labels(logits_BK.astype(jnp.float32), labels_B)
+def cross_entropy(logits_BK: jax.Array, labels_B: jax.Array, weight_B: jax.Array | None = None,
+                  smoothing: float = 0.0) -> jax.Array:
+    """Mean softmax cross-entropy over samples with nonzero weight (``smoothing``: label smoothing)."""
+    if smoothing:
+        targets_BK = optax.smooth_labels(jax.nn.one_hot(labels_B, logits_BK.shape[-1]), smoothing)
+        ce_B = optax.softmax_cross_entropy(logits_BK.astype(jnp.float32), targets_BK)
+    else:
+        ce_B = optax.softmax_cross_entropy_with_integer_labels(logits_BK.astype(jnp.float32), labels_B)
     if weight_B is None:
         return ce_B.mean()
     return _weighted_mean(ce_B, weight_B.astype(jnp.float32))

@@ -75,7 +75,27 @@ HAND21 = Layout(
     parents=(0,) + tuple(0 if k == 0 else 4 * f + k for f in range(5) for k in range(4)),
 )
 
-LAYOUTS = {layout.name: layout for layout in (NTU25, BODY25, COCO18, HAND21)}
+# Kinect v1 (20 joints) in the joint order of MSR Action3D's skeleton files.
+MSR20 = Layout(
+    name="MSR20",
+    joints=(
+        "RShoulder", "LShoulder", "Neck", "Spine", "RHip", "LHip", "HipCenter", "RElbow", "LElbow", "RWrist",
+        "LWrist", "RHand", "LHand", "RKnee", "LKnee", "RAnkle", "LAnkle", "RFoot", "LFoot", "Head",
+    ),
+    parents=(2, 2, 3, 6, 6, 6, 6, 0, 1, 7, 8, 9, 10, 4, 5, 13, 14, 15, 16, 2),
+)
+
+# The online recogniser's 50 points (assemble_openpose): BODY_25 / COCO keypoints 0-7, left hand, right hand.
+OPENPOSE50 = Layout(
+    name="OPENPOSE50",
+    joints=BODY25.joints[:8] + tuple(f"{side}Hand{j}" for side in "LR" for j in HAND21.joints),
+    parents=BODY25.parents[:8] + tuple(
+        (7 if side == "L" else 4) if p == j else p + off
+        for side, off in (("L", 8), ("R", 29)) for j, p in enumerate(HAND21.parents)
+    ),
+)
+
+LAYOUTS = {layout.name: layout for layout in (NTU25, BODY25, COCO18, HAND21, MSR20, OPENPOSE50)}
 
 # Keypoints 0-7 (nose, neck, shoulders, elbows, wrists) are the same in BODY_25 and COCO-18:
 # the thesis's online features use them plus both 21-point hands.
@@ -268,3 +288,126 @@ def align_view(x_TMJ3: np.ndarray, layout: Layout = NTU25) -> np.ndarray:
 def view_aligned_features(x_TMJ3: np.ndarray) -> np.ndarray:
     """(T, M, 25, 3) NTU-25 joints -> (T, F) features in the body-centred frame."""
     return flatten_frames(align_view(x_TMJ3))
+
+
+# --------------------------------------------------------------------------- per-sample spatial normalisation
+#
+# Every layout's sample is put into a common position (PYSKL's PreNormalize3D, generalised): centred
+# on a root joint (its mean over the sample, or per frame), optionally rotated into a body frame
+# (3D: "up" bone -> y, "side" bone -> x made orthogonal; 2D: the side bone -> x, in-plane) and scaled
+# by the mean length of a reference bone. All references come from the first body. Absent points
+# stay exactly zero: in 2D each (0, 0) point is undetected (OpenPose); in 3D a body's frame is absent
+# when all its joints are zero (Kinect), so a joint that sits exactly at the origin still counts.
+
+
+class NormalizationError(UserError):
+    """A spatial normalisation that does not fit the stream (unknown layout, joint out of range, 3D-only option on 2D)."""
+
+
+@dataclasses.dataclass(frozen=True)
+class BodyRef:
+    """Joint indices of a layout's references: the root (None: the mean of the body's points), and (from, to)
+    bones for up, side and scale."""
+
+    root: int | None
+    up: tuple[int, int] | None = None
+    side: tuple[int, int] | None = None
+    scale: tuple[int, int] | None = None
+
+
+BODY_REFS = {
+    "NTU25": BodyRef(root=1, up=(0, 20), side=(8, 4), scale=(0, 20)),  # SpineMid; spine; right -> left shoulder
+    "MSR20": BodyRef(root=6, up=(6, 2), side=(0, 1), scale=(6, 2)),  # HipCenter; hip -> neck; shoulders
+    "BODY_25": BodyRef(root=1, up=(8, 1), side=(2, 5), scale=(2, 5)),  # Neck; MidHip -> Neck; shoulder width
+    "COCO": BodyRef(root=1, side=(2, 5), scale=(2, 5)),
+    "OPENPOSE50": BodyRef(root=1, side=(2, 5), scale=(2, 5)),
+    "HAND21": BodyRef(root=0, scale=(0, 9)),  # wrist; wrist -> middle finger base
+}
+
+
+def infer_layout(num_joints: int) -> Layout | None:
+    """The layout a stream of ``num_joints`` joints most likely holds (25: NTU-25; BODY_25 must be named)."""
+    return {25: NTU25, 20: MSR20, 18: COCO18, 50: OPENPOSE50, 21: HAND21}.get(num_joints)
+
+
+def present(x_TMJD: np.ndarray) -> np.ndarray:
+    """(T, M, J) whether each point is there (see the section comment: per point in 2D, per body frame in 3D)."""
+    point = np.any(x_TMJD != 0, axis=-1)
+    if x_TMJD.shape[-1] == 3:
+        return np.broadcast_to(point.any(-1, keepdims=True), point.shape)
+    return point
+
+
+def _mean_bone(b_TJD: np.ndarray, ok_TJ: np.ndarray, bone: tuple[int, int]) -> np.ndarray | None:
+    """Mean (to - from) vector over the frames where both ends are there; None if never."""
+    a, c = bone
+    both = ok_TJ[:, a] & ok_TJ[:, c]
+    return (b_TJD[both, c] - b_TJD[both, a]).mean(0) if both.any() else None
+
+
+def _rotation(b_TJD: np.ndarray, ok_TJ: np.ndarray, ref: BodyRef) -> np.ndarray | None:
+    """(D, D) rotation whose columns are the body frame's axes (3D: x side, y up, z = x cross y; 2D: x side)."""
+    side = _mean_bone(b_TJD, ok_TJ, ref.side) if ref.side else None
+    if b_TJD.shape[-1] == 2:
+        if side is None or np.linalg.norm(side) < 1e-8:
+            return None
+        x = side / np.linalg.norm(side)
+        return np.stack([x, np.array([-x[1], x[0]])], axis=1)
+    up = _mean_bone(b_TJD, ok_TJ, ref.up) if ref.up else None
+    if up is None or side is None or np.linalg.norm(up) < 1e-8:
+        return None
+    y = up / np.linalg.norm(up)
+    side = side - (side @ y) * y
+    if np.linalg.norm(side) < 1e-8:
+        return None
+    x = side / np.linalg.norm(side)
+    return np.stack([x, y, np.cross(x, y)], axis=1)
+
+
+def normalize_body(x_TMJD: np.ndarray, ref: BodyRef, *, center: str = "sample", rotate: bool = False,
+                   scale: bool = False) -> np.ndarray:
+    """One sample's points centred on the root (``center``: 'sample' its mean, 'frame' per frame, 'none'),
+    optionally rotated into the body frame and divided by the reference bone's mean length; float32."""
+    x = np.asarray(x_TMJD, np.float64)
+    if x.ndim != 4 or x.shape[-1] not in (2, 3):
+        raise NormalizationError(f"spatial normalisation needs (T, M, J, 2 or 3) points, got shape {x.shape}")
+    used = [j for j in [ref.root] if j is not None] + [j for bone in (ref.up, ref.side, ref.scale) if bone for j in bone]
+    if used and max(used) >= x.shape[2]:
+        raise NormalizationError(f"reference joints {used} outside the stream's {x.shape[2]} joints")
+    ok_TMJ = present(x)
+    b_TJD, ok_TJ = x[:, 0], ok_TMJ[:, 0]
+    if ref.root is None:  # the mean body position: of the first body's points there, per frame
+        n_T = ok_TJ.sum(1)
+        root_TD = (b_TJD * ok_TJ[..., None]).sum(1) / np.maximum(n_T, 1)[:, None]
+        root_ok = n_T > 0
+    else:
+        root_TD, root_ok = b_TJD[:, ref.root], ok_TJ[:, ref.root]
+    if center == "sample" and root_ok.any():
+        x = x - root_TD[root_ok].mean(0)
+    elif center == "frame":
+        x = x - np.where(root_ok[:, None], root_TD, 0.0)[:, None, None, :]
+    elif center not in ("sample", "frame", "none"):
+        raise NormalizationError(f"unknown centring {center!r} (sample, frame, none)")
+    b_TJD = x[:, 0]
+    if rotate:
+        rot = _rotation(b_TJD, ok_TJ, ref)
+        x = x @ rot if rot is not None else x
+    if scale and ref.scale:
+        bone = _mean_bone(b_TJD, ok_TJ, ref.scale)
+        length = np.linalg.norm(bone) if bone is not None else 0.0
+        x = x / length if length > 1e-8 else x
+    return np.where(ok_TMJ[..., None], x, 0.0).astype(np.float32)
+
+
+def mirror_map(layout: Layout) -> tuple[int, ...]:
+    """The left-right joint swap of a layout (an involution): joint j's mirror image by its name."""
+    import re
+
+    def swap(name: str) -> str:
+        other = {"Left": "Right", "Right": "Left", "L": "R", "R": "L"}
+        if "Left" in name or "Right" in name:
+            return re.sub(r"Left|Right", lambda m: other[m.group(0)], name)
+        return re.sub(r"^[LR](?=[A-Z])", lambda m: other[m.group(0)], name)
+
+    index = {n: i for i, n in enumerate(layout.joints)}
+    return tuple(index.get(swap(n), i) for i, n in enumerate(layout.joints))

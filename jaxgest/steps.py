@@ -8,6 +8,7 @@ Nothing here runs a loop, touches files or reads flags; ``jaxgest.train`` runs t
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Callable
 from typing import Any
 
 import jax
@@ -16,6 +17,7 @@ import numpy as np
 import optax
 from flax import struct, traverse_util
 
+from jaxgest.augment import AUGMENT_KEY, AugmentConfig
 from jaxgest.errors import UserError
 from jaxgest.task import Batch, Params, Task
 
@@ -29,13 +31,20 @@ class TrainConfig:
     eval_batch_size: int = 0  # 0: same as batch_size
     frames: int = 300
     seed: int = 0
-    optimizer: str = "sgd"  # sgd | adam
+    optimizer: str = "sgd"  # sgd | adam | adamw (decoupled weight decay)
     learning_rate: float = 0.01
     momentum: float = 0.9
     nesterov: bool = True
     weight_decay: float = 0.0
+    schedule: str = "plateau"  # plateau | cosine | step | constant: see make_schedule
+    warmup_steps: int = 0  # linear warmup from 0 (every schedule)
+    final_lr_fraction: float = 0.0  # cosine: the last step's fraction of the learning rate
+    decay_steps: tuple[int, ...] = ()  # step: the steps where the learning rate is multiplied by decay_factor
+    decay_factor: float = 0.1
+    clip_norm: float = 0.0  # clip the gradient to this global norm (0: off)
     plateau_factor: float = 0.1
     plateau_patience: int = 10  # evaluations without improvement of the validation loss
+    plateau_patience_epochs: float = 0.0  # > 0: the patience in epochs instead (the loop converts it to evaluations)
     min_learning_rate: float = 1e-4
     eval_every: int = 200
     log_every: int = 50
@@ -43,6 +52,8 @@ class TrainConfig:
     crop: str = "random"  # training crop for sequences longer than `frames`: random | start | center
     freeze: tuple[str, ...] = ()  # parameter path prefixes that do not train, e.g. "net3d" or "net3d/unit0"
     data_parallel: bool = False  # shard batches over all devices of a jax.sharding Mesh
+    augment: AugmentConfig = AugmentConfig()  # inside the train step (jaxgest.augment); no ops: none
+    best_checkpoint: bool = True  # keep the state of the best validation accuracy too (WORKDIR/best/)
 
 
 class Plateau(struct.PyTreeNode):
@@ -96,22 +107,67 @@ def merge(trainable: dict, frozen: dict) -> Params:
     return traverse_util.unflatten_dict({**trainable, **frozen})
 
 
+OPTIMIZERS = ("sgd", "adam", "adamw")
+SCHEDULES = ("plateau", "cosine", "step", "constant")
+
+
+def make_schedule(cfg: TrainConfig) -> optax.Schedule | None:
+    """The per-step multiplier of the learning rate (None: constant 1, the plateau's scale alone moves it).
+
+    ``cosine``: 1 -> final_lr_fraction over ``steps``; ``step``: x decay_factor at each of
+    ``decay_steps``; ``plateau`` / ``constant``: 1. A linear warmup 0 -> 1 over ``warmup_steps``
+    goes in front of each. Reduce-on-plateau multiplies on top (schedule ``plateau`` only).
+    """
+    if cfg.schedule not in SCHEDULES:
+        raise UserError(f"unknown schedule {cfg.schedule!r} ({', '.join(SCHEDULES)})")
+    if cfg.schedule == "cosine":
+        main = optax.cosine_decay_schedule(1.0, max(1, cfg.steps - cfg.warmup_steps), alpha=cfg.final_lr_fraction)
+    elif cfg.schedule == "step":
+        main = optax.piecewise_constant_schedule(1.0, {int(b) - cfg.warmup_steps: cfg.decay_factor for b in cfg.decay_steps})
+    elif cfg.warmup_steps:
+        main = optax.constant_schedule(1.0)
+    else:
+        return None
+    if not cfg.warmup_steps:
+        return main
+    return optax.join_schedules([optax.linear_schedule(0.0, 1.0, cfg.warmup_steps), main], [cfg.warmup_steps])
+
+
+def _decay_mask(params: Any) -> Any:
+    """AdamW decays kernels, not biases or batch-norm scales."""
+    return jax.tree_util.tree_map(lambda p: p.ndim > 1, params)
+
+
 def make_optimizer(cfg: TrainConfig) -> optax.GradientTransformation:
-    """SGD (Nesterov momentum, coupled L2 weight decay) or Adam; the lr is a hyperparameter in the
-    optimizer state so reduce-on-plateau (and a vmapped sweep) can set it per run."""
+    """SGD (Nesterov momentum, coupled L2 weight decay), Adam or AdamW, with optional clipping and a
+    per-step schedule; the base lr is a hyperparameter in the optimizer state so reduce-on-plateau
+    (and a vmapped sweep) can set it per run."""
+    schedule = make_schedule(cfg)
 
     def build(learning_rate):
         if cfg.optimizer == "sgd":
             opt = optax.sgd(learning_rate, momentum=cfg.momentum or None, nesterov=cfg.nesterov)
         elif cfg.optimizer == "adam":
             opt = optax.adam(learning_rate)
+        elif cfg.optimizer == "adamw":
+            opt = optax.adamw(learning_rate, weight_decay=cfg.weight_decay, mask=_decay_mask)
         else:
-            raise UserError(f"unknown optimizer {cfg.optimizer!r} (sgd, adam)")
-        if cfg.weight_decay:
+            raise UserError(f"unknown optimizer {cfg.optimizer!r} ({', '.join(OPTIMIZERS)})")
+        if cfg.weight_decay and cfg.optimizer != "adamw":
             opt = optax.chain(optax.add_decayed_weights(cfg.weight_decay), opt)
+        if schedule is not None:
+            opt = optax.chain(opt, optax.scale_by_schedule(schedule))
+        if cfg.clip_norm:
+            opt = optax.chain(optax.clip_by_global_norm(cfg.clip_norm), opt)
         return opt
 
     return optax.inject_hyperparams(build)(learning_rate=cfg.learning_rate)
+
+
+def learning_rate_at(cfg: TrainConfig, base_lr: Any, step: Any) -> Any:
+    """The learning rate that step ``step`` (0-based) applies: the base (plateau-scaled) lr times the schedule."""
+    schedule = make_schedule(cfg)
+    return base_lr if schedule is None else base_lr * schedule(step)
 
 
 def init_variables(task: Task, example: Batch, seed: int) -> dict[str, Any]:
@@ -153,11 +209,18 @@ def _apply(task: Task, params, batch_stats, batch: Batch, *, train: bool, key=No
     return task.model.apply(variables, *inputs, batch["mask"], train=False), batch_stats
 
 
-def make_train_step(task: Task, tx: optax.GradientTransformation, freeze: tuple[str, ...] = ()):
-    """``train_step(state, batch, weights) -> (state, metrics)``: pure; jit it where it is used."""
+def make_train_step(task: Task, tx: optax.GradientTransformation, freeze: tuple[str, ...] = (),
+                    augment: Callable[[Batch, jax.Array], Batch] | None = None):
+    """``train_step(state, batch, weights) -> (state, metrics)``: pure; jit it where it is used.
+
+    ``augment(batch, key)`` (``jaxgest.augment.make_augment``) runs first, inside the same jit
+    region, with a key that is a function of (seed, step) only.
+    """
 
     def train_step(state: TrainState, batch: Batch, weights: Any) -> tuple[TrainState, dict[str, jax.Array]]:
         key = jax.random.fold_in(jax.random.wrap_key_data(state.key), state.step)
+        if augment is not None:
+            batch = augment(batch, jax.random.fold_in(key, AUGMENT_KEY))
         trainable, frozen = partition(state.params, freeze)
 
         def loss_of(trainable_params):

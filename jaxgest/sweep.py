@@ -140,7 +140,8 @@ def _join_shared(rest: TrainState, shared: dict[str, Any], had_stats: bool) -> T
     return rest.replace(step=shared["step"], key=shared["key"], params=steps.merge(rest.params, shared["params"]), batch_stats=stats)
 
 
-def make_sweep_train_step(task: Task, tx, freeze: tuple[str, ...] = (), conv_batching: str | None = None) -> Callable:
+def make_sweep_train_step(task: Task, tx, freeze: tuple[str, ...] = (), conv_batching: str | None = None,
+                          augment: Callable | None = None) -> Callable:
     """``sweep_step(state_S, batch, weights_S) -> (state_S, metrics_S)``: the generic step vmapped; batch shared.
 
     What every setting has in common is computed once, not K times: the step counter and the
@@ -151,7 +152,7 @@ def make_sweep_train_step(task: Task, tx, freeze: tuple[str, ...] = (), conv_bat
     ``conv_batching``: "unroll" (default on CPU, see ``unroll_convolutions``) or "vmap" (XLA's grouped convolutions).
     """
     conv_batching = _conv_batching(conv_batching)
-    step = steps.make_train_step(task, tx, freeze)
+    step = steps.make_train_step(task, tx, freeze, augment)  # augmentation: from the shared key and step
 
     def sweep_step(state_S: TrainState, batch, weights_S):
         k = jax.tree_util.tree_leaves(state_S.params)[0].shape[0]
@@ -195,9 +196,10 @@ def make_sweep_eval_step(task: Task, conv_batching: str | None = None) -> Callab
 
 
 def sweep_program(task: Task, tx: optax.GradientTransformation, freeze: tuple[str, ...], settings: int,
-                  conv_batching: str | None = None) -> train.Program:
+                  conv_batching: str | None = None, augment: Callable | None = None) -> train.Program:
     """The loop's program for S stacked settings: the vmapped train and eval steps."""
-    return train.Program(make_sweep_train_step(task, tx, freeze, conv_batching), make_sweep_eval_step(task, conv_batching), settings)
+    return train.Program(make_sweep_train_step(task, tx, freeze, conv_batching, augment),
+                         make_sweep_eval_step(task, conv_batching), settings)
 
 
 # --------------------------------------------------------------------------- results
@@ -220,8 +222,9 @@ def results_markdown(rows: list[dict[str, Any]], primary: str) -> str:
 
 
 def _sort_key(row: dict[str, Any]) -> tuple:
-    finite = row["diverged_at_step"] is None and math.isfinite(row["test_accuracy"])
-    return (not finite, -row["test_accuracy"] if finite else 0.0, row["setting"])
+    """Ranked by the validation accuracy (the test split's when the run's validation is the test split)."""
+    finite = row["diverged_at_step"] is None and math.isfinite(row["val_accuracy"])
+    return (not finite, -row["val_accuracy"] if finite else 0.0, row["setting"])
 
 
 # --------------------------------------------------------------------------- the sweep
@@ -244,7 +247,7 @@ def sweep_and_evaluate(
     ``settings[k]`` overrides leaves of ``task.weights`` by name. Every setting starts from the
     same initialisation and sees the same batches (``train.fit``, the loop of a single run).
     Returns the results dict also written to WORKDIR/results.json (``rows`` sorted by the
-    primary test accuracy, best first).
+    primary validation accuracy, best first; the validation split is ``results["validation"]``).
     """
     if not settings:
         raise SweepError("a sweep needs at least one setting")
@@ -256,7 +259,7 @@ def sweep_and_evaluate(
         return {**train.run_record(task, train_cfg, data_cfg, data), "settings": [weight_values(w) for w in weights_list]}
 
     fitted = train.fit(
-        task, data_cfg, train_cfg, workdir, lambda tx: sweep_program(task, tx, train_cfg.freeze, k, conv_batching),
+        task, data_cfg, train_cfg, workdir, lambda tx, augment: sweep_program(task, tx, train_cfg.freeze, k, conv_batching, augment),
         stack(weights_list), record=record, record_name=SWEEP_RECORD, init_params=init_params, progress=progress,
         desc=f"sweep {task.name} x{k}",
     )
@@ -267,6 +270,7 @@ def sweep_and_evaluate(
             "setting": i,
             "weights": weight_values(weights_list[i]),
             "test_accuracy": m[f"accuracy/{task.primary}"],
+            "val_accuracy": fitted.val_metrics[i][f"accuracy/{task.primary}"] if fitted.val_metrics else float("nan"),
             "accuracies": train.accuracies(m),
             "test_loss": m["loss"],
             "final_learning_rate": float(np.asarray(one.opt_state.hyperparams["learning_rate"])),
@@ -278,6 +282,7 @@ def sweep_and_evaluate(
         "task": task.name,
         "primary": task.primary,
         "test_split": data_cfg.test_split,
+        "validation": fitted.data.validation,  # what ranks the rows
         "settings": k,
         "steps": int(np.asarray(fitted.state.step)[0]),
         "resumed_from": fitted.resumed_from,

@@ -27,6 +27,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
+from jaxgest import augment as augment_lib
 from jaxgest import checkpoint, cpu, steps
 from jaxgest import data as data_lib
 from jaxgest import record as record_lib
@@ -56,9 +57,19 @@ class Program:
     settings: int | None = None
 
 
-def single_program(task: Task, tx: optax.GradientTransformation, freeze: tuple[str, ...]) -> Program:
-    """The steps of one run."""
-    return Program(steps.make_train_step(task, tx, freeze), steps.make_eval_step(task))
+def single_program(task: Task, tx: optax.GradientTransformation, freeze: tuple[str, ...],
+                   augment: Callable | None = None) -> Program:
+    """The steps of one run (``augment``: inside the train step, see ``jaxgest.augment``)."""
+    return Program(steps.make_train_step(task, tx, freeze, augment), steps.make_eval_step(task))
+
+
+def augmentation(cfg: TrainConfig, data: data_lib.PreparedData, streams: tuple[str, ...]) -> Callable | None:
+    """The run's ``augment(batch, key)`` over ``streams`` (None without ops): geometry and normalisers from ``data``."""
+    if not cfg.augment.ops:
+        return None
+    geometry = {s: augment_lib.StreamGeometry(data.point_shapes.get(s), data.mirrors.get(s), data.normalizers[s].mean_F,
+                                              data.normalizers[s].std_F) for s in streams}
+    return augment_lib.make_augment(cfg.augment, geometry)
 
 
 def unstack(tree: Any, k: int) -> Any:
@@ -137,6 +148,7 @@ def run_record(task: Task, train_cfg: TrainConfig, data_cfg: data_lib.DataConfig
         "classes": data.classes,
         "normalizers": {s: n.to_dict() for s, n in data.normalizers.items()},
         "weights": record_lib.jsonable(jax.device_get(task.weights if weights is None else weights)),
+        "validation": record_lib.jsonable(data.validation),
     }
 
 
@@ -148,7 +160,11 @@ def check_resume_record(path: Path, record: dict[str, Any]) -> None:
     old = json.loads(path.read_text())
     # a field that a run.json predates counts as its default (the run was made with it)
     old["data_config"] = record_lib.jsonable(checkpoint.data_config_of(old))
-    strip = lambda r: {**r, "train_config": {k: v for k, v in r["train_config"].items() if k not in RESUMABLE_FIELDS},
+    old["train_config"] = {**record_lib.jsonable(checkpoint.train_config_of(old)), **old["train_config"]}
+    old.setdefault("validation", record.get("validation"))
+    # a cosine schedule spans `steps`: such a run resumes only to the same number of steps
+    resumable = RESUMABLE_FIELDS - {"steps"} if record["train_config"].get("schedule") == "cosine" else RESUMABLE_FIELDS
+    strip = lambda r: {**r, "train_config": {k: v for k, v in r["train_config"].items() if k not in resumable},
                        "normalizers": None}  # fmt: skip
     if strip(old) != strip(record):
         diff = [k for k in record if strip(old).get(k) != strip(record).get(k)]
@@ -181,6 +197,8 @@ class Fitted:
     samples_per_s: float | None  # summed over settings; None when too few steps were timed
     diverged: list[int | None]  # per setting: the step its loss stopped being finite
     devices: list[str]
+    val_metrics: list[dict[str, float]] = dataclasses.field(default_factory=list)  # the last evaluation's, per setting
+    best: dict[str, Any] | None = None  # one run: the best-validation checkpoint's step, val and test metrics
 
 
 def _latest(mgr) -> str:
@@ -193,7 +211,7 @@ def fit(
     data_cfg: data_lib.DataConfig,
     train_cfg: TrainConfig,
     workdir: str | Path,
-    make_program: Callable[[optax.GradientTransformation], Program],
+    make_program: Callable[[optax.GradientTransformation, Callable | None], Program],
     weights: Any,
     *,
     record: Callable[[data_lib.PreparedData], dict[str, Any]],
@@ -204,6 +222,7 @@ def fit(
 ) -> Fitted:
     """Train ``make_program(tx)`` on ``data_cfg``, evaluating and checkpointing; resume if ``workdir`` holds the run.
 
+    ``make_program(tx, augment)`` builds the steps (``augment`` None without augmentation);
     ``weights`` are the loss weights the program's steps take (stacked for S settings);
     ``record(data)`` is the run record written to ``record_name``; ``init_params`` may replace
     freshly initialised variables (stage-wise training). One run stops on a non-finite loss; a
@@ -215,7 +234,8 @@ def fit(
     workdir.mkdir(parents=True, exist_ok=True)
     record_path = workdir / record_name
     old_norm = checkpoint.normalizers_of(json.loads(record_path.read_text())) if record_path.exists() else None
-    data = data_lib.prepare_data(data_cfg, old_norm)
+    # an augmenting step standardises on device, after augmenting: the host hands it raw training features
+    data = data_lib.prepare_data(data_cfg, old_norm, standardize_train=not train_cfg.augment.ops)
     rec = record(data)
     if record_path.exists():
         check_resume_record(record_path, rec)
@@ -232,7 +252,7 @@ def fit(
     if init_params is not None:
         variables = init_params(variables)
     tx = steps.make_optimizer(train_cfg)
-    program = make_program(tx)
+    program = make_program(tx, augmentation(train_cfg, data, task.streams))
     k = program.settings
     state = steps.create_state(task, variables, train_cfg, tx)
     if k is not None:
@@ -249,6 +269,12 @@ def fit(
     start = int(np.asarray(state.step).reshape(-1)[0])
     diverged: list[int | None] = [None] * (k or 1)
     tag = (lambda i: {}) if k is None else (lambda i: {"setting": i})
+    plateau_cfg = _plateau_config(train_cfg, len(data.train_labels))
+    val_name = data.validation.get("split") or data_cfg.test_split
+    best_mgr = checkpoint.manager(workdir / "best", 1) if k is None and train_cfg.best_checkpoint else None
+    best_path = workdir / "best" / "best.json"
+    best = json.loads(best_path.read_text()) if best_mgr is not None and best_path.exists() else None
+    last_val: list[dict[str, float]] = []
 
     def check_finite(loss_S: Any, step: int, what: str) -> None:
         for i, v in enumerate(np.atleast_1d(np.asarray(loss_S, np.float64))):
@@ -259,20 +285,29 @@ def fit(
                 diverged[i] = step if diverged[i] is None else diverged[i]
 
     def run_eval(state: TrainState, step: int) -> TrainState:
+        nonlocal best
         val, _ = evaluate(eval_step, state, data.val, data.val_labels, weights, batch_size=eval_bs, frames=frames,
                           mesh=mesh, settings=k)
         val = [val] if k is None else val
+        last_val[:] = val
         val_loss = np.asarray([m["loss"] for m in val]).reshape(np.shape(state.plateau.best))
         check_finite(val_loss, step, "validation")
-        plateau, opt_state = steps.plateau_update(jax.device_get(state.plateau), jax.device_get(state.opt_state), val_loss,
-                                                  train_cfg, train_cfg.learning_rate)
-        state = state.replace(plateau=data_lib.replicate(plateau, mesh),
-                              opt_state=data_lib.replicate(jax.tree_util.tree_map(jnp.asarray, opt_state), mesh))
-        scale = np.atleast_1d(np.asarray(plateau.scale))
+        if train_cfg.schedule == "plateau":
+            plateau, opt_state = steps.plateau_update(jax.device_get(state.plateau), jax.device_get(state.opt_state),
+                                                      val_loss, plateau_cfg, train_cfg.learning_rate)
+            state = state.replace(plateau=data_lib.replicate(plateau, mesh),
+                                  opt_state=data_lib.replicate(jax.tree_util.tree_map(jnp.asarray, opt_state), mesh))
+        scale = np.atleast_1d(np.asarray(jax.device_get(state.plateau.scale)))
         for i, m in enumerate(val):
-            log.write({"event": "eval", "step": step, **tag(i), "split": data_cfg.val_split or data_cfg.test_split, **m,
-                       "learning_rate": train_cfg.learning_rate * float(scale[i])})
+            lr = steps.learning_rate_at(train_cfg, train_cfg.learning_rate * float(scale[i]), step - 1)
+            log.write({"event": "eval", "step": step, **tag(i), "split": val_name, **m, "learning_rate": float(lr)})
         checkpoint.save(mgr, state, step)
+        acc = val[0].get(f"accuracy/{task.primary}")
+        if best_mgr is not None and acc is not None and (best is None or acc > best["val_accuracy"]):
+            checkpoint.save(best_mgr, state, step)
+            best_mgr.wait_until_finished()
+            best = {"step": step, "val_accuracy": acc, "val_loss": val[0]["loss"]}
+            best_path.write_text(json.dumps(best))  # after the checkpoint: a resumed run finds both or the old pair
         return state
 
     def log_train(step: int, metrics: dict[str, Any]) -> None:
@@ -331,8 +366,25 @@ def fit(
         log.write({"event": "test", "step": int(one.step), **tag(i), **m})
     np.savez(workdir / "predictions.npz", ids=data.test_ids, labels=data.test_labels, **preds)
     mgr.close()
+    best_record = None
+    if best_mgr is not None and best is not None:
+        best_state = data_lib.replicate(checkpoint.restore(best_mgr, jax.device_get(state), best["step"]), mesh)
+        best_test, _ = evaluate(eval_step, best_state, data.test, data.test_labels, weights, batch_size=eval_bs,
+                                frames=frames, mesh=mesh)
+        log.write({"event": "test_best", "step": best["step"], **best_test})
+        best_record = {**best, "test": best_test}
+    if best_mgr is not None:
+        best_mgr.close()
     devices = [str(d) for d in (mesh.devices.flat if mesh is not None else jax.devices()[:1])]
-    return Fitted(host, data, test, preds, resumed_from, samples_per_s, diverged, devices)
+    return Fitted(host, data, test, preds, resumed_from, samples_per_s, diverged, devices, last_val, best_record)
+
+
+def _plateau_config(cfg: TrainConfig, num_train: int) -> TrainConfig:
+    """``cfg`` with a patience in epochs turned into evaluations (at least one)."""
+    if cfg.plateau_patience_epochs <= 0:
+        return cfg
+    evals = math.ceil(cfg.plateau_patience_epochs * num_train / cfg.batch_size / cfg.eval_every)
+    return dataclasses.replace(cfg, plateau_patience=max(1, evals))
 
 
 def accuracies(metrics: dict[str, float]) -> dict[str, float]:
@@ -356,15 +408,22 @@ def train_and_evaluate(
     Returns the results dict also written to WORKDIR/results.json.
     """
     fitted = fit(
-        task, data_cfg, train_cfg, workdir, lambda tx: single_program(task, tx, train_cfg.freeze),
+        task, data_cfg, train_cfg, workdir, lambda tx, augment: single_program(task, tx, train_cfg.freeze, augment),
         task.weights if weights is None else weights, record=lambda data: run_record(task, train_cfg, data_cfg, data),
         init_params=init_params, progress=progress, desc=f"train {task.name}",
     )
     (test,) = fitted.test_metrics
+    val = fitted.val_metrics[0] if fitted.val_metrics else {}
+    best = fitted.best
     results = {
         "task": task.name,
         "test_split": data_cfg.test_split,
+        "validation": fitted.data.validation,
         "test_accuracy": test[f"accuracy/{task.primary}"],
+        "val_accuracy": val.get(f"accuracy/{task.primary}"),
+        "best_val": None if best is None else {
+            "step": best["step"], "val_accuracy": best["val_accuracy"],
+            "test_accuracy": best["test"][f"accuracy/{task.primary}"], "test_accuracies": accuracies(best["test"])},
         "test_loss": test["loss"],
         "test_samples": test["samples"],
         "accuracies": accuracies(test),

@@ -94,9 +94,30 @@ def test_resume_equals_uninterrupted(tiny_dataset, tmp_path):
     results = json.loads((tmp_path / "full" / "results.json").read_text())
     assert results["test_samples"] == len(data.open_dataset(tiny_dataset).splits["test"])  # every test sample counted
     events = [json.loads(l)["event"] for l in (tmp_path / "full" / "metrics.jsonl").read_text().splitlines()]
-    assert events.count("eval") == 3 and events[-1] == "test"  # steps 4, 8, 10
+    # steps 4, 8, 10; then the final state's test and the best-validation checkpoint's
+    assert events.count("eval") == 3 and events[-2:] == ["test", "test_best"]
+    assert results["best_val"]["step"] in (4, 8, 10) and results["validation"]["split"] == "test"
     with pytest.raises(ValueError, match="different experiment"):
         _run(tiny_dataset, tmp_path / "full", 12, learning_rate=0.5)
+
+
+def test_resume_equals_uninterrupted_with_augmentation_and_a_schedule(tiny_dataset, tmp_path):
+    from jaxgest import augment
+
+    ops = tuple(o for o in augment.OPS if o != "flip")  # the tiny set has no layout (flip: test_augment)
+    # a step schedule (a cosine one spans `steps`, so a cosine run resumes only to the same steps: below)
+    kw = dict(augment=augment.AugmentConfig(ops=ops), schedule="step", decay_steps=(5,), warmup_steps=3,
+              optimizer="adamw", weight_decay=1e-4, clip_norm=1.0)
+    full = _run(tiny_dataset, tmp_path / "full", 10, **kw)
+    _run(tiny_dataset, tmp_path / "resumed", 6, **kw)
+    resumed = _run(tiny_dataset, tmp_path / "resumed", 10, **kw)
+    assert resumed["resumed_from"] == 6 and resumed["params_sha256"] == full["params_sha256"]
+    assert resumed["test_accuracy"] == full["test_accuracy"]
+    plain = _run(tiny_dataset, tmp_path / "plain", 10, **{**kw, "augment": augment.AugmentConfig()})
+    assert plain["params_sha256"] != full["params_sha256"]  # the augmentation did something
+    _run(tiny_dataset, tmp_path / "cosine", 4, schedule="cosine")
+    with pytest.raises(ValueError, match="different experiment"):
+        _run(tiny_dataset, tmp_path / "cosine", 6, schedule="cosine")
 
 
 def test_non_finite_loss_stops_and_keeps_last_good_checkpoint(tiny_dataset, tmp_path):

@@ -42,6 +42,7 @@ class ResTCNConfig:
     bn_epsilon: float = 1e-3
     split_residual: bool = False  # thesis option: a unit's residual as two parallel half-width convs, concatenated
     dtype: str = "float32"  # compute dtype ("bfloat16" on GPU); parameters stay float32
+    label_smoothing: float = 0.0  # of the training loss's targets
 
     @property
     def layer_names(self) -> tuple[str, ...]:
@@ -165,6 +166,7 @@ FLAGS = (
     Flag("l1", float, 1e-4, "L1 weight on the conv kernels, not biases (a loss weight: sweepable as l1)"),
     Flag("split_residual", bool, False, "residual units with two parallel half-width branches (thesis option)"),
     Flag("dtype", str, "float32", "compute dtype; parameters stay float32 (bfloat16 is for GPUs)", choices=DTYPES),
+    Flag("label_smoothing", float, 0.0, "label smoothing of the cross-entropy targets (recipe default 0.1)"),
 )
 
 
@@ -176,7 +178,7 @@ def config_from_dict(d: dict[str, Any]) -> ResTCNConfig:
 def build(options: dict[str, Any], *, num_classes: int, streams: tuple[str, ...], freeze: tuple[str, ...] | None = None) -> Task:
     """The Task of the flags' values (``FLAGS`` names) for a dataset of ``num_classes`` classes."""
     cfg = ResTCNConfig(num_classes=num_classes, dropout=options["dropout"], split_residual=options["split_residual"],
-                       dtype=options["dtype"])
+                       dtype=options["dtype"], label_smoothing=options["label_smoothing"])
     return task(cfg, streams, {"l1": options["l1"]})
 
 
@@ -193,7 +195,7 @@ def task(config: ResTCNConfig, streams: str | tuple[str, ...] = STREAMS, weights
     l1_weight = (weights or {}).get("l1", 1e-4)
 
     def loss_fn(logits_BK, batch, params, weights):
-        ce = losses.cross_entropy(logits_BK, batch["label"], batch["weight"])
+        ce = losses.cross_entropy(logits_BK, batch["label"], batch["weight"], config.label_smoothing)
         reg = losses.l1(params, l1_mask(params))
         acc = losses.accuracy(logits_BK, batch["label"], batch["weight"])
         return ce + weights["l1"] * reg, {"ce": ce, "l1": reg, "accuracy": acc}

@@ -1,0 +1,196 @@
+"""Augmentation inside the jitted train step, on device, deterministic in (seed, step).
+
+``make_augment(cfg, geometry)`` returns ``augment(batch, key) -> batch``; ``jaxgest.steps`` calls it
+at the top of the train step with ``fold_in(fold_in(state key, step), AUGMENT_KEY)``, so a
+resumed run draws the same augmentations as an uninterrupted one. A stream's (B, T, F) frames
+are its (M, J, D) points (``StreamGeometry.shape``, from the manifest); every op draws per sample,
+the same for all its frames, and the same draws for every stream of a batch (paired 2D/3D
+streams get the same temporal crop).
+
+- spatial, one D x D matrix per sample: ``rotate`` (3D: uniform +-rotate rad about each axis;
+  2D: in-plane), ``scale`` (per axis, 1 +- scale), ``shear`` (off-diagonal +- shear); then
+  ``flip`` (mirror x about the sample's mean and swap left/right joints with the layout's map),
+  ``translate`` (+- translate per axis), ``jitter`` (Gaussian, sd jitter), ``joint_drop``
+  (each point of each frame becomes undetected with probability joint_drop)
+- temporal: ``crop_resize``: a random fraction in [crop_min, 1] of the valid frames, resized
+  (linear) back to the sample's length, so the mask is unchanged (CTR-GCN's ``p_interval``)
+
+Invariants: padded frames stay zero and masked; an absent point (``skeleton.present``: per point
+in 2D, per body frame in 3D) stays exactly zero; a 2D stream only ever sees 2D operations. The
+step then standardises with the run's normalisers (``mean_F``, ``std_F``), so the host hands the
+augmenting step unstandardised training features.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Callable
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jaxgest.errors import UserError
+
+OPS = ("rotate", "scale", "shear", "translate", "jitter", "crop_resize", "joint_drop", "flip")
+SPATIAL = frozenset(OPS) - {"crop_resize"}
+AUGMENT_KEY = 0xA06  # folded into the step's key: the augmentation's stream, apart from dropout's
+
+
+def default_ops(dims: set[int]) -> tuple[str, ...]:
+    """The default ops of a batch whose point streams have ``dims`` coordinates (3D, 2D / OpenPose)."""
+    if 3 in dims:
+        return ("rotate", "scale")
+    if 2 in dims:
+        return ("rotate", "scale", "translate", "joint_drop")
+    return ()
+
+
+class AugmentError(UserError):
+    """An augmentation that does not fit the streams (an unknown op; a spatial op on a stream of no points)."""
+
+
+@dataclasses.dataclass(frozen=True)
+class AugmentConfig:
+    """Which ops run (in ``OPS`` order) and their ranges; empty ``ops``: no augmentation."""
+
+    ops: tuple[str, ...] = ()
+    rotate: float = 0.3  # rad, uniform +- per axis
+    scale: float = 0.1  # per axis, uniform 1 +- scale
+    shear: float = 0.1
+    translate: float = 0.1  # in the stream's units (body lengths after --scale)
+    jitter: float = 0.01
+    crop_min: float = 0.5  # shortest crop, as a fraction of the valid frames
+    joint_drop: float = 0.05
+    flip: float = 0.5  # probability
+
+    def __post_init__(self):
+        unknown = [o for o in self.ops if o not in OPS]
+        if unknown:
+            raise AugmentError(f"unknown augmentation {unknown} (known: {', '.join(OPS)})")
+
+
+@dataclasses.dataclass(frozen=True)
+class StreamGeometry:
+    """What augmenting one stream needs: its (M, J, D) points (None: not points), left-right map, normaliser."""
+
+    shape: tuple[int, int, int] | None
+    mirror: tuple[int, ...] | None
+    mean_F: np.ndarray
+    std_F: np.ndarray
+
+
+def _uniform(key, shape, bound):
+    return jax.random.uniform(key, shape, jnp.float32, -bound, bound)
+
+
+def _rotation_BDD(key, b: int, d: int, bound: float) -> jax.Array:
+    if d == 2:
+        a = _uniform(key, (b,), bound)
+        c, s = jnp.cos(a), jnp.sin(a)
+        return jnp.stack([jnp.stack([c, -s], -1), jnp.stack([s, c], -1)], -2)
+    a_B3 = _uniform(key, (b, 3), bound)
+    c, s = jnp.cos(a_B3), jnp.sin(a_B3)
+    one, zero = jnp.ones(b), jnp.zeros(b)
+    rx = jnp.stack([jnp.stack([one, zero, zero], -1), jnp.stack([zero, c[:, 0], -s[:, 0]], -1),
+                    jnp.stack([zero, s[:, 0], c[:, 0]], -1)], -2)
+    ry = jnp.stack([jnp.stack([c[:, 1], zero, s[:, 1]], -1), jnp.stack([zero, one, zero], -1),
+                    jnp.stack([-s[:, 1], zero, c[:, 1]], -1)], -2)
+    rz = jnp.stack([jnp.stack([c[:, 2], -s[:, 2], zero], -1), jnp.stack([s[:, 2], c[:, 2], zero], -1),
+                    jnp.stack([zero, zero, one], -1)], -2)
+    return rz @ ry @ rx
+
+
+def _present(x_BTMJD: jax.Array, mask_BT: jax.Array) -> jax.Array:
+    """(B, T, M, J): the point is there (``skeleton.present``'s rule) in a valid frame."""
+    point = jnp.any(x_BTMJD != 0, axis=-1)
+    if x_BTMJD.shape[-1] == 3:
+        point = jnp.broadcast_to(point.any(-1, keepdims=True), point.shape)
+    return point & (mask_BT[:, :, None, None] > 0)
+
+
+def crop_positions(key, mask_BT: jax.Array, crop_min: float) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """(i0, i1, w) (B, T): frame t of the resized crop is (1 - w) x[i0] + w x[i1]."""
+    b, t = mask_BT.shape
+    length = mask_BT.sum(1)
+    k1, k2 = jax.random.split(key)
+    frac = jax.random.uniform(k1, (b,), jnp.float32, crop_min, 1.0)
+    crop = jnp.maximum(1.0, jnp.round(frac * length))
+    start = jnp.floor(jax.random.uniform(k2, (b,)) * (length - crop + 1))
+    pos = start[:, None] + jnp.arange(t)[None, :] * ((crop - 1) / jnp.maximum(length - 1, 1))[:, None]
+    last = (start + crop - 1)[:, None]
+    pos = jnp.clip(pos, 0, last)
+    i0 = jnp.floor(pos)
+    i1 = jnp.minimum(i0 + 1, last)
+    return i0.astype(jnp.int32), i1.astype(jnp.int32), pos - i0
+
+
+def _augment_points(x: jax.Array, ok: jax.Array, keys: dict[str, jax.Array], cfg: AugmentConfig,
+                    mirror: tuple[int, ...] | None) -> tuple[jax.Array, jax.Array]:
+    """The spatial ops on (B, T, M, J, D) points and their (B, T, M, J) presence."""
+    b, d = x.shape[0], x.shape[-1]
+    ops = set(cfg.ops)
+    a_BDD = jnp.broadcast_to(jnp.eye(d), (b, d, d))
+    if "scale" in ops:
+        a_BDD = (1.0 + _uniform(keys["scale"], (b, d), cfg.scale))[:, :, None] * a_BDD
+    if "shear" in ops:
+        off = _uniform(keys["shear"], (b, d, d), cfg.shear) * (1.0 - jnp.eye(d))
+        a_BDD = (jnp.eye(d) + off) @ a_BDD
+    if "rotate" in ops:
+        a_BDD = _rotation_BDD(keys["rotate"], b, d, cfg.rotate) @ a_BDD
+    if ops & {"scale", "shear", "rotate"}:
+        x = jnp.einsum("btmjd,bed->btmje", x, a_BDD)
+    if "flip" in ops and mirror is not None:
+        flip_B = jax.random.bernoulli(keys["flip"], cfg.flip, (b,))
+        okf = ok[..., None].astype(x.dtype)
+        cx = (x[..., :1] * okf).sum((1, 2, 3), keepdims=True) / jnp.maximum(okf.sum((1, 2, 3), keepdims=True), 1.0)
+        perm = jnp.asarray(mirror)
+        flipped = x.at[..., 0].set(2 * cx[..., 0] - x[..., 0])[:, :, :, perm]
+        sel = flip_B[:, None, None, None]
+        x = jnp.where(sel[..., None], flipped, x)
+        ok = jnp.where(sel, ok[:, :, :, perm], ok)
+    if "translate" in ops:
+        x = x + _uniform(keys["translate"], (b, 1, 1, 1, d), cfg.translate)
+    if "jitter" in ops:
+        x = x + cfg.jitter * jax.random.normal(keys["jitter"], x.shape)
+    if "joint_drop" in ops:
+        ok = ok & ~jax.random.bernoulli(keys["joint_drop"], cfg.joint_drop, ok.shape)
+    return x, ok
+
+
+def make_augment(cfg: AugmentConfig, geometry: dict[str, StreamGeometry]) -> Callable[[dict[str, Any], jax.Array], dict[str, Any]]:
+    """``augment(batch, key) -> batch``: ``cfg.ops`` on every stream of ``geometry``, then its standardisation."""
+    spatial = SPATIAL & set(cfg.ops)
+    for name, g in geometry.items():
+        if spatial and g.shape is None:
+            raise AugmentError(f"stream {name!r} has no (M, J, D) points; it takes only crop_resize, not {sorted(spatial)}")
+        if "flip" in spatial and g.mirror is None:
+            raise AugmentError(f"flip needs the left-right joint map of stream {name!r}'s layout (name the layout)")
+
+    def augment(batch: dict[str, Any], key: jax.Array) -> dict[str, Any]:
+        keys = {op: jax.random.fold_in(key, i) for i, op in enumerate(OPS)}
+        mask_BT = batch["mask"]
+        crop = crop_positions(keys["crop_resize"], mask_BT, cfg.crop_min) if "crop_resize" in cfg.ops else None
+        out = dict(batch)
+        for name, g in geometry.items():
+            x_BTF = batch[name]
+            b, t, f = x_BTF.shape
+            shape = g.shape or (1, 1, f)
+            x = x_BTF.reshape(b, t, *shape)
+            ok = _present(x, mask_BT) if g.shape else jnp.broadcast_to(mask_BT[:, :, None, None] > 0, (b, t, 1, 1))
+            if crop is not None:
+                i0, i1, w = crop
+                take = lambda a, i: jnp.take_along_axis(a, i.reshape(b, t, *([1] * (a.ndim - 2))), axis=1)
+                w_ = w.reshape(b, t, 1, 1, 1)
+                x = (1 - w_) * take(x, i0) + w_ * take(x, i1)
+                ok = take(ok, i0) & (take(ok, i1) | (w.reshape(b, t, 1, 1) == 0))
+                ok = ok & (mask_BT[:, :, None, None] > 0)
+            if g.shape is not None:
+                x, ok = _augment_points(x, ok, keys, cfg, g.mirror)
+            x = jnp.where(ok[..., None], x, 0.0).reshape(b, t, f)
+            x = (x - jnp.asarray(g.mean_F)) / jnp.asarray(g.std_F)
+            out[name] = jnp.where(mask_BT[:, :, None] > 0, x, 0.0).astype(x_BTF.dtype)
+        return out
+
+    return augment

@@ -1,0 +1,116 @@
+"""Augmentation inside the step: masks and undetected points kept, deterministic in (seed, step), flips are involutions."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jaxgest import augment, skeleton
+
+B, T = 4, 12
+
+
+def _points(d: int, m: int = 1, j: int = 25, seed: int = 0):
+    """(B, T, M*J*D) points with padding after each sample's length, some undetected 2D points / an absent 3D body."""
+    rng = np.random.default_rng(seed)
+    x = rng.normal(size=(B, T, m, j, d)).astype(np.float32)
+    lengths = np.array([T, 9, 5, 1])
+    mask = (np.arange(T)[None] < lengths[:, None]).astype(np.float32)
+    if d == 2:
+        x[rng.random((B, T, m, j)) < 0.2] = 0.0  # undetected points
+    if m > 1:
+        x[:, :, 1] = 0.0  # an absent second body
+    x[mask == 0] = 0.0
+    return x, mask
+
+
+def _geometry(shape, layout=skeleton.NTU25):
+    f = int(np.prod(shape))
+    return {"x": augment.StreamGeometry(shape, skeleton.mirror_map(layout), np.zeros(f, np.float32), np.ones(f, np.float32))}
+
+
+def _run(ops, x, mask, key=0, **kw):
+    fn = augment.make_augment(augment.AugmentConfig(ops=tuple(ops), **kw), _geometry(x.shape[2:]))
+    batch = {"x": jnp.asarray(x.reshape(B, T, -1)), "mask": jnp.asarray(mask)}
+    return np.asarray(jax.jit(fn)(batch, jax.random.key(key))["x"]).reshape(x.shape)
+
+
+@pytest.mark.parametrize("d, m", [(2, 1), (3, 2)])
+def test_padded_frames_and_absent_points_stay_zero(d, m):
+    x, mask = _points(d, m)
+    spatial = [o for o in augment.OPS if o not in ("crop_resize", "flip")]
+    out = _run(spatial, x, mask)
+    assert np.all(out[mask == 0] == 0)  # padding
+    if d == 2:
+        assert np.all(out[np.all(x == 0, -1)] == 0)  # undetected stays undetected (joint_drop may add more)
+        flipped = _run(["flip"], x, mask, flip=1.0)  # a flip moves each undetected point to its mirror joint
+        mirror = skeleton.mirror_map(skeleton.NTU25)
+        np.testing.assert_array_equal(np.all(flipped == 0, -1), np.all(x == 0, -1)[..., mirror])
+    else:
+        assert np.all(out[:, :, 1] == 0)  # the absent body stays absent under rotation, translation, jitter
+        assert not np.allclose(out[:, :, 0][mask > 0], x[:, :, 0][mask > 0])
+    with_crop = _run(augment.OPS, x, mask)
+    assert np.all(with_crop[mask == 0] == 0)
+    if m > 1:
+        assert np.all(with_crop[:, :, 1] == 0)
+
+
+def test_a_2d_stream_gets_in_plane_motions_only():
+    x, mask = _points(2)
+    out = _run(["rotate"], x, mask)
+    assert out.shape[-1] == 2
+    np.testing.assert_allclose(np.linalg.norm(out, axis=-1), np.linalg.norm(x, axis=-1), rtol=1e-5, atol=1e-6)
+
+
+def test_3d_rotation_keeps_bone_lengths_and_the_whole_sample_turns_together():
+    x, mask = _points(3)
+    out = _run(["rotate"], x, mask)
+    bones = lambda p: np.linalg.norm(p[..., [c for c, _ in skeleton.NTU25.bones], :] - p[..., [q for _, q in skeleton.NTU25.bones], :], axis=-1)
+    np.testing.assert_allclose(bones(out), bones(x), rtol=1e-4, atol=1e-5)
+
+
+def test_deterministic_in_the_key_and_different_across_steps():
+    x, mask = _points(3)
+    a, b = _run(augment.OPS, x, mask, key=3), _run(augment.OPS, x, mask, key=3)
+    np.testing.assert_array_equal(a, b)
+    assert not np.array_equal(a, _run(augment.OPS, x, mask, key=4))
+
+
+def test_crop_resize_keeps_the_mask_and_the_first_and_last_valid_frames_inside_the_sample():
+    x, mask = _points(3)
+    out = _run(["crop_resize"], x, mask, crop_min=1.0)  # a full-length crop is the identity
+    np.testing.assert_allclose(out, x, atol=1e-6)
+    i0, i1, w = (np.asarray(a) for a in augment.crop_positions(jax.random.key(0), jnp.asarray(mask), 0.5))
+    lengths = mask.sum(1).astype(int)
+    for bb in range(B):
+        assert i0[bb, : lengths[bb]].min() >= 0 and i1[bb, : lengths[bb]].max() <= lengths[bb] - 1
+        assert np.all((w >= 0) & (w < 1))
+
+
+@pytest.mark.parametrize("layout", list(skeleton.LAYOUTS.values()), ids=lambda l: l.name)
+def test_mirror_maps_are_involutions_that_swap_left_and_right(layout):
+    m = skeleton.mirror_map(layout)
+    assert sorted(m) == list(range(layout.num_joints))
+    assert all(m[m[j]] == j for j in range(layout.num_joints))
+    for j, name in enumerate(layout.joints):
+        if m[j] != j:
+            assert ("Left" in name) != ("Left" in layout.joints[m[j]]) or name[0] != layout.joints[m[j]][0]
+
+
+def test_flip_twice_is_the_identity():
+    x, mask = _points(3, j=25)
+    fn = augment.make_augment(augment.AugmentConfig(ops=("flip",), flip=1.0), _geometry(x.shape[2:]))
+    batch = {"x": jnp.asarray(x.reshape(B, T, -1)), "mask": jnp.asarray(mask)}
+    once = fn(batch, jax.random.key(0))
+    twice = fn({**batch, "x": once["x"]}, jax.random.key(1))
+    assert not np.allclose(np.asarray(once["x"]), x.reshape(B, T, -1))
+    np.testing.assert_allclose(np.asarray(twice["x"]), x.reshape(B, T, -1), atol=1e-5)
+
+
+def test_unknown_ops_and_spatial_ops_on_non_point_streams_are_user_errors():
+    with pytest.raises(augment.AugmentError, match="unknown augmentation"):
+        augment.AugmentConfig(ops=("spin",))
+    g = {"conf": augment.StreamGeometry(None, None, np.zeros(3, np.float32), np.ones(3, np.float32))}
+    with pytest.raises(augment.AugmentError, match="no \\(M, J, D\\) points"):
+        augment.make_augment(augment.AugmentConfig(ops=("rotate",)), g)
+    augment.make_augment(augment.AugmentConfig(ops=("crop_resize",)), g)  # temporal ops fit any stream

@@ -254,8 +254,12 @@ def view_frame(x_TMJ3: np.ndarray, layout: Layout = NTU25) -> tuple[np.ndarray, 
     if not valid_T.any():
         return None
     b = body_TJ3[valid_T]
-    up = (b[:, up1] - b[:, up0]).mean(0)
-    side = (b[:, left] - b[:, right]).mean(0)
+    rot = body_axes(up=(b[:, up1] - b[:, up0]).mean(0), side=(b[:, left] - b[:, right]).mean(0))
+    return None if rot is None else (b[:, centre].mean(0), rot)
+
+
+def body_axes(up: np.ndarray, side: np.ndarray) -> np.ndarray | None:
+    """(3, 3) rotation with columns x (side, made orthogonal to up), y (up), z = x cross y; None if degenerate."""
     if np.linalg.norm(up) < 1e-8:
         return None
     y = up / np.linalg.norm(up)
@@ -263,7 +267,7 @@ def view_frame(x_TMJ3: np.ndarray, layout: Layout = NTU25) -> tuple[np.ndarray, 
     if np.linalg.norm(side) < 1e-8:
         return None
     x = side / np.linalg.norm(side)
-    return b[:, centre].mean(0), np.stack([x, y, np.cross(x, y)], axis=1)
+    return np.stack([x, y, np.cross(x, y)], axis=1)
 
 
 def align_view(x_TMJ3: np.ndarray, layout: Layout = NTU25) -> np.ndarray:
@@ -354,14 +358,7 @@ def _rotation(b_TJD: np.ndarray, ok_TJ: np.ndarray, ref: BodyRef) -> np.ndarray 
         x = side / np.linalg.norm(side)
         return np.stack([x, np.array([-x[1], x[0]])], axis=1)
     up = _mean_bone(b_TJD, ok_TJ, ref.up) if ref.up else None
-    if up is None or side is None or np.linalg.norm(up) < 1e-8:
-        return None
-    y = up / np.linalg.norm(up)
-    side = side - (side @ y) * y
-    if np.linalg.norm(side) < 1e-8:
-        return None
-    x = side / np.linalg.norm(side)
-    return np.stack([x, y, np.cross(x, y)], axis=1)
+    return None if up is None or side is None else body_axes(up, side)
 
 
 def normalize_body(x_TMJD: np.ndarray, ref: BodyRef, *, center: str = "sample", rotate: bool = False,

@@ -36,8 +36,9 @@ RECIPES: dict[str, dict[str, dict[str, Any]]] = {
     "thesis": {"common": {"steps": 800}},
     "default": {
         "common": {"center": "sample", "body_scale": True, "standardize": False, "augment": "default",
-                   "val_fraction": 0.2, "epochs": 100},
-        "restcn": {"optimizer": "sgd", "lr": 0.01, "schedule": "cosine", "warmup_steps": 100, "label_smoothing": 0.1},
+                   "val_fraction": 0.2, "epochs": 110},
+        "restcn": {"optimizer": "sgd", "lr": 0.01, "schedule": "cosine", "warmup_steps": 100, "label_smoothing": 0.1,
+                   "augment": "rotate,scale,shear,crop_resize"},
     },
 }
 # what a flag means when neither the command line nor the recipe gives it

@@ -160,14 +160,16 @@ def check_resume_record(path: Path, record: dict[str, Any]) -> None:
     old = json.loads(path.read_text())
     # a field that a run.json predates counts as its default (the run was made with it)
     old["data_config"] = record_lib.jsonable(checkpoint.data_config_of(old))
-    old["train_config"] = {**record_lib.jsonable(checkpoint.train_config_of(old)), **old["train_config"]}
-    old.setdefault("validation", record.get("validation"))
+    old["train_config"] = record_lib.jsonable(checkpoint.train_config_of(old))
+    record = {**record, "train_config": record_lib.jsonable(checkpoint.train_config_of(record))}
+    if "validation" in record:  # a run.json from before the carved validation: its validation was the test split
+        old.setdefault("validation", record["validation"])
     # a cosine schedule spans `steps`: such a run resumes only to the same number of steps
     resumable = RESUMABLE_FIELDS - {"steps"} if record["train_config"].get("schedule") == "cosine" else RESUMABLE_FIELDS
     strip = lambda r: {**r, "train_config": {k: v for k, v in r["train_config"].items() if k not in resumable},
                        "normalizers": None}  # fmt: skip
     if strip(old) != strip(record):
-        diff = [k for k in record if strip(old).get(k) != strip(record).get(k)]
+        diff = [k for k in {**old, **record} if strip(old).get(k) != strip(record).get(k)]
         raise ResumeMismatchError(f"{path}: workdir holds a different experiment (differs in {diff}); use a new --workdir")
 
 
@@ -312,6 +314,8 @@ def fit(
 
     def log_train(step: int, metrics: dict[str, Any]) -> None:
         values = {name: np.asarray(v, np.float64) for name, v in jax.device_get(metrics).items()}
+        if "learning_rate" in values:  # the step reports the base (plateau-scaled) rate; the schedule multiplies it
+            values["learning_rate"] = np.asarray(steps.learning_rate_at(train_cfg, values["learning_rate"], step - 1), np.float64)
         check_finite(values["loss"], step, "training")
         for i, row in enumerate(_per_setting(values, k)):
             log.write({"event": "train", "step": step, **tag(i), **{name: float(v) for name, v in row.items()}})

@@ -134,9 +134,9 @@ def test_default_recipe_and_a_given_flag_wins(tiny_dataset):
     exp = _build("--data", str(tiny_dataset))
     assert exp.data.center == "sample" and exp.data.scale and not exp.data.standardize
     assert exp.data.val_fraction == 0.2 and exp.data.val_split is None
-    assert exp.train.augment.ops == ("rotate", "scale") and exp.train.schedule == "cosine"
+    assert exp.train.augment.ops == ("rotate", "scale", "shear", "crop_resize") and exp.train.schedule == "cosine"
     assert exp.task.config.label_smoothing == 0.1
-    assert exp.train.steps == 25  # 100 epochs of the 16 training samples left after carving 1 of the 3 subjects
+    assert exp.train.steps == 28  # 110 epochs of the 16 training samples left after carving 1 of the 3 subjects
     exp = _build("--data", str(tiny_dataset), "--val_split", "test", "--augment", "none", "--steps", "7", "--standardize",
                  "--label_smoothing", "0")
     assert exp.data.val_split == "test" and exp.train.augment.ops == () and exp.train.steps == 7 and exp.data.standardize

@@ -165,9 +165,10 @@ def test_frozen_stream_is_bit_for_bit_unchanged_and_no_recompilation():
 
 
 def _flags(*argv):
+    """CLI flags of the thesis recipe: the stage-1 runs below are written with its data pipeline (a plain DataConfig)."""
     p = argparse.ArgumentParser()
     configs.add_flags(p)
-    return p.parse_args(list(argv))
+    return p.parse_args(["--recipe", "thesis", *argv])
 
 
 def _write_restcn_run(workdir, dataset, stream, seed):
@@ -228,6 +229,7 @@ def test_staged_training_cli_freezes_3d_and_reports_2d_only(tiny_dataset, stage1
     from experiments import train as train_cli
 
     results = train_cli.main([
+        "--recipe", "thesis",  # the stage-1 runs' data pipeline
         "--model", "hallucination", "--data", str(tiny_dataset), "--frames", "16", "--batch_size", "4", "--steps", "3",
         "--eval_every", "3", "--log_every", "1", "--init_2d", str(stage1 / "x2d"), "--init_3d", str(stage1 / "x3d"),
         "--loss_weights", "a=2,p=3", "--workdir", str(tmp_path / "hal"), "--no_progress",
@@ -262,6 +264,7 @@ def test_sweep_cli_over_hallucination_weights(tiny_dataset, stage1, tmp_path, ca
     from experiments import sweep as sweep_cli
 
     results = sweep_cli.main([
+        "--recipe", "thesis",  # the stage-1 runs' data pipeline
         "--model", "hallucination", "--data", str(tiny_dataset), "--frames", "16", "--batch_size", "4", "--steps", "2",
         "--eval_every", "2", "--log_every", "1", "--init_2d", str(stage1 / "x2d"), "--init_3d", str(stage1 / "x3d"),
         "--grid", "a=0,20", "--workdir", str(tmp_path / "sw"), "--no_progress",

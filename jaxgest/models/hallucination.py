@@ -293,6 +293,15 @@ def _check_same_data(record: dict[str, Any], flag: str, workdir: str, data_cfg: 
             f"this run uses {data_cfg.path} split {ours[0]!r} (standardize={ours[1]}, align_3d={ours[2]}): "
             "the input features or normalisers would differ"
         )
+    # the per-sample normalisation and the carved validation (the normalisers' training samples) must match too
+    fields = ("center", "rotate", "scale", "layout", "root", "up_bone", "side_bone", "scale_bone", "val_split",
+              "val_fraction", "val_by", "val_seed")
+    old = record_lib.jsonable(checkpoint.data_config_of(record))
+    new = record_lib.jsonable(data_cfg)
+    differ = {f: (old[f], new[f]) for f in fields if old[f] != new[f]}
+    if differ:
+        raise InitRunError(f"{flag} {workdir}: its data config differs in {differ} (that run's, this run's): the input "
+                           "features or normalisers would differ; train the stage-1 runs with the same flags (e.g. --recipe)")
 
 
 def init_params(config: HallucinationConfig, data_cfg: data_lib.DataConfig) -> Callable[[dict[str, Any]], dict[str, Any]] | None:

@@ -150,9 +150,11 @@ def add_flags(p: argparse.ArgumentParser) -> None:
                         "view normalisation (jaxgest.skeleton.align_view; default: off)")
 
     g = p.add_argument_group("training")
-    g.add_argument("--steps", type=int, default=None, help="training steps (default: --epochs if given, else 800)")
+    g.add_argument("--steps", type=int, default=None, help="training steps; --steps or --epochs replaces the recipe's budget (default: recipe default 110 epochs, "
+                        "thesis 800 steps)")
     g.add_argument("--epochs", type=float, default=None, metavar="E",
-                   help="training budget in epochs of the (validation-carved) training split (default: recipe default 100)")
+                   help="training budget in epochs of the training split left after carving the validation (default: recipe "
+                        "default 110)")
     g.add_argument("--batch_size", type=int, default=64, metavar="B", help="training batch size (default: %(default)s)")
     g.add_argument("--seed", type=int, default=0, help="seed of initialisation, data order and dropout (default: %(default)s)")
     g.add_argument("--optimizer", default=None, choices=["sgd", "adam", "adamw"], help=f"default per model: {_per_model_default('optimizer')}")

@@ -131,6 +131,9 @@ def load_recogniser(workdir: str | Path, step: int | None = None) -> Recogniser:
             f"{workdir / 'run.json'}: trained with align_3d, whose body frame comes from the whole sequence; "
             "a live stream cannot be aligned frame by frame"
         )
+    from jaxgest import runtime
+
+    runtime.check_features_supported(record, workdir / "run.json")
     config = lstm.config_from_dict(record["model_config"])
     state = checkpoint.restore_state(lstm.task(config, stream), workdir, record, step)
     norm = checkpoint.normalizers_of(record)[stream]

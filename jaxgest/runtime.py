@@ -54,8 +54,22 @@ def read_sidecar(model: str | Path) -> dict[str, Any]:
     return meta
 
 
+def check_features_supported(record: dict[str, Any], where: str | Path) -> None:
+    """Refuse a run whose inputs had a per-sample spatial normalisation (``--center``, ``--body_rotate``,
+    ``--body_scale``; the default recipe's) that inference outside training does not apply yet: its
+    predictions would be silently wrong. The ``openpose`` stream is never normalised so (its features are)."""
+    dc = record.get("data_config", {})
+    spatial = dc.get("center", "none") != "none" or dc.get("rotate", False) or dc.get("scale", False)
+    if spatial and dc.get("streams", ["openpose"])[0] != "openpose":
+        raise UserError(
+            f"{where}: the run normalised each sample spatially (center={dc.get('center')}, rotate={dc.get('rotate')}, "
+            f"scale={dc.get('scale')}), which predict, export and the live recogniser do not apply yet; train the model "
+            "for deployment with --center none (or --recipe thesis)")
+
+
 def model_meta(record: dict[str, Any], graphs: dict[str, str], workdir: str | Path) -> dict[str, Any]:
     """The sidecar of a run's export (``graphs``: kind -> file name): everything applied around the graphs."""
+    check_features_supported(record, Path(workdir) / "run.json")
     stream = record["data_config"]["streams"][0]  # the 2D-only hallucination predictor reads the first (2D) stream
     meta = {"format": SIDECAR_FORMAT, "version": SIDECAR_VERSION, "task": record["task"], "classes": list(record["classes"]),
             "stream": stream, "num_features": len(record["normalizers"][stream]["mean"]),

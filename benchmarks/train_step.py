@@ -107,8 +107,7 @@ def main(argv: list[str] | None = None) -> dict:
                         "Recorded as host_devices")
     args = p.parse_args(argv)
     if args.host_devices is None:
-        per_core = getattr(models.get(args.model), "DEVICE_PER_CORE", False)
-        args.host_devices = cpu.devices_per_core(args.batch) if per_core else 1
+        args.host_devices = models.default_host_devices(args.model, args.batch)
     setup = cpu.configure(enable=not args.no_cpu_defaults, host_devices=args.host_devices)  # the record's xla_flags shows it
 
     task, streams, classes, cfg = BENCH_TASKS[args.model](args.batch, args.dtype)

@@ -188,10 +188,7 @@ def host_devices(args: argparse.Namespace) -> int:
         if args.host_devices < 1:
             raise FlagError(f"--host_devices must be >= 1, got {args.host_devices}")
         return args.host_devices
-    from jaxgest import cpu
-
-    per_core = getattr(models.get(args.model), "DEVICE_PER_CORE", False) and not args.data_parallel
-    return cpu.devices_per_core(args.batch_size) if per_core else 1
+    return 1 if args.data_parallel else models.default_host_devices(args.model, args.batch_size)
 
 
 def model_options(args: argparse.Namespace) -> dict[str, Any]:

@@ -27,14 +27,6 @@ import numpy as np
 from jaxgest import skeleton
 from jaxgest.errors import UserError
 
-# MSR Action3D's Kinect v1 joint order (data_prep.msr_action3d.JOINTS) and its kinematic tree
-KINECT20_JOINTS = (
-    "RShoulder", "LShoulder", "Neck", "Spine", "RHip", "LHip", "HipCenter", "RElbow", "LElbow", "RWrist",
-    "LWrist", "RHand", "LHand", "RKnee", "LKnee", "RAnkle", "LAnkle", "RFoot", "LFoot", "Head",
-)
-KINECT20_PARENTS = (2, 2, 3, 6, 6, 6, 6, 0, 1, 7, 8, 9, 10, 4, 5, 13, 14, 15, 16, 2)
-
-
 class GraphError(UserError):
     """A layout or parent list that does not describe a connected skeleton tree."""
 
@@ -84,23 +76,14 @@ def from_parents(parents: Sequence[int], name: str = "custom", center: int | Non
     return Graph(name, j, tuple((i, p) for i, p in enumerate(parents) if i != p), center)
 
 
-def _openpose50() -> Graph:
-    body = [skeleton.BODY25.parents[i] for i in skeleton.UPPER_BODY]  # joints 0-7 hang inside 0-7
-    hand = lambda offset, wrist: [wrist if i == 0 else offset + p for i, p in enumerate(skeleton.HAND21.parents)]  # noqa: E731
-    left, right = skeleton.UPPER_BODY[-1], skeleton.BODY25.index("RWrist")
-    n = skeleton.NUM_UPPER_BODY
-    return from_parents(body + hand(n, left) + hand(n + skeleton.HAND21.num_joints, right), "openpose50",
-                        center=skeleton.BODY25.index("Neck"))
-
-
 def layout_graph(name: str) -> Graph:
     """The graph of a named layout: ntu25, kinect20, body25, coco18, openpose50."""
     builders = {
         "ntu25": lambda: from_parents(skeleton.NTU25.parents, "ntu25", center=skeleton.NTU25.index("SpineShoulder")),
-        "kinect20": lambda: from_parents(KINECT20_PARENTS, "kinect20", center=KINECT20_JOINTS.index("Neck")),
+        "kinect20": lambda: from_parents(skeleton.MSR20.parents, "kinect20", center=skeleton.MSR20.index("Neck")),
         "body25": lambda: from_parents(skeleton.BODY25.parents, "body25", center=skeleton.BODY25.index("Neck")),
         "coco18": lambda: from_parents(skeleton.COCO18.parents, "coco18", center=skeleton.COCO18.index("Neck")),
-        "openpose50": _openpose50,
+        "openpose50": lambda: from_parents(skeleton.OPENPOSE50.parents, "openpose50", center=skeleton.OPENPOSE50.index("Neck")),
     }
     if name not in builders:
         raise GraphError(f"unknown graph layout {name!r}; known: {', '.join(sorted(builders))} (or give a parent list)")

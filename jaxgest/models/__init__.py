@@ -17,7 +17,7 @@ from typing import Any
 from jaxgest.errors import UserError
 from jaxgest.models.base import Flag
 
-__all__ = ["REGISTRY", "Flag", "UnknownModelError", "get", "names", "task_from_record"]
+__all__ = ["REGISTRY", "Flag", "UnknownModelError", "default_host_devices", "get", "names", "task_from_record"]
 
 REGISTRY: dict[str, str] = {
     "restcn": "jaxgest.models.res_tcn",
@@ -41,6 +41,14 @@ def get(name: str) -> ModuleType:
     if name not in REGISTRY:
         raise UnknownModelError(f"unknown model {name!r}; registered: {', '.join(names())}")
     return importlib.import_module(REGISTRY[name])
+
+
+def default_host_devices(name: str, batch_size: int) -> int:
+    """CPU devices a run of model ``name`` is fastest on: one per core for a model that declares
+    ``DEVICE_PER_CORE`` when the batch divides over them (``jaxgest.cpu.devices_per_core``), else 1."""
+    from jaxgest import cpu
+
+    return cpu.devices_per_core(batch_size) if getattr(get(name), "DEVICE_PER_CORE", False) else 1
 
 
 def task_from_record(record: dict[str, Any]):

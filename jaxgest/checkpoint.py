@@ -30,6 +30,7 @@ import numpy as np
 from flax import traverse_util
 
 from jaxgest import data as data_lib
+from jaxgest import distributed
 from jaxgest import record as record_lib
 from jaxgest import steps
 from jaxgest.shards import atomic_write_json
@@ -92,7 +93,34 @@ def normalizers_of(record: dict[str, Any]) -> dict[str, data_lib.Normalizer]:
 
 @contextlib.contextmanager
 def workdir_lock(workdir: str | Path) -> Iterator[Path]:
-    """Create ``workdir`` if needed and hold WORKDIR/.lock while the block runs; a second holder is refused."""
+    """Create ``workdir`` if needed and hold WORKDIR/.lock while the block runs; a second holder is refused.
+
+    In a process group process 0 holds it for the group: the others go on only when it got it, and
+    raise its refusal otherwise (a second group, or a single run, on the same workdir).
+    """
+    if distributed.process_count() == 1:
+        with _lock_file(workdir):
+            yield Path(workdir)
+        return
+    with contextlib.ExitStack() as held:
+        error = None
+        if distributed.is_primary():
+            try:
+                held.enter_context(_lock_file(workdir))
+            except RunDirectoryError as e:
+                error = e
+        got = distributed.broadcast_flag(error is None)
+        if error is not None:
+            raise error
+        if not got:
+            raise RunDirectoryError(f"--workdir {workdir}: process 0 could not lock it (in use by another run, or "
+                                    "not writable: see process 0's error)")
+        yield Path(workdir)
+
+
+@contextlib.contextmanager
+def _lock_file(workdir: str | Path) -> Iterator[Path]:
+    """WORKDIR/.lock held by this process (fcntl), the holder's pid in it."""
     workdir = Path(workdir)
     if workdir.exists() and not workdir.is_dir():
         raise RunDirectoryError(f"--workdir {workdir} is a file, not a directory")
@@ -140,11 +168,13 @@ def manager(workdir: Path, keep: int, *, set_aside: bool = False):
                if (directory / s).is_dir() and _step_digest(directory / s) != want]
         if bad and set_aside:
             aside = Path(workdir) / SET_ASIDE
-            aside.mkdir(exist_ok=True)
-            for step in bad:
-                os.replace(directory / step, _free_name(aside, step))
-            print(f"warning: {directory}: checkpoint {', '.join(bad)} failed its digest and was moved to {aside}",
-                  file=sys.stderr)
+            if distributed.is_primary():  # every process found the same steps bad; one moves them
+                aside.mkdir(exist_ok=True)
+                for step in bad:
+                    os.replace(directory / step, _free_name(aside, step))
+                print(f"warning: {directory}: checkpoint {', '.join(bad)} failed its digest and was moved to {aside}",
+                      file=sys.stderr)
+            distributed.barrier("checkpoint: set aside before opening")
             return manager(workdir, keep)
         where = f"checkpoint {', '.join(bad)} fails its digest" if bad else "a checkpoint's metadata is damaged"
         raise CheckpointCorruptError(f"{directory}: orbax cannot open the checkpoints ({_one_line(e)}): {where}; "
@@ -184,15 +214,21 @@ def _read_digests_at(workdir: Path) -> dict[str, str]:
 
 
 def save(mgr, state: TrainState, step: int) -> None:
-    """Write ``state`` (one run's, or stacked) as checkpoint ``step``, wait for it, and record its digest."""
+    """Write ``state`` (one run's, or stacked) as checkpoint ``step``, wait for it, and record its digest.
+
+    In a process group every process calls it with the same (replicated) state; orbax writes the
+    host copy once (process 0) and process 0 records the digest before any process goes on.
+    """
     import orbax.checkpoint as ocp
 
     mgr.save(step, args=ocp.args.StandardSave(jax.device_get(state)), force=True)
     mgr.wait_until_finished()
-    kept = {str(s) for s in mgr.all_steps()}
-    digests = {k: v for k, v in _read_digests(mgr).items() if k in kept}
-    digests[str(step)] = _step_digest(Path(mgr.directory) / str(step))
-    atomic_write_json(_digests_path(mgr), digests)
+    if distributed.is_primary():
+        kept = {str(s) for s in mgr.all_steps()}
+        digests = {k: v for k, v in _read_digests(mgr).items() if k in kept}
+        digests[str(step)] = _step_digest(Path(mgr.directory) / str(step))
+        atomic_write_json(_digests_path(mgr), digests)
+    distributed.barrier(f"checkpoint: step {step} recorded")
 
 
 def restore(mgr, target: TrainState, step: int | None = None, *, set_aside: bool = False) -> TrainState:
@@ -216,14 +252,15 @@ def restore(mgr, target: TrainState, step: int | None = None, *, set_aside: bool
             if isinstance(e, CheckpointMismatchError) and not isinstance(e, CheckpointCorruptError) and intact:
                 raise  # the files are as saved: the model differs, an older checkpoint would not fit either
             first_error = first_error or e
-            if i + 1 < len(steps_desc):
+            if i + 1 < len(steps_desc) and distributed.is_primary():
                 print(f"warning: {e}; trying checkpoint {steps_desc[i + 1]}", file=sys.stderr)
             continue
         if i:
             if set_aside:
                 _set_aside(mgr, steps_desc[:i])
             where = f"; the newer ones are in {Path(mgr.directory).parent / SET_ASIDE}" if set_aside else ""
-            print(f"warning: restored checkpoint {s}, the newest good one{where}", file=sys.stderr)
+            if distributed.is_primary():
+                print(f"warning: restored checkpoint {s}, the newest good one{where}", file=sys.stderr)
         return state
     if first_error is None:
         raise RunDirectoryError(f"{mgr.directory}: no checkpoint")
@@ -233,9 +270,11 @@ def restore(mgr, target: TrainState, step: int | None = None, *, set_aside: bool
 def _set_aside(mgr, bad_steps: list[int]) -> None:
     """Move checkpoints that failed out of the manager's directory (the resumed run saves those steps again)."""
     aside = Path(mgr.directory).parent / SET_ASIDE
-    aside.mkdir(exist_ok=True)
-    for step in bad_steps:
-        os.replace(Path(mgr.directory) / str(step), _free_name(aside, str(step)))
+    if distributed.is_primary():  # a process group: process 0 moves, every process reloads after it
+        aside.mkdir(exist_ok=True)
+        for step in bad_steps:
+            os.replace(Path(mgr.directory) / str(step), _free_name(aside, str(step)))
+    distributed.barrier("checkpoint: set aside")
     mgr.reload()
 
 

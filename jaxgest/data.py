@@ -631,12 +631,20 @@ def make_batch(
     valid: np.ndarray | None = None,
     crop: str = "start",
     rng: np.random.Generator | None = None,
+    rows: np.ndarray | None = None,
 ) -> Batch:
-    """Gather samples ``positions`` into a fixed (B, T) batch: zero-pad or crop to ``frames``."""
-    b = len(positions)
+    """Gather samples ``positions`` into a fixed (B, T) batch: zero-pad or crop to ``frames``.
+
+    ``rows``: build only these rows of that batch (one process's share), each exactly as in the whole
+    batch (the random crops are drawn for every row first).
+    """
     first = next(iter(streams.values()))
+    starts = np.asarray([_crop_start(int(l), frames, crop, rng) for l in first.lengths[positions]])
+    if rows is not None:
+        positions, starts = positions[rows], starts[rows]
+        valid = None if valid is None else valid[rows]
+    b = len(positions)
     lengths = first.lengths[positions]
-    starts = np.asarray([_crop_start(int(l), frames, crop, rng) for l in lengths])
     used = np.minimum(lengths, frames)
     mask = (np.arange(frames)[None, :] < used[:, None]).astype(np.float32)
     batch: Batch = {"mask": mask}
@@ -682,31 +690,48 @@ def train_batches(
     num_steps: int | None = None,
     crop: str = "random",
     augment: Callable[[Batch, np.random.Generator], Batch] | None = None,
+    rows: np.ndarray | None = None,
 ) -> Iterator[Batch]:
-    """Training batches from ``start_step`` on; batch s depends only on (seed, s)."""
+    """Training batches from ``start_step`` on; batch s depends only on (seed, s).
+
+    ``rows``: only these rows of each batch of ``batch_size`` (a process's share, ``process_rows``).
+    """
     n = len(labels)
     if n == 0:
         raise DatasetError("training split is empty")
+    if rows is not None and augment is not None:
+        raise ValueError("a host-side augment sees whole batches: it cannot run on a process's rows")
     step = start_step
     while num_steps is None or step < start_step + num_steps:
         rng = np.random.default_rng((seed, 1 << 20, step))
-        batch = make_batch(streams, labels, train_positions(n, batch_size, seed, step), frames, crop=crop, rng=rng)
+        batch = make_batch(streams, labels, train_positions(n, batch_size, seed, step), frames, crop=crop, rng=rng,
+                           rows=rows)
         if augment is not None:
             batch = augment(batch, rng)
         yield batch
         step += 1
 
 
-def eval_batches(streams: dict[str, Ragged], labels: np.ndarray, *, batch_size: int, frames: int, crop: str = "start") -> Iterator[Batch]:
-    """Every sample once, in order; the last batch is padded with weight-0 copies (same shape)."""
+def eval_batches(streams: dict[str, Ragged], labels: np.ndarray, *, batch_size: int, frames: int, crop: str = "start",
+                 rows: np.ndarray | None = None) -> Iterator[Batch]:
+    """Every sample once, in order; the last batch is padded with weight-0 copies (same shape).
+
+    ``rows``: only these rows of each batch (a process's share); the processes together cover every sample once.
+    """
     n = len(labels)
     for start in range(0, n, batch_size):
-        pos = np.arange(start, min(start + batch_size, n))
-        valid = np.ones(batch_size, bool)
-        if len(pos) < batch_size:
-            valid[len(pos) :] = False
-            pos = np.concatenate([pos, np.full(batch_size - len(pos), pos[0] if len(pos) else 0)])
-        yield make_batch(streams, labels, pos, frames, valid=valid, crop=crop)
+        pos, valid = eval_positions(n, batch_size, start)
+        yield make_batch(streams, labels, pos, frames, valid=valid, crop=crop, rows=rows)
+
+
+def eval_positions(n: int, batch_size: int, start: int) -> tuple[np.ndarray, np.ndarray]:
+    """(positions, valid) of the evaluation batch from sample ``start``: padded with weight-0 copies of its first."""
+    pos = np.arange(start, min(start + batch_size, n))
+    valid = np.ones(batch_size, bool)
+    if len(pos) < batch_size:
+        valid[len(pos) :] = False
+        pos = np.concatenate([pos, np.full(batch_size - len(pos), pos[0] if len(pos) else 0)])
+    return pos, valid
 
 
 def num_eval_batches(n: int, batch_size: int) -> int:
@@ -761,27 +786,65 @@ class Prefetch:
 
 
 def data_mesh():
-    """A 1-D ``jax.sharding.Mesh`` over every device, axis 'data'."""
+    """A 1-D ``jax.sharding.Mesh`` over every device (of every process in a process group), axis 'data'."""
     import jax
 
     return jax.sharding.Mesh(np.asarray(jax.devices()), ("data",))
 
 
+def _batch_sharding(mesh):
+    import jax
+
+    return jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("data"))
+
+
+def replicated(mesh):
+    """The sharding of a value every device of ``mesh`` holds whole."""
+    import jax
+
+    return jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec())
+
+
+def process_rows(batch_size: int, mesh=None) -> np.ndarray | None:
+    """The rows of a global batch of ``batch_size`` that this process's devices hold (None: all, one process).
+
+    In a process group each process builds only these rows (``make_batch(rows=...)``); ``shard_batch``
+    assembles the global batch from them.
+    """
+    if mesh is None:
+        return None
+    sharding = _batch_sharding(mesh)
+    if sharding.is_fully_addressable:
+        return None
+    slices = {(s[0].start or 0, batch_size if s[0].stop is None else s[0].stop)
+              for s in sharding.addressable_devices_indices_map((batch_size,)).values()}
+    return np.concatenate([np.arange(a, b) for a, b in sorted(slices)]).astype(np.int64)
+
+
 def shard_batch(batch: Batch, mesh=None) -> dict[str, Any]:
-    """Put a host batch on device(s): split along B over the mesh's 'data' axis (one device without a mesh)."""
+    """Put a host batch on device(s): split along B over the mesh's 'data' axis (one device without a mesh).
+
+    In a process group ``batch`` holds this process's rows (``process_rows``) and the result is the
+    global batch (``jax.make_array_from_process_local_data``).
+    """
     import jax
     import jax.numpy as jnp
 
     if mesh is None:
         return {k: jnp.asarray(v) for k, v in batch.items()}
-    sharding = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("data"))
+    sharding = _batch_sharding(mesh)
+    if not sharding.is_fully_addressable:
+        return {k: jax.make_array_from_process_local_data(sharding, v) for k, v in batch.items()}
     return {k: jax.device_put(v, sharding) for k, v in batch.items()}
 
 
 def replicate(tree: Any, mesh=None) -> Any:
-    """``tree`` on every device of the mesh (unchanged without one)."""
+    """``tree`` on every device of the mesh (unchanged without one); in a process group, from every process's equal copy."""
     import jax
 
     if mesh is None:
         return tree
-    return jax.device_put(tree, jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec()))
+    sharding = replicated(mesh)
+    if not sharding.is_fully_addressable:
+        tree = jax.device_get(tree)  # host values: a process's own device arrays cannot be put on another's devices
+    return jax.device_put(tree, sharding)

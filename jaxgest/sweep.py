@@ -31,7 +31,7 @@ import numpy as np
 import optax
 from flax import traverse_util
 
-from jaxgest import checkpoint, losses, steps, train, transforms
+from jaxgest import checkpoint, distributed, losses, steps, train, transforms
 from jaxgest import data as data_lib
 from jaxgest import record as record_lib
 from jaxgest.errors import UserError
@@ -289,9 +289,11 @@ def sweep_and_evaluate(
         "train_samples_per_s": fitted.samples_per_s,  # summed over settings
         "best": rows[0],
         "rows": rows,
+        **distributed.describe(),  # a process group: "processes" (nothing for one process)
     }
-    (workdir / "results.json").write_text(json.dumps(record_lib.jsonable(results), indent=1))
-    (workdir / "results.md").write_text(results_markdown(rows, task.primary))
+    if distributed.is_primary():  # a process group: every process has the same table, process 0 writes it
+        (workdir / "results.json").write_text(json.dumps(record_lib.jsonable(results), indent=1))
+        (workdir / "results.md").write_text(results_markdown(rows, task.primary))
     if export_best:
         best = rows[0]["setting"]
         export_setting(task, train_cfg, data_cfg, fitted.data, unstack(fitted.state, best), weights_list[best], workdir / "best")
@@ -301,10 +303,14 @@ def sweep_and_evaluate(
 
 def export_setting(task: Task, train_cfg: TrainConfig, data_cfg: data_lib.DataConfig, data: data_lib.PreparedData,
                    state: TrainState, weights: Any, workdir: Path) -> None:
-    """One setting as an ordinary run directory (run.json + checkpoint): experiments.evaluate can load it."""
-    workdir.mkdir(parents=True, exist_ok=True)
+    """One setting as an ordinary run directory (run.json + checkpoint): experiments.evaluate can load it.
+
+    In a process group every process calls it (the checkpoint is saved by all of them); process 0 writes run.json.
+    """
     record = train.run_record(task, train_cfg, data_cfg, data, weights)
-    (workdir / checkpoint.RUN_RECORD).write_text(json.dumps(record, indent=1))
+    if distributed.is_primary():
+        workdir.mkdir(parents=True, exist_ok=True)
+        (workdir / checkpoint.RUN_RECORD).write_text(json.dumps(record, indent=1))
     mgr = checkpoint.manager(workdir, 1)
     checkpoint.save(mgr, jax.tree_util.tree_map(jnp.asarray, state), int(state.step))
     mgr.close()

@@ -29,7 +29,7 @@ import numpy as np
 import optax
 
 from jaxgest import augment as augment_lib
-from jaxgest import checkpoint, cpu, report, shards, steps
+from jaxgest import checkpoint, cpu, distributed, report, shards, steps
 from jaxgest import data as data_lib
 from jaxgest import record as record_lib
 from jaxgest.errors import UserError
@@ -116,15 +116,20 @@ def evaluate(
     stacked ``settings``, whose metrics are then a list of S dicts). A pair of float outputs
     ``<name>/correct`` and ``<name>/count`` (per-sample sums, e.g. over frames) gives
     ``accuracy/<name>`` = sum(correct) / sum(count) instead.
+
+    In a process group each process builds its rows of every batch (``mesh`` of all devices) and
+    ``eval_step`` must return replicated outputs (``jit(..., out_shardings=data.replicated(mesh))``):
+    every sample counts once and every process gets the same numbers.
     """
     from tqdm.auto import tqdm
 
     loss_sum, weight_sum, preds = np.zeros(() if settings is None else (settings,)), 0.0, {}
-    batches = data_lib.eval_batches(streams, labels, batch_size=batch_size, frames=frames)
+    rows = data_lib.process_rows(batch_size, mesh)
+    batches = data_lib.eval_batches(streams, labels, batch_size=batch_size, frames=frames, rows=rows)
     total = data_lib.num_eval_batches(len(labels), batch_size)
-    for batch in tqdm(batches, total=total, desc="evaluate", unit="batch", disable=not progress, leave=False):
+    for i, batch in enumerate(tqdm(batches, total=total, desc="evaluate", unit="batch", disable=not progress, leave=False)):
         out = jax.device_get(eval_step(state, data_lib.shard_batch(batch, mesh), weights))
-        valid = batch["weight"] > 0
+        valid = data_lib.eval_positions(len(labels), batch_size, i * batch_size)[1]  # of the whole (global) batch
         loss_sum = loss_sum + np.asarray(out.pop("loss_sum"), np.float64)
         weight_sum += float(np.asarray(out.pop("weight_sum")).reshape(-1)[0])
         for k, v in out.items():
@@ -254,18 +259,24 @@ def fit(
 
     workdir = Path(workdir)
     record_path = workdir / record_name
+    # a process group: every process reads the data and the workdir, process 0 alone writes (distributed.is_primary)
+    primary = distributed.is_primary()
+    progress = progress and primary
     old_norm = checkpoint.normalizers_of(checkpoint.read_run(workdir, record_name)) if record_path.exists() else None
     # an augmenting step standardises on device, after augmenting: the host hands it raw training features
     data = data_lib.prepare_data(data_cfg, old_norm, standardize_train=not train_cfg.augment.ops)
     rec = record(data)
     if record_path.exists():
         check_resume_record(record_path, rec)
-    shards.atomic_write_bytes(record_path, json.dumps(rec, indent=1).encode())  # a kill never leaves half a run.json
+    distributed.barrier("fit: run record read")  # no process reads the old run.json after process 0 replaces it
+    if primary:
+        shards.atomic_write_bytes(record_path, json.dumps(rec, indent=1).encode())  # a kill never leaves half a run.json
 
     # ---- state: init (S copies of one initialisation for a sweep), or resume from the latest checkpoint
     frames, bs = train_cfg.frames, train_cfg.batch_size
     eval_bs = train_cfg.eval_batch_size or bs
-    mesh = data_lib.data_mesh() if train_cfg.data_parallel else None
+    group = distributed.process_count() > 1  # a process group always shards the batch over all its devices
+    mesh = data_lib.data_mesh() if train_cfg.data_parallel or group else None
     if mesh is not None and (bs % mesh.size or eval_bs % mesh.size):
         raise UserError(f"batch sizes {bs}/{eval_bs} must divide over {mesh.size} devices")
     data_lib.check_batch_memory(data.train, max(bs, eval_bs), frames)
@@ -290,10 +301,12 @@ def fit(
         resumed_from = int(np.asarray(jax.device_get(state.step)).reshape(-1)[0])  # the newest good one
     state = data_lib.replicate(state, mesh)
     weights = data_lib.replicate(jax.tree_util.tree_map(jnp.asarray, weights), mesh)
-    train_step = cpu.jit(program.train_step, donate_argnums=0)
-    eval_step = cpu.jit(program.eval_step)
+    # a process group reads the whole state, metrics and predictions on every process: replicated outputs
+    whole = {"out_shardings": data_lib.replicated(mesh)} if group else {}
+    train_step = cpu.jit(program.train_step, donate_argnums=0, **whole)
+    eval_step = cpu.jit(program.eval_step, **whole)
     start = int(np.asarray(state.step).reshape(-1)[0])
-    log = MetricsLog(workdir / "metrics.jsonl", resume_step=start)
+    log = MetricsLog(workdir / "metrics.jsonl", resume_step=start) if primary else _NoLog()
     diverged: list[int | None] = [None] * (k or 1)
     tag = (lambda i: {}) if k is None else (lambda i: {"setting": i})
     plateau_cfg = _plateau_config(train_cfg, len(data.train_labels))
@@ -334,7 +347,8 @@ def fit(
             checkpoint.save(best_mgr, state, step)
             best_mgr.wait_until_finished()
             best = {"step": step, "val_accuracy": acc, "val_loss": val[0]["loss"]}
-            best_path.write_text(json.dumps(best))  # after the checkpoint: a resumed run finds both or the old pair
+            if primary:
+                best_path.write_text(json.dumps(best))  # after the checkpoint: a resumed run finds both or the old pair
         return state
 
     def log_train(step: int, metrics: dict[str, Any]) -> None:
@@ -353,7 +367,8 @@ def fit(
     # ---- training: metrics stay on device, fetched one log interval behind; every setting sees the same batch
     batches = data_lib.Prefetch(
         data_lib.train_batches(data.train, data.train_labels, batch_size=bs, frames=frames, seed=train_cfg.seed,
-                               start_step=start, num_steps=max(0, train_cfg.steps - start), crop=train_cfg.crop)
+                               start_step=start, num_steps=max(0, train_cfg.steps - start), crop=train_cfg.crop,
+                               rows=data_lib.process_rows(bs, mesh))  # a process builds only its rows
     )
     bar = tqdm(total=train_cfg.steps, initial=start, desc=desc, unit="step", disable=not progress, dynamic_ncols=True)
     pending: tuple[int, dict] | None = None
@@ -393,7 +408,8 @@ def fit(
     host = jax.device_get(state)
     for i, (m, one) in enumerate(zip(test, _per_setting(host, k))):
         log.write({"event": "test", "step": int(one.step), **tag(i), **m})
-    np.savez(workdir / "predictions.npz", ids=data.test_ids, labels=data.test_labels, **preds)
+    if primary:
+        np.savez(workdir / "predictions.npz", ids=data.test_ids, labels=data.test_labels, **preds)
     mgr.close()
     best_record = None
     if best_mgr is not None and best is not None:
@@ -406,6 +422,13 @@ def fit(
         best_mgr.close()
     devices = [str(d) for d in (mesh.devices.flat if mesh is not None else jax.devices()[:1])]
     return Fitted(host, data, test, preds, resumed_from, samples_per_s, diverged, devices, last_val, best_record)
+
+
+class _NoLog:
+    """The metrics log of a process other than 0 in a process group: process 0 writes the one file."""
+
+    def write(self, record: dict[str, Any]) -> None:
+        pass
 
 
 def _plateau_config(cfg: TrainConfig, num_train: int) -> TrainConfig:
@@ -461,6 +484,8 @@ def train_and_evaluate(
         "train_samples_per_s": fitted.samples_per_s,
         "params_sha256": checkpoint.params_sha256(fitted.state.params),
         "devices": fitted.devices,
+        **distributed.describe(),  # a process group: "processes" (nothing for one process)
     }
-    (Path(workdir) / "results.json").write_text(json.dumps(record_lib.jsonable(results), indent=1))
+    if distributed.is_primary():
+        (Path(workdir) / "results.json").write_text(json.dumps(record_lib.jsonable(results), indent=1))
     return results

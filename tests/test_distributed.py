@@ -1,0 +1,274 @@
+"""Process groups (jaxgest.distributed, experiments.launch): 2 local processes x 1 CPU device each.
+
+The multi-process tests start real processes through the launcher (gloo collectives on CPU) and
+compare with one process whose mesh holds 2 host devices: the same global batches, so the same
+parameters bit for bit (params_sha256), the same predictions and metrics.
+"""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from jaxgest import data, distributed
+from jaxgest.distributed import GroupConfig
+
+ROOT = Path(__file__).resolve().parents[1]
+TESTS = Path(__file__).resolve().parent
+GRACE_S = 3
+
+# --------------------------------------------------------------------------- the process group's settings
+
+
+def test_group_settings_come_from_flags_over_the_environment():
+    import argparse
+
+    env = {"JAX_COORDINATOR_ADDRESS": "10.0.0.1:1234", "JAX_NUM_PROCESSES": "4", "JAX_PROCESS_ID": "3"}
+    cfg = distributed.config_from_env(env)
+    assert (cfg.coordinator, cfg.num_processes, cfg.process_id, cfg.mode) == ("10.0.0.1:1234", 4, 3, "auto")
+    assert distributed.wanted(cfg, env)
+    p = argparse.ArgumentParser()
+    distributed.add_flags(p)
+    args = p.parse_args(["--process_id", "1", "--distributed_timeout", "7"])
+    cfg = distributed.config_from_args(args, env)
+    assert (cfg.coordinator, cfg.num_processes, cfg.process_id, cfg.timeout_s) == ("10.0.0.1:1234", 4, 1, 7)
+    with pytest.raises(SystemExit):
+        p.parse_args(["--num_processes", "0"])  # refused at parse time
+
+
+def test_a_single_process_asks_for_no_group():
+    assert not distributed.wanted(distributed.config_from_env({}), {})
+    slurm = {"SLURM_JOB_ID": "7", "SLURM_STEP_NODELIST": "node[01-02]", "SLURM_PROCID": "0", "SLURM_LOCALID": "0"}
+    assert not distributed.wanted(GroupConfig(), {**slurm, "SLURM_NTASKS": "1"})  # one task: unchanged
+    assert distributed.wanted(GroupConfig(), {**slurm, "SLURM_NTASKS": "8"})  # JAX's SLURM detection fills in the rest
+    assert not distributed.wanted(GroupConfig(mode="off"), {**slurm, "SLURM_NTASKS": "8"})
+    assert distributed.wanted(GroupConfig(mode="on"), {})
+    assert not distributed.initialize(GroupConfig(mode="off")) and distributed.process_count() == 1
+    assert distributed.is_primary() and distributed.describe() == {}
+
+
+@pytest.mark.parametrize("cfg, match", [
+    (GroupConfig(num_processes=2, process_id=2, coordinator="h:1"), "--process_id 2 must lie in 0 .. 1"),
+    (GroupConfig(num_processes=2, process_id=0, coordinator="no-port"), "expected HOST:PORT"),
+])
+def test_bad_group_settings_are_user_errors(cfg, match):
+    with pytest.raises(distributed.DistributedError, match=match):
+        distributed.initialize(cfg)
+    with pytest.raises(distributed.DistributedError, match="JAX_NUM_PROCESSES='two'"):
+        distributed.config_from_env({"JAX_NUM_PROCESSES": "two"})
+
+
+# --------------------------------------------------------------------------- each process's share of a batch
+
+
+def test_rows_of_a_batch_built_apart_are_the_whole_batch():
+    rng = np.random.default_rng(0)
+    lengths = rng.integers(3, 30, 12)
+    values = rng.standard_normal((lengths.sum(), 5)).astype(np.float32)
+    streams = {"x": data.Ragged(values, np.concatenate([[0], np.cumsum(lengths)]))}
+    labels = rng.integers(0, 3, 12).astype(np.int32)
+    halves = (np.arange(0, 3), np.arange(3, 6))  # 2 processes, a global batch of 6
+    kw = dict(batch_size=6, frames=10, seed=3, num_steps=4, crop="random")  # random crops: drawn for the whole batch
+    whole = list(data.train_batches(streams, labels, **kw))
+    parts = [list(data.train_batches(streams, labels, rows=r, **kw)) for r in halves]
+    for w, a, b in zip(whole, *parts):
+        for k in w:
+            np.testing.assert_array_equal(w[k], np.concatenate([a[k], b[k]]))
+    # evaluation: the last batch padded; the processes' valid rows cover every sample once
+    seen = []
+    for r in halves:
+        for b in data.eval_batches(streams, labels, batch_size=6, frames=10, rows=r):
+            seen.extend(b["index"][b["weight"] > 0].tolist())
+    whole = [b for b in data.eval_batches(streams, labels, batch_size=6, frames=10)]
+    assert sorted(seen) == list(range(12)) and len(whole) == 2
+
+
+# --------------------------------------------------------------------------- the launcher
+
+
+def _launch(args: list[str], env: dict | None = None, timeout: float = 120) -> tuple[subprocess.CompletedProcess, float]:
+    t0 = time.monotonic()
+    out = subprocess.run([sys.executable, "-m", "experiments.launch", "--grace", str(GRACE_S), *args], cwd=ROOT,
+                         env={**_env(), **(env or {})}, capture_output=True, text=True, timeout=timeout)
+    return out, time.monotonic() - t0
+
+
+def _env() -> dict[str, str]:
+    """One CPU device per process (conftest forces 4 in this one), the worktree's jaxgest, a bounded join."""
+    return {**os.environ, "XLA_FLAGS": "", "JAX_PLATFORMS": "cpu", "PYTHONPATH": str(ROOT),
+            "JAXGEST_DISTRIBUTED_TIMEOUT": "60"}
+
+
+def _alive(pid: int) -> bool:
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().rsplit(")", 1)[1].split()[0] != "Z"
+    except OSError:
+        return False
+
+
+SLEEPER = "import os, sys, time; print('pid', os.getpid(), flush=True); time.sleep(120)"
+
+
+def test_a_process_that_dies_stops_the_others():
+    # process 1 fails at once; process 0 would run for two minutes
+    code = f"import os, sys\nif os.environ['JAX_PROCESS_ID'] == '1': sys.exit(3)\n{SLEEPER}"
+    out, took = _launch(["--processes", "2", "--", sys.executable, "-c", code])
+    assert out.returncode == 3, out.stderr
+    assert "error: process 1 of 2" in out.stderr and "exited with status 3" in out.stderr
+    assert took < GRACE_S + 30
+    pid = int(out.stdout.split("[0] pid ")[1].split()[0])
+    assert not _alive(pid)  # nothing left running
+
+
+def test_a_process_that_cannot_reach_the_coordinator_stops_the_group():
+    # process 0 never starts the coordinator; process 1 gives up after its timeout, in one error line
+    code = ("import os, sys\nfrom jaxgest import distributed\n"
+            f"if os.environ['JAX_PROCESS_ID'] == '0':\n    {SLEEPER}\n"
+            "try:\n    distributed.initialize()\nexcept distributed.DistributedError as e:\n    sys.exit(f'error: {e}')\n")
+    out, took = _launch(["--processes", "2", "--", sys.executable, "-c", code], env={"JAXGEST_DISTRIBUTED_TIMEOUT": "3"})
+    assert out.returncode == 1, out.stderr
+    assert "[1] error: process 1 of 2 could not reach the coordinator at 127.0.0.1:" in out.stdout
+    assert "error: process 1 of 2" in out.stderr and took < 3 + GRACE_S + 30
+    assert not _alive(int(out.stdout.split("[0] pid ")[1].split()[0]))
+
+
+# --------------------------------------------------------------------------- training in 2 processes
+
+
+def tiny_experiment(dataset: str, steps: int):
+    """(task, DataConfig, TrainConfig) of the multi-process runs: a two-unit Res-TCN, global batch 4."""
+    from jaxgest import steps as steps_lib
+    from jaxgest.models import res_tcn
+
+    task = res_tcn.task(res_tcn.ResTCNConfig(num_classes=3, stem_filters=8, units=((8, 1), (16, 2))), "x3d")
+    cfg = steps_lib.TrainConfig(steps=steps, batch_size=4, eval_batch_size=6, frames=16, eval_every=2, log_every=2,
+                                data_parallel=True)
+    return task, data.DataConfig(dataset, ("x3d",), "train", "test"), cfg
+
+
+SETTINGS = [{"l1": 0.0}, {"l1": 1e-3}]
+
+
+def run_tiny(kind: str, dataset: str, workdir: str, steps: int) -> dict:
+    """One run ("train") or a 2-setting sweep ("sweep") of ``tiny_experiment``: what the driver runs in each process."""
+    from jaxgest import sweep, train
+
+    task, dc, cfg = tiny_experiment(dataset, steps)
+    if kind == "sweep":
+        return sweep.sweep_and_evaluate(task, dc, cfg, workdir, SETTINGS, progress=False)
+    return train.train_and_evaluate(task, dc, cfg, workdir, progress=False)
+
+
+DRIVER = f"""
+import sys
+sys.path.insert(0, {str(TESTS)!r})
+from jaxgest import distributed
+distributed.initialize()  # from the launcher's environment
+import test_distributed
+test_distributed.run_tiny(*sys.argv[1:4], int(sys.argv[4]))
+"""
+
+
+def _two_processes(tmp: Path, kind: str, dataset: Path, workdir: Path, steps: int, **popen) -> subprocess.Popen:
+    driver = tmp / "driver.py"
+    driver.write_text(DRIVER)
+    cmd = [sys.executable, "-m", "experiments.launch", "--processes", "2", "--grace", str(GRACE_S), "--",
+           sys.executable, str(driver), kind, str(dataset), str(workdir), str(steps)]
+    return subprocess.Popen(cmd, cwd=ROOT, env=_env(), stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, **popen)
+
+
+def _finish(proc: subprocess.Popen, timeout: float = 240) -> str:
+    out, _ = proc.communicate(timeout=timeout)
+    assert proc.returncode == 0, out[-3000:]
+    return out
+
+
+def _one_process_two_devices(monkeypatch, kind: str, dataset: Path, workdir: Path, steps: int) -> dict:
+    """The reference: this process, a mesh of 2 of its host devices (conftest forces 4)."""
+    import jax
+
+    assert jax.device_count() >= 2
+    monkeypatch.setattr(data, "data_mesh", lambda: jax.sharding.Mesh(np.asarray(jax.devices()[:2]), ("data",)))
+    return run_tiny(kind, str(dataset), str(workdir), steps)
+
+
+STEPS = 6
+
+
+@pytest.fixture(scope="module")
+def two_process_run(tiny_dataset, tmp_path_factory) -> Path:
+    """An uninterrupted 2-process run of STEPS steps (checkpoints at 2, 4, 6)."""
+    tmp = tmp_path_factory.mktemp("two")
+    _finish(_two_processes(tmp, "train", tiny_dataset, tmp / "run", STEPS))
+    return tmp / "run"
+
+
+def _read(workdir: Path) -> tuple[dict, list[dict], dict[str, np.ndarray]]:
+    results = json.loads((workdir / "results.json").read_text())
+    metrics = [json.loads(line) for line in (workdir / "metrics.jsonl").read_text().splitlines()]
+    with np.load(workdir / "predictions.npz") as z:
+        return results, metrics, {k: z[k] for k in z.files}
+
+
+def test_two_processes_equal_one_process_with_two_devices(two_process_run, tiny_dataset, tmp_path, monkeypatch):
+    ref = _one_process_two_devices(monkeypatch, "train", tiny_dataset, tmp_path / "ref", STEPS)
+    results, metrics, preds = _read(two_process_run)
+    assert results["processes"] == 2 and len(results["devices"]) == 2 and results["steps"] == STEPS
+    # the same global batches in the same order: the same parameters bit for bit
+    assert results["params_sha256"] == ref["params_sha256"]
+    _, ref_metrics, ref_preds = _read(tmp_path / "ref")
+    assert metrics == ref_metrics  # one file, written once (process 0): every train, eval and test line equal
+    # every test sample exactly once (16, in eval batches of 6: the last one padded)
+    assert results["test_samples"] == len(data.open_dataset(tiny_dataset).splits["test"]) == len(preds["ids"])
+    for k in ref_preds:
+        np.testing.assert_array_equal(preds[k], ref_preds[k])
+
+
+def test_a_killed_process_group_resumes_to_the_uninterrupted_run(two_process_run, tiny_dataset, tmp_path):
+    workdir = tmp_path / "run"
+    launcher = _two_processes(tmp_path, "train", tiny_dataset, workdir, STEPS)
+    digests = workdir / "checkpoint_digests.json"
+    deadline = time.monotonic() + 180
+    while not (digests.exists() and json.loads(digests.read_text() or "{}")) and launcher.poll() is None:
+        assert time.monotonic() < deadline, "no checkpoint written"
+        time.sleep(0.02)
+    victim = _process_of_group(launcher.pid, 1)
+    os.kill(victim, signal.SIGKILL)  # right after the first checkpoint
+    t0 = time.monotonic()
+    out, _ = launcher.communicate(timeout=120)
+    assert launcher.returncode == 128 + signal.SIGKILL, out[-3000:]
+    assert f"process 1 of 2 (pid {victim}) was killed by SIGKILL" in out and time.monotonic() - t0 < GRACE_S + 30
+    assert not (workdir / "results.json").exists()
+
+    out = _finish(_two_processes(tmp_path, "train", tiny_dataset, workdir, STEPS))
+    resumed, _, _ = _read(workdir)
+    assert resumed["resumed_from"] in (2, 4), out[-2000:]
+    assert resumed["params_sha256"] == json.loads((two_process_run / "results.json").read_text())["params_sha256"]
+
+
+def _process_of_group(launcher_pid: int, index: int) -> int:
+    """The pid of the launcher's child with JAX_PROCESS_ID=index."""
+    for d in os.listdir("/proc"):
+        try:
+            ppid = int(Path(f"/proc/{d}/stat").read_text().rsplit(")", 1)[1].split()[1])
+            if ppid == launcher_pid and f"JAX_PROCESS_ID={index}\0".encode() in Path(f"/proc/{d}/environ").read_bytes():
+                return int(d)
+        except (OSError, ValueError, IndexError):
+            continue
+    raise AssertionError(f"no process {index} under the launcher {launcher_pid}")
+
+
+def test_a_sweep_in_two_processes_equals_one_process_with_two_devices(tiny_dataset, tmp_path, monkeypatch):
+    _finish(_two_processes(tmp_path, "sweep", tiny_dataset, tmp_path / "sweep", 4))
+    ref = _one_process_two_devices(monkeypatch, "sweep", tiny_dataset, tmp_path / "ref", 4)
+    results = json.loads((tmp_path / "sweep" / "results.json").read_text())
+    assert results["processes"] == 2 and results["settings"] == 2
+    assert [r["params_sha256"] for r in results["rows"]] == [r["params_sha256"] for r in ref["rows"]]
+    assert (tmp_path / "sweep" / "best" / "run.json").exists()  # the best setting exported, by every process's save

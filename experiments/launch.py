@@ -8,7 +8,7 @@ and JAX_PROCESS_ID=i in its environment, which jaxgest.distributed reads (proces
 coordinator). Each output line is printed prefixed by its process id: "[1] ...". When a process
 exits non-zero, is killed, or cannot reach the coordinator, the others are stopped (SIGTERM, then
 SIGKILL after --grace seconds, each with everything it started) and the launcher exits non-zero
-naming that process. Interrupting the launcher stops them all too. For several hosts use the
+naming that process. Interrupting or killing the launcher stops them all too. For several hosts use the
 cluster's own launcher (SLURM's srun, mpirun): docs/DISTRIBUTED.md.
 """
 
@@ -61,6 +61,16 @@ def _relay(index: int, stream, out, lock: threading.Lock) -> None:
             out.flush()
 
 
+def _die_with_parent() -> None:
+    """In the child, before exec (Linux): SIGKILL when the launcher dies, even by SIGKILL itself."""
+    try:
+        import ctypes
+
+        ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
+    except (OSError, AttributeError):  # not Linux: the launcher's own stop_all is the only guard
+        pass
+
+
 def _signal_group(proc: subprocess.Popen, sig: int) -> None:
     """``sig`` to the process and everything it started (its own session: the process group of its pid)."""
     try:
@@ -91,7 +101,7 @@ def stop_all(procs: list[subprocess.Popen], grace_s: float) -> None:
         p.wait()
 
 
-def launch(command: list[str], processes: int, *, coordinator: str | None = None, grace_s: float = 10.0,
+def launch(command: list[str], processes: int, *, coordinator: str | None = None, grace_s: float = 5.0,
            out=None) -> int:
     """Run ``command`` as ``processes`` processes of one group; 0 when all exit 0, else the first failure's status."""
     out = out or sys.stdout.buffer
@@ -107,14 +117,13 @@ def launch(command: list[str], processes: int, *, coordinator: str | None = None
     old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
     failure: tuple[int, int] | None = None
     try:
-        for i in range(processes):
-            p = subprocess.Popen(command, env=process_env(dict(os.environ), coordinator, processes, i),
-                                 stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-                                 start_new_session=True)
-            procs.append(p)
-            t = threading.Thread(target=_relay, args=(i, p.stdout, out, lock), daemon=True)
-            t.start()
-            relays.append(t)
+        for i in range(processes):  # every process first (no thread runs while the children fork), then the relays
+            procs.append(subprocess.Popen(command, env=process_env(dict(os.environ), coordinator, processes, i),
+                                          stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                                          start_new_session=True, preexec_fn=_die_with_parent))
+        for i, p in enumerate(procs):
+            relays.append(threading.Thread(target=_relay, args=(i, p.stdout, out, lock), daemon=True))
+            relays[-1].start()
         while failure is None and not interrupted and any(p.poll() is None for p in procs):
             for i, p in enumerate(procs):
                 if p.poll() is not None and p.returncode != 0:
@@ -149,8 +158,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--processes", type=argtypes.positive_int, required=True, metavar="N", help="processes to start")
     p.add_argument("--coordinator", default=None, metavar="HOST:PORT",
                    help="address for process 0's coordinator service (default: 127.0.0.1 and a free port)")
-    p.add_argument("--grace", type=argtypes.positive_float, default=10.0, metavar="S",
-                   help="seconds between SIGTERM and SIGKILL when the processes are stopped (default: %(default)s)")
+    p.add_argument("--grace", type=argtypes.positive_float, default=5.0, metavar="S",
+                   help="seconds between SIGTERM and SIGKILL when the processes are stopped (JAX's preemption handler "
+                        "takes SIGTERM: a process in a collective ends at the SIGKILL) (default: %(default)s)")
     p.add_argument("command", nargs=argparse.REMAINDER, help="-- then the command every process runs")
     args = p.parse_args(argv)
     command = args.command[1:] if args.command[:1] == ["--"] else args.command

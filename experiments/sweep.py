@@ -20,7 +20,7 @@ import sys
 import time
 
 from experiments import cli, configs
-from jaxgest import cpu, sweep
+from jaxgest import cpu, distributed, sweep
 from jaxgest.errors import UserError
 
 
@@ -33,11 +33,13 @@ def main(argv: list[str] | None = None) -> dict:
     p.add_argument("--conv_batching", default=None, choices=sweep.CONV_BATCHING,
                    help="how the K settings' convolutions run: unroll (K plain convs; default on CPU) or vmap (one grouped conv)")
     configs.add_flags(p)
+    distributed.add_flags(p)
     args = p.parse_args(argv)
     if bool(args.grid) == bool(args.setting):
         p.error("give either --grid (one or more) or --setting (one or more)")
     try:
         cpu.configure(host_devices=configs.host_devices(args))  # before JAX starts its backend: speed, never values
+        distributed.initialize_from_args(args)  # a process group, when one is asked for (docs/DISTRIBUTED.md)
         settings = sweep.parse_grid(args.grid) if args.grid else [sweep.parse_setting(s) for s in args.setting]
         t0 = time.perf_counter()
         exp = configs.build(args)

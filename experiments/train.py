@@ -15,7 +15,7 @@ import sys
 import time
 
 from experiments import cli, configs
-from jaxgest import cpu, train
+from jaxgest import cpu, distributed, train
 from jaxgest.errors import UserError
 
 
@@ -23,10 +23,12 @@ def main(argv: list[str] | None = None) -> dict:
     p = cli.parser("experiments.train", __doc__)
     p.add_argument("--workdir", default=None, help="run directory (default: runs/<model>-<stream>-<train split>-s<seed>)")
     configs.add_flags(p)
+    distributed.add_flags(p)
     args = p.parse_args(argv)
     t0 = time.perf_counter()
     try:
         cpu.configure(host_devices=configs.host_devices(args))  # before JAX starts its backend: speed, never values
+        distributed.initialize_from_args(args)  # a process group, when one is asked for (docs/DISTRIBUTED.md)
         exp = configs.build(args)
         task, data_cfg = exp.task, exp.data
         workdir = args.workdir or f"runs/{args.model}-{'+'.join(data_cfg.streams)}-{data_cfg.train_split}-s{args.seed}"

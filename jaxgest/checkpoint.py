@@ -10,6 +10,10 @@ Restoring validates the tree structure and every shape and dtype against the mod
 restore a mismatched tree silently) and says which leaf differs. The latest checkpoint is verified
 against its digest first; one that is unreadable or fails verification is reported and the newest
 good one is restored instead.
+
+In a process group (``jaxgest.distributed``) every process saves and restores through orbax (the
+host copy of the replicated state is written once); process 0 holds the lock for the group,
+records the digests and moves failed checkpoints aside.
 """
 
 from __future__ import annotations

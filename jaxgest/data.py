@@ -12,7 +12,10 @@ batches::
 
 Training order is a pure function of (seed, step): batch s takes positions
 s*B .. (s+1)*B of the concatenated per-epoch permutations, epoch e shuffled by
-``np.random.default_rng((seed, e))``. A resumed run therefore sees the same batches.
+``np.random.default_rng((seed, e))``. A resumed run therefore sees the same batches. In a process
+group each process builds only its rows of every batch (``process_rows``), from the same
+positions and crops, and ``shard_batch`` assembles the global one: the batches, in the same
+order, of a single process.
 """
 
 from __future__ import annotations

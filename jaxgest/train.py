@@ -10,6 +10,10 @@ is this module's ``fit``, written once::
     WORKDIR/checkpoints/    orbax CheckpointManager: the state (params, batch stats, optimizer, plateau, step)
     WORKDIR/results.json    final test metrics, throughput, params_sha256
     WORKDIR/predictions.npz every test sample's id, label and predictions
+
+In a process group (``jaxgest.distributed``) every process runs ``fit`` on its share of each
+global batch (a mesh of all devices of all processes), every process gets the same metrics and
+predictions, and process 0 alone writes these files (docs/DISTRIBUTED.md).
 """
 
 from __future__ import annotations

@@ -13,9 +13,11 @@ group). ``2x1pin``: 2 processes, each pinned to its own core (XLA then sizes its
 one core, where unpinned processes share both cores with twice the threads).
 
 One JSON line per run (process 0's timing; the processes step in lockstep): config, processes,
-devices_per_process, samples_per_s, step_ms, cpu_ms (process 0's CPU time per step), loadavg_1m
-(before the run), repeat. The summary line: the best samples_per_s of each configuration and
-its scaling efficiency = samples_per_s / (devices x the best 1x1 samples_per_s).
+devices_per_process, samples_per_s, step_ms, cpu_ms (process 0's CPU time per step),
+cpu_ms_all_processes (summed over the processes: the work a step costs the machine, which other
+jobs on a shared machine disturb less than the wall time), loadavg_1m (before the run), repeat.
+The summary line: the best samples_per_s of each configuration, its scaling efficiency =
+samples_per_s / (devices x the best 1x1 samples_per_s), and the least cpu_ms_all_processes.
 """
 
 from __future__ import annotations
@@ -70,13 +72,11 @@ def worker(batch: int, steps: int, warmup: int, devices_per_process: int, pin: b
     whole = {"out_shardings": data_lib.replicated(mesh)} if distributed.process_count() > 1 else {}
     step = cpu.jit(steps_lib.make_train_step(task, tx, cfg.freeze), donate_argnums=0, **whole)
     seconds, _, usage = time_step(step, state, data_lib.shard_batch(local, mesh), weights, steps, warmup)
-    if not distributed.is_primary():
-        return None
     out = {"impl": "jax", "model": "restcn", "batch": batch, "steps": steps, "processes": distributed.process_count(),
-           "devices_per_process": devices_per_process, "devices": jax.device_count(), "pinned": pin,
-           "samples_per_s": batch / seconds, "step_ms": 1e3 * seconds, "cpu_ms": usage["cpu_ms"],
-           "cores": len(os.sched_getaffinity(0)), "jax": jax.__version__}
-    print("RESULT " + json.dumps(out), flush=True)
+           "process_index": distributed.process_index(), "devices_per_process": devices_per_process,
+           "devices": jax.device_count(), "pinned": pin, "samples_per_s": batch / seconds, "step_ms": 1e3 * seconds,
+           "cpu_ms": usage["cpu_ms"], "cores": len(os.sched_getaffinity(0)), "jax": jax.__version__}
+    print("RESULT " + json.dumps(out), flush=True)  # every process: the CPU time of the step is theirs together
     return out
 
 
@@ -92,10 +92,12 @@ def run_config(config: str, args) -> dict:
     load = os.getloadavg()[0]
     t0 = time.perf_counter()
     out = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=args.timeout)
-    lines = [l.split("RESULT ", 1)[1] for l in out.stdout.splitlines() if "RESULT " in l]
-    if out.returncode or not lines:
+    found = [json.loads(l.split("RESULT ", 1)[1]) for l in out.stdout.splitlines() if "RESULT " in l]
+    if out.returncode or len(found) != processes:
         return {"config": config, "error": (out.stderr or out.stdout)[-800:], "returncode": out.returncode}
-    return {"config": config, **json.loads(lines[0]), "loadavg_1m": load, "wall_s": time.perf_counter() - t0}
+    first = next(r for r in found if r["process_index"] == 0)
+    return {"config": config, **first, "cpu_ms_all_processes": sum(r["cpu_ms"] for r in found), "loadavg_1m": load,
+            "wall_s": time.perf_counter() - t0}
 
 
 def main(argv: list[str] | None = None) -> dict:
@@ -139,6 +141,9 @@ def main(argv: list[str] | None = None) -> dict:
                "best_samples_per_s": best,
                "scaling_efficiency": {c: (v / (_parse(c)[0] * _parse(c)[1] * base) if v and base else None)
                                       for c, v in best.items()},
+               "min_cpu_ms_all_processes": {c: min((r["cpu_ms_all_processes"] for r in records
+                                                     if r["config"] == c and "cpu_ms_all_processes" in r), default=None)
+                                            for c in configs},
                "errors": [r for r in records if "error" in r]}
     emit(summary)
     return summary

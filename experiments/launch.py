@@ -51,8 +51,8 @@ def _relay(index: int, stream, out, lock: threading.Lock) -> None:
             cut = min((p for p in (pending.find(b"\n"), pending.find(b"\r")) if p >= 0), default=-1)
             if cut < 0:
                 break
-            with lock:
-                out.write(prefix + pending[: cut + 1])
+            with lock:  # a bare \r (a progress bar redrawing) needs no prefix of its own
+                out.write((prefix if cut else b"") + pending[: cut + 1])
                 out.flush()
             pending = pending[cut + 1 :]
     if pending:

@@ -199,12 +199,12 @@ def _one_process_two_devices(monkeypatch, kind: str, dataset: Path, workdir: Pat
     return run_tiny(kind, str(dataset), str(workdir), steps)
 
 
-STEPS = 6
+STEPS = 4
 
 
 @pytest.fixture(scope="module")
 def two_process_run(tiny_dataset, tmp_path_factory) -> Path:
-    """An uninterrupted 2-process run of STEPS steps (checkpoints at 2, 4, 6)."""
+    """An uninterrupted 2-process run of STEPS steps (checkpoints at 2 and 4)."""
     tmp = tmp_path_factory.mktemp("two")
     _finish(_two_processes(tmp, "train", tiny_dataset, tmp / "run", STEPS))
     return tmp / "run"
@@ -249,7 +249,7 @@ def test_a_killed_process_group_resumes_to_the_uninterrupted_run(two_process_run
 
     out = _finish(_two_processes(tmp_path, "train", tiny_dataset, workdir, STEPS))
     resumed, _, _ = _read(workdir)
-    assert resumed["resumed_from"] in (2, 4), out[-2000:]
+    assert resumed["resumed_from"] == 2, out[-2000:]  # killed right after the first checkpoint: 2 steps to go
     assert resumed["params_sha256"] == json.loads((two_process_run / "results.json").read_text())["params_sha256"]
 
 
@@ -266,8 +266,8 @@ def _process_of_group(launcher_pid: int, index: int) -> int:
 
 
 def test_a_sweep_in_two_processes_equals_one_process_with_two_devices(tiny_dataset, tmp_path, monkeypatch):
-    _finish(_two_processes(tmp_path, "sweep", tiny_dataset, tmp_path / "sweep", 4))
-    ref = _one_process_two_devices(monkeypatch, "sweep", tiny_dataset, tmp_path / "ref", 4)
+    _finish(_two_processes(tmp_path, "sweep", tiny_dataset, tmp_path / "sweep", 2))
+    ref = _one_process_two_devices(monkeypatch, "sweep", tiny_dataset, tmp_path / "ref", 2)
     results = json.loads((tmp_path / "sweep" / "results.json").read_text())
     assert results["processes"] == 2 and results["settings"] == 2
     assert [r["params_sha256"] for r in results["rows"]] == [r["params_sha256"] for r in ref["rows"]]

@@ -105,6 +105,8 @@ def _check(cfg: GroupConfig) -> None:
     if cfg.process_id is not None and cfg.num_processes is not None and not 0 <= cfg.process_id < cfg.num_processes:
         raise DistributedError(f"--process_id {cfg.process_id} must lie in 0 .. {cfg.num_processes - 1} "
                                f"(--num_processes {cfg.num_processes})")
+    if cfg.timeout_s < 1:
+        raise DistributedError(f"--distributed_timeout (${ENV_TIMEOUT}) must be >= 1 second, got {cfg.timeout_s}")
     if cfg.coordinator is not None:
         host, sep, port = cfg.coordinator.rpartition(":")
         if not sep or not host or not port.isdigit():
@@ -139,7 +141,7 @@ def initialize(cfg: GroupConfig | None = None) -> bool:
     who = f"process {cfg.process_id if cfg.process_id is not None else '?'}"
     who += f" of {cfg.num_processes}" if cfg.num_processes is not None else ""
     where = cfg.coordinator or os.environ.get(ENV_COORDINATOR)
-    if where and cfg.process_id != 0:
+    if where and cfg.process_id is not None and cfg.process_id != 0:
         # jaxlib aborts the process (no Python exception) when it cannot register with the coordinator:
         # find out first, and say so in one line
         _wait_for_coordinator(where, cfg.timeout_s, who)

@@ -56,6 +56,7 @@ def test_a_single_process_asks_for_no_group():
 @pytest.mark.parametrize("cfg, match", [
     (GroupConfig(num_processes=2, process_id=2, coordinator="h:1"), "--process_id 2 must lie in 0 .. 1"),
     (GroupConfig(num_processes=2, process_id=0, coordinator="no-port"), "expected HOST:PORT"),
+    (GroupConfig(num_processes=2, process_id=1, coordinator="h:1", timeout_s=0), "must be >= 1 second"),
 ])
 def test_bad_group_settings_are_user_errors(cfg, match):
     with pytest.raises(distributed.DistributedError, match=match):

@@ -8,8 +8,8 @@ and JAX_PROCESS_ID=i in its environment, which jaxgest.distributed reads (proces
 coordinator). Each output line is printed prefixed by its process id: "[1] ...". When a process
 exits non-zero, is killed, or cannot reach the coordinator, the others are stopped (SIGTERM, then
 SIGKILL after --grace seconds, each with everything it started) and the launcher exits non-zero
-naming that process. Interrupting or killing the launcher stops them all too. For several hosts use the
-cluster's own launcher (SLURM's srun, mpirun): docs/DISTRIBUTED.md.
+naming that process. Interrupting or killing the launcher stops them all too. For several hosts
+use the cluster's own launcher (SLURM's srun, mpirun): docs/DISTRIBUTED.md.
 """
 
 from __future__ import annotations
@@ -116,6 +116,7 @@ def launch(command: list[str], processes: int, *, coordinator: str | None = None
 
     old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
     failure: tuple[int, int] | None = None
+    unstartable = False
     try:
         for i in range(processes):  # every process first (no thread runs while the children fork), then the relays
             procs.append(subprocess.Popen(command, env=process_env(dict(os.environ), coordinator, processes, i),
@@ -134,13 +135,15 @@ def launch(command: list[str], processes: int, *, coordinator: str | None = None
             failure = next(((i, p.returncode) for i, p in enumerate(procs) if p.poll() is not None and p.returncode), None)
     except OSError as e:  # the command cannot start
         print(f"error: cannot start {command[0]!r}: {e.strerror or e}", file=sys.stderr)
-        failure = (len(procs), 127)
+        unstartable = True
     finally:
         stop_all(procs, grace_s)
         for t in relays:
             t.join(timeout=5.0)
         for s, h in old.items():
             signal.signal(s, h)
+    if unstartable:
+        return 127
     if interrupted:
         print(f"error: interrupted ({signal.Signals(interrupted[0]).name}); stopped all {processes} processes", file=sys.stderr)
         return 128 + interrupted[0]

@@ -1,8 +1,8 @@
 """Process groups (jaxgest.distributed, experiments.launch): 2 local processes x 1 CPU device each.
 
 The multi-process tests start real processes through the launcher (gloo collectives on CPU) and
-compare with one process whose mesh holds 2 host devices: the same global batches, so the same
-parameters bit for bit (params_sha256), the same predictions and metrics.
+compare with one process of 2 forced host devices, run beside them: the same global batches, so
+the same parameters bit for bit (params_sha256), the same predictions and metrics.
 """
 
 import json
@@ -167,22 +167,26 @@ def run_tiny(kind: str, dataset: str, workdir: str, steps: int) -> dict:
     return train.train_and_evaluate(task, dc, cfg, workdir, progress=False)
 
 
+# what experiments.train does before building anything: the CPU settings (D host devices), then the group
 DRIVER = f"""
 import sys
 sys.path.insert(0, {str(TESTS)!r})
-from jaxgest import distributed
-distributed.initialize()  # from the launcher's environment
+from jaxgest import cpu, distributed
+cpu.configure(host_devices=int(sys.argv[5]))
+distributed.initialize()  # from the launcher's environment; none without it
 import test_distributed
 test_distributed.run_tiny(*sys.argv[1:4], int(sys.argv[4]))
 """
 
 
-def _two_processes(tmp: Path, kind: str, dataset: Path, workdir: Path, steps: int, **popen) -> subprocess.Popen:
+def _start(tmp: Path, kind: str, dataset: Path, workdir: Path, steps: int, processes: int = 2) -> subprocess.Popen:
+    """``run_tiny`` in ``processes`` x 1 device (through the launcher), or in 1 process x 2 host devices (``processes`` 1)."""
     driver = tmp / "driver.py"
     driver.write_text(DRIVER)
-    cmd = [sys.executable, "-m", "experiments.launch", "--processes", "2", "--grace", str(GRACE_S), "--",
-           sys.executable, str(driver), kind, str(dataset), str(workdir), str(steps)]
-    return subprocess.Popen(cmd, cwd=ROOT, env=_env(), stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, **popen)
+    run = [sys.executable, str(driver), kind, str(dataset), str(workdir), str(steps), "1" if processes > 1 else "2"]
+    launch = [sys.executable, "-m", "experiments.launch", "--processes", str(processes), "--grace", str(GRACE_S), "--"]
+    return subprocess.Popen(launch + run if processes > 1 else run, cwd=ROOT, env=_env(), stdout=subprocess.PIPE,
+                            stderr=subprocess.STDOUT, text=True)
 
 
 def _finish(proc: subprocess.Popen, timeout: float = 240) -> str:
@@ -191,24 +195,17 @@ def _finish(proc: subprocess.Popen, timeout: float = 240) -> str:
     return out
 
 
-def _one_process_two_devices(monkeypatch, kind: str, dataset: Path, workdir: Path, steps: int) -> dict:
-    """The reference: this process, a mesh of 2 of its host devices (conftest forces 4)."""
-    import jax
-
-    assert jax.device_count() >= 2
-    monkeypatch.setattr(data, "data_mesh", lambda: jax.sharding.Mesh(np.asarray(jax.devices()[:2]), ("data",)))
-    return run_tiny(kind, str(dataset), str(workdir), steps)
-
-
 STEPS = 4
 
 
 @pytest.fixture(scope="module")
-def two_process_run(tiny_dataset, tmp_path_factory) -> Path:
-    """An uninterrupted 2-process run of STEPS steps (checkpoints at 2 and 4)."""
+def two_process_run(tiny_dataset, tmp_path_factory) -> tuple[Path, Path]:
+    """(an uninterrupted 2-process run of STEPS steps (checkpoints at 2 and 4), the same in 1 process x 2 devices)."""
     tmp = tmp_path_factory.mktemp("two")
-    _finish(_two_processes(tmp, "train", tiny_dataset, tmp / "run", STEPS))
-    return tmp / "run"
+    runs = [_start(tmp, "train", tiny_dataset, tmp / name, STEPS, processes) for name, processes in (("run", 2), ("ref", 1))]
+    for r in runs:
+        _finish(r)
+    return tmp / "run", tmp / "ref"
 
 
 def _read(workdir: Path) -> tuple[dict, list[dict], dict[str, np.ndarray]]:
@@ -218,13 +215,13 @@ def _read(workdir: Path) -> tuple[dict, list[dict], dict[str, np.ndarray]]:
         return results, metrics, {k: z[k] for k in z.files}
 
 
-def test_two_processes_equal_one_process_with_two_devices(two_process_run, tiny_dataset, tmp_path, monkeypatch):
-    ref = _one_process_two_devices(monkeypatch, "train", tiny_dataset, tmp_path / "ref", STEPS)
-    results, metrics, preds = _read(two_process_run)
+def test_two_processes_equal_one_process_with_two_devices(two_process_run, tiny_dataset):
+    results, metrics, preds = _read(two_process_run[0])
+    ref, ref_metrics, ref_preds = _read(two_process_run[1])
     assert results["processes"] == 2 and len(results["devices"]) == 2 and results["steps"] == STEPS
+    assert "processes" not in ref and len(ref["devices"]) == 2
     # the same global batches in the same order: the same parameters bit for bit
     assert results["params_sha256"] == ref["params_sha256"]
-    _, ref_metrics, ref_preds = _read(tmp_path / "ref")
     assert metrics == ref_metrics  # one file, written once (process 0): every train, eval and test line equal
     # every test sample exactly once (16, in eval batches of 6: the last one padded)
     assert results["test_samples"] == len(data.open_dataset(tiny_dataset).splits["test"]) == len(preds["ids"])
@@ -234,7 +231,7 @@ def test_two_processes_equal_one_process_with_two_devices(two_process_run, tiny_
 
 def test_a_killed_process_group_resumes_to_the_uninterrupted_run(two_process_run, tiny_dataset, tmp_path):
     workdir = tmp_path / "run"
-    launcher = _two_processes(tmp_path, "train", tiny_dataset, workdir, STEPS)
+    launcher = _start(tmp_path, "train", tiny_dataset, workdir, STEPS)
     digests = workdir / "checkpoint_digests.json"
     deadline = time.monotonic() + 180
     while not (digests.exists() and json.loads(digests.read_text() or "{}")) and launcher.poll() is None:
@@ -248,10 +245,10 @@ def test_a_killed_process_group_resumes_to_the_uninterrupted_run(two_process_run
     assert f"process 1 of 2 (pid {victim}) was killed by SIGKILL" in out and time.monotonic() - t0 < GRACE_S + 30
     assert not (workdir / "results.json").exists()
 
-    out = _finish(_two_processes(tmp_path, "train", tiny_dataset, workdir, STEPS))
+    out = _finish(_start(tmp_path, "train", tiny_dataset, workdir, STEPS))
     resumed, _, _ = _read(workdir)
     assert resumed["resumed_from"] == 2, out[-2000:]  # killed right after the first checkpoint: 2 steps to go
-    assert resumed["params_sha256"] == json.loads((two_process_run / "results.json").read_text())["params_sha256"]
+    assert resumed["params_sha256"] == _read(two_process_run[0])[0]["params_sha256"]
 
 
 def _process_of_group(launcher_pid: int, index: int) -> int:
@@ -266,10 +263,11 @@ def _process_of_group(launcher_pid: int, index: int) -> int:
     raise AssertionError(f"no process {index} under the launcher {launcher_pid}")
 
 
-def test_a_sweep_in_two_processes_equals_one_process_with_two_devices(tiny_dataset, tmp_path, monkeypatch):
-    _finish(_two_processes(tmp_path, "sweep", tiny_dataset, tmp_path / "sweep", 2))
-    ref = _one_process_two_devices(monkeypatch, "sweep", tiny_dataset, tmp_path / "ref", 2)
-    results = json.loads((tmp_path / "sweep" / "results.json").read_text())
+def test_a_sweep_in_two_processes_equals_one_process_with_two_devices(tiny_dataset, tmp_path):
+    runs = [_start(tmp_path, "sweep", tiny_dataset, tmp_path / name, 2, processes) for name, processes in (("sweep", 2), ("ref", 1))]
+    for r in runs:
+        _finish(r)
+    results, ref = (json.loads((tmp_path / name / "results.json").read_text()) for name in ("sweep", "ref"))
     assert results["processes"] == 2 and results["settings"] == 2
     assert [r["params_sha256"] for r in results["rows"]] == [r["params_sha256"] for r in ref["rows"]]
     assert (tmp_path / "sweep" / "best" / "run.json").exists()  # the best setting exported, by every process's save

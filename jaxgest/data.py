@@ -385,6 +385,10 @@ class DataConfig:
     up_bone: tuple[int, int] | None = None
     side_bone: tuple[int, int] | None = None
     scale_bone: tuple[int, int] | None = None
+    # the input as joints, bones, joint motion or bone motion (jaxgest.modality), after the normalisation;
+    # bones follow the stream's layout's kinematic tree, or ``parents`` (parents[j]: the joint j hangs from)
+    modality: str = "joint"
+    parents: tuple[int, ...] | None = None
     # validation carved out of the training split when val_split is None and val_fraction > 0
     val_fraction: float = 0.0
     val_by: str = "auto"  # auto (subject when the samples have one, else class) | subject | class
@@ -396,6 +400,37 @@ class DataConfig:
 
     def feature_fns(self, ds: Dataset) -> dict[str, Callable[[np.ndarray], np.ndarray]]:
         """Per-stream feature functions for ``load_split`` (the default ones where empty)."""
+        from jaxgest import modality
+
+        fns = self._point_fns(ds)
+        if modality.check(self.modality) == "joint":
+            return fns
+        out = {}
+        for s in self.streams:
+            shape = point_shape(ds, s)
+            if shape is None:
+                raise DatasetError(f"{ds.path / MANIFEST}: modality {self.modality!r} needs a stream of points; stream "
+                                   f"{s!r} has frames of shape {tuple(ds.streams[s]['shape'][1:])}")
+            parents = self.parents_of(ds, s) if modality.needs_parents(self.modality) else None
+            out[s] = functools.partial(_modality_features, base=fns.get(s) or default_features(s), stream=s,
+                                       shape=shape, modality=self.modality, parents=parents)
+        return out
+
+    def parents_of(self, ds: Dataset, stream: str) -> tuple[int, ...]:
+        """The kinematic tree of a stream's joints: ``parents``, else its layout's."""
+        joints = point_shape(ds, stream)[1]
+        if self.parents is not None:
+            if len(self.parents) != joints or not all(0 <= p < joints for p in self.parents):
+                raise DatasetError(f"parents {list(self.parents)} do not describe the {joints} joints of stream {stream!r} "
+                                   f"(one parent index in [0, {joints}) per joint)")
+            return tuple(self.parents)
+        layout = stream_layout(ds, stream, self.layout)
+        if layout is None or layout.num_joints != joints:
+            raise DatasetError(f"{ds.path / MANIFEST}: bones of stream {stream!r} need its kinematic tree: no known "
+                               f"layout has its {joints} joints; give the parent list (--parents P0,P1,...)")
+        return layout.parents
+
+    def _point_fns(self, ds: Dataset) -> dict[str, Callable[[np.ndarray], np.ndarray]]:
         from jaxgest import skeleton
 
         if self.center not in SPATIAL_CENTERS:
@@ -442,6 +477,22 @@ def _normalized_features(x_T: np.ndarray, *, shape: tuple[int, int, int], ref: A
 
     x_TMJD = x_T.reshape(x_T.shape[0], *shape)
     return skeleton.flatten_frames(skeleton.normalize_body(x_TMJD, ref, center=center, rotate=rotate, scale=scale))
+
+
+def _modality_features(x_T: np.ndarray, *, base: Callable[[np.ndarray], np.ndarray], stream: str,
+                       shape: tuple[int, int, int], modality: str, parents: tuple[int, ...] | None) -> np.ndarray:
+    """A point stream's features (``base``: normalised or not) as bones / motion; which points were
+    detected is read from the frames as converted (after centring, a detected root may sit at 0)."""
+    from jaxgest import modality as modality_lib
+    from jaxgest import skeleton
+
+    feats_TF = base(x_T)
+    t = x_T.shape[0]
+    if stream == "openpose":  # (T, 50, 3) keypoints: detected = confident, in a frame with a reference
+        seen = (x_T[..., 2] > 0)[:, None, :] & feats_TF.any(axis=1)[:, None, None]
+    else:
+        seen = skeleton.present(x_T.reshape(t, *shape))
+    return modality_lib.features(feats_TF.reshape(t, *shape), modality, parents, seen).reshape(t, -1)
 
 
 def point_shape(ds: Dataset, stream: str) -> tuple[int, int, int] | None:

@@ -7,7 +7,9 @@
 Res-TCN and the hallucination net give x (B, T, F), mask (B, T) -> probs (B, K) (the hallucination
 net's 2D-only predictor, no 3D weights in the file); the LSTM gives per-frame probs (B, T, K) and a
 streaming step x (B, F), state (L, 2, B, H) -> probs (B, K), state_out. The input normaliser is
-inside the graphs; the sidecar names the stream's feature function, classes and evaluation window.
+inside the graphs; the sidecar names the stream's feature function, the run's per-sample spatial
+normalisation (--center / --body_rotate / --body_scale, with its reference joints: read from the
+dataset's manifest, at the run's recorded data path or --data), classes and evaluation window.
 Needs the export extra: pip install -e '.[export]'. Exit status: 0 written, 1 a user error (one
 "error:" line), anything else a bug.
 """
@@ -27,11 +29,14 @@ def main(argv: list[str] | None = None) -> list[str]:
     p.add_argument("--format", default="onnx", choices=("onnx",), help="export format")
     p.add_argument("--out", default=None, help="the .onnx file to write (default: WORKDIR/export/model.onnx)")
     p.add_argument("--step", type=int, default=None, help="checkpoint step (default: the latest)")
+    p.add_argument("--data", default=None, metavar="DIR",
+                   help="the run's dataset, when it has moved: a spatially normalised run reads its manifest.json "
+                        "(default: the path in WORKDIR/run.json)")
     args = p.parse_args(argv)
     from jaxgest import export
 
     try:
-        written = [str(f) for f in export.export_run(args.workdir, args.out, args.step)]
+        written = [str(f) for f in export.export_run(args.workdir, args.out, args.step, args.data)]
     except UserError as e:
         sys.exit(f"error: {e}")
     print(json.dumps({"written": written}))

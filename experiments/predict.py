@@ -11,7 +11,8 @@ An INPUT is
   - an ``.npz``: the arrays converter's layout (``x`` (N, T, ...), ``y``, optional ``lengths``, ``ids``:
     one result per sample, data_prep.arrays.load_arrays) or one recording as ``{stream: (T, ...)}``.
 The model reads its run's stream (the first: the 2D one for the hallucination net), with the run's
-feature function and normaliser, over its evaluation window (the first ``frames`` frames).
+feature function, per-sample spatial normalisation (--center / --body_rotate / --body_scale, over
+the whole recording) and normaliser, over its evaluation window (the first ``frames`` frames).
 ``--model`` runs an export (experiments.export) with onnxruntime, without importing JAX.
 
 Each result: "INPUT[id]: class p, class p, ..." or, with --json, one line
@@ -105,7 +106,7 @@ def load(args):
         return runtime.load_classifier(args.model)
     from jaxgest import inference
 
-    return inference.load_classifier(args.workdir)
+    return inference.load_classifier(args.workdir, data=args.data)
 
 
 def top_k(probs_K: np.ndarray, classes: tuple[str, ...], k: int) -> list[dict]:
@@ -119,6 +120,9 @@ def main(argv: list[str] | None = None) -> list[dict]:
     source.add_argument("--workdir", help="a finished run (experiments.train)")
     source.add_argument("--model", help="an exported model (experiments.export): onnxruntime, without JAX")
     p.add_argument("inputs", nargs="+", metavar="INPUT", help="OpenPose folder, NTU .skeleton file or .npz")
+    p.add_argument("--data", default=None, metavar="DIR",
+                   help="with --workdir: the run's dataset, when it has moved (a spatially normalised run reads its "
+                        "manifest.json; default: the path in WORKDIR/run.json)")
     p.add_argument("--top", type=int, default=5, help="classes to print per input")
     p.add_argument("--json", action="store_true", help="one JSON line per result")
     args = p.parse_args(argv)

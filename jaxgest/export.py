@@ -12,8 +12,10 @@ softmax of the fused net2d + hal logits; no 3D weight is in the file) and the LS
 explicit input and output. Batch and length are symbolic. The run's input normaliser is the
 graph's first op (``(x - mean) / std`` in float32, as ``jaxgest.data.Normalizer``); the
 per-frame feature function (e.g. ``skeleton.openpose_features`` for the ``openpose`` stream)
-is named in the sidecar and applied by ``jaxgest.runtime``. tests/test_export.py checks every
-graph against the JAX model in onnxruntime.
+and the per-sample spatial normalisation (``--center`` / ``--body_rotate`` / ``--body_scale``,
+with the resolved reference joints: ``runtime.spatial_spec``) are written in the sidecar and
+applied by ``jaxgest.runtime``. tests/test_export.py checks every graph against the JAX model
+in onnxruntime.
 
 Needs the ``export`` extra (``pip install -e '.[export]'``: onnx, onnxruntime).
 """
@@ -259,8 +261,11 @@ def graphs_of(task_name: str, config: Any, variables: dict, normalizer: Any) -> 
     return out
 
 
-def export_run(workdir: str | Path, out: str | Path | None = None, step: int | None = None) -> list[Path]:
-    """Write a run's graphs and sidecar (default ``WORKDIR/export/model.onnx``); returns the files written."""
+def export_run(workdir: str | Path, out: str | Path | None = None, step: int | None = None,
+               data: str | Path | None = None) -> list[Path]:
+    """Write a run's graphs and sidecar (default ``WORKDIR/export/model.onnx``); returns the files written.
+    ``data``: the run's dataset directory (its manifest names the layout that a spatially normalised
+    run's reference joints come from) when it is not at the path recorded in run.json."""
     onnx = _onnx()
     workdir = Path(workdir)
     record, task, variables = inference.restore(workdir, step)
@@ -269,15 +274,15 @@ def export_run(workdir: str | Path, out: str | Path | None = None, step: int | N
     out = Path(out) if out else workdir / "export" / "model.onnx"
     if out.suffix != ".onnx":
         raise ExportError(f"--out {out}: the file name must end in .onnx")
-    out.parent.mkdir(parents=True, exist_ok=True)
     graphs = graphs_of(record["task"], task.config, variables, norm)
     files = {kind: out.name if kind == "sequence" else out.with_suffix(f".{kind}.onnx").name for kind in graphs}
+    meta = {**runtime.model_meta(record, files, workdir, data), "opset": OPSET, "jaxgest": __version__}  # before any write
+    out.parent.mkdir(parents=True, exist_ok=True)
     written = []
     for kind, model in graphs.items():
         path = out.parent / files[kind]
         onnx.save_model(model, str(path))
         written.append(path)
     side = runtime.sidecar_path(out)
-    meta = {**runtime.model_meta(record, files, workdir), "opset": OPSET, "jaxgest": __version__}
     side.write_text(json.dumps(meta, indent=1) + "\n")
     return [*written, side]

@@ -3,8 +3,9 @@
     clf = inference.load_classifier("runs/restcn")
     probs_NK = clf.probabilities([x3d_TMJD, ...])     # raw recordings of the run's (first) stream
 
-The same ``jaxgest.runtime.Classifier`` as an exported model's (features, evaluation window,
-padding and mask from ``runtime.prepare``), with the model's ``predictor`` as its forward pass:
+The same ``jaxgest.runtime.Classifier`` as an exported model's (features with the run's spatial
+normalisation, ``runtime.sequence_features``; evaluation window, padding and mask from
+``runtime.prepare``), with the model's ``predictor`` as its forward pass:
 Res-TCN softmax, the hallucination net's 2D-only fused softmax, the LSTM's per-frame softmax
 (its last valid frame is the answer, as evaluation's ``last``).
 """
@@ -29,13 +30,15 @@ def restore(workdir: str | Path, step: int | None = None) -> tuple[dict[str, Any
     return record, task, {"params": state.params, "batch_stats": state.batch_stats}
 
 
-def load_classifier(workdir: str | Path, step: int | None = None) -> runtime.Classifier:
-    """The run's model as ``probabilities(raws) -> (N, K)``; inputs are normalised as in training."""
+def load_classifier(workdir: str | Path, step: int | None = None, data: str | Path | None = None) -> runtime.Classifier:
+    """The run's model as ``probabilities(raws) -> (N, K)``; inputs are normalised as in training (a run with
+    ``--center`` / ``--body_rotate`` / ``--body_scale`` reads its dataset's manifest: at ``data``, else the
+    recorded path; ``runtime.spatial_spec``)."""
     record, task, variables = restore(workdir, step)
     module = models.get(record["task"])
     if not hasattr(module, "predictor"):
         raise UserError(f"{Path(workdir) / 'run.json'}: model {record['task']!r} has no predictor for inference")
     predict = module.predictor(task.config, variables)
-    meta = runtime.model_meta(record, {}, workdir)
+    meta = runtime.model_meta(record, {}, workdir, data)
     norm = checkpoint.normalizers_of(record)[meta["stream"]]
     return runtime.Classifier(meta, lambda x_BTF, mask_BT: np.asarray(predict(norm(x_BTF), mask_BT)))

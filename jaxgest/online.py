@@ -14,7 +14,10 @@ the steady state allocates no new device buffers and never recompiles. The featu
 normalisation is the training run's (WORKDIR/run.json "normalizers"), applied inside the
 step with the same float32 arithmetic as ``jaxgest.data.Normalizer``; ``features`` applies
 the stream's per-frame feature function first (``skeleton.openpose_features`` for
-``openpose``), exactly as ``jaxgest.data.load_split`` does for training. The per-frame
+``openpose``; ``runtime.frame_features``), exactly as ``jaxgest.data.load_split`` does for
+training. A run normalised per whole sample (``--center sample``, ``--body_rotate``,
+``--body_scale`` on a non-openpose stream) cannot stream and is refused; ``--center frame``
+(each frame on its own root joint) streams exactly. The per-frame
 outputs equal the full-sequence model's (tests/test_online.py).
 
 Latency: call ``jaxgest.cpu.synchronous_dispatch()`` before the first JAX computation of a live
@@ -33,7 +36,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxgest import checkpoint, cpu
+from jaxgest import checkpoint, cpu, runtime
 from jaxgest import data as data_lib
 from jaxgest.commands import CommandFilter, FilterConfig, PersonTracker, filter_stream, latency_summary
 from jaxgest.errors import UserError
@@ -66,8 +69,11 @@ class Recogniser:
         *,
         classes: Sequence[str] | None = None,
         stream: str = "openpose",
+        spatial: dict[str, Any] | None = None,
     ) -> "Recogniser":
-        """Jit the one-frame step for these parameters and this training normaliser."""
+        """Jit the one-frame step for these parameters and this training normaliser; ``spatial``: the run's
+        spatial normalisation (``runtime.spatial_spec``), which a stream applies only per frame (``--center frame``)."""
+        runtime.check_streamable(spatial, f"stream {stream!r}")
         model = lstm.LSTM(config)
         params = jax.tree_util.tree_map(jnp.asarray, params)
         mean_F, std_F = jnp.asarray(normalizer.mean_F, jnp.float32), jnp.asarray(normalizer.std_F, jnp.float32)
@@ -83,14 +89,13 @@ class Recogniser:
         classes = tuple(classes) if classes is not None else tuple(f"class{k}" for k in range(config.num_classes))
         if len(classes) != config.num_classes:
             raise UserError(f"{len(classes)} class names for a {config.num_classes}-class model")
-        per_frame = data_lib.default_features(stream)
         return Recogniser(
             config=config,
             classes=classes,
             stream=stream,
             num_features=int(mean_F.shape[0]),
             step=cpu.jit(step, donate_argnums=0),
-            feature_fn=lambda frame: per_frame(np.asarray(frame, np.float32)[None])[0],
+            feature_fn=lambda frame: runtime.frame_features(frame, stream, spatial),
         )
 
     def init_state(self) -> jax.Array:
@@ -119,8 +124,11 @@ class Recogniser:
         return np.asarray(jnp.stack(out)) if out else np.zeros((0, self.config.num_classes), np.float32)
 
 
-def load_recogniser(workdir: str | Path, step: int | None = None) -> Recogniser:
-    """The streaming recogniser of a finished LSTM run (its latest or given checkpoint)."""
+def load_recogniser(workdir: str | Path, step: int | None = None, data: str | Path | None = None) -> Recogniser:
+    """The streaming recogniser of a finished LSTM run (its latest or given checkpoint). A run whose stream was
+    normalised per sample (``--center sample``, ``--body_rotate``, ``--body_scale``) is refused; one centred per
+    frame (``--center frame``) streams, with the reference joints from its dataset's manifest (``data``, else the
+    recorded path)."""
     workdir = Path(workdir)
     record = checkpoint.read_run(workdir)
     if record.get("task") != "lstm":
@@ -131,10 +139,9 @@ def load_recogniser(workdir: str | Path, step: int | None = None) -> Recogniser:
             f"{workdir / 'run.json'}: trained with align_3d, whose body frame comes from the whole sequence; "
             "a live stream cannot be aligned frame by frame"
         )
-    from jaxgest import runtime
-
-    runtime.check_features_supported(record, workdir / "run.json")
+    spatial = runtime.spatial_spec(record, workdir, data)
+    runtime.check_streamable(spatial, workdir / "run.json")
     config = lstm.config_from_dict(record["model_config"])
     state = checkpoint.restore_state(lstm.task(config, stream), workdir, record, step)
     norm = checkpoint.normalizers_of(record)[stream]
-    return Recogniser.create(config, state.params, norm, classes=record["classes"], stream=stream)
+    return Recogniser.create(config, state.params, norm, classes=record["classes"], stream=stream, spatial=spatial)

@@ -7,9 +7,12 @@
     state, probs_K = rec.step(state, rec.features(keypoints_50_3))
 
 The sidecar JSON names the stream, its per-frame feature function (``data.default_features``,
-e.g. the 100-value OpenPose vector), the evaluation window (``frames``) and the graph files; the
-input normaliser is inside the graphs. ``prepare`` is the one place raw recordings become a
-padded ``(x_BTF, mask_BT)`` batch, for this runtime and for the JAX predictor alike.
+e.g. the 100-value OpenPose vector), the run's per-sample spatial normalisation (``spatial``:
+``DataConfig`` center / rotate / scale with the resolved reference joints and point shape, as
+``skeleton.normalize_body`` applied it in training), the evaluation window (``frames``) and the
+graph files; the input normaliser is inside the graphs. ``sequence_features`` / ``frame_features``
+are the one place raw recordings become the model's features and ``prepare`` the one place they
+become a padded ``(x_BTF, mask_BT)`` batch, for this runtime and for the JAX predictor alike.
 """
 
 from __future__ import annotations
@@ -23,11 +26,15 @@ from typing import Any
 import numpy as np
 
 from jaxgest import data as data_lib
+from jaxgest import record as record_lib
 from jaxgest import skeleton
 from jaxgest.errors import UserError
 
 SIDECAR_FORMAT = "jaxgest-onnx"
-SIDECAR_VERSION = 1
+SIDECAR_VERSION = 2  # 2: the "spatial" entry; a version 1 sidecar (written before it) has none
+READABLE_VERSIONS = (1, 2)
+# what a streaming model must be trained with when its stream is spatially normalised
+STREAMING_FLAGS = "--center frame --no_body_rotate --no_body_scale (or --center none, or --recipe thesis)"
 
 
 class ModelFileError(UserError):
@@ -49,32 +56,99 @@ def read_sidecar(model: str | Path) -> dict[str, Any]:
         meta = json.loads(path.read_text())
     except (OSError, json.JSONDecodeError) as e:
         raise ModelFileError(f"{path}: the sidecar JSON of {model} is missing or unreadable ({e}); ship it beside the .onnx") from e
-    if not isinstance(meta, dict) or meta.get("format") != SIDECAR_FORMAT or meta.get("version") != SIDECAR_VERSION:
-        raise ModelFileError(f"{path}: not a {SIDECAR_FORMAT} v{SIDECAR_VERSION} sidecar (re-export with experiments.export)")
+    if not isinstance(meta, dict) or meta.get("format") != SIDECAR_FORMAT or meta.get("version") not in READABLE_VERSIONS:
+        raise ModelFileError(f"{path}: not a {SIDECAR_FORMAT} sidecar of version {' or '.join(map(str, READABLE_VERSIONS))} "
+                             "(re-export with experiments.export of this jaxgest)")
+    meta["spatial"] = check_spatial(meta.get("spatial"), path)
     return meta
 
 
-def check_features_supported(record: dict[str, Any], where: str | Path) -> None:
-    """Refuse a run whose inputs had a per-sample spatial normalisation (``--center``, ``--body_rotate``,
-    ``--body_scale``; the default recipe's) that inference outside training does not apply yet: its
-    predictions would be silently wrong. The ``openpose`` stream is never normalised so (its features are)."""
-    dc = record.get("data_config", {})
-    spatial = dc.get("center", "none") != "none" or dc.get("rotate", False) or dc.get("scale", False)
-    if spatial and dc.get("streams", ["openpose"])[0] != "openpose":
+def check_spatial(spatial: Any, where: str | Path) -> dict[str, Any] | None:
+    """A sidecar's ``spatial`` entry, checked (None: no spatial normalisation)."""
+    if spatial is None:
+        return None
+    shape = spatial.get("point_shape") if isinstance(spatial, dict) else None
+    ok = (isinstance(spatial, dict) and spatial.get("center") in data_lib.SPATIAL_CENTERS
+          and isinstance(spatial.get("rotate"), bool) and isinstance(spatial.get("scale"), bool)
+          and isinstance(shape, list) and len(shape) == 3 and all(isinstance(v, int) and v > 0 for v in shape)
+          and shape[-1] in (2, 3) and isinstance(spatial.get("ref"), dict))
+    if not ok:
+        raise ModelFileError(f"{where}: 'spatial' must be {{center, rotate, scale, point_shape [M, J, D], ref}}, got {spatial!r}")
+    try:
+        ref = skeleton.BodyRef.from_dict(spatial["ref"])
+    except UserError as e:
+        raise ModelFileError(f"{where}: 'spatial': {e}") from e
+    used = [j for j in [ref.root] if j is not None] + [j for bone in (ref.up, ref.side, ref.scale) if bone for j in bone]
+    if used and max(used) >= shape[1]:
+        raise ModelFileError(f"{where}: 'spatial': reference joints {used} outside the {shape[1]} joints of point_shape {shape}")
+    return spatial
+
+
+def _spatial_summary(dc: data_lib.DataConfig) -> str:
+    return f"center={dc.center}, rotate={dc.rotate}, scale={dc.scale}"
+
+
+def spatial_spec(record: dict[str, Any], workdir: str | Path, data: str | Path | None = None) -> dict[str, Any] | None:
+    """The run's per-sample spatial normalisation of its (first) stream, resolved as training resolved it
+    (``DataConfig.feature_fns``): ``{"center", "rotate", "scale", "point_shape": [M, J, D], "ref":
+    skeleton.BodyRef.to_dict(), "layout"}``, or None when the stream has none (``openpose``, whose
+    features are normalised per frame; a stream that is not points; a run without ``--center`` /
+    ``--body_rotate`` / ``--body_scale``).
+
+    The reference joints are the stream's layout's (``--layout``, else the dataset manifest's hint,
+    else by joint count) with the run's ``--root`` / ``--*_bone`` overrides, so the dataset's
+    ``manifest.json`` is read: at ``data`` (a directory) or the run's recorded data path.
+    """
+    where = Path(workdir) / "run.json"
+    dc = record_lib.from_dict(data_lib.DataConfig, record["data_config"], what=f"{where} data_config")
+    stream = dc.streams[0]
+    if not dc.spatial or stream == "openpose":
+        return None
+    path = Path(data if data is not None else dc.path)
+    try:
+        manifest = data_lib.read_manifest(path)
+    except UserError as e:
         raise UserError(
-            f"{where}: the run normalised each sample spatially (center={dc.get('center')}, rotate={dc.get('rotate')}, "
-            f"scale={dc.get('scale')}), which predict, export and the live recogniser do not apply yet; train the model "
-            "for deployment with --center none (or --recipe thesis)")
+            f"{where}: the run normalised each sample spatially ({_spatial_summary(dc)}) with the reference joints of its "
+            f"dataset's layout, which its manifest names: {e}; pass --data DIR (the dataset, or a folder holding a copy of "
+            "its manifest.json)") from e
+    if list(manifest["classes"]) != list(record.get("classes", manifest["classes"])):
+        raise UserError(f"{path}: this dataset's classes differ from the run's ({where}); pass the run's dataset as --data")
+    empty = np.zeros(0, np.int64)
+    ds = data_lib.Dataset(path, manifest, np.zeros(0, str), empty, empty, {}, empty, empty)  # the manifest alone
+    fn = dc.feature_fns(ds).get(stream)
+    kw = getattr(fn, "keywords", None)
+    if fn is None:
+        return None  # a stream of no point shape: flattened as it is
+    if not isinstance(kw, dict) or set(kw) != {"shape", "ref", "center", "rotate", "scale"}:
+        raise UserError(f"{where}: the feature function of stream {stream!r} is not the spatial normalisation this runtime knows")
+    layout = data_lib.stream_layout(ds, stream, dc.layout)
+    return {"center": kw["center"], "rotate": bool(kw["rotate"]), "scale": bool(kw["scale"]),
+            "point_shape": [int(v) for v in kw["shape"]], "ref": kw["ref"].to_dict(),
+            "layout": layout.name if layout is not None else None}
 
 
-def model_meta(record: dict[str, Any], graphs: dict[str, str], workdir: str | Path) -> dict[str, Any]:
-    """The sidecar of a run's export (``graphs``: kind -> file name): everything applied around the graphs."""
-    check_features_supported(record, Path(workdir) / "run.json")
+def check_streamable(spatial: dict[str, Any] | None, where: str | Path) -> None:
+    """Refuse a per-sample spatial normalisation for a live stream: the sample's mean root position, its
+    body rotation and its mean bone length are known only once the recording has ended. Centring each
+    frame on its own root (``--center frame``) is per frame and streams exactly."""
+    if spatial and (spatial["center"] == "sample" or spatial["rotate"] or spatial["scale"]):
+        raise UserError(
+            f"{where}: the run normalised each whole sample spatially (center={spatial['center']}, rotate={spatial['rotate']}, "
+            f"scale={spatial['scale']}), which a live stream cannot know frame by frame; classify whole recordings with "
+            f"experiments.predict, or train the streaming model with {STREAMING_FLAGS}")
+
+
+def model_meta(record: dict[str, Any], graphs: dict[str, str], workdir: str | Path,
+               data: str | Path | None = None) -> dict[str, Any]:
+    """The sidecar of a run's export (``graphs``: kind -> file name): everything applied around the graphs.
+    ``data``: where the run's dataset (its manifest) is, when not at the recorded path (``spatial_spec``)."""
     stream = record["data_config"]["streams"][0]  # the 2D-only hallucination predictor reads the first (2D) stream
     meta = {"format": SIDECAR_FORMAT, "version": SIDECAR_VERSION, "task": record["task"], "classes": list(record["classes"]),
             "stream": stream, "num_features": len(record["normalizers"][stream]["mean"]),
             "features": "openpose_features" if stream == "openpose" else "flatten",
             "align_3d": bool(record["data_config"].get("align_3d", False)),
+            "spatial": spatial_spec(record, workdir, data),
             "normalizer": "inside the graphs: (x - mean) / std", "frames": int(record["train_config"]["frames"]),
             "graphs": dict(graphs), "exported_from": str(Path(workdir).absolute())}
     if "step" in graphs:
@@ -98,12 +172,40 @@ def session(source: str | Path | bytes, threads: int | None = None):
         raise ModelFileError(f"{path}: onnxruntime cannot load it: {e}") from e
 
 
-def sequence_features(raw_T: np.ndarray, stream: str, align_3d: bool = False) -> np.ndarray:
-    """One raw recording of ``stream`` (T, ...) -> (T, F) float32 features, as the run's training data saw it."""
+def spatial_features(raw_T: np.ndarray, spatial: dict[str, Any]) -> np.ndarray:
+    """(T, ...) raw points -> (T, F) float32, normalised as in training (``data.DataConfig.feature_fns``:
+    reshaped to (T, M, J, D), ``skeleton.normalize_body`` over the whole recording, flattened)."""
+    shape = tuple(spatial["point_shape"])
     raw = np.asarray(raw_T, np.float32)
+    if raw.shape[1:] not in (shape, shape[1:] if shape[0] == 1 else shape):
+        raise UserError(f"a recording of shape {raw.shape} is not (T, {', '.join(map(str, shape))}) points (T, M, J, D), "
+                        "the model's stream")
+    x_TMJD = raw.reshape(raw.shape[0], *shape)
+    ref = skeleton.BodyRef.from_dict(spatial["ref"])
+    return skeleton.flatten_frames(skeleton.normalize_body(x_TMJD, ref, center=spatial["center"], rotate=spatial["rotate"],
+                                                           scale=spatial["scale"]))
+
+
+def sequence_features(raw_T: np.ndarray, stream: str, align_3d: bool = False,
+                      spatial: dict[str, Any] | None = None) -> np.ndarray:
+    """One raw recording of ``stream`` (T, ...) -> (T, F) float32 features, as the run's training data saw it
+    (``spatial``: the sidecar's per-sample normalisation, over the whole recording before the window is cut)."""
+    raw = np.asarray(raw_T, np.float32)
+    if spatial:
+        return spatial_features(raw, spatial)
     if align_3d and skeleton.alignable((None, *raw.shape[1:])):
         return skeleton.view_aligned_features(raw)
     return data_lib.default_features(stream)(raw)
+
+
+def frame_features(frame: np.ndarray, stream: str, spatial: dict[str, Any] | None = None) -> np.ndarray:
+    """One raw frame (e.g. (50, 3) OpenPose keypoints) -> its (F,) float32 features; ``spatial`` only as a
+    live stream can apply it (per-frame centring; ``check_streamable`` refuses the rest)."""
+    frame_1 = np.asarray(frame, np.float32)[None]
+    if spatial:
+        check_streamable(spatial, "the model")
+        return spatial_features(frame_1, spatial)[0]
+    return data_lib.default_features(stream)(frame_1)[0]
 
 
 def prepare(features: Sequence[np.ndarray], frames: int) -> tuple[np.ndarray, np.ndarray]:
@@ -157,7 +259,7 @@ class Classifier(_Described):
 
     def features(self, raw_T: np.ndarray) -> np.ndarray:
         """(T, ...) raw recording -> (T, F) features, checked against the model's F."""
-        x_TF = sequence_features(raw_T, self.stream, self.meta["align_3d"])
+        x_TF = sequence_features(raw_T, self.stream, self.meta["align_3d"], self.meta.get("spatial"))
         if x_TF.ndim != 2 or x_TF.shape[1] != self.num_features:
             raise UserError(f"a recording of shape {np.shape(raw_T)} gives features {x_TF.shape}; "
                             f"the model reads {self.num_features} per frame of stream {self.stream!r}")
@@ -190,9 +292,11 @@ class Recogniser(_Described):
 
     def features(self, frame: np.ndarray) -> np.ndarray:
         """One raw frame (e.g. (50, 3) OpenPose keypoints) -> its (F,) float32 features."""
-        x_F = data_lib.default_features(self.stream)(np.asarray(frame, np.float32)[None])[0]
+        x_F = frame_features(frame, self.stream, self.meta.get("spatial"))
         if x_F.shape != (self.num_features,):
             raise UserError(f"frame of shape {np.shape(frame)} gives {x_F.shape} features, the model has {self.num_features}")
+        if not np.isfinite(x_F).all():  # a NaN fed to the step would stay in the carried state for good
+            raise UserError("frame gives NaN or inf features (values beyond float32?); it is left out")
         return x_F
 
     def step(self, state: np.ndarray, x_F: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -216,4 +320,5 @@ def load_recogniser(model: str | Path) -> Recogniser:
     meta = read_sidecar(model)
     if "step" not in meta["graphs"]:
         raise ModelFileError(f"{model}: a {meta['task']!r} export has no streaming step; the online recogniser needs an LSTM")
+    check_streamable(meta["spatial"], model)
     return Recogniser(meta, session(Path(model).with_name(meta["graphs"]["step"]), threads=1))

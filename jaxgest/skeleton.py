@@ -7,6 +7,7 @@ the online recogniser's host-side feature code.
 from __future__ import annotations
 
 import dataclasses
+from typing import Any
 
 import numpy as np
 
@@ -317,6 +318,27 @@ class BodyRef:
     up: tuple[int, int] | None = None
     side: tuple[int, int] | None = None
     scale: tuple[int, int] | None = None
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON values (bones as [from, to] lists), for a run record or an export's sidecar."""
+        return {k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(self).items()}
+
+    @staticmethod
+    def from_dict(d: dict[str, Any]) -> "BodyRef":
+        """The inverse of ``to_dict``; a joint index must be an integer, a bone two of them."""
+        def joint(v: Any) -> bool:
+            return isinstance(v, int) and not isinstance(v, bool) and v >= 0
+
+        if not isinstance(d, dict) or set(d) - {"root", "up", "side", "scale"}:
+            raise NormalizationError(f"a body reference holds root, up, side, scale; got {d!r}")
+        out = {}
+        for k, v in d.items():
+            if v is not None and not (joint(v) if k == "root" else isinstance(v, (list, tuple)) and len(v) == 2
+                                      and all(joint(j) for j in v)):
+                raise NormalizationError(f"body reference {k!r}: expected {'a joint index' if k == 'root' else '[from, to] joint indices'}"
+                                         f" or null, got {v!r}")
+            out[k] = tuple(v) if isinstance(v, (list, tuple)) else v
+        return BodyRef(**{"root": None, **out})
 
 
 BODY_REFS = {

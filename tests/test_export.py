@@ -227,15 +227,3 @@ def test_latency_benchmark_runs_both_paths():
     assert [(l["benchmark"], l["impl"]) for l in lines] == [
         ("online_latency", "jax"), ("online_latency", "onnxruntime"), ("restcn_window", "jax"), ("restcn_window", "onnxruntime")]
     assert all(l["frames"] >= 1 and l["p99_ms"] > 0 for l in lines)
-
-
-def test_runs_with_per_sample_normalisation_are_refused_for_deployment():
-    """predict, export and the live recogniser do not apply --center/--body_scale yet: refused, never silently wrong."""
-    from jaxgest import runtime
-    from jaxgest.errors import UserError
-
-    record = {"data_config": {"streams": ["x3d"], "center": "sample", "rotate": False, "scale": True}}
-    with pytest.raises(UserError, match="normalised each sample spatially"):
-        runtime.check_features_supported(record, "runs/x/run.json")
-    runtime.check_features_supported({"data_config": {"streams": ["openpose"], "center": "sample"}}, "w")  # never normalised
-    runtime.check_features_supported({"data_config": {"streams": ["x3d"]}}, "w")  # a run.json from before the recipes

@@ -15,7 +15,7 @@ directory, then, interleaved over ``--repeats`` rounds in this one process:
 - ``jaxgest_reader``: ``data_prep.ntu.read_skeleton`` on every file (parsing only)
 - ``jaxgest_sample``: ``data_prep.ntu.ntu_sample`` on every file (parse + body selection:
   the per-file job of a worker, without writing)
-- ``jaxgest_cli``: ``python -m data_prep.ntu --src TMP --out NEW --workers W --shard-size S``
+- ``jaxgest_cli``: ``python -m data_prep.ntu --src TMP --out NEW --workers W --shard_size S``
   as a subprocess (interpreter start included), W from ``--workers`` (default 1 and 2), S
   from ``--shard_size`` (default 200): parse, select bodies, write and hash shards
 
@@ -41,8 +41,10 @@ from pathlib import Path
 
 import numpy as np
 
+from data_prep import cli as prep_cli
 from data_prep import ntu
 from experiments import cli
+from jaxgest import argtypes
 
 NTU60_FILES = 56_880
 
@@ -129,18 +131,22 @@ def _timed(fn: Callable[[], object]) -> tuple[float, float]:
     return time.perf_counter() - t0, _cpu() - c0
 
 
-def main(argv: list[str] | None = None) -> None:
+def build_parser():
     p = cli.parser("benchmarks.ntu_convert", __doc__, show_defaults=True)
     p.add_argument("--src", required=True, help="directory with a few real NTU RGB+D .skeleton files (copied under new names)")
     p.add_argument("--copies", type=int, default=100, help="renamed copies of each file")
     p.add_argument("--repeats", type=int, default=3, help="interleaved rounds; median and best reported")
     p.add_argument("--workers", type=int, nargs="*", default=[1, 2],
                    help="CLI worker counts, each timed as its own subprocess run (default: 1 2; none: skip the CLI)")
-    p.add_argument("--no_public", "--no-public", action="store_true", help="skip the slower public-script reader")
-    p.add_argument("--shard_size", "--shard-size", type=int, default=200,
-                   help="the CLI's --shard_size (200: with 2 x 400 copies, 4 shards, so 2 workers take "
-                   "whole shards as they do on NTU-60's 57 shards of 1000)")
-    args = p.parse_args(argv)
+    prep_cli.add_flag(p, "--no_public", action="store_true", help="skip the slower public-script reader")
+    prep_cli.add_flag(p, "--shard_size", type=argtypes.positive_int, default=200,
+                      help="the CLI's --shard_size (200: with 2 x 400 copies, 4 shards, so 2 workers take "
+                           "whole shards as they do on NTU-60's 57 shards of 1000)")
+    return p
+
+
+def main(argv: list[str] | None = None) -> None:
+    args = build_parser().parse_args(argv)
     ntu._tune_malloc()  # what the CLI does, so the in-process reader runs as it does there
     ntu.load_scanner()  # before timing (the CLI rows count it in cli_startup)
 
@@ -168,7 +174,7 @@ def main(argv: list[str] | None = None) -> None:
             def run_cli(w: int = w) -> None:
                 out = tmp / f"out{next(runs)}"
                 cmd = [sys.executable, "-m", "data_prep.ntu", "--src", str(src), "--out", str(out),
-                       "--workers", str(w), "--shard-size", str(args.shard_size), "--no-progress"]
+                       "--workers", str(w), "--shard_size", str(args.shard_size), "--no_progress"]
                 subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL)
                 shutil.rmtree(out)
             variants[f"jaxgest_cli_w{w}"] = run_cli

@@ -107,6 +107,18 @@ def parser(module: str, description: str, epilog: str = EPILOG) -> argparse.Argu
     return argparse.ArgumentParser(prog=f"python -m {module}", description=description, epilog=epilog)
 
 
+def add_flag(p: argparse.ArgumentParser | argparse._ArgumentGroup, option: str, **kw: Any) -> argparse.Action:
+    """``p.add_argument(option, **kw)`` for an underscore flag (the one spelling of every CLI) that also accepts
+    its dashed spelling (``--shard-size`` for ``--shard_size``), which older command lines used; ``--help``
+    shows the underscore one only."""
+    action = p.add_argument(option, **kw)
+    dashed = "--" + option[2:].replace("_", "-")
+    if dashed != option:
+        alias = {k: v for k, v in kw.items() if k != "required"}
+        p.add_argument(dashed, **{**alias, "dest": action.dest, "default": argparse.SUPPRESS, "help": argparse.SUPPRESS})
+    return action
+
+
 def command(module: str, argv: Sequence[str] | None) -> list[str]:
     """The command line recorded in the manifest: ``python -m MODULE ARGS`` (``argv`` None: this process's)."""
     return ["python", "-m", module, *(sys.argv[1:] if argv is None else argv)]

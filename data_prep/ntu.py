@@ -703,15 +703,15 @@ def build_parser() -> argparse.ArgumentParser:
                    "'none' keeps them)")
     p.add_argument("--classes", type=int, choices=(60, 120), default=60,
                    help="60: NTU RGB+D (actions > 60 and setups > 17 rejected); 120: NTU RGB+D 120")
-    p.add_argument("--shard-size", type=argtypes.positive_int, default=1000, help="samples per shard (default 1000)")
-    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    cli.add_flag(p, "--shard_size", type=argtypes.positive_int, default=1000, help="samples per shard (default 1000)")
+    cli.add_flag(p, "--no_progress", action="store_true", help="no progress bar")
     return p
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     if args.workers < 1 or args.shard_size < 1:
-        print("error: --workers and --shard-size must be >= 1", file=sys.stderr)
+        print("error: --workers and --shard_size must be >= 1", file=sys.stderr)
         return 2
     _tune_malloc()
     return cli.run_converter(

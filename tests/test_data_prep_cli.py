@@ -3,12 +3,14 @@
 from __future__ import annotations
 
 import io
+import re
 from collections.abc import Callable
 
 import numpy as np
 import pytest
 
 from data_prep import arrays, chalearn, cli, msr_action3d, ntu, openpose
+from data_prep import synthetic as prep_synthetic
 from jaxgest import splits, synthetic
 from jaxgest.errors import UserError
 from jaxgest.shards import ShardError
@@ -93,3 +95,41 @@ def test_unreadable_files_the_user_names_are_source_errors(tmp_path, capsys):
     np.save(tmp_path / "one.npy", np.zeros((2, 3)))
     assert arrays.main(["--npz", str(tmp_path / "one.npy"), "--out", str(tmp_path / "o2"), "--no_progress"]) == 2
     assert "a single .npy array, not an .npz archive" in capsys.readouterr().err
+
+
+# --------------------------------------------------------------------------- one flag spelling
+
+
+def _help(main: Callable, capsys) -> str:
+    with pytest.raises(SystemExit) as e:
+        main(["--help"])
+    assert e.value.code == 0
+    return capsys.readouterr().out
+
+
+@pytest.mark.parametrize("module", [arrays, chalearn, msr_action3d, ntu, openpose, prep_synthetic])
+def test_every_converter_flag_is_spelled_with_underscores(module, capsys):
+    flags = set(re.findall(r"--[a-z0-9_-]+", _help(module.main, capsys)))
+    assert flags and not [f for f in flags if "-" in f[2:]], flags
+
+
+def test_ntu_and_its_benchmark_take_the_old_dashed_flags_as_aliases(capsys):
+    from benchmarks import ntu_convert
+
+    p = ntu.build_parser()
+    for argv in (["--shard_size", "7", "--no_progress"], ["--shard-size", "7", "--no-progress"]):
+        args = p.parse_args(["--src", "s", "--out", "o", *argv])
+        assert (args.shard_size, args.no_progress) == (7, True)
+    args = p.parse_args(["--src", "s", "--out", "o"])
+    assert (args.shard_size, args.no_progress) == (1000, False)  # the alias leaves the default alone
+    with pytest.raises(SystemExit):
+        p.parse_args(["--src", "s", "--out", "o", "--shard-size", "0"])  # range-checked under either name
+    assert "argument --shard-size: must be an integer >= 1" in capsys.readouterr().err
+    text = p.format_help()
+    assert "--shard_size" in text and "--no_progress" in text and "--shard-size" not in text and "--no-progress" not in text
+    b = ntu_convert.build_parser()
+    for argv in (["--shard_size", "5", "--no_public"], ["--shard-size", "5", "--no-public"]):
+        args = b.parse_args(["--src", "s", *argv])
+        assert (args.shard_size, args.no_public) == (5, True)
+    assert (b.parse_args(["--src", "s"]).shard_size, b.parse_args(["--src", "s"]).no_public) == (200, False)
+    assert "--no-public" not in b.format_help() and "--no_public" in b.format_help()

@@ -512,7 +512,7 @@ def _src(tmp_path):
 
 def test_cli_end_to_end(tmp_path, capsys):
     src, out = _src(tmp_path), tmp_path / "out"
-    assert ntu.main(["--src", str(src), "--out", str(out), "--shard-size", "2", "--no-progress"]) == 0
+    assert ntu.main(["--src", str(src), "--out", str(out), "--shard_size", "2", "--no_progress"]) == 0
     assert "4 samples" in capsys.readouterr().out
     ds = data.open_dataset(out)
     good = ["S001C001P001R001A011", "S001C003P008R002A058", "S002C001P004R002A058", "S002C002P003R001A011"]
@@ -541,7 +541,7 @@ def test_cli_end_to_end(tmp_path, capsys):
 
     # the same conversion with 2 worker processes gives the same samples
     out2 = tmp_path / "out2"
-    assert ntu.main(["--src", str(src), "--out", str(out2), "--workers", "2", "--no-progress"]) == 0
+    assert ntu.main(["--src", str(src), "--out", str(out2), "--workers", "2", "--no_progress"]) == 0
     ds2 = data.open_dataset(out2)
     assert ds2.ids.tolist() == ds.ids.tolist() and ds2.manifest["rejected"] == m["rejected"]
     for split in m["splits"]:
@@ -552,12 +552,12 @@ def test_cli_end_to_end(tmp_path, capsys):
 
     # NTU-120 accepts the A061 file
     out3 = tmp_path / "out3"
-    assert ntu.main(["--src", str(src), "--out", str(out3), "--classes", "120", "--no-progress"]) == 0
+    assert ntu.main(["--src", str(src), "--out", str(out3), "--classes", "120", "--no_progress"]) == 0
     m3 = json.loads((out3 / "manifest.json").read_text())
     assert m3["num_samples"] == 5 and len(m3["classes"]) == 120 and "xset_train" in m3["splits"]
     # --missing none keeps the listed sample
     out4 = tmp_path / "out4"
-    assert ntu.main(["--src", str(src), "--out", str(out4), "--missing", "none", "--no-progress"]) == 0
+    assert ntu.main(["--src", str(src), "--out", str(out4), "--missing", "none", "--no_progress"]) == 0
     assert json.loads((out4 / "manifest.json").read_text())["num_samples"] == 5
 
 
@@ -569,16 +569,16 @@ def test_cli_errors(tmp_path, capsys):
     assert ntu.main(["--src", str(tmp_path / "empty"), "--out", str(tmp_path / "o")]) == 2
     assert "holds no *.skeleton files" in capsys.readouterr().err
     (tmp_path / "afile").write_text("x")
-    assert ntu.main(["--src", str(src), "--out", str(tmp_path / "afile" / "out"), "--no-progress"]) == 1
+    assert ntu.main(["--src", str(src), "--out", str(tmp_path / "afile" / "out"), "--no_progress"]) == 1
     assert "not writable" in capsys.readouterr().err
     out = tmp_path / "out"
-    assert ntu.main(["--src", str(src), "--out", str(out), "--no-progress"]) == 0
-    assert ntu.main(["--src", str(src), "--out", str(out), "--denoise", "--no-progress"]) == 1
+    assert ntu.main(["--src", str(src), "--out", str(out), "--no_progress"]) == 0
+    assert ntu.main(["--src", str(src), "--out", str(out), "--denoise", "--no_progress"]) == 1
     assert "different source or arguments" in capsys.readouterr().err
     other = tmp_path / "other"
     other.mkdir()
     shutil.copy(ONE, other)
-    assert ntu.main(["--src", str(other), "--out", str(out), "--no-progress"]) == 1
+    assert ntu.main(["--src", str(other), "--out", str(out), "--no_progress"]) == 1
     assert ntu.main(["--src", str(src), "--out", str(out), "--missing", str(tmp_path / "nolist")]) == 2
     dup = tmp_path / "dup"
     (dup / "a").mkdir(parents=True)

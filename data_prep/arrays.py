@@ -5,11 +5,14 @@
 Keys of the ``.npz`` (N samples, padded to T frames):
 
     x         (N, T, ...) float   per-frame values of any shape, e.g. (N, T, 20, 3) joints x xyz
-    y         (N,) int            labels 0..K-1
+    y         (N,) int or str     labels 0..K-1, or class names (strings: the classes are the
+                                  sorted distinct names, or 'classes' in its order)
     lengths   (N,) int, optional  valid frames per sample (1..T); the padding is not stored
-    split     (N,) str, optional  split name per sample; without it all go to 'train' and
-                                  --test_fraction holds out a seeded, per-class test split
-    classes   (K,) str, optional  class names (default '0'..'K-1' with K = max(y) + 1)
+    split     (N,) str, optional  split name per sample; without it --test_fraction holds out a
+                                  seeded, per-class test split (without both, all go to 'train',
+                                  with a warning: training needs a test split)
+    classes   (K,) str, optional  class names (default '0'..'K-1' with K = max(y) + 1, or the
+                                  sorted names of string labels)
     ids       (N,) str, optional  unique sample ids (default the row number)
     meta_<f>  (N,) int/float/str  optional per-sample metadata field <f> (e.g. meta_subject)
     rejected_ids, rejected_reasons (R,) str, optional: samples the producer dropped, copied
@@ -25,6 +28,7 @@ from __future__ import annotations
 
 import hashlib
 import sys
+import warnings
 import zipfile
 import zlib
 from pathlib import Path
@@ -34,7 +38,7 @@ import numpy as np
 
 from data_prep import cli
 from jaxgest import argtypes
-from jaxgest.errors import UserError
+from jaxgest.errors import DatasetWarning, UserError
 from jaxgest.format import sha256_file
 from jaxgest.shards import DatasetWriter, Sample, StreamSpec, convert
 from jaxgest.splits import holdout_split, splits_by_name
@@ -109,8 +113,11 @@ def load_arrays(path: str | Path) -> dict[str, Any]:
     if 0 in x.shape[2:]:
         raise ArraysError(f"{path}: 'x' {x.shape} has a per-frame axis of size 0 (no values per frame)")
     y = raw["y"]
-    if y.shape != (n,) or y.dtype.kind not in "iu":
-        raise ArraysError(f"{path}: 'y' must be ({n},) integers to match 'x' {x.shape}, got {y.dtype} {y.shape}")
+    if y.shape != (n,) or y.dtype.kind not in "iuUS":
+        raise ArraysError(f"{path}: 'y' must be ({n},) integers or class names to match 'x' {x.shape}, got {y.dtype} {y.shape}")
+    names = _strings(path, "y", y, n) if y.dtype.kind in "US" else None
+    if names is not None and any(not v for v in names):
+        raise ArraysError(f"{path}: 'y'[{names.index('')}] is an empty class name")
     if "lengths" in raw:
         lengths = raw["lengths"]
         if lengths.shape != (n,) or lengths.dtype.kind not in "iu":
@@ -127,12 +134,20 @@ def load_arrays(path: str | Path) -> dict[str, Any]:
         classes = _strings(path, "classes", c, c.size)
         if len(set(classes)) != len(classes):
             raise ArraysError(f"{path}: 'classes' has duplicate names")
+    elif names is not None:
+        classes = sorted(set(names))
     else:
         if int(y.max()) >= MAX_UNNAMED_CLASSES:
             raise ArraysError(f"{path}: 'y' has label {int(y.max())} but no 'classes' key: that makes "
                               f"{int(y.max()) + 1:,} classes; give 'classes' (names) or labels 0..K-1 "
                               f"(at most {MAX_UNNAMED_CLASSES:,} without names)")
         classes = [str(k) for k in range(max(int(y.max()), 0) + 1)]
+    if names is not None:  # class names -> their index among the classes
+        index = {c: k for k, c in enumerate(classes)}
+        unknown = [v for v in names if v not in index]
+        if unknown:
+            raise ArraysError(f"{path}: 'y' names {len(set(unknown))} class(es) not in 'classes', e.g. {sorted(set(unknown))[:3]}")
+        y = np.asarray([index[v] for v in names], np.int64)
     bad = np.flatnonzero((y < 0) | (y >= len(classes)))
     if bad.size:
         raise ArraysError(f"{path}: 'y'[{bad[0]}] = {y[bad[0]]} outside the classes 0..{len(classes) - 1}")
@@ -201,8 +216,13 @@ def convert_arrays(
         splits = dict(sorted(splits_by_name(ids, data["split"]).items()))
     elif test_fraction:
         splits = holdout_split(ids, data["y"].tolist(), test_fraction, seed)
+        cli.warn_unheld_classes(out, splits, dict(zip(ids, data["y"].tolist())), data["classes"], test_fraction,
+                                "give a 'split' key")
     else:
         splits = {"train": list(ids)}
+        warnings.warn(f"{out}: all {len(ids)} samples are in split 'train' ({npz} has no 'split' key and no --test_fraction "
+                      "was given), and training needs a test split: convert again into a new --out with --test_fraction "
+                      "0.2 (a seeded hold-out per class) or add a 'split' key", DatasetWarning, stacklevel=2)
     writer = DatasetWriter(
         out,
         name=name or npz.stem,
@@ -233,7 +253,7 @@ def convert_arrays(
 def main(argv: list[str] | None = None) -> int:
     ap = cli.parser(
         "data_prep.arrays",
-        "Convert a custom skeleton dataset given as arrays in one .npz (x, y, optional "
+        "Convert a custom skeleton dataset given as arrays in one .npz (x, y as integers or class names, optional "
         "lengths / split / classes / ids / meta_<field>) into a jaxgest shard dataset.",
     )
     ap.add_argument("--npz", required=True, metavar="FILE",
@@ -242,7 +262,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--out", required=True, metavar="DIR", help="output dataset directory (created; re-running resumes)")
     ap.add_argument("--test_fraction", type=argtypes.fraction, default=None, metavar="F",
                     help="without a 'split' key: fraction of each class held out as split 'test' (seeded; "
-                         "default: none, all samples in split 'train')")
+                         "default: none, all samples in split 'train', with a warning)")
     ap.add_argument("--seed", type=int, default=0, help="seed of the --test_fraction split (default %(default)s)")
     ap.add_argument("--name", help="dataset name in the manifest (default: the .npz file's stem)")
     ap.add_argument("--shard_size", type=argtypes.positive_int, default=4096, metavar="N", help="samples per shard (default %(default)s)")

@@ -119,6 +119,25 @@ def add_flag(p: argparse.ArgumentParser | argparse._ArgumentGroup, option: str, 
     return action
 
 
+def warn_unheld_classes(out: str | Path, splits: Mapping[str, Sequence[str]], label_of: Mapping[str, int],
+                        classes: Sequence[str], fraction: float | None, remedy: str) -> None:
+    """A ``DatasetWarning`` naming the classes that a ``--test_fraction`` hold-out left without a test sample:
+    a class of n samples gets round(fraction * n) of them, 0 when it has too few (one recording per class
+    gives an empty test split). ``remedy``: what else names a test split (e.g. "--split_file")."""
+    if not fraction:
+        return  # no hold-out asked for
+    counts: dict[int, int] = {}
+    for label in label_of.values():
+        counts[label] = counts.get(label, 0) + 1
+    held = {label_of[i] for i in splits.get("test", ()) if i in label_of}
+    missed = sorted(k for k in counts if k not in held)
+    if missed:
+        some = ", ".join(f"{classes[k]!r} ({counts[k]})" for k in missed[:5])
+        warnings.warn(f"{out}: --test_fraction {fraction} holds out no sample of {len(missed)} of the {len(counts)} classes "
+                      f"(too few samples: round({fraction} x n) = 0), e.g. {some}; give a larger --test_fraction or "
+                      f"{remedy}", DatasetWarning, stacklevel=2)
+
+
 def command(module: str, argv: Sequence[str] | None) -> list[str]:
     """The command line recorded in the manifest: ``python -m MODULE ARGS`` (``argv`` None: this process's)."""
     return ["python", "-m", module, *(sys.argv[1:] if argv is None else argv)]

@@ -503,7 +503,10 @@ def convert_folders(
 
         def split_fn(records: list[dict[str, Any]]) -> dict[str, list[str]]:
             # split over the converted samples so a rejected recording does not shift the others
-            return holdout_split([r["id"] for r in records], [r["label"] for r in records], test_fraction, seed)
+            splits = holdout_split([r["id"] for r in records], [r["label"] for r in records], test_fraction, seed)
+            cli.warn_unheld_classes(out, splits, {r["id"]: r["label"] for r in records}, classes, test_fraction,
+                                    "name the test recordings with --split_file")
+            return splits
 
     return convert_recordings(
         items, out, name=Path(src).resolve().name, classes=classes,

@@ -10,6 +10,7 @@ import pytest
 
 from data_prep import arrays, msr_action3d
 from data_prep.arrays import ArraysError
+from jaxgest.errors import DatasetWarning
 
 
 def _arrays(n: int = 12, t: int = 9, k: int = 3, seed: int = 0) -> dict[str, np.ndarray]:
@@ -75,7 +76,8 @@ def test_minimal_npz_and_test_fraction(tmp_path):
     x = np.random.default_rng(1).normal(size=(20, 5, 6))
     y = np.arange(20) % 2
     path = _save(tmp_path, x=x, y=y)
-    m = arrays.convert_arrays(path, tmp_path / "a", progress=False)
+    with pytest.warns(DatasetWarning, match=r"all 20 samples are in split 'train'.*--test_fraction 0\.2"):
+        m = arrays.convert_arrays(path, tmp_path / "a", progress=False)
     assert m["classes"] == ["0", "1"] and m["splits"] == {"train": [f"{i:02d}" for i in range(20)]}
     assert m["num_frames"] == 100 and m["streams"]["x"]["shape"] == [None, 6]
     m1 = arrays.convert_arrays(path, tmp_path / "b", test_fraction=0.2, seed=4, progress=False)
@@ -84,6 +86,45 @@ def test_minimal_npz_and_test_fraction(tmp_path):
     assert sorted(int(i) % 2 for i in m1["splits"]["test"]) == [0, 0, 1, 1]  # per class
     arrays.main(["--npz", str(path), "--out", str(tmp_path / "d"), "--test_fraction", "0.5", "--no_progress"])
     assert len(json.loads((tmp_path / "d" / "manifest.json").read_text())["splits"]["test"]) == 10
+
+
+def test_without_a_split_the_cli_warns_in_one_line_naming_test_fraction(tmp_path, capsys):
+    path = _save(tmp_path, x=np.zeros((4, 3, 2)), y=np.arange(4) % 2)
+    assert arrays.main(["--npz", str(path), "--out", str(tmp_path / "o"), "--no_progress"]) == 0
+    err = capsys.readouterr().err.splitlines()
+    assert len(err) == 1 and err[0].startswith(f"warning: {tmp_path / 'o'}: all 4 samples are in split 'train'")
+    assert "--test_fraction" in err[0]
+    assert arrays.main(["--npz", str(path), "--out", str(tmp_path / "p"), "--test_fraction", "0.5", "--no_progress"]) == 0
+    assert capsys.readouterr().err == ""  # a held-out test split: nothing to warn about
+
+
+def test_string_labels_become_classes(tmp_path):
+    x = np.random.default_rng(0).normal(size=(6, 4, 3))
+    names = np.array(["wave", "clap", "wave", "point", "clap", "wave"])
+    path = _save(tmp_path, x=x, y=names, split=np.array(["train", "train", "test", "train", "test", "test"]))
+    m = arrays.convert_arrays(path, tmp_path / "a", progress=False)
+    assert m["classes"] == ["clap", "point", "wave"]  # sorted distinct names, stored in the manifest
+    from jaxgest import data
+
+    ds = data.open_dataset(tmp_path / "a")
+    assert [ds.classes[k] for k in ds.labels] == names.tolist()
+    # with 'classes', string labels take its order; bytes are decoded
+    path = _save(tmp_path, x=x, y=names.astype("S"), classes=np.array(["wave", "point", "clap"]), split=np.array(["a"] * 6))
+    loaded = arrays.load_arrays(path)
+    assert loaded["classes"] == ["wave", "point", "clap"] and loaded["y"].tolist() == [0, 2, 0, 1, 2, 0]
+    for bad, message in ((dict(classes=np.array(["wave", "clap"])), r"'y' names 1 class\(es\) not in 'classes', e.g. \['point'\]"),
+                         (dict(y=np.array(["wave", "", "a", "b", "c", "d"])), r"'y'\[1\] is an empty class name")):
+        path = _save(tmp_path, **{"x": x, "y": names, **bad})
+        with pytest.raises(ArraysError, match=message):
+            arrays.load_arrays(path)
+
+
+def test_a_hold_out_that_leaves_a_class_without_test_samples_warns(tmp_path):
+    y = np.array([0] * 10 + [1])  # class 1 has one sample: round(0.2 x 1) = 0 of it is held out
+    path = _save(tmp_path, x=np.zeros((11, 2, 1)), y=y, classes=np.array(["many", "single"]))
+    with pytest.warns(DatasetWarning, match=r"--test_fraction 0\.2 holds out no sample of 1 of the 2 classes.*'single' \(1\)"):
+        m = arrays.convert_arrays(path, tmp_path / "a", test_fraction=0.2, progress=False)
+    assert len(m["splits"]["test"]) == 2
 
 
 def _bad(**changes):

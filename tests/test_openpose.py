@@ -417,3 +417,18 @@ def test_malformed_frame_is_a_rejected_sample_naming_the_file(tmp_path, doc, rea
     rejected = {r["id"]: r["reason"] for r in m["rejected"]}
     assert set(rejected) == {"good/rec1", "wave/rec3"} and m["num_samples"] == 6
     assert rejected["good/rec1"].startswith(f"OpenPoseError: {broken}: ") and reason in rejected["good/rec1"]
+
+
+def test_one_recording_per_class_warns_that_the_test_split_is_empty(tmp_path, capsys):
+    files = sorted(FIXTURE.glob("*_keypoints.json"))
+    for c, cls in enumerate(("good", "wave")):
+        d = tmp_path / "src" / cls / "rec0"
+        d.mkdir(parents=True)
+        for f in files[c * 6 : c * 6 + 4]:
+            shutil.copy(f, d / f.name)
+    assert openpose.main(["--src", str(tmp_path / "src"), "--out", str(tmp_path / "out"), "--no_progress"]) == 0
+    warnings_ = [l for l in capsys.readouterr().err.splitlines() if l.startswith("warning: ")]
+    assert any("split 'test' is empty" in l for l in warnings_)
+    assert any("--test_fraction 0.2 holds out no sample of 2 of the 2 classes" in l and "'good' (1), 'wave' (1)" in l
+               and "--split_file" in l for l in warnings_), warnings_
+    assert json.loads((tmp_path / "out" / "manifest.json").read_text())["splits"]["test"] == []

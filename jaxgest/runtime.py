@@ -70,7 +70,7 @@ def check_spatial(spatial: Any, where: str | Path) -> dict[str, Any] | None:
     shape = spatial.get("point_shape") if isinstance(spatial, dict) else None
     ok = (isinstance(spatial, dict) and spatial.get("center") in data_lib.SPATIAL_CENTERS
           and isinstance(spatial.get("rotate"), bool) and isinstance(spatial.get("scale"), bool)
-          and isinstance(shape, list) and len(shape) == 3 and all(isinstance(v, int) and v > 0 for v in shape)
+          and isinstance(shape, list) and len(shape) == 3 and all(type(v) is int and v > 0 for v in shape)
           and shape[-1] in (2, 3) and isinstance(spatial.get("ref"), dict))
     if not ok:
         raise ModelFileError(f"{where}: 'spatial' must be {{center, rotate, scale, point_shape [M, J, D], ref}}, got {spatial!r}")

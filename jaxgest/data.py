@@ -412,7 +412,7 @@ class DataConfig:
                 raise DatasetError(f"{ds.path / MANIFEST}: modality {self.modality!r} needs a stream of points; stream "
                                    f"{s!r} has frames of shape {tuple(ds.streams[s]['shape'][1:])}")
             parents = self.parents_of(ds, s) if modality.needs_parents(self.modality) else None
-            out[s] = functools.partial(_modality_features, base=fns.get(s) or default_features(s), stream=s,
+            out[s] = functools.partial(modality_features, base=fns.get(s) or default_features(s), stream=s,
                                        shape=shape, modality=self.modality, parents=parents)
         return out
 
@@ -479,7 +479,7 @@ def _normalized_features(x_T: np.ndarray, *, shape: tuple[int, int, int], ref: A
     return skeleton.flatten_frames(skeleton.normalize_body(x_TMJD, ref, center=center, rotate=rotate, scale=scale))
 
 
-def _modality_features(x_T: np.ndarray, *, base: Callable[[np.ndarray], np.ndarray], stream: str,
+def modality_features(x_T: np.ndarray, *, base: Callable[[np.ndarray], np.ndarray], stream: str,
                        shape: tuple[int, int, int], modality: str, parents: tuple[int, ...] | None) -> np.ndarray:
     """A point stream's features (``base``: normalised or not) as bones / motion; which points were
     detected is read from the frames as converted (after centring, a detected root may sit at 0)."""

@@ -70,10 +70,11 @@ class Recogniser:
         classes: Sequence[str] | None = None,
         stream: str = "openpose",
         spatial: dict[str, Any] | None = None,
+        modality: dict[str, Any] | None = None,
     ) -> "Recogniser":
         """Jit the one-frame step for these parameters and this training normaliser; ``spatial``: the run's
         spatial normalisation (``runtime.spatial_spec``), which a stream applies only per frame (``--center frame``)."""
-        runtime.check_streamable(spatial, f"stream {stream!r}")
+        runtime.check_streamable(spatial, f"stream {stream!r}", modality)
         model = lstm.LSTM(config)
         params = jax.tree_util.tree_map(jnp.asarray, params)
         mean_F, std_F = jnp.asarray(normalizer.mean_F, jnp.float32), jnp.asarray(normalizer.std_F, jnp.float32)
@@ -95,7 +96,7 @@ class Recogniser:
             stream=stream,
             num_features=int(mean_F.shape[0]),
             step=cpu.jit(step, donate_argnums=0),
-            feature_fn=lambda frame: runtime.frame_features(frame, stream, spatial),
+            feature_fn=lambda frame: runtime.frame_features(frame, stream, spatial, modality),
         )
 
     def init_state(self) -> jax.Array:
@@ -140,8 +141,10 @@ def load_recogniser(workdir: str | Path, step: int | None = None, data: str | Pa
             "a live stream cannot be aligned frame by frame"
         )
     spatial = runtime.spatial_spec(record, workdir, data)
-    runtime.check_streamable(spatial, workdir / "run.json")
+    modality = runtime.modality_spec(record, workdir, data)
+    runtime.check_streamable(spatial, workdir / "run.json", modality)
     config = lstm.config_from_dict(record["model_config"])
     state = checkpoint.restore_state(lstm.task(config, stream), workdir, record, step)
     norm = checkpoint.normalizers_of(record)[stream]
-    return Recogniser.create(config, state.params, norm, classes=record["classes"], stream=stream, spatial=spatial)
+    return Recogniser.create(config, state.params, norm, classes=record["classes"], stream=stream, spatial=spatial,
+                            modality=modality)

@@ -9,7 +9,8 @@
 The sidecar JSON names the stream, its per-frame feature function (``data.default_features``,
 e.g. the 100-value OpenPose vector), the run's per-sample spatial normalisation (``spatial``:
 ``DataConfig`` center / rotate / scale with the resolved reference joints and point shape, as
-``skeleton.normalize_body`` applied it in training), the evaluation window (``frames``) and the
+``skeleton.normalize_body`` applied it in training), its modality (``modality``: bones or motion,
+``jaxgest.modality``, with the kinematic tree), the evaluation window (``frames``) and the
 graph files; the input normaliser is inside the graphs. ``sequence_features`` / ``frame_features``
 are the one place raw recordings become the model's features and ``prepare`` the one place they
 become a padded ``(x_BTF, mask_BT)`` batch, for this runtime and for the JAX predictor alike.
@@ -31,8 +32,8 @@ from jaxgest import skeleton
 from jaxgest.errors import UserError
 
 SIDECAR_FORMAT = "jaxgest-onnx"
-SIDECAR_VERSION = 2  # 2: the "spatial" entry; a version 1 sidecar (written before it) has none
-READABLE_VERSIONS = (1, 2)
+SIDECAR_VERSION = 3  # 2: the "spatial" entry; 3: the "modality" entry (older sidecars have neither: joints as they are)
+READABLE_VERSIONS = (1, 2, 3)
 # what a streaming model must be trained with when its stream is spatially normalised
 STREAMING_FLAGS = "--center frame --no_body_rotate --no_body_scale (or --center none, or --recipe thesis)"
 
@@ -60,6 +61,7 @@ def read_sidecar(model: str | Path) -> dict[str, Any]:
         raise ModelFileError(f"{path}: not a {SIDECAR_FORMAT} sidecar of version {' or '.join(map(str, READABLE_VERSIONS))} "
                              "(re-export with experiments.export of this jaxgest)")
     meta["spatial"] = check_spatial(meta.get("spatial"), path)
+    meta["modality"] = check_modality(meta.get("modality"), path)
     return meta
 
 
@@ -84,6 +86,60 @@ def check_spatial(spatial: Any, where: str | Path) -> dict[str, Any] | None:
     return spatial
 
 
+def check_modality(spec: Any, where: str | Path) -> dict[str, Any] | None:
+    """A sidecar's ``modality`` entry, checked (None: joints)."""
+    from jaxgest import modality as modality_lib
+
+    if spec is None:
+        return None
+    shape = spec.get("point_shape") if isinstance(spec, dict) else None
+    parents = spec.get("parents") if isinstance(spec, dict) else None
+    ok = (isinstance(spec, dict) and spec.get("name") in modality_lib.MODALITIES[1:]
+          and isinstance(shape, list) and len(shape) == 3 and all(isinstance(v, int) and not isinstance(v, bool) and v > 0
+                                                                   for v in shape)
+          and (parents is None or (isinstance(parents, list) and len(parents) == shape[1]
+                                   and all(isinstance(v, int) and 0 <= v < shape[1] for v in parents)))
+          and (parents is not None or not modality_lib.needs_parents(spec["name"])))
+    if not ok:
+        raise ModelFileError(f"{where}: 'modality' must be {{name (bone, motion, bone_motion), point_shape [M, J, D], "
+                             f"parents (one per joint, for bones)}}, got {spec!r}")
+    return spec
+
+
+def _manifest_dataset(record: dict[str, Any], workdir: str | Path, data: str | Path | None, why: str) -> data_lib.Dataset:
+    """The run's dataset as its manifest alone (what the feature functions read: layouts, shapes), at ``data``
+    or the recorded path; ``why`` says in the error what the manifest is needed for."""
+    where = Path(workdir) / "run.json"
+    dc = record_lib.from_dict(data_lib.DataConfig, record["data_config"], what=f"{where} data_config")
+    path = Path(data if data is not None else dc.path)
+    try:
+        manifest = data_lib.read_manifest(path)
+    except UserError as e:
+        raise UserError(f"{where}: {why}, which its manifest names: {e}; pass --data DIR (the dataset, or a folder "
+                        "holding a copy of its manifest.json)") from e
+    if list(manifest["classes"]) != list(record.get("classes", manifest["classes"])):
+        raise UserError(f"{path}: this dataset's classes differ from the run's ({where}); pass the run's dataset as --data")
+    empty = np.zeros(0, np.int64)
+    return data_lib.Dataset(path, manifest, np.zeros(0, str), empty, empty, {}, empty, empty)
+
+
+def modality_spec(record: dict[str, Any], workdir: str | Path, data: str | Path | None = None) -> dict[str, Any] | None:
+    """The run's modality of its (first) stream (``DataConfig.modality``) with the kinematic tree training used:
+    ``{"name", "point_shape": [M, J, D], "parents"}``, or None for joints."""
+    from jaxgest import modality as modality_lib
+
+    where = Path(workdir) / "run.json"
+    dc = record_lib.from_dict(data_lib.DataConfig, record["data_config"], what=f"{where} data_config")
+    if dc.modality == "joint":
+        return None
+    stream = dc.streams[0]
+    ds = _manifest_dataset(record, workdir, data, f"the run's input is {dc.modality} of its stream {stream!r}")
+    shape = data_lib.point_shape(ds, stream)
+    parents = dc.parents_of(ds, stream) if modality_lib.needs_parents(dc.modality) else None
+    return {"name": dc.modality, "point_shape": [int(v) for v in shape],
+            "parents": None if parents is None else [int(p) for p in parents]}
+
+
 def _spatial_summary(dc: data_lib.DataConfig) -> str:
     return f"center={dc.center}, rotate={dc.rotate}, scale={dc.scale}"
 
@@ -104,20 +160,13 @@ def spatial_spec(record: dict[str, Any], workdir: str | Path, data: str | Path |
     stream = dc.streams[0]
     if not dc.spatial or stream == "openpose":
         return None
-    path = Path(data if data is not None else dc.path)
-    try:
-        manifest = data_lib.read_manifest(path)
-    except UserError as e:
-        raise UserError(
-            f"{where}: the run normalised each sample spatially ({_spatial_summary(dc)}) with the reference joints of its "
-            f"dataset's layout, which its manifest names: {e}; pass --data DIR (the dataset, or a folder holding a copy of "
-            "its manifest.json)") from e
-    if list(manifest["classes"]) != list(record.get("classes", manifest["classes"])):
-        raise UserError(f"{path}: this dataset's classes differ from the run's ({where}); pass the run's dataset as --data")
-    empty = np.zeros(0, np.int64)
-    ds = data_lib.Dataset(path, manifest, np.zeros(0, str), empty, empty, {}, empty, empty)  # the manifest alone
+    ds = _manifest_dataset(record, workdir, data, f"the run normalised each sample spatially ({_spatial_summary(dc)}) "
+                           "with the reference joints of its dataset's layout")
     fn = dc.feature_fns(ds).get(stream)
     kw = getattr(fn, "keywords", None)
+    if isinstance(kw, dict) and "modality" in kw:  # bones / motion of the normalised points: the normalisation inside
+        fn = kw["base"]
+        kw = getattr(fn, "keywords", None)
     if fn is None:
         return None  # a stream of no point shape: flattened as it is
     if not isinstance(kw, dict) or set(kw) != {"shape", "ref", "center", "rotate", "scale"}:
@@ -128,10 +177,13 @@ def spatial_spec(record: dict[str, Any], workdir: str | Path, data: str | Path |
             "layout": layout.name if layout is not None else None}
 
 
-def check_streamable(spatial: dict[str, Any] | None, where: str | Path) -> None:
+def check_streamable(spatial: dict[str, Any] | None, where: str | Path, modality: dict[str, Any] | None = None) -> None:
     """Refuse a per-sample spatial normalisation for a live stream: the sample's mean root position, its
     body rotation and its mean bone length are known only once the recording has ended. Centring each
     frame on its own root (``--center frame``) is per frame and streams exactly."""
+    if modality and modality["name"] in ("motion", "bone_motion"):
+        raise UserError(f"{where}: the run's input is {modality['name']} (the next frame minus this one), which a live "
+                        "stream knows only a frame late; train the streaming model on joints or bones (--modality)")
     if spatial and (spatial["center"] == "sample" or spatial["rotate"] or spatial["scale"]):
         raise UserError(
             f"{where}: the run normalised each whole sample spatially (center={spatial['center']}, rotate={spatial['rotate']}, "
@@ -148,7 +200,7 @@ def model_meta(record: dict[str, Any], graphs: dict[str, str], workdir: str | Pa
             "stream": stream, "num_features": len(record["normalizers"][stream]["mean"]),
             "features": "openpose_features" if stream == "openpose" else "flatten",
             "align_3d": bool(record["data_config"].get("align_3d", False)),
-            "spatial": spatial_spec(record, workdir, data),
+            "spatial": spatial_spec(record, workdir, data), "modality": modality_spec(record, workdir, data),
             "normalizer": "inside the graphs: (x - mean) / std", "frames": int(record["train_config"]["frames"]),
             "graphs": dict(graphs), "exported_from": str(Path(workdir).absolute())}
     if "step" in graphs:
@@ -187,10 +239,18 @@ def spatial_features(raw_T: np.ndarray, spatial: dict[str, Any]) -> np.ndarray:
 
 
 def sequence_features(raw_T: np.ndarray, stream: str, align_3d: bool = False,
-                      spatial: dict[str, Any] | None = None) -> np.ndarray:
+                      spatial: dict[str, Any] | None = None, modality: dict[str, Any] | None = None) -> np.ndarray:
     """One raw recording of ``stream`` (T, ...) -> (T, F) float32 features, as the run's training data saw it
-    (``spatial``: the sidecar's per-sample normalisation, over the whole recording before the window is cut)."""
+    (``spatial``: the sidecar's per-sample normalisation, over the whole recording before the window is cut;
+    ``modality``: then bones / motion, as ``data.modality_features``)."""
     raw = np.asarray(raw_T, np.float32)
+    if modality:
+        shape = tuple(modality["point_shape"])
+        if stream != "openpose" and raw.shape[1:] not in (shape, shape[1:] if shape[0] == 1 else shape):
+            raise UserError(f"a recording of shape {raw.shape} is not (T, {', '.join(map(str, shape))}) points (T, M, J, D), "
+                            "the model's stream")
+        return data_lib.modality_features(raw, base=lambda r: sequence_features(r, stream, align_3d, spatial), stream=stream,
+                                          shape=shape, modality=modality["name"], parents=modality["parents"])
     if spatial:
         return spatial_features(raw, spatial)
     if align_3d and skeleton.alignable((None, *raw.shape[1:])):
@@ -198,10 +258,14 @@ def sequence_features(raw_T: np.ndarray, stream: str, align_3d: bool = False,
     return data_lib.default_features(stream)(raw)
 
 
-def frame_features(frame: np.ndarray, stream: str, spatial: dict[str, Any] | None = None) -> np.ndarray:
-    """One raw frame (e.g. (50, 3) OpenPose keypoints) -> its (F,) float32 features; ``spatial`` only as a
-    live stream can apply it (per-frame centring; ``check_streamable`` refuses the rest)."""
+def frame_features(frame: np.ndarray, stream: str, spatial: dict[str, Any] | None = None,
+                   modality: dict[str, Any] | None = None) -> np.ndarray:
+    """One raw frame (e.g. (50, 3) OpenPose keypoints) -> its (F,) float32 features; ``spatial`` and ``modality``
+    only as a live stream can apply them (per-frame centring, bones; ``check_streamable`` refuses the rest)."""
     frame_1 = np.asarray(frame, np.float32)[None]
+    if modality:
+        check_streamable(spatial, "the model", modality)
+        return sequence_features(frame_1, stream, False, spatial, modality)[0]
     if spatial:
         check_streamable(spatial, "the model")
         return spatial_features(frame_1, spatial)[0]
@@ -259,7 +323,7 @@ class Classifier(_Described):
 
     def features(self, raw_T: np.ndarray) -> np.ndarray:
         """(T, ...) raw recording -> (T, F) features, checked against the model's F."""
-        x_TF = sequence_features(raw_T, self.stream, self.meta["align_3d"], self.meta.get("spatial"))
+        x_TF = sequence_features(raw_T, self.stream, self.meta["align_3d"], self.meta.get("spatial"), self.meta.get("modality"))
         if x_TF.ndim != 2 or x_TF.shape[1] != self.num_features:
             raise UserError(f"a recording of shape {np.shape(raw_T)} gives features {x_TF.shape}; "
                             f"the model reads {self.num_features} per frame of stream {self.stream!r}")
@@ -292,7 +356,7 @@ class Recogniser(_Described):
 
     def features(self, frame: np.ndarray) -> np.ndarray:
         """One raw frame (e.g. (50, 3) OpenPose keypoints) -> its (F,) float32 features."""
-        x_F = frame_features(frame, self.stream, self.meta.get("spatial"))
+        x_F = frame_features(frame, self.stream, self.meta.get("spatial"), self.meta.get("modality"))
         if x_F.shape != (self.num_features,):
             raise UserError(f"frame of shape {np.shape(frame)} gives {x_F.shape} features, the model has {self.num_features}")
         if not np.isfinite(x_F).all():  # a NaN fed to the step would stay in the carried state for good
@@ -320,5 +384,5 @@ def load_recogniser(model: str | Path) -> Recogniser:
     meta = read_sidecar(model)
     if "step" not in meta["graphs"]:
         raise ModelFileError(f"{model}: a {meta['task']!r} export has no streaming step; the online recogniser needs an LSTM")
-    check_streamable(meta["spatial"], model)
+    check_streamable(meta["spatial"], model, meta["modality"])
     return Recogniser(meta, session(Path(model).with_name(meta["graphs"]["step"]), threads=1))

@@ -26,7 +26,7 @@ from conftest import NTU_FIXTURES, TINY_UNITS  # noqa: E402
 ATOL = 1e-5  # as tests/test_export.py: onnxruntime vs XLA in float32
 
 
-def _train(dataset: Path, workdir: Path, model: str, stream: str, *flags: str) -> Path:
+def _train(dataset: Path, workdir: Path, model: str, stream: str, *flags: str, modality: str = "joint") -> Path:
     """A run with the CLI's recipe (default unless ``flags`` say otherwise), 4 steps, tiny model."""
     p = argparse.ArgumentParser()
     configs.add_flags(p)
@@ -36,7 +36,7 @@ def _train(dataset: Path, workdir: Path, model: str, stream: str, *flags: str) -
     task = exp.task
     if model == "restcn":  # the recipe's Res-TCN settings (label smoothing, ...) at a test's size
         task = res_tcn.task(dataclasses.replace(task.config, stem_filters=8, units=TINY_UNITS), stream)
-    train.train_and_evaluate(task, exp.data, exp.train, workdir, progress=False)
+    train.train_and_evaluate(task, dataclasses.replace(exp.data, modality=modality), exp.train, workdir, progress=False)
     return workdir
 
 
@@ -47,6 +47,9 @@ def runs(tmp_path_factory, ntu_dataset):
         "restcn-x3d": _train(ntu_dataset, root / "restcn-x3d", "restcn", "x3d"),  # the default recipe
         "lstm-x2d": _train(ntu_dataset, root / "lstm-x2d", "lstm", "x2d"),
         "lstm-x2d-frame": _train(ntu_dataset, root / "lstm-x2d-frame", "lstm", "x2d", "--center", "frame", "--no_body_scale"),
+        "restcn-x3d-bone_motion": _train(ntu_dataset, root / "restcn-x3d-bm", "restcn", "x3d", modality="bone_motion"),
+        "lstm-x2d-frame-bone": _train(ntu_dataset, root / "lstm-x2d-fb", "lstm", "x2d", "--center", "frame", "--no_body_scale",
+                                      modality="bone"),
     }
 
 
@@ -84,7 +87,7 @@ def test_default_recipe_export_equals_the_runs_evaluation(runs, name, dim, tmp_p
     run = runs[name]
     out = _export(run, tmp_path / f"{name}.onnx")
     meta = json.loads(out.with_suffix(".json").read_text())
-    assert meta["version"] == runtime.SIDECAR_VERSION == 2
+    assert meta["version"] == runtime.SIDECAR_VERSION == 3 and meta["modality"] is None
     assert meta["spatial"] == {"center": "sample", "rotate": False, "scale": True, "point_shape": [2, 25, dim],
                                "ref": {"root": 1, "up": [0, 20], "side": [8, 4], "scale": [0, 20]}, "layout": "NTU25"}
     ds, stream, idx, expected = _evaluation(run)
@@ -184,3 +187,36 @@ def test_the_sidecar_spatial_entry_is_checked(tmp_path):
         runtime.sequence_features(np.zeros((5, 25, 2, 3), np.float32), "x3d", spatial=good)
     one_body = {**good, "point_shape": [1, 25, 3]}
     assert runtime.sequence_features(np.ones((5, 25, 3), np.float32), "x3d", spatial=one_body).shape == (5, 75)
+
+
+def test_a_bone_motion_run_exports_with_its_modality_and_equals_its_evaluation(runs, tmp_path):
+    run = runs["restcn-x3d-bone_motion"]
+    out = _export(run, tmp_path / "bm.onnx")
+    meta = json.loads(out.with_suffix(".json").read_text())
+    assert meta["modality"] == {"name": "bone_motion", "point_shape": [2, 25, 3], "parents": list(skeleton.NTU25.parents)}
+    assert meta["spatial"]["center"] == "sample"  # the normalisation under the modality is resolved too
+    ds, stream, idx, expected = _evaluation(run)
+    raws, _ = _raw_split(ds, checkpoint.data_config_of(checkpoint.read_run(run)).test_split, stream)
+    onnx_clf = runtime.load_classifier(out)
+    np.testing.assert_allclose(onnx_clf.probabilities(raws), expected, atol=ATOL)
+    np.testing.assert_allclose(inference.load_classifier(run).probabilities(raws), expected, atol=ATOL)
+    as_joints = runtime.Classifier({**onnx_clf.meta, "modality": None}, onnx_clf.forward)
+    assert np.abs(as_joints.probabilities(raws) - expected).max() > 1e-3  # the modality matters
+    with pytest.raises(UserError, match="a frame late"):  # motion cannot stream
+        runtime.check_streamable(meta["spatial"], out, meta["modality"])
+
+
+def test_bones_stream_frame_by_frame_as_the_whole_recording(runs, tmp_path):
+    run = runs["lstm-x2d-frame-bone"]
+    rec = online.load_recogniser(run)
+    ds, stream, idx, expected = _evaluation(run)
+    raws, _ = _raw_split(ds, checkpoint.data_config_of(checkpoint.read_run(run)).test_split, stream)
+    frames = checkpoint.read_run(run)["train_config"]["frames"]
+    for raw, want in zip(raws, expected):
+        feats = np.stack([rec.features(f) for f in raw[:frames]])
+        np.testing.assert_allclose(rec.run(feats)[-1], want, atol=ATOL)
+    out = _export(run, tmp_path / "lstm-bone.onnx")
+    assert json.loads(out.with_suffix(".json").read_text())["modality"]["name"] == "bone"
+    step = runtime.load_recogniser(out)
+    feats = np.stack([step.features(f) for f in raws[0][:frames]])
+    np.testing.assert_allclose(step.run(feats)[-1], expected[0], atol=ATOL)

@@ -1,7 +1,8 @@
 """The one place where CLI flags become frozen configs (model, TrainConfig, DataConfig) and a Task.
 
 Generic over the model registry (``jaxgest.models``): every registered model's own flags are
-added once (``FLAGS`` of its module), a flag that the chosen ``--model`` does not have is an
+added once (``FLAGS`` of its spec, which imports no JAX: building the parser and ``--help`` stay
+fast; JAX loads in ``build``), a flag that the chosen ``--model`` does not have is an
 error naming both, and ``build(args)`` converts the flags once into an ``Experiment``. Nothing
 here branches on a model's name.
 """
@@ -14,15 +15,17 @@ import math
 import sys
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from jaxgest import argtypes, models
 from jaxgest.data import DataConfig, read_manifest
 from jaxgest.errors import UserError
-from jaxgest.steps import TrainConfig
-from jaxgest.task import Task
+from jaxgest.train_config import OPTIMIZERS, SCHEDULES, TrainConfig
+
+if TYPE_CHECKING:
+    from jaxgest.task import Task
 
 SYNTHETIC = "synthetic"
 
@@ -53,7 +56,7 @@ class FlagError(UserError):
 class Experiment:
     """What the flags describe: the Task, its data and training configs, and a stage-wise init hook (or None)."""
 
-    task: Task
+    task: "Task"
     data: DataConfig
     train: TrainConfig
     init_params: Callable[[dict[str, Any]], dict[str, Any]] | None = None
@@ -66,7 +69,7 @@ def _model_flags() -> dict[str, list[tuple[str, models.Flag]]]:
     """flag name -> [(model, Flag)] over every registered model."""
     out: dict[str, list[tuple[str, models.Flag]]] = {}
     for name in models.names():
-        for flag in models.get(name).FLAGS:
+        for flag in models.spec(name).FLAGS:
             out.setdefault(flag.name, []).append((name, flag))
     return out
 
@@ -78,7 +81,7 @@ def _fmt(value: Any) -> str:
 def _per_model_default(field: str) -> str:
     """'hallucination 0.001, lstm 0.001, restcn 0.01': a TrainConfig field's default for each model."""
     base = getattr(TrainConfig(), field)
-    values = {m: models.get(m).train_defaults(models.get(m).Config()).get(field, base) for m in models.names()}
+    values = {m: models.spec(m).TRAIN_DEFAULTS.get(field, base) for m in models.names()}
     return ", ".join(f"{m} {v}" for m, v in values.items())
 
 
@@ -107,7 +110,7 @@ def add_flags(p: argparse.ArgumentParser) -> None:
                    help="'synthetic' (built-in, built and cached on first use) or a shard dataset directory (default: %(default)s)")
     g.add_argument("--synthetic_samples", type=argtypes.positive_int, default=1800, metavar="N", help="size of the built-in synthetic set (default: %(default)s)")
     g.add_argument("--synthetic_seed", type=int, default=0, metavar="S", help="seed of the built-in synthetic set (default: %(default)s)")
-    streams = ", ".join(f"{m} {','.join(models.get(m).STREAMS)}" for m in models.names())
+    streams = ", ".join(f"{m} {','.join(models.spec(m).STREAMS)}" for m in models.names())
     g.add_argument("--stream", default=None,
                    help=f"input stream(s), comma-separated (default: the model's, {streams}; a dataset with one stream: that one)")
     g.add_argument("--train_split", default=None, metavar="SPLIT",
@@ -156,8 +159,8 @@ def add_flags(p: argparse.ArgumentParser) -> None:
                         "default 110)")
     g.add_argument("--batch_size", type=argtypes.positive_int, default=64, metavar="B", help="training batch size (default: %(default)s)")
     g.add_argument("--seed", type=int, default=0, help="seed of initialisation, data order and dropout (default: %(default)s)")
-    g.add_argument("--optimizer", default=None, choices=["sgd", "adam", "adamw"], help=f"default per model: {_per_model_default('optimizer')}")
-    g.add_argument("--schedule", default=None, choices=["plateau", "cosine", "step", "constant"],
+    g.add_argument("--optimizer", default=None, choices=OPTIMIZERS, help=f"default per model: {_per_model_default('optimizer')}")
+    g.add_argument("--schedule", default=None, choices=SCHEDULES,
                    help="learning-rate schedule: reduce-on-plateau, per-step cosine, step decay at --decay_steps, constant "
                         "(default: recipe default cosine for restcn, else plateau)")
     g.add_argument("--warmup_steps", type=argtypes.nonnegative_int, default=None, metavar="N", help="linear warmup steps (default: recipe default 100 for restcn, else 0)")
@@ -193,13 +196,13 @@ def host_devices(args: argparse.Namespace) -> int:
 
 def model_options(args: argparse.Namespace) -> dict[str, Any]:
     """The chosen model's flag values (its defaults where not given); another model's flag is a FlagError."""
-    module = models.get(args.model)
-    own = {f.name for f in module.FLAGS}
+    spec = models.spec(args.model)
+    own = {f.name for f in spec.FLAGS}
     foreign = sorted(n for n in _model_flags() if n not in own and hasattr(args, n))
     if foreign:
         raise FlagError(f"--{foreign[0]} is not a flag of --model {args.model} "
-                        f"(its flags: {', '.join(f.option for f in module.FLAGS)})")
-    return {f.name: getattr(args, f.name, f.default) for f in module.FLAGS}
+                        f"(its flags: {', '.join(f.option for f in spec.FLAGS)})")
+    return {f.name: getattr(args, f.name, f.default) for f in spec.FLAGS}
 
 
 # --------------------------------------------------------------------------- data
@@ -247,7 +250,7 @@ def resolve_streams(args: argparse.Namespace, manifest: dict[str, Any], path: Pa
     if args.stream:
         streams = tuple(s for s in args.stream.split(",") if s)
     else:
-        streams = tuple(models.get(args.model).STREAMS)
+        streams = tuple(models.spec(args.model).STREAMS)
         if len(available) == 1 and len(streams) == 1 and streams[0] not in available:
             print(f"stream {available[0]!r} (the dataset's only one)", file=sys.stderr)
             return (available[0],)
@@ -266,7 +269,7 @@ def apply_recipe(args: argparse.Namespace) -> argparse.Namespace:
     """``args`` with every flag that the command line did not give set from ``--recipe`` (then ``BASE``)."""
     recipe = {**RECIPES[args.recipe].get("common", {}), **RECIPES[args.recipe].get(args.model, {})}
     out = argparse.Namespace(**vars(args))
-    model_flags = {f.name for f in models.get(args.model).FLAGS}
+    model_flags = {f.name for f in models.spec(args.model).FLAGS}
     if args.steps is not None or args.epochs is not None:  # a budget on the command line replaces the recipe's
         recipe = {k: v for k, v in recipe.items() if k not in ("steps", "epochs")}
     for name, value in recipe.items():

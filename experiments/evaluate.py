@@ -18,14 +18,16 @@ from pathlib import Path
 import numpy as np
 
 from experiments import cli
-from jaxgest import argtypes, checkpoint, cpu, models, report, steps, train
-from jaxgest import data as data_lib
+from jaxgest import argtypes, cpu
 from jaxgest.errors import UserError
 
 
 def evaluate_run(workdir: Path, data_path: str | None = None, split: str | None = None, batch_size: int = 64) -> dict:
     """Restore the run's latest checkpoint and evaluate it on every sample of ``split``."""
-    import jax
+    import jax  # JAX, Flax and matplotlib load here, not for --help
+
+    from jaxgest import checkpoint, models, report, steps, train
+    from jaxgest import data as data_lib
 
     record = checkpoint.read_run(workdir)
     task = models.task_from_record(record)

@@ -20,8 +20,10 @@ import sys
 import time
 
 from experiments import cli, configs
-from jaxgest import cpu, sweep
+from jaxgest import cpu
 from jaxgest.errors import UserError
+
+CONV_BATCHING = ("unroll", "vmap")  # jaxgest.sweep.CONV_BATCHING, named here so --help needs no JAX
 
 
 def main(argv: list[str] | None = None) -> dict:
@@ -30,12 +32,14 @@ def main(argv: list[str] | None = None) -> dict:
     p.add_argument("--grid", action="append", default=[], metavar="NAME=V1,V2,...", help="one axis of a grid (repeatable)")
     p.add_argument("--setting", action="append", default=[], metavar="NAME=V,...", help="one setting (repeatable); instead of --grid")
     p.add_argument("--no_export_best", action="store_true", help="do not write WORKDIR/best")
-    p.add_argument("--conv_batching", default=None, choices=sweep.CONV_BATCHING,
+    p.add_argument("--conv_batching", default=None, choices=CONV_BATCHING,
                    help="how the K settings' convolutions run: unroll (K plain convs; default on CPU) or vmap (one grouped conv)")
     configs.add_flags(p)
     args = p.parse_args(argv)
     if bool(args.grid) == bool(args.setting):
         p.error("give either --grid (one or more) or --setting (one or more)")
+    from jaxgest import sweep  # JAX and Flax load here, after the flags: --help and a flag error come at once
+
     try:
         cpu.configure(host_devices=configs.host_devices(args))  # before JAX starts its backend: speed, never values
         settings = sweep.parse_grid(args.grid) if args.grid else [sweep.parse_setting(s) for s in args.setting]

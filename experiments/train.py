@@ -15,7 +15,7 @@ import sys
 import time
 
 from experiments import cli, configs
-from jaxgest import cpu, train
+from jaxgest import cpu
 from jaxgest.errors import UserError
 
 
@@ -24,6 +24,8 @@ def main(argv: list[str] | None = None) -> dict:
     p.add_argument("--workdir", default=None, help="run directory (default: runs/<model>-<stream>-<train split>-s<seed>)")
     configs.add_flags(p)
     args = p.parse_args(argv)
+    from jaxgest import train  # JAX and Flax load here, after the flags: --help and a flag error come at once
+
     t0 = time.perf_counter()
     try:
         cpu.configure(host_devices=configs.host_devices(args))  # before JAX starts its backend: speed, never values

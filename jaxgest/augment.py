@@ -31,9 +31,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxgest.errors import UserError
+from jaxgest.train_config import OPS, AugmentConfig, AugmentError  # noqa: F401 (re-exported; JAX-free for the CLI)
 
-OPS = ("rotate", "scale", "shear", "translate", "jitter", "crop_resize", "joint_drop", "flip")
 SPATIAL = frozenset(OPS) - {"crop_resize"}
 AUGMENT_KEY = 0xA06  # folded into the step's key: the augmentation's stream, apart from dropout's
 
@@ -45,30 +44,6 @@ def default_ops(dims: set[int]) -> tuple[str, ...]:
     if 2 in dims:
         return ("rotate", "scale", "translate", "joint_drop")
     return ()
-
-
-class AugmentError(UserError):
-    """An augmentation that does not fit the streams (an unknown op; a spatial op on a stream of no points)."""
-
-
-@dataclasses.dataclass(frozen=True)
-class AugmentConfig:
-    """Which ops run (in ``OPS`` order) and their ranges; empty ``ops``: no augmentation."""
-
-    ops: tuple[str, ...] = ()
-    rotate: float = 0.3  # rad, uniform +- per axis
-    scale: float = 0.1  # per axis, uniform 1 +- scale
-    shear: float = 0.1
-    translate: float = 0.1  # in the stream's units (body lengths after --scale)
-    jitter: float = 0.01
-    crop_min: float = 0.5  # shortest crop, as a fraction of the valid frames
-    joint_drop: float = 0.05
-    flip: float = 0.5  # probability
-
-    def __post_init__(self):
-        unknown = [o for o in self.ops if o not in OPS]
-        if unknown:
-            raise AugmentError(f"unknown augmentation {unknown} (known: {', '.join(OPS)})")
 
 
 @dataclasses.dataclass(frozen=True)

@@ -7,7 +7,6 @@ Nothing here runs a loop, touches files or reads flags; ``jaxgest.train`` runs t
 
 from __future__ import annotations
 
-import dataclasses
 from collections.abc import Callable
 from typing import Any
 
@@ -17,43 +16,10 @@ import numpy as np
 import optax
 from flax import struct, traverse_util
 
-from jaxgest.augment import AUGMENT_KEY, AugmentConfig
+from jaxgest.augment import AUGMENT_KEY
 from jaxgest.errors import UserError
 from jaxgest.task import Batch, Params, Task
-
-
-@dataclasses.dataclass(frozen=True)
-class TrainConfig:
-    """Optimisation and loop settings (defaults: the Res-TCN recipe of DESIGN.md section 2)."""
-
-    steps: int = 2000
-    batch_size: int = 64
-    eval_batch_size: int = 0  # 0: same as batch_size
-    frames: int = 300
-    seed: int = 0
-    optimizer: str = "sgd"  # sgd | adam | adamw (decoupled weight decay)
-    learning_rate: float = 0.01
-    momentum: float = 0.9
-    nesterov: bool = True
-    weight_decay: float = 0.0
-    schedule: str = "plateau"  # plateau | cosine | step | constant: see make_schedule
-    warmup_steps: int = 0  # linear warmup from 0 (every schedule)
-    final_lr_fraction: float = 0.0  # cosine: the last step's fraction of the learning rate
-    decay_steps: tuple[int, ...] = ()  # step: the steps where the learning rate is multiplied by decay_factor
-    decay_factor: float = 0.1
-    clip_norm: float = 0.0  # clip the gradient to this global norm (0: off)
-    plateau_factor: float = 0.1
-    plateau_patience: int = 10  # evaluations without improvement of the validation loss
-    plateau_patience_epochs: float = 0.0  # > 0: the patience in epochs instead (the loop converts it to evaluations)
-    min_learning_rate: float = 1e-4
-    eval_every: int = 200
-    log_every: int = 50
-    keep_checkpoints: int = 2
-    crop: str = "random"  # training crop for sequences longer than `frames`: random | start | center
-    freeze: tuple[str, ...] = ()  # parameter path prefixes that do not train, e.g. "net3d" or "net3d/unit0"
-    data_parallel: bool = False  # shard batches over all devices of a jax.sharding Mesh
-    augment: AugmentConfig = AugmentConfig()  # inside the train step (jaxgest.augment); no ops: none
-    best_checkpoint: bool = True  # keep the state of the best validation accuracy too (WORKDIR/best/)
+from jaxgest.train_config import OPTIMIZERS, SCHEDULES, TrainConfig  # noqa: F401 (re-exported; JAX-free for the CLI)
 
 
 class Plateau(struct.PyTreeNode):
@@ -105,10 +71,6 @@ def partition(params: Params, freeze: tuple[str, ...]) -> tuple[dict, dict]:
 
 def merge(trainable: dict, frozen: dict) -> Params:
     return traverse_util.unflatten_dict({**trainable, **frozen})
-
-
-OPTIMIZERS = ("sgd", "adam", "adamw")
-SCHEDULES = ("plateau", "cosine", "step", "constant")
 
 
 def make_schedule(cfg: TrainConfig) -> optax.Schedule | None:

@@ -9,6 +9,7 @@ import json
 import shutil
 from pathlib import Path
 
+import jax
 import pytest
 
 from experiments import configs
@@ -96,18 +97,66 @@ def test_no_model_module_imports_the_training_loop():
 def test_registry_lists_the_models_and_each_has_the_interface():
     assert models.names() == ("hallucination", "lstm", "restcn", "stgcn")
     for name in models.names():
-        module = models.get(name)
-        assert module.NAME == name
-        assert all(isinstance(f, Flag) for f in module.FLAGS) and len({f.name for f in module.FLAGS}) == len(module.FLAGS)
-        options = {f.name: f.default for f in module.FLAGS}
-        task = module.build(options, num_classes=4, streams=tuple(module.STREAMS))
-        assert isinstance(task, Task) and task.name == name and task.streams == tuple(module.STREAMS)
+        spec, module = models.spec(name), models.get(name)
+        assert spec.NAME == module.NAME == name and module.__name__ == spec.MODULE
+        assert module.FLAGS is spec.FLAGS and module.STREAMS == spec.STREAMS  # the module re-exports its spec
+        assert all(isinstance(f, Flag) for f in spec.FLAGS) and len({f.name for f in spec.FLAGS}) == len(spec.FLAGS)
+        options = {f.name: f.default for f in spec.FLAGS}
+        task = module.build(options, num_classes=4, streams=tuple(spec.STREAMS))
+        assert isinstance(task, Task) and task.name == name and task.streams == tuple(spec.STREAMS)
         rebuilt = module.config_from_dict(json.loads(json.dumps(record.jsonable(task.config))))
         assert rebuilt == task.config  # run.json round trip, nested configs and tuples included
-        assert isinstance(module.train_defaults(task.config), dict)
+        assert spec.TRAIN_DEFAULTS.items() <= module.train_defaults(task.config).items()  # what --help shows
         assert callable(module.predictor)  # inference (experiments.predict) on the first stream
     with pytest.raises(models.UnknownModelError, match="registered: hallucination, lstm, restcn, stgcn"):
         models.get("ctrgcn")
+
+
+# what a spec may import: no JAX, Flax or network code, so every CLI's --help stays fast (test_console_scripts)
+SPEC_IMPORTS = {"jaxgest.argtypes", "jaxgest.errors", "jaxgest.graphs", "jaxgest.skeleton", "jaxgest.models.base"}
+
+
+def test_specs_import_no_network_code():
+    for name in models.names():
+        spec = models.REGISTRY[name]
+        deps = GRAPH[spec] - {models.REGISTRY[n] for n in models.names()}  # a spec may read another spec
+        assert deps <= SPEC_IMPORTS, (spec, deps - SPEC_IMPORTS)
+        for dep in deps:
+            assert GRAPH[dep] <= SPEC_IMPORTS, (dep, GRAPH[dep] - SPEC_IMPORTS)
+
+
+def test_spec_constants_agree_with_the_code_they_stand_for():
+    from experiments import sweep as sweep_cli
+    from jaxgest import losses, sweep
+    from jaxgest.models import hallucination, hallucination_spec
+
+    assert hallucination_spec.BACKBONES == tuple(hallucination.BACKBONES)
+    assert hallucination_spec.HAL_REDUCTIONS == losses.HAL_REDUCTIONS
+    assert hallucination_spec.WEIGHTS == losses.LossWeights._fields
+    assert sweep_cli.CONV_BATCHING == sweep.CONV_BATCHING
+
+
+@pytest.mark.parametrize("name, options", [
+    ("restcn", {"dropout": 0.3, "l1": 0.0, "split_residual": True, "label_smoothing": 0.1}),
+    ("lstm", {"hidden": 8, "layers": 2, "dropout": 0.25}),
+    ("stgcn", {"dropout": 0.1, "graph": "body25"}),
+    ("stgcn", {"graph_parents": "0,0,1,1"}),
+    ("hallucination", {"loss_weights": "a=10,p=1", "hal_reduction": "sum", "dropout": 0.2}),
+    ("hallucination", {"backbone": "stgcn"}),
+])
+def test_record_flags_rebuild_the_model_config_and_weights(name, options):
+    spec, module = models.spec(name), models.get(name)
+    shapes = {"x3d": (1, 4, 3), "x2d": (1, 4, 2)} if options.get("graph_parents") else {"x3d": (1, 25, 3), "x2d": (1, 25, 2)}
+    streams = tuple(spec.STREAMS) if name != "stgcn" else ("x3d",)
+    build = lambda opts: module.build({**{f.name: f.default for f in spec.FLAGS}, **opts}, num_classes=4,
+                                      streams=streams, frame_shapes=shapes)
+    task = build(options)
+    weights = record.jsonable(jax.device_get(task.weights))
+    back = spec.record_flags(json.loads(json.dumps(record.jsonable(task.config))), weights)
+    assert set(back) <= {f.name for f in spec.FLAGS}
+    again = build(back)
+    assert again.config == task.config
+    assert record.jsonable(jax.device_get(again.weights)) == weights
 
 
 def _parse(*argv: str) -> argparse.Namespace:

@@ -26,3 +26,36 @@ def test_a_console_script_exits_0_with_its_help():
     code = "import sys; sys.argv = ['jaxgest-train', '--help']; from experiments import cli; sys.exit(cli.train())"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, cwd=ROOT)
     assert out.returncode == 0 and "python -m experiments.train" in out.stdout
+
+
+CLIS = ("train", "sweep", "evaluate", "online", "predict", "export", "hallucination_study")
+# what a --help must not need: importing any of these raises ImportError in the child process
+HEAVY = ("jax", "jaxlib", "flax", "optax", "orbax", "matplotlib", "onnxruntime")
+
+
+def test_every_help_works_with_jax_unimportable():
+    code = f"""
+import runpy, sys
+for name in {HEAVY!r}:
+    sys.modules[name] = None  # import name -> ImportError
+from experiments import cli, configs
+configs.add_flags(cli.parser("experiments.train", None))
+for m in {CLIS!r}:
+    sys.argv = [m, "--help"]
+    try:
+        runpy.run_module("experiments." + m, run_name="__main__")
+    except SystemExit as e:
+        assert e.code in (0, None), (m, e.code)
+sys.argv = ["jaxgest-sweep", "--help"]
+try:
+    cli.sweep()
+except SystemExit as e:
+    assert e.code in (0, None), e.code
+print("loaded:", sorted(n for n in {HEAVY!r} if sys.modules.get(n) is not None))
+"""
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300, cwd=ROOT)
+    assert out.returncode == 0, out.stderr[-2000:]
+    for m in CLIS:
+        assert f"usage: python -m experiments.{m}" in out.stdout, m
+    assert out.stdout.count("usage: python -m experiments.sweep") == 2  # and the console script
+    assert "loaded: []" in out.stdout

@@ -1,11 +1,12 @@
-"""The model registry: name -> model module (``jaxgest/models/<module>.py``), each with the interface of ``base``.
+"""The model registry: name -> the model's spec module, each with the interface of ``base``.
 
     from jaxgest import models
     models.names()                       # ('hallucination', 'lstm', 'restcn', 'stgcn')
-    module = models.get("restcn")        # jaxgest.models.res_tcn
+    models.spec("restcn")                # jaxgest.models.res_tcn_spec: flags, streams, defaults (no JAX)
+    module = models.get("restcn")        # jaxgest.models.res_tcn: network, config, task
     task = models.task_from_record(run_record)
 
-Adding a model is one module and one line in ``REGISTRY`` (docs/CONTRIBUTING.md).
+Adding a model is its module, its spec and one line in ``REGISTRY`` (docs/CONTRIBUTING.md).
 """
 
 from __future__ import annotations
@@ -17,13 +18,14 @@ from typing import Any
 from jaxgest.errors import UserError
 from jaxgest.models.base import Flag
 
-__all__ = ["REGISTRY", "Flag", "UnknownModelError", "default_host_devices", "get", "names", "task_from_record"]
+__all__ = ["REGISTRY", "Flag", "UnknownModelError", "default_host_devices", "get", "names", "spec", "task_from_record"]
 
+# name -> spec module (JAX-free); the spec's MODULE names the model module
 REGISTRY: dict[str, str] = {
-    "restcn": "jaxgest.models.res_tcn",
-    "hallucination": "jaxgest.models.hallucination",
-    "lstm": "jaxgest.models.lstm",
-    "stgcn": "jaxgest.models.st_gcn",
+    "restcn": "jaxgest.models.res_tcn_spec",
+    "hallucination": "jaxgest.models.hallucination_spec",
+    "lstm": "jaxgest.models.lstm_spec",
+    "stgcn": "jaxgest.models.st_gcn_spec",
 }
 
 
@@ -36,11 +38,16 @@ def names() -> tuple[str, ...]:
     return tuple(sorted(REGISTRY))
 
 
-def get(name: str) -> ModuleType:
-    """The module of model ``name`` (imported on first use)."""
+def spec(name: str) -> ModuleType:
+    """The spec of model ``name``: its flags, streams and training defaults, without JAX (``base``)."""
     if name not in REGISTRY:
         raise UnknownModelError(f"unknown model {name!r}; registered: {', '.join(names())}")
     return importlib.import_module(REGISTRY[name])
+
+
+def get(name: str) -> ModuleType:
+    """The module of model ``name`` (imported on first use; imports JAX and Flax)."""
+    return importlib.import_module(spec(name).MODULE)
 
 
 def default_host_devices(name: str, batch_size: int) -> int:
@@ -48,7 +55,7 @@ def default_host_devices(name: str, batch_size: int) -> int:
     ``DEVICE_PER_CORE`` when the batch divides over them (``jaxgest.cpu.devices_per_core``), else 1."""
     from jaxgest import cpu
 
-    return cpu.devices_per_core(batch_size) if getattr(get(name), "DEVICE_PER_CORE", False) else 1
+    return cpu.devices_per_core(batch_size) if getattr(spec(name), "DEVICE_PER_CORE", False) else 1
 
 
 def task_from_record(record: dict[str, Any]):

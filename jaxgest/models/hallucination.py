@@ -35,12 +35,12 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
-from jaxgest import argtypes, checkpoint, losses, skeleton
+from jaxgest import checkpoint, losses, skeleton
 from jaxgest import data as data_lib
 from jaxgest import record as record_lib
 from jaxgest.errors import UserError
 from jaxgest.models import res_tcn, st_gcn
-from jaxgest.models.base import Flag
+from jaxgest.models.hallucination_spec import FLAGS, NAME, STREAMS, TRAIN_DEFAULTS  # noqa: F401 (the registry interface)
 from jaxgest.models.res_tcn import ResTCNConfig
 from jaxgest.models.st_gcn import STGCNConfig
 from jaxgest.task import Task
@@ -204,23 +204,8 @@ def task(config: HallucinationConfig, streams: tuple[str, str] = ("x2d", "x3d"),
 
 # --------------------------------------------------------------------------- registry interface
 
-NAME = "hallucination"
+# NAME, STREAMS, FLAGS, TRAIN_DEFAULTS: jaxgest.models.hallucination_spec (what the CLIs read without JAX)
 Config = HallucinationConfig
-STREAMS = ("x2d", "x3d")
-FLAGS = (
-    Flag("backbone", str, "restcn", "the network of the three streams (a registered model that captures its pre-pool "
-         "activation)", choices=tuple(BACKBONES)),
-    Flag("dropout", argtypes.fraction, None, "dropout rate of the three streams (default Res-TCN 0.5, ST-GCN++ 0, or the --init runs' own)"),
-    Flag("split_residual", bool, False, "Res-TCN streams without an --init run: residual units with two half-width branches"),
-    Flag("dtype", str, "float32", "compute dtype; parameters stay float32 (bfloat16 is for GPUs)", choices=res_tcn.DTYPES),
-    Flag("loss_weights", str, "", "loss weights over the defaults a=5,b=1,g=1,d=1,p=2,e=2, e.g. a=10,p=1", metavar="NAME=V,..."),
-    Flag("hal_layer", str, "final", "layer of the hallucination loss: final (pre-pool), or for Res-TCN unit0..unit8"),
-    Flag("hal_reduction", str, "frame_mean", "hallucination loss: squared norm per frame averaged over frames, or summed "
-         "as the torch reference does", choices=losses.HAL_REDUCTIONS),
-    Flag("init_2d", str, None, "run of a trained 2D net of the backbone: initialises net2d and hal", metavar="WORKDIR"),
-    Flag("init_3d", str, None, "run of a trained 3D net of the backbone: initialises net3d (and freezes it unless --freeze "
-         "says otherwise)", metavar="WORKDIR"),
-)
 
 
 class InitRunError(UserError):
@@ -294,8 +279,8 @@ def build(options: dict[str, Any], *, num_classes: int, streams: tuple[str, ...]
 
 
 def train_defaults(config: HallucinationConfig) -> dict[str, Any]:
-    """The fine-tune recipe (SGD 1e-3, momentum 0.9, weight decay 5e-4) and the config's frozen streams."""
-    return {"learning_rate": 1e-3, "nesterov": False, "weight_decay": 5e-4, "freeze": config.freeze}
+    """The spec's fine-tune recipe (SGD 1e-3, momentum 0.9, weight decay 5e-4) and the config's frozen streams."""
+    return {**TRAIN_DEFAULTS, "freeze": config.freeze}
 
 
 def _check_same_data(record: dict[str, Any], flag: str, workdir: str, data_cfg: data_lib.DataConfig, align_3d: bool) -> None:

@@ -22,10 +22,10 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
-from jaxgest import argtypes, losses
+from jaxgest import losses
 from jaxgest import record as record_lib
 from jaxgest.errors import UserError
-from jaxgest.models.base import Flag
+from jaxgest.models.lstm_spec import DEVICE_PER_CORE, FLAGS, NAME, STREAMS, TRAIN_DEFAULTS  # noqa: F401 (the registry interface)
 from jaxgest.task import Task
 
 # Per layer (h_BH, c_BH); a tuple over layers.
@@ -278,17 +278,8 @@ def frame_correct(logits_BTK: jax.Array, labels_B: jax.Array, mask_BT: jax.Array
 
 # --------------------------------------------------------------------------- registry interface
 
-NAME = "lstm"
+# NAME, STREAMS, DEVICE_PER_CORE, FLAGS, TRAIN_DEFAULTS: jaxgest.models.lstm_spec (what the CLIs read without JAX)
 Config = LSTMConfig
-STREAMS = ("openpose",)
-DEVICE_PER_CORE = True  # on CPU: 1.00x torch one device per core vs 0.59x on one device (benchmarks/README.md)
-FLAGS = (
-    Flag("hidden", argtypes.positive_int, 128, "hidden size", metavar="H"),
-    Flag("layers", argtypes.positive_int, 1, "stacked recurrent layers", metavar="N"),
-    Flag("dropout", argtypes.fraction, 0.0, "dropout between layers and before the head"),
-    Flag("dtype", str, "float32", "compute dtype of the matmuls; the carry and gates stay float32",
-         choices=("float32", "bfloat16")),
-)
 
 
 def config_from_dict(d: dict[str, Any]) -> LSTMConfig:
@@ -305,8 +296,8 @@ def build(options: dict[str, Any], *, num_classes: int, streams: tuple[str, ...]
 
 
 def train_defaults(config: LSTMConfig) -> dict[str, Any]:
-    """The thesis's online recogniser trains with Adam 1e-3 and sees each sequence from its start."""
-    return {"optimizer": "adam", "learning_rate": 1e-3, "crop": "start"}
+    """The spec's: the thesis's online recogniser trains with Adam 1e-3 and sees each sequence from its start."""
+    return dict(TRAIN_DEFAULTS)
 
 
 def task(config: LSTMConfig, streams: str | tuple[str, ...] = STREAMS, weights: Any = None) -> Task:

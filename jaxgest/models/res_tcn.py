@@ -18,10 +18,10 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
-from jaxgest import argtypes, losses
+from jaxgest import losses
 from jaxgest import record as record_lib
 from jaxgest.errors import UserError
-from jaxgest.models.base import Flag
+from jaxgest.models.res_tcn_spec import DTYPES, FLAGS, NAME, STREAMS, TRAIN_DEFAULTS  # noqa: F401 (the registry interface)
 from jaxgest.task import Task
 
 UNITS_DEFAULT: tuple[tuple[int, int], ...] = (
@@ -171,18 +171,9 @@ def count_params(params: Any) -> int:
 
 # --------------------------------------------------------------------------- registry interface
 
-NAME = "restcn"
+# NAME, STREAMS, FLAGS, TRAIN_DEFAULTS: jaxgest.models.res_tcn_spec (what the CLIs read without JAX)
 Config = ResTCNConfig
 Model = ResTCN
-STREAMS = ("x3d",)
-DTYPES = ("float32", "bfloat16")
-FLAGS = (
-    Flag("dropout", argtypes.fraction, 0.5, "dropout rate before every residual conv"),
-    Flag("l1", argtypes.nonnegative_float, 1e-4, "L1 weight on the conv kernels, not biases (a loss weight: sweepable as l1)"),
-    Flag("split_residual", bool, False, "residual units with two parallel half-width branches (thesis option)"),
-    Flag("dtype", str, "float32", "compute dtype; parameters stay float32 (bfloat16 is for GPUs)", choices=DTYPES),
-    Flag("label_smoothing", float, 0.0, "label smoothing of the cross-entropy targets (recipe default 0.1)"),
-)
 
 
 def config_from_dict(d: dict[str, Any]) -> ResTCNConfig:
@@ -199,8 +190,8 @@ def build(options: dict[str, Any], *, num_classes: int, streams: tuple[str, ...]
 
 
 def train_defaults(config: ResTCNConfig) -> dict[str, Any]:
-    """TrainConfig fields that differ from TrainConfig's defaults: none (they are Kim & Reiter's recipe)."""
-    return {}
+    """TrainConfig fields that differ from TrainConfig's defaults: the spec's (none: they are Kim & Reiter's recipe)."""
+    return dict(TRAIN_DEFAULTS)
 
 
 def task(config: ResTCNConfig, streams: str | tuple[str, ...] = STREAMS, weights: Any = None) -> Task:

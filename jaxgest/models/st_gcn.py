@@ -41,10 +41,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxgest import argtypes, graphs, losses
+from jaxgest import graphs, losses
 from jaxgest import record as record_lib
 from jaxgest.errors import UserError
-from jaxgest.models.base import Flag
+from jaxgest.models.st_gcn_spec import FLAGS, NAME, STREAMS, TRAIN_DEFAULTS  # noqa: F401 (the registry interface)
 from jaxgest.task import Task
 
 BLOCKS_DEFAULT: tuple[tuple[int, int], ...] = (
@@ -262,18 +262,9 @@ def count_params(params: Any) -> int:
 
 # --------------------------------------------------------------------------- registry interface
 
-NAME = "stgcn"
+# NAME, STREAMS, FLAGS, TRAIN_DEFAULTS: jaxgest.models.st_gcn_spec (what the CLIs read without JAX)
 Config = STGCNConfig
 Model = STGCN
-STREAMS = ("x3d",)
-FLAGS = (
-    Flag("dropout", argtypes.fraction, 0.0, "dropout before the classifier"),
-    Flag("graph", str, "auto", "skeleton graph: auto (from the stream's shape), or a layout of jaxgest.graphs",
-         choices=("auto", *graphs.LAYOUT_NAMES)),
-    Flag("graph_parents", str, None, "a custom layout's parent list, comma-separated (parents[j] = the joint j hangs "
-         "from; the root is its own parent)", metavar="P0,P1,..."),
-    Flag("dtype", str, "float32", "compute dtype; parameters stay float32 (bfloat16 is for GPUs)", choices=("float32", "bfloat16")),
-)
 
 
 def config_from_dict(d: dict[str, Any]) -> STGCNConfig:
@@ -301,8 +292,8 @@ def build(options: dict[str, Any], *, num_classes: int, streams: tuple[str, ...]
 
 
 def train_defaults(config: STGCNConfig) -> dict[str, Any]:
-    """PYSKL's ST-GCN++ optimiser: SGD, momentum 0.9, Nesterov, lr 0.1, weight decay 5e-4."""
-    return {"learning_rate": 0.1, "weight_decay": 5e-4}
+    """The spec's: PYSKL's ST-GCN++ optimiser, SGD, momentum 0.9, Nesterov, lr 0.1, weight decay 5e-4."""
+    return dict(TRAIN_DEFAULTS)
 
 
 def task(config: STGCNConfig, streams: str | tuple[str, ...] = STREAMS, weights: Any = None) -> Task:

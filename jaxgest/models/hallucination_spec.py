@@ -1,0 +1,47 @@
+"""The hallucination net's spec: what the CLI layer reads of the model without importing its network (no JAX)."""
+
+from __future__ import annotations
+
+from typing import Any
+
+from jaxgest import argtypes
+from jaxgest.models import res_tcn_spec
+from jaxgest.models.base import Flag
+
+NAME = "hallucination"
+MODULE = "jaxgest.models.hallucination"
+STREAMS = ("x2d", "x3d")
+BACKBONES = ("restcn", "stgcn")  # registered models whose Model can capture a pre-pool activation
+HAL_REDUCTIONS = ("frame_mean", "sum")  # jaxgest.losses.HAL_REDUCTIONS
+WEIGHTS = ("a", "b", "g", "d", "p", "e")  # jaxgest.losses.LossWeights, in its order (run.json stores a list)
+FLAGS = (
+    Flag("backbone", str, "restcn", "the network of the three streams (a registered model that captures its pre-pool "
+         "activation)", choices=BACKBONES),
+    Flag("dropout", argtypes.fraction, None, "dropout rate of the three streams (default Res-TCN 0.5, ST-GCN++ 0, or the --init runs' own)"),
+    Flag("split_residual", bool, False, "Res-TCN streams without an --init run: residual units with two half-width branches"),
+    Flag("dtype", str, "float32", "compute dtype; parameters stay float32 (bfloat16 is for GPUs)", choices=res_tcn_spec.DTYPES),
+    Flag("loss_weights", str, "", "loss weights over the defaults a=5,b=1,g=1,d=1,p=2,e=2, e.g. a=10,p=1", metavar="NAME=V,..."),
+    Flag("hal_layer", str, "final", "layer of the hallucination loss: final (pre-pool), or for Res-TCN unit0..unit8"),
+    Flag("hal_reduction", str, "frame_mean", "hallucination loss: squared norm per frame averaged over frames, or summed "
+         "as the torch reference does", choices=HAL_REDUCTIONS),
+    Flag("init_2d", str, None, "run of a trained 2D net of the backbone: initialises net2d and hal", metavar="WORKDIR"),
+    Flag("init_3d", str, None, "run of a trained 3D net of the backbone: initialises net3d (and freezes it unless --freeze "
+         "says otherwise)", metavar="WORKDIR"),
+)
+# the fine-tune recipe (SGD 1e-3, momentum 0.9, weight decay 5e-4); train_defaults adds the config's frozen streams
+TRAIN_DEFAULTS: dict[str, Any] = {"learning_rate": 1e-3, "nesterov": False, "weight_decay": 5e-4}
+
+
+def record_flags(model_config: dict[str, Any], weights: Any) -> dict[str, Any]:
+    """The flag values that rebuild run.json's ``model_config`` (the init runs are read again) and loss weights."""
+    net2d, net3d = model_config.get("net2d", {}), model_config.get("net3d", {})
+    values = dict(zip(WEIGHTS, weights)) if isinstance(weights, (list, tuple)) else dict(weights)
+    out = {name: model_config[name] for name in ("backbone", "hal_layer", "hal_reduction", "init_2d", "init_3d") if name in model_config}
+    if net2d.get("dropout") == net3d.get("dropout"):  # else each stream keeps its --init run's own
+        out["dropout"] = net2d.get("dropout")
+    if "split_residual" in net2d:
+        out["split_residual"] = net2d["split_residual"]
+    if "dtype" in net2d:
+        out["dtype"] = net2d["dtype"]
+    out["loss_weights"] = ",".join(f"{k}={values[k]!r}" for k in WEIGHTS if k in values)
+    return out

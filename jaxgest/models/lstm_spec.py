@@ -1,0 +1,27 @@
+"""The LSTM's spec: what the CLI layer reads of the model without importing its network (no JAX)."""
+
+from __future__ import annotations
+
+from typing import Any
+
+from jaxgest import argtypes
+from jaxgest.models.base import Flag, config_flags
+
+NAME = "lstm"
+MODULE = "jaxgest.models.lstm"
+STREAMS = ("openpose",)
+DEVICE_PER_CORE = True  # on CPU: 1.00x torch one device per core vs 0.59x on one device (benchmarks/README.md)
+FLAGS = (
+    Flag("hidden", argtypes.positive_int, 128, "hidden size", metavar="H"),
+    Flag("layers", argtypes.positive_int, 1, "stacked recurrent layers", metavar="N"),
+    Flag("dropout", argtypes.fraction, 0.0, "dropout between layers and before the head"),
+    Flag("dtype", str, "float32", "compute dtype of the matmuls; the carry and gates stay float32",
+         choices=("float32", "bfloat16")),
+)
+# the thesis's online recogniser trains with Adam 1e-3 and sees each sequence from its start
+TRAIN_DEFAULTS: dict[str, Any] = {"optimizer": "adam", "learning_rate": 1e-3, "crop": "start"}
+
+
+def record_flags(model_config: dict[str, Any], weights: Any) -> dict[str, Any]:
+    """The flag values that rebuild run.json's ``model_config`` (the LSTM has no loss weights)."""
+    return config_flags(FLAGS, model_config)

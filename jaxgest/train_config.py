@@ -1,0 +1,74 @@
+"""``TrainConfig`` and ``AugmentConfig``: the loop's and the augmentation's settings, JAX-free.
+
+They live apart from ``jaxgest.steps`` and ``jaxgest.augment`` (which re-export them) so that the
+CLI layer (``experiments.configs``) can name their defaults and choices without importing JAX:
+``python -m experiments.train --help`` stays well under a second.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+from jaxgest.errors import UserError
+
+OPTIMIZERS = ("sgd", "adam", "adamw")
+SCHEDULES = ("plateau", "cosine", "step", "constant")
+OPS = ("rotate", "scale", "shear", "translate", "jitter", "crop_resize", "joint_drop", "flip")
+
+
+class AugmentError(UserError):
+    """An augmentation that does not fit the streams (an unknown op; a spatial op on a stream of no points)."""
+
+
+@dataclasses.dataclass(frozen=True)
+class AugmentConfig:
+    """Which ops run (in ``OPS`` order) and their ranges; empty ``ops``: no augmentation."""
+
+    ops: tuple[str, ...] = ()
+    rotate: float = 0.3  # rad, uniform +- per axis
+    scale: float = 0.1  # per axis, uniform 1 +- scale
+    shear: float = 0.1
+    translate: float = 0.1  # in the stream's units (body lengths after --scale)
+    jitter: float = 0.01
+    crop_min: float = 0.5  # shortest crop, as a fraction of the valid frames
+    joint_drop: float = 0.05
+    flip: float = 0.5  # probability
+
+    def __post_init__(self):
+        unknown = [o for o in self.ops if o not in OPS]
+        if unknown:
+            raise AugmentError(f"unknown augmentation {unknown} (known: {', '.join(OPS)})")
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainConfig:
+    """Optimisation and loop settings (defaults: the Res-TCN recipe of DESIGN.md section 2)."""
+
+    steps: int = 2000
+    batch_size: int = 64
+    eval_batch_size: int = 0  # 0: same as batch_size
+    frames: int = 300
+    seed: int = 0
+    optimizer: str = "sgd"  # sgd | adam | adamw (decoupled weight decay)
+    learning_rate: float = 0.01
+    momentum: float = 0.9
+    nesterov: bool = True
+    weight_decay: float = 0.0
+    schedule: str = "plateau"  # plateau | cosine | step | constant: see steps.make_schedule
+    warmup_steps: int = 0  # linear warmup from 0 (every schedule)
+    final_lr_fraction: float = 0.0  # cosine: the last step's fraction of the learning rate
+    decay_steps: tuple[int, ...] = ()  # step: the steps where the learning rate is multiplied by decay_factor
+    decay_factor: float = 0.1
+    clip_norm: float = 0.0  # clip the gradient to this global norm (0: off)
+    plateau_factor: float = 0.1
+    plateau_patience: int = 10  # evaluations without improvement of the validation loss
+    plateau_patience_epochs: float = 0.0  # > 0: the patience in epochs instead (the loop converts it to evaluations)
+    min_learning_rate: float = 1e-4
+    eval_every: int = 200
+    log_every: int = 50
+    keep_checkpoints: int = 2
+    crop: str = "random"  # training crop for sequences longer than `frames`: random | start | center
+    freeze: tuple[str, ...] = ()  # parameter path prefixes that do not train, e.g. "net3d" or "net3d/unit0"
+    data_parallel: bool = False  # shard batches over all devices of a jax.sharding Mesh
+    augment: AugmentConfig = AugmentConfig()  # inside the train step (jaxgest.augment); no ops: none
+    best_checkpoint: bool = True  # keep the state of the best validation accuracy too (WORKDIR/best/)

@@ -35,7 +35,7 @@ def main(argv: list[str] | None = None) -> dict:
     p.add_argument("--conv_batching", default=None, choices=CONV_BATCHING,
                    help="how the K settings' convolutions run: unroll (K plain convs; default on CPU) or vmap (one grouped conv)")
     configs.add_flags(p)
-    args = p.parse_args(argv)
+    args = configs.parse_args(p, argv)  # --config RUN_DIR|FILE: its flags, under the command line's
     if bool(args.grid) == bool(args.setting):
         p.error("give either --grid (one or more) or --setting (one or more)")
     from jaxgest import sweep  # JAX and Flax load here, after the flags: --help and a flag error come at once
@@ -47,6 +47,7 @@ def main(argv: list[str] | None = None) -> dict:
         exp = configs.build(args)
         task, data_cfg = exp.task, exp.data
         workdir = args.workdir or f"runs/sweep-{args.model}-{data_cfg.train_split}-s{args.seed}"
+        configs.check_workdir(args, workdir)
         results = sweep.sweep_and_evaluate(
             task, data_cfg, exp.train, workdir, settings, init_params=exp.init_params,
             progress=not args.no_progress, export_best=not args.no_export_best, conv_batching=args.conv_batching,

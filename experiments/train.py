@@ -3,8 +3,11 @@
     python -m experiments.train                                   # Res-TCN, 3D, synthetic xsub
     python -m experiments.train --stream x2d --train_split xview_train --test_split xview_test
     python -m experiments.train --data /data/ntu60 --frames 300 --steps 40000 --workdir runs/ntu_xsub
+    python -m experiments.train --config runs/ntu_xsub --seed 1 --workdir runs/ntu_xsub_s1   # that run, seed 1
 
 Re-running with the same --workdir resumes from its latest checkpoint (and may extend --steps).
+--config takes every flag from a finished run's run.json (or from a JSON file {"flag": value});
+the flags given on the command line replace the file's.
 Writes WORKDIR/{run.json, metrics.jsonl, checkpoints/, results.json, predictions.npz}.
 """
 
@@ -23,7 +26,7 @@ def main(argv: list[str] | None = None) -> dict:
     p = cli.parser("experiments.train", __doc__)
     p.add_argument("--workdir", default=None, help="run directory (default: runs/<model>-<stream>-<train split>-s<seed>)")
     configs.add_flags(p)
-    args = p.parse_args(argv)
+    args = configs.parse_args(p, argv)  # --config RUN_DIR|FILE: its flags, under the command line's
     from jaxgest import train  # JAX and Flax load here, after the flags: --help and a flag error come at once
 
     t0 = time.perf_counter()
@@ -32,6 +35,7 @@ def main(argv: list[str] | None = None) -> dict:
         exp = configs.build(args)
         task, data_cfg = exp.task, exp.data
         workdir = args.workdir or f"runs/{args.model}-{'+'.join(data_cfg.streams)}-{data_cfg.train_split}-s{args.seed}"
+        configs.check_workdir(args, workdir)
         results = train.train_and_evaluate(task, data_cfg, exp.train, workdir, init_params=exp.init_params,
                                            progress=not args.no_progress)
     except UserError as e:

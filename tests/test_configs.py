@@ -84,3 +84,170 @@ def test_the_lstm_defaults_to_one_device_per_core(monkeypatch):
     assert configs.host_devices(_args("--model", "lstm", "--host_devices", "1")) == 1  # the user's value wins
     with pytest.raises(SystemExit):  # refused at parse time, naming the flag
         _args("--host_devices", "0")
+
+
+# --------------------------------------------------------------------------- --config: a run's or a file's flags
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="python -m experiments.train")
+    p.add_argument("--workdir", default=None)
+    configs.add_flags(p)
+    return p
+
+
+def _record(exp: configs.Experiment) -> dict:
+    """The sections of run.json that jaxgest.train.run_record writes and --config reads."""
+    import jax
+
+    from jaxgest import record
+
+    return {"task": exp.task.name, "model_config": record.jsonable(exp.task.config), "train_config": record.jsonable(exp.train),
+            "data_config": record.jsonable(exp.data), "weights": record.jsonable(jax.device_get(exp.task.weights)),
+            "classes": ["c0", "c1", "c2"], "normalizers": {}}
+
+
+def _same(a: configs.Experiment, b: configs.Experiment) -> bool:
+    return _record(a) == _record(b)
+
+
+def _from_config(path, *argv: str) -> configs.Experiment:
+    return configs.build(configs.parse_args(_parser(), ["--config", str(path), *argv]))
+
+
+@pytest.mark.parametrize("flags", [
+    ("--stream", "x2d", "--dropout", "0.3", "--l1", "0", "--seed", "3", "--augment", "rotate,flip", "--layout", "NTU25",
+     "--center", "frame", "--lr", "0.05", "--decay_steps", "5,9", "--schedule", "step", "--clip_norm", "2", "--split_residual"),
+    ("--recipe", "thesis", "--val_split", "test", "--epochs", "2", "--batch_size", "8", "--plateau_patience_epochs", "1.5"),
+    ("--model", "lstm", "--stream", "x3d", "--hidden", "8", "--layers", "2", "--frames", "12", "--host_devices", "2",
+     "--up_bone", "0,1", "--side_bone", "1,2", "--scale_bone", "0,2", "--root", "0", "--body_rotate", "--no_body_scale"),
+    ("--model", "stgcn", "--graph_parents", "0,0,1,1", "--align_3d", "--weight_decay", "0", "--val_fraction", "0.3",
+     "--val_by", "class", "--val_seed", "4", "--warmup_steps", "3"),
+    ("--model", "hallucination", "--stream", "x2d,x3d", "--loss_weights", "a=10,p=1", "--hal_reduction", "sum",
+     "--freeze", "net3d", "--optimizer", "adamw", "--eval_every", "3", "--log_every", "2"),
+])
+def test_a_run_repeated_from_its_run_json_has_the_same_configs(tiny_dataset, tmp_path, flags):
+    exp = configs.build(_parser().parse_args(["--data", str(tiny_dataset), *flags]))
+    (tmp_path / "run.json").write_text(json.dumps(_record(exp)))
+    assert _same(_from_config(tmp_path, "--workdir", str(tmp_path / "again")), exp)  # RUN_DIR
+    assert _same(_from_config(tmp_path / "run.json"), exp)  # or its run.json
+
+
+def test_a_command_line_flag_changes_only_its_field(tiny_dataset, tmp_path):
+    exp = configs.build(_parser().parse_args(["--data", str(tiny_dataset), "--steps", "5", "--dropout", "0.3"]))
+    (tmp_path / "run.json").write_text(json.dumps(_record(exp)))
+    base = _record(exp)
+    seed = _record(_from_config(tmp_path, "--seed", "7"))
+    assert seed["train_config"] == {**base["train_config"], "seed": 7} and {**seed, "train_config": None} == {**base, "train_config": None}
+    dropout = _record(_from_config(tmp_path, "--dropout", "0.1"))
+    assert dropout == {**base, "model_config": {**base["model_config"], "dropout": 0.1}}
+    stream = _record(_from_config(tmp_path, "--stream", "x2d"))
+    assert stream == {**base, "data_config": {**base["data_config"], "streams": ["x2d"]}}
+    epochs = _from_config(tmp_path, "--epochs", "1")  # --epochs replaces the run's --steps
+    assert epochs.train.steps == 1 and epochs.train.seed == exp.train.seed
+    lstm = _from_config(tmp_path, "--model", "lstm", "--stream", "x3d", "--host_devices", "1")  # the run's restcn flags drop
+    assert lstm.task.name == "lstm" and lstm.data == exp.data and lstm.task.config.dropout == 0.0
+
+
+def test_a_plain_json_config_file_gives_flags_and_the_command_line_wins(tiny_dataset, tmp_path):
+    path = tmp_path / "lstm.json"
+    path.write_text(json.dumps({"model": "lstm", "data": str(tiny_dataset), "stream": "x3d", "hidden": 8, "steps": 3,
+                                "standardize": False, "body_rotate": True, "freeze": None, "lr": 0.0001}))
+    exp = _from_config(path, "--hidden", "16", "--host_devices", "1")
+    assert exp.task.config.hidden == 16 and exp.train.steps == 3 and exp.train.learning_rate == 1e-4
+    assert not exp.data.standardize and exp.data.rotate
+
+
+@pytest.mark.parametrize("content, match", [
+    (None, "no such file"),
+    ("{not json", "not a readable JSON file"),
+    ("[1, 2]", "expected a JSON object"),
+    ('{"bogus": 1}', "'bogus' is not a flag of python -m experiments.train"),
+    ('{"steps": "many"}', "argument --steps: must be an integer >= 1, got 'many'"),
+    ('{"steps": 0}', "--steps"),
+    ('{"model": "ctrgcn"}', "argument --model: invalid choice"),
+    ('{"standardize": "yes"}', "'standardize' is a switch"),
+    ('{"task": "ctrgcn", "train_config": {}, "data_config": {}, "model_config": {}}', "unknown model 'ctrgcn'"),
+    ('{"task": "restcn", "train_config": {"momentum": 0.5}, "data_config": {"path": "d", "streams": ["x3d"], '
+     '"train_split": "train", "test_split": "test"}, "model_config": {}, "weights": {"l1": 0}}', "momentum=0.5"),
+    ('{"task": "restcn", "train_config": {"bogus": 1}, "data_config": {"path": "d", "streams": ["x3d"], '
+     '"train_split": "train", "test_split": "test"}, "model_config": {}}', "unknown fields ['bogus']"),
+    ('{"task": "restcn", "train_config": {}, "data_config": {}, "model_config": {}}', "not a complete run record"),
+])
+def test_an_unreadable_or_invalid_config_file_is_a_user_error_naming_it(tmp_path, content, match):
+    path = tmp_path / "cfg.json"
+    if content is not None:
+        path.write_text(content)
+    with pytest.raises(configs.ConfigError, match=f"--config {path}") as e:
+        configs.config_argv(_parser(), str(path), [])
+    assert match in str(e.value)
+    with pytest.raises(SystemExit, match=f"^error: --config {path}"):  # the CLI: one line, exit status 1
+        train_cli.main(["--config", str(path)])
+
+
+def test_a_repeated_run_needs_its_own_workdir(tiny_dataset, tmp_path):
+    run = tmp_path / "runs" / "restcn-x3d-train-s0"
+    run.mkdir(parents=True)
+    exp = configs.build(_parser().parse_args(["--data", str(tiny_dataset), "--steps", "2"]))
+    (run / "run.json").write_text(json.dumps(_record(exp)))
+    args = configs.parse_args(_parser(), ["--config", str(run)])
+    with pytest.raises(configs.FlagError, match="pass --workdir for the new run"):
+        configs.check_workdir(args, str(run))
+    configs.check_workdir(args, str(tmp_path / "other"))  # another directory is fine
+    configs.check_workdir(configs.parse_args(_parser(), ["--config", str(run), "--workdir", str(run)]), str(run))  # resume
+
+
+def test_every_config_field_is_a_flag_or_refused(tiny_dataset):
+    """A field added to DataConfig or TrainConfig must get a flag in flags_from_record (or join NON_FLAG_FIELDS)."""
+    import dataclasses
+
+    record = _record(configs.build(_parser().parse_args(["--data", str(tiny_dataset)])))
+    flags = configs.flags_from_record(record, "run.json")
+    other = {"root": 1, "layout": "NTU25", "val_split": "test", "up_bone": [0, 1], "side_bone": [0, 1], "scale_bone": [0, 1]}
+
+    def changed(value, name):
+        if value is None:
+            return other[name]
+        if isinstance(value, bool):
+            return not value
+        if isinstance(value, (int, float)):
+            return value + 1
+        if isinstance(value, str):
+            return {"center": "frame", "val_by": "class", "optimizer": "adam", "schedule": "step", "crop": "start"}.get(name, value + "x")
+        if isinstance(value, list):
+            return [*value, 3] if name == "decay_steps" else [*value, "x2d"]
+        raise AssertionError(name)
+
+    for section in ("data_config", "train_config"):
+        for name, value in record[section].items():
+            if name == "augment":
+                continue
+            again = {**record, section: {**record[section], name: changed(value, name)}}
+            if name in configs.NON_FLAG_FIELDS:
+                with pytest.raises(configs.ConfigError, match=name):
+                    configs.flags_from_record(again, "run.json")
+            else:
+                assert configs.flags_from_record(again, "run.json") != flags, (section, name)
+    augment = record["train_config"]["augment"]
+    for name in (f.name for f in dataclasses.fields(configs.TrainConfig().augment)):
+        again = {**record, "train_config": {**record["train_config"], "augment": {**augment, name: changed(augment[name], name)
+                                                                                   if name != "ops" else ["flip"]}}}
+        if name == "ops":
+            assert configs.flags_from_record(again, "run.json")["augment"] == "flip"
+        else:
+            with pytest.raises(configs.ConfigError, match="augment ranges"):
+                configs.flags_from_record(again, "run.json")
+
+
+@pytest.mark.filterwarnings("ignore:jaxgest.cpu.configure")  # in-process CLI: JAX already started
+def test_train_cli_repeats_a_finished_run_from_its_directory(tmp_path, tiny_dataset):
+    from jaxgest import checkpoint
+
+    first = tmp_path / "first"
+    train_cli.main(["--data", str(tiny_dataset), "--model", "lstm", "--stream", "x3d", "--hidden", "4", "--steps", "2",
+                    "--batch_size", "4", "--eval_every", "2", "--frames", "8", "--workdir", str(first), "--no_progress"])
+    again = tmp_path / "again"
+    train_cli.main(["--config", str(first), "--seed", "1", "--workdir", str(again), "--no_progress"])
+    a, b = checkpoint.read_run(first), checkpoint.read_run(again)
+    assert b["train_config"] == {**a["train_config"], "seed": 1}
+    assert {k: b[k] for k in ("task", "model_config", "data_config", "weights")} == {k: a[k] for k in ("task", "model_config", "data_config", "weights")}

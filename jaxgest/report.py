@@ -90,8 +90,8 @@ def plot_training_curves(metrics: list[dict[str, Any]], path: Path, title: str =
     """Cross-entropy, the regulariser, accuracy and the learning rate against step, every axis labelled.
 
     The training loss is split into its cross-entropy (``ce``) and the L1 term (``l1``, unweighted)
-    where the run logs them, so the curve shows what the classifier does and not the regulariser's
-    size; evaluations are labelled with their split.
+    where the run logs them (the evaluations' ``ce`` too), so the curve shows what the classifier
+    does and not the regulariser's size; evaluations are labelled with their split.
     """
     from matplotlib.ticker import MaxNLocator
 
@@ -107,7 +107,10 @@ def plot_training_curves(metrics: list[dict[str, Any]], path: Path, title: str =
         _series(ax_loss, [m["step"] for m in train], [m[key] for m in train],
                 "train cross-entropy" if key == "ce" else "train loss", lw=1)
     if evals:
-        _series(ax_loss, [m["step"] for m in evals], [m["loss"] for m in evals], f"{split} loss (with the regulariser)")
+        if all("ce" in m for m in evals):  # the evaluation's cross-entropy, comparable with the training one
+            _series(ax_loss, [m["step"] for m in evals], [m["ce"] for m in evals], f"{split} cross-entropy")
+        else:  # a run from before evaluations logged it
+            _series(ax_loss, [m["step"] for m in evals], [m["loss"] for m in evals], f"{split} loss (with the regulariser)")
         for key in sorted({k for m in evals for k in m if k.startswith("accuracy/")}):
             _series(ax_acc, [m["step"] for m in evals], [m.get(key) for m in evals], f"{split} {key.split('/', 1)[1]}")
     if train and "accuracy" in train[0]:

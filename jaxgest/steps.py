@@ -204,13 +204,17 @@ def make_train_step(task: Task, tx: optax.GradientTransformation, freeze: tuple[
 
 
 def make_eval_step(task: Task):
-    """``eval_step(state, batch, weights) -> {"loss_sum", "weight_sum", name: (B,) predictions}``."""
+    """``eval_step(state, batch, weights) -> {"loss_sum", "weight_sum", ["ce_sum",] name: (B,) predictions}``.
+
+    ``ce_sum``: the loss's cross-entropy alone (its ``"ce"`` metric, without regularisers), where it has one.
+    """
 
     def eval_step(state: TrainState, batch: Batch, weights: Any) -> dict[str, jax.Array]:
         outputs, _ = _apply(task, state.params, state.batch_stats, batch, train=False)
-        loss, _ = task.loss_fn(outputs, batch, state.params, weights)
+        loss, terms = task.loss_fn(outputs, batch, state.params, weights)
         w = batch["weight"].sum()
-        return {"loss_sum": loss * w, "weight_sum": w, **task.predict_fn(outputs, batch)}
+        ce = {"ce_sum": terms["ce"] * w} if "ce" in terms else {}
+        return {"loss_sum": loss * w, "weight_sum": w, **ce, **task.predict_fn(outputs, batch)}
 
     return eval_step
 

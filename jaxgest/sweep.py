@@ -206,17 +206,22 @@ def sweep_program(task: Task, tx: optax.GradientTransformation, freeze: tuple[st
 
 
 def results_markdown(rows: list[dict[str, Any]], primary: str) -> str:
-    """The results table (rows already sorted), one line per setting."""
+    """The results table (rows already sorted), one line per setting.
+
+    It shows the test cross-entropy (``test_ce``), not the loss: the loss weighs its terms by the
+    swept weights (and adds their regularisers), so its values do not compare across settings.
+    """
     if not rows:
         return "(no settings)\n"
     names = list(rows[0]["weights"])
     heads = [primary] + [h for h in rows[0]["accuracies"] if h != primary]
-    header = ["rank", "setting", *names, *[f"acc {h}" for h in heads], "test loss", "final lr"]
+    header = ["rank", "setting", *names, *[f"acc {h}" for h in heads], "test cross-entropy", "final lr"]
     lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
     for rank, r in enumerate(rows, 1):
         cells = [str(rank), str(r["setting"]), *[f"{r['weights'][n]:g}" for n in names]]
         cells += [f"{r['accuracies'][h]:.4f}" for h in heads]
-        cells += [f"{r['test_loss']:.4g}" + (" (diverged)" if r["diverged_at_step"] is not None else ""), f"{r['final_learning_rate']:.3g}"]
+        ce = r.get("test_ce", float("nan"))  # a results.json from before test_ce: its rows have none
+        cells += [f"{ce:.4g}" + (" (diverged)" if r["diverged_at_step"] is not None else ""), f"{r['final_learning_rate']:.3g}"]
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
 
@@ -273,6 +278,7 @@ def sweep_and_evaluate(
             "val_accuracy": fitted.val_metrics[i][f"accuracy/{task.primary}"] if fitted.val_metrics else float("nan"),
             "accuracies": train.accuracies(m),
             "test_loss": m["loss"],
+            "test_ce": m.get("ce", float("nan")),  # the primary cross-entropy: unlike the loss, free of the swept weights
             "final_learning_rate": float(np.asarray(one.opt_state.hyperparams["learning_rate"])),
             "diverged_at_step": fitted.diverged[i] if math.isfinite(m["loss"]) or fitted.diverged[i] is not None else int(one.step),
             "params_sha256": checkpoint.params_sha256(one.params),

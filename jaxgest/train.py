@@ -86,9 +86,12 @@ def _per_setting(tree: Any, settings: int | None) -> list[Any]:
 # --------------------------------------------------------------------------- evaluation
 
 
-def _head_metrics(loss_sum: float, weight_sum: float, preds: dict[str, np.ndarray], labels: np.ndarray) -> dict[str, float]:
-    """Loss and the accuracy of every head; a ``<name>/correct`` + ``<name>/count`` pair pools its sums."""
+def _head_metrics(loss_sum: float, weight_sum: float, preds: dict[str, np.ndarray], labels: np.ndarray,
+                  ce_sum: float | None = None) -> dict[str, float]:
+    """Loss (and its cross-entropy ``ce``) and the accuracy of every head; a ``<name>/correct`` + ``<name>/count`` pair pools its sums."""
     metrics = {"loss": float(loss_sum) / max(weight_sum, 1.0), "samples": int(weight_sum)}
+    if ce_sum is not None:
+        metrics["ce"] = float(ce_sum) / max(weight_sum, 1.0)
     for k, p in preds.items():
         if k.endswith("/correct") and f"{k[:-8]}/count" in preds:
             metrics[f"accuracy/{k[:-8]}"] = float(p.sum() / max(preds[f"{k[:-8]}/count"].sum(), 1.0))
@@ -120,19 +123,23 @@ def evaluate(
     from tqdm.auto import tqdm
 
     loss_sum, weight_sum, preds = np.zeros(() if settings is None else (settings,)), 0.0, {}
+    ce_sum = None
     batches = data_lib.eval_batches(streams, labels, batch_size=batch_size, frames=frames)
     total = data_lib.num_eval_batches(len(labels), batch_size)
     for batch in tqdm(batches, total=total, desc="evaluate", unit="batch", disable=not progress, leave=False):
         out = jax.device_get(eval_step(state, data_lib.shard_batch(batch, mesh), weights))
         valid = batch["weight"] > 0
         loss_sum = loss_sum + np.asarray(out.pop("loss_sum"), np.float64)
+        if "ce_sum" in out:
+            ce_sum = (0.0 if ce_sum is None else ce_sum) + np.asarray(out.pop("ce_sum"), np.float64)
         weight_sum += float(np.asarray(out.pop("weight_sum")).reshape(-1)[0])
         for k, v in out.items():
             preds.setdefault(k, []).append(np.asarray(v)[..., valid])
     preds = {k: np.concatenate(v, axis=-1) for k, v in preds.items()}
     if settings is None:
-        return _head_metrics(loss_sum, weight_sum, preds, labels), preds
-    return [_head_metrics(loss_sum[i], weight_sum, {k: v[i] for k, v in preds.items()}, labels) for i in range(settings)], preds
+        return _head_metrics(loss_sum, weight_sum, preds, labels, ce_sum), preds
+    return [_head_metrics(loss_sum[i], weight_sum, {k: v[i] for k, v in preds.items()}, labels, None if ce_sum is None else ce_sum[i])
+            for i in range(settings)], preds
 
 
 # --------------------------------------------------------------------------- run records

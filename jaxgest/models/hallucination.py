@@ -174,6 +174,7 @@ def task(config: HallucinationConfig, streams: tuple[str, str] = ("x2d", "x3d"),
         acc = lambda logits_BK: losses.accuracy(logits_BK, batch["label"], batch["weight"])
         metrics = {
             **terms,
+            "ce": terms["ce_hal_2d"],  # the cross-entropy of the 2D-only (fused) prediction, without the weights
             "accuracy": acc(out.logits_2d_BK + out.logits_hal_BK),  # 2D-only (fused); argmax of the mean is argmax of the sum
             "accuracy_net2d": acc(out.logits_2d_BK),
             "accuracy_hal": acc(out.logits_hal_BK),

@@ -352,7 +352,7 @@ def fit(
         for i, row in enumerate(_per_setting(values, k)):
             log.write({"event": "train", "step": step, **tag(i), **{name: float(v) for name, v in row.items()}})
         if k is None:
-            shown = {n: f"{float(v):.4g}" for n, v in values.items() if n in ("loss", "accuracy", "learning_rate")}
+            shown = {label: f"{float(values[n]):.4g}" for n, label in (("loss", "batch loss"), ("accuracy", "batch acc"), ("learning_rate", "lr")) if n in values}
         else:
             shown = {"best loss": f"{np.nanmin(values['loss']):.4g}", "diverged": sum(d is not None for d in diverged)}
         bar.set_postfix(shown, refresh=False)

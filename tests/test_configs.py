@@ -240,12 +240,14 @@ def test_every_config_field_is_a_flag_or_refused(tiny_dataset):
 
 
 @pytest.mark.filterwarnings("ignore:jaxgest.cpu.configure")  # in-process CLI: JAX already started
-def test_train_cli_repeats_a_finished_run_from_its_directory(tmp_path, tiny_dataset):
+def test_train_cli_repeats_a_finished_run_from_its_directory(tmp_path, tiny_dataset, capsys):
     from jaxgest import checkpoint
 
     first = tmp_path / "first"
     train_cli.main(["--data", str(tiny_dataset), "--model", "lstm", "--stream", "x3d", "--hidden", "4", "--steps", "2",
-                    "--batch_size", "4", "--eval_every", "2", "--frames", "8", "--workdir", str(first), "--no_progress"])
+                    "--batch_size", "4", "--eval_every", "2", "--frames", "8", "--workdir", str(first)])
+    bar = capsys.readouterr().err
+    assert "batch loss=" in bar and "batch acc=" in bar  # the bar says whose values it shows: the last logged batch's
     again = tmp_path / "again"
     train_cli.main(["--config", str(first), "--seed", "1", "--workdir", str(again), "--no_progress"])
     a, b = checkpoint.read_run(first), checkpoint.read_run(again)

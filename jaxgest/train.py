@@ -154,7 +154,7 @@ def run_record(task: Task, train_cfg: TrainConfig, data_cfg: data_lib.DataConfig
         "train_config": record_lib.jsonable(train_cfg),
         "data_config": record_lib.jsonable(data_cfg),
         "classes": data.classes,
-        "normalizers": {s: n.to_dict() for s, n in data.normalizers.items()},
+        "normalizers": record_lib.jsonable({s: n.to_dict() for s, n in data.normalizers.items()}),
         "weights": record_lib.jsonable(jax.device_get(task.weights if weights is None else weights)),
         "validation": record_lib.jsonable(data.validation),
     }
@@ -165,7 +165,7 @@ RESUMABLE_FIELDS = frozenset({"steps", "eval_every", "log_every", "keep_checkpoi
 
 def check_resume_record(path: Path, record: dict[str, Any]) -> None:
     """A workdir may be resumed (and extended with more steps) only by the same experiment."""
-    old = checkpoint.read_run(Path(path).parent, Path(path).name)
+    old = record_lib.jsonable(checkpoint.read_run(Path(path).parent, Path(path).name))  # a run.json of float32 noise too
     # a field that a run.json predates counts as its default (the run was made with it)
     old["data_config"] = record_lib.jsonable(checkpoint.data_config_of(old))
     old["train_config"] = record_lib.jsonable(checkpoint.train_config_of(old))

@@ -241,7 +241,7 @@ def test_every_config_field_is_a_flag_or_refused(tiny_dataset):
 
 @pytest.mark.filterwarnings("ignore:jaxgest.cpu.configure")  # in-process CLI: JAX already started
 def test_train_cli_repeats_a_finished_run_from_its_directory(tmp_path, tiny_dataset, capsys):
-    from jaxgest import checkpoint
+    from jaxgest import checkpoint, record
 
     first = tmp_path / "first"
     train_cli.main(["--data", str(tiny_dataset), "--model", "lstm", "--stream", "x3d", "--hidden", "4", "--steps", "2",
@@ -251,5 +251,13 @@ def test_train_cli_repeats_a_finished_run_from_its_directory(tmp_path, tiny_data
     again = tmp_path / "again"
     train_cli.main(["--config", str(first), "--seed", "1", "--workdir", str(again), "--no_progress"])
     a, b = checkpoint.read_run(first), checkpoint.read_run(again)
+
+    def floats(tree):
+        if isinstance(tree, dict):
+            tree = list(tree.values())
+        return [tree] if isinstance(tree, float) else [x for v in tree for x in floats(v)] if isinstance(tree, list) else []
+
+    written = floats(a) + floats([json.loads(line) for line in (first / "metrics.jsonl").read_text().splitlines()])
+    assert written and all(v == record.short_float(v) for v in written)  # no float32 noise: 1e-4, not 9.999999747378752e-05
     assert b["train_config"] == {**a["train_config"], "seed": 1}
     assert {k: b[k] for k in ("task", "model_config", "data_config", "weights")} == {k: a[k] for k in ("task", "model_config", "data_config", "weights")}

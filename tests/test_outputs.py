@@ -57,3 +57,31 @@ def test_the_sweep_table_shows_the_cross_entropy_not_the_weighted_loss():
     old = [{k: v for k, v in rows[0].items() if k != "test_ce"}]  # a results.json from before test_ce
     assert "| nan |" in sweep.results_markdown(old, "2d_only")
 
+
+def test_float32_values_are_written_as_their_shortest_decimal():
+    from jaxgest import record
+
+    out = record.jsonable({"l1": np.float32(1e-4), "mean": np.asarray([0.1, -1.3, 2.5], np.float32), "lr": 0.01,
+                           "noisy": 9.999999747378752e-05, "steps": 3, "big": 2.0**30, "nan": float("nan"), "on": True})
+    assert out["l1"] == 1e-4 and out["mean"] == [0.1, -1.3, 2.5] and out["noisy"] == 1e-4
+    assert out["lr"] == 0.01 and out["big"] == 2.0**30 and out["steps"] == 3 and out["on"] is True and out["nan"] != out["nan"]
+    values = np.random.default_rng(0).standard_normal(2000).astype(np.float32) * np.float32(1e-3)
+    back = np.asarray(record.jsonable(values), np.float32)
+    np.testing.assert_array_equal(back, values)  # the same float32 values, read back
+    assert record.jsonable(record.jsonable(values)) == record.jsonable(values)  # idempotent
+    assert max(len(repr(v)) for v in record.jsonable(values)) < max(len(repr(float(v))) for v in values)
+
+
+def test_a_run_json_written_with_float32_noise_still_resumes(tmp_path):
+    import json
+
+    from jaxgest import record
+
+    base = {"task": "restcn", "model_config": {"num_classes": 3},
+            "train_config": record.jsonable(steps.TrainConfig(steps=4)),
+            "data_config": record.jsonable(data.DataConfig("d", ("x3d",), "train", "test")),
+            "classes": ["a", "b", "c"], "normalizers": {}, "validation": {}}
+    (tmp_path / "run.json").write_text(json.dumps({**base, "weights": {"l1": 9.999999747378752e-05}}))  # an older jaxgest's
+    train.check_resume_record(tmp_path / "run.json", {**base, "weights": record.jsonable({"l1": np.float32(1e-4)})})
+    with pytest.raises(train.ResumeMismatchError, match="weights"):
+        train.check_resume_record(tmp_path / "run.json", {**base, "weights": {"l1": 0.001}})

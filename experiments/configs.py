@@ -89,7 +89,7 @@ def _per_model_default(field: str) -> str:
 def add_flags(p: argparse.ArgumentParser) -> None:
     """Flags shared by train / sweep: model (each model's own), data, loop."""
     p.add_argument("--config", default=None, metavar="RUN_DIR|FILE",
-                   help="take the flags of a run (RUN_DIR or RUN_DIR/run.json: repeat it) or of a JSON file "
+                   help="take the flags of a run (RUN_DIR or RUN_DIR/run.json: repeat it; a sweep's directory too) or of a JSON file "
                         "{\"flag\": value, ...}; a flag given on the command line wins (a new --model drops the "
                         "file's model flags, --epochs its --steps) (default: none)")
     p.add_argument("--recipe", default="default", choices=sorted(RECIPES),
@@ -222,7 +222,7 @@ _UNSET = object()
 NON_FLAG_FIELDS = ("eval_batch_size", "momentum", "nesterov", "final_lr_fraction", "decay_factor", "plateau_factor",
                    "min_learning_rate", "keep_checkpoints", "crop", "best_checkpoint", "augment")
 # (flag given on the command line, flag of the file it replaces)
-REPLACES = (("epochs", "steps"), ("steps", "epochs"), ("val_fraction", "val_split"))
+REPLACES = (("epochs", "steps"), ("steps", "epochs"), ("val_fraction", "val_split"), ("grid", "setting"), ("setting", "grid"))
 
 
 def _joined(values: Any) -> str:
@@ -268,11 +268,15 @@ def flags_from_record(record: dict[str, Any], source: str) -> dict[str, Any]:
     }
 
 
-def read_config(path: str | Path) -> dict[str, Any]:
-    """--config's flags: a run directory or its run.json (``flags_from_record``), or a JSON object {flag: value}."""
+def read_config(path: str | Path, settings: bool = False) -> dict[str, Any]:
+    """--config's flags: a run directory or its run.json (``flags_from_record``), or a JSON object {flag: value}.
+
+    A sweep's directory or sweep.json gives its run's flags, and with ``settings`` (experiments.sweep) its
+    settings as ``--setting`` values.
+    """
     path = Path(path)
     if path.is_dir():
-        path = path / "run.json"
+        path = path / ("sweep.json" if (path / "sweep.json").exists() and not (path / "run.json").exists() else "run.json")
     try:
         value = json.loads(path.read_text())
     except FileNotFoundError:
@@ -282,7 +286,10 @@ def read_config(path: str | Path) -> dict[str, Any]:
     if not isinstance(value, dict):
         raise ConfigError(f"--config {path}: expected a JSON object of flags or a run.json, got {type(value).__name__}")
     if {"task", "train_config", "data_config"} <= set(value):
-        return flags_from_record(value, f"--config {path}")
+        flags = flags_from_record(value, f"--config {path}")
+        if settings and isinstance(value.get("settings"), list):  # a sweep's record
+            flags["setting"] = [",".join(f"{k}={v!r}" for k, v in dict(one).items()) for one in value["settings"]]
+        return flags
     return value
 
 
@@ -318,14 +325,16 @@ def _tokens(p: argparse.ArgumentParser, key: str, value: Any, action: argparse.A
 
 def _given(p: argparse.ArgumentParser, argv: list[str]) -> set[str]:
     """The dests that ``argv`` sets (argparse fills in a default only where the namespace has no value)."""
-    ns = argparse.Namespace(**{a.dest: _UNSET for a in p._actions if a.dest != argparse.SUPPRESS})
-    p.parse_args(argv, ns)
-    return {k for k, v in vars(ns).items() if v is not _UNSET}
+    # an appending or counting action adds to what it finds: None, which it also takes for "nothing yet"
+    adds = (argparse._AppendAction, argparse._AppendConstAction, argparse._CountAction)
+    unset = {a.dest: None if isinstance(a, adds) else _UNSET for a in p._actions if a.dest != argparse.SUPPRESS}
+    ns = p.parse_args(argv, argparse.Namespace(**unset))
+    return {k for k, v in vars(ns).items() if v is not unset.get(k, _UNSET)}
 
 
 def config_argv(p: argparse.ArgumentParser, config: str, argv: list[str]) -> list[str]:
     """The command line ``argv`` under the flags of ``--config`` (those the command line gives are left out)."""
-    flags, source = read_config(config), str(config)
+    flags, source = read_config(config, settings=any("--setting" in a.option_strings for a in p._actions)), str(config)
     given = _given(p, argv)
     keys = {key: _action(p, key, source) for key in flags}
     file_model = flags.get("model")

@@ -261,3 +261,20 @@ def test_train_cli_repeats_a_finished_run_from_its_directory(tmp_path, tiny_data
     assert written and all(v == record.short_float(v) for v in written)  # no float32 noise: 1e-4, not 9.999999747378752e-05
     assert b["train_config"] == {**a["train_config"], "seed": 1}
     assert {k: b[k] for k in ("task", "model_config", "data_config", "weights")} == {k: a[k] for k in ("task", "model_config", "data_config", "weights")}
+
+
+def test_a_sweep_repeats_from_its_sweep_json(tiny_dataset, tmp_path):
+    def sweep_parser():
+        p = argparse.ArgumentParser(prog="python -m experiments.sweep")
+        p.add_argument("--workdir", default=None)
+        p.add_argument("--grid", action="append", default=[])
+        p.add_argument("--setting", action="append", default=[])
+        configs.add_flags(p)
+        return p
+
+    exp = configs.build(_parser().parse_args(["--data", str(tiny_dataset), "--steps", "3"]))
+    (tmp_path / "sweep.json").write_text(json.dumps({**_record(exp), "settings": [{"l1": 0.0}, {"l1": 0.001}]}))
+    args = configs.parse_args(sweep_parser(), ["--config", str(tmp_path)])
+    assert args.setting == ["l1=0.0", "l1=0.001"] and args.grid == [] and args.steps == 3
+    assert configs.parse_args(sweep_parser(), ["--config", str(tmp_path), "--grid", "l1=0,1"]).setting == []  # --grid replaces them
+    assert _same(_from_config(tmp_path / "sweep.json"), exp)  # experiments.train: the sweep's run, without its settings

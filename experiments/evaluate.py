@@ -55,6 +55,7 @@ def evaluate_run(workdir: Path, data_path: str | None = None, split: str | None 
         "samples": metrics["samples"],
         "accuracies": train.accuracies(metrics),
         "loss": metrics["loss"],
+        "cross_entropy": metrics.get("ce"),  # the loss without its regularisers and weights
         "per_class_accuracy": report.per_class_accuracy(cm, ds.classes),
         "confusion": cm.tolist(),
     }

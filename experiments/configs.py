@@ -1,7 +1,8 @@
 """The one place where CLI flags become frozen configs (model, TrainConfig, DataConfig) and a Task.
 
 Generic over the model registry (``jaxgest.models``): every registered model's own flags are
-added once (``FLAGS`` of its module), a flag that the chosen ``--model`` does not have is an
+added once (``FLAGS`` of its spec, which imports no JAX: building the parser and ``--help`` stay
+fast; JAX loads in ``build``), a flag that the chosen ``--model`` does not have is an
 error naming both, and ``build(args)`` converts the flags once into an ``Experiment``. Nothing
 here branches on a model's name.
 """
@@ -10,19 +11,22 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import json
 import math
 import sys
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from jaxgest import argtypes, models
 from jaxgest.data import DataConfig, read_manifest
 from jaxgest.errors import UserError
-from jaxgest.steps import TrainConfig
-from jaxgest.task import Task
+from jaxgest.train_config import OPTIMIZERS, SCHEDULES, TrainConfig
+
+if TYPE_CHECKING:
+    from jaxgest.task import Task
 
 SYNTHETIC = "synthetic"
 
@@ -53,7 +57,7 @@ class FlagError(UserError):
 class Experiment:
     """What the flags describe: the Task, its data and training configs, and a stage-wise init hook (or None)."""
 
-    task: Task
+    task: "Task"
     data: DataConfig
     train: TrainConfig
     init_params: Callable[[dict[str, Any]], dict[str, Any]] | None = None
@@ -66,7 +70,7 @@ def _model_flags() -> dict[str, list[tuple[str, models.Flag]]]:
     """flag name -> [(model, Flag)] over every registered model."""
     out: dict[str, list[tuple[str, models.Flag]]] = {}
     for name in models.names():
-        for flag in models.get(name).FLAGS:
+        for flag in models.spec(name).FLAGS:
             out.setdefault(flag.name, []).append((name, flag))
     return out
 
@@ -78,12 +82,16 @@ def _fmt(value: Any) -> str:
 def _per_model_default(field: str) -> str:
     """'hallucination 0.001, lstm 0.001, restcn 0.01': a TrainConfig field's default for each model."""
     base = getattr(TrainConfig(), field)
-    values = {m: models.get(m).train_defaults(models.get(m).Config()).get(field, base) for m in models.names()}
+    values = {m: models.spec(m).TRAIN_DEFAULTS.get(field, base) for m in models.names()}
     return ", ".join(f"{m} {v}" for m, v in values.items())
 
 
 def add_flags(p: argparse.ArgumentParser) -> None:
     """Flags shared by train / sweep: model (each model's own), data, loop."""
+    p.add_argument("--config", default=None, metavar="RUN_DIR|FILE",
+                   help="take the flags of a run (RUN_DIR or RUN_DIR/run.json: repeat it; a sweep's directory too) or of a JSON file "
+                        "{\"flag\": value, ...}; a flag given on the command line wins (a new --model drops the "
+                        "file's model flags, --epochs its --steps) (default: none)")
     p.add_argument("--recipe", default="default", choices=sorted(RECIPES),
                    help="named settings for every flag not given: 'thesis' (DESIGN.md's Kim & Reiter recipe, exactly) or "
                         "'default' (the measured winner, docs/RECIPES.md) (default: %(default)s)")
@@ -107,7 +115,7 @@ def add_flags(p: argparse.ArgumentParser) -> None:
                    help="'synthetic' (built-in, built and cached on first use) or a shard dataset directory (default: %(default)s)")
     g.add_argument("--synthetic_samples", type=argtypes.positive_int, default=1800, metavar="N", help="size of the built-in synthetic set (default: %(default)s)")
     g.add_argument("--synthetic_seed", type=int, default=0, metavar="S", help="seed of the built-in synthetic set (default: %(default)s)")
-    streams = ", ".join(f"{m} {','.join(models.get(m).STREAMS)}" for m in models.names())
+    streams = ", ".join(f"{m} {','.join(models.spec(m).STREAMS)}" for m in models.names())
     g.add_argument("--stream", default=None,
                    help=f"input stream(s), comma-separated (default: the model's, {streams}; a dataset with one stream: that one)")
     g.add_argument("--train_split", default=None, metavar="SPLIT",
@@ -156,8 +164,8 @@ def add_flags(p: argparse.ArgumentParser) -> None:
                         "default 110)")
     g.add_argument("--batch_size", type=argtypes.positive_int, default=64, metavar="B", help="training batch size (default: %(default)s)")
     g.add_argument("--seed", type=int, default=0, help="seed of initialisation, data order and dropout (default: %(default)s)")
-    g.add_argument("--optimizer", default=None, choices=["sgd", "adam", "adamw"], help=f"default per model: {_per_model_default('optimizer')}")
-    g.add_argument("--schedule", default=None, choices=["plateau", "cosine", "step", "constant"],
+    g.add_argument("--optimizer", default=None, choices=OPTIMIZERS, help=f"default per model: {_per_model_default('optimizer')}")
+    g.add_argument("--schedule", default=None, choices=SCHEDULES,
                    help="learning-rate schedule: reduce-on-plateau, per-step cosine, step decay at --decay_steps, constant "
                         "(default: recipe default cosine for restcn, else plateau)")
     g.add_argument("--warmup_steps", type=argtypes.nonnegative_int, default=None, metavar="N", help="linear warmup steps (default: recipe default 100 for restcn, else 0)")
@@ -193,13 +201,186 @@ def host_devices(args: argparse.Namespace) -> int:
 
 def model_options(args: argparse.Namespace) -> dict[str, Any]:
     """The chosen model's flag values (its defaults where not given); another model's flag is a FlagError."""
-    module = models.get(args.model)
-    own = {f.name for f in module.FLAGS}
+    spec = models.spec(args.model)
+    own = {f.name for f in spec.FLAGS}
     foreign = sorted(n for n in _model_flags() if n not in own and hasattr(args, n))
     if foreign:
         raise FlagError(f"--{foreign[0]} is not a flag of --model {args.model} "
-                        f"(its flags: {', '.join(f.option for f in module.FLAGS)})")
-    return {f.name: getattr(args, f.name, f.default) for f in module.FLAGS}
+                        f"(its flags: {', '.join(f.option for f in spec.FLAGS)})")
+    return {f.name: getattr(args, f.name, f.default) for f in spec.FLAGS}
+
+
+# --------------------------------------------------------------------------- --config: a run's or a file's flags
+
+
+class ConfigError(UserError):
+    """A --config file that is unreadable, or holds a flag that does not exist or does not parse."""
+
+
+_UNSET = object()
+# run.json's train_config fields that no flag sets: what the CLI gives them (TrainConfig's defaults, then the model's)
+NON_FLAG_FIELDS = ("eval_batch_size", "momentum", "nesterov", "final_lr_fraction", "decay_factor", "plateau_factor",
+                   "min_learning_rate", "keep_checkpoints", "crop", "best_checkpoint", "augment")
+# (flag given on the command line, flag of the file it replaces)
+REPLACES = (("epochs", "steps"), ("steps", "epochs"), ("val_fraction", "val_split"), ("grid", "setting"), ("setting", "grid"))
+
+
+def _joined(values: Any) -> str:
+    return ",".join(str(v) for v in values)
+
+
+def flags_from_record(record: dict[str, Any], source: str) -> dict[str, Any]:
+    """run.json -> {flag: value}: the flags that rebuild its model, data and training configs (``source`` names it)."""
+    from jaxgest import record as record_lib
+
+    try:
+        spec = models.spec(record["task"])
+        data = record_lib.from_dict(DataConfig, record["data_config"], what=f"{source} data_config")
+        train = record_lib.from_dict(TrainConfig, record["train_config"], what=f"{source} train_config")
+        model = spec.record_flags(record["model_config"] or {}, record.get("weights") or {})
+    except UserError as e:
+        raise ConfigError(f"{source}: {e}") from e
+    except (KeyError, TypeError, ValueError) as e:
+        raise ConfigError(f"{source}: not a complete run record ({type(e).__name__}: {e})") from e
+    expected = {**dataclasses.asdict(TrainConfig()), **spec.TRAIN_DEFAULTS}
+    odd = [f"{k}={getattr(train, k)!r} (the CLI's: {expected[k]!r})" for k in NON_FLAG_FIELDS if k != "augment"
+           and getattr(train, k) != expected[k]]
+    if dataclasses.replace(train.augment, ops=()) != type(train.augment)():
+        odd.append(f"augment ranges {dataclasses.asdict(train.augment)} (the CLI's: the defaults)")
+    if odd:
+        raise ConfigError(f"{source}: the run's train_config has values that no flag sets: {'; '.join(odd)}; "
+                          f"it was not made by experiments.train, repeat it from Python")
+    bone = lambda b: None if b is None else _joined(b)  # noqa: E731
+    return {
+        "model": record["task"], **model,
+        "data": data.path, "stream": _joined(data.streams), "train_split": data.train_split, "test_split": data.test_split,
+        "val_split": data.val_split, "val_fraction": data.val_fraction, "val_by": data.val_by, "val_seed": data.val_seed,
+        "standardize": data.standardize, "align_3d": data.align_3d, "center": data.center, "body_rotate": data.rotate,
+        "body_scale": data.scale, "layout": data.layout, "root": data.root, "up_bone": bone(data.up_bone),
+        "side_bone": bone(data.side_bone), "scale_bone": bone(data.scale_bone),
+        "steps": train.steps, "batch_size": train.batch_size, "frames": train.frames, "seed": train.seed,
+        "optimizer": train.optimizer, "lr": train.learning_rate, "weight_decay": train.weight_decay,
+        "schedule": train.schedule, "warmup_steps": train.warmup_steps, "decay_steps": _joined(train.decay_steps),
+        "clip_norm": train.clip_norm or None, "plateau_patience": train.plateau_patience,
+        "plateau_patience_epochs": train.plateau_patience_epochs or None,
+        "augment": _joined(train.augment.ops) or "none", "freeze": _joined(train.freeze),
+        "eval_every": train.eval_every, "log_every": train.log_every, "data_parallel": train.data_parallel,
+    }
+
+
+def read_config(path: str | Path, settings: bool = False) -> dict[str, Any]:
+    """--config's flags: a run directory or its run.json (``flags_from_record``), or a JSON object {flag: value}.
+
+    A sweep's directory or sweep.json gives its run's flags, and with ``settings`` (experiments.sweep) its
+    settings as ``--setting`` values.
+    """
+    path = Path(path)
+    if path.is_dir():
+        path = path / ("sweep.json" if (path / "sweep.json").exists() and not (path / "run.json").exists() else "run.json")
+    try:
+        value = json.loads(path.read_text())
+    except FileNotFoundError:
+        raise ConfigError(f"--config {path}: no such file (a run directory holds run.json)") from None
+    except (OSError, UnicodeDecodeError, RecursionError, json.JSONDecodeError) as e:
+        raise ConfigError(f"--config {path}: not a readable JSON file: {e}") from e
+    if not isinstance(value, dict):
+        raise ConfigError(f"--config {path}: expected a JSON object of flags or a run.json, got {type(value).__name__}")
+    if {"task", "train_config", "data_config"} <= set(value):
+        flags = flags_from_record(value, f"--config {path}")
+        if settings and isinstance(value.get("settings"), list):  # a sweep's record
+            flags["setting"] = [",".join(f"{k}={v!r}" for k, v in dict(one).items()) for one in value["settings"]]
+        return flags
+    return value
+
+
+def _action(p: argparse.ArgumentParser, key: str, source: str) -> argparse.Action:
+    option = "--" + key.removeprefix("--")
+    for action in p._actions:
+        if option in action.option_strings and option not in ("--config", "--help"):
+            return action
+    raise ConfigError(f"--config {source}: {key!r} is not a flag of {p.prog}; flags are named as on the command line "
+                      f"without '--', e.g. {{\"lr\": 0.01, \"stream\": \"x2d\"}}")
+
+
+def _tokens(p: argparse.ArgumentParser, key: str, value: Any, action: argparse.Action, source: str) -> list[str]:
+    """One flag of the file as command-line tokens ([] for a value that means 'not given')."""
+    option = "--" + key.removeprefix("--")
+    if action.nargs == 0:  # a switch: --standardize, or its --no_ form for false
+        if not isinstance(value, bool):
+            raise ConfigError(f"--config {source}: {key!r} is a switch: true or false, got {value!r}")
+        if action.const is value:
+            return [option]
+        other = [o for a in p._actions if a.dest == action.dest and a.nargs == 0 and a.const is value for o in a.option_strings]
+        return other[:1]  # none: false is the default of a plain switch
+    if value is None:
+        return []
+    if isinstance(value, list):
+        if not isinstance(action, argparse._AppendAction):
+            raise ConfigError(f"--config {source}: {key!r} takes one value, got a list")
+        return [t for v in value for t in (option, str(v))]
+    if isinstance(value, (dict, bool)):
+        raise ConfigError(f"--config {source}: {key!r} takes a value, got {json.dumps(value)}")
+    return [option, str(value)]
+
+
+def _given(p: argparse.ArgumentParser, argv: list[str]) -> set[str]:
+    """The dests that ``argv`` sets (argparse fills in a default only where the namespace has no value)."""
+    # an appending or counting action adds to what it finds: None, which it also takes for "nothing yet"
+    adds = (argparse._AppendAction, argparse._AppendConstAction, argparse._CountAction)
+    unset = {a.dest: None if isinstance(a, adds) else _UNSET for a in p._actions if a.dest != argparse.SUPPRESS}
+    ns = p.parse_args(argv, argparse.Namespace(**unset))
+    return {k for k, v in vars(ns).items() if v is not unset.get(k, _UNSET)}
+
+
+def config_argv(p: argparse.ArgumentParser, config: str, argv: list[str]) -> list[str]:
+    """The command line ``argv`` under the flags of ``--config`` (those the command line gives are left out)."""
+    flags, source = read_config(config, settings=any("--setting" in a.option_strings for a in p._actions)), str(config)
+    given = _given(p, argv)
+    keys = {key: _action(p, key, source) for key in flags}
+    file_model = flags.get("model")
+    if "model" in given and file_model is not None:  # another model: the file's model flags are not its own
+        cli_model = p.parse_args(argv).model
+        if cli_model != file_model and file_model in models.names():
+            drop = {f.name for f in models.spec(file_model).FLAGS}
+            keys = {k: a for k, a in keys.items() if a.dest not in drop}
+    file_dests = {a.dest for a in keys.values()}
+    replaced = {old for new, old in REPLACES if new in given and old in file_dests}
+    tokens = [t for key, action in keys.items() if action.dest not in given | replaced
+              for t in _tokens(p, key, flags[key], action, source)]
+
+    def refuse(message: str):
+        raise ConfigError(f"--config {source}: {message}")
+
+    error, p.error = p.error, refuse  # the file's own flags parse alone first, so that an error names the file
+    try:
+        p.parse_args(tokens)
+    finally:
+        p.error = error
+    return tokens + list(argv)
+
+
+def parse_args(p: argparse.ArgumentParser, argv: list[str] | None = None) -> argparse.Namespace:
+    """``p.parse_args(argv)``; with ``--config`` under that file's flags. A bad file: one 'error:' line, exit 1."""
+    argv = sys.argv[1:] if argv is None else list(argv)
+    args = p.parse_args(argv)
+    if args.config is None:
+        return args
+    try:
+        args = p.parse_args(config_argv(p, args.config, argv))
+    except UserError as e:
+        sys.exit(f"error: {e}")
+    return args
+
+
+def check_workdir(args: argparse.Namespace, workdir: str) -> None:
+    """A run repeated from --config RUN_DIR needs a workdir of its own (the default may be RUN_DIR itself)."""
+    if args.config is None or args.workdir is not None:
+        return
+    source = Path(args.config)
+    source = source if source.is_dir() else source.parent
+    if Path(workdir).resolve() == source.resolve():
+        raise FlagError(f"--config {args.config}: the default --workdir {workdir} is that run's own directory; "
+                        f"pass --workdir for the new run (or leave out --config to resume it)")
 
 
 # --------------------------------------------------------------------------- data
@@ -247,7 +428,7 @@ def resolve_streams(args: argparse.Namespace, manifest: dict[str, Any], path: Pa
     if args.stream:
         streams = tuple(s for s in args.stream.split(",") if s)
     else:
-        streams = tuple(models.get(args.model).STREAMS)
+        streams = tuple(models.spec(args.model).STREAMS)
         if len(available) == 1 and len(streams) == 1 and streams[0] not in available:
             print(f"stream {available[0]!r} (the dataset's only one)", file=sys.stderr)
             return (available[0],)
@@ -266,7 +447,7 @@ def apply_recipe(args: argparse.Namespace) -> argparse.Namespace:
     """``args`` with every flag that the command line did not give set from ``--recipe`` (then ``BASE``)."""
     recipe = {**RECIPES[args.recipe].get("common", {}), **RECIPES[args.recipe].get(args.model, {})}
     out = argparse.Namespace(**vars(args))
-    model_flags = {f.name for f in models.get(args.model).FLAGS}
+    model_flags = {f.name for f in models.spec(args.model).FLAGS}
     if args.steps is not None or args.epochs is not None:  # a budget on the command line replaces the recipe's
         recipe = {k: v for k, v in recipe.items() if k not in ("steps", "epochs")}
     for name, value in recipe.items():

@@ -86,9 +86,12 @@ def _per_setting(tree: Any, settings: int | None) -> list[Any]:
 # --------------------------------------------------------------------------- evaluation
 
 
-def _head_metrics(loss_sum: float, weight_sum: float, preds: dict[str, np.ndarray], labels: np.ndarray) -> dict[str, float]:
-    """Loss and the accuracy of every head; a ``<name>/correct`` + ``<name>/count`` pair pools its sums."""
+def _head_metrics(loss_sum: float, weight_sum: float, preds: dict[str, np.ndarray], labels: np.ndarray,
+                  ce_sum: float | None = None) -> dict[str, float]:
+    """Loss (and its cross-entropy ``ce``) and the accuracy of every head; a ``<name>/correct`` + ``<name>/count`` pair pools its sums."""
     metrics = {"loss": float(loss_sum) / max(weight_sum, 1.0), "samples": int(weight_sum)}
+    if ce_sum is not None:
+        metrics["ce"] = float(ce_sum) / max(weight_sum, 1.0)
     for k, p in preds.items():
         if k.endswith("/correct") and f"{k[:-8]}/count" in preds:
             metrics[f"accuracy/{k[:-8]}"] = float(p.sum() / max(preds[f"{k[:-8]}/count"].sum(), 1.0))
@@ -120,19 +123,23 @@ def evaluate(
     from tqdm.auto import tqdm
 
     loss_sum, weight_sum, preds = np.zeros(() if settings is None else (settings,)), 0.0, {}
+    ce_sum = None
     batches = data_lib.eval_batches(streams, labels, batch_size=batch_size, frames=frames)
     total = data_lib.num_eval_batches(len(labels), batch_size)
     for batch in tqdm(batches, total=total, desc="evaluate", unit="batch", disable=not progress, leave=False):
         out = jax.device_get(eval_step(state, data_lib.shard_batch(batch, mesh), weights))
         valid = batch["weight"] > 0
         loss_sum = loss_sum + np.asarray(out.pop("loss_sum"), np.float64)
+        if "ce_sum" in out:
+            ce_sum = (0.0 if ce_sum is None else ce_sum) + np.asarray(out.pop("ce_sum"), np.float64)
         weight_sum += float(np.asarray(out.pop("weight_sum")).reshape(-1)[0])
         for k, v in out.items():
             preds.setdefault(k, []).append(np.asarray(v)[..., valid])
     preds = {k: np.concatenate(v, axis=-1) for k, v in preds.items()}
     if settings is None:
-        return _head_metrics(loss_sum, weight_sum, preds, labels), preds
-    return [_head_metrics(loss_sum[i], weight_sum, {k: v[i] for k, v in preds.items()}, labels) for i in range(settings)], preds
+        return _head_metrics(loss_sum, weight_sum, preds, labels, ce_sum), preds
+    return [_head_metrics(loss_sum[i], weight_sum, {k: v[i] for k, v in preds.items()}, labels, None if ce_sum is None else ce_sum[i])
+            for i in range(settings)], preds
 
 
 # --------------------------------------------------------------------------- run records
@@ -147,7 +154,7 @@ def run_record(task: Task, train_cfg: TrainConfig, data_cfg: data_lib.DataConfig
         "train_config": record_lib.jsonable(train_cfg),
         "data_config": record_lib.jsonable(data_cfg),
         "classes": data.classes,
-        "normalizers": {s: n.to_dict() for s, n in data.normalizers.items()},
+        "normalizers": record_lib.jsonable({s: n.to_dict() for s, n in data.normalizers.items()}),
         "weights": record_lib.jsonable(jax.device_get(task.weights if weights is None else weights)),
         "validation": record_lib.jsonable(data.validation),
     }
@@ -158,7 +165,7 @@ RESUMABLE_FIELDS = frozenset({"steps", "eval_every", "log_every", "keep_checkpoi
 
 def check_resume_record(path: Path, record: dict[str, Any]) -> None:
     """A workdir may be resumed (and extended with more steps) only by the same experiment."""
-    old = checkpoint.read_run(Path(path).parent, Path(path).name)
+    old = record_lib.jsonable(checkpoint.read_run(Path(path).parent, Path(path).name))  # a run.json of float32 noise too
     # a field that a run.json predates counts as its default (the run was made with it)
     old["data_config"] = record_lib.jsonable(checkpoint.data_config_of(old))
     old["train_config"] = record_lib.jsonable(checkpoint.train_config_of(old))
@@ -345,7 +352,7 @@ def fit(
         for i, row in enumerate(_per_setting(values, k)):
             log.write({"event": "train", "step": step, **tag(i), **{name: float(v) for name, v in row.items()}})
         if k is None:
-            shown = {n: f"{float(v):.4g}" for n, v in values.items() if n in ("loss", "accuracy", "learning_rate")}
+            shown = {label: f"{float(values[n]):.4g}" for n, label in (("loss", "batch loss"), ("accuracy", "batch acc"), ("learning_rate", "lr")) if n in values}
         else:
             shown = {"best loss": f"{np.nanmin(values['loss']):.4g}", "diverged": sum(d is not None for d in diverged)}
         bar.set_postfix(shown, refresh=False)

@@ -152,6 +152,13 @@ def add_flags(p: argparse.ArgumentParser) -> None:
     g.add_argument("--root", type=argtypes.nonnegative_int, default=None, metavar="J", help="root joint index (default: the layout's)")
     for bone in ("up", "side", "scale"):
         g.add_argument(f"--{bone}_bone", default=None, metavar="A,B", help=f"the {bone} bone, from joint A to B (default: the layout's)")
+    g.add_argument("--modality", default="joint", choices=["joint", "bone", "motion", "bone_motion"],
+                   help="the input as joints, bones (joint minus parent), joint motion (next frame minus this one) or "
+                        "bone motion, after the normalisation; train one run per modality and fuse them with "
+                        "python -m experiments.fuse (default: %(default)s)")
+    g.add_argument("--parents", default=None, metavar="P0,P1,...",
+                   help="kinematic tree for bones when no known layout has the stream's joints: parents[j] = the joint j "
+                        "hangs from, the root its own parent (default: the layout's)")
     g.add_argument("--align_3d", action="store_true",
                    help="rotate (T, M, 25, 3) NTU-25 3D streams into each sample's body-centred frame, the usual NTU "
                         "view normalisation (jaxgest.skeleton.align_view; default: off)")
@@ -258,6 +265,7 @@ def flags_from_record(record: dict[str, Any], source: str) -> dict[str, Any]:
         "standardize": data.standardize, "align_3d": data.align_3d, "center": data.center, "body_rotate": data.rotate,
         "body_scale": data.scale, "layout": data.layout, "root": data.root, "up_bone": bone(data.up_bone),
         "side_bone": bone(data.side_bone), "scale_bone": bone(data.scale_bone),
+        "modality": data.modality, "parents": None if data.parents is None else _joined(data.parents),
         "steps": train.steps, "batch_size": train.batch_size, "frames": train.frames, "seed": train.seed,
         "optimizer": train.optimizer, "lr": train.learning_rate, "weight_decay": train.weight_decay,
         "schedule": train.schedule, "warmup_steps": train.warmup_steps, "decay_steps": _joined(train.decay_steps),
@@ -266,6 +274,18 @@ def flags_from_record(record: dict[str, Any], source: str) -> dict[str, Any]:
         "augment": _joined(train.augment.ops) or "none", "freeze": _joined(train.freeze),
         "eval_every": train.eval_every, "log_every": train.log_every, "data_parallel": train.data_parallel,
     }
+
+
+def _parents(text: str | None) -> tuple[int, ...] | None:
+    if text is None:
+        return None
+    try:
+        parents = tuple(int(v) for v in text.split(",") if v.strip())
+    except ValueError:
+        raise FlagError(f"--parents: expected joint indices separated by commas, got {text!r}") from None
+    if not parents or min(parents) < 0:
+        raise FlagError(f"--parents: expected non-negative joint indices, got {text!r}")
+    return parents
 
 
 def read_config(path: str | Path, settings: bool = False) -> dict[str, Any]:
@@ -531,6 +551,8 @@ def build(args: argparse.Namespace) -> Experiment:
         up_bone=_pair(args.up_bone, "up_bone"),
         side_bone=_pair(args.side_bone, "side_bone"),
         scale_bone=_pair(args.scale_bone, "scale_bone"),
+        modality=args.modality,
+        parents=_parents(args.parents),
         val_fraction=args.val_fraction,
         val_by=args.val_by,
         val_seed=args.val_seed,

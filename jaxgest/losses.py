@@ -77,7 +77,7 @@ def parse_weights(text: str, flag: str = "--loss_weights") -> dict[str, float]:
 class LossWeights(NamedTuple):
     """Weights of the six-term loss; a pytree, passed to the step as an argument (a sweep vmaps over it)."""
 
-    a: Any = 5.0  # hallucination loss
+    a: Any = 1.0  # hallucination loss: a*L_hal about 5x a CE term at the per-frame normalisation (docs/HALLUCINATION.md)
     b: Any = 1.0  # CE of the 2D stream
     g: Any = 1.0  # CE of the hallucination stream
     d: Any = 1.0  # CE of the 3D stream

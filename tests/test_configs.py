@@ -203,7 +203,8 @@ def test_every_config_field_is_a_flag_or_refused(tiny_dataset):
 
     record = _record(configs.build(_parser().parse_args(["--data", str(tiny_dataset)])))
     flags = configs.flags_from_record(record, "run.json")
-    other = {"root": 1, "layout": "NTU25", "val_split": "test", "up_bone": [0, 1], "side_bone": [0, 1], "scale_bone": [0, 1]}
+    other = {"root": 1, "layout": "NTU25", "val_split": "test", "up_bone": [0, 1], "side_bone": [0, 1], "scale_bone": [0, 1],
+             "parents": [0, 0, 1]}
 
     def changed(value, name):
         if value is None:
@@ -213,7 +214,8 @@ def test_every_config_field_is_a_flag_or_refused(tiny_dataset):
         if isinstance(value, (int, float)):
             return value + 1
         if isinstance(value, str):
-            return {"center": "frame", "val_by": "class", "optimizer": "adam", "schedule": "step", "crop": "start"}.get(name, value + "x")
+            return {"center": "frame", "val_by": "class", "optimizer": "adam", "schedule": "step", "crop": "start",
+                    "modality": "bone"}.get(name, value + "x")
         if isinstance(value, list):
             return [*value, 3] if name == "decay_steps" else [*value, "x2d"]
         raise AssertionError(name)

@@ -69,7 +69,7 @@ def test_six_term_loss_by_hand():
     t_dict, _ = losses.six_term_loss(l2, lh, l3, a_hal, a_3d, mask, labels, weight, w._asdict())
     t_list, _ = losses.six_term_loss(l2, lh, l3, a_hal, a_3d, mask, labels, weight, list(w))
     assert float(t_dict) == float(t_list) == float(total)
-    assert losses.LossWeights() == (5.0, 1.0, 1.0, 1.0, 2.0, 2.0)
+    assert losses.LossWeights() == (1.0, 1.0, 1.0, 1.0, 2.0, 2.0)  # a=1: docs/HALLUCINATION.md, the balance
     with pytest.raises(ValueError, match="unknown loss weights"):
         losses.as_loss_weights({"z": 1.0})
 

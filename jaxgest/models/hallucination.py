@@ -162,7 +162,7 @@ def export_2d(config: HallucinationConfig, variables: dict[str, Any], features: 
 
 
 def task(config: HallucinationConfig, streams: tuple[str, str] = ("x2d", "x3d"), weights: Any = None) -> Task:
-    """The six-term loss on (2D stream, 3D stream); the LossWeights are a step argument, default a=5 b=g=d=1 p=e=2."""
+    """The six-term loss on (2D stream, 3D stream); the LossWeights are a step argument, default a=1 b=g=d=1 p=e=2."""
     if len(streams) != 2:
         raise UserError(f"the hallucination net reads two streams (2D, 3D), got {streams}")
 

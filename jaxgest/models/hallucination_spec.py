@@ -20,7 +20,7 @@ FLAGS = (
     Flag("dropout", argtypes.fraction, None, "dropout rate of the three streams (default Res-TCN 0.5, ST-GCN++ 0, or the --init runs' own)"),
     Flag("split_residual", bool, False, "Res-TCN streams without an --init run: residual units with two half-width branches"),
     Flag("dtype", str, "float32", "compute dtype; parameters stay float32 (bfloat16 is for GPUs)", choices=res_tcn_spec.DTYPES),
-    Flag("loss_weights", str, "", "loss weights over the defaults a=5,b=1,g=1,d=1,p=2,e=2, e.g. a=10,p=1", metavar="NAME=V,..."),
+    Flag("loss_weights", str, "", "loss weights over the defaults a=1,b=1,g=1,d=1,p=2,e=2 (a=5 is the thesis's value at its normalisation), e.g. a=5,p=1", metavar="NAME=V,..."),
     Flag("hal_layer", str, "final", "layer of the hallucination loss: final (pre-pool), or for Res-TCN unit0..unit8"),
     Flag("hal_reduction", str, "frame_mean", "hallucination loss: squared norm per frame averaged over frames, or summed "
          "as the torch reference does", choices=HAL_REDUCTIONS),

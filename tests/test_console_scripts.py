@@ -28,7 +28,7 @@ def test_a_console_script_exits_0_with_its_help():
     assert out.returncode == 0 and "python -m experiments.train" in out.stdout
 
 
-CLIS = ("train", "sweep", "evaluate", "online", "predict", "export", "hallucination_study")
+CLIS = ("train", "sweep", "evaluate", "online", "predict", "export", "hallucination_study", "fuse", "seeds")
 # what a --help must not need: importing any of these raises ImportError in the child process
 HEAVY = ("jax", "jaxlib", "flax", "optax", "orbax", "matplotlib", "onnxruntime")
 

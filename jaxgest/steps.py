@@ -21,6 +21,8 @@ from jaxgest.errors import UserError
 from jaxgest.task import Batch, Params, Task
 from jaxgest.train_config import OPTIMIZERS, SCHEDULES, TrainConfig  # noqa: F401 (re-exported; JAX-free for the CLI)
 
+SCORES = "scores"  # the eval step's output of the primary prediction's class probabilities
+
 
 class Plateau(struct.PyTreeNode):
     """Reduce-on-plateau state, driven by the validation loss at each evaluation."""
@@ -214,7 +216,9 @@ def make_eval_step(task: Task):
         loss, terms = task.loss_fn(outputs, batch, state.params, weights)
         w = batch["weight"].sum()
         ce = {"ce_sum": terms["ce"] * w} if "ce" in terms else {}
-        return {"loss_sum": loss * w, "weight_sum": w, **ce, **task.predict_fn(outputs, batch)}
+        # class scores as (K, B): the batch axis last, as every prediction's (evaluate gathers along it)
+        scores = {SCORES: task.scores_fn(outputs, batch).T} if task.scores_fn is not None else {}
+        return {"loss_sum": loss * w, "weight_sum": w, **ce, **task.predict_fn(outputs, batch), **scores}
 
     return eval_step
 

@@ -26,7 +26,9 @@ class Task:
     ``outputs``; ``loss_fn(outputs, batch, params, weights) -> (loss, metrics)``;
     ``predict_fn(outputs, batch) -> {name: (B,) int predictions}``; ``primary`` names the
     prediction reported as ``test_accuracy``; ``weights`` is the default loss-weight pytree
-    (a step argument, never static); ``config`` is the model's frozen config.
+    (a step argument, never static); ``config`` is the model's frozen config;
+    ``scores_fn(outputs, batch) -> (B, K)`` the primary prediction's class probabilities (top-5,
+    mean per-class accuracy, score fusion; None: the model has none).
     """
 
     name: str
@@ -37,3 +39,4 @@ class Task:
     primary: str
     weights: Any
     config: Any = None
+    scores_fn: Callable[[Any, Batch], jax.Array] | None = None

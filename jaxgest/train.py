@@ -22,6 +22,7 @@ import dataclasses
 import functools
 import json
 import math
+import sys
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -35,7 +36,9 @@ import optax
 from jaxgest import augment as augment_lib
 from jaxgest import checkpoint, cpu, distributed, report, shards, steps
 from jaxgest import data as data_lib
+from jaxgest import metrics as metrics_lib
 from jaxgest import record as record_lib
+from jaxgest import runlog
 from jaxgest.errors import UserError
 from jaxgest.steps import TrainConfig, TrainState
 from jaxgest.task import Task
@@ -68,10 +71,20 @@ def single_program(task: Task, tx: optax.GradientTransformation, freeze: tuple[s
     return Program(steps.make_train_step(task, tx, freeze, augment), steps.make_eval_step(task))
 
 
-def augmentation(cfg: TrainConfig, data: data_lib.PreparedData, streams: tuple[str, ...]) -> Callable | None:
-    """The run's ``augment(batch, key)`` over ``streams`` (None without ops): geometry and normalisers from ``data``."""
+def augmentation(cfg: TrainConfig, data: data_lib.PreparedData, streams: tuple[str, ...],
+                 modality: str = "joint") -> Callable | None:
+    """The run's ``augment(batch, key)`` over ``streams`` (None without ops): geometry and normalisers from ``data``.
+
+    Bones and motion are differences of points: a translation does not move them, so ``translate``
+    is left out for them (rotation, scale, shear, flip, crops, jitter and drops apply as to joints).
+    """
     if not cfg.augment.ops:
         return None
+    if modality != "joint" and "translate" in cfg.augment.ops:
+        cfg = dataclasses.replace(cfg, augment=dataclasses.replace(
+            cfg.augment, ops=tuple(op for op in cfg.augment.ops if op != "translate")))
+        if not cfg.augment.ops:
+            return None
     geometry = {s: augment_lib.StreamGeometry(data.point_shapes.get(s), data.mirrors.get(s), data.normalizers[s].mean_F,
                                               data.normalizers[s].std_F) for s in streams}
     return augment_lib.make_augment(cfg.augment, geometry)
@@ -96,7 +109,12 @@ def _head_metrics(loss_sum: float, weight_sum: float, preds: dict[str, np.ndarra
     metrics = {"loss": float(loss_sum) / max(weight_sum, 1.0), "samples": int(weight_sum)}
     if ce_sum is not None:
         metrics["ce"] = float(ce_sum) / max(weight_sum, 1.0)
+    if steps.SCORES in preds:  # the primary prediction's class scores (N, K): top-5 and mean per-class accuracy
+        m = metrics_lib.classification_metrics(preds[steps.SCORES], labels)
+        metrics["top5"], metrics["mean_class"] = m["top5"], m["mean_class"]
     for k, p in preds.items():
+        if k == steps.SCORES:
+            continue
         if k.endswith("/correct") and f"{k[:-8]}/count" in preds:
             metrics[f"accuracy/{k[:-8]}"] = float(p.sum() / max(preds[f"{k[:-8]}/count"].sum(), 1.0))
         elif not (k.endswith("/count") and f"{k[:-6]}/correct" in preds):
@@ -120,7 +138,9 @@ def evaluate(
     """Loss and accuracy of every prediction head over every sample (last batch padded and masked).
 
     Returns (metrics, predictions): predictions[name] is (N,) in sample order ((S, N) for S
-    stacked ``settings``, whose metrics are then a list of S dicts). A pair of float outputs
+    stacked ``settings``, whose metrics are then a list of S dicts); predictions["scores"], where
+    the task has ``scores_fn``, the primary prediction's class probabilities (N, K) ((S, N, K)),
+    which add ``top5`` and ``mean_class`` (mean per-class accuracy) to the metrics. A pair of float outputs
     ``<name>/correct`` and ``<name>/count`` (per-sample sums, e.g. over frames) gives
     ``accuracy/<name>`` = sum(correct) / sum(count) instead.
 
@@ -145,6 +165,8 @@ def evaluate(
         for k, v in out.items():
             preds.setdefault(k, []).append(np.asarray(v)[..., valid])
     preds = {k: np.concatenate(v, axis=-1) for k, v in preds.items()}
+    if steps.SCORES in preds:  # (K, N) -> (N, K), (S, K, N) -> (S, N, K)
+        preds[steps.SCORES] = np.swapaxes(preds[steps.SCORES], -1, -2)
     if settings is None:
         return _head_metrics(loss_sum, weight_sum, preds, labels, ce_sum), preds
     return [_head_metrics(loss_sum[i], weight_sum, {k: v[i] for k, v in preds.items()}, labels, None if ce_sum is None else ce_sum[i])
@@ -166,6 +188,7 @@ def run_record(task: Task, train_cfg: TrainConfig, data_cfg: data_lib.DataConfig
         "normalizers": record_lib.jsonable({s: n.to_dict() for s, n in data.normalizers.items()}),
         "weights": record_lib.jsonable(jax.device_get(task.weights if weights is None else weights)),
         "validation": record_lib.jsonable(data.validation),
+        "provenance": runlog.provenance(),  # argv, git commit, versions, host, start time: not compared on resume
     }
 
 
@@ -184,29 +207,15 @@ def check_resume_record(path: Path, record: dict[str, Any]) -> None:
     # a cosine schedule spans `steps`: such a run resumes only to the same number of steps
     resumable = RESUMABLE_FIELDS - {"steps"} if record["train_config"].get("schedule") == "cosine" else RESUMABLE_FIELDS
     strip = lambda r: {**r, "train_config": {k: v for k, v in r["train_config"].items() if k not in resumable},
-                       "normalizers": None}  # fmt: skip
+                       "normalizers": None, "provenance": None}  # fmt: skip
     if strip(old) != strip(record):
-        diff = [k for k in {**old, **record} if strip(old).get(k) != strip(record).get(k)]
-        raise ResumeMismatchError(f"{path}: workdir holds a different experiment (differs in {diff}); use a new --workdir")
+        diff = runlog.record_diff(strip(old), strip(record))
+        shown = "; ".join(diff[:8]) + (f"; and {len(diff) - 8} more" if len(diff) > 8 else "")
+        raise ResumeMismatchError(f"{path}: workdir holds a different experiment (run.json -> this command: {shown}); "
+                                  "use a new --workdir, or repeat the run with --config")
 
 
-class MetricsLog:
-    """Appends JSON lines to WORKDIR/metrics.jsonl.
-
-    ``resume_step``: the step the run goes on from; lines the killed run wrote after it (they are
-    written again) and a torn last line are dropped first, so the log reads as one uninterrupted run.
-    """
-
-    def __init__(self, path: Path, resume_step: int = 0):
-        self.path = path
-        if path.exists():
-            kept = [r for r in report.read_metrics(path) if not (isinstance(r.get("step"), int) and r["step"] > resume_step)]
-            if len(kept) != len(path.read_text().splitlines()):
-                shards.atomic_write_bytes(path, "".join(json.dumps(r) + "\n" for r in kept).encode())
-
-    def write(self, record: dict[str, Any]) -> None:
-        with open(self.path, "a") as f:
-            f.write(json.dumps(record_lib.jsonable(record)) + "\n")
+MetricsLog = runlog.MetricsLog  # metrics.jsonl (with times) and TensorBoard events beside it
 
 
 # --------------------------------------------------------------------------- the loop
@@ -296,7 +305,7 @@ def fit(
     if init_params is not None:
         variables = init_params(variables)
     tx = steps.make_optimizer(train_cfg)
-    program = make_program(tx, augmentation(train_cfg, data, task.streams))
+    program = make_program(tx, augmentation(train_cfg, data, task.streams, data_cfg.modality))
     k = program.settings
     state = steps.create_state(task, variables, train_cfg, tx)
     if k is not None:
@@ -318,6 +327,8 @@ def fit(
     eval_step = cpu.jit(program.eval_step, **whole)
     start = int(np.asarray(state.step).reshape(-1)[0])
     log = MetricsLog(workdir / "metrics.jsonl", resume_step=start) if primary else _NoLog()
+    if resumed_from is not None and progress:
+        tqdm.write(f"resuming {workdir} from step {resumed_from} of {train_cfg.steps}", file=sys.stderr)  # beside the bar
     diverged: list[int | None] = [None] * (k or 1)
     tag = (lambda i: {}) if k is None else (lambda i: {"setting": i})
     plateau_cfg = _plateau_config(train_cfg, len(data.train_labels))
@@ -405,6 +416,12 @@ def fit(
         if pending is not None:
             log_train(*pending)
         jax.block_until_ready(state)
+    except BaseException:
+        log.close()  # the TensorBoard writer's thread ends with the run, whatever stopped it
+        mgr.close()
+        if best_mgr is not None:
+            best_mgr.close()
+        raise
     finally:
         bar.close()
         batches.close()
@@ -419,7 +436,7 @@ def fit(
     host = jax.device_get(state)
     for i, (m, one) in enumerate(zip(test, _per_setting(host, k))):
         log.write({"event": "test", "step": int(one.step), **tag(i), **m})
-    if primary:
+    if primary:  # every test sample's id, label, predicted classes and (where the model has them) class scores
         np.savez(workdir / "predictions.npz", ids=data.test_ids, labels=data.test_labels, **preds)
     mgr.close()
     best_record = None
@@ -431,6 +448,7 @@ def fit(
         best_record = {**best, "test": best_test}
     if best_mgr is not None:
         best_mgr.close()
+    log.close()
     devices = [str(d) for d in (mesh.devices.flat if mesh is not None else jax.devices()[:1])]
     return Fitted(host, data, test, preds, resumed_from, samples_per_s, diverged, devices, last_val, best_record)
 
@@ -439,6 +457,9 @@ class _NoLog:
     """The metrics log of a process other than 0 in a process group: process 0 writes the one file."""
 
     def write(self, record: dict[str, Any]) -> None:
+        pass
+
+    def close(self) -> None:
         pass
 
 
@@ -488,6 +509,9 @@ def train_and_evaluate(
             "step": best["step"], "val_accuracy": best["val_accuracy"],
             "test_accuracy": best["test"][f"accuracy/{task.primary}"], "test_accuracies": accuracies(best["test"])},
         "test_loss": test["loss"],
+        "test_ce": test.get("ce"),
+        "test_metrics": {"top1": test[f"accuracy/{task.primary}"],
+                         **{k: test[k] for k in ("top5", "mean_class") if k in test}},
         "test_samples": test["samples"],
         "accuracies": accuracies(test),
         "steps": int(fitted.state.step),

@@ -200,6 +200,7 @@ def task(config: HallucinationConfig, streams: tuple[str, str] = ("x2d", "x3d"),
         primary="2d_only",
         weights=losses.LossWeights(*(jnp.asarray(w, jnp.float32) for w in default)),
         config=config,
+        scores_fn=lambda out, batch: jax.nn.softmax(((out.logits_2d_BK + out.logits_hal_BK) / 2).astype(jnp.float32), -1),
     )
 
 

@@ -336,4 +336,6 @@ def task(config: LSTMConfig, streams: str | tuple[str, ...] = STREAMS, weights: 
         primary="last",
         weights={},
         config=config,
+        scores_fn=lambda logits_BTK, batch: jax.nn.softmax(
+            last_frame_logits(logits_BTK, batch["mask"]).astype(jnp.float32), axis=-1),
     )

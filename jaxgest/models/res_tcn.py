@@ -219,4 +219,5 @@ def task(config: ResTCNConfig, streams: str | tuple[str, ...] = STREAMS, weights
         primary="restcn",
         weights={"l1": jnp.asarray(l1_weight, jnp.float32)},
         config=config,
+        scores_fn=lambda logits_BK, batch: jax.nn.softmax(logits_BK.astype(jnp.float32), axis=-1),
     )

@@ -310,4 +310,5 @@ def task(config: STGCNConfig, streams: str | tuple[str, ...] = STREAMS, weights:
         return {NAME: logits_BK.argmax(-1)}
 
     return Task(name=NAME, model=STGCN(config), streams=streams, loss_fn=loss_fn, predict_fn=predict_fn,
-                primary=NAME, weights={}, config=config)
+                primary=NAME, weights={}, config=config,
+                scores_fn=lambda logits_BK, batch: jax.nn.softmax(logits_BK.astype(jnp.float32), axis=-1))

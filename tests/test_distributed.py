@@ -210,7 +210,9 @@ def two_process_run(tiny_dataset, tmp_path_factory) -> tuple[Path, Path]:
 
 def _read(workdir: Path) -> tuple[dict, list[dict], dict[str, np.ndarray]]:
     results = json.loads((workdir / "results.json").read_text())
-    metrics = [json.loads(line) for line in (workdir / "metrics.jsonl").read_text().splitlines()]
+    # every line but its wall-clock time
+    metrics = [{k: v for k, v in json.loads(line).items() if k != "time"}
+               for line in (workdir / "metrics.jsonl").read_text().splitlines()]
     with np.load(workdir / "predictions.npz") as z:
         return results, metrics, {k: z[k] for k in z.files}
 

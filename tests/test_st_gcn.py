@@ -1,5 +1,6 @@
 """ST-GCN++: the graphs, the pinned parameter count, padding invariance, and training through the generic CLI."""
 
+import dataclasses
 import json
 
 import jax
@@ -121,3 +122,57 @@ def test_hallucination_over_the_graph_backbone():
     assert np.isfinite(float(metrics["loss"])) and float(metrics["hal"]) > 0
     with pytest.raises(Exception, match="needs two STGCNConfigs"):
         hallucination.HallucinationConfig(backbone="stgcn")
+
+
+def _xla_conv(x_NTVC, kernel, stride=1, dilation=1):
+    """The formulation before the matmul rewrite: ``lax.conv_general_dilated`` with PyTorch's symmetric padding."""
+    pad = (kernel.shape[0] - 1) * dilation // 2
+    return jax.lax.conv_general_dilated(x_NTVC, kernel, (stride, 1), ((pad, pad), (0, 0)), rhs_dilation=(dilation, 1),
+                                        dimension_numbers=("NHWC", "HWIO", "NHWC"))
+
+
+def _flax_max_pool(h, stride):
+    import flax.linen as nn
+    return nn.max_pool(h, (3, 1), (stride, 1), padding=((1, 1), (0, 0)))
+
+
+@pytest.mark.parametrize("stride, dilation, frames", [(1, 1, 9), (2, 3, 9), (2, 4, 8), (1, 2, 5)])
+def test_matmul_convolution_and_max_pool_equal_xlas(stride, dilation, frames):
+    rng = np.random.default_rng(stride * 10 + dilation)
+    x = jnp.asarray(rng.standard_normal((2, frames, 3, 5)), jnp.float32)
+    for taps in (1, 3):
+        k = jnp.asarray(rng.standard_normal((taps, 1, 5, 4)), jnp.float32)
+        d = dilation if taps > 1 else 1
+        np.testing.assert_allclose(st_gcn.temporal_conv(x, k, stride, d), _xla_conv(x, k, stride, d), rtol=1e-5, atol=1e-5)
+    h = jnp.where(jnp.asarray(rng.random(x.shape)) < 0.3, -jnp.inf, jnp.round(x))  # ties and -inf, as after the mask
+    np.testing.assert_array_equal(st_gcn.max_pool3(h, stride), _flax_max_pool(h, stride))
+    hf = jnp.round(x)  # many ties: the gradient goes to the window's first maximum in both
+    w = jnp.asarray(rng.standard_normal(_flax_max_pool(hf, stride).shape), jnp.float32)
+    np.testing.assert_array_equal(jax.grad(lambda h: (st_gcn.max_pool3(h, stride) * w).sum())(hf),
+                                  jax.grad(lambda h: (_flax_max_pool(h, stride) * w).sum())(hf))
+
+
+def test_whole_network_and_its_gradients_equal_the_xla_convolution_formulation(monkeypatch):
+    """The matmul convolutions and the max pool as selections keep the network's outputs, batch statistics and
+    gradients those of the ``lax.conv_general_dilated`` / ``nn.max_pool`` formulation (with padding, strides)."""
+    cfg = dataclasses.replace(TINY, blocks=((8, 1), (12, 2), (12, 1), (16, 2)))
+    model = st_gcn.STGCN(cfg)
+    rng = np.random.default_rng(1)
+    x = jnp.asarray(rng.standard_normal((3, 11, 24)), jnp.float32)
+    mask = jnp.asarray(np.arange(11)[None] < np.asarray([[11], [7], [4]]), jnp.float32)
+    variables = model.init(jax.random.key(0), x, mask)
+    labels = jnp.asarray([0, 1, 2])
+
+    def run():
+        def loss(params):
+            logits, stats = model.apply({**variables, "params": params}, x, mask, train=True, mutable=["batch_stats"])
+            return -jax.nn.log_softmax(logits)[jnp.arange(3), labels].sum(), (logits, stats)
+        (_, (logits, stats)), grads = jax.value_and_grad(loss, has_aux=True)(variables["params"])
+        return logits, stats, grads
+
+    new = run()
+    monkeypatch.setattr(st_gcn, "temporal_conv", _xla_conv)
+    monkeypatch.setattr(st_gcn, "max_pool3", _flax_max_pool)
+    old = run()
+    for a, b in zip(jax.tree_util.tree_leaves(new), jax.tree_util.tree_leaves(old)):
+        np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-5)

@@ -117,6 +117,51 @@ class _BatchNorm(nn.Module):
                             dtype=jnp.dtype(cfg.dtype), name="bn")(x, mask=jnp.broadcast_to(mask, x.shape).astype(bool))
 
 
+def temporal_conv(x_NTVC: jax.Array, kernel_KT11IO: jax.Array, stride: int = 1, dilation: int = 1) -> jax.Array:
+    """A (kernel, 1) convolution over (frames, joints) with PyTorch's symmetric padding, as matmuls over channels.
+
+    Equal to ``lax.conv_general_dilated`` (NHWC, HWIO) with that padding, stride and dilation in time; written as
+    one matmul (a 1x1 conv, or the kernel's taps stacked on the channel axis), because XLA:CPU's convolution
+    gradients are several times slower than its dot (a 1x1 conv's filter gradient about 8x at 64 channels)."""
+    taps, _, cin, cout = kernel_KT11IO.shape
+    t_out = (x_NTVC.shape[1] - 1) // stride + 1
+    if taps == 1:
+        return x_NTVC[:, ::stride] @ kernel_KT11IO[0, 0]
+    pad = (taps - 1) * dilation // 2
+    xp = jnp.pad(x_NTVC, ((0, 0), (pad, pad), (0, 0), (0, 0)))
+    cols = jnp.concatenate([xp[:, i * dilation:i * dilation + (t_out - 1) * stride + 1:stride] for i in range(taps)], -1)
+    return cols @ kernel_KT11IO.reshape(taps * cin, cout)
+
+
+def max_pool3(h_NTVC: jax.Array, stride: int) -> jax.Array:
+    """A 3-frame max pool over time, padding one frame each side with -inf (PyTorch's ``MaxPool2d((3, 1), padding=(1, 0))``).
+
+    As two ``where`` selections rather than ``nn.max_pool``, whose gradient (XLA's select-and-scatter) is slow on
+    CPU; ties go to the earliest frame of the window, as select-and-scatter's."""
+    t_out = (h_NTVC.shape[1] - 1) // stride + 1
+    hp = jnp.pad(h_NTVC, ((0, 0), (1, 1), (0, 0), (0, 0)), constant_values=-jnp.inf)
+    a, b, c = (hp[:, i:i + (t_out - 1) * stride + 1:stride] for i in range(3))
+    ab = jnp.where(a >= b, a, b)
+    return jnp.where(ab >= c, ab, c)
+
+
+def mix_joints(y_NTVKC: jax.Array, a_KVW: jax.Array) -> jax.Array:
+    """``sum_k sum_v y[n, t, v, k, c] A[k, v, w]``: the K subsets' joint mixing as one dot."""
+    return jnp.einsum("ntvkc,kvw->ntwc", y_NTVKC, a_KVW)
+
+
+class _ConvParams(nn.Module):
+    """The parameters of a (kernel, 1) ``nn.Conv`` (``kernel`` (kernel, 1, C_in, C_out), ``bias``), same names and init."""
+
+    features: int
+    kernel: int
+
+    @nn.compact
+    def __call__(self, cin: int) -> tuple[jax.Array, jax.Array]:
+        kernel = self.param("kernel", _conv_init, (self.kernel, 1, cin, self.features), jnp.float32)
+        return kernel, self.param("bias", nn.initializers.zeros_init(), (self.features,), jnp.float32)
+
+
 class _Conv(nn.Module):
     """A (kernel, 1) convolution over (frames, joints), stride and dilation in time, PyTorch's symmetric padding."""
 
@@ -128,10 +173,9 @@ class _Conv(nn.Module):
 
     @nn.compact
     def __call__(self, x_NTVC: jax.Array) -> jax.Array:
-        pad = (self.kernel + (self.kernel - 1) * (self.dilation - 1) - 1) // 2
-        return nn.Conv(self.features, (self.kernel, 1), (self.stride, 1), padding=((pad, pad), (0, 0)),
-                       kernel_dilation=(self.dilation, 1), kernel_init=_conv_init, dtype=jnp.dtype(self.dtype),
-                       name="conv")(x_NTVC)
+        dtype = jnp.dtype(self.dtype)
+        kernel, bias = _ConvParams(self.features, self.kernel, name="conv")(x_NTVC.shape[-1])
+        return temporal_conv(x_NTVC.astype(dtype), kernel.astype(dtype), self.stride, self.dilation) + bias.astype(dtype)
 
 
 class GraphConv(nn.Module):
@@ -151,7 +195,7 @@ class GraphConv(nn.Module):
             res = _BatchNorm(cfg, name="down_bn")(_Conv(self.features, dtype=cfg.dtype, name="down")(x_NTVC), m_NT11, train=train)
         y = _Conv(self.features * k, dtype=cfg.dtype, name="conv")(x_NTVC)
         y = y.reshape(*y.shape[:-1], k, self.features)
-        y = jnp.einsum("ntvkc,kvw->ntwc", y, a_KVW.astype(y.dtype))
+        y = mix_joints(y, a_KVW.astype(y.dtype))
         return nn.relu(_BatchNorm(cfg, name="bn")(y, m_NT11, train=train) + res)
 
 
@@ -180,7 +224,7 @@ class MultiScaleTCN(nn.Module):
                 h = _Conv(c, cfg.temporal_kernel, self.stride, dilation, cfg.dtype, name=f"branch{i}_tcn")(h * m_NT11)
             else:  # padded frames never win the max (PyTorch pads max pools with -inf)
                 h = jnp.where(m_NT11 > 0, h, -jnp.inf)
-                h = nn.max_pool(h, (3, 1), (self.stride, 1), padding=((1, 1), (0, 0)))
+                h = max_pool3(h, self.stride)
                 h = jnp.where(m_out > 0, h, 0.0)  # a window of padded frames only: -inf, back to the padding's zero
             outs.append(h)
         y = jnp.concatenate(outs, -1) * m_out

@@ -121,8 +121,9 @@ def temporal_conv(x_NTVC: jax.Array, kernel_KT11IO: jax.Array, stride: int = 1, 
     """A (kernel, 1) convolution over (frames, joints) with PyTorch's symmetric padding, as matmuls over channels.
 
     Equal to ``lax.conv_general_dilated`` (NHWC, HWIO) with that padding, stride and dilation in time; written as
-    one matmul (a 1x1 conv, or the kernel's taps stacked on the channel axis), because XLA:CPU's convolution
-    gradients are several times slower than its dot (a 1x1 conv's filter gradient about 8x at 64 channels)."""
+    one matmul (a 1x1 conv, or the kernel's taps stacked on the channel axis, im2col), because XLA:CPU lowers a
+    convolution's filter gradient as a convolution whose window spans all frames and joints, at about 0.5 GFLOP/s
+    (docs/ST_GCN.md, "Speed on CPU")."""
     taps, _, cin, cout = kernel_KT11IO.shape
     t_out = (x_NTVC.shape[1] - 1) // stride + 1
     if taps == 1:

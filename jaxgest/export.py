@@ -13,7 +13,7 @@ explicit input and output. Batch and length are symbolic. The run's input normal
 graph's first op (``(x - mean) / std`` in float32, as ``jaxgest.data.Normalizer``); the
 per-frame feature function (e.g. ``skeleton.openpose_features`` for the ``openpose`` stream)
 and the per-sample spatial normalisation (``--center`` / ``--body_rotate`` / ``--body_scale``,
-with the resolved reference joints: ``runtime.spatial_spec``) are written in the sidecar and
+with the resolved reference joints: ``runtime.input_specs``) are written in the sidecar and
 applied by ``jaxgest.runtime``. tests/test_export.py checks every graph against the JAX model
 in onnxruntime.
 

@@ -33,7 +33,7 @@ def restore(workdir: str | Path, step: int | None = None) -> tuple[dict[str, Any
 def load_classifier(workdir: str | Path, step: int | None = None, data: str | Path | None = None) -> runtime.Classifier:
     """The run's model as ``probabilities(raws) -> (N, K)``; inputs are normalised as in training (a run with
     ``--center`` / ``--body_rotate`` / ``--body_scale`` reads its dataset's manifest: at ``data``, else the
-    recorded path; ``runtime.spatial_spec``)."""
+    recorded path; ``runtime.input_specs``)."""
     record, task, variables = restore(workdir, step)
     module = models.get(record["task"])
     if not hasattr(module, "predictor"):

@@ -29,7 +29,7 @@ def topk_accuracy(scores_NC: np.ndarray, labels_N: np.ndarray, k: int) -> float:
     return float((top == labels_N[:, None]).any(axis=1).mean())
 
 
-def mean_class_accuracy(pred_N: np.ndarray, labels_N: np.ndarray, num_classes: int | None = None) -> float:
+def mean_class_accuracy(pred_N: np.ndarray, labels_N: np.ndarray) -> float:
     """Accuracy averaged over the classes present in ``labels_N`` (each class counts once, whatever its size)."""
     pred_N, labels_N = np.asarray(pred_N), np.asarray(labels_N)
     present = np.unique(labels_N)
@@ -38,19 +38,12 @@ def mean_class_accuracy(pred_N: np.ndarray, labels_N: np.ndarray, num_classes: i
     return float(np.mean([(pred_N[labels_N == c] == c).mean() for c in present]))
 
 
-def confusion(pred_N: np.ndarray, labels_N: np.ndarray, num_classes: int) -> np.ndarray:
-    """(C, C) counts: row = true class, column = predicted class."""
-    out = np.zeros((num_classes, num_classes), np.int64)
-    np.add.at(out, (np.asarray(labels_N), np.asarray(pred_N)), 1)
-    return out
-
-
 def classification_metrics(scores_NC: np.ndarray, labels_N: np.ndarray) -> dict[str, float]:
     """top1, top5 and mean per-class accuracy of one head's scores."""
     pred = np.argmax(scores_NC, axis=1)
     return {"top1": float((pred == labels_N).mean()) if len(labels_N) else 0.0,
             "top5": topk_accuracy(scores_NC, labels_N, 5),
-            "mean_class": mean_class_accuracy(pred, labels_N, scores_NC.shape[1])}
+            "mean_class": mean_class_accuracy(pred, labels_N)}
 
 
 def fuse(scores: Sequence[np.ndarray], weights: Sequence[float] | None = None) -> np.ndarray:

@@ -73,7 +73,7 @@ class Recogniser:
         modality: dict[str, Any] | None = None,
     ) -> "Recogniser":
         """Jit the one-frame step for these parameters and this training normaliser; ``spatial``: the run's
-        spatial normalisation (``runtime.spatial_spec``), which a stream applies only per frame (``--center frame``)."""
+        spatial normalisation (``runtime.input_specs``), which a stream applies only per frame (``--center frame``)."""
         runtime.check_streamable(spatial, f"stream {stream!r}", modality)
         model = lstm.LSTM(config)
         params = jax.tree_util.tree_map(jnp.asarray, params)
@@ -140,8 +140,7 @@ def load_recogniser(workdir: str | Path, step: int | None = None, data: str | Pa
             f"{workdir / 'run.json'}: trained with align_3d, whose body frame comes from the whole sequence; "
             "a live stream cannot be aligned frame by frame"
         )
-    spatial = runtime.spatial_spec(record, workdir, data)
-    modality = runtime.modality_spec(record, workdir, data)
+    spatial, modality = runtime.input_specs(record, workdir, data)
     runtime.check_streamable(spatial, workdir / "run.json", modality)
     config = lstm.config_from_dict(record["model_config"])
     state = checkpoint.restore_state(lstm.task(config, stream), workdir, record, step)

@@ -123,58 +123,52 @@ def _manifest_dataset(record: dict[str, Any], workdir: str | Path, data: str | P
     return data_lib.Dataset(path, manifest, np.zeros(0, str), empty, empty, {}, empty, empty)
 
 
-def modality_spec(record: dict[str, Any], workdir: str | Path, data: str | Path | None = None) -> dict[str, Any] | None:
-    """The run's modality of its (first) stream (``DataConfig.modality``) with the kinematic tree training used:
-    ``{"name", "point_shape": [M, J, D], "parents"}``, or None for joints."""
-    from jaxgest import modality as modality_lib
-
-    where = Path(workdir) / "run.json"
-    dc = record_lib.from_dict(data_lib.DataConfig, record["data_config"], what=f"{where} data_config")
-    if dc.modality == "joint":
-        return None
-    stream = dc.streams[0]
-    ds = _manifest_dataset(record, workdir, data, f"the run's input is {dc.modality} of its stream {stream!r}")
-    shape = data_lib.point_shape(ds, stream)
-    parents = dc.parents_of(ds, stream) if modality_lib.needs_parents(dc.modality) else None
-    return {"name": dc.modality, "point_shape": [int(v) for v in shape],
-            "parents": None if parents is None else [int(p) for p in parents]}
-
-
 def _spatial_summary(dc: data_lib.DataConfig) -> str:
     return f"center={dc.center}, rotate={dc.rotate}, scale={dc.scale}"
 
 
-def spatial_spec(record: dict[str, Any], workdir: str | Path, data: str | Path | None = None) -> dict[str, Any] | None:
-    """The run's per-sample spatial normalisation of its (first) stream, resolved as training resolved it
-    (``DataConfig.feature_fns``): ``{"center", "rotate", "scale", "point_shape": [M, J, D], "ref":
-    skeleton.BodyRef.to_dict(), "layout"}``, or None when the stream has none (``openpose``, whose
-    features are normalised per frame; a stream that is not points; a run without ``--center`` /
-    ``--body_rotate`` / ``--body_scale``).
+def input_specs(record: dict[str, Any], workdir: str | Path,
+                data: str | Path | None = None) -> tuple[dict[str, Any] | None, dict[str, Any] | None]:
+    """(spatial, modality) of the run's (first) stream, read off training's own feature function
+    (``DataConfig.feature_fns``), so they are exactly what training applied:
 
-    The reference joints are the stream's layout's (``--layout``, else the dataset manifest's hint,
-    else by joint count) with the run's ``--root`` / ``--*_bone`` overrides, so the dataset's
-    ``manifest.json`` is read: at ``data`` (a directory) or the run's recorded data path.
+    - spatial: ``{"center", "rotate", "scale", "point_shape": [M, J, D], "ref": skeleton.BodyRef.to_dict(),
+      "layout"}``, or None when the stream has none (``openpose``, whose features are normalised per frame;
+      a stream that is not points; a run without ``--center`` / ``--body_rotate`` / ``--body_scale``);
+    - modality: ``{"name", "point_shape": [M, J, D], "parents"}`` (``DataConfig.modality`` with the kinematic
+      tree training used), or None for joints.
+
+    The reference joints and the tree are the stream's layout's (``--layout``, else the dataset manifest's
+    hint, else by joint count) with the run's overrides, so the dataset's ``manifest.json`` is read (once):
+    at ``data`` (a directory) or the run's recorded data path.
     """
     where = Path(workdir) / "run.json"
     dc = record_lib.from_dict(data_lib.DataConfig, record["data_config"], what=f"{where} data_config")
     stream = dc.streams[0]
-    if not dc.spatial or stream == "openpose":
-        return None
-    ds = _manifest_dataset(record, workdir, data, f"the run normalised each sample spatially ({_spatial_summary(dc)}) "
-                           "with the reference joints of its dataset's layout")
+    spatial_used = dc.spatial and stream != "openpose"
+    if not spatial_used and dc.modality == "joint":
+        return None, None
+    why = [f"normalised each sample spatially ({_spatial_summary(dc)}) with the reference joints of its dataset's "
+           "layout"] if spatial_used else []
+    why += [f"input is {dc.modality} of its stream {stream!r} (the layout's kinematic tree)"] if dc.modality != "joint" else []
+    ds = _manifest_dataset(record, workdir, data, f"the run {' and '.join(why)}")
     fn = dc.feature_fns(ds).get(stream)
     kw = getattr(fn, "keywords", None)
-    if isinstance(kw, dict) and "modality" in kw:  # bones / motion of the normalised points: the normalisation inside
+    modality = None
+    if isinstance(kw, dict) and "modality" in kw:  # bones / motion of the (normalised) points: the normalisation inside
+        modality = {"name": kw["modality"], "point_shape": [int(v) for v in kw["shape"]],
+                    "parents": None if kw["parents"] is None else [int(p) for p in kw["parents"]]}
         fn = kw["base"]
         kw = getattr(fn, "keywords", None)
-    if fn is None:
-        return None  # a stream of no point shape: flattened as it is
+    if not spatial_used or fn is None:
+        return None, modality  # fn None: a stream of no point shape, flattened as it is
     if not isinstance(kw, dict) or set(kw) != {"shape", "ref", "center", "rotate", "scale"}:
         raise UserError(f"{where}: the feature function of stream {stream!r} is not the spatial normalisation this runtime knows")
     layout = data_lib.stream_layout(ds, stream, dc.layout)
-    return {"center": kw["center"], "rotate": bool(kw["rotate"]), "scale": bool(kw["scale"]),
-            "point_shape": [int(v) for v in kw["shape"]], "ref": kw["ref"].to_dict(),
-            "layout": layout.name if layout is not None else None}
+    spatial = {"center": kw["center"], "rotate": bool(kw["rotate"]), "scale": bool(kw["scale"]),
+               "point_shape": [int(v) for v in kw["shape"]], "ref": kw["ref"].to_dict(),
+               "layout": layout.name if layout is not None else None}
+    return spatial, modality
 
 
 def check_streamable(spatial: dict[str, Any] | None, where: str | Path, modality: dict[str, Any] | None = None) -> None:
@@ -194,13 +188,14 @@ def check_streamable(spatial: dict[str, Any] | None, where: str | Path, modality
 def model_meta(record: dict[str, Any], graphs: dict[str, str], workdir: str | Path,
                data: str | Path | None = None) -> dict[str, Any]:
     """The sidecar of a run's export (``graphs``: kind -> file name): everything applied around the graphs.
-    ``data``: where the run's dataset (its manifest) is, when not at the recorded path (``spatial_spec``)."""
+    ``data``: where the run's dataset (its manifest) is, when not at the recorded path (``input_specs``)."""
     stream = record["data_config"]["streams"][0]  # the 2D-only hallucination predictor reads the first (2D) stream
+    spatial, modality = input_specs(record, workdir, data)
     meta = {"format": SIDECAR_FORMAT, "version": SIDECAR_VERSION, "task": record["task"], "classes": list(record["classes"]),
             "stream": stream, "num_features": len(record["normalizers"][stream]["mean"]),
             "features": "openpose_features" if stream == "openpose" else "flatten",
             "align_3d": bool(record["data_config"].get("align_3d", False)),
-            "spatial": spatial_spec(record, workdir, data), "modality": modality_spec(record, workdir, data),
+            "spatial": spatial, "modality": modality,
             "normalizer": "inside the graphs: (x - mean) / std", "frames": int(record["train_config"]["frames"]),
             "graphs": dict(graphs), "exported_from": str(Path(workdir).absolute())}
     if "step" in graphs:
@@ -224,14 +219,19 @@ def session(source: str | Path | bytes, threads: int | None = None):
         raise ModelFileError(f"{path}: onnxruntime cannot load it: {e}") from e
 
 
+def _check_points(raw: np.ndarray, shape: tuple[int, ...]) -> np.ndarray:
+    """``raw`` if it is a (T, M, J, D) recording of the model's point shape (or (T, J, D) for one body)."""
+    if raw.shape[1:] not in (shape, shape[1:] if shape[0] == 1 else shape):
+        raise UserError(f"a recording of shape {raw.shape} is not (T, {', '.join(map(str, shape))}) points (T, M, J, D), "
+                        "the model's stream")
+    return raw
+
+
 def spatial_features(raw_T: np.ndarray, spatial: dict[str, Any]) -> np.ndarray:
     """(T, ...) raw points -> (T, F) float32, normalised as in training (``data.DataConfig.feature_fns``:
     reshaped to (T, M, J, D), ``skeleton.normalize_body`` over the whole recording, flattened)."""
     shape = tuple(spatial["point_shape"])
-    raw = np.asarray(raw_T, np.float32)
-    if raw.shape[1:] not in (shape, shape[1:] if shape[0] == 1 else shape):
-        raise UserError(f"a recording of shape {raw.shape} is not (T, {', '.join(map(str, shape))}) points (T, M, J, D), "
-                        "the model's stream")
+    raw = _check_points(np.asarray(raw_T, np.float32), shape)
     x_TMJD = raw.reshape(raw.shape[0], *shape)
     ref = skeleton.BodyRef.from_dict(spatial["ref"])
     return skeleton.flatten_frames(skeleton.normalize_body(x_TMJD, ref, center=spatial["center"], rotate=spatial["rotate"],
@@ -246,9 +246,8 @@ def sequence_features(raw_T: np.ndarray, stream: str, align_3d: bool = False,
     raw = np.asarray(raw_T, np.float32)
     if modality:
         shape = tuple(modality["point_shape"])
-        if stream != "openpose" and raw.shape[1:] not in (shape, shape[1:] if shape[0] == 1 else shape):
-            raise UserError(f"a recording of shape {raw.shape} is not (T, {', '.join(map(str, shape))}) points (T, M, J, D), "
-                            "the model's stream")
+        if stream != "openpose":  # (T, 50, 3) keypoints, whose features are the (1, 50, 2) points
+            _check_points(raw, shape)
         return data_lib.modality_features(raw, base=lambda r: sequence_features(r, stream, align_3d, spatial), stream=stream,
                                           shape=shape, modality=modality["name"], parents=modality["parents"])
     if spatial:

@@ -189,6 +189,10 @@ def add_flags(p: argparse.ArgumentParser) -> None:
                    help=f"initial learning rate, cut x0.1 on plateau (default per model: {_per_model_default('learning_rate')})")
     g.add_argument("--weight_decay", type=argtypes.nonnegative_float, default=None, help=f"default per model: {_per_model_default('weight_decay')}")
     g.add_argument("--eval_every", type=argtypes.positive_int, default=200, metavar="N", help="evaluate + checkpoint every N steps (default: %(default)s)")
+    g.add_argument("--test_clips", type=argtypes.positive_int, default=1, metavar="N",
+                   help="multi-clip testing: average each test sample's class probabilities over N uniformly placed "
+                        "windows of --frames frames (a sequence that fits is seen whole, once); a protocol difference, "
+                        "recorded in results.json; the validation evaluations use one (default: %(default)s)")
     g.add_argument("--log_every", type=argtypes.positive_int, default=50, metavar="N", help="append to metrics.jsonl every N steps (default: %(default)s)")
     g.add_argument("--data_parallel", action="store_true", help="shard each batch over all devices (jax.sharding Mesh)")
     g.add_argument("--host_devices", type=argtypes.positive_int, default=None, metavar="N",
@@ -273,6 +277,7 @@ def flags_from_record(record: dict[str, Any], source: str) -> dict[str, Any]:
         "plateau_patience_epochs": train.plateau_patience_epochs or None,
         "augment": _joined(train.augment.ops) or "none", "freeze": _joined(train.freeze),
         "eval_every": train.eval_every, "log_every": train.log_every, "data_parallel": train.data_parallel,
+        "test_clips": train.test_clips,
     }
 
 
@@ -582,6 +587,7 @@ def build(args: argparse.Namespace) -> Experiment:
     print(f"T = {frames} frames ({why})", file=sys.stderr)  # also in WORKDIR/run.json as train_config.frames
     parallel = args.data_parallel or host_devices(args) > 1
     train_cfg = TrainConfig(steps=budget_steps(args, data_cfg), batch_size=args.batch_size, frames=frames, seed=args.seed,
-                            eval_every=args.eval_every, log_every=args.log_every, data_parallel=parallel, **overrides)
+                            eval_every=args.eval_every, log_every=args.log_every, data_parallel=parallel,
+                            test_clips=args.test_clips, **overrides)
     init = getattr(module, "init_params", None)
     return Experiment(task, data_cfg, train_cfg, init(task.config, data_cfg) if init else None)

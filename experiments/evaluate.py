@@ -3,6 +3,7 @@
     python -m experiments.evaluate --workdir runs/restcn-x3d-xsub_train-s0
     python -m experiments.evaluate --workdir W --data /data/ntu60 --split xview_test
     python -m experiments.evaluate --workdir runs/lstm --early --compare runs/restcn-x2d
+    python -m experiments.evaluate --workdir W --test_clips 5     # scores averaged over 5 windows per sample
 
 Writes into WORKDIR/eval-<split>/: metrics.json (accuracy of every head, per-class accuracy),
 confusion.png, and WORKDIR/training_curves.png from metrics.jsonl. With --early (and
@@ -22,8 +23,13 @@ from jaxgest import argtypes, cpu
 from jaxgest.errors import UserError
 
 
-def evaluate_run(workdir: Path, data_path: str | None = None, split: str | None = None, batch_size: int = 64) -> dict:
-    """Restore the run's latest checkpoint and evaluate it on every sample of ``split``."""
+def evaluate_run(workdir: Path, data_path: str | None = None, split: str | None = None, batch_size: int = 64,
+                 test_clips: int | None = None) -> dict:
+    """Restore the run's latest checkpoint and evaluate it on every sample of ``split``.
+
+    ``test_clips``: windows per sample whose class probabilities are averaged (``train.evaluate``;
+    default: the run's own ``--test_clips``).
+    """
     import jax  # JAX, Flax and matplotlib load here, not for --help
 
     from jaxgest import checkpoint, models, report, steps, train
@@ -41,8 +47,10 @@ def evaluate_run(workdir: Path, data_path: str | None = None, split: str | None 
     streams, labels, idx = data_lib.load_split_normalized(data_cfg, ds, split, checkpoint.normalizers_of(record), task.streams)
     weights = jax.tree_util.tree_map(np.asarray, record["weights"])
     eval_step = cpu.jit(steps.make_eval_step(task))
+    clips = checkpoint.train_config_of(record).test_clips if test_clips is None else test_clips
     metrics, preds = train.evaluate(
-        eval_step, state, streams, labels, weights, batch_size=batch_size, frames=record["train_config"]["frames"], progress=True
+        eval_step, state, streams, labels, weights, batch_size=batch_size, frames=record["train_config"]["frames"],
+        progress=True, clips=clips, primary=task.primary,
     )
     out_dir = workdir / f"eval-{split}"
     out_dir.mkdir(exist_ok=True)
@@ -53,6 +61,9 @@ def evaluate_run(workdir: Path, data_path: str | None = None, split: str | None 
         "split": split,
         "accuracy": metrics[f"accuracy/{task.primary}"],
         "samples": metrics["samples"],
+        "test_clips": clips,  # > 1: each sample's scores averaged over that many windows (a protocol difference)
+        "top5": metrics.get("top5"),
+        "mean_class": metrics.get("mean_class"),
         "accuracies": train.accuracies(metrics),
         "loss": metrics["loss"],
         "cross_entropy": metrics.get("ce"),  # the loss without its regularisers and weights
@@ -72,6 +83,9 @@ def main(argv: list[str] | None = None) -> dict:
     p.add_argument("--data", default=None, help="dataset directory (default: the run's)")
     p.add_argument("--split", default=None, help="split to evaluate (default: the run's test split)")
     p.add_argument("--batch_size", type=argtypes.positive_int, default=64, help="evaluation batch size (speed only; every sample is evaluated)")
+    p.add_argument("--test_clips", type=argtypes.positive_int, default=None, metavar="N",
+                   help="average each sample's class probabilities over N uniformly placed windows of the run's frames "
+                        "(default: the run's --test_clips, 1 for most)")
     p.add_argument("--early", action="store_true",
                    help="also early detection: accuracy vs observed fraction of each sequence -> early.json, early.png")
     p.add_argument("--compare", nargs="*", default=[], help="with --early: more runs on the same curves (e.g. a Res-TCN run)")
@@ -79,7 +93,7 @@ def main(argv: list[str] | None = None) -> dict:
     cpu.configure()  # before JAX starts its backend: CPU speed settings that never change values
     workdir = Path(args.workdir)
     try:
-        result = evaluate_run(workdir, args.data, args.split, args.batch_size)
+        result = evaluate_run(workdir, args.data, args.split, args.batch_size, args.test_clips)
         if args.early:
             from jaxgest import early
 
@@ -91,7 +105,8 @@ def main(argv: list[str] | None = None) -> dict:
             print(f"wrote {paths[0]} and {paths[1]}")
     except UserError as e:
         sys.exit(f"error: {e}")
-    print(f"{result['split']}: accuracy {result['accuracy']:.4f} over {result['samples']} samples")
+    clips = f", {result['test_clips']} clips averaged" if result["test_clips"] > 1 else ""
+    print(f"{result['split']}: accuracy {result['accuracy']:.4f} over {result['samples']} samples{clips}")
     for name, acc in result["per_class_accuracy"].items():
         print(f"  {name:24s} {'-' if acc is None else f'{acc:.3f}'}")
     print(f"wrote {workdir / ('eval-' + result['split'])}/{{metrics.json,confusion.png}} and {workdir / 'training_curves.png'}")

@@ -676,6 +676,19 @@ def _crop_start(length: int, frames: int, mode: str, rng: np.random.Generator | 
     raise UserError(f"unknown crop mode {mode!r} (start, center, random)")
 
 
+def clip_start(length: int, frames: int, clip: int, clips: int) -> int:
+    """First frame of window ``clip`` of ``clips`` uniformly placed ``frames``-frame windows over a sequence.
+
+    The first window starts at frame 0 and the last ends at the last frame; one clip is the start crop.
+    A sequence of at most ``frames`` frames fits whole: all its windows are the same, the whole sequence.
+    """
+    if not 0 <= clip < clips:
+        raise ValueError(f"clip {clip} of {clips}")
+    if length <= frames or clips == 1:
+        return 0
+    return int(round(clip * (length - frames) / (clips - 1)))
+
+
 def make_batch(
     streams: dict[str, Ragged],
     labels: np.ndarray,
@@ -686,14 +699,19 @@ def make_batch(
     crop: str = "start",
     rng: np.random.Generator | None = None,
     rows: np.ndarray | None = None,
+    clip: tuple[int, int] | None = None,
 ) -> Batch:
     """Gather samples ``positions`` into a fixed (B, T) batch: zero-pad or crop to ``frames``.
 
     ``rows``: build only these rows of that batch (one process's share), each exactly as in the whole
-    batch (the random crops are drawn for every row first).
+    batch (the random crops are drawn for every row first). ``clip``: (i, n), window i of n uniformly
+    placed ones (``clip_start``) instead of ``crop``.
     """
     first = next(iter(streams.values()))
-    starts = np.asarray([_crop_start(int(l), frames, crop, rng) for l in first.lengths[positions]])
+    if clip is not None:
+        starts = np.asarray([clip_start(int(l), frames, *clip) for l in first.lengths[positions]], np.int64)
+    else:
+        starts = np.asarray([_crop_start(int(l), frames, crop, rng) for l in first.lengths[positions]], np.int64)
     if rows is not None:
         positions, starts = positions[rows], starts[rows]
         valid = None if valid is None else valid[rows]
@@ -767,15 +785,16 @@ def train_batches(
 
 
 def eval_batches(streams: dict[str, Ragged], labels: np.ndarray, *, batch_size: int, frames: int, crop: str = "start",
-                 rows: np.ndarray | None = None) -> Iterator[Batch]:
+                 rows: np.ndarray | None = None, clip: tuple[int, int] | None = None) -> Iterator[Batch]:
     """Every sample once, in order; the last batch is padded with weight-0 copies (same shape).
 
     ``rows``: only these rows of each batch (a process's share); the processes together cover every sample once.
+    ``clip``: (i, n), every sample's window i of n (``clip_start``) instead of ``crop``.
     """
     n = len(labels)
     for start in range(0, n, batch_size):
         pos, valid = eval_positions(n, batch_size, start)
-        yield make_batch(streams, labels, pos, frames, valid=valid, crop=crop, rows=rows)
+        yield make_batch(streams, labels, pos, frames, valid=valid, crop=crop, rows=rows, clip=clip)
 
 
 def eval_positions(n: int, batch_size: int, start: int) -> tuple[np.ndarray, np.ndarray]:

@@ -134,6 +134,8 @@ def evaluate(
     mesh: jax.sharding.Mesh | None = None,
     settings: int | None = None,
     progress: bool = False,
+    clips: int = 1,
+    primary: str | None = None,
 ) -> tuple[Any, dict[str, np.ndarray]]:
     """Loss and accuracy of every prediction head over every sample (last batch padded and masked).
 
@@ -144,33 +146,73 @@ def evaluate(
     ``<name>/correct`` and ``<name>/count`` (per-sample sums, e.g. over frames) gives
     ``accuracy/<name>`` = sum(correct) / sum(count) instead.
 
+    ``clips`` > 1: multi-clip testing. Every sample is evaluated on ``clips`` uniformly placed windows of
+    ``frames`` frames (``data.clip_start``; a sequence that fits in ``frames`` is one window, seen
+    whole) and its class probabilities are averaged over them; the ``primary`` prediction is the
+    argmax of the average (top-5 and mean per-class accuracy read the average too). The loss and
+    cross-entropy are the mean over the clips, another head's prediction is its majority vote over
+    the clips (the lowest class on a tie), and a ``correct``/``count`` pair sums over the clips.
+
     In a process group each process builds its rows of every batch (``mesh`` of all devices) and
     ``eval_step`` must return replicated outputs (``jit(..., out_shardings=data.replicated(mesh))``):
     every sample counts once and every process gets the same numbers.
     """
     from tqdm.auto import tqdm
 
-    loss_sum, weight_sum, preds = np.zeros(() if settings is None else (settings,)), 0.0, {}
-    ce_sum = None
+    if clips < 1:
+        raise ValueError(f"clips must be >= 1, got {clips}")
     rows = data_lib.process_rows(batch_size, mesh)
-    batches = data_lib.eval_batches(streams, labels, batch_size=batch_size, frames=frames, rows=rows)
     total = data_lib.num_eval_batches(len(labels), batch_size)
-    for i, batch in enumerate(tqdm(batches, total=total, desc="evaluate", unit="batch", disable=not progress, leave=False)):
-        out = jax.device_get(eval_step(state, data_lib.shard_batch(batch, mesh), weights))
-        valid = data_lib.eval_positions(len(labels), batch_size, i * batch_size)[1]  # of the whole (global) batch
-        loss_sum = loss_sum + np.asarray(out.pop("loss_sum"), np.float64)
-        if "ce_sum" in out:
-            ce_sum = (0.0 if ce_sum is None else ce_sum) + np.asarray(out.pop("ce_sum"), np.float64)
-        weight_sum += float(np.asarray(out.pop("weight_sum")).reshape(-1)[0])
-        for k, v in out.items():
-            preds.setdefault(k, []).append(np.asarray(v)[..., valid])
-    preds = {k: np.concatenate(v, axis=-1) for k, v in preds.items()}
-    if steps.SCORES in preds:  # (K, N) -> (N, K), (S, K, N) -> (S, N, K)
-        preds[steps.SCORES] = np.swapaxes(preds[steps.SCORES], -1, -2)
+    bar = tqdm(total=total * clips, desc="evaluate" if clips == 1 else f"evaluate ({clips} clips)", unit="batch",
+               disable=not progress, leave=False)
+    passes = []
+    for clip in range(clips):
+        loss_sum, weight_sum, ce_sum, preds = np.zeros(() if settings is None else (settings,)), 0.0, None, {}
+        batches = data_lib.eval_batches(streams, labels, batch_size=batch_size, frames=frames, rows=rows,
+                                        clip=None if clips == 1 else (clip, clips))
+        for i, batch in enumerate(batches):
+            out = jax.device_get(eval_step(state, data_lib.shard_batch(batch, mesh), weights))
+            valid = data_lib.eval_positions(len(labels), batch_size, i * batch_size)[1]  # of the whole (global) batch
+            loss_sum = loss_sum + np.asarray(out.pop("loss_sum"), np.float64)
+            if "ce_sum" in out:
+                ce_sum = (0.0 if ce_sum is None else ce_sum) + np.asarray(out.pop("ce_sum"), np.float64)
+            weight_sum += float(np.asarray(out.pop("weight_sum")).reshape(-1)[0])
+            for k, v in out.items():
+                preds.setdefault(k, []).append(np.asarray(v)[..., valid])
+            bar.update()
+        preds = {k: np.concatenate(v, axis=-1) for k, v in preds.items()}
+        if steps.SCORES in preds:  # (K, N) -> (N, K), (S, K, N) -> (S, N, K)
+            preds[steps.SCORES] = np.swapaxes(preds[steps.SCORES], -1, -2)
+        passes.append((loss_sum, ce_sum, weight_sum, preds))
+    bar.close()
+    loss_sum, ce_sum, weight_sum, preds = passes[0] if clips == 1 else _average_clips(passes, primary)
     if settings is None:
         return _head_metrics(loss_sum, weight_sum, preds, labels, ce_sum), preds
     return [_head_metrics(loss_sum[i], weight_sum, {k: v[i] for k, v in preds.items()}, labels, None if ce_sum is None else ce_sum[i])
             for i in range(settings)], preds
+
+
+def _average_clips(passes: list[tuple], primary: str | None) -> tuple:
+    """One evaluation's (loss_sum, ce_sum, weight_sum, predictions) from those of its clips (``evaluate``)."""
+    loss_sum = np.mean([p[0] for p in passes], axis=0)
+    ce_sum = None if passes[0][1] is None else np.mean([p[1] for p in passes], axis=0)
+    out: dict[str, np.ndarray] = {}
+    for k, first in passes[0][3].items():
+        stack = np.stack([p[3][k] for p in passes])  # (clips, ..., N[, K])
+        pair = (k.endswith("/correct") and k[:-8] + "/count" in passes[0][3]) or (
+            k.endswith("/count") and k[:-6] + "/correct" in passes[0][3])
+        if k == steps.SCORES:
+            out[k] = stack.mean(0)
+        elif pair:
+            out[k] = stack.sum(0)
+        elif np.issubdtype(first.dtype, np.integer):  # majority vote over the clips
+            votes = (stack[..., None] == np.arange(int(stack.max()) + 1)).sum(0)
+            out[k] = votes.argmax(-1).astype(first.dtype)
+        else:
+            out[k] = stack.mean(0)
+    if primary is not None and steps.SCORES in out:
+        out[primary] = out[steps.SCORES].argmax(-1).astype(passes[0][3][primary].dtype)
+    return loss_sum, ce_sum, passes[0][2], out
 
 
 # --------------------------------------------------------------------------- run records
@@ -192,7 +234,8 @@ def run_record(task: Task, train_cfg: TrainConfig, data_cfg: data_lib.DataConfig
     }
 
 
-RESUMABLE_FIELDS = frozenset({"steps", "eval_every", "log_every", "keep_checkpoints", "data_parallel"})  # data_parallel: same values
+# data_parallel: same values; test_clips: the final evaluation only (a finished run resumed with another re-tests)
+RESUMABLE_FIELDS = frozenset({"steps", "eval_every", "log_every", "keep_checkpoints", "data_parallel", "test_clips"})
 
 
 def check_resume_record(path: Path, record: dict[str, Any]) -> None:
@@ -430,8 +473,9 @@ def fit(
     samples_per_s = (timed_steps - 1) * bs * (k or 1) / elapsed if timed_since and timed_steps > 1 else None
 
     # ---- final evaluation on every test sample
+    clips = dict(clips=train_cfg.test_clips, primary=task.primary)
     test, preds = evaluate(eval_step, state, data.test, data.test_labels, weights, batch_size=eval_bs, frames=frames,
-                           mesh=mesh, settings=k, progress=progress)
+                           mesh=mesh, settings=k, progress=progress, **clips)
     test = [test] if k is None else test
     host = jax.device_get(state)
     for i, (m, one) in enumerate(zip(test, _per_setting(host, k))):
@@ -443,7 +487,7 @@ def fit(
     if best_mgr is not None and best is not None:
         best_state = data_lib.replicate(checkpoint.restore(best_mgr, jax.device_get(state), best["step"]), mesh)
         best_test, _ = evaluate(eval_step, best_state, data.test, data.test_labels, weights, batch_size=eval_bs,
-                                frames=frames, mesh=mesh)
+                                frames=frames, mesh=mesh, **clips)
         log.write({"event": "test_best", "step": best["step"], **best_test})
         best_record = {**best, "test": best_test}
     if best_mgr is not None:
@@ -513,6 +557,7 @@ def train_and_evaluate(
         "test_metrics": {"top1": test[f"accuracy/{task.primary}"],
                          **{k: test[k] for k in ("top5", "mean_class") if k in test}},
         "test_samples": test["samples"],
+        "test_clips": train_cfg.test_clips,  # > 1: scores averaged over that many windows per test sample
         "accuracies": accuracies(test),
         "steps": int(fitted.state.step),
         "resumed_from": fitted.resumed_from,

@@ -68,6 +68,7 @@ class TrainConfig:
     log_every: int = 50
     keep_checkpoints: int = 2
     crop: str = "random"  # training crop for sequences longer than `frames`: random | start | center
+    test_clips: int = 1  # test time: scores averaged over this many uniformly placed windows (data.clip_start)
     freeze: tuple[str, ...] = ()  # parameter path prefixes that do not train, e.g. "net3d" or "net3d/unit0"
     data_parallel: bool = False  # shard batches over all devices of a jax.sharding Mesh
     augment: AugmentConfig = AugmentConfig()  # inside the train step (jaxgest.augment); no ops: none

@@ -34,7 +34,7 @@ import numpy as np
 import optax
 
 from jaxgest import augment as augment_lib
-from jaxgest import checkpoint, cpu, distributed, report, shards, steps
+from jaxgest import checkpoint, cpu, distributed, shards, steps
 from jaxgest import data as data_lib
 from jaxgest import metrics as metrics_lib
 from jaxgest import record as record_lib

@@ -56,6 +56,16 @@ class StreamGeometry:
     std_F: np.ndarray
 
 
+def _materialised(tree):
+    """``tree`` computed once, before its consumers: XLA may not fuse a per-sample draw into a per-point loop.
+
+    Unrolled Threefry (``jaxgest.cpu``) is elementwise, so without the barrier a (B, D) draw fused into
+    the (B, T, M, J, D) loop that reads it is recomputed for every point (measured: scale alone 8 ->
+    133 CPU ms per NTU batch of 64). ``jaxgest.cpu.jit`` keeps optimisation barriers.
+    """
+    return jax.lax.optimization_barrier(tree)
+
+
 def _uniform(key, shape, bound):
     return jax.random.uniform(key, shape, jnp.float32, -bound, bound)
 
@@ -75,6 +85,20 @@ def _rotation_BDD(key, b: int, d: int, bound: float) -> jax.Array:
     rz = jnp.stack([jnp.stack([c[:, 2], -s[:, 2], zero], -1), jnp.stack([s[:, 2], c[:, 2], zero], -1),
                     jnp.stack([zero, zero, one], -1)], -2)
     return rz @ ry @ rx
+
+
+def _normal16(key, shape: tuple[int, ...]) -> jax.Array:
+    """Standard normal draws, two per 32 random bits (Box-Muller on two 16-bit uniforms; |z| < 4.8).
+
+    Half the random bits of ``jax.random.normal`` and no inverse error function: the draws of jitter
+    cover every coordinate of the batch, where the bit generation is most of the augmentation's cost.
+    """
+    n = int(np.prod(shape))
+    bits = _materialised(jax.random.bits(key, ((n + 1) // 2,), jnp.uint32))  # each word feeds two draws
+    u1 = ((bits >> 16).astype(jnp.float32) + 0.5) / 65536.0  # in (0, 1): the log is finite
+    u2 = (bits & 0xFFFF).astype(jnp.float32) / 65536.0
+    r, a = jnp.sqrt(-2.0 * jnp.log(u1)), 2.0 * jnp.pi * u2
+    return _materialised(jnp.concatenate([r * jnp.cos(a), r * jnp.sin(a)])[:n].reshape(shape))
 
 
 def _present(x_BTMJD: jax.Array, mask_BT: jax.Array) -> jax.Array:
@@ -114,10 +138,11 @@ def _augment_points(x: jax.Array, ok: jax.Array, keys: dict[str, jax.Array], cfg
         a_BDD = (jnp.eye(d) + off) @ a_BDD
     if "rotate" in ops:
         a_BDD = _rotation_BDD(keys["rotate"], b, d, cfg.rotate) @ a_BDD
-    if ops & {"scale", "shear", "rotate"}:
-        x = jnp.einsum("btmjd,bed->btmje", x, a_BDD)
+    if ops & {"scale", "shear", "rotate"}:  # x_e = sum_d a[e, d] x_d, as D elementwise terms (one fused loop, no tiny matmuls)
+        a = _materialised(a_BDD).astype(x.dtype)[:, None, None, None]
+        x = sum(x[..., k : k + 1] * a[..., k] for k in range(d))
     if "flip" in ops and mirror is not None:
-        flip_B = jax.random.bernoulli(keys["flip"], cfg.flip, (b,))
+        flip_B = _materialised(jax.random.bernoulli(keys["flip"], cfg.flip, (b,)))
         okf = ok[..., None].astype(x.dtype)
         cx = (x[..., :1] * okf).sum((1, 2, 3), keepdims=True) / jnp.maximum(okf.sum((1, 2, 3), keepdims=True), 1.0)
         perm = jnp.asarray(mirror)
@@ -126,11 +151,11 @@ def _augment_points(x: jax.Array, ok: jax.Array, keys: dict[str, jax.Array], cfg
         x = jnp.where(sel[..., None], flipped, x)
         ok = jnp.where(sel, ok[:, :, :, perm], ok)
     if "translate" in ops:
-        x = x + _uniform(keys["translate"], (b, 1, 1, 1, d), cfg.translate)
+        x = x + _materialised(_uniform(keys["translate"], (b, 1, 1, 1, d), cfg.translate))
     if "jitter" in ops:
-        x = x + cfg.jitter * jax.random.normal(keys["jitter"], x.shape)
+        x = x + cfg.jitter * _normal16(keys["jitter"], x.shape).astype(x.dtype)
     if "joint_drop" in ops:
-        ok = ok & ~jax.random.bernoulli(keys["joint_drop"], cfg.joint_drop, ok.shape)
+        ok = ok & ~_materialised(jax.random.bernoulli(keys["joint_drop"], cfg.joint_drop, ok.shape))
     return x, ok
 
 
@@ -146,7 +171,7 @@ def make_augment(cfg: AugmentConfig, geometry: dict[str, StreamGeometry]) -> Cal
     def augment(batch: dict[str, Any], key: jax.Array) -> dict[str, Any]:
         keys = {op: jax.random.fold_in(key, i) for i, op in enumerate(OPS)}
         mask_BT = batch["mask"]
-        crop = crop_positions(keys["crop_resize"], mask_BT, cfg.crop_min) if "crop_resize" in cfg.ops else None
+        crop = _materialised(crop_positions(keys["crop_resize"], mask_BT, cfg.crop_min)) if "crop_resize" in cfg.ops else None
         out = dict(batch)
         for name, g in geometry.items():
             x_BTF = batch[name]

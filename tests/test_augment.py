@@ -114,3 +114,11 @@ def test_unknown_ops_and_spatial_ops_on_non_point_streams_are_user_errors():
     with pytest.raises(augment.AugmentError, match="no \\(M, J, D\\) points"):
         augment.make_augment(augment.AugmentConfig(ops=("rotate",)), g)
     augment.make_augment(augment.AugmentConfig(ops=("crop_resize",)), g)  # temporal ops fit any stream
+
+
+def test_jitter_draws_are_standard_normal():
+    z = np.asarray(augment._normal16(jax.random.key(3), (200, 501)))  # an odd count: the last pair is cut
+    assert z.shape == (200, 501) and np.all(np.isfinite(z)) and np.abs(z).max() < 4.8
+    assert abs(z.mean()) < 0.01 and abs(z.std() - 1.0) < 0.01
+    assert abs((np.abs(z) < 1).mean() - 0.6827) < 0.005  # the normal's mass within one sd, not just its moments
+    assert abs(np.corrcoef(z.reshape(-1)[:-1:2], z.reshape(-1)[1::2])[0, 1]) < 0.01

@@ -39,7 +39,7 @@ def main(argv: list[str] | None = None) -> dict:
     args = configs.parse_args(p, argv)  # --config RUN_DIR|FILE: its flags, under the command line's
     if bool(args.grid) == bool(args.setting):
         p.error("give either --grid (one or more) or --setting (one or more)")
-    from jaxgest import sweep  # JAX and Flax load here, after the flags: --help and a flag error come at once
+    from jaxgest import sweep, train  # JAX and Flax load here, after the flags: --help and a flag error come at once
 
     try:
         cpu.configure(host_devices=configs.host_devices(args))  # before JAX starts its backend: speed, never values
@@ -56,6 +56,9 @@ def main(argv: list[str] | None = None) -> dict:
         )
     except UserError as e:
         sys.exit(f"error: {e}")
+    except train.TrainingInterrupted as e:  # SIGTERM / Ctrl-C: stopped between steps, checkpoint kept
+        print(f"interrupted: {e}", file=sys.stderr)
+        sys.exit(e.exit_status)
     results["wall_s"] = time.perf_counter() - t0
     print(sweep.results_markdown(results["rows"], results["primary"]), end="")
     best = results["best"]

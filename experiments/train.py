@@ -42,6 +42,9 @@ def main(argv: list[str] | None = None) -> dict:
                                            progress=not args.no_progress)
     except UserError as e:
         sys.exit(f"error: {e}")
+    except train.TrainingInterrupted as e:  # SIGTERM / Ctrl-C: stopped between steps, checkpoint kept
+        print(f"interrupted: {e}", file=sys.stderr)
+        sys.exit(e.exit_status)
     results["wall_s"] = time.perf_counter() - t0
     print(json.dumps({k: results[k] for k in ("test_accuracy", "test_samples", "steps", "train_samples_per_s")}))
     head = "" if task.primary == task.name else f" ({task.primary.replace('_', '-')} prediction)"  # e.g. hallucination: 2D only

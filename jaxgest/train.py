@@ -21,8 +21,11 @@ from __future__ import annotations
 import dataclasses
 import functools
 import json
+import contextlib
 import math
+import signal
 import sys
+import threading
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -50,6 +53,49 @@ class NonFiniteLossError(UserError, FloatingPointError):
 
 class ResumeMismatchError(UserError):
     """A workdir that holds another experiment than the one asked for."""
+
+
+class TrainingInterrupted(Exception):
+    """SIGTERM or Ctrl-C stopped training between two steps, after a checkpoint of the step reached.
+
+    ``exit_status`` is the shell's for that signal (143 SIGTERM, 130 SIGINT); the same command resumes.
+    """
+
+    def __init__(self, message: str, signum: int, step: int):
+        super().__init__(message)
+        self.signum, self.step = signum, step
+        self.exit_status = 128 + signum
+
+
+@contextlib.contextmanager
+def _stop_requests(enabled: bool):
+    """While training: the first SIGTERM / SIGINT only asks the loop to stop (``[signum]``), a second acts at once.
+
+    Off in a process group (the processes would have to agree on the step; JAX's own preemption
+    handling and the launcher's SIGKILL apply there) and outside the main thread (no handlers there).
+    """
+    asked: list[int] = []
+    if not enabled or threading.current_thread() is not threading.main_thread():
+        yield asked
+        return
+
+    def on_signal(signum, frame):
+        if asked:  # the second one: the signal's own behaviour
+            signal.signal(signum, old[signum])
+            if signum == signal.SIGINT:
+                raise KeyboardInterrupt
+            signal.raise_signal(signum)
+            return
+        asked.append(signum)
+        print(f"\n{signal.Signals(signum).name}: stopping after this step, with a checkpoint (again: at once)",
+              file=sys.stderr)
+
+    old = {s: signal.signal(s, on_signal) for s in (signal.SIGTERM, signal.SIGINT)}
+    try:
+        yield asked
+    finally:
+        for s, h in old.items():
+            signal.signal(s, h)
 
 
 # --------------------------------------------------------------------------- programs
@@ -438,8 +484,19 @@ def fit(
     bar = tqdm(total=train_cfg.steps, initial=start, desc=desc, unit="step", disable=not progress, dynamic_ncols=True)
     pending: tuple[int, dict] | None = None
     timed_steps, timed_since = 0, None
+    stop = contextlib.ExitStack()
     try:
+        asked = stop.enter_context(_stop_requests(not group))
         for step in range(start, train_cfg.steps):
+            if asked:  # SIGTERM / Ctrl-C: keep every step done (data order and keys are functions of the step)
+                if pending is not None:
+                    log_train(*pending)
+                if mgr.latest_step() != step:
+                    checkpoint.save(mgr, state, step)
+                name = signal.Signals(asked[0]).name
+                log.write({"event": "interrupted", "step": step, "signal": name})
+                raise TrainingInterrupted(f"{name} at step {step} of {train_cfg.steps}: checkpoint saved in {workdir}; "
+                                          "give the same command again to resume", asked[0], step)
             state, metrics = train_step(state, data_lib.shard_batch(next(batches), mesh), weights)
             if step == start + 1:  # the first step compiles; time from the second on
                 jax.block_until_ready(metrics["loss"])
@@ -466,6 +523,7 @@ def fit(
             best_mgr.close()
         raise
     finally:
+        stop.close()
         bar.close()
         batches.close()
     elapsed = time.perf_counter() - timed_since if timed_since else float("nan")

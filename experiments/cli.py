@@ -6,11 +6,12 @@ Its epilog states the exit status; a ``DatasetWarning`` prints as one ``warning:
 from __future__ import annotations
 
 import argparse
+import contextlib
 import sys
 import textwrap
 import warnings
 
-from jaxgest.errors import DatasetWarning
+from jaxgest.errors import DatasetWarning, TrainingInterrupted, UserError
 
 
 class _ShowDefaults(argparse.RawDescriptionHelpFormatter, argparse.ArgumentDefaultsHelpFormatter):
@@ -44,6 +45,19 @@ def parser(module: str, doc: str | None, *, show_defaults: bool = False) -> argp
     fmt = _ShowDefaults if show_defaults else argparse.RawDescriptionHelpFormatter
     warnings.showwarning = _warning_line  # the CLI's DatasetWarnings read like its errors
     return argparse.ArgumentParser(prog=f"python -m {module}", description=doc, formatter_class=fmt, epilog=EXIT_STATUS)
+
+
+@contextlib.contextmanager
+def training_exits():
+    """A training CLI's ends: a ``UserError`` as one ``error: ...`` line (status 1); an interruption
+    (SIGTERM, Ctrl-C: checkpoint kept) as its ``interrupted: ...`` line and the signal's status."""
+    try:
+        yield
+    except UserError as e:
+        sys.exit(f"error: {e}")
+    except TrainingInterrupted as e:
+        print(f"interrupted: {e}", file=sys.stderr)
+        sys.exit(e.exit_status)
 
 
 # --------------------------------------------------------------------------- console scripts (pyproject [project.scripts])

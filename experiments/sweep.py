@@ -16,12 +16,10 @@ best/}; WORKDIR/best is an ordinary run directory (python -m experiments.evaluat
 from __future__ import annotations
 
 import json
-import sys
 import time
 
 from experiments import cli, configs
 from jaxgest import cpu, distributed
-from jaxgest.errors import UserError
 
 CONV_BATCHING = ("unroll", "vmap")  # jaxgest.sweep.CONV_BATCHING, named here so --help needs no JAX
 
@@ -39,9 +37,9 @@ def main(argv: list[str] | None = None) -> dict:
     args = configs.parse_args(p, argv)  # --config RUN_DIR|FILE: its flags, under the command line's
     if bool(args.grid) == bool(args.setting):
         p.error("give either --grid (one or more) or --setting (one or more)")
-    from jaxgest import sweep, train  # JAX and Flax load here, after the flags: --help and a flag error come at once
+    from jaxgest import sweep  # JAX and Flax load here, after the flags: --help and a flag error come at once
 
-    try:
+    with cli.training_exits():  # error: ... (1); interrupted: ... (143 / 130, checkpoint kept)
         cpu.configure(host_devices=configs.host_devices(args))  # before JAX starts its backend: speed, never values
         distributed.initialize_from_args(args)  # a process group, when one is asked for (docs/DISTRIBUTED.md)
         settings = sweep.parse_grid(args.grid) if args.grid else [sweep.parse_setting(s) for s in args.setting]
@@ -54,11 +52,6 @@ def main(argv: list[str] | None = None) -> dict:
             task, data_cfg, exp.train, workdir, settings, init_params=exp.init_params,
             progress=not args.no_progress, export_best=not args.no_export_best, conv_batching=args.conv_batching,
         )
-    except UserError as e:
-        sys.exit(f"error: {e}")
-    except train.TrainingInterrupted as e:  # SIGTERM / Ctrl-C: stopped between steps, checkpoint kept
-        print(f"interrupted: {e}", file=sys.stderr)
-        sys.exit(e.exit_status)
     results["wall_s"] = time.perf_counter() - t0
     print(sweep.results_markdown(results["rows"], results["primary"]), end="")
     best = results["best"]

@@ -14,12 +14,10 @@ Writes WORKDIR/{run.json, metrics.jsonl, checkpoints/, results.json, predictions
 from __future__ import annotations
 
 import json
-import sys
 import time
 
 from experiments import cli, configs
 from jaxgest import cpu, distributed
-from jaxgest.errors import UserError
 
 
 def main(argv: list[str] | None = None) -> dict:
@@ -31,7 +29,7 @@ def main(argv: list[str] | None = None) -> dict:
     from jaxgest import train  # JAX and Flax load here, after the flags: --help and a flag error come at once
 
     t0 = time.perf_counter()
-    try:
+    with cli.training_exits():  # error: ... (1); interrupted: ... (143 / 130, checkpoint kept)
         cpu.configure(host_devices=configs.host_devices(args))  # before JAX starts its backend: speed, never values
         distributed.initialize_from_args(args)  # a process group, when one is asked for (docs/DISTRIBUTED.md)
         exp = configs.build(args)
@@ -40,11 +38,6 @@ def main(argv: list[str] | None = None) -> dict:
         configs.check_workdir(args, workdir)
         results = train.train_and_evaluate(task, data_cfg, exp.train, workdir, init_params=exp.init_params,
                                            progress=not args.no_progress)
-    except UserError as e:
-        sys.exit(f"error: {e}")
-    except train.TrainingInterrupted as e:  # SIGTERM / Ctrl-C: stopped between steps, checkpoint kept
-        print(f"interrupted: {e}", file=sys.stderr)
-        sys.exit(e.exit_status)
     results["wall_s"] = time.perf_counter() - t0
     print(json.dumps({k: results[k] for k in ("test_accuracy", "test_samples", "steps", "train_samples_per_s")}))
     head = "" if task.primary == task.name else f" ({task.primary.replace('_', '-')} prediction)"  # e.g. hallucination: 2D only

@@ -16,3 +16,16 @@ class UserError(ValueError):
 class DatasetWarning(UserWarning):
     """Something legal but probably a mistake in a dataset (a class without training samples, an empty
     test split, a sample in both training and test): converters and the reader warn, and go on."""
+
+
+class TrainingInterrupted(Exception):
+    """SIGTERM or Ctrl-C stopped training between two steps, after a checkpoint of the step reached.
+
+    Not a ``UserError``: nothing is wrong, and the same command resumes. ``exit_status`` is the
+    shell's for that signal (143 SIGTERM, 130 SIGINT), what the training CLIs exit with.
+    """
+
+    def __init__(self, message: str, signum: int, step: int):
+        super().__init__(message)
+        self.signum, self.step = signum, step
+        self.exit_status = 128 + signum

@@ -42,7 +42,7 @@ from jaxgest import data as data_lib
 from jaxgest import metrics as metrics_lib
 from jaxgest import record as record_lib
 from jaxgest import runlog
-from jaxgest.errors import UserError
+from jaxgest.errors import TrainingInterrupted, UserError  # noqa: F401 (TrainingInterrupted: re-exported)
 from jaxgest.steps import TrainConfig, TrainState
 from jaxgest.task import Task
 
@@ -53,18 +53,6 @@ class NonFiniteLossError(UserError, FloatingPointError):
 
 class ResumeMismatchError(UserError):
     """A workdir that holds another experiment than the one asked for."""
-
-
-class TrainingInterrupted(Exception):
-    """SIGTERM or Ctrl-C stopped training between two steps, after a checkpoint of the step reached.
-
-    ``exit_status`` is the shell's for that signal (143 SIGTERM, 130 SIGINT); the same command resumes.
-    """
-
-    def __init__(self, message: str, signum: int, step: int):
-        super().__init__(message)
-        self.signum, self.step = signum, step
-        self.exit_status = 128 + signum
 
 
 @contextlib.contextmanager

@@ -11,6 +11,15 @@ import pytest
 
 from jaxgest import cpu
 
+
+@pytest.fixture(autouse=True)
+def _keep_the_switch():
+    """A test that switches the defaults off (``configure(enable=False)``) must not leave them off for later tests."""
+    saved = dict(cpu._state)
+    yield
+    cpu._state.clear()
+    cpu._state.update(saved)
+
 def test_merged_flags_keep_the_users_value():
     host = "--xla_force_host_platform_device_count=4"
     assert cpu.merged_xla_flags("", (host,)) == host

@@ -460,7 +460,10 @@ def fit(
         if k is None:
             shown = {label: f"{float(values[n]):.4g}" for n, label in (("loss", "batch loss"), ("accuracy", "batch acc"), ("learning_rate", "lr")) if n in values}
         else:
-            shown = {"best loss": f"{np.nanmin(values['loss']):.4g}", "diverged": sum(d is not None for d in diverged)}
+            # the settings' losses weigh their terms differently: their batch accuracies compare, their losses do not
+            best = ({"best batch acc": f"{np.nanmax(values['accuracy']):.4g}"} if "accuracy" in values
+                    else {"best ce": f"{np.nanmin(values['ce']):.4g}"} if "ce" in values else {})
+            shown = {**best, "diverged": sum(d is not None for d in diverged)}
         bar.set_postfix(shown, refresh=False)
 
     # ---- training: metrics stay on device, fetched one log interval behind; every setting sees the same batch

@@ -526,6 +526,22 @@ def budget_steps(args: argparse.Namespace, data_cfg: DataConfig) -> int:
     return max(1, math.ceil(args.epochs * len(train_idx) / args.batch_size))
 
 
+# a skeleton layout (jaxgest.skeleton, --layout, a manifest's layout hint) -> its graph (jaxgest.graphs)
+GRAPH_OF_LAYOUT = {"NTU25": "ntu25", "MSR20": "kinect20", "BODY_25": "body25", "COCO": "coco18", "OPENPOSE50": "openpose50"}
+
+
+def named_graph(layout: str | None, manifest: dict[str, Any], stream: str) -> str | None:
+    """The graph of the layout named for ``stream`` (--layout, else the manifest's hint), where one is named.
+
+    A graph model's ``--graph auto`` otherwise goes by the stream's name and joint count, which takes
+    a researcher's 25-point OpenPose arrays for NTU-25; the spatial normalisation reads the same name.
+    """
+    if layout is None:
+        hint = manifest["streams"][stream].get("layout") or manifest.get("info", {}).get("layout")
+        layout = hint.get(stream) if isinstance(hint, dict) else hint
+    return GRAPH_OF_LAYOUT.get(layout)
+
+
 def build(args: argparse.Namespace) -> Experiment:
     """Flags -> Experiment (Task, DataConfig, TrainConfig, init hook), converted once; ``--recipe`` fills the rest."""
     from jaxgest import augment, data as data_lib
@@ -564,6 +580,8 @@ def build(args: argparse.Namespace) -> Experiment:
     )
     ds = data_lib.open_dataset(path, verify=False)
     dims = {shape[-1] for s in data_cfg.streams if (shape := data_lib.point_shape(ds, s))}
+    if options.get("graph") == "auto" and options.get("graph_parents") is None and len(data_cfg.streams) == 1:
+        options["graph"] = named_graph(args.layout, manifest, data_cfg.streams[0]) or "auto"
     freeze = tuple(f for f in args.freeze.split(",") if f) if args.freeze is not None else None
     frame_shapes = {s: tuple(manifest["streams"][s]["shape"][1:]) for s in data_cfg.streams}
     task = module.build(options, num_classes=len(manifest["classes"]), streams=data_cfg.streams, freeze=freeze,

@@ -281,3 +281,26 @@ def test_a_sweep_repeats_from_its_sweep_json(tiny_dataset, tmp_path):
     assert args.setting == ["l1=0.0", "l1=0.001"] and args.grid == [] and args.steps == 3
     assert configs.parse_args(sweep_parser(), ["--config", str(tmp_path), "--grid", "l1=0,1"]).setting == []  # --grid replaces them
     assert _same(_from_config(tmp_path / "sweep.json"), exp)  # experiments.train: the sweep's run, without its settings
+
+
+def test_a_named_layout_picks_the_graph_of_a_graph_model(tmp_path):
+    """25 2D points named BODY_25 get OpenPose's graph, not NTU-25's (the joint count alone would say NTU-25)."""
+    import numpy as np
+
+    from jaxgest import shards
+
+    writer = shards.DatasetWriter(tmp_path / "op", name="op", classes=["a", "b"],
+                                  streams={"x": shards.StreamSpec((1, 25, 2))}, fingerprint={"t": 1})
+    rng = np.random.default_rng(0)
+    sample = lambda i: shards.Sample(f"s{i}", i % 2, {"x": rng.normal(size=(9, 1, 25, 2)).astype(np.float32)}, {})  # noqa: E731
+    shards.convert(list(range(8)), sample, writer, splits=lambda r: {"train": [x["id"] for x in r[:6]],
+                   "test": [x["id"] for x in r[6:]]}, item_id=lambda i: f"s{i}", shard_size=8, progress=False)
+    build = lambda *flags: configs.build(_args("--data", str(tmp_path / "op"), "--model", "stgcn", *flags)).task.config  # noqa: E731
+    assert build("--layout", "BODY_25").graph == "body25"
+    assert build().graph == "ntu25"  # nothing named: by the joint count
+    assert build("--layout", "BODY_25", "--graph", "ntu25").graph == "ntu25"  # a graph given wins
+    manifest = {"streams": {"x": {"layout": "BODY_25"}}, "info": {"layout": "NTU25"}}
+    assert configs.named_graph(None, manifest, "x") == "body25"  # the stream's hint before the dataset's
+    assert configs.named_graph(None, {"streams": {"x": {}}, "info": {"layout": {"x": "MSR20"}}}, "x") == "kinect20"
+    assert configs.named_graph(None, {"streams": {"x": {}}}, "x") is None
+    assert configs.named_graph("HAND21", manifest, "x") is None  # no graph for it: auto decides

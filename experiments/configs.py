@@ -189,6 +189,12 @@ def add_flags(p: argparse.ArgumentParser) -> None:
                    help=f"initial learning rate, cut x0.1 on plateau (default per model: {_per_model_default('learning_rate')})")
     g.add_argument("--weight_decay", type=argtypes.nonnegative_float, default=None, help=f"default per model: {_per_model_default('weight_decay')}")
     g.add_argument("--eval_every", type=argtypes.positive_int, default=200, metavar="N", help="evaluate + checkpoint every N steps (default: %(default)s)")
+    g.add_argument("--crop", default=None, choices=("random", "start", "center", "uniform"),
+                   help="a training sequence longer than --frames: a random / first / middle window of --frames frames, "
+                        "or uniform: one frame at a random place in each of --frames equal segments (PYSKL's "
+                        "UniformSample: the whole sequence at a lower frame rate; evaluation then takes the segments' "
+                        "middles, --test_clips other places) (default per model: "
+                        f"{_per_model_default('crop')})")
     g.add_argument("--test_clips", type=argtypes.positive_int, default=1, metavar="N",
                    help="multi-clip testing: average each test sample's class probabilities over N uniformly placed "
                         "windows of --frames frames (a sequence that fits is seen whole, once); a protocol difference, "
@@ -231,7 +237,7 @@ class ConfigError(UserError):
 _UNSET = object()
 # run.json's train_config fields that no flag sets: what the CLI gives them (TrainConfig's defaults, then the model's)
 NON_FLAG_FIELDS = ("eval_batch_size", "momentum", "nesterov", "final_lr_fraction", "decay_factor", "plateau_factor",
-                   "min_learning_rate", "keep_checkpoints", "crop", "best_checkpoint", "augment")
+                   "min_learning_rate", "keep_checkpoints", "best_checkpoint", "augment")
 # (flag given on the command line, flag of the file it replaces)
 REPLACES = (("epochs", "steps"), ("steps", "epochs"), ("val_fraction", "val_split"), ("grid", "setting"), ("setting", "grid"))
 
@@ -277,7 +283,7 @@ def flags_from_record(record: dict[str, Any], source: str) -> dict[str, Any]:
         "plateau_patience_epochs": train.plateau_patience_epochs or None,
         "augment": _joined(train.augment.ops) or "none", "freeze": _joined(train.freeze),
         "eval_every": train.eval_every, "log_every": train.log_every, "data_parallel": train.data_parallel,
-        "test_clips": train.test_clips,
+        "test_clips": train.test_clips, "crop": train.crop,
     }
 
 
@@ -589,7 +595,8 @@ def build(args: argparse.Namespace) -> Experiment:
     overrides = dict(module.train_defaults(task.config))
     for flag, field in (("optimizer", "optimizer"), ("lr", "learning_rate"), ("weight_decay", "weight_decay"),
                         ("schedule", "schedule"), ("warmup_steps", "warmup_steps"), ("clip_norm", "clip_norm"),
-                        ("plateau_patience", "plateau_patience"), ("plateau_patience_epochs", "plateau_patience_epochs")):
+                        ("plateau_patience", "plateau_patience"), ("plateau_patience_epochs", "plateau_patience_epochs"),
+                        ("crop", "crop")):
         if getattr(args, flag) is not None:
             overrides[field] = getattr(args, flag)
     if args.decay_steps is not None:

@@ -47,10 +47,11 @@ def evaluate_run(workdir: Path, data_path: str | None = None, split: str | None 
     streams, labels, idx = data_lib.load_split_normalized(data_cfg, ds, split, checkpoint.normalizers_of(record), task.streams)
     weights = jax.tree_util.tree_map(np.asarray, record["weights"])
     eval_step = cpu.jit(steps.make_eval_step(task))
-    clips = checkpoint.train_config_of(record).test_clips if test_clips is None else test_clips
+    train_cfg = checkpoint.train_config_of(record)
+    clips = train_cfg.test_clips if test_clips is None else test_clips
     metrics, preds = train.evaluate(
-        eval_step, state, streams, labels, weights, batch_size=batch_size, frames=record["train_config"]["frames"],
-        progress=True, clips=clips, primary=task.primary,
+        eval_step, state, streams, labels, weights, batch_size=batch_size, frames=train_cfg.frames,
+        progress=True, clips=clips, primary=task.primary, crop=train.eval_crop(train_cfg),
     )
     out_dir = workdir / f"eval-{split}"
     out_dir.mkdir(exist_ok=True)

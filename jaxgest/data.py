@@ -665,15 +665,18 @@ def _warn_overlap(ds: Dataset, cfg: DataConfig) -> None:
 # --------------------------------------------------------------------------- batching
 
 
+CROPS = ("random", "start", "center", "uniform")  # how a sequence longer than T fills a batch row of T frames
+
+
 def _crop_start(length: int, frames: int, mode: str, rng: np.random.Generator | None) -> int:
-    if length <= frames or mode == "start":
+    if length <= frames or mode in ("start", "uniform"):
         return 0
     if mode == "center":
         return (length - frames) // 2
     if mode == "random":
         assert rng is not None
         return int(rng.integers(0, length - frames + 1))
-    raise UserError(f"unknown crop mode {mode!r} (start, center, random)")
+    raise UserError(f"unknown crop mode {mode!r} ({', '.join(CROPS)})")
 
 
 def clip_start(length: int, frames: int, clip: int, clips: int) -> int:
@@ -689,6 +692,32 @@ def clip_start(length: int, frames: int, clip: int, clips: int) -> int:
     return int(round(clip * (length - frames) / (clips - 1)))
 
 
+def frame_indices(length: int, frames: int, crop: str = "start", rng: np.random.Generator | None = None,
+                  clip: tuple[int, int] | None = None) -> np.ndarray:
+    """The frames (increasing, at most ``frames`` of them) of a ``length``-frame sequence that fill a batch row.
+
+    A sequence that fits is kept whole. A longer one: ``start`` / ``center`` / ``random`` take a
+    window of ``frames`` consecutive frames (``clip`` (i, n): window i of n, ``clip_start``);
+    ``uniform`` cuts the sequence into ``frames`` equal segments and takes one frame of each (PYSKL's
+    ``UniformSample``): at a random place in each with ``rng`` (training), at the segments' middles
+    without it (evaluation), at the fraction (i + 0.5) / n of each with ``clip`` (i, n); distinct
+    frames, a frame that two segments' draws share moved on by one.
+    """
+    if crop == "uniform" and length > frames:
+        if clip is not None:
+            if not 0 <= clip[0] < clip[1]:
+                raise ValueError(f"clip {clip[0]} of {clip[1]}")
+            offset: Any = (clip[0] + 0.5) / clip[1]
+        else:
+            offset = rng.random(frames) if rng is not None else 0.5
+        k = np.arange(frames)
+        idx = np.floor((k + offset) * length / frames).astype(np.int64)
+        # two draws may floor to one frame at a segment border: keep the frames distinct and in order
+        return np.minimum(np.maximum.accumulate(idx - k), length - frames) + k
+    start = clip_start(length, frames, *clip) if clip is not None else _crop_start(length, frames, crop, rng)
+    return np.arange(start, start + min(length, frames), dtype=np.int64)
+
+
 def make_batch(
     streams: dict[str, Ragged],
     labels: np.ndarray,
@@ -701,30 +730,29 @@ def make_batch(
     rows: np.ndarray | None = None,
     clip: tuple[int, int] | None = None,
 ) -> Batch:
-    """Gather samples ``positions`` into a fixed (B, T) batch: zero-pad or crop to ``frames``.
+    """Gather samples ``positions`` into a fixed (B, T) batch: zero-pad, or take ``frame_indices(crop)`` of, ``frames``.
 
     ``rows``: build only these rows of that batch (one process's share), each exactly as in the whole
-    batch (the random crops are drawn for every row first). ``clip``: (i, n), window i of n uniformly
-    placed ones (``clip_start``) instead of ``crop``.
+    batch (the random crops are drawn for every row first). ``clip``: (i, n), clip i of n
+    (``frame_indices``), for multi-clip testing.
     """
     first = next(iter(streams.values()))
-    if clip is not None:
-        starts = np.asarray([clip_start(int(l), frames, *clip) for l in first.lengths[positions]], np.int64)
-    else:
-        starts = np.asarray([_crop_start(int(l), frames, crop, rng) for l in first.lengths[positions]], np.int64)
+    picks = [frame_indices(int(l), frames, crop, rng, clip) for l in first.lengths[positions]]
     if rows is not None:
-        positions, starts = positions[rows], starts[rows]
+        positions, picks = positions[rows], [picks[r] for r in rows]
         valid = None if valid is None else valid[rows]
     b = len(positions)
-    lengths = first.lengths[positions]
-    used = np.minimum(lengths, frames)
+    used = np.asarray([len(f) for f in picks], np.int64)
     mask = (np.arange(frames)[None, :] < used[:, None]).astype(np.float32)
     batch: Batch = {"mask": mask}
     for name, r in streams.items():
         x = np.zeros((b, frames, r.values.shape[1]), np.float32)
         for i, p in enumerate(positions):
-            s = r.offsets[p] + starts[i]
-            x[i, : used[i]] = r.values[s : s + used[i]]
+            f = picks[i]
+            if len(f) and f[-1] - f[0] == len(f) - 1:  # consecutive frames: one slice
+                x[i, : used[i]] = r.values[r.offsets[p] + f[0] : r.offsets[p] + f[0] + used[i]]
+            else:
+                x[i, : used[i]] = r.values[r.offsets[p] + f]
         batch[name] = x
     batch["label"] = labels[positions].astype(np.int32)
     batch["weight"] = np.ones(b, np.float32) if valid is None else valid.astype(np.float32)
@@ -789,7 +817,8 @@ def eval_batches(streams: dict[str, Ragged], labels: np.ndarray, *, batch_size: 
     """Every sample once, in order; the last batch is padded with weight-0 copies (same shape).
 
     ``rows``: only these rows of each batch (a process's share); the processes together cover every sample once.
-    ``clip``: (i, n), every sample's window i of n (``clip_start``) instead of ``crop``.
+    ``crop``: ``start``, or ``uniform`` (the segments' middles; ``frame_indices``). ``clip``: (i, n), every
+    sample's clip i of n of that crop.
     """
     n = len(labels)
     for start in range(0, n, batch_size):

@@ -56,12 +56,13 @@ def early_curve(
     batch_size: int,
     frames: int,
     fractions: Sequence[float] = FRACTIONS,
+    crop: str = "start",
 ) -> dict[str, list[float]]:
-    """{head: [accuracy at each fraction]} of one model (``train.evaluate`` on every prefix)."""
+    """{head: [accuracy at each fraction]} of one model (``train.evaluate`` on every prefix, cut by ``crop``)."""
     curve: dict[str, list[float]] = {}
     for f in fractions:
         cut = {s: prefix(r, f) for s, r in streams.items()}
-        metrics, _ = train.evaluate(eval_step, state, cut, labels, weights, batch_size=batch_size, frames=frames)
+        metrics, _ = train.evaluate(eval_step, state, cut, labels, weights, batch_size=batch_size, frames=frames, crop=crop)
         for k, v in metrics.items():
             if k.startswith("accuracy/"):
                 curve.setdefault(k.split("/", 1)[1], []).append(v)
@@ -96,7 +97,8 @@ def evaluate_runs(
             raise EarlyDetectionError(f"{workdir}: split {split!r} of {path} holds other samples than {out['data']}'s")
         weights = jax.tree_util.tree_map(np.asarray, record["weights"])
         curve = early_curve(cpu.jit(steps.make_eval_step(task)), state, streams, labels, weights, batch_size=batch_size,
-                            frames=record["train_config"]["frames"], fractions=fractions)
+                            frames=record["train_config"]["frames"], fractions=fractions,
+                            crop=train.eval_crop(checkpoint.train_config_of(record)))
         out["runs"].append({"workdir": str(workdir), "task": task.name, "streams": list(task.streams),
                             "primary": task.primary, "frames": record["train_config"]["frames"], "accuracy": curve})
     return out

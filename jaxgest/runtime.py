@@ -32,8 +32,8 @@ from jaxgest import skeleton
 from jaxgest.errors import UserError
 
 SIDECAR_FORMAT = "jaxgest-onnx"
-SIDECAR_VERSION = 3  # 2: the "spatial" entry; 3: the "modality" entry (older sidecars have neither: joints as they are)
-READABLE_VERSIONS = (1, 2, 3)
+SIDECAR_VERSION = 4  # 2: the "spatial" entry; 3: "modality"; 4: "crop" (older sidecars: joints as they are, from the start)
+READABLE_VERSIONS = (1, 2, 3, 4)
 # what a streaming model must be trained with when its stream is spatially normalised
 STREAMING_FLAGS = "--center frame --no_body_rotate --no_body_scale (or --center none, or --recipe thesis)"
 
@@ -197,6 +197,8 @@ def model_meta(record: dict[str, Any], graphs: dict[str, str], workdir: str | Pa
             "align_3d": bool(record["data_config"].get("align_3d", False)),
             "spatial": spatial, "modality": modality,
             "normalizer": "inside the graphs: (x - mean) / std", "frames": int(record["train_config"]["frames"]),
+            # how a longer recording is cut to `frames` (data.frame_indices): start, or uniform (segment middles)
+            "crop": "uniform" if record["train_config"].get("crop") == "uniform" else "start",
             "graphs": dict(graphs), "exported_from": str(Path(workdir).absolute())}
     if "step" in graphs:
         meta["state_shape"] = [record["model_config"]["layers"], 2, 1, record["model_config"]["hidden"]]
@@ -271,12 +273,12 @@ def frame_features(frame: np.ndarray, stream: str, spatial: dict[str, Any] | Non
     return data_lib.default_features(stream)(frame_1)[0]
 
 
-def prepare(features: Sequence[np.ndarray], frames: int) -> tuple[np.ndarray, np.ndarray]:
-    """(T_i, F) feature sequences -> zero-padded x (N, T, F) and mask (N, T), each cropped to its first ``frames``.
-
-    The crop is evaluation's (``data.eval_batches``: from the start); T is the longest kept length.
+def prepare(features: Sequence[np.ndarray], frames: int, crop: str = "start") -> tuple[np.ndarray, np.ndarray]:
+    """(T_i, F) feature sequences -> zero-padded x (N, T, F) and mask (N, T), each cut to ``frames`` as evaluation
+    cuts it (``data.frame_indices``: its first ``frames``, or with ``crop`` uniform the middles of ``frames``
+    equal segments); T is the longest kept length.
     """
-    kept = [np.asarray(f, np.float32)[:frames] for f in features]
+    kept = [np.asarray(f, np.float32)[data_lib.frame_indices(len(f), frames, crop)] for f in features]
     t = max([1, *(len(f) for f in kept)])
     x = np.zeros((len(kept), t, kept[0].shape[1] if kept else 0), np.float32)
     mask = np.zeros((len(kept), t), np.float32)
@@ -330,7 +332,7 @@ class Classifier(_Described):
 
     def probabilities(self, raws: Sequence[np.ndarray]) -> np.ndarray:
         """Class probabilities (N, K) of raw recordings (the LSTM's at the last frame of the window)."""
-        x, mask = prepare([self.features(r) for r in raws], self.meta["frames"])
+        x, mask = prepare([self.features(r) for r in raws], self.meta["frames"], self.meta.get("crop", "start"))
         probs = self.forward(x, mask)
         return last_valid(probs, mask) if probs.ndim == 3 else probs
 

@@ -170,6 +170,7 @@ def evaluate(
     progress: bool = False,
     clips: int = 1,
     primary: str | None = None,
+    crop: str = "start",
 ) -> tuple[Any, dict[str, np.ndarray]]:
     """Loss and accuracy of every prediction head over every sample (last batch padded and masked).
 
@@ -180,9 +181,14 @@ def evaluate(
     ``<name>/correct`` and ``<name>/count`` (per-sample sums, e.g. over frames) gives
     ``accuracy/<name>`` = sum(correct) / sum(count) instead.
 
-    ``clips`` > 1: multi-clip testing. Every sample is evaluated on ``clips`` uniformly placed windows of
-    ``frames`` frames (``data.clip_start``; a sequence that fits in ``frames`` is one window, seen
-    whole) and its class probabilities are averaged over them; the ``primary`` prediction is the
+    ``crop``: how a sequence longer than ``frames`` is cut, ``start`` (its first frames) or ``uniform``
+    (one frame of each of ``frames`` equal segments, their middles: ``data.frame_indices``), the
+    evaluation of a run trained with that crop (``eval_crop``).
+
+    ``clips`` > 1: multi-clip testing. Every sample is evaluated on ``clips`` clips, uniformly placed
+    windows of ``frames`` frames (``data.clip_start``) or, with ``crop`` uniform, ``clips`` offsets
+    within the segments (a sequence that fits in ``frames`` is one clip, seen whole), and its class
+    probabilities are averaged over them; the ``primary`` prediction is the
     argmax of the average (top-5 and mean per-class accuracy read the average too). The loss and
     cross-entropy are the mean over the clips, another head's prediction is its majority vote over
     the clips (the lowest class on a tie), and a ``correct``/``count`` pair sums over the clips.
@@ -202,7 +208,7 @@ def evaluate(
     passes = []
     for clip in range(clips):
         loss_sum, weight_sum, ce_sum, preds = np.zeros(() if settings is None else (settings,)), 0.0, None, {}
-        batches = data_lib.eval_batches(streams, labels, batch_size=batch_size, frames=frames, rows=rows,
+        batches = data_lib.eval_batches(streams, labels, batch_size=batch_size, frames=frames, rows=rows, crop=crop,
                                         clip=None if clips == 1 else (clip, clips))
         for i, batch in enumerate(batches):
             out = jax.device_get(eval_step(state, data_lib.shard_batch(batch, mesh), weights))
@@ -224,6 +230,11 @@ def evaluate(
         return _head_metrics(loss_sum, weight_sum, preds, labels, ce_sum), preds
     return [_head_metrics(loss_sum[i], weight_sum, {k: v[i] for k, v in preds.items()}, labels, None if ce_sum is None else ce_sum[i])
             for i in range(settings)], preds
+
+
+def eval_crop(train_cfg: TrainConfig) -> str:
+    """The evaluation's crop of a run: ``uniform`` for one trained on uniform samplings, else ``start``."""
+    return "uniform" if train_cfg.crop == "uniform" else "start"
 
 
 def _average_clips(passes: list[tuple], primary: str | None) -> tuple:
@@ -426,7 +437,7 @@ def fit(
     def run_eval(state: TrainState, step: int) -> TrainState:
         nonlocal best
         val, _ = evaluate(eval_step, state, data.val, data.val_labels, weights, batch_size=eval_bs, frames=frames,
-                          mesh=mesh, settings=k)
+                          mesh=mesh, settings=k, crop=eval_crop(train_cfg))
         val = [val] if k is None else val
         last_val[:] = val
         val_loss = np.asarray([m["loss"] for m in val]).reshape(np.shape(state.plateau.best))
@@ -522,7 +533,7 @@ def fit(
     samples_per_s = (timed_steps - 1) * bs * (k or 1) / elapsed if timed_since and timed_steps > 1 else None
 
     # ---- final evaluation on every test sample
-    clips = dict(clips=train_cfg.test_clips, primary=task.primary)
+    clips = dict(clips=train_cfg.test_clips, primary=task.primary, crop=eval_crop(train_cfg))
     test, preds = evaluate(eval_step, state, data.test, data.test_labels, weights, batch_size=eval_bs, frames=frames,
                            mesh=mesh, settings=k, progress=progress, **clips)
     test = [test] if k is None else test

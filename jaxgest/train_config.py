@@ -67,7 +67,8 @@ class TrainConfig:
     eval_every: int = 200
     log_every: int = 50
     keep_checkpoints: int = 2
-    crop: str = "random"  # training crop for sequences longer than `frames`: random | start | center
+    crop: str = "random"  # sequences longer than `frames` in training: a random | start | center window, or uniform
+    # (one frame of each of `frames` equal segments, data.frame_indices; evaluation then takes the segments' middles)
     test_clips: int = 1  # test time: scores averaged over this many uniformly placed windows (data.clip_start)
     freeze: tuple[str, ...] = ()  # parameter path prefixes that do not train, e.g. "net3d" or "net3d/unit0"
     data_parallel: bool = False  # shard batches over all devices of a jax.sharding Mesh

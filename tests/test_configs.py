@@ -118,7 +118,7 @@ def _from_config(path, *argv: str) -> configs.Experiment:
 @pytest.mark.parametrize("flags", [
     ("--stream", "x2d", "--dropout", "0.3", "--l1", "0", "--seed", "3", "--augment", "rotate,flip", "--layout", "NTU25",
      "--center", "frame", "--lr", "0.05", "--decay_steps", "5,9", "--schedule", "step", "--clip_norm", "2", "--split_residual",
-     "--test_clips", "4"),
+     "--test_clips", "4", "--crop", "uniform"),
     ("--recipe", "thesis", "--val_split", "test", "--epochs", "2", "--batch_size", "8", "--plateau_patience_epochs", "1.5"),
     ("--model", "lstm", "--stream", "x3d", "--hidden", "8", "--layers", "2", "--frames", "12", "--host_devices", "2",
      "--up_bone", "0,1", "--side_bone", "1,2", "--scale_bone", "0,2", "--root", "0", "--body_rotate", "--no_body_scale"),

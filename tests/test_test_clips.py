@@ -1,4 +1,5 @@
-"""Multi-clip testing (``--test_clips``): where the windows lie, what is averaged, and the run and CLI around it."""
+"""Multi-clip testing (``--test_clips``) and uniform sampling (``--crop uniform``): which frames a batch row
+takes, what is averaged, and the run, the CLI and the exported runtime around them."""
 
 from __future__ import annotations
 
@@ -49,6 +50,41 @@ def test_windows_span_the_sequence_uniformly_and_a_short_one_is_seen_whole():
     assert batch["mask"][1].tolist() == [1] * 5 + [0] * 3
 
 
+def test_uniform_sampling_takes_one_frame_of_each_segment():
+    assert data.frame_indices(20, 5, "uniform").tolist() == [2, 6, 10, 14, 18]  # evaluation: the middles
+    assert data.frame_indices(20, 5, "uniform", clip=(0, 2)).tolist() == [1, 5, 9, 13, 17]
+    assert data.frame_indices(20, 5, "uniform", clip=(1, 2)).tolist() == [3, 7, 11, 15, 19]
+    assert data.frame_indices(7, 7, "uniform").tolist() == list(range(7))  # fits: whole, padded like the others
+    assert data.frame_indices(3, 8, "uniform", clip=(1, 4)).tolist() == [0, 1, 2]
+    assert data.frame_indices(20, 8, "start", clip=(2, 3)).tolist() == list(range(12, 20))  # windows for the others
+    rng = np.random.default_rng(0)
+    for length in (9, 10, 17, 31, 300):
+        for _ in range(50):
+            f = data.frame_indices(length, 8, "uniform", rng)  # training: anywhere in each segment
+            assert len(f) == 8 and np.all(np.diff(f) > 0) and 0 <= f[0] and f[-1] < length  # distinct, in order
+            assert np.all(np.abs(f - (np.arange(8) + 0.5) * length / 8) <= length / 16 + 1)  # in (or next to) its segment
+    # one process's rows of a batch are the whole batch's rows, random draws included
+    r = _ragged(np.random.default_rng(1), [30, 5, 17, 40])
+    whole = data.make_batch({"x": r}, np.zeros(4, np.int32), np.arange(4), FRAMES, crop="uniform",
+                            rng=np.random.default_rng(7))
+    part = data.make_batch({"x": r}, np.zeros(4, np.int32), np.arange(4), FRAMES, crop="uniform",
+                           rng=np.random.default_rng(7), rows=np.asarray([2, 3]))
+    np.testing.assert_array_equal(part["x"], whole["x"][2:])
+    np.testing.assert_array_equal(whole["x"][1, :5], r.values[30:35])  # the short one: whole, then padding
+    assert whole["mask"][1].tolist() == [1] * 5 + [0] * 3
+
+
+def test_the_runtime_cuts_a_recording_as_the_evaluation_does():
+    from jaxgest import runtime
+
+    r = _ragged(np.random.default_rng(2), [30, 5, 17])
+    seqs = [r.values[r.offsets[i] : r.offsets[i + 1]] for i in range(3)]
+    for crop in ("start", "uniform"):
+        batch = data.make_batch({"x": r}, np.zeros(3, np.int32), np.arange(3), FRAMES, crop=crop)
+        x, mask = runtime.prepare(seqs, FRAMES, crop)
+        np.testing.assert_array_equal(x, batch["x"]) and np.testing.assert_array_equal(mask, batch["mask"])
+
+
 @pytest.fixture(scope="module")
 def model():
     rng = np.random.default_rng(0)
@@ -94,6 +130,27 @@ def test_other_heads_vote_and_frame_counts_pool_over_clips():
     assert out["vote"].tolist() == [1, 2]  # majority of (0, 1, 1) and (2, 2, 0)
     assert out["main"].tolist() == [1, 2]  # argmax of the mean scores (0.37, 0.53, 0.1) and (0.17, 0.2, 0.63)
     assert out["frame/correct"].tolist() == [3.0, 3.0] and out["frame/count"].tolist() == [12.0, 12.0]
+
+
+def test_a_uniform_run_validates_and_tests_on_uniform_samplings(tmp_path):
+    from experiments import evaluate as evaluate_cli
+
+    make_tiny_dataset(tmp_path / "d", n=30, min_len=20, max_len=40)  # every sequence longer than T
+    task = res_tcn.task(TINY, "x3d")
+    dc = data.DataConfig(str(tmp_path / "d"), ("x3d",), "train", "test")
+    cfg = steps.TrainConfig(steps=3, batch_size=4, frames=8, eval_every=3, log_every=3, crop="uniform", test_clips=2)
+    results = train.train_and_evaluate(task, dc, cfg, tmp_path / "w", progress=False)
+    z = np.load(tmp_path / "w" / "predictions.npz")
+    # the CLI evaluates as the run did: uniform, two clips; the same checkpoint cut from the start scores otherwise
+    uniform = evaluate_cli.evaluate_run(tmp_path / "w")
+    assert uniform["accuracy"] == pytest.approx(results["test_accuracy"])
+    state = checkpoint.restore_state(task, tmp_path / "w", checkpoint.read_run(tmp_path / "w"))
+    prepared = data.prepare_data(dc, checkpoint.normalizers_of(checkpoint.read_run(tmp_path / "w")))
+    eval_step = jax.jit(steps.make_eval_step(task))
+    run = lambda **kw: train.evaluate(eval_step, state, prepared.test, prepared.test_labels, task.weights,  # noqa: E731
+                                      batch_size=4, frames=8, primary=task.primary, **kw)[1][steps.SCORES]
+    np.testing.assert_allclose(run(crop="uniform", clips=2), z["scores"], rtol=1e-5)
+    assert not np.allclose(run(crop="start", clips=2), z["scores"], atol=1e-4)
 
 
 def test_a_run_reports_its_clips_and_a_finished_run_re_tests_with_other_clips(tmp_path):

@@ -151,6 +151,29 @@ def mix_joints(y_NTVKC: jax.Array, a_KVW: jax.Array) -> jax.Array:
     return jnp.einsum("ntvkc,kvw->ntwc", y_NTVKC, a_KVW)
 
 
+def mix_first(cin: int, cout: int) -> bool:
+    """Whether the graph conv mixes the joints before its 1x1 conv: the mixing's cost scales with the channels it
+    sees (C_in before, C_out after; the conv's is the same either way), so before whenever C_in <= C_out (every
+    layer of the default net), also on the tie, where it measured faster on CPU (docs/ST_GCN.md, "Speed on CPU")."""
+    return cin <= cout
+
+
+def graph_conv(x_NTVC: jax.Array, kernel_IKO: jax.Array, bias_KO: jax.Array, a_KVW: jax.Array) -> jax.Array:
+    """``unit_gcn``'s core, ``sum_k A_k^T (x W_k + b_k)`` over the joints: a 1x1 conv to K x C_out channels (the
+    kernel's columns subset-major, ``(C_in, K * C_out)``) then the joint mixing, or, the same sum in the other order
+    (``mix_first``), the mixing of the C_in input channels then one ``(K * C_in, C_out)`` matmul, the bias mixed by
+    the adjacency's column sums."""
+    cin, kc = kernel_IKO.shape
+    k = a_KVW.shape[0]
+    cout = kc // k
+    if not mix_first(cin, cout):
+        y = x_NTVC @ kernel_IKO + bias_KO
+        return mix_joints(y.reshape(*y.shape[:-1], k, cout), a_KVW)
+    z = jnp.einsum("ntvc,kvw->ntwkc", x_NTVC, a_KVW)
+    w = kernel_IKO.reshape(cin, k, cout).transpose(1, 0, 2).reshape(k * cin, cout)
+    return z.reshape(*z.shape[:-2], k * cin) @ w + a_KVW.sum(1).T @ bias_KO.reshape(k, cout)
+
+
 class _ConvParams(nn.Module):
     """The parameters of a (kernel, 1) ``nn.Conv`` (``kernel`` (kernel, 1, C_in, C_out), ``bias``), same names and init."""
 
@@ -161,6 +184,17 @@ class _ConvParams(nn.Module):
     def __call__(self, cin: int) -> tuple[jax.Array, jax.Array]:
         kernel = self.param("kernel", _conv_init, (self.kernel, 1, cin, self.features), jnp.float32)
         return kernel, self.param("bias", nn.initializers.zeros_init(), (self.features,), jnp.float32)
+
+
+class _ConvWeights(nn.Module):
+    """``_Conv``'s parameters (same names, ``<name>/conv/{kernel,bias}``) for a caller that applies them itself."""
+
+    features: int
+    kernel: int
+
+    @nn.compact
+    def __call__(self, cin: int) -> tuple[jax.Array, jax.Array]:
+        return _ConvParams(self.features, self.kernel, name="conv")(cin)
 
 
 class _Conv(nn.Module):
@@ -179,6 +213,19 @@ class _Conv(nn.Module):
         return temporal_conv(x_NTVC.astype(dtype), kernel.astype(dtype), self.stride, self.dilation) + bias.astype(dtype)
 
 
+class _MixConv(nn.Module):
+    """The graph conv's 1x1 conv to K x C_out channels (``_Conv``'s parameters and names) and its joint mixing."""
+
+    features: int
+    dtype: str = "float32"
+
+    @nn.compact
+    def __call__(self, x_NTVC: jax.Array, a_KVW: jax.Array) -> jax.Array:
+        dtype = jnp.dtype(self.dtype)
+        kernel, bias = _ConvParams(self.features, 1, name="conv")(x_NTVC.shape[-1])
+        return graph_conv(x_NTVC.astype(dtype), kernel[0, 0].astype(dtype), bias.astype(dtype), a_KVW.astype(dtype))
+
+
 class GraphConv(nn.Module):
     """``unit_gcn``: 1x1 conv to 3 subsets, joint mixing by a learnable adjacency, BN, residual, ReLU."""
 
@@ -194,9 +241,7 @@ class GraphConv(nn.Module):
             res = x_NTVC
         else:
             res = _BatchNorm(cfg, name="down_bn")(_Conv(self.features, dtype=cfg.dtype, name="down")(x_NTVC), m_NT11, train=train)
-        y = _Conv(self.features * k, dtype=cfg.dtype, name="conv")(x_NTVC)
-        y = y.reshape(*y.shape[:-1], k, self.features)
-        y = mix_joints(y, a_KVW.astype(y.dtype))
+        y = _MixConv(self.features * k, cfg.dtype, name="conv")(x_NTVC, a_KVW)
         return nn.relu(_BatchNorm(cfg, name="bn")(y, m_NT11, train=train) + res)
 
 
@@ -213,14 +258,24 @@ class MultiScaleTCN(nn.Module):
         n = len(MSTCN_BRANCHES)
         mid = self.features // n
         m_out = downsample_mask(m_NT11, self.stride)
+        dtype = jnp.dtype(cfg.dtype)
+        widths = [self.features - mid * (n - 1) if i == 0 else mid for i in range(n)]
+        # the branches' 1x1 convs on x (the strided 1x1 branch too, at stride 1) as one matmul, split after
+        fused = [i for i, (kind, _) in enumerate(MSTCN_BRANCHES) if kind != "1x1" or self.stride == 1]
+        pairs = [_ConvWeights(widths[i], 1, name=f"branch{i}_conv" if MSTCN_BRANCHES[i][0] == "1x1" else f"branch{i}_in")(
+            x_NTVC.shape[-1]) for i in fused]
+        kernel = jnp.concatenate([k[0, 0] for k, _ in pairs], -1).astype(dtype)
+        bias = jnp.concatenate([b for _, b in pairs]).astype(dtype)
+        ys = jnp.split(x_NTVC.astype(dtype) @ kernel + bias, np.cumsum([widths[i] for i in fused])[:-1].tolist(), -1)
+        first = dict(zip(fused, ys))
         outs = []
         for i, (kind, dilation) in enumerate(MSTCN_BRANCHES):
-            c = self.features - mid * (n - 1) if i == 0 else mid
+            c = widths[i]
             if kind == "1x1":
-                outs.append(_Conv(c, stride=self.stride, dtype=cfg.dtype, name=f"branch{i}_conv")(x_NTVC))
+                outs.append(first[i] if i in first else
+                            _Conv(c, stride=self.stride, dtype=cfg.dtype, name=f"branch{i}_conv")(x_NTVC))
                 continue
-            h = _Conv(c, dtype=cfg.dtype, name=f"branch{i}_in")(x_NTVC)
-            h = nn.relu(_BatchNorm(cfg, name=f"branch{i}_bn")(h, m_NT11, train=train))
+            h = nn.relu(_BatchNorm(cfg, name=f"branch{i}_bn")(first[i], m_NT11, train=train))
             if kind == "conv":
                 h = _Conv(c, cfg.temporal_kernel, self.stride, dilation, cfg.dtype, name=f"branch{i}_tcn")(h * m_NT11)
             else:  # padded frames never win the max (PyTorch pads max pools with -inf)

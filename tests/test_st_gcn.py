@@ -153,8 +153,9 @@ def test_matmul_convolution_and_max_pool_equal_xlas(stride, dilation, frames):
 
 
 def test_whole_network_and_its_gradients_equal_the_xla_convolution_formulation(monkeypatch):
-    """The matmul convolutions and the max pool as selections keep the network's outputs, batch statistics and
-    gradients those of the ``lax.conv_general_dilated`` / ``nn.max_pool`` formulation (with padding, strides)."""
+    """The matmul convolutions, the max pool as selections, the temporal module's fused 1x1 convs and the graph conv's
+    joints-first order keep the network's outputs, batch statistics and gradients those of the per-branch
+    ``lax.conv_general_dilated`` / ``nn.max_pool`` / conv-then-mix formulation (with padding, strides)."""
     cfg = dataclasses.replace(TINY, blocks=((8, 1), (12, 2), (12, 1), (16, 2)))
     model = st_gcn.STGCN(cfg)
     rng = np.random.default_rng(1)
@@ -173,6 +174,24 @@ def test_whole_network_and_its_gradients_equal_the_xla_convolution_formulation(m
     new = run()
     monkeypatch.setattr(st_gcn, "temporal_conv", _xla_conv)
     monkeypatch.setattr(st_gcn, "max_pool3", _flax_max_pool)
+    monkeypatch.setattr(st_gcn, "pointwise_convs", lambda x, pairs: [_xla_conv(x, k) + b for k, b in pairs])  # one per branch
+    monkeypatch.setattr(st_gcn, "mix_first", lambda cin, cout: False)  # the 1x1 conv to K x C_out, then the mixing
     old = run()
     for a, b in zip(jax.tree_util.tree_leaves(new), jax.tree_util.tree_leaves(old)):
         np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-5)
+
+
+@pytest.mark.parametrize("cin, cout", [(3, 8), (8, 8), (12, 5)])
+def test_graph_conv_orders_agree(cin, cout):
+    """Mixing the joints before the 1x1 conv (one (K*C_in, C_out) matmul, the bias mixed by the column sums) is the
+    conv to K x C_out channels then the mixing; ``mix_first`` takes the cheaper one (before when C_in <= C_out)."""
+    rng = np.random.default_rng(cin * 100 + cout)
+    x = jnp.asarray(rng.standard_normal((2, 5, 4, cin)), jnp.float32)
+    kernel = jnp.asarray(rng.standard_normal((cin, 3 * cout)), jnp.float32)
+    bias = jnp.asarray(rng.standard_normal(3 * cout), jnp.float32)
+    a = jnp.asarray(rng.standard_normal((3, 4, 4)), jnp.float32)
+    y = (x @ kernel + bias).reshape(2, 5, 4, 3, cout)
+    want = np.einsum("ntvkc,kvw->ntwc", np.asarray(y), np.asarray(a))
+    for first in (True, False, None):
+        np.testing.assert_allclose(st_gcn.graph_conv(x, kernel, bias, a, first), want, rtol=1e-4, atol=1e-4)
+    assert st_gcn.mix_first(cin, cout) == (cin <= cout)

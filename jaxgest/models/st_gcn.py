@@ -158,20 +158,28 @@ def mix_first(cin: int, cout: int) -> bool:
     return cin <= cout
 
 
-def graph_conv(x_NTVC: jax.Array, kernel_IKO: jax.Array, bias_KO: jax.Array, a_KVW: jax.Array) -> jax.Array:
+def graph_conv(x_NTVC: jax.Array, kernel_IKO: jax.Array, bias_KO: jax.Array, a_KVW: jax.Array,
+               first: bool | None = None) -> jax.Array:
     """``unit_gcn``'s core, ``sum_k A_k^T (x W_k + b_k)`` over the joints: a 1x1 conv to K x C_out channels (the
     kernel's columns subset-major, ``(C_in, K * C_out)``) then the joint mixing, or, the same sum in the other order
     (``mix_first``), the mixing of the C_in input channels then one ``(K * C_in, C_out)`` matmul, the bias mixed by
-    the adjacency's column sums."""
+    the adjacency's column sums. ``first``: force the order (None: ``mix_first``'s)."""
     cin, kc = kernel_IKO.shape
     k = a_KVW.shape[0]
     cout = kc // k
-    if not mix_first(cin, cout):
+    if not (mix_first(cin, cout) if first is None else first):
         y = x_NTVC @ kernel_IKO + bias_KO
         return mix_joints(y.reshape(*y.shape[:-1], k, cout), a_KVW)
     z = jnp.einsum("ntvc,kvw->ntwkc", x_NTVC, a_KVW)
     w = kernel_IKO.reshape(cin, k, cout).transpose(1, 0, 2).reshape(k * cin, cout)
     return z.reshape(*z.shape[:-2], k * cin) @ w + a_KVW.sum(1).T @ bias_KO.reshape(k, cout)
+
+
+def pointwise_convs(x_NTVC: jax.Array, pairs: list[tuple[jax.Array, jax.Array]]) -> list[jax.Array]:
+    """Several 1x1 convs of the same input ((1, 1, C_in, C_i) kernels and biases) as one matmul, split after."""
+    kernel = jnp.concatenate([k[0, 0] for k, _ in pairs], -1)
+    bias = jnp.concatenate([b for _, b in pairs])
+    return jnp.split(x_NTVC @ kernel + bias, np.cumsum([b.shape[0] for _, b in pairs])[:-1].tolist(), -1)
 
 
 class _ConvParams(nn.Module):
@@ -264,10 +272,8 @@ class MultiScaleTCN(nn.Module):
         fused = [i for i, (kind, _) in enumerate(MSTCN_BRANCHES) if kind != "1x1" or self.stride == 1]
         pairs = [_ConvWeights(widths[i], 1, name=f"branch{i}_conv" if MSTCN_BRANCHES[i][0] == "1x1" else f"branch{i}_in")(
             x_NTVC.shape[-1]) for i in fused]
-        kernel = jnp.concatenate([k[0, 0] for k, _ in pairs], -1).astype(dtype)
-        bias = jnp.concatenate([b for _, b in pairs]).astype(dtype)
-        ys = jnp.split(x_NTVC.astype(dtype) @ kernel + bias, np.cumsum([widths[i] for i in fused])[:-1].tolist(), -1)
-        first = dict(zip(fused, ys))
+        pairs = [(k.astype(dtype), b.astype(dtype)) for k, b in pairs]
+        first = dict(zip(fused, pointwise_convs(x_NTVC.astype(dtype), pairs)))
         outs = []
         for i, (kind, dilation) in enumerate(MSTCN_BRANCHES):
             c = widths[i]

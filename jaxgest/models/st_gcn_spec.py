@@ -12,7 +12,8 @@ MODULE = "jaxgest.models.st_gcn"
 STREAMS = ("x3d",)
 FLAGS = (
     Flag("dropout", argtypes.fraction, 0.0, "dropout before the classifier"),
-    Flag("graph", str, "auto", "skeleton graph: auto (from the stream's shape), or a layout of jaxgest.graphs",
+    Flag("graph", str, "auto", "skeleton graph: auto (the layout --layout or the manifest names, else from the stream's "
+         "name and shape), or a layout of jaxgest.graphs",
          choices=("auto", *graphs.LAYOUT_NAMES)),
     Flag("graph_parents", str, None, "a custom layout's parent list, comma-separated (parents[j] = the joint j hangs "
          "from; the root is its own parent)", metavar="P0,P1,..."),

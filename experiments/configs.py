@@ -189,6 +189,16 @@ def add_flags(p: argparse.ArgumentParser) -> None:
                    help=f"initial learning rate, cut x0.1 on plateau (default per model: {_per_model_default('learning_rate')})")
     g.add_argument("--weight_decay", type=argtypes.nonnegative_float, default=None, help=f"default per model: {_per_model_default('weight_decay')}")
     g.add_argument("--eval_every", type=argtypes.positive_int, default=200, metavar="N", help="evaluate + checkpoint every N steps (default: %(default)s)")
+    g.add_argument("--crop", default=None, choices=("random", "start", "center", "uniform"),
+                   help="a training sequence longer than --frames: a random / first / middle window of --frames frames, "
+                        "or uniform: one frame at a random place in each of --frames equal segments (PYSKL's "
+                        "UniformSample: the whole sequence at a lower frame rate; evaluation then takes the segments' "
+                        "middles, --test_clips other places) (default per model: "
+                        f"{_per_model_default('crop')})")
+    g.add_argument("--test_clips", type=argtypes.positive_int, default=1, metavar="N",
+                   help="multi-clip testing: average each test sample's class probabilities over N uniformly placed "
+                        "windows of --frames frames (a sequence that fits is seen whole, once); a protocol difference, "
+                        "recorded in results.json; the validation evaluations use one (default: %(default)s)")
     g.add_argument("--log_every", type=argtypes.positive_int, default=50, metavar="N", help="append to metrics.jsonl every N steps (default: %(default)s)")
     g.add_argument("--data_parallel", action="store_true", help="shard each batch over all devices (jax.sharding Mesh)")
     g.add_argument("--host_devices", type=argtypes.positive_int, default=None, metavar="N",
@@ -227,7 +237,7 @@ class ConfigError(UserError):
 _UNSET = object()
 # run.json's train_config fields that no flag sets: what the CLI gives them (TrainConfig's defaults, then the model's)
 NON_FLAG_FIELDS = ("eval_batch_size", "momentum", "nesterov", "final_lr_fraction", "decay_factor", "plateau_factor",
-                   "min_learning_rate", "keep_checkpoints", "crop", "best_checkpoint", "augment")
+                   "min_learning_rate", "keep_checkpoints", "best_checkpoint", "augment")
 # (flag given on the command line, flag of the file it replaces)
 REPLACES = (("epochs", "steps"), ("steps", "epochs"), ("val_fraction", "val_split"), ("grid", "setting"), ("setting", "grid"))
 
@@ -273,6 +283,7 @@ def flags_from_record(record: dict[str, Any], source: str) -> dict[str, Any]:
         "plateau_patience_epochs": train.plateau_patience_epochs or None,
         "augment": _joined(train.augment.ops) or "none", "freeze": _joined(train.freeze),
         "eval_every": train.eval_every, "log_every": train.log_every, "data_parallel": train.data_parallel,
+        "test_clips": train.test_clips, "crop": train.crop,
     }
 
 
@@ -521,6 +532,22 @@ def budget_steps(args: argparse.Namespace, data_cfg: DataConfig) -> int:
     return max(1, math.ceil(args.epochs * len(train_idx) / args.batch_size))
 
 
+# a skeleton layout (jaxgest.skeleton, --layout, a manifest's layout hint) -> its graph (jaxgest.graphs)
+GRAPH_OF_LAYOUT = {"NTU25": "ntu25", "MSR20": "kinect20", "BODY_25": "body25", "COCO": "coco18", "OPENPOSE50": "openpose50"}
+
+
+def named_graph(layout: str | None, manifest: dict[str, Any], stream: str) -> str | None:
+    """The graph of the layout named for ``stream`` (--layout, else the manifest's hint), where one is named.
+
+    A graph model's ``--graph auto`` otherwise goes by the stream's name and joint count, which takes
+    a researcher's 25-point OpenPose arrays for NTU-25; the spatial normalisation reads the same name.
+    """
+    if layout is None:
+        hint = manifest["streams"][stream].get("layout") or manifest.get("info", {}).get("layout")
+        layout = hint.get(stream) if isinstance(hint, dict) else hint
+    return GRAPH_OF_LAYOUT.get(layout)
+
+
 def build(args: argparse.Namespace) -> Experiment:
     """Flags -> Experiment (Task, DataConfig, TrainConfig, init hook), converted once; ``--recipe`` fills the rest."""
     from jaxgest import augment, data as data_lib
@@ -559,6 +586,8 @@ def build(args: argparse.Namespace) -> Experiment:
     )
     ds = data_lib.open_dataset(path, verify=False)
     dims = {shape[-1] for s in data_cfg.streams if (shape := data_lib.point_shape(ds, s))}
+    if options.get("graph") == "auto" and options.get("graph_parents") is None and len(data_cfg.streams) == 1:
+        options["graph"] = named_graph(args.layout, manifest, data_cfg.streams[0]) or "auto"
     freeze = tuple(f for f in args.freeze.split(",") if f) if args.freeze is not None else None
     frame_shapes = {s: tuple(manifest["streams"][s]["shape"][1:]) for s in data_cfg.streams}
     task = module.build(options, num_classes=len(manifest["classes"]), streams=data_cfg.streams, freeze=freeze,
@@ -566,7 +595,8 @@ def build(args: argparse.Namespace) -> Experiment:
     overrides = dict(module.train_defaults(task.config))
     for flag, field in (("optimizer", "optimizer"), ("lr", "learning_rate"), ("weight_decay", "weight_decay"),
                         ("schedule", "schedule"), ("warmup_steps", "warmup_steps"), ("clip_norm", "clip_norm"),
-                        ("plateau_patience", "plateau_patience"), ("plateau_patience_epochs", "plateau_patience_epochs")):
+                        ("plateau_patience", "plateau_patience"), ("plateau_patience_epochs", "plateau_patience_epochs"),
+                        ("crop", "crop")):
         if getattr(args, flag) is not None:
             overrides[field] = getattr(args, flag)
     if args.decay_steps is not None:
@@ -582,6 +612,7 @@ def build(args: argparse.Namespace) -> Experiment:
     print(f"T = {frames} frames ({why})", file=sys.stderr)  # also in WORKDIR/run.json as train_config.frames
     parallel = args.data_parallel or host_devices(args) > 1
     train_cfg = TrainConfig(steps=budget_steps(args, data_cfg), batch_size=args.batch_size, frames=frames, seed=args.seed,
-                            eval_every=args.eval_every, log_every=args.log_every, data_parallel=parallel, **overrides)
+                            eval_every=args.eval_every, log_every=args.log_every, data_parallel=parallel,
+                            test_clips=args.test_clips, **overrides)
     init = getattr(module, "init_params", None)
     return Experiment(task, data_cfg, train_cfg, init(task.config, data_cfg) if init else None)

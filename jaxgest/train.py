@@ -21,8 +21,11 @@ from __future__ import annotations
 import dataclasses
 import functools
 import json
+import contextlib
 import math
+import signal
 import sys
+import threading
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -34,12 +37,12 @@ import numpy as np
 import optax
 
 from jaxgest import augment as augment_lib
-from jaxgest import checkpoint, cpu, distributed, report, shards, steps
+from jaxgest import checkpoint, cpu, distributed, shards, steps
 from jaxgest import data as data_lib
 from jaxgest import metrics as metrics_lib
 from jaxgest import record as record_lib
 from jaxgest import runlog
-from jaxgest.errors import UserError
+from jaxgest.errors import TrainingInterrupted, UserError  # noqa: F401 (TrainingInterrupted: re-exported)
 from jaxgest.steps import TrainConfig, TrainState
 from jaxgest.task import Task
 
@@ -50,6 +53,37 @@ class NonFiniteLossError(UserError, FloatingPointError):
 
 class ResumeMismatchError(UserError):
     """A workdir that holds another experiment than the one asked for."""
+
+
+@contextlib.contextmanager
+def _stop_requests(enabled: bool):
+    """While training: the first SIGTERM / SIGINT only asks the loop to stop (``[signum]``), a second acts at once.
+
+    Off in a process group (the processes would have to agree on the step; JAX's own preemption
+    handling and the launcher's SIGKILL apply there) and outside the main thread (no handlers there).
+    """
+    asked: list[int] = []
+    if not enabled or threading.current_thread() is not threading.main_thread():
+        yield asked
+        return
+
+    def on_signal(signum, frame):
+        if asked:  # the second one: the signal's own behaviour
+            signal.signal(signum, old[signum])
+            if signum == signal.SIGINT:
+                raise KeyboardInterrupt
+            signal.raise_signal(signum)
+            return
+        asked.append(signum)
+        print(f"\n{signal.Signals(signum).name}: stopping after this step, with a checkpoint (again: at once)",
+              file=sys.stderr)
+
+    old = {s: signal.signal(s, on_signal) for s in (signal.SIGTERM, signal.SIGINT)}
+    try:
+        yield asked
+    finally:
+        for s, h in old.items():
+            signal.signal(s, h)
 
 
 # --------------------------------------------------------------------------- programs
@@ -134,6 +168,9 @@ def evaluate(
     mesh: jax.sharding.Mesh | None = None,
     settings: int | None = None,
     progress: bool = False,
+    clips: int = 1,
+    primary: str | None = None,
+    crop: str = "start",
 ) -> tuple[Any, dict[str, np.ndarray]]:
     """Loss and accuracy of every prediction head over every sample (last batch padded and masked).
 
@@ -144,33 +181,83 @@ def evaluate(
     ``<name>/correct`` and ``<name>/count`` (per-sample sums, e.g. over frames) gives
     ``accuracy/<name>`` = sum(correct) / sum(count) instead.
 
+    ``crop``: how a sequence longer than ``frames`` is cut, ``start`` (its first frames) or ``uniform``
+    (one frame of each of ``frames`` equal segments, their middles: ``data.frame_indices``), the
+    evaluation of a run trained with that crop (``eval_crop``).
+
+    ``clips`` > 1: multi-clip testing. Every sample is evaluated on ``clips`` clips, uniformly placed
+    windows of ``frames`` frames (``data.clip_start``) or, with ``crop`` uniform, ``clips`` offsets
+    within the segments (a sequence that fits in ``frames`` is one clip, seen whole), and its class
+    probabilities are averaged over them; the ``primary`` prediction is the
+    argmax of the average (top-5 and mean per-class accuracy read the average too). The loss and
+    cross-entropy are the mean over the clips, another head's prediction is its majority vote over
+    the clips (the lowest class on a tie), and a ``correct``/``count`` pair sums over the clips.
+
     In a process group each process builds its rows of every batch (``mesh`` of all devices) and
     ``eval_step`` must return replicated outputs (``jit(..., out_shardings=data.replicated(mesh))``):
     every sample counts once and every process gets the same numbers.
     """
     from tqdm.auto import tqdm
 
-    loss_sum, weight_sum, preds = np.zeros(() if settings is None else (settings,)), 0.0, {}
-    ce_sum = None
+    if clips < 1:
+        raise ValueError(f"clips must be >= 1, got {clips}")
     rows = data_lib.process_rows(batch_size, mesh)
-    batches = data_lib.eval_batches(streams, labels, batch_size=batch_size, frames=frames, rows=rows)
     total = data_lib.num_eval_batches(len(labels), batch_size)
-    for i, batch in enumerate(tqdm(batches, total=total, desc="evaluate", unit="batch", disable=not progress, leave=False)):
-        out = jax.device_get(eval_step(state, data_lib.shard_batch(batch, mesh), weights))
-        valid = data_lib.eval_positions(len(labels), batch_size, i * batch_size)[1]  # of the whole (global) batch
-        loss_sum = loss_sum + np.asarray(out.pop("loss_sum"), np.float64)
-        if "ce_sum" in out:
-            ce_sum = (0.0 if ce_sum is None else ce_sum) + np.asarray(out.pop("ce_sum"), np.float64)
-        weight_sum += float(np.asarray(out.pop("weight_sum")).reshape(-1)[0])
-        for k, v in out.items():
-            preds.setdefault(k, []).append(np.asarray(v)[..., valid])
-    preds = {k: np.concatenate(v, axis=-1) for k, v in preds.items()}
-    if steps.SCORES in preds:  # (K, N) -> (N, K), (S, K, N) -> (S, N, K)
-        preds[steps.SCORES] = np.swapaxes(preds[steps.SCORES], -1, -2)
+    bar = tqdm(total=total * clips, desc="evaluate" if clips == 1 else f"evaluate ({clips} clips)", unit="batch",
+               disable=not progress, leave=False)
+    passes = []
+    for clip in range(clips):
+        loss_sum, weight_sum, ce_sum, preds = np.zeros(() if settings is None else (settings,)), 0.0, None, {}
+        batches = data_lib.eval_batches(streams, labels, batch_size=batch_size, frames=frames, rows=rows, crop=crop,
+                                        clip=None if clips == 1 else (clip, clips))
+        for i, batch in enumerate(batches):
+            out = jax.device_get(eval_step(state, data_lib.shard_batch(batch, mesh), weights))
+            valid = data_lib.eval_positions(len(labels), batch_size, i * batch_size)[1]  # of the whole (global) batch
+            loss_sum = loss_sum + np.asarray(out.pop("loss_sum"), np.float64)
+            if "ce_sum" in out:
+                ce_sum = (0.0 if ce_sum is None else ce_sum) + np.asarray(out.pop("ce_sum"), np.float64)
+            weight_sum += float(np.asarray(out.pop("weight_sum")).reshape(-1)[0])
+            for k, v in out.items():
+                preds.setdefault(k, []).append(np.asarray(v)[..., valid])
+            bar.update()
+        preds = {k: np.concatenate(v, axis=-1) for k, v in preds.items()}
+        if steps.SCORES in preds:  # (K, N) -> (N, K), (S, K, N) -> (S, N, K)
+            preds[steps.SCORES] = np.swapaxes(preds[steps.SCORES], -1, -2)
+        passes.append((loss_sum, ce_sum, weight_sum, preds))
+    bar.close()
+    loss_sum, ce_sum, weight_sum, preds = passes[0] if clips == 1 else _average_clips(passes, primary)
     if settings is None:
         return _head_metrics(loss_sum, weight_sum, preds, labels, ce_sum), preds
     return [_head_metrics(loss_sum[i], weight_sum, {k: v[i] for k, v in preds.items()}, labels, None if ce_sum is None else ce_sum[i])
             for i in range(settings)], preds
+
+
+def eval_crop(train_cfg: TrainConfig) -> str:
+    """The evaluation's crop of a run: ``uniform`` for one trained on uniform samplings, else ``start``."""
+    return "uniform" if train_cfg.crop == "uniform" else "start"
+
+
+def _average_clips(passes: list[tuple], primary: str | None) -> tuple:
+    """One evaluation's (loss_sum, ce_sum, weight_sum, predictions) from those of its clips (``evaluate``)."""
+    loss_sum = np.mean([p[0] for p in passes], axis=0)
+    ce_sum = None if passes[0][1] is None else np.mean([p[1] for p in passes], axis=0)
+    out: dict[str, np.ndarray] = {}
+    for k, first in passes[0][3].items():
+        stack = np.stack([p[3][k] for p in passes])  # (clips, ..., N[, K])
+        pair = (k.endswith("/correct") and k[:-8] + "/count" in passes[0][3]) or (
+            k.endswith("/count") and k[:-6] + "/correct" in passes[0][3])
+        if k == steps.SCORES:
+            out[k] = stack.mean(0)
+        elif pair:
+            out[k] = stack.sum(0)
+        elif np.issubdtype(first.dtype, np.integer):  # majority vote over the clips
+            votes = (stack[..., None] == np.arange(int(stack.max()) + 1)).sum(0)
+            out[k] = votes.argmax(-1).astype(first.dtype)
+        else:
+            out[k] = stack.mean(0)
+    if primary is not None and steps.SCORES in out:
+        out[primary] = out[steps.SCORES].argmax(-1).astype(passes[0][3][primary].dtype)
+    return loss_sum, ce_sum, passes[0][2], out
 
 
 # --------------------------------------------------------------------------- run records
@@ -192,7 +279,8 @@ def run_record(task: Task, train_cfg: TrainConfig, data_cfg: data_lib.DataConfig
     }
 
 
-RESUMABLE_FIELDS = frozenset({"steps", "eval_every", "log_every", "keep_checkpoints", "data_parallel"})  # data_parallel: same values
+# data_parallel: same values; test_clips: the final evaluation only (a finished run resumed with another re-tests)
+RESUMABLE_FIELDS = frozenset({"steps", "eval_every", "log_every", "keep_checkpoints", "data_parallel", "test_clips"})
 
 
 def check_resume_record(path: Path, record: dict[str, Any]) -> None:
@@ -349,7 +437,7 @@ def fit(
     def run_eval(state: TrainState, step: int) -> TrainState:
         nonlocal best
         val, _ = evaluate(eval_step, state, data.val, data.val_labels, weights, batch_size=eval_bs, frames=frames,
-                          mesh=mesh, settings=k)
+                          mesh=mesh, settings=k, crop=eval_crop(train_cfg))
         val = [val] if k is None else val
         last_val[:] = val
         val_loss = np.asarray([m["loss"] for m in val]).reshape(np.shape(state.plateau.best))
@@ -383,7 +471,10 @@ def fit(
         if k is None:
             shown = {label: f"{float(values[n]):.4g}" for n, label in (("loss", "batch loss"), ("accuracy", "batch acc"), ("learning_rate", "lr")) if n in values}
         else:
-            shown = {"best loss": f"{np.nanmin(values['loss']):.4g}", "diverged": sum(d is not None for d in diverged)}
+            # the settings' losses weigh their terms differently: their batch accuracies compare, their losses do not
+            best = ({"best batch acc": f"{np.nanmax(values['accuracy']):.4g}"} if "accuracy" in values
+                    else {"best ce": f"{np.nanmin(values['ce']):.4g}"} if "ce" in values else {})
+            shown = {**best, "diverged": sum(d is not None for d in diverged)}
         bar.set_postfix(shown, refresh=False)
 
     # ---- training: metrics stay on device, fetched one log interval behind; every setting sees the same batch
@@ -395,8 +486,19 @@ def fit(
     bar = tqdm(total=train_cfg.steps, initial=start, desc=desc, unit="step", disable=not progress, dynamic_ncols=True)
     pending: tuple[int, dict] | None = None
     timed_steps, timed_since = 0, None
+    stop = contextlib.ExitStack()
     try:
+        asked = stop.enter_context(_stop_requests(not group))
         for step in range(start, train_cfg.steps):
+            if asked:  # SIGTERM / Ctrl-C: keep every step done (data order and keys are functions of the step)
+                if pending is not None:
+                    log_train(*pending)
+                if mgr.latest_step() != step:
+                    checkpoint.save(mgr, state, step)
+                name = signal.Signals(asked[0]).name
+                log.write({"event": "interrupted", "step": step, "signal": name})
+                raise TrainingInterrupted(f"{name} at step {step} of {train_cfg.steps}: checkpoint saved in {workdir}; "
+                                          "give the same command again to resume", asked[0], step)
             state, metrics = train_step(state, data_lib.shard_batch(next(batches), mesh), weights)
             if step == start + 1:  # the first step compiles; time from the second on
                 jax.block_until_ready(metrics["loss"])
@@ -423,6 +525,7 @@ def fit(
             best_mgr.close()
         raise
     finally:
+        stop.close()
         bar.close()
         batches.close()
     elapsed = time.perf_counter() - timed_since if timed_since else float("nan")
@@ -430,8 +533,9 @@ def fit(
     samples_per_s = (timed_steps - 1) * bs * (k or 1) / elapsed if timed_since and timed_steps > 1 else None
 
     # ---- final evaluation on every test sample
+    clips = dict(clips=train_cfg.test_clips, primary=task.primary, crop=eval_crop(train_cfg))
     test, preds = evaluate(eval_step, state, data.test, data.test_labels, weights, batch_size=eval_bs, frames=frames,
-                           mesh=mesh, settings=k, progress=progress)
+                           mesh=mesh, settings=k, progress=progress, **clips)
     test = [test] if k is None else test
     host = jax.device_get(state)
     for i, (m, one) in enumerate(zip(test, _per_setting(host, k))):
@@ -443,7 +547,7 @@ def fit(
     if best_mgr is not None and best is not None:
         best_state = data_lib.replicate(checkpoint.restore(best_mgr, jax.device_get(state), best["step"]), mesh)
         best_test, _ = evaluate(eval_step, best_state, data.test, data.test_labels, weights, batch_size=eval_bs,
-                                frames=frames, mesh=mesh)
+                                frames=frames, mesh=mesh, **clips)
         log.write({"event": "test_best", "step": best["step"], **best_test})
         best_record = {**best, "test": best_test}
     if best_mgr is not None:
@@ -513,6 +617,7 @@ def train_and_evaluate(
         "test_metrics": {"top1": test[f"accuracy/{task.primary}"],
                          **{k: test[k] for k in ("top5", "mean_class") if k in test}},
         "test_samples": test["samples"],
+        "test_clips": train_cfg.test_clips,  # > 1: scores averaged over that many windows per test sample
         "accuracies": accuracies(test),
         "steps": int(fitted.state.step),
         "resumed_from": fitted.resumed_from,

@@ -62,6 +62,9 @@ def read_sidecar(model: str | Path) -> dict[str, Any]:
                              "(re-export with experiments.export of this jaxgest)")
     meta["spatial"] = check_spatial(meta.get("spatial"), path)
     meta["modality"] = check_modality(meta.get("modality"), path)
+    meta["crop"] = meta.get("crop", "start")  # sidecars before version 4: the evaluation window from the start
+    if meta["crop"] not in ("start", "uniform"):
+        raise ModelFileError(f"{path}: crop {meta['crop']!r} is not start or uniform")
     return meta
 
 
@@ -332,7 +335,7 @@ class Classifier(_Described):
 
     def probabilities(self, raws: Sequence[np.ndarray]) -> np.ndarray:
         """Class probabilities (N, K) of raw recordings (the LSTM's at the last frame of the window)."""
-        x, mask = prepare([self.features(r) for r in raws], self.meta["frames"], self.meta.get("crop", "start"))
+        x, mask = prepare([self.features(r) for r in raws], self.meta["frames"], self.meta["crop"])
         probs = self.forward(x, mask)
         return last_valid(probs, mask) if probs.ndim == 3 else probs
 
@@ -386,4 +389,7 @@ def load_recogniser(model: str | Path) -> Recogniser:
     if "step" not in meta["graphs"]:
         raise ModelFileError(f"{model}: a {meta['task']!r} export has no streaming step; the online recogniser needs an LSTM")
     check_streamable(meta["spatial"], model, meta["modality"])
+    if meta.get("crop") == "uniform":
+        raise ModelFileError(f"{model}: trained with --crop uniform (each sequence resampled to its frames), which a live "
+                             "stream cannot do; export a run trained with --crop start for streaming")
     return Recogniser(meta, session(Path(model).with_name(meta["graphs"]["step"]), threads=1))

@@ -215,3 +215,11 @@ def test_online_cli_refuses_a_non_lstm_run(tmp_path):
     (tmp_path / "run.json").write_text(json.dumps({"task": "restcn", "train_config": {}, "data_config": {}, "normalizers": {}}))
     with pytest.raises(SystemExit, match="LSTM run"):
         online_cli.main(["--workdir", str(tmp_path), "--keypoints", str(FIXTURE)])
+
+
+def test_online_cli_refuses_a_uniformly_resampled_run(tmp_path):
+    record = {"task": "lstm", "train_config": {"crop": "uniform"}, "data_config": {"streams": ["openpose"]}, "normalizers": {}}
+    (tmp_path / "run.json").write_text(json.dumps(record))
+    with pytest.raises(SystemExit, match="--crop uniform"):
+        online_cli.main(["--workdir", str(tmp_path), "--keypoints", str(FIXTURE)])
+

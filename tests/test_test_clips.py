@@ -189,3 +189,21 @@ def test_the_flag_reaches_the_run_and_zero_is_refused(tiny_dataset, capsys):
     with pytest.raises(SystemExit):
         p.parse_args(["--data", str(tiny_dataset), "--test_clips", "0"])
     assert "--test_clips" in capsys.readouterr().err
+
+
+def test_a_sidecar_names_its_crop_and_a_uniform_export_does_not_stream(tmp_path):
+    from jaxgest import runtime
+
+    model = tmp_path / "m.onnx"
+    model.write_bytes(b"not read before the sidecar's checks")
+    base = {"format": runtime.SIDECAR_FORMAT, "version": 3, "task": "lstm", "graphs": {"sequence": "m.onnx", "step": "m.onnx"}}
+    write = lambda **kw: runtime.sidecar_path(model).write_text(json.dumps({**base, **kw}))  # noqa: E731
+    write()
+    assert runtime.read_sidecar(model)["crop"] == "start"  # version 3: from the start, as before
+    write(version=4, crop="uniform")
+    assert runtime.read_sidecar(model)["crop"] == "uniform"
+    with pytest.raises(runtime.ModelFileError, match="--crop uniform"):
+        runtime.load_recogniser(model)
+    write(version=4, crop="middle")
+    with pytest.raises(runtime.ModelFileError, match="'middle' is not start or uniform"):
+        runtime.read_sidecar(model)

@@ -21,9 +21,9 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from jaxgest import argtypes, models
-from jaxgest.data import DataConfig, read_manifest
+from jaxgest.data import DataConfig, layout_hint, read_manifest
 from jaxgest.errors import UserError
-from jaxgest.train_config import OPTIMIZERS, SCHEDULES, TrainConfig
+from jaxgest.train_config import CROPS, OPTIMIZERS, SCHEDULES, TrainConfig
 
 if TYPE_CHECKING:
     from jaxgest.task import Task
@@ -189,7 +189,7 @@ def add_flags(p: argparse.ArgumentParser) -> None:
                    help=f"initial learning rate, cut x0.1 on plateau (default per model: {_per_model_default('learning_rate')})")
     g.add_argument("--weight_decay", type=argtypes.nonnegative_float, default=None, help=f"default per model: {_per_model_default('weight_decay')}")
     g.add_argument("--eval_every", type=argtypes.positive_int, default=200, metavar="N", help="evaluate + checkpoint every N steps (default: %(default)s)")
-    g.add_argument("--crop", default=None, choices=("random", "start", "center", "uniform"),
+    g.add_argument("--crop", default=None, choices=CROPS,
                    help="a training sequence longer than --frames: a random / first / middle window of --frames frames, "
                         "or uniform: one frame at a random place in each of --frames equal segments (PYSKL's "
                         "UniformSample: the whole sequence at a lower frame rate; evaluation then takes the segments' "
@@ -542,10 +542,7 @@ def named_graph(layout: str | None, manifest: dict[str, Any], stream: str) -> st
     A graph model's ``--graph auto`` otherwise goes by the stream's name and joint count, which takes
     a researcher's 25-point OpenPose arrays for NTU-25; the spatial normalisation reads the same name.
     """
-    if layout is None:
-        hint = manifest["streams"][stream].get("layout") or manifest.get("info", {}).get("layout")
-        layout = hint.get(stream) if isinstance(hint, dict) else hint
-    return GRAPH_OF_LAYOUT.get(layout)
+    return GRAPH_OF_LAYOUT.get(layout_hint(manifest, stream) if layout is None else layout)
 
 
 def build(args: argparse.Namespace) -> Experiment:

@@ -21,6 +21,7 @@ import numpy as np
 from experiments import cli
 from jaxgest import argtypes, cpu
 from jaxgest.errors import UserError
+from jaxgest.train_config import eval_crop
 
 
 def evaluate_run(workdir: Path, data_path: str | None = None, split: str | None = None, batch_size: int = 64,
@@ -51,7 +52,7 @@ def evaluate_run(workdir: Path, data_path: str | None = None, split: str | None 
     clips = train_cfg.test_clips if test_clips is None else test_clips
     metrics, preds = train.evaluate(
         eval_step, state, streams, labels, weights, batch_size=batch_size, frames=train_cfg.frames,
-        progress=True, clips=clips, primary=task.primary, crop=train.eval_crop(train_cfg),
+        progress=True, clips=clips, primary=task.primary, crop=eval_crop(train_cfg.crop),
     )
     out_dir = workdir / f"eval-{split}"
     out_dir.mkdir(exist_ok=True)

@@ -35,6 +35,7 @@ from typing import Any
 import numpy as np
 
 from jaxgest.errors import DatasetWarning, UserError
+from jaxgest.train_config import CROPS
 from jaxgest.format import FORMAT_NAME, MANIFEST, PROGRESS, SUPPORTED_VERSIONS, sha256_file
 
 Batch = dict[str, np.ndarray]
@@ -510,14 +511,18 @@ def point_shape(ds: Dataset, stream: str) -> tuple[int, int, int] | None:
     return None
 
 
+def layout_hint(manifest: dict[str, Any], stream: str) -> str | None:
+    """The layout a manifest names for ``stream``: ``streams[s].layout``, else ``info.layout`` (a name, or {stream: name})."""
+    hint = manifest["streams"][stream].get("layout") or manifest.get("info", {}).get("layout")
+    return hint.get(stream) if isinstance(hint, dict) else hint
+
+
 def stream_layout(ds: Dataset, stream: str, name: str | None = None):
     """The stream's skeleton.Layout: ``name``, else the manifest's hint (streams[s].layout or info.layout),
     else by its joint count (25: NTU-25); None when unknown."""
     from jaxgest import skeleton
 
-    if name is None:
-        hint = ds.streams[stream].get("layout") or ds.manifest.get("info", {}).get("layout")
-        name = hint.get(stream) if isinstance(hint, dict) else hint
+    name = layout_hint(ds.manifest, stream) if name is None else name
     if name is not None:
         if name not in skeleton.LAYOUTS:
             raise DatasetError(f"unknown layout {name!r} for stream {stream!r} (known: {', '.join(skeleton.LAYOUTS)})")
@@ -665,11 +670,8 @@ def _warn_overlap(ds: Dataset, cfg: DataConfig) -> None:
 # --------------------------------------------------------------------------- batching
 
 
-CROPS = ("random", "start", "center", "uniform")  # how a sequence longer than T fills a batch row of T frames
-
-
 def _crop_start(length: int, frames: int, mode: str, rng: np.random.Generator | None) -> int:
-    if length <= frames or mode in ("start", "uniform"):
+    if length <= frames or mode == "start":
         return 0
     if mode == "center":
         return (length - frames) // 2
@@ -679,14 +681,18 @@ def _crop_start(length: int, frames: int, mode: str, rng: np.random.Generator | 
     raise UserError(f"unknown crop mode {mode!r} ({', '.join(CROPS)})")
 
 
+def _check_clip(clip: int, clips: int) -> None:
+    if not 0 <= clip < clips:
+        raise ValueError(f"clip {clip} of {clips}")
+
+
 def clip_start(length: int, frames: int, clip: int, clips: int) -> int:
     """First frame of window ``clip`` of ``clips`` uniformly placed ``frames``-frame windows over a sequence.
 
     The first window starts at frame 0 and the last ends at the last frame; one clip is the start crop.
     A sequence of at most ``frames`` frames fits whole: all its windows are the same, the whole sequence.
     """
-    if not 0 <= clip < clips:
-        raise ValueError(f"clip {clip} of {clips}")
+    _check_clip(clip, clips)
     if length <= frames or clips == 1:
         return 0
     return int(round(clip * (length - frames) / (clips - 1)))
@@ -705,8 +711,7 @@ def frame_indices(length: int, frames: int, crop: str = "start", rng: np.random.
     """
     if crop == "uniform" and length > frames:
         if clip is not None:
-            if not 0 <= clip[0] < clip[1]:
-                raise ValueError(f"clip {clip[0]} of {clip[1]}")
+            _check_clip(*clip)
             offset: Any = (clip[0] + 0.5) / clip[1]
         else:
             offset = rng.random(frames) if rng is not None else 0.5

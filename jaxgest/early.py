@@ -23,6 +23,7 @@ import numpy as np
 from jaxgest import checkpoint, cpu, models, steps, train
 from jaxgest import data as data_lib
 from jaxgest.errors import UserError
+from jaxgest.train_config import eval_crop
 
 FRACTIONS: tuple[float, ...] = tuple(round(0.1 * k, 1) for k in range(1, 11))
 
@@ -98,7 +99,7 @@ def evaluate_runs(
         weights = jax.tree_util.tree_map(np.asarray, record["weights"])
         curve = early_curve(cpu.jit(steps.make_eval_step(task)), state, streams, labels, weights, batch_size=batch_size,
                             frames=record["train_config"]["frames"], fractions=fractions,
-                            crop=train.eval_crop(checkpoint.train_config_of(record)))
+                            crop=eval_crop(checkpoint.train_config_of(record).crop))
         out["runs"].append({"workdir": str(workdir), "task": task.name, "streams": list(task.streams),
                             "primary": task.primary, "frames": record["train_config"]["frames"], "accuracy": curve})
     return out

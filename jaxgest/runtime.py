@@ -30,6 +30,7 @@ from jaxgest import data as data_lib
 from jaxgest import record as record_lib
 from jaxgest import skeleton
 from jaxgest.errors import UserError
+from jaxgest.train_config import EVAL_CROPS, TrainConfig, eval_crop
 
 SIDECAR_FORMAT = "jaxgest-onnx"
 SIDECAR_VERSION = 4  # 2: the "spatial" entry; 3: "modality"; 4: "crop" (older sidecars: joints as they are, from the start)
@@ -63,8 +64,8 @@ def read_sidecar(model: str | Path) -> dict[str, Any]:
     meta["spatial"] = check_spatial(meta.get("spatial"), path)
     meta["modality"] = check_modality(meta.get("modality"), path)
     meta["crop"] = meta.get("crop", "start")  # sidecars before version 4: the evaluation window from the start
-    if meta["crop"] not in ("start", "uniform"):
-        raise ModelFileError(f"{path}: crop {meta['crop']!r} is not start or uniform")
+    if meta["crop"] not in EVAL_CROPS:
+        raise ModelFileError(f"{path}: crop {meta['crop']!r} is not {' or '.join(EVAL_CROPS)}")
     return meta
 
 
@@ -201,7 +202,7 @@ def model_meta(record: dict[str, Any], graphs: dict[str, str], workdir: str | Pa
             "spatial": spatial, "modality": modality,
             "normalizer": "inside the graphs: (x - mean) / std", "frames": int(record["train_config"]["frames"]),
             # how a longer recording is cut to `frames` (data.frame_indices): start, or uniform (segment middles)
-            "crop": "uniform" if record["train_config"].get("crop") == "uniform" else "start",
+            "crop": eval_crop(record["train_config"].get("crop", TrainConfig.crop)),
             "graphs": dict(graphs), "exported_from": str(Path(workdir).absolute())}
     if "step" in graphs:
         meta["state_shape"] = [record["model_config"]["layers"], 2, 1, record["model_config"]["hidden"]]

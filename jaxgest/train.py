@@ -42,8 +42,9 @@ from jaxgest import data as data_lib
 from jaxgest import metrics as metrics_lib
 from jaxgest import record as record_lib
 from jaxgest import runlog
-from jaxgest.errors import TrainingInterrupted, UserError  # noqa: F401 (TrainingInterrupted: re-exported)
+from jaxgest.errors import TrainingInterrupted, UserError
 from jaxgest.steps import TrainConfig, TrainState
+from jaxgest.train_config import eval_crop
 from jaxgest.task import Task
 
 
@@ -137,6 +138,11 @@ def _per_setting(tree: Any, settings: int | None) -> list[Any]:
 # --------------------------------------------------------------------------- evaluation
 
 
+def _pair_of(k: str, preds: dict[str, Any]) -> bool:
+    """``k`` is one half of a ``<name>/correct`` + ``<name>/count`` pair of per-sample sums in ``preds``."""
+    return (k.endswith("/correct") and f"{k[:-8]}/count" in preds) or (k.endswith("/count") and f"{k[:-6]}/correct" in preds)
+
+
 def _head_metrics(loss_sum: float, weight_sum: float, preds: dict[str, np.ndarray], labels: np.ndarray,
                   ce_sum: float | None = None) -> dict[str, float]:
     """Loss (and its cross-entropy ``ce``) and the accuracy of every head; a ``<name>/correct`` + ``<name>/count`` pair pools its sums."""
@@ -149,9 +155,10 @@ def _head_metrics(loss_sum: float, weight_sum: float, preds: dict[str, np.ndarra
     for k, p in preds.items():
         if k == steps.SCORES:
             continue
-        if k.endswith("/correct") and f"{k[:-8]}/count" in preds:
-            metrics[f"accuracy/{k[:-8]}"] = float(p.sum() / max(preds[f"{k[:-8]}/count"].sum(), 1.0))
-        elif not (k.endswith("/count") and f"{k[:-6]}/correct" in preds):
+        if _pair_of(k, preds):
+            if k.endswith("/correct"):
+                metrics[f"accuracy/{k[:-8]}"] = float(p.sum() / max(preds[f"{k[:-8]}/count"].sum(), 1.0))
+        else:
             metrics[f"accuracy/{k}"] = float((p == labels).mean()) if len(labels) else 0.0
     return metrics
 
@@ -183,7 +190,7 @@ def evaluate(
 
     ``crop``: how a sequence longer than ``frames`` is cut, ``start`` (its first frames) or ``uniform``
     (one frame of each of ``frames`` equal segments, their middles: ``data.frame_indices``), the
-    evaluation of a run trained with that crop (``eval_crop``).
+    evaluation of a run trained with that crop (``train_config.eval_crop``).
 
     ``clips`` > 1: multi-clip testing. Every sample is evaluated on ``clips`` clips, uniformly placed
     windows of ``frames`` frames (``data.clip_start``) or, with ``crop`` uniform, ``clips`` offsets
@@ -232,11 +239,6 @@ def evaluate(
             for i in range(settings)], preds
 
 
-def eval_crop(train_cfg: TrainConfig) -> str:
-    """The evaluation's crop of a run: ``uniform`` for one trained on uniform samplings, else ``start``."""
-    return "uniform" if train_cfg.crop == "uniform" else "start"
-
-
 def _average_clips(passes: list[tuple], primary: str | None) -> tuple:
     """One evaluation's (loss_sum, ce_sum, weight_sum, predictions) from those of its clips (``evaluate``)."""
     loss_sum = np.mean([p[0] for p in passes], axis=0)
@@ -244,11 +246,9 @@ def _average_clips(passes: list[tuple], primary: str | None) -> tuple:
     out: dict[str, np.ndarray] = {}
     for k, first in passes[0][3].items():
         stack = np.stack([p[3][k] for p in passes])  # (clips, ..., N[, K])
-        pair = (k.endswith("/correct") and k[:-8] + "/count" in passes[0][3]) or (
-            k.endswith("/count") and k[:-6] + "/correct" in passes[0][3])
         if k == steps.SCORES:
             out[k] = stack.mean(0)
-        elif pair:
+        elif _pair_of(k, passes[0][3]):
             out[k] = stack.sum(0)
         elif np.issubdtype(first.dtype, np.integer):  # majority vote over the clips
             votes = (stack[..., None] == np.arange(int(stack.max()) + 1)).sum(0)
@@ -383,6 +383,7 @@ def fit(
     # ---- state: init (S copies of one initialisation for a sweep), or resume from the latest checkpoint
     frames, bs = train_cfg.frames, train_cfg.batch_size
     eval_bs = train_cfg.eval_batch_size or bs
+    crop = eval_crop(train_cfg.crop)  # how validation and test cut a long sequence
     group = distributed.process_count() > 1  # a process group always shards the batch over all its devices
     mesh = data_lib.data_mesh() if train_cfg.data_parallel or group else None
     if mesh is not None and (bs % mesh.size or eval_bs % mesh.size):
@@ -437,7 +438,7 @@ def fit(
     def run_eval(state: TrainState, step: int) -> TrainState:
         nonlocal best
         val, _ = evaluate(eval_step, state, data.val, data.val_labels, weights, batch_size=eval_bs, frames=frames,
-                          mesh=mesh, settings=k, crop=eval_crop(train_cfg))
+                          mesh=mesh, settings=k, crop=crop)
         val = [val] if k is None else val
         last_val[:] = val
         val_loss = np.asarray([m["loss"] for m in val]).reshape(np.shape(state.plateau.best))
@@ -533,7 +534,7 @@ def fit(
     samples_per_s = (timed_steps - 1) * bs * (k or 1) / elapsed if timed_since and timed_steps > 1 else None
 
     # ---- final evaluation on every test sample
-    clips = dict(clips=train_cfg.test_clips, primary=task.primary, crop=eval_crop(train_cfg))
+    clips = dict(clips=train_cfg.test_clips, primary=task.primary, crop=crop)
     test, preds = evaluate(eval_step, state, data.test, data.test_labels, weights, batch_size=eval_bs, frames=frames,
                            mesh=mesh, settings=k, progress=progress, **clips)
     test = [test] if k is None else test

@@ -14,6 +14,13 @@ from jaxgest.errors import UserError
 OPTIMIZERS = ("sgd", "adam", "adamw")
 SCHEDULES = ("plateau", "cosine", "step", "constant")
 OPS = ("rotate", "scale", "shear", "translate", "jitter", "crop_resize", "joint_drop", "flip")
+CROPS = ("random", "start", "center", "uniform")  # how a training sequence longer than T fills a row (data.frame_indices)
+EVAL_CROPS = ("start", "uniform")  # and how evaluation cuts it: eval_crop
+
+
+def eval_crop(crop: str) -> str:
+    """The evaluation's crop of a run trained with ``crop``: ``uniform`` for uniform samplings, else ``start``."""
+    return "uniform" if crop == "uniform" else "start"
 
 
 class AugmentError(UserError):

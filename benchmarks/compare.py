@@ -10,7 +10,9 @@ the best samples/s of each implementation over the repeats, ``ratio`` = JAX / th
 variant, the DESIGN.md section 5 target and whether it is met. The peer needs torch in the
 interpreter given by --torch_python (``pip install torch==2.13.0``); without it the torch
 runs record an error and ``ratio`` is null. Every run inherits this process's environment
-(``GLIBC_TUNABLES`` too, recorded in the summary), so JAX and torch run under the same settings.
+(``GLIBC_TUNABLES`` too, recorded in the summary), so JAX and torch run under the same settings:
+by default the training CLIs' huge-page malloc (``glibc.malloc.hugetlb=1``, added where it applies;
+``GLIBC_TUNABLES=glibc.malloc.hugetlb=0`` measures both without it).
 See benchmarks/README.md.
 """
 
@@ -161,4 +163,4 @@ def _emit(record: dict, out: Path | None) -> None:
 
 
 if __name__ == "__main__":
-    main()
+    cli.entry(main)  # under the training CLIs' huge-page malloc (jaxgest.cpu.reexec_with_hugepages)

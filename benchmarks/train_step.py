@@ -159,4 +159,4 @@ def main(argv: list[str] | None = None) -> dict:
 
 
 if __name__ == "__main__":
-    main()
+    cli.entry(main)  # under the training CLIs' huge-page malloc (jaxgest.cpu.reexec_with_hugepages)

@@ -65,11 +65,22 @@ def training_exits():
 # status must not be that dict, so each entry point calls ``main()`` and returns None (exit 0).
 
 
-def _script(module: str):
+def entry(main) -> None:  # noqa: ANN001
+    """A compute CLI's ``python -m`` / console-script start: restarted once with huge-page malloc where that
+    applies (``jaxgest.cpu.reexec_with_hugepages``: XLA's per-step buffers then cost no page faults), then
+    ``main()``. ``main(argv)`` called from Python (tests, notebooks) never restarts anything."""
+    from jaxgest import cpu
+
+    cpu.reexec_with_hugepages()
+    main()
+
+
+def _script(module: str, *, compute: bool = True):
     def run() -> None:
         import importlib
 
-        importlib.import_module(module).main()
+        main = importlib.import_module(module).main
+        entry(main) if compute else main()
 
     run.__doc__ = f"Console entry point: python -m {module}."
     return run
@@ -78,8 +89,8 @@ def _script(module: str):
 train = _script("experiments.train")
 sweep = _script("experiments.sweep")
 evaluate = _script("experiments.evaluate")
-online = _script("experiments.online")
+online = _script("experiments.online", compute=False)  # frame by frame: latency, not per-step buffers
 hallucination_study = _script("experiments.hallucination_study")
 fuse = _script("experiments.fuse")
 seeds = _script("experiments.seeds")
-launch = _script("experiments.launch")
+launch = _script("experiments.launch", compute=False)  # its workers are experiments.train processes

@@ -105,4 +105,4 @@ def _markdown(rows: dict[str, dict], s: int, f: int) -> str:
 
 
 if __name__ == "__main__":
-    main()
+    cli.entry(main)

@@ -28,6 +28,19 @@ Process-wide, because they can only be (``configure()``, before JAX starts its b
 - ``synchronous_dispatch()``: run CPU computations on the calling thread (the live recogniser:
   the thread handoff, not the arithmetic, decides its latency tail on a busy machine).
 
+Before Python starts, because glibc reads it only then (``reexec_with_hugepages()``, called by the
+training CLIs' ``python -m`` and console-script entry points, never by ``main(argv)``):
+
+- ``GLIBC_TUNABLES=glibc.malloc.hugetlb=1``: glibc backs its large (mmap-ed) blocks with
+  transparent huge pages. XLA:CPU allocates a step's temporaries afresh every step, and glibc
+  hands such blocks back to the kernel when they are freed, so every step faults them in again,
+  4 KB at a time: about 1.1 million page faults per ST-GCN++ step at the NTU shape (batch 16),
+  about 3,000 with huge pages, and 19-30% less CPU time per step (benchmarks/README.md). Where
+  the variable's name is not in ``GLIBC_TUNABLES`` yet, on Linux with glibc >= 2.35 and
+  transparent huge pages not ``never``, the entry point restarts the same command (``os.execve``:
+  same PID, same arguments) with it added. ``GLIBC_TUNABLES=glibc.malloc.hugetlb=0`` keeps
+  4 KB pages; ``JAXGEST_CPU_DEFAULTS=0`` leaves the environment alone as well.
+
 ``JAXGEST_CPU_DEFAULTS=0`` in the environment, or ``configure(enable=False)``, turns the
 compiler options and the Threefry lowering off (a benchmark's baseline).
 """
@@ -35,8 +48,10 @@ compiler options and the Threefry lowering off (a benchmark's baseline).
 from __future__ import annotations
 
 import os
+import sys
 import warnings
 from collections.abc import Callable
+from pathlib import Path
 from typing import Any
 
 from jaxgest.errors import UserError
@@ -46,6 +61,10 @@ SCHEDULER_DEFAULT: dict[str, str] = {"xla_cpu_scheduler_type": "CPU_SCHEDULER_TY
 SCHEDULER_MIN_JAXLIB = (0, 10)
 ENV_SWITCH = "JAXGEST_CPU_DEFAULTS"
 HOST_DEVICES_FLAG = "--xla_force_host_platform_device_count"
+HUGETLB_TUNABLE = "glibc.malloc.hugetlb"
+HUGETLB_MIN_GLIBC = (2, 35)  # the first glibc with the tunable
+REEXEC_MARK = "JAXGEST_REEXECUTED"
+THP_SETTING = "/sys/kernel/mm/transparent_hugepage/enabled"
 
 _state = {"enabled": True}
 
@@ -161,3 +180,52 @@ def synchronous_dispatch() -> bool:
     started = backend_initialized()
     jax.config.update("jax_cpu_enable_async_dispatch", False)
     return not started
+
+
+def _glibc_version() -> tuple[int, ...]:
+    """(major, minor) of the C library when it is glibc, else ()."""
+    try:
+        name, version = os.confstr("CS_GNU_LIBC_VERSION").split()  # "glibc 2.36"
+        return tuple(int(p) for p in version.split(".")[:2]) if name == "glibc" else ()
+    except (AttributeError, ValueError, OSError):  # not glibc (musl, macOS, Windows)
+        return ()
+
+
+def _transparent_hugepages() -> bool:
+    """Whether the kernel gives transparent huge pages to a process that asks (mode ``always`` or ``madvise``)."""
+    try:
+        return "[never]" not in Path(THP_SETTING).read_text()
+    except OSError:
+        return False
+
+
+def hugepage_environ(environ: dict[str, str], *, platform: str | None = None, glibc: tuple[int, ...] | None = None,
+                     thp: bool | None = None) -> dict[str, str] | None:
+    """``environ`` with ``glibc.malloc.hugetlb=1`` added to ``GLIBC_TUNABLES``, or None where it does not apply.
+
+    None: the tunable is named already (the user's value wins, ``=0`` included), the CPU defaults are
+    off (``JAXGEST_CPU_DEFAULTS=0``), not Linux, not glibc >= 2.35, or transparent huge pages are ``never``.
+    """
+    tunables = environ.get("GLIBC_TUNABLES", "")
+    if HUGETLB_TUNABLE in (t.split("=", 1)[0] for t in tunables.split(":")) or environ.get(ENV_SWITCH, "1") == "0":
+        return None
+    if (platform or sys.platform) != "linux" or (glibc if glibc is not None else _glibc_version()) < HUGETLB_MIN_GLIBC:
+        return None
+    if not (thp if thp is not None else _transparent_hugepages()):
+        return None
+    return {**environ, "GLIBC_TUNABLES": ":".join(filter(None, [tunables, f"{HUGETLB_TUNABLE}=1"]))}
+
+
+def reexec_with_hugepages() -> None:
+    """Restart this program with ``hugepage_environ`` (same PID, arguments, open files) where it applies.
+
+    For a program's entry point only, before it has done anything: the process image is replaced.
+    """
+    env = hugepage_environ(dict(os.environ))
+    argv = getattr(sys, "orig_argv", None)
+    if env is None or not argv or not sys.executable or os.environ.get(REEXEC_MARK):
+        return  # REEXEC_MARK: restarted once already (a C library that drops the variable cannot loop)
+    env[REEXEC_MARK] = "1"
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os.execve(sys.executable, argv, env)

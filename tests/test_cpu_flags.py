@@ -134,3 +134,47 @@ def test_host_devices_flag_is_added_once_and_the_users_value_wins(monkeypatch):
     assert os.environ["XLA_FLAGS"] == "--xla_force_host_platform_device_count=2"
     with pytest.raises(ValueError, match="host_devices"):
         cpu.configure(host_devices=0)
+
+
+def test_hugepage_environ_adds_the_tunable_only_where_it_applies():
+    linux = {"platform": "linux", "glibc": (2, 36), "thp": True}
+    assert cpu.hugepage_environ({"A": "1"}, **linux) == {"A": "1", "GLIBC_TUNABLES": "glibc.malloc.hugetlb=1"}
+    assert cpu.hugepage_environ({"GLIBC_TUNABLES": "glibc.malloc.arena_max=2"}, **linux)["GLIBC_TUNABLES"] == (
+        "glibc.malloc.arena_max=2:glibc.malloc.hugetlb=1")  # the user's other tunables kept
+    for users in ("glibc.malloc.hugetlb=0", "glibc.malloc.arena_max=2:glibc.malloc.hugetlb=2"):
+        assert cpu.hugepage_environ({"GLIBC_TUNABLES": users}, **linux) is None  # the user's value wins
+    assert cpu.hugepage_environ({cpu.ENV_SWITCH: "0"}, **linux) is None
+    assert cpu.hugepage_environ({}, **{**linux, "platform": "darwin"}) is None
+    assert cpu.hugepage_environ({}, **{**linux, "glibc": (2, 34)}) is None  # before the tunable existed
+    assert cpu.hugepage_environ({}, **{**linux, "glibc": ()}) is None  # musl
+    assert cpu.hugepage_environ({}, **{**linux, "thp": False}) is None  # transparent huge pages "never"
+
+
+_ENTRY_PROBE = """
+import json, os, sys
+from experiments import cli
+print("start", os.getpid(), flush=True)
+cli.entry(lambda: print(json.dumps({"pid": os.getpid(), "tunables": os.environ.get("GLIBC_TUNABLES"),
+                                     "args": sys.argv[1:]})))
+"""
+
+
+def _run_entry_probe(tmp_path, **extra_env):
+    script = tmp_path / "probe.py"
+    script.write_text(_ENTRY_PROBE)
+    env = {k: v for k, v in os.environ.items() if k not in ("GLIBC_TUNABLES", cpu.REEXEC_MARK)} | extra_env
+    out = subprocess.run([sys.executable, str(script), "--flag", "a b"], env=env, capture_output=True, text=True,
+                         check=True, cwd=os.path.dirname(os.path.dirname(__file__))).stdout.splitlines()
+    return [line for line in out if line.startswith("start")], json.loads(out[-1])
+
+
+def test_cli_entry_restarts_once_with_huge_pages(tmp_path):
+    if cpu.hugepage_environ({}) is None:
+        pytest.skip("huge-page malloc does not apply here (not Linux + glibc >= 2.35 with transparent huge pages)")
+    starts, result = _run_entry_probe(tmp_path)
+    assert len(starts) == 2 and len(set(starts)) == 1  # restarted once, the same process (execve keeps the PID)
+    assert result["tunables"] == "glibc.malloc.hugetlb=1" and result["args"] == ["--flag", "a b"]
+    starts, result = _run_entry_probe(tmp_path, GLIBC_TUNABLES="glibc.malloc.hugetlb=0")
+    assert len(starts) == 1 and result["tunables"] == "glibc.malloc.hugetlb=0"  # the user's choice: no restart
+    starts, result = _run_entry_probe(tmp_path, **{cpu.REEXEC_MARK: "1"})
+    assert len(starts) == 1 and result["tunables"] is None  # restarted once already: never a loop

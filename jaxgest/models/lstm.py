@@ -26,7 +26,7 @@ from jaxgest import losses
 from jaxgest import record as record_lib
 from jaxgest.errors import UserError
 from jaxgest.models.lstm_spec import DEVICE_PER_CORE, FLAGS, NAME, STREAMS, TRAIN_DEFAULTS  # noqa: F401 (the registry interface)
-from jaxgest.task import Task
+from jaxgest.task import Task, count_params, softmax_predictor  # noqa: F401 (count_params: the model's API)
 
 # Per layer (h_BH, c_BH); a tuple over layers.
 Carry = tuple[tuple[jax.Array, jax.Array], ...]
@@ -245,13 +245,7 @@ class LSTM(nn.Module):
 
 def predictor(config: LSTMConfig, variables: dict[str, Any]):
     """A jitted ``(x_BTF, mask_BT) -> probs_BTK``: the per-frame softmax (a sequence's answer is its last valid frame)."""
-    model, params = LSTM(config), {"params": variables["params"]}
-    return jax.jit(lambda x_BTF, mask_BT: jax.nn.softmax(model.apply(params, x_BTF, mask_BT), -1))
-
-
-def count_params(params: Any) -> int:
-    """Number of trainable scalars."""
-    return sum(int(p.size) for p in jax.tree_util.tree_leaves(params))
+    return softmax_predictor(LSTM(config), {"params": variables["params"]})
 
 
 # --------------------------------------------------------------------------- predictions

@@ -45,7 +45,7 @@ from jaxgest import graphs, losses
 from jaxgest import record as record_lib
 from jaxgest.errors import UserError
 from jaxgest.models.st_gcn_spec import FLAGS, NAME, STREAMS, TRAIN_DEFAULTS  # noqa: F401 (the registry interface)
-from jaxgest.task import Task
+from jaxgest.task import Task, count_params, softmax_predictor  # noqa: F401 (count_params: the model's API)
 
 BLOCKS_DEFAULT: tuple[tuple[int, int], ...] = (
     (64, 1), (64, 1), (64, 1), (64, 1), (128, 2), (128, 1), (128, 1), (256, 2), (256, 1), (256, 1),
@@ -357,13 +357,7 @@ class STGCN(nn.Module):
 
 def predictor(config: STGCNConfig, variables: dict[str, Any]):
     """A jitted ``(x_BTF, mask_BT) -> probs_BK`` (inference mode: BN running averages, no dropout)."""
-    model = STGCN(config)
-    return jax.jit(lambda x_BTF, mask_BT: jax.nn.softmax(model.apply(variables, x_BTF, mask_BT), -1))
-
-
-def count_params(params: Any) -> int:
-    """Number of trainable scalars."""
-    return sum(int(p.size) for p in jax.tree_util.tree_leaves(params))
+    return softmax_predictor(STGCN(config), variables)
 
 
 # --------------------------------------------------------------------------- registry interface

@@ -41,6 +41,7 @@ from jaxgest import data as data_lib
 from jaxgest.commands import CommandFilter, FilterConfig, PersonTracker, filter_stream, latency_summary
 from jaxgest.errors import UserError
 from jaxgest.models import lstm
+from jaxgest.train_config import streaming_problem
 
 __all__ = ["CommandFilter", "FilterConfig", "PersonTracker", "Recogniser", "RunError", "filter_stream", "latency_summary",
            "load_recogniser"]
@@ -135,9 +136,8 @@ def load_recogniser(workdir: str | Path, step: int | None = None, data: str | Pa
     if record.get("task") != "lstm":
         raise RunError(f"{workdir / 'run.json'}: a {record.get('task')!r} run; the streaming recogniser needs an LSTM run")
     (stream,) = record["data_config"]["streams"]
-    if record.get("train_config", {}).get("crop") == "uniform":
-        raise RunError(f"{workdir / 'run.json'}: trained with --crop uniform, on every sequence resampled to its frames; "
-                       "a live stream sees each frame once, at its own rate; train the streaming model with --crop start")
+    if problem := streaming_problem(record.get("train_config", {}).get("crop")):
+        raise RunError(f"{workdir / 'run.json'}: {problem}")
     if record["data_config"].get("align_3d"):
         raise RunError(
             f"{workdir / 'run.json'}: trained with align_3d, whose body frame comes from the whole sequence; "

@@ -30,7 +30,7 @@ from jaxgest import data as data_lib
 from jaxgest import record as record_lib
 from jaxgest import skeleton
 from jaxgest.errors import UserError
-from jaxgest.train_config import EVAL_CROPS, TrainConfig, eval_crop
+from jaxgest.train_config import EVAL_CROPS, TrainConfig, eval_crop, streaming_problem
 
 SIDECAR_FORMAT = "jaxgest-onnx"
 SIDECAR_VERSION = 4  # 2: the "spatial" entry; 3: "modality"; 4: "crop" (older sidecars: joints as they are, from the start)
@@ -390,7 +390,6 @@ def load_recogniser(model: str | Path) -> Recogniser:
     if "step" not in meta["graphs"]:
         raise ModelFileError(f"{model}: a {meta['task']!r} export has no streaming step; the online recogniser needs an LSTM")
     check_streamable(meta["spatial"], model, meta["modality"])
-    if meta.get("crop") == "uniform":
-        raise ModelFileError(f"{model}: trained with --crop uniform (each sequence resampled to its frames), which a live "
-                             "stream cannot do; export a run trained with --crop start for streaming")
+    if problem := streaming_problem(meta.get("crop")):
+        raise ModelFileError(f"{model}: {problem}")
     return Recogniser(meta, session(Path(model).with_name(meta["graphs"]["step"]), threads=1))

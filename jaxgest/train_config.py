@@ -23,6 +23,15 @@ def eval_crop(crop: str) -> str:
     return "uniform" if crop == "uniform" else "start"
 
 
+def streaming_problem(crop: str | None) -> str | None:
+    """Why a model trained with ``crop`` cannot label a live stream frame by frame, or None (the streaming
+    loaders, ``jaxgest.online.load_recogniser`` and ``jaxgest.runtime.load_recogniser``, refuse with it)."""
+    if eval_crop(crop or "start") == "uniform":
+        return ("trained with --crop uniform, on every sequence resampled to its frames; a live stream sees each "
+                "frame once, at its own rate; train the streaming model with --crop start")
+    return None
+
+
 class AugmentError(UserError):
     """An augmentation that does not fit the streams (an unknown op; a spatial op on a stream of no points)."""
 

@@ -20,19 +20,19 @@ import jax.numpy as jnp
 import numpy as np
 
 from benchmarks.train_step import random_batch, time_step
-from jaxgest import augment, cpu, skeleton, steps
+from jaxgest import argtypes, augment, cpu, skeleton, steps
 from jaxgest.models import res_tcn
 
 
 def main(argv: list[str] | None = None) -> dict:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--batch", type=int, default=32)
-    p.add_argument("--frames", type=int, default=80)
+    p.add_argument("--batch", type=argtypes.positive_int, default=32)
+    p.add_argument("--frames", type=argtypes.positive_int, default=80)
     p.add_argument("--points", default="1,20,3", metavar="M,J,D", help="per-frame points (default: %(default)s, MSR Action3D)")
-    p.add_argument("--classes", type=int, default=20)
+    p.add_argument("--classes", type=argtypes.positive_int, default=20)
     p.add_argument("--augment", default="rotate,scale", help="ops of the augmented step (default: %(default)s)")
-    p.add_argument("--steps", type=int, default=10)
-    p.add_argument("--rounds", type=int, default=5)
+    p.add_argument("--steps", type=argtypes.positive_int, default=10)
+    p.add_argument("--rounds", type=argtypes.positive_int, default=5)
     args = p.parse_args(argv)
     load = os.getloadavg()
     cpu.configure()

@@ -25,6 +25,8 @@ import sys
 import time
 from pathlib import Path
 
+from jaxgest import argtypes
+
 REPO = Path(__file__).resolve().parents[1]
 CLIS = ("train", "sweep", "evaluate", "online", "predict", "export", "hallucination_study")
 SCRIPTS = {"train": "jaxgest-train", "sweep": "jaxgest-sweep", "evaluate": "jaxgest-evaluate", "online": "jaxgest-online",
@@ -67,9 +69,9 @@ def label(cmd: list[str]) -> str:
 def main(argv: list[str] | None = None) -> list[dict]:
     p = argparse.ArgumentParser(prog="python -m benchmarks.cli_help", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--repeats", type=int, default=5, help="fresh processes per command (default %(default)s)")
+    p.add_argument("--repeats", type=argtypes.positive_int, default=5, help="fresh processes per command (default %(default)s)")
     p.add_argument("--only", default=None, metavar="CLI,...", help=f"a subset of {', '.join(CLIS)} (default: all)")
-    p.add_argument("--timeout", type=float, default=120.0, help="seconds per process (default %(default)s)")
+    p.add_argument("--timeout", type=argtypes.positive_float, default=120.0, help="seconds per process (default %(default)s)")
     p.add_argument("--out", default=None, help="also append the JSON lines to this file")
     args = p.parse_args(argv)
     only = set(args.only.split(",")) if args.only else None

@@ -28,6 +28,7 @@ from pathlib import Path
 from tqdm import tqdm
 
 from experiments import cli
+from jaxgest import argtypes
 
 REPO = Path(__file__).resolve().parents[1]
 TORCH_SCRIPT = REPO / "benchmarks" / "torch_reference.py"  # the PyTorch peers of DESIGN.md's three recognisers
@@ -123,10 +124,10 @@ def _commit() -> str | None:
 def main(argv: list[str] | None = None) -> dict:
     p = cli.parser("benchmarks.compare", __doc__, show_defaults=True)
     p.add_argument("--model", default="restcn", choices=sorted(TARGET_RATIO), help="recogniser to time")
-    p.add_argument("--batch_size", "--batch", dest="batch", type=int, default=64, help="batch size of every run")
-    p.add_argument("--steps", type=int, default=10, help="timed steps per run (after --warmup)")
-    p.add_argument("--warmup", type=int, default=3, help="steps before timing")
-    p.add_argument("--repeats", type=int, default=1, help="rounds of (jax, eager, compile); the summary keeps each one's best")
+    p.add_argument("--batch_size", "--batch", dest="batch", type=argtypes.positive_int, default=64, help="batch size of every run")
+    p.add_argument("--steps", type=argtypes.positive_int, default=10, help="timed steps per run (after --warmup)")
+    p.add_argument("--warmup", type=argtypes.nonnegative_int, default=3, help="steps before timing")
+    p.add_argument("--repeats", type=argtypes.positive_int, default=1, help="rounds of (jax, eager, compile); the summary keeps each one's best")
     p.add_argument("--skip", nargs="*", default=[], choices=IMPLS, help="implementations not to run")
     p.add_argument("--jax_args", default="", help="extra flags for benchmarks.train_step, e.g. --jax_args=--no_cpu_defaults")
     p.add_argument("--torch_python", default=sys.executable, help="interpreter that has torch (default: this one)")
@@ -134,7 +135,7 @@ def main(argv: list[str] | None = None) -> dict:
                    help="the PyTorch peer (default: the reference implementation the project is timed against; "
                         "benchmarks/torch_stgcn.py for stgcn)")
     p.add_argument("--cpus", default=None, help="comma-separated CPU ids every run is pinned to (default: inherit this process's)")
-    p.add_argument("--timeout", type=float, default=1800.0, help="seconds per run")
+    p.add_argument("--timeout", type=argtypes.positive_float, default=1800.0, help="seconds per run")
     p.add_argument("--out", type=Path, default=None, help="append every JSON line to this file")
     args = p.parse_args(argv)
     if "torch-eager" not in args.skip or "torch-compile" not in args.skip:

@@ -32,6 +32,7 @@ import time
 from pathlib import Path
 
 from benchmarks import compare
+from jaxgest import argtypes
 
 # model -> (streams, frames): the shapes benchmarks.train_step times
 MODEL_INPUTS = {"restcn": (("x3d",), 300), "hallucination": (("x2d", "x3d"), 300), "lstm": (("openpose",), 64)}
@@ -50,14 +51,14 @@ def main(argv: list[str] | None = None) -> dict:
     p.add_argument("--model", choices=sorted(MODEL_INPUTS), default="restcn", help="whose inputs and step (default %(default)s)")
     p.add_argument("--data", default="synthetic", help="dataset directory, or 'synthetic' (the built-in set; default)")
     p.add_argument("--streams", default=None, help="comma-separated streams (default: the model's, e.g. x3d)")
-    p.add_argument("--frames", type=int, default=None, help="T (default: the model's benchmark shape, 300 or 64)")
+    p.add_argument("--frames", type=argtypes.positive_int, default=None, help="T (default: the model's benchmark shape, 300 or 64)")
     p.add_argument("--train_split", default=None, help="default: xsub_train (or the dataset's first split)")
-    p.add_argument("--batch_size", "--batch", dest="batch", type=int, default=64, help="batch size (default %(default)s)")
-    p.add_argument("--steps", type=int, default=300, help="training batches timed (default %(default)s)")
-    p.add_argument("--warmup", type=int, default=10, help="batches before timing (default %(default)s)")
-    p.add_argument("--step_samples_per_s", type=float, default=None, help="the train step's rate; skips running benchmarks.train_step")
-    p.add_argument("--step_steps", type=int, default=8, help="steps of the benchmarks.train_step run (default %(default)s)")
-    p.add_argument("--timeout", type=float, default=900.0, help="seconds for the train-step run (default %(default)s)")
+    p.add_argument("--batch_size", "--batch", dest="batch", type=argtypes.positive_int, default=64, help="batch size (default %(default)s)")
+    p.add_argument("--steps", type=argtypes.positive_int, default=300, help="training batches timed (default %(default)s)")
+    p.add_argument("--warmup", type=argtypes.nonnegative_int, default=10, help="batches before timing (default %(default)s)")
+    p.add_argument("--step_samples_per_s", type=argtypes.positive_float, default=None, help="the train step's rate; skips running benchmarks.train_step")
+    p.add_argument("--step_steps", type=argtypes.positive_int, default=8, help="steps of the benchmarks.train_step run (default %(default)s)")
+    p.add_argument("--timeout", type=argtypes.positive_float, default=900.0, help="seconds for the train-step run (default %(default)s)")
     args = p.parse_args(argv)
 
     from jaxgest import data as data_lib

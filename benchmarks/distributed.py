@@ -30,7 +30,7 @@ import sys
 import time
 
 from experiments import cli
-from jaxgest import cpu
+from jaxgest import argtypes, cpu
 
 CONFIGS = ("1x1", "1x2", "2x1", "2x1pin")
 
@@ -102,15 +102,15 @@ def run_config(config: str, args) -> dict:
 
 def main(argv: list[str] | None = None) -> dict:
     p = cli.parser("benchmarks.distributed", __doc__, show_defaults=True)
-    p.add_argument("--batch", type=int, default=64, help="global batch size")
-    p.add_argument("--steps", type=int, default=10, help="timed steps (after --warmup)")
-    p.add_argument("--warmup", type=int, default=3, help="steps before timing")
-    p.add_argument("--repeats", type=int, default=2, help="rounds over the configurations")
+    p.add_argument("--batch", type=argtypes.positive_int, default=64, help="global batch size")
+    p.add_argument("--steps", type=argtypes.positive_int, default=10, help="timed steps (after --warmup)")
+    p.add_argument("--warmup", type=argtypes.nonnegative_int, default=3, help="steps before timing")
+    p.add_argument("--repeats", type=argtypes.positive_int, default=2, help="rounds over the configurations")
     p.add_argument("--configs", default=",".join(CONFIGS), help="comma-separated PxD[pin] configurations")
-    p.add_argument("--timeout", type=float, default=900, help="seconds one run may take")
+    p.add_argument("--timeout", type=argtypes.positive_float, default=900, help="seconds one run may take")
     p.add_argument("--out", default=None, help="also append the JSON lines to this file")
     p.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
-    p.add_argument("--devices_per_process", type=int, default=1, help=argparse.SUPPRESS)
+    p.add_argument("--devices_per_process", type=argtypes.positive_int, default=1, help=argparse.SUPPRESS)
     p.add_argument("--pin", action="store_true", help=argparse.SUPPRESS)
     args = p.parse_args(argv)
     if args.worker:

@@ -134,9 +134,9 @@ def _timed(fn: Callable[[], object]) -> tuple[float, float]:
 def build_parser():
     p = cli.parser("benchmarks.ntu_convert", __doc__, show_defaults=True)
     p.add_argument("--src", required=True, help="directory with a few real NTU RGB+D .skeleton files (copied under new names)")
-    p.add_argument("--copies", type=int, default=100, help="renamed copies of each file")
-    p.add_argument("--repeats", type=int, default=3, help="interleaved rounds; median and best reported")
-    p.add_argument("--workers", type=int, nargs="*", default=[1, 2],
+    p.add_argument("--copies", type=argtypes.positive_int, default=100, help="renamed copies of each file")
+    p.add_argument("--repeats", type=argtypes.positive_int, default=3, help="interleaved rounds; median and best reported")
+    p.add_argument("--workers", type=argtypes.positive_int, nargs="*", default=[1, 2],
                    help="CLI worker counts, each timed as its own subprocess run (default: 1 2; none: skip the CLI)")
     prep_cli.add_flag(p, "--no_public", action="store_true", help="skip the slower public-script reader")
     prep_cli.add_flag(p, "--shard_size", type=argtypes.positive_int, default=200,

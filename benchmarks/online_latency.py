@@ -29,7 +29,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxgest import checkpoint, cpu, data, inference, online
+from jaxgest import argtypes, checkpoint, cpu, data, inference, online
 from jaxgest.models import lstm, res_tcn
 
 
@@ -104,14 +104,14 @@ def _summary(seconds: list[float]) -> dict:
 def main(argv: list[str] | None = None) -> list[dict]:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--workdir", default=None, help="a trained LSTM run (default: a random 1 x 128 model)")
-    p.add_argument("--hidden", type=int, default=128)
-    p.add_argument("--layers", type=int, default=1)
-    p.add_argument("--features", type=int, default=100)
-    p.add_argument("--classes", type=int, default=9)
-    p.add_argument("--frames", type=int, default=10_000)
-    p.add_argument("--warmup", type=int, default=500)
-    p.add_argument("--window", type=int, default=300, help="Res-TCN window length (frames)")
-    p.add_argument("--window_calls", type=int, default=50, help="timed Res-TCN forwards per implementation")
+    p.add_argument("--hidden", type=argtypes.positive_int, default=128)
+    p.add_argument("--layers", type=argtypes.positive_int, default=1)
+    p.add_argument("--features", type=argtypes.positive_int, default=100)
+    p.add_argument("--classes", type=argtypes.positive_int, default=9)
+    p.add_argument("--frames", type=argtypes.positive_int, default=10_000)
+    p.add_argument("--warmup", type=argtypes.nonnegative_int, default=500)
+    p.add_argument("--window", type=argtypes.positive_int, default=300, help="Res-TCN window length (frames)")
+    p.add_argument("--window_calls", type=argtypes.positive_int, default=50, help="timed Res-TCN forwards per implementation")
     p.add_argument("--no_onnx", action="store_true", help="the JAX step only (no export extra needed)")
     p.add_argument("--async_dispatch", action="store_true", help="keep JAX's default asynchronous CPU dispatch")
     args = p.parse_args(argv)

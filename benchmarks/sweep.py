@@ -23,7 +23,7 @@ import numpy as np
 
 from benchmarks.train_step import BENCH_TASKS, random_batch
 from experiments import cli
-from jaxgest import cpu, steps, sweep
+from jaxgest import argtypes, cpu, steps, sweep
 
 
 def _settings(task, k: int) -> list[dict[str, float]]:
@@ -51,9 +51,9 @@ def _run(make_step, task, cfg, batch, weights, steps: int, stacked: int | None =
 def main(argv: list[str] | None = None) -> dict:
     p = cli.parser("benchmarks.sweep", __doc__, show_defaults=True)
     p.add_argument("--model", default="hallucination", choices=sorted(BENCH_TASKS), help="recogniser whose loss weights are swept")
-    p.add_argument("--settings", type=int, default=8, help="S, the number of loss-weight settings")
-    p.add_argument("--steps", type=int, default=5, help="training steps of every setting")
-    p.add_argument("--batch_size", "--batch", dest="batch", type=int, default=64, help="batch size")
+    p.add_argument("--settings", type=argtypes.positive_int, default=8, help="S, the number of loss-weight settings")
+    p.add_argument("--steps", type=argtypes.positive_int, default=5, help="training steps of every setting")
+    p.add_argument("--batch_size", "--batch", dest="batch", type=argtypes.positive_int, default=64, help="batch size")
     p.add_argument("--dtype", default="float32", choices=["float32", "bfloat16"], help="compute dtype (bfloat16 is for GPUs)")
     p.add_argument("--conv_batching", default=None, choices=sweep.CONV_BATCHING, help="default: unroll on CPU, vmap elsewhere")
     p.add_argument("--no_cpu_defaults", action="store_true", help="measure without jaxgest.cpu.configure() (as benchmarks.train_step)")

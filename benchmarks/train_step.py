@@ -26,7 +26,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from experiments import cli
-from jaxgest import cpu, models, steps
+from jaxgest import argtypes, cpu, models, steps
 from jaxgest import data as data_lib
 
 
@@ -95,13 +95,13 @@ def time_step(step: Callable, state, batch, weights, steps: int, warmup: int) ->
 def main(argv: list[str] | None = None) -> dict:
     p = cli.parser("benchmarks.train_step", __doc__, show_defaults=True)
     p.add_argument("--model", default="restcn", choices=sorted(BENCH_TASKS), help="recogniser at the torch reference's shapes")
-    p.add_argument("--batch_size", "--batch", dest="batch", type=int, default=64, help="batch size")
-    p.add_argument("--steps", type=int, default=10, help="timed steps (after --warmup)")
-    p.add_argument("--warmup", type=int, default=3, help="steps before timing")
+    p.add_argument("--batch_size", "--batch", dest="batch", type=argtypes.positive_int, default=64, help="batch size")
+    p.add_argument("--steps", type=argtypes.positive_int, default=10, help="timed steps (after --warmup)")
+    p.add_argument("--warmup", type=argtypes.nonnegative_int, default=3, help="steps before timing")
     p.add_argument("--dtype", default="float32", choices=["float32", "bfloat16"], help="compute dtype (bfloat16 is for GPUs)")
     p.add_argument("--no_matmul", action="store_true", help="skip measuring the matmul ceiling")
     p.add_argument("--no_cpu_defaults", action="store_true", help="measure without jaxgest.cpu.configure() (the baseline)")
-    p.add_argument("--host_devices", type=int, default=None,
+    p.add_argument("--host_devices", type=argtypes.positive_int, default=None,
                    help="data parallel over N forced host CPU devices (batch split over a Mesh, as TrainConfig.data_parallel); "
                         "default: what experiments.train uses, one per core for the LSTM when the batch divides, else 1. "
                         "Recorded as host_devices")

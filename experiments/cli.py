@@ -65,13 +65,20 @@ def training_exits():
 # status must not be that dict, so each entry point calls ``main()`` and returns None (exit 0).
 
 
-def entry(main) -> None:  # noqa: ANN001
-    """A compute CLI's ``python -m`` / console-script start: restarted once with huge-page malloc where that
-    applies (``jaxgest.cpu.reexec_with_hugepages``: XLA's per-step buffers then cost no page faults), then
-    ``main()``. ``main(argv)`` called from Python (tests, notebooks) never restarts anything."""
-    from jaxgest import cpu
+def _restart_for_compute() -> None:
+    """Restart this program once with huge-page malloc where that applies (``jaxgest.cpu.reexec_with_hugepages``:
+    XLA's per-step buffers then cost no page faults); not for ``-h`` / ``--help``, which computes nothing and
+    would pay its start-up twice."""
+    if not {"-h", "--help"} & set(sys.argv[1:]):
+        from jaxgest import cpu
 
-    cpu.reexec_with_hugepages()
+        cpu.reexec_with_hugepages()
+
+
+def entry(main) -> None:  # noqa: ANN001
+    """A compute CLI's ``python -m`` start: ``_restart_for_compute()``, then ``main()``. ``main(argv)`` called
+    from Python (tests, notebooks) never restarts anything."""
+    _restart_for_compute()
     main()
 
 
@@ -79,8 +86,9 @@ def _script(module: str, *, compute: bool = True):
     def run() -> None:
         import importlib
 
-        main = importlib.import_module(module).main
-        entry(main) if compute else main()
+        if compute:
+            _restart_for_compute()  # before the module's imports, so the restarted process alone pays them
+        importlib.import_module(module).main()
 
     run.__doc__ = f"Console entry point: python -m {module}."
     return run

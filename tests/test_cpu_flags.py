@@ -159,11 +159,11 @@ cli.entry(lambda: print(json.dumps({"pid": os.getpid(), "tunables": os.environ.g
 """
 
 
-def _run_entry_probe(tmp_path, **extra_env):
+def _run_entry_probe(tmp_path, args=("--flag", "a b"), **extra_env):
     script = tmp_path / "probe.py"
     script.write_text(_ENTRY_PROBE)
     env = {k: v for k, v in os.environ.items() if k not in ("GLIBC_TUNABLES", cpu.REEXEC_MARK)} | extra_env
-    out = subprocess.run([sys.executable, str(script), "--flag", "a b"], env=env, capture_output=True, text=True,
+    out = subprocess.run([sys.executable, str(script), *args], env=env, capture_output=True, text=True,
                          check=True, cwd=os.path.dirname(os.path.dirname(__file__))).stdout.splitlines()
     return [line for line in out if line.startswith("start")], json.loads(out[-1])
 
@@ -178,3 +178,5 @@ def test_cli_entry_restarts_once_with_huge_pages(tmp_path):
     assert len(starts) == 1 and result["tunables"] == "glibc.malloc.hugetlb=0"  # the user's choice: no restart
     starts, result = _run_entry_probe(tmp_path, **{cpu.REEXEC_MARK: "1"})
     assert len(starts) == 1 and result["tunables"] is None  # restarted once already: never a loop
+    starts, result = _run_entry_probe(tmp_path, args=("--help",))
+    assert len(starts) == 1 and result["tunables"] is None  # --help computes nothing: not started twice

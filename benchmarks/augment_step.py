@@ -20,7 +20,11 @@ import jax.numpy as jnp
 import numpy as np
 
 from benchmarks.train_step import random_batch, time_step
-from jaxgest import argtypes, augment, cpu, skeleton, steps
+from jaxgest import argtypes
+from jaxgest.data import augment
+from jaxgest.devices import cpu
+from jaxgest.skeleton import layouts as skeleton
+from jaxgest.training import steps
 from jaxgest.models import res_tcn
 
 

@@ -22,7 +22,11 @@ from pathlib import Path
 
 import numpy as np
 
-from jaxgest import commands, cpu, drone, live, online
+from jaxgest.serving import command_filter as commands
+from jaxgest.devices import cpu
+from jaxgest.serving import drone
+from jaxgest.serving import live
+from jaxgest.serving import streaming as online
 from jaxgest.pose import holistic
 
 

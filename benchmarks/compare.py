@@ -164,4 +164,4 @@ def _emit(record: dict, out: Path | None) -> None:
 
 
 if __name__ == "__main__":
-    cli.entry(main)  # under the training CLIs' huge-page malloc (jaxgest.cpu.reexec_with_hugepages)
+    cli.entry(main)  # under the training CLIs' huge-page malloc (jaxgest.devices.cpu.reexec_with_hugepages)

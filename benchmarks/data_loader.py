@@ -5,8 +5,8 @@
     python -m benchmarks.data_loader --model hallucination --data /data/ntu60
     python -m benchmarks.data_loader --step_samples_per_s 110         # no train-step run: compare with this rate
 
-Measures in this process, with the code a training run uses (``jaxgest.data.prepare_data``,
-``jaxgest.data.train_batches`` with random crops, through ``jaxgest.data.Prefetch``):
+Measures in this process, with the code a training run uses (``jaxgest.data.pipeline.prepare_data``,
+``jaxgest.data.pipeline.train_batches`` with random crops, through ``jaxgest.data.pipeline.Prefetch``):
 
 - ``load_*``: opening the dataset (sha256 of every shard), reading the train and test splits,
   per-stream features, fitting and applying the normalisers: once per run.
@@ -61,18 +61,20 @@ def main(argv: list[str] | None = None) -> dict:
     p.add_argument("--timeout", type=argtypes.positive_float, default=900.0, help="seconds for the train-step run (default %(default)s)")
     args = p.parse_args(argv)
 
-    from jaxgest import data as data_lib
+    from jaxgest.data import pipeline as data_lib
+
+    from jaxgest.data import reader
 
     streams, frames = MODEL_INPUTS[args.model]
     streams = tuple(args.streams.split(",")) if args.streams else streams
     frames = args.frames or frames
     if args.data == "synthetic":
-        from jaxgest import synthetic
+        from jaxgest.data import synthetic
 
         path = synthetic.ensure_dataset(progress=False)
     else:
         path = Path(args.data)
-    splits = data_lib.open_dataset(path, verify=False).splits
+    splits = reader.open_dataset(path, verify=False).splits
     train_split = args.train_split or ("xsub_train" if "xsub_train" in splits else next(iter(splits)))
     test_split = train_split.replace("_train", "_test")
     test_split = test_split if test_split in splits else train_split

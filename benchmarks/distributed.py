@@ -8,7 +8,7 @@ interleaved in each repeat (A B C A B C) so that each gets the machine's quiet a
 alike. ``PxD``: P processes (through ``experiments.launch``: gloo collectives on CPU) with D
 forced host devices each; the global batch is split over a mesh of all P*D devices, each process
 placing its rows with ``jax.make_array_from_process_local_data`` as the training loop does, the
-state replicated and the step's outputs kept replicated (``jaxgest.train.fit`` in a process
+state replicated and the step's outputs kept replicated (``jaxgest.training.loop.fit`` in a process
 group). ``2x1pin``: 2 processes, each pinned to its own core (XLA then sizes its thread pool to
 one core, where unpinned processes share both cores with twice the threads).
 
@@ -30,7 +30,8 @@ import sys
 import time
 
 from experiments import cli
-from jaxgest import argtypes, cpu
+from jaxgest import argtypes
+from jaxgest.devices import cpu
 
 CONFIGS = ("1x1", "1x2", "2x1", "2x1pin")
 
@@ -47,7 +48,7 @@ def worker(batch: int, steps: int, warmup: int, devices_per_process: int, pin: b
     if pin:  # before XLA sizes its thread pool
         cores = sorted(os.sched_getaffinity(0))
         os.sched_setaffinity(0, {cores[int(os.environ.get("JAX_PROCESS_ID", "0")) % len(cores)]})
-    from jaxgest import distributed
+    from jaxgest.devices import distributed
 
     cpu.configure(host_devices=devices_per_process)
     distributed.initialize()
@@ -55,23 +56,23 @@ def worker(batch: int, steps: int, warmup: int, devices_per_process: int, pin: b
     import jax.numpy as jnp
 
     from benchmarks.train_step import BENCH_TASKS, random_batch, time_step
-    from jaxgest import data as data_lib
-    from jaxgest import steps as steps_lib
+    from jaxgest.devices import mesh as mesh_lib
+    from jaxgest.training import steps as steps_lib
 
     task, streams, classes, cfg = BENCH_TASKS["restcn"](batch, "float32")
-    mesh = data_lib.data_mesh() if jax.device_count() > 1 else None
+    mesh = mesh_lib.data_mesh() if jax.device_count() > 1 else None
     if mesh is not None and batch % mesh.size:
         raise SystemExit(f"error: --batch {batch} must divide over {mesh.size} devices")
     host_batch = random_batch(streams, batch, classes)  # the global batch: the same on every process
-    rows = data_lib.process_rows(batch, mesh)
+    rows = mesh_lib.process_rows(batch, mesh)
     local = host_batch if rows is None else {k: v[rows] for k, v in host_batch.items()}
     variables = steps_lib.init_variables(task, {k: jnp.asarray(v) for k, v in host_batch.items()}, 0)
     tx = steps_lib.make_optimizer(cfg)
-    state = data_lib.replicate(steps_lib.create_state(task, variables, cfg, tx), mesh)
-    weights = data_lib.replicate(jax.tree_util.tree_map(jnp.asarray, task.weights), mesh)
-    whole = {"out_shardings": data_lib.replicated(mesh)} if distributed.process_count() > 1 else {}
+    state = mesh_lib.replicate(steps_lib.create_state(task, variables, cfg, tx), mesh)
+    weights = mesh_lib.replicate(jax.tree_util.tree_map(jnp.asarray, task.weights), mesh)
+    whole = {"out_shardings": mesh_lib.replicated(mesh)} if distributed.process_count() > 1 else {}
     step = cpu.jit(steps_lib.make_train_step(task, tx, cfg.freeze), donate_argnums=0, **whole)
-    seconds, _, usage = time_step(step, state, data_lib.shard_batch(local, mesh), weights, steps, warmup)
+    seconds, _, usage = time_step(step, state, mesh_lib.shard_batch(local, mesh), weights, steps, warmup)
     out = {"impl": "jax", "model": "restcn", "batch": batch, "steps": steps, "processes": distributed.process_count(),
            "process_index": distributed.process_index(), "devices_per_process": devices_per_process,
            "devices": jax.device_count(), "pinned": pin, "samples_per_s": batch / seconds, "step_ms": 1e3 * seconds,
@@ -86,7 +87,7 @@ def run_config(config: str, args) -> dict:
     inner = [sys.executable, "-m", "benchmarks.distributed", "--worker", "--batch", str(args.batch), "--steps",
              str(args.steps), "--warmup", str(args.warmup), "--devices_per_process", str(devices)] + (["--pin"] if pin else [])
     cmd = inner if processes == 1 else [sys.executable, "-m", "experiments.launch", "--processes", str(processes), "--", *inner]
-    # the worker sets its own device count (jaxgest.cpu.configure): none inherited
+    # the worker sets its own device count (jaxgest.devices.cpu.configure): none inherited
     flags = [f for f in os.environ.get("XLA_FLAGS", "").split() if not f.startswith(cpu.HOST_DEVICES_FLAG)]
     env = {**os.environ, "XLA_FLAGS": " ".join(flags)}
     load = os.getloadavg()[0]

@@ -33,15 +33,16 @@ from pathlib import Path
 
 import numpy as np
 
-from jaxgest import data as data_lib
+
+from jaxgest.data import reader
 
 
 def subset_dataset(src: Path, out: Path, train_split: str, test_split: str, per_class: int | None, seed: int) -> Path:
     """``out``: ``src`` with ``train_split`` cut to ``per_class`` clips per class (None: all), drawn by ``seed``."""
-    if (out / data_lib.MANIFEST).exists():
+    if (out / reader.MANIFEST).exists():
         return out
-    ds = data_lib.open_dataset(src, verify=False)
-    manifest = json.loads((src / data_lib.MANIFEST).read_text())
+    ds = reader.open_dataset(src, verify=False)
+    manifest = json.loads((src / reader.MANIFEST).read_text())
     idx = ds.split_indices(train_split)
     if per_class is not None:
         rng = np.random.default_rng((seed, 0x1C))
@@ -59,7 +60,7 @@ def subset_dataset(src: Path, out: Path, train_split: str, test_split: str, per_
             shutil.copy2(src / shard["file"], target)
     manifest["splits"] = {train_split: [str(ds.ids[i]) for i in idx], test_split: manifest["splits"][test_split]}
     manifest.setdefault("info", {})["subset"] = {"source": str(src), "per_class": per_class, "seed": seed}
-    (tmp / data_lib.MANIFEST).write_text(json.dumps(manifest, indent=1))
+    (tmp / reader.MANIFEST).write_text(json.dumps(manifest, indent=1))
     tmp.rename(out)
     return out
 
@@ -166,7 +167,7 @@ def main(argv: list[str] | None = None) -> None:
         print(table([json.loads(line) for line in Path(args.table).read_text().splitlines() if line.strip()]))
         return
     if args.data == "synthetic":
-        from jaxgest import synthetic
+        from jaxgest.data import synthetic
 
         src, name = Path(synthetic.ensure_dataset(num_samples=1800, seed=0, progress=False)), args.name or "synthetic"
     else:

@@ -30,7 +30,8 @@ from pathlib import Path
 import numpy as np
 
 from experiments import cli
-from jaxgest import argtypes, shards
+from jaxgest import argtypes
+from jaxgest.data import shards
 
 ROOT = Path(__file__).resolve().parents[1]
 BURN = "while True: pass"

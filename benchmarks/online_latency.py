@@ -8,7 +8,7 @@ Times ``state, probs = rec.step(state, x_F); np.asarray(probs)`` per frame (host
 host probabilities out: what the online CLI does per frame) after ``--warmup`` frames, for
 the jitted JAX step (donated carry, synchronous CPU dispatch as the online CLI uses it;
 ``--async_dispatch``: JAX's default) and for the same parameters exported by
-``jaxgest.export.lstm_step_graph`` in onnxruntime (one thread, as ``jaxgest.runtime``). With
+``jaxgest.serving.export.lstm_step_graph`` in onnxruntime (one thread, as ``jaxgest.serving.onnx_runtime``). With
 the export extra installed it also times the Res-TCN forward of one ``--window``-frame window
 (B = 1, thesis architecture F=150, K=60, random weights) in JAX (jitted) and onnxruntime.
 With ``--stgcn`` also ST-GCN++ at the NTU shape: one window (B = 1) and a ``--stgcn_batch`` batch.
@@ -30,7 +30,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxgest import argtypes, checkpoint, cpu, data, inference, online
+from jaxgest import argtypes
+from jaxgest.runs import checkpoint
+from jaxgest.devices import cpu
+from jaxgest.data import pipeline as data
+from jaxgest.serving import classifier as inference
+from jaxgest.serving import streaming as online
 from jaxgest.models import lstm, res_tcn
 
 
@@ -49,8 +54,9 @@ def trained_lstm(workdir: str) -> tuple[lstm.LSTMConfig, Any, data.Normalizer]:
 
 
 def onnx_recogniser(cfg: lstm.LSTMConfig, params: Any, norm: data.Normalizer):
-    """The exported step of the same model in onnxruntime, as ``jaxgest.runtime`` runs it."""
-    from jaxgest import export, runtime
+    """The exported step of the same model in onnxruntime, as ``jaxgest.serving.onnx_runtime`` runs it."""
+    from jaxgest.serving import export
+    from jaxgest.serving import onnx_runtime as runtime
 
     graph = export.lstm_step_graph(cfg, {"params": jax.tree_util.tree_map(np.asarray, params)}, norm)
     meta = {"classes": [str(k) for k in range(cfg.num_classes)], "stream": "x", "num_features": len(norm.mean_F),
@@ -82,7 +88,8 @@ def measure_calls(fn: Callable[[], Any], calls: int, warmup: int) -> list[float]
 
 def restcn_window(window: int, calls: int, warmup: int) -> list[dict]:
     """JAX and onnxruntime forward of one (1, window, 150) window through the thesis Res-TCN (K=60)."""
-    from jaxgest import export, runtime
+    from jaxgest.serving import export
+    from jaxgest.serving import onnx_runtime as runtime
 
     cfg = res_tcn.ResTCNConfig(num_classes=60)
     variables = jax.jit(res_tcn.ResTCN(cfg).init)(jax.random.key(0), jnp.zeros((1, window, 150)), jnp.ones((1, window)))
@@ -100,7 +107,8 @@ def restcn_window(window: int, calls: int, warmup: int) -> list[dict]:
 def stgcn_window(window: int, calls: int, warmup: int, batch: int) -> list[dict]:
     """JAX and onnxruntime forward of ST-GCN++ at the NTU shape (2 x 25 x 3, K=60): one (1, window) window
     (the live latency) and a (batch, window) batch (samples per second, the offline throughput)."""
-    from jaxgest import export, runtime
+    from jaxgest.serving import export
+    from jaxgest.serving import onnx_runtime as runtime
     from jaxgest.models import st_gcn
 
     cfg = st_gcn.STGCNConfig()

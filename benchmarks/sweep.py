@@ -23,7 +23,10 @@ import numpy as np
 
 from benchmarks.train_step import BENCH_TASKS, random_batch
 from experiments import cli
-from jaxgest import argtypes, cpu, steps, sweep
+from jaxgest import argtypes
+from jaxgest.devices import cpu
+from jaxgest.training import steps
+from jaxgest.training import sweep
 
 
 def _settings(task, k: int) -> list[dict[str, float]]:
@@ -56,7 +59,7 @@ def main(argv: list[str] | None = None) -> dict:
     p.add_argument("--batch_size", "--batch", dest="batch", type=argtypes.positive_int, default=64, help="batch size")
     p.add_argument("--dtype", default="float32", choices=["float32", "bfloat16"], help="compute dtype (bfloat16 is for GPUs)")
     p.add_argument("--conv_batching", default=None, choices=sweep.CONV_BATCHING, help="default: unroll on CPU, vmap elsewhere")
-    p.add_argument("--no_cpu_defaults", action="store_true", help="measure without jaxgest.cpu.configure() (as benchmarks.train_step)")
+    p.add_argument("--no_cpu_defaults", action="store_true", help="measure without jaxgest.devices.cpu.configure() (as benchmarks.train_step)")
     p.add_argument("--no_progress", action="store_true", help="no progress bar")
     args = p.parse_args(argv)
     setup = cpu.configure(enable=not args.no_cpu_defaults)

@@ -19,8 +19,8 @@ from pathlib import Path
 import torch
 import torch.nn as nn
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # the adjacency comes from jaxgest.graphs (numpy only)
-from jaxgest import graphs  # noqa: E402
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # the adjacency comes from jaxgest.skeleton.graphs (numpy only)
+from jaxgest.skeleton import graphs  # noqa: E402
 
 FRAMES, PERSONS, JOINTS, COORDS, CLASSES = 100, 2, 25, 3, 60
 BLOCKS = ((64, 1), (64, 1), (64, 1), (64, 1), (128, 2), (128, 1), (128, 1), (256, 2), (256, 1), (256, 1))

@@ -8,7 +8,7 @@ Fields: samples_per_s, step_ms, flops_per_sample (XLA cost analysis of the compi
 cpu_ms and minor_faults_per_step (process CPU time and page faults per
 step: robust to other jobs on a shared machine), achieved_flops_per_s, matmul_flops_per_s (this machine's FP32 matmul rate, measured in the
 same process) and their ratio, device; cores (CPUs this process may use), cpu_defaults,
-compiler_options and xla_flags (what jaxgest.cpu applied; --no_cpu_defaults measures without it), glibc_tunables
+compiler_options and xla_flags (what jaxgest.devices.cpu applied; --no_cpu_defaults measures without it), glibc_tunables
 (the process's GLIBC_TUNABLES: see benchmarks/README.md on glibc.malloc.hugetlb).
 See benchmarks/README.md.
 """
@@ -26,8 +26,10 @@ import jax.numpy as jnp
 import numpy as np
 
 from experiments import cli
-from jaxgest import argtypes, cpu, models, steps
-from jaxgest import data as data_lib
+from jaxgest import argtypes, models
+from jaxgest.devices import cpu
+from jaxgest.training import steps
+from jaxgest.devices import mesh as mesh_lib
 
 
 def _bench_task(model: str, batch: int, dtype: str):
@@ -100,7 +102,7 @@ def main(argv: list[str] | None = None) -> dict:
     p.add_argument("--warmup", type=argtypes.nonnegative_int, default=3, help="steps before timing")
     p.add_argument("--dtype", default="float32", choices=["float32", "bfloat16"], help="compute dtype (bfloat16 is for GPUs)")
     p.add_argument("--no_matmul", action="store_true", help="skip measuring the matmul ceiling")
-    p.add_argument("--no_cpu_defaults", action="store_true", help="measure without jaxgest.cpu.configure() (the baseline)")
+    p.add_argument("--no_cpu_defaults", action="store_true", help="measure without jaxgest.devices.cpu.configure() (the baseline)")
     p.add_argument("--host_devices", type=argtypes.positive_int, default=None,
                    help="data parallel over N forced host CPU devices (batch split over a Mesh, as TrainConfig.data_parallel); "
                         "default: what experiments.train uses (1). "
@@ -111,15 +113,15 @@ def main(argv: list[str] | None = None) -> dict:
     setup = cpu.configure(enable=not args.no_cpu_defaults, host_devices=args.host_devices)  # the record's xla_flags shows it
 
     task, streams, classes, cfg = BENCH_TASKS[args.model](args.batch, args.dtype)
-    mesh = data_lib.data_mesh() if args.host_devices > 1 else None
+    mesh = mesh_lib.data_mesh() if args.host_devices > 1 else None
     if mesh is not None and (mesh.size != args.host_devices or args.batch % mesh.size):
         p.error(f"--host_devices {args.host_devices}: got {mesh.size} devices; the batch {args.batch} must divide over them")
     host_batch = random_batch(streams, args.batch, classes)
-    batch = data_lib.shard_batch(host_batch, mesh)
+    batch = mesh_lib.shard_batch(host_batch, mesh)
     variables = steps.init_variables(task, {k: jnp.asarray(v) for k, v in host_batch.items()}, 0)
     tx = steps.make_optimizer(cfg)
-    state = data_lib.replicate(steps.create_state(task, variables, cfg, tx), mesh)
-    weights = data_lib.replicate(jax.tree_util.tree_map(jnp.asarray, task.weights), mesh)
+    state = mesh_lib.replicate(steps.create_state(task, variables, cfg, tx), mesh)
+    weights = mesh_lib.replicate(jax.tree_util.tree_map(jnp.asarray, task.weights), mesh)
     step = cpu.jit(steps.make_train_step(task, tx, cfg.freeze), donate_argnums=0)
     t0 = time.perf_counter()
     compiled = step.lower(state, batch, weights).compile()
@@ -159,4 +161,4 @@ def main(argv: list[str] | None = None) -> dict:
 
 
 if __name__ == "__main__":
-    cli.entry(main)  # under the training CLIs' huge-page malloc (jaxgest.cpu.reexec_with_hugepages)
+    cli.entry(main)  # under the training CLIs' huge-page malloc (jaxgest.devices.cpu.reexec_with_hugepages)

@@ -61,9 +61,9 @@ import numpy as np
 from data_prep import cli
 from jaxgest import argtypes
 from jaxgest.errors import DatasetWarning, UserError
-from jaxgest.format import sha256_file
-from jaxgest.shards import DatasetWriter, Sample, StreamSpec, convert
-from jaxgest.splits import holdout_split, splits_by_name
+from jaxgest.data.format import sha256_file
+from jaxgest.data.shards import DatasetWriter, Sample, StreamSpec, convert
+from jaxgest.data.splits import holdout_split, splits_by_name
 
 CONVERTER_VERSION = 1
 KEYS = ("x", "y", "lengths", "split", "classes", "ids", "rejected_ids", "rejected_reasons")

@@ -24,8 +24,8 @@ from pathlib import Path
 from typing import Any, TextIO
 
 from jaxgest.errors import DatasetWarning, UserError
-from jaxgest.format import MANIFEST
-from jaxgest.shards import ShardError
+from jaxgest.data.format import MANIFEST
+from jaxgest.data.shards import ShardError
 
 EXIT_OK = 0
 EXIT_DATASET_ERROR = 1

@@ -24,7 +24,8 @@ from pathlib import Path
 import numpy as np
 
 from data_prep import cli
-from jaxgest import argtypes, skeleton
+from jaxgest import argtypes
+from jaxgest.skeleton import layouts as skeleton
 from jaxgest.errors import UserError
 
 NUM_JOINTS = 20

@@ -50,7 +50,7 @@ from data_prep import cli
 from data_prep.ntu_missing import MISSING_SKELETONS_120
 from jaxgest import argtypes
 from jaxgest.errors import UserError
-from jaxgest.shards import DatasetWriter, RejectSample, Sample, StreamSpec, check_apart, convert, display_name
+from jaxgest.data.shards import DatasetWriter, RejectSample, Sample, StreamSpec, check_apart, convert, display_name
 
 CONVERTER_VERSION = 1
 NUM_JOINTS = 25

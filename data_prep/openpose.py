@@ -32,10 +32,11 @@ from typing import Any
 import numpy as np
 
 from data_prep import cli
-from jaxgest import argtypes, skeleton
+from jaxgest import argtypes
+from jaxgest.skeleton import layouts as skeleton
 from jaxgest.errors import UserError
-from jaxgest.shards import DatasetWriter, RejectSample, Sample, StreamSpec, check_apart, convert, display_name
-from jaxgest.splits import holdout_split, splits_by_name
+from jaxgest.data.shards import DatasetWriter, RejectSample, Sample, StreamSpec, check_apart, convert, display_name
+from jaxgest.data.splits import holdout_split, splits_by_name
 
 CONVERTER_VERSION = 1
 LAYOUT_BY_COUNT = {25: "BODY_25", 18: "COCO"}

@@ -24,9 +24,12 @@ from typing import Any
 import numpy as np
 
 from data_prep import cli
-from jaxgest import argtypes, data, streams
+from jaxgest import argtypes
+from jaxgest.data import pipeline as data
+from jaxgest.data import reader
+from jaxgest.data import streams
 from jaxgest.errors import UserError
-from jaxgest.shards import DatasetWriter, Sample, StreamSpec, convert
+from jaxgest.data.shards import DatasetWriter, Sample, StreamSpec, convert
 
 CONVERTER_VERSION = 1
 
@@ -35,7 +38,7 @@ class StreamsError(UserError):
     """A source dataset or a flag that cannot build streams (names it)."""
 
 
-def _raw_clips(ds: data.Dataset, split: str) -> tuple[list[np.ndarray], np.ndarray, np.ndarray]:
+def _raw_clips(ds: reader.Dataset, split: str) -> tuple[list[np.ndarray], np.ndarray, np.ndarray]:
     flat = {"openpose": lambda x: x.reshape(len(x), -1)}
     raw, labels, idx = data.load_split(ds, split, ("openpose",), features=flat)
     r = raw["openpose"]
@@ -68,7 +71,7 @@ def build_streams(src: str | Path, out: str | Path, *, splits: list[tuple[str, s
                   rest: tuple[int, int] = (10, 40), seed: int = 0, hands_dropped: float = 0.0, progress: bool = True,
                   command: list[str] | None = None) -> dict[str, Any]:
     """Write the stream dataset of ``src`` to ``out``; returns the manifest."""
-    ds = data.open_dataset(src)
+    ds = reader.open_dataset(src)
     if "openpose" not in ds.streams:
         raise StreamsError(f"{Path(src) / 'manifest.json'}: no 'openpose' stream (streams: {', '.join(ds.streams)})")
     if streams.IDLE in ds.classes:

@@ -8,7 +8,7 @@
 ``--out`` writes a dataset in the shard format (docs/FORMAT.md): ``manifest.json`` plus
 ``shard-*.npz`` files with the paired streams ``x3d`` (T, 1, 25, 3) metres, ``x2d``
 (T, 1, 25, 2) colour pixels, ``tracking`` (T, 1, 25) and ``openpose`` (T, 50, 3), labels
-over the 9 classes of ``jaxgest.synthetic.CLASSES``, per-sample metadata (subject, view,
+over the 9 classes of ``jaxgest.data.synthetic.CLASSES``, per-sample metadata (subject, view,
 yaw_deg, seed, ...) and the splits ``xsub_train/xsub_test`` (by subject),
 ``xview_train/xview_test`` (by camera) and ``all``. Re-running the same command resumes
 (finished shards are kept). The training CLI builds the same data itself on first use
@@ -28,8 +28,9 @@ from typing import Any
 import numpy as np
 
 from jaxgest import argtypes
-from jaxgest import data as data_lib
-from jaxgest import synthetic
+from jaxgest.data import pipeline as data_lib
+from jaxgest.data import reader
+from jaxgest.data import synthetic
 from jaxgest.errors import UserError
 
 
@@ -88,7 +89,7 @@ def linear_baseline(
     regression) or 'lstsq' (ridge least squares on one-hot targets). Features are
     standardised with training statistics.
     """
-    ds = data_lib.open_dataset(dataset_dir, verify=False)
+    ds = reader.open_dataset(dataset_dir, verify=False)
     sets = []
     for split in (train_split, test_split):
         ragged, labels, _ = data_lib.load_split(ds, split, [stream])
@@ -153,7 +154,7 @@ def plot_classes(path: Path, seed: int = 0, frames: int = 7) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from jaxgest import skeleton
+    from jaxgest.skeleton import layouts as skeleton
 
     k = len(synthetic.CLASSES)
     fig, axes = plt.subplots(3, 6, figsize=(12, 7.2), dpi=80)
@@ -184,7 +185,7 @@ def plot_classes(path: Path, seed: int = 0, frames: int = 7) -> None:
             ax.set_xticks([])
             ax.set_yticks([])
             ax.set_title(f"{synthetic.CLASSES[label]} ({'front' if view == 0 else 'side'})", fontsize=8)
-    fig.suptitle("jaxgest.synthetic: one sample per class, noise-free skeleton over the gesture (light -> dark = time)", fontsize=9)
+    fig.suptitle("jaxgest.data.synthetic: one sample per class, noise-free skeleton over the gesture (light -> dark = time)", fontsize=9)
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path)
@@ -221,7 +222,7 @@ def main(argv: list[str] | None = None) -> int:
             sizes = ", ".join(f"{k} {len(v)}" for k, v in manifest["splits"].items())
             print(f"wrote {manifest['num_samples']} samples ({manifest['num_frames']} frames) to {args.out} "
                   f"in {time.perf_counter() - t0:.1f} s; splits: {sizes}")  # fmt: skip
-    except (UserError, data_lib.DatasetError) as e:  # a bad --out / --baseline DIR; anything else is a bug
+    except (UserError, reader.DatasetError) as e:  # a bad --out / --baseline DIR; anything else is a bug
         print(f"error: {e}", file=sys.stderr)
         return 1
     return 0

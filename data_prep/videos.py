@@ -32,10 +32,11 @@ import numpy as np
 
 from data_prep import cli
 from data_prep.openpose import Recording, recording_id
-from jaxgest import argtypes, skeleton
+from jaxgest import argtypes
+from jaxgest.skeleton import layouts as skeleton
 from jaxgest.errors import UserError
-from jaxgest.shards import DatasetWriter, RejectSample, Sample, StreamSpec, convert, display_name
-from jaxgest.splits import holdout_split, splits_by_name
+from jaxgest.data.shards import DatasetWriter, RejectSample, Sample, StreamSpec, convert, display_name
+from jaxgest.data.splits import holdout_split, splits_by_name
 
 CONVERTER_VERSION = 1
 VIDEO_SUFFIXES = (".avi", ".mp4", ".mov", ".mkv", ".webm", ".m4v", ".mpg", ".mpeg", ".wmv", ".flv")

@@ -66,11 +66,11 @@ def training_exits():
 
 
 def _restart_for_compute() -> None:
-    """Restart this program once with huge-page malloc where that applies (``jaxgest.cpu.reexec_with_hugepages``:
+    """Restart this program once with huge-page malloc where that applies (``jaxgest.devices.cpu.reexec_with_hugepages``:
     XLA's per-step buffers then cost no page faults); not for ``-h`` / ``--help``, which computes nothing and
     would pay its start-up twice."""
     if not {"-h", "--help"} & set(sys.argv[1:]):
-        from jaxgest import cpu
+        from jaxgest.devices import cpu
 
         cpu.reexec_with_hugepages()
 

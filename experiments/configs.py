@@ -22,13 +22,14 @@ import numpy as np
 
 from experiments import multistream
 from jaxgest import argtypes, models
-from jaxgest.data import DataConfig, layout_hint, read_manifest
+from jaxgest.data.pipeline import DataConfig, layout_hint
+from jaxgest.data.reader import read_manifest
 from jaxgest.errors import UserError
-from jaxgest import train_config as budget_lib
-from jaxgest.train_config import CROPS, OPTIMIZERS, SCHEDULES, TrainConfig
+from jaxgest.training import config as budget_lib
+from jaxgest.training.config import CROPS, OPTIMIZERS, SCHEDULES, TrainConfig
 
 if TYPE_CHECKING:
-    from jaxgest.task import Task
+    from jaxgest.models.task import Task
 
 SYNTHETIC = "synthetic"
 
@@ -37,7 +38,7 @@ SYNTHETIC = "synthetic"
 # thesis: the Kim & Reiter / thesis settings (docs/THESIS.md), exactly what this CLI did before recipes
 # (SGD Nesterov lr 0.01, reduce-on-plateau on the test split, dataset-wide standardisation, no
 # augmentation, 800 steps at batch 64). default: chosen by the measurements in docs/RECIPES.md, its budget
-# by the rule of jaxgest.train_config.budget_rule (batch, steps with a floor, warmup, early stop, refit).
+# by the rule of jaxgest.training.config.budget_rule (batch, steps with a floor, warmup, early stop, refit).
 RECIPES: dict[str, dict[str, dict[str, Any]]] = {
     "thesis": {"common": {"steps": 800, "batch_size": 64, "warmup_steps": 0, "early_stop_patience": 0, "refit": "off"}},
     "default": {
@@ -170,7 +171,7 @@ def add_flags(p: argparse.ArgumentParser) -> None:
                         "hangs from, the root its own parent (default: the layout's)")
     g.add_argument("--align_3d", action="store_true",
                    help="rotate (T, M, 25, 3) NTU-25 3D streams into each sample's body-centred frame, the usual NTU "
-                        "view normalisation (jaxgest.skeleton.align_view; default: off)")
+                        "view normalisation (jaxgest.skeleton.layouts.align_view; default: off)")
 
     g = p.add_argument_group("training")
     g.add_argument("--steps", type=argtypes.positive_int, default=None, help="training steps; --steps or --epochs replaces the recipe's budget (default: recipe "
@@ -271,7 +272,7 @@ def _joined(values: Any) -> str:
 
 def flags_from_record(record: dict[str, Any], source: str) -> dict[str, Any]:
     """run.json -> {flag: value}: the flags that rebuild its model, data and training configs (``source`` names it)."""
-    from jaxgest import record as record_lib
+    from jaxgest.runs import serialize as record_lib
 
     refit = record.get("refit")
     if isinstance(refit, dict) and "train_config" in refit:  # a refit's run.json: the command asked for selection + refit
@@ -447,7 +448,7 @@ def check_workdir(args: argparse.Namespace, workdir: str) -> None:
 def resolve_data_path(args: argparse.Namespace) -> Path:
     """The dataset directory; builds (once) and caches the synthetic set."""
     if args.data == SYNTHETIC:
-        from jaxgest import synthetic
+        from jaxgest.data import synthetic
 
         return synthetic.ensure_dataset(num_samples=args.synthetic_samples, seed=args.synthetic_seed, progress=not args.no_progress)
     path = Path(args.data)
@@ -538,7 +539,7 @@ def _pair(text: str | None, flag: str) -> tuple[int, int] | None:
 
 def augment_ops(text: str, dims: set[int]) -> tuple[str, ...]:
     """--augment's ops: 'none', 'default' (per stream kind) or a comma-separated list."""
-    from jaxgest import augment
+    from jaxgest.data import augment
 
     if text == "none":
         return ()
@@ -562,9 +563,10 @@ def _one_modality(text: str) -> str:
 
 def training_sizes(data_cfg: DataConfig) -> tuple[int, int, bool]:
     """(clips of the training split, clips left after carving the validation, whether a validation was carved)."""
-    from jaxgest import data as data_lib
+    from jaxgest.data import pipeline as data_lib
+    from jaxgest.data import reader
 
-    ds = data_lib.open_dataset(data_cfg.path, verify=False)
+    ds = reader.open_dataset(data_cfg.path, verify=False)
     train_idx = ds.split_indices(data_cfg.train_split)
     full = len(train_idx)
     if data_cfg.val_split is None and data_cfg.val_fraction > 0:
@@ -613,7 +615,7 @@ def _why(b: budget_lib.Budget, given: dict[str, str], refit: bool, full: int) ->
     return line
 
 
-# a skeleton layout (jaxgest.skeleton, --layout, a manifest's layout hint) -> its graph (jaxgest.graphs)
+# a skeleton layout (jaxgest.skeleton, --layout, a manifest's layout hint) -> its graph (jaxgest.skeleton.graphs)
 GRAPH_OF_LAYOUT = {"NTU25": "ntu25", "MSR20": "kinect20", "BODY_25": "body25", "COCO": "coco18", "OPENPOSE50": "openpose50"}
 
 
@@ -630,7 +632,8 @@ def inferred_layout_line(args: argparse.Namespace, manifest: dict[str, Any], ds:
                          frame_shape: tuple) -> str | None:
     """One line naming the layout (and a graph model's graph) that jaxgest took for ``stream`` when nothing named
     them (no --layout, no manifest hint), and how to name others; None when they were named or there are none."""
-    from jaxgest import data as data_lib, skeleton
+    from jaxgest.data import pipeline as data_lib
+    from jaxgest.skeleton import layouts as skeleton
 
     if args.layout is not None or layout_hint(manifest, stream) is not None or stream == "openpose":
         return None
@@ -643,7 +646,7 @@ def inferred_layout_line(args: argparse.Namespace, manifest: dict[str, Any], ds:
     line = (f"layout of {stream!r}: {layout.name} (taken from its {shape[1]} joints{root}; another: --layout "
             f"{'|'.join(n for n in skeleton.LAYOUTS if n != layout.name)})")
     if options.get("graph") == "auto" and options.get("graph_parents") is None:
-        from jaxgest import graphs
+        from jaxgest.skeleton import graphs
 
         try:
             line += f"; graph {graphs.infer_layout(stream, frame_shape)} (another: --graph, or --graph_parents)"
@@ -654,7 +657,9 @@ def inferred_layout_line(args: argparse.Namespace, manifest: dict[str, Any], ds:
 
 def build(args: argparse.Namespace) -> Experiment:
     """Flags -> Experiment (Task, DataConfig, TrainConfig, init hook), converted once; ``--recipe`` fills the rest."""
-    from jaxgest import augment, data as data_lib
+    from jaxgest.data import augment
+    from jaxgest.data import pipeline as data_lib
+    from jaxgest.data import reader
 
     args = apply_recipe(args)
     module = models.get(args.model)
@@ -688,7 +693,7 @@ def build(args: argparse.Namespace) -> Experiment:
         val_by=args.val_by,
         val_seed=args.val_seed,
     )
-    ds = data_lib.open_dataset(path, verify=False)
+    ds = reader.open_dataset(path, verify=False)
     dims = {shape[-1] for s in data_cfg.streams if (shape := data_lib.point_shape(ds, s))}
     if options.get("graph") == "auto" and options.get("graph_parents") is None and len(data_cfg.streams) == 1:
         options["graph"] = named_graph(args.layout, manifest, data_cfg.streams[0]) or "auto"

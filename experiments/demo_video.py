@@ -18,7 +18,8 @@ import sys
 from pathlib import Path
 
 from experiments import cli
-from jaxgest import argtypes, synthetic
+from jaxgest import argtypes
+from jaxgest.data import synthetic
 from jaxgest.errors import UserError
 
 DEMO = ("LiftOff", "MoveUpward", "MoveLeft", "HoldOver", "MoveRight", "Land")

@@ -7,7 +7,7 @@
 
 Writes into WORKDIR/eval-<split>/: metrics.json (accuracy of every head, per-class accuracy),
 confusion.png, and WORKDIR/training_curves.png from metrics.jsonl. With --early (and
---compare RUN ...) also early.json / early.png: accuracy vs observed fraction (jaxgest.early).
+--compare RUN ...) also early.json / early.png: accuracy vs observed fraction (jaxgest.evaluation.early).
 """
 
 from __future__ import annotations
@@ -19,9 +19,10 @@ from pathlib import Path
 import numpy as np
 
 from experiments import cli, multistream
-from jaxgest import argtypes, cpu
+from jaxgest import argtypes
+from jaxgest.devices import cpu
 from jaxgest.errors import UserError
-from jaxgest.train_config import eval_crop
+from jaxgest.training.config import eval_crop
 
 
 def _writable_dir(path: Path, flag: str) -> Path:
@@ -46,8 +47,13 @@ def evaluate_run(workdir: Path, data_path: str | None = None, split: str | None 
     """
     import jax  # JAX, Flax and matplotlib load here, not for --help
 
-    from jaxgest import checkpoint, models, report, steps, train
-    from jaxgest import data as data_lib
+    from jaxgest import models
+    from jaxgest.runs import checkpoint
+    from jaxgest.evaluation import plots as report
+    from jaxgest.training import steps
+    from jaxgest.training import loop as train
+    from jaxgest.data import pipeline as data_lib
+    from jaxgest.data import reader
 
     record = checkpoint.read_run(workdir)
     data_cfg = checkpoint.data_config_of(record)
@@ -56,7 +62,7 @@ def evaluate_run(workdir: Path, data_path: str | None = None, split: str | None 
     out_dir = _writable_dir(out, "--out") if out is not None else _writable_dir(workdir / f"eval-{split}", "--workdir")
     task = models.task_from_record(record)
     state = checkpoint.restore_state(task, workdir, record)
-    ds = data_lib.open_dataset(data_path)
+    ds = reader.open_dataset(data_path)
     if ds.classes != record["classes"]:
         raise UserError(f"--data {data_path}: classes differ from the run's ({len(ds.classes)} vs {len(record['classes'])})")
     streams, labels, idx = data_lib.load_split_normalized(data_cfg, ds, split, checkpoint.normalizers_of(record), task.streams)
@@ -123,7 +129,7 @@ def main(argv: list[str] | None = None) -> dict:
     try:
         result = evaluate_run(workdir, args.data, args.split, args.batch_size, args.test_clips, args.out)
         if args.early:
-            from jaxgest import early
+            from jaxgest.evaluation import early
 
             curves = early.evaluate_runs([workdir, *args.compare], data_path=args.data,
                                          split=result["split"], batch_size=args.batch_size)

@@ -27,7 +27,7 @@ def _export(export, args) -> list:
     """One run's files; for a multi-stream run every member's (OUT.<modality>.onnx ...) and the fused OUT.json."""
     from pathlib import Path
 
-    from jaxgest import fusion
+    from jaxgest.evaluation import fusion
 
     if not fusion.is_multistream(args.workdir):
         return export.export_run(args.workdir, args.out, args.step, args.data)
@@ -55,7 +55,7 @@ def main(argv: list[str] | None = None) -> list[str]:
                    help="the run's dataset, when it has moved: a spatially normalised run reads its manifest.json "
                         "(default: the path in WORKDIR/run.json)")
     args = p.parse_args(argv)
-    from jaxgest import export
+    from jaxgest.serving import export
 
     try:
         written = [str(f) for f in _export(export, args)]

@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from experiments import cli
-from jaxgest import metrics
+from jaxgest.evaluation import metrics
 from jaxgest.errors import UserError
 
 

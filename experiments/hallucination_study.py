@@ -29,7 +29,8 @@ from pathlib import Path
 from experiments import cli
 from experiments import sweep as sweep_cli
 from experiments import train as train_cli
-from jaxgest import argtypes, cpu
+from jaxgest import argtypes
+from jaxgest.devices import cpu
 
 
 ROWS = ("restcn-2d", "restcn-3d", "hal-staged", "restcn-2d-long", "hal-onestage", "sweep")

@@ -4,7 +4,7 @@
     python -m experiments.launch --processes 2 -- python -m experiments.sweep --grid l1=0,1e-4 --workdir runs/sw
 
 Process i gets JAX_COORDINATOR_ADDRESS (127.0.0.1 and a free port, or --coordinator), JAX_NUM_PROCESSES=N
-and JAX_PROCESS_ID=i in its environment, which jaxgest.distributed reads (process 0 runs the
+and JAX_PROCESS_ID=i in its environment, which jaxgest.devices.distributed reads (process 0 runs the
 coordinator). Each output line is printed prefixed by its process id: "[1] ...". When a process
 exits non-zero, is killed, or cannot reach the coordinator, the others are stopped (SIGTERM, then
 SIGKILL after --grace seconds, each with everything it started) and the launcher exits non-zero
@@ -24,7 +24,8 @@ import threading
 import time
 
 from experiments import cli
-from jaxgest import argtypes, distributed
+from jaxgest import argtypes
+from jaxgest.devices import distributed
 
 POLL_S = 0.05
 

@@ -23,8 +23,8 @@ from typing import Any
 import numpy as np
 
 from experiments import fuse
-from jaxgest import metrics
-from jaxgest.fusion import MODALITIES, PYSKL_WEIGHTS, RECORD, VERSION, MultiStreamError, is_multistream, read_record, summary
+from jaxgest.evaluation import metrics
+from jaxgest.evaluation.fusion import MODALITIES, PYSKL_WEIGHTS, RECORD, VERSION, MultiStreamError, is_multistream, read_record, summary
 
 __all__ = ["is_multistream", "read_record", "RECORD"]
 

@@ -49,7 +49,10 @@ import numpy as np
 
 from data_prep import openpose
 from experiments import cli
-from jaxgest import argtypes, commands, live, skeleton
+from jaxgest import argtypes
+from jaxgest.serving import command_filter as commands
+from jaxgest.serving import live
+from jaxgest.skeleton import layouts as skeleton
 from jaxgest.errors import UserError
 
 # OpenPose's frame-file name (as data_prep.openpose.frame_files reads it)
@@ -60,19 +63,19 @@ def load(args) -> object:
     """The recogniser of ``--model`` (onnxruntime, no JAX import) or ``--workdir`` (JAX, synchronous dispatch);
     with ``--window`` any model's classifier on a sliding window (``live.WindowRecogniser``)."""
     if args.model:
-        from jaxgest import runtime
+        from jaxgest.serving import onnx_runtime as runtime
 
         if args.window:
             return live.WindowRecogniser(runtime.load_classifier(args.model, threads=1), args.window, args.stride)
         return runtime.load_recogniser(args.model)
-    from jaxgest import cpu
+    from jaxgest.devices import cpu
 
     cpu.synchronous_dispatch()  # before the first JAX computation: the step runs on this thread
     if args.window:
-        from jaxgest import inference
+        from jaxgest.serving import classifier as inference
 
         return live.WindowRecogniser(inference.load_classifier(args.workdir), args.window, args.stride)
-    from jaxgest import online
+    from jaxgest.serving import streaming as online
 
     return online.load_recogniser(args.workdir)
 
@@ -216,7 +219,7 @@ def make_pilot(args, classes):
     """The drone pilot of the flags, or None when no sink, mapping or arming was asked for."""
     if args.sink is None and args.actions is None and not args.arm:
         return None
-    from jaxgest import drone
+    from jaxgest.serving import drone
 
     actions = drone.read_actions(args.actions, classes)
     sink = drone.open_sink(args.sink or "stdout", visual=args.sim_window)

@@ -35,7 +35,7 @@ from data_prep import arrays, ntu, openpose
 from experiments import cli
 from jaxgest import argtypes
 from jaxgest.errors import UserError
-from jaxgest.shards import RejectSample
+from jaxgest.data.shards import RejectSample
 
 NEUTRAL_NTU_NAME = "S000C000P000R000A000"  # skeleton_to_sample parses the name; a recording may have any
 
@@ -107,10 +107,10 @@ def recordings(path: Path, stream: str) -> Iterator[tuple[str, np.ndarray]]:
 def load(args):
     """The classifier of ``--model`` (onnxruntime, no JAX import) or ``--workdir`` (JAX)."""
     if args.model:
-        from jaxgest import runtime
+        from jaxgest.serving import onnx_runtime as runtime
 
         return runtime.load_classifier(args.model)
-    from jaxgest import inference
+    from jaxgest.serving import classifier as inference
 
     return inference.load_classifier(args.workdir, data=args.data)
 

@@ -18,7 +18,7 @@ import sys
 from pathlib import Path
 
 from experiments import cli
-from jaxgest import metrics
+from jaxgest.evaluation import metrics
 from jaxgest.errors import UserError
 
 # (column, how to read it from a run's results.json)

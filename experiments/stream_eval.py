@@ -3,7 +3,7 @@
     python -m data_prep.streams --src DATASET --out data/streams              # test streams from held-out clips
     python -m experiments.stream_eval --workdir runs/lstm --data data/streams --split test
 
-Each stream of the split runs frame by frame through the recogniser (``jaxgest.online``, the live
+Each stream of the split runs frame by frame through the recogniser (``jaxgest.serving.streaming``, the live
 path) and the command filter (``--threshold``, ``--hold``, ``--release``, ``--refractory`` as
 ``experiments.online``; the ``Idle`` class never commands). Per-frame accuracy counts every frame
 (a model without an Idle class is wrong on every rest frame) and, apart, the gesture frames alone.
@@ -20,7 +20,9 @@ import sys
 import numpy as np
 
 from experiments import cli
-from jaxgest import argtypes, commands, streams
+from jaxgest import argtypes
+from jaxgest.serving import command_filter as commands
+from jaxgest.data import streams
 from jaxgest.errors import UserError
 
 
@@ -35,12 +37,15 @@ def main(argv: list[str] | None = None) -> dict:
     p.add_argument("--refractory", type=argtypes.nonnegative_int, default=15)
     p.add_argument("--grace", type=argtypes.nonnegative_int, default=30, help="frames after a gesture's end a command still counts")
     args = p.parse_args(argv)
-    from jaxgest import cpu, data, online
+    from jaxgest.devices import cpu
+    from jaxgest.data import pipeline as data
+    from jaxgest.data import reader
+    from jaxgest.serving import streaming as online
 
     cpu.synchronous_dispatch()
     try:
         rec = online.load_recogniser(args.workdir)
-        ds = data.open_dataset(args.data)
+        ds = reader.open_dataset(args.data)
         if streams.FRAME_LABELS not in ds.streams or streams.IDLE not in ds.classes:
             raise UserError(f"{args.data}: not a stream dataset (no {streams.FRAME_LABELS!r} stream or {streams.IDLE!r} class)")
         unknown = [c for c in rec.classes if c not in ds.classes]

@@ -19,9 +19,10 @@ import json
 import time
 
 from experiments import cli, configs
-from jaxgest import cpu, distributed
+from jaxgest.devices import cpu
+from jaxgest.devices import distributed
 
-CONV_BATCHING = ("unroll", "vmap")  # jaxgest.sweep.CONV_BATCHING, named here so --help needs no JAX
+CONV_BATCHING = ("unroll", "vmap")  # jaxgest.training.sweep.CONV_BATCHING, named here so --help needs no JAX
 
 
 def main(argv: list[str] | None = None) -> dict:
@@ -37,7 +38,7 @@ def main(argv: list[str] | None = None) -> dict:
     args = configs.parse_args(p, argv)  # --config RUN_DIR|FILE: its flags, under the command line's
     if bool(args.grid) == bool(args.setting):
         p.error("give either --grid (one or more) or --setting (one or more)")
-    from jaxgest import sweep  # JAX and Flax load here, after the flags: --help and a flag error come at once
+    from jaxgest.training import sweep  # JAX and Flax load here, after the flags: --help and a flag error come at once
 
     with cli.training_exits():  # error: ... (1); interrupted: ... (143 / 130, checkpoint kept)
         cpu.configure(host_devices=configs.host_devices(args))  # before JAX starts its backend: speed, never values

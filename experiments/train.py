@@ -21,7 +21,8 @@ import time
 from pathlib import Path
 
 from experiments import cli, configs, multistream
-from jaxgest import cpu, distributed
+from jaxgest.devices import cpu
+from jaxgest.devices import distributed
 
 
 def main(argv: list[str] | None = None) -> dict:
@@ -39,7 +40,7 @@ def main(argv: list[str] | None = None) -> dict:
         return _multistream(argv, args, modalities)
     if args.fusion_weights is not None:
         p.error("--fusion_weights: only with several --modality")
-    from jaxgest import train  # JAX and Flax load here, after the flags: --help and a flag error come at once
+    from jaxgest.training import loop as train  # JAX and Flax load here, after the flags: --help and a flag error come at once
 
     t0 = time.perf_counter()
     with cli.training_exits():  # error: ... (1); interrupted: ... (143 / 130, checkpoint kept)

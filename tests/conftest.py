@@ -17,7 +17,7 @@ DATA = Path(__file__).parent / "data"
 def make_tiny_dataset(path: Path, n: int = 40, classes: int = 3, seed: int = 0, shard_size: int = 16,
                       min_len: int = 6, max_len: int = 30) -> dict:
     """A small ragged dataset whose class shows in the mean and the motion of its frames."""
-    from jaxgest import shards
+    from jaxgest.data import shards
 
     rng = np.random.default_rng(seed)
     writer = shards.DatasetWriter(
@@ -56,7 +56,7 @@ NTU_FIXTURES = (DATA / "ntu" / "S001C001P001R001A011.skeleton", DATA / "ntu" / "
 def make_openpose_dataset(path: Path) -> Path:
     """A tiny 2-class openpose dataset made from the real fixture: class 1 is the sequence mirrored."""
     from data_prep import openpose
-    from jaxgest import shards
+    from jaxgest.data import shards
 
     seq = openpose.read_sequence(OPENPOSE_FIXTURE).openpose()
     rng = np.random.default_rng(0)
@@ -82,7 +82,7 @@ def make_openpose_dataset(path: Path) -> Path:
 def make_ntu_dataset(path: Path) -> Path:
     """A tiny 2-class NTU-shaped dataset (x3d (2, 25, 3), x2d (2, 25, 2)) from the two real .skeleton fixtures."""
     from data_prep import ntu
-    from jaxgest import shards
+    from jaxgest.data import shards
 
     samples = [ntu.ntu_sample(str(p)) for p in NTU_FIXTURES]
     rng = np.random.default_rng(0)
@@ -105,7 +105,9 @@ def make_ntu_dataset(path: Path) -> Path:
 
 
 def _train(task, dataset: Path, streams: tuple[str, ...], workdir: Path, frames: int, **kw) -> Path:
-    from jaxgest import data, steps, train
+    from jaxgest.data import pipeline as data
+    from jaxgest.training import steps
+    from jaxgest.training import loop as train
 
     cfg = steps.TrainConfig(steps=4, batch_size=4, frames=frames, eval_every=4, log_every=2, **kw)
     train.train_and_evaluate(task, data.DataConfig(str(dataset), streams, "train", "test"), cfg, workdir, progress=False)

@@ -3,7 +3,9 @@
 import numpy as np
 import pytest
 
-from jaxgest import data, shards, skeleton
+from jaxgest.data import pipeline as data
+from jaxgest.data import shards
+from jaxgest.skeleton import layouts as skeleton
 
 
 def _rotation(yaw: float, pitch: float) -> np.ndarray:

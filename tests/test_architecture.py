@@ -13,10 +13,11 @@ import jax
 import pytest
 
 from experiments import configs
-from jaxgest import models, record
+from jaxgest import models
+from jaxgest.runs import serialize as record
 from jaxgest.errors import UserError
 from jaxgest.models.base import Flag
-from jaxgest.task import Task
+from jaxgest.models.task import Task
 
 ROOT = Path(__file__).resolve().parents[1]
 PACKAGES = ("jaxgest", "data_prep", "experiments", "benchmarks")
@@ -88,7 +89,7 @@ def test_no_import_cycle_between_any_modules():
 
 
 def test_no_model_module_imports_the_training_loop():
-    loop = {"jaxgest.train", "jaxgest.sweep"}
+    loop = {"jaxgest.training.loop", "jaxgest.training.sweep"}
     for name, deps in GRAPH.items():
         if name.startswith("jaxgest.models"):
             assert not deps & loop, (name, deps & loop)
@@ -113,7 +114,7 @@ def test_registry_lists_the_models_and_each_has_the_interface():
 
 
 # what a spec may import: no JAX, Flax or network code, so every CLI's --help stays fast (test_console_scripts)
-SPEC_IMPORTS = {"jaxgest.argtypes", "jaxgest.errors", "jaxgest.graphs", "jaxgest.skeleton", "jaxgest.models.base"}
+SPEC_IMPORTS = {"jaxgest.argtypes", "jaxgest.errors", "jaxgest.skeleton.graphs", "jaxgest.skeleton", "jaxgest.skeleton.layouts", "jaxgest.models.base"}
 
 
 def test_specs_import_no_network_code():
@@ -127,7 +128,8 @@ def test_specs_import_no_network_code():
 
 def test_spec_constants_agree_with_the_code_they_stand_for():
     from experiments import sweep as sweep_cli
-    from jaxgest import losses, sweep
+    from jaxgest.models import losses
+    from jaxgest.training import sweep
     from jaxgest.models import hallucination, hallucination_spec
 
     assert hallucination_spec.BACKBONES == tuple(hallucination.BACKBONES)
@@ -216,7 +218,7 @@ def test_record_round_trip_and_unknown_fields():
 
 def test_cli_prints_a_user_error_as_one_line_and_lets_bugs_through(tiny_dataset, tmp_path, monkeypatch):
     from experiments import train as train_cli
-    from jaxgest import train
+    from jaxgest.training import loop as train
 
     with pytest.raises(SystemExit, match="^error: --stream: .* no stream 'nope'"):
         train_cli.main(["--data", str(tiny_dataset), "--stream", "nope", "--workdir", str(tmp_path / "w"), "--no_progress"])
@@ -230,10 +232,19 @@ def test_cli_prints_a_user_error_as_one_line_and_lets_bugs_through(tiny_dataset,
 
 
 def test_every_user_error_class_is_a_user_error():
-    from jaxgest import checkpoint, data, early, losses, online, shards, steps, sweep, synthetic, train
+    from jaxgest.runs import checkpoint
+    from jaxgest.data import reader
+    from jaxgest.evaluation import early
+    from jaxgest.models import losses
+    from jaxgest.serving import streaming as online
+    from jaxgest.data import shards
+    from jaxgest.training import steps
+    from jaxgest.training import sweep
+    from jaxgest.data import synthetic
+    from jaxgest.training import loop as train
     from jaxgest.models import hallucination
 
-    for cls in (checkpoint.CheckpointMismatchError, checkpoint.RunDirectoryError, data.DatasetError, early.EarlyDetectionError,
+    for cls in (checkpoint.CheckpointMismatchError, checkpoint.RunDirectoryError, reader.DatasetError, early.EarlyDetectionError,
                 losses.LossWeightError, online.RunError, shards.ShardError, steps.FreezeError, sweep.SweepError,
                 synthetic.SyntheticError, train.NonFiniteLossError, train.ResumeMismatchError, hallucination.InitRunError,
                 configs.FlagError, record.RecordError, models.UnknownModelError):

@@ -66,9 +66,10 @@ def test_convert_with_splits_and_meta(tmp_path):
     side = json.loads((out / "shard-00001.json").read_text())
     assert side["meta"]["subject"] == [2, 3, 3, 4, 4] and side["meta"]["camera"][0] == "cam1"
     assert side["meta"]["index"] == [5, 6, 7, 8, 9] and side["labels"] == [2, 0, 1, 2, 0]
-    from jaxgest import data
+    from jaxgest.data import pipeline as data
+    from jaxgest.data import reader
 
-    streams, labels, _ = data.load_split(data.open_dataset(out), "test", ["x"])
+    streams, labels, _ = data.load_split(reader.open_dataset(out), "test", ["x"])
     assert streams["x"].values.shape == (int(d["lengths"][::3].sum()), 12) and labels.tolist() == [0, 0, 0, 0]
 
 
@@ -104,9 +105,9 @@ def test_string_labels_become_classes(tmp_path):
     path = _save(tmp_path, x=x, y=names, split=np.array(["train", "train", "test", "train", "test", "test"]))
     m = arrays.convert_arrays(path, tmp_path / "a", progress=False)
     assert m["classes"] == ["clap", "point", "wave"]  # sorted distinct names, stored in the manifest
-    from jaxgest import data
+    from jaxgest.data import reader
 
-    ds = data.open_dataset(tmp_path / "a")
+    ds = reader.open_dataset(tmp_path / "a")
     assert [ds.classes[k] for k in ds.labels] == names.tolist()
     # with 'classes', string labels take its order; bytes are decoded
     path = _save(tmp_path, x=x, y=names.astype("S"), classes=np.array(["wave", "point", "clap"]), split=np.array(["a"] * 6))

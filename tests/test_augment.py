@@ -7,7 +7,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxgest import augment, skeleton
+from jaxgest.data import augment
+from jaxgest.skeleton import layouts as skeleton
 
 B, T = 4, 12
 

@@ -4,11 +4,11 @@ import argparse
 import json
 import math
 
-import pytest
 
 from experiments import configs
-from jaxgest import data, train
-from jaxgest import train_config as tc
+from jaxgest.data import pipeline as data
+from jaxgest.training import loop as train
+from jaxgest.training import config as tc
 from jaxgest.models import res_tcn
 
 TINY = res_tcn.ResTCNConfig(num_classes=3, stem_filters=8, units=((8, 1), (16, 2)))

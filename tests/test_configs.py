@@ -10,7 +10,7 @@ import pytest
 
 from experiments import configs
 from experiments import train as train_cli
-from jaxgest import synthetic
+from jaxgest.data import synthetic
 
 
 def _args(*argv: str) -> argparse.Namespace:
@@ -48,7 +48,7 @@ def test_host_devices_imply_data_parallel(tiny_dataset):
     assert configs.build(_args("--data", str(tiny_dataset), "--host_devices", "2")).train.data_parallel
 
 
-@pytest.mark.filterwarnings("ignore:jaxgest.cpu.configure")  # in-process CLI: JAX already started
+@pytest.mark.filterwarnings("ignore:jaxgest.devices.cpu.configure")  # in-process CLI: JAX already started
 def test_train_cli_records_the_chosen_T(tmp_path, tiny_dataset, capsys):
     data = tmp_path / "hinted"
     shutil.copytree(tiny_dataset, data)
@@ -75,7 +75,7 @@ def test_every_shared_flag_has_help_that_names_its_default():
 
 
 def test_every_model_defaults_to_one_device(monkeypatch):
-    from jaxgest import cpu
+    from jaxgest.devices import cpu
 
     monkeypatch.setattr(cpu, "devices_per_core", lambda batch, cores=None: 2 if batch % 2 == 0 else 1)
     # one device per core aborts the LSTM beside other work (XLA's all-reduce rendezvous) and is slower there
@@ -97,10 +97,10 @@ def _parser() -> argparse.ArgumentParser:
 
 
 def _record(exp: configs.Experiment) -> dict:
-    """The sections of run.json that jaxgest.train.run_record writes and --config reads."""
+    """The sections of run.json that jaxgest.training.loop.run_record writes and --config reads."""
     import jax
 
-    from jaxgest import record
+    from jaxgest.runs import serialize as record
 
     return {"task": exp.task.name, "model_config": record.jsonable(exp.task.config), "train_config": record.jsonable(exp.train),
             "data_config": record.jsonable(exp.data), "weights": record.jsonable(jax.device_get(exp.task.weights)),
@@ -243,9 +243,10 @@ def test_every_config_field_is_a_flag_or_refused(tiny_dataset):
                 configs.flags_from_record(again, "run.json")
 
 
-@pytest.mark.filterwarnings("ignore:jaxgest.cpu.configure")  # in-process CLI: JAX already started
+@pytest.mark.filterwarnings("ignore:jaxgest.devices.cpu.configure")  # in-process CLI: JAX already started
 def test_train_cli_repeats_a_finished_run_from_its_directory(tmp_path, tiny_dataset, capsys):
-    from jaxgest import checkpoint, record
+    from jaxgest.runs import checkpoint
+    from jaxgest.runs import serialize as record
 
     first = tmp_path / "first"
     train_cli.main(["--data", str(tiny_dataset), "--model", "lstm", "--stream", "x3d", "--hidden", "4", "--steps", "2",
@@ -288,7 +289,7 @@ def test_a_named_layout_picks_the_graph_of_a_graph_model(tmp_path):
     """25 2D points named BODY_25 get OpenPose's graph, not NTU-25's (the joint count alone would say NTU-25)."""
     import numpy as np
 
-    from jaxgest import shards
+    from jaxgest.data import shards
 
     writer = shards.DatasetWriter(tmp_path / "op", name="op", classes=["a", "b"],
                                   streams={"x": shards.StreamSpec((1, 25, 2))}, fingerprint={"t": 1})

@@ -1,4 +1,4 @@
-"""jaxgest.cpu: the CPU defaults keep the user's XLA_FLAGS, change no values, and really take effect."""
+"""jaxgest.devices.cpu: the CPU defaults keep the user's XLA_FLAGS, change no values, and really take effect."""
 
 import json
 import os
@@ -9,7 +9,7 @@ import jax
 import numpy as np
 import pytest
 
-from jaxgest import cpu
+from jaxgest.devices import cpu
 
 
 @pytest.fixture(autouse=True)
@@ -83,10 +83,10 @@ def test_unrolled_threefry_gives_the_same_bits():
 
 _STEP_SCRIPT = r"""
 import json, sys
-from jaxgest import cpu
+from jaxgest.devices import cpu
 info = cpu.configure()
 import jax, jax.numpy as jnp, numpy as np
-from jaxgest import steps
+from jaxgest.training import steps
 from jaxgest.models import res_tcn
 task = res_tcn.task(res_tcn.ResTCNConfig(num_classes=3, stem_filters=8, units=((8, 1), (16, 2))), "x3d")
 rng = np.random.default_rng(0)

@@ -3,13 +3,15 @@
 import numpy as np
 import pytest
 
-from jaxgest import data
+from jaxgest.data import pipeline as data
+
+from jaxgest.data import reader
 
 
 def _ragged(lengths, f=3):
     offsets = np.concatenate([[0], np.cumsum(lengths)]).astype(np.int64)
     values = np.arange(offsets[-1] * f, dtype=np.float32).reshape(-1, f) + 1
-    return data.Ragged(values, offsets)
+    return reader.Ragged(values, offsets)
 
 
 def test_train_order_is_a_function_of_seed_and_step():
@@ -49,7 +51,7 @@ def test_eval_batches_cover_every_sample_once_with_masked_padding():
 
 
 def test_normalizer_fit_and_apply():
-    r = data.Ragged(np.array([[1.0, 10.0], [3.0, 10.0]], np.float32), np.array([0, 2]))
+    r = reader.Ragged(np.array([[1.0, 10.0], [3.0, 10.0]], np.float32), np.array([0, 2]))
     n = data.Normalizer.fit(r)
     np.testing.assert_allclose(n(r.values), [[-1, 0], [1, 0]], atol=1e-6)
     assert data.Normalizer.from_dict(n.to_dict()).mean_F.tolist() == n.mean_F.tolist()
@@ -69,10 +71,10 @@ def test_prefetch_passes_items_and_errors():
 
 
 def test_load_split_of_dataset(tiny_dataset):
-    ds = data.open_dataset(tiny_dataset)
+    ds = reader.open_dataset(tiny_dataset)
     streams, labels, idx = data.load_split(ds, "train", ["x3d", "x2d"])
     assert streams["x3d"].values.shape[1] == 12 and streams["x2d"].values.shape[1] == 8
     np.testing.assert_array_equal(streams["x3d"].lengths, ds.lengths[idx])
     assert set(ds.meta["subject"][idx]) == {0, 1, 2}
-    with pytest.raises(data.DatasetError, match="no stream 'openpose'"):
+    with pytest.raises(reader.DatasetError, match="no stream 'openpose'"):
         data.load_split(ds, "train", ["openpose"])

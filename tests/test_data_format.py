@@ -1,4 +1,4 @@
-"""jaxgest.format: the one place the shard writer and the reader take the format's names from."""
+"""jaxgest.data.format: the one place the shard writer and the reader take the format's names from."""
 
 from __future__ import annotations
 
@@ -6,18 +6,19 @@ import hashlib
 import subprocess
 import sys
 
-from jaxgest import data, shards
-from jaxgest.format import FORMAT_NAME, FORMAT_VERSION, MANIFEST, PROGRESS, SUPPORTED_VERSIONS, sha256_file
+from jaxgest.data import reader as data
+from jaxgest.data import shards
+from jaxgest.data.format import FORMAT_NAME, FORMAT_VERSION, MANIFEST, PROGRESS, SUPPORTED_VERSIONS, sha256_file
 
 
 def test_format_module_imports_neither_jax_nor_numpy():
-    code = "import sys, jaxgest.format; print(sorted(m for m in ('jax', 'numpy', 'flax') if m in sys.modules))"
+    code = "import sys, jaxgest.data.format; print(sorted(m for m in ('jax', 'numpy', 'flax') if m in sys.modules))"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "[]"
 
 
 def test_writer_imports_neither_jax_nor_the_converters():
-    code = ("import sys, jaxgest.shards, jaxgest.splits, jaxgest.synthetic; "
+    code = ("import sys, jaxgest.data.shards, jaxgest.data.splits, jaxgest.data.synthetic; "
             "print(sorted({m.split('.')[0] for m in sys.modules} & {'jax', 'flax', 'data_prep', 'tqdm'}))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "[]"  # dependencies run one way: data_prep -> jaxgest, never back

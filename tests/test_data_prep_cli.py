@@ -11,9 +11,10 @@ import pytest
 
 from data_prep import arrays, chalearn, cli, msr_action3d, ntu, openpose
 from data_prep import synthetic as prep_synthetic
-from jaxgest import splits, synthetic
+from jaxgest.data import splits
+from jaxgest.data import synthetic
 from jaxgest.errors import UserError
-from jaxgest.shards import ShardError
+from jaxgest.data.shards import ShardError
 
 
 def _npz(tmp_path, n: int = 14, rejected: int = 12):

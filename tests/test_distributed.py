@@ -1,4 +1,4 @@
-"""Process groups (jaxgest.distributed, experiments.launch): 2 local processes x 1 CPU device each.
+"""Process groups (jaxgest.devices.distributed, experiments.launch): 2 local processes x 1 CPU device each.
 
 The multi-process tests start real processes through the launcher (gloo collectives on CPU) and
 compare with one process of 2 forced host devices, run beside them: the same global batches, so
@@ -17,8 +17,11 @@ import jax
 import numpy as np
 import pytest
 
-from jaxgest import data, distributed
-from jaxgest.distributed import GroupConfig
+from jaxgest.data import pipeline as data
+
+from jaxgest.data import reader
+from jaxgest.devices import distributed
+from jaxgest.devices.distributed import GroupConfig
 
 ROOT = Path(__file__).resolve().parents[1]
 TESTS = Path(__file__).resolve().parent
@@ -73,7 +76,7 @@ def test_rows_of_a_batch_built_apart_are_the_whole_batch():
     rng = np.random.default_rng(0)
     lengths = rng.integers(3, 30, 12)
     values = rng.standard_normal((lengths.sum(), 5)).astype(np.float32)
-    streams = {"x": data.Ragged(values, np.concatenate([[0], np.cumsum(lengths)]))}
+    streams = {"x": reader.Ragged(values, np.concatenate([[0], np.cumsum(lengths)]))}
     labels = rng.integers(0, 3, 12).astype(np.int32)
     halves = (np.arange(0, 3), np.arange(3, 6))  # 2 processes, a global batch of 6
     kw = dict(batch_size=6, frames=10, seed=3, num_steps=4, crop="random")  # random crops: drawn for the whole batch
@@ -131,7 +134,7 @@ def test_a_process_that_dies_stops_the_others():
 
 def test_a_process_that_cannot_reach_the_coordinator_stops_the_group():
     # process 0 never starts the coordinator; process 1 gives up after its timeout, in one error line
-    code = ("import os, sys\nfrom jaxgest import distributed\n"
+    code = ("import os, sys\nfrom jaxgest.devices import distributed\n"
             f"if os.environ['JAX_PROCESS_ID'] == '0':\n    {SLEEPER}\n"
             "try:\n    distributed.initialize()\nexcept distributed.DistributedError as e:\n    sys.exit(f'error: {e}')\n")
     out, took = _launch(["--processes", "2", "--", sys.executable, "-c", code], env={"JAXGEST_DISTRIBUTED_TIMEOUT": "3"})
@@ -146,7 +149,7 @@ def test_a_process_that_cannot_reach_the_coordinator_stops_the_group():
 
 def tiny_experiment(dataset: str, steps: int):
     """(task, DataConfig, TrainConfig) of the multi-process runs: a two-unit Res-TCN, global batch 4."""
-    from jaxgest import steps as steps_lib
+    from jaxgest.training import steps as steps_lib
     from jaxgest.models import res_tcn
 
     task = res_tcn.task(res_tcn.ResTCNConfig(num_classes=3, stem_filters=8, units=((8, 1), (16, 2))), "x3d")
@@ -161,7 +164,8 @@ SETTINGS = [{"l1": 0.0}, {"l1": 1e-3}, {"l1": 1e-2}, {"l1": 3e-2}]
 def run_tiny(kind: str, dataset: str, workdir: str, steps: int) -> dict:
     """One run ("train") or a sweep of S settings ("sweepS", the first S of SETTINGS) of ``tiny_experiment``:
     what the driver runs in each process."""
-    from jaxgest import sweep, train
+    from jaxgest.training import sweep
+    from jaxgest.training import loop as train
 
     task, dc, cfg = tiny_experiment(dataset, steps)
     if kind.startswith("sweep"):
@@ -175,7 +179,8 @@ DRIVER = f"""
 import sys
 sys.path.insert(0, {str(TESTS)!r})
 from experiments import cli
-from jaxgest import cpu, distributed
+from jaxgest.devices import cpu
+from jaxgest.devices import distributed
 cpu.configure(host_devices=int(sys.argv[5]))
 distributed.initialize()  # from the launcher's environment; none without it
 import test_distributed
@@ -233,7 +238,7 @@ def test_two_processes_equal_one_process_with_two_devices(two_process_run, tiny_
     assert results["params_sha256"] == ref["params_sha256"]
     assert metrics == ref_metrics  # one file, written once (process 0): every train, eval and test line equal
     # every test sample exactly once (16, in eval batches of 6: the last one padded)
-    assert results["test_samples"] == len(data.open_dataset(tiny_dataset).splits["test"]) == len(preds["ids"])
+    assert results["test_samples"] == len(reader.open_dataset(tiny_dataset).splits["test"]) == len(preds["ids"])
     for k in ref_preds:
         np.testing.assert_array_equal(preds[k], ref_preds[k])
 
@@ -325,7 +330,7 @@ def test_a_sweep_in_two_processes_equals_one_process_with_two_devices(tiny_datas
 def test_a_sweep_splits_its_settings_over_the_processes(tiny_dataset, tmp_path):
     # 4 settings over 2 processes: each process trains 2 of them on whole batches (its addressable shard of the
     # stacked state holds 2 settings), the computation of one process of one device running all 4 ...
-    from jaxgest import sweep
+    from jaxgest.training import sweep
 
     results, ref, out = _sweeps(tmp_path, tiny_dataset, 4, ref_devices=1)
     assert results["settings_per_process"] == 2 and "4 settings over 2 processes, 2 each" in out

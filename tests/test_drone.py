@@ -8,7 +8,10 @@ import socket
 import numpy as np
 import pytest
 
-from jaxgest import commands, drone, live, skeleton
+from jaxgest.serving import command_filter as commands
+from jaxgest.serving import drone
+from jaxgest.serving import live
+from jaxgest.skeleton import layouts as skeleton
 
 CLASSES = tuple(drone.MARSHALLING)
 

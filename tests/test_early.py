@@ -8,14 +8,18 @@ import numpy as np
 import pytest
 
 from experiments import evaluate as evaluate_cli
-from jaxgest import data, early, steps, train
+from jaxgest.data import pipeline as data
+from jaxgest.data import reader
+from jaxgest.evaluation import early
+from jaxgest.training import steps
+from jaxgest.training import loop as train
 from jaxgest.models import lstm, res_tcn
 
 
 def test_observed_length_and_prefix():
     assert [early.observed_length(10, f) for f in (0.1, 0.25, 0.3, 1.0)] == [1, 3, 3, 10]
     assert early.observed_length(7, 0.1) == 1 and early.observed_length(30, 0.7) == 21  # 0.7 * 30 is 21.000000000000004
-    r = data.Ragged(np.arange(16, dtype=np.float32)[:, None], np.asarray([0, 10, 13, 16]))
+    r = reader.Ragged(np.arange(16, dtype=np.float32)[:, None], np.asarray([0, 10, 13, 16]))
     cut = early.prefix(r, 0.5)
     assert cut.lengths.tolist() == [5, 2, 2]
     np.testing.assert_array_equal(cut.values[:, 0], [0, 1, 2, 3, 4, 10, 11, 13, 14])
@@ -29,7 +33,7 @@ def test_lstm_prefix_answer_is_its_streaming_answer():
     rng = np.random.default_rng(0)
     lengths = [12, 7, 20, 3, 15]
     offsets = np.concatenate([[0], np.cumsum(lengths)])
-    r = data.Ragged(rng.standard_normal((offsets[-1], 4)).astype(np.float32), offsets)
+    r = reader.Ragged(rng.standard_normal((offsets[-1], 4)).astype(np.float32), offsets)
     labels = rng.integers(0, 3, len(lengths)).astype(np.int32)
     task = lstm.task(lstm.LSTMConfig(num_classes=3, hidden=8), "x")
     cfg = steps.TrainConfig(batch_size=4, frames=24)

@@ -18,7 +18,11 @@ ort = pytest.importorskip("onnxruntime")
 from experiments import export as export_cli  # noqa: E402
 from experiments import online as online_cli  # noqa: E402
 from experiments import predict as predict_cli  # noqa: E402
-from jaxgest import data, export, inference, online, runtime  # noqa: E402
+from jaxgest.data import pipeline as data  # noqa: E402
+from jaxgest.serving import export
+from jaxgest.serving import classifier as inference
+from jaxgest.serving import streaming as online
+from jaxgest.serving import onnx_runtime as runtime
 from jaxgest.models import hallucination, lstm, res_tcn  # noqa: E402
 
 from conftest import NTU_FIXTURES, OPENPOSE_FIXTURE  # noqa: E402

@@ -17,7 +17,15 @@ pytest.importorskip("onnxruntime")
 from experiments import configs  # noqa: E402
 from experiments import export as export_cli  # noqa: E402
 from experiments import predict as predict_cli  # noqa: E402
-from jaxgest import checkpoint, data, inference, models, online, runtime, skeleton, train  # noqa: E402
+from jaxgest import models  # noqa: E402
+from jaxgest.runs import checkpoint
+from jaxgest.data import pipeline as data
+from jaxgest.data import reader
+from jaxgest.serving import classifier as inference
+from jaxgest.serving import streaming as online
+from jaxgest.serving import onnx_runtime as runtime
+from jaxgest.skeleton import layouts as skeleton
+from jaxgest.training import loop as train
 from jaxgest.errors import UserError  # noqa: E402
 from jaxgest.models import res_tcn  # noqa: E402
 
@@ -58,7 +66,7 @@ def _export(run: Path, out: Path, *flags: str) -> Path:
     return out
 
 
-def _raw_split(ds: data.Dataset, split: str, stream: str) -> tuple[list[np.ndarray], np.ndarray]:
+def _raw_split(ds: reader.Dataset, split: str, stream: str) -> tuple[list[np.ndarray], np.ndarray]:
     """The split's raw recordings (T, M, J, D) as stored, and their dataset indices."""
     flat, _, idx = data.load_split(ds, split, [stream])
     shape = ds.streams[stream]["shape"][1:]
@@ -70,7 +78,7 @@ def _evaluation(run: Path):
     window) into the model's predictor, checked against the predictions the run wrote when it finished."""
     record, task, variables = inference.restore(run)
     dc = checkpoint.data_config_of(record)
-    ds = data.open_dataset(dc.path)
+    ds = reader.open_dataset(dc.path)
     streams, _, idx = data.load_split_normalized(dc, ds, dc.test_split, checkpoint.normalizers_of(record), task.streams)
     stream = dc.streams[0]
     x, mask = runtime.prepare([streams[stream][i] for i in range(len(idx))], record["train_config"]["frames"])

@@ -10,7 +10,9 @@ import pytest
 pytest.importorskip("onnx")
 ort = pytest.importorskip("onnxruntime")
 
-from jaxgest import data, export, runtime  # noqa: E402
+from jaxgest.data import pipeline as data  # noqa: E402
+from jaxgest.serving import export
+from jaxgest.serving import onnx_runtime as runtime
 from jaxgest.models import st_gcn  # noqa: E402
 
 ATOL = 1e-5  # onnxruntime vs XLA in float32: the same sums in another order
@@ -67,7 +69,7 @@ def test_one_person_and_the_ntu_graph_export():
 def test_an_exported_stgcn_run_classifies_recordings_like_the_jax_run(tiny_dataset, tmp_path):
     from experiments import export as export_cli
     from experiments import train as train_cli
-    from jaxgest import inference
+    from jaxgest.serving import classifier as inference
 
     w = tmp_path / "w"
     train_cli.main(["--model", "stgcn", "--data", str(tiny_dataset), "--graph_parents", "0,0,1,2", "--frames", "16",

@@ -10,7 +10,13 @@ import numpy as np
 import pytest
 
 from experiments import configs
-from jaxgest import checkpoint, data, losses, models, steps, sweep, train
+from jaxgest import models
+from jaxgest.runs import checkpoint
+from jaxgest.data import pipeline as data
+from jaxgest.models import losses
+from jaxgest.training import steps
+from jaxgest.training import sweep
+from jaxgest.training import loop as train
 from jaxgest.models import hallucination as hal_lib
 from jaxgest.models import res_tcn
 
@@ -257,9 +263,10 @@ def test_staged_training_cli_freezes_3d_and_reports_2d_only(tiny_dataset, stage1
     train_events = [json.loads(l) for l in (tmp_path / "hal" / "metrics.jsonl").read_text().splitlines() if '"train"' in l]
     assert {"hal", "ce_2d", "ce_hal", "ce_3d", "ce_hal_2d", "ce_2d_3d"} <= set(train_events[0])
     # the exported 2D-only predictor reproduces the evaluation's 2d_only predictions without any 3D input
-    from jaxgest import data as data_lib
+    from jaxgest.data import pipeline as data_lib
+    from jaxgest.data import reader
 
-    ds = data_lib.open_dataset(tiny_dataset)
+    ds = reader.open_dataset(tiny_dataset)
     streams, labels, _ = data_lib.load_split(ds, "test", ("x2d",))
     x2 = data_lib.normalize(streams["x2d"], checkpoint.normalizers_of(record)["x2d"])
     batch = data_lib.make_batch({"x2d": x2}, labels, np.arange(len(labels)), 16)

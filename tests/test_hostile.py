@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 
 from data_prep import arrays, ntu, openpose
-from jaxgest import shards
+from jaxgest.data import shards
 from jaxgest.errors import DatasetWarning
 
 from conftest import DATA
@@ -107,10 +107,11 @@ def test_flags_are_range_checked_at_parse_time(argv, flag, capsys):
 
 
 def test_batch_that_cannot_fit_in_memory_is_refused_before_allocating():
-    from jaxgest import data
+    from jaxgest.data import pipeline as data
+    from jaxgest.data import reader
     from jaxgest.errors import UserError
 
-    streams = {"x": data.Ragged(np.zeros((4, 3), np.float32), np.array([0, 4]))}
+    streams = {"x": reader.Ragged(np.zeros((4, 3), np.float32), np.array([0, 4]))}
     data.check_batch_memory(streams, batch_size=64, frames=300)
     with pytest.raises(UserError, match="--batch_size 10000 x --frames 1000000000 x 3 features needs about"):
         data.check_batch_memory(streams, batch_size=10_000, frames=10**9)
@@ -198,7 +199,7 @@ def _tamper_manifest(ds, edit):
 
 
 def _tamper_shard(ds, **arrays_):
-    from jaxgest.format import sha256_file
+    from jaxgest.data.format import sha256_file
 
     path = ds / "shard-00000.npz"
     with np.load(path) as z:
@@ -226,16 +227,16 @@ def _tamper_shard(ds, **arrays_):
 ])
 def test_manifest_is_validated(tmp_path, edit, message):
     from experiments import configs
-    from jaxgest import data
+    from jaxgest.data import reader
 
     ds = _dataset(tmp_path)
     (ds / "sub").mkdir()
     _tamper_manifest(ds, edit)
-    with pytest.raises(data.DatasetError, match=message.replace("[", r"\[").replace("(", r"\(")) as e:
-        data.open_dataset(ds)
+    with pytest.raises(reader.DatasetError, match=message.replace("[", r"\[").replace("(", r"\(")) as e:
+        reader.open_dataset(ds)
     assert str(ds) in str(e.value)
     if "shards" not in message and "outside" not in message and "regular" not in message:
-        with pytest.raises(data.DatasetError):  # the training CLI reads the manifest through the same checks
+        with pytest.raises(reader.DatasetError):  # the training CLI reads the manifest through the same checks
             configs.build(configs_args(configs, ds))
 
 
@@ -253,22 +254,23 @@ def configs_args(configs, ds):
     ({"stream/x": np.arange(16).astype(str).reshape(8, 2)}, "stream 'x' holds <U21 values, the manifest says float32"),
 ])
 def test_shard_index_is_validated(tmp_path, arrays_, message):
-    from jaxgest import data
+    from jaxgest.data import reader
 
     ds = _dataset(tmp_path)
     _tamper_shard(ds, **arrays_)
-    with pytest.raises(data.DatasetError, match=message):
-        data.open_dataset(ds)
+    with pytest.raises(reader.DatasetError, match=message):
+        reader.open_dataset(ds)
 
 
 def test_reader_refuses_non_finite_values_and_warns_on_shared_samples(tmp_path):
-    from jaxgest import data
+    from jaxgest.data import pipeline as data
+    from jaxgest.data import reader
 
     x = np.zeros((8, 2), np.float32)
     x[5, 1] = np.inf  # sample s2, a valid frame
     ds = _dataset(tmp_path, x)
-    with pytest.raises(data.DatasetError, match="stream 'x' of sample 's2' holds NaN or inf"):
-        data.load_split(data.open_dataset(ds), "test", ["x"])
+    with pytest.raises(reader.DatasetError, match="stream 'x' of sample 's2' holds NaN or inf"):
+        data.load_split(reader.open_dataset(ds), "test", ["x"])
     ok = _dataset(tmp_path / "ok")
     _tamper_manifest(ok, lambda m: {**m, "splits": {"train": ["s0", "s1", "s2"], "test": ["s2", "s3"]}})
     with pytest.warns(DatasetWarning, match="share 1 samples"):
@@ -279,7 +281,7 @@ def test_reader_refuses_non_finite_values_and_warns_on_shared_samples(tmp_path):
 
 
 def test_workdir_lock_file_and_record_errors(tmp_path):
-    from jaxgest import checkpoint
+    from jaxgest.runs import checkpoint
 
     with checkpoint.workdir_lock(tmp_path / "w"):
         with pytest.raises(checkpoint.RunDirectoryError, match=f"in use by another run \\(pid {os.getpid()}\\)"):
@@ -298,7 +300,8 @@ def test_workdir_lock_file_and_record_errors(tmp_path):
 
 
 def test_torn_metrics_line_is_tolerated_and_repaired(tmp_path):
-    from jaxgest import report, train
+    from jaxgest.evaluation import plots as report
+    from jaxgest.training import loop as train
 
     path = tmp_path / "metrics.jsonl"
     lines = [{"event": "train", "step": s, "loss": 1.0} for s in (2, 4, 6)]
@@ -315,7 +318,7 @@ def test_torn_metrics_line_is_tolerated_and_repaired(tmp_path):
 
 
 def test_corrupt_latest_checkpoint_falls_back_to_the_newest_good_one(tmp_path, capsys):
-    from jaxgest import checkpoint
+    from jaxgest.runs import checkpoint
 
     mgr = checkpoint.manager(tmp_path, keep=3)
     for step in (2, 4):
@@ -359,7 +362,7 @@ def test_follow_reports_odd_names_once_and_goes_on(tmp_path, capsys):
 
 
 def test_recogniser_never_takes_a_non_finite_frame():
-    from jaxgest import online
+    from jaxgest.serving import streaming as online
     from jaxgest.errors import UserError
     from jaxgest.models import lstm
 
@@ -369,7 +372,7 @@ def test_recogniser_never_takes_a_non_finite_frame():
 
 
 def test_garbage_orbax_metadata_is_one_line_and_set_aside_on_resume(tmp_path, capsys):
-    from jaxgest import checkpoint
+    from jaxgest.runs import checkpoint
 
     mgr = checkpoint.manager(tmp_path, keep=3)
     for step in (2, 4):
@@ -417,28 +420,31 @@ def test_the_default_lstm_training_is_one_device_and_finishes_beside_cpu_bound_p
     assert len(json.loads((tmp_path / "w" / "results.json").read_text())["devices"]) == 1
 
 
-# a sharded LSTM step dispatched as the training loop dispatches it (jaxgest.cpu.InFlight); without the bound this
+# a sharded LSTM step dispatched as the training loop dispatches it (jaxgest.devices.cpu.InFlight); without the bound this
 # loop aborts with XLA's rendezvous timeout within a few hundred steps beside three spinning processes
 SHARDED_LOOP = """
 import jax, jax.numpy as jnp
-from jaxgest import cpu
+from jaxgest.devices import cpu
 cpu.configure(host_devices=2)
 from benchmarks.train_step import random_batch
-from jaxgest import data as data_lib, models, steps
+from jaxgest import models
+from jaxgest.data import pipeline as data_lib
+from jaxgest.devices import mesh as mesh_lib
+from jaxgest.training import steps
 module = models.get("lstm")
 config = module.Config(num_classes=5)
 task = module.task(config, ("openpose",))
 cfg = steps.TrainConfig(batch_size=8, frames=16, **module.train_defaults(config))
 host = random_batch({"openpose": (16, 100)}, 8, 5)
-mesh = data_lib.data_mesh()
+mesh = mesh_lib.data_mesh()
 variables = steps.init_variables(task, {k: jnp.asarray(v) for k, v in host.items()}, 0)
 tx = steps.make_optimizer(cfg)
-state = data_lib.replicate(steps.create_state(task, variables, cfg, tx), mesh)
-weights = data_lib.replicate(jax.tree_util.tree_map(jnp.asarray, task.weights), mesh)
+state = mesh_lib.replicate(steps.create_state(task, variables, cfg, tx), mesh)
+weights = mesh_lib.replicate(jax.tree_util.tree_map(jnp.asarray, task.weights), mesh)
 step = cpu.jit(steps.make_train_step(task, tx, cfg.freeze), donate_argnums=0)
 in_flight = cpu.InFlight(2)
 for i in range(3000):
-    state, metrics = step(state, data_lib.shard_batch(host, mesh), weights)
+    state, metrics = step(state, mesh_lib.shard_batch(host, mesh), weights)
     in_flight.admit(metrics["loss"])
 jax.block_until_ready(state)
 print("done", len(mesh.devices.flat))
@@ -618,18 +624,19 @@ def test_an_output_inside_its_source_is_refused(tmp_path):
 
 
 def test_an_empty_split_is_an_error_and_testing_on_the_training_split_warns(tmp_path):
-    from jaxgest import data
+    from jaxgest.data import pipeline as data
+    from jaxgest.data import reader
 
     ds = _dataset(tmp_path)
     _tamper_manifest(ds, lambda m: {**m, "splits": {"train": ["s0", "s1"], "test": []}})
-    with pytest.raises(data.DatasetError, match="split 'test' is empty: nothing to train or evaluate on"):
+    with pytest.raises(reader.DatasetError, match="split 'test' is empty: nothing to train or evaluate on"):
         data.prepare_data(data.DataConfig(str(ds), ("x",), "train", "test"))
     with pytest.warns(DatasetWarning, match="the test split is the training split 'train'"):
         data.prepare_data(data.DataConfig(str(_dataset(tmp_path / "ok")), ("x",), "train", "train"))
 
 
 def test_a_nan_in_the_run_records_normaliser_is_refused(tmp_path):
-    from jaxgest import checkpoint
+    from jaxgest.runs import checkpoint
 
     record = {"task": "lstm", "train_config": {}, "data_config": {}, "normalizers": {"x": {"mean": [0.0, float("nan")],
                                                                                           "std": [1.0, 1.0]}}}
@@ -639,7 +646,7 @@ def test_a_nan_in_the_run_records_normaliser_is_refused(tmp_path):
 
 
 def test_a_checkpoint_that_cannot_be_written_is_one_error_keeping_the_earlier_ones(tmp_path):
-    from jaxgest import checkpoint
+    from jaxgest.runs import checkpoint
 
     class Full:
         directory = tmp_path / "checkpoints"
@@ -690,8 +697,8 @@ def test_predict_refuses_top_0_and_nan_frames(tmp_path, capsys):
 
 
 def _sidecar(tmp_path, **edits):
-    from jaxgest import runtime
-    from jaxgest.format import sha256_file
+    from jaxgest.serving import onnx_runtime as runtime
+    from jaxgest.data.format import sha256_file
 
     model = tmp_path / "m.onnx"
     model.write_bytes(b"graph bytes")
@@ -714,7 +721,7 @@ def _sidecar(tmp_path, **edits):
     ({"classes": ["c", "b", "a"]}, "the sidecar was edited since experiments.export"),
 ])
 def test_export_sidecars_are_checked_and_carry_digests(tmp_path, edits, message):
-    from jaxgest import runtime
+    from jaxgest.serving import onnx_runtime as runtime
 
     runtime.read_sidecar(_sidecar(tmp_path))  # as exported
     with pytest.raises(runtime.ModelFileError, match=message.replace("[", r"\[").replace("{", r"\{")):
@@ -722,7 +729,7 @@ def test_export_sidecars_are_checked_and_carry_digests(tmp_path, edits, message)
 
 
 def test_an_edited_exported_graph_is_refused(tmp_path):
-    from jaxgest import runtime
+    from jaxgest.serving import onnx_runtime as runtime
 
     model = _sidecar(tmp_path)
     model.write_bytes(b"graph bytes, edited")
@@ -735,7 +742,8 @@ def test_a_sidecar_state_shape_that_is_not_the_step_graphs_is_refused(tmp_path):
     pytest.importorskip("onnxruntime")
     import onnx
 
-    from jaxgest import export, runtime
+    from jaxgest.serving import export
+    from jaxgest.serving import onnx_runtime as runtime
     from test_export import F, K, _lstm, _normalizer
 
     cfg, v = _lstm()

@@ -3,21 +3,21 @@
 import numpy as np
 
 from benchmarks import learning_curve as lc
-from jaxgest import data
+from jaxgest.data import reader
 
 
 def test_a_subset_keeps_k_clips_a_class_of_the_training_split_and_the_whole_test_split(tiny_dataset, tmp_path):
     sub = lc.subset_dataset(tiny_dataset, tmp_path / "k2", "train", "test", 2, seed=0)
-    ds, full = data.open_dataset(sub), data.open_dataset(tiny_dataset)  # verified: the shards are the same bytes
+    ds, full = reader.open_dataset(sub), reader.open_dataset(tiny_dataset)  # verified: the shards are the same bytes
     train = ds.split_indices("train")
     assert np.bincount(ds.labels[train]).tolist() == [2, 2, 2]
     assert set(ds.ids[train]) <= set(full.ids[full.split_indices("train")])
     assert list(ds.ids[ds.split_indices("test")]) == list(full.ids[full.split_indices("test")])
     other = lc.subset_dataset(tiny_dataset, tmp_path / "k2s1", "train", "test", 2, seed=1)
-    ods = data.open_dataset(other)
+    ods = reader.open_dataset(other)
     assert set(ods.ids[ods.split_indices("train")]) != set(ds.ids[train])  # the seed draws the clips
     whole = lc.subset_dataset(tiny_dataset, tmp_path / "all", "train", "test", None, seed=0)
-    assert len(data.open_dataset(whole).split_indices("train")) == len(full.split_indices("train"))
+    assert len(reader.open_dataset(whole).split_indices("train")) == len(full.split_indices("train"))
 
 
 def test_the_table_has_mean_and_std_over_seeds_per_size():

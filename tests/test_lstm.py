@@ -11,7 +11,11 @@ import numpy as np
 import pytest
 
 from experiments import configs
-from jaxgest import checkpoint, losses, models, steps, train
+from jaxgest import models
+from jaxgest.runs import checkpoint
+from jaxgest.models import losses
+from jaxgest.training import steps
+from jaxgest.training import loop as train
 from jaxgest.errors import UserError
 from jaxgest.models import lstm
 
@@ -146,9 +150,9 @@ def test_predictions_last_majority_and_frames():
 
 def test_evaluate_pools_frame_accuracy_over_frames():
     """train.evaluate turns frame/correct + frame/count into one accuracy over all valid frames."""
-    from jaxgest import data
+    from jaxgest.data import reader
 
-    rag = data.Ragged(np.zeros((7, 1), np.float32), np.asarray([0, 4, 7]))
+    rag = reader.Ragged(np.zeros((7, 1), np.float32), np.asarray([0, 4, 7]))
     preds = {"frame/correct": np.asarray([4.0, 0.0]), "frame/count": np.asarray([4.0, 3.0]), "last": np.asarray([1, 0])}
 
     def eval_step(state, batch, weights):

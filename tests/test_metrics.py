@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from jaxgest import metrics
+from jaxgest.evaluation import metrics
 
 
 def test_topk_counts_the_label_among_the_k_best():

@@ -12,7 +12,8 @@ import pytest
 
 from data_prep import arrays
 from experiments import configs
-from jaxgest import data
+from jaxgest.data import pipeline as data
+from jaxgest.data import reader
 
 WRIST = 4  # COCO-18 RWrist
 
@@ -37,14 +38,14 @@ def _convert(tmp_path: Path, x: np.ndarray, name: str = "d", **kw) -> Path:
 
 
 def _stored(out: Path, stream: str) -> np.ndarray:
-    ds = data.open_dataset(out)
+    ds = reader.open_dataset(out)
     r, _, _ = data.load_split(ds, None, [stream])
     return r[stream].values.reshape(len(ds.ids), -1, *ds.streams[stream]["shape"][1:])
 
 
 def _features(out: Path, **cfg) -> np.ndarray:
     """Every sample's model input under the default recipe's normalisation (centre on the root, body scale)."""
-    ds = data.open_dataset(out)
+    ds = reader.open_dataset(out)
     c = data.DataConfig(path=str(out), streams=("x",), train_split="train", test_split="test", standardize=False,
                         center="sample", scale=True, **cfg)
     r, _, _ = data.load_split(ds, None, ["x"], features=c.feature_fns(ds))
@@ -75,7 +76,7 @@ def test_nan_and_zero_points_are_undetected_and_do_not_move_the_normalisation(tm
     keep[:, :, WRIST] = False
     np.testing.assert_allclose(feats[1:][keep[1:]], clean[1:][keep[1:]], rtol=1e-5, atol=1e-5)
     # sample 0 never sees its root (COCO-18's neck): it is centred on its mean body position instead
-    ref = data.DataConfig(path="", streams=("x",), train_split="", test_split="").body_ref(data.open_dataset(out), "x")
+    ref = data.DataConfig(path="", streams=("x",), train_split="", test_split="").body_ref(reader.open_dataset(out), "x")
     assert ref.root == 1
     assert np.abs(feats[0][~gone[0]].mean(0)).max() < 0.2 and np.abs(feats[0]).max() < 3
     assert np.abs(hole[0][~gone[0]] / 120).min() > 2  # uncentred it would lie ~5 shoulder widths from 0
@@ -87,7 +88,7 @@ def test_a_confidence_channel_is_recognised_in_pixel_arrays(tmp_path):
     c[:, 3:6, WRIST] = 0.0  # undetected: OpenPose writes (0, 0, 0); here the coordinates are left as they were
     xyc = np.concatenate([xy, c[..., None]], -1)
     out = _convert(tmp_path, xyc, "xyc")
-    ds = data.open_dataset(out)
+    ds = reader.open_dataset(out)
     assert ds.streams["x"]["shape"] == [None, 18, 2] and ds.streams["x_conf"]["shape"] == [None, 18]
     stored, conf = _stored(out, "x"), _stored(out, "x_conf")
     assert np.all(stored[:, 3:6, WRIST] == 0) and np.all(conf[:, 3:6, WRIST] == 0)
@@ -99,13 +100,13 @@ def test_a_confidence_channel_is_recognised_in_pixel_arrays(tmp_path):
     assert configs.resolve_streams(args, ds.manifest, out) == ("x",)
     # --confidence none keeps the three values as 3D coordinates
     out3 = _convert(tmp_path, xyc, "xyz", confidence="none")
-    assert data.open_dataset(out3).streams["x"]["shape"] == [None, 18, 3]
+    assert reader.open_dataset(out3).streams["x"]["shape"] == [None, 18, 3]
 
 
 def test_metres_with_a_small_third_value_are_not_taken_for_confidences(tmp_path):
     x = np.random.default_rng(0).uniform(0, 1, (4, 5, 18, 3)).astype(np.float32)  # 3D in [0, 1] units
     out = _convert(tmp_path, x, "unit")
-    assert data.open_dataset(out).streams["x"]["shape"] == [None, 18, 3]
+    assert reader.open_dataset(out).streams["x"]["shape"] == [None, 18, 3]
 
 
 def test_3d_nan_points_are_interpolated_in_time_and_absent_bodies_stay_absent(tmp_path):
@@ -133,7 +134,7 @@ def test_feature_vectors_with_nan_and_the_strict_mode(tmp_path, capsys):
     x[1, 2, 5] = np.nan
     out = _convert(tmp_path, x, "feat")
     assert "1 of 576 values are NaN: stored as 0" in capsys.readouterr().err
-    assert _stored(out, "x")[1, 2, 5] == 0 and "x_conf" not in data.open_dataset(out).streams
+    assert _stored(out, "x")[1, 2, 5] == 0 and "x_conf" not in reader.open_dataset(out).streams
     with pytest.raises(arrays.ArraysError, match="'x' has NaN or inf"):
         _convert(tmp_path, x, "strict", missing="none")
 

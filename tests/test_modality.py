@@ -5,7 +5,11 @@ import dataclasses
 import numpy as np
 import pytest
 
-from jaxgest import data, modality, skeleton
+from jaxgest.data import pipeline as data
+
+from jaxgest.data import reader
+from jaxgest.skeleton import features as modality
+from jaxgest.skeleton import layouts as skeleton
 
 
 def test_bones_follow_the_tree_and_the_root_bone_is_zero():
@@ -75,7 +79,7 @@ def _first(feats, idx, seqs, shape):
 
 def test_dataconfig_bones_for_a_known_and_a_custom_layout(tmp_path):
     path, seqs = _arrays_dataset(tmp_path, "kinect", 20, 3)  # 20 joints in 3D: Kinect v1 (MSR20)
-    ds = data.open_dataset(path)
+    ds = reader.open_dataset(path)
     base = data.DataConfig(path=str(path), streams=("x",), train_split="train", test_split="test")
     cfg = dataclasses.replace(base, modality="bone")
     feats, _, idx = data.load_split(ds, "train", ("x",), features=cfg.feature_fns(ds))
@@ -88,13 +92,13 @@ def test_dataconfig_bones_for_a_known_and_a_custom_layout(tmp_path):
     np.testing.assert_allclose(_first(feats, idx, seqs, (1, 20, 3)), modality.motion(centred), atol=1e-5)
 
     path, seqs = _arrays_dataset(tmp_path, "custom", 4, 2)  # 4 joints in 2D: no known layout
-    ds = data.open_dataset(path)
+    ds = reader.open_dataset(path)
     base = dataclasses.replace(base, path=str(path))
-    with pytest.raises(data.DatasetError, match="--parents"):
+    with pytest.raises(reader.DatasetError, match="--parents"):
         dataclasses.replace(base, modality="bone").feature_fns(ds)
     cfg = dataclasses.replace(base, modality="bone", parents=(0, 0, 1, 1))
     feats, _, idx = data.load_split(ds, "train", ("x",), features=cfg.feature_fns(ds))
     np.testing.assert_allclose(_first(feats, idx, seqs, (1, 4, 2)), modality.bones(seqs[idx[0]][:, None], (0, 0, 1, 1)),
                                atol=1e-6)
-    with pytest.raises(data.DatasetError, match="do not describe"):
+    with pytest.raises(reader.DatasetError, match="do not describe"):
         dataclasses.replace(cfg, parents=(0, 0, 1)).feature_fns(ds)

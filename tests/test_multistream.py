@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from experiments import multistream, train
-from jaxgest import metrics
+from jaxgest.evaluation import metrics
 
 TINY = ["--stream", "x3d", "--steps", "2", "--batch_size", "4", "--frames", "16", "--model", "lstm", "--hidden", "8",
         "--recipe", "thesis", "--no_progress", "--host_devices", "1", "--parents", "0,0,1,2"]
@@ -45,7 +45,8 @@ def test_several_modalities_train_one_run_each_and_fuse_their_scores(tiny_datase
     assert json.loads((w / "eval-test" / "metrics.json").read_text())["weights"] == {"joint": 2.0, "bone_motion": 1.0}
     # one model: inference.load_classifier fuses the members; the export is the members' graphs and one sidecar
     from experiments import export
-    from jaxgest import inference, runtime
+    from jaxgest.serving import classifier as inference
+    from jaxgest.serving import onnx_runtime as runtime
 
     clf = inference.load_classifier(w)
     raws = [np.random.default_rng(k).normal(size=(12, 1, 4, 3)).astype(np.float32) for k in range(3)]

@@ -11,8 +11,10 @@ import numpy as np
 import pytest
 
 from data_prep import ntu
-from jaxgest import data, shards
-from jaxgest.shards import RejectSample
+from jaxgest.data import pipeline as data
+from jaxgest.data import reader
+from jaxgest.data import shards
+from jaxgest.data.shards import RejectSample
 
 from conftest import DATA
 
@@ -524,7 +526,7 @@ def test_cli_end_to_end(tmp_path, capsys):
     src, out = _src(tmp_path), tmp_path / "out"
     assert ntu.main(["--src", str(src), "--out", str(out), "--shard_size", "2", "--no_progress"]) == 0
     assert "4 samples" in capsys.readouterr().out
-    ds = data.open_dataset(out)
+    ds = reader.open_dataset(out)
     good = ["S001C001P001R001A011", "S001C003P008R002A058", "S002C001P004R002A058", "S002C002P003R001A011"]
     assert sorted(ds.ids.tolist()) == good
     rejected = {r["id"]: r["reason"] for r in ds.manifest["rejected"]}
@@ -552,7 +554,7 @@ def test_cli_end_to_end(tmp_path, capsys):
     # the same conversion with 2 worker processes gives the same samples
     out2 = tmp_path / "out2"
     assert ntu.main(["--src", str(src), "--out", str(out2), "--workers", "2", "--no_progress"]) == 0
-    ds2 = data.open_dataset(out2)
+    ds2 = reader.open_dataset(out2)
     assert ds2.ids.tolist() == ds.ids.tolist() and ds2.manifest["rejected"] == m["rejected"]
     for split in m["splits"]:
         a, _, _ = data.load_split(ds, split, ["x3d", "x2d", "tracking"])
@@ -624,7 +626,7 @@ def test_resume_after_an_interrupted_run(tmp_path, monkeypatch):
     fresh = ntu.convert_ntu(src, tmp_path / "fresh", shard_size=1, progress=False)
     assert manifest["num_samples"] == fresh["num_samples"] == 4
     assert manifest["splits"] == fresh["splits"] and manifest["rejected"] == fresh["rejected"]
-    ds, dsf = data.open_dataset(out), data.open_dataset(tmp_path / "fresh")
+    ds, dsf = reader.open_dataset(out), reader.open_dataset(tmp_path / "fresh")
     a, _, _ = data.load_split(ds, "xsub_train", ["x3d"])
     b, _, _ = data.load_split(dsf, "xsub_train", ["x3d"])
     np.testing.assert_array_equal(a["x3d"].values, b["x3d"].values)
@@ -636,7 +638,7 @@ def test_two_workers_over_many_shards_give_the_same_dataset(tmp_path):
     one = ntu.convert_ntu(src, tmp_path / "w1", shard_size=1, progress=False)
     two = ntu.convert_ntu(src, tmp_path / "w2", shard_size=1, workers=2, progress=False)
     assert two["splits"] == one["splits"] and two["rejected"] == one["rejected"] and len(two["shards"]) == 4
-    a, b = data.open_dataset(tmp_path / "w1"), data.open_dataset(tmp_path / "w2")
+    a, b = reader.open_dataset(tmp_path / "w1"), reader.open_dataset(tmp_path / "w2")
     assert a.ids.tolist() == b.ids.tolist()
     x, _, _ = data.load_split(a, "xview_test", ["x3d", "x2d", "tracking"])
     y, _, _ = data.load_split(b, "xview_test", ["x3d", "x2d", "tracking"])

@@ -15,7 +15,10 @@ import pytest
 
 from data_prep import openpose
 from experiments import online as online_cli
-from jaxgest import checkpoint, data, online, skeleton
+from jaxgest.runs import checkpoint
+from jaxgest.data import pipeline as data
+from jaxgest.serving import streaming as online
+from jaxgest.skeleton import layouts as skeleton
 from jaxgest.models import lstm
 
 from conftest import OPENPOSE_FIXTURE as FIXTURE
@@ -285,7 +288,8 @@ def test_follow_waits_for_a_folder_not_yet_created(tmp_path):
 
 
 def test_follow_takes_a_frame_that_arrives_after_a_later_one(tmp_path):
-    from jaxgest import commands, live
+    from jaxgest.serving import command_filter as commands
+    from jaxgest.serving import live
 
     live_dir = tmp_path / "live"
     live_dir.mkdir()
@@ -317,7 +321,8 @@ def test_follow_takes_a_frame_that_arrives_after_a_later_one(tmp_path):
 
 
 def test_window_mode_runs_any_model_on_a_sliding_window(tiny_run, capsys):
-    from jaxgest import inference, live
+    from jaxgest.serving import classifier as inference
+    from jaxgest.serving import live
 
     online_cli.main(["--workdir", str(tiny_run), "--keypoints", str(FIXTURE), "--window", "16", "--stride", "4"])
     lines, summary = _lines(capsys)

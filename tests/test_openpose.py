@@ -11,7 +11,7 @@ import pytest
 
 from data_prep import openpose
 from data_prep.openpose import OpenPoseError, read_frame, read_sequence
-from jaxgest import skeleton
+from jaxgest.skeleton import layouts as skeleton
 
 FIXTURE = Path(__file__).parent / "data" / "openpose" / "psl_good"
 MISSING = [10, 59, 78, 86, 89, 93, 94, 95, 96, 104, 106, 114, 122, 123]
@@ -388,9 +388,10 @@ def test_convert_folders_split_file_interpolate_and_reader(tmp_path):
     stored = _shard_stream(out, "openpose")
     # rec2 of 'good' holds fixture frames 7, 8, 9, 11, 12, 13: put on the uniform grid 7..13
     assert stored["good/rec2"].shape == (7, 50, 3) and stored["good/rec3"].shape == (6, 50, 3)
-    from jaxgest import data
+    from jaxgest.data import pipeline as data
+    from jaxgest.data import reader
 
-    ds = data.open_dataset(out)
+    ds = reader.open_dataset(out)
     streams, labels, _ = data.load_split(ds, "test", ["openpose"])
     assert streams["openpose"].values.shape[1] == 100 and labels.tolist() == [0, 1]
     np.testing.assert_allclose(streams["openpose"][0], skeleton.openpose_features(stored["good/rec0"]))

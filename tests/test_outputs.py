@@ -6,15 +6,21 @@ import jax
 import numpy as np
 import pytest
 
-from jaxgest import data, losses, steps, sweep, train
+from jaxgest.data import pipeline as data
+
+from jaxgest.data import reader
+from jaxgest.models import losses
+from jaxgest.training import steps
+from jaxgest.training import sweep
+from jaxgest.training import loop as train
 from jaxgest.models import hallucination, res_tcn
 
 TINY = res_tcn.ResTCNConfig(num_classes=3, stem_filters=8, units=((8, 1), (16, 2)))
 
 
-def _ragged(rng, n: int, f: int) -> data.Ragged:
+def _ragged(rng, n: int, f: int) -> reader.Ragged:
     lengths = rng.integers(4, 12, n)
-    return data.Ragged(rng.standard_normal((int(lengths.sum()), f)).astype(np.float32), np.concatenate([[0], np.cumsum(lengths)]))
+    return reader.Ragged(rng.standard_normal((int(lengths.sum()), f)).astype(np.float32), np.concatenate([[0], np.cumsum(lengths)]))
 
 
 def test_the_evaluation_cross_entropy_does_not_move_with_the_loss_weights():
@@ -59,7 +65,7 @@ def test_the_sweep_table_shows_the_cross_entropy_not_the_weighted_loss():
 
 
 def test_float32_values_are_written_as_their_shortest_decimal():
-    from jaxgest import record
+    from jaxgest.runs import serialize as record
 
     out = record.jsonable({"l1": np.float32(1e-4), "mean": np.asarray([0.1, -1.3, 2.5], np.float32), "lr": 0.01,
                            "noisy": 9.999999747378752e-05, "steps": 3, "big": 2.0**30, "nan": float("nan"), "on": True})
@@ -75,7 +81,7 @@ def test_float32_values_are_written_as_their_shortest_decimal():
 def test_a_run_json_written_with_float32_noise_still_resumes(tmp_path):
     import json
 
-    from jaxgest import record
+    from jaxgest.runs import serialize as record
 
     base = {"task": "restcn", "model_config": {"num_classes": 3},
             "train_config": record.jsonable(steps.TrainConfig(steps=4)),

@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from jaxgest import skeleton
+from jaxgest.skeleton import layouts as skeleton
 from jaxgest.pose import extra, landmarks
 
 DATA = Path(__file__).parent / "data"
@@ -79,7 +79,7 @@ def test_a_missing_extra_is_one_line_naming_the_pip_install(monkeypatch):
     with pytest.raises(extra.MissingExtraError, match=r"^the pose estimator needs the mediapipe package .*pip install -e '\.\[video\]'"):
         extra.require("mediapipe", "video", "the pose estimator")
     monkeypatch.setitem(sys.modules, "djitellopySim", None)
-    from jaxgest import drone
+    from jaxgest.serving import drone
 
     with pytest.raises(extra.MissingExtraError, match=r"--sink sim needs .*pip install -e '\.\[test\]'"):
         drone.open_sink("sim")
@@ -143,7 +143,7 @@ def test_estimator_finds_nobody_in_a_video_without_a_person(tmp_path):
 def test_estimator_finds_the_drawn_person_and_maps_it_onto_the_synthetic_stream():
     pytest.importorskip("cv2")
     pytest.importorskip("mediapipe")
-    from jaxgest import synthetic
+    from jaxgest.data import synthetic
     from jaxgest.pose import holistic, render
 
     frames = render.synthetic_frames(3, seed=0, num_samples=3000)[30:40]
@@ -159,7 +159,8 @@ def test_video_converter_on_videos_the_test_writes(tmp_path):
     pytest.importorskip("cv2")
     pytest.importorskip("mediapipe")
     from data_prep import videos
-    from jaxgest import data
+    from jaxgest.data import pipeline as data
+    from jaxgest.data import reader
 
     src = tmp_path / "src"
     for c in ("clap", "wave"):
@@ -174,7 +175,7 @@ def test_video_converter_on_videos_the_test_writes(tmp_path):
     assert manifest["classes"] == ["clap", "wave"] and manifest["num_samples"] == 4
     assert [r["id"] for r in manifest["rejected"]] == ["wave/broken"]
     assert "cannot open" in manifest["rejected"][0]["reason"]
-    ds = data.open_dataset(out)
+    ds = reader.open_dataset(out)
     raw, labels, _ = data.load_split(ds, None, ("openpose",))
     assert sorted(len(r) for r in raw["openpose"]) == [5, 5, 6, 6]
     assert all(not np.asarray(r).any() for r in raw["openpose"])  # nobody in the videos: every frame undetected

@@ -7,7 +7,11 @@ import numpy as np
 import pytest
 
 from experiments import configs
-from jaxgest import data, skeleton, steps, train
+from jaxgest.data import pipeline as data
+from jaxgest.data import reader
+from jaxgest.skeleton import layouts as skeleton
+from jaxgest.training import steps
+from jaxgest.training import loop as train
 from jaxgest.models import res_tcn
 
 
@@ -69,7 +73,7 @@ def test_unknown_layout_centres_on_the_mean_body_position(tiny_dataset):
 
 
 def test_validation_is_carved_by_subject_disjoint_from_train_and_test_and_recorded(tiny_dataset, tmp_path):
-    ds = data.open_dataset(tiny_dataset)
+    ds = reader.open_dataset(tiny_dataset)
     cfg = data.DataConfig(str(tiny_dataset), ("x3d",), "train", "test", val_fraction=0.34, val_seed=1)
     train_idx = ds.split_indices("train")
     val_idx, info = data.carve_validation(ds, train_idx, cfg)

@@ -7,8 +7,12 @@ import json
 import numpy as np
 import pytest
 
-from jaxgest import data, metrics, runlog, steps, train
-from jaxgest.models import lstm, res_tcn
+from jaxgest.data import pipeline as data
+from jaxgest.evaluation import metrics
+from jaxgest.runs import metrics_log as runlog
+from jaxgest.training import steps
+from jaxgest.training import loop as train
+from jaxgest.models import res_tcn
 
 from conftest import make_tiny_dataset
 

@@ -7,7 +7,7 @@ import sys
 
 import pytest
 
-from jaxgest import runlog
+from jaxgest.runs import metrics_log as runlog
 
 
 def read_events(logdir):

@@ -6,7 +6,10 @@ import json
 import numpy as np
 import pytest
 
-from jaxgest import data, shards
+from jaxgest.data import pipeline as data
+
+from jaxgest.data import reader
+from jaxgest.data import shards
 from jaxgest.errors import UserError
 
 from conftest import make_tiny_dataset
@@ -28,7 +31,7 @@ def test_round_trip_ragged(tmp_path):
     m = shards.convert(list(range(5)), lambda i: samples[f"id{i}"], _writer(tmp_path), item_id=lambda i: f"id{i}",
                        splits={"train": ["id0", "id3"], "test": ["id1", "id2", "id4"]}, shard_size=2, progress=False)
     assert m["num_samples"] == 5 and len(m["shards"]) == 3 and m["num_frames"] == sum(lengths)
-    ds = data.open_dataset(tmp_path)
+    ds = reader.open_dataset(tmp_path)
     assert list(ds.ids) == [f"id{i}" for i in range(5)]
     assert list(ds.lengths) == lengths and list(ds.meta["subject"]) == [0, 1, 2, 3, 4]
     assert list(ds.meta["name"]) == [f"n{i}" for i in range(5)]
@@ -68,8 +71,8 @@ def test_resume_skips_finished_shards(tmp_path):
     with pytest.raises(KeyboardInterrupt):
         shards.convert(list(range(6)), fn, _writer(tmp_path), splits={}, item_id=lambda i: f"id{i}", shard_size=2, progress=False)
     assert not (tmp_path / "manifest.json").exists()
-    with pytest.raises(data.DatasetError, match="unfinished conversion"):
-        data.open_dataset(tmp_path)
+    with pytest.raises(reader.DatasetError, match="unfinished conversion"):
+        reader.open_dataset(tmp_path)
     calls.clear()
     calls.extend([None] * 10)  # let item 4 through now
     m = shards.convert(list(range(6)), fn, _writer(tmp_path), splits={}, item_id=lambda i: f"id{i}", shard_size=2, progress=False)
@@ -142,10 +145,10 @@ def test_corrupt_shard_is_named(tmp_path):
     raw = bytearray(shard.read_bytes())
     raw[len(raw) // 2] ^= 0xFF
     shard.write_bytes(bytes(raw))
-    with pytest.raises(data.DatasetError, match="shard-00000.npz.*sha256"):
-        data.open_dataset(tmp_path)
-    with pytest.raises(data.DatasetError, match="shard-00000.npz"):
-        ds = data.open_dataset(tmp_path, verify=False)
+    with pytest.raises(reader.DatasetError, match="shard-00000.npz.*sha256"):
+        reader.open_dataset(tmp_path)
+    with pytest.raises(reader.DatasetError, match="shard-00000.npz"):
+        ds = reader.open_dataset(tmp_path, verify=False)
         data.load_split(ds, "train", ["x3d"])
 
 
@@ -155,18 +158,18 @@ def test_manifest_mismatch_is_named(tmp_path):
     m = json.loads(mpath.read_text())
     m["streams"]["x3d"]["shape"] = [None, 2, 25, 3]
     mpath.write_text(json.dumps(m))
-    with pytest.raises(data.DatasetError, match=r"shard-00000.npz: stream 'x3d' has shape"):
-        data.open_dataset(tmp_path)
+    with pytest.raises(reader.DatasetError, match=r"shard-00000.npz: stream 'x3d' has shape"):
+        reader.open_dataset(tmp_path)
     m["streams"]["x3d"]["shape"] = [None, 1, 4, 3]
     m["shards"][1]["file"] = "shard-00009.npz"
     mpath.write_text(json.dumps(m))
-    with pytest.raises(data.DatasetError, match="shard-00009.npz: shard listed in the manifest is missing"):
-        data.open_dataset(tmp_path)
+    with pytest.raises(reader.DatasetError, match="shard-00009.npz: shard listed in the manifest is missing"):
+        reader.open_dataset(tmp_path)
 
 
 def test_unknown_split_lists_available(tiny_dataset):
-    ds = data.open_dataset(tiny_dataset)
-    with pytest.raises(data.DatasetError, match=r"no split 'xsub_train'; available: \['test', 'train'\]"):
+    ds = reader.open_dataset(tiny_dataset)
+    with pytest.raises(reader.DatasetError, match=r"no split 'xsub_train'; available: \['test', 'train'\]"):
         ds.split_indices("xsub_train")
 
 
@@ -191,7 +194,7 @@ def test_each_shard_is_hashed_once_per_run(tmp_path, monkeypatch):
     hashed.clear()
     shards.convert(list(range(5)), lambda i: samples[f"id{i}"], _writer(tmp_path), **kw)
     assert sorted(hashed) == [("read", "shard-00000.npz"), ("read", "shard-00001.npz"), ("write", "shard-00002.npz")]
-    ds = data.open_dataset(tmp_path)
+    ds = reader.open_dataset(tmp_path)
     assert list(ds.lengths) == [3, 4, 5, 6, 7]
 
 

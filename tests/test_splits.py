@@ -1,10 +1,10 @@
-"""jaxgest.splits: the dataset-agnostic split rules the converters share."""
+"""jaxgest.data.splits: the dataset-agnostic split rules the converters share."""
 
 from __future__ import annotations
 
 import pytest
 
-from jaxgest import splits
+from jaxgest.data import splits
 from jaxgest.errors import UserError
 
 

@@ -8,7 +8,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxgest import checkpoint, graphs, models
+from jaxgest import models
+from jaxgest.runs import checkpoint
+from jaxgest.skeleton import graphs
 from jaxgest.models import st_gcn
 
 TINY = st_gcn.STGCNConfig(num_classes=3, persons=2, joints=4, coords=3, parents=(0, 0, 1, 1), graph="custom",
@@ -106,7 +108,7 @@ def test_capture_gives_the_pre_pool_activation():
     assert logits.shape == (2, 3) and act.shape == (2, 4, 2 * 4 * 12) and act_mask.shape == (2, 4)
 
 
-@pytest.mark.filterwarnings("ignore:jaxgest.cpu.configure")  # in-process CLI: JAX already started
+@pytest.mark.filterwarnings("ignore:jaxgest.devices.cpu.configure")  # in-process CLI: JAX already started
 def test_training_through_the_generic_cli_with_a_custom_graph(tiny_dataset, tmp_path):
     from experiments import train as train_cli
 
@@ -124,7 +126,8 @@ def test_training_through_the_generic_cli_with_a_custom_graph(tiny_dataset, tmp_
 
 def test_hallucination_over_the_graph_backbone():
     """The six-term loss reads ST-GCN++'s pre-pool activations; a run.json round trip keeps the backbone."""
-    from jaxgest import record, steps
+    from jaxgest.runs import serialize as record
+    from jaxgest.training import steps
     from jaxgest.models import hallucination
 
     small = dict(persons=1, joints=25, blocks=((8, 1), (8, 2)), num_classes=3)

@@ -7,7 +7,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxgest import streams
+from jaxgest.data import streams
 from jaxgest.models import lstm
 
 from conftest import make_openpose_dataset
@@ -64,7 +64,11 @@ def test_lstm_loss_reads_per_frame_labels():
 
 def test_stream_dataset_trains_an_lstm_with_an_idle_class(tmp_path):
     from data_prep import streams as streams_cli
-    from jaxgest import data, online, steps, train
+    from jaxgest.data import pipeline as data
+    from jaxgest.data import reader
+    from jaxgest.serving import streaming as online
+    from jaxgest.training import steps
+    from jaxgest.training import loop as train
 
     src = make_openpose_dataset(tmp_path / "clips")
     out = tmp_path / "streams"
@@ -74,7 +78,7 @@ def test_stream_dataset_trains_an_lstm_with_an_idle_class(tmp_path):
     assert manifest["classes"] == ["left", "right", "Idle"]
     assert set(manifest["streams"]) == {"openpose", "frame_label"} and manifest["streams"]["frame_label"]["shape"] == [None, 3]
     assert sorted(manifest["splits"]) == ["test", "train"] and len(manifest["splits"]["train"]) == 5
-    raw, _, _ = data.load_split(data.open_dataset(out), "train", (streams.FRAME_LABELS,))
+    raw, _, _ = data.load_split(reader.open_dataset(out), "train", (streams.FRAME_LABELS,))
     labels = raw[streams.FRAME_LABELS].values.argmax(1)
     assert set(np.unique(labels)) == {0, 1, 2}  # both gestures and Idle frames
     task = lstm.task(lstm.LSTMConfig(num_classes=3, hidden=8), ("openpose", streams.FRAME_LABELS))

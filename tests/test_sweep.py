@@ -7,7 +7,11 @@ import jax
 import numpy as np
 import pytest
 
-from jaxgest import checkpoint, data, steps, sweep, train
+from jaxgest.runs import checkpoint
+from jaxgest.data import pipeline as data
+from jaxgest.training import steps
+from jaxgest.training import sweep
+from jaxgest.training import loop as train
 from jaxgest.models import res_tcn
 
 SMALL = res_tcn.ResTCNConfig(num_classes=3, stem_filters=8, units=((8, 1), (16, 2)))
@@ -23,7 +27,7 @@ def test_parse_grid_is_a_cartesian_product():
 
 
 def test_with_weights_by_name():
-    from jaxgest import losses
+    from jaxgest.models import losses
 
     w = sweep.with_weights(losses.LossWeights(), {"a": 1.0, "p": 3.0})
     assert isinstance(w, losses.LossWeights) and sweep.weight_values(w) == {"a": 1, "b": 1, "g": 1, "d": 1, "p": 3, "e": 2}

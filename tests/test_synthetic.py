@@ -10,7 +10,8 @@ import numpy as np
 import pytest
 
 from data_prep import synthetic as synthetic_cli
-from jaxgest import skeleton, synthetic
+from jaxgest.skeleton import layouts as skeleton
+from jaxgest.data import synthetic
 
 N = 54  # 6 subjects x 9 classes: both xsub sides, all three views
 
@@ -258,10 +259,11 @@ def test_manifest_splits(dataset):
 
 
 def test_dataset_reads_back_with_the_loader(dataset, samples):
-    from jaxgest import data
+    from jaxgest.data import pipeline as data
+    from jaxgest.data import reader
 
     out, _ = dataset
-    ds = data.open_dataset(out)
+    ds = reader.open_dataset(out)
     streams, labels, idx = data.load_split(ds, "all", ["x3d", "openpose"])
     i = int(np.nonzero(ds.ids == samples[5].id)[0][0])
     k = int(np.nonzero(idx == i)[0][0])

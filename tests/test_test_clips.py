@@ -9,7 +9,11 @@ import jax
 import numpy as np
 import pytest
 
-from jaxgest import checkpoint, data, steps, train
+from jaxgest.runs import checkpoint
+from jaxgest.data import pipeline as data
+from jaxgest.data import reader
+from jaxgest.training import steps
+from jaxgest.training import loop as train
 from jaxgest.models import res_tcn
 
 from conftest import make_tiny_dataset
@@ -18,12 +22,12 @@ TINY = res_tcn.ResTCNConfig(num_classes=3, stem_filters=8, units=((8, 1), (16, 2
 FRAMES = 8
 
 
-def _ragged(rng, lengths, f: int = 12) -> data.Ragged:
+def _ragged(rng, lengths, f: int = 12) -> reader.Ragged:
     lengths = np.asarray(lengths)
-    return data.Ragged(rng.standard_normal((int(lengths.sum()), f)).astype(np.float32), np.concatenate([[0], np.cumsum(lengths)]))
+    return reader.Ragged(rng.standard_normal((int(lengths.sum()), f)).astype(np.float32), np.concatenate([[0], np.cumsum(lengths)]))
 
 
-def _window(r: data.Ragged, clip: int, clips: int, frames: int) -> data.Ragged:
+def _window(r: reader.Ragged, clip: int, clips: int, frames: int) -> reader.Ragged:
     """Each sample cut to its window ``clip`` of ``clips``, by hand from ``clip_start``."""
     pieces = []
     for i in range(len(r.lengths)):
@@ -31,7 +35,7 @@ def _window(r: data.Ragged, clip: int, clips: int, frames: int) -> data.Ragged:
         s = data.clip_start(len(x), frames, clip, clips)
         pieces.append(x[s : s + frames])
     lengths = [len(p) for p in pieces]
-    return data.Ragged(np.concatenate(pieces), np.concatenate([[0], np.cumsum(lengths)]))
+    return reader.Ragged(np.concatenate(pieces), np.concatenate([[0], np.cumsum(lengths)]))
 
 
 def test_windows_span_the_sequence_uniformly_and_a_short_one_is_seen_whole():
@@ -75,7 +79,7 @@ def test_uniform_sampling_takes_one_frame_of_each_segment():
 
 
 def test_the_runtime_cuts_a_recording_as_the_evaluation_does():
-    from jaxgest import runtime
+    from jaxgest.serving import onnx_runtime as runtime
 
     r = _ragged(np.random.default_rng(2), [30, 5, 17])
     seqs = [r.values[r.offsets[i] : r.offsets[i + 1]] for i in range(3)]
@@ -192,7 +196,7 @@ def test_the_flag_reaches_the_run_and_zero_is_refused(tiny_dataset, capsys):
 
 
 def test_a_sidecar_names_its_crop_and_a_uniform_export_does_not_stream(tmp_path):
-    from jaxgest import runtime
+    from jaxgest.serving import onnx_runtime as runtime
 
     model = tmp_path / "m.onnx"
     model.write_bytes(b"not read before the sidecar's checks")

@@ -9,9 +9,13 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxgest import checkpoint, data, train
-from jaxgest import record as record_lib
-from jaxgest import steps as steps_lib
+from jaxgest.runs import checkpoint
+from jaxgest.data import pipeline as data
+from jaxgest.devices import mesh as mesh_lib
+from jaxgest.data import reader
+from jaxgest.training import loop as train
+from jaxgest.runs import serialize as record_lib
+from jaxgest.training import steps as steps_lib
 from jaxgest.models import res_tcn
 
 TINY = res_tcn.ResTCNConfig(num_classes=3, stem_filters=8, units=((8, 1), (16, 2)))
@@ -92,7 +96,7 @@ def test_resume_equals_uninterrupted(tiny_dataset, tmp_path):
     assert resumed["params_sha256"] == full["params_sha256"]
     assert resumed["test_accuracy"] == full["test_accuracy"]
     results = json.loads((tmp_path / "full" / "results.json").read_text())
-    assert results["test_samples"] == len(data.open_dataset(tiny_dataset).splits["test"])  # every test sample counted
+    assert results["test_samples"] == len(reader.open_dataset(tiny_dataset).splits["test"])  # every test sample counted
     events = [json.loads(l)["event"] for l in (tmp_path / "full" / "metrics.jsonl").read_text().splitlines()]
     # steps 4, 8, 10; then the final state's test and the best-validation checkpoint's
     assert events.count("eval") == 3 and events[-2:] == ["test", "test_best"]
@@ -102,7 +106,7 @@ def test_resume_equals_uninterrupted(tiny_dataset, tmp_path):
 
 
 def test_resume_equals_uninterrupted_with_augmentation_and_a_schedule(tiny_dataset, tmp_path):
-    from jaxgest import augment
+    from jaxgest.data import augment
 
     ops = tuple(o for o in augment.OPS if o != "flip")  # the tiny set has no layout (flip: test_augment)
     # a step schedule (a cosine one spans `steps`, so a cosine run resumes only to the same steps: below)
@@ -145,10 +149,10 @@ def test_data_parallel_matches_single_device():
     task, tx, state, batch = _setup()
     step = jax.jit(steps_lib.make_train_step(task, tx))
     single, m1 = step(state, batch, task.weights)
-    mesh = data.data_mesh()
-    sharded_batch = data.shard_batch(batch, mesh)
+    mesh = mesh_lib.data_mesh()
+    sharded_batch = mesh_lib.shard_batch(batch, mesh)
     assert sharded_batch["x3d"].sharding.spec == jax.sharding.PartitionSpec("data")
-    multi, m4 = step(data.replicate(state, mesh), sharded_batch, data.replicate(task.weights, mesh))
+    multi, m4 = step(mesh_lib.replicate(state, mesh), sharded_batch, mesh_lib.replicate(task.weights, mesh))
     np.testing.assert_allclose(float(m1["loss"]), float(m4["loss"]), rtol=1e-5)
     for a, b in zip(jax.tree_util.tree_leaves(single.params), jax.tree_util.tree_leaves(multi.params)):
         np.testing.assert_allclose(a, b, atol=1e-5)

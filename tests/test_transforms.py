@@ -1,10 +1,10 @@
-"""jaxgest.transforms: the convolution rewrite changes speed, never values; dependencies follow nested jits."""
+"""jaxgest.training.jaxpr_rewrites: the convolution rewrite changes speed, never values; dependencies follow nested jits."""
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxgest import transforms
+from jaxgest.training import jaxpr_rewrites as transforms
 
 
 def test_unrolled_convolutions_equal_vmapped_ones():

@@ -52,8 +52,8 @@ def get(name: str) -> ModuleType:
 
 def default_host_devices(name: str, batch_size: int) -> int:
     """CPU devices a run of model ``name`` is fastest on: one per core for a model that declares
-    ``DEVICE_PER_CORE`` when the batch divides over them (``jaxgest.cpu.devices_per_core``), else 1."""
-    from jaxgest import cpu
+    ``DEVICE_PER_CORE`` when the batch divides over them (``jaxgest.devices.cpu.devices_per_core``), else 1."""
+    from jaxgest.devices import cpu
 
     return cpu.devices_per_core(batch_size) if getattr(spec(name), "DEVICE_PER_CORE", False) else 1
 

@@ -25,7 +25,7 @@ its spec and has::
 
 and optionally ``init_params(config, data_config) -> hook | None`` (stage-wise initialisation) and
 ``predictor(config, variables) -> fn(x_BTF, mask_BT) -> probs_BK`` (or per frame, ``probs_BTK``) on the
-run's first stream, which ``jaxgest.inference`` and ``experiments.predict`` use.
+run's first stream, which ``jaxgest.serving.classifier`` and ``experiments.predict`` use.
 """
 
 from __future__ import annotations

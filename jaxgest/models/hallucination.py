@@ -2,7 +2,7 @@
 
 The 2D net (``net2d``) and the hallucination net (``hal``) read the 2D skeleton; the 3D net
 (``net3d``) reads the paired 3D skeleton. Training pulls the hallucination net's activations at
-``hal_layer`` towards the 3D net's (``jaxgest.losses.six_term_loss``), so at test time the 2D
+``hal_layer`` towards the 3D net's (``jaxgest.models.losses.six_term_loss``), so at test time the 2D
 input alone gives the softmax of the fused (2D + Hal) logits: ``predict_2d`` / ``export_2d``
 never touch the 3D net or a 3D input.
 
@@ -35,15 +35,18 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
-from jaxgest import checkpoint, losses, skeleton
-from jaxgest import data as data_lib
-from jaxgest import record as record_lib
+from jaxgest.runs import checkpoint
+from jaxgest.models import losses
+from jaxgest.skeleton import layouts as skeleton
+from jaxgest.data import pipeline as data_lib
+from jaxgest.data import reader
+from jaxgest.runs import serialize as record_lib
 from jaxgest.errors import UserError
 from jaxgest.models import res_tcn, st_gcn
 from jaxgest.models.hallucination_spec import FLAGS, NAME, STREAMS, TRAIN_DEFAULTS  # noqa: F401 (the registry interface)
 from jaxgest.models.res_tcn import ResTCNConfig
 from jaxgest.models.st_gcn import STGCNConfig
-from jaxgest.task import Task
+from jaxgest.models.task import Task
 
 NETS = ("net2d", "hal", "net3d")
 BACKBONES = {"restcn": res_tcn, "stgcn": st_gcn}  # model modules whose Model can capture a pre-pool activation
@@ -57,7 +60,7 @@ class HallucinationConfig:
     net3d: ResTCNConfig | STGCNConfig = ResTCNConfig(num_classes=60)
     backbone: str = "restcn"  # a name of BACKBONES: Res-TCN, or ST-GCN++
     hal_layer: str = "final"  # "final" (pre-pooling activation) or, for Res-TCN, "unit0".."unit8" (a unit's output)
-    hal_reduction: str = "channel_mean"  # see jaxgest.losses.hallucination_loss
+    hal_reduction: str = "channel_mean"  # see jaxgest.models.losses.hallucination_loss
     detach_3d: bool = True  # the 3D activations are the target: the hallucination loss does not move the 3D net
     inference_streams: tuple[str, ...] = ()  # streams run with BN running averages and no dropout in training (frozen ones)
     freeze: tuple[str, ...] = ()  # default --freeze of this experiment (parameter path prefixes)
@@ -314,7 +317,7 @@ def init_params(config: HallucinationConfig, data_cfg: data_lib.DataConfig) -> C
     """A hook that puts the trained backbone runs (``config.init_2d`` / ``init_3d``) into the fresh variables."""
     if not (config.init_2d or config.init_3d):
         return None
-    manifest = data_lib.open_dataset(data_cfg.path, verify=False).manifest
+    manifest = reader.open_dataset(data_cfg.path, verify=False).manifest
     runs = {}
     for flag, workdir, stream, targets in (("--init_2d", config.init_2d, data_cfg.streams[0], ("net2d", "hal")),
                                            ("--init_3d", config.init_3d, data_cfg.streams[1], ("net3d",))):

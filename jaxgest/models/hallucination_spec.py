@@ -12,8 +12,8 @@ NAME = "hallucination"
 MODULE = "jaxgest.models.hallucination"
 STREAMS = ("x2d", "x3d")
 BACKBONES = ("restcn", "stgcn")  # registered models whose Model can capture a pre-pool activation
-HAL_REDUCTIONS = ("channel_mean", "frame_mean", "sum")  # jaxgest.losses.HAL_REDUCTIONS
-WEIGHTS = ("a", "b", "g", "d", "p", "e")  # jaxgest.losses.LossWeights, in its order (run.json stores a list)
+HAL_REDUCTIONS = ("channel_mean", "frame_mean", "sum")  # jaxgest.models.losses.HAL_REDUCTIONS
+WEIGHTS = ("a", "b", "g", "d", "p", "e")  # jaxgest.models.losses.LossWeights, in its order (run.json stores a list)
 FLAGS = (
     Flag("backbone", str, "restcn", "the network of the three streams (a registered model that captures its pre-pool "
          "activation)", choices=BACKBONES),

@@ -9,7 +9,7 @@ outputs, and a missing frame in the middle of a stream is simply "state carried"
 Registered as ``lstm`` (the interface of ``jaxgest.models.base``): ``LSTMConfig``, ``LSTM(config)``
 with ``__call__(x_BTF, mask_BT, *, train)``, its flags, and ``task``. Streaming adds
 ``initial_carry(batch)`` and ``step(carry, x_BF) -> (carry, logits_BK)``
-(call through ``model.apply(variables, ..., method="step")``), used by ``jaxgest.online``.
+(call through ``model.apply(variables, ..., method="step")``), used by ``jaxgest.serving.streaming``.
 """
 
 from __future__ import annotations
@@ -22,11 +22,11 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
-from jaxgest import losses
-from jaxgest import record as record_lib
+from jaxgest.models import losses
+from jaxgest.runs import serialize as record_lib
 from jaxgest.errors import UserError
 from jaxgest.models.lstm_spec import DEVICE_PER_CORE, FLAGS, NAME, STREAMS, TRAIN_DEFAULTS  # noqa: F401 (the registry interface)
-from jaxgest.task import Task, count_params, softmax_predictor  # noqa: F401 (count_params: the model's API)
+from jaxgest.models.task import Task, count_params, softmax_predictor  # noqa: F401 (count_params: the model's API)
 
 # Per layer (h_BH, c_BH); a tuple over layers.
 Carry = tuple[tuple[jax.Array, jax.Array], ...]
@@ -274,7 +274,7 @@ def frame_correct(logits_BTK: jax.Array, labels_B: jax.Array, mask_BT: jax.Array
 # --------------------------------------------------------------------------- registry interface
 
 # NAME, STREAMS, DEVICE_PER_CORE, FLAGS, TRAIN_DEFAULTS: jaxgest.models.lstm_spec (what the CLIs read without JAX)
-FRAME_LABELS = "frame_label"  # jaxgest.streams.FRAME_LABELS: per-frame one-hot labels of a stream dataset
+FRAME_LABELS = "frame_label"  # jaxgest.data.streams.FRAME_LABELS: per-frame one-hot labels of a stream dataset
 Config = LSTMConfig
 
 
@@ -301,7 +301,7 @@ def task(config: LSTMConfig, streams: str | tuple[str, ...] = STREAMS, weights: 
 
     Predictions: ``last`` (last valid frame, what a stream reports at its end; the primary),
     ``majority`` (vote over valid frames) and ``frame`` (per-frame accuracy, through the
-    ``frame/correct`` and ``frame/count`` sums that ``jaxgest.train.evaluate`` pools over frames).
+    ``frame/correct`` and ``frame/count`` sums that ``jaxgest.training.loop.evaluate`` pools over frames).
     """
     streams = (streams,) if isinstance(streams, str) else tuple(streams)
     if len(streams) == 2 and streams[1] == FRAME_LABELS:  # a stream dataset (data_prep.streams): labels per frame

@@ -11,7 +11,7 @@ NAME = "lstm"
 MODULE = "jaxgest.models.lstm"
 STREAMS = ("openpose",)
 # One device per core is 1.7x faster on an idle machine, but its all-reduce can deadlock XLA:CPU when the host
-# runs ahead (jaxgest.cpu) and, beside other work, it is slower than one device (280 vs 477-497 samples/s at
+# runs ahead (jaxgest.devices.cpu) and, beside other work, it is slower than one device (280 vs 477-497 samples/s at
 # load 15-20, benchmarks/README.md): the default is one device; --host_devices N asks for the other layout
 DEVICE_PER_CORE = False
 FLAGS = (

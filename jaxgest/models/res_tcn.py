@@ -18,11 +18,11 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
-from jaxgest import losses
-from jaxgest import record as record_lib
+from jaxgest.models import losses
+from jaxgest.runs import serialize as record_lib
 from jaxgest.errors import UserError
 from jaxgest.models.res_tcn_spec import DTYPES, FLAGS, NAME, STREAMS, TRAIN_DEFAULTS  # noqa: F401 (the registry interface)
-from jaxgest.task import Task, count_params, softmax_predictor  # noqa: F401 (count_params: the model's API)
+from jaxgest.models.task import Task, count_params, softmax_predictor  # noqa: F401 (count_params: the model's API)
 
 UNITS_DEFAULT: tuple[tuple[int, int], ...] = (
     (64, 1), (64, 1), (64, 1), (128, 2), (128, 1), (128, 1), (256, 2), (256, 1), (256, 1),
@@ -64,11 +64,11 @@ def downsample_mask(mask_BT: jax.Array, stride: int) -> jax.Array:
 
 
 def _materialize(x: jax.Array) -> jax.Array:
-    """``x`` unchanged, computed once: stops XLA from re-deriving it inside each consumer (see jaxgest.cpu).
+    """``x`` unchanged, computed once: stops XLA from re-deriving it inside each consumer (see jaxgest.devices.cpu).
 
     Without this, XLA:CPU folds the residual stream (and backwards its gradient chain, and
     each dropout mask's Threefry hash) into every consumer fusion, so deeper units recompute
-    all the earlier adds; effective where ``jaxgest.cpu.configure()`` keeps barriers alive.
+    all the earlier adds; effective where ``jaxgest.devices.cpu.configure()`` keeps barriers alive.
     """
     return jax.lax.optimization_barrier(x)
 

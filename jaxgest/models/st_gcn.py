@@ -11,7 +11,7 @@ and its ST-GCN++ configs (``configs/stgcn++/*/j.py``: ``gcn_adaptive='init'``, `
   ``inflate_stages=[5, 8]``), temporal stride 2 at blocks 5 and 8 (``down_stages=[5, 8]``); the
   first block has no residual;
 - block = ``unit_gcn`` -> ``mstcn`` -> + residual -> ReLU. ``unit_gcn``: a 1x1 conv to 3 x C_out
-  channels, one per subset of the spatial adjacency (self, inward, outward; ``jaxgest.graphs``),
+  channels, one per subset of the spatial adjacency (self, inward, outward; ``jaxgest.skeleton.graphs``),
   mixed over joints by a learnable (3, J, J) adjacency initialised from the skeleton graph
   (``adaptive='init'``), BatchNorm, + a residual (identity, or 1x1 conv + BN where the channels
   change), ReLU. ``mstcn``: six branches of C_out/6 channels (the first takes the remainder):
@@ -41,11 +41,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxgest import graphs, losses
-from jaxgest import record as record_lib
+from jaxgest.skeleton import graphs
+from jaxgest.models import losses
+from jaxgest.runs import serialize as record_lib
 from jaxgest.errors import UserError
 from jaxgest.models.st_gcn_spec import FLAGS, NAME, STREAMS, TRAIN_DEFAULTS  # noqa: F401 (the registry interface)
-from jaxgest.task import Task, count_params, softmax_predictor  # noqa: F401 (count_params: the model's API)
+from jaxgest.models.task import Task, count_params, softmax_predictor  # noqa: F401 (count_params: the model's API)
 
 BLOCKS_DEFAULT: tuple[tuple[int, int], ...] = (
     (64, 1), (64, 1), (64, 1), (64, 1), (128, 2), (128, 1), (128, 1), (256, 2), (256, 1), (256, 1),
@@ -62,7 +63,7 @@ class STGCNConfig:
     joints: int = 25  # J
     coords: int = 3  # D
     adjacency: tuple[tuple[tuple[float, ...], ...], ...] | None = None  # (3, J, J) initial adjacency; None: graph below
-    graph: str = "ntu25"  # layout name of jaxgest.graphs, or "custom" with parents
+    graph: str = "ntu25"  # layout name of jaxgest.skeleton.graphs, or "custom" with parents
     parents: tuple[int, ...] | None = None  # a custom layout's parent list
     blocks: tuple[tuple[int, int], ...] = BLOCKS_DEFAULT  # (channels, temporal stride) per block
     temporal_kernel: int = 3

@@ -4,7 +4,8 @@ from __future__ import annotations
 
 from typing import Any
 
-from jaxgest import argtypes, graphs
+from jaxgest import argtypes
+from jaxgest.skeleton import graphs
 from jaxgest.models.base import Flag, config_flags
 
 NAME = "stgcn"
@@ -13,7 +14,7 @@ STREAMS = ("x3d",)
 FLAGS = (
     Flag("dropout", argtypes.fraction, 0.0, "dropout before the classifier"),
     Flag("graph", str, "auto", "skeleton graph: auto (the layout --layout or the manifest names, else from the stream's "
-         "name and shape), or a layout of jaxgest.graphs",
+         "name and shape), or a layout of jaxgest.skeleton.graphs",
          choices=("auto", *graphs.LAYOUT_NAMES)),
     Flag("graph_parents", str, None, "a custom layout's parent list, comma-separated (parents[j] = the joint j hangs "
          "from; the root is its own parent)", metavar="P0,P1,..."),

@@ -25,7 +25,7 @@ from typing import Any
 
 import numpy as np
 
-from jaxgest import skeleton
+from jaxgest.skeleton import layouts as skeleton
 from jaxgest.pose import landmarks
 from jaxgest.pose.extra import require
 

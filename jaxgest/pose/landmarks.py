@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from jaxgest import skeleton
+from jaxgest.skeleton import layouts as skeleton
 
 NUM_POSE = 33
 NUM_HAND = skeleton.HAND21.num_joints

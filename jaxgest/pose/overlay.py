@@ -11,7 +11,7 @@ import sys
 
 import numpy as np
 
-from jaxgest import skeleton
+from jaxgest.skeleton import layouts as skeleton
 from jaxgest.pose.extra import require
 
 _HAND_BONES = skeleton.HAND21.bones

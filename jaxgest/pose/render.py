@@ -16,7 +16,8 @@ from pathlib import Path
 
 import numpy as np
 
-from jaxgest import skeleton, synthetic
+from jaxgest.skeleton import layouts as skeleton
+from jaxgest.data import synthetic
 from jaxgest.pose.extra import require
 
 SKIN, SHIRT, PANTS, HAIR, SHOE = (140, 170, 220), (160, 60, 30), (60, 50, 40), (30, 30, 40), (20, 20, 20)

@@ -48,7 +48,7 @@ def main(argv: list[str] | None = None) -> dict:
     batch = {k: jnp.asarray(v) for k, v in host.items()}
     tx = steps.make_optimizer(cfg)
     state0 = steps.create_state(task, steps.init_variables(task, batch, 0), cfg, tx)
-    layout = skeleton.infer_layout(shape[1])
+    layout = skeleton.infer_layout("x", shape[1])
     mirror = skeleton.mirror_map(layout) if layout is not None else None
     geometry = {"x": augment.StreamGeometry(shape, mirror, np.zeros(f, np.float32), np.ones(f, np.float32))}
     all_ops = augment.OPS if mirror is not None else tuple(o for o in augment.OPS if o != "flip")

@@ -89,7 +89,7 @@ class Block(nn.Module):
 class STGCN(nn.Module):
     def __init__(self):
         super().__init__()
-        a = torch.tensor(graphs.spatial_adjacency(graphs.layout_graph("ntu25")))
+        a = torch.tensor(graphs.spatial_adjacency(graphs.layout_graph("NTU25")))
         self.data_bn = nn.BatchNorm1d(COORDS * JOINTS)
         blocks, cin = [], COORDS
         for i, (cout, stride) in enumerate(BLOCKS):

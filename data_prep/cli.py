@@ -4,11 +4,10 @@
     return cli.run_converter(lambda: convert_x(...), args.out)        # a shard converter's main()
     return cli.run(lambda: cli.Report(summary, rejected, verb="skipped"))  # any other producer
 
-Exit status: 0 done (rejected samples do not fail a run), 1 the output dataset is corrupt,
-mismatched or not writable (``ShardError``), 2 the source or an argument is wrong (any other
-``UserError``: a converter's own error, e.g. ``ChaLearnError``, ``NtuSourceError``). Those go to
-stderr as one ``error: ...`` line naming the file; any other exception is a bug and keeps its
-traceback.
+Exit status (``jaxgest.errors``, every CLI's): 0 done (rejected samples do not fail a run); 1 a user error, the
+output dataset corrupt, mismatched or not writable (``ShardError``) or the source wrong (any other ``UserError``:
+a converter's own error, e.g. ``ChaLearnError``, ``NtuSourceError``), as one ``error: ...`` line on stderr naming
+the file; 2 a bad argument (argparse). Any other exception is a bug and keeps its traceback.
 """
 
 from __future__ import annotations
@@ -23,18 +22,13 @@ from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any, TextIO
 
-from jaxgest.errors import DatasetWarning, UserError
+from jaxgest.errors import EXIT_OK, EXIT_STATUS, EXIT_USER_ERROR, DatasetWarning, UserError  # noqa: F401 (EXIT_STATUS: the epilogs')
 from jaxgest.data.format import MANIFEST
 from jaxgest.data.shards import ShardError
 
-EXIT_OK = 0
-EXIT_DATASET_ERROR = 1
-EXIT_SOURCE_ERROR = 2
 SHOW_REJECTED = 10
-EPILOG = ("Exit status: 0 done (rejected samples are listed with reasons and kept in the output; a split "
-          "that looks wrong, e.g. a class without training samples, is a 'warning:' line), 1 the output is not "
-          "writable or holds another conversion, 2 unreadable source or bad arguments (a flag out of range "
-          "is refused before anything is read).")
+EPILOG = ("Rejected samples are listed with reasons and kept in the output; a split that looks wrong, e.g. a "
+          "class without training samples, is a 'warning:' line. " + EXIT_STATUS)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -68,7 +62,7 @@ def print_report(report: Report, *, limit: int = SHOW_REJECTED, file: TextIO | N
 
 
 def run(job: Callable[[], Report], *, limit: int = SHOW_REJECTED) -> int:
-    """Run ``job``, print its report; a dataset or source error becomes one stderr line and exit status 1 / 2.
+    """Run ``job``, print its report; a dataset or source error becomes one stderr line and exit status 1.
 
     A ``DatasetWarning`` (a class without training samples, an empty test split) is one ``warning: ...`` line.
     """
@@ -83,10 +77,10 @@ def run(job: Callable[[], Report], *, limit: int = SHOW_REJECTED) -> int:
                 warnings.showwarning(w.message, w.category, w.filename, w.lineno)
     except ShardError as e:  # before UserError: ShardError is one
         print(f"error: {e}", file=sys.stderr)
-        return EXIT_DATASET_ERROR
+        return EXIT_USER_ERROR
     except UserError as e:
         print(f"error: {e}", file=sys.stderr)
-        return EXIT_SOURCE_ERROR
+        return EXIT_USER_ERROR
     print_report(report, limit=limit)
     return EXIT_OK
 

@@ -159,8 +159,7 @@ def main(argv: list[str] | None = None) -> int:
         "data_prep.msr_action3d",
         "Read MSR Action3D skeleton files into a custom-arrays .npz (cross-subject split) "
         "for python -m data_prep.arrays.",
-        "Exit status: 0 done (skipped files are listed with reasons and kept in the .npz), "
-        "2 unreadable source or bad arguments.",
+        "Skipped files are listed with reasons and kept in the .npz. " + cli.EXIT_STATUS,
     )
     ap.add_argument("--src", required=True, metavar="DIR", help="directory of aAA_sSS_eEE_skeleton3D.txt files")
     ap.add_argument("--out", required=True, metavar="FILE", help="the .npz to write (input of python -m data_prep.arrays)")

@@ -18,9 +18,9 @@ num_removed; splits ``xsub_train/xsub_test/xview_train/xview_test`` (plus
 ``xsub120_*``/``xset_*`` with ``--classes 120``). The official missing-skeleton samples
 and every file that fails to parse are listed in ``rejected`` with the reason.
 
-Exit status: 0 when the run completed (rejected samples are reported, not fatal); 2 for
-a bad argument or a missing or empty ``--src``; 1 when ``--out`` is not writable or
-holds a conversion of another source or other arguments.
+Exit status: 0 when the run completed (rejected samples are reported, not fatal); 1 a missing or
+empty ``--src``, or an ``--out`` that is not writable or holds a conversion of another source or other
+arguments; 2 a bad argument (``jaxgest.errors``: every CLI's convention).
 
 Parsing is exact and fast: a numba-compiled scanner (``data_prep.ntu_scan``) walks the
 file's bytes once, values equal ``np.float32(float(token))`` bit for bit, body IDs stay
@@ -704,8 +704,7 @@ def build_parser() -> argparse.ArgumentParser:
         prog="python -m data_prep.ntu",
         description="Convert NTU RGB+D .skeleton files into jaxgest shards (x3d, x2d, tracking; "
         "splits xsub/xview). Re-running into the same --out resumes.",
-        epilog="Exit status: 0 done (rejected samples are listed in the manifest), 1 --out not writable "
-        "or holding another conversion, 2 bad arguments or a missing/empty --src.",
+        epilog="Rejected samples are listed in the manifest. " + cli.EXIT_STATUS,
     )
     p.add_argument("--src", required=True, help="directory searched recursively for *.skeleton files")
     p.add_argument("--out", required=True, help="dataset directory to write (manifest.json + shards)")
@@ -724,9 +723,6 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    if args.workers < 1 or args.shard_size < 1:
-        print("error: --workers and --shard_size must be >= 1", file=sys.stderr)
-        return 2
     _tune_malloc()
     return cli.run_converter(
         lambda: convert_ntu(

@@ -11,6 +11,7 @@ import sys
 import textwrap
 import warnings
 
+from jaxgest import errors
 from jaxgest.errors import DatasetWarning, TrainingInterrupted, UserError
 
 
@@ -19,11 +20,8 @@ class _ShowDefaults(argparse.RawDescriptionHelpFormatter, argparse.ArgumentDefau
 
 
 EXIT_STATUS = textwrap.fill(
-    "Exit status: 0 done; 1 an input, dataset or run directory that is wrong (one 'error: ...' line that "
-    "names the file: a malformed dataset or manifest, a workdir in use by another run, a cut run.json, "
-    "a checkpoint of another model); 2 a flag that is unknown or out of range (refused before anything "
-    "runs). A traceback is a bug. Warnings (a corrupt checkpoint passed over, a sample in both training "
-    "and test) are 'warning: ...' lines on stderr.", width=79
+    errors.EXIT_STATUS + " Warnings (a corrupt checkpoint passed over, a sample in both training and test) are "
+    "'warning: ...' lines on stderr.", width=79
 )
 _show_warning = warnings.showwarning
 

@@ -615,21 +615,17 @@ def _why(b: budget_lib.Budget, given: dict[str, str], refit: bool, full: int) ->
     return line
 
 
-# a skeleton layout (jaxgest.skeleton, --layout, a manifest's layout hint) -> its graph (jaxgest.skeleton.graphs)
-GRAPH_OF_LAYOUT = {"NTU25": "ntu25", "MSR20": "kinect20", "BODY_25": "body25", "COCO": "coco18", "OPENPOSE50": "openpose50"}
-
-
 def named_graph(layout: str | None, manifest: dict[str, Any], stream: str) -> str | None:
-    """The graph of the layout named for ``stream`` (--layout, else the manifest's hint), where one is named.
+    """The layout named for ``stream`` (--layout, else the manifest's hint), which is also its graph's name.
 
     A graph model's ``--graph auto`` otherwise goes by the stream's name and joint count, which takes
     a researcher's 25-point OpenPose arrays for NTU-25; the spatial normalisation reads the same name.
     """
-    return GRAPH_OF_LAYOUT.get(layout_hint(manifest, stream) if layout is None else layout)
+    return layout_hint(manifest, stream) if layout is None else layout
 
 
-def inferred_layout_line(args: argparse.Namespace, manifest: dict[str, Any], ds: Any, stream: str, options: dict[str, Any],
-                         frame_shape: tuple) -> str | None:
+def inferred_layout_line(args: argparse.Namespace, manifest: dict[str, Any], ds: Any, stream: str,
+                         options: dict[str, Any]) -> str | None:
     """One line naming the layout (and a graph model's graph) that jaxgest took for ``stream`` when nothing named
     them (no --layout, no manifest hint), and how to name others; None when they were named or there are none."""
     from jaxgest.data import pipeline as data_lib
@@ -646,12 +642,7 @@ def inferred_layout_line(args: argparse.Namespace, manifest: dict[str, Any], ds:
     line = (f"layout of {stream!r}: {layout.name} (taken from its {shape[1]} joints{root}; another: --layout "
             f"{'|'.join(n for n in skeleton.LAYOUTS if n != layout.name)})")
     if options.get("graph") == "auto" and options.get("graph_parents") is None:
-        from jaxgest.skeleton import graphs
-
-        try:
-            line += f"; graph {graphs.infer_layout(stream, frame_shape)} (another: --graph, or --graph_parents)"
-        except UserError:
-            pass  # the model's build says what to do
+        line += "; the graph model's graph too (another: --graph, or --graph_parents)"
     return line
 
 
@@ -698,7 +689,7 @@ def build(args: argparse.Namespace) -> Experiment:
     if options.get("graph") == "auto" and options.get("graph_parents") is None and len(data_cfg.streams) == 1:
         options["graph"] = named_graph(args.layout, manifest, data_cfg.streams[0]) or "auto"
     for stream in data_cfg.streams:
-        line = inferred_layout_line(args, manifest, ds, stream, options, frame_shape=tuple(manifest["streams"][stream]["shape"][1:]))
+        line = inferred_layout_line(args, manifest, ds, stream, options)
         if line:
             print(line, file=sys.stderr)
     freeze = tuple(f for f in args.freeze.split(",") if f) if args.freeze is not None else None

@@ -8,7 +8,6 @@ The clips are test-split samples (cross-subject test subjects) of the built-in s
 by ``jaxgest.pose.render`` as a camera sees a person facing it. ``--views`` picks the camera yaws
 (0 = -45, 1 = facing, 2 = +45 degrees). Beside the video, FILE.json lists each clip's class and
 frame range (the ground truth for command latency). Needs ``pip install -e '.[video]'``.
-Exit status: 0 done, 1 a user error (one "error:" line).
 """
 
 from __future__ import annotations

@@ -10,8 +10,7 @@ streaming step x (B, F), state (L, 2, B, H) -> probs (B, K), state_out. The inpu
 inside the graphs; the sidecar names the stream's feature function, the run's per-sample spatial
 normalisation (--center / --body_rotate / --body_scale, with its reference joints: read from the
 dataset's manifest, at the run's recorded data path or --data), classes and evaluation window.
-Needs the export extra: pip install -e '.[export]'. Exit status: 0 written, 1 a user error (one
-"error:" line), anything else a bug.
+Needs the export extra: pip install -e '.[export]'.
 """
 
 from __future__ import annotations

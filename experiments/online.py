@@ -32,7 +32,6 @@ commands map to (``--actions FILE``, lines "class: action"; the helicopter-marsh
 a built-in map). Nothing is sent unless ``--arm``; every action sent or refused is a {"drone": ...}
 line with its reason; the drone hovers when nobody is seen for ``--no_person_s`` and lands on
 Ctrl-C, the land key, an error, a lost link and the end of the input.
-Exit status: 0 done, 1 a user error (one "error:" line), anything else a bug.
 """
 
 from __future__ import annotations

@@ -17,8 +17,8 @@ the whole recording) and normaliser, over its evaluation window (the first ``fra
 
 Each result: "INPUT[id]: class p, class p, ..." or, with --json, one line
 {"input", "id", "frames" (of the recording), "window" (frames classified), "top": [{"class", "probability"}, ...]}.
-Exit status: 0 every input classified; 1 the run or model cannot be loaded (nothing classified);
-2 some inputs were unreadable (each named on stderr in one "error:" line; the others are classified).
+Exit status: 0 every input classified; 1 the run or model cannot be loaded (nothing classified), or some inputs
+were unreadable (each named on stderr in one "error:" line; the others are classified); 2 bad arguments.
 """
 
 from __future__ import annotations
@@ -33,7 +33,7 @@ import numpy as np
 
 from data_prep import arrays, ntu, openpose
 from experiments import cli
-from jaxgest import argtypes
+from jaxgest import argtypes, errors
 from jaxgest.errors import UserError
 from jaxgest.data.shards import RejectSample
 
@@ -155,7 +155,7 @@ def main(argv: list[str] | None = None) -> list[dict]:
             else:
                 print(f"{name}[{rid}]: " + ", ".join(f"{t['class']} {t['probability']:.4f}" for t in result["top"]), flush=True)
     if failed:
-        sys.exit(2)
+        sys.exit(errors.EXIT_USER_ERROR)
     return results
 
 

@@ -9,7 +9,7 @@ display exists, and as a line on stderr), then ``--seconds`` of video saved to
 ``OUT/<class>/<class>_<n>.avi`` (MJPG; n continues after the takes already there, so re-running adds
 takes). ``--video FILE`` reads a video file instead of a camera (e.g. to cut a long recording). The
 motion-gesture version of the static hand-pose recorders of MediaPipe-based Tello projects.
-Needs ``pip install -e '.[video]'``. Exit status: 0 done, 1 a user error (one "error:" line).
+Needs ``pip install -e '.[video]'``.
 """
 
 from __future__ import annotations

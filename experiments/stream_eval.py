@@ -9,7 +9,7 @@ path) and the command filter (``--threshold``, ``--hold``, ``--release``, ``--re
 (a model without an Idle class is wrong on every rest frame) and, apart, the gesture frames alone.
 A command is a hit when it is the first of its class during a gesture of that class (or within
 ``--grace`` frames of its end); precision = hits / commands, recall = hits / gestures, latency =
-frames from the gesture's first active frame to its hit. One JSON line. Exit status: 0 done, 1 a user error.
+frames from the gesture's first active frame to its hit. One JSON line.
 """
 
 from __future__ import annotations

@@ -8,6 +8,15 @@ named after what is wrong (``DatasetError``, ``ShardError``, ``CheckpointMismatc
 
 from __future__ import annotations
 
+# The exit status of every CLI (experiments/, data_prep/): one convention, tested in tests/test_exit_codes.py.
+EXIT_OK = 0  # done (a converter's rejected samples and a run's warnings do not fail it)
+EXIT_USER_ERROR = 1  # a UserError: an input, dataset, run directory or output that is wrong (one "error: ..." line)
+EXIT_BAD_ARGUMENTS = 2  # a flag that is unknown, missing or out of range, refused before anything runs (argparse)
+EXIT_STATUS = ("Exit status: 0 done; 1 an input, dataset, run directory or output that is wrong (one 'error: ...' "
+               "line that names it); 2 a flag that is unknown, missing or out of range (refused before anything "
+               "runs). A traceback is a bug; an interrupted training run exits 130 (Ctrl-C) or 143 (SIGTERM) with "
+               "its checkpoint kept.")
+
 
 class UserError(ValueError):
     """Something the user gave (a file, a flag, a run directory) is wrong; the message says what and where."""

@@ -13,6 +13,42 @@ import pytest  # noqa: E402
 
 DATA = Path(__file__).parent / "data"
 
+# The long tests (each over ~20 s on 2 cores: whole trainings through the CLIs, multi-process groups, exports
+# compared with their runs): marked ``slow``, so ``pytest -m "not slow"`` is the quick loop while working and
+# the whole suite (``pytest``) what CI runs. A test file or one test (without its parameters).
+SLOW = {
+    "test_distributed.py",  # every test starts a process group
+    "test_interrupt.py",  # signals to training subprocesses
+    "test_st_gcn.py::test_training_through_the_generic_cli_with_a_custom_graph",
+    "test_st_gcn.py::test_hallucination_over_the_graph_backbone",
+    "test_st_gcn.py::test_padded_frames_do_not_change_the_logits",
+    "test_st_gcn.py::test_capture_gives_the_pre_pool_activation",
+    "test_st_gcn.py::test_initialisation_is_pyskls",
+    "test_train.py::test_resume_equals_uninterrupted_with_augmentation_and_a_schedule",
+    "test_train.py::test_resume_equals_uninterrupted",
+    "test_train.py::test_data_parallel_matches_single_device",
+    "test_train.py::test_checkpoint_of_another_model_is_refused",
+    "test_train.py::test_non_finite_loss_stops_and_keeps_last_good_checkpoint",
+    "test_export_stgcn.py::test_an_exported_stgcn_run_classifies_recordings_like_the_jax_run",
+    "test_export_stgcn.py::test_stgcn_graph_equals_jax_and_ignores_padding",
+    "test_export_spatial.py::test_default_recipe_export_equals_the_runs_evaluation",
+    "test_sweep.py::test_sweep_step_shares_common_parts_exactly",
+    "test_sweep.py::test_setting_k_equals_a_single_run",
+    "test_hostile.py::test_the_default_lstm_training_is_one_device_and_finishes_beside_cpu_bound_processes",
+    "test_hostile.py::test_a_sharded_lstm_step_kept_two_steps_ahead_never_deadlocks_beside_cpu_bound_processes",
+    "test_lstm.py::test_train_cli_path_end_to_end",
+    "test_multistream.py::test_several_modalities_train_one_run_each_and_fuse_their_scores",
+    "test_configs.py::test_train_cli_repeats_a_finished_run_from_its_directory",
+    "test_test_clips.py::test_a_run_reports_its_clips_and_a_finished_run_re_tests_with_other_clips",
+}
+
+
+def pytest_collection_modifyitems(config, items):
+    for item in items:
+        file, _, name = item.nodeid.rpartition("/")[2].partition("::")
+        if file in SLOW or f"{file}::{name.partition('[')[0]}" in SLOW:
+            item.add_marker(pytest.mark.slow)
+
 
 def make_tiny_dataset(path: Path, n: int = 40, classes: int = 3, seed: int = 0, shard_size: int = 16,
                       min_len: int = 6, max_len: int = 30) -> dict:

@@ -141,7 +141,7 @@ def test_spec_constants_agree_with_the_code_they_stand_for():
 @pytest.mark.parametrize("name, options", [
     ("restcn", {"dropout": 0.3, "l1": 0.0, "split_residual": True, "label_smoothing": 0.1}),
     ("lstm", {"hidden": 8, "layers": 2, "dropout": 0.25}),
-    ("stgcn", {"dropout": 0.1, "graph": "body25"}),
+    ("stgcn", {"dropout": 0.1, "graph": "BODY_25"}),
     ("stgcn", {"graph_parents": "0,0,1,1"}),
     ("hallucination", {"loss_weights": "a=10,p=1", "hal_reduction": "sum", "dropout": 0.2}),
     ("hallucination", {"backbone": "stgcn"}),

@@ -104,9 +104,9 @@ def test_an_inferred_layout_and_graph_are_named_with_how_to_name_others():
     streams = {"x": {"shape": [None, 20, 3]}}
     ds = SimpleNamespace(manifest={"streams": streams}, streams=streams)
     args = SimpleNamespace(layout=None)
-    line = configs.inferred_layout_line(args, ds.manifest, ds, "x", {"graph": "auto", "graph_parents": None}, (20, 3))
+    line = configs.inferred_layout_line(args, ds.manifest, ds, "x", {"graph": "auto", "graph_parents": None})
     assert line.startswith("layout of 'x': MSR20 (taken from its 20 joints; root HipCenter; another: --layout NTU25|")
-    assert line.endswith("; graph kinect20 (another: --graph, or --graph_parents)")
-    assert configs.inferred_layout_line(SimpleNamespace(layout="MSR20"), ds.manifest, ds, "x", {}, (20, 3)) is None
+    assert line.endswith("; the graph model's graph too (another: --graph, or --graph_parents)")
+    assert configs.inferred_layout_line(SimpleNamespace(layout="MSR20"), ds.manifest, ds, "x", {}) is None
     named = {"streams": {"x": {**streams["x"], "layout": "MSR20"}}}
-    assert configs.inferred_layout_line(args, named, ds, "x", {}, (20, 3)) is None
+    assert configs.inferred_layout_line(args, named, ds, "x", {}) is None

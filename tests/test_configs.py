@@ -298,11 +298,12 @@ def test_a_named_layout_picks_the_graph_of_a_graph_model(tmp_path):
     shards.convert(list(range(8)), sample, writer, splits=lambda r: {"train": [x["id"] for x in r[:6]],
                    "test": [x["id"] for x in r[6:]]}, item_id=lambda i: f"s{i}", shard_size=8, progress=False)
     build = lambda *flags: configs.build(_args("--data", str(tmp_path / "op"), "--model", "stgcn", *flags)).task.config  # noqa: E731
-    assert build("--layout", "BODY_25").graph == "body25"
-    assert build().graph == "ntu25"  # nothing named: by the joint count
-    assert build("--layout", "BODY_25", "--graph", "ntu25").graph == "ntu25"  # a graph given wins
+    assert build("--layout", "BODY_25").graph == "BODY_25"  # one vocabulary: the layout is the graph
+    assert build().graph == "NTU25"  # nothing named: by the joint count
+    assert build("--layout", "BODY_25", "--graph", "NTU25").graph == "NTU25"  # a graph given wins
+    assert build("--graph", "ntu25").graph == "NTU25"  # a former graph name (an older run.json's) is read
     manifest = {"streams": {"x": {"layout": "BODY_25"}}, "info": {"layout": "NTU25"}}
-    assert configs.named_graph(None, manifest, "x") == "body25"  # the stream's hint before the dataset's
-    assert configs.named_graph(None, {"streams": {"x": {}}, "info": {"layout": {"x": "MSR20"}}}, "x") == "kinect20"
+    assert configs.named_graph(None, manifest, "x") == "BODY_25"  # the stream's hint before the dataset's
+    assert configs.named_graph(None, {"streams": {"x": {}}, "info": {"layout": {"x": "MSR20"}}}, "x") == "MSR20"
     assert configs.named_graph(None, {"streams": {"x": {}}}, "x") is None
-    assert configs.named_graph("HAND21", manifest, "x") is None  # no graph for it: auto decides
+    assert configs.named_graph("HAND21", manifest, "x") == "HAND21"  # every layout has its graph

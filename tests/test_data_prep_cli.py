@@ -37,22 +37,22 @@ def test_converter_exit_status_summary_and_rejected(tmp_path, capsys):
     assert arrays.main(["--npz", str(path), "--out", str(out), "--test_fraction", "0.25", "--no_progress"]) == 1
     captured = capsys.readouterr()
     assert captured.out == "" and captured.err.startswith(f"error: {out}") and len(captured.err.splitlines()) == 1
-    # an unreadable source: status 2, the message names the file
+    # an unreadable source: status 1 (a user error), the message names the file
     (tmp_path / "bad.npz").write_bytes(b"not a zip")
-    assert arrays.main(["--npz", str(tmp_path / "bad.npz"), "--out", str(tmp_path / "o2"), "--no_progress"]) == 2
+    assert arrays.main(["--npz", str(tmp_path / "bad.npz"), "--out", str(tmp_path / "o2"), "--no_progress"]) == 1
     assert f"error: {tmp_path / 'bad.npz'}: not a readable .npz" in capsys.readouterr().err
 
 
-def test_every_converter_reports_source_errors_as_status_2(tmp_path, capsys):
+def test_every_converter_reports_source_errors_as_status_1(tmp_path, capsys):
     (tmp_path / "lists").mkdir()
     (tmp_path / "lists" / "train_list.txt").write_text("only_one_field\n")
     assert chalearn.main(["--lists", str(tmp_path / "lists"), "--keypoints", str(tmp_path), "--out",
-                          str(tmp_path / "o1"), "--no_progress"]) == 2
+                          str(tmp_path / "o1"), "--no_progress"]) == 1
     assert "train_list.txt:1: expected" in capsys.readouterr().err
     (tmp_path / "empty").mkdir()
-    assert openpose.main(["--src", str(tmp_path / "empty"), "--out", str(tmp_path / "o2"), "--no_progress"]) == 2
+    assert openpose.main(["--src", str(tmp_path / "empty"), "--out", str(tmp_path / "o2"), "--no_progress"]) == 1
     assert "no <class>/<recording>/ folders" in capsys.readouterr().err
-    assert msr_action3d.main(["--src", str(tmp_path / "empty"), "--out", str(tmp_path / "m.npz")]) == 2
+    assert msr_action3d.main(["--src", str(tmp_path / "empty"), "--out", str(tmp_path / "m.npz")]) == 1
     assert "error: " in capsys.readouterr().err
 
 
@@ -74,8 +74,8 @@ def test_report_limit_and_other_errors_propagate():
     for bug in (KeyError("a bug, not bad input"), ValueError("a plain ValueError is a bug too")):
         with pytest.raises(type(bug)):  # only bad input becomes an exit status; bugs keep their traceback
             cli.run(broken(bug))
-    assert cli.run(broken(UserError("bad flag"))) == cli.EXIT_SOURCE_ERROR
-    assert cli.run(broken(ShardError("bad --out"))) == cli.EXIT_DATASET_ERROR
+    assert cli.run(broken(UserError("bad flag"))) == cli.EXIT_USER_ERROR
+    assert cli.run(broken(ShardError("bad --out"))) == cli.EXIT_USER_ERROR
     assert cli.command("data_prep.arrays", []) == ["python", "-m", "data_prep.arrays"]
 
 
@@ -91,10 +91,10 @@ def test_unreadable_files_the_user_names_are_source_errors(tmp_path, capsys):
     (tmp_path / "lists").mkdir()
     (tmp_path / "lists" / "train_list.txt").write_text("train/001/M_00001.avi train/001/K_00001.avi 1\n")
     assert chalearn.main(["--lists", str(tmp_path / "lists"), "--keypoints", str(tmp_path), "--out", str(tmp_path / "o"),
-                          "--classes", str(tmp_path / "nope.txt"), "--no_progress"]) == 2
+                          "--classes", str(tmp_path / "nope.txt"), "--no_progress"]) == 1
     assert f"error: {tmp_path / 'nope.txt'}: cannot read" in capsys.readouterr().err
     np.save(tmp_path / "one.npy", np.zeros((2, 3)))
-    assert arrays.main(["--npz", str(tmp_path / "one.npy"), "--out", str(tmp_path / "o2"), "--no_progress"]) == 2
+    assert arrays.main(["--npz", str(tmp_path / "one.npy"), "--out", str(tmp_path / "o2"), "--no_progress"]) == 1
     assert "a single .npy array, not an .npz archive" in capsys.readouterr().err
 
 

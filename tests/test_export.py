@@ -179,7 +179,7 @@ def test_predict_cli_names_bad_inputs_and_goes_on(tiny_restcn_run, tmp_path, cap
               str(tmp_path / "nothing.txt"), str(tmp_path / "gone.skeleton"), str(tmp_path / "empty"), str(NTU_FIXTURES[0])]
     with pytest.raises(SystemExit) as e:
         predict_cli.main(["--workdir", str(tiny_restcn_run), *inputs])
-    assert e.value.code == 2
+    assert e.value.code == 1  # unreadable inputs are user errors; the readable one is still classified
     out, err = capsys.readouterr()
     assert out.startswith(f"{NTU_FIXTURES[0]}[{NTU_FIXTURES[0].stem}]: ") and len(out.splitlines()) == 1
     errors = err.splitlines()

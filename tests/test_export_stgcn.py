@@ -54,7 +54,7 @@ def test_stgcn_graph_equals_jax_and_ignores_padding(t):
 
 
 def test_one_person_and_the_ntu_graph_export():
-    cfg = dataclasses.replace(CFG, persons=1, joints=25, parents=None, graph="ntu25", blocks=((8, 1), (16, 2)))
+    cfg = dataclasses.replace(CFG, persons=1, joints=25, parents=None, graph="NTU25", blocks=((8, 1), (16, 2)))
     v = _variables(cfg, seed=3)
     f = 25 * 3
     norm = data.Normalizer(np.zeros(f, np.float32), np.ones(f, np.float32))

@@ -575,10 +575,10 @@ def test_cli_end_to_end(tmp_path, capsys):
 
 def test_cli_errors(tmp_path, capsys):
     src = _src(tmp_path)
-    assert ntu.main(["--src", str(tmp_path / "nope"), "--out", str(tmp_path / "o")]) == 2
+    assert ntu.main(["--src", str(tmp_path / "nope"), "--out", str(tmp_path / "o")]) == 1
     assert "does not exist" in capsys.readouterr().err
     (tmp_path / "empty").mkdir()
-    assert ntu.main(["--src", str(tmp_path / "empty"), "--out", str(tmp_path / "o")]) == 2
+    assert ntu.main(["--src", str(tmp_path / "empty"), "--out", str(tmp_path / "o")]) == 1
     assert "holds no *.skeleton files" in capsys.readouterr().err
     (tmp_path / "afile").write_text("x")
     assert ntu.main(["--src", str(src), "--out", str(tmp_path / "afile" / "out"), "--no_progress"]) == 1
@@ -591,12 +591,12 @@ def test_cli_errors(tmp_path, capsys):
     other.mkdir()
     shutil.copy(ONE, other)
     assert ntu.main(["--src", str(other), "--out", str(out), "--no_progress"]) == 1
-    assert ntu.main(["--src", str(src), "--out", str(out), "--missing", str(tmp_path / "nolist")]) == 2
+    assert ntu.main(["--src", str(src), "--out", str(out), "--missing", str(tmp_path / "nolist")]) == 1
     dup = tmp_path / "dup"
     (dup / "a").mkdir(parents=True)
     shutil.copy(ONE, dup)
     shutil.copy(ONE, dup / "a")
-    assert ntu.main(["--src", str(dup), "--out", str(tmp_path / "o5")]) == 2
+    assert ntu.main(["--src", str(dup), "--out", str(tmp_path / "o5")]) == 1
     assert "duplicate sample names" in capsys.readouterr().err
 
 

@@ -24,8 +24,8 @@ PYSKL_NTU_INWARD = [(1, 2), (2, 21), (3, 21), (4, 3), (5, 21), (6, 5), (7, 6), (
 
 def test_ntu_graph_is_pyskls_spatial_graph():
     inward = [(i - 1, j - 1) for i, j in PYSKL_NTU_INWARD]
-    assert sorted(graphs.layout_graph("ntu25").inward()) == sorted(inward)
-    a = graphs.spatial_adjacency(graphs.layout_graph("ntu25"))
+    assert sorted(graphs.layout_graph("NTU25").inward()) == sorted(inward)
+    a = graphs.spatial_adjacency(graphs.layout_graph("NTU25"))
     assert a.shape == (3, 25, 25)
     np.testing.assert_array_equal(a[0], np.eye(25))
     for k, links in ((1, inward), (2, [(j, i) for i, j in inward])):  # edge2mat + normalize_digraph, by hand
@@ -36,7 +36,8 @@ def test_ntu_graph_is_pyskls_spatial_graph():
         np.testing.assert_allclose(a[k], m / np.where(deg > 0, deg, 1), rtol=1e-6)
 
 
-@pytest.mark.parametrize("name, joints", [("ntu25", 25), ("kinect20", 20), ("body25", 25), ("coco18", 18), ("openpose50", 50)])
+@pytest.mark.parametrize("name, joints", [("NTU25", 25), ("MSR20", 20), ("BODY_25", 25), ("COCO", 18), ("OPENPOSE50", 50),
+                                          ("HAND21", 21)])
 def test_every_layout_is_a_connected_tree(name, joints):
     g = graphs.layout_graph(name)
     assert g.num_joints == joints and len(g.inward()) == joints - 1  # a tree: every joint but the centre one step in
@@ -45,11 +46,20 @@ def test_every_layout_is_a_connected_tree(name, joints):
 
 
 def test_layouts_inferred_from_the_streams_and_custom_parents_checked():
-    assert graphs.infer_layout("x3d", (2, 25, 3)) == "ntu25" and graphs.feature_shape("x3d", (2, 25, 3)) == (2, 25, 3)
-    assert graphs.infer_layout("x", (20, 3)) == "kinect20" and graphs.feature_shape("x", (20, 3)) == (1, 20, 3)
-    assert graphs.infer_layout("openpose", (50, 3)) == "openpose50" and graphs.feature_shape("openpose", (50, 3)) == (1, 50, 2)
+    from jaxgest.skeleton import layouts
+
+    assert layouts.infer_layout("x3d", 25).name == "NTU25" and layouts.point_shape("x3d", (2, 25, 3)) == (2, 25, 3)
+    assert layouts.infer_layout("x", 20).name == "MSR20" and layouts.point_shape("x", (20, 3)) == (1, 20, 3)
+    assert layouts.infer_layout("body", 25).name == "BODY_25" and layouts.infer_layout("body", 18).name == "COCO"
+    assert layouts.infer_layout("openpose", 50).name == "OPENPOSE50" and layouts.point_shape("openpose", (50, 3)) == (1, 50, 2)
+    assert layouts.infer_layout("x3d", 4) is None and layouts.point_shape("x", (7,)) is None
+    # a former graph name (run.json before one vocabulary) is read as its layout, never written
+    assert layouts.by_name("kinect20") is layouts.MSR20 and layouts.graph_name("ntu25") == "NTU25"
+    with pytest.raises(layouts.LayoutError, match="unknown layout 'ntu'; known: NTU25, BODY_25"):
+        layouts.by_name("ntu")
     with pytest.raises(graphs.GraphError, match="no known layout has 4 joints"):
-        graphs.infer_layout("x3d", (1, 4, 3))
+        st_gcn.build({"graph": "auto", "graph_parents": None, "dropout": 0.0, "dtype": "float32"}, num_classes=2,
+                     streams=("x3d",), frame_shapes={"x3d": (1, 4, 3)})
     with pytest.raises(graphs.GraphError, match="one root"):
         graphs.from_parents([1, 0, 1])
     with pytest.raises(graphs.GraphError, match="not connected"):

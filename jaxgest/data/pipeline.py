@@ -273,15 +273,10 @@ def modality_features(x_T: np.ndarray, *, base: Callable[[np.ndarray], np.ndarra
 
 
 def point_shape(ds: Dataset, stream: str) -> tuple[int, int, int] | None:
-    """(M, J, D) of the stream's frames as the model sees them (None: not points): 'openpose' -> (1, 50, 2)."""
-    if stream == "openpose":
-        return (1, 50, 2)
-    shape = [int(v) for v in ds.streams[stream]["shape"][1:]]
-    if len(shape) == 2 and shape[-1] in (2, 3):
-        return (1, *shape)
-    if len(shape) == 3 and shape[-1] in (2, 3):
-        return tuple(shape)
-    return None
+    """(M, J, D) of the dataset's stream as the model sees it (``jaxgest.skeleton.layouts.point_shape``)."""
+    from jaxgest.skeleton import layouts
+
+    return layouts.point_shape(stream, ds.streams[stream]["shape"][1:])
 
 
 def layout_hint(manifest: dict[str, Any], stream: str) -> str | None:
@@ -291,17 +286,18 @@ def layout_hint(manifest: dict[str, Any], stream: str) -> str | None:
 
 
 def stream_layout(ds: Dataset, stream: str, name: str | None = None):
-    """The stream's skeleton.Layout: ``name``, else the manifest's hint (streams[s].layout or info.layout),
-    else by its joint count (25: NTU-25); None when unknown."""
-    from jaxgest.skeleton import layouts as skeleton
+    """The stream's ``Layout``: ``name``, else the manifest's hint (streams[s].layout or info.layout), else
+    ``layouts.infer_layout`` by the stream and its joint count; None when unknown."""
+    from jaxgest.skeleton import layouts
 
     name = layout_hint(ds.manifest, stream) if name is None else name
     if name is not None:
-        if name not in skeleton.LAYOUTS:
-            raise DatasetError(f"unknown layout {name!r} for stream {stream!r} (known: {', '.join(skeleton.LAYOUTS)})")
-        return skeleton.LAYOUTS[name]
+        try:
+            return layouts.by_name(name)
+        except layouts.LayoutError as e:
+            raise DatasetError(f"stream {stream!r}: {e}") from None
     shape = point_shape(ds, stream)
-    return skeleton.OPENPOSE50 if stream == "openpose" else skeleton.infer_layout(shape[1]) if shape else None
+    return layouts.infer_layout(stream, shape[1]) if shape else None
 
 
 def carve_validation(ds: Dataset, train_idx: np.ndarray, cfg: DataConfig) -> tuple[np.ndarray, dict[str, Any]]:

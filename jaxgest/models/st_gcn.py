@@ -41,7 +41,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxgest.skeleton import graphs
+from jaxgest.skeleton import graphs, layouts
 from jaxgest.models import losses
 from jaxgest.runs import serialize as record_lib
 from jaxgest.errors import UserError
@@ -63,7 +63,7 @@ class STGCNConfig:
     joints: int = 25  # J
     coords: int = 3  # D
     adjacency: tuple[tuple[tuple[float, ...], ...], ...] | None = None  # (3, J, J) initial adjacency; None: graph below
-    graph: str = "ntu25"  # layout name of jaxgest.skeleton.graphs, or "custom" with parents
+    graph: str = "NTU25"  # a layout name (jaxgest.skeleton.layouts.LAYOUTS), or "custom" with parents
     parents: tuple[int, ...] | None = None  # a custom layout's parent list
     blocks: tuple[tuple[int, int], ...] = BLOCKS_DEFAULT  # (channels, temporal stride) per block
     temporal_kernel: int = 3
@@ -390,13 +390,23 @@ def build(options: dict[str, Any], *, num_classes: int, streams: tuple[str, ...]
         raise UserError(f"ST-GCN++ reads one stream, got {','.join(streams)}")
     (stream,) = streams
     shape = (frame_shapes or {}).get(stream, (2, 25, 3))
-    m, j, d = graphs.feature_shape(stream, shape)
+    points = layouts.point_shape(stream, shape)
+    if points is None:
+        raise graphs.GraphError(f"stream {stream!r}: a graph model needs frames of (M, J, D) or (J, D) points, "
+                                f"got {list(shape)}")
+    m, j, d = points
     parents = None
     if options["graph_parents"] is not None:
         parents = tuple(int(p) for p in options["graph_parents"].split(",") if p.strip())
         layout = "custom"
+    elif options["graph"] == "auto":
+        inferred = layouts.infer_layout(stream, j)
+        if inferred is None:
+            raise graphs.GraphError(f"stream {stream!r}: no known layout has {j} joints (known: "
+                                    f"{', '.join(layouts.LAYOUTS)}); give the dataset's parent list (--graph_parents)")
+        layout = inferred.name
     else:
-        layout = graphs.infer_layout(stream, shape) if options["graph"] == "auto" else options["graph"]
+        layout = layouts.by_name(options["graph"]).name
     cfg = STGCNConfig(num_classes=num_classes, persons=m, joints=j, coords=d, graph=layout, parents=parents,
                       dropout=options["dropout"], dtype=options["dtype"])
     return task(cfg, streams)

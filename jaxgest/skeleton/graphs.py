@@ -6,13 +6,13 @@ subsets, the self links, the inward edges (towards the graph's centre) and the o
 each column-normalised by its in-degree. For NTU-25 with centre SpineShoulder this is exactly
 PYSKL's ``nturgb+d`` graph (its 24 inward pairs are the tree below, oriented to joint 21).
 
-Layouts (numpy only):
+Every layout of ``jaxgest.skeleton.layouts`` has its graph (numpy only), by the same name:
 
-- ``ntu25``: NTU RGB+D / Kinect v2, 25 joints, centre SpineShoulder (PYSKL ``nturgb+d``).
-- ``kinect20``: Kinect v1, 20 joints in MSR Action3D's file order, centre ShoulderCenter ("Neck").
-- ``body25``: OpenPose BODY_25, centre Neck; ``coco18``: OpenPose COCO-18, centre Neck (PYSKL ``openpose``).
-- ``openpose50``: the online 50-point vector (BODY_25/COCO keypoints 0-7, left hand 21, right
-  hand 21): each hand's wrist point joined to the body's wrist, centre Neck.
+- ``NTU25``: NTU RGB+D / Kinect v2, 25 joints, centre SpineShoulder (PYSKL ``nturgb+d``).
+- ``MSR20``: Kinect v1, 20 joints in MSR Action3D's file order, centre ShoulderCenter ("Neck").
+- ``BODY_25``: OpenPose BODY_25, centre Neck; ``COCO``: OpenPose COCO-18, centre Neck (PYSKL ``openpose``).
+- ``OPENPOSE50``: the online 50-point vector (BODY_25/COCO keypoints 0-7, left hand 21, right
+  hand 21): each hand's wrist point joined to the body's wrist, centre Neck; ``HAND21``: one hand, centre the wrist.
 - a custom layout: a parent list (``parents[j]`` = the joint j hangs from; the root is its own
   parent), e.g. from a dataset manifest; centre = the root unless given.
 """
@@ -76,51 +76,11 @@ def from_parents(parents: Sequence[int], name: str = "custom", center: int | Non
     return Graph(name, j, tuple((i, p) for i, p in enumerate(parents) if i != p), center)
 
 
-def layout_graph(name: str) -> Graph:
-    """The graph of a named layout: ntu25, kinect20, body25, coco18, openpose50."""
-    builders = {
-        "ntu25": lambda: from_parents(skeleton.NTU25.parents, "ntu25", center=skeleton.NTU25.index("SpineShoulder")),
-        "kinect20": lambda: from_parents(skeleton.MSR20.parents, "kinect20", center=skeleton.MSR20.index("Neck")),
-        "body25": lambda: from_parents(skeleton.BODY25.parents, "body25", center=skeleton.BODY25.index("Neck")),
-        "coco18": lambda: from_parents(skeleton.COCO18.parents, "coco18", center=skeleton.COCO18.index("Neck")),
-        "openpose50": lambda: from_parents(skeleton.OPENPOSE50.parents, "openpose50", center=skeleton.OPENPOSE50.index("Neck")),
-    }
-    if name not in builders:
-        raise GraphError(f"unknown graph layout {name!r}; known: {', '.join(sorted(builders))} (or give a parent list)")
-    return builders[name]()
-
-
-LAYOUT_NAMES = ("ntu25", "kinect20", "body25", "coco18", "openpose50")
-
-
-def feature_shape(stream: str, frame_shape: Sequence[int]) -> tuple[int, int, int]:
-    """(M, J, D) of a stream's per-frame feature vector as jaxgest's pipeline feeds it (F = M*J*D).
-
-    ``openpose`` streams feed the 100-value vector (50 points x (x, y)); a ``body`` stream of
-    OpenPose (x, y, confidence) points feeds all three values; (J, D) frames are one person.
-    """
-    shape = tuple(int(s) for s in frame_shape)
-    if stream == "openpose":
-        return 1, skeleton.NUM_ONLINE_KEYPOINTS, 2
-    if len(shape) == 2:
-        shape = (1, *shape)
-    if len(shape) != 3:
-        raise GraphError(f"stream {stream!r}: a graph model needs frames of (M, J, D) or (J, D), got {list(frame_shape)}")
-    return shape
-
-
-def infer_layout(stream: str, frame_shape: Sequence[int]) -> str:
-    """The layout of a stream as jaxgest's converters write it: openpose50 for ``openpose``; 25 joints
-    NTU-25 (Kinect v2, the synthetic set), 20 joints Kinect v1 (MSR Action3D); a ``body`` stream of
-    25 or 18 points OpenPose BODY_25 / COCO-18."""
-    if stream == "openpose":
-        return "openpose50"
-    _, j, _ = feature_shape(stream, frame_shape)
-    by_count = {25: "body25", 18: "coco18"} if stream == "body" else {25: "ntu25", 20: "kinect20"}
-    if j not in by_count:
-        raise GraphError(f"stream {stream!r}: no known layout has {j} joints (known: {', '.join(LAYOUT_NAMES)}); "
-                         "give the dataset's parent list (--graph_parents)")
-    return by_count[j]
+def layout_graph(layout: "skeleton.Layout | str") -> Graph:
+    """The graph of a layout (a ``jaxgest.skeleton.layouts.Layout`` or its name): its bones, centred on its
+    ``graph_center``."""
+    layout = skeleton.by_name(layout) if isinstance(layout, str) else layout
+    return from_parents(layout.parents, layout.name, center=layout.graph_center)
 
 
 def spatial_adjacency(graph: Graph) -> np.ndarray:

@@ -16,20 +16,38 @@ from jaxgest.errors import UserError
 
 @dataclasses.dataclass(frozen=True)
 class Layout:
-    """A named joint set with a kinematic tree (parent of each joint; the root is its own parent)."""
+    """A named joint set with a kinematic tree (parent of each joint; the root is its own parent) and the centre
+    of its graph for graph convolutions (``center``; None: the root). Its name is the one vocabulary of layouts:
+    ``--layout``, a manifest's layout hint, ``DataConfig.layout`` and a graph model's ``--graph`` all take it."""
 
     name: str
     joints: tuple[str, ...]
     parents: tuple[int, ...]
+    center: int | None = None
 
     @property
     def num_joints(self) -> int:
         return len(self.joints)
 
     @property
+    def root(self) -> int:
+        """The joint that is its own parent."""
+        return next(j for j, p in enumerate(self.parents) if j == p)
+
+    @property
+    def graph_center(self) -> int:
+        """The joint the graph's inward edges point to (ST-GCN's spatial partition)."""
+        return self.root if self.center is None else self.center
+
+    @property
     def bones(self) -> tuple[tuple[int, int], ...]:
         """(child, parent) pairs, the root excluded."""
         return tuple((j, p) for j, p in enumerate(self.parents) if j != p)
+
+    @property
+    def ref(self) -> "BodyRef | None":
+        """Its reference joints for the per-sample normalisation (``BODY_REFS``), if it has them."""
+        return BODY_REFS.get(self.name)
 
     def index(self, joint: str) -> int:
         return self.joints.index(joint)
@@ -46,6 +64,7 @@ NTU25 = Layout(
         "SpineShoulder", "HandTipLeft", "ThumbLeft", "HandTipRight", "ThumbRight",
     ),
     parents=(0, 0, 20, 2, 20, 4, 5, 6, 20, 8, 9, 10, 0, 12, 13, 14, 0, 16, 17, 18, 1, 7, 7, 11, 11),
+    center=20,  # SpineShoulder: PYSKL's nturgb+d graph
 )
 
 BODY25 = Layout(
@@ -84,6 +103,7 @@ MSR20 = Layout(
         "LWrist", "RHand", "LHand", "RKnee", "LKnee", "RAnkle", "LAnkle", "RFoot", "LFoot", "Head",
     ),
     parents=(2, 2, 3, 6, 6, 6, 6, 0, 1, 7, 8, 9, 10, 4, 5, 13, 14, 15, 16, 2),
+    center=2,  # Neck (ShoulderCenter)
 )
 
 # The online recogniser's 50 points (assemble_openpose): BODY_25 / COCO keypoints 0-7, left hand, right hand.
@@ -97,6 +117,56 @@ OPENPOSE50 = Layout(
 )
 
 LAYOUTS = {layout.name: layout for layout in (NTU25, BODY25, COCO18, HAND21, MSR20, OPENPOSE50)}
+# the graph names of run.json files written before layouts had one vocabulary (ST-GCN++'s ``graph``): read, never written
+FORMER_NAMES = {"ntu25": "NTU25", "kinect20": "MSR20", "body25": "BODY_25", "coco18": "COCO", "openpose50": "OPENPOSE50"}
+
+
+class LayoutError(UserError):
+    """A layout name that jaxgest does not know."""
+
+
+def by_name(name: str) -> Layout:
+    """The layout called ``name`` (a name of ``LAYOUTS``; a former graph name of an older run.json is read too)."""
+    layout = LAYOUTS.get(FORMER_NAMES.get(name, name))
+    if layout is None:
+        raise LayoutError(f"unknown layout {name!r}; known: {', '.join(LAYOUTS)}")
+    return layout
+
+
+def graph_name(value: str) -> str:
+    """A graph model's ``--graph``: ``auto``, or a layout's name (a former graph name is read as its layout)."""
+    if value == "auto":
+        return value
+    try:
+        return by_name(value).name
+    except LayoutError as e:
+        import argparse
+
+        raise argparse.ArgumentTypeError(str(e)) from None
+
+
+def point_shape(stream: str, frame_shape) -> tuple[int, int, int] | None:
+    """(M, J, D) of a stream's frames as the pipeline feeds them (F = M*J*D), from its per-frame shape in the
+    manifest; None for a stream that is not points. ``openpose`` feeds the 100-value vector: (1, 50, 2)."""
+    if stream == "openpose":
+        return (1, NUM_ONLINE_KEYPOINTS, 2)
+    shape = tuple(int(v) for v in frame_shape)
+    if len(shape) == 2 and shape[-1] in (2, 3):
+        return (1, *shape)
+    if len(shape) == 3 and shape[-1] in (2, 3):
+        return shape
+    return None
+
+
+def infer_layout(stream: str, num_joints: int) -> Layout | None:
+    """The layout a stream of ``num_joints`` joints holds as jaxgest's converters write it, when nothing names it:
+    ``openpose`` the 50 online points; a ``body`` stream (OpenPose arrays) BODY_25 or COCO-18; other streams
+    25 joints NTU-25 (Kinect v2, the synthetic set), 20 Kinect v1 (MSR Action3D), 18 COCO, 21 a hand."""
+    if stream == "openpose":
+        return OPENPOSE50
+    if stream == "body":
+        return {25: BODY25, 18: COCO18}.get(num_joints)
+    return {25: NTU25, 20: MSR20, 18: COCO18, 50: OPENPOSE50, 21: HAND21}.get(num_joints)
 
 # Keypoints 0-7 (nose, neck, shoulders, elbows, wrists) are the same in BODY_25 and COCO-18:
 # the thesis's online features use them plus both 21-point hands.
@@ -349,11 +419,6 @@ BODY_REFS = {
     "OPENPOSE50": BodyRef(root=1, side=(2, 5), scale=(2, 5)),
     "HAND21": BodyRef(root=0, scale=(0, 9)),  # wrist; wrist -> middle finger base
 }
-
-
-def infer_layout(num_joints: int) -> Layout | None:
-    """The layout a stream of ``num_joints`` joints most likely holds (25: NTU-25; BODY_25 must be named)."""
-    return {25: NTU25, 20: MSR20, 18: COCO18, 50: OPENPOSE50, 21: HAND21}.get(num_joints)
 
 
 def present(x_TMJD: np.ndarray) -> np.ndarray:

@@ -34,7 +34,7 @@ if TYPE_CHECKING:
 SYNTHETIC = "synthetic"
 
 # Named recipes: the values of flags a command line does not give (a given flag always wins).
-# "common" applies to every model; a model's own entry (its registry name) on top of it.
+# "common" applies to every model; a model's own entry (its spec's RECIPES, jaxgest.models.base) on top of it.
 # thesis: the Kim & Reiter / thesis settings (docs/THESIS.md), exactly what this CLI did before recipes
 # (SGD Nesterov lr 0.01, reduce-on-plateau on the test split, dataset-wide standardisation, no
 # augmentation, 800 steps at batch 64). default: chosen by the measurements in docs/RECIPES.md, its budget
@@ -44,11 +44,6 @@ RECIPES: dict[str, dict[str, dict[str, Any]]] = {
     "default": {
         "common": {"center": "sample", "body_scale": True, "standardize": False, "augment": "default",
                    "val_fraction": 0.2, "epochs": budget_lib.EPOCHS, "min_steps": budget_lib.MIN_STEPS, "refit": "auto"},
-        "restcn": {"optimizer": "sgd", "lr": 0.01, "schedule": "cosine", "label_smoothing": 0.1,
-                   "augment": "rotate,scale,shear,crop_resize"},
-        # the online LSTM's own (chosen on MSR Action3D's carved validation, docs/RECIPES.md): its Adam 1e-3 under
-        # the cosine schedule, dropout 0.5 before the head and Res-TCN's augmentation; it still streams exactly
-        "lstm": {"schedule": "cosine", "dropout": 0.5, "augment": "rotate,scale,shear,crop_resize"},
     },
 }
 # what a flag means when neither the command line nor the recipe gives it
@@ -507,7 +502,7 @@ def resolve_streams(args: argparse.Namespace, manifest: dict[str, Any], path: Pa
 
 def apply_recipe(args: argparse.Namespace) -> argparse.Namespace:
     """``args`` with every flag that the command line did not give set from ``--recipe`` (then ``BASE``)."""
-    recipe = {**RECIPES[args.recipe].get("common", {}), **RECIPES[args.recipe].get(args.model, {})}
+    recipe = {**RECIPES[args.recipe].get("common", {}), **models.spec(args.model).RECIPES.get(args.recipe, {})}
     out = argparse.Namespace(**vars(args))
     model_flags = {f.name for f in models.spec(args.model).FLAGS}
     if args.steps is not None or args.epochs is not None:  # a budget on the command line replaces the recipe's

@@ -95,8 +95,11 @@ def test_no_model_module_imports_the_training_loop():
             assert not deps & loop, (name, deps & loop)
 
 
+SHIPPED = ("hallucination", "lstm", "restcn", "stgcn")
+
+
 def test_registry_lists_the_models_and_each_has_the_interface():
-    assert models.names() == ("hallucination", "lstm", "restcn", "stgcn")
+    assert set(SHIPPED) <= set(models.names())  # a model added is one more (tests/test_model_contract.py adds one)
     for name in models.names():
         spec, module = models.spec(name), models.get(name)
         assert spec.NAME == module.NAME == name and module.__name__ == spec.MODULE
@@ -109,12 +112,48 @@ def test_registry_lists_the_models_and_each_has_the_interface():
         assert rebuilt == task.config  # run.json round trip, nested configs and tuples included
         assert spec.TRAIN_DEFAULTS.items() <= module.train_defaults(task.config).items()  # what --help shows
         assert callable(module.predictor)  # inference (experiments.predict) on the first stream
-    with pytest.raises(models.UnknownModelError, match="registered: hallucination, lstm, restcn, stgcn"):
+        assert set(spec.RECIPES) <= set(configs.RECIPES), (name, spec.RECIPES)  # entries of named recipes only
+        assert isinstance(spec.BACKBONE, bool) and isinstance(spec.DEVICE_PER_CORE, bool)
+        if spec.EXPORT:
+            assert all(callable(fn) for fn in models.exporters(name).values())
+    with pytest.raises(models.UnknownModelError, match=f"registered: {', '.join(models.names())}"):
         models.get("ctrgcn")
 
 
-# what a spec may import: no JAX, Flax or network code, so every CLI's --help stays fast (test_console_scripts)
-SPEC_IMPORTS = {"jaxgest.argtypes", "jaxgest.errors", "jaxgest.skeleton.graphs", "jaxgest.skeleton", "jaxgest.skeleton.layouts", "jaxgest.models.base"}
+def test_the_base_supplies_what_a_model_leaves_out():
+    from jaxgest.models import base, lstm_spec, res_tcn, res_tcn_spec
+
+    # what the shipped models leave to the base: each is the base's, not a copy of it
+    assert res_tcn.train_defaults.__qualname__.startswith("_train_defaults")
+    assert res_tcn.train_defaults(res_tcn.ResTCNConfig()) == {}
+    assert res_tcn.config_from_dict.__qualname__.startswith("_config_from_dict")
+    assert res_tcn.predictor.__qualname__.startswith("_predictor")
+    assert lstm_spec.record_flags({"hidden": 8, "other": 1}, {}) == {"hidden": 8}
+    assert res_tcn_spec.DEVICE_PER_CORE is False and res_tcn_spec.MODULE == "jaxgest.models.res_tcn"
+    assert models.backbones() == ("restcn", "stgcn") and tuple(models.BACKBONES) == models.backbones()
+    assert "restcn" in models.BACKBONES and "lstm" not in models.BACKBONES  # argparse's choices test
+    with pytest.raises(AttributeError, match="has no attribute 'init_params'"):
+        res_tcn.init_params  # noqa: B018 (an optional name the base does not supply: getattr(m, n, None) is None)
+    assert set(base.SPEC_DEFAULTS).isdisjoint(base.MODULE_DEFAULTS)
+    with pytest.raises(models.NoExporterError, match="no ONNX export for model 'restcn'"):
+        _without_export("restcn")
+
+
+def _without_export(name: str):
+    spec = models.spec(name)
+    saved = spec.EXPORT
+    spec.EXPORT = None
+    try:
+        return models.exporters(name)
+    finally:
+        spec.EXPORT = saved
+
+
+# what a spec may import: no JAX, Flax or network code, so every CLI's --help stays fast (test_console_scripts);
+# the registry itself (the hallucination net's --backbone choices) and serialize (the base's config_from_dict)
+# import none either
+SPEC_IMPORTS = {"jaxgest.argtypes", "jaxgest.errors", "jaxgest.skeleton.graphs", "jaxgest.skeleton", "jaxgest.skeleton.layouts",
+                "jaxgest.models.base", "jaxgest.models", "jaxgest.runs.serialize", "jaxgest.devices.cpu"}
 
 
 def test_specs_import_no_network_code():
@@ -130,9 +169,8 @@ def test_spec_constants_agree_with_the_code_they_stand_for():
     from experiments import sweep as sweep_cli
     from jaxgest.models import losses
     from jaxgest.training import sweep
-    from jaxgest.models import hallucination, hallucination_spec
+    from jaxgest.models import hallucination_spec
 
-    assert hallucination_spec.BACKBONES == tuple(hallucination.BACKBONES)
     assert hallucination_spec.HAL_REDUCTIONS == losses.HAL_REDUCTIONS
     assert hallucination_spec.WEIGHTS == losses.LossWeights._fields
     assert sweep_cli.CONV_BATCHING == sweep.CONV_BATCHING

@@ -10,6 +10,7 @@ import pytest
 pytest.importorskip("onnx")
 ort = pytest.importorskip("onnxruntime")
 
+from jaxgest import models  # noqa: E402
 from jaxgest.data import pipeline as data  # noqa: E402
 from jaxgest.serving import export
 from jaxgest.serving import onnx_runtime as runtime
@@ -63,7 +64,7 @@ def test_one_person_and_the_ntu_graph_export():
     sess = ort.InferenceSession(export.stgcn_graph(cfg, v, norm).SerializeToString(), providers=["CPUExecutionProvider"])
     np.testing.assert_allclose(sess.run(["logits"], {"x": x, "mask": mask})[0],
                                np.asarray(st_gcn.STGCN(cfg).apply(v, x, mask)), atol=ATOL)
-    assert "stgcn" in export.GRAPHS and runtime is not None
+    assert models.exporters("stgcn") == {"sequence": export.stgcn_graph} and runtime is not None
 
 
 def test_an_exported_stgcn_run_classifies_recordings_like_the_jax_run(tiny_dataset, tmp_path):

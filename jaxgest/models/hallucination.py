@@ -41,24 +41,30 @@ from jaxgest.skeleton import layouts as skeleton
 from jaxgest.data import pipeline as data_lib
 from jaxgest.data import reader
 from jaxgest.runs import serialize as record_lib
+from jaxgest import models
 from jaxgest.errors import UserError
-from jaxgest.models import res_tcn, st_gcn
+from jaxgest.models import base
 from jaxgest.models.hallucination_spec import FLAGS, NAME, STREAMS, TRAIN_DEFAULTS  # noqa: F401 (the registry interface)
 from jaxgest.models.res_tcn import ResTCNConfig
-from jaxgest.models.st_gcn import STGCNConfig
 from jaxgest.models.task import Task
 
 NETS = ("net2d", "hal", "net3d")
-BACKBONES = {"restcn": res_tcn, "stgcn": st_gcn}  # model modules whose Model can capture a pre-pool activation
+
+
+def _backbone(name: str) -> Any:
+    """The model module of a backbone: a registered model whose spec says ``BACKBONE`` (``models.backbones()``)."""
+    if name not in models.backbones():
+        raise UserError(f"backbone {name!r} not in {list(models.backbones())}")
+    return models.get(name)
 
 
 @dataclasses.dataclass(frozen=True)
 class HallucinationConfig:
     """Three nets of one backbone: ``net2d`` is the architecture of the 2D and the hallucination streams."""
 
-    net2d: ResTCNConfig | STGCNConfig = ResTCNConfig(num_classes=60)
-    net3d: ResTCNConfig | STGCNConfig = ResTCNConfig(num_classes=60)
-    backbone: str = "restcn"  # a name of BACKBONES: Res-TCN, or ST-GCN++
+    net2d: Any = ResTCNConfig(num_classes=60)  # the backbone's Config
+    net3d: Any = ResTCNConfig(num_classes=60)
+    backbone: str = "restcn"  # a registered backbone (models.backbones()): Res-TCN, ST-GCN++
     hal_layer: str = "final"  # "final" (pre-pooling activation) or, for Res-TCN, "unit0".."unit8" (a unit's output)
     hal_reduction: str = "channel_mean"  # see jaxgest.models.losses.hallucination_loss
     detach_3d: bool = True  # the 3D activations are the target: the hallucination loss does not move the 3D net
@@ -68,9 +74,7 @@ class HallucinationConfig:
     init_3d: str | None = None
 
     def __post_init__(self):
-        if self.backbone not in BACKBONES:
-            raise UserError(f"backbone {self.backbone!r} not in {sorted(BACKBONES)}")
-        want = BACKBONES[self.backbone].Config
+        want = _backbone(self.backbone).Config
         if not (isinstance(self.net2d, want) and isinstance(self.net3d, want)):
             raise UserError(f"backbone {self.backbone!r} needs two {want.__name__}s, got "
                             f"{type(self.net2d).__name__} and {type(self.net3d).__name__}")
@@ -111,7 +115,7 @@ class Hallucination(nn.Module):
     config: HallucinationConfig
 
     def setup(self):
-        model = BACKBONES[self.config.backbone].Model
+        model = _backbone(self.config.backbone).Model
         self.net2d = model(self.config.net2d)
         self.hal = model(self.config.net2d)
         self.net3d = model(self.config.net3d)
@@ -221,9 +225,9 @@ def config_from_dict(d: dict[str, Any]) -> HallucinationConfig:
     """run.json's model_config (nested dicts, lists for tuples) back into a HallucinationConfig."""
     if not isinstance(d, dict):
         raise record_lib.RecordError(f"hallucination model_config: expected an object, got {type(d).__name__}")
-    backbone = BACKBONES.get(d.get("backbone", "restcn"))
-    if backbone is None:
+    if d.get("backbone", "restcn") not in models.backbones():
         raise record_lib.RecordError(f"hallucination model_config: unknown backbone {d.get('backbone')!r}")
+    backbone = models.get(d.get("backbone", "restcn"))
     nets = {k: backbone.config_from_dict(d[k]) for k in ("net2d", "net3d") if k in d}
     return record_lib.from_dict(HallucinationConfig, {**d, **nets}, what="hallucination model_config")
 
@@ -250,9 +254,9 @@ def build(options: dict[str, Any], *, num_classes: int, streams: tuple[str, ...]
     if len(streams) != 2:
         raise UserError(f"--stream: the hallucination net reads a 2D and a 3D stream, e.g. x2d,x3d; got {','.join(streams)}")
     dropout, name = options["dropout"], options["backbone"]
-    backbone = BACKBONES[name]
+    backbone = _backbone(name)
 
-    def stream_config(workdir: str | None, flag: str, stream: str) -> ResTCNConfig | STGCNConfig:
+    def stream_config(workdir: str | None, flag: str, stream: str) -> Any:
         if workdir:
             cfg = backbone.config_from_dict(read_init_run(workdir, flag, stream, num_classes, name)["model_config"])
             # the run fixes the architecture; dropout and the compute dtype do not change the parameters
@@ -260,7 +264,7 @@ def build(options: dict[str, Any], *, num_classes: int, streams: tuple[str, ...]
             return cfg if dropout is None else dataclasses.replace(cfg, dropout=dropout)
         defaults = {f.name: f.default for f in backbone.FLAGS}
         own = {"dtype": options["dtype"], **({} if dropout is None else {"dropout": dropout})}
-        if name == "restcn":
+        if "split_residual" in defaults:  # a flag of the backbone's own (Res-TCN's)
             own["split_residual"] = options["split_residual"]
         return backbone.build({**defaults, **own}, num_classes=num_classes, streams=(stream,),
                               frame_shapes=frame_shapes).config
@@ -343,7 +347,7 @@ def init_params(config: HallucinationConfig, data_cfg: data_lib.DataConfig) -> C
 
 def restore_backbone(workdir: str, record: dict[str, Any], backbone: str = "restcn") -> dict[str, Any]:
     """{'params', 'batch_stats'} of a backbone run's latest checkpoint (validated against a fresh net of its config)."""
-    module = BACKBONES[backbone]
+    module = _backbone(backbone)
     task_ = module.task(module.config_from_dict(record["model_config"]), tuple(record["data_config"]["streams"]), record["weights"])
     state = checkpoint.restore_state(task_, workdir, record)
     return {"params": state.params, "batch_stats": state.batch_stats}

@@ -4,19 +4,18 @@ from __future__ import annotations
 
 from typing import Any
 
-from jaxgest import argtypes
-from jaxgest.models import res_tcn_spec
+from jaxgest import argtypes, models
+from jaxgest.models import base, res_tcn_spec
 from jaxgest.models.base import Flag
 
 NAME = "hallucination"
 MODULE = "jaxgest.models.hallucination"
 STREAMS = ("x2d", "x3d")
-BACKBONES = ("restcn", "stgcn")  # registered models whose Model can capture a pre-pool activation
 HAL_REDUCTIONS = ("channel_mean", "frame_mean", "sum")  # jaxgest.models.losses.HAL_REDUCTIONS
 WEIGHTS = ("a", "b", "g", "d", "p", "e")  # jaxgest.models.losses.LossWeights, in its order (run.json stores a list)
 FLAGS = (
     Flag("backbone", str, "restcn", "the network of the three streams (a registered model that captures its pre-pool "
-         "activation)", choices=BACKBONES),
+         "activation: its spec says BACKBONE)", choices=models.BACKBONES),
     Flag("dropout", argtypes.fraction, None, "dropout rate of the three streams (default Res-TCN 0.5, ST-GCN++ 0, or the --init runs' own)"),
     Flag("split_residual", bool, False, "Res-TCN streams without an --init run: residual units with two half-width branches"),
     Flag("dtype", str, "float32", "compute dtype; parameters stay float32 (bfloat16 is for GPUs)", choices=res_tcn_spec.DTYPES),
@@ -31,6 +30,8 @@ FLAGS = (
 )
 # the fine-tune recipe (SGD 1e-3, momentum 0.9, weight decay 5e-4); train_defaults adds the config's frozen streams
 TRAIN_DEFAULTS: dict[str, Any] = {"learning_rate": 1e-3, "nesterov": False, "weight_decay": 5e-4}
+# the 2D-only predictor: softmax((net2d + hal) / 2) of the 2D stream; no 3D weight is in the file
+EXPORT = {"sequence": "jaxgest.serving.export:hallucination_graph"}
 
 
 def record_flags(model_config: dict[str, Any], weights: Any) -> dict[str, Any]:
@@ -46,3 +47,6 @@ def record_flags(model_config: dict[str, Any], weights: Any) -> dict[str, Any]:
         out["dtype"] = net2d["dtype"]
     out["loss_weights"] = ",".join(f"{k}={values[k]!r}" for k in WEIGHTS if k in values)
     return out
+
+
+__getattr__ = base.supply(__name__)  # the rest of the contract (jaxgest.models.base)

@@ -22,11 +22,10 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
-from jaxgest.models import losses
-from jaxgest.runs import serialize as record_lib
 from jaxgest.errors import UserError
-from jaxgest.models.lstm_spec import DEVICE_PER_CORE, FLAGS, NAME, STREAMS, TRAIN_DEFAULTS  # noqa: F401 (the registry interface)
-from jaxgest.models.task import Task, count_params, softmax_predictor  # noqa: F401 (count_params: the model's API)
+from jaxgest.models import base, losses
+from jaxgest.models.lstm_spec import FLAGS, NAME, STREAMS, TRAIN_DEFAULTS  # noqa: F401 (the registry interface)
+from jaxgest.models.task import Task, count_params  # noqa: F401 (count_params: the model's API)
 
 # Per layer (h_BH, c_BH); a tuple over layers.
 Carry = tuple[tuple[jax.Array, jax.Array], ...]
@@ -243,11 +242,6 @@ class LSTM(nn.Module):
         return tuple(new), self.head(h.astype(jnp.dtype(cfg.dtype))).astype(jnp.float32)
 
 
-def predictor(config: LSTMConfig, variables: dict[str, Any]):
-    """A jitted ``(x_BTF, mask_BT) -> probs_BTK``: the per-frame softmax (a sequence's answer is its last valid frame)."""
-    return softmax_predictor(LSTM(config), {"params": variables["params"]})
-
-
 # --------------------------------------------------------------------------- predictions
 
 
@@ -273,14 +267,12 @@ def frame_correct(logits_BTK: jax.Array, labels_B: jax.Array, mask_BT: jax.Array
 
 # --------------------------------------------------------------------------- registry interface
 
-# NAME, STREAMS, DEVICE_PER_CORE, FLAGS, TRAIN_DEFAULTS: jaxgest.models.lstm_spec (what the CLIs read without JAX)
+# NAME, STREAMS, FLAGS, TRAIN_DEFAULTS: jaxgest.models.lstm_spec (what the CLIs read without JAX); config_from_dict,
+# train_defaults (the spec's: Adam 1e-3, crop start) and predictor (the per-frame softmax: a sequence's answer is its
+# last valid frame): the base's
 FRAME_LABELS = "frame_label"  # jaxgest.data.streams.FRAME_LABELS: per-frame one-hot labels of a stream dataset
 Config = LSTMConfig
-
-
-def config_from_dict(d: dict[str, Any]) -> LSTMConfig:
-    """run.json's model_config back into an LSTMConfig."""
-    return record_lib.from_dict(LSTMConfig, d, what="LSTM model_config")
+Model = LSTM
 
 
 def build(options: dict[str, Any], *, num_classes: int, streams: tuple[str, ...], freeze: tuple[str, ...] | None = None,
@@ -289,11 +281,6 @@ def build(options: dict[str, Any], *, num_classes: int, streams: tuple[str, ...]
     cfg = LSTMConfig(num_classes=num_classes, hidden=options["hidden"], layers=options["layers"],
                      dropout=options["dropout"], dtype=options["dtype"])
     return task(cfg, streams)
-
-
-def train_defaults(config: LSTMConfig) -> dict[str, Any]:
-    """The spec's: the thesis's online recogniser trains with Adam 1e-3 and sees each sequence from its start."""
-    return dict(TRAIN_DEFAULTS)
 
 
 def task(config: LSTMConfig, streams: str | tuple[str, ...] = STREAMS, weights: Any = None) -> Task:
@@ -342,3 +329,6 @@ def task(config: LSTMConfig, streams: str | tuple[str, ...] = STREAMS, weights: 
         scores_fn=lambda logits_BTK, batch: jax.nn.softmax(
             last_frame_logits(logits_BTK, batch["mask"]).astype(jnp.float32), axis=-1),
     )
+
+
+__getattr__ = base.supply(__name__)  # the rest of the contract (jaxgest.models.base)

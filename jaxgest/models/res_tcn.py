@@ -18,11 +18,10 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
-from jaxgest.models import losses
-from jaxgest.runs import serialize as record_lib
 from jaxgest.errors import UserError
-from jaxgest.models.res_tcn_spec import DTYPES, FLAGS, NAME, STREAMS, TRAIN_DEFAULTS  # noqa: F401 (the registry interface)
-from jaxgest.models.task import Task, count_params, softmax_predictor  # noqa: F401 (count_params: the model's API)
+from jaxgest.models import base, losses
+from jaxgest.models.res_tcn_spec import DTYPES, FLAGS, NAME, STREAMS  # noqa: F401 (the registry interface)
+from jaxgest.models.task import Task, count_params  # noqa: F401 (count_params: the model's API)
 
 UNITS_DEFAULT: tuple[tuple[int, int], ...] = (
     (64, 1), (64, 1), (64, 1), (128, 2), (128, 1), (128, 1), (256, 2), (256, 1), (256, 1),
@@ -158,21 +157,12 @@ def l1_mask(params: Any) -> Any:
     return jax.tree_util.tree_map_with_path(is_conv_kernel, params)
 
 
-def predictor(config: ResTCNConfig, variables: dict[str, Any]):
-    """A jitted ``(x_BTF, mask_BT) -> probs_BK`` (inference mode: BN running averages, no dropout)."""
-    return softmax_predictor(ResTCN(config), variables)
-
-
 # --------------------------------------------------------------------------- registry interface
 
-# NAME, STREAMS, FLAGS, TRAIN_DEFAULTS: jaxgest.models.res_tcn_spec (what the CLIs read without JAX)
+# NAME, STREAMS, FLAGS: jaxgest.models.res_tcn_spec (what the CLIs read without JAX); config_from_dict,
+# train_defaults (none) and predictor (the softmax of the logits): the base's
 Config = ResTCNConfig
 Model = ResTCN
-
-
-def config_from_dict(d: dict[str, Any]) -> ResTCNConfig:
-    """run.json's model_config back into a ResTCNConfig."""
-    return record_lib.from_dict(ResTCNConfig, d, what="Res-TCN model_config")
 
 
 def build(options: dict[str, Any], *, num_classes: int, streams: tuple[str, ...], freeze: tuple[str, ...] | None = None,
@@ -181,11 +171,6 @@ def build(options: dict[str, Any], *, num_classes: int, streams: tuple[str, ...]
     cfg = ResTCNConfig(num_classes=num_classes, dropout=options["dropout"], split_residual=options["split_residual"],
                        dtype=options["dtype"], label_smoothing=options["label_smoothing"])
     return task(cfg, streams, {"l1": options["l1"]})
-
-
-def train_defaults(config: ResTCNConfig) -> dict[str, Any]:
-    """TrainConfig fields that differ from TrainConfig's defaults: the spec's (none: they are Kim & Reiter's recipe)."""
-    return dict(TRAIN_DEFAULTS)
 
 
 def task(config: ResTCNConfig, streams: str | tuple[str, ...] = STREAMS, weights: Any = None) -> Task:
@@ -215,3 +200,6 @@ def task(config: ResTCNConfig, streams: str | tuple[str, ...] = STREAMS, weights
         config=config,
         scores_fn=lambda logits_BK, batch: jax.nn.softmax(logits_BK.astype(jnp.float32), axis=-1),
     )
+
+
+__getattr__ = base.supply(__name__)  # the rest of the contract (jaxgest.models.base)

@@ -5,6 +5,7 @@ from __future__ import annotations
 from typing import Any
 
 from jaxgest import argtypes
+from jaxgest.models import base
 from jaxgest.models.base import Flag, config_flags
 
 NAME = "restcn"
@@ -18,9 +19,18 @@ FLAGS = (
     Flag("dtype", str, "float32", "compute dtype; parameters stay float32 (bfloat16 is for GPUs)", choices=DTYPES),
     Flag("label_smoothing", argtypes.fraction, 0.0, "label smoothing of the cross-entropy targets (recipe default 0.1)"),
 )
-TRAIN_DEFAULTS: dict[str, Any] = {}  # none: TrainConfig's defaults are Kim & Reiter's recipe
+# TRAIN_DEFAULTS: none (the base's), TrainConfig's defaults are Kim & Reiter's recipe
+RECIPES: dict[str, dict[str, Any]] = {
+    "default": {"optimizer": "sgd", "lr": 0.01, "schedule": "cosine", "label_smoothing": 0.1,
+                "augment": "rotate,scale,shear,crop_resize"},
+}
+EXPORT = {"sequence": "jaxgest.serving.export:restcn_graph"}
+BACKBONE = True
 
 
 def record_flags(model_config: dict[str, Any], weights: Any) -> dict[str, Any]:
     """The flag values that rebuild run.json's ``model_config`` and ``weights``."""
     return {**config_flags(FLAGS, model_config), "l1": weights["l1"]}
+
+
+__getattr__ = base.supply(__name__)  # the rest of the contract (jaxgest.models.base)

@@ -42,11 +42,10 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxgest.skeleton import graphs
-from jaxgest.models import losses
-from jaxgest.runs import serialize as record_lib
 from jaxgest.errors import UserError
+from jaxgest.models import base, losses
 from jaxgest.models.st_gcn_spec import FLAGS, NAME, STREAMS, TRAIN_DEFAULTS  # noqa: F401 (the registry interface)
-from jaxgest.models.task import Task, count_params, softmax_predictor  # noqa: F401 (count_params: the model's API)
+from jaxgest.models.task import Task, count_params  # noqa: F401 (count_params: the model's API)
 
 BLOCKS_DEFAULT: tuple[tuple[int, int], ...] = (
     (64, 1), (64, 1), (64, 1), (64, 1), (128, 2), (128, 1), (128, 1), (256, 2), (256, 1), (256, 1),
@@ -366,21 +365,12 @@ class STGCN(nn.Module):
         return logits_BK, (act, mask_out_BT)
 
 
-def predictor(config: STGCNConfig, variables: dict[str, Any]):
-    """A jitted ``(x_BTF, mask_BT) -> probs_BK`` (inference mode: BN running averages, no dropout)."""
-    return softmax_predictor(STGCN(config), variables)
-
-
 # --------------------------------------------------------------------------- registry interface
 
-# NAME, STREAMS, FLAGS, TRAIN_DEFAULTS: jaxgest.models.st_gcn_spec (what the CLIs read without JAX)
+# NAME, STREAMS, FLAGS, TRAIN_DEFAULTS: jaxgest.models.st_gcn_spec (what the CLIs read without JAX);
+# config_from_dict, train_defaults (the spec's) and predictor (the softmax of the logits): the base's
 Config = STGCNConfig
 Model = STGCN
-
-
-def config_from_dict(d: dict[str, Any]) -> STGCNConfig:
-    """run.json's model_config back into an STGCNConfig."""
-    return record_lib.from_dict(STGCNConfig, d, what="ST-GCN++ model_config")
 
 
 def build(options: dict[str, Any], *, num_classes: int, streams: tuple[str, ...], freeze: tuple[str, ...] | None = None,
@@ -402,11 +392,6 @@ def build(options: dict[str, Any], *, num_classes: int, streams: tuple[str, ...]
     return task(cfg, streams)
 
 
-def train_defaults(config: STGCNConfig) -> dict[str, Any]:
-    """The spec's: PYSKL's ST-GCN++ optimiser, SGD, momentum 0.9, Nesterov, lr 0.1, weight decay 5e-4."""
-    return dict(TRAIN_DEFAULTS)
-
-
 def task(config: STGCNConfig, streams: str | tuple[str, ...] = STREAMS, weights: Any = None) -> Task:
     """ST-GCN++ on one stream: masked cross-entropy (weight decay comes from the optimiser)."""
     streams = (streams,) if isinstance(streams, str) else tuple(streams)
@@ -423,3 +408,6 @@ def task(config: STGCNConfig, streams: str | tuple[str, ...] = STREAMS, weights:
     return Task(name=NAME, model=STGCN(config), streams=streams, loss_fn=loss_fn, predict_fn=predict_fn,
                 primary=NAME, weights={}, config=config,
                 scores_fn=lambda logits_BK, batch: jax.nn.softmax(logits_BK.astype(jnp.float32), axis=-1))
+
+
+__getattr__ = base.supply(__name__)  # the rest of the contract (jaxgest.models.base)

@@ -6,6 +6,7 @@ from typing import Any
 
 from jaxgest import argtypes
 from jaxgest.skeleton import graphs
+from jaxgest.models import base
 from jaxgest.models.base import Flag, config_flags
 
 NAME = "stgcn"
@@ -22,6 +23,8 @@ FLAGS = (
 )
 # PYSKL's ST-GCN++ optimiser: SGD, momentum 0.9, Nesterov, lr 0.1, weight decay 5e-4
 TRAIN_DEFAULTS: dict[str, Any] = {"learning_rate": 0.1, "weight_decay": 5e-4}
+EXPORT = {"sequence": "jaxgest.serving.export:stgcn_graph"}
+BACKBONE = True
 
 
 def record_flags(model_config: dict[str, Any], weights: Any) -> dict[str, Any]:
@@ -31,3 +34,6 @@ def record_flags(model_config: dict[str, Any], weights: Any) -> dict[str, Any]:
     if parents is not None:
         out.update(graph="auto", graph_parents=",".join(str(p) for p in parents))
     return out
+
+
+__getattr__ = base.supply(__name__)  # the rest of the contract (jaxgest.models.base)

@@ -42,12 +42,6 @@ class Task:
     scores_fn: Callable[[Any, Batch], jax.Array] | None = None
 
 
-def softmax_predictor(model: nn.Module, variables: dict[str, Any]) -> Callable[[jax.Array, jax.Array], jax.Array]:
-    """A jitted ``(x_BTF, mask_BT) -> softmax(model.apply(variables, x_BTF, mask_BT))`` over the last axis:
-    inference mode (``train`` left at its default: BatchNorm running averages, no dropout)."""
-    return jax.jit(lambda x_BTF, mask_BT: jax.nn.softmax(model.apply(variables, x_BTF, mask_BT), -1))
-
-
 def count_params(params: Any) -> int:
     """Number of scalars in a parameter pytree."""
     return sum(int(p.size) for p in jax.tree_util.tree_leaves(params))

@@ -24,14 +24,13 @@ Needs the ``export`` extra (``pip install -e '.[export]'``: onnx, onnxruntime).
 from __future__ import annotations
 
 import json
-from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
 import jax
 import numpy as np
 
-from jaxgest import __version__
+from jaxgest import __version__, models
 from jaxgest.runs import checkpoint
 from jaxgest.serving import classifier as inference
 from jaxgest.serving import onnx_runtime as runtime
@@ -164,6 +163,8 @@ def restcn_graph(cfg: res_tcn.ResTCNConfig, variables: dict, normalizer: Any) ->
 
 def hallucination_graph(cfg: hallucination.HallucinationConfig, variables: dict, normalizer: Any) -> Any:
     """The 2D-only predictor: softmax((net2d + hal) / 2) of x2d (B, T, F); the 3D net is not in the graph."""
+    if cfg.backbone != res_tcn.NAME:
+        raise ExportError(f"no ONNX export for the hallucination net with backbone {cfg.backbone!r}; exportable: {res_tcn.NAME}")
     v2d = hallucination.variables_2d(variables)
     g = _Graph()
     x_BFT, m_B1T = _sequence_inputs(g, normalizer)
@@ -363,22 +364,14 @@ def stgcn_graph(cfg: st_gcn.STGCNConfig, variables: dict, normalizer: Any) -> An
 # --------------------------------------------------------------------------- a run
 
 
-GRAPHS: dict[str, Callable[..., Any]] = {
-    res_tcn.NAME: restcn_graph,
-    hallucination.NAME: hallucination_graph,
-    lstm.NAME: lstm_sequence_graph,
-    st_gcn.NAME: stgcn_graph,
-}
-
-
 def graphs_of(task_name: str, config: Any, variables: dict, normalizer: Any) -> dict[str, Any]:
-    """{"sequence": ModelProto, and for the LSTM "step": ModelProto} of one trained model."""
-    if task_name not in GRAPHS:
-        raise ExportError(f"no ONNX export for model {task_name!r}; exportable: {', '.join(sorted(GRAPHS))}")
-    out = {"sequence": GRAPHS[task_name](config, variables, normalizer)}
-    if task_name == lstm.NAME:
-        out["step"] = lstm_step_graph(config, variables, normalizer)
-    return out
+    """{"sequence": ModelProto, and for a streaming model (the LSTM) "step": ModelProto} of one trained model:
+    the exporters its spec's ``EXPORT`` names (``jaxgest.models.exporters``)."""
+    try:
+        exporters = models.exporters(task_name)
+    except models.NoExporterError as e:
+        raise ExportError(str(e)) from e
+    return {kind: fn(config, variables, normalizer) for kind, fn in exporters.items()}
 
 
 def export_run(workdir: str | Path, out: str | Path | None = None, step: int | None = None,

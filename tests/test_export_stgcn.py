@@ -67,6 +67,14 @@ def test_one_person_and_the_ntu_graph_export():
     assert models.exporters("stgcn") == {"sequence": export.stgcn_graph} and runtime is not None
 
 
+def test_a_hallucination_net_of_stgcn_streams_is_refused_in_one_line():
+    from jaxgest.models import hallucination
+
+    cfg = hallucination.HallucinationConfig(net2d=CFG, net3d=CFG, backbone="stgcn")
+    with pytest.raises(export.ExportError, match="no ONNX export for the hallucination net with backbone 'stgcn'"):
+        export.hallucination_graph(cfg, {}, None)
+
+
 def test_an_exported_stgcn_run_classifies_recordings_like_the_jax_run(tiny_dataset, tmp_path):
     from experiments import export as export_cli
     from experiments import train as train_cli

@@ -43,7 +43,6 @@ from jaxgest.data import reader
 from jaxgest.runs import serialize as record_lib
 from jaxgest import models
 from jaxgest.errors import UserError
-from jaxgest.models import base
 from jaxgest.models.hallucination_spec import FLAGS, NAME, STREAMS, TRAIN_DEFAULTS  # noqa: F401 (the registry interface)
 from jaxgest.models.res_tcn import ResTCNConfig
 from jaxgest.models.task import Task
@@ -213,8 +212,10 @@ def task(config: HallucinationConfig, streams: tuple[str, str] = ("x2d", "x3d"),
 
 # --------------------------------------------------------------------------- registry interface
 
-# NAME, STREAMS, FLAGS, TRAIN_DEFAULTS: jaxgest.models.hallucination_spec (what the CLIs read without JAX)
+# NAME, STREAMS, FLAGS, TRAIN_DEFAULTS: jaxgest.models.hallucination_spec (what the CLIs read without JAX);
+# config_from_dict (nested backbone configs), train_defaults (its frozen streams) and predictor (2D only) are its own
 Config = HallucinationConfig
+Model = Hallucination
 
 
 class InitRunError(UserError):

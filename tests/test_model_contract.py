@@ -180,10 +180,10 @@ def test_a_model_in_one_file_trains_sweeps_exports_and_predicts(registered, tiny
     for flag, source in (("--workdir", run), ("--model", out)):  # the JAX predictor (the base's) and the export
         predict_cli.main([flag, str(source), str(recording), "--json", "--top", "3"])
         (line,) = capsys.readouterr().out.splitlines()
-        tops[flag] = json.loads(line)["top"]
-    jax_top, onnx_top = tops["--workdir"], tops["--model"]
-    assert [t["class"] for t in jax_top] == [t["class"] for t in onnx_top]
-    np.testing.assert_allclose([t["probability"] for t in jax_top], [t["probability"] for t in onnx_top], atol=1e-5)
+        tops[flag] = {t["class"]: t["probability"] for t in json.loads(line)["top"]}  # all 3 classes
+    jax_probs, onnx_probs = tops["--workdir"], tops["--model"]
+    assert sorted(jax_probs) == sorted(onnx_probs) == ["c0", "c1", "c2"]
+    np.testing.assert_allclose([onnx_probs[c] for c in jax_probs], list(jax_probs.values()), atol=1e-5)
 
 
 def test_a_registered_backbone_carries_the_hallucination_net(registered, tiny_dataset, tmp_path):

@@ -152,8 +152,9 @@ def _without_export(name: str):
 # what a spec may import: no JAX, Flax or network code, so every CLI's --help stays fast (test_console_scripts);
 # the registry itself (the hallucination net's --backbone choices) and serialize (the base's config_from_dict)
 # import none either
-SPEC_IMPORTS = {"jaxgest.argtypes", "jaxgest.errors", "jaxgest.skeleton.graphs", "jaxgest.skeleton", "jaxgest.skeleton.layouts",
-                "jaxgest.models.base", "jaxgest.models", "jaxgest.runs.serialize", "jaxgest.devices.cpu"}
+SPEC_IMPORTS = {"jaxgest.argtypes", "jaxgest.errors", "jaxgest.skeleton.graphs", "jaxgest.skeleton",
+                "jaxgest.skeleton.layouts", "jaxgest.models.base", "jaxgest.models", "jaxgest.runs.serialize",
+                "jaxgest.devices.cpu"}
 
 
 def test_specs_import_no_network_code():

@@ -74,7 +74,8 @@ def task(config: MeanPoolConfig, streams=STREAMS, weights: Any = None) -> Task:
     def loss_fn(logits_BK, batch, params, weights):
         ce = losses.cross_entropy(logits_BK, batch["label"], batch["weight"])
         reg = jnp.sum(params["head"]["kernel"] ** 2)
-        return ce + weights["l2"] * reg, {"ce": ce, "accuracy": losses.accuracy(logits_BK, batch["label"], batch["weight"])}
+        acc = losses.accuracy(logits_BK, batch["label"], batch["weight"])
+        return ce + weights["l2"] * reg, {"ce": ce, "accuracy": acc}
 
     return Task(name=NAME, model=MeanPool(config), streams=tuple(streams), loss_fn=loss_fn,
                 predict_fn=lambda logits_BK, batch: {NAME: logits_BK.argmax(-1)}, primary=NAME,

@@ -164,7 +164,8 @@ def restcn_graph(cfg: res_tcn.ResTCNConfig, variables: dict, normalizer: Any) ->
 def hallucination_graph(cfg: hallucination.HallucinationConfig, variables: dict, normalizer: Any) -> Any:
     """The 2D-only predictor: softmax((net2d + hal) / 2) of x2d (B, T, F); the 3D net is not in the graph."""
     if cfg.backbone != res_tcn.NAME:
-        raise ExportError(f"no ONNX export for the hallucination net with backbone {cfg.backbone!r}; exportable: {res_tcn.NAME}")
+        raise ExportError(f"no ONNX export for the hallucination net with backbone {cfg.backbone!r}; "
+                          f"exportable: {res_tcn.NAME}")
     v2d = hallucination.variables_2d(variables)
     g = _Graph()
     x_BFT, m_B1T = _sequence_inputs(g, normalizer)

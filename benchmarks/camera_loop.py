@@ -26,7 +26,7 @@ from jaxgest.serving import command_filter as commands
 from jaxgest.devices import cpu
 from jaxgest.serving import drone
 from jaxgest.serving import live
-from jaxgest.serving import streaming as online
+from jaxgest import serving
 from jaxgest.pose import holistic
 
 
@@ -55,7 +55,7 @@ def main(argv: list[str] | None = None) -> dict:
     args = p.parse_args(argv)
     truth = json.loads(Path(args.video).with_suffix(".json").read_text())
     cpu.synchronous_dispatch()
-    rec = online.load_recogniser(args.workdir)
+    rec = serving.load_recogniser(args.workdir, backend="jax")
     ignore = tuple(c for c in rec.classes if c == "Idle")
     filt = commands.CommandFilter(rec.classes, commands.FilterConfig(ignore=ignore))
     sink = TimedSink(drone.open_sink("sim"))

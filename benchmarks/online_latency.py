@@ -61,7 +61,7 @@ def onnx_recogniser(cfg: lstm.LSTMConfig, params: Any, norm: data.Normalizer):
     graph = export.lstm_step_graph(cfg, {"params": jax.tree_util.tree_map(np.asarray, params)}, norm)
     meta = {"classes": [str(k) for k in range(cfg.num_classes)], "stream": "x", "num_features": len(norm.mean_F),
             "state_shape": [cfg.layers, 2, 1, cfg.hidden]}
-    return runtime.Recogniser(meta, runtime.session(graph.SerializeToString(), threads=1))
+    return runtime.OnnxRecogniser(meta, runtime.session(graph.SerializeToString(), threads=1))
 
 
 def measure(rec: Any, frames: int, warmup: int, seed: int = 0) -> list[float]:
@@ -157,7 +157,7 @@ def main(argv: list[str] | None = None) -> list[dict]:
     sync = False if args.async_dispatch else cpu.synchronous_dispatch()
     model = trained_lstm(args.workdir) if args.workdir else random_lstm(args.hidden, args.layers, args.features, args.classes)
     cfg = model[0]
-    recs = {"jax": online.Recogniser.create(*model, stream="x")}
+    recs = {"jax": online.JaxRecogniser.create(*model, stream="x")}
     if not args.no_onnx:
         recs["onnxruntime"] = onnx_recogniser(*model)
     common = {"hidden": cfg.hidden, "layers": cfg.layers, "features": len(model[2].mean_F), "jax": jax.__version__,

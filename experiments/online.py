@@ -49,9 +49,10 @@ import numpy as np
 
 from data_prep import openpose
 from experiments import cli
-from jaxgest import argtypes
+from jaxgest import argtypes, serving
 from jaxgest.serving import command_filter as commands
 from jaxgest.serving import live
+from jaxgest.serving.recogniser import Recogniser
 from jaxgest.skeleton import layouts as skeleton
 from jaxgest.errors import UserError
 
@@ -59,25 +60,20 @@ from jaxgest.errors import UserError
 _FRAME_NAME = re.compile(r"(?:^|_)(\d{12})_keypoints\.json$")
 
 
-def load(args) -> object:
+def load(args) -> Recogniser:
     """The recogniser of ``--model`` (onnxruntime, no JAX import) or ``--workdir`` (JAX, synchronous dispatch);
     with ``--window`` any model's classifier on a sliding window (``live.WindowRecogniser``)."""
-    if args.model:
-        from jaxgest.serving import onnx_runtime as runtime
+    backend = "onnx" if args.model else "jax"  # the flag names the backend, whatever the path looks like
+    if backend == "jax":
+        from jaxgest.devices import cpu
 
-        if args.window:
-            return live.WindowRecogniser(runtime.load_classifier(args.model, threads=1), args.window, args.stride)
-        return runtime.load_recogniser(args.model)
-    from jaxgest.devices import cpu
-
-    cpu.synchronous_dispatch()  # before the first JAX computation: the step runs on this thread
+        cpu.synchronous_dispatch()  # before the first JAX computation: the step runs on this thread
+    path = args.model or args.workdir
     if args.window:
-        from jaxgest.serving import classifier as inference
-
-        return live.WindowRecogniser(inference.load_classifier(args.workdir), args.window, args.stride)
-    from jaxgest.serving import streaming as online
-
-    return online.load_recogniser(args.workdir)
+        threads = 1 if backend == "onnx" else None
+        return live.WindowRecogniser(serving.load_classifier(path, threads=threads, backend=backend), args.window,
+                                     args.stride)
+    return serving.load_recogniser(path, backend=backend)
 
 
 def live_frame_files(directory: Path, reported: set[str], emit) -> list[tuple[int, Path]]:

@@ -33,7 +33,7 @@ import numpy as np
 
 from data_prep import arrays, ntu, openpose
 from experiments import cli
-from jaxgest import argtypes
+from jaxgest import argtypes, serving
 from jaxgest.errors import UserError
 from jaxgest.data.shards import RejectSample
 
@@ -106,13 +106,9 @@ def recordings(path: Path, stream: str) -> Iterator[tuple[str, np.ndarray]]:
 
 def load(args):
     """The classifier of ``--model`` (onnxruntime, no JAX import) or ``--workdir`` (JAX)."""
-    if args.model:
-        from jaxgest.serving import onnx_runtime as runtime
-
-        return runtime.load_classifier(args.model)
-    from jaxgest.serving import classifier as inference
-
-    return inference.load_classifier(args.workdir, data=args.data)
+    if args.model:  # the flag names the backend, whatever the path looks like
+        return serving.load_classifier(args.model, backend="onnx")
+    return serving.load_classifier(args.workdir, data=args.data, backend="jax")
 
 
 def top_k(probs_K: np.ndarray, classes: tuple[str, ...], k: int) -> list[dict]:

@@ -40,11 +40,11 @@ def main(argv: list[str] | None = None) -> dict:
     from jaxgest.devices import cpu
     from jaxgest.data import pipeline as data
     from jaxgest.data import reader
-    from jaxgest.serving import streaming as online
+    from jaxgest import serving
 
     cpu.synchronous_dispatch()
     try:
-        rec = online.load_recogniser(args.workdir)
+        rec = serving.load_recogniser(args.workdir, backend="jax")
         ds = reader.open_dataset(args.data)
         if streams.FRAME_LABELS not in ds.streams or streams.IDLE not in ds.classes:
             raise UserError(f"{args.data}: not a stream dataset (no {streams.FRAME_LABELS!r} stream or {streams.IDLE!r} class)")

@@ -19,10 +19,11 @@ from experiments import export as export_cli  # noqa: E402
 from experiments import online as online_cli  # noqa: E402
 from experiments import predict as predict_cli  # noqa: E402
 from jaxgest.data import pipeline as data  # noqa: E402
+from jaxgest import serving  # noqa: E402
 from jaxgest.serving import export
-from jaxgest.serving import classifier as inference
 from jaxgest.serving import streaming as online
 from jaxgest.serving import onnx_runtime as runtime
+from jaxgest.errors import UserError  # noqa: E402
 from jaxgest.models import hallucination, lstm, res_tcn  # noqa: E402
 
 from conftest import NTU_FIXTURES, OPENPOSE_FIXTURE  # noqa: E402
@@ -113,9 +114,9 @@ def test_lstm_step_graph_streams_like_the_jax_recogniser(tmp_path):
     step = export.lstm_step_graph(cfg, v, norm)
     sess = _session(step)
     x, _ = _batch(30, [30])
-    jax_TK = online.Recogniser.create(cfg, v["params"], norm, stream="x").run(x[0])
+    jax_TK = online.JaxRecogniser.create(cfg, v["params"], norm, stream="x").run(x[0])
     meta = {"classes": [str(k) for k in range(K)], "stream": "x", "num_features": F, "state_shape": [2, 2, 1, 8]}
-    onnx_TK = runtime.Recogniser(meta, sess).run(x[0])
+    onnx_TK = runtime.OnnxRecogniser(meta, sess).run(x[0])
     np.testing.assert_allclose(onnx_TK, jax_TK, atol=ATOL)
     # batch of two streams at once, state as an explicit (L, 2, B, H) input and output
     state = np.zeros((2, 2, 2, 8), np.float32)
@@ -139,7 +140,7 @@ def test_exported_runs_classify_recordings_like_the_jax_runs(tiny_restcn_run, ti
     for run, name, inputs in cases:
         out, written = _export(run, tmp_path, name)
         assert written == ([f"{name}.onnx", f"{name}.step.onnx"] if name == "lstm" else [f"{name}.onnx"]) + [f"{name}.json"]
-        onnx_clf, jax_clf = runtime.load_classifier(out), inference.load_classifier(run)
+        onnx_clf, jax_clf = serving.load_classifier(out), serving.load_classifier(run)
         assert onnx_clf.meta["graphs"]["sequence"] == f"{name}.onnx" and onnx_clf.classes == jax_clf.classes
         raws = [raw for path in inputs for _, raw in predict_cli.recordings(Path(path), onnx_clf.stream)]
         np.testing.assert_allclose(onnx_clf.probabilities(raws), jax_clf.probabilities(raws), atol=ATOL)
@@ -206,6 +207,44 @@ def test_online_cli_from_the_export_prints_the_jax_lines(tiny_lstm_run, tmp_path
     assert jax_lines[-1]["summary"]["commands"] == onnx_lines[-1]["summary"]["commands"]
 
 
+def test_one_protocol_both_backends_through_one_loader(tiny_lstm_run, tmp_path):
+    from jaxgest.serving import live
+    from jaxgest.serving import recogniser as protocol
+
+    out, _ = _export(tiny_lstm_run, tmp_path, "lstm")
+    recs = [serving.load_recogniser(p) for p in (tiny_lstm_run, out, out.with_suffix(".step.onnx"))]  # chosen by path
+    assert [type(r).__name__ for r in recs] == ["JaxRecogniser", "OnnxRecogniser", "OnnxRecogniser"]
+    windows = [live.WindowRecogniser(serving.load_classifier(p), 8, 3) for p in (tiny_lstm_run, out)]
+    assert all(isinstance(r, protocol.Recogniser) for r in recs + windows)
+    assert len({(r.classes, r.stream) for r in recs + windows}) == 1 and recs[0].num_features == recs[1].num_features
+    frames = predict_cli.recordings(OPENPOSE_FIXTURE, "openpose").__next__()[1][:20]  # raw (T, 50, 3) keypoints
+    for group in (recs, windows):
+        probs = []
+        for rec in group:
+            rec.warm_up()
+            run_TK = rec.run(np.stack([rec.features(f) for f in frames]))
+            state, by_step = rec.init_state(), []
+            for f in frames:
+                state, p = rec.step(state, rec.features(f))
+                by_step.append(np.asarray(p))
+            np.testing.assert_allclose(run_TK, np.stack(by_step), atol=1e-6)  # run is the loop over step
+            probs.append(run_TK)
+        assert probs[0].shape == (len(frames), len(group[0].classes))
+        for other in probs[1:]:
+            np.testing.assert_allclose(other, probs[0], atol=ATOL)  # the same frames, the same probabilities
+    bad = frames[0].copy()
+    bad[4] = [np.inf, 0.0, 1.0]  # a detected wrist beyond float32 (not a reference joint: those zero the frame)
+    for rec in recs + windows:  # one frame check: a wrong frame is one UserError, never a step
+        with pytest.raises(UserError, match=r"7, 3\)"):
+            rec.features(np.zeros((7, 3), np.float32))
+        with pytest.raises(UserError, match="NaN or inf"):
+            rec.features(bad)
+    with pytest.raises(UserError, match="step and data apply to a run directory"):
+        serving.load_recogniser(out, step=1)
+    with pytest.raises(UserError, match="run.json"):  # the flag names the backend, whatever the path looks like
+        serving.load_classifier(out, backend="jax")
+
+
 def test_the_runtime_clis_never_import_jax(tiny_lstm_run, tmp_path):
     out, _ = _export(tiny_lstm_run, tmp_path, "lstm")
     shim = tmp_path / "shim" / "jax"
@@ -221,6 +260,10 @@ def test_the_runtime_clis_never_import_jax(tiny_lstm_run, tmp_path):
         assert done.returncode == 0, done.stderr
         last = json.loads(done.stdout.splitlines()[-1])
         assert last["summary"]["frames"] == 115 if "summary" in last else last["window"] == 64
+    code = ("import sys; from jaxgest import serving; r = serving.load_recogniser(sys.argv[1]); "
+            "c = serving.load_classifier(sys.argv[1]); print(type(r).__name__, len(c.classes), 'jax' in sys.modules)")
+    done = subprocess.run([sys.executable, "-c", code, str(out)], env=env, capture_output=True, text=True, cwd=root, timeout=120)
+    assert done.returncode == 0 and done.stdout.split()[::2] == ["OnnxRecogniser", "False"], done.stderr  # chosen by path
 
 
 def test_latency_benchmark_runs_both_paths():

@@ -21,9 +21,10 @@ from jaxgest import models  # noqa: E402
 from jaxgest.runs import checkpoint
 from jaxgest.data import pipeline as data
 from jaxgest.data import reader
+from jaxgest import serving
 from jaxgest.serving import classifier as inference
-from jaxgest.serving import streaming as online
 from jaxgest.serving import onnx_runtime as runtime
+from jaxgest.serving import recogniser as protocol
 from jaxgest.skeleton import layouts as skeleton
 from jaxgest.training import loop as train
 from jaxgest.errors import UserError  # noqa: E402
@@ -81,9 +82,9 @@ def _evaluation(run: Path):
     ds = reader.open_dataset(dc.path)
     streams, _, idx = data.load_split_normalized(dc, ds, dc.test_split, checkpoint.normalizers_of(record), task.streams)
     stream = dc.streams[0]
-    x, mask = runtime.prepare([streams[stream][i] for i in range(len(idx))], record["train_config"]["frames"])
+    x, mask = protocol.prepare([streams[stream][i] for i in range(len(idx))], record["train_config"]["frames"])
     probs = np.asarray(models.get(record["task"]).predictor(task.config, variables)(x, mask))
-    probs = runtime.last_valid(probs, mask) if probs.ndim == 3 else probs
+    probs = protocol.last_valid(probs, mask) if probs.ndim == 3 else probs
     written = np.load(run / "predictions.npz")
     assert written["ids"].tolist() == ds.ids[idx].tolist()
     np.testing.assert_array_equal(probs.argmax(-1), written[task.primary])
@@ -101,11 +102,11 @@ def test_default_recipe_export_equals_the_runs_evaluation(runs, name, dim, tmp_p
     ds, stream, idx, expected = _evaluation(run)
     raws, raw_idx = _raw_split(ds, checkpoint.data_config_of(checkpoint.read_run(run)).test_split, stream)
     assert raw_idx.tolist() == idx.tolist() and len(raws) == 2
-    onnx_clf, jax_clf = runtime.load_classifier(out), inference.load_classifier(run)
+    onnx_clf, jax_clf = serving.load_classifier(out), serving.load_classifier(run)
     np.testing.assert_allclose(onnx_clf.probabilities(raws), expected, atol=ATOL)
     np.testing.assert_allclose(jax_clf.probabilities(raws), expected, atol=ATOL)
     # the test can fail: the same graphs without the normalisation answer otherwise
-    unnormalised = runtime.Classifier({**onnx_clf.meta, "spatial": None}, onnx_clf.forward)
+    unnormalised = protocol.Classifier({**onnx_clf.meta, "spatial": None}, onnx_clf.forward)
     assert np.abs(unnormalised.probabilities(raws) - expected).max() > 1e-3
     # the predict CLI on the recordings as an .npz of the arrays layout, from the export and from the run
     n, t = len(raws), max(len(r) for r in raws)
@@ -149,20 +150,20 @@ def test_the_dataset_manifest_is_read_where_the_run_or_data_says(runs, tmp_path)
     out = _export(moved, tmp_path / "x.onnx", "--data", str(copy))
     assert json.loads(out.with_suffix(".json").read_text())["spatial"]["ref"]["root"] == 1
     with pytest.raises(UserError, match="no manifest"):
-        inference.load_classifier(moved)
+        serving.load_classifier(moved)
     raw = predict_cli.recordings(NTU_FIXTURES[0], "x3d").__next__()[1]
-    np.testing.assert_allclose(inference.load_classifier(moved, data=copy).probabilities([raw]),
-                               runtime.load_classifier(out).probabilities([raw]), atol=ATOL)
+    np.testing.assert_allclose(serving.load_classifier(moved, data=copy).probabilities([raw]),
+                               serving.load_classifier(out).probabilities([raw]), atol=ATOL)
 
 
 def test_streaming_a_per_sample_normalised_run_is_refused_with_the_flags_to_train(runs, tmp_path):
     run = runs["lstm-x2d"]
     with pytest.raises(UserError, match=r"cannot know frame by frame.*--center frame --no_body_rotate --no_body_scale"):
-        online.load_recogniser(run)
+        serving.load_recogniser(run)
     out = _export(run, tmp_path / "lstm.onnx")
     assert out.with_suffix(".step.onnx").exists()  # whole recordings still classify (test above); the step is refused
     with pytest.raises(UserError, match=r"lstm\.onnx: the run normalised each whole sample.*--center frame"):
-        runtime.load_recogniser(out)
+        serving.load_recogniser(out)
 
 
 def test_a_run_centred_per_frame_streams_like_its_whole_recording(runs, tmp_path):
@@ -171,11 +172,11 @@ def test_a_run_centred_per_frame_streams_like_its_whole_recording(runs, tmp_path
     spatial = json.loads(out.with_suffix(".json").read_text())["spatial"]
     assert (spatial["center"], spatial["rotate"], spatial["scale"]) == ("frame", False, False)
     raw = predict_cli.recordings(NTU_FIXTURES[1], "x2d").__next__()[1][:40]  # the run's window
-    expected = inference.load_classifier(run).probabilities([raw])[0]  # the JAX classifier over the whole recording
-    np.testing.assert_allclose(runtime.load_classifier(out).probabilities([raw])[0], expected, atol=ATOL)
-    for rec in (online.load_recogniser(run), runtime.load_recogniser(out)):
+    expected = serving.load_classifier(run).probabilities([raw])[0]  # the JAX classifier over the whole recording
+    np.testing.assert_allclose(serving.load_classifier(out).probabilities([raw])[0], expected, atol=ATOL)
+    for rec in (serving.load_recogniser(run), serving.load_recogniser(out)):
         feats = np.stack([rec.features(frame) for frame in raw])
-        np.testing.assert_allclose(feats, runtime.sequence_features(raw, "x2d", spatial=spatial), atol=1e-6)
+        np.testing.assert_allclose(feats, protocol.sequence_features(raw, "x2d", spatial=spatial), atol=1e-6)
         assert np.abs(feats - raw.reshape(len(raw), -1)).max() > 0.1  # centred, not the raw points
         np.testing.assert_allclose(np.asarray(rec.run(feats))[-1], expected, atol=ATOL)
 
@@ -192,9 +193,9 @@ def test_the_sidecar_spatial_entry_is_checked(tmp_path):
     assert skeleton.BodyRef.from_dict(ref.to_dict()) == ref
     # a recording that is not the stream's points is refused, not reshaped into something else
     with pytest.raises(UserError, match=r"is not \(T, 2, 25, 3\) points"):
-        runtime.sequence_features(np.zeros((5, 25, 2, 3), np.float32), "x3d", spatial=good)
+        protocol.sequence_features(np.zeros((5, 25, 2, 3), np.float32), "x3d", spatial=good)
     one_body = {**good, "point_shape": [1, 25, 3]}
-    assert runtime.sequence_features(np.ones((5, 25, 3), np.float32), "x3d", spatial=one_body).shape == (5, 75)
+    assert protocol.sequence_features(np.ones((5, 25, 3), np.float32), "x3d", spatial=one_body).shape == (5, 75)
 
 
 def test_a_bone_motion_run_exports_with_its_modality_and_equals_its_evaluation(runs, tmp_path):
@@ -205,18 +206,18 @@ def test_a_bone_motion_run_exports_with_its_modality_and_equals_its_evaluation(r
     assert meta["spatial"]["center"] == "sample"  # the normalisation under the modality is resolved too
     ds, stream, idx, expected = _evaluation(run)
     raws, _ = _raw_split(ds, checkpoint.data_config_of(checkpoint.read_run(run)).test_split, stream)
-    onnx_clf = runtime.load_classifier(out)
+    onnx_clf = serving.load_classifier(out)
     np.testing.assert_allclose(onnx_clf.probabilities(raws), expected, atol=ATOL)
-    np.testing.assert_allclose(inference.load_classifier(run).probabilities(raws), expected, atol=ATOL)
-    as_joints = runtime.Classifier({**onnx_clf.meta, "modality": None}, onnx_clf.forward)
+    np.testing.assert_allclose(serving.load_classifier(run).probabilities(raws), expected, atol=ATOL)
+    as_joints = protocol.Classifier({**onnx_clf.meta, "modality": None}, onnx_clf.forward)
     assert np.abs(as_joints.probabilities(raws) - expected).max() > 1e-3  # the modality matters
     with pytest.raises(UserError, match="a frame late"):  # motion cannot stream
-        runtime.check_streamable(meta["spatial"], out, meta["modality"])
+        protocol.check_streamable(meta["spatial"], out, meta["modality"])
 
 
 def test_bones_stream_frame_by_frame_as_the_whole_recording(runs, tmp_path):
     run = runs["lstm-x2d-frame-bone"]
-    rec = online.load_recogniser(run)
+    rec = serving.load_recogniser(run)
     ds, stream, idx, expected = _evaluation(run)
     raws, _ = _raw_split(ds, checkpoint.data_config_of(checkpoint.read_run(run)).test_split, stream)
     frames = checkpoint.read_run(run)["train_config"]["frames"]
@@ -225,6 +226,6 @@ def test_bones_stream_frame_by_frame_as_the_whole_recording(runs, tmp_path):
         np.testing.assert_allclose(rec.run(feats)[-1], want, atol=ATOL)
     out = _export(run, tmp_path / "lstm-bone.onnx")
     assert json.loads(out.with_suffix(".json").read_text())["modality"]["name"] == "bone"
-    step = runtime.load_recogniser(out)
+    step = serving.load_recogniser(out)
     feats = np.stack([step.features(f) for f in raws[0][:frames]])
     np.testing.assert_allclose(step.run(feats)[-1], expected[0], atol=ATOL)

@@ -69,7 +69,7 @@ def test_one_person_and_the_ntu_graph_export():
 def test_an_exported_stgcn_run_classifies_recordings_like_the_jax_run(tiny_dataset, tmp_path):
     from experiments import export as export_cli
     from experiments import train as train_cli
-    from jaxgest.serving import classifier as inference
+    from jaxgest import serving
 
     w = tmp_path / "w"
     train_cli.main(["--model", "stgcn", "--data", str(tiny_dataset), "--graph_parents", "0,0,1,2", "--frames", "16",
@@ -77,5 +77,5 @@ def test_an_exported_stgcn_run_classifies_recordings_like_the_jax_run(tiny_datas
     files = export_cli.main(["--workdir", str(w), "--out", str(tmp_path / "dep" / "g.onnx")])
     assert any(f.endswith("g.json") for f in files)
     raws = [np.random.default_rng(k).normal(size=(9 + 3 * k, 1, 4, 3)).astype(np.float32) for k in range(3)]
-    np.testing.assert_allclose(runtime.load_classifier(tmp_path / "dep" / "g.onnx").probabilities(raws),
-                               inference.load_classifier(w).probabilities(raws), atol=ATOL)
+    np.testing.assert_allclose(serving.load_classifier(tmp_path / "dep" / "g.onnx").probabilities(raws),
+                               serving.load_classifier(w).probabilities(raws), atol=ATOL)

@@ -366,7 +366,7 @@ def test_recogniser_never_takes_a_non_finite_frame():
     from jaxgest.errors import UserError
     from jaxgest.models import lstm
 
-    rec = online.Recogniser(lstm.LSTMConfig(num_classes=2), ("a", "b"), "x", 3, step=None, feature_fn=lambda f: f)
+    rec = online.JaxRecogniser(lstm.LSTMConfig(num_classes=2), ("a", "b"), "x", 3, step=None, feature_fn=lambda f: f)
     with pytest.raises(UserError, match="NaN or inf"):
         rec.features(np.array([1.0, np.inf, 0.0], np.float32))
 
@@ -742,6 +742,7 @@ def test_a_sidecar_state_shape_that_is_not_the_step_graphs_is_refused(tmp_path):
     pytest.importorskip("onnxruntime")
     import onnx
 
+    from jaxgest import serving
     from jaxgest.serving import export
     from jaxgest.serving import onnx_runtime as runtime
     from test_export import F, K, _lstm, _normalizer
@@ -754,6 +755,6 @@ def test_a_sidecar_state_shape_that_is_not_the_step_graphs_is_refused(tmp_path):
             "graphs": {"sequence": "m.onnx", "step": "m.step.onnx"}, "state_shape": [2, 2, 1, 64]}
     (tmp_path / "m.json").write_text(json.dumps(meta))
     with pytest.raises(runtime.ModelFileError, match=r"state_shape \[2, 2, 1, 64\] does not match the step graph"):
-        runtime.load_recogniser(tmp_path / "m.onnx")
+        serving.load_recogniser(tmp_path / "m.onnx")
     (tmp_path / "m.json").write_text(json.dumps({**meta, "state_shape": [2, 2, 1, 8]}))
-    assert runtime.load_recogniser(tmp_path / "m.onnx").init_state().shape == (2, 2, 1, 8)
+    assert serving.load_recogniser(tmp_path / "m.onnx").init_state().shape == (2, 2, 1, 8)

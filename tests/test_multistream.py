@@ -43,20 +43,19 @@ def test_several_modalities_train_one_run_each_and_fuse_their_scores(tiny_datase
     ev = evaluate.main(["--workdir", str(w)])
     assert ev["accuracy"] == pytest.approx(out["test_accuracy"]) and ev["samples"] == res["samples"]
     assert json.loads((w / "eval-test" / "metrics.json").read_text())["weights"] == {"joint": 2.0, "bone_motion": 1.0}
-    # one model: inference.load_classifier fuses the members; the export is the members' graphs and one sidecar
+    # one model: serving.load_classifier fuses the members; the export is the members' graphs and one sidecar
     from experiments import export
-    from jaxgest.serving import classifier as inference
-    from jaxgest.serving import onnx_runtime as runtime
+    from jaxgest import serving
 
-    clf = inference.load_classifier(w)
+    clf = serving.load_classifier(w)
     raws = [np.random.default_rng(k).normal(size=(12, 1, 4, 3)).astype(np.float32) for k in range(3)]
-    members = [inference.load_classifier(w / m) for m in ("joint", "bone_motion")]
+    members = [serving.load_classifier(w / m) for m in ("joint", "bone_motion")]
     expect = (2 * members[0].probabilities(raws) + members[1].probabilities(raws)) / 3
     np.testing.assert_allclose(clf.probabilities(raws), expect, rtol=1e-6)
     files = export.main(["--workdir", str(w), "--out", str(tmp_path / "dep" / "ms.onnx")])
     assert sorted(Path(f).name for f in files if f.endswith(".json")) == ["ms.bone_motion.json", "ms.joint.json", "ms.json"]
     for name in ("ms.json", "ms.onnx"):  # the fused model by its sidecar or by the name given to export
-        onnx_clf = runtime.load_classifier(tmp_path / "dep" / name)
+        onnx_clf = serving.load_classifier(tmp_path / "dep" / name)
         np.testing.assert_allclose(onnx_clf.probabilities(raws), expect, rtol=1e-4, atol=1e-5)
     # a workdir of other modalities is refused, not mixed
     with pytest.raises(SystemExit, match="holds modalities"):

@@ -31,7 +31,7 @@ def _random_recogniser(cfg, f=6, seed=0):
     model = lstm.LSTM(cfg)
     variables = jax.jit(model.init)(jax.random.key(seed), jnp.zeros((1, 4, f)), jnp.ones((1, 4)))
     norm = data.Normalizer(rng.standard_normal(f).astype(np.float32), rng.uniform(0.5, 2.0, f).astype(np.float32))
-    return model, variables, norm, online.Recogniser.create(cfg, variables["params"], norm, stream="x")
+    return model, variables, norm, online.JaxRecogniser.create(cfg, variables["params"], norm, stream="x")
 
 
 @pytest.mark.parametrize("dropout", [0.0, 0.5])  # 0.5: the default recipe's (off at inference)
@@ -70,7 +70,7 @@ def test_openpose_features_are_applied_per_frame_as_in_training():
     cfg = lstm.LSTMConfig(num_classes=3, hidden=8)
     shapes = jax.eval_shape(lstm.LSTM(cfg).init, jax.random.key(0), jnp.zeros((1, 2, 100)), jnp.ones((1, 2)))
     params = jax.tree_util.tree_map(lambda s: jnp.zeros(s.shape, s.dtype), shapes["params"])
-    rec = online.Recogniser.create(cfg, params, data.Normalizer.identity(100))
+    rec = online.JaxRecogniser.create(cfg, params, data.Normalizer.identity(100))
     expected = skeleton.openpose_features(seq)
     for t in (0, 17, len(seq) - 1):
         np.testing.assert_array_equal(rec.features(seq[t]), expected[t])
@@ -309,7 +309,7 @@ def test_follow_takes_a_frame_that_arrives_after_a_later_one(tmp_path):
         thread.join()
     assert got == [n for n, _ in order]
     # the loop processes it, marks it late and no longer counts it missing
-    rec = online.Recogniser.create(lstm.LSTMConfig(num_classes=2, hidden=4), _random_recogniser(
+    rec = online.JaxRecogniser.create(lstm.LSTMConfig(num_classes=2, hidden=4), _random_recogniser(
         lstm.LSTMConfig(num_classes=2, hidden=4), f=100)[1]["params"], data.Normalizer(np.zeros(100, np.float32),
                                                                                       np.ones(100, np.float32)))
     kp = np.zeros((50, 3), np.float32)
@@ -321,14 +321,14 @@ def test_follow_takes_a_frame_that_arrives_after_a_later_one(tmp_path):
 
 
 def test_window_mode_runs_any_model_on_a_sliding_window(tiny_run, capsys):
-    from jaxgest.serving import classifier as inference
+    from jaxgest import serving
     from jaxgest.serving import live
 
     online_cli.main(["--workdir", str(tiny_run), "--keypoints", str(FIXTURE), "--window", "16", "--stride", "4"])
     lines, summary = _lines(capsys)
     assert summary["frames"] == len(lines) == len(openpose.frame_files(FIXTURE))
     # the probabilities change every --stride frames only, and equal the classifier's on the window
-    clf = inference.load_classifier(tiny_run)
+    clf = serving.load_classifier(tiny_run)
     rec = live.WindowRecogniser(clf, 16, 4)
     seq = openpose.read_sequence(FIXTURE).openpose()
     state, got = rec.init_state(), []

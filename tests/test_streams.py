@@ -66,7 +66,7 @@ def test_stream_dataset_trains_an_lstm_with_an_idle_class(tmp_path):
     from data_prep import streams as streams_cli
     from jaxgest.data import pipeline as data
     from jaxgest.data import reader
-    from jaxgest.serving import streaming as online
+    from jaxgest import serving
     from jaxgest.training import steps
     from jaxgest.training import loop as train
 
@@ -87,7 +87,7 @@ def test_stream_dataset_trains_an_lstm_with_an_idle_class(tmp_path):
     run = tmp_path / "run"
     train.train_and_evaluate(task, data.DataConfig(str(out), ("openpose", streams.FRAME_LABELS), "train", "test"), cfg, run,
                              progress=False)
-    rec = online.load_recogniser(run)  # the live path loads a stream-trained run (its first stream)
+    rec = serving.load_recogniser(run)  # the live path loads a stream-trained run (its first stream)
     assert rec.classes == ("left", "right", "Idle") and rec.stream == "openpose"
 
 

@@ -79,13 +79,13 @@ def test_uniform_sampling_takes_one_frame_of_each_segment():
 
 
 def test_the_runtime_cuts_a_recording_as_the_evaluation_does():
-    from jaxgest.serving import onnx_runtime as runtime
+    from jaxgest.serving import recogniser as protocol
 
     r = _ragged(np.random.default_rng(2), [30, 5, 17])
     seqs = [r.values[r.offsets[i] : r.offsets[i + 1]] for i in range(3)]
     for crop in ("start", "uniform"):
         batch = data.make_batch({"x": r}, np.zeros(3, np.int32), np.arange(3), FRAMES, crop=crop)
-        x, mask = runtime.prepare(seqs, FRAMES, crop)
+        x, mask = protocol.prepare(seqs, FRAMES, crop)
         np.testing.assert_array_equal(x, batch["x"]) and np.testing.assert_array_equal(mask, batch["mask"])
 
 
@@ -196,6 +196,7 @@ def test_the_flag_reaches_the_run_and_zero_is_refused(tiny_dataset, capsys):
 
 
 def test_a_sidecar_names_its_crop_and_a_uniform_export_does_not_stream(tmp_path):
+    from jaxgest import serving
     from jaxgest.serving import onnx_runtime as runtime
 
     model = tmp_path / "m.onnx"
@@ -208,7 +209,7 @@ def test_a_sidecar_names_its_crop_and_a_uniform_export_does_not_stream(tmp_path)
     write(version=4, crop="uniform")
     assert runtime.read_sidecar(model)["crop"] == "uniform"
     with pytest.raises(runtime.ModelFileError, match="--crop uniform"):
-        runtime.load_recogniser(model)
+        serving.load_recogniser(model)
     write(version=4, crop="middle")
     with pytest.raises(runtime.ModelFileError, match="'middle' is not start or uniform"):
         runtime.read_sidecar(model)

@@ -67,7 +67,7 @@ FUSED_FORMAT = "jaxgest-fusion"  # the sidecar of an exported multi-stream model
 
 class FusedClassifier:
     """Several whole-recording classifiers of the same classes as one: ``probabilities(raws)`` is the weighted
-    sum of the members' (a Classifier of jaxgest.serving.onnx_runtime or jaxgest.serving.classifier each; PYSKL's fusion)."""
+    sum of the members' (a ``jaxgest.serving.recogniser.Classifier`` each, JAX or onnxruntime; PYSKL's fusion)."""
 
     def __init__(self, members: list[Any], weights: list[float], names: list[str]):
         if len({tuple(m.classes) for m in members}) != 1:
@@ -89,36 +89,22 @@ class FusedClassifier:
         return sum(w * np.asarray(m.probabilities(raws), np.float64) for w, m in zip(self.weights, self.members)) / total
 
 
-def fused_sidecar_path(model: str | Path) -> Path | None:
-    """The fused sidecar of ``model`` (FILE.json, or FILE.onnx that no single graph holds), else None."""
-    model = Path(model)
-    if model.suffix == ".onnx" and model.is_file():  # one exported graph
-        return None
-    path = model.with_suffix(".json")
-    try:
-        rec = json.loads(path.read_text()) if path.is_file() else None
-    except (OSError, ValueError):
-        return None
-    return path if isinstance(rec, dict) and rec.get("format") == FUSED_FORMAT else None
-
-
-def read_fused_sidecar(path: Path) -> tuple[list[Path], list[float], list[str]]:
-    """(member model files, weights, modality names) of a fused sidecar, checked."""
-    rec = json.loads(Path(path).read_text())
+def fused_members(rec: dict[str, Any], path: Path) -> list[dict[str, Any]]:
+    """The members of a fused sidecar ``rec`` read from ``path`` (``onnx_runtime.read_sidecar`` reads it), checked:
+    [{"model": the member's file beside it, "weight", "modality"}]."""
     members = rec.get("members")
     if rec.get("version") != VERSION or not isinstance(members, list) or not members:
         raise MultiStreamError(f"{path}: a {FUSED_FORMAT} sidecar of version {VERSION} lists its members")
-    files, weights, names = [], [], []
+    out = []
     for m in members:
         if not isinstance(m, dict) or not isinstance(m.get("model"), str) or "/" in m["model"] or "\\" in m["model"] \
                 or not isinstance(m.get("weight"), (int, float)) or not np.isfinite(m["weight"]) or m["weight"] < 0:
             raise MultiStreamError(f"{path}: each member needs a model file name beside it and a finite weight >= 0; got {m!r}")
-        files.append(Path(path).with_name(m["model"]))
-        weights.append(float(m["weight"]))
-        names.append(str(m.get("modality", m["model"])))
-    if not any(weights):
+        out.append({"model": Path(path).with_name(m["model"]), "weight": float(m["weight"]),
+                    "modality": str(m.get("modality", m["model"]))})
+    if not any(m["weight"] for m in out):
         raise MultiStreamError(f"{path}: every member's weight is 0")
-    return files, weights, names
+    return out
 
 
 def write_fused_sidecar(path: Path, files: list[Path], weights: list[float], names: list[str]) -> Path:

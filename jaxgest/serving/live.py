@@ -3,8 +3,8 @@
     frames = live.video_frames("clip.mp4", holistic.Estimator())     # or any iterator of LiveFrame
     summary = live.run(rec, frames, commands.CommandFilter(rec.classes), pilot=pilot)
 
-``rec`` is either recogniser (``jaxgest.serving.streaming.Recogniser``, JAX, or ``jaxgest.serving.onnx_runtime.Recogniser``,
-onnxruntime): one protocol, ``init_state`` / ``features`` / ``step`` / ``classes``. One JSON line per
+``rec`` is any ``jaxgest.serving.recogniser.Recogniser`` (``serving.load_recogniser``: the LSTM in JAX or
+onnxruntime, or a ``WindowRecogniser``): one protocol, ``init_state`` / ``features`` / ``step`` / ``classes``. One JSON line per
 frame goes to ``emit``: {"frame", "label", "probability", "command", "people", "gap", "step_ms"} plus
 "pose_ms" for video; the pilot's records ({"drone": ...}) interleave; the summary comes last.
 The pilot lands at the end of the stream, on Ctrl-C, on the land key ("l"; "q" ends the run) and on
@@ -23,6 +23,7 @@ from typing import Any
 import numpy as np
 
 from jaxgest.skeleton import layouts as skeleton
+from jaxgest.serving import recogniser as protocol
 from jaxgest.serving.command_filter import CommandFilter, latency_summary
 from jaxgest.errors import UserError
 
@@ -41,12 +42,15 @@ class LiveFrame:
     pose: Any = None  # the estimator's Keypoints, for the overlay and the body / hand counts
 
 
-class WindowRecogniser:
-    """A window model (Res-TCN, ST-GCN++: ``runtime.Classifier``, JAX or onnxruntime) as a live recogniser: its
+class WindowRecogniser(protocol.Recogniser):
+    """A window model (Res-TCN, ST-GCN++: a ``recogniser.Classifier``, JAX or onnxruntime) as a live recogniser: its
     probabilities over the last ``window`` raw frames, recomputed every ``stride`` frames (held in between).
 
-    The same protocol as the LSTM's (``init_state`` / ``features`` / ``step``); a window is one recording,
-    normalised as the model's training samples were (a partial window while the stream is younger)."""
+    The LSTM's protocol (``recogniser.Recogniser``), whose input is the raw frame itself (``num_features`` None: the
+    window's features are computed over the window); a window is one recording, normalised as the model's
+    training samples were (a partial window while the stream is younger)."""
+
+    num_features = None
 
     def __init__(self, classifier: Any, window: int, stride: int = 5):
         if window < 1 or stride < 1:
@@ -58,12 +62,10 @@ class WindowRecogniser:
         return {"frames": collections.deque(maxlen=self.window), "count": 0,
                 "probs": np.full(len(self.classes), 1.0 / len(self.classes), np.float32)}
 
-    def features(self, frame: np.ndarray) -> np.ndarray:
-        """The raw frame itself (the window's features are computed over the window); checked by a one-frame run."""
+    def frame_features(self, frame: np.ndarray) -> np.ndarray:
+        """The raw frame, checked against the model's stream shape by a one-frame recording (one clear error)."""
         frame = np.asarray(frame, np.float32)
-        self.classifier.features(frame[None])  # the model's stream shape, or one clear error
-        if not np.isfinite(frame).all():
-            raise UserError("frame holds NaN or inf; it is left out")
+        self.classifier.features(frame[None])
         return frame
 
     def step(self, state: dict[str, Any], frame: np.ndarray) -> tuple[dict[str, Any], np.ndarray]:

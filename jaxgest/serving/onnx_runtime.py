@@ -1,19 +1,19 @@
-"""Exported recognisers (``jaxgest.serving.export``) run with numpy and onnxruntime only: no JAX is imported.
+"""The ONNX backend: exported models (``jaxgest.serving.export``) with numpy and onnxruntime only, no JAX.
 
-    model = runtime.load_classifier("deploy/restcn.onnx")       # reads deploy/restcn.json beside it
+    model = serving.load_classifier("deploy/restcn.onnx")      # reads deploy/restcn.json beside it
     probs_NK = model.probabilities([raw_TMJD, ...])             # raw recordings of the run's stream
-    rec = runtime.load_recogniser("deploy/lstm.onnx")           # the LSTM's streaming step (lstm.step.onnx)
+    rec = serving.load_recogniser("deploy/lstm.onnx")           # the LSTM's streaming step (lstm.step.onnx)
     state = rec.init_state()
     state, probs_K = rec.step(state, rec.features(keypoints_50_3))
 
-The sidecar JSON names the stream, its per-frame feature function (``data.default_features``,
+The sidecar JSON (``read_sidecar``, the one reader of an export's JSON, the fused sidecar of a multi-stream
+export included) names the stream, its per-frame feature function (``data.default_features``,
 e.g. the 100-value OpenPose vector), the run's per-sample spatial normalisation (``spatial``:
 ``DataConfig`` center / rotate / scale with the resolved reference joints and point shape, as
 ``skeleton.normalize_body`` applied it in training), its modality (``modality``: bones or motion,
 ``jaxgest.skeleton.features``, with the kinematic tree), the evaluation window (``frames``) and the
-graph files; the input normaliser is inside the graphs. ``sequence_features`` / ``frame_features``
-are the one place raw recordings become the model's features and ``prepare`` the one place they
-become a padded ``(x_BTF, mask_BT)`` batch, for this runtime and for the JAX predictor alike.
+graph files; the input normaliser is inside the graphs. ``jaxgest.serving.recogniser`` applies them
+(``sequence_features`` / ``frame_features`` / ``prepare``), for this runtime and for the JAX predictor alike.
 """
 
 from __future__ import annotations
@@ -21,7 +21,6 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
-from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -31,6 +30,7 @@ from jaxgest.data import pipeline as data_lib
 
 from jaxgest.data import reader
 from jaxgest.runs import serialize as record_lib
+from jaxgest.serving import recogniser as protocol
 from jaxgest.skeleton import layouts as skeleton
 from jaxgest.errors import UserError
 from jaxgest.data.format import sha256_file
@@ -39,8 +39,6 @@ from jaxgest.training.config import EVAL_CROPS, TrainConfig, eval_crop, streamin
 SIDECAR_FORMAT = "jaxgest-onnx"
 SIDECAR_VERSION = 5  # 2: "spatial"; 3: "modality"; 4: "crop" (before: joints as they are, from the start); 5: digests
 READABLE_VERSIONS = (1, 2, 3, 4, 5)
-# what a streaming model must be trained with when its stream is spatially normalised
-STREAMING_FLAGS = "--center frame --no_body_rotate --no_body_scale (or --center none, or --recipe thesis)"
 
 
 class ModelFileError(UserError):
@@ -54,7 +52,18 @@ def sidecar_path(model: str | Path) -> Path:
 
 
 def read_sidecar(model: str | Path) -> dict[str, Any]:
-    """The checked sidecar of an exported model file."""
+    """The checked sidecar of an exported model file; of a multi-stream export (its fused FILE.json, or FILE.onnx
+    that no single graph holds) the fused one, ``{"format": fusion.FUSED_FORMAT, "members": fusion.fused_members}``."""
+    from jaxgest.evaluation import fusion
+
+    if not (Path(model).suffix == ".onnx" and Path(model).is_file()):  # not one exported graph: a fused sidecar?
+        fused_path = Path(model).with_suffix(".json")
+        try:
+            fused = json.loads(fused_path.read_text()) if fused_path.is_file() else None
+        except (OSError, ValueError):
+            fused = None  # not one: the model's own sidecar below says what is wrong
+        if isinstance(fused, dict) and fused.get("format") == fusion.FUSED_FORMAT:
+            return {**fused, "members": fusion.fused_members(fused, fused_path)}
     path = sidecar_path(model)
     if not Path(model).is_file():
         raise ModelFileError(f"{model}: no such model file")
@@ -227,20 +236,6 @@ def input_specs(record: dict[str, Any], workdir: str | Path,
     return spatial, modality
 
 
-def check_streamable(spatial: dict[str, Any] | None, where: str | Path, modality: dict[str, Any] | None = None) -> None:
-    """Refuse a per-sample spatial normalisation for a live stream: the sample's mean root position, its
-    body rotation and its mean bone length are known only once the recording has ended. Centring each
-    frame on its own root (``--center frame``) is per frame and streams exactly."""
-    if modality and modality["name"] in ("motion", "bone_motion"):
-        raise UserError(f"{where}: the run's input is {modality['name']} (the next frame minus this one), which a live "
-                        "stream knows only a frame late; train the streaming model on joints or bones (--modality)")
-    if spatial and (spatial["center"] == "sample" or spatial["rotate"] or spatial["scale"]):
-        raise UserError(
-            f"{where}: the run normalised each whole sample spatially (center={spatial['center']}, rotate={spatial['rotate']}, "
-            f"scale={spatial['scale']}), which a live stream cannot know frame by frame; classify whole recordings with "
-            f"experiments.predict, or train the streaming model with {STREAMING_FLAGS}")
-
-
 def model_meta(record: dict[str, Any], graphs: dict[str, str], workdir: str | Path,
                data: str | Path | None = None) -> dict[str, Any]:
     """The sidecar of a run's export (``graphs``: kind -> file name): everything applied around the graphs.
@@ -277,178 +272,54 @@ def session(source: str | Path | bytes, threads: int | None = None):
         raise ModelFileError(f"{path}: onnxruntime cannot load it: {e}") from e
 
 
-def _check_points(raw: np.ndarray, shape: tuple[int, ...]) -> np.ndarray:
-    """``raw`` if it is a (T, M, J, D) recording of the model's point shape (or (T, J, D) for one body)."""
-    if raw.shape[1:] not in (shape, shape[1:] if shape[0] == 1 else shape):
-        raise UserError(f"a recording of shape {raw.shape} is not (T, {', '.join(map(str, shape))}) points (T, M, J, D), "
-                        "the model's stream")
-    return raw
-
-
-def spatial_features(raw_T: np.ndarray, spatial: dict[str, Any]) -> np.ndarray:
-    """(T, ...) raw points -> (T, F) float32, normalised as in training (``data.DataConfig.feature_fns``:
-    reshaped to (T, M, J, D), ``skeleton.normalize_body`` over the whole recording, flattened)."""
-    shape = tuple(spatial["point_shape"])
-    raw = _check_points(np.asarray(raw_T, np.float32), shape)
-    x_TMJD = raw.reshape(raw.shape[0], *shape)
-    ref = skeleton.BodyRef.from_dict(spatial["ref"])
-    return skeleton.flatten_frames(skeleton.normalize_body(x_TMJD, ref, center=spatial["center"], rotate=spatial["rotate"],
-                                                           scale=spatial["scale"]))
-
-
-def sequence_features(raw_T: np.ndarray, stream: str, align_3d: bool = False,
-                      spatial: dict[str, Any] | None = None, modality: dict[str, Any] | None = None) -> np.ndarray:
-    """One raw recording of ``stream`` (T, ...) -> (T, F) float32 features, as the run's training data saw it
-    (``spatial``: the sidecar's per-sample normalisation, over the whole recording before the window is cut;
-    ``modality``: then bones / motion, as ``data.modality_features``)."""
-    raw = np.asarray(raw_T, np.float32)
-    if modality:
-        shape = tuple(modality["point_shape"])
-        if stream != "openpose":  # (T, 50, 3) keypoints, whose features are the (1, 50, 2) points
-            _check_points(raw, shape)
-        return data_lib.modality_features(raw, base=lambda r: sequence_features(r, stream, align_3d, spatial), stream=stream,
-                                          shape=shape, modality=modality["name"], parents=modality["parents"])
-    if spatial:
-        return spatial_features(raw, spatial)
-    if align_3d and skeleton.alignable((None, *raw.shape[1:])):
-        return skeleton.view_aligned_features(raw)
-    return data_lib.default_features(stream)(raw)
-
-
-def frame_features(frame: np.ndarray, stream: str, spatial: dict[str, Any] | None = None,
-                   modality: dict[str, Any] | None = None) -> np.ndarray:
-    """One raw frame (e.g. (50, 3) OpenPose keypoints) -> its (F,) float32 features; ``spatial`` and ``modality``
-    only as a live stream can apply them (per-frame centring, bones; ``check_streamable`` refuses the rest)."""
-    frame_1 = np.asarray(frame, np.float32)[None]
-    if modality:
-        check_streamable(spatial, "the model", modality)
-        return sequence_features(frame_1, stream, False, spatial, modality)[0]
-    if spatial:
-        check_streamable(spatial, "the model")
-        return spatial_features(frame_1, spatial)[0]
-    return data_lib.default_features(stream)(frame_1)[0]
-
-
-def prepare(features: Sequence[np.ndarray], frames: int, crop: str = "start") -> tuple[np.ndarray, np.ndarray]:
-    """(T_i, F) feature sequences -> zero-padded x (N, T, F) and mask (N, T), each cut to ``frames`` as evaluation
-    cuts it (``data.frame_indices``: its first ``frames``, or with ``crop`` uniform the middles of ``frames``
-    equal segments); T is the longest kept length.
-    """
-    kept = [np.asarray(f, np.float32)[data_lib.frame_indices(len(f), frames, crop)] for f in features]
-    t = max([1, *(len(f) for f in kept)])
-    x = np.zeros((len(kept), t, kept[0].shape[1] if kept else 0), np.float32)
-    mask = np.zeros((len(kept), t), np.float32)
-    for i, f in enumerate(kept):
-        x[i, : len(f)], mask[i, : len(f)] = f, 1.0
-    return x, mask
-
-
-def last_valid(probs_BTK: np.ndarray, mask_BT: np.ndarray) -> np.ndarray:
-    """(B, K) at each sequence's last valid frame (``lstm.last_frame_logits``'s choice)."""
-    last_B = np.maximum(np.round(mask_BT.sum(1)).astype(np.int64) - 1, 0)
-    return probs_BTK[np.arange(len(last_B)), last_B]
-
-
-class _Described:
-    """What the sidecar says about a model: its classes, its stream and F."""
-
-    meta: dict[str, Any]
-
-    @property
-    def classes(self) -> tuple[str, ...]:
-        return tuple(self.meta["classes"])
-
-    @property
-    def stream(self) -> str:
-        return self.meta["stream"]
-
-    @property
-    def num_features(self) -> int:
-        return int(self.meta["num_features"])
-
-
-@dataclasses.dataclass
-class Classifier(_Described):
-    """A whole-recording classifier: ``probabilities(raws) -> (N, K)`` around ``forward(x_BTF, mask_BT)``.
-
-    ``forward`` is an exported sequence graph in onnxruntime (``load_classifier``) or the JAX model
-    (``jaxgest.serving.classifier.load_classifier``); it returns (B, K), or (B, T, K) per frame for the LSTM.
-    """
-
-    meta: dict[str, Any]
-    forward: Callable[[np.ndarray, np.ndarray], np.ndarray]
-
-    def features(self, raw_T: np.ndarray) -> np.ndarray:
-        """(T, ...) raw recording -> (T, F) features, checked against the model's F."""
-        x_TF = sequence_features(raw_T, self.stream, self.meta["align_3d"], self.meta.get("spatial"), self.meta.get("modality"))
-        if x_TF.ndim != 2 or x_TF.shape[1] != self.num_features:
-            raise UserError(f"a recording of shape {np.shape(raw_T)} gives features {x_TF.shape}; "
-                            f"the model reads {self.num_features} per frame of stream {self.stream!r}")
-        return x_TF
-
-    def probabilities(self, raws: Sequence[np.ndarray]) -> np.ndarray:
-        """Class probabilities (N, K) of raw recordings (the LSTM's at the last frame of the window)."""
-        x, mask = prepare([self.features(r) for r in raws], self.meta["frames"], self.meta["crop"])
-        probs = self.forward(x, mask)
-        return last_valid(probs, mask) if probs.ndim == 3 else probs
-
-
-def load_classifier(model: str | Path, threads: int | None = None) -> Classifier:
-    """The sequence graph of an export (FILE.onnx, or FILE.step.onnx's sibling) and its sidecar; an exported
-    multi-stream model (its fused FILE.json) as one ``fusion.FusedClassifier`` of its members."""
+def classifier_from_export(model: str | Path, threads: int | None = None) -> Any:
+    """The sequence graph of an export (FILE.onnx, or FILE.step.onnx's sibling) and its sidecar as a
+    ``recogniser.Classifier`` (``serving.load_classifier`` of an .onnx); an exported multi-stream model (its fused
+    FILE.json) as one ``fusion.FusedClassifier`` of its members."""
     from jaxgest.evaluation import fusion
 
-    fused = fusion.fused_sidecar_path(model)
-    if fused is not None:
-        files, weights, names = fusion.read_fused_sidecar(fused)
-        return fusion.FusedClassifier([load_classifier(f, threads) for f in files], weights, names)
     meta = read_sidecar(model)
+    if meta["format"] == fusion.FUSED_FORMAT:
+        members = meta["members"]
+        return fusion.FusedClassifier([classifier_from_export(m["model"], threads) for m in members],
+                                      [m["weight"] for m in members], [m["modality"] for m in members])
     sess = session(Path(model).with_name(meta["graphs"]["sequence"]), threads)
-    return Classifier(meta, lambda x_BTF, mask_BT: sess.run(["probs"], {"x": x_BTF, "mask": mask_BT})[0])
+    return protocol.Classifier(meta, lambda x_BTF, mask_BT: sess.run(["probs"], {"x": x_BTF, "mask": mask_BT})[0])
 
 
 @dataclasses.dataclass
-class Recogniser(_Described):
-    """The exported LSTM step as ``step(state, x_F) -> (state, probs_K)``: ``jaxgest.serving.streaming.Recogniser``'s interface."""
+class OnnxRecogniser(protocol.Recogniser):
+    """The exported LSTM step as ``step(state, x_F) -> (state, probs_K)`` in onnxruntime."""
 
     meta: dict[str, Any]
     session: Any
+
+    def __post_init__(self):
+        self.classes, self.stream = tuple(self.meta["classes"]), self.meta["stream"]
+        self.num_features = int(self.meta["num_features"])
 
     def init_state(self) -> np.ndarray:
         """The all-zero carry of a new stream, (layers, 2, 1, hidden) float32."""
         return np.zeros(self.meta["state_shape"], np.float32)
 
-    def features(self, frame: np.ndarray) -> np.ndarray:
-        """One raw frame (e.g. (50, 3) OpenPose keypoints) -> its (F,) float32 features."""
-        x_F = frame_features(frame, self.stream, self.meta.get("spatial"), self.meta.get("modality"))
-        if x_F.shape != (self.num_features,):
-            raise UserError(f"frame of shape {np.shape(frame)} gives {x_F.shape} features, the model has {self.num_features}")
-        if not np.isfinite(x_F).all():  # a NaN fed to the step would stay in the carried state for good
-            raise UserError("frame gives NaN or inf features (values beyond float32?); it is left out")
-        return x_F
+    def frame_features(self, frame: np.ndarray) -> np.ndarray:
+        return protocol.frame_features(frame, self.stream, self.meta.get("spatial"), self.meta.get("modality"))
 
     def step(self, state: np.ndarray, x_F: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         probs, state = self.session.run(["probs", "state_out"], {"x": np.asarray(x_F, np.float32)[None], "state": state})
         return state, probs[0]
 
-    def warm_up(self) -> None:
-        self.step(self.init_state(), np.zeros(self.num_features, np.float32))
 
-    def run(self, features_TF: np.ndarray) -> np.ndarray:
-        """(T, F) features -> (T, K) probabilities, frame by frame through ``step``."""
-        state, out = self.init_state(), []
-        for x_F in np.asarray(features_TF, np.float32):
-            state, probs = self.step(state, x_F)
-            out.append(probs)
-        return np.stack(out) if out else np.zeros((0, len(self.classes)), np.float32)
+def recogniser_from_export(model: str | Path) -> OnnxRecogniser:
+    """The streaming step of an exported LSTM (FILE.onnx or FILE.step.onnx), one onnxruntime thread
+    (``serving.load_recogniser`` of an .onnx)."""
+    from jaxgest.evaluation import fusion
 
-
-def load_recogniser(model: str | Path) -> Recogniser:
-    """The streaming step of an exported LSTM (FILE.onnx or FILE.step.onnx), one onnxruntime thread."""
     meta = read_sidecar(model)
-    if "step" not in meta["graphs"]:
-        raise ModelFileError(f"{model}: a {meta['task']!r} export has no streaming step; the online recogniser needs an LSTM")
-    check_streamable(meta["spatial"], model, meta["modality"])
+    if meta["format"] == fusion.FUSED_FORMAT or "step" not in meta["graphs"]:
+        what = "multi-stream" if meta["format"] == fusion.FUSED_FORMAT else repr(meta["task"])
+        raise ModelFileError(f"{model}: a {what} export has no streaming step; the online recogniser needs an LSTM")
+    protocol.check_streamable(meta["spatial"], model, meta["modality"])
     if problem := streaming_problem(meta.get("crop")):
         raise ModelFileError(f"{model}: {problem}")
     step_graph = Path(model).with_name(meta["graphs"]["step"])
@@ -457,4 +328,4 @@ def load_recogniser(model: str | Path) -> Recogniser:
     if declared is not None and any(isinstance(d, int) and d != s for d, s in zip(declared, meta["state_shape"])):
         raise ModelFileError(f"{sidecar_path(model)}: state_shape {meta['state_shape']} does not match the step graph "
                              f"{step_graph.name}'s state input {declared}")
-    return Recogniser(meta, sess)
+    return OnnxRecogniser(meta, sess)

@@ -4,8 +4,8 @@
     summary = live.run(rec, frames, commands.CommandFilter(rec.classes), pilot=pilot)
 
 ``rec`` is any ``jaxgest.serving.recogniser.Recogniser`` (``serving.load_recogniser``: the LSTM in JAX or
-onnxruntime, or a ``WindowRecogniser``): one protocol, ``init_state`` / ``features`` / ``step`` / ``classes``. One JSON line per
-frame goes to ``emit``: {"frame", "label", "probability", "command", "people", "gap", "step_ms"} plus
+onnxruntime, or a ``WindowRecogniser``): one protocol, ``init_state`` / ``features`` / ``step`` / ``classes``.
+One JSON line per frame goes to ``emit``: {"frame", "label", "probability", "command", "people", "gap", "step_ms"} plus
 "pose_ms" for video; the pilot's records ({"drone": ...}) interleave; the summary comes last.
 The pilot lands at the end of the stream, on Ctrl-C, on the land key ("l"; "q" ends the run) and on
 any exception, which then propagates.
@@ -106,7 +106,7 @@ def print_json(line: dict[str, Any]) -> None:
     print(json.dumps(line), flush=True)
 
 
-def run(rec: Any, frames: Iterable[LiveFrame], filt: CommandFilter, *, pilot: Any = None, quiet: bool = False,
+def run(rec: protocol.Recogniser, frames: Iterable[LiveFrame], filt: CommandFilter, *, pilot: Any = None, quiet: bool = False,
         fps: float | None = None, emit: Callable[[dict[str, Any]], None] = print_json,
         keys: Callable[[LiveFrame, dict[str, Any]], str] | None = None) -> dict[str, Any]:
     """Run the recogniser over ``frames``; ``keys(frame, line)`` (an overlay, a terminal) returns the keys pressed."""

@@ -66,7 +66,8 @@ class Recogniser:
         """One raw frame of the stream (e.g. (50, 3) OpenPose keypoints) -> its (F,) float32 input, checked."""
         x = self.frame_features(frame)
         if self.num_features is not None and x.shape != (self.num_features,):
-            raise UserError(f"frame of shape {np.shape(frame)} gives {x.shape} features, {self.has} {self.num_features}")
+            raise UserError(f"frame of shape {np.shape(frame)} gives {x.shape} features, "
+                            f"{self.has} {self.num_features}")
         if not np.isfinite(x).all():  # a NaN fed to the step would stay in the carried state for good
             raise UserError("frame gives NaN or inf features (values beyond float32?); it is left out")
         return x

@@ -106,8 +106,8 @@ def print_json(line: dict[str, Any]) -> None:
     print(json.dumps(line), flush=True)
 
 
-def run(rec: protocol.Recogniser, frames: Iterable[LiveFrame], filt: CommandFilter, *, pilot: Any = None, quiet: bool = False,
-        fps: float | None = None, emit: Callable[[dict[str, Any]], None] = print_json,
+def run(rec: protocol.Recogniser, frames: Iterable[LiveFrame], filt: CommandFilter, *, pilot: Any = None,
+        quiet: bool = False, fps: float | None = None, emit: Callable[[dict[str, Any]], None] = print_json,
         keys: Callable[[LiveFrame, dict[str, Any]], str] | None = None) -> dict[str, Any]:
     """Run the recogniser over ``frames``; ``keys(frame, line)`` (an overlay, a terminal) returns the keys pressed."""
     state = rec.init_state()

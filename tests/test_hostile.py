@@ -737,6 +737,26 @@ def test_an_edited_exported_graph_is_refused(tmp_path):
         runtime.read_sidecar(model)
 
 
+def test_the_one_sidecar_reader_reads_a_fused_export_and_the_recogniser_refuses_it(tmp_path):
+    from jaxgest import serving
+    from jaxgest.evaluation import fusion
+    from jaxgest.serving import onnx_runtime as runtime
+
+    members = [{"modality": "joint", "model": "m.joint.onnx", "weight": 2}, {"modality": "bone", "model": "m.bone.onnx",
+                                                                             "weight": 1.0}]
+    fusion.write_fused_sidecar(tmp_path / "m.json", [tmp_path / m["model"] for m in members], [2, 1.0], ["joint", "bone"])
+    for name in ("m.json", "m.onnx"):  # the fused JSON, or the .onnx that no single graph holds
+        meta = runtime.read_sidecar(tmp_path / name)
+        assert meta["format"] == fusion.FUSED_FORMAT and meta["members"] == [
+            {"modality": m["modality"], "model": tmp_path / m["model"], "weight": float(m["weight"])} for m in members]
+        with pytest.raises(runtime.ModelFileError, match=f"{name}: a multi-stream export has no streaming step"):
+            serving.load_recogniser(tmp_path / name)
+    (tmp_path / "m.json").write_text(json.dumps({"format": fusion.FUSED_FORMAT, "version": 1, "members": [
+        {"model": "m.joint.onnx", "weight": 0}]}))
+    with pytest.raises(fusion.MultiStreamError, match="every member's weight is 0"):
+        runtime.read_sidecar(tmp_path / "m.json")
+
+
 def test_a_sidecar_state_shape_that_is_not_the_step_graphs_is_refused(tmp_path):
     pytest.importorskip("onnx")
     pytest.importorskip("onnxruntime")

@@ -14,12 +14,9 @@ A ``Recogniser`` is ``classes``, ``stream``, ``num_features``, ``init_state()``,
 ``jaxgest.serving.live.WindowRecogniser`` (a window model over the last frames); the loaders are
 ``jaxgest.serving.load_recogniser`` / ``load_classifier``.
 
-``sequence_features`` / ``frame_features`` are the one place raw recordings become the model's features and
-``prepare`` the one place they become a padded ``(x_BTF, mask_BT)`` batch, for both backends alike: the
-run's per-sample spatial normalisation (``spatial``: ``DataConfig`` center / rotate / scale with the resolved
-reference joints and point shape, as ``skeleton.normalize_body`` applied it in training), its modality
-(``modality``: bones or motion, ``jaxgest.skeleton.features``, with the kinematic tree), else the stream's
-per-frame feature function (``data.default_features``, e.g. the 100-value OpenPose vector).
+``sequence_features`` / ``frame_features`` are the one place raw recordings become the model's features (the
+sidecar's ``spatial`` and ``modality``, see ``onnx_runtime``, else ``data.default_features``) and ``prepare`` the
+one place they become a padded ``(x_BTF, mask_BT)`` batch, for both backends alike.
 """
 
 from __future__ import annotations

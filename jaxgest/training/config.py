@@ -26,7 +26,7 @@ def eval_crop(crop: str) -> str:
 
 def streaming_problem(crop: str | None) -> str | None:
     """Why a model trained with ``crop`` cannot label a live stream frame by frame, or None (the streaming
-    loaders, ``jaxgest.serving.streaming.load_recogniser`` and ``jaxgest.serving.onnx_runtime.load_recogniser``, refuse with it)."""
+    loader, ``jaxgest.serving.load_recogniser``, refuses with it for a run and for an export)."""
     if eval_crop(crop or "start") == "uniform":
         return ("trained with --crop uniform, on every sequence resampled to its frames; a live stream sees each "
                 "frame once, at its own rate; train the streaming model with --crop start")

@@ -21,7 +21,7 @@ import numpy as np
 
 from benchmarks.train_step import random_batch, time_step
 from jaxgest import argtypes
-from jaxgest.data import augment
+from jaxgest.training import augment
 from jaxgest.devices import cpu
 from jaxgest.skeleton import layouts as skeleton
 from jaxgest.training import steps

@@ -267,7 +267,7 @@ def _joined(values: Any) -> str:
 
 def flags_from_record(record: dict[str, Any], source: str) -> dict[str, Any]:
     """run.json -> {flag: value}: the flags that rebuild its model, data and training configs (``source`` names it)."""
-    from jaxgest.runs import serialize as record_lib
+    from jaxgest import serialize as record_lib
 
     refit = record.get("refit")
     if isinstance(refit, dict) and "train_config" in refit:  # a refit's run.json: the command asked for selection + refit
@@ -534,7 +534,7 @@ def _pair(text: str | None, flag: str) -> tuple[int, int] | None:
 
 def augment_ops(text: str, dims: set[int]) -> tuple[str, ...]:
     """--augment's ops: 'none', 'default' (per stream kind) or a comma-separated list."""
-    from jaxgest.data import augment
+    from jaxgest.training import augment
 
     if text == "none":
         return ()
@@ -643,7 +643,7 @@ def inferred_layout_line(args: argparse.Namespace, manifest: dict[str, Any], ds:
 
 def build(args: argparse.Namespace) -> Experiment:
     """Flags -> Experiment (Task, DataConfig, TrainConfig, init hook), converted once; ``--recipe`` fills the rest."""
-    from jaxgest.data import augment
+    from jaxgest.training import augment
     from jaxgest.data import pipeline as data_lib
     from jaxgest.data import reader
 

@@ -7,7 +7,7 @@
 
 Writes into WORKDIR/eval-<split>/: metrics.json (accuracy of every head, per-class accuracy),
 confusion.png, and WORKDIR/training_curves.png from metrics.jsonl. With --early (and
---compare RUN ...) also early.json / early.png: accuracy vs observed fraction (jaxgest.evaluation.early).
+--compare RUN ...) also early.json / early.png: accuracy vs observed fraction (jaxgest.serving.early).
 """
 
 from __future__ import annotations
@@ -49,7 +49,7 @@ def evaluate_run(workdir: Path, data_path: str | None = None, split: str | None 
 
     from jaxgest import models
     from jaxgest.runs import checkpoint
-    from jaxgest.evaluation import plots as report
+    from jaxgest.runs import plots as report
     from jaxgest.training import steps
     from jaxgest.training import loop as train
     from jaxgest.data import pipeline as data_lib
@@ -129,7 +129,7 @@ def main(argv: list[str] | None = None) -> dict:
     try:
         result = evaluate_run(workdir, args.data, args.split, args.batch_size, args.test_clips, args.out)
         if args.early:
-            from jaxgest.evaluation import early
+            from jaxgest.serving import early
 
             curves = early.evaluate_runs([workdir, *args.compare], data_path=args.data,
                                          split=result["split"], batch_size=args.batch_size)

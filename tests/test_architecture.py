@@ -14,7 +14,7 @@ import pytest
 
 from experiments import configs
 from jaxgest import models
-from jaxgest.runs import serialize as record
+from jaxgest import serialize as record
 from jaxgest.errors import UserError
 from jaxgest.models.base import Flag
 from jaxgest.models.task import Task
@@ -88,6 +88,46 @@ def test_no_import_cycle_between_any_modules():
     assert cycles == []
 
 
+# the folders of jaxgest/, bottom up: a module imports from its own folder or from folders below it
+LAYERS = (
+    ("jaxgest", "jaxgest.errors", "jaxgest.argtypes", "jaxgest.serialize"),  # the package's base modules
+    ("jaxgest.skeleton",),  # layouts, graphs, joint features (numpy)
+    ("jaxgest.devices",),  # CPU flags, the process group, the mesh
+    ("jaxgest.data",),  # the shard format, reader, pipeline, synthetic set, streams
+    ("jaxgest.pose",),  # the camera side (draws the synthetic set for its test videos)
+    ("jaxgest.evaluation",),  # metrics, fusion (numpy)
+    ("jaxgest.models",),  # the registry, specs, networks, losses
+    ("jaxgest.runs",),  # a run directory: run.json, checkpoints, metrics.jsonl, plots
+    ("jaxgest.training",),  # config, augmentation, steps, the loop, sweeps
+    ("jaxgest.serving",),  # recognisers, export, ONNX runtime, the command filter, live loop, drone link
+)
+# the known knots, each an import against the order (module -> module): keep this list short and explained
+UPWARD = {
+    ("jaxgest.runs.checkpoint", "jaxgest.training.steps"): "restoring a TrainState needs its template (create_state)",
+    ("jaxgest.models.hallucination", "jaxgest.runs.checkpoint"): "--init_2d: stage-wise init reads a trained run",
+}
+
+
+def _layer(module: str) -> int:
+    """The layer of a jaxgest module: the base modules by name, every other module by its folder."""
+    for i, layer in enumerate(LAYERS):
+        if module in layer or (i > 0 and module.startswith(layer[0] + ".")):
+            return i
+    raise AssertionError(f"{module} is in no layer of LAYERS: give it a folder")
+
+
+def test_every_module_sits_in_a_folder_of_the_layers():
+    for name in GRAPH:
+        if name.startswith("jaxgest"):
+            _layer(name)
+
+
+def test_folders_import_only_their_own_and_lower_ones():
+    upward = {(n, d) for n, deps in GRAPH.items() if n.startswith("jaxgest")
+              for d in deps if d.startswith("jaxgest") and _layer(d) > _layer(n)}
+    assert upward == set(UPWARD), sorted(upward - set(UPWARD))
+
+
 def test_no_model_module_imports_the_training_loop():
     loop = {"jaxgest.training.loop", "jaxgest.training.sweep"}
     for name, deps in GRAPH.items():
@@ -153,7 +193,7 @@ def _without_export(name: str):
 # the registry itself (the hallucination net's --backbone choices) and serialize (the base's config_from_dict)
 # import none either
 SPEC_IMPORTS = {"jaxgest.argtypes", "jaxgest.errors", "jaxgest.skeleton.graphs", "jaxgest.skeleton",
-                "jaxgest.skeleton.layouts", "jaxgest.models.base", "jaxgest.models", "jaxgest.runs.serialize",
+                "jaxgest.skeleton.layouts", "jaxgest.models.base", "jaxgest.models", "jaxgest.serialize",
                 "jaxgest.devices.cpu"}
 
 
@@ -273,7 +313,7 @@ def test_cli_prints_a_user_error_as_one_line_and_lets_bugs_through(tiny_dataset,
 def test_every_user_error_class_is_a_user_error():
     from jaxgest.runs import checkpoint
     from jaxgest.data import reader
-    from jaxgest.evaluation import early
+    from jaxgest.serving import early
     from jaxgest.models import losses
     from jaxgest.serving import streaming as online
     from jaxgest.data import shards

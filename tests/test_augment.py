@@ -7,7 +7,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxgest.data import augment
+from jaxgest.training import augment
 from jaxgest.skeleton import layouts as skeleton
 
 B, T = 4, 12

@@ -100,7 +100,7 @@ def _record(exp: configs.Experiment) -> dict:
     """The sections of run.json that jaxgest.training.loop.run_record writes and --config reads."""
     import jax
 
-    from jaxgest.runs import serialize as record
+    from jaxgest import serialize as record
 
     return {"task": exp.task.name, "model_config": record.jsonable(exp.task.config), "train_config": record.jsonable(exp.train),
             "data_config": record.jsonable(exp.data), "weights": record.jsonable(jax.device_get(exp.task.weights)),
@@ -246,7 +246,7 @@ def test_every_config_field_is_a_flag_or_refused(tiny_dataset):
 @pytest.mark.filterwarnings("ignore:jaxgest.devices.cpu.configure")  # in-process CLI: JAX already started
 def test_train_cli_repeats_a_finished_run_from_its_directory(tmp_path, tiny_dataset, capsys):
     from jaxgest.runs import checkpoint
-    from jaxgest.runs import serialize as record
+    from jaxgest import serialize as record
 
     first = tmp_path / "first"
     train_cli.main(["--data", str(tiny_dataset), "--model", "lstm", "--stream", "x3d", "--hidden", "4", "--steps", "2",

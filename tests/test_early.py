@@ -10,7 +10,7 @@ import pytest
 from experiments import evaluate as evaluate_cli
 from jaxgest.data import pipeline as data
 from jaxgest.data import reader
-from jaxgest.evaluation import early
+from jaxgest.serving import early
 from jaxgest.training import steps
 from jaxgest.training import loop as train
 from jaxgest.models import lstm, res_tcn

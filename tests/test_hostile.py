@@ -300,7 +300,7 @@ def test_workdir_lock_file_and_record_errors(tmp_path):
 
 
 def test_torn_metrics_line_is_tolerated_and_repaired(tmp_path):
-    from jaxgest.evaluation import plots as report
+    from jaxgest.runs import plots as report
     from jaxgest.training import loop as train
 
     path = tmp_path / "metrics.jsonl"

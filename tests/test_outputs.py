@@ -65,7 +65,7 @@ def test_the_sweep_table_shows_the_cross_entropy_not_the_weighted_loss():
 
 
 def test_float32_values_are_written_as_their_shortest_decimal():
-    from jaxgest.runs import serialize as record
+    from jaxgest import serialize as record
 
     out = record.jsonable({"l1": np.float32(1e-4), "mean": np.asarray([0.1, -1.3, 2.5], np.float32), "lr": 0.01,
                            "noisy": 9.999999747378752e-05, "steps": 3, "big": 2.0**30, "nan": float("nan"), "on": True})
@@ -81,7 +81,7 @@ def test_float32_values_are_written_as_their_shortest_decimal():
 def test_a_run_json_written_with_float32_noise_still_resumes(tmp_path):
     import json
 
-    from jaxgest.runs import serialize as record
+    from jaxgest import serialize as record
 
     base = {"task": "restcn", "model_config": {"num_classes": 3},
             "train_config": record.jsonable(steps.TrainConfig(steps=4)),

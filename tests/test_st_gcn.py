@@ -136,7 +136,7 @@ def test_training_through_the_generic_cli_with_a_custom_graph(tiny_dataset, tmp_
 
 def test_hallucination_over_the_graph_backbone():
     """The six-term loss reads ST-GCN++'s pre-pool activations; a run.json round trip keeps the backbone."""
-    from jaxgest.runs import serialize as record
+    from jaxgest import serialize as record
     from jaxgest.training import steps
     from jaxgest.models import hallucination
 

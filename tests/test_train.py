@@ -14,7 +14,7 @@ from jaxgest.data import pipeline as data
 from jaxgest.devices import mesh as mesh_lib
 from jaxgest.data import reader
 from jaxgest.training import loop as train
-from jaxgest.runs import serialize as record_lib
+from jaxgest import serialize as record_lib
 from jaxgest.training import steps as steps_lib
 from jaxgest.models import res_tcn
 
@@ -106,7 +106,7 @@ def test_resume_equals_uninterrupted(tiny_dataset, tmp_path):
 
 
 def test_resume_equals_uninterrupted_with_augmentation_and_a_schedule(tiny_dataset, tmp_path):
-    from jaxgest.data import augment
+    from jaxgest.training import augment
 
     ops = tuple(o for o in augment.OPS if o != "flip")  # the tiny set has no layout (flip: test_augment)
     # a step schedule (a cosine one spans `steps`, so a cosine run resumes only to the same steps: below)

@@ -30,12 +30,11 @@ from typing import Any
 import numpy as np
 
 from jaxgest.errors import DatasetWarning, UserError
-from jaxgest.training.config import CROPS
 from jaxgest.data.format import MANIFEST
+from jaxgest.data.reader import Dataset, DatasetError, Ragged, _load_npz, _read, open_dataset
 
 Batch = dict[str, np.ndarray]
-
-from jaxgest.data.reader import Dataset, DatasetError, Ragged, _load_npz, _read, open_dataset
+CROPS = ("random", "start", "center", "uniform")  # how a training sequence longer than T fills a row (frame_indices)
 
 # --------------------------------------------------------------------------- features
 

@@ -1,2 +1,2 @@
-"""Scoring a run: classification metrics (``metrics``), early detection (``early``), multi-stream fusion
-(``fusion``) and the plots of a report (``plots``)."""
+"""Scoring: classification metrics from class scores (``metrics``) and the fusion of several streams' scores
+with the record of a multi-stream run (``fusion``); numpy only."""

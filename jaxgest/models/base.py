@@ -41,7 +41,7 @@ states::
 and, where it differs from the base's::
 
     config_from_dict(d) -> Config        # run.json's model_config back into a Config; base: the dataclass's
-                                         # fields (jaxgest.runs.serialize.from_dict)
+                                         # fields (jaxgest.serialize.from_dict)
     train_defaults(config) -> dict       # base: the spec's TRAIN_DEFAULTS
     predictor(config, variables) -> fn(x_BTF, mask_BT) -> probs_BK (or per frame, probs_BTK) on the run's
                                          # first stream (jaxgest.serving.classifier, experiments.predict);
@@ -93,7 +93,7 @@ def _record_flags(m: ModuleType) -> Callable[[dict[str, Any], Any], dict[str, An
 def _config_from_dict(m: ModuleType) -> Callable[[dict[str, Any]], Any]:
     def config_from_dict(d: dict[str, Any]) -> Any:
         """run.json's model_config back into the model's Config."""
-        from jaxgest.runs import serialize  # JAX-free, but a spec's import needs none of it
+        from jaxgest import serialize  # JAX-free, but a spec's import needs none of it
 
         return serialize.from_dict(m.Config, d, what=f"{m.NAME} model_config")
     return config_from_dict

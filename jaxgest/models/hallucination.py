@@ -40,7 +40,7 @@ from jaxgest.models import losses
 from jaxgest.skeleton import layouts as skeleton
 from jaxgest.data import pipeline as data_lib
 from jaxgest.data import reader
-from jaxgest.runs import serialize as record_lib
+from jaxgest import serialize as record_lib
 from jaxgest import models
 from jaxgest.errors import UserError
 from jaxgest.models.hallucination_spec import FLAGS, NAME, STREAMS, TRAIN_DEFAULTS  # noqa: F401 (the registry interface)

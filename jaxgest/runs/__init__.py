@@ -1,2 +1,2 @@
-"""A run directory: run.json and the orbax checkpoints (``checkpoint``), dataclasses to and from JSON
-(``serialize``), and what a run logs for its reader: metrics.jsonl, TensorBoard events (``metrics_log``)."""
+"""A run directory: run.json, the lock and the orbax checkpoints (``checkpoint``), what a run logs for its reader
+(``metrics_log``: metrics.jsonl, TensorBoard events, provenance) and the plots of its report (``plots``)."""

@@ -35,7 +35,7 @@ from flax import traverse_util
 
 from jaxgest.data import pipeline as data_lib
 from jaxgest.devices import distributed
-from jaxgest.runs import serialize as record_lib
+from jaxgest import serialize as record_lib
 from jaxgest.training import steps
 from jaxgest.data.shards import atomic_write_json
 from jaxgest.errors import UserError

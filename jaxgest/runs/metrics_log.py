@@ -23,8 +23,8 @@ import time
 from pathlib import Path
 from typing import Any
 
-from jaxgest.runs import serialize as record_lib
-from jaxgest.evaluation import plots as report
+from jaxgest import serialize as record_lib
+from jaxgest.runs import plots as report
 from jaxgest.data import shards
 
 TENSORBOARD_DIR = "tensorboard"

@@ -7,7 +7,8 @@
 One protocol (``recogniser``: ``Recogniser``, ``Classifier`` and the input features both backends apply), two
 backends (JAX: ``streaming``, ``classifier``; onnxruntime: ``onnx_runtime``, with the sidecar reader), the ONNX
 export (``export``), the gesture-to-command filter (``command_filter``), the live camera loop and its sliding
-window recogniser (``live``) and the drone link (``drone``). This package imports nothing until a loader is called
+window recogniser (``live``), the drone link (``drone``) and early detection: accuracy by the fraction of a
+recording seen (``early``). This package imports nothing until a loader is called
 (the loaders live here, above the backends they choose between).
 """
 

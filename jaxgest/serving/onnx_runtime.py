@@ -29,7 +29,7 @@ import numpy as np
 from jaxgest.data import pipeline as data_lib
 
 from jaxgest.data import reader
-from jaxgest.runs import serialize as record_lib
+from jaxgest import serialize as record_lib
 from jaxgest.serving import recogniser as protocol
 from jaxgest.skeleton import layouts as skeleton
 from jaxgest.errors import UserError

@@ -1,2 +1,3 @@
-"""The training side: the loop (``loop``), the pure train and eval steps (``steps``), the loop's settings and the
-budget rule (``config``), vmapped loss-weight sweeps (``sweep``) and the jaxpr rewrites they use (``jaxpr_rewrites``)."""
+"""The training side: the loop's settings and the budget rule (``config``, JAX-free), augmentation inside the
+step (``augment``), the pure train and eval steps (``steps``), the loop (``loop``), vmapped loss-weight sweeps
+(``sweep``) and the jaxpr rewrites they use (``jaxpr_rewrites``)."""

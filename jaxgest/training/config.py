@@ -1,6 +1,6 @@
 """``TrainConfig`` and ``AugmentConfig``: the loop's and the augmentation's settings, JAX-free.
 
-They live apart from ``jaxgest.training.steps`` and ``jaxgest.data.augment`` (which re-export them) so that the
+They live apart from ``jaxgest.training.steps`` and ``jaxgest.training.augment`` (which re-export them) so that the
 CLI layer (``experiments.configs``) can name their defaults and choices without importing JAX:
 ``python -m experiments.train --help`` stays well under a second.
 """
@@ -11,11 +11,11 @@ import dataclasses
 import math
 
 from jaxgest.errors import UserError
+from jaxgest.data.pipeline import CROPS  # noqa: F401 (how a sequence fills a row: a data choice)
 
 OPTIMIZERS = ("sgd", "adam", "adamw")
 SCHEDULES = ("plateau", "cosine", "step", "constant")
 OPS = ("rotate", "scale", "shear", "translate", "jitter", "crop_resize", "joint_drop", "flip")
-CROPS = ("random", "start", "center", "uniform")  # how a training sequence longer than T fills a row (data.frame_indices)
 EVAL_CROPS = ("start", "uniform")  # and how evaluation cuts it: eval_crop
 
 
@@ -89,7 +89,7 @@ class TrainConfig:
     test_clips: int = 1  # test time: scores averaged over this many uniformly placed windows (data.clip_start)
     freeze: tuple[str, ...] = ()  # parameter path prefixes that do not train, e.g. "net3d" or "net3d/unit0"
     data_parallel: bool = False  # shard batches over all devices of a jax.sharding Mesh
-    augment: AugmentConfig = AugmentConfig()  # inside the train step (jaxgest.data.augment); no ops: none
+    augment: AugmentConfig = AugmentConfig()  # inside the train step (jaxgest.training.augment); no ops: none
     best_checkpoint: bool = True  # keep the state of the best validation accuracy too (WORKDIR/best/)
     # stop at an evaluation when neither the validation accuracy nor its loss improved for this many steps, and
     # end on the best-validation checkpoint (0: off; budget_rule's early_stop_patience gives the default's)

@@ -38,7 +38,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from jaxgest.data import augment as augment_lib
+from jaxgest.training import augment as augment_lib
 from jaxgest.runs import checkpoint
 from jaxgest.devices import cpu
 from jaxgest.devices import distributed
@@ -48,8 +48,8 @@ from jaxgest.data import pipeline as data_lib
 from jaxgest.devices import mesh as mesh_lib
 from jaxgest.data import reader
 from jaxgest.evaluation import metrics as metrics_lib
-from jaxgest.runs import serialize as record_lib
-from jaxgest.evaluation import plots as report
+from jaxgest import serialize as record_lib
+from jaxgest.runs import plots as report
 from jaxgest.runs import metrics_log as runlog
 from jaxgest.errors import TrainingInterrupted, UserError
 from jaxgest.training.steps import TrainConfig, TrainState
@@ -111,7 +111,7 @@ class Program:
 
 def single_program(task: Task, tx: optax.GradientTransformation, freeze: tuple[str, ...],
                    augment: Callable | None = None) -> Program:
-    """The steps of one run (``augment``: inside the train step, see ``jaxgest.data.augment``)."""
+    """The steps of one run (``augment``: inside the train step, see ``jaxgest.training.augment``)."""
     return Program(steps.make_train_step(task, tx, freeze, augment), steps.make_eval_step(task))
 
 

@@ -16,7 +16,7 @@ import numpy as np
 import optax
 from flax import struct, traverse_util
 
-from jaxgest.data.augment import AUGMENT_KEY
+from jaxgest.training.augment import AUGMENT_KEY
 from jaxgest.errors import UserError
 from jaxgest.models.task import Batch, Params, Task
 from jaxgest.training.config import OPTIMIZERS, SCHEDULES, TrainConfig  # noqa: F401 (re-exported; JAX-free for the CLI)
@@ -177,7 +177,7 @@ def make_train_step(task: Task, tx: optax.GradientTransformation, freeze: tuple[
                     augment: Callable[[Batch, jax.Array], Batch] | None = None):
     """``train_step(state, batch, weights) -> (state, metrics)``: pure; jit it where it is used.
 
-    ``augment(batch, key)`` (``jaxgest.data.augment.make_augment``) runs first, inside the same jit
+    ``augment(batch, key)`` (``jaxgest.training.augment.make_augment``) runs first, inside the same jit
     region, with a key that is a function of (seed, step) only.
     """
 

@@ -40,7 +40,7 @@ from jaxgest.training import steps
 from jaxgest.training import loop as train
 from jaxgest.training import jaxpr_rewrites as transforms
 from jaxgest.data import pipeline as data_lib
-from jaxgest.runs import serialize as record_lib
+from jaxgest import serialize as record_lib
 from jaxgest.errors import UserError
 from jaxgest.training.steps import TrainConfig, TrainState
 from jaxgest.models.task import Task

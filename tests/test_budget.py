@@ -1,6 +1,7 @@
 """The budget rule (batch, steps with a floor, warmup, early stop), the early stop in the loop and the refit."""
 
 import argparse
+import dataclasses
 import json
 import math
 
@@ -60,6 +61,60 @@ def test_plateau_means_no_gain_of_accuracy_or_loss_for_the_patience():
     assert not train.plateaued(evals, 300) and train.plateaued(evals, 200)
     assert not train.plateaued(evals + [(500, 0.6, 1.85)], 200)  # the loss improved at 500
     assert not train.plateaued(evals, 0) and not train.plateaued([], 100)
+
+
+RULES = train.LoopRules(steps=10, log_every=3, eval_every=2, primary="p", patience=4, keep_best=True)
+
+
+def _val(acc, loss):
+    return {"loss": loss, "samples": 8, "accuracy/p": acc}
+
+
+def test_the_loop_logs_and_evaluates_at_its_intervals_and_its_last_step():
+    assert [d for d in range(1, 11) if RULES.logs_at(d)] == [3, 6, 9, 10]
+    assert [d for d in range(1, 11) if RULES.evaluates_at(d)] == [2, 4, 6, 8, 10]
+
+
+def test_after_evaluation_keeps_the_best_and_stops_on_a_plateau():
+    loop = train.resumed_loop(0, [], None, None, RULES)
+    assert loop == train.LoopState(step=0) and loop.stopped_at is None
+    bests, stops = [], []
+    for step, acc, loss in [(2, 0.5, 2.0), (4, 0.7, 1.5), (6, 0.6, 1.6), (8, 0.7, 1.55)]:
+        before = loop
+        loop = train.after_evaluation(dataclasses.replace(loop, step=step), [_val(acc, loss)], RULES)
+        assert before.history == () or loop.history[:-1] == before.history  # a value: the old one is unchanged
+        bests.append(loop.best["step"] if loop.new_best else None)
+        stops.append(loop.stopped_at)
+    assert bests == [2, 4, None, None]  # a tie (0.7 at 8) is no new best
+    assert loop.best == {"step": 4, "val_accuracy": 0.7, "val_loss": 1.5} and loop.val == (_val(0.7, 1.55),)
+    assert stops == [None, None, None, 8]  # no gain since 4: patience 4 reached at 8
+    last = train.after_evaluation(dataclasses.replace(loop, step=10), [_val(0.1, 9.0)], RULES)
+    assert last.stopped_at is None  # the last step is no early stop
+    off = dataclasses.replace(RULES, patience=0, keep_best=False)  # a sweep: neither
+    swept = train.after_evaluation(train.LoopState(step=2, diverged=(None, None)), [_val(0.5, 2.0), _val(0.4, 2.1)], off)
+    assert swept.history == () and swept.best is None and not swept.new_best and swept.stopped_at is None
+
+
+def test_a_resumed_loop_that_had_plateaued_stops_at_once():
+    history = [(2, 0.5, 2.0), (4, 0.4, 2.1), (6, 0.4, 2.2)]
+    best = {"step": 2, "val_accuracy": 0.5, "val_loss": 2.0}
+    loop = train.resumed_loop(6, history, best, None, RULES)
+    assert loop.stopped_at == 6 and loop.best == best and loop.history == tuple(history)
+    assert train.resumed_loop(6, history[:2], best, None, RULES).stopped_at is None
+    assert train.resumed_loop(10, history + [(8, 0.1, 3.0)], best, None, RULES).stopped_at is None  # it had ended
+
+
+def test_best_choice_and_divergence_are_values():
+    assert train.best_choice(None, 2, _val(0.5, 2.0), "p") == {"step": 2, "val_accuracy": 0.5, "val_loss": 2.0}
+    best = {"step": 2, "val_accuracy": 0.5, "val_loss": 2.0}
+    assert train.best_choice(best, 4, _val(0.5, 1.0), "p") is best  # accuracy decides, not the loss
+    assert train.best_choice(best, 4, _val(float("nan"), 1.0), "p") is best
+    assert train.best_choice(best, 4, {"loss": 1.0}, "p") is best  # no primary accuracy: no choice
+    assert train.diverged_after((None, None, 3), [1.0, float("nan"), float("inf")], 7) == (None, 7, 3)
+    assert train.diverged_after((None,), 1.0, 7) == (None,) and train.diverged_after((None,), float("inf"), 7) == (7,)
+    loop = train.LoopState(step=4, diverged=(None, None))
+    after = train.after_evaluation(loop, [_val(0.5, float("nan")), _val(0.5, 1.0)], RULES)
+    assert after.diverged == (4, None) and loop.diverged == (None, None)
 
 
 def _run(dataset, workdir, steps=12, **kw):

@@ -29,7 +29,7 @@ import signal
 import sys
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -319,6 +319,102 @@ def check_resume_record(path: Path, record: dict[str, Any]) -> None:
 MetricsLog = runlog.MetricsLog  # metrics.jsonl (with times) and TensorBoard events beside it
 
 
+# --------------------------------------------------------------------------- the loop's state and its decisions
+# Pure functions of plain values (no JAX, no files): what the loop carries from step to step and what an
+# evaluation decides. ``fit`` below does the side effects (steps, logs, checkpoints) around them.
+
+
+@dataclasses.dataclass(frozen=True)
+class LoopRules:
+    """What the loop decides by, fixed for a run (from its TrainConfig, its validation and its settings)."""
+
+    steps: int
+    log_every: int
+    eval_every: int
+    primary: str  # the head whose validation accuracy chooses the best checkpoint and the early stop
+    patience: int = 0  # early stop: no validation gain in this many steps (0: off)
+    keep_best: bool = False  # keep the best-validation checkpoint (WORKDIR/best/)
+
+    def logs_at(self, done: int) -> bool:
+        """Whether the loop logs after ``done`` steps (every ``log_every`` and at the last)."""
+        return done % self.log_every == 0 or done == self.steps
+
+    def evaluates_at(self, done: int) -> bool:
+        """Whether the loop evaluates after ``done`` steps (every ``eval_every`` and at the last)."""
+        return done % self.eval_every == 0 or done == self.steps
+
+
+Evaluation = tuple[int, float, float]  # (step, validation accuracy of the primary head, validation loss)
+
+
+@dataclasses.dataclass(frozen=True)
+class LoopState:
+    """The loop's own state beside the TrainState: a value that each section takes and returns anew."""
+
+    step: int  # the steps done
+    diverged: tuple[int | None, ...] = (None,)  # per setting: the step its loss stopped being finite
+    history: tuple[Evaluation, ...] = ()  # the evaluations the early stop reads (patience > 0 only)
+    best: dict[str, Any] | None = None  # best.json: the best-validation checkpoint's step, val_accuracy, val_loss
+    new_best: bool = False  # the last evaluation chose a new best: the loop saves its checkpoint
+    val: tuple[dict[str, float], ...] = ()  # the last evaluation's metrics, one per setting
+    stopped_at: int | None = None  # the step of an early stop
+    pending: tuple[int, Any] | None = None  # (step, metrics still on device): the train log line not written yet
+
+
+def plateaued(evals: Sequence[Evaluation], patience: int) -> bool:
+    """Whether the last of the (step, validation accuracy, validation loss) evaluations comes ``patience`` steps or
+    more after the last one that raised the best accuracy or lowered the best loss (the first counts as a gain)."""
+    if patience <= 0 or not evals:
+        return False
+    gain, best_acc, best_loss = evals[0][0], evals[0][1], evals[0][2]
+    for step, acc, loss in evals[1:]:
+        if acc > best_acc or loss < best_loss:
+            gain = step
+        best_acc, best_loss = max(best_acc, acc), min(best_loss, loss)
+    return evals[-1][0] - gain >= patience
+
+
+def early_stop(history: Sequence[Evaluation], step: int, rules: LoopRules) -> int | None:
+    """``step`` if the run stops there: before its last step, with no validation gain in ``rules.patience`` steps."""
+    return step if step < rules.steps and plateaued(history, rules.patience) else None
+
+
+def best_choice(best: dict[str, Any] | None, step: int, metrics: dict[str, float],
+                primary: str) -> dict[str, Any] | None:
+    """The best-validation record after the evaluation ``metrics`` at ``step``: this one where its accuracy beats
+    ``best``'s, else ``best``."""
+    acc = metrics.get(f"accuracy/{primary}")
+    if acc is not None and (best is None or acc > best["val_accuracy"]):
+        return {"step": step, "val_accuracy": acc, "val_loss": metrics["loss"]}
+    return best
+
+
+def diverged_after(diverged: tuple[int | None, ...], losses: Any, step: int) -> tuple[int | None, ...]:
+    """``diverged`` after the ``losses`` (one per setting) of ``step``: a setting keeps the first non-finite step."""
+    values = np.atleast_1d(np.asarray(losses, np.float64))
+    return tuple(step if d is None and not math.isfinite(v) else d for d, v in zip(diverged, values))
+
+
+def after_evaluation(loop: LoopState, val: Sequence[dict[str, float]], rules: LoopRules) -> LoopState:
+    """The loop state after the evaluation ``val`` (one metrics dict per setting) at ``loop.step``: divergence, the
+    evaluations the early stop reads, the best-validation choice and the early stop (the last two: one run only)."""
+    step, first = loop.step, val[0]
+    acc = first.get(f"accuracy/{rules.primary}")
+    history = loop.history + ((step, acc, first["loss"]),) if rules.patience and acc is not None else loop.history
+    best = best_choice(loop.best, step, first, rules.primary) if rules.keep_best else loop.best
+    return dataclasses.replace(loop, diverged=diverged_after(loop.diverged, [m["loss"] for m in val], step),
+                               history=history, best=best, new_best=best is not loop.best, val=tuple(val),
+                               stopped_at=early_stop(history, step, rules))
+
+
+def resumed_loop(start: int, history: Sequence[Evaluation], best: dict[str, Any] | None, settings: int | None,
+                 rules: LoopRules) -> LoopState:
+    """The loop state at step ``start`` (0, or a checkpoint's): a run that had plateaued there stops at once, as the
+    uninterrupted run did."""
+    return LoopState(start, (None,) * (settings or 1), tuple(history), best,
+                     stopped_at=early_stop(history, start, rules))
+
+
 # --------------------------------------------------------------------------- the loop
 
 
@@ -340,36 +436,32 @@ class Fitted:
     settings_per_process: int | None = None  # a sweep whose settings are split over a process group: this one's share
 
 
-def plateaued(evals: list[tuple[int, float, float]], patience: int) -> bool:
-    """Whether the last of the (step, validation accuracy, validation loss) evaluations comes ``patience`` steps or
-    more after the last one that raised the best accuracy or lowered the best loss (the first counts as a gain)."""
-    if patience <= 0 or not evals:
-        return False
-    gain, best_acc, best_loss = evals[0][0], evals[0][1], evals[0][2]
-    for step, acc, loss in evals[1:]:
-        if acc > best_acc or loss < best_loss:
-            gain = step
-        best_acc, best_loss = max(best_acc, acc), min(best_loss, loss)
-    return evals[-1][0] - gain >= patience
+@dataclasses.dataclass(frozen=True)
+class _Run:
+    """What the loop's sections work with, fixed once set up: config, data, devices, compiled steps, files."""
 
+    cfg: TrainConfig
+    plateau_cfg: TrainConfig  # cfg with its plateau patience in evaluations (_plateau_config)
+    workdir: Path
+    data: data_lib.PreparedData
+    val_name: str  # the validation split, as the eval lines of metrics.jsonl name it
+    mesh: jax.sharding.Mesh | None
+    group: bool  # a process group (jaxgest.devices.distributed)
+    primary: bool  # this process writes the files (process 0 of a group)
+    settings: int | None  # S stacked settings of a sweep; None: one run
+    train_step: Callable
+    eval_step: Callable
+    weights: Any  # placed on the mesh
+    mgr: Any  # WORKDIR/checkpoints/
+    best_mgr: Any  # WORKDIR/best/ (one run with best_checkpoint), else None
+    log: Any  # metrics.jsonl (_NoLog in a process other than 0)
 
-def _logged_evals(path: Path, upto: int) -> list[dict[str, Any]]:
-    """The validation evaluations of one run that its metrics.jsonl holds up to step ``upto``."""
-    if not path.exists():
-        return []
-    return [r for r in report.read_metrics(path)
-            if r.get("event") == "eval" and "setting" not in r and isinstance(r.get("step"), int) and r["step"] <= upto]
-
-
-def _eval_history(path: Path, primary: str, upto: int) -> list[tuple[int, float, float]]:
-    """(step, accuracy, loss) of the validation evaluations a run logged up to step ``upto`` (resume: early stop)."""
-    return [(r["step"], r[f"accuracy/{primary}"], r["loss"]) for r in _logged_evals(path, upto)
-            if f"accuracy/{primary}" in r]
-
-
-def _latest(mgr) -> str:
-    step = mgr.latest_step()
-    return "no checkpoint was written yet" if step is None else f"last good checkpoint kept at step {step}"
+    def close(self) -> None:
+        """The log (its TensorBoard writer's thread) and the checkpoint managers (their orbax threads)."""
+        self.log.close()
+        self.mgr.close()
+        if self.best_mgr is not None:
+            self.best_mgr.close()
 
 
 def _holding_workdir(fit_fn: Callable[..., "Fitted"]) -> Callable[..., "Fitted"]:
@@ -408,10 +500,114 @@ def fit(
     from tqdm.auto import tqdm
 
     workdir = Path(workdir)
-    record_path = workdir / record_name
-    # a process group: every process reads the data and the workdir, process 0 alone writes (distributed.is_primary)
-    primary = distributed.is_primary()
+    primary = distributed.is_primary()  # a process group: every process reads the data and the workdir, 0 writes
     progress = progress and primary
+    group = distributed.process_count() > 1
+
+    # ---- set up: the data and run.json, the program on its devices, its state (fresh or the latest checkpoint)
+    data = _data_and_record(data_cfg, train_cfg, workdir, record, record_name, primary)
+    program, state = _first_state(task, data_cfg, train_cfg, data, make_program, init_params)
+    k = program.settings
+    mesh = _mesh(train_cfg, k, group, primary)
+    mgr = checkpoint.manager(workdir, train_cfg.keep_checkpoints, set_aside=True)
+    state, resumed_from = _resume(mgr, state)
+    start = _step_of(state)
+    state = mesh_lib.place(state, mesh)
+    settings_here = _settings_here(state, mesh)
+    train_step, eval_step = _compiled(program, mesh, group)
+    run = _Run(cfg=train_cfg, plateau_cfg=_plateau_config(train_cfg, len(data.train_labels)), workdir=workdir,
+               data=data, val_name=data.validation.get("split") or data_cfg.test_split, mesh=mesh, group=group,
+               primary=primary, settings=k, train_step=train_step, eval_step=eval_step,
+               weights=mesh_lib.place(jax.tree_util.tree_map(jnp.asarray, weights), mesh), mgr=mgr,
+               log=MetricsLog(workdir / "metrics.jsonl", resume_step=start) if primary else _NoLog(),
+               best_mgr=checkpoint.manager(workdir / "best", 1) if k is None and train_cfg.best_checkpoint else None)
+    if resumed_from is not None and progress:
+        tqdm.write(f"resuming {workdir} from step {resumed_from} of {train_cfg.steps}", file=sys.stderr)  # by the bar
+    rules = _rules(task, data_cfg, train_cfg, run)
+    history = _eval_history(workdir / "metrics.jsonl", task.primary, start) if rules.patience else []
+    loop = resumed_loop(start, history, _best_so_far(run), k, rules)
+
+    # ---- train: metrics stay on device, fetched one log interval behind; every setting sees the same batch
+    end = train_cfg.steps if loop.stopped_at is None else start
+    batches = data_lib.Prefetch(data_lib.train_batches(
+        data.train, data.train_labels, batch_size=train_cfg.batch_size, frames=train_cfg.frames, seed=train_cfg.seed,
+        start_step=start, num_steps=max(0, end - start), crop=train_cfg.crop,
+        rows=mesh_lib.process_rows(train_cfg.batch_size, mesh)))  # a process builds only its rows
+    bar = tqdm(total=train_cfg.steps, initial=start, desc=desc, unit="step", disable=not progress, dynamic_ncols=True)
+    in_flight = cpu.InFlight(2)
+    timed_since = None
+    stop = contextlib.ExitStack()
+    try:
+        asked = stop.enter_context(_stop_requests(not group))
+        for step in range(start, end):
+            # -- a stop request (SIGTERM, Ctrl-C; in a process group, any process's): keep every step done, stop
+            if group and not asked and distributed.preempted(step):  # all processes stop at one step
+                asked.append(signal.SIGTERM)
+            if asked:
+                raise _interrupted(run, state, loop, asked[0], bar)
+            # -- the train step, never far ahead of the devices (a sharded step can deadlock: jaxgest.devices.cpu)
+            state, metrics = run.train_step(state, mesh_lib.shard_batch(next(batches), mesh), run.weights)
+            in_flight.admit(metrics["loss"])
+            if step == start + 1:  # the first step compiles; time from the second on
+                jax.block_until_ready(metrics["loss"])
+                timed_since = time.perf_counter()
+            loop = dataclasses.replace(loop, step=step + 1)
+            # -- log: the last interval's metrics (ready by now) are written, this one's wait on device
+            if rules.logs_at(loop.step):
+                loop = dataclasses.replace(_write_train_log(run, loop, bar), pending=(loop.step, metrics))
+            # -- evaluate; then decide: the learning rate (reduce on plateau), best checkpoint, early stop
+            if rules.evaluates_at(loop.step):
+                loop = _write_train_log(run, loop, bar)
+                state, val = _evaluate(run, state, loop.step)
+                loop = after_evaluation(loop, val, rules)
+                if loop.new_best:
+                    _save_best(run, state, loop.best)
+                if loop.stopped_at is not None:
+                    run.log.write({"event": "early_stop", "step": loop.step, "patience": rules.patience,
+                                   "best": loop.best})
+                    bar.update(1)
+                    break
+            bar.update(1)
+        loop = _write_train_log(run, loop, bar)
+        jax.block_until_ready(state)
+    except BaseException:
+        run.close()  # the TensorBoard writer's thread ends with the run, whatever stopped it
+        raise
+    finally:
+        stop.close()
+        bar.close()
+        batches.close()
+
+    # ---- finish: the result's state (an early stop: the best checkpoint's), test evaluations, the files closed
+    if not loop.val and k is None and start == end:  # resumed where it had ended: its last evaluation, as logged
+        loop = dataclasses.replace(loop, val=_last_logged_eval(workdir, start))
+    samples_per_s = _throughput(timed_since, loop.step - start - 1, train_cfg.batch_size * (k or 1))
+    if loop.stopped_at is not None and run.best_mgr is not None and loop.best is not None:
+        state = _restore_best(run, state, loop.best["step"])
+        if progress:
+            tqdm.write(f"early stop at step {loop.stopped_at} of {train_cfg.steps} (no validation gain in "
+                       f"{rules.patience} steps); the result is the best-validation checkpoint, step "
+                       f"{loop.best['step']}", file=sys.stderr)
+    host, test, preds = _test(run, state, task, progress)
+    run.mgr.close()
+    best = _test_best(run, state, task, loop.best)
+    if run.best_mgr is not None:
+        run.best_mgr.close()
+    run.log.close()
+    devices = [str(d) for d in (mesh.devices.flat if mesh is not None else jax.devices()[:1])]
+    return Fitted(host, data, test, preds, resumed_from, samples_per_s, list(loop.diverged), devices, list(loop.val),
+                  best, loop.stopped_at, settings_here)
+
+
+# --------------------------------------------------------------------------- the loop's sections, in their order
+
+
+def _data_and_record(data_cfg: data_lib.DataConfig, train_cfg: TrainConfig, workdir: Path,
+                     record: Callable[[data_lib.PreparedData], dict[str, Any]], record_name: str,
+                     primary: bool) -> data_lib.PreparedData:
+    """The prepared data (a resumed run keeps its normalisers) and its run record, written once the workdir is
+    known to hold no other experiment (``check_resume_record``)."""
+    record_path = workdir / record_name
     old_norm = checkpoint.normalizers_of(checkpoint.read_run(workdir, record_name)) if record_path.exists() else None
     # an augmenting step standardises on device, after augmenting: the host hands it raw training features
     data = data_lib.prepare_data(data_cfg, old_norm, standardize_train=not train_cfg.augment.ops)
@@ -420,223 +616,256 @@ def fit(
         check_resume_record(record_path, rec)
     distributed.barrier("fit: run record read")  # no process reads the old run.json after process 0 replaces it
     if primary:
-        shards.atomic_write_bytes(record_path, json.dumps(rec, indent=1).encode())  # a kill never leaves half a run.json
+        shards.atomic_write_bytes(record_path, json.dumps(rec, indent=1).encode())  # a kill leaves no half run.json
+    return data
 
-    # ---- state: init (S copies of one initialisation for a sweep), or resume from the latest checkpoint
-    frames, bs = train_cfg.frames, train_cfg.batch_size
-    eval_bs = train_cfg.eval_batch_size or bs
-    crop = eval_crop(train_cfg.crop)  # how validation and test cut a long sequence
-    group = distributed.process_count() > 1  # a process group always shards the batch over all its devices
-    mesh = mesh_lib.data_mesh() if train_cfg.data_parallel or group else None
-    data_lib.check_batch_memory(data.train, max(bs, eval_bs), frames)
-    example = data_lib.make_batch(data.train, data.train_labels, np.arange(1), frames)
+
+def _first_state(task: Task, data_cfg: data_lib.DataConfig, train_cfg: TrainConfig, data: data_lib.PreparedData,
+                 make_program: Callable, init_params: Callable | None) -> tuple[Program, TrainState]:
+    """The program and its initial state (S copies of one initialisation for a sweep), on the host."""
+    bs = train_cfg.batch_size
+    data_lib.check_batch_memory(data.train, max(bs, train_cfg.eval_batch_size or bs), train_cfg.frames)
+    example = data_lib.make_batch(data.train, data.train_labels, np.arange(1), train_cfg.frames)
     variables = steps.init_variables(task, example, train_cfg.seed)
     if init_params is not None:
         variables = init_params(variables)
     tx = steps.make_optimizer(train_cfg)
     program = make_program(tx, augmentation(train_cfg, data, task.streams, data_cfg.modality))
-    k = program.settings
-    if k is not None and group:  # a sweep in a process group: each process trains its share of the settings
-        mesh = mesh_lib.settings_mesh(k) or mesh
-        if primary:
-            print(f"sweep: {k} settings over {distributed.process_count()} processes, " + (
-                  f"{k // distributed.process_count()} each" if mesh_lib.splits_settings(mesh) else
-                  "all of them in every process (the count does not divide over the processes)"), file=sys.stderr)
-    if mesh is not None and (bs % mesh.shape["data"] or eval_bs % mesh.shape["data"]):  # split settings: a process's devices
-        raise UserError(f"batch sizes {bs}/{eval_bs} must divide over {mesh.shape['data']} devices")
     state = steps.create_state(task, variables, train_cfg, tx)
-    if k is not None:
-        state = checkpoint.stack([state] * k)
-    mgr = checkpoint.manager(workdir, train_cfg.keep_checkpoints, set_aside=True)
-    resumed_from = mgr.latest_step()
-    if resumed_from is not None:
-        try:
-            state = checkpoint.restore(mgr, state, set_aside=True)
-        except BaseException:
-            mgr.close()  # before the error reaches the CLI: no orbax thread left to fail at exit
-            raise
-        resumed_from = int(np.asarray(jax.device_get(state.step)).reshape(-1)[0])  # the newest good one
-    start = int(np.asarray(jax.device_get(state.step)).reshape(-1)[0])
-    state = mesh_lib.place(state, mesh)
-    weights = mesh_lib.place(jax.tree_util.tree_map(jnp.asarray, weights), mesh)
-    # a process group reads the whole state, metrics and predictions on every process: replicated outputs
-    # (split settings: the state stays split, mesh_lib.gather collects it for a checkpoint)
+    return program, state if program.settings is None else checkpoint.stack([state] * program.settings)
+
+
+def _mesh(train_cfg: TrainConfig, settings: int | None, group: bool, primary: bool) -> jax.sharding.Mesh | None:
+    """The devices: one; a mesh of all (data_parallel, and always in a process group, which shards the batch over
+    all its devices); or for a sweep in a process group, each process training its share of the settings."""
+    mesh = mesh_lib.data_mesh() if train_cfg.data_parallel or group else None
+    if settings is not None and group:
+        mesh = mesh_lib.settings_mesh(settings) or mesh
+        if primary:
+            print(f"sweep: {settings} settings over {distributed.process_count()} processes, " + (
+                  f"{settings // distributed.process_count()} each" if mesh_lib.splits_settings(mesh) else
+                  "all of them in every process (the count does not divide over the processes)"), file=sys.stderr)
+    bs, eval_bs = train_cfg.batch_size, train_cfg.eval_batch_size or train_cfg.batch_size
+    if mesh is not None and (bs % mesh.shape["data"] or eval_bs % mesh.shape["data"]):  # split settings: a process's
+        raise UserError(f"batch sizes {bs}/{eval_bs} must divide over {mesh.shape['data']} devices")
+    return mesh
+
+
+def _step_of(state: TrainState) -> int:
+    """The step of a state (of its first setting: a sweep's settings step together)."""
+    return int(np.asarray(jax.device_get(state.step)).reshape(-1)[0])
+
+
+def _resume(mgr, state: TrainState) -> tuple[TrainState, int | None]:
+    """The latest good checkpoint of ``mgr`` (``state``: its template) and its step; ``state`` and None without one."""
+    if mgr.latest_step() is None:
+        return state, None
+    try:
+        state = checkpoint.restore(mgr, state, set_aside=True)
+    except BaseException:
+        mgr.close()  # before the error reaches the CLI: no orbax thread left to fail at exit
+        raise
+    return state, _step_of(state)  # the newest good one
+
+
+def _compiled(program: Program, mesh: jax.sharding.Mesh | None, group: bool) -> tuple[Callable, Callable]:
+    """The program's (train_step, eval_step), jitted over ``mesh``, the train step donating its state.
+
+    A process group reads the whole state, metrics and predictions on every process: replicated outputs (split
+    settings: the state stays split, mesh_lib.gather collects it for a checkpoint).
+    """
     whole = {"out_shardings": mesh_lib.replicated(mesh)} if group else {}
     split = mesh_lib.splits_settings(mesh)
     train_out = {"out_shardings": (mesh_lib.settings_sharding(mesh), mesh_lib.replicated(mesh))} if split else whole
-    train_step = cpu.jit(mesh_lib.over_settings(program.train_step, mesh), donate_argnums=0, **train_out)
-    eval_step = cpu.jit(mesh_lib.over_settings(program.eval_step, mesh), **whole)
-    settings_here = None if not split else int(jax.tree_util.tree_leaves(state.params)[0].addressable_shards[0].data.shape[0])
-    log = MetricsLog(workdir / "metrics.jsonl", resume_step=start) if primary else _NoLog()
-    if resumed_from is not None and progress:
-        tqdm.write(f"resuming {workdir} from step {resumed_from} of {train_cfg.steps}", file=sys.stderr)  # beside the bar
-    diverged: list[int | None] = [None] * (k or 1)
-    tag = (lambda i: {}) if k is None else (lambda i: {"setting": i})
-    plateau_cfg = _plateau_config(train_cfg, len(data.train_labels))
-    val_name = data.validation.get("split") or data_cfg.test_split
-    best_mgr = checkpoint.manager(workdir / "best", 1) if k is None and train_cfg.best_checkpoint else None
-    best_path = workdir / "best" / "best.json"
-    best = json.loads(best_path.read_text()) if best_mgr is not None and best_path.exists() else None
-    last_val: list[dict[str, float]] = []
-    # early stop: one run with a validation that is not the test split; decided from the logged evaluations, so a
-    # resumed run stops where the uninterrupted one did (not in a process group: process 0 alone has the log)
-    patience = train_cfg.early_stop_patience if k is None and not group and val_name != data_cfg.test_split else 0
-    history = _eval_history(workdir / "metrics.jsonl", task.primary, start) if patience else []
-    stopped_at = start if start < train_cfg.steps and plateaued(history, patience) else None
+    return (cpu.jit(mesh_lib.over_settings(program.train_step, mesh), donate_argnums=0, **train_out),
+            cpu.jit(mesh_lib.over_settings(program.eval_step, mesh), **whole))
 
-    def check_finite(loss_S: Any, step: int, what: str) -> None:
-        for i, v in enumerate(np.atleast_1d(np.asarray(loss_S, np.float64))):
-            if not math.isfinite(v):
-                if k is None:
-                    raise NonFiniteLossError(f"step {step}: {what} loss is {v}; stopped. {_latest(mgr).capitalize()} "
-                                             f"in {workdir / 'checkpoints'}")
-                diverged[i] = step if diverged[i] is None else diverged[i]
 
-    def run_eval(state: TrainState, step: int) -> TrainState:
-        nonlocal best
-        val, _ = evaluate(eval_step, state, data.val, data.val_labels, weights, batch_size=eval_bs, frames=frames,
-                          mesh=mesh, settings=k, crop=crop)
-        val = [val] if k is None else val
-        last_val[:] = val
-        val_loss = np.asarray([m["loss"] for m in val]).reshape(np.shape(state.plateau.best))
-        check_finite(val_loss, step, "validation")
-        if train_cfg.schedule == "plateau":
-            plateau, opt_state = steps.plateau_update(jax.device_get(mesh_lib.gather(state.plateau, mesh)),
-                                                      jax.device_get(mesh_lib.gather(state.opt_state, mesh)),
-                                                      val_loss, plateau_cfg, train_cfg.learning_rate)
-            state = state.replace(plateau=mesh_lib.place(plateau, mesh),
-                                  opt_state=mesh_lib.place(jax.tree_util.tree_map(jnp.asarray, opt_state), mesh))
-        scale = np.atleast_1d(np.asarray(jax.device_get(mesh_lib.gather(state.plateau.scale, mesh))))
-        for i, m in enumerate(val):
-            lr = steps.learning_rate_at(train_cfg, train_cfg.learning_rate * float(scale[i]), step - 1)
-            log.write({"event": "eval", "step": step, **tag(i), "split": val_name, **m, "learning_rate": float(lr)})
-        checkpoint.save(mgr, mesh_lib.gather(state, mesh), step)
-        acc = val[0].get(f"accuracy/{task.primary}")
-        if patience and acc is not None:
-            history.append((step, acc, val[0]["loss"]))
-        if best_mgr is not None and acc is not None and (best is None or acc > best["val_accuracy"]):
-            checkpoint.save(best_mgr, state, step)
-            best_mgr.wait_until_finished()
-            best = {"step": step, "val_accuracy": acc, "val_loss": val[0]["loss"]}
-            if primary:
-                best_path.write_text(json.dumps(best))  # after the checkpoint: a resumed run finds both or the old pair
-        return state
+def _settings_here(state: TrainState, mesh: jax.sharding.Mesh | None) -> int | None:
+    """The settings this process trains, where a sweep's settings are split over a process group (else None)."""
+    if not mesh_lib.splits_settings(mesh):
+        return None
+    return int(jax.tree_util.tree_leaves(state.params)[0].addressable_shards[0].data.shape[0])
 
-    def log_train(step: int, metrics: dict[str, Any]) -> None:
-        values = {name: np.asarray(v, np.float64) for name, v in jax.device_get(metrics).items()}
-        if "learning_rate" in values:  # the step reports the base (plateau-scaled) rate; the schedule multiplies it
-            values["learning_rate"] = np.asarray(steps.learning_rate_at(train_cfg, values["learning_rate"], step - 1), np.float64)
-        check_finite(values["loss"], step, "training")
-        for i, row in enumerate(_per_setting(values, k)):
-            log.write({"event": "train", "step": step, **tag(i), **{name: float(v) for name, v in row.items()}})
-        if k is None:
-            shown = {label: f"{float(values[n]):.4g}" for n, label in (("loss", "batch loss"), ("accuracy", "batch acc"), ("learning_rate", "lr")) if n in values}
-        else:
-            # the settings' losses weigh their terms differently: their batch accuracies compare, their losses do not
-            best = ({"best batch acc": f"{np.nanmax(values['accuracy']):.4g}"} if "accuracy" in values
-                    else {"best ce": f"{np.nanmin(values['ce']):.4g}"} if "ce" in values else {})
-            shown = {**best, "diverged": sum(d is not None for d in diverged)}
-        bar.set_postfix(shown, refresh=False)
 
-    # ---- training: metrics stay on device, fetched one log interval behind; every setting sees the same batch
-    end = train_cfg.steps if stopped_at is None else start
-    batches = data_lib.Prefetch(
-        data_lib.train_batches(data.train, data.train_labels, batch_size=bs, frames=frames, seed=train_cfg.seed,
-                               start_step=start, num_steps=max(0, end - start), crop=train_cfg.crop,
-                               rows=mesh_lib.process_rows(bs, mesh))  # a process builds only its rows
-    )
-    bar = tqdm(total=train_cfg.steps, initial=start, desc=desc, unit="step", disable=not progress, dynamic_ncols=True)
-    pending: tuple[int, dict] | None = None
-    in_flight = cpu.InFlight(2)
-    timed_steps, timed_since = 0, None
-    stop = contextlib.ExitStack()
-    try:
-        asked = stop.enter_context(_stop_requests(not group))
-        for step in range(start, end):
-            if group and not asked and distributed.preempted(step):  # SIGTERM to any process: all stop at one step
-                asked.append(signal.SIGTERM)
-            if asked:  # SIGTERM / Ctrl-C: keep every step done (data order and keys are functions of the step)
-                if pending is not None:
-                    log_train(*pending)
-                if mgr.latest_step() != step:
-                    checkpoint.save(mgr, mesh_lib.gather(state, mesh), step)
-                name = signal.Signals(asked[0]).name
-                log.write({"event": "interrupted", "step": step, "signal": name})
-                raise TrainingInterrupted(f"{name} at step {step} of {train_cfg.steps}: checkpoint saved in {workdir}; "
-                                          "give the same command again to resume", asked[0], step)
-            state, metrics = train_step(state, mesh_lib.shard_batch(next(batches), mesh), weights)
-            in_flight.admit(metrics["loss"])  # never far ahead of the devices: a sharded step can deadlock (jaxgest.devices.cpu)
-            if step == start + 1:  # the first step compiles; time from the second on
-                jax.block_until_ready(metrics["loss"])
-                timed_since, timed_steps = time.perf_counter(), 0
-            timed_steps += 1
-            done = step + 1
-            if done % train_cfg.log_every == 0 or done == train_cfg.steps:
-                if pending is not None:
-                    log_train(*pending)
-                pending = (done, metrics)
-            if done % train_cfg.eval_every == 0 or done == train_cfg.steps:
-                if pending is not None:
-                    log_train(*pending)
-                    pending = None
-                state = run_eval(state, done)
-                if done < train_cfg.steps and plateaued(history, patience):
-                    stopped_at = done
-                    log.write({"event": "early_stop", "step": done, "patience": patience, "best": best})
-                    bar.update(1)
-                    break
-            bar.update(1)
-        if pending is not None:
-            log_train(*pending)
-        jax.block_until_ready(state)
-    except BaseException:
-        log.close()  # the TensorBoard writer's thread ends with the run, whatever stopped it
-        mgr.close()
-        if best_mgr is not None:
-            best_mgr.close()
-        raise
-    finally:
-        stop.close()
-        bar.close()
-        batches.close()
-    if not last_val and k is None and start == end:  # resumed where it had ended: its last evaluation, as logged
-        last_val[:] = [{key: v for key, v in r.items() if key not in ("event", "step", "split", "learning_rate", "time")}
-                       for r in _logged_evals(workdir / "metrics.jsonl", start)[-1:]]
-    elapsed = time.perf_counter() - timed_since if timed_since else float("nan")
-    # None (JSON null, not a bare NaN token) when too few steps ran after the compile to time any
-    samples_per_s = (timed_steps - 1) * bs * (k or 1) / elapsed if timed_since and timed_steps > 1 else None
+def _rules(task: Task, data_cfg: data_lib.DataConfig, train_cfg: TrainConfig, run: _Run) -> LoopRules:
+    """The loop's rules. Early stop: one run with a validation that is not the test split; decided from the logged
+    evaluations, so a resumed run stops where the uninterrupted one did (not in a process group: process 0 alone
+    has the log)."""
+    one = run.settings is None
+    patience = train_cfg.early_stop_patience if one and not run.group and run.val_name != data_cfg.test_split else 0
+    return LoopRules(train_cfg.steps, train_cfg.log_every, train_cfg.eval_every, task.primary, patience,
+                     keep_best=run.best_mgr is not None)
 
-    # ---- an early stop ends on the best-validation checkpoint (the schedule stopped half-way)
-    if stopped_at is not None and best_mgr is not None and best is not None:
-        state = mesh_lib.replicate(checkpoint.restore(best_mgr, jax.device_get(state), best["step"]), mesh)
-        if progress:
-            tqdm.write(f"early stop at step {stopped_at} of {train_cfg.steps} (no validation gain in {patience} steps); "
-                       f"the result is the best-validation checkpoint, step {best['step']}", file=sys.stderr)
 
-    # ---- final evaluation on every test sample
-    clips = dict(clips=train_cfg.test_clips, primary=task.primary, crop=crop)
-    test, preds = evaluate(eval_step, state, data.test, data.test_labels, weights, batch_size=eval_bs, frames=frames,
-                           mesh=mesh, settings=k, progress=progress, **clips)
-    test = [test] if k is None else test
-    host = jax.device_get(mesh_lib.gather(state, mesh))
-    for i, (m, one) in enumerate(zip(test, _per_setting(host, k))):
-        log.write({"event": "test", "step": int(one.step), **tag(i), **m})
-    if primary:  # every test sample's id, label, predicted classes and (where the model has them) class scores
-        np.savez(workdir / "predictions.npz", ids=data.test_ids, labels=data.test_labels, **preds)
-    mgr.close()
-    best_record = None
-    if best_mgr is not None and best is not None:
-        best_state = mesh_lib.replicate(checkpoint.restore(best_mgr, jax.device_get(state), best["step"]), mesh)
-        best_test, _ = evaluate(eval_step, best_state, data.test, data.test_labels, weights, batch_size=eval_bs,
-                                frames=frames, mesh=mesh, **clips)
-        log.write({"event": "test_best", "step": best["step"], **best_test})
-        best_record = {**best, "test": best_test}
-    if best_mgr is not None:
-        best_mgr.close()
-    log.close()
-    devices = [str(d) for d in (mesh.devices.flat if mesh is not None else jax.devices()[:1])]
-    return Fitted(host, data, test, preds, resumed_from, samples_per_s, diverged, devices, last_val, best_record,
-                  stopped_at, settings_here)
+def _best_so_far(run: _Run) -> dict[str, Any] | None:
+    """best.json of a resumed run that keeps the best checkpoint (None: none yet)."""
+    path = run.workdir / "best" / "best.json"
+    return json.loads(path.read_text()) if run.best_mgr is not None and path.exists() else None
+
+
+def _stop_if_not_finite(run: _Run, losses: Any, step: int, what: str) -> None:
+    """One run stops on a non-finite loss, its last good checkpoint kept (a sweep marks the setting: diverged_after)."""
+    if run.settings is not None:
+        return
+    for v in np.atleast_1d(np.asarray(losses, np.float64)):
+        if not math.isfinite(v):
+            raise NonFiniteLossError(f"step {step}: {what} loss is {v}; stopped. {_latest(run.mgr).capitalize()} "
+                                     f"in {run.workdir / 'checkpoints'}")
+
+
+def _interrupted(run: _Run, state: TrainState, loop: LoopState, signum: int, bar) -> TrainingInterrupted:
+    """A stop request before step ``loop.step``: the pending log line and a checkpoint of every step done are
+    written (data order and keys are functions of the step: the same command resumes exactly)."""
+    _write_train_log(run, loop, bar)
+    if run.mgr.latest_step() != loop.step:
+        checkpoint.save(run.mgr, mesh_lib.gather(state, run.mesh), loop.step)
+    name = signal.Signals(signum).name
+    run.log.write({"event": "interrupted", "step": loop.step, "signal": name})
+    return TrainingInterrupted(f"{name} at step {loop.step} of {run.cfg.steps}: checkpoint saved in {run.workdir}; "
+                               "give the same command again to resume", signum, loop.step)
+
+
+def _write_train_log(run: _Run, loop: LoopState, bar) -> LoopState:
+    """``loop`` with its pending train metrics fetched, checked finite and written (metrics.jsonl, the bar)."""
+    if loop.pending is None:
+        return loop
+    step, metrics = loop.pending
+    values = {name: np.asarray(v, np.float64) for name, v in jax.device_get(metrics).items()}
+    if "learning_rate" in values:  # the step reports the base (plateau-scaled) rate; the schedule multiplies it
+        values["learning_rate"] = np.asarray(steps.learning_rate_at(run.cfg, values["learning_rate"], step - 1),
+                                             np.float64)
+    _stop_if_not_finite(run, values["loss"], step, "training")
+    diverged = diverged_after(loop.diverged, values["loss"], step)
+    for i, row in enumerate(_per_setting(values, run.settings)):
+        run.log.write({"event": "train", "step": step, **_tag(i, run.settings),
+                       **{name: float(v) for name, v in row.items()}})
+    bar.set_postfix(_postfix(values, diverged, run.settings), refresh=False)
+    return dataclasses.replace(loop, pending=None, diverged=diverged)
+
+
+def _tag(i: int, settings: int | None) -> dict[str, int]:
+    """What marks setting ``i``'s lines of metrics.jsonl: nothing for one run."""
+    return {} if settings is None else {"setting": i}
+
+
+def _postfix(values: dict[str, np.ndarray], diverged: tuple[int | None, ...], settings: int | None) -> dict[str, Any]:
+    """The progress bar's summary of a train log line."""
+    if settings is None:
+        return {label: f"{float(values[n]):.4g}" for n, label in (
+            ("loss", "batch loss"), ("accuracy", "batch acc"), ("learning_rate", "lr")) if n in values}
+    # the settings' losses weigh their terms differently: their batch accuracies compare, their losses do not
+    best = ({"best batch acc": f"{np.nanmax(values['accuracy']):.4g}"} if "accuracy" in values
+            else {"best ce": f"{np.nanmin(values['ce']):.4g}"} if "ce" in values else {})
+    return {**best, "diverged": sum(d is not None for d in diverged)}
+
+
+def _evaluate(run: _Run, state: TrainState, step: int) -> tuple[TrainState, list[dict[str, float]]]:
+    """The validation metrics at ``step`` (one dict per setting), logged and checkpointed, with the state's learning
+    rate reduced where the validation loss plateaued (schedule plateau)."""
+    val, _ = evaluate(run.eval_step, state, run.data.val, run.data.val_labels, run.weights,
+                      batch_size=run.cfg.eval_batch_size or run.cfg.batch_size, frames=run.cfg.frames, mesh=run.mesh,
+                      settings=run.settings, crop=eval_crop(run.cfg.crop))
+    val = [val] if run.settings is None else val
+    val_loss = np.asarray([m["loss"] for m in val]).reshape(np.shape(state.plateau.best))
+    _stop_if_not_finite(run, val_loss, step, "validation")
+    if run.cfg.schedule == "plateau":
+        state = _reduce_on_plateau(run, state, val_loss)
+    scale = np.atleast_1d(np.asarray(jax.device_get(mesh_lib.gather(state.plateau.scale, run.mesh))))
+    for i, m in enumerate(val):
+        lr = steps.learning_rate_at(run.cfg, run.cfg.learning_rate * float(scale[i]), step - 1)
+        run.log.write({"event": "eval", "step": step, **_tag(i, run.settings), "split": run.val_name, **m,
+                       "learning_rate": float(lr)})
+    checkpoint.save(run.mgr, mesh_lib.gather(state, run.mesh), step)
+    return state, val
+
+
+def _reduce_on_plateau(run: _Run, state: TrainState, val_loss: np.ndarray) -> TrainState:
+    """``state`` with its plateau counters and learning rate after the validation loss (``steps.plateau_update``)."""
+    plateau, opt_state = steps.plateau_update(jax.device_get(mesh_lib.gather(state.plateau, run.mesh)),
+                                              jax.device_get(mesh_lib.gather(state.opt_state, run.mesh)),
+                                              val_loss, run.plateau_cfg, run.cfg.learning_rate)
+    return state.replace(plateau=mesh_lib.place(plateau, run.mesh),
+                         opt_state=mesh_lib.place(jax.tree_util.tree_map(jnp.asarray, opt_state), run.mesh))
+
+
+def _save_best(run: _Run, state: TrainState, best: dict[str, Any]) -> None:
+    """The best-validation checkpoint, then best.json: a resumed run finds both or the old pair."""
+    checkpoint.save(run.best_mgr, state, best["step"])
+    run.best_mgr.wait_until_finished()
+    if run.primary:
+        (run.workdir / "best" / "best.json").write_text(json.dumps(best))
+
+
+def _last_logged_eval(workdir: Path, upto: int) -> tuple[dict[str, float], ...]:
+    """The metrics of the last validation evaluation that metrics.jsonl holds up to step ``upto`` (none: ())."""
+    return tuple({key: v for key, v in r.items() if key not in ("event", "step", "split", "learning_rate", "time")}
+                 for r in _logged_evals(workdir / "metrics.jsonl", upto)[-1:])
+
+
+def _throughput(timed_since: float | None, timed_steps: int, samples_per_step: int) -> float | None:
+    """Training samples a second over the ``timed_steps`` steps after the compile, the clock started at the end of the
+    first of them; None (JSON null, not a bare NaN token) when too few ran to time any."""
+    if not timed_since or timed_steps <= 1:
+        return None
+    return (timed_steps - 1) * samples_per_step / (time.perf_counter() - timed_since)
+
+
+def _restore_best(run: _Run, state: TrainState, step: int) -> TrainState:
+    """The best-validation checkpoint of ``step`` (``state``: its template), placed as ``state`` was."""
+    return mesh_lib.replicate(checkpoint.restore(run.best_mgr, jax.device_get(state), step), run.mesh)
+
+
+def _test(run: _Run, state: TrainState, task: Task, progress: bool) -> tuple[TrainState, list[dict[str, float]],
+                                                                             dict[str, np.ndarray]]:
+    """(the state on the host, test metrics per setting, predictions) of the final evaluation on every test sample,
+    logged; predictions.npz holds every test sample's id, label, predicted classes and (where the model has them)
+    class scores."""
+    test, preds = evaluate(run.eval_step, state, run.data.test, run.data.test_labels, run.weights,
+                           batch_size=run.cfg.eval_batch_size or run.cfg.batch_size, frames=run.cfg.frames,
+                           mesh=run.mesh, settings=run.settings, progress=progress, **_test_clips(run, task))
+    test = [test] if run.settings is None else test
+    host = jax.device_get(mesh_lib.gather(state, run.mesh))
+    for i, (m, one) in enumerate(zip(test, _per_setting(host, run.settings))):
+        run.log.write({"event": "test", "step": int(one.step), **_tag(i, run.settings), **m})
+    if run.primary:
+        np.savez(run.workdir / "predictions.npz", ids=run.data.test_ids, labels=run.data.test_labels, **preds)
+    return host, test, preds
+
+
+def _test_clips(run: _Run, task: Task) -> dict[str, Any]:
+    """How a test sample is evaluated: its clips, the prediction they average, how a long sequence is cut."""
+    return dict(clips=run.cfg.test_clips, primary=task.primary, crop=eval_crop(run.cfg.crop))
+
+
+def _test_best(run: _Run, state: TrainState, task: Task, best: dict[str, Any] | None) -> dict[str, Any] | None:
+    """The best-validation checkpoint's record with its test metrics (logged), where the run kept one."""
+    if run.best_mgr is None or best is None:
+        return None
+    best_test, _ = evaluate(run.eval_step, _restore_best(run, state, best["step"]), run.data.test, run.data.test_labels,
+                            run.weights, batch_size=run.cfg.eval_batch_size or run.cfg.batch_size,
+                            frames=run.cfg.frames, mesh=run.mesh, **_test_clips(run, task))
+    run.log.write({"event": "test_best", "step": best["step"], **best_test})
+    return {**best, "test": best_test}
+
+
+def _logged_evals(path: Path, upto: int) -> list[dict[str, Any]]:
+    """The validation evaluations of one run that its metrics.jsonl holds up to step ``upto``."""
+    if not path.exists():
+        return []
+    return [r for r in report.read_metrics(path)
+            if r.get("event") == "eval" and "setting" not in r and isinstance(r.get("step"), int) and r["step"] <= upto]
+
+
+def _eval_history(path: Path, primary: str, upto: int) -> list[tuple[int, float, float]]:
+    """(step, accuracy, loss) of the validation evaluations a run logged up to step ``upto`` (resume: early stop)."""
+    return [(r["step"], r[f"accuracy/{primary}"], r["loss"]) for r in _logged_evals(path, upto)
+            if f"accuracy/{primary}" in r]
+
+
+def _latest(mgr) -> str:
+    step = mgr.latest_step()
+    return "no checkpoint was written yet" if step is None else f"last good checkpoint kept at step {step}"
 
 
 class _NoLog:

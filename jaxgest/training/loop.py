@@ -3,7 +3,9 @@
 A ``Program`` says what the loop runs: the pure steps of ``jaxgest.training.steps`` over one state
 (``single_program``), or the same steps vmapped over S stacked states (``jaxgest.training.sweep``).
 Everything else (data, resume, evaluation, reduce-on-plateau, checkpoints, logging, timing)
-is this module's ``fit``, written once::
+is this module's ``fit``, written once: one loop of named sections whose own state is a value
+(``LoopState``) that pure helpers take and return (``after_evaluation``: divergence, the best
+checkpoint, the early stop), the side effects in the section helpers below it. It writes::
 
     WORKDIR/run.json        model/train/data configs, classes, input normalisers (sweep.json for a sweep)
     WORKDIR/metrics.jsonl   one JSON object per log or eval event (with "setting": k in a sweep)
@@ -320,8 +322,8 @@ MetricsLog = runlog.MetricsLog  # metrics.jsonl (with times) and TensorBoard eve
 
 
 # --------------------------------------------------------------------------- the loop's state and its decisions
-# Pure functions of plain values (no JAX, no files): what the loop carries from step to step and what an
-# evaluation decides. ``fit`` below does the side effects (steps, logs, checkpoints) around them.
+# What the loop carries from step to step and what an evaluation decides: pure functions (no JAX call, no file),
+# of Python values. ``fit`` below does the side effects (steps, logs, checkpoints) around them.
 
 
 @dataclasses.dataclass(frozen=True)

@@ -21,18 +21,19 @@ import numpy as np
 
 from benchmarks.train_step import random_batch, time_step
 from jaxgest import argtypes
-from jaxgest.training import augment
 from jaxgest.devices import cpu
-from jaxgest.skeleton import layouts as skeleton
-from jaxgest.training import steps
 from jaxgest.models import res_tcn
+from jaxgest.skeleton import layouts as skeleton
+from jaxgest.training import augment, steps
 
 
 def main(argv: list[str] | None = None) -> dict:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--batch", type=argtypes.positive_int, default=32)
     p.add_argument("--frames", type=argtypes.positive_int, default=80)
-    p.add_argument("--points", default="1,20,3", metavar="M,J,D", help="per-frame points (default: %(default)s, MSR Action3D)")
+    p.add_argument(
+        "--points", default="1,20,3", metavar="M,J,D", help="per-frame points (default: %(default)s, MSR Action3D)"
+    )
     p.add_argument("--classes", type=argtypes.positive_int, default=20)
     p.add_argument("--augment", default="rotate,scale", help="ops of the augmented step (default: %(default)s)")
     p.add_argument("--steps", type=argtypes.positive_int, default=10)
@@ -53,8 +54,13 @@ def main(argv: list[str] | None = None) -> dict:
     geometry = {"x": augment.StreamGeometry(shape, mirror, np.zeros(f, np.float32), np.ones(f, np.float32))}
     all_ops = augment.OPS if mirror is not None else tuple(o for o in augment.OPS if o != "flip")
     variants = {"plain": None, "augmented": tuple(args.augment.split(",")), "all_ops": all_ops}
-    fns = {name: cpu.jit(steps.make_train_step(task, tx, (), ops and augment.make_augment(augment.AugmentConfig(ops=ops), geometry)),
-                         donate_argnums=0) for name, ops in variants.items()}
+    fns = {
+        name: cpu.jit(
+            steps.make_train_step(task, tx, (), ops and augment.make_augment(augment.AugmentConfig(ops=ops), geometry)),
+            donate_argnums=0,
+        )
+        for name, ops in variants.items()
+    }
     times: dict[str, list[tuple[float, float]]] = {name: [] for name in fns}
     states = {name: jax.tree_util.tree_map(jnp.copy, state0) for name in fns}
     for _ in range(args.rounds):
@@ -64,12 +70,23 @@ def main(argv: list[str] | None = None) -> dict:
     med = {name: float(np.median([t for t, _ in v])) for name, v in times.items()}
     cpu_ms = {name: float(np.median([c for _, c in v])) for name, v in times.items()}
     out = {
-        "model": "restcn", "batch": args.batch, "frames": args.frames, "points": list(shape), "augment": variants["augmented"],
-        "all_ops": list(all_ops), "plain_step_ms": 1e3 * med["plain"], "augmented_step_ms": 1e3 * med["augmented"],
-        "all_ops_step_ms": 1e3 * med["all_ops"], "ratio": med["augmented"] / med["plain"],
-        "ratio_all_ops": med["all_ops"] / med["plain"], "plain_cpu_ms": cpu_ms["plain"],
-        "augmented_cpu_ms": cpu_ms["augmented"], "all_ops_cpu_ms": cpu_ms["all_ops"],
-        "cores": len(os.sched_getaffinity(0)), "load": [round(v, 2) for v in load], "device": str(jax.devices()[0].device_kind),
+        "model": "restcn",
+        "batch": args.batch,
+        "frames": args.frames,
+        "points": list(shape),
+        "augment": variants["augmented"],
+        "all_ops": list(all_ops),
+        "plain_step_ms": 1e3 * med["plain"],
+        "augmented_step_ms": 1e3 * med["augmented"],
+        "all_ops_step_ms": 1e3 * med["all_ops"],
+        "ratio": med["augmented"] / med["plain"],
+        "ratio_all_ops": med["all_ops"] / med["plain"],
+        "plain_cpu_ms": cpu_ms["plain"],
+        "augmented_cpu_ms": cpu_ms["augmented"],
+        "all_ops_cpu_ms": cpu_ms["all_ops"],
+        "cores": len(os.sched_getaffinity(0)),
+        "load": [round(v, 2) for v in load],
+        "device": str(jax.devices()[0].device_kind),
     }
     print(json.dumps(out))
     return out

@@ -22,12 +22,11 @@ from pathlib import Path
 
 import numpy as np
 
-from jaxgest.serving import command_filter as commands
-from jaxgest.devices import cpu
-from jaxgest.serving import drone
-from jaxgest.serving import live
 from jaxgest import serving
+from jaxgest.devices import cpu
 from jaxgest.pose import holistic
+from jaxgest.serving import command_filter as commands
+from jaxgest.serving import drone, live
 
 
 class TimedSink:
@@ -46,8 +45,11 @@ class TimedSink:
 
 
 def main(argv: list[str] | None = None) -> dict:
-    p = argparse.ArgumentParser(prog="python -m benchmarks.camera_loop", description=__doc__,
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = argparse.ArgumentParser(
+        prog="python -m benchmarks.camera_loop",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     p.add_argument("--workdir", required=True)
     p.add_argument("--video", required=True)
     p.add_argument("--mirror", action="store_true", help="the run was trained on the synthetic set (docs/CAMERA.md)")
@@ -67,22 +69,40 @@ def main(argv: list[str] | None = None) -> dict:
     cmds = []
     for c in summary["commands"]:
         clip = clip_of(c["frame"])
-        cmds.append({"frame": c["frame"], "command": c["command"], "clip": clip["class"],
-                     "correct": c["command"] == clip["class"], "latency_frames": c["frame"] - clip["first"],
-                     "latency_ms_at_fps": round(1e3 * (c["frame"] - clip["first"]) / truth["fps"], 1)})
+        cmds.append(
+            {
+                "frame": c["frame"],
+                "command": c["command"],
+                "clip": clip["class"],
+                "correct": c["command"] == clip["class"],
+                "latency_frames": c["frame"] - clip["first"],
+                "latency_ms_at_fps": round(1e3 * (c["frame"] - clip["first"]) / truth["fps"], 1),
+            }
+        )
     first_hits = {}
     for c in cmds:
         first_hits.setdefault((c["clip"], clip_of(c["frame"])["first"]), c if c["correct"] else None)
     hits = [c for c in first_hits.values() if c]
-    out = {"benchmark": "camera_loop", "video": args.video, "frames": summary["frames"],
-           "size": "1280x720", "pose_complexity": args.complexity, "pose": summary.get("pose"),
-           "per_frame": summary["per_frame"], "step": summary["step"],
-           "loop_fps_p50": 1e3 / summary["per_frame"]["p50_ms"],
-           "body_share": summary["body"] / summary["frames"], "both_hands_share": summary["both_hands"] / summary["frames"],
-           "clips": len(truth["clips"]), "commands": cmds, "correct_commands": sum(c["correct"] for c in cmds),
-           "clips_commanded_correctly": len(hits),
-           "latency_frames_p50": float(np.median([c["latency_frames"] for c in hits])) if hits else None,
-           "sim_action_ms": sink.times, "loadavg_1m": os.getloadavg()[0]}
+    out = {
+        "benchmark": "camera_loop",
+        "video": args.video,
+        "frames": summary["frames"],
+        "size": "1280x720",
+        "pose_complexity": args.complexity,
+        "pose": summary.get("pose"),
+        "per_frame": summary["per_frame"],
+        "step": summary["step"],
+        "loop_fps_p50": 1e3 / summary["per_frame"]["p50_ms"],
+        "body_share": summary["body"] / summary["frames"],
+        "both_hands_share": summary["both_hands"] / summary["frames"],
+        "clips": len(truth["clips"]),
+        "commands": cmds,
+        "correct_commands": sum(c["correct"] for c in cmds),
+        "clips_commanded_correctly": len(hits),
+        "latency_frames_p50": float(np.median([c["latency_frames"] for c in hits])) if hits else None,
+        "sim_action_ms": sink.times,
+        "loadavg_1m": os.getloadavg()[0],
+    }
     print(json.dumps(out), flush=True)
     return out
 

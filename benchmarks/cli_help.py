@@ -29,11 +29,19 @@ from jaxgest import argtypes
 
 REPO = Path(__file__).resolve().parents[1]
 CLIS = ("train", "sweep", "evaluate", "online", "predict", "export", "hallucination_study")
-SCRIPTS = {"train": "jaxgest-train", "sweep": "jaxgest-sweep", "evaluate": "jaxgest-evaluate", "online": "jaxgest-online",
-           "hallucination_study": "jaxgest-hallucination-study"}  # pyproject.toml [project.scripts]
+SCRIPTS = {
+    "train": "jaxgest-train",
+    "sweep": "jaxgest-sweep",
+    "evaluate": "jaxgest-evaluate",
+    "online": "jaxgest-online",
+    "hallucination_study": "jaxgest-hallucination-study",
+}  # pyproject.toml [project.scripts]
 HEAVY = ("jax", "flax", "optax", "orbax", "matplotlib", "onnxruntime")
 TARGET_S = 1.0
-ENV = {**os.environ, "PYTHONPATH": os.pathsep.join(filter(None, [str(REPO), os.environ.get("PYTHONPATH")]))}  # this checkout
+ENV = {
+    **os.environ,
+    "PYTHONPATH": os.pathsep.join(filter(None, [str(REPO), os.environ.get("PYTHONPATH")])),
+}  # this checkout
 
 
 def commands(only: set[str] | None) -> list[list[str]]:
@@ -67,11 +75,16 @@ def label(cmd: list[str]) -> str:
 
 
 def main(argv: list[str] | None = None) -> list[dict]:
-    p = argparse.ArgumentParser(prog="python -m benchmarks.cli_help", description=__doc__,
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--repeats", type=argtypes.positive_int, default=5, help="fresh processes per command (default %(default)s)")
+    p = argparse.ArgumentParser(
+        prog="python -m benchmarks.cli_help", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    p.add_argument(
+        "--repeats", type=argtypes.positive_int, default=5, help="fresh processes per command (default %(default)s)"
+    )
     p.add_argument("--only", default=None, metavar="CLI,...", help=f"a subset of {', '.join(CLIS)} (default: all)")
-    p.add_argument("--timeout", type=argtypes.positive_float, default=120.0, help="seconds per process (default %(default)s)")
+    p.add_argument(
+        "--timeout", type=argtypes.positive_float, default=120.0, help="seconds per process (default %(default)s)"
+    )
     p.add_argument("--out", default=None, help="also append the JSON lines to this file")
     args = p.parse_args(argv)
     only = set(args.only.split(",")) if args.only else None
@@ -86,10 +99,19 @@ def main(argv: list[str] | None = None) -> list[dict]:
     lines = []
     for i, cmd in enumerate(cmds):
         t = times[i]
-        line = {"bench": "cli_help", "command": label(cmd), "median_s": round(statistics.median(t), 4),
-                "min_s": round(min(t), 4), "max_s": round(max(t), 4), "runs": len(t), "target_s": TARGET_S,
-                "ok": statistics.median(t) < TARGET_S, "heavy_imports": heavy_imports(cmd, args.timeout),
-                "load_1min": round(load, 2), "cpus": os.cpu_count()}
+        line = {
+            "bench": "cli_help",
+            "command": label(cmd),
+            "median_s": round(statistics.median(t), 4),
+            "min_s": round(min(t), 4),
+            "max_s": round(max(t), 4),
+            "runs": len(t),
+            "target_s": TARGET_S,
+            "ok": statistics.median(t) < TARGET_S,
+            "heavy_imports": heavy_imports(cmd, args.timeout),
+            "load_1min": round(load, 2),
+            "cpus": os.cpu_count(),
+        }
         lines.append(line)
         print(json.dumps(line), flush=True)
     if args.out:

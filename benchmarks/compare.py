@@ -40,7 +40,16 @@ IMPLS = ("jax", "torch-eager", "torch-compile")
 
 def commands(args: argparse.Namespace) -> dict[str, list[str]]:
     """The command line of each implementation's benchmark at the same model and shapes."""
-    common = ["--model", args.model, "--batch", str(args.batch), "--steps", str(args.steps), "--warmup", str(args.warmup)]
+    common = [
+        "--model",
+        args.model,
+        "--batch",
+        str(args.batch),
+        "--steps",
+        str(args.steps),
+        "--warmup",
+        str(args.warmup),
+    ]
     script = PEER_SCRIPTS.get(args.model, args.torch_script) if args.torch_script == TORCH_SCRIPT else args.torch_script
     torch = [args.torch_python, str(script), *common]
     cmds = {
@@ -70,7 +79,9 @@ def _affinity(cpus: set[int] | None):
 def run_json(impl: str, cmd: list[str], timeout: float, cpus: set[int] | None = None) -> dict:
     """Run one benchmark in its own process; its JSON line, or ``{"impl", "error"}`` saying why there is none."""
     try:
-        proc = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, timeout=timeout, preexec_fn=_affinity(cpus))
+        proc = subprocess.run(
+            cmd, cwd=REPO, capture_output=True, text=True, timeout=timeout, preexec_fn=_affinity(cpus)
+        )
     except subprocess.TimeoutExpired:
         return {"impl": impl, "error": f"timed out after {timeout:.0f} s: {' '.join(cmd)}"}
     except OSError as e:
@@ -89,7 +100,9 @@ def summarize(records: list[dict], model: str, batch: int) -> dict:
     for r in records:
         if "samples_per_s" in r and r["samples_per_s"] > best.get(r["impl"], {}).get("samples_per_s", -1.0):
             best[r["impl"]] = r
-    torch_best = max((best[k] for k in ("torch-eager", "torch-compile") if k in best), key=lambda r: r["samples_per_s"], default=None)
+    torch_best = max(
+        (best[k] for k in ("torch-eager", "torch-compile") if k in best), key=lambda r: r["samples_per_s"], default=None
+    )
     jax_best = best.get("jax")
     ratio = jax_best["samples_per_s"] / torch_best["samples_per_s"] if jax_best and torch_best else None
     out = {
@@ -116,7 +129,12 @@ def summarize(records: list[dict], model: str, batch: int) -> dict:
 
 def _commit() -> str | None:
     try:
-        return subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=REPO, capture_output=True, text=True).stdout.strip() or None
+        return (
+            subprocess.run(
+                ["git", "rev-parse", "--short", "HEAD"], cwd=REPO, capture_output=True, text=True
+            ).stdout.strip()
+            or None
+        )
     except OSError:
         return None
 
@@ -124,17 +142,32 @@ def _commit() -> str | None:
 def main(argv: list[str] | None = None) -> dict:
     p = cli.parser("benchmarks.compare", __doc__, show_defaults=True)
     p.add_argument("--model", default="restcn", choices=sorted(TARGET_RATIO), help="recogniser to time")
-    p.add_argument("--batch_size", "--batch", dest="batch", type=argtypes.positive_int, default=64, help="batch size of every run")
+    p.add_argument(
+        "--batch_size", "--batch", dest="batch", type=argtypes.positive_int, default=64, help="batch size of every run"
+    )
     p.add_argument("--steps", type=argtypes.positive_int, default=10, help="timed steps per run (after --warmup)")
     p.add_argument("--warmup", type=argtypes.nonnegative_int, default=3, help="steps before timing")
-    p.add_argument("--repeats", type=argtypes.positive_int, default=1, help="rounds of (jax, eager, compile); the summary keeps each one's best")
+    p.add_argument(
+        "--repeats",
+        type=argtypes.positive_int,
+        default=1,
+        help="rounds of (jax, eager, compile); the summary keeps each one's best",
+    )
     p.add_argument("--skip", nargs="*", default=[], choices=IMPLS, help="implementations not to run")
-    p.add_argument("--jax_args", default="", help="extra flags for benchmarks.train_step, e.g. --jax_args=--no_cpu_defaults")
+    p.add_argument(
+        "--jax_args", default="", help="extra flags for benchmarks.train_step, e.g. --jax_args=--no_cpu_defaults"
+    )
     p.add_argument("--torch_python", default=sys.executable, help="interpreter that has torch (default: this one)")
-    p.add_argument("--torch_script", type=Path, default=TORCH_SCRIPT,
-                   help="the PyTorch peer (default: the reference implementation the project is timed against; "
-                        "benchmarks/torch_stgcn.py for stgcn)")
-    p.add_argument("--cpus", default=None, help="comma-separated CPU ids every run is pinned to (default: inherit this process's)")
+    p.add_argument(
+        "--torch_script",
+        type=Path,
+        default=TORCH_SCRIPT,
+        help="the PyTorch peer (default: the reference implementation the project is timed against; "
+        "benchmarks/torch_stgcn.py for stgcn)",
+    )
+    p.add_argument(
+        "--cpus", default=None, help="comma-separated CPU ids every run is pinned to (default: inherit this process's)"
+    )
     p.add_argument("--timeout", type=argtypes.positive_float, default=1800.0, help="seconds per run")
     p.add_argument("--out", type=Path, default=None, help="append every JSON line to this file")
     args = p.parse_args(argv)
@@ -150,7 +183,11 @@ def main(argv: list[str] | None = None) -> dict:
         record = {**run_json(impl, cmd, args.timeout, cpus), "repeat": repeat, "loadavg_1m": round(load, 2)}
         records.append(record)
         _emit(record, args.out)
-    summary = {**summarize(records, args.model, args.batch), "commit": _commit(), "cpus": len(cpus or os.sched_getaffinity(0))}
+    summary = {
+        **summarize(records, args.model, args.batch),
+        "commit": _commit(),
+        "cpus": len(cpus or os.sched_getaffinity(0)),
+    }
     _emit(summary, args.out)
     return summary
 

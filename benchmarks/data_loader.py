@@ -41,28 +41,71 @@ TARGET_RATIO = 20.0  # docs/TARGETS.md
 
 def train_step_rate(model: str, batch: int, steps: int, timeout: float) -> dict:
     """``benchmarks.train_step``'s JSON line from its own process, or ``{"impl", "error"}``."""
-    cmd = [sys.executable, "-m", "benchmarks.train_step", "--model", model, "--batch", str(batch), "--steps", str(steps), "--no_matmul"]
+    cmd = [
+        sys.executable,
+        "-m",
+        "benchmarks.train_step",
+        "--model",
+        model,
+        "--batch",
+        str(batch),
+        "--steps",
+        str(steps),
+        "--no_matmul",
+    ]
     return compare.run_json("jax", cmd, timeout)
 
 
 def main(argv: list[str] | None = None) -> dict:
-    p = argparse.ArgumentParser(prog="python -m benchmarks.data_loader", description=__doc__,
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--model", choices=sorted(MODEL_INPUTS), default="restcn", help="whose inputs and step (default %(default)s)")
+    p = argparse.ArgumentParser(
+        prog="python -m benchmarks.data_loader",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    p.add_argument(
+        "--model", choices=sorted(MODEL_INPUTS), default="restcn", help="whose inputs and step (default %(default)s)"
+    )
     p.add_argument("--data", default="synthetic", help="dataset directory, or 'synthetic' (the built-in set; default)")
     p.add_argument("--streams", default=None, help="comma-separated streams (default: the model's, e.g. x3d)")
-    p.add_argument("--frames", type=argtypes.positive_int, default=None, help="T (default: the model's benchmark shape, 300 or 64)")
+    p.add_argument(
+        "--frames", type=argtypes.positive_int, default=None, help="T (default: the model's benchmark shape, 300 or 64)"
+    )
     p.add_argument("--train_split", default=None, help="default: xsub_train (or the dataset's first split)")
-    p.add_argument("--batch_size", "--batch", dest="batch", type=argtypes.positive_int, default=64, help="batch size (default %(default)s)")
-    p.add_argument("--steps", type=argtypes.positive_int, default=300, help="training batches timed (default %(default)s)")
-    p.add_argument("--warmup", type=argtypes.nonnegative_int, default=10, help="batches before timing (default %(default)s)")
-    p.add_argument("--step_samples_per_s", type=argtypes.positive_float, default=None, help="the train step's rate; skips running benchmarks.train_step")
-    p.add_argument("--step_steps", type=argtypes.positive_int, default=8, help="steps of the benchmarks.train_step run (default %(default)s)")
-    p.add_argument("--timeout", type=argtypes.positive_float, default=900.0, help="seconds for the train-step run (default %(default)s)")
+    p.add_argument(
+        "--batch_size",
+        "--batch",
+        dest="batch",
+        type=argtypes.positive_int,
+        default=64,
+        help="batch size (default %(default)s)",
+    )
+    p.add_argument(
+        "--steps", type=argtypes.positive_int, default=300, help="training batches timed (default %(default)s)"
+    )
+    p.add_argument(
+        "--warmup", type=argtypes.nonnegative_int, default=10, help="batches before timing (default %(default)s)"
+    )
+    p.add_argument(
+        "--step_samples_per_s",
+        type=argtypes.positive_float,
+        default=None,
+        help="the train step's rate; skips running benchmarks.train_step",
+    )
+    p.add_argument(
+        "--step_steps",
+        type=argtypes.positive_int,
+        default=8,
+        help="steps of the benchmarks.train_step run (default %(default)s)",
+    )
+    p.add_argument(
+        "--timeout",
+        type=argtypes.positive_float,
+        default=900.0,
+        help="seconds for the train-step run (default %(default)s)",
+    )
     args = p.parse_args(argv)
 
     from jaxgest.data import pipeline as data_lib
-
     from jaxgest.data import reader
 
     streams, frames = MODEL_INPUTS[args.model]
@@ -87,8 +130,15 @@ def main(argv: list[str] | None = None) -> dict:
     load_bytes = sum(r.values.nbytes for part in (prepared.train, prepared.test) for r in part.values())
 
     batches = data_lib.Prefetch(
-        data_lib.train_batches(prepared.train, prepared.train_labels, batch_size=args.batch, frames=frames, seed=0,
-                               num_steps=args.warmup + args.steps, crop="random")
+        data_lib.train_batches(
+            prepared.train,
+            prepared.train_labels,
+            batch_size=args.batch,
+            frames=frames,
+            seed=0,
+            num_steps=args.warmup + args.steps,
+            crop="random",
+        )
     )
     for _ in range(args.warmup):
         next(batches)

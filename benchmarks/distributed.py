@@ -73,10 +73,22 @@ def worker(batch: int, steps: int, warmup: int, devices_per_process: int, pin: b
     whole = {"out_shardings": mesh_lib.replicated(mesh)} if distributed.process_count() > 1 else {}
     step = cpu.jit(steps_lib.make_train_step(task, tx, cfg.freeze), donate_argnums=0, **whole)
     seconds, _, usage = time_step(step, state, mesh_lib.shard_batch(local, mesh), weights, steps, warmup)
-    out = {"impl": "jax", "model": "restcn", "batch": batch, "steps": steps, "processes": distributed.process_count(),
-           "process_index": distributed.process_index(), "devices_per_process": devices_per_process,
-           "devices": jax.device_count(), "pinned": pin, "samples_per_s": batch / seconds, "step_ms": 1e3 * seconds,
-           "cpu_ms": usage["cpu_ms"], "cores": len(os.sched_getaffinity(0)), "jax": jax.__version__}
+    out = {
+        "impl": "jax",
+        "model": "restcn",
+        "batch": batch,
+        "steps": steps,
+        "processes": distributed.process_count(),
+        "process_index": distributed.process_index(),
+        "devices_per_process": devices_per_process,
+        "devices": jax.device_count(),
+        "pinned": pin,
+        "samples_per_s": batch / seconds,
+        "step_ms": 1e3 * seconds,
+        "cpu_ms": usage["cpu_ms"],
+        "cores": len(os.sched_getaffinity(0)),
+        "jax": jax.__version__,
+    }
     print("RESULT " + json.dumps(out), flush=True)  # every process: the CPU time of the step is theirs together
     return out
 
@@ -84,9 +96,25 @@ def worker(batch: int, steps: int, warmup: int, devices_per_process: int, pin: b
 def run_config(config: str, args) -> dict:
     """One run of ``config`` in fresh processes; its JSON record."""
     processes, devices, pin = _parse(config)
-    inner = [sys.executable, "-m", "benchmarks.distributed", "--worker", "--batch", str(args.batch), "--steps",
-             str(args.steps), "--warmup", str(args.warmup), "--devices_per_process", str(devices)] + (["--pin"] if pin else [])
-    cmd = inner if processes == 1 else [sys.executable, "-m", "experiments.launch", "--processes", str(processes), "--", *inner]
+    inner = [
+        sys.executable,
+        "-m",
+        "benchmarks.distributed",
+        "--worker",
+        "--batch",
+        str(args.batch),
+        "--steps",
+        str(args.steps),
+        "--warmup",
+        str(args.warmup),
+        "--devices_per_process",
+        str(devices),
+    ] + (["--pin"] if pin else [])
+    cmd = (
+        inner
+        if processes == 1
+        else [sys.executable, "-m", "experiments.launch", "--processes", str(processes), "--", *inner]
+    )
     # the worker sets its own device count (jaxgest.devices.cpu.configure): none inherited
     flags = [f for f in os.environ.get("XLA_FLAGS", "").split() if not f.startswith(cpu.HOST_DEVICES_FLAG)]
     env = {**os.environ, "XLA_FLAGS": " ".join(flags)}
@@ -97,8 +125,13 @@ def run_config(config: str, args) -> dict:
     if out.returncode or len(found) != processes:
         return {"config": config, "error": (out.stderr or out.stdout)[-800:], "returncode": out.returncode}
     first = next(r for r in found if r["process_index"] == 0)
-    return {"config": config, **first, "cpu_ms_all_processes": sum(r["cpu_ms"] for r in found), "loadavg_1m": load,
-            "wall_s": time.perf_counter() - t0}
+    return {
+        "config": config,
+        **first,
+        "cpu_ms_all_processes": sum(r["cpu_ms"] for r in found),
+        "loadavg_1m": load,
+        "wall_s": time.perf_counter() - t0,
+    }
 
 
 def main(argv: list[str] | None = None) -> dict:
@@ -135,17 +168,29 @@ def main(argv: list[str] | None = None) -> dict:
             record = {**run_config(c, args), "repeat": repeat}
             records.append(record)
             emit(record)
-    best = {c: max((r["samples_per_s"] for r in records if r["config"] == c and "samples_per_s" in r), default=None)
-            for c in configs}
+    best = {
+        c: max((r["samples_per_s"] for r in records if r["config"] == c and "samples_per_s" in r), default=None)
+        for c in configs
+    }
     base = best.get("1x1")
-    summary = {"summary": True, "batch": args.batch, "steps": args.steps, "repeats": args.repeats,
-               "best_samples_per_s": best,
-               "scaling_efficiency": {c: (v / (_parse(c)[0] * _parse(c)[1] * base) if v and base else None)
-                                      for c, v in best.items()},
-               "min_cpu_ms_all_processes": {c: min((r["cpu_ms_all_processes"] for r in records
-                                                     if r["config"] == c and "cpu_ms_all_processes" in r), default=None)
-                                            for c in configs},
-               "errors": [r for r in records if "error" in r]}
+    summary = {
+        "summary": True,
+        "batch": args.batch,
+        "steps": args.steps,
+        "repeats": args.repeats,
+        "best_samples_per_s": best,
+        "scaling_efficiency": {
+            c: (v / (_parse(c)[0] * _parse(c)[1] * base) if v and base else None) for c, v in best.items()
+        },
+        "min_cpu_ms_all_processes": {
+            c: min(
+                (r["cpu_ms_all_processes"] for r in records if r["config"] == c and "cpu_ms_all_processes" in r),
+                default=None,
+            )
+            for c in configs
+        },
+        "errors": [r for r in records if "error" in r],
+    }
     emit(summary)
     return summary
 

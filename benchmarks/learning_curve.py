@@ -33,7 +33,6 @@ from pathlib import Path
 
 import numpy as np
 
-
 from jaxgest.data import reader
 
 
@@ -80,14 +79,23 @@ def _row(results: dict, run: dict) -> dict:
     budget = json.loads((Path(run["workdir"]) / "run.json").read_text()).get("budget") or {}
     refit = results.get("refit") or {}
     sel = refit.get("selection_results") or {}
-    return {**{k: v for k, v in run.items() if k != "workdir"}, "workdir": run["workdir"],
-            "train_clips": (refit.get("train_clips") or (budget.get("train_samples"))),
-            "steps": results["steps"], "batch_size": budget.get("batch_size"), "budget": budget.get("why"),
-            "test_accuracy": results["test_accuracy"], "val_accuracy": results.get("val_accuracy"),
-            "best_val": results.get("best_val"), "early_stop": results.get("early_stop"),
-            "refit": bool(refit), "selected_steps": refit.get("selected_steps"),
-            "select_test_accuracy": sel.get("test_accuracy"), "select_val_accuracy": sel.get("val_accuracy"),
-            "validation_clips": refit.get("validation_clips") or (results.get("validation") or {}).get("samples")}
+    return {
+        **{k: v for k, v in run.items() if k != "workdir"},
+        "workdir": run["workdir"],
+        "train_clips": (refit.get("train_clips") or (budget.get("train_samples"))),
+        "steps": results["steps"],
+        "batch_size": budget.get("batch_size"),
+        "budget": budget.get("why"),
+        "test_accuracy": results["test_accuracy"],
+        "val_accuracy": results.get("val_accuracy"),
+        "best_val": results.get("best_val"),
+        "early_stop": results.get("early_stop"),
+        "refit": bool(refit),
+        "selected_steps": refit.get("selected_steps"),
+        "select_test_accuracy": sel.get("test_accuracy"),
+        "select_val_accuracy": sel.get("val_accuracy"),
+        "validation_clips": refit.get("validation_clips") or (results.get("validation") or {}).get("samples"),
+    }
 
 
 def run_one(args: argparse.Namespace, data_dir: Path, run: dict, extra: list[str]) -> dict:
@@ -95,9 +103,23 @@ def run_one(args: argparse.Namespace, data_dir: Path, run: dict, extra: list[str
     results_path = workdir / "results.json"
     timing = {}
     if not results_path.exists():
-        cmd = [sys.executable, "-m", "experiments.train", "--data", str(data_dir), "--model", run["model"],
-               "--seed", str(run["seed"]), "--workdir", str(workdir), "--no_progress", *args.flags,
-               *_variant_flags(run["variant"]), *extra]
+        cmd = [
+            sys.executable,
+            "-m",
+            "experiments.train",
+            "--data",
+            str(data_dir),
+            "--model",
+            run["model"],
+            "--seed",
+            str(run["seed"]),
+            "--workdir",
+            str(workdir),
+            "--no_progress",
+            *args.flags,
+            *_variant_flags(run["variant"]),
+            *extra,
+        ]
         workdir.parent.mkdir(parents=True, exist_ok=True)
         t0, c0 = time.perf_counter(), os.times()
         with open(workdir.with_suffix(".log"), "w") as log:
@@ -105,9 +127,11 @@ def run_one(args: argparse.Namespace, data_dir: Path, run: dict, extra: list[str
         c1 = os.times()
         if done.returncode != 0:
             return {**run, "error": f"exit {done.returncode}, see {workdir.with_suffix('.log')}"}
-        timing = {"wall_s": round(time.perf_counter() - t0, 1),
-                  "cpu_s": round(c1.children_user - c0.children_user + c1.children_system - c0.children_system, 1),
-                  "load": os.getloadavg()[0]}
+        timing = {
+            "wall_s": round(time.perf_counter() - t0, 1),
+            "cpu_s": round(c1.children_user - c0.children_user + c1.children_system - c0.children_system, 1),
+            "load": os.getloadavg()[0],
+        }
     return {**_row(json.loads(results_path.read_text()), run), **timing}
 
 
@@ -119,7 +143,9 @@ def table(rows: list[dict]) -> str:
         if "error" in r:
             continue
         groups.setdefault((r["dataset"], r["model"], r["variant"]), {}).setdefault(r["per_class"], []).append(r)
-    sizes = sorted({r["per_class"] for r in rows if "error" not in r}, key=lambda k: (k == "all", k if k != "all" else 0))
+    sizes = sorted(
+        {r["per_class"] for r in rows if "error" not in r}, key=lambda k: (k == "all", k if k != "all" else 0)
+    )
     head = "| dataset | model | run | " + " | ".join(f"{k} / class" if k != "all" else "all" for k in sizes) + " |"
     out = [head, "|" + " --- |" * (3 + len(sizes))]
 
@@ -132,22 +158,36 @@ def table(rows: list[dict]) -> str:
         return f"{statistics.mean(vals):.3f}{sd} ({len(vals)}, {clips:.0f} clips)"
 
     for (dataset, model, variant), by in sorted(groups.items()):
-        out.append(f"| {dataset} | {model} | {variant}, test | " + " | ".join(cell(by.get(k, []), "test_accuracy") for k in sizes) + " |")
+        out.append(
+            f"| {dataset} | {model} | {variant}, test | "
+            + " | ".join(cell(by.get(k, []), "test_accuracy") for k in sizes)
+            + " |"
+        )
         key = "select_val_accuracy" if variant == "default" else "val_accuracy"
-        out.append(f"| {dataset} | {model} | {variant}, validation | " + " | ".join(cell(by.get(k, []), key) for k in sizes) + " |")
+        out.append(
+            f"| {dataset} | {model} | {variant}, validation | "
+            + " | ".join(cell(by.get(k, []), key) for k in sizes)
+            + " |"
+        )
         if variant == "default":
-            out.append(f"| {dataset} | {model} | default without refit (its selection run), test | "
-                       + " | ".join(cell(by.get(k, []), "select_test_accuracy") for k in sizes) + " |")
+            out.append(
+                f"| {dataset} | {model} | default without refit (its selection run), test | "
+                + " | ".join(cell(by.get(k, []), "select_test_accuracy") for k in sizes)
+                + " |"
+            )
     return "\n".join(out)
 
 
 def main(argv: list[str] | None = None) -> None:
     argv = sys.argv[1:] if argv is None else list(argv)
-    extra = argv[argv.index("--") + 1:] if "--" in argv else []
-    argv = argv[:argv.index("--")] if "--" in argv else argv
-    p = argparse.ArgumentParser(prog="benchmarks.learning_curve", description=__doc__,
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--data", default="synthetic", help="'synthetic' (built-in) or a dataset directory (default: %(default)s)")
+    extra = argv[argv.index("--") + 1 :] if "--" in argv else []
+    argv = argv[: argv.index("--")] if "--" in argv else argv
+    p = argparse.ArgumentParser(
+        prog="benchmarks.learning_curve", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    p.add_argument(
+        "--data", default="synthetic", help="'synthetic' (built-in) or a dataset directory (default: %(default)s)"
+    )
     p.add_argument("--name", default=None, help="the dataset's name in the lines (default: the directory's)")
     p.add_argument("--train_split", default=None, help="default: xsub_train for synthetic, else train")
     p.add_argument("--test_split", default=None, help="default: xsub_test for synthetic, else test")
@@ -156,9 +196,12 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--per_class", default="3,5,10,20,all", help="sizes: clips per class, or all (default: %(default)s)")
     p.add_argument("--seeds", default="0,1,2", help="(default: %(default)s)")
     p.add_argument("--models", default="restcn,lstm", help="(default: %(default)s)")
-    p.add_argument("--variants", default="default",
-                   help="comma-separated: default, or flag=value[+flag=value] runs without refit and early stop "
-                        "(default: %(default)s)")
+    p.add_argument(
+        "--variants",
+        default="default",
+        help="comma-separated: default, or flag=value[+flag=value] runs without refit and early stop "
+        "(default: %(default)s)",
+    )
     p.add_argument("--workdir", default="runs/learning_curve", help="runs and subsets go here (default: %(default)s)")
     p.add_argument("--out", default=None, help="append the JSON lines to this file too (default: stdout only)")
     p.add_argument("--table", default=None, metavar="JSONL", help="print the markdown table of these lines and exit")
@@ -183,11 +226,23 @@ def main(argv: list[str] | None = None) -> None:
             for variant in args.variants.split(","):
                 for seed in (int(s) for s in args.seeds.split(",")):
                     per_class = None if k == "all" else int(k)
-                    sub = subset_dataset(src, root / "data" / f"{name}-k{k}-s{seed if per_class else 0}", train_split,
-                                         test_split, per_class, seed)
+                    sub = subset_dataset(
+                        src,
+                        root / "data" / f"{name}-k{k}-s{seed if per_class else 0}",
+                        train_split,
+                        test_split,
+                        per_class,
+                        seed,
+                    )
                     tag = variant.replace("=", "").replace("+", "_")
-                    run = {"dataset": name, "model": model, "per_class": k if k == "all" else int(k), "seed": seed,
-                           "variant": variant, "workdir": str(root / name / model / f"k{k}-{tag}-s{seed}")}
+                    run = {
+                        "dataset": name,
+                        "model": model,
+                        "per_class": k if k == "all" else int(k),
+                        "seed": seed,
+                        "variant": variant,
+                        "workdir": str(root / name / model / f"k{k}-{tag}-s{seed}"),
+                    }
                     line = json.dumps(run_one(args, sub, run, extra))
                     print(line, flush=True)
                     if args.out:

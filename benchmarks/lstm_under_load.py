@@ -40,25 +40,60 @@ BURN = "while True: pass"
 def write_dataset(path: Path, n: int = 96, classes: int = 4, length: tuple[int, int] = (20, 60), seed: int = 0) -> None:
     """A random ragged 3-D skeleton dataset (2 x 5 joints) whose class shows in its motion."""
     rng = np.random.default_rng(seed)
-    writer = shards.DatasetWriter(path, name="lstm_under_load", classes=[f"c{i}" for i in range(classes)],
-                                  streams={"x3d": shards.StreamSpec((1, 10, 3))}, fingerprint={"seed": seed, "n": n})
+    writer = shards.DatasetWriter(
+        path,
+        name="lstm_under_load",
+        classes=[f"c{i}" for i in range(classes)],
+        streams={"x3d": shards.StreamSpec((1, 10, 3))},
+        fingerprint={"seed": seed, "n": n},
+    )
 
     def sample(i: int) -> shards.Sample:
         t = np.linspace(0, 1, int(rng.integers(*length)))[:, None, None, None]
         x = rng.normal(scale=0.3, size=(len(t), 1, 10, 3)) + np.sin(2 * np.pi * (i % classes + 1) * t)
         return shards.Sample(f"s{i:04d}", i % classes, {"x3d": x.astype(np.float32)}, {"subject": (i // classes) % 4})
 
-    shards.convert(list(range(n)), sample, writer, item_id=lambda i: f"s{i:04d}", progress=False,
-                   splits=lambda records: {"train": [r["id"] for r in records if r["subject"] < 3],
-                                           "test": [r["id"] for r in records if r["subject"] == 3]})
+    shards.convert(
+        list(range(n)),
+        sample,
+        writer,
+        item_id=lambda i: f"s{i:04d}",
+        progress=False,
+        splits=lambda records: {
+            "train": [r["id"] for r in records if r["subject"] < 3],
+            "test": [r["id"] for r in records if r["subject"] == 3],
+        },
+    )
 
 
-def run_once(data: Path, workdir: Path, steps: int, batch: int, host_devices: int, timeout: float,
-             env: dict[str, str]) -> dict:
+def run_once(
+    data: Path, workdir: Path, steps: int, batch: int, host_devices: int, timeout: float, env: dict[str, str]
+) -> dict:
     """One default LSTM training in its own process; what it finished or how it ended."""
-    cmd = [sys.executable, "-m", "experiments.train", "--model", "lstm", "--data", str(data), "--stream", "x3d",
-           "--workdir", str(workdir), "--steps", str(steps), "--batch_size", str(batch), "--frames", "32",
-           "--eval_every", str(steps), "--log_every", str(max(1, steps // 10)), "--no_progress"]
+    cmd = [
+        sys.executable,
+        "-m",
+        "experiments.train",
+        "--model",
+        "lstm",
+        "--data",
+        str(data),
+        "--stream",
+        "x3d",
+        "--workdir",
+        str(workdir),
+        "--steps",
+        str(steps),
+        "--batch_size",
+        str(batch),
+        "--frames",
+        "32",
+        "--eval_every",
+        str(steps),
+        "--log_every",
+        str(max(1, steps // 10)),
+        "--no_progress",
+    ]
     cmd += ["--host_devices", str(host_devices)] if host_devices else []
     t0 = time.perf_counter()
     try:
@@ -71,9 +106,14 @@ def run_once(data: Path, workdir: Path, steps: int, batch: int, host_devices: in
     done = rc == 0 and results.exists()
     record = json.loads(results.read_text()) if done else {}
     lines = [line for line in text.splitlines() if line.strip()]
-    return {"completed": done, "returncode": rc, "wall_s": wall, "samples_per_s": record.get("train_samples_per_s"),
-            "devices": len(record.get("devices", [])) or None,
-            **({} if done else {"last_line": (lines[-1] if lines else "")[:300]})}
+    return {
+        "completed": done,
+        "returncode": rc,
+        "wall_s": wall,
+        "samples_per_s": record.get("train_samples_per_s"),
+        "devices": len(record.get("devices", [])) or None,
+        **({} if done else {"last_line": (lines[-1] if lines else "")[:300]}),
+    }
 
 
 def main(argv: list[str] | None = None) -> list[dict]:
@@ -83,10 +123,18 @@ def main(argv: list[str] | None = None) -> list[dict]:
     p.add_argument("--burners", type=argtypes.nonnegative_int, default=4, help="CPU-bound processes beside each run")
     p.add_argument("--repeats", type=argtypes.positive_int, default=1, help="runs of each layout")
     p.add_argument("--host_devices", type=argtypes.nonnegative_int, default=0, help="the layout (0: the CLI's default)")
-    p.add_argument("--host_devices_b", type=argtypes.nonnegative_int, default=None,
-                   help="a second layout, interleaved with the first (0: the CLI's default)")
-    p.add_argument("--timeout", type=argtypes.positive_float, default=1800.0, help="seconds before a run counts as hung")
-    p.add_argument("--data", type=Path, default=None, help="a converted dataset with an x3d stream (default: a random one)")
+    p.add_argument(
+        "--host_devices_b",
+        type=argtypes.nonnegative_int,
+        default=None,
+        help="a second layout, interleaved with the first (0: the CLI's default)",
+    )
+    p.add_argument(
+        "--timeout", type=argtypes.positive_float, default=1800.0, help="seconds before a run counts as hung"
+    )
+    p.add_argument(
+        "--data", type=Path, default=None, help="a converted dataset with an x3d stream (default: a random one)"
+    )
     p.add_argument("--out", type=Path, default=None, help="append the JSON lines to this file too")
     args = p.parse_args(argv)
     layouts = [args.host_devices] + ([] if args.host_devices_b is None else [args.host_devices_b])
@@ -100,15 +148,25 @@ def main(argv: list[str] | None = None) -> list[dict]:
             for layout in layouts:
                 burners = [subprocess.Popen([sys.executable, "-c", BURN]) for _ in range(args.burners)]
                 try:
-                    load = float(Path("/proc/loadavg").read_text().split()[0]) if Path("/proc/loadavg").exists() else None
-                    row = run_once(data, Path(tmp) / f"w{repeat}_{layout}", args.steps, args.batch_size, layout,
-                                   args.timeout, env)
+                    load = (
+                        float(Path("/proc/loadavg").read_text().split()[0]) if Path("/proc/loadavg").exists() else None
+                    )
+                    row = run_once(
+                        data, Path(tmp) / f"w{repeat}_{layout}", args.steps, args.batch_size, layout, args.timeout, env
+                    )
                 finally:
                     for b in burners:
                         b.kill()
                         b.wait()
-                row = {"host_devices": layout or "default", "steps": args.steps, "batch": args.batch_size,
-                       "burners": args.burners, "loadavg_1m": load, "repeat": repeat, **row}
+                row = {
+                    "host_devices": layout or "default",
+                    "steps": args.steps,
+                    "batch": args.batch_size,
+                    "burners": args.burners,
+                    "loadavg_1m": load,
+                    "repeat": repeat,
+                    **row,
+                }
                 print(json.dumps(row), flush=True)
                 if args.out is not None:
                     with args.out.open("a") as f:

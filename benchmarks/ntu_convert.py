@@ -64,10 +64,32 @@ def plain_read(path: str) -> list:
     return frames
 
 
-_BODY_KEYS = ("bodyID", "clipedEdges", "handLeftConfidence", "handLeftState", "handRightConfidence",
-              "handRightState", "isResticted", "leanX", "leanY", "trackingState")
-_JOINT_KEYS = ("x", "y", "z", "depthX", "depthY", "colorX", "colorY", "orientationW", "orientationX",
-               "orientationY", "orientationZ", "trackingState")
+_BODY_KEYS = (
+    "bodyID",
+    "clipedEdges",
+    "handLeftConfidence",
+    "handLeftState",
+    "handRightConfidence",
+    "handRightState",
+    "isResticted",
+    "leanX",
+    "leanY",
+    "trackingState",
+)
+_JOINT_KEYS = (
+    "x",
+    "y",
+    "z",
+    "depthX",
+    "depthY",
+    "colorX",
+    "colorY",
+    "orientationW",
+    "orientationX",
+    "orientationY",
+    "orientationZ",
+    "trackingState",
+)
 
 
 def public_read(path: str, max_body: int = 2) -> np.ndarray:
@@ -107,8 +129,7 @@ def make_copies(src: Path, dst: Path, copies: int) -> list[Path]:
             while True:  # subjects 1-40 x replications 1-999, skipping taken and missing-list names
                 subject, replication = 1 + k % 40, 1 + k // 40
                 k += 1
-                new = (f"S{name.setup:03d}C{name.camera:03d}P{subject:03d}R{replication:03d}"
-                       f"A{name.action:03d}")
+                new = f"S{name.setup:03d}C{name.camera:03d}P{subject:03d}R{replication:03d}A{name.action:03d}"
                 if new not in used and new not in ntu.MISSING_SKELETONS_120:
                     break
             used.add(new)
@@ -133,15 +154,29 @@ def _timed(fn: Callable[[], object]) -> tuple[float, float]:
 
 def build_parser():
     p = cli.parser("benchmarks.ntu_convert", __doc__, show_defaults=True)
-    p.add_argument("--src", required=True, help="directory with a few real NTU RGB+D .skeleton files (copied under new names)")
+    p.add_argument(
+        "--src", required=True, help="directory with a few real NTU RGB+D .skeleton files (copied under new names)"
+    )
     p.add_argument("--copies", type=argtypes.positive_int, default=100, help="renamed copies of each file")
-    p.add_argument("--repeats", type=argtypes.positive_int, default=3, help="interleaved rounds; median and best reported")
-    p.add_argument("--workers", type=argtypes.positive_int, nargs="*", default=[1, 2],
-                   help="CLI worker counts, each timed as its own subprocess run (default: 1 2; none: skip the CLI)")
+    p.add_argument(
+        "--repeats", type=argtypes.positive_int, default=3, help="interleaved rounds; median and best reported"
+    )
+    p.add_argument(
+        "--workers",
+        type=argtypes.positive_int,
+        nargs="*",
+        default=[1, 2],
+        help="CLI worker counts, each timed as its own subprocess run (default: 1 2; none: skip the CLI)",
+    )
     prep_cli.add_flag(p, "--no_public", action="store_true", help="skip the slower public-script reader")
-    prep_cli.add_flag(p, "--shard_size", type=argtypes.positive_int, default=200,
-                      help="the CLI's --shard_size (200: with 2 x 400 copies, 4 shards, so 2 workers take "
-                           "whole shards as they do on NTU-60's 57 shards of 1000)")
+    prep_cli.add_flag(
+        p,
+        "--shard_size",
+        type=argtypes.positive_int,
+        default=200,
+        help="the CLI's --shard_size (200: with 2 x 400 copies, 4 shards, so 2 workers take "
+        "whole shards as they do on NTU-60's 57 shards of 1000)",
+    )
     return p
 
 
@@ -158,10 +193,12 @@ def main(argv: list[str] | None = None) -> None:
         mb = sum(os.path.getsize(f) for f in files) / 1e6
         for f in files:  # warm the page cache for everyone
             Path(f).read_bytes()
+
         def each(read: Callable[[str], object]) -> Callable[[], None]:
             def run() -> None:
                 for f in files:
                     read(f)  # the result is dropped, as in a converter
+
             return run
 
         variants: dict[str, Callable[[], object]] = {"plain_reader": each(plain_read)}
@@ -171,17 +208,32 @@ def main(argv: list[str] | None = None) -> None:
         variants["jaxgest_sample"] = each(ntu.ntu_sample)
         runs = iter(range(10**6))
         for w in args.workers:
+
             def run_cli(w: int = w) -> None:
                 out = tmp / f"out{next(runs)}"
-                cmd = [sys.executable, "-m", "data_prep.ntu", "--src", str(src), "--out", str(out),
-                       "--workers", str(w), "--shard_size", str(args.shard_size), "--no_progress"]
+                cmd = [
+                    sys.executable,
+                    "-m",
+                    "data_prep.ntu",
+                    "--src",
+                    str(src),
+                    "--out",
+                    str(out),
+                    "--workers",
+                    str(w),
+                    "--shard_size",
+                    str(args.shard_size),
+                    "--no_progress",
+                ]
                 subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL)
                 shutil.rmtree(out)
+
             variants[f"jaxgest_cli_w{w}"] = run_cli
         if args.workers:  # what a CLI run pays before its first file: interpreter start, imports, the
             # compiled scanner loaded from numba's cache
             variants["cli_startup"] = lambda: subprocess.run(
-                [sys.executable, "-c", "import data_prep.ntu as n; n.load_scanner()"], check=True)
+                [sys.executable, "-c", "import data_prep.ntu as n; n.load_scanner()"], check=True
+            )
         times: dict[str, list[tuple[float, float]]] = {k: [] for k in variants}
         for _ in range(args.repeats):
             for k, fn in variants.items():
@@ -197,9 +249,15 @@ def main(argv: list[str] | None = None) -> None:
         med, best, cpu = statistics.median(wall), min(wall), statistics.median(c for _, c in ts)
         impl, _, w = k.partition("_cli_w")
         row = {
-            "bench": "ntu_convert", "impl": impl + ("_cli" if w else ""), "workers": int(w) if w else 1,
-            "files": len(files), "mb": round(mb, 2), "seconds": round(med, 4), "seconds_best": round(best, 4),
-            "files_per_s": round(len(files) / med, 1), "mb_per_s": round(mb / med, 2),
+            "bench": "ntu_convert",
+            "impl": impl + ("_cli" if w else ""),
+            "workers": int(w) if w else 1,
+            "files": len(files),
+            "mb": round(mb, 2),
+            "seconds": round(med, 4),
+            "seconds_best": round(best, 4),
+            "files_per_s": round(len(files) / med, 1),
+            "mb_per_s": round(mb / med, 2),
             "cpu_ms_per_file": round(1e3 * cpu / len(files), 2),
         }
         if w:  # the same without the one-off start, as it amortises over the 56,880 files of NTU-60
@@ -209,30 +267,35 @@ def main(argv: list[str] | None = None) -> None:
         print(json.dumps(row))
     base = rows["plain_reader"]["files_per_s"]
     summary = {
-        "bench": "ntu_convert", "summary": True,
+        "bench": "ntu_convert",
+        "summary": True,
         "ratio_to_plain_reader": {k: round(r["files_per_s"] / base, 2) for k, r in rows.items() if k != "plain_reader"},
         "ratio_to_plain_reader_after_startup": {
             k: round(r["files_per_s_after_startup"] / base, 2) for k, r in rows.items() if "cli" in k
         },
         "cpu_ratio_to_plain_reader": {  # CPU per file: less sensitive to other jobs taking the cores
             k: round(rows["plain_reader"]["cpu_ms_per_file"] / r["cpu_ms_per_file"], 2)
-            for k, r in rows.items() if k != "plain_reader"
+            for k, r in rows.items()
+            if k != "plain_reader"
         },
         "cpu_ratio_to_plain_reader_after_startup": {
             k: round(rows["plain_reader"]["cpu_ms_per_file"] / max(r["cpu_ms_per_file_after_startup"], 1e-9), 2)
-            for k, r in rows.items() if "cli" in k
+            for k, r in rows.items()
+            if "cli" in k
         },
         "projection_ntu60_minutes": {
             k: round(NTU60_FILES / r["files_per_s_after_startup"] / 60, 1) for k, r in rows.items() if "cli" in k
         },
         "cli_startup_s": round(startup_s, 3),
         "projection_basis": f"{NTU60_FILES} files at this run's files/s (mean file {1e3 * mb / len(files):.0f} kB)",
-        "cpus": os.cpu_count(), "load_avg_1m": round(os.getloadavg()[0], 2),
+        "cpus": os.cpu_count(),
+        "load_avg_1m": round(os.getloadavg()[0], 2),
     }
     if "public_reader" in rows:
         summary["ratio_to_public_reader"] = {
             k: round(r["files_per_s"] / rows["public_reader"]["files_per_s"], 2)
-            for k, r in rows.items() if k not in ("plain_reader", "public_reader")
+            for k, r in rows.items()
+            if k not in ("plain_reader", "public_reader")
         }
     print(json.dumps(summary))
 

@@ -31,15 +31,17 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxgest import argtypes
-from jaxgest.runs import checkpoint
-from jaxgest.devices import cpu
 from jaxgest.data import pipeline as data
+from jaxgest.devices import cpu
+from jaxgest.models import lstm, res_tcn
+from jaxgest.runs import checkpoint
 from jaxgest.serving import classifier as inference
 from jaxgest.serving import streaming as online
-from jaxgest.models import lstm, res_tcn
 
 
-def random_lstm(hidden: int, layers: int, features: int, classes: int, seed: int = 0) -> tuple[lstm.LSTMConfig, Any, data.Normalizer]:
+def random_lstm(
+    hidden: int, layers: int, features: int, classes: int, seed: int = 0
+) -> tuple[lstm.LSTMConfig, Any, data.Normalizer]:
     """A freshly initialised model (latency does not depend on the weights' values)."""
     cfg = lstm.LSTMConfig(num_classes=classes, hidden=hidden, layers=layers)
     variables = jax.jit(lstm.LSTM(cfg).init)(jax.random.key(seed), jnp.zeros((1, 2, features)), jnp.ones((1, 2)))
@@ -59,8 +61,12 @@ def onnx_recogniser(cfg: lstm.LSTMConfig, params: Any, norm: data.Normalizer):
     from jaxgest.serving import onnx_runtime as runtime
 
     graph = export.lstm_step_graph(cfg, {"params": jax.tree_util.tree_map(np.asarray, params)}, norm)
-    meta = {"classes": [str(k) for k in range(cfg.num_classes)], "stream": "x", "num_features": len(norm.mean_F),
-            "state_shape": [cfg.layers, 2, 1, cfg.hidden]}
+    meta = {
+        "classes": [str(k) for k in range(cfg.num_classes)],
+        "stream": "x",
+        "num_features": len(norm.mean_F),
+        "state_shape": [cfg.layers, 2, 1, cfg.hidden],
+    }
     return runtime.OnnxRecogniser(meta, runtime.session(graph.SerializeToString(), threads=1))
 
 
@@ -97,36 +103,64 @@ def restcn_window(window: int, calls: int, warmup: int) -> list[dict]:
     x = np.random.default_rng(0).standard_normal((1, window, 150)).astype(np.float32)
     mask = np.ones((1, window), np.float32)
     predict = res_tcn.predictor(cfg, variables)
-    session = runtime.session(export.restcn_graph(cfg, jax.tree_util.tree_map(np.asarray, variables), norm).SerializeToString())
-    impls = {"jax": lambda: np.asarray(predict(x, mask)),
-             "onnxruntime": lambda: session.run(["probs"], {"x": x, "mask": mask})[0]}
-    return [{"benchmark": "restcn_window", "impl": name, "window": window, "features": 150, "classes": 60,
-             **_summary(measure_calls(fn, calls, warmup))} for name, fn in impls.items()]
+    session = runtime.session(
+        export.restcn_graph(cfg, jax.tree_util.tree_map(np.asarray, variables), norm).SerializeToString()
+    )
+    impls = {
+        "jax": lambda: np.asarray(predict(x, mask)),
+        "onnxruntime": lambda: session.run(["probs"], {"x": x, "mask": mask})[0],
+    }
+    return [
+        {
+            "benchmark": "restcn_window",
+            "impl": name,
+            "window": window,
+            "features": 150,
+            "classes": 60,
+            **_summary(measure_calls(fn, calls, warmup)),
+        }
+        for name, fn in impls.items()
+    ]
 
 
 def stgcn_window(window: int, calls: int, warmup: int, batch: int) -> list[dict]:
     """JAX and onnxruntime forward of ST-GCN++ at the NTU shape (2 x 25 x 3, K=60): one (1, window) window
     (the live latency) and a (batch, window) batch (samples per second, the offline throughput)."""
+    from jaxgest.models import st_gcn
     from jaxgest.serving import export
     from jaxgest.serving import onnx_runtime as runtime
-    from jaxgest.models import st_gcn
 
     cfg = st_gcn.STGCNConfig()
     f = cfg.persons * cfg.joints * cfg.coords
     variables = jax.jit(st_gcn.STGCN(cfg).init)(jax.random.key(0), jnp.zeros((1, window, f)), jnp.ones((1, window)))
-    session = runtime.session(export.stgcn_graph(cfg, jax.tree_util.tree_map(np.asarray, variables),
-                                                 data.Normalizer.identity(f)).SerializeToString())
+    session = runtime.session(
+        export.stgcn_graph(
+            cfg, jax.tree_util.tree_map(np.asarray, variables), data.Normalizer.identity(f)
+        ).SerializeToString()
+    )
     predict = st_gcn.predictor(cfg, variables)
     lines = []
     for b, name in ((1, "stgcn_window"), (batch, "stgcn_forward")):
         x = np.random.default_rng(0).standard_normal((b, window, f)).astype(np.float32)
         mask = np.ones((b, window), np.float32)
-        impls = {"jax": lambda: np.asarray(predict(x, mask)),
-                 "onnxruntime": lambda: session.run(["probs"], {"x": x, "mask": mask})[0]}
+        impls = {
+            "jax": lambda: np.asarray(predict(x, mask)),
+            "onnxruntime": lambda: session.run(["probs"], {"x": x, "mask": mask})[0],
+        }
         for impl, fn in impls.items():
             summary = _summary(measure_calls(fn, calls, warmup))
-            lines.append({"benchmark": name, "impl": impl, "batch": b, "window": window, "features": f, "classes": 60,
-                          "samples_per_s": b / summary["p50_ms"] * 1e3, **summary})
+            lines.append(
+                {
+                    "benchmark": name,
+                    "impl": impl,
+                    "batch": b,
+                    "window": window,
+                    "features": f,
+                    "classes": 60,
+                    "samples_per_s": b / summary["p50_ms"] * 1e3,
+                    **summary,
+                }
+            )
     return lines
 
 
@@ -145,27 +179,45 @@ def main(argv: list[str] | None = None) -> list[dict]:
     p.add_argument("--frames", type=argtypes.positive_int, default=10_000)
     p.add_argument("--warmup", type=argtypes.nonnegative_int, default=500)
     p.add_argument("--window", type=argtypes.positive_int, default=300, help="Res-TCN window length (frames)")
-    p.add_argument("--window_calls", type=argtypes.positive_int, default=50, help="timed Res-TCN forwards per implementation")
-    p.add_argument("--stgcn", action="store_true",
-                   help="also ST-GCN++ at the NTU shape (2 x 25 x 3, K=60): one --window window (B = 1) and a "
-                        "--stgcn_batch batch, JAX and onnxruntime (lines stgcn_window, stgcn_forward with samples_per_s)")
+    p.add_argument(
+        "--window_calls", type=argtypes.positive_int, default=50, help="timed Res-TCN forwards per implementation"
+    )
+    p.add_argument(
+        "--stgcn",
+        action="store_true",
+        help="also ST-GCN++ at the NTU shape (2 x 25 x 3, K=60): one --window window (B = 1) and a "
+        "--stgcn_batch batch, JAX and onnxruntime (lines stgcn_window, stgcn_forward with samples_per_s)",
+    )
     p.add_argument("--stgcn_batch", type=argtypes.positive_int, default=16, help="ST-GCN++ throughput batch")
     p.add_argument("--stgcn_calls", type=argtypes.positive_int, default=10, help="timed ST-GCN++ forwards per line")
     p.add_argument("--no_onnx", action="store_true", help="the JAX step only (no export extra needed)")
     p.add_argument("--async_dispatch", action="store_true", help="keep JAX's default asynchronous CPU dispatch")
     args = p.parse_args(argv)
     sync = False if args.async_dispatch else cpu.synchronous_dispatch()
-    model = trained_lstm(args.workdir) if args.workdir else random_lstm(args.hidden, args.layers, args.features, args.classes)
+    model = (
+        trained_lstm(args.workdir)
+        if args.workdir
+        else random_lstm(args.hidden, args.layers, args.features, args.classes)
+    )
     cfg = model[0]
     recs = {"jax": online.JaxRecogniser.create(*model, stream="x")}
     if not args.no_onnx:
         recs["onnxruntime"] = onnx_recogniser(*model)
-    common = {"hidden": cfg.hidden, "layers": cfg.layers, "features": len(model[2].mean_F), "jax": jax.__version__,
-              "synchronous_dispatch": sync, "device": str(jax.devices()[0].device_kind), "platform": jax.default_backend()}
+    common = {
+        "hidden": cfg.hidden,
+        "layers": cfg.layers,
+        "features": len(model[2].mean_F),
+        "jax": jax.__version__,
+        "synchronous_dispatch": sync,
+        "device": str(jax.devices()[0].device_kind),
+        "platform": jax.default_backend(),
+    }
     lines = []
     for name, rec in recs.items():
         rec.warm_up()
-        lines.append({"benchmark": "online_latency", "impl": name, **_summary(measure(rec, args.frames, args.warmup)), **common})
+        lines.append(
+            {"benchmark": "online_latency", "impl": name, **_summary(measure(rec, args.frames, args.warmup)), **common}
+        )
     lines[0]["steps_compiled"] = recs["jax"].step._cache_size()
     if not args.no_onnx:
         lines += restcn_window(args.window, args.window_calls, max(3, args.window_calls // 10))

@@ -25,8 +25,7 @@ from benchmarks.train_step import BENCH_TASKS, random_batch
 from experiments import cli
 from jaxgest import argtypes
 from jaxgest.devices import cpu
-from jaxgest.training import steps
-from jaxgest.training import sweep
+from jaxgest.training import steps, sweep
 
 
 def _settings(task, k: int) -> list[dict[str, float]]:
@@ -53,13 +52,23 @@ def _run(make_step, task, cfg, batch, weights, steps: int, stacked: int | None =
 
 def main(argv: list[str] | None = None) -> dict:
     p = cli.parser("benchmarks.sweep", __doc__, show_defaults=True)
-    p.add_argument("--model", default="hallucination", choices=sorted(BENCH_TASKS), help="recogniser whose loss weights are swept")
+    p.add_argument(
+        "--model", default="hallucination", choices=sorted(BENCH_TASKS), help="recogniser whose loss weights are swept"
+    )
     p.add_argument("--settings", type=argtypes.positive_int, default=8, help="S, the number of loss-weight settings")
     p.add_argument("--steps", type=argtypes.positive_int, default=5, help="training steps of every setting")
     p.add_argument("--batch_size", "--batch", dest="batch", type=argtypes.positive_int, default=64, help="batch size")
-    p.add_argument("--dtype", default="float32", choices=["float32", "bfloat16"], help="compute dtype (bfloat16 is for GPUs)")
-    p.add_argument("--conv_batching", default=None, choices=sweep.CONV_BATCHING, help="default: unroll on CPU, vmap elsewhere")
-    p.add_argument("--no_cpu_defaults", action="store_true", help="measure without jaxgest.devices.cpu.configure() (as benchmarks.train_step)")
+    p.add_argument(
+        "--dtype", default="float32", choices=["float32", "bfloat16"], help="compute dtype (bfloat16 is for GPUs)"
+    )
+    p.add_argument(
+        "--conv_batching", default=None, choices=sweep.CONV_BATCHING, help="default: unroll on CPU, vmap elsewhere"
+    )
+    p.add_argument(
+        "--no_cpu_defaults",
+        action="store_true",
+        help="measure without jaxgest.devices.cpu.configure() (as benchmarks.train_step)",
+    )
     p.add_argument("--no_progress", action="store_true", help="no progress bar")
     args = p.parse_args(argv)
     setup = cpu.configure(enable=not args.no_cpu_defaults)
@@ -81,10 +90,17 @@ def main(argv: list[str] | None = None) -> dict:
     t0 = time.perf_counter()
     for k, s in enumerate(tqdm(settings, desc="single runs", disable=args.no_progress)):
         task_k = BENCH_TASKS[args.model](args.batch, args.dtype)[0]  # a fresh task: its own closures, its own compile
-        state, *times = _run(steps.make_train_step, task_k, cfg, batch, sweep.with_weights(task_k.weights, s), args.steps)
+        state, *times = _run(
+            steps.make_train_step, task_k, cfg, batch, sweep.with_weights(task_k.weights, s), args.steps
+        )
         singles.append(times)
         mine = sweep.unstack(sw_state.params, k)
-        diffs.append(max(float(jnp.abs(a - b).max()) for a, b in zip(jax.tree_util.tree_leaves(state.params), jax.tree_util.tree_leaves(mine))))
+        diffs.append(
+            max(
+                float(jnp.abs(a - b).max())
+                for a, b in zip(jax.tree_util.tree_leaves(state.params), jax.tree_util.tree_leaves(mine))
+            )
+        )
         del state
     sequential_s = time.perf_counter() - t0
     singles = np.asarray(singles)

@@ -9,6 +9,7 @@ same machine, in the same run.  They are not part of the project.
 (add --compile for torch.compile) prints one JSON line: {"model", "batch", "steps", "samples_per_s", "step_ms", ...}.
 Install the peer with:  pip install torch==2.13.0   (CPU build)
 """
+
 import argparse
 import json
 import math
@@ -50,8 +51,14 @@ class ResTCN(nn.Module):
     def __init__(self, features=150, classes=60, kernel=8, dropout=0.5):
         super().__init__()
         self.stem = nn.Conv1d(features, 64, kernel)
-        plan = [(64, 64, 1)] * 3 + [(64, 128, 2), (128, 128, 1), (128, 128, 1),
-                                    (128, 256, 2), (256, 256, 1), (256, 256, 1)]
+        plan = [(64, 64, 1)] * 3 + [
+            (64, 128, 2),
+            (128, 128, 1),
+            (128, 128, 1),
+            (128, 256, 2),
+            (256, 256, 1),
+            (256, 256, 1),
+        ]
         self.units = nn.Sequential(*[Unit(a, b, s, kernel, dropout) for a, b, s in plan])
         self.bn = nn.BatchNorm1d(256, momentum=0.01, eps=1e-3)
         self.head = nn.Linear(256, classes)
@@ -94,8 +101,14 @@ class Hallucination(nn.Module):
         l2, lh, l3 = (n.head(f.mean(-1)) for n, f in ((self.net2d, f2), (self.hal, fh), (self.net3d, f3)))
         hal = (torch.sigmoid(fh) - torch.sigmoid(f3)).pow(2).sum(dim=(1, 2)).mean()
         ce = F.cross_entropy
-        return (w[0] * hal + w[1] * ce(l2, y) + w[2] * ce(lh, y) + w[3] * ce(l3, y)
-                + w[4] * ce((lh + l2) / 2, y) + w[5] * ce((l2 + l3) / 2, y))
+        return (
+            w[0] * hal
+            + w[1] * ce(l2, y)
+            + w[2] * ce(lh, y)
+            + w[3] * ce(l3, y)
+            + w[4] * ce((lh + l2) / 2, y)
+            + w[5] * ce((l2 + l3) / 2, y)
+        )
 
 
 def make_step(name, batch, compile_loss=False):
@@ -146,9 +159,20 @@ def main():
     for _ in range(args.steps):
         step()
     dt = time.perf_counter() - t0
-    print(json.dumps({"impl": "torch-compile" if args.compile else "torch-eager", "torch": torch.__version__, "threads": torch.get_num_threads(),
-                      "model": args.model, "batch": args.batch, "steps": args.steps,
-                      "samples_per_s": args.steps * args.batch / dt, "step_ms": 1e3 * dt / args.steps}))
+    print(
+        json.dumps(
+            {
+                "impl": "torch-compile" if args.compile else "torch-eager",
+                "torch": torch.__version__,
+                "threads": torch.get_num_threads(),
+                "model": args.model,
+                "batch": args.batch,
+                "steps": args.steps,
+                "samples_per_s": args.steps * args.batch / dt,
+                "step_ms": 1e3 * dt / args.steps,
+            }
+        )
+    )
 
 
 if __name__ == "__main__":

@@ -19,7 +19,9 @@ from pathlib import Path
 import torch
 import torch.nn as nn
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # the adjacency comes from jaxgest.skeleton.graphs (numpy only)
+sys.path.insert(
+    0, str(Path(__file__).resolve().parents[1])
+)  # the adjacency comes from jaxgest.skeleton.graphs (numpy only)
 from jaxgest.skeleton import graphs  # noqa: E402
 
 FRAMES, PERSONS, JOINTS, COORDS, CLASSES = 100, 2, 25, 3, 60
@@ -57,11 +59,20 @@ class MultiScaleTCN(nn.Module):
             if cfg == "1x1":
                 branches.append(nn.Conv2d(cin, c, 1, (stride, 1)))
             elif cfg == "max":
-                branches.append(nn.Sequential(nn.Conv2d(cin, c, 1), nn.BatchNorm2d(c), nn.ReLU(),
-                                              nn.MaxPool2d((3, 1), (stride, 1), (1, 0))))
+                branches.append(
+                    nn.Sequential(
+                        nn.Conv2d(cin, c, 1), nn.BatchNorm2d(c), nn.ReLU(), nn.MaxPool2d((3, 1), (stride, 1), (1, 0))
+                    )
+                )
             else:
-                branches.append(nn.Sequential(nn.Conv2d(cin, c, 1), nn.BatchNorm2d(c), nn.ReLU(),
-                                              TemporalConv(c, c, cfg[0], stride, cfg[1], bn=False)))
+                branches.append(
+                    nn.Sequential(
+                        nn.Conv2d(cin, c, 1),
+                        nn.BatchNorm2d(c),
+                        nn.ReLU(),
+                        TemporalConv(c, c, cfg[0], stride, cfg[1], bn=False),
+                    )
+                )
         self.branches = nn.ModuleList(branches)
         self.transform = nn.Sequential(nn.BatchNorm2d(cout), nn.ReLU(), nn.Conv2d(cout, cout, 1))
         self.bn = nn.BatchNorm2d(cout)
@@ -141,9 +152,21 @@ def main() -> None:
     for _ in range(args.steps):
         step()
     dt = time.perf_counter() - t0
-    print(json.dumps({"impl": "torch-compile" if args.compile else "torch-eager", "torch": torch.__version__,
-                      "threads": torch.get_num_threads(), "model": args.model, "batch": args.batch, "steps": args.steps,
-                      "params": params, "samples_per_s": args.steps * args.batch / dt, "step_ms": 1e3 * dt / args.steps}))
+    print(
+        json.dumps(
+            {
+                "impl": "torch-compile" if args.compile else "torch-eager",
+                "torch": torch.__version__,
+                "threads": torch.get_num_threads(),
+                "model": args.model,
+                "batch": args.batch,
+                "steps": args.steps,
+                "params": params,
+                "samples_per_s": args.steps * args.batch / dt,
+                "step_ms": 1e3 * dt / args.steps,
+            }
+        )
+    )
 
 
 if __name__ == "__main__":

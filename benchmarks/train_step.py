@@ -28,8 +28,8 @@ import numpy as np
 from experiments import cli
 from jaxgest import argtypes, models
 from jaxgest.devices import cpu
-from jaxgest.training import steps
 from jaxgest.devices import mesh as mesh_lib
+from jaxgest.training import steps
 
 
 def _bench_task(model: str, batch: int, dtype: str):
@@ -62,8 +62,12 @@ def random_batch(streams: dict[str, tuple[int, int]], batch: int, classes: int, 
     rng = np.random.default_rng(seed)
     t = next(iter(streams.values()))[0]
     out = {s: rng.standard_normal((batch, tf[0], tf[1]), dtype=np.float32) for s, tf in streams.items()}
-    out.update(mask=np.ones((batch, t), np.float32), label=rng.integers(0, classes, batch).astype(np.int32),
-               weight=np.ones(batch, np.float32), index=np.arange(batch, dtype=np.int32))
+    out.update(
+        mask=np.ones((batch, t), np.float32),
+        label=rng.integers(0, classes, batch).astype(np.int32),
+        weight=np.ones(batch, np.float32),
+        index=np.arange(batch, dtype=np.int32),
+    )
     return out
 
 
@@ -91,31 +95,49 @@ def time_step(step: Callable, state, batch, weights, steps: int, warmup: int) ->
     jax.block_until_ready(state)
     seconds, r1 = (time.perf_counter() - t0) / steps, resource.getrusage(resource.RUSAGE_SELF)
     cpu_s = (r1.ru_utime - r0.ru_utime) + (r1.ru_stime - r0.ru_stime)
-    return seconds, state, {"cpu_ms": 1e3 * cpu_s / steps, "minor_faults_per_step": (r1.ru_minflt - r0.ru_minflt) / steps}
+    return (
+        seconds,
+        state,
+        {"cpu_ms": 1e3 * cpu_s / steps, "minor_faults_per_step": (r1.ru_minflt - r0.ru_minflt) / steps},
+    )
 
 
 def main(argv: list[str] | None = None) -> dict:
     p = cli.parser("benchmarks.train_step", __doc__, show_defaults=True)
-    p.add_argument("--model", default="restcn", choices=sorted(BENCH_TASKS), help="recogniser at the torch reference's shapes")
+    p.add_argument(
+        "--model", default="restcn", choices=sorted(BENCH_TASKS), help="recogniser at the torch reference's shapes"
+    )
     p.add_argument("--batch_size", "--batch", dest="batch", type=argtypes.positive_int, default=64, help="batch size")
     p.add_argument("--steps", type=argtypes.positive_int, default=10, help="timed steps (after --warmup)")
     p.add_argument("--warmup", type=argtypes.nonnegative_int, default=3, help="steps before timing")
-    p.add_argument("--dtype", default="float32", choices=["float32", "bfloat16"], help="compute dtype (bfloat16 is for GPUs)")
+    p.add_argument(
+        "--dtype", default="float32", choices=["float32", "bfloat16"], help="compute dtype (bfloat16 is for GPUs)"
+    )
     p.add_argument("--no_matmul", action="store_true", help="skip measuring the matmul ceiling")
-    p.add_argument("--no_cpu_defaults", action="store_true", help="measure without jaxgest.devices.cpu.configure() (the baseline)")
-    p.add_argument("--host_devices", type=argtypes.positive_int, default=None,
-                   help="data parallel over N forced host CPU devices (batch split over a Mesh, as TrainConfig.data_parallel); "
-                        "default: what experiments.train uses (1). "
-                        "Recorded as host_devices")
+    p.add_argument(
+        "--no_cpu_defaults", action="store_true", help="measure without jaxgest.devices.cpu.configure() (the baseline)"
+    )
+    p.add_argument(
+        "--host_devices",
+        type=argtypes.positive_int,
+        default=None,
+        help="data parallel over N forced host CPU devices (batch split over a Mesh, as TrainConfig.data_parallel); "
+        "default: what experiments.train uses (1). "
+        "Recorded as host_devices",
+    )
     args = p.parse_args(argv)
     if args.host_devices is None:
         args.host_devices = models.default_host_devices(args.model, args.batch)
-    setup = cpu.configure(enable=not args.no_cpu_defaults, host_devices=args.host_devices)  # the record's xla_flags shows it
+    setup = cpu.configure(
+        enable=not args.no_cpu_defaults, host_devices=args.host_devices
+    )  # the record's xla_flags shows it
 
     task, streams, classes, cfg = BENCH_TASKS[args.model](args.batch, args.dtype)
     mesh = mesh_lib.data_mesh() if args.host_devices > 1 else None
     if mesh is not None and (mesh.size != args.host_devices or args.batch % mesh.size):
-        p.error(f"--host_devices {args.host_devices}: got {mesh.size} devices; the batch {args.batch} must divide over them")
+        p.error(
+            f"--host_devices {args.host_devices}: got {mesh.size} devices; the batch {args.batch} must divide over them"
+        )
     host_batch = random_batch(streams, args.batch, classes)
     batch = mesh_lib.shard_batch(host_batch, mesh)
     variables = steps.init_variables(task, {k: jnp.asarray(v) for k, v in host_batch.items()}, 0)

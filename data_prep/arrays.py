@@ -60,10 +60,10 @@ import numpy as np
 
 from data_prep import cli
 from jaxgest import argtypes
-from jaxgest.errors import DatasetWarning, UserError
 from jaxgest.data.format import sha256_file
 from jaxgest.data.shards import DatasetWriter, Sample, StreamSpec, convert
 from jaxgest.data.splits import holdout_split, splits_by_name
+from jaxgest.errors import DatasetWarning, UserError
 
 CONVERTER_VERSION = 1
 KEYS = ("x", "y", "lengths", "split", "classes", "ids", "rejected_ids", "rejected_reasons")
@@ -76,7 +76,9 @@ class ArraysError(UserError):
 MISSING = ("nan", "zero", "none")  # --missing: what marks an undetected point (module docstring)
 CONFIDENCE = ("auto", "last", "none")  # --confidence: whether x's last value per point is a confidence
 CONF_STREAM = "x_conf"  # the per-point confidence stream, beside 'x'
-PIXEL_SPAN = 10.0  # auto: x and y spanning more than this (pixels, not metres or [0, 1] units) beside a [0, 1] third value
+PIXEL_SPAN = (
+    10.0  # auto: x and y spanning more than this (pixels, not metres or [0, 1] units) beside a [0, 1] third value
+)
 MAX_UNNAMED_CLASSES = 10_000  # without 'classes', K = max(y) + 1 names '0'..'K-1' are made up: beyond this, a mistake
 
 
@@ -123,8 +125,11 @@ def _check_sizes(path: Path) -> None:
             for info in z.infolist():
                 with z.open(info) as f:
                     version = np.lib.format.read_magic(f)
-                    shape, _, dtype = (np.lib.format.read_array_header_1_0(f) if version == (1, 0)
-                                       else np.lib.format.read_array_header_2_0(f))
+                    shape, _, dtype = (
+                        np.lib.format.read_array_header_1_0(f)
+                        if version == (1, 0)
+                        else np.lib.format.read_array_header_2_0(f)
+                    )
                 key = info.filename.removesuffix(".npy")
                 declared.append((int(np.prod(shape, dtype=object)) * dtype.itemsize, key, shape, dtype))
     except (OSError, ValueError, zipfile.BadZipFile, EOFError, zlib.error):
@@ -133,10 +138,12 @@ def _check_sizes(path: Path) -> None:
     total = sum(d[0] for d in declared)
     if total > budget:
         nbytes, key, shape, dtype = max(declared)
-        raise ArraysError(f"{path}: its arrays declare {total / 2**20:,.0f} MB ('{key}' {shape} {dtype}: "
-                          f"{nbytes / 2**20:,.0f} MB) for a {size / 2**20:,.2f} MB file, more than "
-                          f"max({MAX_ARRAY_FLOOR_BYTES >> 20} MB, {MAX_EXPANSION} x the file) (MAX_EXPANSION): "
-                          "a forged header or a file of zeros? not loaded")
+        raise ArraysError(
+            f"{path}: its arrays declare {total / 2**20:,.0f} MB ('{key}' {shape} {dtype}: "
+            f"{nbytes / 2**20:,.0f} MB) for a {size / 2**20:,.2f} MB file, more than "
+            f"max({MAX_ARRAY_FLOOR_BYTES >> 20} MB, {MAX_EXPANSION} x the file) (MAX_EXPANSION): "
+            "a forged header or a file of zeros? not loaded"
+        )
 
 
 def load_arrays(path: str | Path, *, missing: str = "nan", confidence: str = "auto") -> dict[str, Any]:
@@ -178,7 +185,9 @@ def load_arrays(path: str | Path, *, missing: str = "nan", confidence: str = "au
         raise ArraysError(f"{path}: 'x' {x.shape} has a per-frame axis of size 0 (no values per frame)")
     y = raw["y"]
     if y.shape != (n,) or y.dtype.kind not in "iuUS":
-        raise ArraysError(f"{path}: 'y' must be ({n},) integers or class names to match 'x' {x.shape}, got {y.dtype} {y.shape}")
+        raise ArraysError(
+            f"{path}: 'y' must be ({n},) integers or class names to match 'x' {x.shape}, got {y.dtype} {y.shape}"
+        )
     names = _strings(path, "y", y, n) if y.dtype.kind in "US" else None
     if names is not None and any(not v for v in names):
         raise ArraysError(f"{path}: 'y'[{names.index('')}] is an empty class name")
@@ -202,20 +211,26 @@ def load_arrays(path: str | Path, *, missing: str = "nan", confidence: str = "au
         classes = sorted(set(names))
     else:
         if int(y.max()) >= MAX_UNNAMED_CLASSES:
-            raise ArraysError(f"{path}: 'y' has label {int(y.max())} but no 'classes' key: that makes "
-                              f"{int(y.max()) + 1:,} classes; give 'classes' (names) or labels 0..K-1 "
-                              f"(at most {MAX_UNNAMED_CLASSES:,} without names)")
+            raise ArraysError(
+                f"{path}: 'y' has label {int(y.max())} but no 'classes' key: that makes "
+                f"{int(y.max()) + 1:,} classes; give 'classes' (names) or labels 0..K-1 "
+                f"(at most {MAX_UNNAMED_CLASSES:,} without names)"
+            )
         classes = [str(k) for k in range(max(int(y.max()), 0) + 1)]
     if names is not None:  # class names -> their index among the classes
         index = {c: k for k, c in enumerate(classes)}
         unknown = [v for v in names if v not in index]
         if unknown:
-            raise ArraysError(f"{path}: 'y' names {len(set(unknown))} class(es) not in 'classes', e.g. {sorted(set(unknown))[:3]}")
+            raise ArraysError(
+                f"{path}: 'y' names {len(set(unknown))} class(es) not in 'classes', e.g. {sorted(set(unknown))[:3]}"
+            )
         y = np.asarray([index[v] for v in names], np.int64)
     bad = np.flatnonzero((y < 0) | (y >= len(classes)))
     if bad.size:
         raise ArraysError(f"{path}: 'y'[{bad[0]}] = {y[bad[0]]} outside the classes 0..{len(classes) - 1}")
-    ids = _strings(path, "ids", raw["ids"], n) if "ids" in raw else [f"{i:0{len(str(max(n - 1, 0)))}d}" for i in range(n)]
+    ids = (
+        _strings(path, "ids", raw["ids"], n) if "ids" in raw else [f"{i:0{len(str(max(n - 1, 0)))}d}" for i in range(n)]
+    )
     if len(set(ids)) != n:
         dup = sorted(i for i, c in collections.Counter(ids).items() if c > 1)[:3]
         raise ArraysError(f"{path}: 'ids' not unique, e.g. {dup}")
@@ -233,8 +248,10 @@ def load_arrays(path: str | Path, *, missing: str = "nan", confidence: str = "au
         i = int(bad[0])
         frame = int(np.flatnonzero(bad_NT[i])[0])
         what = "NaN or inf" if missing == "none" else "inf"
-        raise ArraysError(f"{path}: 'x' has {what} (as float32) in sample {i} ({ids[i]!r}) frame {frame}"
-                          f" and {bad.size - 1} more samples")
+        raise ArraysError(
+            f"{path}: 'x' has {what} (as float32) in sample {i} ({ids[i]!r}) frame {frame}"
+            f" and {bad.size - 1} more samples"
+        )
     x32, conf, undetected = _undetected_points(path, x32, valid_NT, missing, confidence)
     meta = {}
     for key in sorted(k for k in raw if k.startswith("meta_")):
@@ -252,9 +269,18 @@ def load_arrays(path: str | Path, *, missing: str = "nan", confidence: str = "au
         rej_ids = _strings(path, "rejected_ids", raw["rejected_ids"], r)
         reasons = _strings(path, "rejected_reasons", raw["rejected_reasons"], r)
         rejected = [{"id": i, "reason": why} for i, why in zip(rej_ids, reasons)]
-    return {"x": x32, "conf": conf, "undetected": undetected, "y": y.astype(np.int64),
-            "lengths": lengths.astype(np.int64), "classes": classes, "ids": ids, "split": split, "meta": meta,
-            "rejected": rejected}
+    return {
+        "x": x32,
+        "conf": conf,
+        "undetected": undetected,
+        "y": y.astype(np.int64),
+        "lengths": lengths.astype(np.int64),
+        "classes": classes,
+        "ids": ids,
+        "split": split,
+        "meta": meta,
+        "rejected": rejected,
+    }
 
 
 # --------------------------------------------------------------------------- undetected points
@@ -286,13 +312,16 @@ def _fill_3d(x_TPD: np.ndarray, ok_TP: np.ndarray) -> np.ndarray:
     return out
 
 
-def _undetected_points(path: Path, x: np.ndarray, valid_NT: np.ndarray, missing: str,
-                       confidence: str) -> tuple[np.ndarray, np.ndarray | None, dict[str, Any]]:
+def _undetected_points(
+    path: Path, x: np.ndarray, valid_NT: np.ndarray, missing: str, confidence: str
+) -> tuple[np.ndarray, np.ndarray | None, dict[str, Any]]:
     """(x cleaned, per-point confidence or None, counts) under the module docstring's rules."""
     n, t = x.shape[:2]
     with_conf = _has_confidence(x, valid_NT, confidence)
     if with_conf and (x.ndim not in (4, 5) or x.shape[-1] not in (3, 4)):
-        raise ArraysError(f"{path}: --confidence last needs points (N, T, ..., J, D + 1) with D = 2 or 3, got 'x' {x.shape}")
+        raise ArraysError(
+            f"{path}: --confidence last needs points (N, T, ..., J, D + 1) with D = 2 or 3, got 'x' {x.shape}"
+        )
     pts = x[..., :-1] if with_conf else x
     if pts.ndim not in (4, 5) or pts.shape[-1] not in (2, 3):  # feature vectors: a NaN is a missing value, stored as 0
         nan = np.isnan(x) & valid_NT.reshape(n, t, *([1] * (x.ndim - 2)))
@@ -305,9 +334,12 @@ def _undetected_points(path: Path, x: np.ndarray, valid_NT: np.ndarray, missing:
     undetected = nan_P | (zero_P if d == 2 or missing == "zero" else False)
     if conf is not None:
         undetected |= conf <= 0.0
-    counts = {"points": int((undetected & valid_NT[(...,) + (None,) * (undetected.ndim - 2)]).sum()),
-              "nan": int((nan_P & valid_NT[(...,) + (None,) * (nan_P.ndim - 2)]).sum()),
-              "of": int(valid_NT.sum() * int(np.prod(pts.shape[2:-1]))), "confidence_given": with_conf}
+    counts = {
+        "points": int((undetected & valid_NT[(...,) + (None,) * (undetected.ndim - 2)]).sum()),
+        "nan": int((nan_P & valid_NT[(...,) + (None,) * (nan_P.ndim - 2)]).sum()),
+        "of": int(valid_NT.sum() * int(np.prod(pts.shape[2:-1]))),
+        "confidence_given": with_conf,
+    }
     out = np.where(undetected[..., None], 0.0, np.nan_to_num(pts, nan=0.0)).astype(np.float32)
     if d == 3 and undetected.any():
         shape = out.shape
@@ -315,7 +347,9 @@ def _undetected_points(path: Path, x: np.ndarray, valid_NT: np.ndarray, missing:
         ok = ~undetected.reshape(flat.shape[:-1])
         for i in np.flatnonzero(undetected.reshape(n, -1).any(1)):
             vt = valid_NT[i]
-            groups = [(flat[i, vt], ok[i, vt])] if not bodies else [(flat[i, vt, m], ok[i, vt, m]) for m in range(bodies[0])]
+            groups = (
+                [(flat[i, vt], ok[i, vt])] if not bodies else [(flat[i, vt, m], ok[i, vt, m]) for m in range(bodies[0])]
+            )
             filled = []
             for x_TPD, ok_TP in groups:
                 f = _fill_3d(x_TPD, ok_TP)
@@ -350,13 +384,19 @@ def _report_undetected(npz: Path, counts: dict[str, Any]) -> None:
     """One line on stderr: how many points (or values) were undetected, and what was taken as a confidence."""
     if "values" in counts:
         if counts["values"]:
-            print(f"{npz}: {counts['values']:,} of {counts['of']:,} values are NaN: stored as 0 (missing)", file=sys.stderr)
+            print(
+                f"{npz}: {counts['values']:,} of {counts['of']:,} values are NaN: stored as 0 (missing)",
+                file=sys.stderr,
+            )
         return
     if not counts["points"] and not counts["confidence_given"]:
         return
     conf = "the last value of each point taken as its confidence; " if counts["confidence_given"] else ""
-    print(f"{npz}: {conf}{counts['points']:,} of {counts['of']:,} points undetected ({counts['nan']:,} NaN); "
-          f"confidences in stream {CONF_STREAM!r}", file=sys.stderr)
+    print(
+        f"{npz}: {conf}{counts['points']:,} of {counts['of']:,} points undetected ({counts['nan']:,} NaN); "
+        f"confidences in stream {CONF_STREAM!r}",
+        file=sys.stderr,
+    )
 
 
 def convert_arrays(
@@ -383,20 +423,30 @@ def convert_arrays(
         splits = dict(sorted(splits_by_name(ids, data["split"]).items()))
     elif test_fraction:
         splits = holdout_split(ids, data["y"].tolist(), test_fraction, seed)
-        cli.warn_unheld_classes(out, splits, dict(zip(ids, data["y"].tolist())), data["classes"], test_fraction,
-                                "give a 'split' key")
+        cli.warn_unheld_classes(
+            out, splits, dict(zip(ids, data["y"].tolist())), data["classes"], test_fraction, "give a 'split' key"
+        )
     else:
         splits = {"train": list(ids)}
-        warnings.warn(f"{out}: all {len(ids)} samples are in split 'train' ({npz} has no 'split' key and no --test_fraction "
-                      "was given), and training needs a test split: convert again into a new --out with --test_fraction "
-                      "0.2 (a seeded hold-out per class) or add a 'split' key", DatasetWarning, stacklevel=2)
+        warnings.warn(
+            f"{out}: all {len(ids)} samples are in split 'train' ({npz} has no 'split' key and no --test_fraction "
+            "was given), and training needs a test split: convert again into a new --out with --test_fraction "
+            "0.2 (a seeded hold-out per class) or add a 'split' key",
+            DatasetWarning,
+            stacklevel=2,
+        )
     writer = DatasetWriter(
         out,
         name=name or npz.stem,
         classes=data["classes"],
-        streams={"x": StreamSpec(tuple(int(s) for s in data["x"].shape[2:])),
-                 **({CONF_STREAM: StreamSpec(tuple(int(s) for s in data["conf"].shape[2:]))}
-                    if data["conf"] is not None else {})},
+        streams={
+            "x": StreamSpec(tuple(int(s) for s in data["x"].shape[2:])),
+            **(
+                {CONF_STREAM: StreamSpec(tuple(int(s) for s in data["conf"].shape[2:]))}
+                if data["conf"] is not None
+                else {}
+            ),
+        },
         fingerprint={
             "converter": "arrays",
             "version": CONVERTER_VERSION,
@@ -413,14 +463,26 @@ def convert_arrays(
     digest = hashlib.sha256("\n".join(ids).encode()).hexdigest()[:16]
     rows = list(range(len(ids)))
     return convert(
-        rows, lambda i: _row_sample(i, data), writer, splits=splits, item_id=lambda i: ids[i],
-        shard_size=shard_size, workers=1, extra_rejected=data["rejected"],
-        info={"source": str(npz), "ids_sha256_16": digest, "test_fraction": test_fraction, "seed": seed,
-              # shortest and longest sample: training pads/crops to the longest unless --frames says otherwise
-              "frames": [int(data["lengths"].min()), int(data["lengths"].max())],
-              "undetected": data["undetected"],
-              **({"confidence": {"x": CONF_STREAM}} if data["conf"] is not None else {})},
-        progress=progress, desc="arrays",
+        rows,
+        lambda i: _row_sample(i, data),
+        writer,
+        splits=splits,
+        item_id=lambda i: ids[i],
+        shard_size=shard_size,
+        workers=1,
+        extra_rejected=data["rejected"],
+        info={
+            "source": str(npz),
+            "ids_sha256_16": digest,
+            "test_fraction": test_fraction,
+            "seed": seed,
+            # shortest and longest sample: training pads/crops to the longest unless --frames says otherwise
+            "frames": [int(data["lengths"].min()), int(data["lengths"].max())],
+            "undetected": data["undetected"],
+            **({"confidence": {"x": CONF_STREAM}} if data["conf"] is not None else {}),
+        },
+        progress=progress,
+        desc="arrays",
     )
 
 
@@ -430,29 +492,66 @@ def main(argv: list[str] | None = None) -> int:
         "Convert a custom skeleton dataset given as arrays in one .npz (x, y as integers or class names, optional "
         "lengths / split / classes / ids / meta_<field>) into a jaxgest shard dataset.",
     )
-    ap.add_argument("--npz", required=True, metavar="FILE",
-                    help="the .npz: x (N, T, ...), y (N,) and optional lengths, split, classes, ids, meta_<field>, "
-                         "rejected_ids/rejected_reasons (see docs/OPENPOSE.md)")
-    ap.add_argument("--out", required=True, metavar="DIR", help="output dataset directory (created; re-running resumes)")
-    ap.add_argument("--test_fraction", type=argtypes.fraction, default=None, metavar="F",
-                    help="without a 'split' key: fraction of each class held out as split 'test' (seeded; "
-                         "default: none, all samples in split 'train', with a warning)")
-    ap.add_argument("--seed", type=argtypes.seed, default=0, help="seed of the --test_fraction split (default %(default)s)")
+    ap.add_argument(
+        "--npz",
+        required=True,
+        metavar="FILE",
+        help="the .npz: x (N, T, ...), y (N,) and optional lengths, split, classes, ids, meta_<field>, "
+        "rejected_ids/rejected_reasons (see docs/OPENPOSE.md)",
+    )
+    ap.add_argument(
+        "--out", required=True, metavar="DIR", help="output dataset directory (created; re-running resumes)"
+    )
+    ap.add_argument(
+        "--test_fraction",
+        type=argtypes.fraction,
+        default=None,
+        metavar="F",
+        help="without a 'split' key: fraction of each class held out as split 'test' (seeded; "
+        "default: none, all samples in split 'train', with a warning)",
+    )
+    ap.add_argument(
+        "--seed", type=argtypes.seed, default=0, help="seed of the --test_fraction split (default %(default)s)"
+    )
     ap.add_argument("--name", help="dataset name in the manifest (default: the .npz file's stem)")
-    ap.add_argument("--shard_size", type=argtypes.positive_int, default=4096, metavar="N", help="samples per shard (default %(default)s)")
-    ap.add_argument("--missing", choices=MISSING, default="nan",
-                    help="what marks an undetected point: nan (a NaN coordinate; in 2D also an exact (0, 0) point), "
-                         "zero (also a 3D point at exactly (0, 0, 0)), none (NaN is an error) (default %(default)s)")
-    ap.add_argument("--confidence", choices=CONFIDENCE, default="auto",
-                    help="whether each point's last value is a confidence: auto (a third value in [0, 1] beside x, y "
-                         "spanning more than 10 pixels), last, none (default %(default)s)")
+    ap.add_argument(
+        "--shard_size",
+        type=argtypes.positive_int,
+        default=4096,
+        metavar="N",
+        help="samples per shard (default %(default)s)",
+    )
+    ap.add_argument(
+        "--missing",
+        choices=MISSING,
+        default="nan",
+        help="what marks an undetected point: nan (a NaN coordinate; in 2D also an exact (0, 0) point), "
+        "zero (also a 3D point at exactly (0, 0, 0)), none (NaN is an error) (default %(default)s)",
+    )
+    ap.add_argument(
+        "--confidence",
+        choices=CONFIDENCE,
+        default="auto",
+        help="whether each point's last value is a confidence: auto (a third value in [0, 1] beside x, y "
+        "spanning more than 10 pixels), last, none (default %(default)s)",
+    )
     ap.add_argument("--no_progress", action="store_true", help="no progress bar")
     args = ap.parse_args(argv)
-    return cli.run_converter(lambda: convert_arrays(
-        args.npz, args.out, test_fraction=args.test_fraction, seed=args.seed, name=args.name,
-        shard_size=args.shard_size, progress=not args.no_progress, command=cli.command("data_prep.arrays", argv),
-        missing=args.missing, confidence=args.confidence,
-    ), args.out)
+    return cli.run_converter(
+        lambda: convert_arrays(
+            args.npz,
+            args.out,
+            test_fraction=args.test_fraction,
+            seed=args.seed,
+            name=args.name,
+            shard_size=args.shard_size,
+            progress=not args.no_progress,
+            command=cli.command("data_prep.arrays", argv),
+            missing=args.missing,
+            confidence=args.confidence,
+        ),
+        args.out,
+    )
 
 
 if __name__ == "__main__":

@@ -118,8 +118,13 @@ def plan(
         for e in entries:
             sid = sample_id(e.rgb)
             if Path(sid).is_absolute() or ".." in Path(sid).parts:  # would read a directory outside --keypoints
-                unlabelled.append({"id": sid, "reason": f"{path.name}:{e.line}: {e.rgb!r} is not a path inside --keypoints "
-                                   "(absolute, or with '..')"})
+                unlabelled.append(
+                    {
+                        "id": sid,
+                        "reason": f"{path.name}:{e.line}: {e.rgb!r} is not a path inside --keypoints "
+                        "(absolute, or with '..')",
+                    }
+                )
             elif e.label is None:
                 unlabelled.append({"id": sid, "reason": f"{path.name}:{e.line}: no label (unlabelled list)"})
             elif e.label in relabel:
@@ -156,12 +161,27 @@ def convert_chalearn(
         return {s: [r["id"] for r in records if r["split"] == s] for s in present}
 
     return convert_recordings(
-        items, out, name="chalearn-isogd", classes=names,
-        fingerprint={"converter": "chalearn-isogd", "lists": str(Path(lists).resolve()),
-                     "keypoints": str(Path(keypoints).resolve()), "classes": names},
-        splits=split_fn, body_layout=body_layout, interpolate=interpolate, workers=workers, shard_size=shard_size,
-        extra_rejected=unlabelled, info={"source": "ChaLearn LAP IsoGD", **info}, progress=progress, command=command,
-        desc="chalearn", sources={"--keypoints": keypoints, "--lists": lists},
+        items,
+        out,
+        name="chalearn-isogd",
+        classes=names,
+        fingerprint={
+            "converter": "chalearn-isogd",
+            "lists": str(Path(lists).resolve()),
+            "keypoints": str(Path(keypoints).resolve()),
+            "classes": names,
+        },
+        splits=split_fn,
+        body_layout=body_layout,
+        interpolate=interpolate,
+        workers=workers,
+        shard_size=shard_size,
+        extra_rejected=unlabelled,
+        info={"source": "ChaLearn LAP IsoGD", **info},
+        progress=progress,
+        command=command,
+        desc="chalearn",
+        sources={"--keypoints": keypoints, "--lists": lists},
     )
 
 
@@ -171,17 +191,35 @@ def main(argv: list[str] | None = None) -> int:
         "Convert ChaLearn LAP IsoGD (list files + per-video OpenPose keypoint "
         "directories KEYPOINTS/<split>/<dir>/M_xxxxx/) into a jaxgest shard dataset.",
     )
-    ap.add_argument("--lists", required=True, metavar="DIR", help="directory with train_list.txt / valid_list.txt / test_list.txt")
-    ap.add_argument("--keypoints", required=True, metavar="DIR", help="root of the OpenPose output, KEYPOINTS/train/001/M_00001/")
-    ap.add_argument("--classes", metavar="FILE", help="'<IsoGD label id> <name>' per line: keep these classes, relabelled "
-                                      "0..K-1 in file order (default: all 249, named by id)")
+    ap.add_argument(
+        "--lists", required=True, metavar="DIR", help="directory with train_list.txt / valid_list.txt / test_list.txt"
+    )
+    ap.add_argument(
+        "--keypoints", required=True, metavar="DIR", help="root of the OpenPose output, KEYPOINTS/train/001/M_00001/"
+    )
+    ap.add_argument(
+        "--classes",
+        metavar="FILE",
+        help="'<IsoGD label id> <name>' per line: keep these classes, relabelled "
+        "0..K-1 in file order (default: all 249, named by id)",
+    )
     add_common_args(ap)
     args = ap.parse_args(argv)
-    return cli.run_converter(lambda: convert_chalearn(
-        args.lists, args.keypoints, args.out, classes=args.classes, body_layout=args.body,
-        interpolate=args.interpolate, workers=args.workers, shard_size=args.shard_size,
-        progress=not args.no_progress, command=cli.command("data_prep.chalearn", argv),
-    ), args.out)
+    return cli.run_converter(
+        lambda: convert_chalearn(
+            args.lists,
+            args.keypoints,
+            args.out,
+            classes=args.classes,
+            body_layout=args.body,
+            interpolate=args.interpolate,
+            workers=args.workers,
+            shard_size=args.shard_size,
+            progress=not args.no_progress,
+            command=cli.command("data_prep.chalearn", argv),
+        ),
+        args.out,
+    )
 
 
 if __name__ == "__main__":

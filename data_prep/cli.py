@@ -22,13 +22,15 @@ from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any, TextIO
 
-from jaxgest.errors import EXIT_OK, EXIT_STATUS, EXIT_USER_ERROR, DatasetWarning, UserError  # noqa: F401 (EXIT_STATUS: the epilogs')
 from jaxgest.data.format import MANIFEST
 from jaxgest.data.shards import ShardError
+from jaxgest.errors import EXIT_OK, EXIT_STATUS, EXIT_USER_ERROR, DatasetWarning, UserError  # noqa: F401 (EXIT_STATUS: the epilogs')
 
 SHOW_REJECTED = 10
-EPILOG = ("Rejected samples are listed with reasons and kept in the output; a split that looks wrong, e.g. a "
-          "class without training samples, is a 'warning:' line. " + EXIT_STATUS)
+EPILOG = (
+    "Rejected samples are listed with reasons and kept in the output; a split that looks wrong, e.g. a "
+    "class without training samples, is a 'warning:' line. " + EXIT_STATUS
+)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -106,8 +108,15 @@ def open_regular(path: str | os.PathLike):
     try:
         mode = os.fstat(fd).st_mode
         if not stat.S_ISREG(mode):
-            kind = "a FIFO" if stat.S_ISFIFO(mode) else "a socket" if stat.S_ISSOCK(mode) else \
-                "a directory" if stat.S_ISDIR(mode) else "a device"
+            kind = (
+                "a FIFO"
+                if stat.S_ISFIFO(mode)
+                else "a socket"
+                if stat.S_ISSOCK(mode)
+                else "a directory"
+                if stat.S_ISDIR(mode)
+                else "a device"
+            )
             raise OSError(f"{os.fspath(path)}: {kind}, not a regular file; not read")
         if hasattr(os, "set_blocking"):
             os.set_blocking(fd, True)
@@ -130,12 +139,20 @@ def add_flag(p: argparse.ArgumentParser | argparse._ArgumentGroup, option: str, 
     dashed = "--" + option[2:].replace("_", "-")
     if dashed != option:
         alias = {k: v for k, v in kw.items() if k != "required"}
-        p.add_argument(dashed, **{**alias, "dest": action.dest, "default": argparse.SUPPRESS, "help": argparse.SUPPRESS})
+        p.add_argument(
+            dashed, **{**alias, "dest": action.dest, "default": argparse.SUPPRESS, "help": argparse.SUPPRESS}
+        )
     return action
 
 
-def warn_unheld_classes(out: str | Path, splits: Mapping[str, Sequence[str]], label_of: Mapping[str, int],
-                        classes: Sequence[str], fraction: float | None, remedy: str) -> None:
+def warn_unheld_classes(
+    out: str | Path,
+    splits: Mapping[str, Sequence[str]],
+    label_of: Mapping[str, int],
+    classes: Sequence[str],
+    fraction: float | None,
+    remedy: str,
+) -> None:
     """A ``DatasetWarning`` naming the classes that a ``--test_fraction`` hold-out left without a test sample:
     a class of n samples gets round(fraction * n) of them, 0 when it has too few (one recording per class
     gives an empty test split). ``remedy``: what else names a test split (e.g. "--split_file")."""
@@ -148,9 +165,13 @@ def warn_unheld_classes(out: str | Path, splits: Mapping[str, Sequence[str]], la
     missed = sorted(k for k in counts if k not in held)
     if missed:
         some = ", ".join(f"{classes[k]!r} ({counts[k]})" for k in missed[:5])
-        warnings.warn(f"{out}: --test_fraction {fraction} holds out no sample of {len(missed)} of the {len(counts)} classes "
-                      f"(too few samples: round({fraction} x n) = 0), e.g. {some}; give a larger --test_fraction or "
-                      f"{remedy}", DatasetWarning, stacklevel=2)
+        warnings.warn(
+            f"{out}: --test_fraction {fraction} holds out no sample of {len(missed)} of the {len(counts)} classes "
+            f"(too few samples: round({fraction} x n) = 0), e.g. {some}; give a larger --test_fraction or "
+            f"{remedy}",
+            DatasetWarning,
+            stacklevel=2,
+        )
 
 
 def command(module: str, argv: Sequence[str] | None) -> list[str]:

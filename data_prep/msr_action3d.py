@@ -25,17 +25,34 @@ import numpy as np
 
 from data_prep import cli
 from jaxgest import argtypes
-from jaxgest.skeleton import layouts as skeleton
 from jaxgest.errors import UserError
+from jaxgest.skeleton import layouts as skeleton
 
 NUM_JOINTS = 20
 # joint order of the dataset's skeleton files (Kinect v1 tracker used by MSR): the library's MSR20 layout
 JOINTS = skeleton.MSR20.joints
 HIP_CENTER = JOINTS.index("HipCenter")
 ACTIONS = (
-    "high arm wave", "horizontal arm wave", "hammer", "hand catch", "forward punch", "high throw",
-    "draw x", "draw tick", "draw circle", "hand clap", "two hand wave", "side-boxing", "bend",
-    "forward kick", "side kick", "jogging", "tennis swing", "tennis serve", "golf swing", "pick up & throw",
+    "high arm wave",
+    "horizontal arm wave",
+    "hammer",
+    "hand catch",
+    "forward punch",
+    "high throw",
+    "draw x",
+    "draw tick",
+    "draw circle",
+    "hand clap",
+    "two hand wave",
+    "side-boxing",
+    "bend",
+    "forward kick",
+    "side kick",
+    "jogging",
+    "tennis swing",
+    "tennis serve",
+    "golf swing",
+    "pick up & throw",
 )
 TRAIN_SUBJECTS = (1, 3, 5, 7, 9)
 FILE_LIST = "files_used_in_cvpr12_paper.txt"
@@ -140,8 +157,11 @@ def build_arrays(
 def _write_npz(args: argparse.Namespace) -> cli.Report:
     """Read the sequences named by the CLI flags and save them as one custom-arrays .npz."""
     data = build_arrays(
-        args.src, file_list=None if args.file_list == "none" else args.file_list, min_frames=args.min_frames,
-        keep_zero_frames=args.keep_zero_frames, centre=not args.no_centre,
+        args.src,
+        file_list=None if args.file_list == "none" else args.file_list,
+        min_frames=args.min_frames,
+        keep_zero_frames=args.keep_zero_frames,
+        centre=not args.no_centre,
     )
     out = Path(args.out)
     out = out if out.suffix == ".npz" else out.with_name(out.name + ".npz")  # what np.savez writes
@@ -162,11 +182,22 @@ def main(argv: list[str] | None = None) -> int:
         "Skipped files are listed with reasons and kept in the .npz. " + cli.EXIT_STATUS,
     )
     ap.add_argument("--src", required=True, metavar="DIR", help="directory of aAA_sSS_eEE_skeleton3D.txt files")
-    ap.add_argument("--out", required=True, metavar="FILE", help="the .npz to write (input of python -m data_prep.arrays)")
-    ap.add_argument("--file_list", default="default", metavar="FILE",
-                    help=f"ids to use, whitespace-separated (default: SRC/{FILE_LIST} if present; 'none': all files)")
-    ap.add_argument("--min_frames", type=argtypes.positive_int, default=10, metavar="N",
-                    help="skip sequences with fewer tracked frames (default %(default)s)")
+    ap.add_argument(
+        "--out", required=True, metavar="FILE", help="the .npz to write (input of python -m data_prep.arrays)"
+    )
+    ap.add_argument(
+        "--file_list",
+        default="default",
+        metavar="FILE",
+        help=f"ids to use, whitespace-separated (default: SRC/{FILE_LIST} if present; 'none': all files)",
+    )
+    ap.add_argument(
+        "--min_frames",
+        type=argtypes.positive_int,
+        default=10,
+        metavar="N",
+        help="skip sequences with fewer tracked frames (default %(default)s)",
+    )
     ap.add_argument("--keep_zero_frames", action="store_true", help="keep all-zero (untracked) frames")
     ap.add_argument("--no_centre", action="store_true", help="keep camera coordinates (no hip-centre shift)")
     args = ap.parse_args(argv)

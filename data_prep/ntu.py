@@ -49,51 +49,152 @@ import numpy as np
 from data_prep import cli
 from data_prep.ntu_missing import MISSING_SKELETONS_120
 from jaxgest import argtypes
-from jaxgest.errors import UserError
 from jaxgest.data.shards import DatasetWriter, RejectSample, Sample, StreamSpec, check_apart, convert, display_name
+from jaxgest.errors import UserError
 
 CONVERTER_VERSION = 1
 NUM_JOINTS = 25
 MAX_BODIES = 2
-_FIELDS = ("x", "y", "z", "depthX", "depthY", "colorX", "colorY",
-           "orientationW", "orientationX", "orientationY", "orientationZ", "trackingState")
+_FIELDS = (
+    "x",
+    "y",
+    "z",
+    "depthX",
+    "depthY",
+    "colorX",
+    "colorY",
+    "orientationW",
+    "orientationX",
+    "orientationY",
+    "orientationZ",
+    "trackingState",
+)
 # bodyID clippedEdges handLeftConfidence handLeftState handRightConfidence handRightState
 # isRestricted leanX leanY trackingState
 _INFO_FIELDS = 10
 
 NTU120_CLASSES = (
-    "drink water", "eat meal/snack", "brushing teeth", "brushing hair", "drop", "pickup", "throw",
-    "sitting down", "standing up (from sitting position)", "clapping", "reading", "writing",
-    "tear up paper", "wear jacket", "take off jacket", "wear a shoe", "take off a shoe",
-    "wear on glasses", "take off glasses", "put on a hat/cap", "take off a hat/cap", "cheer up",
-    "hand waving", "kicking something", "reach into pocket", "hopping (one foot jumping)", "jump up",
-    "make a phone call/answer phone", "playing with phone/tablet", "typing on a keyboard",
-    "pointing to something with finger", "taking a selfie", "check time (from watch)",
-    "rub two hands together", "nod head/bow", "shake head", "wipe face", "salute",
-    "put the palms together", "cross hands in front (say stop)", "sneeze/cough", "staggering",
-    "falling", "touch head (headache)", "touch chest (stomachache/heart pain)",
-    "touch back (backache)", "touch neck (neckache)", "nausea or vomiting condition",
-    "use a fan (with hand or paper)/feeling warm", "punching/slapping other person",
-    "kicking other person", "pushing other person", "pat on back of other person",
-    "point finger at the other person", "hugging other person", "giving something to other person",
-    "touch other person's pocket", "handshaking", "walking towards each other",
+    "drink water",
+    "eat meal/snack",
+    "brushing teeth",
+    "brushing hair",
+    "drop",
+    "pickup",
+    "throw",
+    "sitting down",
+    "standing up (from sitting position)",
+    "clapping",
+    "reading",
+    "writing",
+    "tear up paper",
+    "wear jacket",
+    "take off jacket",
+    "wear a shoe",
+    "take off a shoe",
+    "wear on glasses",
+    "take off glasses",
+    "put on a hat/cap",
+    "take off a hat/cap",
+    "cheer up",
+    "hand waving",
+    "kicking something",
+    "reach into pocket",
+    "hopping (one foot jumping)",
+    "jump up",
+    "make a phone call/answer phone",
+    "playing with phone/tablet",
+    "typing on a keyboard",
+    "pointing to something with finger",
+    "taking a selfie",
+    "check time (from watch)",
+    "rub two hands together",
+    "nod head/bow",
+    "shake head",
+    "wipe face",
+    "salute",
+    "put the palms together",
+    "cross hands in front (say stop)",
+    "sneeze/cough",
+    "staggering",
+    "falling",
+    "touch head (headache)",
+    "touch chest (stomachache/heart pain)",
+    "touch back (backache)",
+    "touch neck (neckache)",
+    "nausea or vomiting condition",
+    "use a fan (with hand or paper)/feeling warm",
+    "punching/slapping other person",
+    "kicking other person",
+    "pushing other person",
+    "pat on back of other person",
+    "point finger at the other person",
+    "hugging other person",
+    "giving something to other person",
+    "touch other person's pocket",
+    "handshaking",
+    "walking towards each other",
     "walking apart from each other",
     # NTU RGB+D 120 adds actions 61-120
-    "put on headphone", "take off headphone", "shoot at the basket", "bounce ball",
-    "tennis bat swing", "juggling table tennis balls", "hush (quite)", "flick hair", "thumb up",
-    "thumb down", "make ok sign", "make victory sign", "staple book", "counting money",
-    "cutting nails", "cutting paper (using scissors)", "snapping fingers", "open bottle",
-    "sniff (smell)", "squat down", "toss a coin", "fold paper", "ball up paper", "play magic cube",
-    "apply cream on face", "apply cream on hand back", "put on bag", "take off bag",
-    "put something into a bag", "take something out of a bag", "open a box", "move heavy objects",
-    "shake fist", "throw up cap/hat", "hands up (both hands)", "cross arms", "arm circles",
-    "arm swings", "running on the spot", "butt kicks (kick backward)", "cross toe touch",
-    "side kick", "yawn", "stretch oneself", "blow nose", "hit other person with something",
-    "wield knife towards other person", "knock over other person (hit with body)",
-    "grab other person's stuff", "shoot at other person with a gun", "step on foot", "high-five",
-    "cheers and drink", "carry something with other person", "take a photo of other person",
-    "follow other person", "whisper in other person's ear", "exchange things with other person",
-    "support somebody with hand", "finger-guessing game (playing rock-paper-scissors)",
+    "put on headphone",
+    "take off headphone",
+    "shoot at the basket",
+    "bounce ball",
+    "tennis bat swing",
+    "juggling table tennis balls",
+    "hush (quite)",
+    "flick hair",
+    "thumb up",
+    "thumb down",
+    "make ok sign",
+    "make victory sign",
+    "staple book",
+    "counting money",
+    "cutting nails",
+    "cutting paper (using scissors)",
+    "snapping fingers",
+    "open bottle",
+    "sniff (smell)",
+    "squat down",
+    "toss a coin",
+    "fold paper",
+    "ball up paper",
+    "play magic cube",
+    "apply cream on face",
+    "apply cream on hand back",
+    "put on bag",
+    "take off bag",
+    "put something into a bag",
+    "take something out of a bag",
+    "open a box",
+    "move heavy objects",
+    "shake fist",
+    "throw up cap/hat",
+    "hands up (both hands)",
+    "cross arms",
+    "arm circles",
+    "arm swings",
+    "running on the spot",
+    "butt kicks (kick backward)",
+    "cross toe touch",
+    "side kick",
+    "yawn",
+    "stretch oneself",
+    "blow nose",
+    "hit other person with something",
+    "wield knife towards other person",
+    "knock over other person (hit with body)",
+    "grab other person's stuff",
+    "shoot at other person with a gun",
+    "step on foot",
+    "high-five",
+    "cheers and drink",
+    "carry something with other person",
+    "take a photo of other person",
+    "follow other person",
+    "whisper in other person's ear",
+    "exchange things with other person",
+    "support somebody with hand",
+    "finger-guessing game (playing rock-paper-scissors)",
 )
 NTU60_CLASSES = NTU120_CLASSES[:60]
 NTU60_SETUPS = 17  # NTU RGB+D (60) is setups 1-17 of NTU RGB+D 120
@@ -101,8 +202,41 @@ NTU60_SETUPS = 17  # NTU RGB+D (60) is setups 1-17 of NTU RGB+D 120
 XSUB_TRAIN_SUBJECTS = frozenset({1, 2, 4, 5, 8, 9, 13, 14, 15, 16, 17, 18, 19, 25, 27, 28, 31, 34, 35, 38})
 XVIEW_TRAIN_CAMERAS = frozenset({2, 3})
 XSUB120_TRAIN_SUBJECTS = XSUB_TRAIN_SUBJECTS | frozenset(
-    {45, 46, 47, 49, 50, 52, 53, 54, 55, 56, 57, 58, 59, 70, 74, 78, 80, 81, 82, 83, 84, 85, 86,
-     89, 91, 92, 93, 94, 95, 97, 98, 100, 103}
+    {
+        45,
+        46,
+        47,
+        49,
+        50,
+        52,
+        53,
+        54,
+        55,
+        56,
+        57,
+        58,
+        59,
+        70,
+        74,
+        78,
+        80,
+        81,
+        82,
+        83,
+        84,
+        85,
+        86,
+        89,
+        91,
+        92,
+        93,
+        94,
+        95,
+        97,
+        98,
+        100,
+        103,
+    }
 )  # NTU-120 cross-subject; cross-setup trains on even setup IDs
 
 MISSING_SKELETONS_60 = frozenset(n for n in MISSING_SKELETONS_120 if int(n[1:4]) <= NTU60_SETUPS)
@@ -148,7 +282,7 @@ class NtuName:
     action: int
 
     @staticmethod
-    def parse(name: str) -> "NtuName":
+    def parse(name: str) -> NtuName:
         m = _NAME_RE.fullmatch(name)
         if m is None:
             raise NtuNameError(f"{name!r} is not an NTU sample name SsssCcccPpppRrrrAaaa")
@@ -183,8 +317,9 @@ def read_missing_list(path: str | os.PathLike) -> frozenset[str]:
         text = f.read().decode("ascii", errors="replace")
     names = frozenset(m.group(0) for m in _NAME_RE.finditer(text))
     if not names and text.strip():
-        raise OSError(f"no NTU sample name (SsssCcccPpppRrrrAaaa) in its {len(text):,} characters; is it a "
-                      "missing-skeleton list?")
+        raise OSError(
+            f"no NTU sample name (SsssCcccPpppRrrrAaaa) in its {len(text):,} characters; is it a missing-skeleton list?"
+        )
     return names
 
 
@@ -244,9 +379,11 @@ def _check_dense(source: str, num_frames: int, num_bodies: int, size: int) -> No
     need = num_frames * num_bodies * NUM_JOINTS * len(_FIELDS) * 4
     if need > max(DENSE_FLOOR_BYTES, DENSE_PER_FILE_BYTE * size):
         raise SkeletonFormatError(
-            source, f"{num_frames} frames x {num_bodies} distinct bodies would take {need / 2**20:,.0f} MiB for a "
+            source,
+            f"{num_frames} frames x {num_bodies} distinct bodies would take {need / 2**20:,.0f} MiB for a "
             f"{size:,}-byte file (the limit is {DENSE_PER_FILE_BYTE}x the file's size, at least "
-            f"{DENSE_FLOOR_BYTES >> 20} MiB): not a recording")
+            f"{DENSE_FLOOR_BYTES >> 20} MiB): not a recording",
+        )
 
 
 @functools.cache
@@ -255,8 +392,11 @@ def _scanner() -> Any:
     try:
         from data_prep import ntu_scan
     except ImportError:
-        warnings.warn("numba is not installed: NTU files are read by the strict line parser (about 25x slower)",
-                      RuntimeWarning, stacklevel=3)
+        warnings.warn(
+            "numba is not installed: NTU files are read by the strict line parser (about 25x slower)",
+            RuntimeWarning,
+            stacklevel=3,
+        )
         return None
     assert ntu_scan.PAD == _PAD and ntu_scan.FAIL_DENSE == _FAIL_DENSE
     assert (ntu_scan.DENSE_FLOOR_BYTES, ntu_scan.DENSE_PER_FILE_BYTE) == (DENSE_FLOOR_BYTES, DENSE_PER_FILE_BYTE)
@@ -322,14 +462,16 @@ def _skeleton(
         if not np.isfinite(full_TMJF).all():
             t, m, j, k = (int(i) for i in np.argwhere(~np.isfinite(full_TMJF))[0])
             raise SkeletonFormatError(
-                source, f"body {body_ids[m]} joint {j + 1} field {k + 1} ({_FIELDS[k]}) is beyond the float32 range",
+                source,
+                f"body {body_ids[m]} joint {j + 1} field {k + 1} ({_FIELDS[k]}) is beyond the float32 range",
                 frame=f"{t + 1}/{num_frames}",
             )
         bad = (trk != 0) & (trk != 1) & (trk != 2)
         if bad.any():
             t, m, j = (int(i) for i in np.argwhere(bad)[0])
             raise SkeletonFormatError(
-                source, f"body {body_ids[m]} joint {j + 1}: trackingState {float(trk[t, m, j]):g} is not 0, 1 or 2",
+                source,
+                f"body {body_ids[m]} joint {j + 1}: trackingState {float(trk[t, m, j]):g} is not 0, 1 or 2",
                 frame=f"{t + 1}/{num_frames}",
             )
     return Skeleton(
@@ -419,7 +561,8 @@ def _parse_lines(data: bytes, source: str) -> Skeleton:
                     if v is None:
                         raise fail(
                             f"body {body_id} joint {j + 1} field {k + 1} ({_FIELDS[k]}) is not a number: "
-                            f"{tok.decode('ascii')!r}", ln,
+                            f"{tok.decode('ascii')!r}",
+                            ln,
                         )
                     values.append(v)
             occ_frame.append(t)
@@ -431,7 +574,8 @@ def _parse_lines(data: bytes, source: str) -> Skeleton:
         if lines[pos - 1].strip():
             raise fail(
                 f"unexpected content after the {num_frames} frames announced in the header "
-                "(the header frame count does not match the file)", pos,
+                "(the header frame count does not match the file)",
+                pos,
             )
     # float64 then float32: the same rounding as the fast path
     with np.errstate(over="ignore"):  # beyond float32: inf, reported by _assemble
@@ -528,10 +672,17 @@ def skeleton_to_sample(skel: Skeleton, sample_id: str, *, denoise: bool = False)
         x2d[:, slot] = skel.color_xy[:, m]
         trk[:, slot] = skel.tracking[:, m]
     if not x3d.any() and not x2d.any():  # bodies listed, but every joint of every one at (0, 0, 0): nobody seen
-        raise RejectSample(f"every joint of its {skel.num_bodies} bod{'y' if skel.num_bodies == 1 else 'ies'} is zero "
-                           "in every frame: nobody detected")
-    meta: dict[str, Any] = {"setup": name.setup, "camera": name.camera, "subject": name.subject,
-                            "replication": name.replication, "action": name.action}
+        raise RejectSample(
+            f"every joint of its {skel.num_bodies} bod{'y' if skel.num_bodies == 1 else 'ies'} is zero "
+            "in every frame: nobody detected"
+        )
+    meta: dict[str, Any] = {
+        "setup": name.setup,
+        "camera": name.camera,
+        "subject": name.subject,
+        "replication": name.replication,
+        "action": name.action,
+    }
     meta |= {
         "bodies": skel.num_bodies,
         "body_ids": " ".join(skel.body_ids[m] for m in chosen),
@@ -595,7 +746,9 @@ def plan_conversion(
             rejected.append({"id": display_name(f.stem), "reason": f"cannot read: {e.strerror}"})
             continue
         if not stat.S_ISREG(st.st_mode):  # a FIFO would block the reader forever
-            rejected.append({"id": display_name(f.stem), "reason": "not a regular file (a FIFO, socket or device); not read"})
+            rejected.append(
+                {"id": display_name(f.stem), "reason": "not a regular file (a FIFO, socket or device); not read"}
+            )
             continue
         listing.update(os.fsencode(f.relative_to(src)) + f"\0{size}\n".encode())
         try:
@@ -606,7 +759,9 @@ def plan_conversion(
             rejected.append({"id": shown, "reason": reason})
             continue
         if name.action < 1:
-            rejected.append({"id": f.stem, "reason": "action A000: NTU actions are numbered from A001 (label = action - 1)"})
+            rejected.append(
+                {"id": f.stem, "reason": "action A000: NTU actions are numbered from A001 (label = action - 1)"}
+            )
         elif f.stem in missing_set:
             rejected.append({"id": f.stem, "reason": "on the official list of samples with missing skeletons"})
         elif classes == 60 and name.action > 60:
@@ -709,13 +864,24 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--src", required=True, help="directory searched recursively for *.skeleton files")
     p.add_argument("--out", required=True, help="dataset directory to write (manifest.json + shards)")
     p.add_argument("--workers", type=argtypes.positive_int, default=1, help="parallel worker processes (default 1)")
-    p.add_argument("--denoise", action="store_true",
-                   help="drop spurious bodies (length / spread rules of the public NTU preprocessing)")
-    p.add_argument("--missing", default="official", metavar="FILE",
-                   help="list of samples to exclude (default: the bundled official missing-skeleton list; "
-                   "'none' keeps them)")
-    p.add_argument("--classes", type=int, choices=(60, 120), default=60,
-                   help="60: NTU RGB+D (actions > 60 and setups > 17 rejected); 120: NTU RGB+D 120")
+    p.add_argument(
+        "--denoise",
+        action="store_true",
+        help="drop spurious bodies (length / spread rules of the public NTU preprocessing)",
+    )
+    p.add_argument(
+        "--missing",
+        default="official",
+        metavar="FILE",
+        help="list of samples to exclude (default: the bundled official missing-skeleton list; 'none' keeps them)",
+    )
+    p.add_argument(
+        "--classes",
+        type=int,
+        choices=(60, 120),
+        default=60,
+        help="60: NTU RGB+D (actions > 60 and setups > 17 rejected); 120: NTU RGB+D 120",
+    )
     cli.add_flag(p, "--shard_size", type=argtypes.positive_int, default=1000, help="samples per shard (default 1000)")
     cli.add_flag(p, "--no_progress", action="store_true", help="no progress bar")
     return p
@@ -726,9 +892,15 @@ def main(argv: Sequence[str] | None = None) -> int:
     _tune_malloc()
     return cli.run_converter(
         lambda: convert_ntu(
-            args.src, args.out, workers=args.workers, denoise=args.denoise,
-            missing=None if args.missing == "none" else args.missing, classes=args.classes,
-            shard_size=args.shard_size, progress=not args.no_progress, command=cli.command("data_prep.ntu", argv),
+            args.src,
+            args.out,
+            workers=args.workers,
+            denoise=args.denoise,
+            missing=None if args.missing == "none" else args.missing,
+            classes=args.classes,
+            shard_size=args.shard_size,
+            progress=not args.no_progress,
+            command=cli.command("data_prep.ntu", argv),
         ),
         args.out,
     )

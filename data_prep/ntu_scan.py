@@ -50,8 +50,21 @@ DENSE_FLOOR_BYTES = 8 << 20  # = data_prep.ntu's
 DENSE_PER_FILE_BYTE = 64
 
 OK = 0
-(FAIL_EMPTY, FAIL_HEADER, FAIL_COUNT, FAIL_ID, FAIL_NUMBER, FAIL_LINE, FAIL_JOINTS, FAIL_DUPLICATE,
- FAIL_TRACKING, FAIL_TRAILING, FAIL_CAPACITY, FAIL_BYTES, FAIL_DENSE) = range(1, 14)
+(
+    FAIL_EMPTY,
+    FAIL_HEADER,
+    FAIL_COUNT,
+    FAIL_ID,
+    FAIL_NUMBER,
+    FAIL_LINE,
+    FAIL_JOINTS,
+    FAIL_DUPLICATE,
+    FAIL_TRACKING,
+    FAIL_TRAILING,
+    FAIL_CAPACITY,
+    FAIL_BYTES,
+    FAIL_DENSE,
+) = range(1, 14)
 
 
 def _jit(fn=None, **kw):
@@ -179,6 +192,7 @@ def _number(b: np.ndarray, p: int, n: int) -> tuple[int, float, int]:
 @intrinsic
 def _word(typingctx, arr, idx):  # noqa: ANN001, ANN202
     """The little-endian uint64 at byte ``idx`` of a uint8 array: one unaligned load (no index arithmetic)."""
+
     def codegen(context, builder, signature, args):  # noqa: ANN001, ANN202
         ary = context.make_array(signature.args[0])(context, builder, args[0])
         ptr = builder.bitcast(builder.gep(ary.data, [args[1]]), ir.IntType(64).as_pointer())
@@ -190,6 +204,7 @@ def _word(typingctx, arr, idx):  # noqa: ANN001, ANN202
 @intrinsic
 def _byte(typingctx, arr, idx):  # noqa: ANN001, ANN202
     """``arr[idx]`` for an index known to be in range (no negative-index wraparound code)."""
+
     def codegen(context, builder, signature, args):  # noqa: ANN001, ANN202
         ary = context.make_array(signature.args[0])(context, builder, args[0])
         return builder.load(builder.gep(ary.data, [args[1]]))
@@ -403,8 +418,14 @@ def scan_skeleton(b, n):  # noqa: ANN001, ANN201
         claimed = np.empty((1, 2), np.int64)  # (frames, bodies) for the caller's message
         claimed[0, 0] = T
         claimed[0, 1] = M
-        return (FAIL_DENSE, 0, np.zeros((0, 0, NUM_JOINTS, NUM_FIELDS), np.float32), np.zeros((0, 0), np.bool_),
-                claimed, np.empty((0, 3), np.int64))
+        return (
+            FAIL_DENSE,
+            0,
+            np.zeros((0, 0, NUM_JOINTS, NUM_FIELDS), np.float32),
+            np.zeros((0, 0), np.bool_),
+            claimed,
+            np.empty((0, 3), np.int64),
+        )
     if status != OK:
         T = M = O = K = 0
     full = np.zeros((T, M, NUM_JOINTS, NUM_FIELDS), np.float32)

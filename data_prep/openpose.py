@@ -33,10 +33,10 @@ import numpy as np
 
 from data_prep import cli
 from jaxgest import argtypes
-from jaxgest.skeleton import layouts as skeleton
-from jaxgest.errors import UserError
 from jaxgest.data.shards import DatasetWriter, RejectSample, Sample, StreamSpec, check_apart, convert, display_name
 from jaxgest.data.splits import holdout_split, splits_by_name
+from jaxgest.errors import UserError
+from jaxgest.skeleton import layouts as skeleton
 
 CONVERTER_VERSION = 1
 LAYOUT_BY_COUNT = {25: "BODY_25", 18: "COCO"}
@@ -88,7 +88,7 @@ class Sequence:
         """The (T, 50, 3) ``openpose`` stream: body 0-7, left hand, right hand."""
         return skeleton.assemble_openpose(self.body, self.left_hand, self.right_hand)
 
-    def interpolated(self) -> "Sequence":
+    def interpolated(self) -> Sequence:
         """The sequence on the uniform grid first..last frame, gaps filled by linear interpolation."""
         grid, body, left, right = skeleton.interpolate_missing(
             self.frames, self.body, self.left_hand, self.right_hand, keypoints=True
@@ -158,7 +158,9 @@ def read_frame(path: str | Path) -> Frame:
     except OSError as e:
         raise OpenPoseError(f"{path}: cannot read: {e}") from e
     if size > MAX_FRAME_BYTES:
-        raise OpenPoseError(f"{path}: {size:,} bytes; an OpenPose frame file is at most {MAX_FRAME_BYTES:,} (MAX_FRAME_BYTES)")
+        raise OpenPoseError(
+            f"{path}: {size:,} bytes; an OpenPose frame file is at most {MAX_FRAME_BYTES:,} (MAX_FRAME_BYTES)"
+        )
     people = doc.get("people") if isinstance(doc, dict) else None
     if not isinstance(people, list):
         raise OpenPoseError(f"{path}: not an OpenPose keypoint file (no 'people' list)")
@@ -214,8 +216,12 @@ def frame_files(directory: str | Path, *, odd: list[OpenPoseError] | None = None
             continue
         n = int(m.group(1))
         if n in found:
-            bad(OpenPoseError(f"{display_name(str(path))}: frame {n} also in {display_name(found[n].name)} "
-                              "(two videos in one directory?)"))
+            bad(
+                OpenPoseError(
+                    f"{display_name(str(path))}: frame {n} also in {display_name(found[n].name)} "
+                    "(two videos in one directory?)"
+                )
+            )
             continue
         found[n] = path
     if not found:
@@ -313,8 +319,10 @@ def read_sequence(directory: str | Path, *, gate: float = 1.5) -> Sequence:
         raise OpenPoseError(f"{directory}: nobody detected in any of the {len(files)} frame files")
     chosen = select_main_person([fr.body for fr in frames], gate=gate)
     if all(p is None for p in chosen):
-        raise OpenPoseError(f"{directory}: nobody detected in any of the {len(files)} frame files (every person listed "
-                            "has all keypoints zero)")
+        raise OpenPoseError(
+            f"{directory}: nobody detected in any of the {len(files)} frame files (every person listed "
+            "has all keypoints zero)"
+        )
     t_, k = len(frames), NUM_BODY[layout]
     body = np.zeros((t_, k, 3), np.float32)
     left = np.zeros((t_, HAND, 3), np.float32)
@@ -383,9 +391,11 @@ def recording_sample(rec: Recording, *, body_layout: str | None = None, interpol
     if interpolate:
         span = int(seq.frames[-1] - seq.frames[0] + 1)
         if span > max(MAX_FILL_FLOOR, MAX_FILL * seq.frames.size):
-            raise RejectSample(f"{rec.directory}: frames {seq.frames[0]}..{seq.frames[-1]} in {seq.frames.size} files: "
-                               f"--interpolate would make {span:,} frames, more than max({MAX_FILL_FLOOR}, {MAX_FILL} x "
-                               "the files) (MAX_FILL): a frame number out of place?")
+            raise RejectSample(
+                f"{rec.directory}: frames {seq.frames[0]}..{seq.frames[-1]} in {seq.frames.size} files: "
+                f"--interpolate would make {span:,} frames, more than max({MAX_FILL_FLOOR}, {MAX_FILL} x "
+                "the files) (MAX_FILL): a frame number out of place?"
+            )
         seq = seq.interpolated()
     streams = {"openpose": seq.openpose()}
     if body_layout is not None:
@@ -427,27 +437,70 @@ def convert_recordings(
     reading options are added, so a resumed run must match all of them.
     """
     writer = DatasetWriter(
-        out, name=name, classes=list(classes), streams=streams_for(body_layout), command=command, sources=sources,
-        fingerprint={**fingerprint, "version": CONVERTER_VERSION, "items": items_digest(items),
-                     "body": body_layout, "interpolate": interpolate},
+        out,
+        name=name,
+        classes=list(classes),
+        streams=streams_for(body_layout),
+        command=command,
+        sources=sources,
+        fingerprint={
+            **fingerprint,
+            "version": CONVERTER_VERSION,
+            "items": items_digest(items),
+            "body": body_layout,
+            "interpolate": interpolate,
+        },
     )
     fn = functools.partial(recording_sample, body_layout=body_layout, interpolate=interpolate)
     return convert(
-        items, fn, writer, splits=splits, item_id=recording_id, shard_size=shard_size, workers=workers,
-        extra_rejected=extra_rejected, info=info, progress=progress, desc=desc, frame_range=True,
+        items,
+        fn,
+        writer,
+        splits=splits,
+        item_id=recording_id,
+        shard_size=shard_size,
+        workers=workers,
+        extra_rejected=extra_rejected,
+        info=info,
+        progress=progress,
+        desc=desc,
+        frame_range=True,
     )
 
 
 def add_common_args(ap: argparse.ArgumentParser) -> None:
     """Arguments shared by the OpenPose-based CLIs."""
-    ap.add_argument("--out", required=True, metavar="DIR", help="output dataset directory (created; re-running resumes)")
-    ap.add_argument("--body", nargs="?", const="BODY_25", choices=sorted(NUM_BODY), default=None,
-                    help="also write the full body stream (T, K, 3) in this layout (default BODY_25); "
-                         "sequences in another layout are rejected")
-    ap.add_argument("--interpolate", action="store_true",
-                    help="fill missing frame numbers by linear interpolation (uniform time grid); off by default")
-    ap.add_argument("--workers", type=argtypes.positive_int, default=1, metavar="N", help="parallel reader processes (default %(default)s)")
-    ap.add_argument("--shard_size", type=argtypes.positive_int, default=1000, metavar="N", help="recordings per shard (default %(default)s)")
+    ap.add_argument(
+        "--out", required=True, metavar="DIR", help="output dataset directory (created; re-running resumes)"
+    )
+    ap.add_argument(
+        "--body",
+        nargs="?",
+        const="BODY_25",
+        choices=sorted(NUM_BODY),
+        default=None,
+        help="also write the full body stream (T, K, 3) in this layout (default BODY_25); "
+        "sequences in another layout are rejected",
+    )
+    ap.add_argument(
+        "--interpolate",
+        action="store_true",
+        help="fill missing frame numbers by linear interpolation (uniform time grid); off by default",
+    )
+    ap.add_argument(
+        "--workers",
+        type=argtypes.positive_int,
+        default=1,
+        metavar="N",
+        help="parallel reader processes (default %(default)s)",
+    )
+    ap.add_argument(
+        "--shard_size",
+        type=argtypes.positive_int,
+        default=1000,
+        metavar="N",
+        help="recordings per shard (default %(default)s)",
+    )
     ap.add_argument("--no_progress", action="store_true", help="no progress bar")
 
 
@@ -530,15 +583,31 @@ def convert_folders(
         def split_fn(records: list[dict[str, Any]]) -> dict[str, list[str]]:
             # split over the converted samples so a rejected recording does not shift the others
             splits = holdout_split([r["id"] for r in records], [r["label"] for r in records], test_fraction, seed)
-            cli.warn_unheld_classes(out, splits, {r["id"]: r["label"] for r in records}, classes, test_fraction,
-                                    "name the test recordings with --split_file")
+            cli.warn_unheld_classes(
+                out,
+                splits,
+                {r["id"]: r["label"] for r in records},
+                classes,
+                test_fraction,
+                "name the test recordings with --split_file",
+            )
             return splits
 
     return convert_recordings(
-        items, out, name=Path(src).resolve().name, classes=classes,
+        items,
+        out,
+        name=Path(src).resolve().name,
+        classes=classes,
         fingerprint={"converter": "openpose-folders", "src": str(Path(src).resolve()), **split_rule},
-        splits=split_fn, body_layout=body_layout, interpolate=interpolate, workers=workers, shard_size=shard_size,
-        info={"source": "openpose class folders", **split_rule}, progress=progress, command=command, desc="openpose",
+        splits=split_fn,
+        body_layout=body_layout,
+        interpolate=interpolate,
+        workers=workers,
+        shard_size=shard_size,
+        info={"source": "openpose class folders", **split_rule},
+        progress=progress,
+        command=command,
+        desc="openpose",
         sources={"--src": src, **({"--split_file": split_file} if split_file is not None else {})},
     )
 
@@ -551,19 +620,39 @@ def main(argv: list[str] | None = None) -> int:
     )
     ap.add_argument("--src", required=True, metavar="ROOT", help="ROOT with ROOT/<class>/<recording>/*_keypoints.json")
     group = ap.add_mutually_exclusive_group()
-    group.add_argument("--test_fraction", type=argtypes.fraction, default=0.2, metavar="F",
-                       help="fraction of each class's recordings for split 'test', the rest 'train' "
-                            "(seeded; default %(default)s)")
-    group.add_argument("--split_file", metavar="FILE",
-                       help="lines '<class>/<recording> <split>' naming every recording (instead of --test_fraction)")
-    ap.add_argument("--seed", type=argtypes.seed, default=0, help="seed of the --test_fraction split (default %(default)s)")
+    group.add_argument(
+        "--test_fraction",
+        type=argtypes.fraction,
+        default=0.2,
+        metavar="F",
+        help="fraction of each class's recordings for split 'test', the rest 'train' (seeded; default %(default)s)",
+    )
+    group.add_argument(
+        "--split_file",
+        metavar="FILE",
+        help="lines '<class>/<recording> <split>' naming every recording (instead of --test_fraction)",
+    )
+    ap.add_argument(
+        "--seed", type=argtypes.seed, default=0, help="seed of the --test_fraction split (default %(default)s)"
+    )
     add_common_args(ap)
     args = ap.parse_args(argv)
-    return cli.run_converter(lambda: convert_folders(
-        args.src, args.out, test_fraction=args.test_fraction, split_file=args.split_file, seed=args.seed,
-        body_layout=args.body, interpolate=args.interpolate, workers=args.workers, shard_size=args.shard_size,
-        progress=not args.no_progress, command=cli.command("data_prep.openpose", argv),
-    ), args.out)
+    return cli.run_converter(
+        lambda: convert_folders(
+            args.src,
+            args.out,
+            test_fraction=args.test_fraction,
+            split_file=args.split_file,
+            seed=args.seed,
+            body_layout=args.body,
+            interpolate=args.interpolate,
+            workers=args.workers,
+            shard_size=args.shard_size,
+            progress=not args.no_progress,
+            command=cli.command("data_prep.openpose", argv),
+        ),
+        args.out,
+    )
 
 
 if __name__ == "__main__":

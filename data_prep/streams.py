@@ -26,10 +26,9 @@ import numpy as np
 from data_prep import cli
 from jaxgest import argtypes
 from jaxgest.data import pipeline as data
-from jaxgest.data import reader
-from jaxgest.data import streams
-from jaxgest.errors import UserError
+from jaxgest.data import reader, streams
 from jaxgest.data.shards import DatasetWriter, Sample, StreamSpec, convert
+from jaxgest.errors import UserError
 
 CONVERTER_VERSION = 1
 
@@ -67,9 +66,18 @@ def drop_hands(clip: np.ndarray, p: float, rng: np.random.Generator) -> np.ndarr
     return out
 
 
-def build_streams(src: str | Path, out: str | Path, *, splits: list[tuple[str, str]], clips: int = 3,
-                  rest: tuple[int, int] = (10, 40), seed: int = 0, hands_dropped: float = 0.0, progress: bool = True,
-                  command: list[str] | None = None) -> dict[str, Any]:
+def build_streams(
+    src: str | Path,
+    out: str | Path,
+    *,
+    splits: list[tuple[str, str]],
+    clips: int = 3,
+    rest: tuple[int, int] = (10, 40),
+    seed: int = 0,
+    hands_dropped: float = 0.0,
+    progress: bool = True,
+    command: list[str] | None = None,
+) -> dict[str, Any]:
     """Write the stream dataset of ``src`` to ``out``; returns the manifest."""
     ds = reader.open_dataset(src)
     if "openpose" not in ds.streams:
@@ -94,47 +102,96 @@ def build_streams(src: str | Path, out: str | Path, *, splits: list[tuple[str, s
         if hands_dropped > 0:
             group = [drop_hands(c, hands_dropped, rng) for c in group]
         x, y, segs = streams.join(group, labs, idle=idle, rng=rng, rest=rest)
-        return Sample(id=sid, label=int(y[-1]), streams={"openpose": x, streams.FRAME_LABELS: streams.frame_label_stream(
-            y, len(classes))}, meta={"split": name, "clips": len(group), "gestures": len(segs)})
+        return Sample(
+            id=sid,
+            label=int(y[-1]),
+            streams={"openpose": x, streams.FRAME_LABELS: streams.frame_label_stream(y, len(classes))},
+            meta={"split": name, "clips": len(group), "gestures": len(segs)},
+        )
 
-    writer = DatasetWriter(out, name=f"{ds.manifest.get('name', Path(src).name)}-streams", classes=classes,
-                           streams={"openpose": StreamSpec((50, 3)), streams.FRAME_LABELS: StreamSpec((len(classes),))},
-                           command=command, fingerprint={"converter": "streams", "src": str(Path(src).resolve()),
-                                                         "version": CONVERTER_VERSION, "splits": splits, "clips": clips,
-                                                         "rest": list(rest), "seed": seed,
-                                                         **({"hands_dropped": hands_dropped} if hands_dropped else {})})
+    writer = DatasetWriter(
+        out,
+        name=f"{ds.manifest.get('name', Path(src).name)}-streams",
+        classes=classes,
+        streams={"openpose": StreamSpec((50, 3)), streams.FRAME_LABELS: StreamSpec((len(classes),))},
+        command=command,
+        fingerprint={
+            "converter": "streams",
+            "src": str(Path(src).resolve()),
+            "version": CONVERTER_VERSION,
+            "splits": splits,
+            "clips": clips,
+            "rest": list(rest),
+            "seed": seed,
+            **({"hands_dropped": hands_dropped} if hands_dropped else {}),
+        },
+    )
     split_names = [n for _, n in splits]
     longest = max(sum(len(c) for c in it[3]) + len(it[3]) * rest[1] for it in items)  # at most: every rest its longest
     shortest = min(sum(len(c) for c in it[3]) + len(it[3]) * rest[0] for it in items)
-    return convert(items, make, writer, item_id=lambda it: it[0], progress=progress, desc="streams",
-                   splits=lambda recs: {n: [r["id"] for r in recs if r["id"].startswith(n + "/")] for n in split_names},
-                   info={"source": str(Path(src).resolve()), "frames": [shortest, longest],
-                         "idle_class": streams.IDLE, "clips_per_stream": clips,
-                         "rest_frames": list(rest), "frame_labels": streams.FRAME_LABELS})
+    return convert(
+        items,
+        make,
+        writer,
+        item_id=lambda it: it[0],
+        progress=progress,
+        desc="streams",
+        splits=lambda recs: {n: [r["id"] for r in recs if r["id"].startswith(n + "/")] for n in split_names},
+        info={
+            "source": str(Path(src).resolve()),
+            "frames": [shortest, longest],
+            "idle_class": streams.IDLE,
+            "clips_per_stream": clips,
+            "rest_frames": list(rest),
+            "frame_labels": streams.FRAME_LABELS,
+        },
+    )
 
 
 def main(argv: list[str] | None = None) -> int:
     ap = cli.parser("data_prep.streams", __doc__.split("\n\n")[0])
     ap.add_argument("--src", required=True, metavar="DATASET", help="a shard dataset with an 'openpose' stream")
     ap.add_argument("--out", required=True, metavar="DIR", help="output dataset directory")
-    ap.add_argument("--splits", default="xsub_train:train,xsub_test:test",
-                    help="SRC[:NAME],... source splits and the names of their stream splits (default %(default)s)")
+    ap.add_argument(
+        "--splits",
+        default="xsub_train:train,xsub_test:test",
+        help="SRC[:NAME],... source splits and the names of their stream splits (default %(default)s)",
+    )
     ap.add_argument("--clips", type=argtypes.positive_int, default=3, help="clips per stream (default %(default)s)")
-    ap.add_argument("--rest", default="10,40", help="min,max rest / transition frames before each clip (default %(default)s)")
-    ap.add_argument("--seed", type=argtypes.nonnegative_int, default=0, help="order and rest lengths (default %(default)s)")
-    ap.add_argument("--hands_dropped", type=argtypes.fraction, default=0.0, metavar="P",
-                    help="each hand of each clip undetected throughout with probability P, for a pose estimator that "
-                         "often misses hands (default %(default)s)")
+    ap.add_argument(
+        "--rest", default="10,40", help="min,max rest / transition frames before each clip (default %(default)s)"
+    )
+    ap.add_argument(
+        "--seed", type=argtypes.nonnegative_int, default=0, help="order and rest lengths (default %(default)s)"
+    )
+    ap.add_argument(
+        "--hands_dropped",
+        type=argtypes.fraction,
+        default=0.0,
+        metavar="P",
+        help="each hand of each clip undetected throughout with probability P, for a pose estimator that "
+        "often misses hands (default %(default)s)",
+    )
     ap.add_argument("--no_progress", action="store_true", help="no progress bar")
     args = ap.parse_args(argv)
     try:
         lo, hi = (int(v) for v in args.rest.split(","))
     except ValueError:
         ap.error(f"--rest {args.rest!r}: expected MIN,MAX frames")
-    return cli.run_converter(lambda: build_streams(
-        args.src, args.out, splits=parse_splits(args.splits), clips=args.clips, rest=(lo, hi), seed=args.seed,
-        hands_dropped=args.hands_dropped,
-        progress=not args.no_progress, command=cli.command("data_prep.streams", argv)), args.out)
+    return cli.run_converter(
+        lambda: build_streams(
+            args.src,
+            args.out,
+            splits=parse_splits(args.splits),
+            clips=args.clips,
+            rest=(lo, hi),
+            seed=args.seed,
+            hands_dropped=args.hands_dropped,
+            progress=not args.no_progress,
+            command=cli.command("data_prep.streams", argv),
+        ),
+        args.out,
+    )
 
 
 if __name__ == "__main__":

@@ -29,10 +29,8 @@ import numpy as np
 
 from jaxgest import argtypes
 from jaxgest.data import pipeline as data_lib
-from jaxgest.data import reader
-from jaxgest.data import synthetic
+from jaxgest.data import reader, synthetic
 from jaxgest.errors import UserError
-
 
 # --------------------------------------------------------------------------- difficulty checks
 
@@ -142,7 +140,11 @@ def print_baseline(dataset_dir: Path, streams: list[str], as_json: bool) -> list
     print(f"{'stream':10s} {'protocol':8s} " + " ".join(f"{c:>18s}" for c in cols))
     for stream in streams:
         for proto in BASELINE_PROTOCOLS:
-            acc = {(r["features"], r["method"]): r["accuracy"] for r in rows if r["stream"] == stream and r["protocol"] == proto}
+            acc = {
+                (r["features"], r["method"]): r["accuracy"]
+                for r in rows
+                if r["stream"] == stream and r["protocol"] == proto
+            }
             print(f"{stream:10s} {proto:8s} " + " ".join(f"{acc[k]:18.3f}" for k in BASELINE_MODELS))
     return rows
 
@@ -175,7 +177,9 @@ def plot_classes(path: Path, seed: int = 0, frames: int = 7) -> None:
                     ax.plot(sign * body[t, [j, p], a], body[t, [j, p], b], color=colour, alpha=alpha, lw=1.2)
                 for h in range(2):
                     for j, p in hand_bones:
-                        ax.plot(sign * hands[t, h, [j, p], a], hands[t, h, [j, p], b], color=colour, alpha=alpha, lw=0.5)
+                        ax.plot(
+                            sign * hands[t, h, [j, p], a], hands[t, h, [j, p], b], color=colour, alpha=alpha, lw=0.5
+                        )
             if view == 0:  # the performer faces us: their right arm is on the image's left
                 r = body[ts[0], synthetic._J["ShoulderRight"]]
                 ax.text(sign * r[0] - 0.12, r[1] + 0.12, "R", fontsize=7, color="0.4")
@@ -185,7 +189,10 @@ def plot_classes(path: Path, seed: int = 0, frames: int = 7) -> None:
             ax.set_xticks([])
             ax.set_yticks([])
             ax.set_title(f"{synthetic.CLASSES[label]} ({'front' if view == 0 else 'side'})", fontsize=8)
-    fig.suptitle("jaxgest.data.synthetic: one sample per class, noise-free skeleton over the gesture (light -> dark = time)", fontsize=9)
+    fig.suptitle(
+        "jaxgest.data.synthetic: one sample per class, noise-free skeleton over the gesture (light -> dark = time)",
+        fontsize=9,
+    )
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path)
@@ -198,12 +205,21 @@ def main(argv: list[str] | None = None) -> int:
     )
     task = p.add_mutually_exclusive_group(required=True)
     task.add_argument("--out", type=Path, help="write the dataset into this directory (resumes if it is unfinished)")
-    task.add_argument("--baseline", type=Path, metavar="DIR", help="report linear-classifier accuracies on the dataset in DIR")
+    task.add_argument(
+        "--baseline", type=Path, metavar="DIR", help="report linear-classifier accuracies on the dataset in DIR"
+    )
     task.add_argument("--figure", type=Path, metavar="PNG", help="draw one sample per class into this PNG")
-    p.add_argument("--samples", type=argtypes.positive_int, default=1800, help="number of samples (default 1800: 40 subjects x 9 classes x 5)")
+    p.add_argument(
+        "--samples",
+        type=argtypes.positive_int,
+        default=1800,
+        help="number of samples (default 1800: 40 subjects x 9 classes x 5)",
+    )
     p.add_argument("--seed", type=argtypes.seed, default=0, help="generator seed (default 0)")
     p.add_argument("--workers", type=argtypes.positive_int, default=1, help="worker processes (default 1)")
-    p.add_argument("--streams", default="x3d,x2d,openpose", help="--baseline: comma-separated streams (default x3d,x2d,openpose)")
+    p.add_argument(
+        "--streams", default="x3d,x2d,openpose", help="--baseline: comma-separated streams (default x3d,x2d,openpose)"
+    )
     p.add_argument("--json", action="store_true", help="--baseline: one JSON line per result")
     p.add_argument("--no_progress", action="store_true", help="no progress bar")
     args = p.parse_args(argv)

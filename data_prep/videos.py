@@ -33,10 +33,10 @@ import numpy as np
 from data_prep import cli
 from data_prep.openpose import Recording, recording_id
 from jaxgest import argtypes
-from jaxgest.skeleton import layouts as skeleton
-from jaxgest.errors import UserError
 from jaxgest.data.shards import DatasetWriter, RejectSample, Sample, StreamSpec, convert, display_name
 from jaxgest.data.splits import holdout_split, splits_by_name
+from jaxgest.errors import UserError
+from jaxgest.skeleton import layouts as skeleton
 
 CONVERTER_VERSION = 1
 VIDEO_SUFFIXES = (".avi", ".mp4", ".mov", ".mkv", ".webm", ".m4v", ".mpg", ".mpeg", ".wmv", ".flv")
@@ -109,12 +109,28 @@ def openpose_json(body: np.ndarray, left: np.ndarray, right: np.ndarray) -> dict
     if not (body[:, 2] > 0).any():
         return {"version": 1.3, "people": []}
     flat = lambda a: [round(float(v), 3) for v in a.reshape(-1)]  # noqa: E731
-    return {"version": 1.3, "people": [{"person_id": [-1], "pose_keypoints_2d": flat(body),
-                                        "hand_left_keypoints_2d": flat(left), "hand_right_keypoints_2d": flat(right)}]}
+    return {
+        "version": 1.3,
+        "people": [
+            {
+                "person_id": [-1],
+                "pose_keypoints_2d": flat(body),
+                "hand_left_keypoints_2d": flat(left),
+                "hand_right_keypoints_2d": flat(right),
+            }
+        ],
+    }
 
 
-def video_sample(rec: Recording, *, body: bool = False, write_json: str | None = None, complexity: int = 1,
-                 max_frames: int | None = None, mirror: bool = False) -> Sample:
+def video_sample(
+    rec: Recording,
+    *,
+    body: bool = False,
+    write_json: str | None = None,
+    complexity: int = 1,
+    max_frames: int | None = None,
+    mirror: bool = False,
+) -> Sample:
     """One video -> a Sample (``openpose`` (T, 50, 3), ``body`` (T, 25, 3) with ``body``); an unreadable video
     raises ``RejectSample`` with the reason."""
     from jaxgest.pose import sources  # the video extra: imported where a video is read
@@ -150,9 +166,19 @@ def video_sample(rec: Recording, *, body: bool = False, write_json: str | None =
         streams["body"] = body_T
     has_body = (body_T[..., 2] > 0).any(1)
     both = (left_T[..., 2] > 0).any(1) & (right_T[..., 2] > 0).any(1)
-    meta = {"source": str(path), "layout": "BODY_25", "pose": "mediapipe holistic", "frames_first": 0,
-            "frames_last": len(body_T) - 1, "num_files": len(body_T), "width": int(width), "height": int(height),
-            "fps": round(first.fps, 3), "body_frames": int(has_body.sum()), "both_hands_frames": int(both.sum())}
+    meta = {
+        "source": str(path),
+        "layout": "BODY_25",
+        "pose": "mediapipe holistic",
+        "frames_first": 0,
+        "frames_last": len(body_T) - 1,
+        "num_files": len(body_T),
+        "width": int(width),
+        "height": int(height),
+        "fps": round(first.fps, 3),
+        "body_frames": int(has_body.sum()),
+        "both_hands_frames": int(both.sum()),
+    }
     meta.update(dict(rec.meta))
     return Sample(id=rec.id, label=rec.label, streams=streams, meta=meta)
 
@@ -208,8 +234,14 @@ def convert_videos(
 
         def split_fn(records: list[dict[str, Any]]) -> dict[str, list[str]]:
             splits = holdout_split([r["id"] for r in records], [r["label"] for r in records], test_fraction, seed)
-            cli.warn_unheld_classes(out, splits, {r["id"]: r["label"] for r in records}, classes, test_fraction,
-                                    "name the test subjects with --test_subjects")
+            cli.warn_unheld_classes(
+                out,
+                splits,
+                {r["id"]: r["label"] for r in records},
+                classes,
+                test_fraction,
+                "name the test subjects with --test_subjects",
+            )
             return splits
 
     streams = {"openpose": StreamSpec((skeleton.NUM_ONLINE_KEYPOINTS, 3))}
@@ -219,16 +251,43 @@ def convert_videos(
     for rec in items:
         h.update(f"{rec.id}\t{rec.label}\t{rec.directory}\n".encode("utf-8", "surrogateescape"))
     writer = DatasetWriter(
-        out, name=Path(source).resolve().stem, classes=list(classes), streams=streams, command=command,
-        fingerprint={"converter": "videos", "src": str(Path(source).resolve()), "version": CONVERTER_VERSION,
-                     "items": h.hexdigest(), "body": body, "complexity": complexity, "max_frames": max_frames, "mirror": mirror,
-                     **split_rule},
+        out,
+        name=Path(source).resolve().stem,
+        classes=list(classes),
+        streams=streams,
+        command=command,
+        fingerprint={
+            "converter": "videos",
+            "src": str(Path(source).resolve()),
+            "version": CONVERTER_VERSION,
+            "items": h.hexdigest(),
+            "body": body,
+            "complexity": complexity,
+            "max_frames": max_frames,
+            "mirror": mirror,
+            **split_rule,
+        },
     )
-    fn = functools.partial(video_sample, body=body, write_json=str(write_json) if write_json else None,
-                           complexity=complexity, max_frames=max_frames, mirror=mirror)
-    return convert(items, fn, writer, splits=split_fn, item_id=recording_id, shard_size=shard_size, workers=workers,
-                   info={"source": "videos (MediaPipe holistic keypoints in the OpenPose layouts)", **split_rule},
-                   progress=progress, desc="videos")
+    fn = functools.partial(
+        video_sample,
+        body=body,
+        write_json=str(write_json) if write_json else None,
+        complexity=complexity,
+        max_frames=max_frames,
+        mirror=mirror,
+    )
+    return convert(
+        items,
+        fn,
+        writer,
+        splits=split_fn,
+        item_id=recording_id,
+        shard_size=shard_size,
+        workers=workers,
+        info={"source": "videos (MediaPipe holistic keypoints in the OpenPose layouts)", **split_rule},
+        progress=progress,
+        desc="videos",
+    )
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -236,30 +295,69 @@ def main(argv: list[str] | None = None) -> int:
     src = ap.add_mutually_exclusive_group(required=True)
     src.add_argument("--src", metavar="ROOT", help="ROOT/<class>/<video> files")
     src.add_argument("--list", metavar="CSV", help="lines path,label[,subject] (paths relative to the CSV)")
-    ap.add_argument("--out", required=True, metavar="DIR", help="output dataset directory (created; re-running resumes)")
+    ap.add_argument(
+        "--out", required=True, metavar="DIR", help="output dataset directory (created; re-running resumes)"
+    )
     group = ap.add_mutually_exclusive_group()
-    group.add_argument("--test_fraction", type=argtypes.fraction, default=0.2, metavar="F",
-                       help="fraction of each class's videos for split 'test' (seeded; default %(default)s)")
-    group.add_argument("--test_subjects", metavar="S,S", help="with --list and a subject column: these subjects are 'test'")
+    group.add_argument(
+        "--test_fraction",
+        type=argtypes.fraction,
+        default=0.2,
+        metavar="F",
+        help="fraction of each class's videos for split 'test' (seeded; default %(default)s)",
+    )
+    group.add_argument(
+        "--test_subjects", metavar="S,S", help="with --list and a subject column: these subjects are 'test'"
+    )
     ap.add_argument("--seed", type=int, default=0, help="seed of the --test_fraction split (default %(default)s)")
     ap.add_argument("--body", action="store_true", help="also write the BODY_25 body stream (T, 25, 3)")
-    ap.add_argument("--write_json", metavar="DIR", help="also write OpenPose-style JSON per frame: DIR/<class>/<video>/")
-    ap.add_argument("--complexity", type=int, choices=(0, 1, 2), default=1, help="MediaPipe's pose model (default %(default)s)")
-    ap.add_argument("--max_frames", type=argtypes.positive_int, default=None, help="read at most this many frames per video")
-    ap.add_argument("--mirror", action="store_true", help="x -> width - x (the synthetic set's mirrored image geometry)")
-    ap.add_argument("--workers", type=argtypes.positive_int, default=1, metavar="N", help="parallel processes (default %(default)s)")
-    ap.add_argument("--shard_size", type=argtypes.positive_int, default=1000, metavar="N", help="videos per shard (default %(default)s)")
+    ap.add_argument(
+        "--write_json", metavar="DIR", help="also write OpenPose-style JSON per frame: DIR/<class>/<video>/"
+    )
+    ap.add_argument(
+        "--complexity", type=int, choices=(0, 1, 2), default=1, help="MediaPipe's pose model (default %(default)s)"
+    )
+    ap.add_argument(
+        "--max_frames", type=argtypes.positive_int, default=None, help="read at most this many frames per video"
+    )
+    ap.add_argument(
+        "--mirror", action="store_true", help="x -> width - x (the synthetic set's mirrored image geometry)"
+    )
+    ap.add_argument(
+        "--workers", type=argtypes.positive_int, default=1, metavar="N", help="parallel processes (default %(default)s)"
+    )
+    ap.add_argument(
+        "--shard_size",
+        type=argtypes.positive_int,
+        default=1000,
+        metavar="N",
+        help="videos per shard (default %(default)s)",
+    )
     ap.add_argument("--no_progress", action="store_true", help="no progress bar")
     args = ap.parse_args(argv)
 
     def job() -> dict[str, Any]:
         classes, items = find_videos(args.src) if args.src else read_video_list(args.list)
         subjects = [s.strip() for s in args.test_subjects.split(",")] if args.test_subjects else None
-        return convert_videos(classes, items, args.out, source=args.src or args.list, src_folder=bool(args.src),
-                              test_fraction=args.test_fraction, test_subjects=subjects, seed=args.seed, body=args.body,
-                              write_json=args.write_json, complexity=args.complexity, max_frames=args.max_frames, mirror=args.mirror,
-                              workers=args.workers, shard_size=args.shard_size, progress=not args.no_progress,
-                              command=cli.command("data_prep.videos", argv))
+        return convert_videos(
+            classes,
+            items,
+            args.out,
+            source=args.src or args.list,
+            src_folder=bool(args.src),
+            test_fraction=args.test_fraction,
+            test_subjects=subjects,
+            seed=args.seed,
+            body=args.body,
+            write_json=args.write_json,
+            complexity=args.complexity,
+            max_frames=args.max_frames,
+            mirror=args.mirror,
+            workers=args.workers,
+            shard_size=args.shard_size,
+            progress=not args.no_progress,
+            command=cli.command("data_prep.videos", argv),
+        )
 
     return cli.run_converter(job, args.out)
 

@@ -21,7 +21,8 @@ class _ShowDefaults(argparse.RawDescriptionHelpFormatter, argparse.ArgumentDefau
 
 EXIT_STATUS = textwrap.fill(
     errors.EXIT_STATUS + " Warnings (a corrupt checkpoint passed over, a sample in both training and test) are "
-    "'warning: ...' lines on stderr.", width=79
+    "'warning: ...' lines on stderr.",
+    width=79,
 )
 _show_warning = warnings.showwarning
 

@@ -42,13 +42,32 @@ SYNTHETIC = "synthetic"
 RECIPES: dict[str, dict[str, dict[str, Any]]] = {
     "thesis": {"common": {"steps": 800, "batch_size": 64, "warmup_steps": 0, "early_stop_patience": 0, "refit": "off"}},
     "default": {
-        "common": {"center": "sample", "body_scale": True, "standardize": False, "augment": "default",
-                   "val_fraction": 0.2, "epochs": budget_lib.EPOCHS, "min_steps": budget_lib.MIN_STEPS, "refit": "auto"},
+        "common": {
+            "center": "sample",
+            "body_scale": True,
+            "standardize": False,
+            "augment": "default",
+            "val_fraction": 0.2,
+            "epochs": budget_lib.EPOCHS,
+            "min_steps": budget_lib.MIN_STEPS,
+            "refit": "auto",
+        },
     },
 }
 # what a flag means when neither the command line nor the recipe gives it
-BASE = {"steps": None, "epochs": None, "center": "none", "body_rotate": False, "body_scale": False, "standardize": True,
-        "augment": "none", "val_split": None, "val_fraction": 0.0, "min_steps": 0, "refit": "off"}
+BASE = {
+    "steps": None,
+    "epochs": None,
+    "center": "none",
+    "body_rotate": False,
+    "body_scale": False,
+    "standardize": True,
+    "augment": "none",
+    "val_split": None,
+    "val_fraction": 0.0,
+    "min_steps": 0,
+    "refit": "off",
+}
 BUDGET_FLAGS = ("steps", "epochs", "batch_size", "warmup_steps", "min_steps", "early_stop_patience", "refit")
 
 
@@ -60,7 +79,7 @@ class FlagError(UserError):
 class Experiment:
     """What the flags describe: the Task, its data and training configs, and a stage-wise init hook (or None)."""
 
-    task: "Task"
+    task: Task
     data: DataConfig
     train: TrainConfig
     init_params: Callable[[dict[str, Any]], dict[str, Any]] | None = None
@@ -92,136 +111,363 @@ def _per_model_default(field: str) -> str:
 
 def add_flags(p: argparse.ArgumentParser) -> None:
     """Flags shared by train / sweep: model (each model's own), data, loop."""
-    p.add_argument("--config", default=None, metavar="RUN_DIR|FILE",
-                   help="take the flags of a run (RUN_DIR or RUN_DIR/run.json: repeat it; a sweep's directory too) or of a JSON file "
-                        "{\"flag\": value, ...}; a flag given on the command line wins (a new --model drops the "
-                        "file's model flags, --epochs its --steps) (default: none)")
-    p.add_argument("--recipe", default="default", choices=sorted(RECIPES),
-                   help="named settings for every flag not given: 'thesis' (the Kim & Reiter recipe, exactly: docs/THESIS.md) or "
-                        "'default' (the measured winner, docs/RECIPES.md) (default: %(default)s)")
-    g = p.add_argument_group("model", "flags after --model belong to the models named in their help; another model's flag is an error")
-    g.add_argument("--model", default="restcn", choices=models.names(), help="recogniser to train (default: %(default)s)")
+    p.add_argument(
+        "--config",
+        default=None,
+        metavar="RUN_DIR|FILE",
+        help="take the flags of a run (RUN_DIR or RUN_DIR/run.json: repeat it; a sweep's directory too) or of a JSON file "
+        '{"flag": value, ...}; a flag given on the command line wins (a new --model drops the '
+        "file's model flags, --epochs its --steps) (default: none)",
+    )
+    p.add_argument(
+        "--recipe",
+        default="default",
+        choices=sorted(RECIPES),
+        help="named settings for every flag not given: 'thesis' (the Kim & Reiter recipe, exactly: docs/THESIS.md) or "
+        "'default' (the measured winner, docs/RECIPES.md) (default: %(default)s)",
+    )
+    g = p.add_argument_group(
+        "model", "flags after --model belong to the models named in their help; another model's flag is an error"
+    )
+    g.add_argument(
+        "--model", default="restcn", choices=models.names(), help="recogniser to train (default: %(default)s)"
+    )
     for name, owners in _model_flags().items():
         flag = owners[0][1]
         defaults = ", ".join(f"{m} {_fmt(f.default)}" for m, f in owners)
-        kw: dict[str, Any] = {"default": argparse.SUPPRESS, "help": f"{flag.help} (models {', '.join(m for m, _ in owners)}; default: {defaults})"}
+        kw: dict[str, Any] = {
+            "default": argparse.SUPPRESS,
+            "help": f"{flag.help} (models {', '.join(m for m, _ in owners)}; default: {defaults})",
+        }
         if flag.type is bool:
             kw["action"] = "store_true"
         else:
             kw.update(type=flag.type, metavar=flag.metavar, choices=flag.choices)
         g.add_argument(flag.option, **kw)
-    g.add_argument("--freeze", default=None, metavar="PREFIX,...",
-                   help="comma-separated parameter path prefixes that do not train, e.g. net3d or net3d/unit0 "
-                        "(default: the model's; hallucination with --init_3d: net3d)")
+    g.add_argument(
+        "--freeze",
+        default=None,
+        metavar="PREFIX,...",
+        help="comma-separated parameter path prefixes that do not train, e.g. net3d or net3d/unit0 "
+        "(default: the model's; hallucination with --init_3d: net3d)",
+    )
 
     g = p.add_argument_group("data")
-    g.add_argument("--data", default=SYNTHETIC, metavar="synthetic|DIR",
-                   help="'synthetic' (built-in, built and cached on first use) or a shard dataset directory (default: %(default)s)")
-    g.add_argument("--synthetic_samples", type=argtypes.positive_int, default=1800, metavar="N", help="size of the built-in synthetic set (default: %(default)s)")
-    g.add_argument("--synthetic_seed", type=int, default=0, metavar="S", help="seed of the built-in synthetic set (default: %(default)s)")
+    g.add_argument(
+        "--data",
+        default=SYNTHETIC,
+        metavar="synthetic|DIR",
+        help="'synthetic' (built-in, built and cached on first use) or a shard dataset directory (default: %(default)s)",
+    )
+    g.add_argument(
+        "--synthetic_samples",
+        type=argtypes.positive_int,
+        default=1800,
+        metavar="N",
+        help="size of the built-in synthetic set (default: %(default)s)",
+    )
+    g.add_argument(
+        "--synthetic_seed",
+        type=int,
+        default=0,
+        metavar="S",
+        help="seed of the built-in synthetic set (default: %(default)s)",
+    )
     streams = ", ".join(f"{m} {','.join(models.spec(m).STREAMS)}" for m in models.names())
-    g.add_argument("--stream", default=None,
-                   help=f"input stream(s), comma-separated (default: the model's, {streams}; a dataset with one stream: that one)")
-    g.add_argument("--train_split", default=None, metavar="SPLIT",
-                   help="default: xsub_train, else train, else the dataset's first *train split")
-    g.add_argument("--test_split", default=None, metavar="SPLIT", help="default: xsub_test, else test, else the first *test split")
-    g.add_argument("--val_split", default=None, metavar="SPLIT",
-                   help="a split for validation (reduce-on-plateau, the best checkpoint, a sweep's ranking); 'test': the test "
-                        "split, labelled so in the results (default: carved out of the training split, --val_fraction; "
-                        "recipe thesis: test)")
-    g.add_argument("--val_fraction", type=argtypes.fraction, default=None, metavar="F",
-                   help="fraction of the training split held out for validation: whole subjects when the samples have a "
-                        "subject field, else per class; seeded by --val_seed (default: recipe default 0.2)")
-    g.add_argument("--val_by", default="auto", choices=["auto", "subject", "class"], help="how to carve it (default: %(default)s)")
-    g.add_argument("--val_seed", type=int, default=0, metavar="S", help="seed of the carved validation split (default: %(default)s)")
-    g.add_argument("--frames", type=int, default=None, metavar="T",
-                   help="pad/crop every sequence to T frames (default: the dataset manifest's info.frames, the longest if "
-                        "it is a [min, max] range; else 128 for the built-in synthetic set, 300 otherwise)")
-    g.add_argument("--no_standardize", dest="standardize", action="store_false", default=None,
-                   help="feed the features without the dataset-wide per-feature standardisation (recipe default)")
-    g.add_argument("--standardize", dest="standardize", action="store_true", default=None,
-                   help="standardise every feature with the training split's mean and std (recipe thesis)")
-    g.add_argument("--center", default=None, choices=["none", "sample", "frame"],
-                   help="centre each sample on its root joint: its mean over the sample, or per frame (default: recipe "
-                        "default sample, thesis none)")
-    g.add_argument("--body_rotate", dest="body_rotate", action="store_true", default=None,
-                   help="rotate each sample into its body frame (3D: up and side bones; 2D: shoulders horizontal) (default: off)")
+    g.add_argument(
+        "--stream",
+        default=None,
+        help=f"input stream(s), comma-separated (default: the model's, {streams}; a dataset with one stream: that one)",
+    )
+    g.add_argument(
+        "--train_split",
+        default=None,
+        metavar="SPLIT",
+        help="default: xsub_train, else train, else the dataset's first *train split",
+    )
+    g.add_argument(
+        "--test_split", default=None, metavar="SPLIT", help="default: xsub_test, else test, else the first *test split"
+    )
+    g.add_argument(
+        "--val_split",
+        default=None,
+        metavar="SPLIT",
+        help="a split for validation (reduce-on-plateau, the best checkpoint, a sweep's ranking); 'test': the test "
+        "split, labelled so in the results (default: carved out of the training split, --val_fraction; "
+        "recipe thesis: test)",
+    )
+    g.add_argument(
+        "--val_fraction",
+        type=argtypes.fraction,
+        default=None,
+        metavar="F",
+        help="fraction of the training split held out for validation: whole subjects when the samples have a "
+        "subject field, else per class; seeded by --val_seed (default: recipe default 0.2)",
+    )
+    g.add_argument(
+        "--val_by", default="auto", choices=["auto", "subject", "class"], help="how to carve it (default: %(default)s)"
+    )
+    g.add_argument(
+        "--val_seed",
+        type=int,
+        default=0,
+        metavar="S",
+        help="seed of the carved validation split (default: %(default)s)",
+    )
+    g.add_argument(
+        "--frames",
+        type=int,
+        default=None,
+        metavar="T",
+        help="pad/crop every sequence to T frames (default: the dataset manifest's info.frames, the longest if "
+        "it is a [min, max] range; else 128 for the built-in synthetic set, 300 otherwise)",
+    )
+    g.add_argument(
+        "--no_standardize",
+        dest="standardize",
+        action="store_false",
+        default=None,
+        help="feed the features without the dataset-wide per-feature standardisation (recipe default)",
+    )
+    g.add_argument(
+        "--standardize",
+        dest="standardize",
+        action="store_true",
+        default=None,
+        help="standardise every feature with the training split's mean and std (recipe thesis)",
+    )
+    g.add_argument(
+        "--center",
+        default=None,
+        choices=["none", "sample", "frame"],
+        help="centre each sample on its root joint: its mean over the sample, or per frame (default: recipe "
+        "default sample, thesis none)",
+    )
+    g.add_argument(
+        "--body_rotate",
+        dest="body_rotate",
+        action="store_true",
+        default=None,
+        help="rotate each sample into its body frame (3D: up and side bones; 2D: shoulders horizontal) (default: off)",
+    )
     g.add_argument("--no_body_rotate", dest="body_rotate", action="store_false", default=None, help="do not")
-    g.add_argument("--body_scale", dest="body_scale", action="store_true", default=None,
-                   help="divide each sample by its scale bone's mean length (recipe default)")
-    g.add_argument("--no_body_scale", dest="body_scale", action="store_false", default=None, help="do not (recipe thesis)")
-    g.add_argument("--layout", default=None, metavar="NAME",
-                   help="joint layout of the stream (NTU25, MSR20, BODY_25, COCO, OPENPOSE50, HAND21) for the normalisation "
-                        "and flip (default: the manifest's layout hint, else by joint count)")
-    g.add_argument("--root", type=argtypes.nonnegative_int, default=None, metavar="J", help="root joint index (default: the layout's)")
+    g.add_argument(
+        "--body_scale",
+        dest="body_scale",
+        action="store_true",
+        default=None,
+        help="divide each sample by its scale bone's mean length (recipe default)",
+    )
+    g.add_argument(
+        "--no_body_scale", dest="body_scale", action="store_false", default=None, help="do not (recipe thesis)"
+    )
+    g.add_argument(
+        "--layout",
+        default=None,
+        metavar="NAME",
+        help="joint layout of the stream (NTU25, MSR20, BODY_25, COCO, OPENPOSE50, HAND21) for the normalisation "
+        "and flip (default: the manifest's layout hint, else by joint count)",
+    )
+    g.add_argument(
+        "--root",
+        type=argtypes.nonnegative_int,
+        default=None,
+        metavar="J",
+        help="root joint index (default: the layout's)",
+    )
     for bone in ("up", "side", "scale"):
-        g.add_argument(f"--{bone}_bone", default=None, metavar="A,B", help=f"the {bone} bone, from joint A to B (default: the layout's)")
-    g.add_argument("--modality", default="joint", type=multistream.modality_flag, metavar="M[,M...]",
-                   help="the input as joints, bones (joint minus parent), joint motion (next frame minus this one) or "
-                        "bone motion (joint, bone, motion, bone_motion), after the normalisation; several, comma-separated "
-                        "(experiments.train only): one run per modality in WORKDIR/<modality>/ and their score fusion "
-                        "in WORKDIR (--fusion_weights) (default: %(default)s)")
-    g.add_argument("--parents", default=None, metavar="P0,P1,...",
-                   help="kinematic tree for bones when no known layout has the stream's joints: parents[j] = the joint j "
-                        "hangs from, the root its own parent (default: the layout's)")
-    g.add_argument("--align_3d", action="store_true",
-                   help="rotate (T, M, 25, 3) NTU-25 3D streams into each sample's body-centred frame, the usual NTU "
-                        "view normalisation (jaxgest.skeleton.layouts.align_view; default: off)")
+        g.add_argument(
+            f"--{bone}_bone",
+            default=None,
+            metavar="A,B",
+            help=f"the {bone} bone, from joint A to B (default: the layout's)",
+        )
+    g.add_argument(
+        "--modality",
+        default="joint",
+        type=multistream.modality_flag,
+        metavar="M[,M...]",
+        help="the input as joints, bones (joint minus parent), joint motion (next frame minus this one) or "
+        "bone motion (joint, bone, motion, bone_motion), after the normalisation; several, comma-separated "
+        "(experiments.train only): one run per modality in WORKDIR/<modality>/ and their score fusion "
+        "in WORKDIR (--fusion_weights) (default: %(default)s)",
+    )
+    g.add_argument(
+        "--parents",
+        default=None,
+        metavar="P0,P1,...",
+        help="kinematic tree for bones when no known layout has the stream's joints: parents[j] = the joint j "
+        "hangs from, the root its own parent (default: the layout's)",
+    )
+    g.add_argument(
+        "--align_3d",
+        action="store_true",
+        help="rotate (T, M, 25, 3) NTU-25 3D streams into each sample's body-centred frame, the usual NTU "
+        "view normalisation (jaxgest.skeleton.layouts.align_view; default: off)",
+    )
 
     g = p.add_argument_group("training")
-    g.add_argument("--steps", type=argtypes.positive_int, default=None, help="training steps; --steps or --epochs replaces the recipe's budget (default: recipe "
-                        "default max(110 epochs, --min_steps), see docs/RECIPES.md; thesis 800 steps)")
-    g.add_argument("--epochs", type=argtypes.positive_float, default=None, metavar="E",
-                   help="training budget in epochs of the training split left after carving the validation; given, "
-                        "it has no floor unless --min_steps is given too (default: recipe default 110, at least --min_steps)")
-    g.add_argument("--min_steps", type=argtypes.nonnegative_int, default=None, metavar="N",
-                   help="the budget's floor: a small set trains at least N steps (0: none) (default: recipe default "
-                        f"{budget_lib.MIN_STEPS}, thesis 0)")
-    g.add_argument("--batch_size", type=argtypes.positive_int, default=None, metavar="B",
-                   help=f"training batch size (default: recipe default a power of two in [{budget_lib.MIN_BATCH}, "
-                        f"{budget_lib.MAX_BATCH}] that leaves {budget_lib.STEPS_PER_EPOCH} steps an epoch; thesis 64)")
-    g.add_argument("--early_stop_patience", type=argtypes.nonnegative_int, default=None, metavar="STEPS",
-                   help="stop when neither the validation accuracy nor its loss improved for STEPS steps, and end on "
-                        "the best-validation checkpoint; 0: off (default: recipe default max(20%% of the steps, "
-                        f"{budget_lib.MIN_PATIENCE_EVALS} evaluations) with a validation that is not the test split, thesis 0)")
-    g.add_argument("--refit", default=None, choices=["auto", "on", "off"],
-                   help="with a carved validation: train on the rest (WORKDIR/select/) for its step count, then again on the "
-                        "whole training split for as many epochs, which is the result; auto: on below "
-                        f"{budget_lib.REFIT_BELOW} training clips (default: recipe default auto, thesis off)")
-    g.add_argument("--seed", type=argtypes.seed, default=0, help="seed of initialisation, data order and dropout (default: %(default)s)")
-    g.add_argument("--optimizer", default=None, choices=OPTIMIZERS, help=f"default per model: {_per_model_default('optimizer')}")
-    g.add_argument("--schedule", default=None, choices=SCHEDULES,
-                   help="learning-rate schedule: reduce-on-plateau, per-step cosine, step decay at --decay_steps, constant "
-                        "(default: recipe default cosine for restcn and lstm, else plateau)")
-    g.add_argument("--warmup_steps", type=argtypes.nonnegative_int, default=None, metavar="N", help="linear warmup steps (default: recipe default 5%% of the steps, thesis 0)")
-    g.add_argument("--decay_steps", type=argtypes.step_list, default=None, metavar="S,S", help="step schedule: steps where the lr is multiplied by 0.1 (default: none)")
-    g.add_argument("--clip_norm", type=argtypes.positive_float, default=None, metavar="N", help="clip gradients to this global norm (default: off)")
-    g.add_argument("--plateau_patience", type=argtypes.positive_int, default=None, metavar="N", help="evaluations without improvement before x0.1 (default: 10)")
-    g.add_argument("--plateau_patience_epochs", type=argtypes.positive_float, default=None, metavar="E",
-                   help="the same patience in epochs instead (default: off)")
-    g.add_argument("--augment", default=None, metavar="OPS",
-                   help="augmentation inside the train step: comma-separated from rotate, scale, shear, translate, jitter, "
-                        "crop_resize, joint_drop, flip; 'default' (3D: rotate,scale; 2D: rotate,scale,translate,joint_drop) or "
-                        "'none' (default: recipe default 'default', thesis none)")
-    g.add_argument("--lr", type=argtypes.positive_float, default=None,
-                   help=f"initial learning rate, cut x0.1 on plateau (default per model: {_per_model_default('learning_rate')})")
-    g.add_argument("--weight_decay", type=argtypes.nonnegative_float, default=None, help=f"default per model: {_per_model_default('weight_decay')}")
-    g.add_argument("--eval_every", type=argtypes.positive_int, default=200, metavar="N", help="evaluate + checkpoint every N steps (default: %(default)s)")
-    g.add_argument("--crop", default=None, choices=CROPS,
-                   help="a training sequence longer than --frames: a random / first / middle window of --frames frames, "
-                        "or uniform: one frame at a random place in each of --frames equal segments (PYSKL's "
-                        "UniformSample: the whole sequence at a lower frame rate; evaluation then takes the segments' "
-                        "middles, --test_clips other places) (default per model: "
-                        f"{_per_model_default('crop')})")
-    g.add_argument("--test_clips", type=argtypes.positive_int, default=1, metavar="N",
-                   help="multi-clip testing: average each test sample's class probabilities over N uniformly placed "
-                        "windows of --frames frames (a sequence that fits is seen whole, once); a protocol difference, "
-                        "recorded in results.json; the validation evaluations use one (default: %(default)s)")
-    g.add_argument("--log_every", type=argtypes.positive_int, default=50, metavar="N", help="append to metrics.jsonl every N steps (default: %(default)s)")
+    g.add_argument(
+        "--steps",
+        type=argtypes.positive_int,
+        default=None,
+        help="training steps; --steps or --epochs replaces the recipe's budget (default: recipe "
+        "default max(110 epochs, --min_steps), see docs/RECIPES.md; thesis 800 steps)",
+    )
+    g.add_argument(
+        "--epochs",
+        type=argtypes.positive_float,
+        default=None,
+        metavar="E",
+        help="training budget in epochs of the training split left after carving the validation; given, "
+        "it has no floor unless --min_steps is given too (default: recipe default 110, at least --min_steps)",
+    )
+    g.add_argument(
+        "--min_steps",
+        type=argtypes.nonnegative_int,
+        default=None,
+        metavar="N",
+        help="the budget's floor: a small set trains at least N steps (0: none) (default: recipe default "
+        f"{budget_lib.MIN_STEPS}, thesis 0)",
+    )
+    g.add_argument(
+        "--batch_size",
+        type=argtypes.positive_int,
+        default=None,
+        metavar="B",
+        help=f"training batch size (default: recipe default a power of two in [{budget_lib.MIN_BATCH}, "
+        f"{budget_lib.MAX_BATCH}] that leaves {budget_lib.STEPS_PER_EPOCH} steps an epoch; thesis 64)",
+    )
+    g.add_argument(
+        "--early_stop_patience",
+        type=argtypes.nonnegative_int,
+        default=None,
+        metavar="STEPS",
+        help="stop when neither the validation accuracy nor its loss improved for STEPS steps, and end on "
+        "the best-validation checkpoint; 0: off (default: recipe default max(20%% of the steps, "
+        f"{budget_lib.MIN_PATIENCE_EVALS} evaluations) with a validation that is not the test split, thesis 0)",
+    )
+    g.add_argument(
+        "--refit",
+        default=None,
+        choices=["auto", "on", "off"],
+        help="with a carved validation: train on the rest (WORKDIR/select/) for its step count, then again on the "
+        "whole training split for as many epochs, which is the result; auto: on below "
+        f"{budget_lib.REFIT_BELOW} training clips (default: recipe default auto, thesis off)",
+    )
+    g.add_argument(
+        "--seed",
+        type=argtypes.seed,
+        default=0,
+        help="seed of initialisation, data order and dropout (default: %(default)s)",
+    )
+    g.add_argument(
+        "--optimizer", default=None, choices=OPTIMIZERS, help=f"default per model: {_per_model_default('optimizer')}"
+    )
+    g.add_argument(
+        "--schedule",
+        default=None,
+        choices=SCHEDULES,
+        help="learning-rate schedule: reduce-on-plateau, per-step cosine, step decay at --decay_steps, constant "
+        "(default: recipe default cosine for restcn and lstm, else plateau)",
+    )
+    g.add_argument(
+        "--warmup_steps",
+        type=argtypes.nonnegative_int,
+        default=None,
+        metavar="N",
+        help="linear warmup steps (default: recipe default 5%% of the steps, thesis 0)",
+    )
+    g.add_argument(
+        "--decay_steps",
+        type=argtypes.step_list,
+        default=None,
+        metavar="S,S",
+        help="step schedule: steps where the lr is multiplied by 0.1 (default: none)",
+    )
+    g.add_argument(
+        "--clip_norm",
+        type=argtypes.positive_float,
+        default=None,
+        metavar="N",
+        help="clip gradients to this global norm (default: off)",
+    )
+    g.add_argument(
+        "--plateau_patience",
+        type=argtypes.positive_int,
+        default=None,
+        metavar="N",
+        help="evaluations without improvement before x0.1 (default: 10)",
+    )
+    g.add_argument(
+        "--plateau_patience_epochs",
+        type=argtypes.positive_float,
+        default=None,
+        metavar="E",
+        help="the same patience in epochs instead (default: off)",
+    )
+    g.add_argument(
+        "--augment",
+        default=None,
+        metavar="OPS",
+        help="augmentation inside the train step: comma-separated from rotate, scale, shear, translate, jitter, "
+        "crop_resize, joint_drop, flip; 'default' (3D: rotate,scale; 2D: rotate,scale,translate,joint_drop) or "
+        "'none' (default: recipe default 'default', thesis none)",
+    )
+    g.add_argument(
+        "--lr",
+        type=argtypes.positive_float,
+        default=None,
+        help=f"initial learning rate, cut x0.1 on plateau (default per model: {_per_model_default('learning_rate')})",
+    )
+    g.add_argument(
+        "--weight_decay",
+        type=argtypes.nonnegative_float,
+        default=None,
+        help=f"default per model: {_per_model_default('weight_decay')}",
+    )
+    g.add_argument(
+        "--eval_every",
+        type=argtypes.positive_int,
+        default=200,
+        metavar="N",
+        help="evaluate + checkpoint every N steps (default: %(default)s)",
+    )
+    g.add_argument(
+        "--crop",
+        default=None,
+        choices=CROPS,
+        help="a training sequence longer than --frames: a random / first / middle window of --frames frames, "
+        "or uniform: one frame at a random place in each of --frames equal segments (PYSKL's "
+        "UniformSample: the whole sequence at a lower frame rate; evaluation then takes the segments' "
+        "middles, --test_clips other places) (default per model: "
+        f"{_per_model_default('crop')})",
+    )
+    g.add_argument(
+        "--test_clips",
+        type=argtypes.positive_int,
+        default=1,
+        metavar="N",
+        help="multi-clip testing: average each test sample's class probabilities over N uniformly placed "
+        "windows of --frames frames (a sequence that fits is seen whole, once); a protocol difference, "
+        "recorded in results.json; the validation evaluations use one (default: %(default)s)",
+    )
+    g.add_argument(
+        "--log_every",
+        type=argtypes.positive_int,
+        default=50,
+        metavar="N",
+        help="append to metrics.jsonl every N steps (default: %(default)s)",
+    )
     g.add_argument("--data_parallel", action="store_true", help="shard each batch over all devices (jax.sharding Mesh)")
-    g.add_argument("--host_devices", type=argtypes.positive_int, default=None, metavar="N",
-                   help="on CPU: split the machine into N XLA devices and shard each batch over them (implies "
-                        "--data_parallel); faster for the LSTM on an idle multi-core machine, slower beside other work (default: 1)")
+    g.add_argument(
+        "--host_devices",
+        type=argtypes.positive_int,
+        default=None,
+        metavar="N",
+        help="on CPU: split the machine into N XLA devices and shard each batch over them (implies "
+        "--data_parallel); faster for the LSTM on an idle multi-core machine, slower beside other work (default: 1)",
+    )
     g.add_argument("--no_progress", action="store_true", help="no progress bar")
 
 
@@ -241,8 +487,10 @@ def model_options(args: argparse.Namespace) -> dict[str, Any]:
     own = {f.name for f in spec.FLAGS}
     foreign = sorted(n for n in _model_flags() if n not in own and hasattr(args, n))
     if foreign:
-        raise FlagError(f"--{foreign[0]} is not a flag of --model {args.model} "
-                        f"(its flags: {', '.join(f.option for f in spec.FLAGS)})")
+        raise FlagError(
+            f"--{foreign[0]} is not a flag of --model {args.model} "
+            f"(its flags: {', '.join(f.option for f in spec.FLAGS)})"
+        )
     return {f.name: getattr(args, f.name, f.default) for f in spec.FLAGS}
 
 
@@ -255,10 +503,27 @@ class ConfigError(UserError):
 
 _UNSET = object()
 # run.json's train_config fields that no flag sets: what the CLI gives them (TrainConfig's defaults, then the model's)
-NON_FLAG_FIELDS = ("eval_batch_size", "momentum", "nesterov", "final_lr_fraction", "decay_factor", "plateau_factor",
-                   "min_learning_rate", "keep_checkpoints", "best_checkpoint", "augment")
+NON_FLAG_FIELDS = (
+    "eval_batch_size",
+    "momentum",
+    "nesterov",
+    "final_lr_fraction",
+    "decay_factor",
+    "plateau_factor",
+    "min_learning_rate",
+    "keep_checkpoints",
+    "best_checkpoint",
+    "augment",
+)
 # (flag given on the command line, flag of the file it replaces)
-REPLACES = (("epochs", "steps"), ("steps", "epochs"), ("epochs", "min_steps"), ("val_fraction", "val_split"), ("grid", "setting"), ("setting", "grid"))
+REPLACES = (
+    ("epochs", "steps"),
+    ("steps", "epochs"),
+    ("epochs", "min_steps"),
+    ("val_fraction", "val_split"),
+    ("grid", "setting"),
+    ("setting", "grid"),
+)
 
 
 def _joined(values: Any) -> str:
@@ -270,8 +535,14 @@ def flags_from_record(record: dict[str, Any], source: str) -> dict[str, Any]:
     from jaxgest import serialize as record_lib
 
     refit = record.get("refit")
-    if isinstance(refit, dict) and "train_config" in refit:  # a refit's run.json: the command asked for selection + refit
-        record = {**record, "train_config": refit["train_config"], "data_config": refit.get("data_config", record.get("data_config"))}
+    if (
+        isinstance(refit, dict) and "train_config" in refit
+    ):  # a refit's run.json: the command asked for selection + refit
+        record = {
+            **record,
+            "train_config": refit["train_config"],
+            "data_config": refit.get("data_config", record.get("data_config")),
+        }
     try:
         spec = models.spec(record["task"])
         data = record_lib.from_dict(DataConfig, record["data_config"], what=f"{source} data_config")
@@ -282,31 +553,65 @@ def flags_from_record(record: dict[str, Any], source: str) -> dict[str, Any]:
     except (KeyError, TypeError, ValueError) as e:
         raise ConfigError(f"{source}: not a complete run record ({type(e).__name__}: {e})") from e
     expected = {**dataclasses.asdict(TrainConfig()), **spec.TRAIN_DEFAULTS}
-    odd = [f"{k}={getattr(train, k)!r} (the CLI's: {expected[k]!r})" for k in NON_FLAG_FIELDS if k != "augment"
-           and getattr(train, k) != expected[k]]
+    odd = [
+        f"{k}={getattr(train, k)!r} (the CLI's: {expected[k]!r})"
+        for k in NON_FLAG_FIELDS
+        if k != "augment" and getattr(train, k) != expected[k]
+    ]
     if dataclasses.replace(train.augment, ops=()) != type(train.augment)():
         odd.append(f"augment ranges {dataclasses.asdict(train.augment)} (the CLI's: the defaults)")
     if odd:
-        raise ConfigError(f"{source}: the run's train_config has values that no flag sets: {'; '.join(odd)}; "
-                          f"it was not made by experiments.train, repeat it from Python")
+        raise ConfigError(
+            f"{source}: the run's train_config has values that no flag sets: {'; '.join(odd)}; "
+            f"it was not made by experiments.train, repeat it from Python"
+        )
     bone = lambda b: None if b is None else _joined(b)  # noqa: E731
     return {
-        "model": record["task"], **model,
-        "data": data.path, "stream": _joined(data.streams), "train_split": data.train_split, "test_split": data.test_split,
-        "val_split": data.val_split, "val_fraction": data.val_fraction, "val_by": data.val_by, "val_seed": data.val_seed,
-        "standardize": data.standardize, "align_3d": data.align_3d, "center": data.center, "body_rotate": data.rotate,
-        "body_scale": data.scale, "layout": data.layout, "root": data.root, "up_bone": bone(data.up_bone),
-        "side_bone": bone(data.side_bone), "scale_bone": bone(data.scale_bone),
-        "modality": data.modality, "parents": None if data.parents is None else _joined(data.parents),
-        "steps": train.steps, "batch_size": train.batch_size, "frames": train.frames, "seed": train.seed,
-        "optimizer": train.optimizer, "lr": train.learning_rate, "weight_decay": train.weight_decay,
-        "schedule": train.schedule, "warmup_steps": train.warmup_steps, "decay_steps": _joined(train.decay_steps),
-        "clip_norm": train.clip_norm or None, "plateau_patience": train.plateau_patience,
+        "model": record["task"],
+        **model,
+        "data": data.path,
+        "stream": _joined(data.streams),
+        "train_split": data.train_split,
+        "test_split": data.test_split,
+        "val_split": data.val_split,
+        "val_fraction": data.val_fraction,
+        "val_by": data.val_by,
+        "val_seed": data.val_seed,
+        "standardize": data.standardize,
+        "align_3d": data.align_3d,
+        "center": data.center,
+        "body_rotate": data.rotate,
+        "body_scale": data.scale,
+        "layout": data.layout,
+        "root": data.root,
+        "up_bone": bone(data.up_bone),
+        "side_bone": bone(data.side_bone),
+        "scale_bone": bone(data.scale_bone),
+        "modality": data.modality,
+        "parents": None if data.parents is None else _joined(data.parents),
+        "steps": train.steps,
+        "batch_size": train.batch_size,
+        "frames": train.frames,
+        "seed": train.seed,
+        "optimizer": train.optimizer,
+        "lr": train.learning_rate,
+        "weight_decay": train.weight_decay,
+        "schedule": train.schedule,
+        "warmup_steps": train.warmup_steps,
+        "decay_steps": _joined(train.decay_steps),
+        "clip_norm": train.clip_norm or None,
+        "plateau_patience": train.plateau_patience,
         "plateau_patience_epochs": train.plateau_patience_epochs or None,
-        "augment": _joined(train.augment.ops) or "none", "freeze": _joined(train.freeze),
-        "eval_every": train.eval_every, "log_every": train.log_every, "data_parallel": train.data_parallel,
-        "test_clips": train.test_clips, "crop": train.crop,
-        "early_stop_patience": train.early_stop_patience, "refit": "on" if train.refit else "off", "min_steps": 0,
+        "augment": _joined(train.augment.ops) or "none",
+        "freeze": _joined(train.freeze),
+        "eval_every": train.eval_every,
+        "log_every": train.log_every,
+        "data_parallel": train.data_parallel,
+        "test_clips": train.test_clips,
+        "crop": train.crop,
+        "early_stop_patience": train.early_stop_patience,
+        "refit": "on" if train.refit else "off",
+        "min_steps": 0,
     }
 
 
@@ -330,7 +635,9 @@ def read_config(path: str | Path, settings: bool = False) -> dict[str, Any]:
     """
     path = Path(path)
     if path.is_dir():
-        path = path / ("sweep.json" if (path / "sweep.json").exists() and not (path / "run.json").exists() else "run.json")
+        path = path / (
+            "sweep.json" if (path / "sweep.json").exists() and not (path / "run.json").exists() else "run.json"
+        )
     try:
         value = json.loads(path.read_text())
     except FileNotFoundError:
@@ -352,8 +659,10 @@ def _action(p: argparse.ArgumentParser, key: str, source: str) -> argparse.Actio
     for action in p._actions:
         if option in action.option_strings and option not in ("--config", "--help"):
             return action
-    raise ConfigError(f"--config {source}: {key!r} is not a flag of {p.prog}; flags are named as on the command line "
-                      f"without '--', e.g. {{\"lr\": 0.01, \"stream\": \"x2d\"}}")
+    raise ConfigError(
+        f"--config {source}: {key!r} is not a flag of {p.prog}; flags are named as on the command line "
+        f'without \'--\', e.g. {{"lr": 0.01, "stream": "x2d"}}'
+    )
 
 
 def _tokens(p: argparse.ArgumentParser, key: str, value: Any, action: argparse.Action, source: str) -> list[str]:
@@ -364,7 +673,12 @@ def _tokens(p: argparse.ArgumentParser, key: str, value: Any, action: argparse.A
             raise ConfigError(f"--config {source}: {key!r} is a switch: true or false, got {value!r}")
         if action.const is value:
             return [option]
-        other = [o for a in p._actions if a.dest == action.dest and a.nargs == 0 and a.const is value for o in a.option_strings]
+        other = [
+            o
+            for a in p._actions
+            if a.dest == action.dest and a.nargs == 0 and a.const is value
+            for o in a.option_strings
+        ]
         return other[:1]  # none: false is the default of a plain switch
     if value is None:
         return []
@@ -399,8 +713,12 @@ def config_argv(p: argparse.ArgumentParser, config: str, argv: list[str]) -> lis
             keys = {k: a for k, a in keys.items() if a.dest not in drop}
     file_dests = {a.dest for a in keys.values()}
     replaced = {old for new, old in REPLACES if new in given and old in file_dests}
-    tokens = [t for key, action in keys.items() if action.dest not in given | replaced
-              for t in _tokens(p, key, flags[key], action, source)]
+    tokens = [
+        t
+        for key, action in keys.items()
+        if action.dest not in given | replaced
+        for t in _tokens(p, key, flags[key], action, source)
+    ]
 
     def refuse(message: str):
         raise ConfigError(f"--config {source}: {message}")
@@ -433,8 +751,10 @@ def check_workdir(args: argparse.Namespace, workdir: str) -> None:
     source = Path(args.config)
     source = source if source.is_dir() else source.parent
     if Path(workdir).resolve() == source.resolve():
-        raise FlagError(f"--config {args.config}: the default --workdir {workdir} is that run's own directory; "
-                        f"pass --workdir for the new run (or leave out --config to resume it)")
+        raise FlagError(
+            f"--config {args.config}: the default --workdir {workdir} is that run's own directory; "
+            f"pass --workdir for the new run (or leave out --config to resume it)"
+        )
 
 
 # --------------------------------------------------------------------------- data
@@ -445,10 +765,14 @@ def resolve_data_path(args: argparse.Namespace) -> Path:
     if args.data == SYNTHETIC:
         from jaxgest.data import synthetic
 
-        return synthetic.ensure_dataset(num_samples=args.synthetic_samples, seed=args.synthetic_seed, progress=not args.no_progress)
+        return synthetic.ensure_dataset(
+            num_samples=args.synthetic_samples, seed=args.synthetic_seed, progress=not args.no_progress
+        )
     path = Path(args.data)
     if not (path / "manifest.json").exists():
-        raise FlagError(f"--data {path}: not a dataset directory (no manifest.json); convert with python -m data_prep.*")
+        raise FlagError(
+            f"--data {path}: not a dataset directory (no manifest.json); convert with python -m data_prep.*"
+        )
     return path
 
 
@@ -492,8 +816,10 @@ def resolve_streams(args: argparse.Namespace, manifest: dict[str, Any], path: Pa
     missing = [s for s in streams if s not in available]
     if missing:
         given = "--stream" if args.stream else f"--model {args.model}'s default streams"
-        raise FlagError(f"{given}: {path / 'manifest.json'} has no stream {', '.join(map(repr, missing))}; "
-                        f"its streams: {', '.join(available)} (pass --stream)")
+        raise FlagError(
+            f"{given}: {path / 'manifest.json'} has no stream {', '.join(map(repr, missing))}; "
+            f"its streams: {', '.join(available)} (pass --stream)"
+        )
     return streams
 
 
@@ -508,8 +834,13 @@ def apply_recipe(args: argparse.Namespace) -> argparse.Namespace:
     if args.steps is not None or args.epochs is not None:  # a budget on the command line replaces the recipe's
         recipe = {k: v for k, v in recipe.items() if k not in ("steps", "epochs")}
     out.given_budget = {n: f"--{n}" for n in BUDGET_FLAGS if getattr(args, n, None) is not None}
-    out.given_budget.update({n: f"recipe {args.recipe}" for n in BUDGET_FLAGS
-                             if n in recipe and n not in out.given_budget and n not in ("epochs", "min_steps", "refit")})
+    out.given_budget.update(
+        {
+            n: f"recipe {args.recipe}"
+            for n in BUDGET_FLAGS
+            if n in recipe and n not in out.given_budget and n not in ("epochs", "min_steps", "refit")
+        }
+    )
     for name, value in recipe.items():
         if name in model_flags:
             if not hasattr(out, name):
@@ -551,8 +882,10 @@ def _one_modality(text: str) -> str:
     """A run's one modality; several are experiments.train's multi-stream command, not one run's."""
     names = multistream.parse_modalities(text)
     if len(names) > 1:
-        raise FlagError(f"--modality {text}: several modalities train one run each: give them to experiments.train "
-                        "(it fuses them), or one modality here")
+        raise FlagError(
+            f"--modality {text}: several modalities train one run each: give them to experiments.train "
+            "(it fuses them), or one modality here"
+        )
     return names[0]
 
 
@@ -583,9 +916,16 @@ def budget(args: argparse.Namespace, data_cfg: DataConfig) -> tuple[budget_lib.B
     steps = args.steps if args.steps is not None else None if args.epochs is not None else 800
     # a given --epochs is that many epochs: the recipe's floor stays out unless --min_steps is given too
     floor = 0 if "epochs" in given and "min_steps" not in given else args.min_steps or 0
-    b = budget_lib.budget_rule(carved, epochs=args.epochs, min_steps=floor, steps=steps,
-                               batch_size=args.batch_size, warmup_steps=args.warmup_steps, eval_every=args.eval_every,
-                               early_stop=validates and args.early_stop_patience is None)
+    b = budget_lib.budget_rule(
+        carved,
+        epochs=args.epochs,
+        min_steps=floor,
+        steps=steps,
+        batch_size=args.batch_size,
+        warmup_steps=args.warmup_steps,
+        eval_every=args.eval_every,
+        early_stop=validates and args.early_stop_patience is None,
+    )
     if args.early_stop_patience is not None:
         b = dataclasses.replace(b, early_stop_patience=args.early_stop_patience if validates else 0)
     b = dataclasses.replace(b, given=tuple(sorted(given)), why=_why(b, given, refit, full))
@@ -599,12 +939,17 @@ def _why(b: budget_lib.Budget, given: dict[str, str], refit: bool, full: int) ->
         how = f"{b.steps:,} steps{src('steps')}"
     else:
         by_epochs = max(1, math.ceil(b.epochs * b.train_samples / b.batch_size))
-        how = (f"{b.epochs:g} epochs{src('epochs')} x {b.train_samples:,} clips / batch {b.batch_size} = {by_epochs:,}")
+        how = f"{b.epochs:g} epochs{src('epochs')} x {b.train_samples:,} clips / batch {b.batch_size} = {by_epochs:,}"
         how = f"{b.steps:,} steps = max({how}, floor {b.min_steps:,})" if b.min_steps else f"{b.steps:,} steps = {how}"
-    line = (f"budget: {how}; batch {b.batch_size}{src('batch_size')} ({b.steps_per_epoch:,} steps an epoch); "
-            f"warmup {b.warmup_steps:,}{src('warmup_steps')}; ")
-    line += (f"early stop after {b.early_stop_patience:,} steps without validation gain{src('early_stop_patience')}"
-             if b.early_stop_patience else "no early stop")
+    line = (
+        f"budget: {how}; batch {b.batch_size}{src('batch_size')} ({b.steps_per_epoch:,} steps an epoch); "
+        f"warmup {b.warmup_steps:,}{src('warmup_steps')}; "
+    )
+    line += (
+        f"early stop after {b.early_stop_patience:,} steps without validation gain{src('early_stop_patience')}"
+        if b.early_stop_patience
+        else "no early stop"
+    )
     if refit:
         line += f"; refit on all {full:,} training clips for as many epochs (--refit off: not)"
     return line
@@ -619,8 +964,9 @@ def named_graph(layout: str | None, manifest: dict[str, Any], stream: str) -> st
     return layout_hint(manifest, stream) if layout is None else layout
 
 
-def inferred_layout_line(args: argparse.Namespace, manifest: dict[str, Any], ds: Any, stream: str,
-                         options: dict[str, Any]) -> str | None:
+def inferred_layout_line(
+    args: argparse.Namespace, manifest: dict[str, Any], ds: Any, stream: str, options: dict[str, Any]
+) -> str | None:
     """One line naming the layout (and a graph model's graph) that jaxgest took for ``stream`` when nothing named
     them (no --layout, no manifest hint), and how to name others; None when they were named or there are none."""
     from jaxgest.data import pipeline as data_lib
@@ -634,8 +980,10 @@ def inferred_layout_line(args: argparse.Namespace, manifest: dict[str, Any], ds:
     shape = data_lib.point_shape(ds, stream)
     ref = skeleton.BODY_REFS.get(layout.name)
     root = f"; root {layout.joints[ref.root]}" if ref is not None and ref.root is not None else ""
-    line = (f"layout of {stream!r}: {layout.name} (taken from its {shape[1]} joints{root}; another: --layout "
-            f"{'|'.join(n for n in skeleton.LAYOUTS if n != layout.name)})")
+    line = (
+        f"layout of {stream!r}: {layout.name} (taken from its {shape[1]} joints{root}; another: --layout "
+        f"{'|'.join(n for n in skeleton.LAYOUTS if n != layout.name)})"
+    )
     if options.get("graph") == "auto" and options.get("graph_parents") is None:
         line += "; the graph model's graph too (another: --graph, or --graph_parents)"
     return line
@@ -643,9 +991,9 @@ def inferred_layout_line(args: argparse.Namespace, manifest: dict[str, Any], ds:
 
 def build(args: argparse.Namespace) -> Experiment:
     """Flags -> Experiment (Task, DataConfig, TrainConfig, init hook), converted once; ``--recipe`` fills the rest."""
-    from jaxgest.training import augment
     from jaxgest.data import pipeline as data_lib
     from jaxgest.data import reader
+    from jaxgest.training import augment
 
     args = apply_recipe(args)
     module = models.get(args.model)
@@ -689,13 +1037,25 @@ def build(args: argparse.Namespace) -> Experiment:
             print(line, file=sys.stderr)
     freeze = tuple(f for f in args.freeze.split(",") if f) if args.freeze is not None else None
     frame_shapes = {s: tuple(manifest["streams"][s]["shape"][1:]) for s in data_cfg.streams}
-    task = module.build(options, num_classes=len(manifest["classes"]), streams=data_cfg.streams, freeze=freeze,
-                        frame_shapes=frame_shapes)
+    task = module.build(
+        options,
+        num_classes=len(manifest["classes"]),
+        streams=data_cfg.streams,
+        freeze=freeze,
+        frame_shapes=frame_shapes,
+    )
     overrides = dict(module.train_defaults(task.config))
-    for flag, field in (("optimizer", "optimizer"), ("lr", "learning_rate"), ("weight_decay", "weight_decay"),
-                        ("schedule", "schedule"), ("warmup_steps", "warmup_steps"), ("clip_norm", "clip_norm"),
-                        ("plateau_patience", "plateau_patience"), ("plateau_patience_epochs", "plateau_patience_epochs"),
-                        ("crop", "crop")):
+    for flag, field in (
+        ("optimizer", "optimizer"),
+        ("lr", "learning_rate"),
+        ("weight_decay", "weight_decay"),
+        ("schedule", "schedule"),
+        ("warmup_steps", "warmup_steps"),
+        ("clip_norm", "clip_norm"),
+        ("plateau_patience", "plateau_patience"),
+        ("plateau_patience_epochs", "plateau_patience_epochs"),
+        ("crop", "crop"),
+    ):
         if getattr(args, flag) is not None:
             overrides[field] = getattr(args, flag)
     if args.decay_steps is not None:
@@ -705,7 +1065,9 @@ def build(args: argparse.Namespace) -> Experiment:
         overrides["augment"] = augment.AugmentConfig(ops=ops)
     if freeze is not None:
         overrides["freeze"] = freeze
-    frames, why = (args.frames, "--frames") if args.frames is not None else default_frames(manifest, args.data == SYNTHETIC)
+    frames, why = (
+        (args.frames, "--frames") if args.frames is not None else default_frames(manifest, args.data == SYNTHETIC)
+    )
     if frames < 1:
         raise FlagError(f"--frames must be >= 1, got {frames}")
     print(f"T = {frames} frames ({why})", file=sys.stderr)  # also in WORKDIR/run.json as train_config.frames
@@ -713,10 +1075,20 @@ def build(args: argparse.Namespace) -> Experiment:
     plan, refit = budget(args, data_cfg)
     print(plan.why, file=sys.stderr)  # also in WORKDIR/run.json as budget
     overrides["warmup_steps"] = plan.warmup_steps
-    train_cfg = TrainConfig(steps=plan.steps, batch_size=plan.batch_size, frames=frames, seed=args.seed,
-                            eval_every=args.eval_every, log_every=args.log_every, data_parallel=parallel,
-                            test_clips=args.test_clips, early_stop_patience=plan.early_stop_patience, refit=refit,
-                            **overrides)
+    train_cfg = TrainConfig(
+        steps=plan.steps,
+        batch_size=plan.batch_size,
+        frames=frames,
+        seed=args.seed,
+        eval_every=args.eval_every,
+        log_every=args.log_every,
+        data_parallel=parallel,
+        test_clips=args.test_clips,
+        early_stop_patience=plan.early_stop_patience,
+        refit=refit,
+        **overrides,
+    )
     init = getattr(module, "init_params", None)
-    return Experiment(task, data_cfg, train_cfg, init(task.config, data_cfg) if init else None,
-                      budget=dataclasses.asdict(plan))
+    return Experiment(
+        task, data_cfg, train_cfg, init(task.config, data_cfg) if init else None, budget=dataclasses.asdict(plan)
+    )

@@ -30,10 +30,17 @@ def pick_clips(classes: list[str], *, num_samples: int, views: tuple[int, ...], 
     for name in classes:
         if name not in synthetic.CLASSES:
             raise UserError(f"--classes: {name!r} is not a synthetic class; known: {', '.join(synthetic.CLASSES)}")
-        found = [i for i in range(num_samples) if synthetic.sample_plan(i)[1] == synthetic.CLASSES.index(name)
-                 and synthetic.is_xsub_test(synthetic.sample_plan(i)[0]) and synthetic.sample_plan(i)[2] in views]
+        found = [
+            i
+            for i in range(num_samples)
+            if synthetic.sample_plan(i)[1] == synthetic.CLASSES.index(name)
+            and synthetic.is_xsub_test(synthetic.sample_plan(i)[0])
+            and synthetic.sample_plan(i)[2] in views
+        ]
         if len(found) < per_class:
-            raise UserError(f"only {len(found)} test clips of {name} seen from views {views} among {num_samples} samples")
+            raise UserError(
+                f"only {len(found)} test clips of {name} seen from views {views} among {num_samples} samples"
+            )
         out += found[:per_class]
     return out
 
@@ -57,16 +64,22 @@ def main(argv: list[str] | None = None) -> dict:
         from jaxgest.pose import render
 
         names = list(synthetic.CLASSES) if args.classes == "ALL" else [c for c in args.classes.split(",") if c]
-        indices = pick_clips(names, num_samples=args.num_samples, views=views,
-                             per_class=args.per_class)
+        indices = pick_clips(names, num_samples=args.num_samples, views=views, per_class=args.per_class)
         spans = render.synthetic_video(args.out, indices, seed=args.seed, num_samples=args.num_samples)
     except UserError as e:
         sys.exit(f"error: {e}")
-    truth = {"video": str(args.out), "fps": synthetic.FPS, "clips": [
-        {"index": i, "class": synthetic.CLASSES[label], "first": first, "last": last}
-        for i, (label, first, last) in zip(indices, spans)]}
+    truth = {
+        "video": str(args.out),
+        "fps": synthetic.FPS,
+        "clips": [
+            {"index": i, "class": synthetic.CLASSES[label], "first": first, "last": last}
+            for i, (label, first, last) in zip(indices, spans)
+        ],
+    }
     Path(args.out).with_suffix(".json").write_text(json.dumps(truth, indent=1) + "\n")
-    print(f"{args.out}: {spans[-1][2] + 1} frames, {len(spans)} clips ({', '.join(c['class'] for c in truth['clips'])})")
+    print(
+        f"{args.out}: {spans[-1][2] + 1} frames, {len(spans)} clips ({', '.join(c['class'] for c in truth['clips'])})"
+    )
     return truth
 
 

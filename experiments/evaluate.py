@@ -33,13 +33,20 @@ def _writable_dir(path: Path, flag: str) -> Path:
         probe.write_bytes(b"")
         probe.unlink()
     except OSError as e:
-        raise UserError(f"{flag} {path}: cannot write the results there ({e.strerror}); give --out DIR "
-                        "(a writable directory)") from None
+        raise UserError(
+            f"{flag} {path}: cannot write the results there ({e.strerror}); give --out DIR (a writable directory)"
+        ) from None
     return path
 
 
-def evaluate_run(workdir: Path, data_path: str | None = None, split: str | None = None, batch_size: int = 64,
-                 test_clips: int | None = None, out: Path | None = None) -> dict:
+def evaluate_run(
+    workdir: Path,
+    data_path: str | None = None,
+    split: str | None = None,
+    batch_size: int = 64,
+    test_clips: int | None = None,
+    out: Path | None = None,
+) -> dict:
     """Restore the run's latest checkpoint and evaluate it on every sample of ``split``.
 
     ``test_clips``: windows per sample whose class probabilities are averaged (``train.evaluate``;
@@ -48,12 +55,12 @@ def evaluate_run(workdir: Path, data_path: str | None = None, split: str | None 
     import jax  # JAX, Flax and matplotlib load here, not for --help
 
     from jaxgest import models
-    from jaxgest.runs import checkpoint
-    from jaxgest.runs import plots as report
-    from jaxgest.training import steps
-    from jaxgest.training import loop as train
     from jaxgest.data import pipeline as data_lib
     from jaxgest.data import reader
+    from jaxgest.runs import checkpoint
+    from jaxgest.runs import plots as report
+    from jaxgest.training import loop as train
+    from jaxgest.training import steps
 
     record = checkpoint.read_run(workdir)
     data_cfg = checkpoint.data_config_of(record)
@@ -64,15 +71,28 @@ def evaluate_run(workdir: Path, data_path: str | None = None, split: str | None 
     state = checkpoint.restore_state(task, workdir, record)
     ds = reader.open_dataset(data_path)
     if ds.classes != record["classes"]:
-        raise UserError(f"--data {data_path}: classes differ from the run's ({len(ds.classes)} vs {len(record['classes'])})")
-    streams, labels, idx = data_lib.load_split_normalized(data_cfg, ds, split, checkpoint.normalizers_of(record), task.streams)
+        raise UserError(
+            f"--data {data_path}: classes differ from the run's ({len(ds.classes)} vs {len(record['classes'])})"
+        )
+    streams, labels, idx = data_lib.load_split_normalized(
+        data_cfg, ds, split, checkpoint.normalizers_of(record), task.streams
+    )
     weights = jax.tree_util.tree_map(np.asarray, record["weights"])
     eval_step = cpu.jit(steps.make_eval_step(task))
     train_cfg = checkpoint.train_config_of(record)
     clips = train_cfg.test_clips if test_clips is None else test_clips
     metrics, preds = train.evaluate(
-        eval_step, state, streams, labels, weights, batch_size=batch_size, frames=train_cfg.frames,
-        progress=True, clips=clips, primary=task.primary, crop=eval_crop(train_cfg.crop),
+        eval_step,
+        state,
+        streams,
+        labels,
+        weights,
+        batch_size=batch_size,
+        frames=train_cfg.frames,
+        progress=True,
+        clips=clips,
+        primary=task.primary,
+        crop=eval_crop(train_cfg.crop),
     )
     cm = report.confusion_matrix(labels, preds[task.primary], len(ds.classes))
     result = {
@@ -93,7 +113,9 @@ def evaluate_run(workdir: Path, data_path: str | None = None, split: str | None 
     (out_dir / "metrics.json").write_text(json.dumps(result, indent=1))
     # every sample's scores, as in training's predictions.npz (a multi-stream run fuses its members' from here)
     np.savez(out_dir / "predictions.npz", ids=np.asarray(ds.ids)[idx], labels=labels, **preds)
-    report.plot_confusion(cm, ds.classes, out_dir / "confusion.png", f"{task.name} on {split}: {result['accuracy']:.3f}")
+    report.plot_confusion(
+        cm, ds.classes, out_dir / "confusion.png", f"{task.name} on {split}: {result['accuracy']:.3f}"
+    )
     if (workdir / "metrics.jsonl").exists():
         curves = (out_dir if out is not None else workdir) / "training_curves.png"
         report.plot_training_curves(report.read_metrics(workdir / "metrics.jsonl"), curves, str(workdir))
@@ -106,33 +128,57 @@ def main(argv: list[str] | None = None) -> dict:
     p.add_argument("--workdir", required=True, help="a run directory written by experiments.train")
     p.add_argument("--data", default=None, help="dataset directory (default: the run's)")
     p.add_argument("--split", default=None, help="split to evaluate (default: the run's test split)")
-    p.add_argument("--batch_size", type=argtypes.positive_int, default=64, help="evaluation batch size (speed only; every sample is evaluated)")
-    p.add_argument("--test_clips", type=argtypes.positive_int, default=None, metavar="N",
-                   help="average each sample's class probabilities over N uniformly placed windows of the run's frames "
-                        "(default: the run's --test_clips, 1 for most)")
-    p.add_argument("--out", type=Path, default=None, metavar="DIR",
-                   help="where to write metrics.json, confusion.png (and training_curves.png) (default: WORKDIR/eval-SPLIT)")
-    p.add_argument("--early", action="store_true",
-                   help="also early detection: accuracy vs observed fraction of each sequence -> early.json, early.png")
-    p.add_argument("--compare", nargs="*", default=[], help="with --early: more runs on the same curves (e.g. a Res-TCN run)")
+    p.add_argument(
+        "--batch_size",
+        type=argtypes.positive_int,
+        default=64,
+        help="evaluation batch size (speed only; every sample is evaluated)",
+    )
+    p.add_argument(
+        "--test_clips",
+        type=argtypes.positive_int,
+        default=None,
+        metavar="N",
+        help="average each sample's class probabilities over N uniformly placed windows of the run's frames "
+        "(default: the run's --test_clips, 1 for most)",
+    )
+    p.add_argument(
+        "--out",
+        type=Path,
+        default=None,
+        metavar="DIR",
+        help="where to write metrics.json, confusion.png (and training_curves.png) (default: WORKDIR/eval-SPLIT)",
+    )
+    p.add_argument(
+        "--early",
+        action="store_true",
+        help="also early detection: accuracy vs observed fraction of each sequence -> early.json, early.png",
+    )
+    p.add_argument(
+        "--compare", nargs="*", default=[], help="with --early: more runs on the same curves (e.g. a Res-TCN run)"
+    )
     args = p.parse_args(argv)
     cpu.configure()  # before JAX starts its backend: CPU speed settings that never change values
     workdir = Path(args.workdir)
     if multistream.is_multistream(workdir):  # several modalities trained by one command: each member, then the fusion
         with cli.training_exits():
-            result = multistream.evaluate_streams(workdir, args.data, args.split, args.batch_size, args.test_clips,
-                                              evaluate_run)
+            result = multistream.evaluate_streams(
+                workdir, args.data, args.split, args.batch_size, args.test_clips, evaluate_run
+            )
         print(multistream.format_summary(result))
-        print(f"{result['split']}: fused accuracy {result['accuracy']:.4f} over {result['samples']} samples "
-              f"-> {workdir / ('eval-' + result['split'])}/metrics.json")
+        print(
+            f"{result['split']}: fused accuracy {result['accuracy']:.4f} over {result['samples']} samples "
+            f"-> {workdir / ('eval-' + result['split'])}/metrics.json"
+        )
         return result
     try:
         result = evaluate_run(workdir, args.data, args.split, args.batch_size, args.test_clips, args.out)
         if args.early:
             from jaxgest.serving import early
 
-            curves = early.evaluate_runs([workdir, *args.compare], data_path=args.data,
-                                         split=result["split"], batch_size=args.batch_size)
+            curves = early.evaluate_runs(
+                [workdir, *args.compare], data_path=args.data, split=result["split"], batch_size=args.batch_size
+            )
             paths = early.write_report(curves, Path(result["out"]))
             result["early"] = curves
             print(early.format_table(curves))

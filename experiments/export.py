@@ -40,8 +40,10 @@ def _export(export, args) -> list:
         written += export.export_run(Path(args.workdir) / m["modality"], member, args.step, args.data)
         files.append(member)
     names = [m["modality"] for m in rec["members"]]
-    return [*written, fusion.write_fused_sidecar(out.with_suffix(".json"), files, [m["weight"] for m in rec["members"]],
-                                                 names)]
+    return [
+        *written,
+        fusion.write_fused_sidecar(out.with_suffix(".json"), files, [m["weight"] for m in rec["members"]], names),
+    ]
 
 
 def main(argv: list[str] | None = None) -> list[str]:
@@ -50,9 +52,13 @@ def main(argv: list[str] | None = None) -> list[str]:
     p.add_argument("--format", default="onnx", choices=("onnx",), help="export format")
     p.add_argument("--out", default=None, help="the .onnx file to write (default: WORKDIR/export/model.onnx)")
     p.add_argument("--step", type=int, default=None, help="checkpoint step (default: the latest)")
-    p.add_argument("--data", default=None, metavar="DIR",
-                   help="the run's dataset, when it has moved: a spatially normalised run reads its manifest.json "
-                        "(default: the path in WORKDIR/run.json)")
+    p.add_argument(
+        "--data",
+        default=None,
+        metavar="DIR",
+        help="the run's dataset, when it has moved: a spatially normalised run reads its manifest.json "
+        "(default: the path in WORKDIR/run.json)",
+    )
     args = p.parse_args(argv)
     from jaxgest.serving import export
 

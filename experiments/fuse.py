@@ -19,8 +19,8 @@ from pathlib import Path
 import numpy as np
 
 from experiments import cli
-from jaxgest.evaluation import metrics
 from jaxgest.errors import UserError
+from jaxgest.evaluation import metrics
 
 
 class RunScoresError(UserError):
@@ -35,8 +35,10 @@ def load_scores(workdir: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray, list
     try:
         with np.load(path, allow_pickle=False) as z:
             if "scores" not in z.files:
-                raise RunScoresError(f"{path}: no class scores (written by a jaxgest before scores were kept; "
-                                     "evaluate the run again with python -m experiments.evaluate)")
+                raise RunScoresError(
+                    f"{path}: no class scores (written by a jaxgest before scores were kept; "
+                    "evaluate the run again with python -m experiments.evaluate)"
+                )
             ids, labels, scores = z["ids"].astype(str), z["labels"].astype(np.int64), z["scores"].astype(np.float64)
     except (OSError, ValueError, KeyError) as e:
         raise RunScoresError(f"{path}: unreadable ({e})") from e
@@ -60,8 +62,10 @@ def aligned(runs: list[Path]) -> tuple[np.ndarray, np.ndarray, list[np.ndarray]]
     for run in runs[1:]:
         ids, labels, scores, classes = load_scores(run)
         if set(ids) != set(ids0) or len(ids) != len(ids0):
-            raise metrics.FusionError(f"{run}: scores for other test samples than {runs[0]} ({len(ids)} vs {len(ids0)}); "
-                                      "fuse runs evaluated on the same split")
+            raise metrics.FusionError(
+                f"{run}: scores for other test samples than {runs[0]} ({len(ids)} vs {len(ids0)}); "
+                "fuse runs evaluated on the same split"
+            )
         if classes0 is not None and classes is not None and classes != classes0:
             raise metrics.FusionError(f"{run}: classes differ from {runs[0]}'s")
         if scores.shape[1] != scores0.shape[1]:
@@ -100,8 +104,12 @@ def main(argv: list[str] | None = None) -> dict:
     except UserError as e:
         sys.exit(f"error: {e}")
     rows = [{"run": str(r), **metrics.classification_metrics(s, labels)} for r, s in zip(args.runs, scores)]
-    result = {"run": "fused", "weights": weights or [1.0] * len(scores), "samples": int(len(labels)),
-              **metrics.classification_metrics(fused, labels)}
+    result = {
+        "run": "fused",
+        "weights": weights or [1.0] * len(scores),
+        "samples": int(len(labels)),
+        **metrics.classification_metrics(fused, labels),
+    }
     if args.json:
         for row in [*rows, result]:
             print(json.dumps(row))

@@ -32,13 +32,16 @@ from experiments import train as train_cli
 from jaxgest import argtypes
 from jaxgest.devices import cpu
 
-
 ROWS = ("restcn-2d", "restcn-3d", "hal-staged", "restcn-2d-long", "hal-onestage", "sweep")
 
 
 def main(argv: list[str] | None = None) -> dict:
     p = cli.parser("experiments.hallucination_study", __doc__, show_defaults=True)
-    p.add_argument("--workdir", default="runs/hal_study", help="root directory: one run directory per row, plus study.json/study.md")
+    p.add_argument(
+        "--workdir",
+        default="runs/hal_study",
+        help="root directory: one run directory per row, plus study.json/study.md",
+    )
     p.add_argument("--data", default="synthetic", help="a dataset with paired x2d/x3d streams and xview splits")
     p.add_argument("--train_split", default="xview_train", help="training split of every run")
     p.add_argument("--test_split", default="xview_test", help="test split of every run")
@@ -49,7 +52,11 @@ def main(argv: list[str] | None = None) -> dict:
     p.add_argument("--grid", action="append", default=None, help="sweep axes (default: a=1,5,10 and p=1,2)")
     p.add_argument("--no_progress", action="store_true", help="no progress bars (for logs)")
     p.add_argument("--skip", default="", metavar="ROW,...", help=f"rows to leave out, of: {', '.join(ROWS)}")
-    p.add_argument("--align_3d", action="store_true", help="view-align the 3D stream (experiments.train --align_3d) in every run that reads it")
+    p.add_argument(
+        "--align_3d",
+        action="store_true",
+        help="view-align the 3D stream (experiments.train --align_3d) in every run that reads it",
+    )
     args = p.parse_args(argv)
     skip = {x for x in args.skip.split(",") if x}
     if skip - set(ROWS):
@@ -59,16 +66,38 @@ def main(argv: list[str] | None = None) -> dict:
     cpu.configure()  # before JAX starts its backend: CPU speed settings that never change values
     root = Path(args.workdir)
     s, f = args.steps, args.finetune
-    common = ["--recipe", "thesis", "--data", args.data, "--train_split", args.train_split, "--test_split", args.test_split,
-              "--batch_size", str(args.batch_size), "--seed", str(args.seed)]
+    common = [
+        "--recipe",
+        "thesis",
+        "--data",
+        args.data,
+        "--train_split",
+        args.train_split,
+        "--test_split",
+        args.test_split,
+        "--batch_size",
+        str(args.batch_size),
+        "--seed",
+        str(args.seed),
+    ]
     common += ["--no_progress"] if args.no_progress else []
     align = ["--align_3d"] if args.align_3d else []
     every = lambda n: ["--eval_every", str(max(1, n // 6)), "--log_every", str(max(1, n // 12))]
     runs = {
         "restcn-2d": ["--model", "restcn", "--stream", "x2d", "--steps", str(s), *every(s)],
         "restcn-3d": ["--model", "restcn", "--stream", "x3d", "--steps", str(s), *every(s), *align],
-        "hal-staged": ["--model", "hallucination", "--init_2d", str(root / "restcn-2d"), "--init_3d", str(root / "restcn-3d"),
-                       "--steps", str(f), *every(f), *align],
+        "hal-staged": [
+            "--model",
+            "hallucination",
+            "--init_2d",
+            str(root / "restcn-2d"),
+            "--init_3d",
+            str(root / "restcn-3d"),
+            "--steps",
+            str(f),
+            *every(f),
+            *align,
+        ],
         "restcn-2d-long": ["--model", "restcn", "--stream", "x2d", "--steps", str(s + f), *every(s + f)],
         "hal-onestage": ["--model", "hallucination", "--steps", str(s + f), *every(s + f), *align],
     }
@@ -82,12 +111,28 @@ def main(argv: list[str] | None = None) -> dict:
     if "sweep" not in skip and "hal-staged" not in skip:
         print("== sweep", flush=True)
         grid = args.grid or ["a=1,5,10", "p=1,2"]
-        sw = sweep_cli.main([*runs["hal-staged"], *common, *[x for g in grid for x in ("--grid", g)], "--workdir", str(root / "sweep")])
-        rows["sweep-best"] = {"test_accuracy": sw["best"]["test_accuracy"], "accuracies": sw["best"]["accuracies"],
-                              "steps": sw["steps"], "weights": sw["best"]["weights"]}
+        sw = sweep_cli.main(
+            [*runs["hal-staged"], *common, *[x for g in grid for x in ("--grid", g)], "--workdir", str(root / "sweep")]
+        )
+        rows["sweep-best"] = {
+            "test_accuracy": sw["best"]["test_accuracy"],
+            "accuracies": sw["best"]["accuracies"],
+            "steps": sw["steps"],
+            "weights": sw["best"]["weights"],
+        }
     table = _markdown(rows, s, f)
-    study = {"steps": s, "finetune": f, "batch_size": args.batch_size, "data": args.data, "train_split": args.train_split,
-             "test_split": args.test_split, "seed": args.seed, "align_3d": args.align_3d, "skipped": sorted(skip), "rows": rows}
+    study = {
+        "steps": s,
+        "finetune": f,
+        "batch_size": args.batch_size,
+        "data": args.data,
+        "train_split": args.train_split,
+        "test_split": args.test_split,
+        "seed": args.seed,
+        "align_3d": args.align_3d,
+        "skipped": sorted(skip),
+        "rows": rows,
+    }
     (root / "study.json").write_text(json.dumps(study, indent=1))
     (root / "study.md").write_text(table)
     print(table, end="")
@@ -95,13 +140,19 @@ def main(argv: list[str] | None = None) -> dict:
 
 
 def _markdown(rows: dict[str, dict], s: int, f: int) -> str:
-    lines = [f"Synthetic cross-view, S={s} stage-1 steps, F={f} fine-tune steps. Test accuracy (2D-only inference for hallucination).", "",
-             "| run | steps | test accuracy | net2d | hal | net3d | weights |", "|---|---|---|---|---|---|---|"]
+    lines = [
+        f"Synthetic cross-view, S={s} stage-1 steps, F={f} fine-tune steps. Test accuracy (2D-only inference for hallucination).",
+        "",
+        "| run | steps | test accuracy | net2d | hal | net3d | weights |",
+        "|---|---|---|---|---|---|---|",
+    ]
     for name, r in rows.items():
         acc = r["accuracies"]
         cell = lambda k: f"{acc[k]:.4f}" if k in acc else ""
         weights = ",".join(f"{k}={v:g}" for k, v in r.get("weights", {}).items())
-        lines.append(f"| {name} | {r['steps']} | {r['test_accuracy']:.4f} | {cell('net2d')} | {cell('hal')} | {cell('net3d')} | {weights} |")
+        lines.append(
+            f"| {name} | {r['steps']} | {r['test_accuracy']:.4f} | {cell('net2d')} | {cell('hal')} | {cell('net3d')} | {weights} |"
+        )
     return "\n".join(lines) + "\n"
 
 

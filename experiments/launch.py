@@ -39,8 +39,13 @@ def free_port(host: str = "127.0.0.1") -> int:
 
 def process_env(base: dict[str, str], coordinator: str, processes: int, index: int) -> dict[str, str]:
     """The environment of process ``index``: the group's three variables over ``base``."""
-    return {**base, distributed.ENV_COORDINATOR: coordinator, distributed.ENV_NUM_PROCESSES: str(processes),
-            distributed.ENV_PROCESS_ID: str(index), "PYTHONUNBUFFERED": "1"}
+    return {
+        **base,
+        distributed.ENV_COORDINATOR: coordinator,
+        distributed.ENV_NUM_PROCESSES: str(processes),
+        distributed.ENV_PROCESS_ID: str(index),
+        "PYTHONUNBUFFERED": "1",
+    }
 
 
 def _relay(index: int, stream, out, lock: threading.Lock) -> None:
@@ -102,8 +107,9 @@ def stop_all(procs: list[subprocess.Popen], grace_s: float) -> None:
         p.wait()
 
 
-def launch(command: list[str], processes: int, *, coordinator: str | None = None, grace_s: float = 5.0,
-           out=None) -> int:
+def launch(
+    command: list[str], processes: int, *, coordinator: str | None = None, grace_s: float = 5.0, out=None
+) -> int:
     """Run ``command`` as ``processes`` processes of one group; 0 when all exit 0, else the first failure's status."""
     out = out or sys.stdout.buffer
     coordinator = coordinator or f"127.0.0.1:{free_port()}"
@@ -120,9 +126,17 @@ def launch(command: list[str], processes: int, *, coordinator: str | None = None
     unstartable = False
     try:
         for i in range(processes):  # every process first (no thread runs while the children fork), then the relays
-            procs.append(subprocess.Popen(command, env=process_env(dict(os.environ), coordinator, processes, i),
-                                          stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-                                          start_new_session=True, preexec_fn=_die_with_parent))
+            procs.append(
+                subprocess.Popen(
+                    command,
+                    env=process_env(dict(os.environ), coordinator, processes, i),
+                    stdin=subprocess.DEVNULL,
+                    stdout=subprocess.PIPE,
+                    stderr=subprocess.STDOUT,
+                    start_new_session=True,
+                    preexec_fn=_die_with_parent,
+                )
+            )
         for i, p in enumerate(procs):
             relays.append(threading.Thread(target=_relay, args=(i, p.stdout, out, lock), daemon=True))
             relays[-1].start()
@@ -133,7 +147,9 @@ def launch(command: list[str], processes: int, *, coordinator: str | None = None
                     break
             time.sleep(POLL_S)
         if failure is None:  # the last ones may have failed between two polls
-            failure = next(((i, p.returncode) for i, p in enumerate(procs) if p.poll() is not None and p.returncode), None)
+            failure = next(
+                ((i, p.returncode) for i, p in enumerate(procs) if p.poll() is not None and p.returncode), None
+            )
     except OSError as e:  # the command cannot start
         print(f"error: cannot start {command[0]!r}: {e.strerror or e}", file=sys.stderr)
         unstartable = True
@@ -146,13 +162,19 @@ def launch(command: list[str], processes: int, *, coordinator: str | None = None
     if unstartable:
         return 127
     if interrupted:
-        print(f"error: interrupted ({signal.Signals(interrupted[0]).name}); stopped all {processes} processes", file=sys.stderr)
+        print(
+            f"error: interrupted ({signal.Signals(interrupted[0]).name}); stopped all {processes} processes",
+            file=sys.stderr,
+        )
         return 128 + interrupted[0]
     if failure is not None:
         i, rc = failure
         pid = procs[i].pid if i < len(procs) else "-"
-        print(f"error: process {i} of {processes} (pid {pid}) {_describe(rc)}; stopped the other processes "
-              f"(its output is above, prefixed [{i}])", file=sys.stderr)
+        print(
+            f"error: process {i} of {processes} (pid {pid}) {_describe(rc)}; stopped the other processes "
+            f"(its output is above, prefixed [{i}])",
+            file=sys.stderr,
+        )
         return rc if rc > 0 else 128 - rc
     return 0
 
@@ -160,11 +182,20 @@ def launch(command: list[str], processes: int, *, coordinator: str | None = None
 def main(argv: list[str] | None = None) -> int:
     p = cli.parser("experiments.launch", __doc__)
     p.add_argument("--processes", type=argtypes.positive_int, required=True, metavar="N", help="processes to start")
-    p.add_argument("--coordinator", default=None, metavar="HOST:PORT",
-                   help="address for process 0's coordinator service (default: 127.0.0.1 and a free port)")
-    p.add_argument("--grace", type=argtypes.positive_float, default=5.0, metavar="S",
-                   help="seconds between SIGTERM and SIGKILL when the processes are stopped (JAX's preemption handler "
-                        "takes SIGTERM: a process in a collective ends at the SIGKILL) (default: %(default)s)")
+    p.add_argument(
+        "--coordinator",
+        default=None,
+        metavar="HOST:PORT",
+        help="address for process 0's coordinator service (default: 127.0.0.1 and a free port)",
+    )
+    p.add_argument(
+        "--grace",
+        type=argtypes.positive_float,
+        default=5.0,
+        metavar="S",
+        help="seconds between SIGTERM and SIGKILL when the processes are stopped (JAX's preemption handler "
+        "takes SIGTERM: a process in a collective ends at the SIGKILL) (default: %(default)s)",
+    )
     p.add_argument("command", nargs=argparse.REMAINDER, help="-- then the command every process runs")
     args = p.parse_args(argv)
     command = args.command[1:] if args.command[:1] == ["--"] else args.command

@@ -24,7 +24,16 @@ import numpy as np
 
 from experiments import fuse
 from jaxgest.evaluation import metrics
-from jaxgest.evaluation.fusion import MODALITIES, PYSKL_WEIGHTS, RECORD, VERSION, MultiStreamError, is_multistream, read_record, summary
+from jaxgest.evaluation.fusion import (
+    MODALITIES,
+    PYSKL_WEIGHTS,
+    RECORD,
+    VERSION,
+    MultiStreamError,
+    is_multistream,
+    read_record,
+    summary,
+)
 
 __all__ = ["is_multistream", "read_record", "RECORD"]
 
@@ -42,7 +51,9 @@ def parse_modalities(text: str) -> tuple[str, ...]:
     names = tuple(s.strip() for s in text.split(","))
     bad = [s for s in names if s not in MODALITIES]
     if bad or not names:
-        raise argparse.ArgumentTypeError(f"expected one or more of {', '.join(MODALITIES)} separated by commas, got {text!r}")
+        raise argparse.ArgumentTypeError(
+            f"expected one or more of {', '.join(MODALITIES)} separated by commas, got {text!r}"
+        )
     if len(set(names)) != len(names):
         raise argparse.ArgumentTypeError(f"a modality is named twice in {text!r}")
     return names
@@ -57,7 +68,9 @@ def fusion_weights(modalities: tuple[str, ...], text: str | None) -> list[float]
     except ValueError:
         raise MultiStreamError(f"--fusion_weights: expected numbers separated by commas, got {text!r}") from None
     if len(weights) != len(modalities):
-        raise MultiStreamError(f"--fusion_weights: {len(weights)} weights for {len(modalities)} modalities ({', '.join(modalities)})")
+        raise MultiStreamError(
+            f"--fusion_weights: {len(weights)} weights for {len(modalities)} modalities ({', '.join(modalities)})"
+        )
     if not all(np.isfinite(w) and w >= 0 for w in weights) or not any(weights):
         raise MultiStreamError(f"--fusion_weights: weights must be finite, >= 0 and not all 0, got {text!r}")
     return weights
@@ -79,19 +92,25 @@ def member_argv(argv: list[str], modality: str, workdir: Path) -> list[str]:
     return [*out, "--modality", modality, "--workdir", str(workdir / modality)]
 
 
-def train_streams(argv: list[str], modalities: tuple[str, ...], weights_text: str | None, workdir: Path,
-                  train_main) -> dict[str, Any]:
+def train_streams(
+    argv: list[str], modalities: tuple[str, ...], weights_text: str | None, workdir: Path, train_main
+) -> dict[str, Any]:
     """Train every member (``train_main(member argv)``), then fuse their test scores into ``workdir``."""
     weights = fusion_weights(modalities, weights_text)
     workdir.mkdir(parents=True, exist_ok=True)
-    record = {"version": VERSION, "members": [{"modality": m, "weight": w} for m, w in zip(modalities, weights)],
-              "command": ["python", "-m", "experiments.train", *argv]}
+    record = {
+        "version": VERSION,
+        "members": [{"modality": m, "weight": w} for m, w in zip(modalities, weights)],
+        "command": ["python", "-m", "experiments.train", *argv],
+    }
     path = workdir / RECORD
     if path.is_file():
         old = read_record(workdir)
         if [m["modality"] for m in old["members"]] != list(modalities):
-            raise MultiStreamError(f"{path}: this workdir holds modalities {[m['modality'] for m in old['members']]}, "
-                               f"not {list(modalities)}: give another --workdir")
+            raise MultiStreamError(
+                f"{path}: this workdir holds modalities {[m['modality'] for m in old['members']]}, "
+                f"not {list(modalities)}: give another --workdir"
+            )
     else:
         path.write_text(json.dumps(record, indent=1))
     results = {}
@@ -103,8 +122,13 @@ def train_streams(argv: list[str], modalities: tuple[str, ...], weights_text: st
     out["weights"] = dict(zip(modalities, weights))
     out["test_accuracy"], out["test_samples"] = out["accuracy"], out["samples"]
     out["steps"] = {m: r.get("steps") for m, r in results.items()}
-    np.savez(workdir / "predictions.npz", ids=ids, labels=labels, scores=fused.astype(np.float32),
-             predicted=np.argmax(fused, 1))
+    np.savez(
+        workdir / "predictions.npz",
+        ids=ids,
+        labels=labels,
+        scores=fused.astype(np.float32),
+        predicted=np.argmax(fused, 1),
+    )
     (workdir / "results.json").write_text(json.dumps(out, indent=1))
     return out
 
@@ -119,8 +143,9 @@ def _fused(names, dirs: list[Path], weights: list[float]) -> tuple[np.ndarray, n
 
 def format_summary(out: dict[str, Any]) -> str:
     """The fused and member accuracies as a small table."""
-    rows = [(m, r) for m, r in out["members"].items()] + [("fused", {"top1": out["accuracy"], "top5": out["top5"],
-                                                                     "mean_class": out["mean_class"]})]
+    rows = [(m, r) for m, r in out["members"].items()] + [
+        ("fused", {"top1": out["accuracy"], "top5": out["top5"], "mean_class": out["mean_class"]})
+    ]
     width = max(len(m) for m, _ in rows)
     lines = [f"{'stream':<{width}}  weight  top1    top5    mean-class"]
     for m, r in rows:
@@ -130,8 +155,9 @@ def format_summary(out: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
-def evaluate_streams(workdir: Path, data_path: str | None, split: str | None, batch_size: int, test_clips: int | None,
-                     evaluate_run) -> dict[str, Any]:
+def evaluate_streams(
+    workdir: Path, data_path: str | None, split: str | None, batch_size: int, test_clips: int | None, evaluate_run
+) -> dict[str, Any]:
     """Every member evaluated on ``split`` (``evaluate_run``, experiments.evaluate's), then their fusion, written
     to WORKDIR/eval-<split>/ (metrics.json, predictions.npz)."""
     rec = read_record(workdir)
@@ -144,6 +170,11 @@ def evaluate_streams(workdir: Path, data_path: str | None, split: str | None, ba
     out_dir = workdir / f"eval-{split}"
     out_dir.mkdir(exist_ok=True)
     (out_dir / "metrics.json").write_text(json.dumps(out, indent=1))
-    np.savez(out_dir / "predictions.npz", ids=ids, labels=labels, scores=fused.astype(np.float32),
-             predicted=np.argmax(fused, 1))
+    np.savez(
+        out_dir / "predictions.npz",
+        ids=ids,
+        labels=labels,
+        scores=fused.astype(np.float32),
+        predicted=np.argmax(fused, 1),
+    )
     return out

@@ -49,11 +49,11 @@ import numpy as np
 from data_prep import openpose
 from experiments import cli
 from jaxgest import argtypes, serving
+from jaxgest.errors import UserError
 from jaxgest.serving import command_filter as commands
 from jaxgest.serving import live
 from jaxgest.serving.recogniser import Recogniser
 from jaxgest.skeleton import layouts as skeleton
-from jaxgest.errors import UserError
 
 # OpenPose's frame-file name (as data_prep.openpose.frame_files reads it)
 _FRAME_NAME = re.compile(r"(?:^|_)(\d{12})_keypoints\.json$")
@@ -70,8 +70,9 @@ def load(args) -> Recogniser:
     path = args.model or args.workdir
     if args.window:
         threads = 1 if backend == "onnx" else None
-        return live.WindowRecogniser(serving.load_classifier(path, threads=threads, backend=backend), args.window,
-                                     args.stride)
+        return live.WindowRecogniser(
+            serving.load_classifier(path, threads=threads, backend=backend), args.window, args.stride
+        )
     return serving.load_recogniser(path, backend=backend)
 
 
@@ -109,8 +110,10 @@ def live_frame_files(directory: Path, reported: set[str], emit) -> list[tuple[in
             continue
         n = int(m.group(1))
         if n in found:
-            odd(f"{openpose.display_name(str(path))}: frame {n} also in {openpose.display_name(found[n].name)} "
-                "(two videos in one directory?)")
+            odd(
+                f"{openpose.display_name(str(path))}: frame {n} also in {openpose.display_name(found[n].name)} "
+                "(two videos in one directory?)"
+            )
             continue
         found[n] = path
     return sorted(found.items())
@@ -123,8 +126,9 @@ def _regular(path: Path) -> bool:
         return True
 
 
-def frame_source(directory: Path, *, follow: bool, idle: float | None, poll: float, emit=live.print_json
-                 ) -> Iterator[tuple[int, Path]]:
+def frame_source(
+    directory: Path, *, follow: bool, idle: float | None, poll: float, emit=live.print_json
+) -> Iterator[tuple[int, Path]]:
     """(frame number, path) in numeric order; with ``follow`` keep polling for new files (and late ones)."""
     if not follow:
         yield from openpose.frame_files(directory)
@@ -165,8 +169,9 @@ def keypoints_of(frame: openpose.Frame, person: int | None) -> np.ndarray:
     """The (50, 3) online keypoints of one person of a frame; all zero (undetected) for None."""
     if person is None:
         return live.no_person()
-    return skeleton.assemble_openpose(frame.body[person : person + 1], frame.left_hand[person : person + 1],
-                                      frame.right_hand[person : person + 1])[0]
+    return skeleton.assemble_openpose(
+        frame.body[person : person + 1], frame.left_hand[person : person + 1], frame.right_hand[person : person + 1]
+    )[0]
 
 
 def openpose_frames(directory: Path, *, follow: bool, idle: float | None, poll: float) -> Iterator[live.LiveFrame]:
@@ -175,7 +180,9 @@ def openpose_frames(directory: Path, *, follow: bool, idle: float | None, poll: 
     for n, path in frame_source(directory, follow=follow, idle=idle, poll=poll):
         t0 = time.perf_counter()
         if not _regular(path):  # opening a FIFO named like a frame would block for good
-            yield live.LiveFrame(n, None, 0, error=f"{openpose.display_name(str(path))}: not a regular file (a FIFO or device?)")
+            yield live.LiveFrame(
+                n, None, 0, error=f"{openpose.display_name(str(path))}: not a regular file (a FIFO or device?)"
+            )
             continue
         try:
             frame = read_live_frame(path, follow=follow, retries=10, poll=poll)
@@ -198,15 +205,31 @@ def video_source(args) -> tuple[str | int, object]:
 
 def add_drone_args(p) -> None:
     g = p.add_argument_group("drone (docs/DRONE.md)")
-    g.add_argument("--sink", default=None, help="where actions go: stdout, udp://HOST:PORT, tello, sim (default: none, "
-                                                "commands only; stdout with --actions or --arm)")
-    g.add_argument("--actions", default=None, metavar="FILE", help="class -> action map, lines 'class: action' "
-                   "(takeoff, land, hover, none, up|down|left|right|forward|back CM, cw|ccw DEG); default: the built-in "
-                   "map of the helicopter-marshalling classes")
+    g.add_argument(
+        "--sink",
+        default=None,
+        help="where actions go: stdout, udp://HOST:PORT, tello, sim (default: none, "
+        "commands only; stdout with --actions or --arm)",
+    )
+    g.add_argument(
+        "--actions",
+        default=None,
+        metavar="FILE",
+        help="class -> action map, lines 'class: action' "
+        "(takeoff, land, hover, none, up|down|left|right|forward|back CM, cw|ccw DEG); default: the built-in "
+        "map of the helicopter-marshalling classes",
+    )
     g.add_argument("--arm", action="store_true", help="really send actions to the sink (without it: a dry run, logged)")
     g.add_argument("--max_rate", type=argtypes.positive_float, default=1.0, help="at most this many actions per second")
-    g.add_argument("--no_person_s", type=argtypes.positive_float, default=2.0, help="hover after this many seconds without a person")
-    g.add_argument("--max_height", type=argtypes.positive_int, default=200, help="refuse an 'up' above this height (cm)")
+    g.add_argument(
+        "--no_person_s",
+        type=argtypes.positive_float,
+        default=2.0,
+        help="hover after this many seconds without a person",
+    )
+    g.add_argument(
+        "--max_height", type=argtypes.positive_int, default=200, help="refuse an 'up' above this height (cm)"
+    )
     g.add_argument("--sim_window", action="store_true", help="with --sink sim: show the simulator's window")
 
 
@@ -218,8 +241,13 @@ def make_pilot(args, classes):
 
     actions = drone.read_actions(args.actions, classes)
     sink = drone.open_sink(args.sink or "stdout", visual=args.sim_window)
-    return drone.Pilot(sink, actions, drone.Safety(armed=args.arm, max_rate=args.max_rate, no_person_s=args.no_person_s,
-                                                   max_height_cm=args.max_height))
+    return drone.Pilot(
+        sink,
+        actions,
+        drone.Safety(
+            armed=args.arm, max_rate=args.max_rate, no_person_s=args.no_person_s, max_height_cm=args.max_height
+        ),
+    )
 
 
 def main(argv: list[str] | None = None) -> dict:
@@ -233,20 +261,59 @@ def main(argv: list[str] | None = None) -> dict:
     source.add_argument("--camera", type=argtypes.nonnegative_int, help="a webcam index (0 is the first)")
     source.add_argument("--url", help="a stream URL OpenCV opens (rtsp://, http://, ...)")
     p.add_argument("--follow", action="store_true", help="with --keypoints: keep watching the directory for new frames")
-    p.add_argument("--idle", type=argtypes.nonnegative_float, default=None, help="with --follow: stop after this many seconds without a new file")
-    p.add_argument("--fps", type=argtypes.positive_float, default=None, help="pace frames at this rate (default: as fast as they come)")
-    p.add_argument("--max_frames", type=argtypes.positive_int, default=None, help="video: stop after this many frames of each video")
-    p.add_argument("--pose_complexity", type=int, choices=(0, 1, 2), default=1, help="MediaPipe's pose model: 0 fast, 2 accurate")
-    p.add_argument("--mirror", action="store_true", help="video: x -> width - x, for a model trained on the synthetic set "
-                   "(its 2D streams are the mirror image of a camera's view; docs/CAMERA.md)")
-    p.add_argument("--overlay", action="store_true", help="video: show skeleton, class and command in a window (needs a display)")
-    p.add_argument("--window", type=argtypes.positive_int, default=None, help="run a window model (Res-TCN, ST-GCN++; any "
-                   "run) on the last WINDOW frames, every --stride frames, instead of the LSTM's step")
-    p.add_argument("--stride", type=argtypes.positive_int, default=5, help="with --window: frames between two classifications")
-    p.add_argument("--threshold", type=argtypes.probability, default=0.8, help="command when a class holds probability >= this ...")
+    p.add_argument(
+        "--idle",
+        type=argtypes.nonnegative_float,
+        default=None,
+        help="with --follow: stop after this many seconds without a new file",
+    )
+    p.add_argument(
+        "--fps",
+        type=argtypes.positive_float,
+        default=None,
+        help="pace frames at this rate (default: as fast as they come)",
+    )
+    p.add_argument(
+        "--max_frames",
+        type=argtypes.positive_int,
+        default=None,
+        help="video: stop after this many frames of each video",
+    )
+    p.add_argument(
+        "--pose_complexity", type=int, choices=(0, 1, 2), default=1, help="MediaPipe's pose model: 0 fast, 2 accurate"
+    )
+    p.add_argument(
+        "--mirror",
+        action="store_true",
+        help="video: x -> width - x, for a model trained on the synthetic set "
+        "(its 2D streams are the mirror image of a camera's view; docs/CAMERA.md)",
+    )
+    p.add_argument(
+        "--overlay", action="store_true", help="video: show skeleton, class and command in a window (needs a display)"
+    )
+    p.add_argument(
+        "--window",
+        type=argtypes.positive_int,
+        default=None,
+        help="run a window model (Res-TCN, ST-GCN++; any "
+        "run) on the last WINDOW frames, every --stride frames, instead of the LSTM's step",
+    )
+    p.add_argument(
+        "--stride", type=argtypes.positive_int, default=5, help="with --window: frames between two classifications"
+    )
+    p.add_argument(
+        "--threshold", type=argtypes.probability, default=0.8, help="command when a class holds probability >= this ..."
+    )
     p.add_argument("--hold", type=argtypes.positive_int, default=5, help="... for this many consecutive frames")
-    p.add_argument("--release", type=argtypes.probability, default=0.5, help="a command re-arms once its probability drops below this")
-    p.add_argument("--refractory", type=argtypes.nonnegative_int, default=15, help="frames after a command in which no other fires")
+    p.add_argument(
+        "--release",
+        type=argtypes.probability,
+        default=0.5,
+        help="a command re-arms once its probability drops below this",
+    )
+    p.add_argument(
+        "--refractory", type=argtypes.nonnegative_int, default=15, help="frames after a command in which no other fires"
+    )
     p.add_argument("--ignore", default="", help="comma-separated classes that never become commands")
     p.add_argument("--quiet", action="store_true", help="print only frames with a command, drone lines and the summary")
     add_drone_args(p)
@@ -259,12 +326,15 @@ def main(argv: list[str] | None = None) -> dict:
     try:
         rec = load(args)
         if rec.stream != "openpose":
-            raise UserError(f"{args.model or args.workdir}: trained on stream {rec.stream!r}; keypoints feed the 'openpose' stream")
+            raise UserError(
+                f"{args.model or args.workdir}: trained on stream {rec.stream!r}; keypoints feed the 'openpose' stream"
+            )
         ignore = tuple(c for c in args.ignore.split(",") if c)
         if "Idle" in rec.classes and "Idle" not in ignore:  # a stream-trained model's rest class (data_prep.streams)
             ignore += ("Idle",)
-        filt = commands.CommandFilter(rec.classes, commands.FilterConfig(
-            args.threshold, args.hold, args.release, args.refractory, ignore))
+        filt = commands.CommandFilter(
+            rec.classes, commands.FilterConfig(args.threshold, args.hold, args.release, args.refractory, ignore)
+        )
         if args.keypoints is not None:
             frames = openpose_frames(Path(args.keypoints), follow=args.follow, idle=args.idle, poll=poll)
         else:
@@ -278,8 +348,9 @@ def main(argv: list[str] | None = None) -> dict:
             frames = live.video_frames(spec, estimator, max_frames=args.max_frames, keep_image=view is not None)
         pilot = make_pilot(args, rec.classes)
         rec.warm_up()
-        return live.run(rec, frames, filt, pilot=pilot, quiet=args.quiet, fps=args.fps,
-                        keys=view.show if view is not None else None)
+        return live.run(
+            rec, frames, filt, pilot=pilot, quiet=args.quiet, fps=args.fps, keys=view.show if view is not None else None
+        )
     except UserError as e:
         if pilot is not None:
             pilot.land(f"error: {e}")

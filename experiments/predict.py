@@ -34,8 +34,8 @@ import numpy as np
 from data_prep import arrays, ntu, openpose
 from experiments import cli
 from jaxgest import argtypes, errors, serving
-from jaxgest.errors import UserError
 from jaxgest.data.shards import RejectSample
+from jaxgest.errors import UserError
 
 NEUTRAL_NTU_NAME = "S000C000P000R000A000"  # skeleton_to_sample parses the name; a recording may have any
 
@@ -63,7 +63,9 @@ def _skeleton(path: Path, stream: str) -> Iterator[tuple[str, np.ndarray]]:
     except (RejectSample, OSError) as e:  # the converter's reasons for skipping a file; an unreadable file
         raise InputError(f"{path}: {e}") from e
     if stream not in sample.streams:
-        raise InputError(f"{path}: an NTU .skeleton file gives the streams {sorted(sample.streams)}; the model reads {stream!r}")
+        raise InputError(
+            f"{path}: an NTU .skeleton file gives the streams {sorted(sample.streams)}; the model reads {stream!r}"
+        )
     yield path.stem, sample.streams[stream]
 
 
@@ -80,12 +82,16 @@ def _npz(path: Path, stream: str) -> Iterator[tuple[str, np.ndarray]]:
             yield sample_id, a["x"][i, : a["lengths"][i]]
     elif single is not None:
         if single.ndim < 2 or single.shape[0] == 0 or single.dtype.kind not in "fiu":
-            raise InputError(f"{path}: {stream!r} must be a numeric (T, ...) array with T >= 1, got {single.dtype} {single.shape}")
+            raise InputError(
+                f"{path}: {stream!r} must be a numeric (T, ...) array with T >= 1, got {single.dtype} {single.shape}"
+            )
         with np.errstate(over="ignore"):
             bad = np.flatnonzero(~np.isfinite(single.astype(np.float32).reshape(len(single), -1)).all(1))
         if bad.size:
-            raise InputError(f"{path}: {stream!r} frame {bad[0]} holds NaN or inf (as float32), and {bad.size - 1} more "
-                             "frames; an undetected joint is 0")
+            raise InputError(
+                f"{path}: {stream!r} frame {bad[0]} holds NaN or inf (as float32), and {bad.size - 1} more "
+                "frames; an undetected joint is 0"
+            )
         yield path.stem, single
     else:
         raise InputError(f"{path}: holds {sorted(keys)}; expected 'x' (the arrays converter's layout) or {stream!r}")
@@ -122,9 +128,13 @@ def main(argv: list[str] | None = None) -> list[dict]:
     source.add_argument("--workdir", help="a finished run (experiments.train)")
     source.add_argument("--model", help="an exported model (experiments.export): onnxruntime, without JAX")
     p.add_argument("inputs", nargs="+", metavar="INPUT", help="OpenPose folder, NTU .skeleton file or .npz")
-    p.add_argument("--data", default=None, metavar="DIR",
-                   help="with --workdir: the run's dataset, when it has moved (a spatially normalised run reads its "
-                        "manifest.json; default: the path in WORKDIR/run.json)")
+    p.add_argument(
+        "--data",
+        default=None,
+        metavar="DIR",
+        help="with --workdir: the run's dataset, when it has moved (a spatially normalised run reads its "
+        "manifest.json; default: the path in WORKDIR/run.json)",
+    )
     p.add_argument("--top", type=argtypes.positive_int, default=5, help="classes to print per input (at most all)")
     p.add_argument("--json", action="store_true", help="one JSON line per result")
     args = p.parse_args(argv)
@@ -143,13 +153,21 @@ def main(argv: list[str] | None = None) -> list[dict]:
             failed += 1
             continue
         for (rid, raw), probs_K in zip(found, probs_NK):
-            result = {"input": name, "id": rid, "frames": int(len(raw)), "window": min(int(len(raw)), clf.meta["frames"]),
-                      "top": top_k(probs_K, clf.classes, args.top)}
+            result = {
+                "input": name,
+                "id": rid,
+                "frames": int(len(raw)),
+                "window": min(int(len(raw)), clf.meta["frames"]),
+                "top": top_k(probs_K, clf.classes, args.top),
+            }
             results.append(result)
             if args.json:
                 print(json.dumps(result), flush=True)
             else:
-                print(f"{name}[{rid}]: " + ", ".join(f"{t['class']} {t['probability']:.4f}" for t in result["top"]), flush=True)
+                print(
+                    f"{name}[{rid}]: " + ", ".join(f"{t['class']} {t['probability']:.4f}" for t in result["top"]),
+                    flush=True,
+                )
     if failed:
         sys.exit(errors.EXIT_USER_ERROR)
     return results

@@ -26,7 +26,11 @@ from jaxgest.errors import UserError
 
 def next_take(folder: Path, name: str) -> int:
     """The first free take number of class ``name`` in ``folder``."""
-    taken = [int(m.group(1)) for p in folder.glob(f"{name}_*.avi") if (m := re.fullmatch(rf"{re.escape(name)}_(\d+)\.avi", p.name))]
+    taken = [
+        int(m.group(1))
+        for p in folder.glob(f"{name}_*.avi")
+        if (m := re.fullmatch(rf"{re.escape(name)}_(\d+)\.avi", p.name))
+    ]
     return max(taken, default=-1) + 1
 
 
@@ -38,7 +42,9 @@ def main(argv: list[str] | None = None) -> list[Path]:
     p.add_argument("--classes", required=True, help="comma-separated class names (folder names)")
     p.add_argument("--takes", type=argtypes.positive_int, default=5, help="clips per class")
     p.add_argument("--seconds", type=argtypes.positive_float, default=3.0, help="length of each clip")
-    p.add_argument("--countdown", type=argtypes.nonnegative_float, default=3.0, help="seconds to get ready before each clip")
+    p.add_argument(
+        "--countdown", type=argtypes.nonnegative_float, default=3.0, help="seconds to get ready before each clip"
+    )
     p.add_argument("--out", required=True, help="the folder of class folders (data_prep.videos --src)")
     p.add_argument("--overlay", action="store_true", help="show the camera and the countdown in a window")
     args = p.parse_args(argv)

@@ -18,8 +18,8 @@ import sys
 from pathlib import Path
 
 from experiments import cli
-from jaxgest.evaluation import metrics
 from jaxgest.errors import UserError
+from jaxgest.evaluation import metrics
 
 # (column, how to read it from a run's results.json)
 COLUMNS = {
@@ -61,13 +61,15 @@ def table(summary: dict, results: dict[int, dict]) -> str:
     for seed, r in results.items():
         cells = [COLUMNS[c](r) for c in cols]
         lines.append(f"| {seed} | " + " | ".join("" if v is None else f"{v:.4f}" for v in cells) + " |")
-    lines.append("| mean +- std | " + " | ".join(f"{summary[c]['mean']:.4f} +- {summary[c]['std']:.4f}" for c in cols) + " |")
+    lines.append(
+        "| mean +- std | " + " | ".join(f"{summary[c]['mean']:.4f} +- {summary[c]['std']:.4f}" for c in cols) + " |"
+    )
     return "\n".join(lines)
 
 
 def main(argv: list[str] | None = None) -> dict:
     argv = list(sys.argv[1:] if argv is None else argv)
-    train_args = argv[argv.index("--") + 1:] if "--" in argv else []
+    train_args = argv[argv.index("--") + 1 :] if "--" in argv else []
     own = argv[: argv.index("--")] if "--" in argv else argv
     p = cli.parser("experiments.seeds", __doc__)
     p.add_argument("--seeds", default="0,1,2", help="seeds to train, e.g. 0,1,2 or 0-4 (default: %(default)s)")
@@ -91,8 +93,17 @@ def main(argv: list[str] | None = None) -> dict:
         results[seed].pop("wall_s", None)
     summary = summarize(results)
     text = table(summary, results)
-    (workdir / "seeds.json").write_text(json.dumps({"seeds": seeds, "train_args": train_args, "summary": summary,
-                                                    "runs": {str(k): v for k, v in results.items()}}, indent=1))
+    (workdir / "seeds.json").write_text(
+        json.dumps(
+            {
+                "seeds": seeds,
+                "train_args": train_args,
+                "summary": summary,
+                "runs": {str(k): v for k, v in results.items()},
+            },
+            indent=1,
+        )
+    )
     (workdir / "seeds.md").write_text(text + "\n")
     print(text)
     return {"seeds": seeds, "summary": summary}

@@ -21,9 +21,9 @@ import numpy as np
 
 from experiments import cli
 from jaxgest import argtypes
-from jaxgest.serving import command_filter as commands
 from jaxgest.data import streams
 from jaxgest.errors import UserError
+from jaxgest.serving import command_filter as commands
 
 
 def main(argv: list[str] | None = None) -> dict:
@@ -35,19 +35,23 @@ def main(argv: list[str] | None = None) -> dict:
     p.add_argument("--hold", type=argtypes.positive_int, default=5)
     p.add_argument("--release", type=argtypes.probability, default=0.5)
     p.add_argument("--refractory", type=argtypes.nonnegative_int, default=15)
-    p.add_argument("--grace", type=argtypes.nonnegative_int, default=30, help="frames after a gesture's end a command still counts")
+    p.add_argument(
+        "--grace", type=argtypes.nonnegative_int, default=30, help="frames after a gesture's end a command still counts"
+    )
     args = p.parse_args(argv)
-    from jaxgest.devices import cpu
+    from jaxgest import serving
     from jaxgest.data import pipeline as data
     from jaxgest.data import reader
-    from jaxgest import serving
+    from jaxgest.devices import cpu
 
     cpu.synchronous_dispatch()
     try:
         rec = serving.load_recogniser(args.workdir, backend="jax")
         ds = reader.open_dataset(args.data)
         if streams.FRAME_LABELS not in ds.streams or streams.IDLE not in ds.classes:
-            raise UserError(f"{args.data}: not a stream dataset (no {streams.FRAME_LABELS!r} stream or {streams.IDLE!r} class)")
+            raise UserError(
+                f"{args.data}: not a stream dataset (no {streams.FRAME_LABELS!r} stream or {streams.IDLE!r} class)"
+            )
         unknown = [c for c in rec.classes if c not in ds.classes]
         if unknown:
             raise UserError(f"{args.workdir}: classes {unknown} are not in {args.data}'s {ds.classes}")
@@ -57,8 +61,9 @@ def main(argv: list[str] | None = None) -> dict:
         sys.exit(f"error: {e}")
     idle = ds.classes.index(streams.IDLE)
     to_ds = np.asarray([ds.classes.index(c) for c in rec.classes])  # the model's class k is the dataset's to_ds[k]
-    cfg = commands.FilterConfig(args.threshold, args.hold, args.release, args.refractory,
-                                (streams.IDLE,) if streams.IDLE in rec.classes else ())
+    cfg = commands.FilterConfig(
+        args.threshold, args.hold, args.release, args.refractory, (streams.IDLE,) if streams.IDLE in rec.classes else ()
+    )
     kp, fl = raw["openpose"], raw[streams.FRAME_LABELS]
     hit_all = hit_gesture = n_all = n_gesture = 0
     fired, segments, offset = [], [], 0
@@ -75,11 +80,23 @@ def main(argv: list[str] | None = None) -> dict:
         fired += [(offset + t, int(to_ds[rec.classes.index(c)])) for t, c in enumerate(cmds) if c]
         segments += [streams.Segment(s.label, offset + s.start, offset + s.end) for s in streams.segments_of(y, idle)]
         offset += len(y) + 10 * args.grace + 1  # no command reaches another stream's gesture
-    result = {"workdir": args.workdir, "data": args.data, "split": args.split, "streams": len(kp), "frames": n_all,
-              "frame_accuracy": hit_all / n_all, "gesture_frame_accuracy": hit_gesture / n_gesture,
-              "model_classes": len(rec.classes), **streams.command_metrics(fired, segments, grace=args.grace),
-              "filter": {"threshold": args.threshold, "hold": args.hold, "release": args.release,
-                         "refractory": args.refractory}}
+    result = {
+        "workdir": args.workdir,
+        "data": args.data,
+        "split": args.split,
+        "streams": len(kp),
+        "frames": n_all,
+        "frame_accuracy": hit_all / n_all,
+        "gesture_frame_accuracy": hit_gesture / n_gesture,
+        "model_classes": len(rec.classes),
+        **streams.command_metrics(fired, segments, grace=args.grace),
+        "filter": {
+            "threshold": args.threshold,
+            "hold": args.hold,
+            "release": args.release,
+            "refractory": args.refractory,
+        },
+    }
     print(json.dumps(result), flush=True)
     return result
 

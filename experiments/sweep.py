@@ -19,8 +19,7 @@ import json
 import time
 
 from experiments import cli, configs
-from jaxgest.devices import cpu
-from jaxgest.devices import distributed
+from jaxgest.devices import cpu, distributed
 
 CONV_BATCHING = ("unroll", "vmap")  # jaxgest.training.sweep.CONV_BATCHING, named here so --help needs no JAX
 
@@ -28,11 +27,23 @@ CONV_BATCHING = ("unroll", "vmap")  # jaxgest.training.sweep.CONV_BATCHING, name
 def main(argv: list[str] | None = None) -> dict:
     p = cli.parser("experiments.sweep", __doc__)
     p.add_argument("--workdir", default=None, help="sweep directory (default runs/sweep-<model>-<train split>-s<seed>)")
-    p.add_argument("--grid", action="append", default=[], metavar="NAME=V1,V2,...", help="one axis of a grid (repeatable)")
-    p.add_argument("--setting", action="append", default=[], metavar="NAME=V,...", help="one setting (repeatable); instead of --grid")
+    p.add_argument(
+        "--grid", action="append", default=[], metavar="NAME=V1,V2,...", help="one axis of a grid (repeatable)"
+    )
+    p.add_argument(
+        "--setting",
+        action="append",
+        default=[],
+        metavar="NAME=V,...",
+        help="one setting (repeatable); instead of --grid",
+    )
     p.add_argument("--no_export_best", action="store_true", help="do not write WORKDIR/best")
-    p.add_argument("--conv_batching", default=None, choices=CONV_BATCHING,
-                   help="how the K settings' convolutions run: unroll (K plain convs; default on CPU) or vmap (one grouped conv)")
+    p.add_argument(
+        "--conv_batching",
+        default=None,
+        choices=CONV_BATCHING,
+        help="how the K settings' convolutions run: unroll (K plain convs; default on CPU) or vmap (one grouped conv)",
+    )
     configs.add_flags(p)
     distributed.add_flags(p)
     args = configs.parse_args(p, argv)  # --config RUN_DIR|FILE: its flags, under the command line's
@@ -50,16 +61,35 @@ def main(argv: list[str] | None = None) -> dict:
         workdir = args.workdir or f"runs/sweep-{args.model}-{data_cfg.train_split}-s{args.seed}"
         configs.check_workdir(args, workdir)
         results = sweep.sweep_and_evaluate(
-            task, data_cfg, exp.train, workdir, settings, init_params=exp.init_params,
-            progress=not args.no_progress, export_best=not args.no_export_best, conv_batching=args.conv_batching,
+            task,
+            data_cfg,
+            exp.train,
+            workdir,
+            settings,
+            init_params=exp.init_params,
+            progress=not args.no_progress,
+            export_best=not args.no_export_best,
+            conv_batching=args.conv_batching,
         )
     results["wall_s"] = time.perf_counter() - t0
     print(sweep.results_markdown(results["rows"], results["primary"]), end="")
     best = results["best"]
-    print(json.dumps({"settings": results["settings"], "steps": results["steps"], "best_setting": best["setting"],
-                      "best_weights": best["weights"], "best_test_accuracy": best["test_accuracy"],
-                      "train_samples_per_s": results["train_samples_per_s"], "wall_s": results["wall_s"]}))
-    print(f"{len(settings)} settings of {task.name} on {data_cfg.test_split}, {results['wall_s']:.0f} s -> {workdir}/results.{{json,md}}")
+    print(
+        json.dumps(
+            {
+                "settings": results["settings"],
+                "steps": results["steps"],
+                "best_setting": best["setting"],
+                "best_weights": best["weights"],
+                "best_test_accuracy": best["test_accuracy"],
+                "train_samples_per_s": results["train_samples_per_s"],
+                "wall_s": results["wall_s"],
+            }
+        )
+    )
+    print(
+        f"{len(settings)} settings of {task.name} on {data_cfg.test_split}, {results['wall_s']:.0f} s -> {workdir}/results.{{json,md}}"
+    )
     return results
 
 

@@ -21,17 +21,22 @@ import time
 from pathlib import Path
 
 from experiments import cli, configs, multistream
-from jaxgest.devices import cpu
-from jaxgest.devices import distributed
+from jaxgest.devices import cpu, distributed
 
 
 def main(argv: list[str] | None = None) -> dict:
     argv = list(sys.argv[1:] if argv is None else argv)
     p = cli.parser("experiments.train", __doc__)
-    p.add_argument("--workdir", default=None, help="run directory (default: runs/<model>-<stream>-<train split>-s<seed>)")
-    p.add_argument("--fusion_weights", default=None, metavar="W,W,...",
-                   help="with several --modality: the score-fusion weight of each, in their order (default: joint 2, "
-                        "bone 2, motion 1, bone_motion 1, as PYSKL's 4-stream ensemble)")
+    p.add_argument(
+        "--workdir", default=None, help="run directory (default: runs/<model>-<stream>-<train split>-s<seed>)"
+    )
+    p.add_argument(
+        "--fusion_weights",
+        default=None,
+        metavar="W,W,...",
+        help="with several --modality: the score-fusion weight of each, in their order (default: joint 2, "
+        "bone 2, motion 1, bone_motion 1, as PYSKL's 4-stream ensemble)",
+    )
     configs.add_flags(p)
     distributed.add_flags(p)
     args = configs.parse_args(p, argv)  # --config RUN_DIR|FILE: its flags, under the command line's
@@ -40,7 +45,9 @@ def main(argv: list[str] | None = None) -> dict:
         return _multistream(argv, args, modalities)
     if args.fusion_weights is not None:
         p.error("--fusion_weights: only with several --modality")
-    from jaxgest.training import loop as train  # JAX and Flax load here, after the flags: --help and a flag error come at once
+    from jaxgest.training import (
+        loop as train,  # JAX and Flax load here, after the flags: --help and a flag error come at once
+    )
 
     t0 = time.perf_counter()
     with cli.training_exits():  # error: ... (1); interrupted: ... (143 / 130, checkpoint kept)
@@ -50,11 +57,20 @@ def main(argv: list[str] | None = None) -> dict:
         task, data_cfg = exp.task, exp.data
         workdir = args.workdir or f"runs/{args.model}-{'+'.join(data_cfg.streams)}-{data_cfg.train_split}-s{args.seed}"
         configs.check_workdir(args, workdir)
-        results = train.train_and_evaluate(task, data_cfg, exp.train, workdir, init_params=exp.init_params, budget=exp.budget,
-                                           progress=not args.no_progress)
+        results = train.train_and_evaluate(
+            task,
+            data_cfg,
+            exp.train,
+            workdir,
+            init_params=exp.init_params,
+            budget=exp.budget,
+            progress=not args.no_progress,
+        )
     results["wall_s"] = time.perf_counter() - t0
     print(json.dumps({k: results[k] for k in ("test_accuracy", "test_samples", "steps", "train_samples_per_s")}))
-    head = "" if task.primary == task.name else f" ({task.primary.replace('_', '-')} prediction)"  # e.g. hallucination: 2D only
+    head = (
+        "" if task.primary == task.name else f" ({task.primary.replace('_', '-')} prediction)"
+    )  # e.g. hallucination: 2D only
     print(
         f"{task.name} on {data_cfg.test_split} ({'+'.join(data_cfg.streams)}): test accuracy{head} "
         f"{results['test_accuracy']:.4f} over {results['test_samples']} samples, "
@@ -72,8 +88,10 @@ def _multistream(argv: list[str], args, modalities: tuple[str, ...]) -> dict:
         results = multistream.train_streams(argv, modalities, args.fusion_weights, workdir, main)
     results["wall_s"] = time.perf_counter() - t0
     print(multistream.format_summary(results))
-    print(f"fused {'+'.join(modalities)}: test accuracy {results['test_accuracy']:.4f} over {results['test_samples']} "
-          f"samples, {results['wall_s']:.0f} s -> {workdir}/results.json")
+    print(
+        f"fused {'+'.join(modalities)}: test accuracy {results['test_accuracy']:.4f} over {results['test_samples']} "
+        f"samples, {results['wall_s']:.0f} s -> {workdir}/results.json"
+    )
     return results
 
 

@@ -53,7 +53,9 @@ def step_list(text: str) -> str:
     try:
         steps = [int(p) for p in parts]
     except ValueError:
-        raise argparse.ArgumentTypeError(f"must be steps >= 1 separated by commas, e.g. 3000,6000, got {text!r}") from None
+        raise argparse.ArgumentTypeError(
+            f"must be steps >= 1 separated by commas, e.g. 3000,6000, got {text!r}"
+        ) from None
     if any(s < 1 for s in steps) or any(b <= a for a, b in zip(steps, steps[1:])):
         raise argparse.ArgumentTypeError(f"must be increasing steps >= 1 separated by commas, got {text!r}")
     return text

@@ -12,10 +12,12 @@ from __future__ import annotations
 EXIT_OK = 0  # done (a converter's rejected samples and a run's warnings do not fail it)
 EXIT_USER_ERROR = 1  # a UserError: an input, dataset, run directory or output that is wrong (one "error: ..." line)
 EXIT_BAD_ARGUMENTS = 2  # a flag that is unknown, missing or out of range, refused before anything runs (argparse)
-EXIT_STATUS = ("Exit status: 0 done; 1 an input, dataset, run directory or output that is wrong (one 'error: ...' "
-               "line that names it); 2 a flag that is unknown, missing or out of range (refused before anything "
-               "runs). A traceback is a bug; an interrupted training run exits 130 (Ctrl-C) or 143 (SIGTERM) with "
-               "its checkpoint kept.")
+EXIT_STATUS = (
+    "Exit status: 0 done; 1 an input, dataset, run directory or output that is wrong (one 'error: ...' "
+    "line that names it); 2 a flag that is unknown, missing or out of range (refused before anything "
+    "runs). A traceback is a bug; an interrupted training run exits 130 (Ctrl-C) or 143 (SIGTERM) with "
+    "its checkpoint kept."
+)
 
 
 class UserError(ValueError):

@@ -50,14 +50,17 @@ def pytest_collection_modifyitems(config, items):
             item.add_marker(pytest.mark.slow)
 
 
-def make_tiny_dataset(path: Path, n: int = 40, classes: int = 3, seed: int = 0, shard_size: int = 16,
-                      min_len: int = 6, max_len: int = 30) -> dict:
+def make_tiny_dataset(
+    path: Path, n: int = 40, classes: int = 3, seed: int = 0, shard_size: int = 16, min_len: int = 6, max_len: int = 30
+) -> dict:
     """A small ragged dataset whose class shows in the mean and the motion of its frames."""
     from jaxgest.data import shards
 
     rng = np.random.default_rng(seed)
     writer = shards.DatasetWriter(
-        path, name="tiny", classes=[f"c{i}" for i in range(classes)],
+        path,
+        name="tiny",
+        classes=[f"c{i}" for i in range(classes)],
         streams={"x3d": shards.StreamSpec((1, 4, 3)), "x2d": shards.StreamSpec((1, 4, 2))},
         fingerprint={"tiny": seed, "n": n},
     )
@@ -67,15 +70,25 @@ def make_tiny_dataset(path: Path, n: int = 40, classes: int = 3, seed: int = 0, 
         label = i % classes
         t = np.linspace(0, 1, length)[:, None, None, None]
         x = rng.normal(scale=0.3, size=(length, 1, 4, 3)) + np.sin(2 * np.pi * (label + 1) * t)
-        return shards.Sample(f"s{i:03d}", label, {"x3d": x.astype(np.float32), "x2d": x[..., :2].astype(np.float32)},
-                             {"subject": i % 5})
+        return shards.Sample(
+            f"s{i:03d}", label, {"x3d": x.astype(np.float32), "x2d": x[..., :2].astype(np.float32)}, {"subject": i % 5}
+        )
 
     def splits(records):
-        return {"train": [r["id"] for r in records if r["subject"] < 3],
-                "test": [r["id"] for r in records if r["subject"] >= 3]}
+        return {
+            "train": [r["id"] for r in records if r["subject"] < 3],
+            "test": [r["id"] for r in records if r["subject"] >= 3],
+        }
 
-    return shards.convert(list(range(n)), sample, writer, splits=splits, item_id=lambda i: f"s{i:03d}",
-                          shard_size=shard_size, progress=False)
+    return shards.convert(
+        list(range(n)),
+        sample,
+        writer,
+        splits=splits,
+        item_id=lambda i: f"s{i:03d}",
+        shard_size=shard_size,
+        progress=False,
+    )
 
 
 @pytest.fixture(scope="session")
@@ -96,11 +109,16 @@ def make_openpose_dataset(path: Path) -> Path:
 
     seq = openpose.read_sequence(OPENPOSE_FIXTURE).openpose()
     rng = np.random.default_rng(0)
-    writer = shards.DatasetWriter(path, name="fixture", classes=["left", "right"],
-                                  streams={"openpose": shards.StreamSpec((50, 3))}, fingerprint={"fixture": 1})
+    writer = shards.DatasetWriter(
+        path,
+        name="fixture",
+        classes=["left", "right"],
+        streams={"openpose": shards.StreamSpec((50, 3))},
+        fingerprint={"fixture": 1},
+    )
 
     def sample(i):
-        kp = seq[rng.integers(0, 20):].copy()
+        kp = seq[rng.integers(0, 20) :].copy()
         det = kp[..., 2] > 0
         kp[..., :2] += rng.normal(scale=3.0, size=kp[..., :2].shape)
         if i % 2:
@@ -109,9 +127,14 @@ def make_openpose_dataset(path: Path) -> Path:
         return shards.Sample(f"f{i:02d}", i % 2, {"openpose": kp.astype(np.float32)}, {"subject": i % 4})
 
     def splits(records):
-        return {"train": [r["id"] for r in records if r["subject"] < 3], "test": [r["id"] for r in records if r["subject"] == 3]}
+        return {
+            "train": [r["id"] for r in records if r["subject"] < 3],
+            "test": [r["id"] for r in records if r["subject"] == 3],
+        }
 
-    shards.convert(list(range(12)), sample, writer, splits=splits, item_id=lambda i: f"f{i:02d}", shard_size=8, progress=False)
+    shards.convert(
+        list(range(12)), sample, writer, splits=splits, item_id=lambda i: f"f{i:02d}", shard_size=8, progress=False
+    )
     return path
 
 
@@ -122,31 +145,44 @@ def make_ntu_dataset(path: Path) -> Path:
 
     samples = [ntu.ntu_sample(str(p)) for p in NTU_FIXTURES]
     rng = np.random.default_rng(0)
-    writer = shards.DatasetWriter(path, name="ntu_fixture", classes=["a011", "a058"],
-                                  streams={"x3d": shards.StreamSpec((2, 25, 3)), "x2d": shards.StreamSpec((2, 25, 2))},
-                                  fingerprint={"ntu_fixture": 1})
+    writer = shards.DatasetWriter(
+        path,
+        name="ntu_fixture",
+        classes=["a011", "a058"],
+        streams={"x3d": shards.StreamSpec((2, 25, 3)), "x2d": shards.StreamSpec((2, 25, 2))},
+        fingerprint={"ntu_fixture": 1},
+    )
 
     def sample(i):
         src = samples[i % 2]
         start = int(rng.integers(0, 10))
-        streams = {s: (src.streams[s][start:] + rng.normal(scale=0.01, size=src.streams[s][start:].shape)).astype(np.float32)
-                   for s in ("x3d", "x2d")}
+        streams = {
+            s: (src.streams[s][start:] + rng.normal(scale=0.01, size=src.streams[s][start:].shape)).astype(np.float32)
+            for s in ("x3d", "x2d")
+        }
         return shards.Sample(f"n{i:02d}", i % 2, streams, {"subject": i % 4})
 
     def splits(records):
-        return {"train": [r["id"] for r in records if r["subject"] < 3], "test": [r["id"] for r in records if r["subject"] == 3]}
+        return {
+            "train": [r["id"] for r in records if r["subject"] < 3],
+            "test": [r["id"] for r in records if r["subject"] == 3],
+        }
 
-    shards.convert(list(range(8)), sample, writer, splits=splits, item_id=lambda i: f"n{i:02d}", shard_size=8, progress=False)
+    shards.convert(
+        list(range(8)), sample, writer, splits=splits, item_id=lambda i: f"n{i:02d}", shard_size=8, progress=False
+    )
     return path
 
 
 def _train(task, dataset: Path, streams: tuple[str, ...], workdir: Path, frames: int, **kw) -> Path:
     from jaxgest.data import pipeline as data
-    from jaxgest.training import steps
     from jaxgest.training import loop as train
+    from jaxgest.training import steps
 
     cfg = steps.TrainConfig(steps=4, batch_size=4, frames=frames, eval_every=4, log_every=2, **kw)
-    train.train_and_evaluate(task, data.DataConfig(str(dataset), streams, "train", "test"), cfg, workdir, progress=False)
+    train.train_and_evaluate(
+        task, data.DataConfig(str(dataset), streams, "train", "test"), cfg, workdir, progress=False
+    )
     return workdir
 
 
@@ -157,8 +193,16 @@ def tiny_lstm_run(tmp_path_factory) -> Path:
 
     root = tmp_path_factory.mktemp("lstm_run")
     task = lstm.task(lstm.LSTMConfig(num_classes=2, hidden=8), "openpose")
-    return _train(task, make_openpose_dataset(root / "data"), ("openpose",), root / "run", 64,
-                  optimizer="adam", learning_rate=1e-2, crop="start")
+    return _train(
+        task,
+        make_openpose_dataset(root / "data"),
+        ("openpose",),
+        root / "run",
+        64,
+        optimizer="adam",
+        learning_rate=1e-2,
+        crop="start",
+    )
 
 
 TINY_UNITS = ((8, 1), (16, 2), (16, 1))

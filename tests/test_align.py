@@ -64,18 +64,31 @@ def test_align_3d_reaches_the_training_data(tmp_path):
     rng = np.random.default_rng(2)
     samples = [_sample(rng, bodies=1) for _ in range(6)]
     writer = shards.DatasetWriter(
-        tmp_path / "ds", name="align", classes=["a", "b"], fingerprint={"align": 1},
+        tmp_path / "ds",
+        name="align",
+        classes=["a", "b"],
+        fingerprint={"align": 1},
         streams={"x3d": shards.StreamSpec((1, 25, 3)), "x2d": shards.StreamSpec((1, 25, 2))},
     )
     shards.convert(
-        list(range(6)), lambda i: shards.Sample(f"s{i}", i % 2, {"x3d": samples[i], "x2d": samples[i][..., :2]}, {"k": i}),
-        writer, splits=lambda recs: {"train": [r["id"] for r in recs if r["k"] < 4], "test": [r["id"] for r in recs if r["k"] >= 4]},
-        item_id=lambda i: f"s{i}", progress=False,
+        list(range(6)),
+        lambda i: shards.Sample(f"s{i}", i % 2, {"x3d": samples[i], "x2d": samples[i][..., :2]}, {"k": i}),
+        writer,
+        splits=lambda recs: {
+            "train": [r["id"] for r in recs if r["k"] < 4],
+            "test": [r["id"] for r in recs if r["k"] >= 4],
+        },
+        item_id=lambda i: f"s{i}",
+        progress=False,
     )
     cfg = data.DataConfig(str(tmp_path / "ds"), ("x3d", "x2d"), "train", "test", standardize=False, align_3d=True)
     prepared = data.prepare_data(cfg)
     last = slice(prepared.test["x3d"].offsets[1], None)
-    np.testing.assert_allclose(prepared.test["x3d"].values[last], skeleton.align_view(samples[5]).reshape(12, -1), atol=1e-6)
-    np.testing.assert_array_equal(prepared.test["x2d"].values[last], samples[5][..., :2].reshape(12, -1))  # 2D untouched
+    np.testing.assert_allclose(
+        prepared.test["x3d"].values[last], skeleton.align_view(samples[5]).reshape(12, -1), atol=1e-6
+    )
+    np.testing.assert_array_equal(
+        prepared.test["x2d"].values[last], samples[5][..., :2].reshape(12, -1)
+    )  # 2D untouched
     with pytest.raises(ValueError, match="align_3d needs"):
         data.prepare_data(data.DataConfig(str(tmp_path / "ds"), ("x2d",), "train", "test", align_3d=True))

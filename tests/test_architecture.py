@@ -42,7 +42,9 @@ def _imports(name: str, path: Path, known: set[str]) -> set[str]:
         elif isinstance(node, ast.ImportFrom):
             base = node.module or ""
             if node.level:
-                base = ".".join(package.split(".")[: len(package.split(".")) - node.level + 1] + ([base] if base else []))
+                base = ".".join(
+                    package.split(".")[: len(package.split(".")) - node.level + 1] + ([base] if base else [])
+                )
             targets = [f"{base}.{a.name}" if f"{base}.{a.name}" in known else base for a in node.names]
         else:
             continue
@@ -54,7 +56,11 @@ GRAPH = {n: _imports(n, p, set(_modules())) for n, p in _modules().items()}
 
 
 def test_the_library_imports_no_script_or_converter_package():
-    bad = {n: sorted(d for d in deps if d.split(".")[0] != "jaxgest") for n, deps in GRAPH.items() if n.startswith("jaxgest")}
+    bad = {
+        n: sorted(d for d in deps if d.split(".")[0] != "jaxgest")
+        for n, deps in GRAPH.items()
+        if n.startswith("jaxgest")
+    }
     assert {n: d for n, d in bad.items() if d} == {}
 
 
@@ -123,8 +129,13 @@ def test_every_module_sits_in_a_folder_of_the_layers():
 
 
 def test_folders_import_only_their_own_and_lower_ones():
-    upward = {(n, d) for n, deps in GRAPH.items() if n.startswith("jaxgest")
-              for d in deps if d.startswith("jaxgest") and _layer(d) > _layer(n)}
+    upward = {
+        (n, d)
+        for n, deps in GRAPH.items()
+        if n.startswith("jaxgest")
+        for d in deps
+        if d.startswith("jaxgest") and _layer(d) > _layer(n)
+    }
     assert upward == set(UPWARD), sorted(upward - set(UPWARD))
 
 
@@ -192,9 +203,17 @@ def _without_export(name: str):
 # what a spec may import: no JAX, Flax or network code, so every CLI's --help stays fast (test_console_scripts);
 # the registry itself (the hallucination net's --backbone choices) and serialize (the base's config_from_dict)
 # import none either
-SPEC_IMPORTS = {"jaxgest.argtypes", "jaxgest.errors", "jaxgest.skeleton.graphs", "jaxgest.skeleton",
-                "jaxgest.skeleton.layouts", "jaxgest.models.base", "jaxgest.models", "jaxgest.serialize",
-                "jaxgest.devices.cpu"}
+SPEC_IMPORTS = {
+    "jaxgest.argtypes",
+    "jaxgest.errors",
+    "jaxgest.skeleton.graphs",
+    "jaxgest.skeleton",
+    "jaxgest.skeleton.layouts",
+    "jaxgest.models.base",
+    "jaxgest.models",
+    "jaxgest.serialize",
+    "jaxgest.devices.cpu",
+}
 
 
 def test_specs_import_no_network_code():
@@ -208,29 +227,34 @@ def test_specs_import_no_network_code():
 
 def test_spec_constants_agree_with_the_code_they_stand_for():
     from experiments import sweep as sweep_cli
-    from jaxgest.models import losses
+    from jaxgest.models import hallucination_spec, losses
     from jaxgest.training import sweep
-    from jaxgest.models import hallucination_spec
 
     assert hallucination_spec.HAL_REDUCTIONS == losses.HAL_REDUCTIONS
     assert hallucination_spec.WEIGHTS == losses.LossWeights._fields
     assert sweep_cli.CONV_BATCHING == sweep.CONV_BATCHING
 
 
-@pytest.mark.parametrize("name, options", [
-    ("restcn", {"dropout": 0.3, "l1": 0.0, "split_residual": True, "label_smoothing": 0.1}),
-    ("lstm", {"hidden": 8, "layers": 2, "dropout": 0.25}),
-    ("stgcn", {"dropout": 0.1, "graph": "BODY_25"}),
-    ("stgcn", {"graph_parents": "0,0,1,1"}),
-    ("hallucination", {"loss_weights": "a=10,p=1", "hal_reduction": "sum", "dropout": 0.2}),
-    ("hallucination", {"backbone": "stgcn"}),
-])
+@pytest.mark.parametrize(
+    "name, options",
+    [
+        ("restcn", {"dropout": 0.3, "l1": 0.0, "split_residual": True, "label_smoothing": 0.1}),
+        ("lstm", {"hidden": 8, "layers": 2, "dropout": 0.25}),
+        ("stgcn", {"dropout": 0.1, "graph": "BODY_25"}),
+        ("stgcn", {"graph_parents": "0,0,1,1"}),
+        ("hallucination", {"loss_weights": "a=10,p=1", "hal_reduction": "sum", "dropout": 0.2}),
+        ("hallucination", {"backbone": "stgcn"}),
+    ],
+)
 def test_record_flags_rebuild_the_model_config_and_weights(name, options):
     spec, module = models.spec(name), models.get(name)
-    shapes = {"x3d": (1, 4, 3), "x2d": (1, 4, 2)} if options.get("graph_parents") else {"x3d": (1, 25, 3), "x2d": (1, 25, 2)}
+    shapes = (
+        {"x3d": (1, 4, 3), "x2d": (1, 4, 2)} if options.get("graph_parents") else {"x3d": (1, 25, 3), "x2d": (1, 25, 2)}
+    )
     streams = tuple(spec.STREAMS) if name != "stgcn" else ("x3d",)
-    build = lambda opts: module.build({**{f.name: f.default for f in spec.FLAGS}, **opts}, num_classes=4,
-                                      streams=streams, frame_shapes=shapes)
+    build = lambda opts: module.build(
+        {**{f.name: f.default for f in spec.FLAGS}, **opts}, num_classes=4, streams=streams, frame_shapes=shapes
+    )
     task = build(options)
     weights = record.jsonable(jax.device_get(task.weights))
     back = spec.record_flags(json.loads(json.dumps(record.jsonable(task.config))), weights)
@@ -246,7 +270,9 @@ def _parse(*argv: str) -> argparse.Namespace:
     return p.parse_args(list(argv))
 
 
-@pytest.mark.parametrize("model, flag", [("restcn", "--hidden=4"), ("hallucination", "--l1=0"), ("lstm", "--init_2d=runs/x")])
+@pytest.mark.parametrize(
+    "model, flag", [("restcn", "--hidden=4"), ("hallucination", "--l1=0"), ("lstm", "--init_2d=runs/x")]
+)
 def test_a_flag_of_another_model_is_an_error_naming_both(tiny_dataset, model, flag):
     with pytest.raises(configs.FlagError, match=f"{flag.split('=')[0]} is not a flag of --model {model}"):
         configs.build(_parse("--model", model, "--data", str(tiny_dataset), flag))
@@ -254,8 +280,20 @@ def test_a_flag_of_another_model_is_an_error_naming_both(tiny_dataset, model, fl
 
 def test_model_flags_take_the_models_defaults(tiny_dataset):
     assert configs.build(_parse("--data", str(tiny_dataset))).task.config.dropout == 0.5
-    lstm_exp = configs.build(_parse("--model", "lstm", "--data", str(tiny_dataset), "--stream", "x3d", "--host_devices", "1",
-                                    "--recipe", "thesis"))  # the default recipe gives the LSTM dropout 0.5
+    lstm_exp = configs.build(
+        _parse(
+            "--model",
+            "lstm",
+            "--data",
+            str(tiny_dataset),
+            "--stream",
+            "x3d",
+            "--host_devices",
+            "1",
+            "--recipe",
+            "thesis",
+        )
+    )  # the default recipe gives the LSTM dropout 0.5
     assert lstm_exp.task.config.dropout == 0.0 and lstm_exp.train.optimizer == "adam"
     assert configs.build(_parse("--data", str(tiny_dataset), "--dropout", "0.2")).task.config.dropout == 0.2
     assert float(configs.build(_parse("--data", str(tiny_dataset), "--l1", "0.5")).task.weights["l1"]) == 0.5
@@ -300,31 +338,45 @@ def test_cli_prints_a_user_error_as_one_line_and_lets_bugs_through(tiny_dataset,
     from jaxgest.training import loop as train
 
     with pytest.raises(SystemExit, match="^error: --stream: .* no stream 'nope'"):
-        train_cli.main(["--data", str(tiny_dataset), "--stream", "nope", "--workdir", str(tmp_path / "w"), "--no_progress"])
+        train_cli.main(
+            ["--data", str(tiny_dataset), "--stream", "nope", "--workdir", str(tmp_path / "w"), "--no_progress"]
+        )
 
     def bug(*a, **k):
         raise KeyError("a bug")
 
     monkeypatch.setattr(train, "train_and_evaluate", bug)
     with pytest.raises(KeyError, match="a bug"):
-        train_cli.main(["--data", str(tiny_dataset), "--workdir", str(tmp_path / "w"), "--no_progress", "--frames", "8"])
+        train_cli.main(
+            ["--data", str(tiny_dataset), "--workdir", str(tmp_path / "w"), "--no_progress", "--frames", "8"]
+        )
 
 
 def test_every_user_error_class_is_a_user_error():
+    from jaxgest.data import reader, shards, synthetic
+    from jaxgest.models import hallucination, losses
     from jaxgest.runs import checkpoint
-    from jaxgest.data import reader
     from jaxgest.serving import early
-    from jaxgest.models import losses
     from jaxgest.serving import streaming as online
-    from jaxgest.data import shards
-    from jaxgest.training import steps
-    from jaxgest.training import sweep
-    from jaxgest.data import synthetic
     from jaxgest.training import loop as train
-    from jaxgest.models import hallucination
+    from jaxgest.training import steps, sweep
 
-    for cls in (checkpoint.CheckpointMismatchError, checkpoint.RunDirectoryError, reader.DatasetError, early.EarlyDetectionError,
-                losses.LossWeightError, online.RunError, shards.ShardError, steps.FreezeError, sweep.SweepError,
-                synthetic.SyntheticError, train.NonFiniteLossError, train.ResumeMismatchError, hallucination.InitRunError,
-                configs.FlagError, record.RecordError, models.UnknownModelError):
+    for cls in (
+        checkpoint.CheckpointMismatchError,
+        checkpoint.RunDirectoryError,
+        reader.DatasetError,
+        early.EarlyDetectionError,
+        losses.LossWeightError,
+        online.RunError,
+        shards.ShardError,
+        steps.FreezeError,
+        sweep.SweepError,
+        synthetic.SyntheticError,
+        train.NonFiniteLossError,
+        train.ResumeMismatchError,
+        hallucination.InitRunError,
+        configs.FlagError,
+        record.RecordError,
+        models.UnknownModelError,
+    ):
         assert issubclass(cls, UserError), cls

@@ -95,7 +95,9 @@ def test_without_a_split_the_cli_warns_in_one_line_naming_test_fraction(tmp_path
     err = capsys.readouterr().err.splitlines()
     assert len(err) == 1 and err[0].startswith(f"warning: {tmp_path / 'o'}: all 4 samples are in split 'train'")
     assert "--test_fraction" in err[0]
-    assert arrays.main(["--npz", str(path), "--out", str(tmp_path / "p"), "--test_fraction", "0.5", "--no_progress"]) == 0
+    assert (
+        arrays.main(["--npz", str(path), "--out", str(tmp_path / "p"), "--test_fraction", "0.5", "--no_progress"]) == 0
+    )
     assert capsys.readouterr().err == ""  # a held-out test split: nothing to warn about
 
 
@@ -110,11 +112,15 @@ def test_string_labels_become_classes(tmp_path):
     ds = reader.open_dataset(tmp_path / "a")
     assert [ds.classes[k] for k in ds.labels] == names.tolist()
     # with 'classes', string labels take its order; bytes are decoded
-    path = _save(tmp_path, x=x, y=names.astype("S"), classes=np.array(["wave", "point", "clap"]), split=np.array(["a"] * 6))
+    path = _save(
+        tmp_path, x=x, y=names.astype("S"), classes=np.array(["wave", "point", "clap"]), split=np.array(["a"] * 6)
+    )
     loaded = arrays.load_arrays(path)
     assert loaded["classes"] == ["wave", "point", "clap"] and loaded["y"].tolist() == [0, 2, 0, 1, 2, 0]
-    for bad, message in ((dict(classes=np.array(["wave", "clap"])), r"'y' names 1 class\(es\) not in 'classes', e.g. \['point'\]"),
-                         (dict(y=np.array(["wave", "", "a", "b", "c", "d"])), r"'y'\[1\] is an empty class name")):
+    for bad, message in (
+        (dict(classes=np.array(["wave", "clap"])), r"'y' names 1 class\(es\) not in 'classes', e.g. \['point'\]"),
+        (dict(y=np.array(["wave", "", "a", "b", "c", "d"])), r"'y'\[1\] is an empty class name"),
+    ):
         path = _save(tmp_path, **{"x": x, "y": names, **bad})
         with pytest.raises(ArraysError, match=message):
             arrays.load_arrays(path)
@@ -123,7 +129,9 @@ def test_string_labels_become_classes(tmp_path):
 def test_a_hold_out_that_leaves_a_class_without_test_samples_warns(tmp_path):
     y = np.array([0] * 10 + [1])  # class 1 has one sample: round(0.2 x 1) = 0 of it is held out
     path = _save(tmp_path, x=np.zeros((11, 2, 1)), y=y, classes=np.array(["many", "single"]))
-    with pytest.warns(DatasetWarning, match=r"--test_fraction 0\.2 holds out no sample of 1 of the 2 classes.*'single' \(1\)"):
+    with pytest.warns(
+        DatasetWarning, match=r"--test_fraction 0\.2 holds out no sample of 1 of the 2 classes.*'single' \(1\)"
+    ):
         m = arrays.convert_arrays(path, tmp_path / "a", test_fraction=0.2, progress=False)
     assert len(m["splits"]["test"]) == 2
 
@@ -212,14 +220,14 @@ def test_msr_action3d_reader(tmp_path):
     src.mkdir()
     good = {}
     for a, s, e in [(1, 1, 1), (1, 2, 1), (2, 3, 2), (20, 10, 3)]:
-        good[f"a{a:02d}_s{s:02d}_e{e:02d}"] = _msr_file(src / f"a{a:02d}_s{s:02d}_e{e:02d}_skeleton3D.txt", 12 + a, a + s,
-                                                        zero_frames=(0, 5) if a == 2 else ())
+        good[f"a{a:02d}_s{s:02d}_e{e:02d}"] = _msr_file(
+            src / f"a{a:02d}_s{s:02d}_e{e:02d}_skeleton3D.txt", 12 + a, a + s, zero_frames=(0, 5) if a == 2 else ()
+        )
     _msr_file(src / "a03_s01_e01_skeleton3D.txt", 30, 7, zero_frames=tuple(range(25)))  # 5 tracked frames
     (src / "a04_s01_e01_skeleton3D.txt").write_text("0.1 0.2 0.3 1.0\n" * 21)  # not whole frames
     (src / "a05_s01_e01_skeleton3D.txt").write_text("0.1 nope 0.3 1.0\n" * 20)
     _msr_file(src / "a06_s01_e01_skeleton3D.txt", 15, 3)  # fine, but not in the paper's list
-    (src / "files_used_in_cvpr12_paper.txt").write_text(
-        "\n".join([*good, "a03_s01_e01", "a04_s01_e01", "a05_s01_e01"]))
+    (src / "files_used_in_cvpr12_paper.txt").write_text("\n".join([*good, "a03_s01_e01", "a04_s01_e01", "a05_s01_e01"]))
     d = msr_action3d.build_arrays(src)
     assert d["ids"].tolist() == sorted(good)
     assert d["split"].tolist() == ["train", "test", "train", "test"]  # subjects 1 3 5 7 9 train

@@ -7,8 +7,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxgest.training import augment
 from jaxgest.skeleton import layouts as skeleton
+from jaxgest.training import augment
 
 B, T = 4, 12
 
@@ -29,7 +29,9 @@ def _points(d: int, m: int = 1, j: int = 25, seed: int = 0):
 
 def _geometry(shape, layout=skeleton.NTU25):
     f = int(np.prod(shape))
-    return {"x": augment.StreamGeometry(shape, skeleton.mirror_map(layout), np.zeros(f, np.float32), np.ones(f, np.float32))}
+    return {
+        "x": augment.StreamGeometry(shape, skeleton.mirror_map(layout), np.zeros(f, np.float32), np.ones(f, np.float32))
+    }
 
 
 def _run(ops, x, mask, key=0, **kw):
@@ -68,7 +70,9 @@ def test_a_2d_stream_gets_in_plane_motions_only():
 def test_3d_rotation_keeps_bone_lengths_and_the_whole_sample_turns_together():
     x, mask = _points(3)
     out = _run(["rotate"], x, mask)
-    bones = lambda p: np.linalg.norm(p[..., [c for c, _ in skeleton.NTU25.bones], :] - p[..., [q for _, q in skeleton.NTU25.bones], :], axis=-1)
+    bones = lambda p: np.linalg.norm(
+        p[..., [c for c, _ in skeleton.NTU25.bones], :] - p[..., [q for _, q in skeleton.NTU25.bones], :], axis=-1
+    )
     np.testing.assert_allclose(bones(out), bones(x), rtol=1e-4, atol=1e-5)
 
 
@@ -137,12 +141,23 @@ def test_a_paired_2d_stream_stays_the_projection_of_its_augmented_3d_stream(sign
     assert augment.pair_signs(x2.reshape(-1, 2), x3.reshape(-1, 3)) == signs
     ops = ("rotate", "scale", "shear", "translate", "jitter", "flip", "crop_resize")
     geometry = {
-        "x3d": augment.StreamGeometry(x3.shape[2:], skeleton.mirror_map(skeleton.NTU25), np.zeros(x3[0, 0].size), np.ones(x3[0, 0].size)),
-        "x2d": augment.StreamGeometry(x2.shape[2:], skeleton.mirror_map(skeleton.NTU25), np.zeros(x2[0, 0].size), np.ones(x2[0, 0].size),
-                                      pair=("x3d", signs)),
+        "x3d": augment.StreamGeometry(
+            x3.shape[2:], skeleton.mirror_map(skeleton.NTU25), np.zeros(x3[0, 0].size), np.ones(x3[0, 0].size)
+        ),
+        "x2d": augment.StreamGeometry(
+            x2.shape[2:],
+            skeleton.mirror_map(skeleton.NTU25),
+            np.zeros(x2[0, 0].size),
+            np.ones(x2[0, 0].size),
+            pair=("x3d", signs),
+        ),
     }
     fn = augment.make_augment(augment.AugmentConfig(ops=ops, rotate=0.5, scale=0.3, shear=0.3, jitter=0.05), geometry)
-    batch = {"x3d": jnp.asarray(x3.reshape(B, T, -1)), "x2d": jnp.asarray(x2.reshape(B, T, -1)), "mask": jnp.asarray(mask)}
+    batch = {
+        "x3d": jnp.asarray(x3.reshape(B, T, -1)),
+        "x2d": jnp.asarray(x2.reshape(B, T, -1)),
+        "mask": jnp.asarray(mask),
+    }
     out = jax.jit(fn)(batch, jax.random.key(3))
     a3 = np.asarray(out["x3d"]).reshape(x3.shape)
     a2 = np.asarray(out["x2d"]).reshape(x2.shape)
@@ -151,14 +166,21 @@ def test_a_paired_2d_stream_stays_the_projection_of_its_augmented_3d_stream(sign
     # unpaired (as before): unrelated draws, the projection is lost
     geometry["x2d"] = dataclasses.replace(geometry["x2d"], pair=None)
     out = jax.jit(augment.make_augment(augment.AugmentConfig(ops=ops, rotate=0.5, scale=0.3, shear=0.3), geometry))(
-        batch, jax.random.key(3))
-    assert np.abs(np.asarray(out["x2d"]).reshape(x2.shape) - np.asarray(out["x3d"]).reshape(x3.shape)[..., :2] * f).max() > 0.1
+        batch, jax.random.key(3)
+    )
+    assert (
+        np.abs(np.asarray(out["x2d"]).reshape(x2.shape) - np.asarray(out["x3d"]).reshape(x3.shape)[..., :2] * f).max()
+        > 0.1
+    )
 
 
 def test_pairs_finds_the_projection_and_ignores_unrelated_streams():
     x3, _ = _points(3)
     flat3 = x3.reshape(-1, 25 * 3)
     shapes = {"x3d": (1, 25, 3), "x2d": (1, 25, 2), "other": (1, 25, 2)}
-    vals = {"x3d": flat3, "x2d": (x3[..., :2] * [1, -1]).reshape(-1, 50),
-            "other": np.random.default_rng(9).normal(size=(len(flat3), 50))}
+    vals = {
+        "x3d": flat3,
+        "x2d": (x3[..., :2] * [1, -1]).reshape(-1, 50),
+        "other": np.random.default_rng(9).normal(size=(len(flat3), 50)),
+    }
     assert augment.pairs(shapes, vals) == {"x2d": ("x3d", (1.0, -1.0))}

@@ -5,12 +5,11 @@ import dataclasses
 import json
 import math
 
-
 from experiments import configs
 from jaxgest.data import pipeline as data
-from jaxgest.training import loop as train
-from jaxgest.training import config as tc
 from jaxgest.models import res_tcn
+from jaxgest.training import config as tc
+from jaxgest.training import loop as train
 
 TINY = res_tcn.ResTCNConfig(num_classes=3, stem_filters=8, units=((8, 1), (16, 2)))
 
@@ -41,8 +40,21 @@ def test_a_run_prints_its_budget_and_given_flags_win(tiny_dataset, capsys):
     assert line.startswith("budget: 1,500 steps = max(110 epochs x 16 clips / batch 16 = 110, floor 1,500); batch 16 ")
     assert "warmup 75" in line and "early stop after 600 steps" in line and "refit on all 24 training clips" in line
     assert exp.budget["steps"] == 1500 and exp.budget["train_samples"] == 16 and exp.budget["why"] == line
-    exp, (line,) = _build(capsys, "--data", str(tiny_dataset), "--steps", "7", "--batch_size", "8", "--warmup_steps", "2",
-                          "--refit", "off", "--early_stop_patience", "0")
+    exp, (line,) = _build(
+        capsys,
+        "--data",
+        str(tiny_dataset),
+        "--steps",
+        "7",
+        "--batch_size",
+        "8",
+        "--warmup_steps",
+        "2",
+        "--refit",
+        "off",
+        "--early_stop_patience",
+        "0",
+    )
     assert (exp.train.steps, exp.train.batch_size, exp.train.warmup_steps, exp.train.refit) == (7, 8, 2, False)
     assert "7 steps (--steps)" in line and "batch 8 (--batch_size)" in line and "no early stop" in line
     exp, _ = _build(capsys, "--data", str(tiny_dataset), "--epochs", "2")
@@ -91,7 +103,9 @@ def test_after_evaluation_keeps_the_best_and_stops_on_a_plateau():
     last = train.after_evaluation(dataclasses.replace(loop, step=10), [_val(0.1, 9.0)], RULES)
     assert last.stopped_at is None  # the last step is no early stop
     off = dataclasses.replace(RULES, patience=0, keep_best=False)  # a sweep: neither
-    swept = train.after_evaluation(train.LoopState(step=2, diverged=(None, None)), [_val(0.5, 2.0), _val(0.4, 2.1)], off)
+    swept = train.after_evaluation(
+        train.LoopState(step=2, diverged=(None, None)), [_val(0.5, 2.0), _val(0.4, 2.1)], off
+    )
     assert swept.history == () and swept.best is None and not swept.new_best and swept.stopped_at is None
 
 

@@ -38,11 +38,19 @@ def isogd(tmp_path: Path) -> dict[str, Path]:
     )
     (lists / "valid_list.txt").write_text("valid/001/M_00001.avi valid/001/K_00001.avi 12\n")
     (lists / "test_list.txt").write_text(  # unlabelled, as first released
-        "test/001/M_00001.avi test/001/K_00001.avi\n"
-        "test/001/M_00002.avi test/001/K_00002.avi\n"
+        "test/001/M_00001.avi test/001/K_00001.avi\ntest/001/M_00002.avi test/001/K_00002.avi\n"
     )
-    for i, rel in enumerate(["train/001/M_00001", "train/001/M_00002", "train/001/M_00003",
-                             "train/002/M_00102", "valid/001/M_00001", "test/001/M_00001", "test/001/M_00002"]):
+    for i, rel in enumerate(
+        [
+            "train/001/M_00001",
+            "train/001/M_00002",
+            "train/001/M_00003",
+            "train/002/M_00102",
+            "valid/001/M_00001",
+            "test/001/M_00001",
+            "test/001/M_00002",
+        ]
+    ):
         _video(kp, rel, start=7 * i)
     classes = tmp_path / "helicopter.txt"
     classes.write_text("# IsoGD label id -> name\n12 Land\n10 HoldOver\n")
@@ -50,8 +58,9 @@ def isogd(tmp_path: Path) -> dict[str, Path]:
 
 
 def test_convert_with_classes(isogd):
-    m = chalearn.convert_chalearn(isogd["lists"], isogd["keypoints"], isogd["out"], classes=isogd["classes"],
-                                  progress=False)
+    m = chalearn.convert_chalearn(
+        isogd["lists"], isogd["keypoints"], isogd["out"], classes=isogd["classes"], progress=False
+    )
     assert m["classes"] == ["Land", "HoldOver"]  # file order: id 12 -> 0, id 10 -> 1
     assert m["splits"] == {
         "train": ["train/001/M_00001", "train/001/M_00002", "train/002/M_00102"],
@@ -79,8 +88,18 @@ def test_convert_with_classes(isogd):
 
 
 def test_cli_all_classes(isogd):
-    chalearn.main(["--lists", str(isogd["lists"]), "--keypoints", str(isogd["keypoints"]), "--out", str(isogd["out"]),
-                   "--no_progress", "--body"])
+    chalearn.main(
+        [
+            "--lists",
+            str(isogd["lists"]),
+            "--keypoints",
+            str(isogd["keypoints"]),
+            "--out",
+            str(isogd["out"]),
+            "--no_progress",
+            "--body",
+        ]
+    )
     m = json.loads((isogd["out"] / "manifest.json").read_text())
     assert len(m["classes"]) == 249 and m["classes"][9] == "10" and m["classes"][98] == "99"
     assert len(m["splits"]["train"]) == 4 and m["info"]["other_classes"]["train"] == 0
@@ -120,8 +139,9 @@ def test_list_and_class_file_errors(tmp_path):
 def test_unreadable_sequence_is_rejected(isogd):
     victim = sorted((isogd["keypoints"] / "train/001/M_00001").iterdir())[2]
     victim.write_text('{"people": [{"pose_keypoints_2d": [1, 2]}]}')
-    m = chalearn.convert_chalearn(isogd["lists"], isogd["keypoints"], isogd["out"], classes=isogd["classes"],
-                                  progress=False)
+    m = chalearn.convert_chalearn(
+        isogd["lists"], isogd["keypoints"], isogd["out"], classes=isogd["classes"], progress=False
+    )
     reason = {r["id"]: r["reason"] for r in m["rejected"]}["train/001/M_00001"]
     assert victim.name in reason and "expected 75" in reason
     assert m["splits"]["train"] == ["train/001/M_00002", "train/002/M_00102"]

@@ -55,8 +55,27 @@ def test_train_cli_records_the_chosen_T(tmp_path, tiny_dataset, capsys):
     manifest = json.loads((data / "manifest.json").read_text())
     manifest["info"]["frames"] = 12
     (data / "manifest.json").write_text(json.dumps(manifest))
-    train_cli.main(["--data", str(data), "--model", "lstm", "--stream", "x3d", "--hidden", "4", "--steps", "2",
-                    "--batch_size", "4", "--eval_every", "2", "--workdir", str(tmp_path / "run"), "--no_progress"])
+    train_cli.main(
+        [
+            "--data",
+            str(data),
+            "--model",
+            "lstm",
+            "--stream",
+            "x3d",
+            "--hidden",
+            "4",
+            "--steps",
+            "2",
+            "--batch_size",
+            "4",
+            "--eval_every",
+            "2",
+            "--workdir",
+            str(tmp_path / "run"),
+            "--no_progress",
+        ]
+    )
     assert "T = 12 frames (the manifest's info.frames)" in capsys.readouterr().err
     record = json.loads((tmp_path / "run" / "run.json").read_text())
     assert record["train_config"]["frames"] == 12
@@ -102,9 +121,15 @@ def _record(exp: configs.Experiment) -> dict:
 
     from jaxgest import serialize as record
 
-    return {"task": exp.task.name, "model_config": record.jsonable(exp.task.config), "train_config": record.jsonable(exp.train),
-            "data_config": record.jsonable(exp.data), "weights": record.jsonable(jax.device_get(exp.task.weights)),
-            "classes": ["c0", "c1", "c2"], "normalizers": {}}
+    return {
+        "task": exp.task.name,
+        "model_config": record.jsonable(exp.task.config),
+        "train_config": record.jsonable(exp.train),
+        "data_config": record.jsonable(exp.data),
+        "weights": record.jsonable(jax.device_get(exp.task.weights)),
+        "classes": ["c0", "c1", "c2"],
+        "normalizers": {},
+    }
 
 
 def _same(a: configs.Experiment, b: configs.Experiment) -> bool:
@@ -115,18 +140,111 @@ def _from_config(path, *argv: str) -> configs.Experiment:
     return configs.build(configs.parse_args(_parser(), ["--config", str(path), *argv]))
 
 
-@pytest.mark.parametrize("flags", [
-    ("--stream", "x2d", "--dropout", "0.3", "--l1", "0", "--seed", "3", "--augment", "rotate,flip", "--layout", "NTU25",
-     "--center", "frame", "--lr", "0.05", "--decay_steps", "5,9", "--schedule", "step", "--clip_norm", "2", "--split_residual",
-     "--test_clips", "4", "--crop", "uniform"),
-    ("--recipe", "thesis", "--val_split", "test", "--epochs", "2", "--batch_size", "8", "--plateau_patience_epochs", "1.5"),
-    ("--model", "lstm", "--stream", "x3d", "--hidden", "8", "--layers", "2", "--frames", "12", "--host_devices", "2",
-     "--up_bone", "0,1", "--side_bone", "1,2", "--scale_bone", "0,2", "--root", "0", "--body_rotate", "--no_body_scale"),
-    ("--model", "stgcn", "--graph_parents", "0,0,1,1", "--align_3d", "--weight_decay", "0", "--val_fraction", "0.3",
-     "--val_by", "class", "--val_seed", "4", "--warmup_steps", "3"),
-    ("--model", "hallucination", "--stream", "x2d,x3d", "--loss_weights", "a=10,p=1", "--hal_reduction", "sum",
-     "--freeze", "net3d", "--optimizer", "adamw", "--eval_every", "3", "--log_every", "2"),
-])
+@pytest.mark.parametrize(
+    "flags",
+    [
+        (
+            "--stream",
+            "x2d",
+            "--dropout",
+            "0.3",
+            "--l1",
+            "0",
+            "--seed",
+            "3",
+            "--augment",
+            "rotate,flip",
+            "--layout",
+            "NTU25",
+            "--center",
+            "frame",
+            "--lr",
+            "0.05",
+            "--decay_steps",
+            "5,9",
+            "--schedule",
+            "step",
+            "--clip_norm",
+            "2",
+            "--split_residual",
+            "--test_clips",
+            "4",
+            "--crop",
+            "uniform",
+        ),
+        (
+            "--recipe",
+            "thesis",
+            "--val_split",
+            "test",
+            "--epochs",
+            "2",
+            "--batch_size",
+            "8",
+            "--plateau_patience_epochs",
+            "1.5",
+        ),
+        (
+            "--model",
+            "lstm",
+            "--stream",
+            "x3d",
+            "--hidden",
+            "8",
+            "--layers",
+            "2",
+            "--frames",
+            "12",
+            "--host_devices",
+            "2",
+            "--up_bone",
+            "0,1",
+            "--side_bone",
+            "1,2",
+            "--scale_bone",
+            "0,2",
+            "--root",
+            "0",
+            "--body_rotate",
+            "--no_body_scale",
+        ),
+        (
+            "--model",
+            "stgcn",
+            "--graph_parents",
+            "0,0,1,1",
+            "--align_3d",
+            "--weight_decay",
+            "0",
+            "--val_fraction",
+            "0.3",
+            "--val_by",
+            "class",
+            "--val_seed",
+            "4",
+            "--warmup_steps",
+            "3",
+        ),
+        (
+            "--model",
+            "hallucination",
+            "--stream",
+            "x2d,x3d",
+            "--loss_weights",
+            "a=10,p=1",
+            "--hal_reduction",
+            "sum",
+            "--freeze",
+            "net3d",
+            "--optimizer",
+            "adamw",
+            "--eval_every",
+            "3",
+            "--log_every",
+            "2",
+        ),
+    ],
+)
 def test_a_run_repeated_from_its_run_json_has_the_same_configs(tiny_dataset, tmp_path, flags):
     exp = configs.build(_parser().parse_args(["--data", str(tiny_dataset), *flags]))
     (tmp_path / "run.json").write_text(json.dumps(_record(exp)))
@@ -139,43 +257,70 @@ def test_a_command_line_flag_changes_only_its_field(tiny_dataset, tmp_path):
     (tmp_path / "run.json").write_text(json.dumps(_record(exp)))
     base = _record(exp)
     seed = _record(_from_config(tmp_path, "--seed", "7"))
-    assert seed["train_config"] == {**base["train_config"], "seed": 7} and {**seed, "train_config": None} == {**base, "train_config": None}
+    assert seed["train_config"] == {**base["train_config"], "seed": 7} and {**seed, "train_config": None} == {
+        **base,
+        "train_config": None,
+    }
     dropout = _record(_from_config(tmp_path, "--dropout", "0.1"))
     assert dropout == {**base, "model_config": {**base["model_config"], "dropout": 0.1}}
     stream = _record(_from_config(tmp_path, "--stream", "x2d"))
     assert stream == {**base, "data_config": {**base["data_config"], "streams": ["x2d"]}}
     epochs = _from_config(tmp_path, "--epochs", "1")  # --epochs replaces the run's --steps
     assert epochs.train.steps == 1 and epochs.train.seed == exp.train.seed
-    lstm = _from_config(tmp_path, "--model", "lstm", "--stream", "x3d", "--host_devices", "1")  # the run's restcn flags drop
+    lstm = _from_config(
+        tmp_path, "--model", "lstm", "--stream", "x3d", "--host_devices", "1"
+    )  # the run's restcn flags drop
     # the LSTM's recipe dropout (0.5), not the file's 0.3
     assert lstm.task.name == "lstm" and lstm.data == exp.data and lstm.task.config.dropout == 0.5
 
 
 def test_a_plain_json_config_file_gives_flags_and_the_command_line_wins(tiny_dataset, tmp_path):
     path = tmp_path / "lstm.json"
-    path.write_text(json.dumps({"model": "lstm", "data": str(tiny_dataset), "stream": "x3d", "hidden": 8, "steps": 3,
-                                "standardize": False, "body_rotate": True, "freeze": None, "lr": 0.0001}))
+    path.write_text(
+        json.dumps(
+            {
+                "model": "lstm",
+                "data": str(tiny_dataset),
+                "stream": "x3d",
+                "hidden": 8,
+                "steps": 3,
+                "standardize": False,
+                "body_rotate": True,
+                "freeze": None,
+                "lr": 0.0001,
+            }
+        )
+    )
     exp = _from_config(path, "--hidden", "16", "--host_devices", "1")
     assert exp.task.config.hidden == 16 and exp.train.steps == 3 and exp.train.learning_rate == 1e-4
     assert not exp.data.standardize and exp.data.rotate
 
 
-@pytest.mark.parametrize("content, match", [
-    (None, "no such file"),
-    ("{not json", "not a readable JSON file"),
-    ("[1, 2]", "expected a JSON object"),
-    ('{"bogus": 1}', "'bogus' is not a flag of python -m experiments.train"),
-    ('{"steps": "many"}', "argument --steps: must be an integer >= 1, got 'many'"),
-    ('{"steps": 0}', "--steps"),
-    ('{"model": "ctrgcn"}', "argument --model: invalid choice"),
-    ('{"standardize": "yes"}', "'standardize' is a switch"),
-    ('{"task": "ctrgcn", "train_config": {}, "data_config": {}, "model_config": {}}', "unknown model 'ctrgcn'"),
-    ('{"task": "restcn", "train_config": {"momentum": 0.5}, "data_config": {"path": "d", "streams": ["x3d"], '
-     '"train_split": "train", "test_split": "test"}, "model_config": {}, "weights": {"l1": 0}}', "momentum=0.5"),
-    ('{"task": "restcn", "train_config": {"bogus": 1}, "data_config": {"path": "d", "streams": ["x3d"], '
-     '"train_split": "train", "test_split": "test"}, "model_config": {}}', "unknown fields ['bogus']"),
-    ('{"task": "restcn", "train_config": {}, "data_config": {}, "model_config": {}}', "not a complete run record"),
-])
+@pytest.mark.parametrize(
+    "content, match",
+    [
+        (None, "no such file"),
+        ("{not json", "not a readable JSON file"),
+        ("[1, 2]", "expected a JSON object"),
+        ('{"bogus": 1}', "'bogus' is not a flag of python -m experiments.train"),
+        ('{"steps": "many"}', "argument --steps: must be an integer >= 1, got 'many'"),
+        ('{"steps": 0}', "--steps"),
+        ('{"model": "ctrgcn"}', "argument --model: invalid choice"),
+        ('{"standardize": "yes"}', "'standardize' is a switch"),
+        ('{"task": "ctrgcn", "train_config": {}, "data_config": {}, "model_config": {}}', "unknown model 'ctrgcn'"),
+        (
+            '{"task": "restcn", "train_config": {"momentum": 0.5}, "data_config": {"path": "d", "streams": ["x3d"], '
+            '"train_split": "train", "test_split": "test"}, "model_config": {}, "weights": {"l1": 0}}',
+            "momentum=0.5",
+        ),
+        (
+            '{"task": "restcn", "train_config": {"bogus": 1}, "data_config": {"path": "d", "streams": ["x3d"], '
+            '"train_split": "train", "test_split": "test"}, "model_config": {}}',
+            "unknown fields ['bogus']",
+        ),
+        ('{"task": "restcn", "train_config": {}, "data_config": {}, "model_config": {}}', "not a complete run record"),
+    ],
+)
 def test_an_unreadable_or_invalid_config_file_is_a_user_error_naming_it(tmp_path, content, match):
     path = tmp_path / "cfg.json"
     if content is not None:
@@ -196,7 +341,9 @@ def test_a_repeated_run_needs_its_own_workdir(tiny_dataset, tmp_path):
     with pytest.raises(configs.FlagError, match="pass --workdir for the new run"):
         configs.check_workdir(args, str(run))
     configs.check_workdir(args, str(tmp_path / "other"))  # another directory is fine
-    configs.check_workdir(configs.parse_args(_parser(), ["--config", str(run), "--workdir", str(run)]), str(run))  # resume
+    configs.check_workdir(
+        configs.parse_args(_parser(), ["--config", str(run), "--workdir", str(run)]), str(run)
+    )  # resume
 
 
 def test_every_config_field_is_a_flag_or_refused(tiny_dataset):
@@ -205,8 +352,15 @@ def test_every_config_field_is_a_flag_or_refused(tiny_dataset):
 
     record = _record(configs.build(_parser().parse_args(["--data", str(tiny_dataset)])))
     flags = configs.flags_from_record(record, "run.json")
-    other = {"root": 1, "layout": "NTU25", "val_split": "test", "up_bone": [0, 1], "side_bone": [0, 1], "scale_bone": [0, 1],
-             "parents": [0, 0, 1]}
+    other = {
+        "root": 1,
+        "layout": "NTU25",
+        "val_split": "test",
+        "up_bone": [0, 1],
+        "side_bone": [0, 1],
+        "scale_bone": [0, 1],
+        "parents": [0, 0, 1],
+    }
 
     def changed(value, name):
         if value is None:
@@ -216,8 +370,14 @@ def test_every_config_field_is_a_flag_or_refused(tiny_dataset):
         if isinstance(value, (int, float)):
             return value + 1
         if isinstance(value, str):
-            return {"center": "frame", "val_by": "class", "optimizer": "adam", "schedule": "step", "crop": "start",
-                    "modality": "bone"}.get(name, value + "x")
+            return {
+                "center": "frame",
+                "val_by": "class",
+                "optimizer": "adam",
+                "schedule": "step",
+                "crop": "start",
+                "modality": "bone",
+            }.get(name, value + "x")
         if isinstance(value, list):
             return [*value, 3] if name == "decay_steps" else [*value, "x2d"]
         raise AssertionError(name)
@@ -234,8 +394,13 @@ def test_every_config_field_is_a_flag_or_refused(tiny_dataset):
                 assert configs.flags_from_record(again, "run.json") != flags, (section, name)
     augment = record["train_config"]["augment"]
     for name in (f.name for f in dataclasses.fields(configs.TrainConfig().augment)):
-        again = {**record, "train_config": {**record["train_config"], "augment": {**augment, name: changed(augment[name], name)
-                                                                                   if name != "ops" else ["flip"]}}}
+        again = {
+            **record,
+            "train_config": {
+                **record["train_config"],
+                "augment": {**augment, name: changed(augment[name], name) if name != "ops" else ["flip"]},
+            },
+        }
         if name == "ops":
             assert configs.flags_from_record(again, "run.json")["augment"] == "flip"
         else:
@@ -245,12 +410,32 @@ def test_every_config_field_is_a_flag_or_refused(tiny_dataset):
 
 @pytest.mark.filterwarnings("ignore:jaxgest.devices.cpu.configure")  # in-process CLI: JAX already started
 def test_train_cli_repeats_a_finished_run_from_its_directory(tmp_path, tiny_dataset, capsys):
-    from jaxgest.runs import checkpoint
     from jaxgest import serialize as record
+    from jaxgest.runs import checkpoint
 
     first = tmp_path / "first"
-    train_cli.main(["--data", str(tiny_dataset), "--model", "lstm", "--stream", "x3d", "--hidden", "4", "--steps", "2",
-                    "--batch_size", "4", "--eval_every", "2", "--frames", "8", "--workdir", str(first)])
+    train_cli.main(
+        [
+            "--data",
+            str(tiny_dataset),
+            "--model",
+            "lstm",
+            "--stream",
+            "x3d",
+            "--hidden",
+            "4",
+            "--steps",
+            "2",
+            "--batch_size",
+            "4",
+            "--eval_every",
+            "2",
+            "--frames",
+            "8",
+            "--workdir",
+            str(first),
+        ]
+    )
     bar = capsys.readouterr().err
     assert "batch loss=" in bar and "batch acc=" in bar  # the bar says whose values it shows: the last logged batch's
     again = tmp_path / "again"
@@ -260,12 +445,22 @@ def test_train_cli_repeats_a_finished_run_from_its_directory(tmp_path, tiny_data
     def floats(tree):
         if isinstance(tree, dict):
             tree = list(tree.values())
-        return [tree] if isinstance(tree, float) else [x for v in tree for x in floats(v)] if isinstance(tree, list) else []
+        return (
+            [tree]
+            if isinstance(tree, float)
+            else [x for v in tree for x in floats(v)]
+            if isinstance(tree, list)
+            else []
+        )
 
     written = floats(a) + floats([json.loads(line) for line in (first / "metrics.jsonl").read_text().splitlines()])
-    assert written and all(v == record.short_float(v) for v in written)  # no float32 noise: 1e-4, not 9.999999747378752e-05
+    assert written and all(
+        v == record.short_float(v) for v in written
+    )  # no float32 noise: 1e-4, not 9.999999747378752e-05
     assert b["train_config"] == {**a["train_config"], "seed": 1}
-    assert {k: b[k] for k in ("task", "model_config", "data_config", "weights")} == {k: a[k] for k in ("task", "model_config", "data_config", "weights")}
+    assert {k: b[k] for k in ("task", "model_config", "data_config", "weights")} == {
+        k: a[k] for k in ("task", "model_config", "data_config", "weights")
+    }
 
 
 def test_a_sweep_repeats_from_its_sweep_json(tiny_dataset, tmp_path):
@@ -281,7 +476,9 @@ def test_a_sweep_repeats_from_its_sweep_json(tiny_dataset, tmp_path):
     (tmp_path / "sweep.json").write_text(json.dumps({**_record(exp), "settings": [{"l1": 0.0}, {"l1": 0.001}]}))
     args = configs.parse_args(sweep_parser(), ["--config", str(tmp_path)])
     assert args.setting == ["l1=0.0", "l1=0.001"] and args.grid == [] and args.steps == 3
-    assert configs.parse_args(sweep_parser(), ["--config", str(tmp_path), "--grid", "l1=0,1"]).setting == []  # --grid replaces them
+    assert (
+        configs.parse_args(sweep_parser(), ["--config", str(tmp_path), "--grid", "l1=0,1"]).setting == []
+    )  # --grid replaces them
     assert _same(_from_config(tmp_path / "sweep.json"), exp)  # experiments.train: the sweep's run, without its settings
 
 
@@ -291,12 +488,24 @@ def test_a_named_layout_picks_the_graph_of_a_graph_model(tmp_path):
 
     from jaxgest.data import shards
 
-    writer = shards.DatasetWriter(tmp_path / "op", name="op", classes=["a", "b"],
-                                  streams={"x": shards.StreamSpec((1, 25, 2))}, fingerprint={"t": 1})
+    writer = shards.DatasetWriter(
+        tmp_path / "op",
+        name="op",
+        classes=["a", "b"],
+        streams={"x": shards.StreamSpec((1, 25, 2))},
+        fingerprint={"t": 1},
+    )
     rng = np.random.default_rng(0)
     sample = lambda i: shards.Sample(f"s{i}", i % 2, {"x": rng.normal(size=(9, 1, 25, 2)).astype(np.float32)}, {})  # noqa: E731
-    shards.convert(list(range(8)), sample, writer, splits=lambda r: {"train": [x["id"] for x in r[:6]],
-                   "test": [x["id"] for x in r[6:]]}, item_id=lambda i: f"s{i}", shard_size=8, progress=False)
+    shards.convert(
+        list(range(8)),
+        sample,
+        writer,
+        splits=lambda r: {"train": [x["id"] for x in r[:6]], "test": [x["id"] for x in r[6:]]},
+        item_id=lambda i: f"s{i}",
+        shard_size=8,
+        progress=False,
+    )
     build = lambda *flags: configs.build(_args("--data", str(tmp_path / "op"), "--model", "stgcn", *flags)).task.config  # noqa: E731
     assert build("--layout", "BODY_25").graph == "BODY_25"  # one vocabulary: the layout is the graph
     assert build().graph == "NTU25"  # nothing named: by the joint count

@@ -20,11 +20,17 @@ def _keep_the_switch():
     cpu._state.clear()
     cpu._state.update(saved)
 
+
 def test_merged_flags_keep_the_users_value():
     host = "--xla_force_host_platform_device_count=4"
     assert cpu.merged_xla_flags("", (host,)) == host
-    assert cpu.merged_xla_flags("--xla_cpu_enable_fast_math=false", (host,)) == f"--xla_cpu_enable_fast_math=false {host}"
-    assert cpu.merged_xla_flags("--xla_force_host_platform_device_count=2", (host,)) == "--xla_force_host_platform_device_count=2"
+    assert (
+        cpu.merged_xla_flags("--xla_cpu_enable_fast_math=false", (host,)) == f"--xla_cpu_enable_fast_math=false {host}"
+    )
+    assert (
+        cpu.merged_xla_flags("--xla_force_host_platform_device_count=2", (host,))
+        == "--xla_force_host_platform_device_count=2"
+    )
 
 
 def test_scheduler_default_only_where_measured(monkeypatch):
@@ -48,8 +54,12 @@ def test_switch_off_changes_no_process_setting(monkeypatch):
     monkeypatch.setenv(cpu.ENV_SWITCH, "0")
     monkeypatch.setenv("XLA_FLAGS", "--xla_cpu_enable_fast_math=false")
     monkeypatch.setenv("GLIBC_TUNABLES", "glibc.malloc.hugetlb=0")
-    off = {"cpu_defaults": False, "compiler_options": {}, "xla_flags": "--xla_cpu_enable_fast_math=false",
-           "glibc_tunables": "glibc.malloc.hugetlb=0"}
+    off = {
+        "cpu_defaults": False,
+        "compiler_options": {},
+        "xla_flags": "--xla_cpu_enable_fast_math=false",
+        "glibc_tunables": "glibc.malloc.hugetlb=0",
+    }
     assert cpu.configure() == off
     assert os.environ["XLA_FLAGS"] == "--xla_cpu_enable_fast_math=false"
     monkeypatch.delenv(cpu.ENV_SWITCH)
@@ -116,7 +126,10 @@ def _run_step(defaults: str) -> dict:
 
 def test_defaults_keep_barriers_and_training_values():
     fast, plain = _run_step("1"), _run_step("0")
-    assert fast["info"]["cpu_defaults"] and fast["info"]["compiler_options"]["xla_disable_hlo_passes"] == "cse_barrier_expander"
+    assert (
+        fast["info"]["cpu_defaults"]
+        and fast["info"]["compiler_options"]["xla_disable_hlo_passes"] == "cse_barrier_expander"
+    )
     assert "cse_barrier_expander" not in fast["info"]["xla_flags"]  # scoped to the jit, not the process
     assert fast["barriers"] > 0, "optimization barriers were stripped: the CPU defaults did not take effect"
     assert plain["barriers"] == 0
@@ -140,7 +153,8 @@ def test_hugepage_environ_adds_the_tunable_only_where_it_applies():
     linux = {"platform": "linux", "glibc": (2, 36), "thp": True}
     assert cpu.hugepage_environ({"A": "1"}, **linux) == {"A": "1", "GLIBC_TUNABLES": "glibc.malloc.hugetlb=1"}
     assert cpu.hugepage_environ({"GLIBC_TUNABLES": "glibc.malloc.arena_max=2"}, **linux)["GLIBC_TUNABLES"] == (
-        "glibc.malloc.arena_max=2:glibc.malloc.hugetlb=1")  # the user's other tunables kept
+        "glibc.malloc.arena_max=2:glibc.malloc.hugetlb=1"
+    )  # the user's other tunables kept
     for users in ("glibc.malloc.hugetlb=0", "glibc.malloc.arena_max=2:glibc.malloc.hugetlb=2"):
         assert cpu.hugepage_environ({"GLIBC_TUNABLES": users}, **linux) is None  # the user's value wins
     assert cpu.hugepage_environ({cpu.ENV_SWITCH: "0"}, **linux) is None
@@ -163,8 +177,14 @@ def _run_entry_probe(tmp_path, args=("--flag", "a b"), **extra_env):
     script = tmp_path / "probe.py"
     script.write_text(_ENTRY_PROBE)
     env = {k: v for k, v in os.environ.items() if k not in ("GLIBC_TUNABLES", cpu.REEXEC_MARK)} | extra_env
-    out = subprocess.run([sys.executable, str(script), *args], env=env, capture_output=True, text=True,
-                         check=True, cwd=os.path.dirname(os.path.dirname(__file__))).stdout.splitlines()
+    out = subprocess.run(
+        [sys.executable, str(script), *args],
+        env=env,
+        capture_output=True,
+        text=True,
+        check=True,
+        cwd=os.path.dirname(os.path.dirname(__file__)),
+    ).stdout.splitlines()
     return [line for line in out if line.startswith("start")], json.loads(out[-1])
 
 

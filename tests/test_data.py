@@ -4,7 +4,6 @@ import numpy as np
 import pytest
 
 from jaxgest.data import pipeline as data
-
 from jaxgest.data import reader
 
 
@@ -17,7 +16,10 @@ def _ragged(lengths, f=3):
 def test_train_order_is_a_function_of_seed_and_step():
     r, labels = _ragged([5] * 10), np.arange(10)
     a = [b["index"] for b in data.train_batches({"x": r}, labels, batch_size=4, frames=5, seed=3, num_steps=6)]
-    b = [b["index"] for b in data.train_batches({"x": r}, labels, batch_size=4, frames=5, seed=3, start_step=4, num_steps=2)]
+    b = [
+        b["index"]
+        for b in data.train_batches({"x": r}, labels, batch_size=4, frames=5, seed=3, start_step=4, num_steps=2)
+    ]
     np.testing.assert_array_equal(np.stack(a[4:]), np.stack(b))  # resuming at step 4 sees the same batches
     c = [b["index"] for b in data.train_batches({"x": r}, labels, batch_size=4, frames=5, seed=4, num_steps=6)]
     assert not all(np.array_equal(x, y) for x, y in zip(a, c))
@@ -34,9 +36,11 @@ def test_pad_and_crop_with_mask():
     np.testing.assert_array_equal(batch["x"][1], r[1][:4])
     center = data.make_batch({"x": r}, np.array([0, 1]), np.array([1]), frames=4, crop="center")
     np.testing.assert_array_equal(center["x"][0], r[1][1:5])
-    rnd = data.make_batch({"x": r}, np.array([0, 1]), np.array([1]), frames=4, crop="random", rng=np.random.default_rng(0))
+    rnd = data.make_batch(
+        {"x": r}, np.array([0, 1]), np.array([1]), frames=4, crop="random", rng=np.random.default_rng(0)
+    )
     start = int(np.nonzero((r[1] == rnd["x"][0, 0]).all(1))[0][0])
-    np.testing.assert_array_equal(rnd["x"][0], r[1][start:start + 4])
+    np.testing.assert_array_equal(rnd["x"][0], r[1][start : start + 4])
 
 
 def test_eval_batches_cover_every_sample_once_with_masked_padding():

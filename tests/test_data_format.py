@@ -18,8 +18,10 @@ def test_format_module_imports_neither_jax_nor_numpy():
 
 
 def test_writer_imports_neither_jax_nor_the_converters():
-    code = ("import sys, jaxgest.data.shards, jaxgest.data.splits, jaxgest.data.synthetic; "
-            "print(sorted({m.split('.')[0] for m in sys.modules} & {'jax', 'flax', 'data_prep', 'tqdm'}))")
+    code = (
+        "import sys, jaxgest.data.shards, jaxgest.data.splits, jaxgest.data.synthetic; "
+        "print(sorted({m.split('.')[0] for m in sys.modules} & {'jax', 'flax', 'data_prep', 'tqdm'}))"
+    )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "[]"  # dependencies run one way: data_prep -> jaxgest, never back
 

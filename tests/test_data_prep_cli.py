@@ -11,18 +11,21 @@ import pytest
 
 from data_prep import arrays, chalearn, cli, msr_action3d, ntu, openpose
 from data_prep import synthetic as prep_synthetic
-from jaxgest.data import splits
-from jaxgest.data import synthetic
-from jaxgest.errors import UserError
+from jaxgest.data import splits, synthetic
 from jaxgest.data.shards import ShardError
+from jaxgest.errors import UserError
 
 
 def _npz(tmp_path, n: int = 14, rejected: int = 12):
     rng = np.random.default_rng(0)
     path = tmp_path / "d.npz"
-    np.savez(path, x=rng.normal(size=(n, 5, 2)).astype(np.float32), y=np.arange(n) % 2,
-             rejected_ids=np.array([f"gone{i:02d}" for i in range(rejected)]),
-             rejected_reasons=np.array([f"reason {i}" for i in range(rejected)]))
+    np.savez(
+        path,
+        x=rng.normal(size=(n, 5, 2)).astype(np.float32),
+        y=np.arange(n) % 2,
+        rejected_ids=np.array([f"gone{i:02d}" for i in range(rejected)]),
+        rejected_reasons=np.array([f"reason {i}" for i in range(rejected)]),
+    )
     return path
 
 
@@ -46,8 +49,20 @@ def test_converter_exit_status_summary_and_rejected(tmp_path, capsys):
 def test_every_converter_reports_source_errors_as_status_1(tmp_path, capsys):
     (tmp_path / "lists").mkdir()
     (tmp_path / "lists" / "train_list.txt").write_text("only_one_field\n")
-    assert chalearn.main(["--lists", str(tmp_path / "lists"), "--keypoints", str(tmp_path), "--out",
-                          str(tmp_path / "o1"), "--no_progress"]) == 1
+    assert (
+        chalearn.main(
+            [
+                "--lists",
+                str(tmp_path / "lists"),
+                "--keypoints",
+                str(tmp_path),
+                "--out",
+                str(tmp_path / "o1"),
+                "--no_progress",
+            ]
+        )
+        == 1
+    )
     assert "train_list.txt:1: expected" in capsys.readouterr().err
     (tmp_path / "empty").mkdir()
     assert openpose.main(["--src", str(tmp_path / "empty"), "--out", str(tmp_path / "o2"), "--no_progress"]) == 1
@@ -79,10 +94,22 @@ def test_report_limit_and_other_errors_propagate():
     assert cli.command("data_prep.arrays", []) == ["python", "-m", "data_prep.arrays"]
 
 
-@pytest.mark.parametrize("error", [
-    ShardError, openpose.OpenPoseError, ntu.SkeletonFormatError, ntu.NtuNameError, ntu.NtuSourceError,
-    chalearn.ChaLearnError, arrays.ArraysError, msr_action3d.MSRError, synthetic.SyntheticError, splits.SplitError,
-], ids=lambda e: e.__name__)
+@pytest.mark.parametrize(
+    "error",
+    [
+        ShardError,
+        openpose.OpenPoseError,
+        ntu.SkeletonFormatError,
+        ntu.NtuNameError,
+        ntu.NtuSourceError,
+        chalearn.ChaLearnError,
+        arrays.ArraysError,
+        msr_action3d.MSRError,
+        synthetic.SyntheticError,
+        splits.SplitError,
+    ],
+    ids=lambda e: e.__name__,
+)
 def test_every_format_error_is_a_user_error(error):
     assert issubclass(error, UserError)  # what cli.run and the shard writer's per-item handler catch
 
@@ -90,8 +117,22 @@ def test_every_format_error_is_a_user_error(error):
 def test_unreadable_files_the_user_names_are_source_errors(tmp_path, capsys):
     (tmp_path / "lists").mkdir()
     (tmp_path / "lists" / "train_list.txt").write_text("train/001/M_00001.avi train/001/K_00001.avi 1\n")
-    assert chalearn.main(["--lists", str(tmp_path / "lists"), "--keypoints", str(tmp_path), "--out", str(tmp_path / "o"),
-                          "--classes", str(tmp_path / "nope.txt"), "--no_progress"]) == 1
+    assert (
+        chalearn.main(
+            [
+                "--lists",
+                str(tmp_path / "lists"),
+                "--keypoints",
+                str(tmp_path),
+                "--out",
+                str(tmp_path / "o"),
+                "--classes",
+                str(tmp_path / "nope.txt"),
+                "--no_progress",
+            ]
+        )
+        == 1
+    )
     assert f"error: {tmp_path / 'nope.txt'}: cannot read" in capsys.readouterr().err
     np.save(tmp_path / "one.npy", np.zeros((2, 3)))
     assert arrays.main(["--npz", str(tmp_path / "one.npy"), "--out", str(tmp_path / "o2"), "--no_progress"]) == 1
@@ -127,7 +168,12 @@ def test_ntu_and_its_benchmark_take_the_old_dashed_flags_as_aliases(capsys):
         p.parse_args(["--src", "s", "--out", "o", "--shard-size", "0"])  # range-checked under either name
     assert "argument --shard-size: must be an integer >= 1" in capsys.readouterr().err
     text = p.format_help()
-    assert "--shard_size" in text and "--no_progress" in text and "--shard-size" not in text and "--no-progress" not in text
+    assert (
+        "--shard_size" in text
+        and "--no_progress" in text
+        and "--shard-size" not in text
+        and "--no-progress" not in text
+    )
     b = ntu_convert.build_parser()
     for argv in (["--shard_size", "5", "--no_public"], ["--shard-size", "5", "--no-public"]):
         args = b.parse_args(["--src", "s", *argv])

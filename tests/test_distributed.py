@@ -18,7 +18,6 @@ import numpy as np
 import pytest
 
 from jaxgest.data import pipeline as data
-
 from jaxgest.data import reader
 from jaxgest.devices import distributed
 from jaxgest.devices.distributed import GroupConfig
@@ -57,11 +56,14 @@ def test_a_single_process_asks_for_no_group():
     assert distributed.is_primary() and distributed.describe() == {}
 
 
-@pytest.mark.parametrize("cfg, match", [
-    (GroupConfig(num_processes=2, process_id=2, coordinator="h:1"), "--process_id 2 must lie in 0 .. 1"),
-    (GroupConfig(num_processes=2, process_id=0, coordinator="no-port"), "expected HOST:PORT"),
-    (GroupConfig(num_processes=2, process_id=1, coordinator="h:1", timeout_s=0), "must be >= 1 second"),
-])
+@pytest.mark.parametrize(
+    "cfg, match",
+    [
+        (GroupConfig(num_processes=2, process_id=2, coordinator="h:1"), "--process_id 2 must lie in 0 .. 1"),
+        (GroupConfig(num_processes=2, process_id=0, coordinator="no-port"), "expected HOST:PORT"),
+        (GroupConfig(num_processes=2, process_id=1, coordinator="h:1", timeout_s=0), "must be >= 1 second"),
+    ],
+)
 def test_bad_group_settings_are_user_errors(cfg, match):
     with pytest.raises(distributed.DistributedError, match=match):
         distributed.initialize(cfg)
@@ -97,17 +99,30 @@ def test_rows_of_a_batch_built_apart_are_the_whole_batch():
 # --------------------------------------------------------------------------- the launcher
 
 
-def _launch(args: list[str], env: dict | None = None, timeout: float = 120) -> tuple[subprocess.CompletedProcess, float]:
+def _launch(
+    args: list[str], env: dict | None = None, timeout: float = 120
+) -> tuple[subprocess.CompletedProcess, float]:
     t0 = time.monotonic()
-    out = subprocess.run([sys.executable, "-m", "experiments.launch", "--grace", str(GRACE_S), *args], cwd=ROOT,
-                         env={**_env(), **(env or {})}, capture_output=True, text=True, timeout=timeout)
+    out = subprocess.run(
+        [sys.executable, "-m", "experiments.launch", "--grace", str(GRACE_S), *args],
+        cwd=ROOT,
+        env={**_env(), **(env or {})},
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+    )
     return out, time.monotonic() - t0
 
 
 def _env() -> dict[str, str]:
     """One CPU device per process (conftest forces 4 in this one), the worktree's jaxgest, a bounded join."""
-    return {**os.environ, "XLA_FLAGS": "", "JAX_PLATFORMS": "cpu", "PYTHONPATH": str(ROOT),
-            "JAXGEST_DISTRIBUTED_TIMEOUT": "60"}
+    return {
+        **os.environ,
+        "XLA_FLAGS": "",
+        "JAX_PLATFORMS": "cpu",
+        "PYTHONPATH": str(ROOT),
+        "JAXGEST_DISTRIBUTED_TIMEOUT": "60",
+    }
 
 
 def _alive(pid: int) -> bool:
@@ -134,10 +149,14 @@ def test_a_process_that_dies_stops_the_others():
 
 def test_a_process_that_cannot_reach_the_coordinator_stops_the_group():
     # process 0 never starts the coordinator; process 1 gives up after its timeout, in one error line
-    code = ("import os, sys\nfrom jaxgest.devices import distributed\n"
-            f"if os.environ['JAX_PROCESS_ID'] == '0':\n    {SLEEPER}\n"
-            "try:\n    distributed.initialize()\nexcept distributed.DistributedError as e:\n    sys.exit(f'error: {e}')\n")
-    out, took = _launch(["--processes", "2", "--", sys.executable, "-c", code], env={"JAXGEST_DISTRIBUTED_TIMEOUT": "3"})
+    code = (
+        "import os, sys\nfrom jaxgest.devices import distributed\n"
+        f"if os.environ['JAX_PROCESS_ID'] == '0':\n    {SLEEPER}\n"
+        "try:\n    distributed.initialize()\nexcept distributed.DistributedError as e:\n    sys.exit(f'error: {e}')\n"
+    )
+    out, took = _launch(
+        ["--processes", "2", "--", sys.executable, "-c", code], env={"JAXGEST_DISTRIBUTED_TIMEOUT": "3"}
+    )
     assert out.returncode == 1, out.stderr
     assert "[1] error: process 1 of 2 could not reach the coordinator at 127.0.0.1:" in out.stdout
     assert "error: process 1 of 2" in out.stderr and took < 3 + GRACE_S + 30
@@ -149,12 +168,13 @@ def test_a_process_that_cannot_reach_the_coordinator_stops_the_group():
 
 def tiny_experiment(dataset: str, steps: int):
     """(task, DataConfig, TrainConfig) of the multi-process runs: a two-unit Res-TCN, global batch 4."""
-    from jaxgest.training import steps as steps_lib
     from jaxgest.models import res_tcn
+    from jaxgest.training import steps as steps_lib
 
     task = res_tcn.task(res_tcn.ResTCNConfig(num_classes=3, stem_filters=8, units=((8, 1), (16, 2))), "x3d")
-    cfg = steps_lib.TrainConfig(steps=steps, batch_size=4, eval_batch_size=6, frames=16, eval_every=2, log_every=2,
-                                data_parallel=True)
+    cfg = steps_lib.TrainConfig(
+        steps=steps, batch_size=4, eval_batch_size=6, frames=16, eval_every=2, log_every=2, data_parallel=True
+    )
     return task, data.DataConfig(dataset, ("x3d",), "train", "test"), cfg
 
 
@@ -164,8 +184,8 @@ SETTINGS = [{"l1": 0.0}, {"l1": 1e-3}, {"l1": 1e-2}, {"l1": 3e-2}]
 def run_tiny(kind: str, dataset: str, workdir: str, steps: int) -> dict:
     """One run ("train") or a sweep of S settings ("sweepS", the first S of SETTINGS) of ``tiny_experiment``:
     what the driver runs in each process."""
-    from jaxgest.training import sweep
     from jaxgest.training import loop as train
+    from jaxgest.training import sweep
 
     task, dc, cfg = tiny_experiment(dataset, steps)
     if kind.startswith("sweep"):
@@ -189,16 +209,38 @@ with cli.training_exits():
 """
 
 
-def _start(tmp: Path, kind: str, dataset: Path, workdir: Path, steps: int, processes: int = 2, devices: int = 2,
-           grace: float = GRACE_S) -> subprocess.Popen:
+def _start(
+    tmp: Path,
+    kind: str,
+    dataset: Path,
+    workdir: Path,
+    steps: int,
+    processes: int = 2,
+    devices: int = 2,
+    grace: float = GRACE_S,
+) -> subprocess.Popen:
     """``run_tiny`` in ``processes`` x 1 device (through the launcher), or in 1 process x ``devices`` host devices
     (``processes`` 1)."""
     driver = tmp / "driver.py"
     driver.write_text(DRIVER)
-    run = [sys.executable, str(driver), kind, str(dataset), str(workdir), str(steps), "1" if processes > 1 else str(devices)]
+    run = [
+        sys.executable,
+        str(driver),
+        kind,
+        str(dataset),
+        str(workdir),
+        str(steps),
+        "1" if processes > 1 else str(devices),
+    ]
     launch = [sys.executable, "-m", "experiments.launch", "--processes", str(processes), "--grace", str(grace), "--"]
-    return subprocess.Popen(launch + run if processes > 1 else run, cwd=ROOT, env=_env(), stdout=subprocess.PIPE,
-                            stderr=subprocess.STDOUT, text=True)
+    return subprocess.Popen(
+        launch + run if processes > 1 else run,
+        cwd=ROOT,
+        env=_env(),
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
 
 
 def _finish(proc: subprocess.Popen, timeout: float = 240) -> str:
@@ -214,7 +256,9 @@ STEPS = 4
 def two_process_run(tiny_dataset, tmp_path_factory) -> tuple[Path, Path]:
     """(an uninterrupted 2-process run of STEPS steps (checkpoints at 2 and 4), the same in 1 process x 2 devices)."""
     tmp = tmp_path_factory.mktemp("two")
-    runs = [_start(tmp, "train", tiny_dataset, tmp / name, STEPS, processes) for name, processes in (("run", 2), ("ref", 1))]
+    runs = [
+        _start(tmp, "train", tiny_dataset, tmp / name, STEPS, processes) for name, processes in (("run", 2), ("ref", 1))
+    ]
     for r in runs:
         _finish(r)
     return tmp / "run", tmp / "ref"
@@ -223,8 +267,10 @@ def two_process_run(tiny_dataset, tmp_path_factory) -> tuple[Path, Path]:
 def _read(workdir: Path) -> tuple[dict, list[dict], dict[str, np.ndarray]]:
     results = json.loads((workdir / "results.json").read_text())
     # every line but its wall-clock time
-    metrics = [{k: v for k, v in json.loads(line).items() if k != "time"}
-               for line in (workdir / "metrics.jsonl").read_text().splitlines()]
+    metrics = [
+        {k: v for k, v in json.loads(line).items() if k != "time"}
+        for line in (workdir / "metrics.jsonl").read_text().splitlines()
+    ]
     with np.load(workdir / "predictions.npz") as z:
         return results, metrics, {k: z[k] for k in z.files}
 
@@ -280,7 +326,9 @@ def test_a_preempted_process_group_stops_with_a_checkpoint_and_resumes(tiny_data
     launcher.send_signal(signal.SIGTERM)  # right after the first checkpoint (step 2)
     out, _ = launcher.communicate(timeout=120)
     assert launcher.returncode == 128 + signal.SIGTERM, out[-3000:]
-    stops = {line.split("interrupted: SIGTERM at step ")[1].split()[0] for line in out.splitlines() if "interrupted:" in line}
+    stops = {
+        line.split("interrupted: SIGTERM at step ")[1].split()[0] for line in out.splitlines() if "interrupted:" in line
+    }
     assert len(stops) == 1 and "[0] interrupted" in out and "[1] interrupted" in out, out[-3000:]  # one step, both
     stop = int(stops.pop())
     assert 2 <= stop < steps and not (workdir / "results.json").exists()
@@ -309,8 +357,10 @@ def _process_of_group(launcher_pid: int, index: int) -> int:
 
 def _sweeps(tmp_path: Path, dataset: Path, settings: int, ref_devices: int) -> tuple[dict, dict, str]:
     """(results of a 2-step sweep of ``settings`` in 2 processes, of the same in 1 process x ``ref_devices``, output)."""
-    runs = [_start(tmp_path, f"sweep{settings}", dataset, tmp_path / name, 2, processes, ref_devices)
-            for name, processes in (("sweep", 2), ("ref", 1))]
+    runs = [
+        _start(tmp_path, f"sweep{settings}", dataset, tmp_path / name, 2, processes, ref_devices)
+        for name, processes in (("sweep", 2), ("ref", 1))
+    ]
     out = [_finish(r) for r in runs][0]
     results, ref = (json.loads((tmp_path / name / "results.json").read_text()) for name in ("sweep", "ref"))
     assert results["processes"] == 2 and results["settings"] == settings == ref["settings"]
@@ -340,4 +390,6 @@ def test_a_sweep_splits_its_settings_over_the_processes(tiny_dataset, tmp_path):
     assert np.asarray(split.step).tolist() == np.asarray(whole.step).tolist() == [2] * 4
     for a, b in zip(*(jax.tree_util.tree_leaves((s.params, s.batch_stats)) for s in (split, whole))):
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-6)
-    np.testing.assert_allclose([r["test_loss"] for r in results["rows"]], [r["test_loss"] for r in ref["rows"]], rtol=1e-5)
+    np.testing.assert_allclose(
+        [r["test_loss"] for r in results["rows"]], [r["test_loss"] for r in ref["rows"]], rtol=1e-5
+    )

@@ -9,8 +9,7 @@ import numpy as np
 import pytest
 
 from jaxgest.serving import command_filter as commands
-from jaxgest.serving import drone
-from jaxgest.serving import live
+from jaxgest.serving import drone, live
 from jaxgest.skeleton import layouts as skeleton
 
 CLASSES = tuple(drone.MARSHALLING)
@@ -31,8 +30,13 @@ def _sim():
 
 def _pilot(sink=None, clock=None, **safety):
     sink = sink or drone.StdoutSink()
-    return drone.Pilot(sink, drone.read_actions(None, CLASSES), drone.Safety(**{"armed": True, **safety}),
-                       log=lambda r: None, clock=clock or Clock())
+    return drone.Pilot(
+        sink,
+        drone.read_actions(None, CLASSES),
+        drone.Safety(**{"armed": True, **safety}),
+        log=lambda r: None,
+        clock=clock or Clock(),
+    )
 
 
 def _reasons(pilot):
@@ -46,11 +50,20 @@ def test_mapping_file_and_its_errors(tmp_path):
     f = tmp_path / "actions.txt"
     f.write_text("# my map\nLand: land\nMoveLeft: left 40   # cm\nHoldOver: stop\nLiftOff: takeoff\n")
     acts = drone.read_actions(f, CLASSES)
-    assert acts == {"Land": drone.Action("land"), "MoveLeft": drone.Action("left", 40), "HoldOver": drone.Action("hover"),
-                    "LiftOff": drone.Action("takeoff")}
-    for text, msg in (("Wave: land", "unknown class 'Wave'"), ("Land land", "expected 'class: action'"),
-                      ("Land: jump", "unknown action 'jump'"), ("MoveLeft: left", "needs one whole amount"),
-                      ("MoveLeft: left 900", "amount must be 20-500"), ("Land: land\nLand: hover", "mapped twice")):
+    assert acts == {
+        "Land": drone.Action("land"),
+        "MoveLeft": drone.Action("left", 40),
+        "HoldOver": drone.Action("hover"),
+        "LiftOff": drone.Action("takeoff"),
+    }
+    for text, msg in (
+        ("Wave: land", "unknown class 'Wave'"),
+        ("Land land", "expected 'class: action'"),
+        ("Land: jump", "unknown action 'jump'"),
+        ("MoveLeft: left", "needs one whole amount"),
+        ("MoveLeft: left 900", "amount must be 20-500"),
+        ("Land: land\nLand: hover", "mapped twice"),
+    ):
         f.write_text(text)
         with pytest.raises(drone.ActionError, match=rf"^{f}:\d: .*{msg}"):
             drone.read_actions(f, CLASSES)
@@ -89,9 +102,16 @@ def test_armed_rules_on_the_simulator_rate_height_and_states():
     assert p.command(7, "HoldOver")  # hover is never rate limited
     assert sink.height_cm() == pytest.approx(110, abs=2)
     assert p.command(8, "Land") and not sink.tello.is_flying
-    assert _reasons(p) == [("left 30", False, "not flying (take off first)"), ("takeoff", True, "gesture"),
-                           ("takeoff", False, "already flying"), ("up 30", False, "rate limit"), ("up 30", True, "gesture"),
-                           ("up 30", False, "height limit"), ("hover", True, "gesture"), ("land", True, "gesture")]
+    assert _reasons(p) == [
+        ("left 30", False, "not flying (take off first)"),
+        ("takeoff", True, "gesture"),
+        ("takeoff", False, "already flying"),
+        ("up 30", False, "rate limit"),
+        ("up 30", True, "gesture"),
+        ("up 30", False, "height limit"),
+        ("hover", True, "gesture"),
+        ("land", True, "gesture"),
+    ]
 
 
 def test_no_person_hovers_once_per_absence():
@@ -245,15 +265,29 @@ def test_live_loop_lands_on_an_exception_and_on_the_land_key():
     sink = _sim()
     pilot = _pilot(sink, Clock())
     with pytest.raises(RuntimeError, match="camera unplugged"):
-        live.run(ScriptedRec(["LiftOff"]), _frames(100, fail_at=50), commands.CommandFilter(CLASSES), pilot=pilot,
-                 emit=lambda l: None)
+        live.run(
+            ScriptedRec(["LiftOff"]),
+            _frames(100, fail_at=50),
+            commands.CommandFilter(CLASSES),
+            pilot=pilot,
+            emit=lambda l: None,
+        )
     assert pilot.records[-1]["action"] == "land" and pilot.records[-1]["sent"]
     assert pilot.records[-1]["reason"] == "error: RuntimeError: camera unplugged" and not sink.tello.is_flying
     sink = _sim()
     pilot = _pilot(sink, Clock())
-    live.run(ScriptedRec(["LiftOff"]), _frames(60), commands.CommandFilter(CLASSES), pilot=pilot, emit=lambda l: None,
-             keys=lambda fr, line: "l" if fr.number == 30 else "")
-    assert [(r["action"], r["reason"]) for r in pilot.records if r["sent"]] == [("takeoff", "gesture"), ("land", "land key")]
+    live.run(
+        ScriptedRec(["LiftOff"]),
+        _frames(60),
+        commands.CommandFilter(CLASSES),
+        pilot=pilot,
+        emit=lambda l: None,
+        keys=lambda fr, line: "l" if fr.number == 30 else "",
+    )
+    assert [(r["action"], r["reason"]) for r in pilot.records if r["sent"]] == [
+        ("takeoff", "gesture"),
+        ("land", "land key"),
+    ]
     assert not sink.tello.is_flying
 
 

@@ -10,10 +10,10 @@ import pytest
 from experiments import evaluate as evaluate_cli
 from jaxgest.data import pipeline as data
 from jaxgest.data import reader
-from jaxgest.serving import early
-from jaxgest.training import steps
-from jaxgest.training import loop as train
 from jaxgest.models import lstm, res_tcn
+from jaxgest.serving import early
+from jaxgest.training import loop as train
+from jaxgest.training import steps
 
 
 def test_observed_length_and_prefix():
@@ -48,9 +48,12 @@ def test_lstm_prefix_answer_is_its_streaming_answer():
 
 
 def _train(dataset, workdir, task):
-    cfg = steps.TrainConfig(steps=4, batch_size=4, frames=16, optimizer="adam", learning_rate=1e-2, eval_every=4, log_every=2)
-    return train.train_and_evaluate(task, data.DataConfig(str(dataset), task.streams, "train", "test"), cfg, workdir,
-                                    progress=False)
+    cfg = steps.TrainConfig(
+        steps=4, batch_size=4, frames=16, optimizer="adam", learning_rate=1e-2, eval_every=4, log_every=2
+    )
+    return train.train_and_evaluate(
+        task, data.DataConfig(str(dataset), task.streams, "train", "test"), cfg, workdir, progress=False
+    )
 
 
 @pytest.fixture(scope="module")

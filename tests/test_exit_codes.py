@@ -65,9 +65,15 @@ def test_help_is_0_an_unknown_flag_2_a_missing_input_1(module, tmp_path, capsys)
 
 
 def test_a_console_script_exits_with_the_same_status():
-    out = subprocess.run([sys.executable, "-m", "experiments.evaluate", "--workdir", MISSING], cwd=ROOT,
-                         capture_output=True, text=True, timeout=120)
+    out = subprocess.run(
+        [sys.executable, "-m", "experiments.evaluate", "--workdir", MISSING],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert out.returncode == errors.EXIT_USER_ERROR and out.stderr.startswith("error: "), out.stderr
-    out = subprocess.run([sys.executable, "-m", "data_prep.ntu", "--src", MISSING], cwd=ROOT,
-                         capture_output=True, text=True, timeout=120)
+    out = subprocess.run(
+        [sys.executable, "-m", "data_prep.ntu", "--src", MISSING], cwd=ROOT, capture_output=True, text=True, timeout=120
+    )
     assert out.returncode == errors.EXIT_BAD_ARGUMENTS and "--out" in out.stderr, out.stderr

@@ -15,18 +15,17 @@ import pytest
 pytest.importorskip("onnx")
 ort = pytest.importorskip("onnxruntime")
 
+from conftest import NTU_FIXTURES, OPENPOSE_FIXTURE  # noqa: E402
 from experiments import export as export_cli  # noqa: E402
 from experiments import online as online_cli  # noqa: E402
 from experiments import predict as predict_cli  # noqa: E402
-from jaxgest.data import pipeline as data  # noqa: E402
 from jaxgest import serving  # noqa: E402
-from jaxgest.serving import export
-from jaxgest.serving import streaming as online
-from jaxgest.serving import onnx_runtime as runtime
+from jaxgest.data import pipeline as data  # noqa: E402
 from jaxgest.errors import UserError  # noqa: E402
 from jaxgest.models import hallucination, lstm, res_tcn  # noqa: E402
-
-from conftest import NTU_FIXTURES, OPENPOSE_FIXTURE  # noqa: E402
+from jaxgest.serving import export
+from jaxgest.serving import onnx_runtime as runtime
+from jaxgest.serving import streaming as online
 
 # onnxruntime vs XLA, float32: the same arithmetic in another order (measured max differences ~1e-7)
 ATOL = 1e-5
@@ -56,8 +55,13 @@ def _restcn_variables(cfg, f=F, seed=0):
     v = jax.jit(res_tcn.ResTCN(cfg).init)(jax.random.key(seed), jnp.zeros((1, 8, f)), jnp.ones((1, 8)))
     rng = np.random.default_rng(seed)
     stats = jax.tree_util.tree_map_with_path(
-        lambda p, a: rng.uniform(0.5, 2.0, a.shape).astype(np.float32) if p[-1].key == "var"
-        else 0.3 * rng.standard_normal(a.shape).astype(np.float32), v["batch_stats"])
+        lambda p, a: (
+            rng.uniform(0.5, 2.0, a.shape).astype(np.float32)
+            if p[-1].key == "var"
+            else 0.3 * rng.standard_normal(a.shape).astype(np.float32)
+        ),
+        v["batch_stats"],
+    )
     return {"params": jax.tree_util.tree_map(np.asarray, v["params"]), "batch_stats": stats}
 
 
@@ -134,12 +138,19 @@ def _export(run, tmp_path, name):
     return out, [Path(w).name for w in written]
 
 
-def test_exported_runs_classify_recordings_like_the_jax_runs(tiny_restcn_run, tiny_hallucination_run, tiny_lstm_run, tmp_path):
-    cases = [(tiny_restcn_run, "restcn", NTU_FIXTURES), (tiny_hallucination_run, "hal", NTU_FIXTURES),
-             (tiny_lstm_run, "lstm", (OPENPOSE_FIXTURE,))]
+def test_exported_runs_classify_recordings_like_the_jax_runs(
+    tiny_restcn_run, tiny_hallucination_run, tiny_lstm_run, tmp_path
+):
+    cases = [
+        (tiny_restcn_run, "restcn", NTU_FIXTURES),
+        (tiny_hallucination_run, "hal", NTU_FIXTURES),
+        (tiny_lstm_run, "lstm", (OPENPOSE_FIXTURE,)),
+    ]
     for run, name, inputs in cases:
         out, written = _export(run, tmp_path, name)
-        assert written == ([f"{name}.onnx", f"{name}.step.onnx"] if name == "lstm" else [f"{name}.onnx"]) + [f"{name}.json"]
+        assert written == ([f"{name}.onnx", f"{name}.step.onnx"] if name == "lstm" else [f"{name}.onnx"]) + [
+            f"{name}.json"
+        ]
         onnx_clf, jax_clf = serving.load_classifier(out), serving.load_classifier(run)
         assert onnx_clf.meta["graphs"]["sequence"] == f"{name}.onnx" and onnx_clf.classes == jax_clf.classes
         raws = [raw for path in inputs for _, raw in predict_cli.recordings(Path(path), onnx_clf.stream)]
@@ -151,7 +162,9 @@ def test_predict_cli_both_paths_and_input_kinds(tiny_restcn_run, tmp_path, capsy
     capsys.readouterr()
     x3d = predict_cli.recordings(NTU_FIXTURES[1], "x3d").__next__()[1]
     np.savez(tmp_path / "one.npz", x3d=x3d)
-    np.savez(tmp_path / "arrays.npz", x=np.stack([x3d[:40], x3d[:40]]), y=np.zeros(2, np.int64), lengths=np.array([40, 25]))
+    np.savez(
+        tmp_path / "arrays.npz", x=np.stack([x3d[:40], x3d[:40]]), y=np.zeros(2, np.int64), lengths=np.array([40, 25])
+    )
     inputs = [str(NTU_FIXTURES[0]), str(tmp_path / "one.npz"), str(tmp_path / "arrays.npz")]
     by_source = {}
     for flag, source in (("--workdir", tiny_restcn_run), ("--model", out)):
@@ -159,14 +172,21 @@ def test_predict_cli_both_paths_and_input_kinds(tiny_restcn_run, tmp_path, capsy
         by_source[flag] = [json.loads(l) for l in capsys.readouterr().out.splitlines()]
     a, b = by_source["--workdir"], by_source["--model"]
     assert [(r["input"], r["id"], r["frames"], r["window"]) for r in a] == [  # the run's window: its first 40 frames
-        (inputs[0], NTU_FIXTURES[0].stem, 82, 40), (inputs[1], "one", 70, 40), (inputs[2], "0", 40, 40), (inputs[2], "1", 25, 25)]
+        (inputs[0], NTU_FIXTURES[0].stem, 82, 40),
+        (inputs[1], "one", 70, 40),
+        (inputs[2], "0", 40, 40),
+        (inputs[2], "1", 25, 25),
+    ]
     assert [[t["class"] for t in r["top"]] for r in a] == [[t["class"] for t in r["top"]] for r in b]
-    np.testing.assert_allclose([[t["probability"] for t in r["top"]] for r in a],
-                               [[t["probability"] for t in r["top"]] for r in b], atol=ATOL)
+    np.testing.assert_allclose(
+        [[t["probability"] for t in r["top"]] for r in a], [[t["probability"] for t in r["top"]] for r in b], atol=ATOL
+    )
     # the npz of one recording equals the .skeleton file it came from
-    np.testing.assert_allclose(a[1]["top"][0]["probability"],
-                               predict_cli.main(["--model", str(out), str(NTU_FIXTURES[1]), "--json"])[0]["top"][0]["probability"],
-                               atol=ATOL)
+    np.testing.assert_allclose(
+        a[1]["top"][0]["probability"],
+        predict_cli.main(["--model", str(out), str(NTU_FIXTURES[1]), "--json"])[0]["top"][0]["probability"],
+        atol=ATOL,
+    )
     capsys.readouterr()
 
 
@@ -176,8 +196,16 @@ def test_predict_cli_names_bad_inputs_and_goes_on(tiny_restcn_run, tmp_path, cap
     (tmp_path / "junk.npz").write_text("not a zip")
     np.savez(tmp_path / "other.npz", openpose=np.zeros((5, 50, 3), np.float32))
     (tmp_path / "empty").mkdir()
-    inputs = [str(bad), str(tmp_path / "junk.npz"), str(tmp_path / "other.npz"), str(OPENPOSE_FIXTURE),
-              str(tmp_path / "nothing.txt"), str(tmp_path / "gone.skeleton"), str(tmp_path / "empty"), str(NTU_FIXTURES[0])]
+    inputs = [
+        str(bad),
+        str(tmp_path / "junk.npz"),
+        str(tmp_path / "other.npz"),
+        str(OPENPOSE_FIXTURE),
+        str(tmp_path / "nothing.txt"),
+        str(tmp_path / "gone.skeleton"),
+        str(tmp_path / "empty"),
+        str(NTU_FIXTURES[0]),
+    ]
     with pytest.raises(SystemExit) as e:
         predict_cli.main(["--workdir", str(tiny_restcn_run), *inputs])
     assert e.value.code == 1  # unreadable inputs are user errors; the readable one is still classified
@@ -203,7 +231,9 @@ def test_online_cli_from_the_export_prints_the_jax_lines(tiny_lstm_run, tmp_path
     assert len(jax_lines) == len(onnx_lines) == 116
     same = lambda lines: [{k: v for k, v in l.items() if k not in ("step_ms", "probability")} for l in lines[:-1]]  # noqa: E731
     assert same(jax_lines) == same(onnx_lines) == same(step_lines)
-    np.testing.assert_allclose([l["probability"] for l in jax_lines[:-1]], [l["probability"] for l in onnx_lines[:-1]], atol=2e-5)
+    np.testing.assert_allclose(
+        [l["probability"] for l in jax_lines[:-1]], [l["probability"] for l in onnx_lines[:-1]], atol=2e-5
+    )
     assert jax_lines[-1]["summary"]["commands"] == onnx_lines[-1]["summary"]["commands"]
 
 
@@ -254,23 +284,38 @@ def test_the_runtime_clis_never_import_jax(tiny_lstm_run, tmp_path):
     env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(shim.parent), str(root)])}
     probe = subprocess.run([sys.executable, "-c", "import jax"], env=env, capture_output=True, text=True)
     assert "jax is blocked" in probe.stderr
-    for argv in (["experiments.online", "--model", str(out), "--keypoints", str(OPENPOSE_FIXTURE), "--quiet"],
-                 ["experiments.predict", "--model", str(out), str(OPENPOSE_FIXTURE), "--json"]):
-        done = subprocess.run([sys.executable, "-m", *argv], env=env, capture_output=True, text=True, cwd=root, timeout=120)
+    for argv in (
+        ["experiments.online", "--model", str(out), "--keypoints", str(OPENPOSE_FIXTURE), "--quiet"],
+        ["experiments.predict", "--model", str(out), str(OPENPOSE_FIXTURE), "--json"],
+    ):
+        done = subprocess.run(
+            [sys.executable, "-m", *argv], env=env, capture_output=True, text=True, cwd=root, timeout=120
+        )
         assert done.returncode == 0, done.stderr
         last = json.loads(done.stdout.splitlines()[-1])
         assert last["summary"]["frames"] == 115 if "summary" in last else last["window"] == 64
-    code = ("import sys; from jaxgest import serving; r = serving.load_recogniser(sys.argv[1]); "
-            "c = serving.load_classifier(sys.argv[1]); print(type(r).__name__, len(c.classes), 'jax' in sys.modules)")
-    done = subprocess.run([sys.executable, "-c", code, str(out)], env=env, capture_output=True, text=True, cwd=root, timeout=120)
-    assert done.returncode == 0 and done.stdout.split()[::2] == ["OnnxRecogniser", "False"], done.stderr  # chosen by path
+    code = (
+        "import sys; from jaxgest import serving; r = serving.load_recogniser(sys.argv[1]); "
+        "c = serving.load_classifier(sys.argv[1]); print(type(r).__name__, len(c.classes), 'jax' in sys.modules)"
+    )
+    done = subprocess.run(
+        [sys.executable, "-c", code, str(out)], env=env, capture_output=True, text=True, cwd=root, timeout=120
+    )
+    assert done.returncode == 0 and done.stdout.split()[::2] == ["OnnxRecogniser", "False"], (
+        done.stderr
+    )  # chosen by path
 
 
 def test_latency_benchmark_runs_both_paths():
     from benchmarks import online_latency
 
-    lines = online_latency.main(["--frames", "5", "--warmup", "1", "--hidden", "8", "--window", "16", "--window_calls", "1",
-                                 "--async_dispatch"])
+    lines = online_latency.main(
+        ["--frames", "5", "--warmup", "1", "--hidden", "8", "--window", "16", "--window_calls", "1", "--async_dispatch"]
+    )
     assert [(l["benchmark"], l["impl"]) for l in lines] == [
-        ("online_latency", "jax"), ("online_latency", "onnxruntime"), ("restcn_window", "jax"), ("restcn_window", "onnxruntime")]
+        ("online_latency", "jax"),
+        ("online_latency", "onnxruntime"),
+        ("restcn_window", "jax"),
+        ("restcn_window", "onnxruntime"),
+    ]
     assert all(l["frames"] >= 1 and l["p99_ms"] > 0 for l in lines)

@@ -14,23 +14,24 @@ import pytest
 pytest.importorskip("onnx")
 pytest.importorskip("onnxruntime")
 
+from conftest import NTU_FIXTURES, TINY_UNITS  # noqa: E402
 from experiments import configs  # noqa: E402
 from experiments import export as export_cli  # noqa: E402
 from experiments import predict as predict_cli  # noqa: E402
-from jaxgest import models  # noqa: E402
-from jaxgest.runs import checkpoint
+from jaxgest import (
+    models,  # noqa: E402
+    serving,
+)
 from jaxgest.data import pipeline as data
 from jaxgest.data import reader
-from jaxgest import serving
+from jaxgest.errors import UserError  # noqa: E402
+from jaxgest.models import res_tcn  # noqa: E402
+from jaxgest.runs import checkpoint
 from jaxgest.serving import classifier as inference
 from jaxgest.serving import onnx_runtime as runtime
 from jaxgest.serving import recogniser as protocol
 from jaxgest.skeleton import layouts as skeleton
 from jaxgest.training import loop as train
-from jaxgest.errors import UserError  # noqa: E402
-from jaxgest.models import res_tcn  # noqa: E402
-
-from conftest import NTU_FIXTURES, TINY_UNITS  # noqa: E402
 
 ATOL = 1e-5  # as tests/test_export.py: onnxruntime vs XLA in float32
 
@@ -39,8 +40,25 @@ def _train(dataset: Path, workdir: Path, model: str, stream: str, *flags: str, m
     """A run with the CLI's recipe (default unless ``flags`` say otherwise), 4 steps, tiny model."""
     p = argparse.ArgumentParser()
     configs.add_flags(p)
-    argv = ["--data", str(dataset), "--model", model, "--stream", stream, "--steps", "4", "--batch_size", "4",
-            "--frames", "40", "--eval_every", "4", "--log_every", "2", *flags]
+    argv = [
+        "--data",
+        str(dataset),
+        "--model",
+        model,
+        "--stream",
+        stream,
+        "--steps",
+        "4",
+        "--batch_size",
+        "4",
+        "--frames",
+        "40",
+        "--eval_every",
+        "4",
+        "--log_every",
+        "2",
+        *flags,
+    ]
     exp = configs.build(p.parse_args(argv + (["--hidden", "8"] if model == "lstm" else [])))
     task = exp.task
     if model == "restcn":  # the recipe's Res-TCN settings (label smoothing, ...) at a test's size
@@ -55,10 +73,13 @@ def runs(tmp_path_factory, ntu_dataset):
     return {
         "restcn-x3d": _train(ntu_dataset, root / "restcn-x3d", "restcn", "x3d"),  # the default recipe
         "lstm-x2d": _train(ntu_dataset, root / "lstm-x2d", "lstm", "x2d"),
-        "lstm-x2d-frame": _train(ntu_dataset, root / "lstm-x2d-frame", "lstm", "x2d", "--center", "frame", "--no_body_scale"),
+        "lstm-x2d-frame": _train(
+            ntu_dataset, root / "lstm-x2d-frame", "lstm", "x2d", "--center", "frame", "--no_body_scale"
+        ),
         "restcn-x3d-bone_motion": _train(ntu_dataset, root / "restcn-x3d-bm", "restcn", "x3d", modality="bone_motion"),
-        "lstm-x2d-frame-bone": _train(ntu_dataset, root / "lstm-x2d-fb", "lstm", "x2d", "--center", "frame", "--no_body_scale",
-                                      modality="bone"),
+        "lstm-x2d-frame-bone": _train(
+            ntu_dataset, root / "lstm-x2d-fb", "lstm", "x2d", "--center", "frame", "--no_body_scale", modality="bone"
+        ),
     }
 
 
@@ -97,8 +118,14 @@ def test_default_recipe_export_equals_the_runs_evaluation(runs, name, dim, tmp_p
     out = _export(run, tmp_path / f"{name}.onnx")
     meta = json.loads(out.with_suffix(".json").read_text())
     assert meta["version"] == runtime.SIDECAR_VERSION == 5 and meta["modality"] is None and meta["crop"] == "start"
-    assert meta["spatial"] == {"center": "sample", "rotate": False, "scale": True, "point_shape": [2, 25, dim],
-                               "ref": {"root": 1, "up": [0, 20], "side": [8, 4], "scale": [0, 20]}, "layout": "NTU25"}
+    assert meta["spatial"] == {
+        "center": "sample",
+        "rotate": False,
+        "scale": True,
+        "point_shape": [2, 25, dim],
+        "ref": {"root": 1, "up": [0, 20], "side": [8, 4], "scale": [0, 20]},
+        "layout": "NTU25",
+    }
     ds, stream, idx, expected = _evaluation(run)
     raws, raw_idx = _raw_split(ds, checkpoint.data_config_of(checkpoint.read_run(run)).test_split, stream)
     assert raw_idx.tolist() == idx.tolist() and len(raws) == 2
@@ -123,10 +150,14 @@ def test_default_recipe_export_equals_the_runs_evaluation(runs, name, dim, tmp_p
 def test_predict_on_a_skeleton_file_both_paths_agree(runs, tmp_path, capsys):
     run = runs["restcn-x3d"]
     out = _export(run, tmp_path / "restcn.onnx")
-    a, b = (predict_cli.main([flag, str(src), *map(str, NTU_FIXTURES), "--json"]) for flag, src in (("--workdir", run), ("--model", out)))
+    a, b = (
+        predict_cli.main([flag, str(src), *map(str, NTU_FIXTURES), "--json"])
+        for flag, src in (("--workdir", run), ("--model", out))
+    )
     assert [r["id"] for r in a] == [r["id"] for r in b] == [p.stem for p in NTU_FIXTURES]
-    np.testing.assert_allclose([[t["probability"] for t in r["top"]] for r in a], [[t["probability"] for t in r["top"]] for r in b],
-                               atol=ATOL)
+    np.testing.assert_allclose(
+        [[t["probability"] for t in r["top"]] for r in a], [[t["probability"] for t in r["top"]] for r in b], atol=ATOL
+    )
     capsys.readouterr()
 
 
@@ -152,8 +183,11 @@ def test_the_dataset_manifest_is_read_where_the_run_or_data_says(runs, tmp_path)
     with pytest.raises(UserError, match="no manifest"):
         serving.load_classifier(moved)
     raw = predict_cli.recordings(NTU_FIXTURES[0], "x3d").__next__()[1]
-    np.testing.assert_allclose(serving.load_classifier(moved, data=copy).probabilities([raw]),
-                               serving.load_classifier(out).probabilities([raw]), atol=ATOL)
+    np.testing.assert_allclose(
+        serving.load_classifier(moved, data=copy).probabilities([raw]),
+        serving.load_classifier(out).probabilities([raw]),
+        atol=ATOL,
+    )
 
 
 def test_streaming_a_per_sample_normalised_run_is_refused_with_the_flags_to_train(runs, tmp_path):
@@ -182,11 +216,23 @@ def test_a_run_centred_per_frame_streams_like_its_whole_recording(runs, tmp_path
 
 
 def test_the_sidecar_spatial_entry_is_checked(tmp_path):
-    good = {"center": "sample", "rotate": False, "scale": True, "point_shape": [2, 25, 3],
-            "ref": {"root": 1, "up": [0, 20], "side": [8, 4], "scale": [0, 20]}, "layout": "NTU25"}
+    good = {
+        "center": "sample",
+        "rotate": False,
+        "scale": True,
+        "point_shape": [2, 25, 3],
+        "ref": {"root": 1, "up": [0, 20], "side": [8, 4], "scale": [0, 20]},
+        "layout": "NTU25",
+    }
     assert runtime.check_spatial(good, "m.json") == good and runtime.check_spatial(None, "m.json") is None
-    for bad in ({**good, "center": "mean"}, {**good, "point_shape": [2, 25]}, {**good, "ref": {"root": "1"}},
-                {**good, "ref": {"root": 30}}, {**good, "ref": {"scale": [0]}}, [1, 2]):
+    for bad in (
+        {**good, "center": "mean"},
+        {**good, "point_shape": [2, 25]},
+        {**good, "ref": {"root": "1"}},
+        {**good, "ref": {"root": 30}},
+        {**good, "ref": {"scale": [0]}},
+        [1, 2],
+    ):
         with pytest.raises(runtime.ModelFileError, match="m.json"):
             runtime.check_spatial(bad, "m.json")
     ref = skeleton.BodyRef(root=None, side=(2, 5))
@@ -202,7 +248,11 @@ def test_a_bone_motion_run_exports_with_its_modality_and_equals_its_evaluation(r
     run = runs["restcn-x3d-bone_motion"]
     out = _export(run, tmp_path / "bm.onnx")
     meta = json.loads(out.with_suffix(".json").read_text())
-    assert meta["modality"] == {"name": "bone_motion", "point_shape": [2, 25, 3], "parents": list(skeleton.NTU25.parents)}
+    assert meta["modality"] == {
+        "name": "bone_motion",
+        "point_shape": [2, 25, 3],
+        "parents": list(skeleton.NTU25.parents),
+    }
     assert meta["spatial"]["center"] == "sample"  # the normalisation under the modality is resolved too
     ds, stream, idx, expected = _evaluation(run)
     raws, _ = _raw_split(ds, checkpoint.data_config_of(checkpoint.read_run(run)).test_split, stream)

@@ -12,13 +12,20 @@ ort = pytest.importorskip("onnxruntime")
 
 from jaxgest import models  # noqa: E402
 from jaxgest.data import pipeline as data  # noqa: E402
+from jaxgest.models import st_gcn  # noqa: E402
 from jaxgest.serving import export
 from jaxgest.serving import onnx_runtime as runtime
-from jaxgest.models import st_gcn  # noqa: E402
 
 ATOL = 1e-5  # onnxruntime vs XLA in float32: the same sums in another order
-CFG = st_gcn.STGCNConfig(num_classes=5, persons=2, joints=4, coords=3, parents=(0, 0, 1, 1), graph="custom",
-                         blocks=((12, 1), (12, 1), (24, 2), (24, 1), (36, 2)))
+CFG = st_gcn.STGCNConfig(
+    num_classes=5,
+    persons=2,
+    joints=4,
+    coords=3,
+    parents=(0, 0, 1, 1),
+    graph="custom",
+    blocks=((12, 1), (12, 1), (24, 2), (24, 1), (36, 2)),
+)
 
 
 def _variables(cfg, seed=0):
@@ -27,11 +34,21 @@ def _variables(cfg, seed=0):
     v = jax.jit(st_gcn.STGCN(cfg).init)(jax.random.key(seed), jnp.zeros((1, 8, f)), jnp.ones((1, 8)))
     rng = np.random.default_rng(seed)
     stats = jax.tree_util.tree_map_with_path(
-        lambda p, a: rng.uniform(0.5, 2.0, a.shape).astype(np.float32) if p[-1].key == "var"
-        else 0.3 * rng.standard_normal(a.shape).astype(np.float32), v["batch_stats"])
+        lambda p, a: (
+            rng.uniform(0.5, 2.0, a.shape).astype(np.float32)
+            if p[-1].key == "var"
+            else 0.3 * rng.standard_normal(a.shape).astype(np.float32)
+        ),
+        v["batch_stats"],
+    )
     params = jax.tree_util.tree_map_with_path(
-        lambda p, a: np.asarray(a) + 0.1 * rng.standard_normal(a.shape).astype(np.float32) if p[-1].key == "adjacency"
-        else np.asarray(a), v["params"])
+        lambda p, a: (
+            np.asarray(a) + 0.1 * rng.standard_normal(a.shape).astype(np.float32)
+            if p[-1].key == "adjacency"
+            else np.asarray(a)
+        ),
+        v["params"],
+    )
     return {"params": params, "batch_stats": stats}
 
 
@@ -61,9 +78,12 @@ def test_one_person_and_the_ntu_graph_export():
     norm = data.Normalizer(np.zeros(f, np.float32), np.ones(f, np.float32))
     x = np.random.default_rng(2).standard_normal((2, 11, f)).astype(np.float32)
     mask = np.ones((2, 11), np.float32)
-    sess = ort.InferenceSession(export.stgcn_graph(cfg, v, norm).SerializeToString(), providers=["CPUExecutionProvider"])
-    np.testing.assert_allclose(sess.run(["logits"], {"x": x, "mask": mask})[0],
-                               np.asarray(st_gcn.STGCN(cfg).apply(v, x, mask)), atol=ATOL)
+    sess = ort.InferenceSession(
+        export.stgcn_graph(cfg, v, norm).SerializeToString(), providers=["CPUExecutionProvider"]
+    )
+    np.testing.assert_allclose(
+        sess.run(["logits"], {"x": x, "mask": mask})[0], np.asarray(st_gcn.STGCN(cfg).apply(v, x, mask)), atol=ATOL
+    )
     assert models.exporters("stgcn") == {"sequence": export.stgcn_graph} and runtime is not None
 
 
@@ -81,10 +101,32 @@ def test_an_exported_stgcn_run_classifies_recordings_like_the_jax_run(tiny_datas
     from jaxgest import serving
 
     w = tmp_path / "w"
-    train_cli.main(["--model", "stgcn", "--data", str(tiny_dataset), "--graph_parents", "0,0,1,2", "--frames", "16",
-                    "--steps", "2", "--batch_size", "4", "--eval_every", "2", "--workdir", str(w), "--no_progress"])
+    train_cli.main(
+        [
+            "--model",
+            "stgcn",
+            "--data",
+            str(tiny_dataset),
+            "--graph_parents",
+            "0,0,1,2",
+            "--frames",
+            "16",
+            "--steps",
+            "2",
+            "--batch_size",
+            "4",
+            "--eval_every",
+            "2",
+            "--workdir",
+            str(w),
+            "--no_progress",
+        ]
+    )
     files = export_cli.main(["--workdir", str(w), "--out", str(tmp_path / "dep" / "g.onnx")])
     assert any(f.endswith("g.json") for f in files)
     raws = [np.random.default_rng(k).normal(size=(9 + 3 * k, 1, 4, 3)).astype(np.float32) for k in range(3)]
-    np.testing.assert_allclose(serving.load_classifier(tmp_path / "dep" / "g.onnx").probabilities(raws),
-                               serving.load_classifier(w).probabilities(raws), atol=ATOL)
+    np.testing.assert_allclose(
+        serving.load_classifier(tmp_path / "dep" / "g.onnx").probabilities(raws),
+        serving.load_classifier(w).probabilities(raws),
+        atol=ATOL,
+    )

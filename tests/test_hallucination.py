@@ -11,14 +11,12 @@ import pytest
 
 from experiments import configs
 from jaxgest import models
-from jaxgest.runs import checkpoint
 from jaxgest.data import pipeline as data
-from jaxgest.models import losses
-from jaxgest.training import steps
-from jaxgest.training import sweep
-from jaxgest.training import loop as train
 from jaxgest.models import hallucination as hal_lib
-from jaxgest.models import res_tcn
+from jaxgest.models import losses, res_tcn
+from jaxgest.runs import checkpoint
+from jaxgest.training import loop as train
+from jaxgest.training import steps, sweep
 
 SMALL = res_tcn.ResTCNConfig(num_classes=3, stem_filters=8, units=((8, 1), (16, 2)))
 CFG = hal_lib.HallucinationConfig(net2d=SMALL, net3d=SMALL)
@@ -52,8 +50,11 @@ def test_hallucination_loss_by_hand():
     np.testing.assert_allclose(losses.hallucination_loss(*wide, mask, "channel_mean"), per_channel, rtol=1e-6)
     # on a 256-channel layer (Res-TCN's pre-pool) it is frame_mean: the weight a keeps its meaning
     h256, t256 = rng.normal(size=(2, 3, 256)), rng.normal(size=(2, 3, 256))
-    np.testing.assert_allclose(losses.hallucination_loss(h256, t256, mask, "channel_mean"),
-                               losses.hallucination_loss(h256, t256, mask, "frame_mean"), rtol=1e-6)
+    np.testing.assert_allclose(
+        losses.hallucination_loss(h256, t256, mask, "channel_mean"),
+        losses.hallucination_loss(h256, t256, mask, "frame_mean"),
+        rtol=1e-6,
+    )
     # padded frames and an all-padding sample (evaluation padding) do not count
     garbage = np.where(mask[..., None] > 0, a_hal, 100.0)
     np.testing.assert_allclose(losses.hallucination_loss(garbage, a_3d, mask, "frame_mean"), by_frame, rtol=1e-6)
@@ -74,11 +75,22 @@ def test_six_term_loss_by_hand():
     ce = lambda logits: np.mean([_ce(logits[i], labels[i]) for i in range(2)])
     want = {
         "hal": ((_sigmoid(a_hal) - _sigmoid(a_3d)) ** 2).mean(-1).mean() * losses.REFERENCE_CHANNELS,  # channel_mean
-        "ce_2d": ce(l2), "ce_hal": ce(lh), "ce_3d": ce(l3), "ce_hal_2d": ce((lh + l2) / 2), "ce_2d_3d": ce((l2 + l3) / 2),
+        "ce_2d": ce(l2),
+        "ce_hal": ce(lh),
+        "ce_3d": ce(l3),
+        "ce_hal_2d": ce((lh + l2) / 2),
+        "ce_2d_3d": ce((l2 + l3) / 2),
     }
     for name, value in want.items():
         np.testing.assert_allclose(terms[name], value, rtol=1e-5, err_msg=name)
-    manual = 0.5 * want["hal"] + 2 * want["ce_2d"] + 3 * want["ce_hal"] + 4 * want["ce_3d"] + 5 * want["ce_hal_2d"] + 6 * want["ce_2d_3d"]
+    manual = (
+        0.5 * want["hal"]
+        + 2 * want["ce_2d"]
+        + 3 * want["ce_hal"]
+        + 4 * want["ce_3d"]
+        + 5 * want["ce_hal_2d"]
+        + 6 * want["ce_2d_3d"]
+    )
     np.testing.assert_allclose(total, manual, rtol=1e-5)
     # a weight-0 sample does not count; weights may come as a dict or as run.json's list
     t_dict, _ = losses.six_term_loss(l2, lh, l3, a_hal, a_3d, mask, labels, weight, w._asdict())
@@ -103,16 +115,23 @@ def model_vars():
 def test_three_streams_and_layers(model_vars):
     model, v, x2, x3 = model_vars
     assert set(v["params"]) == {"net2d", "hal", "net3d"} and set(v["batch_stats"]) == {"net2d", "hal", "net3d"}
-    assert v["params"]["net3d"]["stem"]["kernel"].shape == (8, 12, 8) and v["params"]["hal"]["stem"]["kernel"].shape == (8, 8, 8)
+    assert v["params"]["net3d"]["stem"]["kernel"].shape == (8, 12, 8) and v["params"]["hal"]["stem"][
+        "kernel"
+    ].shape == (8, 8, 8)
     out = model.apply(v, x2, x3, jnp.ones((3, 16)))
     assert out.logits_2d_BK.shape == out.logits_hal_BK.shape == out.logits_3d_BK.shape == (3, 3)
-    assert out.act_hal_BTC.shape == out.act_3d_BTC.shape == (3, 8, 16) and out.act_mask_BT.shape == (3, 8)  # pre-pool, T/2
+    assert out.act_hal_BTC.shape == out.act_3d_BTC.shape == (3, 8, 16) and out.act_mask_BT.shape == (
+        3,
+        8,
+    )  # pre-pool, T/2
     unit0 = hal_lib.Hallucination(hal_lib.HallucinationConfig(net2d=SMALL, net3d=SMALL, hal_layer="unit0"))
     assert unit0.apply(v, x2, x3, jnp.ones((3, 16))).act_hal_BTC.shape == (3, 16, 8)
     with pytest.raises(ValueError, match="hal_layer"):
         hal_lib.HallucinationConfig(net2d=SMALL, net3d=SMALL, hal_layer="unit5")
     with pytest.raises(ValueError, match="channels"):  # the two streams' activations must be comparable
-        hal_lib.HallucinationConfig(net2d=SMALL, net3d=res_tcn.ResTCNConfig(num_classes=3, stem_filters=8, units=((8, 1), (32, 2))))
+        hal_lib.HallucinationConfig(
+            net2d=SMALL, net3d=res_tcn.ResTCNConfig(num_classes=3, stem_filters=8, units=((8, 1), (32, 2)))
+        )
 
 
 def test_padded_frames_do_not_change_the_loss(model_vars):
@@ -139,7 +158,9 @@ def test_2d_only_inference_and_export(model_vars):
     exported = hal_lib.export_2d(CFG, v, features=8)
     assert len(exported.in_avals) == 2 and exported.in_avals[0].shape[-1] == 8  # x2d and mask only
     np.testing.assert_allclose(exported.call(x2, mask), want, rtol=1e-5, atol=1e-6)
-    np.testing.assert_allclose(exported.call(x2[:1], mask[:1]), want[:1], rtol=1e-5, atol=1e-6)  # batch size is symbolic
+    np.testing.assert_allclose(
+        exported.call(x2[:1], mask[:1]), want[:1], rtol=1e-5, atol=1e-6
+    )  # batch size is symbolic
     fixed = hal_lib.export_2d(CFG, v, features=8, frames=16)
     np.testing.assert_allclose(fixed.call(x2, mask), want, rtol=1e-5, atol=1e-6)
     pytest.importorskip("flatbuffers")
@@ -148,8 +169,13 @@ def test_2d_only_inference_and_export(model_vars):
 
 
 def _batch(rng, b=4, t=16):
-    return {"x2d": jnp.asarray(rng.normal(size=(b, t, 8)), jnp.float32), "x3d": jnp.asarray(rng.normal(size=(b, t, 12)), jnp.float32),
-            "mask": jnp.ones((b, t)), "label": jnp.asarray(rng.integers(0, 3, b), jnp.int32), "weight": jnp.ones(b)}
+    return {
+        "x2d": jnp.asarray(rng.normal(size=(b, t, 8)), jnp.float32),
+        "x3d": jnp.asarray(rng.normal(size=(b, t, 12)), jnp.float32),
+        "mask": jnp.ones((b, t)),
+        "label": jnp.asarray(rng.integers(0, 3, b), jnp.int32),
+        "weight": jnp.ones(b),
+    }
 
 
 def test_frozen_stream_is_bit_for_bit_unchanged_and_no_recompilation():
@@ -167,11 +193,15 @@ def test_frozen_stream_is_bit_for_bit_unchanged_and_no_recompilation():
         state, metrics = step(state, _batch(rng), weights)
     after = jax.device_get((state.params, state.batch_stats))
     for col in (0, 1):
-        for a, b in zip(jax.tree_util.tree_leaves(before[col]["net3d"]), jax.tree_util.tree_leaves(after[col]["net3d"])):
+        for a, b in zip(
+            jax.tree_util.tree_leaves(before[col]["net3d"]), jax.tree_util.tree_leaves(after[col]["net3d"])
+        ):
             np.testing.assert_array_equal(a, b)
         for stream in ("net2d", "hal"):
-            assert not np.array_equal(before[col][stream]["unit0"]["bn"]["scale" if col == 0 else "mean"],
-                                      after[col][stream]["unit0"]["bn"]["scale" if col == 0 else "mean"])
+            assert not np.array_equal(
+                before[col][stream]["unit0"]["bn"]["scale" if col == 0 else "mean"],
+                after[col][stream]["unit0"]["bn"]["scale" if col == 0 else "mean"],
+            )
     assert {"hal", "ce_2d", "ce_hal", "ce_3d", "ce_hal_2d", "ce_2d_3d", "loss"} <= set(metrics)
     assert all(np.isfinite(float(v)) for v in metrics.values())
 
@@ -192,11 +222,17 @@ def _write_restcn_run(workdir, dataset, stream, seed):
     cfg = steps.TrainConfig(steps=1, batch_size=4, frames=16, seed=seed)
     data_cfg = data.DataConfig(str(dataset), (stream,), "train", "test")
     prepared = data.prepare_data(data_cfg)
-    example = {stream: np.zeros((1, 16, prepared.train[stream].values.shape[1]), np.float32), "mask": np.ones((1, 16), np.float32)}
+    example = {
+        stream: np.zeros((1, 16, prepared.train[stream].values.shape[1]), np.float32),
+        "mask": np.ones((1, 16), np.float32),
+    }
     state = steps.create_state(task, steps.init_variables(task, example, seed), cfg, steps.make_optimizer(cfg))
     noise = lambda x: x + 0.01 * jax.random.normal(jax.random.key(seed), x.shape)  # "trained": not the init of any seed
-    state = state.replace(step=state.step + 1, params=jax.tree_util.tree_map(noise, state.params),
-                          batch_stats=jax.tree_util.tree_map(noise, state.batch_stats))
+    state = state.replace(
+        step=state.step + 1,
+        params=jax.tree_util.tree_map(noise, state.params),
+        batch_stats=jax.tree_util.tree_map(noise, state.batch_stats),
+    )
     workdir.mkdir(parents=True)
     (workdir / "run.json").write_text(json.dumps(train.run_record(task, cfg, data_cfg, prepared)))
     mgr = checkpoint.manager(workdir, 1)
@@ -214,14 +250,28 @@ def stage1(tiny_dataset, tmp_path_factory):
 
 
 def test_stage_init_copies_the_trained_nets(tiny_dataset, stage1):
-    args = _flags("--model", "hallucination", "--data", str(tiny_dataset), "--frames", "16",
-                  "--init_2d", str(stage1 / "x2d"), "--init_3d", str(stage1 / "x3d"))
+    args = _flags(
+        "--model",
+        "hallucination",
+        "--data",
+        str(tiny_dataset),
+        "--frames",
+        "16",
+        "--init_2d",
+        str(stage1 / "x2d"),
+        "--init_3d",
+        str(stage1 / "x3d"),
+    )
     exp = configs.build(args)
     task, train_cfg = exp.task, exp.train
     assert train_cfg.freeze == ("net3d",) and task.config.inference_streams == ("net3d",)  # default: the 3D stream
     assert train_cfg.learning_rate == 1e-3 and train_cfg.weight_decay == 5e-4 and train_cfg.momentum == 0.9
     assert task.config.net2d == SMALL  # the streams take the runs' architectures
-    example = {"x2d": np.zeros((1, 16, 8), np.float32), "x3d": np.zeros((1, 16, 12), np.float32), "mask": np.ones((1, 16), np.float32)}
+    example = {
+        "x2d": np.zeros((1, 16, 8), np.float32),
+        "x3d": np.zeros((1, 16, 12), np.float32),
+        "mask": np.ones((1, 16), np.float32),
+    }
     variables = exp.init_params(steps.init_variables(task, example, 0))
     r2d = checkpoint.restore_state(res_tcn.task(SMALL, "x2d"), stage1 / "x2d")
     r3d = checkpoint.restore_state(res_tcn.task(SMALL, "x3d"), stage1 / "x3d")
@@ -233,8 +283,20 @@ def test_stage_init_copies_the_trained_nets(tiny_dataset, stage1):
     with pytest.raises(hal_lib.InitRunError, match="stream"):
         configs.build(_flags("--model", "hallucination", "--data", str(tiny_dataset), "--init_2d", str(stage1 / "x3d")))
     with pytest.raises(hal_lib.InitRunError, match="normalisers"):
-        configs.build(_flags("--model", "hallucination", "--data", str(tiny_dataset), "--train_split", "test",
-                             "--init_2d", str(stage1 / "x2d"), "--init_3d", str(stage1 / "x3d")))
+        configs.build(
+            _flags(
+                "--model",
+                "hallucination",
+                "--data",
+                str(tiny_dataset),
+                "--train_split",
+                "test",
+                "--init_2d",
+                str(stage1 / "x2d"),
+                "--init_3d",
+                str(stage1 / "x3d"),
+            )
+        )
     # without init runs nothing is frozen: all three streams train from scratch, in one stage
     exp0 = configs.build(_flags("--model", "hallucination", "--data", str(tiny_dataset)))
     assert exp0.train.freeze == () and exp0.task.config.inference_streams == () and exp0.init_params is None
@@ -243,12 +305,35 @@ def test_stage_init_copies_the_trained_nets(tiny_dataset, stage1):
 def test_staged_training_cli_freezes_3d_and_reports_2d_only(tiny_dataset, stage1, tmp_path, capsys):
     from experiments import train as train_cli
 
-    results = train_cli.main([
-        "--recipe", "thesis",  # the stage-1 runs' data pipeline
-        "--model", "hallucination", "--data", str(tiny_dataset), "--frames", "16", "--batch_size", "4", "--steps", "3",
-        "--eval_every", "3", "--log_every", "1", "--init_2d", str(stage1 / "x2d"), "--init_3d", str(stage1 / "x3d"),
-        "--loss_weights", "a=2,p=3", "--workdir", str(tmp_path / "hal"), "--no_progress",
-    ])
+    results = train_cli.main(
+        [
+            "--recipe",
+            "thesis",  # the stage-1 runs' data pipeline
+            "--model",
+            "hallucination",
+            "--data",
+            str(tiny_dataset),
+            "--frames",
+            "16",
+            "--batch_size",
+            "4",
+            "--steps",
+            "3",
+            "--eval_every",
+            "3",
+            "--log_every",
+            "1",
+            "--init_2d",
+            str(stage1 / "x2d"),
+            "--init_3d",
+            str(stage1 / "x3d"),
+            "--loss_weights",
+            "a=2,p=3",
+            "--workdir",
+            str(tmp_path / "hal"),
+            "--no_progress",
+        ]
+    )
     assert set(results["accuracies"]) == {"2d_only", "net2d", "hal", "net3d"}
     assert results["test_accuracy"] == results["accuracies"]["2d_only"]
     record = checkpoint.read_run(tmp_path / "hal")
@@ -257,10 +342,15 @@ def test_staged_training_cli_freezes_3d_and_reports_2d_only(tiny_dataset, stage1
     state = checkpoint.restore_state(task, tmp_path / "hal", record)
     r3d = checkpoint.restore_state(res_tcn.task(SMALL, "x3d"), stage1 / "x3d")
     r2d = checkpoint.restore_state(res_tcn.task(SMALL, "x2d"), stage1 / "x2d")
-    for a, b in zip(jax.tree_util.tree_leaves((r3d.params, r3d.batch_stats)), jax.tree_util.tree_leaves((state.params["net3d"], state.batch_stats["net3d"]))):
+    for a, b in zip(
+        jax.tree_util.tree_leaves((r3d.params, r3d.batch_stats)),
+        jax.tree_util.tree_leaves((state.params["net3d"], state.batch_stats["net3d"])),
+    ):
         np.testing.assert_array_equal(a, b)  # frozen: bit for bit
     assert not np.array_equal(r2d.params["stem"]["kernel"], state.params["hal"]["stem"]["kernel"])  # the others trained
-    train_events = [json.loads(l) for l in (tmp_path / "hal" / "metrics.jsonl").read_text().splitlines() if '"train"' in l]
+    train_events = [
+        json.loads(l) for l in (tmp_path / "hal" / "metrics.jsonl").read_text().splitlines() if '"train"' in l
+    ]
     assert {"hal", "ce_2d", "ce_hal", "ce_3d", "ce_hal_2d", "ce_2d_3d"} <= set(train_events[0])
     # the exported 2D-only predictor reproduces the evaluation's 2d_only predictions without any 3D input
     from jaxgest.data import pipeline as data_lib
@@ -270,7 +360,9 @@ def test_staged_training_cli_freezes_3d_and_reports_2d_only(tiny_dataset, stage1
     streams, labels, _ = data_lib.load_split(ds, "test", ("x2d",))
     x2 = data_lib.normalize(streams["x2d"], checkpoint.normalizers_of(record)["x2d"])
     batch = data_lib.make_batch({"x2d": x2}, labels, np.arange(len(labels)), 16)
-    probs = hal_lib.predictor_2d(task.config, {"params": state.params, "batch_stats": state.batch_stats})(batch["x2d"], batch["mask"])
+    probs = hal_lib.predictor_2d(task.config, {"params": state.params, "batch_stats": state.batch_stats})(
+        batch["x2d"], batch["mask"]
+    )
     saved = np.load(tmp_path / "hal" / "predictions.npz")
     np.testing.assert_array_equal(np.asarray(probs).argmax(-1), saved["2d_only"])
 
@@ -279,12 +371,35 @@ def test_sweep_cli_over_hallucination_weights(tiny_dataset, stage1, tmp_path, ca
     """Two loss-weight settings in one vmapped program, staged from the Res-TCN runs: 3D frozen in both."""
     from experiments import sweep as sweep_cli
 
-    results = sweep_cli.main([
-        "--recipe", "thesis",  # the stage-1 runs' data pipeline
-        "--model", "hallucination", "--data", str(tiny_dataset), "--frames", "16", "--batch_size", "4", "--steps", "2",
-        "--eval_every", "2", "--log_every", "1", "--init_2d", str(stage1 / "x2d"), "--init_3d", str(stage1 / "x3d"),
-        "--grid", "a=0,20", "--workdir", str(tmp_path / "sw"), "--no_progress",
-    ])
+    results = sweep_cli.main(
+        [
+            "--recipe",
+            "thesis",  # the stage-1 runs' data pipeline
+            "--model",
+            "hallucination",
+            "--data",
+            str(tiny_dataset),
+            "--frames",
+            "16",
+            "--batch_size",
+            "4",
+            "--steps",
+            "2",
+            "--eval_every",
+            "2",
+            "--log_every",
+            "1",
+            "--init_2d",
+            str(stage1 / "x2d"),
+            "--init_3d",
+            str(stage1 / "x3d"),
+            "--grid",
+            "a=0,20",
+            "--workdir",
+            str(tmp_path / "sw"),
+            "--no_progress",
+        ]
+    )
     assert [r["weights"]["a"] for r in sorted(results["rows"], key=lambda r: r["setting"])] == [0.0, 20.0]
     assert all(set(r["accuracies"]) == {"2d_only", "net2d", "hal", "net3d"} for r in results["rows"])
     out = capsys.readouterr().out
@@ -294,7 +409,10 @@ def test_sweep_cli_over_hallucination_weights(tiny_dataset, stage1, tmp_path, ca
     r3d = checkpoint.restore_state(res_tcn.task(SMALL, "x3d"), stage1 / "x3d")
     for k in (0, 1):
         mine = sweep.unstack(stacked, k)
-        for a, b in zip(jax.tree_util.tree_leaves((r3d.params, r3d.batch_stats)), jax.tree_util.tree_leaves((mine.params["net3d"], mine.batch_stats["net3d"]))):
+        for a, b in zip(
+            jax.tree_util.tree_leaves((r3d.params, r3d.batch_stats)),
+            jax.tree_util.tree_leaves((mine.params["net3d"], mine.batch_stats["net3d"])),
+        ):
             np.testing.assert_array_equal(a, b)
     p0, p1 = (sweep.unstack(stacked, k).params["hal"]["unit1"]["conv"]["kernel"] for k in (0, 1))
     assert not np.allclose(p0, p1)  # a=0 vs a=20: the hallucination loss moved the hal stream

@@ -14,11 +14,10 @@ import warnings
 import numpy as np
 import pytest
 
+from conftest import DATA
 from data_prep import arrays, ntu, openpose
 from jaxgest.data import shards
 from jaxgest.errors import DatasetWarning
-
-from conftest import DATA
 
 NTU_FILE = DATA / "ntu" / "S001C001P001R001A011.skeleton"
 
@@ -66,19 +65,29 @@ def test_deep_nesting_and_memory_errors_are_rejections(tmp_path):
             return shards.Sample("2", 5, {"x": np.zeros((1, 1), np.float32)})
         raise (RecursionError if i else MemoryError)()
 
-    writer = shards.DatasetWriter(tmp_path / "out", name="t", classes=["a"], streams={"x": shards.StreamSpec((1,))},
-                                  fingerprint={})
+    writer = shards.DatasetWriter(
+        tmp_path / "out", name="t", classes=["a"], streams={"x": shards.StreamSpec((1,))}, fingerprint={}
+    )
     manifest = shards.convert([0, 1, 2], fn, writer, splits={}, progress=False)
     assert [r["reason"] for r in manifest["rejected"]] == [
-        "MemoryError: ", "RecursionError: nested too deeply", "label 5 outside the classes 0..0"]
+        "MemoryError: ",
+        "RecursionError: nested too deeply",
+        "label 5 outside the classes 0..0",
+    ]
 
 
 # --------------------------------------------------------------------------- 2. values outside float32, non-numbers
 
 
-@pytest.mark.parametrize("value, message", [
-    (1e39, "beyond float32"), (True, "holds true, not a number"), ("1.5", 'the string "1.5"'), ([1], "a list"),
-])
+@pytest.mark.parametrize(
+    "value, message",
+    [
+        (1e39, "beyond float32"),
+        (True, "holds true, not a number"),
+        ("1.5", 'the string "1.5"'),
+        ([1], "a list"),
+    ],
+)
 def test_openpose_values_must_be_float32_numbers(tmp_path, value, message):
     path = tmp_path / "v_000000000000_keypoints.json"
     path.write_text(json.dumps({"people": [{"pose_keypoints_2d": [1.0] * 74 + [value]}]}))
@@ -90,13 +99,23 @@ def test_openpose_values_must_be_float32_numbers(tmp_path, value, message):
 # --------------------------------------------------------------------------- 4. flags
 
 
-@pytest.mark.parametrize("argv, flag", [
-    (["--batch_size", "0"], "--batch_size"), (["--eval_every", "0"], "--eval_every"), (["--lr", "-1"], "--lr"),
-    (["--model", "lstm", "--dropout", "1"], "--dropout"), (["--host_devices", "0"], "--host_devices"),
-    (["--steps", "-5"], "--steps"), (["--synthetic_samples", "0"], "--synthetic_samples"),
-    (["--seed", "-1"], "--seed"), (["--seed", str(2**63)], "--seed"), (["--decay_steps", "a,b"], "--decay_steps"),
-    (["--decay_steps", "600,300"], "--decay_steps"), (["--label_smoothing", "2"], "--label_smoothing"),
-])
+@pytest.mark.parametrize(
+    "argv, flag",
+    [
+        (["--batch_size", "0"], "--batch_size"),
+        (["--eval_every", "0"], "--eval_every"),
+        (["--lr", "-1"], "--lr"),
+        (["--model", "lstm", "--dropout", "1"], "--dropout"),
+        (["--host_devices", "0"], "--host_devices"),
+        (["--steps", "-5"], "--steps"),
+        (["--synthetic_samples", "0"], "--synthetic_samples"),
+        (["--seed", "-1"], "--seed"),
+        (["--seed", str(2**63)], "--seed"),
+        (["--decay_steps", "a,b"], "--decay_steps"),
+        (["--decay_steps", "600,300"], "--decay_steps"),
+        (["--label_smoothing", "2"], "--label_smoothing"),
+    ],
+)
 def test_flags_are_range_checked_at_parse_time(argv, flag, capsys):
     from experiments import train
 
@@ -146,8 +165,11 @@ def test_arrays_inputs_that_hide_mistakes(tmp_path):
     for path, message in cases:
         with pytest.raises(arrays.ArraysError, match=message.replace("(", r"\(").replace(")", r"\)")):
             arrays.load_arrays(path)
-    ok = arrays.load_arrays(_npz(tmp_path / "ok.npz", x=x, y=y, ids=np.array([b"a", b"b", b"c", b"d"]),
-                                 classes=np.array([b"left", b"right"])))
+    ok = arrays.load_arrays(
+        _npz(
+            tmp_path / "ok.npz", x=x, y=y, ids=np.array([b"a", b"b", b"c", b"d"]), classes=np.array([b"left", b"right"])
+        )
+    )
     assert ok["ids"] == ["a", "b", "c", "d"] and ok["classes"] == ["left", "right"]
 
 
@@ -160,10 +182,17 @@ def test_split_that_looks_wrong_warns_and_oserror_rejections_are_retried(tmp_pat
         return shards.Sample(f"s{i}", i % 2, {"x": np.zeros((2, 1), np.float32)})
 
     def run():
-        writer = shards.DatasetWriter(tmp_path / "out", name="t", classes=["a", "b"],
-                                      streams={"x": shards.StreamSpec((1,))}, fingerprint={})
-        return shards.convert([0, 1, 2, 3], fn, writer, item_id=lambda i: f"s{i}", progress=False,
-                              splits=lambda recs: {"train": [r["id"] for r in recs if r["label"] == 0], "test": []})
+        writer = shards.DatasetWriter(
+            tmp_path / "out", name="t", classes=["a", "b"], streams={"x": shards.StreamSpec((1,))}, fingerprint={}
+        )
+        return shards.convert(
+            [0, 1, 2, 3],
+            fn,
+            writer,
+            item_id=lambda i: f"s{i}",
+            progress=False,
+            splits=lambda recs: {"train": [r["id"] for r in recs if r["label"] == 0], "test": []},
+        )
 
     with pytest.warns(DatasetWarning) as caught:
         first = run()
@@ -183,12 +212,18 @@ def test_split_that_looks_wrong_warns_and_oserror_rejections_are_retried(tmp_pat
 def _dataset(tmp_path, x=None):
     """A 4-sample, 1-shard dataset (train s0 s1, test s2 s3); ``x`` replaces the (8, 2) stream values."""
     out = tmp_path / "ds"
-    writer = shards.DatasetWriter(out, name="t", classes=["a", "b"], streams={"x": shards.StreamSpec((2,))},
-                                  fingerprint={})
+    writer = shards.DatasetWriter(
+        out, name="t", classes=["a", "b"], streams={"x": shards.StreamSpec((2,))}, fingerprint={}
+    )
     values = np.arange(16, dtype=np.float32).reshape(8, 2) if x is None else x
-    shards.convert(range(4), lambda i: shards.Sample(f"s{i}", i % 2, {"x": values[2 * i : 2 * i + 2]}), writer,
-                   item_id=lambda i: f"s{i}", progress=False,
-                   splits={"train": ["s0", "s1"], "test": ["s2", "s3"]})
+    shards.convert(
+        range(4),
+        lambda i: shards.Sample(f"s{i}", i % 2, {"x": values[2 * i : 2 * i + 2]}),
+        writer,
+        item_id=lambda i: f"s{i}",
+        progress=False,
+        splits={"train": ["s0", "s1"], "test": ["s2", "s3"]},
+    )
     return out
 
 
@@ -208,23 +243,34 @@ def _tamper_shard(ds, **arrays_):
     _tamper_manifest(ds, lambda m: {**m, "shards": [{**m["shards"][0], "sha256": sha256_file(path)}]})
 
 
-@pytest.mark.parametrize("edit, message", [
-    (lambda m: "{", "unreadable manifest"),
-    (lambda m: [m], "the manifest must be a JSON object"),
-    (lambda m: {k: v for k, v in m.items() if k != "splits"}, "lacks 'splits'"),
-    (lambda m: {**m, "splits": {"train": "s0"}}, "'splits.train' must be a list"),
-    (lambda m: {**m, "splits": {"train": ["s0", "s0"]}}, "'splits.train' lists a sample more than once"),
-    (lambda m: {**m, "streams": {"x": {"shape": 2, "dtype": "float32"}}}, "'streams.x.shape' must be"),
-    (lambda m: {**m, "shards": [{k: v for k, v in m["shards"][0].items() if k != "sha256"}]}, "'shards[0].sha256'"),
-    (lambda m: {**m, "shards": [{**m["shards"][0], "file": "/etc/passwd"}]}, "outside the dataset directory"),
-    (lambda m: {**m, "shards": [{**m["shards"][0], "file": "../../x.npz"}]}, "outside the dataset directory"),
-    (lambda m: {**m, "shards": [{**m["shards"][0], "file": "sub"}]}, "not a regular file"),
-    # issue 26: a NUL byte, duplicate class names, info.frames the CLI would silently replace by 300
-    (lambda m: {**m, "shards": [{**m["shards"][0], "file": "shard\0.npz"}]}, "'shards[0].file' must be a file name (no NUL"),
-    (lambda m: {**m, "classes": ["a", "a"]}, "'classes' must be distinct names"),
-    *[(lambda m, v=v: {**m, "info": {"frames": v}}, f"'info.frames' must be a frame count >= 1 or [shortest, longest], "
-       f"got {v!r}") for v in ("abc", [0, 0], -5, 7.5)],
-])
+@pytest.mark.parametrize(
+    "edit, message",
+    [
+        (lambda m: "{", "unreadable manifest"),
+        (lambda m: [m], "the manifest must be a JSON object"),
+        (lambda m: {k: v for k, v in m.items() if k != "splits"}, "lacks 'splits'"),
+        (lambda m: {**m, "splits": {"train": "s0"}}, "'splits.train' must be a list"),
+        (lambda m: {**m, "splits": {"train": ["s0", "s0"]}}, "'splits.train' lists a sample more than once"),
+        (lambda m: {**m, "streams": {"x": {"shape": 2, "dtype": "float32"}}}, "'streams.x.shape' must be"),
+        (lambda m: {**m, "shards": [{k: v for k, v in m["shards"][0].items() if k != "sha256"}]}, "'shards[0].sha256'"),
+        (lambda m: {**m, "shards": [{**m["shards"][0], "file": "/etc/passwd"}]}, "outside the dataset directory"),
+        (lambda m: {**m, "shards": [{**m["shards"][0], "file": "../../x.npz"}]}, "outside the dataset directory"),
+        (lambda m: {**m, "shards": [{**m["shards"][0], "file": "sub"}]}, "not a regular file"),
+        # issue 26: a NUL byte, duplicate class names, info.frames the CLI would silently replace by 300
+        (
+            lambda m: {**m, "shards": [{**m["shards"][0], "file": "shard\0.npz"}]},
+            "'shards[0].file' must be a file name (no NUL",
+        ),
+        (lambda m: {**m, "classes": ["a", "a"]}, "'classes' must be distinct names"),
+        *[
+            (
+                lambda m, v=v: {**m, "info": {"frames": v}},
+                f"'info.frames' must be a frame count >= 1 or [shortest, longest], got {v!r}",
+            )
+            for v in ("abc", [0, 0], -5, 7.5)
+        ],
+    ],
+)
 def test_manifest_is_validated(tmp_path, edit, message):
     from experiments import configs
     from jaxgest.data import reader
@@ -248,11 +294,17 @@ def configs_args(configs, ds):
     return p.parse_args(["--data", str(ds), "--stream", "x"])
 
 
-@pytest.mark.parametrize("arrays_, message", [
-    ({"offsets": np.array([0, 4, 2, 6, 8])}, "'offsets' must be integers from 0, never decreasing"),
-    ({"labels": np.array([0.0, 1.5, 0.0, 1.0])}, "'labels' must be \\(n,\\) integers"),
-    ({"stream/x": np.arange(16).astype(str).reshape(8, 2)}, "stream 'x' holds <U21 values, the manifest says float32"),
-])
+@pytest.mark.parametrize(
+    "arrays_, message",
+    [
+        ({"offsets": np.array([0, 4, 2, 6, 8])}, "'offsets' must be integers from 0, never decreasing"),
+        ({"labels": np.array([0.0, 1.5, 0.0, 1.0])}, "'labels' must be \\(n,\\) integers"),
+        (
+            {"stream/x": np.arange(16).astype(str).reshape(8, 2)},
+            "stream 'x' holds <U21 values, the manifest says float32",
+        ),
+    ],
+)
 def test_shard_index_is_validated(tmp_path, arrays_, message):
     from jaxgest.data import reader
 
@@ -349,8 +401,13 @@ def test_follow_reports_odd_names_once_and_goes_on(tmp_path, capsys):
     from experiments import online as online_cli
 
     frame = json.dumps({"people": []})
-    for name in ("v_000000000000_keypoints.json", "v_keypoints.json", "w_000000000001_keypoints.json",
-                 "v_000000000001_keypoints.json", "v_000000000002_keypoints.json"):
+    for name in (
+        "v_000000000000_keypoints.json",
+        "v_keypoints.json",
+        "w_000000000001_keypoints.json",
+        "v_000000000001_keypoints.json",
+        "v_000000000002_keypoints.json",
+    ):
         (tmp_path / name).write_text(frame)
     (tmp_path / "v_000000000003_keypoints.json").write_text("[" * 100_000)  # deeply nested: an error line
     got = [n for n, _ in online_cli.frame_source(tmp_path, follow=True, idle=0.1, poll=0.02)]
@@ -362,9 +419,9 @@ def test_follow_reports_odd_names_once_and_goes_on(tmp_path, capsys):
 
 
 def test_recogniser_never_takes_a_non_finite_frame():
-    from jaxgest.serving import streaming as online
     from jaxgest.errors import UserError
     from jaxgest.models import lstm
+    from jaxgest.serving import streaming as online
 
     rec = online.JaxRecogniser(lstm.LSTMConfig(num_classes=2), ("a", "b"), "x", 3, step=None, feature_fn=lambda f: f)
     with pytest.raises(UserError, match="NaN or inf"):
@@ -379,7 +436,9 @@ def test_garbage_orbax_metadata_is_one_line_and_set_aside_on_resume(tmp_path, ca
         checkpoint.save(mgr, {"w": np.full(8, float(step), np.float32)}, step)
     mgr.close()
     (tmp_path / "checkpoints" / "4" / "_CHECKPOINT_METADATA").write_text("[]")
-    with pytest.raises(checkpoint.CheckpointCorruptError, match="orbax cannot open the checkpoints .*checkpoint 4 fails"):
+    with pytest.raises(
+        checkpoint.CheckpointCorruptError, match="orbax cannot open the checkpoints .*checkpoint 4 fails"
+    ):
         checkpoint.manager(tmp_path, keep=3)
     mgr = checkpoint.manager(tmp_path, keep=3, set_aside=True)  # what a resuming run does
     assert "checkpoint 4 failed its digest and was moved" in capsys.readouterr().err
@@ -391,10 +450,12 @@ def test_garbage_orbax_metadata_is_one_line_and_set_aside_on_resume(tmp_path, ca
 
 ROOT = DATA.parents[1]
 # a collective that waits this long aborts the process: a deadlock fails the test in seconds, not XLA's 40
-SHORT_RENDEZVOUS = "--xla_cpu_collective_call_terminate_timeout_seconds=10 --xla_cpu_collective_call_warn_stuck_timeout_seconds=5"
+SHORT_RENDEZVOUS = (
+    "--xla_cpu_collective_call_terminate_timeout_seconds=10 --xla_cpu_collective_call_warn_stuck_timeout_seconds=5"
+)
 
 
-def _beside_spinning_processes(cmd: list[str], n: int = 3) -> "subprocess.CompletedProcess":
+def _beside_spinning_processes(cmd: list[str], n: int = 3) -> subprocess.CompletedProcess:
     import subprocess
     import sys
 
@@ -412,10 +473,33 @@ def test_the_default_lstm_training_is_one_device_and_finishes_beside_cpu_bound_p
     from jaxgest import models
 
     assert models.default_host_devices("lstm", 64) == 1  # no collective, nothing to deadlock
-    out = _beside_spinning_processes(["-m", "experiments.train", "--model", "lstm", "--data", str(tiny_dataset),
-                                      "--stream", "x3d", "--hidden", "8", "--frames", "16", "--batch_size", "4",
-                                      "--steps", "300", "--eval_every", "300", "--log_every", "100",
-                                      "--workdir", str(tmp_path / "w"), "--no_progress"])
+    out = _beside_spinning_processes(
+        [
+            "-m",
+            "experiments.train",
+            "--model",
+            "lstm",
+            "--data",
+            str(tiny_dataset),
+            "--stream",
+            "x3d",
+            "--hidden",
+            "8",
+            "--frames",
+            "16",
+            "--batch_size",
+            "4",
+            "--steps",
+            "300",
+            "--eval_every",
+            "300",
+            "--log_every",
+            "100",
+            "--workdir",
+            str(tmp_path / "w"),
+            "--no_progress",
+        ]
+    )
     assert out.returncode == 0, (out.stdout + out.stderr)[-2000:]
     assert len(json.loads((tmp_path / "w" / "results.json").read_text())["devices"]) == 1
 
@@ -461,8 +545,11 @@ def test_a_sharded_lstm_step_kept_two_steps_ahead_never_deadlocks_beside_cpu_bou
 
 def _op_frame(path, bodies):
     """An OpenPose frame file with one person per (25, 3) body."""
-    path.write_text(json.dumps({"version": 1.3, "people": [{"pose_keypoints_2d": np.asarray(b, float).ravel().tolist()}
-                                                            for b in bodies]}))
+    path.write_text(
+        json.dumps(
+            {"version": 1.3, "people": [{"pose_keypoints_2d": np.asarray(b, float).ravel().tolist()} for b in bodies]}
+        )
+    )
 
 
 def _op_body(x, y, conf=0.9):
@@ -522,15 +609,17 @@ def test_a_recording_of_all_zero_people_is_rejected(tmp_path):
 
 
 def test_openpose_records_its_frame_range_and_bounds_interpolation(tmp_path):
-    manifest = openpose.convert_folders(_op_folders(tmp_path / "op", (3, 5)), tmp_path / "out", test_fraction=0.0,
-                                        progress=False)
+    manifest = openpose.convert_folders(
+        _op_folders(tmp_path / "op", (3, 5)), tmp_path / "out", test_fraction=0.0, progress=False
+    )
     assert manifest["info"]["frames"] == [3, 5]  # the training CLI's default T is 5, not 300
     rec = tmp_path / "gap" / "c" / "r0"
     rec.mkdir(parents=True)
     for n in (1, 300_001):
         _op_frame(rec / f"v_{n:012d}_keypoints.json", [_op_body(100, 100)])
-    manifest = openpose.convert_folders(tmp_path / "gap", tmp_path / "gap_out", test_fraction=0.0, interpolate=True,
-                                        progress=False)
+    manifest = openpose.convert_folders(
+        tmp_path / "gap", tmp_path / "gap_out", test_fraction=0.0, interpolate=True, progress=False
+    )
     assert manifest["num_samples"] == 0 and "would make 300,001 frames" in manifest["rejected"][0]["reason"]
 
 
@@ -588,13 +677,22 @@ def test_more_workers_than_items_start_no_more_processes(tmp_path, monkeypatch):
             def Pool(self, n, *a, **kw):  # noqa: N802
                 started.append(n)
                 return ctx.Pool(n, *a, **kw)
+
         return Ctx()
 
     monkeypatch.setattr(multiprocessing, "get_context", spy)
-    writer = shards.DatasetWriter(tmp_path / "out", name="w", classes=["a"], streams={"x": shards.StreamSpec((1,))},
-                                  fingerprint={"w": 1})
-    shards.convert([0, 1], _tiny_sample, writer, splits={"train": ["s0", "s1"]}, item_id=lambda i: f"s{i}", workers=100_000,
-                   progress=False)
+    writer = shards.DatasetWriter(
+        tmp_path / "out", name="w", classes=["a"], streams={"x": shards.StreamSpec((1,))}, fingerprint={"w": 1}
+    )
+    shards.convert(
+        [0, 1],
+        _tiny_sample,
+        writer,
+        splits={"train": ["s0", "s1"]},
+        item_id=lambda i: f"s{i}",
+        workers=100_000,
+        progress=False,
+    )
     assert started == [2]
 
 
@@ -638,8 +736,12 @@ def test_an_empty_split_is_an_error_and_testing_on_the_training_split_warns(tmp_
 def test_a_nan_in_the_run_records_normaliser_is_refused(tmp_path):
     from jaxgest.runs import checkpoint
 
-    record = {"task": "lstm", "train_config": {}, "data_config": {}, "normalizers": {"x": {"mean": [0.0, float("nan")],
-                                                                                          "std": [1.0, 1.0]}}}
+    record = {
+        "task": "lstm",
+        "train_config": {},
+        "data_config": {},
+        "normalizers": {"x": {"mean": [0.0, float("nan")], "std": [1.0, 1.0]}},
+    }
     (tmp_path / "run.json").write_text(json.dumps(record))
     with pytest.raises(checkpoint.RunDirectoryError, match=r"run.json: normalizers.x: .* finite numbers, std > 0"):
         checkpoint.read_run(tmp_path)
@@ -657,8 +759,11 @@ def test_a_checkpoint_that_cannot_be_written_is_one_error_keeping_the_earlier_on
         def all_steps(self):
             return [200]
 
-    with pytest.raises(checkpoint.CheckpointWriteError, match=r"cannot write checkpoint 400: No space left on device; "
-                                                              "checkpoint 200 is kept"):
+    with pytest.raises(
+        checkpoint.CheckpointWriteError,
+        match=r"cannot write checkpoint 400: No space left on device; "
+        "checkpoint 200 is kept",
+    ):
         checkpoint.save(Full(), {"w": np.zeros(2)}, 400)
 
 
@@ -697,29 +802,47 @@ def test_predict_refuses_top_0_and_nan_frames(tmp_path, capsys):
 
 
 def _sidecar(tmp_path, **edits):
-    from jaxgest.serving import onnx_runtime as runtime
     from jaxgest.data.format import sha256_file
+    from jaxgest.serving import onnx_runtime as runtime
 
     model = tmp_path / "m.onnx"
     model.write_bytes(b"graph bytes")
-    meta = {"format": runtime.SIDECAR_FORMAT, "version": runtime.SIDECAR_VERSION, "task": "restcn",
-            "classes": ["a", "b", "c"], "stream": "x3d", "num_features": 6, "features": "flatten", "align_3d": False,
-            "spatial": None, "modality": None, "frames": 16, "crop": "start", "graphs": {"sequence": "m.onnx"},
-            "sha256": {"m.onnx": sha256_file(model)}}
+    meta = {
+        "format": runtime.SIDECAR_FORMAT,
+        "version": runtime.SIDECAR_VERSION,
+        "task": "restcn",
+        "classes": ["a", "b", "c"],
+        "stream": "x3d",
+        "num_features": 6,
+        "features": "flatten",
+        "align_3d": False,
+        "spatial": None,
+        "modality": None,
+        "frames": 16,
+        "crop": "start",
+        "graphs": {"sequence": "m.onnx"},
+        "sha256": {"m.onnx": sha256_file(model)},
+    }
     meta["sidecar_sha256"] = runtime.sidecar_digest(meta)
     meta.update(edits)
     (tmp_path / "m.json").write_text(json.dumps(meta))
     return model
 
 
-@pytest.mark.parametrize("edits, message", [
-    ({"version": 4, "sidecar_sha256": None, "classes": ["a"]}, "'classes' must be a list of at least 2 distinct"),
-    ({"version": 4, "frames": "abc"}, "'frames' must be a frame count >= 1, got 'abc'"),
-    ({"version": 4, "frames": 0}, "'frames' must be a frame count >= 1, got 0"),
-    ({"version": 4, "graphs": {"sequence": "../m.onnx"}}, "'graphs' must be {kind: file name beside the sidecar}"),
-    ({"version": 4, "graphs": {"sequence": "m.onnx", "step": "m.onnx"}, "state_shape": [1, 2, 3]}, "'state_shape' must be"),
-    ({"classes": ["c", "b", "a"]}, "the sidecar was edited since experiments.export"),
-])
+@pytest.mark.parametrize(
+    "edits, message",
+    [
+        ({"version": 4, "sidecar_sha256": None, "classes": ["a"]}, "'classes' must be a list of at least 2 distinct"),
+        ({"version": 4, "frames": "abc"}, "'frames' must be a frame count >= 1, got 'abc'"),
+        ({"version": 4, "frames": 0}, "'frames' must be a frame count >= 1, got 0"),
+        ({"version": 4, "graphs": {"sequence": "../m.onnx"}}, "'graphs' must be {kind: file name beside the sidecar}"),
+        (
+            {"version": 4, "graphs": {"sequence": "m.onnx", "step": "m.onnx"}, "state_shape": [1, 2, 3]},
+            "'state_shape' must be",
+        ),
+        ({"classes": ["c", "b", "a"]}, "the sidecar was edited since experiments.export"),
+    ],
+)
 def test_export_sidecars_are_checked_and_carry_digests(tmp_path, edits, message):
     from jaxgest.serving import onnx_runtime as runtime
 
@@ -733,7 +856,9 @@ def test_an_edited_exported_graph_is_refused(tmp_path):
 
     model = _sidecar(tmp_path)
     model.write_bytes(b"graph bytes, edited")
-    with pytest.raises(runtime.ModelFileError, match=r"m.onnx: sha256 differs from the one its sidecar m.json recorded"):
+    with pytest.raises(
+        runtime.ModelFileError, match=r"m.onnx: sha256 differs from the one its sidecar m.json recorded"
+    ):
         runtime.read_sidecar(model)
 
 
@@ -742,17 +867,23 @@ def test_the_one_sidecar_reader_reads_a_fused_export_and_the_recogniser_refuses_
     from jaxgest.evaluation import fusion
     from jaxgest.serving import onnx_runtime as runtime
 
-    members = [{"modality": "joint", "model": "m.joint.onnx", "weight": 2}, {"modality": "bone", "model": "m.bone.onnx",
-                                                                             "weight": 1.0}]
-    fusion.write_fused_sidecar(tmp_path / "m.json", [tmp_path / m["model"] for m in members], [2, 1.0], ["joint", "bone"])
+    members = [
+        {"modality": "joint", "model": "m.joint.onnx", "weight": 2},
+        {"modality": "bone", "model": "m.bone.onnx", "weight": 1.0},
+    ]
+    fusion.write_fused_sidecar(
+        tmp_path / "m.json", [tmp_path / m["model"] for m in members], [2, 1.0], ["joint", "bone"]
+    )
     for name in ("m.json", "m.onnx"):  # the fused JSON, or the .onnx that no single graph holds
         meta = runtime.read_sidecar(tmp_path / name)
         assert meta["format"] == fusion.FUSED_FORMAT and meta["members"] == [
-            {"modality": m["modality"], "model": tmp_path / m["model"], "weight": float(m["weight"])} for m in members]
+            {"modality": m["modality"], "model": tmp_path / m["model"], "weight": float(m["weight"])} for m in members
+        ]
         with pytest.raises(runtime.ModelFileError, match=f"{name}: a multi-stream export has no streaming step"):
             serving.load_recogniser(tmp_path / name)
-    (tmp_path / "m.json").write_text(json.dumps({"format": fusion.FUSED_FORMAT, "version": 1, "members": [
-        {"model": "m.joint.onnx", "weight": 0}]}))
+    (tmp_path / "m.json").write_text(
+        json.dumps({"format": fusion.FUSED_FORMAT, "version": 1, "members": [{"model": "m.joint.onnx", "weight": 0}]})
+    )
     with pytest.raises(fusion.MultiStreamError, match="every member's weight is 0"):
         runtime.read_sidecar(tmp_path / "m.json")
 
@@ -761,18 +892,28 @@ def test_a_sidecar_state_shape_that_is_not_the_step_graphs_is_refused(tmp_path):
     pytest.importorskip("onnx")
     pytest.importorskip("onnxruntime")
     import onnx
+    from test_export import F, K, _lstm, _normalizer
 
     from jaxgest import serving
     from jaxgest.serving import export
     from jaxgest.serving import onnx_runtime as runtime
-    from test_export import F, K, _lstm, _normalizer
 
     cfg, v = _lstm()
     onnx.save_model(export.lstm_step_graph(cfg, v, _normalizer()), str(tmp_path / "m.step.onnx"))
     (tmp_path / "m.onnx").write_bytes(b"")
-    meta = {"format": runtime.SIDECAR_FORMAT, "version": 4, "task": "lstm", "classes": [str(k) for k in range(K)],
-            "stream": "x", "num_features": F, "features": "flatten", "frames": 16, "crop": "start",
-            "graphs": {"sequence": "m.onnx", "step": "m.step.onnx"}, "state_shape": [2, 2, 1, 64]}
+    meta = {
+        "format": runtime.SIDECAR_FORMAT,
+        "version": 4,
+        "task": "lstm",
+        "classes": [str(k) for k in range(K)],
+        "stream": "x",
+        "num_features": F,
+        "features": "flatten",
+        "frames": 16,
+        "crop": "start",
+        "graphs": {"sequence": "m.onnx", "step": "m.step.onnx"},
+        "state_shape": [2, 2, 1, 64],
+    }
     (tmp_path / "m.json").write_text(json.dumps(meta))
     with pytest.raises(runtime.ModelFileError, match=r"state_shape \[2, 2, 1, 64\] does not match the step graph"):
         serving.load_recogniser(tmp_path / "m.onnx")

@@ -17,9 +17,34 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 def _train(dataset, workdir, steps: int, **popen):
-    argv = [sys.executable, "-m", "experiments.train", "--model", "lstm", "--hidden", "8", "--data", str(dataset),
-            "--stream", "x3d", "--frames", "16", "--batch_size", "4", "--recipe", "thesis", "--steps", str(steps),
-            "--eval_every", "100000", "--log_every", "1", "--no_progress", "--workdir", str(workdir)]
+    argv = [
+        sys.executable,
+        "-m",
+        "experiments.train",
+        "--model",
+        "lstm",
+        "--hidden",
+        "8",
+        "--data",
+        str(dataset),
+        "--stream",
+        "x3d",
+        "--frames",
+        "16",
+        "--batch_size",
+        "4",
+        "--recipe",
+        "thesis",
+        "--steps",
+        str(steps),
+        "--eval_every",
+        "100000",
+        "--log_every",
+        "1",
+        "--no_progress",
+        "--workdir",
+        str(workdir),
+    ]
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
     return subprocess.Popen(argv, cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, **popen)
 

@@ -21,10 +21,31 @@ def test_a_subset_keeps_k_clips_a_class_of_the_training_split_and_the_whole_test
 
 
 def test_the_table_has_mean_and_std_over_seeds_per_size():
-    rows = [{"dataset": "d", "model": "m", "variant": "default", "per_class": k, "seed": s, "workdir": f"{k}{s}",
-             "train_clips": 10 * (k if k != "all" else 9), "test_accuracy": a, "select_val_accuracy": 0.5,
-             "select_test_accuracy": a - 0.1} for k, s, a in ((3, 0, 0.5), (3, 1, 0.7), ("all", 0, 0.9))]
+    rows = [
+        {
+            "dataset": "d",
+            "model": "m",
+            "variant": "default",
+            "per_class": k,
+            "seed": s,
+            "workdir": f"{k}{s}",
+            "train_clips": 10 * (k if k != "all" else 9),
+            "test_accuracy": a,
+            "select_val_accuracy": 0.5,
+            "select_test_accuracy": a - 0.1,
+        }
+        for k, s, a in ((3, 0, 0.5), (3, 1, 0.7), ("all", 0, 0.9))
+    ]
     text = lc.table(rows + rows[:1])  # a line read back twice counts once
     assert "| d | m | default, test | 0.600 ± 0.141 (2, 30 clips) | 0.900 (1, 90 clips) |" in text
     assert lc._variant_flags("steps=500+augment=rotate;scale+standardize=") == [
-        "--refit", "off", "--early_stop_patience", "0", "--steps", "500", "--augment", "rotate,scale", "--standardize"]
+        "--refit",
+        "off",
+        "--early_stop_patience",
+        "0",
+        "--steps",
+        "500",
+        "--augment",
+        "rotate,scale",
+        "--standardize",
+    ]

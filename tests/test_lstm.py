@@ -12,12 +12,11 @@ import pytest
 
 from experiments import configs
 from jaxgest import models
-from jaxgest.runs import checkpoint
-from jaxgest.models import losses
-from jaxgest.training import steps
-from jaxgest.training import loop as train
 from jaxgest.errors import UserError
-from jaxgest.models import lstm
+from jaxgest.models import losses, lstm
+from jaxgest.runs import checkpoint
+from jaxgest.training import loop as train
+from jaxgest.training import steps
 
 TINY = lstm.LSTMConfig(num_classes=3, hidden=8)
 
@@ -121,6 +120,7 @@ def test_custom_backward_matches_autodiff():
         def f(w, xw, h0, c0):
             hs, h_last, c_last = fn(w, xw, h0, c0)
             return (hs * weight).sum() + (h_last**2).sum() + 3 * c_last.sum()
+
         return f
 
     reference = lambda w, xw, h0, c0: lstm._forward(lstm.split_gates(w), lstm.split_gates(xw), m, h0, c0, 1)[0]
@@ -157,8 +157,11 @@ def test_evaluate_pools_frame_accuracy_over_frames():
 
     def eval_step(state, batch, weights):
         b = batch["label"].shape[0]
-        return {"loss_sum": 0.0, "weight_sum": float(batch["weight"].sum()),
-                **{k: np.resize(v, b) for k, v in preds.items()}}
+        return {
+            "loss_sum": 0.0,
+            "weight_sum": float(batch["weight"].sum()),
+            **{k: np.resize(v, b) for k, v in preds.items()},
+        }
 
     metrics, _ = train.evaluate(eval_step, None, {"x": rag}, np.asarray([1, 1]), {}, batch_size=2, frames=4)
     assert metrics["accuracy/frame"] == pytest.approx(4 / 7)
@@ -201,8 +204,18 @@ def _args(*switches, **kw):
 
 def test_train_cli_path_end_to_end(tiny_dataset, tmp_path):
     """configs.build -> train_and_evaluate -> results with every head -> rebuilt from run.json and restored."""
-    args = _args("no_progress", model="lstm", data=str(tiny_dataset), stream="x3d", hidden=8, steps=6, batch_size=4,
-                 frames=16, eval_every=3, log_every=3)
+    args = _args(
+        "no_progress",
+        model="lstm",
+        data=str(tiny_dataset),
+        stream="x3d",
+        hidden=8,
+        steps=6,
+        batch_size=4,
+        frames=16,
+        eval_every=3,
+        log_every=3,
+    )
     exp = configs.build(args)
     task, data_cfg, train_cfg = exp.task, exp.data, exp.train
     assert train_cfg.optimizer == "adam" and task.config.hidden == 8 and task.config.num_classes == 3
@@ -214,7 +227,9 @@ def test_train_cli_path_end_to_end(tiny_dataset, tmp_path):
     assert rebuilt.config == task.config and rebuilt.streams == ("x3d",)
     state = checkpoint.restore_state(rebuilt, tmp_path / "w", record)
     # the default refits below 1,000 clips: 6 steps of the 16 clips left after carving, as 9 of all 24
-    assert int(state.step) == results["steps"] == 9 and checkpoint.params_sha256(state.params) == results["params_sha256"]
+    assert (
+        int(state.step) == results["steps"] == 9 and checkpoint.params_sha256(state.params) == results["params_sha256"]
+    )
     with np.load(tmp_path / "w" / "predictions.npz") as z:
         assert z["frame/count"].sum() > 0
     json.dumps(results)

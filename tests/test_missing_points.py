@@ -46,8 +46,16 @@ def _stored(out: Path, stream: str) -> np.ndarray:
 def _features(out: Path, **cfg) -> np.ndarray:
     """Every sample's model input under the default recipe's normalisation (centre on the root, body scale)."""
     ds = reader.open_dataset(out)
-    c = data.DataConfig(path=str(out), streams=("x",), train_split="train", test_split="test", standardize=False,
-                        center="sample", scale=True, **cfg)
+    c = data.DataConfig(
+        path=str(out),
+        streams=("x",),
+        train_split="train",
+        test_split="test",
+        standardize=False,
+        center="sample",
+        scale=True,
+        **cfg,
+    )
     r, _, _ = data.load_split(ds, None, ["x"], features=c.feature_fns(ds))
     return r["x"].values.reshape(len(ds.ids), -1, 18, 2)
 
@@ -76,7 +84,9 @@ def test_nan_and_zero_points_are_undetected_and_do_not_move_the_normalisation(tm
     keep[:, :, WRIST] = False
     np.testing.assert_allclose(feats[1:][keep[1:]], clean[1:][keep[1:]], rtol=1e-5, atol=1e-5)
     # sample 0 never sees its root (COCO-18's neck): it is centred on its mean body position instead
-    ref = data.DataConfig(path="", streams=("x",), train_split="", test_split="").body_ref(reader.open_dataset(out), "x")
+    ref = data.DataConfig(path="", streams=("x",), train_split="", test_split="").body_ref(
+        reader.open_dataset(out), "x"
+    )
     assert ref.root == 1
     assert np.abs(feats[0][~gone[0]].mean(0)).max() < 0.2 and np.abs(feats[0]).max() < 3
     assert np.abs(hole[0][~gone[0]] / 120).min() > 2  # uncentred it would lie ~5 shoulder widths from 0

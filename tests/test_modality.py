@@ -6,7 +6,6 @@ import numpy as np
 import pytest
 
 from jaxgest.data import pipeline as data
-
 from jaxgest.data import reader
 from jaxgest.skeleton import features as modality
 from jaxgest.skeleton import layouts as skeleton
@@ -21,8 +20,13 @@ def test_bones_follow_the_tree_and_the_root_bone_is_zero():
 
 def test_an_undetected_end_gives_no_bone_and_no_motion():
     parents = (0, 0, 1)
-    x = np.array([[[[5.0, 5.0], [1.0, 2.0], [0.0, 0.0]]],  # joint 2 undetected in frame 0
-                  [[[5.0, 5.0], [2.0, 2.0], [3.0, 3.0]]]], np.float32)
+    x = np.array(
+        [
+            [[[5.0, 5.0], [1.0, 2.0], [0.0, 0.0]]],  # joint 2 undetected in frame 0
+            [[[5.0, 5.0], [2.0, 2.0], [3.0, 3.0]]],
+        ],
+        np.float32,
+    )
     b = modality.bones(x, parents)
     assert (b[0, 0, 2] == 0).all() and (b[1, 0, 2] == [1, 1]).all()
     m = modality.motion(x)
@@ -44,8 +48,10 @@ def test_detection_is_read_from_the_points_as_converted():
 def test_bone_motion_is_the_motion_of_bones():
     rng = np.random.default_rng(0)
     x = rng.normal(size=(6, 2, 25, 3)).astype(np.float32)
-    np.testing.assert_allclose(modality.features(x, "bone_motion", skeleton.NTU25.parents),
-                               modality.motion(modality.bones(x, skeleton.NTU25.parents)))
+    np.testing.assert_allclose(
+        modality.features(x, "bone_motion", skeleton.NTU25.parents),
+        modality.motion(modality.bones(x, skeleton.NTU25.parents)),
+    )
 
 
 def test_unknown_modality_and_missing_tree_are_clear_errors():
@@ -68,8 +74,11 @@ def _arrays_dataset(tmp_path, name, joints, dims, n=8, seed=1):
     npz = tmp_path / f"{name}.npz"
     np.savez(npz, x=x, y=np.arange(n) % 2, lengths=lengths, split=np.array(["train"] * (n - 2) + ["test"] * 2))
     out = tmp_path / name
-    subprocess.run([sys.executable, "-m", "data_prep.arrays", "--npz", str(npz), "--out", str(out), "--no_progress"],
-                   check=True, capture_output=True)
+    subprocess.run(
+        [sys.executable, "-m", "data_prep.arrays", "--npz", str(npz), "--out", str(out), "--no_progress"],
+        check=True,
+        capture_output=True,
+    )
     return out, [x[i, :t] for i, t in enumerate(lengths)]
 
 
@@ -83,8 +92,9 @@ def test_dataconfig_bones_for_a_known_and_a_custom_layout(tmp_path):
     base = data.DataConfig(path=str(path), streams=("x",), train_split="train", test_split="test")
     cfg = dataclasses.replace(base, modality="bone")
     feats, _, idx = data.load_split(ds, "train", ("x",), features=cfg.feature_fns(ds))
-    np.testing.assert_allclose(_first(feats, idx, seqs, (1, 20, 3)),
-                               modality.bones(seqs[idx[0]][:, None], skeleton.MSR20.parents), atol=1e-6)
+    np.testing.assert_allclose(
+        _first(feats, idx, seqs, (1, 20, 3)), modality.bones(seqs[idx[0]][:, None], skeleton.MSR20.parents), atol=1e-6
+    )
     # motion after per-sample centring: differences of the centred points
     cfg = dataclasses.replace(base, modality="motion", center="sample")
     feats, _, idx = data.load_split(ds, "train", ("x",), features=cfg.feature_fns(ds))
@@ -98,7 +108,8 @@ def test_dataconfig_bones_for_a_known_and_a_custom_layout(tmp_path):
         dataclasses.replace(base, modality="bone").feature_fns(ds)
     cfg = dataclasses.replace(base, modality="bone", parents=(0, 0, 1, 1))
     feats, _, idx = data.load_split(ds, "train", ("x",), features=cfg.feature_fns(ds))
-    np.testing.assert_allclose(_first(feats, idx, seqs, (1, 4, 2)), modality.bones(seqs[idx[0]][:, None], (0, 0, 1, 1)),
-                               atol=1e-6)
+    np.testing.assert_allclose(
+        _first(feats, idx, seqs, (1, 4, 2)), modality.bones(seqs[idx[0]][:, None], (0, 0, 1, 1)), atol=1e-6
+    )
     with pytest.raises(reader.DatasetError, match="do not describe"):
         dataclasses.replace(cfg, parents=(0, 0, 1)).feature_fns(ds)

@@ -77,10 +77,17 @@ def task(config: MeanPoolConfig, streams=STREAMS, weights: Any = None) -> Task:
         acc = losses.accuracy(logits_BK, batch["label"], batch["weight"])
         return ce + weights["l2"] * reg, {"ce": ce, "accuracy": acc}
 
-    return Task(name=NAME, model=MeanPool(config), streams=tuple(streams), loss_fn=loss_fn,
-                predict_fn=lambda logits_BK, batch: {NAME: logits_BK.argmax(-1)}, primary=NAME,
-                weights={"l2": jnp.asarray((weights or {}).get("l2", 1e-3), jnp.float32)}, config=config,
-                scores_fn=lambda logits_BK, batch: jax.nn.softmax(logits_BK, -1))
+    return Task(
+        name=NAME,
+        model=MeanPool(config),
+        streams=tuple(streams),
+        loss_fn=loss_fn,
+        predict_fn=lambda logits_BK, batch: {NAME: logits_BK.argmax(-1)},
+        primary=NAME,
+        weights={"l2": jnp.asarray((weights or {}).get("l2", 1e-3), jnp.float32)},
+        config=config,
+        scores_fn=lambda logits_BK, batch: jax.nn.softmax(logits_BK, -1),
+    )
 
 
 def build(options, *, num_classes, streams, freeze=None, frame_shapes=None) -> Task:
@@ -95,22 +102,43 @@ def onnx_graph(config: MeanPoolConfig, variables: dict, normalizer: Any):
     from jaxgest.serving import export
 
     p = variables["params"]
-    consts = {"mean": normalizer.mean_F, "std": normalizer.std_F, "wp": p["proj"]["kernel"], "bp": p["proj"]["bias"],
-              "wh": p["head"]["kernel"], "bh": p["head"]["bias"], "one": 1.0}
+    consts = {
+        "mean": normalizer.mean_F,
+        "std": normalizer.std_F,
+        "wp": p["proj"]["kernel"],
+        "bp": p["proj"]["bias"],
+        "wh": p["head"]["kernel"],
+        "bh": p["head"]["bias"],
+        "one": 1.0,
+    }
     inits = [numpy_helper.from_array(np.asarray(v, np.float32), k) for k, v in consts.items()]
     inits += [numpy_helper.from_array(np.asarray(v, np.int64), k) for k, v in {"t": [1], "c": [2]}.items()]
     n = helper.make_node
-    nodes = [n("Sub", ["x", "mean"], ["xc"]), n("Div", ["xc", "std"], ["xn"]),
-             n("MatMul", ["xn", "wp"], ["hw"]), n("Add", ["hw", "bp"], ["hb"]), n("Relu", ["hb"], ["h"]),
-             n("Unsqueeze", ["mask", "c"], ["m"]), n("Mul", ["h", "m"], ["hm"]),
-             n("ReduceSum", ["hm", "t"], ["s"], keepdims=0), n("ReduceSum", ["mask", "t"], ["count"], keepdims=1),
-             n("Max", ["count", "one"], ["count1"]), n("Div", ["s", "count1"], ["pooled"]),
-             n("MatMul", ["pooled", "wh"], ["lw"]), n("Add", ["lw", "bh"], ["logits"]),
-             n("Softmax", ["logits"], ["probs"], axis=-1)]
+    nodes = [
+        n("Sub", ["x", "mean"], ["xc"]),
+        n("Div", ["xc", "std"], ["xn"]),
+        n("MatMul", ["xn", "wp"], ["hw"]),
+        n("Add", ["hw", "bp"], ["hb"]),
+        n("Relu", ["hb"], ["h"]),
+        n("Unsqueeze", ["mask", "c"], ["m"]),
+        n("Mul", ["h", "m"], ["hm"]),
+        n("ReduceSum", ["hm", "t"], ["s"], keepdims=0),
+        n("ReduceSum", ["mask", "t"], ["count"], keepdims=1),
+        n("Max", ["count", "one"], ["count1"]),
+        n("Div", ["s", "count1"], ["pooled"]),
+        n("MatMul", ["pooled", "wh"], ["lw"]),
+        n("Add", ["lw", "bh"], ["logits"]),
+        n("Softmax", ["logits"], ["probs"], axis=-1),
+    ]
     f, k = len(normalizer.mean_F), config.num_classes
     io = lambda name, shape: helper.make_tensor_value_info(name, onnx.TensorProto.FLOAT, shape)  # noqa: E731
-    graph = helper.make_graph(nodes, NAME, [io("x", ["B", "T", f]), io("mask", ["B", "T"])],
-                              [io("probs", ["B", k]), io("logits", ["B", k])], inits)
+    graph = helper.make_graph(
+        nodes,
+        NAME,
+        [io("x", ["B", "T", f]), io("mask", ["B", "T"])],
+        [io("probs", ["B", k]), io("logits", ["B", k])],
+        inits,
+    )
     model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", export.OPSET)])
     onnx.checker.check_model(model)
     return model
@@ -144,8 +172,11 @@ def test_the_base_supplies_the_rest_of_the_contract(registered):
     assert NAME in models.backbones() and NAME in models.BACKBONES
     variables = MeanPool(cfg).init(jax.random.key(0), jnp.zeros((1, 3, 6)), jnp.ones((1, 3)))
     x, mask = jnp.ones((2, 3, 6)), jnp.array([[1, 1, 0], [1, 0, 0]], jnp.float32)
-    np.testing.assert_allclose(module.predictor(cfg, variables)(x, mask),
-                               jax.nn.softmax(MeanPool(cfg).apply(variables, x, mask), -1), atol=1e-6)
+    np.testing.assert_allclose(
+        module.predictor(cfg, variables)(x, mask),
+        jax.nn.softmax(MeanPool(cfg).apply(variables, x, mask), -1),
+        atol=1e-6,
+    )
 
 
 def test_a_model_in_one_file_trains_sweeps_exports_and_predicts(registered, tiny_dataset, tmp_path, capsys):
@@ -156,8 +187,23 @@ def test_a_model_in_one_file_trains_sweeps_exports_and_predicts(registered, tiny
     from experiments import train as train_cli
 
     run = tmp_path / "run"
-    train_cli.main(["--model", NAME, "--width", "6", "--data", str(tiny_dataset), "--steps", "3", "--eval_every", "3",
-                    *FAST, "--workdir", str(run)])
+    train_cli.main(
+        [
+            "--model",
+            NAME,
+            "--width",
+            "6",
+            "--data",
+            str(tiny_dataset),
+            "--steps",
+            "3",
+            "--eval_every",
+            "3",
+            *FAST,
+            "--workdir",
+            str(run),
+        ]
+    )
     record = json.loads((run / "run.json").read_text())
     assert record["task"] == NAME and record["model_config"]["width"] == 6
     assert record["train_config"]["learning_rate"] == 0.03  # the spec's entry of the default recipe
@@ -166,8 +212,23 @@ def test_a_model_in_one_file_trains_sweeps_exports_and_predicts(registered, tiny
     train_cli.main(["--config", str(run), "--workdir", str(tmp_path / "again"), "--steps", "1", "--eval_every", "1"])
     assert json.loads((tmp_path / "again" / "run.json").read_text())["model_config"] == record["model_config"]
 
-    results = sweep_cli.main(["--model", NAME, "--data", str(tiny_dataset), "--steps", "2", "--eval_every", "2", *FAST,
-                              "--grid", "l2=0,0.5", "--workdir", str(tmp_path / "sweep")])
+    results = sweep_cli.main(
+        [
+            "--model",
+            NAME,
+            "--data",
+            str(tiny_dataset),
+            "--steps",
+            "2",
+            "--eval_every",
+            "2",
+            *FAST,
+            "--grid",
+            "l2=0,0.5",
+            "--workdir",
+            str(tmp_path / "sweep"),
+        ]
+    )
     assert sorted(r["weights"]["l2"] for r in results["rows"]) == [0.0, 0.5]
 
     out = tmp_path / "deploy" / "meanpool.onnx"
@@ -191,8 +252,23 @@ def test_a_registered_backbone_carries_the_hallucination_net(registered, tiny_da
     from experiments import train as train_cli
 
     run = tmp_path / "hal"
-    train_cli.main(["--model", "hallucination", "--backbone", NAME, "--data", str(tiny_dataset), "--steps", "2",
-                    "--eval_every", "2", *FAST, "--workdir", str(run)])
+    train_cli.main(
+        [
+            "--model",
+            "hallucination",
+            "--backbone",
+            NAME,
+            "--data",
+            str(tiny_dataset),
+            "--steps",
+            "2",
+            "--eval_every",
+            "2",
+            *FAST,
+            "--workdir",
+            str(run),
+        ]
+    )
     record = json.loads((run / "run.json").read_text())
     assert record["model_config"]["backbone"] == NAME and record["model_config"]["net2d"]["width"] == 8
     assert models.task_from_record(record).config.net3d == MeanPoolConfig(num_classes=3)

@@ -11,8 +11,27 @@ import pytest
 from experiments import multistream, train
 from jaxgest.evaluation import metrics
 
-TINY = ["--stream", "x3d", "--steps", "2", "--batch_size", "4", "--frames", "16", "--model", "lstm", "--hidden", "8",
-        "--recipe", "thesis", "--no_progress", "--host_devices", "1", "--parents", "0,0,1,2"]
+TINY = [
+    "--stream",
+    "x3d",
+    "--steps",
+    "2",
+    "--batch_size",
+    "4",
+    "--frames",
+    "16",
+    "--model",
+    "lstm",
+    "--hidden",
+    "8",
+    "--recipe",
+    "thesis",
+    "--no_progress",
+    "--host_devices",
+    "1",
+    "--parents",
+    "0,0,1,2",
+]
 
 
 def test_several_modalities_train_one_run_each_and_fuse_their_scores(tiny_dataset, tmp_path, capsys):
@@ -53,7 +72,11 @@ def test_several_modalities_train_one_run_each_and_fuse_their_scores(tiny_datase
     expect = (2 * members[0].probabilities(raws) + members[1].probabilities(raws)) / 3
     np.testing.assert_allclose(clf.probabilities(raws), expect, rtol=1e-6)
     files = export.main(["--workdir", str(w), "--out", str(tmp_path / "dep" / "ms.onnx")])
-    assert sorted(Path(f).name for f in files if f.endswith(".json")) == ["ms.bone_motion.json", "ms.joint.json", "ms.json"]
+    assert sorted(Path(f).name for f in files if f.endswith(".json")) == [
+        "ms.bone_motion.json",
+        "ms.joint.json",
+        "ms.json",
+    ]
     for name in ("ms.json", "ms.onnx"):  # the fused model by its sidecar or by the name given to export
         onnx_clf = serving.load_classifier(tmp_path / "dep" / name)
         np.testing.assert_allclose(onnx_clf.probabilities(raws), expect, rtol=1e-4, atol=1e-5)
@@ -74,13 +97,25 @@ def test_flags_of_several_modalities(tiny_dataset, tmp_path):
     with pytest.raises(SystemExit) as e:
         train.main([*base, "--fusion_weights", "1"])
     assert e.value.code == 2
-    assert multistream.member_argv(["--modality=a,b", "--workdir", "W", "--seed", "1", "--fusion_weights", "1,2"], "bone",
-                               tmp_path) == ["--seed", "1", "--modality", "bone", "--workdir", str(tmp_path / "bone")]
+    assert multistream.member_argv(
+        ["--modality=a,b", "--workdir", "W", "--seed", "1", "--fusion_weights", "1,2"], "bone", tmp_path
+    ) == ["--seed", "1", "--modality", "bone", "--workdir", str(tmp_path / "bone")]
 
 
 def test_sweep_refuses_several_modalities(tiny_dataset, tmp_path):
     from experiments import sweep
 
     with pytest.raises(SystemExit, match="several modalities train one run each"):
-        sweep.main(["--data", str(tiny_dataset), *TINY, "--modality", "joint,bone", "--grid", "lr=0.1,0.01",
-                    "--workdir", str(tmp_path / "sw")])
+        sweep.main(
+            [
+                "--data",
+                str(tiny_dataset),
+                *TINY,
+                "--modality",
+                "joint,bone",
+                "--grid",
+                "lr=0.1,0.01",
+                "--workdir",
+                str(tmp_path / "sw"),
+            ]
+        )

@@ -10,13 +10,11 @@ from fractions import Fraction
 import numpy as np
 import pytest
 
+from conftest import DATA
 from data_prep import ntu
 from jaxgest.data import pipeline as data
-from jaxgest.data import reader
-from jaxgest.data import shards
+from jaxgest.data import reader, shards
 from jaxgest.data.shards import RejectSample
-
-from conftest import DATA
 
 NTU = DATA / "ntu"
 ONE = NTU / "S001C001P001R001A011.skeleton"  # 82 frames, 1 body
@@ -160,9 +158,27 @@ def _number_formats(x: float) -> list[str]:
 def test_fast_path_is_exact_on_unusual_numbers():
     """Exponents, long digit strings, signs, leading zeros: same bits as float32(float(token))."""
     rng = np.random.default_rng(0)
-    pool = ["0", "-0", "00012", "-0.0", "5.", ".5", "-.25", "+1.5", "1e3", "-7.257856E-05", "1234567.891",
-            "0.000000000123456789", "99999999999999.9", "123456789012345", "1234567890123456789",
-            "3.4028234e38", "1e-45", "2", "-1"]
+    pool = [
+        "0",
+        "-0",
+        "00012",
+        "-0.0",
+        "5.",
+        ".5",
+        "-.25",
+        "+1.5",
+        "1e3",
+        "-7.257856E-05",
+        "1234567.891",
+        "0.000000000123456789",
+        "99999999999999.9",
+        "123456789012345",
+        "1234567890123456789",
+        "3.4028234e38",
+        "1e-45",
+        "2",
+        "-1",
+    ]
     for _ in range(60):
         x = float(rng.standard_normal() * 10.0 ** rng.integers(-8, 6))
         pool += _number_formats(x)
@@ -267,7 +283,9 @@ def test_compiled_scanner_equals_the_strict_parser_on_random_files():
         for ln in lines:
             toks = ln.split()
             if len(toks) == FIELDS:
-                toks = [rng.choice([t, repr(float(t)), f"{float(t):E}", f"{float(t):.12f}"]) for t in toks[:-1]] + toks[-1:]
+                toks = [rng.choice([t, repr(float(t)), f"{float(t):E}", f"{float(t):.12f}"]) for t in toks[:-1]] + toks[
+                    -1:
+                ]
             out.append(" ".join(toks))
         raw = "\r\n".join(out).encode()
         assert_same(fast(raw), ntu._parse_lines(raw, "t"))
@@ -344,7 +362,7 @@ def test_malformed_non_numeric():
         lines[5] = " ".join(toks)
         assert "is not a number" in str(_error("\r\n".join(lines))), bad
     lines = _lines()
-    lines[2] = "7.2057594037931648e16" + lines[2][len("72057594037931648"):]
+    lines[2] = "7.2057594037931648e16" + lines[2][len("72057594037931648") :]
     assert "bodyID '7.2057594037931648e16' is not an integer" in str(_error("\r\n".join(lines)))
 
 
@@ -478,15 +496,16 @@ def test_names_and_split_membership():
     for bad in ("S01C002P040R002A060", "S017C002P040R002A060x", "s017c002p040r002a060"):
         with pytest.raises(ntu.NtuNameError):
             ntu.NtuName.parse(bad)
-    recs = [dict(id=name, **ntu.NtuName.parse(name).as_meta()) for name in (
-        "S001C001P001R001A001", "S001C002P003R001A001", "S001C003P038R002A060", "S002C001P040R001A010")]
+    recs = [
+        dict(id=name, **ntu.NtuName.parse(name).as_meta())
+        for name in ("S001C001P001R001A001", "S001C002P003R001A001", "S001C003P038R002A060", "S002C001P040R001A010")
+    ]
     sp = ntu.ntu_splits(recs)
     assert sp["xsub_train"] == ["S001C001P001R001A001", "S001C003P038R002A060"]
     assert sp["xsub_test"] == ["S001C002P003R001A001", "S002C001P040R001A010"]
     assert sp["xview_train"] == ["S001C002P003R001A001", "S001C003P038R002A060"]
     assert sp["xview_test"] == ["S001C001P001R001A001", "S002C001P040R001A010"]
-    assert sorted(ntu.XSUB_TRAIN_SUBJECTS) == [1, 2, 4, 5, 8, 9, 13, 14, 15, 16, 17, 18, 19, 25, 27, 28, 31, 34,
-                                                35, 38]
+    assert sorted(ntu.XSUB_TRAIN_SUBJECTS) == [1, 2, 4, 5, 8, 9, 13, 14, 15, 16, 17, 18, 19, 25, 27, 28, 31, 34, 35, 38]
     recs120 = recs + [dict(id="S018C001P045R001A061", **ntu.NtuName.parse("S018C001P045R001A061").as_meta())]
     sp = ntu.ntu_splits(recs120, num_classes=120)
     assert "S018C001P045R001A061" not in sp["xsub_train"] + sp["xsub_test"]  # not an NTU-60 sample
@@ -530,8 +549,13 @@ def test_cli_end_to_end(tmp_path, capsys):
     good = ["S001C001P001R001A011", "S001C003P008R002A058", "S002C001P004R002A058", "S002C002P003R001A011"]
     assert sorted(ds.ids.tolist()) == good
     rejected = {r["id"]: r["reason"] for r in ds.manifest["rejected"]}
-    assert set(rejected) == {"S003C001P005R001A001", "S003C001P006R001A002", "S001C002P005R002A008",
-                             "S018C001P045R001A061", "notes"}  # nothing else lost
+    assert set(rejected) == {
+        "S003C001P005R001A001",
+        "S003C001P006R001A002",
+        "S001C002P005R002A008",
+        "S018C001P045R001A061",
+        "notes",
+    }  # nothing else lost
     assert "truncated" in rejected["S003C001P005R001A001"]
     assert "is not a number: '3.8x0989'" in rejected["S003C001P006R001A002"]
     assert "frame 1/82, line 5" in rejected["S003C001P006R001A002"]

@@ -13,15 +13,14 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from conftest import OPENPOSE_FIXTURE as FIXTURE
 from data_prep import openpose
 from experiments import online as online_cli
-from jaxgest.runs import checkpoint
 from jaxgest.data import pipeline as data
+from jaxgest.models import lstm
+from jaxgest.runs import checkpoint
 from jaxgest.serving import streaming as online
 from jaxgest.skeleton import layouts as skeleton
-from jaxgest.models import lstm
-
-from conftest import OPENPOSE_FIXTURE as FIXTURE
 
 MISSING = [10, 59, 78, 86, 89, 93, 94, 95, 96, 104, 106, 114, 122, 123]
 
@@ -171,7 +170,9 @@ def test_online_cli_on_the_real_fixture_equals_the_offline_model(tiny_run, capsy
     record = checkpoint.read_run(tiny_run)
     task = lstm.task(lstm.LSTMConfig(**record["model_config"]), "openpose")
     state = checkpoint.restore_state(task, tiny_run, record)
-    x_TF = checkpoint.normalizers_of(record)["openpose"](skeleton.openpose_features(openpose.read_sequence(FIXTURE).openpose()))
+    x_TF = checkpoint.normalizers_of(record)["openpose"](
+        skeleton.openpose_features(openpose.read_sequence(FIXTURE).openpose())
+    )
     logits = task.model.apply({"params": state.params}, x_TF[None], np.ones((1, len(x_TF)), np.float32))
     probs_TK = np.asarray(jax.nn.softmax(logits))[0]
     top = probs_TK.argmax(-1)
@@ -207,7 +208,9 @@ def test_online_cli_follows_a_directory_being_written(tiny_run, tmp_path, capsys
     thread = threading.Thread(target=writer)
     thread.start()
     try:
-        online_cli.main(["--workdir", str(tiny_run), "--keypoints", str(live), "--follow", "--idle", "1.0", "--fps", "100"])
+        online_cli.main(
+            ["--workdir", str(tiny_run), "--keypoints", str(live), "--follow", "--idle", "1.0", "--fps", "100"]
+        )
     finally:
         thread.join()
     lines, summary = _lines(capsys)
@@ -216,17 +219,23 @@ def test_online_cli_follows_a_directory_being_written(tiny_run, tmp_path, capsys
 
 
 def test_online_cli_refuses_a_non_lstm_run(tmp_path):
-    (tmp_path / "run.json").write_text(json.dumps({"task": "restcn", "train_config": {}, "data_config": {}, "normalizers": {}}))
+    (tmp_path / "run.json").write_text(
+        json.dumps({"task": "restcn", "train_config": {}, "data_config": {}, "normalizers": {}})
+    )
     with pytest.raises(SystemExit, match="LSTM run"):
         online_cli.main(["--workdir", str(tmp_path), "--keypoints", str(FIXTURE)])
 
 
 def test_online_cli_refuses_a_uniformly_resampled_run(tmp_path):
-    record = {"task": "lstm", "train_config": {"crop": "uniform"}, "data_config": {"streams": ["openpose"]}, "normalizers": {}}
+    record = {
+        "task": "lstm",
+        "train_config": {"crop": "uniform"},
+        "data_config": {"streams": ["openpose"]},
+        "normalizers": {},
+    }
     (tmp_path / "run.json").write_text(json.dumps(record))
     with pytest.raises(SystemExit, match="--crop uniform"):
         online_cli.main(["--workdir", str(tmp_path), "--keypoints", str(FIXTURE)])
-
 
 
 # --------------------------------------------------------------------------- --follow on a directory being written
@@ -236,7 +245,9 @@ def _follow(tiny_run, live_dir, writer, capsys, idle="0.6"):
     thread = threading.Thread(target=writer)
     thread.start()
     try:
-        online_cli.main(["--workdir", str(tiny_run), "--keypoints", str(live_dir), "--follow", "--idle", idle, "--fps", "200"])
+        online_cli.main(
+            ["--workdir", str(tiny_run), "--keypoints", str(live_dir), "--follow", "--idle", idle, "--fps", "200"]
+        )
     finally:
         thread.join()
     return _lines(capsys)
@@ -309,13 +320,16 @@ def test_follow_takes_a_frame_that_arrives_after_a_later_one(tmp_path):
         thread.join()
     assert got == [n for n, _ in order]
     # the loop processes it, marks it late and no longer counts it missing
-    rec = online.JaxRecogniser.create(lstm.LSTMConfig(num_classes=2, hidden=4), _random_recogniser(
-        lstm.LSTMConfig(num_classes=2, hidden=4), f=100)[1]["params"], data.Normalizer(np.zeros(100, np.float32),
-                                                                                      np.ones(100, np.float32)))
+    rec = online.JaxRecogniser.create(
+        lstm.LSTMConfig(num_classes=2, hidden=4),
+        _random_recogniser(lstm.LSTMConfig(num_classes=2, hidden=4), f=100)[1]["params"],
+        data.Normalizer(np.zeros(100, np.float32), np.ones(100, np.float32)),
+    )
     kp = np.zeros((50, 3), np.float32)
     out = []
-    summary = live.run(rec, [live.LiveFrame(n, kp, 1) for n in (1, 2, 4, 5, 3)], commands.CommandFilter(rec.classes),
-                       emit=out.append)
+    summary = live.run(
+        rec, [live.LiveFrame(n, kp, 1) for n in (1, 2, 4, 5, 3)], commands.CommandFilter(rec.classes), emit=out.append
+    )
     assert [l.get("late", False) for l in out[:-1]] == [False, False, False, False, True]
     assert summary["missing"] == 0 and summary["late"] == 1 and summary["frames"] == 5
 

@@ -21,7 +21,9 @@ def _name(n: int) -> str:
     return f"{n:012d}_keypoints.json"
 
 
-def _person(body: np.ndarray, left: np.ndarray | None = None, right: np.ndarray | None = None, old: bool = False) -> dict:
+def _person(
+    body: np.ndarray, left: np.ndarray | None = None, right: np.ndarray | None = None, old: bool = False
+) -> dict:
     sfx = "" if old else "_2d"
     return {
         "person_id": [-1],
@@ -166,16 +168,21 @@ def test_two_people_main_is_the_steadier_track(tmp_path):
     [
         ("{not json", "malformed JSON"),
         ('{"version": 1.3}', "no 'people' list"),
-        ('[1, 2]', "no 'people' list"),
+        ("[1, 2]", "no 'people' list"),
         ('{"people": [{"pose_keypoints_2d": [1, 2, 3, 4]}]}', "expected 75 (BODY_25) or 54 (COCO-18)"),
         ('{"people": [{"pose_keypoints_2d": ' + json.dumps([1.0] * 72) + "}]}", "expected 75"),
         ('{"people": [{"face_keypoints_2d": []}]}', "no pose_keypoints_2d"),
-        ('{"people": [{"pose_keypoints_2d": ' + json.dumps([1.0] * 75) + ', "hand_left_keypoints_2d": [1, 2, 3]}]}',
-         "expected 63"),
+        (
+            '{"people": [{"pose_keypoints_2d": ' + json.dumps([1.0] * 75) + ', "hand_left_keypoints_2d": [1, 2, 3]}]}',
+            "expected 63",
+        ),
         ('{"people": [{"pose_keypoints_2d": ' + json.dumps([1.0] * 74 + [None]) + "}]}", "NaN, inf or null"),
         ('{"people": [{"pose_keypoints_2d": "abc"}]}', "is not a list"),
-        ('{"people": [{"pose_keypoints_2d": ' + json.dumps([1.0] * 75) + "}, "
-         '{"pose_keypoints_2d": ' + json.dumps([1.0] * 54) + "}]}", "person 1 is COCO"),
+        (
+            '{"people": [{"pose_keypoints_2d": ' + json.dumps([1.0] * 75) + "}, "
+            '{"pose_keypoints_2d": ' + json.dumps([1.0] * 54) + "}]}",
+            "person 1 is COCO",
+        ),
         ('{"people": [3]}', "is not an object"),
     ],
 )
@@ -358,8 +365,10 @@ def test_convert_folders(tmp_path):
         [f"good/rec{r}" for r in range(4)] + [f"wave/rec{r}" for r in range(3)]
     )
     assert sum(i.startswith("good/") for i in m["splits"]["test"]) == 1
-    assert m["streams"] == {"openpose": {"shape": [None, 50, 3], "dtype": "float32"},
-                            "body": {"shape": [None, 25, 3], "dtype": "float32"}}
+    assert m["streams"] == {
+        "openpose": {"shape": [None, 50, 3], "dtype": "float32"},
+        "body": {"shape": [None, 25, 3], "dtype": "float32"},
+    }
     stored = _shard_stream(out, "openpose")
     np.testing.assert_array_equal(stored["good/rec1"], read_sequence(root / "good" / "rec1").openpose())
     side = json.loads((out / "shard-00000.json").read_text())
@@ -367,7 +376,9 @@ def test_convert_folders(tmp_path):
     assert side["meta"]["frames_first"][j] == 4 and side["meta"]["num_files"][j] == 6
     assert side["meta"]["layout"][j] == "BODY_25"
     # deterministic: the same seed gives the same split, another run into a new dir agrees
-    m2 = openpose.convert_folders(root, tmp_path / "out2", test_fraction=0.25, seed=3, body_layout="BODY_25", progress=False)
+    m2 = openpose.convert_folders(
+        root, tmp_path / "out2", test_fraction=0.25, seed=3, body_layout="BODY_25", progress=False
+    )
     assert m2["splits"] == m["splits"]
     # resume: re-running into the same directory skips the finished shard
     before = (out / "shard-00000.npz").stat().st_mtime_ns
@@ -379,10 +390,25 @@ def test_convert_folders_split_file_interpolate_and_reader(tmp_path):
     root, out = tmp_path / "src", tmp_path / "out"
     _make_tree(root)
     shutil.rmtree(root / "wave" / "rec3")
-    lines = [f"{c}/rec{r} {'test' if r == 0 else 'train'}" for c in ("good", "wave") for r in range(4) if (c, r) != ("wave", 3)]
+    lines = [
+        f"{c}/rec{r} {'test' if r == 0 else 'train'}"
+        for c in ("good", "wave")
+        for r in range(4)
+        if (c, r) != ("wave", 3)
+    ]
     (tmp_path / "splits.txt").write_text("# id split\n" + "\n".join(lines) + "\n")
-    openpose.main(["--src", str(root), "--out", str(out), "--split_file", str(tmp_path / "splits.txt"),
-                   "--interpolate", "--no_progress"])
+    openpose.main(
+        [
+            "--src",
+            str(root),
+            "--out",
+            str(out),
+            "--split_file",
+            str(tmp_path / "splits.txt"),
+            "--interpolate",
+            "--no_progress",
+        ]
+    )
     m = json.loads((out / "manifest.json").read_text())
     assert m["splits"]["test"] == ["good/rec0", "wave/rec0"] and len(m["splits"]["train"]) == 5
     stored = _shard_stream(out, "openpose")
@@ -403,12 +429,18 @@ def test_convert_folders_split_file_interpolate_and_reader(tmp_path):
         openpose.convert_folders(root, tmp_path / "o4", split_file=tmp_path / "bad.txt", progress=False)
 
 
-@pytest.mark.parametrize("doc, reason", [
-    ({"version": 1.3}, "no 'people' list"),
-    ({"people": [{"pose_keypoints_2d": [1.0, 2.0, 0.9] * 24 + [1.0]}]}, "pose_keypoints_2d has 73 values"),
-    ({"people": [{"pose_keypoints_2d": [1.0, 2.0, 0.9] * 25, "hand_left_keypoints_2d": [0.5] * 60}]},
-     "hand_left_keypoints_2d has 60 values"),
-], ids=["no_people", "truncated_pose", "truncated_hand"])
+@pytest.mark.parametrize(
+    "doc, reason",
+    [
+        ({"version": 1.3}, "no 'people' list"),
+        ({"people": [{"pose_keypoints_2d": [1.0, 2.0, 0.9] * 24 + [1.0]}]}, "pose_keypoints_2d has 73 values"),
+        (
+            {"people": [{"pose_keypoints_2d": [1.0, 2.0, 0.9] * 25, "hand_left_keypoints_2d": [0.5] * 60}]},
+            "hand_left_keypoints_2d has 60 values",
+        ),
+    ],
+    ids=["no_people", "truncated_pose", "truncated_hand"],
+)
 def test_malformed_frame_is_a_rejected_sample_naming_the_file(tmp_path, doc, reason):
     root = tmp_path / "src"
     _make_tree(root)
@@ -430,6 +462,10 @@ def test_one_recording_per_class_warns_that_the_test_split_is_empty(tmp_path, ca
     assert openpose.main(["--src", str(tmp_path / "src"), "--out", str(tmp_path / "out"), "--no_progress"]) == 0
     warnings_ = [l for l in capsys.readouterr().err.splitlines() if l.startswith("warning: ")]
     assert any("split 'test' is empty" in l for l in warnings_)
-    assert any("--test_fraction 0.2 holds out no sample of 2 of the 2 classes" in l and "'good' (1), 'wave' (1)" in l
-               and "--split_file" in l for l in warnings_), warnings_
+    assert any(
+        "--test_fraction 0.2 holds out no sample of 2 of the 2 classes" in l
+        and "'good' (1), 'wave' (1)" in l
+        and "--split_file" in l
+        for l in warnings_
+    ), warnings_
     assert json.loads((tmp_path / "out" / "manifest.json").read_text())["splits"]["test"] == []

@@ -11,8 +11,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from jaxgest.skeleton import layouts as skeleton
 from jaxgest.pose import extra, landmarks
+from jaxgest.skeleton import layouts as skeleton
 
 DATA = Path(__file__).parent / "data"
 
@@ -32,8 +32,21 @@ def test_body25_map_on_recorded_landmarks(recorded):
     np.testing.assert_allclose(names["Neck"][:2], (px[11] + px[12]) / 2, atol=1e-3)  # mid-shoulders
     assert names["Neck"][2] == pytest.approx(min(pose[11, 3], pose[12, 3]))
     np.testing.assert_allclose(names["MidHip"][:2], (px[23] + px[24]) / 2, atol=1e-3)
-    for op, mp in (("Nose", 0), ("RShoulder", 12), ("LShoulder", 11), ("RElbow", 14), ("LWrist", 15), ("RWrist", 16),
-                   ("RHip", 24), ("LKnee", 25), ("RAnkle", 28), ("LEye", 2), ("REar", 8), ("LHeel", 29), ("RBigToe", 32)):
+    for op, mp in (
+        ("Nose", 0),
+        ("RShoulder", 12),
+        ("LShoulder", 11),
+        ("RElbow", 14),
+        ("LWrist", 15),
+        ("RWrist", 16),
+        ("RHip", 24),
+        ("LKnee", 25),
+        ("RAnkle", 28),
+        ("LEye", 2),
+        ("REar", 8),
+        ("LHeel", 29),
+        ("RBigToe", 32),
+    ):
         np.testing.assert_allclose(names[op], [*px[mp], pose[mp, 3]], atol=1e-3, err_msg=op)
     assert not names["LSmallToe"].any() and not names["RSmallToe"].any()  # no MediaPipe counterpart: undetected
     # the camera sees the performer's right side on the image's left
@@ -71,12 +84,16 @@ def test_hands_keep_mediapipes_order_which_is_openposes(recorded):
 
 def test_mirror_flips_x_of_detected_points_only():
     pts = np.array([[100.0, 50.0, 0.9], [0.0, 0.0, 0.0]], np.float32)
-    np.testing.assert_array_equal(landmarks.mirror_x(pts, 1280), np.array([[1180.0, 50.0, 0.9], [0.0, 0.0, 0.0]], np.float32))
+    np.testing.assert_array_equal(
+        landmarks.mirror_x(pts, 1280), np.array([[1180.0, 50.0, 0.9], [0.0, 0.0, 0.0]], np.float32)
+    )
 
 
 def test_a_missing_extra_is_one_line_naming_the_pip_install(monkeypatch):
     monkeypatch.setitem(sys.modules, "mediapipe", None)  # import mediapipe -> ImportError
-    with pytest.raises(extra.MissingExtraError, match=r"^the pose estimator needs the mediapipe package .*pip install -e '\.\[video\]'"):
+    with pytest.raises(
+        extra.MissingExtraError, match=r"^the pose estimator needs the mediapipe package .*pip install -e '\.\[video\]'"
+    ):
         extra.require("mediapipe", "video", "the pose estimator")
     monkeypatch.setitem(sys.modules, "djitellopySim", None)
     from jaxgest.serving import drone
@@ -122,7 +139,9 @@ def _blank_video(path: Path, frames: int = 8, size=(320, 240)) -> Path:
     from jaxgest.pose import render
 
     rng = np.random.default_rng(0)
-    return render.write_video(path, [rng.integers(0, 60, (size[1], size[0], 3), dtype=np.uint8) for _ in range(frames)], fps=15)
+    return render.write_video(
+        path, [rng.integers(0, 60, (size[1], size[0], 3), dtype=np.uint8) for _ in range(frames)], fps=15
+    )
 
 
 def test_estimator_finds_nobody_in_a_video_without_a_person(tmp_path):
@@ -169,8 +188,12 @@ def test_video_converter_on_videos_the_test_writes(tmp_path):
             _blank_video(src / c / f"v{i}.avi", frames=5 + i)
     (src / "wave" / "broken.mp4").write_bytes(b"not a video")
     out, js = tmp_path / "out", tmp_path / "json"
-    assert videos.main(["--src", str(src), "--out", str(out), "--write_json", str(js), "--test_fraction", "0.5",
-                        "--no_progress"]) == 0
+    assert (
+        videos.main(
+            ["--src", str(src), "--out", str(out), "--write_json", str(js), "--test_fraction", "0.5", "--no_progress"]
+        )
+        == 0
+    )
     manifest = json.loads((out / "manifest.json").read_text())
     assert manifest["classes"] == ["clap", "wave"] and manifest["num_samples"] == 4
     assert [r["id"] for r in manifest["rejected"]] == ["wave/broken"]
@@ -188,8 +211,12 @@ def test_video_converter_on_videos_the_test_writes(tmp_path):
     assert openpose.read_frame(files[0]).num_people == 0
     # resumable: a second run keeps the finished shard
     before = (out / "shard-00000.npz").stat().st_mtime_ns
-    assert videos.main(["--src", str(src), "--out", str(out), "--write_json", str(js), "--test_fraction", "0.5",
-                        "--no_progress"]) == 0
+    assert (
+        videos.main(
+            ["--src", str(src), "--out", str(out), "--write_json", str(js), "--test_fraction", "0.5", "--no_progress"]
+        )
+        == 0
+    )
     assert (out / "shard-00000.npz").stat().st_mtime_ns == before
 
 
@@ -208,15 +235,47 @@ def test_record_gestures_saves_clips_per_class_and_adds_takes(tmp_path):
 
     src = _blank_video(tmp_path / "long.avi", frames=50, size=(160, 120))  # 15 fps
     out = tmp_path / "videos"
-    saved = record_gestures.main(["--video", str(src), "--classes", "wave,stop", "--takes", "2", "--seconds", "0.6",
-                                  "--countdown", "0", "--out", str(out)])
-    assert [p.relative_to(out).as_posix() for p in saved] == ["wave/wave_0.avi", "wave/wave_1.avi", "stop/stop_0.avi",
-                                                              "stop/stop_1.avi"]
+    saved = record_gestures.main(
+        [
+            "--video",
+            str(src),
+            "--classes",
+            "wave,stop",
+            "--takes",
+            "2",
+            "--seconds",
+            "0.6",
+            "--countdown",
+            "0",
+            "--out",
+            str(out),
+        ]
+    )
+    assert [p.relative_to(out).as_posix() for p in saved] == [
+        "wave/wave_0.avi",
+        "wave/wave_1.avi",
+        "stop/stop_0.avi",
+        "stop/stop_1.avi",
+    ]
     from jaxgest.pose import sources
 
     assert [len(list(sources.read_video(str(p)))) for p in saved] == [9, 9, 9, 9]
-    saved = record_gestures.main(["--video", str(src), "--classes", "wave", "--takes", "1", "--countdown", "0",
-                                  "--seconds", "0.6", "--out", str(out)])
+    saved = record_gestures.main(
+        [
+            "--video",
+            str(src),
+            "--classes",
+            "wave",
+            "--takes",
+            "1",
+            "--countdown",
+            "0",
+            "--seconds",
+            "0.6",
+            "--out",
+            str(out),
+        ]
+    )
     assert saved == [out / "wave" / "wave_2.avi"]  # re-running adds takes
     with pytest.raises(SystemExit, match="class names"):
         record_gestures.main(["--video", str(src), "--classes", "../up", "--out", str(out)])
@@ -227,7 +286,9 @@ def test_overlay_draws_skeleton_class_and_command(recorded):
     from jaxgest.pose import holistic, overlay
 
     (w, h) = recorded["size"]
-    body, left, right = landmarks.openpose_from_holistic(recorded["pose"], recorded["left_hand"], recorded["right_hand"], w, h)
+    body, left, right = landmarks.openpose_from_holistic(
+        recorded["pose"], recorded["left_hand"], recorded["right_hand"], w, h
+    )
     image = np.zeros((h, w, 3), np.uint8)
     out = overlay.draw(image, holistic.Keypoints(body, left, right), "MoveLeft 0.93", "MoveLeft")
     assert out.shape == image.shape and not image.any()  # a copy: the frame itself is untouched
@@ -243,5 +304,9 @@ def test_video_converter_without_the_extra_is_one_line(tmp_path, monkeypatch, ca
     (tmp_path / "src" / "wave" / "a.mp4").write_bytes(b"x")
     assert videos.main(["--src", str(tmp_path / "src"), "--out", str(tmp_path / "out")]) == 2
     err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and err[0].startswith("error: data_prep.videos needs the cv2 package") and "pip install -e '.[video]'" in err[0]
+    assert (
+        len(err) == 1
+        and err[0].startswith("error: data_prep.videos needs the cv2 package")
+        and "pip install -e '.[video]'" in err[0]
+    )
     assert not (tmp_path / "out").exists()  # nothing written

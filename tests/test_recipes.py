@@ -9,10 +9,10 @@ import pytest
 from experiments import configs
 from jaxgest.data import pipeline as data
 from jaxgest.data import reader
-from jaxgest.skeleton import layouts as skeleton
-from jaxgest.training import steps
-from jaxgest.training import loop as train
 from jaxgest.models import res_tcn
+from jaxgest.skeleton import layouts as skeleton
+from jaxgest.training import loop as train
+from jaxgest.training import steps
 
 
 def _body(t=10, m=1, layout=skeleton.MSR20, seed=0):
@@ -32,11 +32,16 @@ def test_normalisation_is_invariant_to_translation_rotation_and_scale(name):
     x = _body(layout=layout)
     moved = 1.7 * (x @ _rotation(1)) + np.array([0.5, -2.0, 3.0])
     full = dict(center="sample", rotate=True, scale=True)
-    np.testing.assert_allclose(skeleton.normalize_body(moved, ref, **full), skeleton.normalize_body(x, ref, **full), atol=1e-4)
+    np.testing.assert_allclose(
+        skeleton.normalize_body(moved, ref, **full), skeleton.normalize_body(x, ref, **full), atol=1e-4
+    )
     shifted = x + np.array([1.0, 2.0, 3.0])
     for center in ("sample", "frame"):
-        np.testing.assert_allclose(skeleton.normalize_body(shifted, ref, center=center),
-                                   skeleton.normalize_body(x, ref, center=center), atol=1e-5)
+        np.testing.assert_allclose(
+            skeleton.normalize_body(shifted, ref, center=center),
+            skeleton.normalize_body(x, ref, center=center),
+            atol=1e-5,
+        )
     root = skeleton.normalize_body(x, ref, center="frame")[:, 0, ref.root]
     np.testing.assert_allclose(root, 0.0, atol=1e-6)
     a, b = ref.scale
@@ -53,7 +58,9 @@ def test_2d_normalisation_is_invariant_to_in_plane_rotation_and_keeps_undetected
     moved[2, 0, 7] = 0.0
     ref = skeleton.BODY_REFS["BODY_25"]
     out = skeleton.normalize_body(moved, ref, center="sample", rotate=True, scale=True)
-    np.testing.assert_allclose(out, skeleton.normalize_body(x, ref, center="sample", rotate=True, scale=True), atol=1e-5)
+    np.testing.assert_allclose(
+        out, skeleton.normalize_body(x, ref, center="sample", rotate=True, scale=True), atol=1e-5
+    )
     assert np.all(out[2, 0, 7] == 0)
 
 
@@ -91,10 +98,18 @@ def test_validation_is_carved_by_subject_disjoint_from_train_and_test_and_record
     task = res_tcn.task(res_tcn.ResTCNConfig(num_classes=3, stem_filters=8, units=((8, 1),)), "x3d")
     results = train.train_and_evaluate(task, cfg, tc, tmp_path / "w", progress=False)
     record = json.loads((tmp_path / "w" / "run.json").read_text())
-    assert record["validation"] == results["validation"] == {**info, "by": "subject", "subjects": [int(s) for s in
-                                                                                                  ds.meta["subject"][val_idx][:1]],
-                                                             "split": "carved from train", "samples": len(val_idx)} | {
-        "fraction": 0.34, "seed": 1}
+    assert (
+        record["validation"]
+        == results["validation"]
+        == {
+            **info,
+            "by": "subject",
+            "subjects": [int(s) for s in ds.meta["subject"][val_idx][:1]],
+            "split": "carved from train",
+            "samples": len(val_idx),
+        }
+        | {"fraction": 0.34, "seed": 1}
+    )
     events = [json.loads(l) for l in (tmp_path / "w" / "metrics.jsonl").read_text().splitlines()]
     assert {e["split"] for e in events if e["event"] == "eval"} == {"carved from train"}
     assert results["best_val"]["step"] == 2 and results["val_accuracy"] is not None
@@ -108,7 +123,9 @@ def test_schedules_at_given_steps():
     assert lr(10, schedule="cosine", warmup_steps=10) == pytest.approx(0.1)
     assert lr(55, schedule="cosine", warmup_steps=10) == pytest.approx(0.05, rel=1e-5)
     assert lr(100, schedule="cosine", warmup_steps=10, final_lr_fraction=0.01) == pytest.approx(0.001, rel=1e-4)
-    assert [lr(s, schedule="step", decay_steps=(30, 60)) for s in (29, 30, 59, 60)] == pytest.approx([0.1, 0.01, 0.01, 0.001])
+    assert [lr(s, schedule="step", decay_steps=(30, 60)) for s in (29, 30, 59, 60)] == pytest.approx(
+        [0.1, 0.01, 0.01, 0.001]
+    )
     assert lr(3, schedule="constant", warmup_steps=4) == pytest.approx(0.075)
     with pytest.raises(ValueError, match="unknown schedule"):
         steps.make_schedule(steps.TrainConfig(schedule="linear"))
@@ -138,7 +155,9 @@ def test_the_lstm_has_its_own_default_recipe(tiny_dataset):
     exp = _build("--data", str(tiny_dataset), "--model", "lstm", "--stream", "x3d", "--host_devices", "1")
     assert exp.train.schedule == "cosine" and exp.task.config.dropout == 0.5 and exp.train.optimizer == "adam"
     assert exp.train.augment.ops == ("rotate", "scale", "shear", "crop_resize") and exp.train.crop == "start"
-    exp = _build("--data", str(tiny_dataset), "--model", "lstm", "--stream", "x3d", "--host_devices", "1", "--dropout", "0")
+    exp = _build(
+        "--data", str(tiny_dataset), "--model", "lstm", "--stream", "x3d", "--host_devices", "1", "--dropout", "0"
+    )
     assert exp.task.config.dropout == 0.0
 
 
@@ -151,9 +170,22 @@ def test_default_recipe_and_a_given_flag_wins(tiny_dataset):
     # the budget rule: 16 clips left after carving 1 of the 3 subjects: batch 16, max(110 epochs x 1 step, floor 1500)
     assert (exp.train.steps, exp.train.batch_size, exp.train.warmup_steps) == (1500, 16, 75)
     assert exp.train.refit and exp.train.early_stop_patience == 600  # 24 training clips < 1000; 3 evaluations of 200
-    exp = _build("--data", str(tiny_dataset), "--val_split", "test", "--augment", "none", "--steps", "7", "--standardize",
-                 "--label_smoothing", "0")
-    assert exp.data.val_split == "test" and exp.train.augment.ops == () and exp.train.steps == 7 and exp.data.standardize
+    exp = _build(
+        "--data",
+        str(tiny_dataset),
+        "--val_split",
+        "test",
+        "--augment",
+        "none",
+        "--steps",
+        "7",
+        "--standardize",
+        "--label_smoothing",
+        "0",
+    )
+    assert (
+        exp.data.val_split == "test" and exp.train.augment.ops == () and exp.train.steps == 7 and exp.data.standardize
+    )
     assert exp.task.config.label_smoothing == 0.0
     with pytest.raises(configs.FlagError, match="unknown"):
         _build("--data", str(tiny_dataset), "--augment", "spin")

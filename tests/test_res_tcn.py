@@ -67,7 +67,9 @@ def test_padding_does_not_change_outputs(small):
 def test_training_batch_stats_ignore_padding(small):
     model, variables, x = small
     mask = (jnp.arange(37)[None] < jnp.array([[20], [37], [9]])).astype(jnp.float32)
-    run = lambda xx, mm: model.apply(variables, xx, mm, train=True, mutable=["batch_stats"], rngs={"dropout": jax.random.key(0)})
+    run = lambda xx, mm: model.apply(
+        variables, xx, mm, train=True, mutable=["batch_stats"], rngs={"dropout": jax.random.key(0)}
+    )
     (_, a) = run(x, mask)
     (_, b) = run(jnp.where(mask[..., None] > 0, x, -50.0), mask)
     for u, v in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)):

@@ -7,14 +7,13 @@ import json
 import numpy as np
 import pytest
 
+from conftest import make_tiny_dataset
 from jaxgest.data import pipeline as data
 from jaxgest.evaluation import metrics
-from jaxgest.runs import metrics_log as runlog
-from jaxgest.training import steps
-from jaxgest.training import loop as train
 from jaxgest.models import res_tcn
-
-from conftest import make_tiny_dataset
+from jaxgest.runs import metrics_log as runlog
+from jaxgest.training import loop as train
+from jaxgest.training import steps
 
 TINY = res_tcn.ResTCNConfig(num_classes=3, stem_filters=8, units=((8, 1), (16, 2)))
 CFG = steps.TrainConfig(steps=4, batch_size=4, frames=16, eval_every=2, log_every=2)
@@ -73,8 +72,17 @@ def test_bone_runs_fuse_with_joint_runs(dataset, tmp_path, capsys):
 
     _run(dataset, tmp_path / "joint")
     _run(dataset, tmp_path / "motion", data_kw={"modality": "motion"})
-    out = fuse.main([str(tmp_path / "joint"), str(tmp_path / "motion"), "--weights", "2,1", "--json",
-                     "--out", str(tmp_path / "fused.npz")])
+    out = fuse.main(
+        [
+            str(tmp_path / "joint"),
+            str(tmp_path / "motion"),
+            "--weights",
+            "2,1",
+            "--json",
+            "--out",
+            str(tmp_path / "fused.npz"),
+        ]
+    )
     rows = [json.loads(line) for line in capsys.readouterr().out.splitlines()]
     assert [r["run"] for r in rows] == [str(tmp_path / "joint"), str(tmp_path / "motion"), "fused"]
     a, b = (np.load(tmp_path / r / "predictions.npz")["scores"] for r in ("joint", "motion"))
@@ -88,9 +96,32 @@ def test_bone_runs_fuse_with_joint_runs(dataset, tmp_path, capsys):
 def test_seeds_command_trains_each_seed_and_summarises(dataset, tmp_path, capsys):
     from experiments import seeds
 
-    out = seeds.main(["--seeds", "0-1", "--workdir", str(tmp_path / "s"), "--", "--data", str(dataset), "--stream",
-                      "x3d", "--steps", "2", "--batch_size", "4", "--frames", "16", "--model", "lstm",
-                      "--hidden", "8", "--recipe", "thesis", "--no_progress"])
+    out = seeds.main(
+        [
+            "--seeds",
+            "0-1",
+            "--workdir",
+            str(tmp_path / "s"),
+            "--",
+            "--data",
+            str(dataset),
+            "--stream",
+            "x3d",
+            "--steps",
+            "2",
+            "--batch_size",
+            "4",
+            "--frames",
+            "16",
+            "--model",
+            "lstm",
+            "--hidden",
+            "8",
+            "--recipe",
+            "thesis",
+            "--no_progress",
+        ]
+    )
     assert out["seeds"] == [0, 1]
     runs = {k: json.loads((tmp_path / "s" / f"seed{k}" / "results.json").read_text()) for k in (0, 1)}
     mean, std = metrics.mean_std([r["test_accuracy"] for r in runs.values()])

@@ -19,8 +19,8 @@ def read_events(logdir):
         data = path.read_bytes()
         pos = 0
         while pos < len(data):
-            (n,) = struct.unpack("<Q", data[pos:pos + 8])
-            event = event_pb2.Event.FromString(data[pos + 12:pos + 12 + n])
+            (n,) = struct.unpack("<Q", data[pos : pos + 8])
+            event = event_pb2.Event.FromString(data[pos + 12 : pos + 12 + n])
             pos += 12 + n + 4
             if event.HasField("session_log"):
                 out.append(("purge", event.step, None))
@@ -70,8 +70,9 @@ def test_provenance_names_command_commit_and_versions(tmp_path):
     p = runlog.provenance(["jaxgest-train", "--steps", "5"])
     assert p["argv"] == ["jaxgest-train", "--steps", "5"]
     assert p["versions"]["jax"] and p["versions"]["numpy"] and p["versions"]["python"] == sys.version.split()[0]
-    inside_git = subprocess.run(["git", "-C", str(runlog.Path(runlog.__file__).parent), "rev-parse", "HEAD"],
-                                capture_output=True, text=True)
+    inside_git = subprocess.run(
+        ["git", "-C", str(runlog.Path(runlog.__file__).parent), "rev-parse", "HEAD"], capture_output=True, text=True
+    )
     if inside_git.returncode == 0:
         assert p["git"]["commit"] == inside_git.stdout.strip() and isinstance(p["git"]["dirty"], bool)
     else:
@@ -79,11 +80,14 @@ def test_provenance_names_command_commit_and_versions(tmp_path):
     json.dumps(p)  # run.json holds it as is
 
 
-@pytest.mark.parametrize("old,new,expected", [
-    ({"a": {"lr": 0.01, "b": 1}}, {"a": {"lr": 0.1, "b": 1}}, ["a.lr: 0.01 -> 0.1"]),
-    ({"a": 1}, {"a": 1, "c": [1, 2]}, ["c: null -> [1, 2]"]),
-    ({"x": {"y": {"z": "p"}}}, {"x": {"y": {"z": "q"}}}, ['x.y.z: "p" -> "q"']),
-    ({"a": 1}, {"a": 1}, []),
-])
+@pytest.mark.parametrize(
+    "old,new,expected",
+    [
+        ({"a": {"lr": 0.01, "b": 1}}, {"a": {"lr": 0.1, "b": 1}}, ["a.lr: 0.01 -> 0.1"]),
+        ({"a": 1}, {"a": 1, "c": [1, 2]}, ["c: null -> [1, 2]"]),
+        ({"x": {"y": {"z": "p"}}}, {"x": {"y": {"z": "q"}}}, ['x.y.z: "p" -> "q"']),
+        ({"a": 1}, {"a": 1}, []),
+    ],
+)
 def test_record_diff_names_leaf_fields(old, new, expected):
     assert runlog.record_diff(old, new) == expected

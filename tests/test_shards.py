@@ -6,30 +6,44 @@ import json
 import numpy as np
 import pytest
 
-from jaxgest.data import pipeline as data
-
-from jaxgest.data import reader
-from jaxgest.data import shards
-from jaxgest.errors import UserError
-
 from conftest import make_tiny_dataset
+from jaxgest.data import pipeline as data
+from jaxgest.data import reader, shards
+from jaxgest.errors import UserError
 
 
 def _writer(path, **kw):
-    return shards.DatasetWriter(path, name="t", classes=["a", "b"], streams={"x": shards.StreamSpec((2, 3))},
-                                fingerprint=kw.pop("fingerprint", {"v": 1}), **kw)
+    return shards.DatasetWriter(
+        path,
+        name="t",
+        classes=["a", "b"],
+        streams={"x": shards.StreamSpec((2, 3))},
+        fingerprint=kw.pop("fingerprint", {"v": 1}),
+        **kw,
+    )
 
 
 def _sample(i, length):
-    return shards.Sample(f"id{i}", i % 2, {"x": np.arange(length * 6, dtype=np.float32).reshape(length, 2, 3) + i},
-                         {"subject": i, "name": f"n{i}"})
+    return shards.Sample(
+        f"id{i}",
+        i % 2,
+        {"x": np.arange(length * 6, dtype=np.float32).reshape(length, 2, 3) + i},
+        {"subject": i, "name": f"n{i}"},
+    )
 
 
 def test_round_trip_ragged(tmp_path):
     lengths = [1, 7, 3, 12, 5]
     samples = {f"id{i}": _sample(i, l) for i, l in enumerate(lengths)}
-    m = shards.convert(list(range(5)), lambda i: samples[f"id{i}"], _writer(tmp_path), item_id=lambda i: f"id{i}",
-                       splits={"train": ["id0", "id3"], "test": ["id1", "id2", "id4"]}, shard_size=2, progress=False)
+    m = shards.convert(
+        list(range(5)),
+        lambda i: samples[f"id{i}"],
+        _writer(tmp_path),
+        item_id=lambda i: f"id{i}",
+        splits={"train": ["id0", "id3"], "test": ["id1", "id2", "id4"]},
+        shard_size=2,
+        progress=False,
+    )
     assert m["num_samples"] == 5 and len(m["shards"]) == 3 and m["num_frames"] == sum(lengths)
     ds = reader.open_dataset(tmp_path)
     assert list(ds.ids) == [f"id{i}" for i in range(5)]
@@ -49,9 +63,18 @@ def test_rejected_and_manifest_fields(tmp_path):
             raise UserError("cannot parse")  # a converter's format error
         return _sample(i, 4)
 
-    m = shards.convert(list(range(5)), fn, _writer(tmp_path, command=["python", "-m", "x"]), item_id=lambda i: f"id{i}",
-                       splits=lambda recs: {"all": [r["id"] for r in recs]}, progress=False)
-    assert m["rejected"] == [{"id": "id2", "reason": "broken on purpose"}, {"id": "id3", "reason": "UserError: cannot parse"}]
+    m = shards.convert(
+        list(range(5)),
+        fn,
+        _writer(tmp_path, command=["python", "-m", "x"]),
+        item_id=lambda i: f"id{i}",
+        splits=lambda recs: {"all": [r["id"] for r in recs]},
+        progress=False,
+    )
+    assert m["rejected"] == [
+        {"id": "id2", "reason": "broken on purpose"},
+        {"id": "id3", "reason": "UserError: cannot parse"},
+    ]
     assert m["splits"]["all"] == ["id0", "id1", "id4"]
     assert m["provenance"]["command"] == ["python", "-m", "x"] and "numpy" in m["provenance"]["versions"]
     assert m["streams"] == {"x": {"shape": [None, 2, 3], "dtype": "float32"}}
@@ -69,13 +92,17 @@ def test_resume_skips_finished_shards(tmp_path):
         return _sample(i, 3)
 
     with pytest.raises(KeyboardInterrupt):
-        shards.convert(list(range(6)), fn, _writer(tmp_path), splits={}, item_id=lambda i: f"id{i}", shard_size=2, progress=False)
+        shards.convert(
+            list(range(6)), fn, _writer(tmp_path), splits={}, item_id=lambda i: f"id{i}", shard_size=2, progress=False
+        )
     assert not (tmp_path / "manifest.json").exists()
     with pytest.raises(reader.DatasetError, match="unfinished conversion"):
         reader.open_dataset(tmp_path)
     calls.clear()
     calls.extend([None] * 10)  # let item 4 through now
-    m = shards.convert(list(range(6)), fn, _writer(tmp_path), splits={}, item_id=lambda i: f"id{i}", shard_size=2, progress=False)
+    m = shards.convert(
+        list(range(6)), fn, _writer(tmp_path), splits={}, item_id=lambda i: f"id{i}", shard_size=2, progress=False
+    )
     assert calls[10:] == [4, 5]  # shards 0 and 1 were not converted again
     assert m["num_samples"] == 6
 
@@ -87,7 +114,9 @@ def _buggy_job(i):
     return _sample(i, 3)
 
 
-@pytest.mark.parametrize("workers, shard_size", [(1, 2), (2, 1), (2, 3)], ids=["in_process", "shard_level", "item_level"])
+@pytest.mark.parametrize(
+    "workers, shard_size", [(1, 2), (2, 1), (2, 3)], ids=["in_process", "shard_level", "item_level"]
+)
 def test_a_converter_bug_propagates_and_keeps_finished_shards(tmp_path, workers, shard_size):
     kw = dict(item_id=lambda i: f"id{i}", splits={}, shard_size=shard_size, workers=workers, progress=False)
     with pytest.raises(KeyError, match="missing"):
@@ -110,19 +139,32 @@ def test_only_input_errors_become_rejected_samples(tmp_path, bug):
 
     with pytest.raises(type(bug)):
         shards.convert(list(range(3)), fn, _writer(tmp_path), item_id=lambda i: f"id{i}", splits={}, progress=False)
-    inputs = [shards.RejectSample("r"), UserError("u"), FileNotFoundError("f"), UnicodeDecodeError("ascii", b"\xff", 0, 1, "x")]
+    inputs = [
+        shards.RejectSample("r"),
+        UserError("u"),
+        FileNotFoundError("f"),
+        UnicodeDecodeError("ascii", b"\xff", 0, 1, "x"),
+    ]
 
     def bad_input(i):
         raise inputs[i]
 
-    m = shards.convert(list(range(4)), bad_input, _writer(tmp_path / "ok"), item_id=lambda i: f"id{i}", splits={},
-                       progress=False)
-    assert [r["reason"].split(":")[0] for r in m["rejected"]] == ["r", "UserError", "FileNotFoundError", "UnicodeDecodeError"]
+    m = shards.convert(
+        list(range(4)), bad_input, _writer(tmp_path / "ok"), item_id=lambda i: f"id{i}", splits={}, progress=False
+    )
+    assert [r["reason"].split(":")[0] for r in m["rejected"]] == [
+        "r",
+        "UserError",
+        "FileNotFoundError",
+        "UnicodeDecodeError",
+    ]
     assert issubclass(shards.ShardError, UserError)
 
 
 def test_other_arguments_in_out_dir_is_an_error(tmp_path):
-    shards.convert([0], lambda i: _sample(i, 2), _writer(tmp_path), splits={}, item_id=lambda i: f"id{i}", progress=False)
+    shards.convert(
+        [0], lambda i: _sample(i, 2), _writer(tmp_path), splits={}, item_id=lambda i: f"id{i}", progress=False
+    )
     with pytest.raises(shards.ShardError, match="different source or arguments"):
         _writer(tmp_path, fingerprint={"v": 2})
 
@@ -183,12 +225,16 @@ def test_each_shard_is_hashed_once_per_run(tmp_path, monkeypatch):
 
     spy_sha.__wrapped__ = shards.sha256_file
     monkeypatch.setattr(shards, "sha256_file", spy_sha)
-    monkeypatch.setattr(shards, "atomic_write_npz", lambda p, arrays: hashed.append(("write", p.name)) or real(p, arrays))
+    monkeypatch.setattr(
+        shards, "atomic_write_npz", lambda p, arrays: hashed.append(("write", p.name)) or real(p, arrays)
+    )
     samples = {f"id{i}": _sample(i, 3 + i) for i in range(5)}
     kw = dict(item_id=lambda i: f"id{i}", splits={}, shard_size=2, progress=False)
     m = shards.convert(list(range(5)), lambda i: samples[f"id{i}"], _writer(tmp_path), **kw)
     assert hashed == [("write", f"shard-0000{i}.npz") for i in range(3)]  # finalize re-reads nothing
-    assert [s["sha256"] for s in m["shards"]] == [shards.sha256_file.__wrapped__(tmp_path / s["file"]) for s in m["shards"]]
+    assert [s["sha256"] for s in m["shards"]] == [
+        shards.sha256_file.__wrapped__(tmp_path / s["file"]) for s in m["shards"]
+    ]
     (tmp_path / "manifest.json").unlink()
     (tmp_path / "shard-00002.json").unlink()  # resume: shard 2 again, shards 0 and 1 verified once each
     hashed.clear()
@@ -229,7 +275,8 @@ def test_two_workers_write_the_same_dataset_as_one(tmp_path, shard_size):
     one = shards.convert(list(range(12)), _picklable_job, _writer(tmp_path / "w1"), progress=False, **kw)
     two = shards.convert(list(range(12)), _picklable_job, _writer(tmp_path / "w2"), workers=2, progress=True, **kw)
     assert two["shards"] == one["shards"] and two["rejected"] == one["rejected"] == [
-        {"id": "id5", "reason": "broken on purpose"}]
+        {"id": "id5", "reason": "broken on purpose"}
+    ]
     assert two["splits"] == one["splits"] and len(one["shards"]) == 12 // shard_size
     for rec in one["shards"]:
         assert (tmp_path / "w1" / rec["file"]).read_bytes() == (tmp_path / "w2" / rec["file"]).read_bytes()

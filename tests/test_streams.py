@@ -7,10 +7,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from conftest import make_openpose_dataset
 from jaxgest.data import streams
 from jaxgest.models import lstm
-
-from conftest import make_openpose_dataset
 
 
 def _clip(T, move, rng):
@@ -52,8 +51,11 @@ def test_lstm_loss_reads_per_frame_labels():
     task = lstm.task(lstm.LSTMConfig(num_classes=3, hidden=4), ("openpose", streams.FRAME_LABELS))
     assert task.streams == ("openpose",) and streams.FRAME_LABELS == lstm.FRAME_LABELS
     logits = jnp.asarray(np.log(np.eye(3)[[0, 0, 2, 2]] * 0.98 + 0.01))[None]  # predicts 0, 0, 2, 2
-    batch = {"mask": jnp.ones((1, 4)), "label": jnp.array([0]),
-             streams.FRAME_LABELS: jnp.asarray(streams.frame_label_stream(np.array([0, 0, 2, 2]), 3))[None]}
+    batch = {
+        "mask": jnp.ones((1, 4)),
+        "label": jnp.array([0]),
+        streams.FRAME_LABELS: jnp.asarray(streams.frame_label_stream(np.array([0, 0, 2, 2]), 3))[None],
+    }
     ce_frames, m = task.loss_fn(logits, batch, None, {})
     assert float(m["accuracy"]) == 1.0
     ce_seq, m_seq = task.loss_fn(logits, {k: v for k, v in batch.items() if k != streams.FRAME_LABELS}, None, {})
@@ -64,29 +66,57 @@ def test_lstm_loss_reads_per_frame_labels():
 
 def test_stream_dataset_trains_an_lstm_with_an_idle_class(tmp_path):
     from data_prep import streams as streams_cli
+    from jaxgest import serving
     from jaxgest.data import pipeline as data
     from jaxgest.data import reader
-    from jaxgest import serving
-    from jaxgest.training import steps
     from jaxgest.training import loop as train
+    from jaxgest.training import steps
 
     src = make_openpose_dataset(tmp_path / "clips")
     out = tmp_path / "streams"
-    assert streams_cli.main(["--src", str(src), "--out", str(out), "--splits", "train,test", "--clips", "2",
-                             "--rest", "5,8", "--no_progress"]) == 0
+    assert (
+        streams_cli.main(
+            [
+                "--src",
+                str(src),
+                "--out",
+                str(out),
+                "--splits",
+                "train,test",
+                "--clips",
+                "2",
+                "--rest",
+                "5,8",
+                "--no_progress",
+            ]
+        )
+        == 0
+    )
     manifest = json.loads((out / "manifest.json").read_text())
     assert manifest["classes"] == ["left", "right", "Idle"]
-    assert set(manifest["streams"]) == {"openpose", "frame_label"} and manifest["streams"]["frame_label"]["shape"] == [None, 3]
+    assert set(manifest["streams"]) == {"openpose", "frame_label"} and manifest["streams"]["frame_label"]["shape"] == [
+        None,
+        3,
+    ]
     assert sorted(manifest["splits"]) == ["test", "train"] and len(manifest["splits"]["train"]) == 5
     raw, _, _ = data.load_split(reader.open_dataset(out), "train", (streams.FRAME_LABELS,))
     labels = raw[streams.FRAME_LABELS].values.argmax(1)
     assert set(np.unique(labels)) == {0, 1, 2}  # both gestures and Idle frames
     task = lstm.task(lstm.LSTMConfig(num_classes=3, hidden=8), ("openpose", streams.FRAME_LABELS))
-    cfg = steps.TrainConfig(steps=4, batch_size=4, frames=manifest["info"]["frames"][1], eval_every=4, log_every=2,
-                            optimizer="adam", learning_rate=1e-2, crop="start")
+    cfg = steps.TrainConfig(
+        steps=4,
+        batch_size=4,
+        frames=manifest["info"]["frames"][1],
+        eval_every=4,
+        log_every=2,
+        optimizer="adam",
+        learning_rate=1e-2,
+        crop="start",
+    )
     run = tmp_path / "run"
-    train.train_and_evaluate(task, data.DataConfig(str(out), ("openpose", streams.FRAME_LABELS), "train", "test"), cfg, run,
-                             progress=False)
+    train.train_and_evaluate(
+        task, data.DataConfig(str(out), ("openpose", streams.FRAME_LABELS), "train", "test"), cfg, run, progress=False
+    )
     rec = serving.load_recogniser(run)  # the live path loads a stream-trained run (its first stream)
     assert rec.classes == ("left", "right", "Idle") and rec.stream == "openpose"
 

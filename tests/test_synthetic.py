@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 
 from data_prep import synthetic as synthetic_cli
-from jaxgest.skeleton import layouts as skeleton
 from jaxgest.data import synthetic
+from jaxgest.skeleton import layouts as skeleton
 
 N = 54  # 6 subjects x 9 classes: both xsub sides, all three views
 
@@ -102,7 +102,18 @@ def test_openpose_undetected_points_are_exactly_zero(samples):
 
 def test_openpose_body_matches_the_ntu_joints(samples):
     """BODY_25 keypoints 1-7 are the NTU neck (spine-shoulder), shoulders, elbows, wrists, up to jitter."""
-    ntu = [synthetic._J[n] for n in ("SpineShoulder", "ShoulderRight", "ElbowRight", "WristRight", "ShoulderLeft", "ElbowLeft", "WristLeft")]
+    ntu = [
+        synthetic._J[n]
+        for n in (
+            "SpineShoulder",
+            "ShoulderRight",
+            "ElbowRight",
+            "WristRight",
+            "ShoulderLeft",
+            "ElbowLeft",
+            "WristLeft",
+        )
+    ]
     errors = []
     for s in samples:
         kp = s.streams["openpose"][:, 1:8]
@@ -135,7 +146,9 @@ def test_camera_yaw_changes_the_2d_view():
         sh = synthetic._J["ShoulderLeft"], synthetic._J["ShoulderRight"]
         widths.append(np.abs(xy[:, sh[0], 0] - xy[:, sh[1], 0]).mean())
         x3 = synthetic.to_camera(body, cam)
-        np.testing.assert_allclose(np.linalg.norm(x3[:, 4] - x3[:, 8], axis=-1), np.linalg.norm(body[:, 4] - body[:, 8], axis=-1), rtol=1e-9)
+        np.testing.assert_allclose(
+            np.linalg.norm(x3[:, 4] - x3[:, 8], axis=-1), np.linalg.norm(body[:, 4] - body[:, 8], axis=-1), rtol=1e-9
+        )
     assert widths[1] > 1.3 * widths[0] and widths[1] > 1.3 * widths[2]  # shoulders foreshortened at +-45
 
 
@@ -172,7 +185,9 @@ def test_palms_show_in_thumb_and_hand_tip():
         dz = c.ntu_body[act, J["ThumbRight"], 2] - c.ntu_body[act, J["HandRight"], 2]
         assert np.sign(np.median(dz)) == sign and abs(np.median(dz)) > 0.02
     hold, down = _clean(synthetic.CLASSES.index("HoldOver")), _clean(synthetic.CLASSES.index("MoveDownward"))
-    tip = lambda c: np.linalg.norm(c.ntu_body[:, J["HandTipRight"]] - c.ntu_body[:, J["HandRight"]], axis=-1)[_active(c, "WristRight")]
+    tip = lambda c: np.linalg.norm(c.ntu_body[:, J["HandTipRight"]] - c.ntu_body[:, J["HandRight"]], axis=-1)[
+        _active(c, "WristRight")
+    ]
     assert np.median(tip(hold)) < 0.5 * np.median(tip(down))
     # the 21 hand points carry the same: the middle fingertip curls back towards the wrist in a fist
     hand_length = synthetic.subject_params(0, 0).hand
@@ -185,7 +200,10 @@ def test_move_left_and_right_are_mirror_images():
     """MoveLeft: the left arm points left, the right arm sweeps across towards it (x is the performer's right)."""
     J = synthetic._J
     for subject in range(3):
-        for name, still, moving, side in (("MoveLeft", "WristLeft", "WristRight", -1.0), ("MoveRight", "WristRight", "WristLeft", 1.0)):
+        for name, still, moving, side in (
+            ("MoveLeft", "WristLeft", "WristRight", -1.0),
+            ("MoveRight", "WristRight", "WristLeft", 1.0),
+        ):
             c = _clean(synthetic.CLASSES.index(name), subject)
             mid, act = _active(c, still, middle=True), _active(c, still)
             s, m = c.ntu_body[mid, J[still]], c.ntu_body[act, J[moving]]
@@ -351,7 +369,11 @@ def test_concurrent_builds_produce_one_dataset(tmp_path, monkeypatch):
     calls = _count_builds(monkeypatch)
     results: list[Path] = []
     threads = [
-        threading.Thread(target=lambda: results.append(synthetic.ensure_dataset(num_samples=9, seed=5, cache_dir=tmp_path, progress=False)))
+        threading.Thread(
+            target=lambda: results.append(
+                synthetic.ensure_dataset(num_samples=9, seed=5, cache_dir=tmp_path, progress=False)
+            )
+        )
         for _ in range(2)
     ]
     for t in threads:

@@ -9,14 +9,13 @@ import jax
 import numpy as np
 import pytest
 
-from jaxgest.runs import checkpoint
+from conftest import make_tiny_dataset
 from jaxgest.data import pipeline as data
 from jaxgest.data import reader
-from jaxgest.training import steps
-from jaxgest.training import loop as train
 from jaxgest.models import res_tcn
-
-from conftest import make_tiny_dataset
+from jaxgest.runs import checkpoint
+from jaxgest.training import loop as train
+from jaxgest.training import steps
 
 TINY = res_tcn.ResTCNConfig(num_classes=3, stem_filters=8, units=((8, 1), (16, 2)))
 FRAMES = 8
@@ -24,7 +23,9 @@ FRAMES = 8
 
 def _ragged(rng, lengths, f: int = 12) -> reader.Ragged:
     lengths = np.asarray(lengths)
-    return reader.Ragged(rng.standard_normal((int(lengths.sum()), f)).astype(np.float32), np.concatenate([[0], np.cumsum(lengths)]))
+    return reader.Ragged(
+        rng.standard_normal((int(lengths.sum()), f)).astype(np.float32), np.concatenate([[0], np.cumsum(lengths)])
+    )
 
 
 def _window(r: reader.Ragged, clip: int, clips: int, frames: int) -> reader.Ragged:
@@ -66,13 +67,23 @@ def test_uniform_sampling_takes_one_frame_of_each_segment():
         for _ in range(50):
             f = data.frame_indices(length, 8, "uniform", rng)  # training: anywhere in each segment
             assert len(f) == 8 and np.all(np.diff(f) > 0) and 0 <= f[0] and f[-1] < length  # distinct, in order
-            assert np.all(np.abs(f - (np.arange(8) + 0.5) * length / 8) <= length / 16 + 1)  # in (or next to) its segment
+            assert np.all(
+                np.abs(f - (np.arange(8) + 0.5) * length / 8) <= length / 16 + 1
+            )  # in (or next to) its segment
     # one process's rows of a batch are the whole batch's rows, random draws included
     r = _ragged(np.random.default_rng(1), [30, 5, 17, 40])
-    whole = data.make_batch({"x": r}, np.zeros(4, np.int32), np.arange(4), FRAMES, crop="uniform",
-                            rng=np.random.default_rng(7))
-    part = data.make_batch({"x": r}, np.zeros(4, np.int32), np.arange(4), FRAMES, crop="uniform",
-                           rng=np.random.default_rng(7), rows=np.asarray([2, 3]))
+    whole = data.make_batch(
+        {"x": r}, np.zeros(4, np.int32), np.arange(4), FRAMES, crop="uniform", rng=np.random.default_rng(7)
+    )
+    part = data.make_batch(
+        {"x": r},
+        np.zeros(4, np.int32),
+        np.arange(4),
+        FRAMES,
+        crop="uniform",
+        rng=np.random.default_rng(7),
+        rows=np.asarray([2, 3]),
+    )
     np.testing.assert_array_equal(part["x"], whole["x"][2:])
     np.testing.assert_array_equal(whole["x"][1, :5], r.values[30:35])  # the short one: whole, then padding
     assert whole["mask"][1].tolist() == [1] * 5 + [0] * 3
@@ -103,8 +114,9 @@ def model():
 
 def test_the_primary_prediction_is_the_argmax_of_the_clip_averaged_probabilities(model):
     task, state, eval_step, streams, labels = model
-    run = lambda s, clips=1: train.evaluate(eval_step, state, s, labels, task.weights, batch_size=4, frames=FRAMES, clips=clips,
-                                            primary=task.primary)  # noqa: E731
+    run = lambda s, clips=1: train.evaluate(
+        eval_step, state, s, labels, task.weights, batch_size=4, frames=FRAMES, clips=clips, primary=task.primary
+    )  # noqa: E731
     metrics, preds = run(streams, clips=3)
     by_hand = [run({"x": _window(streams["x"], c, 3, FRAMES)}) for c in range(3)]
     scores = np.mean([p[steps.SCORES] for _, p in by_hand], axis=0)
@@ -122,12 +134,20 @@ def test_the_primary_prediction_is_the_argmax_of_the_clip_averaged_probabilities
 
 def test_other_heads_vote_and_frame_counts_pool_over_clips():
     passes = []
-    for c, (votes, scores) in enumerate([([0, 2, 1], [[0.6, 0.3, 0.1], [0.1, 0.1, 0.8]]),
-                                        ([1, 2, 1], [[0.2, 0.7, 0.1], [0.1, 0.2, 0.7]]),
-                                        ([1, 0, 2], [[0.3, 0.6, 0.1], [0.3, 0.3, 0.4]])]):
-        preds = {"vote": np.asarray(votes, np.int32)[:2], "main": np.zeros(2, np.int32),
-                 "frame/correct": np.asarray([c, 1.0]), "frame/count": np.asarray([4.0, 4.0]),
-                 steps.SCORES: np.asarray(scores, np.float32)}
+    for c, (votes, scores) in enumerate(
+        [
+            ([0, 2, 1], [[0.6, 0.3, 0.1], [0.1, 0.1, 0.8]]),
+            ([1, 2, 1], [[0.2, 0.7, 0.1], [0.1, 0.2, 0.7]]),
+            ([1, 0, 2], [[0.3, 0.6, 0.1], [0.3, 0.3, 0.4]]),
+        ]
+    ):
+        preds = {
+            "vote": np.asarray(votes, np.int32)[:2],
+            "main": np.zeros(2, np.int32),
+            "frame/correct": np.asarray([c, 1.0]),
+            "frame/count": np.asarray([4.0, 4.0]),
+            steps.SCORES: np.asarray(scores, np.float32),
+        }
         passes.append((np.float64(3.0 * (c + 1)), None, 2.0, preds))
     loss, ce, weight, out = train._average_clips(passes, "main")
     assert loss == pytest.approx(6.0) and ce is None and weight == 2.0
@@ -151,8 +171,17 @@ def test_a_uniform_run_validates_and_tests_on_uniform_samplings(tmp_path):
     state = checkpoint.restore_state(task, tmp_path / "w", checkpoint.read_run(tmp_path / "w"))
     prepared = data.prepare_data(dc, checkpoint.normalizers_of(checkpoint.read_run(tmp_path / "w")))
     eval_step = jax.jit(steps.make_eval_step(task))
-    run = lambda **kw: train.evaluate(eval_step, state, prepared.test, prepared.test_labels, task.weights,  # noqa: E731
-                                      batch_size=4, frames=8, primary=task.primary, **kw)[1][steps.SCORES]
+    run = lambda **kw: train.evaluate(
+        eval_step,
+        state,
+        prepared.test,
+        prepared.test_labels,
+        task.weights,  # noqa: E731
+        batch_size=4,
+        frames=8,
+        primary=task.primary,
+        **kw,
+    )[1][steps.SCORES]
     np.testing.assert_allclose(run(crop="uniform", clips=2), z["scores"], rtol=1e-5)
     assert not np.allclose(run(crop="start", clips=2), z["scores"], atol=1e-4)
 
@@ -172,8 +201,9 @@ def test_a_run_reports_its_clips_and_a_finished_run_re_tests_with_other_clips(tm
     assert cli["top5"] == pytest.approx(results["test_metrics"]["top5"])
     one = evaluate_cli.evaluate_run(tmp_path / "w", test_clips=1)
     # resuming the finished run with one clip only re-tests it: same parameters, the one-clip numbers
-    again = train.train_and_evaluate(task, dc, steps.TrainConfig(**{**cfg.__dict__, "test_clips": 1}), tmp_path / "w",
-                                     progress=False)
+    again = train.train_and_evaluate(
+        task, dc, steps.TrainConfig(**{**cfg.__dict__, "test_clips": 1}), tmp_path / "w", progress=False
+    )
     assert again["params_sha256"] == results["params_sha256"] and again["test_clips"] == 1
     assert again["test_accuracy"] == pytest.approx(one["accuracy"])
     assert json.loads((tmp_path / "w" / "results.json").read_text())["test_clips"] == 1
@@ -201,8 +231,17 @@ def test_a_sidecar_names_its_crop_and_a_uniform_export_does_not_stream(tmp_path)
 
     model = tmp_path / "m.onnx"
     model.write_bytes(b"not read before the sidecar's checks")
-    base = {"format": runtime.SIDECAR_FORMAT, "version": 3, "task": "lstm", "graphs": {"sequence": "m.onnx", "step": "m.onnx"},
-            "classes": ["a", "b"], "stream": "x", "num_features": 2, "frames": 8, "state_shape": [1, 2, 1, 4]}
+    base = {
+        "format": runtime.SIDECAR_FORMAT,
+        "version": 3,
+        "task": "lstm",
+        "graphs": {"sequence": "m.onnx", "step": "m.onnx"},
+        "classes": ["a", "b"],
+        "stream": "x",
+        "num_features": 2,
+        "frames": 8,
+        "state_shape": [1, 2, 1, 4],
+    }
     write = lambda **kw: runtime.sidecar_path(model).write_text(json.dumps({**base, **kw}))  # noqa: E731
     write()
     assert runtime.read_sidecar(model)["crop"] == "start"  # version 3: from the start, as before

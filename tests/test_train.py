@@ -9,14 +9,14 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxgest.runs import checkpoint
-from jaxgest.data import pipeline as data
-from jaxgest.devices import mesh as mesh_lib
-from jaxgest.data import reader
-from jaxgest.training import loop as train
 from jaxgest import serialize as record_lib
-from jaxgest.training import steps as steps_lib
+from jaxgest.data import pipeline as data
+from jaxgest.data import reader
+from jaxgest.devices import mesh as mesh_lib
 from jaxgest.models import res_tcn
+from jaxgest.runs import checkpoint
+from jaxgest.training import loop as train
+from jaxgest.training import steps as steps_lib
 
 TINY = res_tcn.ResTCNConfig(num_classes=3, stem_filters=8, units=((8, 1), (16, 2)))
 
@@ -48,7 +48,10 @@ def test_golden_train_step():
     # Values of this exact configuration, seed and batch (CPU, float32).
     np.testing.assert_allclose(float(metrics["ce"]), GOLDEN["ce"], rtol=1e-4)
     np.testing.assert_allclose(float(metrics["l1"]), GOLDEN["l1"], rtol=1e-4)
-    delta = sum(float(jnp.abs(a - b).sum()) for a, b in zip(jax.tree_util.tree_leaves(new.params), jax.tree_util.tree_leaves(state.params)))
+    delta = sum(
+        float(jnp.abs(a - b).sum())
+        for a, b in zip(jax.tree_util.tree_leaves(new.params), jax.tree_util.tree_leaves(state.params))
+    )
     np.testing.assert_allclose(delta, GOLDEN["param_delta"], rtol=1e-3)
     assert int(new.step) == 1
     # a second step with the same batch lowers the loss (SGD on a fixed batch)
@@ -110,8 +113,15 @@ def test_resume_equals_uninterrupted_with_augmentation_and_a_schedule(tiny_datas
 
     ops = tuple(o for o in augment.OPS if o != "flip")  # the tiny set has no layout (flip: test_augment)
     # a step schedule (a cosine one spans `steps`, so a cosine run resumes only to the same steps: below)
-    kw = dict(augment=augment.AugmentConfig(ops=ops), schedule="step", decay_steps=(5,), warmup_steps=3,
-              optimizer="adamw", weight_decay=1e-4, clip_norm=1.0)
+    kw = dict(
+        augment=augment.AugmentConfig(ops=ops),
+        schedule="step",
+        decay_steps=(5,),
+        warmup_steps=3,
+        optimizer="adamw",
+        weight_decay=1e-4,
+        clip_norm=1.0,
+    )
     full = _run(tiny_dataset, tmp_path / "full", 10, **kw)
     _run(tiny_dataset, tmp_path / "resumed", 6, **kw)
     resumed = _run(tiny_dataset, tmp_path / "resumed", 10, **kw)
@@ -129,8 +139,9 @@ def test_non_finite_loss_stops_and_keeps_last_good_checkpoint(tiny_dataset, tmp_
     with pytest.raises(train.NonFiniteLossError, match="(?i)last good checkpoint kept at step 4"):
         cfg = steps_lib.TrainConfig(steps=12, batch_size=4, frames=16, eval_every=4, log_every=2)
         dc = data.DataConfig(str(tiny_dataset), ("x3d",), "train", "test")
-        train.train_and_evaluate(res_tcn.task(TINY, "x3d"), dc, cfg, tmp_path / "w",
-                                 weights={"l1": jnp.asarray(jnp.nan)}, progress=False)
+        train.train_and_evaluate(
+            res_tcn.task(TINY, "x3d"), dc, cfg, tmp_path / "w", weights={"l1": jnp.asarray(jnp.nan)}, progress=False
+        )
     task = res_tcn.task(TINY, "x3d")
     state = checkpoint.restore_state(task, tmp_path / "w")
     assert int(state.step) == 4
@@ -160,8 +171,12 @@ def test_data_parallel_matches_single_device():
 
 def test_resume_check_fills_fields_an_older_run_json_lacks(tmp_path):
     dc = data.DataConfig("/data/x", ("x3d",), "train", "test")
-    record = {"task": "restcn", "train_config": {"steps": 10}, "data_config": record_lib.jsonable(dc),
-              "normalizers": {}}
+    record = {
+        "task": "restcn",
+        "train_config": {"steps": 10},
+        "data_config": record_lib.jsonable(dc),
+        "normalizers": {},
+    }
     old = json.loads(json.dumps(record))
     del old["data_config"]["align_3d"]  # written before the field existed
     path = tmp_path / "run.json"

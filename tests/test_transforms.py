@@ -16,13 +16,16 @@ def test_unrolled_convolutions_equal_vmapped_ones():
         def loss(x, w):
             y = jax.lax.conv_general_dilated(x, w, (2,), "SAME", dimension_numbers=("NWC", "WIO", "NWC"))
             return scale * (jax.nn.relu(y) ** 2).sum()
+
         return jax.value_and_grad(loss, argnums=(0, 1))(x, w)
 
     want = jax.jit(jax.vmap(f, in_axes=(0, 0, None)))(x, w, 2.0)
     got = jax.jit(jax.vmap(transforms.unroll_convolutions(f), in_axes=(0, 0, None)))(x, w, 2.0)
     for a, b in zip(jax.tree_util.tree_leaves(want), jax.tree_util.tree_leaves(got)):
         np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-5)
-    shared = jax.jit(jax.vmap(transforms.unroll_convolutions(f), in_axes=(None, 0, None)))(x[0], w, 2.0)  # shared input: XLA's rule
+    shared = jax.jit(jax.vmap(transforms.unroll_convolutions(f), in_axes=(None, 0, None)))(
+        x[0], w, 2.0
+    )  # shared input: XLA's rule
     np.testing.assert_allclose(shared[0], jax.jit(jax.vmap(f, in_axes=(None, 0, None)))(x[0], w, 2.0)[0], rtol=1e-5)
     jaxpr = str(jax.make_jaxpr(jax.vmap(transforms.unroll_convolutions(f), in_axes=(0, 0, None)))(x, w, 2.0))
     assert "feature_group_count=3" not in jaxpr and jaxpr.count("conv_general_dilated") == 3 * 3  # 3 convs x K

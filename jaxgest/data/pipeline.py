@@ -29,9 +29,9 @@ from typing import Any
 
 import numpy as np
 
-from jaxgest.errors import DatasetWarning, UserError
 from jaxgest.data.format import MANIFEST
 from jaxgest.data.reader import Dataset, DatasetError, Ragged, _load_npz, _read, open_dataset
+from jaxgest.errors import DatasetWarning, UserError
 
 Batch = dict[str, np.ndarray]
 CROPS = ("random", "start", "center", "uniform")  # how a training sequence longer than T fills a row (frame_indices)
@@ -85,8 +85,10 @@ def load_split(
                     with np.errstate(over="ignore"):  # beyond float32: inf, refused below
                         frames = np.asarray(data[off[r] : off[r + 1]], np.float32)
                     if not np.isfinite(frames).all():
-                        raise DatasetError(f"{spath}: stream {s!r} of sample {str(ds.ids[idx[p]])!r} holds NaN or inf "
-                                           "(or a value beyond float32); fix the source and convert again")
+                        raise DatasetError(
+                            f"{spath}: stream {s!r} of sample {str(ds.ids[idx[p]])!r} holds NaN or inf "
+                            "(or a value beyond float32); fix the source and convert again"
+                        )
                     seq = fns[s](frames)
                     if out[s] is None:
                         out[s] = np.zeros((offsets[-1], seq.shape[1]), np.float32)
@@ -106,14 +108,14 @@ class Normalizer:
     std_F: np.ndarray
 
     @staticmethod
-    def fit(r: Ragged, eps: float = 1e-6) -> "Normalizer":
+    def fit(r: Ragged, eps: float = 1e-6) -> Normalizer:
         v = r.values.astype(np.float64)
         mean = v.mean(0) if len(v) else np.zeros(v.shape[1])
         std = v.std(0) if len(v) else np.ones(v.shape[1])
         return Normalizer(mean.astype(np.float32), np.maximum(std, eps).astype(np.float32))
 
     @staticmethod
-    def identity(num_features: int) -> "Normalizer":
+    def identity(num_features: int) -> Normalizer:
         return Normalizer(np.zeros(num_features, np.float32), np.ones(num_features, np.float32))
 
     def __call__(self, x_TF: np.ndarray) -> np.ndarray:
@@ -123,7 +125,7 @@ class Normalizer:
         return {"mean": self.mean_F.tolist(), "std": self.std_F.tolist()}
 
     @staticmethod
-    def from_dict(d: dict[str, Any]) -> "Normalizer":
+    def from_dict(d: dict[str, Any]) -> Normalizer:
         return Normalizer(np.asarray(d["mean"], np.float32), np.asarray(d["std"], np.float32))
 
 
@@ -147,7 +149,9 @@ class DataConfig:
     streams: tuple[str, ...]
     train_split: str
     test_split: str
-    val_split: str | None = None  # a named split (or the test split itself); None: carved (val_fraction) or the test split
+    val_split: str | None = (
+        None  # a named split (or the test split itself); None: carved (val_fraction) or the test split
+    )
     standardize: bool = True
     align_3d: bool = False  # express (T, M, 25, 3) NTU-25 streams in a body-centred frame (skeleton.align_view)
     # per-sample spatial normalisation (skeleton.normalize_body) of every point stream but 'openpose'
@@ -185,11 +189,19 @@ class DataConfig:
         for s in self.streams:
             shape = point_shape(ds, s)
             if shape is None:
-                raise DatasetError(f"{ds.path / MANIFEST}: modality {self.modality!r} needs a stream of points; stream "
-                                   f"{s!r} has frames of shape {tuple(ds.streams[s]['shape'][1:])}")
+                raise DatasetError(
+                    f"{ds.path / MANIFEST}: modality {self.modality!r} needs a stream of points; stream "
+                    f"{s!r} has frames of shape {tuple(ds.streams[s]['shape'][1:])}"
+                )
             parents = self.parents_of(ds, s) if modality.needs_parents(self.modality) else None
-            out[s] = functools.partial(modality_features, base=fns.get(s) or default_features(s), stream=s,
-                                       shape=shape, modality=self.modality, parents=parents)
+            out[s] = functools.partial(
+                modality_features,
+                base=fns.get(s) or default_features(s),
+                stream=s,
+                shape=shape,
+                modality=self.modality,
+                parents=parents,
+            )
         return out
 
     def parents_of(self, ds: Dataset, stream: str) -> tuple[int, ...]:
@@ -197,13 +209,17 @@ class DataConfig:
         joints = point_shape(ds, stream)[1]
         if self.parents is not None:
             if len(self.parents) != joints or not all(0 <= p < joints for p in self.parents):
-                raise DatasetError(f"parents {list(self.parents)} do not describe the {joints} joints of stream {stream!r} "
-                                   f"(one parent index in [0, {joints}) per joint)")
+                raise DatasetError(
+                    f"parents {list(self.parents)} do not describe the {joints} joints of stream {stream!r} "
+                    f"(one parent index in [0, {joints}) per joint)"
+                )
             return tuple(self.parents)
         layout = stream_layout(ds, stream, self.layout)
         if layout is None or layout.num_joints != joints:
-            raise DatasetError(f"{ds.path / MANIFEST}: bones of stream {stream!r} need its kinematic tree: no known "
-                               f"layout has its {joints} joints; give the parent list (--parents P0,P1,...)")
+            raise DatasetError(
+                f"{ds.path / MANIFEST}: bones of stream {stream!r} need its kinematic tree: no known "
+                f"layout has its {joints} joints; give the parent list (--parents P0,P1,...)"
+            )
         return layout.parents
 
     def _point_fns(self, ds: Dataset) -> dict[str, Callable[[np.ndarray], np.ndarray]]:
@@ -212,7 +228,9 @@ class DataConfig:
         if self.center not in SPATIAL_CENTERS:
             raise DatasetError(f"unknown centring {self.center!r} ({', '.join(SPATIAL_CENTERS)})")
         if self.align_3d and self.spatial:
-            raise DatasetError("align_3d and the spatial normalisation (center/rotate/scale) both move the body: choose one")
+            raise DatasetError(
+                "align_3d and the spatial normalisation (center/rotate/scale) both move the body: choose one"
+            )
         if self.spatial:
             fns = {}
             for s in self.streams:
@@ -222,14 +240,17 @@ class DataConfig:
                 ref = self.body_ref(ds, s)
                 if self.rotate and shape[-1] == 3 and (ref.up is None or ref.side is None):
                     raise DatasetError(f"rotate in 3D needs up and side bones; stream {s!r} has {ref}")
-                fns[s] = functools.partial(_normalized_features, shape=shape, ref=ref, center=self.center,
-                                           rotate=self.rotate, scale=self.scale)
+                fns[s] = functools.partial(
+                    _normalized_features, shape=shape, ref=ref, center=self.center, rotate=self.rotate, scale=self.scale
+                )
             return fns
         if not self.align_3d:
             return {}
         aligned = {s for s in self.streams if skeleton.alignable(ds.streams[s]["shape"])}
         if not aligned:
-            raise DatasetError(f"{ds.path / MANIFEST}: align_3d needs a (T, M, 25, 3) NTU-25 stream among {list(self.streams)}")
+            raise DatasetError(
+                f"{ds.path / MANIFEST}: align_3d needs a (T, M, 25, 3) NTU-25 stream among {list(self.streams)}"
+            )
         return {s: skeleton.view_aligned_features for s in aligned}
 
     def body_ref(self, ds: Dataset, stream: str):
@@ -238,25 +259,37 @@ class DataConfig:
 
         layout = stream_layout(ds, stream, self.layout)
         if layout is not None and layout.num_joints != point_shape(ds, stream)[1]:
-            raise DatasetError(f"layout {layout.name} has {layout.num_joints} joints; stream {stream!r} has "
-                               f"{point_shape(ds, stream)[1]}")
+            raise DatasetError(
+                f"layout {layout.name} has {layout.num_joints} joints; stream {stream!r} has "
+                f"{point_shape(ds, stream)[1]}"
+            )
         # an unknown layout: the mean body position, no bones unless given
         ref = skeleton.BODY_REFS.get(layout.name) if layout is not None else None
         ref = ref or skeleton.BodyRef(root=None)
         given = {"root": self.root, "up": self.up_bone, "side": self.side_bone, "scale": self.scale_bone}
-        return dataclasses.replace(ref, **{k: tuple(v) if isinstance(v, list) else v for k, v in given.items() if v is not None})
+        return dataclasses.replace(
+            ref, **{k: tuple(v) if isinstance(v, list) else v for k, v in given.items() if v is not None}
+        )
 
 
-def _normalized_features(x_T: np.ndarray, *, shape: tuple[int, int, int], ref: Any, center: str, rotate: bool,
-                         scale: bool) -> np.ndarray:
+def _normalized_features(
+    x_T: np.ndarray, *, shape: tuple[int, int, int], ref: Any, center: str, rotate: bool, scale: bool
+) -> np.ndarray:
     from jaxgest.skeleton import layouts as skeleton
 
     x_TMJD = x_T.reshape(x_T.shape[0], *shape)
     return skeleton.flatten_frames(skeleton.normalize_body(x_TMJD, ref, center=center, rotate=rotate, scale=scale))
 
 
-def modality_features(x_T: np.ndarray, *, base: Callable[[np.ndarray], np.ndarray], stream: str,
-                       shape: tuple[int, int, int], modality: str, parents: tuple[int, ...] | None) -> np.ndarray:
+def modality_features(
+    x_T: np.ndarray,
+    *,
+    base: Callable[[np.ndarray], np.ndarray],
+    stream: str,
+    shape: tuple[int, int, int],
+    modality: str,
+    parents: tuple[int, ...] | None,
+) -> np.ndarray:
     """A point stream's features (``base``: normalised or not) as bones / motion; which points were
     detected is read from the frames as converted (after centring, a detected root may sit at 0)."""
     from jaxgest.skeleton import features as modality_lib
@@ -327,8 +360,13 @@ def carve_validation(ds: Dataset, train_idx: np.ndarray, cfg: DataConfig) -> tup
             val.extend(rng.permutation(members)[:k])
         val = np.sort(np.asarray(val, np.int64))
         info = {"by": "class"}
-    return val, {"split": f"carved from {cfg.train_split}", **info, "fraction": cfg.val_fraction, "seed": cfg.val_seed,
-                 "samples": int(len(val))}
+    return val, {
+        "split": f"carved from {cfg.train_split}",
+        **info,
+        "fraction": cfg.val_fraction,
+        "seed": cfg.val_seed,
+        "samples": int(len(val)),
+    }
 
 
 @dataclasses.dataclass
@@ -360,8 +398,9 @@ def load_split_normalized(
     return {s: normalize(r, normalizers[s]) for s, r in raw.items()}, labels, idx
 
 
-def prepare_data(cfg: DataConfig, normalizers: dict[str, Normalizer] | None = None, *,
-                 standardize_train: bool = True) -> PreparedData:
+def prepare_data(
+    cfg: DataConfig, normalizers: dict[str, Normalizer] | None = None, *, standardize_train: bool = True
+) -> PreparedData:
     """Open the dataset, load the splits' streams, fit (or reuse) the per-feature normalisers.
 
     Validation: ``cfg.val_split`` (a split; the test split itself is allowed and labelled so), else
@@ -379,14 +418,23 @@ def prepare_data(cfg: DataConfig, normalizers: dict[str, Normalizer] | None = No
         val_idx, validation = carve_validation(ds, train_idx, cfg)
         train_idx = train_idx[~np.isin(train_idx, val_idx)]
         if len(val_idx) == 0:  # a class or subject with one sample each: nothing to hold out
-            val_idx, validation = None, {"split": cfg.test_split, "note": f"too few samples to carve a validation "
-                                         f"split out of {cfg.train_split!r}: the test split"}
+            val_idx, validation = (
+                None,
+                {
+                    "split": cfg.test_split,
+                    "note": f"too few samples to carve a validation split out of {cfg.train_split!r}: the test split",
+                },
+            )
     elif cfg.val_split is None or cfg.val_split == cfg.test_split:
-        validation = {"split": cfg.test_split, "note": "the test split (a literal reproduction, not held-out validation)"}
+        validation = {
+            "split": cfg.test_split,
+            "note": "the test split (a literal reproduction, not held-out validation)",
+        }
     train, train_labels, _ = load_split(ds, None, cfg.streams, features=features, indices=train_idx)
     if normalizers is None:
         normalizers = {
-            s: Normalizer.fit(r) if cfg.standardize else Normalizer.identity(r.values.shape[1]) for s, r in train.items()
+            s: Normalizer.fit(r) if cfg.standardize else Normalizer.identity(r.values.shape[1])
+            for s, r in train.items()
         }
     if standardize_train:
         train = {s: normalize(r, normalizers[s]) for s, r in train.items()}
@@ -402,10 +450,25 @@ def prepare_data(cfg: DataConfig, normalizers: dict[str, Normalizer] | None = No
         val, val_labels = test, test_labels
     shapes = {s: point_shape(ds, s) for s in cfg.streams}
     layouts = {s: stream_layout(ds, s, cfg.layout) if shapes[s] else None for s in cfg.streams}
-    mirrors = {s: skeleton.mirror_map(l) if l is not None and l.num_joints == shapes[s][1] else None
-               for s, l in layouts.items()}
-    return PreparedData(ds.classes, train, train_labels, test, test_labels, val, val_labels, normalizers, ds.ids[test_idx],
-                        validation, shapes, mirrors, standardize_train)
+    mirrors = {
+        s: skeleton.mirror_map(l) if l is not None and l.num_joints == shapes[s][1] else None
+        for s, l in layouts.items()
+    }
+    return PreparedData(
+        ds.classes,
+        train,
+        train_labels,
+        test,
+        test_labels,
+        val,
+        val_labels,
+        normalizers,
+        ds.ids[test_idx],
+        validation,
+        shapes,
+        mirrors,
+        standardize_train,
+    )
 
 
 def check_batch_memory(streams: dict[str, Ragged], batch_size: int, frames: int, *, in_flight: int = 8) -> None:
@@ -420,22 +483,32 @@ def check_batch_memory(streams: dict[str, Ragged], batch_size: int, frames: int,
     except (ValueError, OSError, AttributeError):
         return
     if need > have:
-        raise UserError(f"--batch_size {batch_size} x --frames {frames} x {features - 2} features needs about "
-                        f"{need / 2**30:,.1f} GiB of host batches ({in_flight} in flight), more than this machine's "
-                        f"{have / 2**30:,.1f} GiB; lower --batch_size or --frames")
+        raise UserError(
+            f"--batch_size {batch_size} x --frames {frames} x {features - 2} features needs about "
+            f"{need / 2**30:,.1f} GiB of host batches ({in_flight} in flight), more than this machine's "
+            f"{have / 2**30:,.1f} GiB; lower --batch_size or --frames"
+        )
 
 
 def _warn_overlap(ds: Dataset, cfg: DataConfig) -> None:
     """A sample in both the training split and the test (or validation) split is a warning: the score is not a test."""
     train = set(ds.splits.get(cfg.train_split, ()))
     if cfg.test_split == cfg.train_split:
-        warnings.warn(f"{ds.path / MANIFEST}: the test split is the training split {cfg.train_split!r}: its accuracy "
-                      "is on training samples, not a test", DatasetWarning, stacklevel=3)
+        warnings.warn(
+            f"{ds.path / MANIFEST}: the test split is the training split {cfg.train_split!r}: its accuracy "
+            "is on training samples, not a test",
+            DatasetWarning,
+            stacklevel=3,
+        )
     for other in dict.fromkeys(s for s in (cfg.test_split, cfg.val_split) if s and s != cfg.train_split):
         both = train & set(ds.splits.get(other, ()))
         if both:
-            warnings.warn(f"{ds.path / MANIFEST}: splits {cfg.train_split!r} and {other!r} share {len(both)} samples, "
-                          f"e.g. {sorted(both)[:3]}", DatasetWarning, stacklevel=3)
+            warnings.warn(
+                f"{ds.path / MANIFEST}: splits {cfg.train_split!r} and {other!r} share {len(both)} samples, "
+                f"e.g. {sorted(both)[:3]}",
+                DatasetWarning,
+                stacklevel=3,
+            )
 
 
 # --------------------------------------------------------------------------- batching
@@ -469,8 +542,13 @@ def clip_start(length: int, frames: int, clip: int, clips: int) -> int:
     return int(round(clip * (length - frames) / (clips - 1)))
 
 
-def frame_indices(length: int, frames: int, crop: str = "start", rng: np.random.Generator | None = None,
-                  clip: tuple[int, int] | None = None) -> np.ndarray:
+def frame_indices(
+    length: int,
+    frames: int,
+    crop: str = "start",
+    rng: np.random.Generator | None = None,
+    clip: tuple[int, int] | None = None,
+) -> np.ndarray:
     """The frames (increasing, at most ``frames`` of them) of a ``length``-frame sequence that fill a batch row.
 
     A sequence that fits is kept whole. A longer one: ``start`` / ``center`` / ``random`` take a
@@ -580,16 +658,25 @@ def train_batches(
     step = start_step
     while num_steps is None or step < start_step + num_steps:
         rng = np.random.default_rng((seed, 1 << 20, step))
-        batch = make_batch(streams, labels, train_positions(n, batch_size, seed, step), frames, crop=crop, rng=rng,
-                           rows=rows)
+        batch = make_batch(
+            streams, labels, train_positions(n, batch_size, seed, step), frames, crop=crop, rng=rng, rows=rows
+        )
         if augment is not None:
             batch = augment(batch, rng)
         yield batch
         step += 1
 
 
-def eval_batches(streams: dict[str, Ragged], labels: np.ndarray, *, batch_size: int, frames: int, crop: str = "start",
-                 rows: np.ndarray | None = None, clip: tuple[int, int] | None = None) -> Iterator[Batch]:
+def eval_batches(
+    streams: dict[str, Ragged],
+    labels: np.ndarray,
+    *,
+    batch_size: int,
+    frames: int,
+    crop: str = "start",
+    rows: np.ndarray | None = None,
+    clip: tuple[int, int] | None = None,
+) -> Iterator[Batch]:
     """Every sample once, in order; the last batch is padded with weight-0 copies (same shape).
 
     ``rows``: only these rows of each batch (a process's share); the processes together cover every sample once.
@@ -642,7 +729,7 @@ class Prefetch:
         except BaseException as e:  # re-raised in the consumer thread
             self._q.put(e)
 
-    def __iter__(self) -> "Prefetch":
+    def __iter__(self) -> Prefetch:
         return self
 
     def __next__(self) -> Any:
@@ -658,5 +745,3 @@ class Prefetch:
         while not self._q.empty():
             self._q.get_nowait()
         self._thread.join(timeout=1.0)
-
-

@@ -13,8 +13,8 @@ from typing import Any
 
 import numpy as np
 
-from jaxgest.errors import UserError
 from jaxgest.data.format import FORMAT_NAME, MANIFEST, PROGRESS, SUPPORTED_VERSIONS, sha256_file
+from jaxgest.errors import UserError
 
 Batch = dict[str, np.ndarray]
 
@@ -75,8 +75,10 @@ class Dataset:
         if missing:
             raise DatasetError(f"{self.path / 'manifest.json'}: split {split!r} names unknown samples {missing[:5]}")
         if not self.splits[split]:
-            raise DatasetError(f"{self.path / 'manifest.json'}: split {split!r} is empty: nothing to train or evaluate "
-                               f"on; name another split (available: {sorted(self.splits)})")
+            raise DatasetError(
+                f"{self.path / 'manifest.json'}: split {split!r} is empty: nothing to train or evaluate "
+                f"on; name another split (available: {sorted(self.splits)})"
+            )
         return np.asarray([index[s] for s in self.splits[split]], dtype=np.int64)
 
 
@@ -107,6 +109,7 @@ def _is_str_list(v: Any) -> bool:
 
 def _check_manifest(m: Any, mpath: Path) -> None:
     """The manifest's schema (docs/FORMAT.md): every key the reader uses, with its type; the error names the key."""
+
     def need(ok: bool, key: str, what: str) -> None:
         if not ok:
             raise DatasetError(f"{mpath}: {key} must be {what}")
@@ -121,7 +124,11 @@ def _check_manifest(m: Any, mpath: Path) -> None:
         if key not in m:
             raise DatasetError(f"{mpath}: manifest lacks {key!r}")
     need(_is_str_list(m["classes"]) and len(m["classes"]) > 0, "'classes'", "a non-empty list of names")
-    dup = sorted({c for c in m["classes"] if m["classes"].count(c) > 1}) if len(set(m["classes"])) != len(m["classes"]) else []
+    dup = (
+        sorted({c for c in m["classes"] if m["classes"].count(c) > 1})
+        if len(set(m["classes"])) != len(m["classes"])
+        else []
+    )
     need(not dup, "'classes'", f"distinct names (per-class results would overwrite one another), got {dup[:3]} twice")
     need(isinstance(m["splits"], dict), "'splits'", "an object {split: [sample ids]}")
     for name, members in m["splits"].items():
@@ -131,22 +138,33 @@ def _check_manifest(m: Any, mpath: Path) -> None:
     need(isinstance(m["streams"], dict) and len(m["streams"]) > 0, "'streams'", "a non-empty object {name: spec}")
     for name, spec in m["streams"].items():
         shape = spec.get("shape") if isinstance(spec, dict) else None
-        need(isinstance(shape, list) and len(shape) >= 1 and shape[0] is None
-             and all(_is_int(d) and d >= 1 for d in shape[1:]),
-             f"'streams.{name}.shape'", "a list [null, sizes >= 1 ...]")
+        need(
+            isinstance(shape, list)
+            and len(shape) >= 1
+            and shape[0] is None
+            and all(_is_int(d) and d >= 1 for d in shape[1:]),
+            f"'streams.{name}.shape'",
+            "a list [null, sizes >= 1 ...]",
+        )
         need(isinstance(spec.get("dtype"), str), f"'streams.{name}.dtype'", "a dtype name")
     need(isinstance(m["shards"], list), "'shards'", "a list")
     for k, shard in enumerate(m["shards"]):
         need(isinstance(shard, dict), f"'shards[{k}]'", "an object")
-        need(isinstance(shard.get("file"), str) and shard["file"] != "" and "\0" not in shard["file"],
-             f"'shards[{k}].file'", "a file name (no NUL byte)")
+        need(
+            isinstance(shard.get("file"), str) and shard["file"] != "" and "\0" not in shard["file"],
+            f"'shards[{k}].file'",
+            "a file name (no NUL byte)",
+        )
         need(isinstance(shard.get("sha256"), str), f"'shards[{k}].sha256'", "a hex digest")
         need(_is_int(shard.get("samples")) and shard["samples"] >= 0, f"'shards[{k}].samples'", "an integer >= 0")
     need(isinstance(m.get("info", {}), dict), "'info'", "an object")
     if "frames" in m.get("info", {}):  # the training CLI's default T: a wrong one must not fall back silently
         hint, count = m["info"]["frames"], (lambda v: _is_int(v) and v >= 1)
-        need(count(hint) or (isinstance(hint, list) and len(hint) == 2 and all(map(count, hint)) and hint[0] <= hint[1]),
-             "'info.frames'", f"a frame count >= 1 or [shortest, longest], got {hint!r}")
+        need(
+            count(hint) or (isinstance(hint, list) and len(hint) == 2 and all(map(count, hint)) and hint[0] <= hint[1]),
+            "'info.frames'",
+            f"a frame count >= 1 or [shortest, longest], got {hint!r}",
+        )
     need(isinstance(m.get("rejected", []), list), "'rejected'", "a list")
 
 
@@ -208,8 +226,10 @@ def open_dataset(path: str | Path, *, verify: bool = True) -> Dataset:
                     # shape check without loading the data: the .npy header is enough
                     shape, dtype = _npz_header(z, f"stream/{name}")
                     if dtype.kind not in "fiub" or dtype.name != spec["dtype"]:
-                        raise DatasetError(f"{spath}: stream {name!r} holds {dtype} values, the manifest says "
-                                           f"{spec['dtype']} (numbers)")
+                        raise DatasetError(
+                            f"{spath}: stream {name!r} holds {dtype} values, the manifest says "
+                            f"{spec['dtype']} (numbers)"
+                        )
                     if list(shape[1:]) != list(spec["shape"][1:]) or shape[0] != off[-1]:
                         raise DatasetError(
                             f"{spath}: stream {name!r} has shape {shape}, manifest says (T={off[-1]}, *{spec['shape'][1:]})"
@@ -243,7 +263,9 @@ def open_dataset(path: str | Path, *, verify: bool = True) -> Dataset:
         raise DatasetError(f"{mpath}: duplicate sample ids across shards")
     bad = (ds.labels < 0) | (ds.labels >= len(manifest["classes"]))
     if bad.any():
-        raise DatasetError(f"{mpath}: sample {str(ds.ids[bad][0])!r} has label outside the {len(manifest['classes'])} classes")
+        raise DatasetError(
+            f"{mpath}: sample {str(ds.ids[bad][0])!r} has label outside the {len(manifest['classes'])} classes"
+        )
     return ds
 
 
@@ -253,5 +275,3 @@ def _npz_header(z: np.lib.npyio.NpzFile, key: str) -> tuple[tuple[int, ...], np.
         read = np.lib.format.read_array_header_1_0 if major == 1 else np.lib.format.read_array_header_2_0
         shape, _, dtype = read(f)
     return tuple(shape), dtype
-
-

@@ -39,8 +39,8 @@ import numpy as np
 
 from jaxgest import __version__
 from jaxgest.data import splits as splits_lib
-from jaxgest.errors import DatasetWarning, UserError
 from jaxgest.data.format import FORMAT_NAME, FORMAT_VERSION, MANIFEST, PROGRESS, sha256_file
+from jaxgest.errors import DatasetWarning, UserError
 
 
 class ShardError(UserError):
@@ -102,7 +102,7 @@ class StreamSpec:
         return {"shape": [None, *self.shape], "dtype": self.dtype}
 
     @staticmethod
-    def from_json(d: dict[str, Any]) -> "StreamSpec":
+    def from_json(d: dict[str, Any]) -> StreamSpec:
         return StreamSpec(tuple(int(s) for s in d["shape"][1:]), str(d["dtype"]))
 
 
@@ -206,7 +206,7 @@ def _provenance(command: Sequence[str] | None) -> dict[str, Any]:
     return {
         "command": list(command if command is not None else sys.argv),
         "versions": versions,
-        "created": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+        "created": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
     }
 
 
@@ -217,8 +217,10 @@ def check_apart(out: str | os.PathLike, sources: dict[str, str | os.PathLike], o
     for flag, src in sources.items():
         src = Path(src).resolve()
         if where == src or src in where.parents:
-            raise ShardError(f"{out_flag} {out} lies inside {flag} {src}: a second run would read the output as "
-                             f"input; give an {out_flag} outside it")
+            raise ShardError(
+                f"{out_flag} {out} lies inside {flag} {src}: a second run would read the output as "
+                f"input; give an {out_flag} outside it"
+            )
         if where in src.parents:
             raise ShardError(f"{flag} {src} lies inside {out_flag} {out}: give an {out_flag} apart from the input")
 
@@ -317,7 +319,9 @@ class DatasetWriter:
             "ids": [s.id for s in samples],
             "labels": [int(s.label) for s in samples],
             "lengths": [s.length for s in samples],
-            "meta": {k: [_jsonable(s.meta.get(k)) for s in samples] for k in sorted({k for s in samples for k in s.meta})},
+            "meta": {
+                k: [_jsonable(s.meta.get(k)) for s in samples] for k in sorted({k for s in samples for k in s.meta})
+            },
             "rejected": list(rejected),
             "sha256": None,
         }
@@ -328,16 +332,24 @@ class DatasetWriter:
         atomic_write_json(self.out / f"{stem}.json", record)
         return record
 
-    def _in_range(self, samples: Sequence[Sample], rejected: Sequence[dict[str, Any]]) -> tuple[list[Sample], list[dict[str, Any]]]:
+    def _in_range(
+        self, samples: Sequence[Sample], rejected: Sequence[dict[str, Any]]
+    ) -> tuple[list[Sample], list[dict[str, Any]]]:
         """Samples whose label is a class; the others join ``rejected`` (a label comes from the input, e.g. a name)."""
         ok, rejected = [], list(rejected)
         for s in samples:
             if not isinstance(s.id, str):
                 raise ShardError(f"sample id {s.id!r} is {type(s.id).__name__}, not str")
-            if isinstance(s.label, (int, np.integer)) and not isinstance(s.label, bool) and 0 <= s.label < len(self.classes):
+            if (
+                isinstance(s.label, (int, np.integer))
+                and not isinstance(s.label, bool)
+                and 0 <= s.label < len(self.classes)
+            ):
                 ok.append(s)
             else:
-                rejected.append({"id": s.id, "reason": f"label {s.label!r} outside the classes 0..{len(self.classes) - 1}"})
+                rejected.append(
+                    {"id": s.id, "reason": f"label {s.label!r} outside the classes 0..{len(self.classes) - 1}"}
+                )
         return ok, rejected
 
     def finalize(
@@ -464,7 +476,9 @@ def _count_item() -> None:
             _progress.value += 1
 
 
-def _convert_shard(args: tuple["DatasetWriter", int, list[tuple[Callable[[Any], Sample], Any, str]]]) -> tuple[int, dict[str, Any]]:
+def _convert_shard(
+    args: tuple[DatasetWriter, int, list[tuple[Callable[[Any], Sample], Any, str]]],
+) -> tuple[int, dict[str, Any]]:
     """A worker's whole shard: convert its jobs, write the shard, return (index, sidecar)."""
     writer, index, jobs = args
     samples, rejected = _collect(map(_convert_one, jobs), _count_item)
@@ -534,7 +548,13 @@ def convert(
 
         # fork is fastest, but forking a process that runs JAX threads can deadlock: then use
         # a forkserver (a clean process that forks the workers).
-        method = "fork" if sys.platform == "linux" and "jax" not in sys.modules else "forkserver" if sys.platform != "win32" else "spawn"
+        method = (
+            "fork"
+            if sys.platform == "linux" and "jax" not in sys.modules
+            else "forkserver"
+            if sys.platform != "win32"
+            else "spawn"
+        )
         ctx = mp.get_context(method)
         if shard_level:
             counter = ctx.Value("q", 0)
@@ -604,5 +624,6 @@ def convert(
             else:
                 pool.terminate()  # an error or ^C: do not wait for the jobs still queued
             pool.join()
-    return writer.finalize(num_shards, splits, extra_rejected=extra_rejected, info=info, sidecars=sidecars,
-                           frame_range=frame_range)
+    return writer.finalize(
+        num_shards, splits, extra_rejected=extra_rejected, info=info, sidecars=sidecars, frame_range=frame_range
+    )

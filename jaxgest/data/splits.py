@@ -39,7 +39,9 @@ def splits_by_name(ids: Sequence[str], names: Sequence[str]) -> dict[str, list[s
     return splits
 
 
-def split_warnings(splits: Mapping[str, Sequence[str]], label_of: Mapping[str, int], classes: Sequence[str]) -> list[str]:
+def split_warnings(
+    splits: Mapping[str, Sequence[str]], label_of: Mapping[str, int], classes: Sequence[str]
+) -> list[str]:
     """What looks wrong in a split map: per ``<p>train`` / ``<p>test`` pair, an empty test split, a class with
     samples but none in training, a sample in both."""
     out = []

@@ -70,8 +70,14 @@ def transition(a_50_3: np.ndarray, b_50_3: np.ndarray, frames: int) -> np.ndarra
     return out.astype(np.float32)
 
 
-def join(clips: Sequence[np.ndarray], labels: Sequence[int], *, idle: int, rng: np.random.Generator,
-         rest: tuple[int, int] = (10, 40)) -> tuple[np.ndarray, np.ndarray, list[Segment]]:
+def join(
+    clips: Sequence[np.ndarray],
+    labels: Sequence[int],
+    *,
+    idle: int,
+    rng: np.random.Generator,
+    rest: tuple[int, int] = (10, 40),
+) -> tuple[np.ndarray, np.ndarray, list[Segment]]:
     """Clips (T_i, 50, 3) -> one stream (T, 50, 3), its per-frame labels (T,) and its gesture segments.
 
     Before the first clip the person stands in its opening pose, between clips they move from one
@@ -130,16 +136,32 @@ def command_metrics(commands: Sequence[tuple[int, int]], segments: Sequence[Segm
     hit_of: dict[int, int] = {}
     false = 0
     for frame, cls in sorted(commands):
-        k = next((k for k, s in enumerate(segments) if s.start <= frame <= s.end + grace and s.label == cls
-                  and k not in hit_of), None)
+        k = next(
+            (
+                k
+                for k, s in enumerate(segments)
+                if s.start <= frame <= s.end + grace and s.label == cls and k not in hit_of
+            ),
+            None,
+        )
         if k is None:
             false += 1
         else:
             hit_of[k] = frame
     hits = len(hit_of)
     lat = np.asarray([hit_of[k] - segments[k].start for k in sorted(hit_of)], np.float64)
-    return {"commands": len(commands), "hits": hits, "false": false, "segments": len(segments),
-            "precision": hits / len(commands) if commands else 0.0,
-            "recall": hits / len(segments) if segments else 0.0,
-            "latency_frames": {"p50": float(np.percentile(lat, 50)), "p90": float(np.percentile(lat, 90)),
-                               "mean": float(lat.mean())} if len(lat) else {}}
+    return {
+        "commands": len(commands),
+        "hits": hits,
+        "false": false,
+        "segments": len(segments),
+        "precision": hits / len(commands) if commands else 0.0,
+        "recall": hits / len(segments) if segments else 0.0,
+        "latency_frames": {
+            "p50": float(np.percentile(lat, 50)),
+            "p90": float(np.percentile(lat, 90)),
+            "mean": float(lat.mean()),
+        }
+        if len(lat)
+        else {},
+    }

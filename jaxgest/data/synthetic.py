@@ -31,16 +31,18 @@ from typing import Any
 
 import numpy as np
 
-from jaxgest.skeleton import layouts as skeleton
-from jaxgest.errors import UserError
 from jaxgest.data.format import MANIFEST
 from jaxgest.data.shards import DatasetWriter, Sample, StreamSpec, convert
+from jaxgest.errors import UserError
+from jaxgest.skeleton import layouts as skeleton
 
 CLASSES = (
     "HoldOver", "Land", "LiftOff", "MoveDownward", "MoveForward",
     "MoveLeft", "MoveRight", "MoveUpward", "ReleaseSlingLoad",
 )  # fmt: skip
-GENERATOR_VERSION = 3  # bump whenever the output of make_sample changes (v1: development builds; v3: palms-only Up/Down)
+GENERATOR_VERSION = (
+    3  # bump whenever the output of make_sample changes (v1: development builds; v3: palms-only Up/Down)
+)
 DATASET_NAME = "synthetic-marshalling"
 
 FPS = 30.0
@@ -350,13 +352,24 @@ def _gesture_arms(
         for s in (_R, _L):
             w = _beat(tl.phase_T2[:, s])
             whip = _beat(tl.phase_T2[:, s] - 0.5)
-            put(s, -8.0 + 8.0 * amp * w, 30.0, 2.0 + 70.0 * amp * w, 30.0 - 25.0 * w, (0.0, 0.2, -1.0), 35.0 * whip, 0.1)
+            put(
+                s, -8.0 + 8.0 * amp * w, 30.0, 2.0 + 70.0 * amp * w, 30.0 - 25.0 * w, (0.0, 0.2, -1.0), 35.0 * whip, 0.1
+            )
         lean += 2.0 * _beat(tl.phase_T2[:, _R])
     elif name in ("MoveLeft", "MoveRight"):  # one arm points sideways; the other sweeps across, same way
         point, sweep = (_L, _R) if name == "MoveLeft" else (_R, _L)
         put(point, 2.0, 0.0, 3.0, 0.0, (0.0, -1.0, 0.3), 0.0, 0.5)
         w = _beat(tl.phase_T2[:, sweep])
-        put(sweep, 8.0 + 12.0 * w, 5.0 + 120.0 * amp * w, 10.0 + 10.0 * w, 5.0 + 150.0 * amp * w, (-1.0, 0.0, 0.2), 0.0, 0.1)
+        put(
+            sweep,
+            8.0 + 12.0 * w,
+            5.0 + 120.0 * amp * w,
+            10.0 + 10.0 * w,
+            5.0 + 150.0 * amp * w,
+            (-1.0, 0.0, 0.2),
+            0.0,
+            0.1,
+        )
         # the trunk turns with the sweep: towards the pointing side
         twist += (7.0 if name == "MoveLeft" else -7.0) * w
     elif name == "LiftOff":  # dominant hand circles overhead, then throws towards take-off direction
@@ -613,7 +626,9 @@ _KINECT_SIGMA[[_J["HandLeft"], _J["HandRight"]]] = 0.015
 _KINECT_SIGMA[[_J[n] for n in ("HandTipLeft", "HandTipRight", "ThumbLeft", "ThumbRight")]] = 0.025
 # only the arms can hide behind the trunk; the trunk's own joints are always seen
 _OCCLUDABLE = np.zeros(25, bool)
-_OCCLUDABLE[[_J[f"{n}{side}"] for n in ("Elbow", "Wrist", "Hand", "HandTip", "Thumb") for side in ("Left", "Right")]] = True
+_OCCLUDABLE[
+    [_J[f"{n}{side}"] for n in ("Elbow", "Wrist", "Hand", "HandTip", "Thumb") for side in ("Left", "Right")]
+] = True
 _ARM_CHAINS = {
     side: [_J[f"{n}{side}"] for n in ("Elbow", "Wrist", "Hand", "HandTip", "Thumb")] for side in ("Left", "Right")
 }
@@ -708,7 +723,8 @@ def _kinect(true_cam: np.ndarray, occluded_T25: np.ndarray, rng: np.random.Gener
 
 # BODY_25 keypoints 1-7 from NTU joints (OpenPose's neck is the shoulder midpoint: Kinect's SpineShoulder)
 _OP_BODY_FROM_NTU = [
-    _J[n] for n in ("SpineShoulder", "ShoulderRight", "ElbowRight", "WristRight", "ShoulderLeft", "ElbowLeft", "WristLeft")
+    _J[n]
+    for n in ("SpineShoulder", "ShoulderRight", "ElbowRight", "WristRight", "ShoulderLeft", "ElbowLeft", "WristLeft")
 ]
 
 

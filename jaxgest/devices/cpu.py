@@ -151,7 +151,9 @@ def _set_xla_flags(flags: tuple[str, ...]) -> None:
     merged = merged_xla_flags(before, flags)
     if merged != before.strip():
         if backend_initialized():
-            warnings.warn(f"jaxgest.devices.cpu.configure() ran after JAX started its backend; XLA_FLAGS {list(flags)} not applied")
+            warnings.warn(
+                f"jaxgest.devices.cpu.configure() ran after JAX started its backend; XLA_FLAGS {list(flags)} not applied"
+            )
         else:
             os.environ["XLA_FLAGS"] = merged
 
@@ -191,8 +193,12 @@ def configure(enable: bool = True, host_devices: int = 1) -> dict[str, object]:
     if host_devices > 1:
         _set_xla_flags((f"{HOST_DEVICES_FLAG}={host_devices}",))
     _state["enabled"] = enable
-    record = {"cpu_defaults": enabled(), "compiler_options": default_compiler_options() if enabled() else {},
-              "xla_flags": os.environ.get("XLA_FLAGS", ""), "glibc_tunables": os.environ.get("GLIBC_TUNABLES", "")}
+    record = {
+        "cpu_defaults": enabled(),
+        "compiler_options": default_compiler_options() if enabled() else {},
+        "xla_flags": os.environ.get("XLA_FLAGS", ""),
+        "glibc_tunables": os.environ.get("GLIBC_TUNABLES", ""),
+    }
     if not enabled():
         return record
     return record | {"unrolled_threefry": use_unrolled_threefry(True)}
@@ -224,8 +230,13 @@ def _transparent_hugepages() -> bool:
         return False
 
 
-def hugepage_environ(environ: dict[str, str], *, platform: str | None = None, glibc: tuple[int, ...] | None = None,
-                     thp: bool | None = None) -> dict[str, str] | None:
+def hugepage_environ(
+    environ: dict[str, str],
+    *,
+    platform: str | None = None,
+    glibc: tuple[int, ...] | None = None,
+    thp: bool | None = None,
+) -> dict[str, str] | None:
     """``environ`` with ``glibc.malloc.hugetlb=1`` added to ``GLIBC_TUNABLES``, or None where it does not apply.
 
     None: the tunable is named already (the user's value wins, ``=0`` included), the CPU defaults are

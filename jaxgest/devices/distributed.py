@@ -77,8 +77,13 @@ def config_from_env(env: Mapping[str, str] | None = None) -> GroupConfig:
     if mode not in MODES:
         raise DistributedError(f"environment variable {ENV_MODE}={mode!r}: expected one of {', '.join(MODES)}")
     timeout = _env_int(env, ENV_TIMEOUT)
-    return GroupConfig(mode, env.get(ENV_COORDINATOR) or None, _env_int(env, ENV_NUM_PROCESSES),
-                       _env_int(env, ENV_PROCESS_ID), DEFAULT_TIMEOUT_S if timeout is None else timeout)
+    return GroupConfig(
+        mode,
+        env.get(ENV_COORDINATOR) or None,
+        _env_int(env, ENV_NUM_PROCESSES),
+        _env_int(env, ENV_PROCESS_ID),
+        DEFAULT_TIMEOUT_S if timeout is None else timeout,
+    )
 
 
 def _cluster_tasks(env: Mapping[str, str]) -> int:
@@ -103,8 +108,10 @@ def _check(cfg: GroupConfig) -> None:
     if cfg.num_processes is not None and cfg.num_processes < 1:
         raise DistributedError(f"--num_processes must be >= 1, got {cfg.num_processes}")
     if cfg.process_id is not None and cfg.num_processes is not None and not 0 <= cfg.process_id < cfg.num_processes:
-        raise DistributedError(f"--process_id {cfg.process_id} must lie in 0 .. {cfg.num_processes - 1} "
-                               f"(--num_processes {cfg.num_processes})")
+        raise DistributedError(
+            f"--process_id {cfg.process_id} must lie in 0 .. {cfg.num_processes - 1} "
+            f"(--num_processes {cfg.num_processes})"
+        )
     if cfg.timeout_s < 1:
         raise DistributedError(f"--distributed_timeout (${ENV_TIMEOUT}) must be >= 1 second, got {cfg.timeout_s}")
     if cfg.coordinator is not None:
@@ -146,13 +153,22 @@ def initialize(cfg: GroupConfig | None = None) -> bool:
         # find out first, and say so in one line
         _wait_for_coordinator(where, cfg.timeout_s, who)
     try:
-        jax.distributed.initialize(cfg.coordinator, cfg.num_processes, cfg.process_id,
-                                   initialization_timeout=cfg.timeout_s, heartbeat_timeout_seconds=cfg.heartbeat_s)
+        jax.distributed.initialize(
+            cfg.coordinator,
+            cfg.num_processes,
+            cfg.process_id,
+            initialization_timeout=cfg.timeout_s,
+            heartbeat_timeout_seconds=cfg.heartbeat_s,
+        )
     except (ValueError, TypeError) as e:  # a setting JAX refuses, or nothing to auto-detect
-        raise DistributedError(f"{who}: cannot start the process group: {e} (see --coordinator, --num_processes, "
-                               f"--process_id)") from e
-    print(f"process {jax.process_index()} of {jax.process_count()}: {jax.local_device_count()} local of "
-          f"{jax.device_count()} devices, coordinator {where or 'auto-detected'}", file=sys.stderr)
+        raise DistributedError(
+            f"{who}: cannot start the process group: {e} (see --coordinator, --num_processes, --process_id)"
+        ) from e
+    print(
+        f"process {jax.process_index()} of {jax.process_count()}: {jax.local_device_count()} local of "
+        f"{jax.device_count()} devices, coordinator {where or 'auto-detected'}",
+        file=sys.stderr,
+    )
     return True
 
 
@@ -168,9 +184,11 @@ def _wait_for_coordinator(address: str, timeout_s: float, who: str) -> None:
                 return
         except OSError as e:
             if time.monotonic() + 0.25 >= deadline:
-                raise DistributedError(f"{who} could not reach the coordinator at {address} within {timeout_s:g} s "
-                                       f"({e.strerror or e}); is process 0 running, and is the address reachable from "
-                                       "here? (--coordinator, --distributed_timeout)") from None
+                raise DistributedError(
+                    f"{who} could not reach the coordinator at {address} within {timeout_s:g} s "
+                    f"({e.strerror or e}); is process 0 running, and is the address reachable from "
+                    "here? (--coordinator, --distributed_timeout)"
+                ) from None
             time.sleep(0.25)
 
 
@@ -179,29 +197,58 @@ def _wait_for_coordinator(address: str, timeout_s: float, who: str) -> None:
 
 def add_flags(p: argparse.ArgumentParser) -> None:
     """The process-group flags (docs/DISTRIBUTED.md); each defaults to its environment variable."""
-    g = p.add_argument_group("process group", "one run across several processes and hosts (docs/DISTRIBUTED.md); "
-                             "a single process needs none of these")
-    g.add_argument("--coordinator", default=None, metavar="HOST:PORT",
-                   help=f"address of process 0's coordinator service (default: ${ENV_COORDINATOR}, else auto-detected)")
-    g.add_argument("--num_processes", type=argtypes.positive_int, default=None, metavar="N",
-                   help=f"processes in the group (default: ${ENV_NUM_PROCESSES}, else auto-detected)")
-    g.add_argument("--process_id", type=argtypes.nonnegative_int, default=None, metavar="I",
-                   help=f"this process's index 0 .. N-1 (default: ${ENV_PROCESS_ID}, else auto-detected)")
-    g.add_argument("--distributed", default=None, choices=MODES,
-                   help="auto: a group when one of the three is given or SLURM / Open MPI runs several tasks; on: always "
-                        f"ask JAX's cluster detection; off: a single process (default: ${ENV_MODE}, else auto)")
-    g.add_argument("--distributed_timeout", type=argtypes.positive_int, default=None, metavar="S",
-                   help=f"seconds to wait for every process to join (default: ${ENV_TIMEOUT}, else {DEFAULT_TIMEOUT_S})")
+    g = p.add_argument_group(
+        "process group",
+        "one run across several processes and hosts (docs/DISTRIBUTED.md); a single process needs none of these",
+    )
+    g.add_argument(
+        "--coordinator",
+        default=None,
+        metavar="HOST:PORT",
+        help=f"address of process 0's coordinator service (default: ${ENV_COORDINATOR}, else auto-detected)",
+    )
+    g.add_argument(
+        "--num_processes",
+        type=argtypes.positive_int,
+        default=None,
+        metavar="N",
+        help=f"processes in the group (default: ${ENV_NUM_PROCESSES}, else auto-detected)",
+    )
+    g.add_argument(
+        "--process_id",
+        type=argtypes.nonnegative_int,
+        default=None,
+        metavar="I",
+        help=f"this process's index 0 .. N-1 (default: ${ENV_PROCESS_ID}, else auto-detected)",
+    )
+    g.add_argument(
+        "--distributed",
+        default=None,
+        choices=MODES,
+        help="auto: a group when one of the three is given or SLURM / Open MPI runs several tasks; on: always "
+        f"ask JAX's cluster detection; off: a single process (default: ${ENV_MODE}, else auto)",
+    )
+    g.add_argument(
+        "--distributed_timeout",
+        type=argtypes.positive_int,
+        default=None,
+        metavar="S",
+        help=f"seconds to wait for every process to join (default: ${ENV_TIMEOUT}, else {DEFAULT_TIMEOUT_S})",
+    )
 
 
 def config_from_args(args: argparse.Namespace, env: Mapping[str, str] | None = None) -> GroupConfig:
     """The flags of ``add_flags`` over the environment's settings."""
     base = config_from_env(env)
     pick = lambda flag, default: default if getattr(args, flag, None) is None else getattr(args, flag)  # noqa: E731
-    return dataclasses.replace(base, mode=pick("distributed", base.mode), coordinator=pick("coordinator", base.coordinator),
-                               num_processes=pick("num_processes", base.num_processes),
-                               process_id=pick("process_id", base.process_id),
-                               timeout_s=pick("distributed_timeout", base.timeout_s))
+    return dataclasses.replace(
+        base,
+        mode=pick("distributed", base.mode),
+        coordinator=pick("coordinator", base.coordinator),
+        num_processes=pick("num_processes", base.num_processes),
+        process_id=pick("process_id", base.process_id),
+        timeout_s=pick("distributed_timeout", base.timeout_s),
+    )
 
 
 def initialize_from_args(args: argparse.Namespace) -> bool:

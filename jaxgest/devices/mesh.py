@@ -105,8 +105,10 @@ def process_rows(batch_size: int, mesh=None) -> np.ndarray | None:
     sharding = _batch_sharding(mesh)
     if sharding.is_fully_addressable:
         return None
-    slices = {(s[0].start or 0, batch_size if s[0].stop is None else s[0].stop)
-              for s in sharding.addressable_devices_indices_map((batch_size,)).values()}
+    slices = {
+        (s[0].start or 0, batch_size if s[0].stop is None else s[0].stop)
+        for s in sharding.addressable_devices_indices_map((batch_size,)).values()
+    }
     return np.concatenate([np.arange(a, b) for a, b in sorted(slices)]).astype(np.int64)
 
 
@@ -139,4 +141,3 @@ def replicate(tree: Any, mesh=None) -> Any:
     if not sharding.is_fully_addressable:
         tree = jax.device_get(tree)  # host values: a process's own device arrays cannot be put on another's devices
     return jax.device_put(tree, sharding)
-

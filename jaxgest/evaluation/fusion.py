@@ -14,14 +14,13 @@ from typing import Any
 
 import numpy as np
 
-from jaxgest.evaluation import metrics
 from jaxgest.errors import UserError
+from jaxgest.evaluation import metrics
 
 MODALITIES = ("joint", "bone", "motion", "bone_motion")
 PYSKL_WEIGHTS = {"joint": 2.0, "bone": 2.0, "motion": 1.0, "bone_motion": 1.0}  # PYSKL's 4-stream ensemble
 RECORD = "multistream.json"
 VERSION = 1
-
 
 
 class MultiStreamError(UserError):
@@ -43,8 +42,10 @@ def read_record(workdir: str | Path) -> dict[str, Any]:
     if not isinstance(rec, dict) or rec.get("version") != VERSION or not isinstance(rec.get("members"), list):
         raise MultiStreamError(f"{path}: not a jaxgest multi-stream record (version {VERSION} with members)")
     members = rec["members"]
-    if not members or not all(isinstance(m, dict) and m.get("modality") in MODALITIES and isinstance(m.get("weight"), (int, float))
-                              for m in members):
+    if not members or not all(
+        isinstance(m, dict) and m.get("modality") in MODALITIES and isinstance(m.get("weight"), (int, float))
+        for m in members
+    ):
         raise MultiStreamError(f"{path}: each member needs a known modality and a numeric weight")
     for m in members:
         if not (Path(workdir) / m["modality"] / "run.json").is_file():
@@ -55,9 +56,13 @@ def read_record(workdir: str | Path) -> dict[str, Any]:
 def summary(labels: np.ndarray, fused: np.ndarray, members: dict[str, np.ndarray]) -> dict[str, Any]:
     """Top-1 / top-5 / mean per-class of the fusion and of each member, on the same samples."""
     fused_m = metrics.classification_metrics(fused, labels)
-    return {"accuracy": fused_m["top1"], "top5": fused_m["top5"], "mean_class": fused_m["mean_class"],
-            "samples": int(len(labels)),
-            "members": {m: metrics.classification_metrics(s, labels) for m, s in members.items()}}
+    return {
+        "accuracy": fused_m["top1"],
+        "top5": fused_m["top5"],
+        "mean_class": fused_m["mean_class"],
+        "samples": int(len(labels)),
+        "members": {m: metrics.classification_metrics(s, labels) for m, s in members.items()},
+    }
 
 
 # --------------------------------------------------------------------------- one model from several members
@@ -86,7 +91,9 @@ class FusedClassifier:
     def probabilities(self, raws: list[np.ndarray]) -> np.ndarray:
         """(N, K) fused scores, normalised to sum to 1 per recording (a weighted mean of probabilities)."""
         total = sum(self.weights)
-        return sum(w * np.asarray(m.probabilities(raws), np.float64) for w, m in zip(self.weights, self.members)) / total
+        return (
+            sum(w * np.asarray(m.probabilities(raws), np.float64) for w, m in zip(self.weights, self.members)) / total
+        )
 
 
 def fused_members(rec: dict[str, Any], path: Path) -> list[dict[str, Any]]:
@@ -97,11 +104,25 @@ def fused_members(rec: dict[str, Any], path: Path) -> list[dict[str, Any]]:
         raise MultiStreamError(f"{path}: a {FUSED_FORMAT} sidecar of version {VERSION} lists its members")
     out = []
     for m in members:
-        if not isinstance(m, dict) or not isinstance(m.get("model"), str) or "/" in m["model"] or "\\" in m["model"] \
-                or not isinstance(m.get("weight"), (int, float)) or not np.isfinite(m["weight"]) or m["weight"] < 0:
-            raise MultiStreamError(f"{path}: each member needs a model file name beside it and a finite weight >= 0; got {m!r}")
-        out.append({"model": Path(path).with_name(m["model"]), "weight": float(m["weight"]),
-                    "modality": str(m.get("modality", m["model"]))})
+        if (
+            not isinstance(m, dict)
+            or not isinstance(m.get("model"), str)
+            or "/" in m["model"]
+            or "\\" in m["model"]
+            or not isinstance(m.get("weight"), (int, float))
+            or not np.isfinite(m["weight"])
+            or m["weight"] < 0
+        ):
+            raise MultiStreamError(
+                f"{path}: each member needs a model file name beside it and a finite weight >= 0; got {m!r}"
+            )
+        out.append(
+            {
+                "model": Path(path).with_name(m["model"]),
+                "weight": float(m["weight"]),
+                "modality": str(m.get("modality", m["model"])),
+            }
+        )
     if not any(m["weight"] for m in out):
         raise MultiStreamError(f"{path}: every member's weight is 0")
     return out
@@ -109,7 +130,10 @@ def fused_members(rec: dict[str, Any], path: Path) -> list[dict[str, Any]]:
 
 def write_fused_sidecar(path: Path, files: list[Path], weights: list[float], names: list[str]) -> Path:
     """The fused sidecar beside its members' exported files."""
-    rec = {"format": FUSED_FORMAT, "version": VERSION,
-           "members": [{"modality": n, "model": f.name, "weight": w} for f, w, n in zip(files, weights, names)]}
+    rec = {
+        "format": FUSED_FORMAT,
+        "version": VERSION,
+        "members": [{"modality": n, "model": f.name, "weight": w} for f, w, n in zip(files, weights, names)],
+    }
     path.write_text(json.dumps(rec, indent=1) + "\n")
     return path

@@ -41,9 +41,11 @@ def mean_class_accuracy(pred_N: np.ndarray, labels_N: np.ndarray) -> float:
 def classification_metrics(scores_NC: np.ndarray, labels_N: np.ndarray) -> dict[str, float]:
     """top1, top5 and mean per-class accuracy of one head's scores."""
     pred = np.argmax(scores_NC, axis=1)
-    return {"top1": float((pred == labels_N).mean()) if len(labels_N) else 0.0,
-            "top5": topk_accuracy(scores_NC, labels_N, 5),
-            "mean_class": mean_class_accuracy(pred, labels_N)}
+    return {
+        "top1": float((pred == labels_N).mean()) if len(labels_N) else 0.0,
+        "top5": topk_accuracy(scores_NC, labels_N, 5),
+        "mean_class": mean_class_accuracy(pred, labels_N),
+    }
 
 
 def fuse(scores: Sequence[np.ndarray], weights: Sequence[float] | None = None) -> np.ndarray:

@@ -22,8 +22,20 @@ from typing import Any
 from jaxgest.errors import UserError
 from jaxgest.models.base import Flag
 
-__all__ = ["BACKBONES", "REGISTRY", "Flag", "NoExporterError", "UnknownModelError", "backbones", "default_host_devices",
-           "exporters", "get", "names", "spec", "task_from_record"]
+__all__ = [
+    "BACKBONES",
+    "REGISTRY",
+    "Flag",
+    "NoExporterError",
+    "UnknownModelError",
+    "backbones",
+    "default_host_devices",
+    "exporters",
+    "get",
+    "names",
+    "spec",
+    "task_from_record",
+]
 
 # name -> spec module (JAX-free); the spec's MODULE names the model module
 REGISTRY: dict[str, str] = {

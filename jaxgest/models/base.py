@@ -87,6 +87,7 @@ def _record_flags(m: ModuleType) -> Callable[[dict[str, Any], Any], dict[str, An
     def record_flags(model_config: dict[str, Any], weights: Any) -> dict[str, Any]:
         """The flag values that rebuild run.json's ``model_config``: the flags that are its fields."""
         return config_flags(m.FLAGS, model_config)
+
     return record_flags
 
 
@@ -96,6 +97,7 @@ def _config_from_dict(m: ModuleType) -> Callable[[dict[str, Any]], Any]:
         from jaxgest import serialize  # JAX-free, but a spec's import needs none of it
 
         return serialize.from_dict(m.Config, d, what=f"{m.NAME} model_config")
+
     return config_from_dict
 
 
@@ -103,6 +105,7 @@ def _train_defaults(m: ModuleType) -> Callable[[Any], dict[str, Any]]:
     def train_defaults(config: Any) -> dict[str, Any]:
         """TrainConfig fields that differ from TrainConfig's defaults: the spec's TRAIN_DEFAULTS."""
         return dict(m.TRAIN_DEFAULTS)
+
     return train_defaults
 
 
@@ -114,6 +117,7 @@ def _predictor(m: ModuleType) -> Callable[[Any, dict[str, Any]], Callable[[Any, 
 
         model = m.Model(config)
         return jax.jit(lambda x_BTF, mask_BT: jax.nn.softmax(model.apply(variables, x_BTF, mask_BT), -1))
+
     return predictor
 
 

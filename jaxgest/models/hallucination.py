@@ -28,24 +28,25 @@ from __future__ import annotations
 
 import dataclasses
 import sys
+from collections.abc import Callable
 from pathlib import Path
-from typing import Any, Callable, NamedTuple
+from typing import Any, NamedTuple
 
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
-from jaxgest.runs import checkpoint
-from jaxgest.models import losses
-from jaxgest.skeleton import layouts as skeleton
+from jaxgest import models
+from jaxgest import serialize as record_lib
 from jaxgest.data import pipeline as data_lib
 from jaxgest.data import reader
-from jaxgest import serialize as record_lib
-from jaxgest import models
 from jaxgest.errors import UserError
+from jaxgest.models import losses
 from jaxgest.models.hallucination_spec import FLAGS, NAME, STREAMS, TRAIN_DEFAULTS  # noqa: F401 (the registry interface)
 from jaxgest.models.res_tcn import ResTCNConfig
 from jaxgest.models.task import Task
+from jaxgest.runs import checkpoint
+from jaxgest.skeleton import layouts as skeleton
 
 NETS = ("net2d", "hal", "net3d")
 
@@ -67,7 +68,9 @@ class HallucinationConfig:
     hal_layer: str = "final"  # "final" (pre-pooling activation) or, for Res-TCN, "unit0".."unit8" (a unit's output)
     hal_reduction: str = "channel_mean"  # see jaxgest.models.losses.hallucination_loss
     detach_3d: bool = True  # the 3D activations are the target: the hallucination loss does not move the 3D net
-    inference_streams: tuple[str, ...] = ()  # streams run with BN running averages and no dropout in training (frozen ones)
+    inference_streams: tuple[
+        str, ...
+    ] = ()  # streams run with BN running averages and no dropout in training (frozen ones)
     freeze: tuple[str, ...] = ()  # default --freeze of this experiment (parameter path prefixes)
     init_2d: str | None = None  # provenance of staged training: the Res-TCN runs the streams started from
     init_3d: str | None = None
@@ -75,8 +78,10 @@ class HallucinationConfig:
     def __post_init__(self):
         want = _backbone(self.backbone).Config
         if not (isinstance(self.net2d, want) and isinstance(self.net3d, want)):
-            raise UserError(f"backbone {self.backbone!r} needs two {want.__name__}s, got "
-                            f"{type(self.net2d).__name__} and {type(self.net3d).__name__}")
+            raise UserError(
+                f"backbone {self.backbone!r} needs two {want.__name__}s, got "
+                f"{type(self.net2d).__name__} and {type(self.net3d).__name__}"
+            )
         if self.net2d.num_classes != self.net3d.num_classes:
             raise UserError(f"2D and 3D streams have {self.net2d.num_classes} vs {self.net3d.num_classes} classes")
         for name, cfg in (("net2d", self.net2d), ("net3d", self.net3d)):
@@ -84,8 +89,10 @@ class HallucinationConfig:
                 raise UserError(f"hal_layer {self.hal_layer!r} is not a layer of {name}: {cfg.layer_names}")
         geometry = [cfg.activation_geometry(self.hal_layer) for cfg in (self.net2d, self.net3d)]
         if geometry[0] != geometry[1]:
-            raise UserError(f"hal_layer {self.hal_layer!r}: 2D and 3D activations differ in (channels, stride) "
-                            f"{geometry[0]} vs {geometry[1]}")
+            raise UserError(
+                f"hal_layer {self.hal_layer!r}: 2D and 3D activations differ in (channels, stride) "
+                f"{geometry[0]} vs {geometry[1]}"
+            )
         unknown = sorted(set(self.inference_streams) - set(NETS))
         if unknown:
             raise UserError(f"inference_streams {unknown} are not streams {NETS}")
@@ -119,7 +126,9 @@ class Hallucination(nn.Module):
         self.hal = model(self.config.net2d)
         self.net3d = model(self.config.net3d)
 
-    def __call__(self, x2d_BTF: jax.Array, x3d_BTF: jax.Array, mask_BT: jax.Array, *, train: bool = False) -> HallucinationOutputs:
+    def __call__(
+        self, x2d_BTF: jax.Array, x3d_BTF: jax.Array, mask_BT: jax.Array, *, train: bool = False
+    ) -> HallucinationOutputs:
         cfg = self.config
         mode = lambda stream: train and stream not in cfg.inference_streams  # a frozen stream is a fixed teacher
         logits_2d = self.net2d(x2d_BTF, mask_BT, train=mode("net2d"))
@@ -149,7 +158,9 @@ def predictor_2d(config: HallucinationConfig, variables: dict[str, Any]):
 predictor = predictor_2d  # the registry's inference interface: the first (2D) stream only
 
 
-def export_2d(config: HallucinationConfig, variables: dict[str, Any], features: int, frames: int | None = None) -> jax.export.Exported:
+def export_2d(
+    config: HallucinationConfig, variables: dict[str, Any], features: int, frames: int | None = None
+) -> jax.export.Exported:
     """The 2D-only predictor as a ``jax.export`` artefact (StableHLO + weights), batch size symbolic.
 
     ``frames=None`` also leaves T symbolic, as a multiple of the net's total stride (pad the input
@@ -174,14 +185,24 @@ def task(config: HallucinationConfig, streams: tuple[str, str] = ("x2d", "x3d"),
 
     def loss_fn(out: HallucinationOutputs, batch, params, weights):
         total, terms = losses.six_term_loss(
-            out.logits_2d_BK, out.logits_hal_BK, out.logits_3d_BK, out.act_hal_BTC, out.act_3d_BTC, out.act_mask_BT,
-            batch["label"], batch["weight"], weights, config.hal_reduction,
+            out.logits_2d_BK,
+            out.logits_hal_BK,
+            out.logits_3d_BK,
+            out.act_hal_BTC,
+            out.act_3d_BTC,
+            out.act_mask_BT,
+            batch["label"],
+            batch["weight"],
+            weights,
+            config.hal_reduction,
         )
         acc = lambda logits_BK: losses.accuracy(logits_BK, batch["label"], batch["weight"])
         metrics = {
             **terms,
             "ce": terms["ce_hal_2d"],  # the cross-entropy of the 2D-only (fused) prediction, without the weights
-            "accuracy": acc(out.logits_2d_BK + out.logits_hal_BK),  # 2D-only (fused); argmax of the mean is argmax of the sum
+            "accuracy": acc(
+                out.logits_2d_BK + out.logits_hal_BK
+            ),  # 2D-only (fused); argmax of the mean is argmax of the sum
             "accuracy_net2d": acc(out.logits_2d_BK),
             "accuracy_hal": acc(out.logits_hal_BK),
             "accuracy_net3d": acc(out.logits_3d_BK),
@@ -206,7 +227,9 @@ def task(config: HallucinationConfig, streams: tuple[str, str] = ("x2d", "x3d"),
         primary="2d_only",
         weights=losses.LossWeights(*(jnp.asarray(w, jnp.float32) for w in default)),
         config=config,
-        scores_fn=lambda out, batch: jax.nn.softmax(((out.logits_2d_BK + out.logits_hal_BK) / 2).astype(jnp.float32), -1),
+        scores_fn=lambda out, batch: jax.nn.softmax(
+            ((out.logits_2d_BK + out.logits_hal_BK) / 2).astype(jnp.float32), -1
+        ),
     )
 
 
@@ -233,27 +256,41 @@ def config_from_dict(d: dict[str, Any]) -> HallucinationConfig:
     return record_lib.from_dict(HallucinationConfig, {**d, **nets}, what="hallucination model_config")
 
 
-def read_init_run(workdir: str, flag: str, stream: str, num_classes: int | None = None, backbone: str = "restcn") -> dict[str, Any]:
+def read_init_run(
+    workdir: str, flag: str, stream: str, num_classes: int | None = None, backbone: str = "restcn"
+) -> dict[str, Any]:
     """The run.json of a run of the backbone model, checked to be usable as the ``stream`` net of this run."""
     try:
         record = checkpoint.read_run(workdir)
     except UserError as e:
         raise InitRunError(f"{flag} {workdir}: {e}") from e
     if record.get("task") != backbone:
-        raise InitRunError(f"{flag} {workdir}: is a {record.get('task')!r} run; a {backbone!r} run is needed (--backbone)")
+        raise InitRunError(
+            f"{flag} {workdir}: is a {record.get('task')!r} run; a {backbone!r} run is needed (--backbone)"
+        )
     run_streams = tuple(record["data_config"]["streams"])
     if run_streams != (stream,):
         raise InitRunError(f"{flag} {workdir}: trained on stream {run_streams}, this run's stream there is {stream!r}")
     if num_classes is not None and record["model_config"]["num_classes"] != num_classes:
-        raise InitRunError(f"{flag} {workdir}: has {record['model_config']['num_classes']} classes, the dataset {num_classes}")
+        raise InitRunError(
+            f"{flag} {workdir}: has {record['model_config']['num_classes']} classes, the dataset {num_classes}"
+        )
     return record
 
 
-def build(options: dict[str, Any], *, num_classes: int, streams: tuple[str, ...], freeze: tuple[str, ...] | None = None,
-          frame_shapes: dict[str, tuple[int, ...]] | None = None) -> Task:
+def build(
+    options: dict[str, Any],
+    *,
+    num_classes: int,
+    streams: tuple[str, ...],
+    freeze: tuple[str, ...] | None = None,
+    frame_shapes: dict[str, tuple[int, ...]] | None = None,
+) -> Task:
     """The three streams' configs (from the init runs where given) and the loss weights, from the flags' values."""
     if len(streams) != 2:
-        raise UserError(f"--stream: the hallucination net reads a 2D and a 3D stream, e.g. x2d,x3d; got {','.join(streams)}")
+        raise UserError(
+            f"--stream: the hallucination net reads a 2D and a 3D stream, e.g. x2d,x3d; got {','.join(streams)}"
+        )
     dropout, name = options["dropout"], options["backbone"]
     backbone = _backbone(name)
 
@@ -267,8 +304,9 @@ def build(options: dict[str, Any], *, num_classes: int, streams: tuple[str, ...]
         own = {"dtype": options["dtype"], **({} if dropout is None else {"dropout": dropout})}
         if "split_residual" in defaults:  # a flag of the backbone's own (Res-TCN's)
             own["split_residual"] = options["split_residual"]
-        return backbone.build({**defaults, **own}, num_classes=num_classes, streams=(stream,),
-                              frame_shapes=frame_shapes).config
+        return backbone.build(
+            {**defaults, **own}, num_classes=num_classes, streams=(stream,), frame_shapes=frame_shapes
+        ).config
 
     if freeze is None:
         freeze = ("net3d",) if options["init_3d"] else ()
@@ -284,7 +322,9 @@ def build(options: dict[str, Any], *, num_classes: int, streams: tuple[str, ...]
         init_2d=absolute(options["init_2d"]),
         init_3d=absolute(options["init_3d"]),
     )
-    weights = losses.as_loss_weights({**losses.LossWeights()._asdict(), **losses.parse_weights(options["loss_weights"])})
+    weights = losses.as_loss_weights(
+        {**losses.LossWeights()._asdict(), **losses.parse_weights(options["loss_weights"])}
+    )
     return task(cfg, streams, weights)
 
 
@@ -293,7 +333,9 @@ def train_defaults(config: HallucinationConfig) -> dict[str, Any]:
     return {**TRAIN_DEFAULTS, "freeze": config.freeze}
 
 
-def _check_same_data(record: dict[str, Any], flag: str, workdir: str, data_cfg: data_lib.DataConfig, align_3d: bool) -> None:
+def _check_same_data(
+    record: dict[str, Any], flag: str, workdir: str, data_cfg: data_lib.DataConfig, align_3d: bool
+) -> None:
     """The init run's input features and normalisers come from its training split: it must be this run's.
 
     ``align_3d`` is this run's view alignment of its stream (False for a stream it does not apply to).
@@ -308,24 +350,42 @@ def _check_same_data(record: dict[str, Any], flag: str, workdir: str, data_cfg: 
             "the input features or normalisers would differ"
         )
     # the per-sample normalisation and the carved validation (the normalisers' training samples) must match too
-    fields = ("center", "rotate", "scale", "layout", "root", "up_bone", "side_bone", "scale_bone", "val_split",
-              "val_fraction", "val_by", "val_seed")
+    fields = (
+        "center",
+        "rotate",
+        "scale",
+        "layout",
+        "root",
+        "up_bone",
+        "side_bone",
+        "scale_bone",
+        "val_split",
+        "val_fraction",
+        "val_by",
+        "val_seed",
+    )
     old = record_lib.jsonable(checkpoint.data_config_of(record))
     new = record_lib.jsonable(data_cfg)
     differ = {f: (old[f], new[f]) for f in fields if old[f] != new[f]}
     if differ:
-        raise InitRunError(f"{flag} {workdir}: its data config differs in {differ} (that run's, this run's): the input "
-                           "features or normalisers would differ; train the stage-1 runs with the same flags (e.g. --recipe)")
+        raise InitRunError(
+            f"{flag} {workdir}: its data config differs in {differ} (that run's, this run's): the input "
+            "features or normalisers would differ; train the stage-1 runs with the same flags (e.g. --recipe)"
+        )
 
 
-def init_params(config: HallucinationConfig, data_cfg: data_lib.DataConfig) -> Callable[[dict[str, Any]], dict[str, Any]] | None:
+def init_params(
+    config: HallucinationConfig, data_cfg: data_lib.DataConfig
+) -> Callable[[dict[str, Any]], dict[str, Any]] | None:
     """A hook that puts the trained backbone runs (``config.init_2d`` / ``init_3d``) into the fresh variables."""
     if not (config.init_2d or config.init_3d):
         return None
     manifest = reader.open_dataset(data_cfg.path, verify=False).manifest
     runs = {}
-    for flag, workdir, stream, targets in (("--init_2d", config.init_2d, data_cfg.streams[0], ("net2d", "hal")),
-                                           ("--init_3d", config.init_3d, data_cfg.streams[1], ("net3d",))):
+    for flag, workdir, stream, targets in (
+        ("--init_2d", config.init_2d, data_cfg.streams[0], ("net2d", "hal")),
+        ("--init_3d", config.init_3d, data_cfg.streams[1], ("net3d",)),
+    ):
         if workdir:
             record = read_init_run(workdir, flag, stream, len(manifest["classes"]), config.backbone)
             aligned = data_cfg.align_3d and skeleton.alignable(manifest["streams"][stream]["shape"])
@@ -349,7 +409,9 @@ def init_params(config: HallucinationConfig, data_cfg: data_lib.DataConfig) -> C
 def restore_backbone(workdir: str, record: dict[str, Any], backbone: str = "restcn") -> dict[str, Any]:
     """{'params', 'batch_stats'} of a backbone run's latest checkpoint (validated against a fresh net of its config)."""
     module = _backbone(backbone)
-    task_ = module.task(module.config_from_dict(record["model_config"]), tuple(record["data_config"]["streams"]), record["weights"])
+    task_ = module.task(
+        module.config_from_dict(record["model_config"]), tuple(record["data_config"]["streams"]), record["weights"]
+    )
     state = checkpoint.restore_state(task_, workdir, record)
     return {"params": state.params, "batch_stats": state.batch_stats}
 
@@ -363,7 +425,9 @@ def put_stream(variables: dict[str, Any], stream: str, net_vars: dict[str, Any],
             raise InitRunError(f"{source}: its {col} do not have the structure of stream {stream}")
         for (path, a), b in zip(jax.tree_util.tree_leaves_with_path(fresh), jax.tree_util.tree_leaves(new)):
             if a.shape != b.shape:
-                raise InitRunError(f"{source}: {col} {stream}{jax.tree_util.keystr(path)} is {b.shape}, the stream needs {a.shape}")
+                raise InitRunError(
+                    f"{source}: {col} {stream}{jax.tree_util.keystr(path)} is {b.shape}, the stream needs {a.shape}"
+                )
         # a copy: net2d and hal start equal but must not share buffers (the train step donates its state)
         out[col] = {**tree, stream: jax.tree_util.tree_map(lambda x: jnp.array(x, copy=True), new)}
     return out

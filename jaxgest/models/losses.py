@@ -17,8 +17,9 @@ def _weighted_mean(values: jax.Array, weights: jax.Array) -> jax.Array:
     return (values * weights).sum() / jnp.maximum(weights.sum(), 1.0)
 
 
-def cross_entropy(logits_BK: jax.Array, labels_B: jax.Array, weight_B: jax.Array | None = None,
-                  smoothing: float = 0.0) -> jax.Array:
+def cross_entropy(
+    logits_BK: jax.Array, labels_B: jax.Array, weight_B: jax.Array | None = None, smoothing: float = 0.0
+) -> jax.Array:
     """Mean softmax cross-entropy over samples with nonzero weight (``smoothing``: label smoothing)."""
     if smoothing:
         targets_BK = optax.smooth_labels(jax.nn.one_hot(labels_B, logits_BK.shape[-1]), smoothing)
@@ -39,7 +40,9 @@ def frame_cross_entropy(logits_BTK: jax.Array, labels_B: jax.Array, mask_BT: jax
 
 def l1(params: Any, include: Any) -> jax.Array:
     """Sum of |w| over the leaves of ``params`` where the matching leaf of ``include`` is True."""
-    terms = jax.tree_util.tree_map(lambda p, keep: jnp.abs(p).sum() if keep else jnp.zeros((), p.dtype), params, include)
+    terms = jax.tree_util.tree_map(
+        lambda p, keep: jnp.abs(p).sum() if keep else jnp.zeros((), p.dtype), params, include
+    )
     return sum(jax.tree_util.tree_leaves(terms), jnp.zeros((), jnp.float32))
 
 
@@ -77,7 +80,9 @@ def parse_weights(text: str, flag: str = "--loss_weights") -> dict[str, float]:
 class LossWeights(NamedTuple):
     """Weights of the six-term loss; a pytree, passed to the step as an argument (a sweep vmaps over it)."""
 
-    a: Any = 1.0  # hallucination loss: a*L_hal about 5x a CE term at the per-frame normalisation (docs/HALLUCINATION.md)
+    a: Any = (
+        1.0  # hallucination loss: a*L_hal about 5x a CE term at the per-frame normalisation (docs/HALLUCINATION.md)
+    )
     b: Any = 1.0  # CE of the 2D stream
     g: Any = 1.0  # CE of the hallucination stream
     d: Any = 1.0  # CE of the 3D stream
@@ -96,7 +101,9 @@ def as_loss_weights(weights: Any) -> LossWeights:
         return LossWeights(**weights)
     weights = tuple(weights)
     if len(weights) != len(LossWeights._fields):
-        raise LossWeightError(f"expected {len(LossWeights._fields)} loss weights {list(LossWeights._fields)}, got {len(weights)}")
+        raise LossWeightError(
+            f"expected {len(LossWeights._fields)} loss weights {list(LossWeights._fields)}, got {len(weights)}"
+        )
     return LossWeights(*weights)
 
 
@@ -104,8 +111,9 @@ HAL_REDUCTIONS = ("channel_mean", "frame_mean", "sum")
 REFERENCE_CHANNELS = 256  # channel_mean's scale: Res-TCN's pre-pool width, where it equals frame_mean
 
 
-def hallucination_loss(act_hal_BTC: jax.Array, act_3d_BTC: jax.Array, mask_BT: jax.Array,
-                       reduction: str = "channel_mean") -> jax.Array:
+def hallucination_loss(
+    act_hal_BTC: jax.Array, act_3d_BTC: jax.Array, mask_BT: jax.Array, reduction: str = "channel_mean"
+) -> jax.Array:
     """||sigmoid(A_hal) - sigmoid(A_3d)||^2 per sample, averaged over the samples that have a valid frame.
 
     ``channel_mean`` (default): the squared difference averaged over channels and the sample's valid
@@ -154,7 +162,11 @@ def six_term_loss(
         "ce_2d_3d": ce((logits_2d_BK + logits_3d_BK) / 2),
     }
     total = (
-        w.a * terms["hal"] + w.b * terms["ce_2d"] + w.g * terms["ce_hal"] + w.d * terms["ce_3d"]
-        + w.p * terms["ce_hal_2d"] + w.e * terms["ce_2d_3d"]
+        w.a * terms["hal"]
+        + w.b * terms["ce_2d"]
+        + w.g * terms["ce_hal"]
+        + w.d * terms["ce_3d"]
+        + w.p * terms["ce_hal_2d"]
+        + w.e * terms["ce_2d_3d"]
     )
     return total, terms

@@ -121,12 +121,18 @@ def _recurrence_bwd(unroll, res, cotangents):
         return (dh_prev, dc_prev), dz
 
     (dh0, dc0), dz = jax.lax.scan(
-        body, (dh_T.astype(jnp.float32), dc_T.astype(jnp.float32)), (dh_TBH, m_TB, c_prev, c_TBH, gates),
-        reverse=True, unroll=unroll,
+        body,
+        (dh_T.astype(jnp.float32), dc_T.astype(jnp.float32)),
+        (dh_TBH, m_TB, c_prev, c_TBH, gates),
+        reverse=True,
+        unroll=unroll,
     )
     h_prev = jnp.concatenate([h0_BH[None], h_TBH[:-1]], 0)
     # the recurrent kernels' gradients: one (H, T*B) x (T*B, H) matmul per gate, outside the loop
-    dw4 = tuple(jnp.einsum("tbh,tbg->hg", h_prev, d, preferred_element_type=jnp.float32).astype(w.dtype) for d, w in zip(dz, w4_HH))
+    dw4 = tuple(
+        jnp.einsum("tbh,tbg->hg", h_prev, d, preferred_element_type=jnp.float32).astype(w.dtype)
+        for d, w in zip(dz, w4_HH)
+    )
     dxw = tuple(d.astype(x.dtype) for d, x in zip(dz, gates))
     return dw4, dxw, jnp.zeros_like(m_TB), dh0, dc0
 
@@ -275,11 +281,22 @@ Config = LSTMConfig
 Model = LSTM
 
 
-def build(options: dict[str, Any], *, num_classes: int, streams: tuple[str, ...], freeze: tuple[str, ...] | None = None,
-          frame_shapes: dict[str, tuple[int, ...]] | None = None) -> Task:
+def build(
+    options: dict[str, Any],
+    *,
+    num_classes: int,
+    streams: tuple[str, ...],
+    freeze: tuple[str, ...] | None = None,
+    frame_shapes: dict[str, tuple[int, ...]] | None = None,
+) -> Task:
     """The Task of the flags' values (``FLAGS`` names) on the first of ``streams`` (any stream: frames flattened to F)."""
-    cfg = LSTMConfig(num_classes=num_classes, hidden=options["hidden"], layers=options["layers"],
-                     dropout=options["dropout"], dtype=options["dtype"])
+    cfg = LSTMConfig(
+        num_classes=num_classes,
+        hidden=options["hidden"],
+        layers=options["layers"],
+        dropout=options["dropout"],
+        dtype=options["dtype"],
+    )
     return task(cfg, streams)
 
 
@@ -294,8 +311,10 @@ def task(config: LSTMConfig, streams: str | tuple[str, ...] = STREAMS, weights: 
     if len(streams) == 2 and streams[1] == FRAME_LABELS:  # a stream dataset (data_prep.streams): labels per frame
         streams = streams[:1]
     if len(streams) != 1:
-        raise UserError(f"the LSTM reads one stream (its frames are flattened to F), plus optionally {FRAME_LABELS} "
-                        f"(per-frame labels), got {','.join(streams)}")
+        raise UserError(
+            f"the LSTM reads one stream (its frames are flattened to F), plus optionally {FRAME_LABELS} "
+            f"(per-frame labels), got {','.join(streams)}"
+        )
 
     def targets(batch):
         """(B, T) per-frame labels where the batch has them (the argmax of the one-hot, standardised or not), else (B,)."""
@@ -327,7 +346,8 @@ def task(config: LSTMConfig, streams: str | tuple[str, ...] = STREAMS, weights: 
         weights={},
         config=config,
         scores_fn=lambda logits_BTK, batch: jax.nn.softmax(
-            last_frame_logits(logits_BTK, batch["mask"]).astype(jnp.float32), axis=-1),
+            last_frame_logits(logits_BTK, batch["mask"]).astype(jnp.float32), axis=-1
+        ),
     )
 
 

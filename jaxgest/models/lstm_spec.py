@@ -19,8 +19,13 @@ FLAGS = (
     Flag("hidden", argtypes.positive_int, 128, "hidden size", metavar="H"),
     Flag("layers", argtypes.positive_int, 1, "stacked recurrent layers", metavar="N"),
     Flag("dropout", argtypes.fraction, 0.0, "dropout between layers and before the head"),
-    Flag("dtype", str, "float32", "compute dtype of the matmuls; the carry and gates stay float32",
-         choices=("float32", "bfloat16")),
+    Flag(
+        "dtype",
+        str,
+        "float32",
+        "compute dtype of the matmuls; the carry and gates stay float32",
+        choices=("float32", "bfloat16"),
+    ),
 )
 # the thesis's online recogniser trains with Adam 1e-3 and sees each sequence from its start
 TRAIN_DEFAULTS: dict[str, Any] = {"optimizer": "adam", "learning_rate": 1e-3, "crop": "start"}

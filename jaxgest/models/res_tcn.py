@@ -24,7 +24,15 @@ from jaxgest.models.res_tcn_spec import DTYPES, FLAGS, NAME, STREAMS  # noqa: F4
 from jaxgest.models.task import Task, count_params  # noqa: F401 (count_params: the model's API)
 
 UNITS_DEFAULT: tuple[tuple[int, int], ...] = (
-    (64, 1), (64, 1), (64, 1), (128, 2), (128, 1), (128, 1), (256, 2), (256, 1), (256, 1),
+    (64, 1),
+    (64, 1),
+    (64, 1),
+    (128, 2),
+    (128, 1),
+    (128, 1),
+    (256, 2),
+    (256, 1),
+    (256, 1),
 )
 
 
@@ -106,7 +114,9 @@ class ResidualUnit(nn.Module):
         h = _materialize(h * mask_BT1.astype(h.dtype))  # what 'same' zero padding would see past the end
         conv = lambda f, name: nn.Conv(f, (cfg.kernel_size,), (self.stride,), "SAME", dtype=dtype, name=name)
         if cfg.split_residual:
-            h = jnp.concatenate([conv(self.filters // 2, "conv_a")(h), conv(self.filters - self.filters // 2, "conv_b")(h)], -1)
+            h = jnp.concatenate(
+                [conv(self.filters // 2, "conv_a")(h), conv(self.filters - self.filters // 2, "conv_b")(h)], -1
+            )
         else:
             h = conv(self.filters, "conv")(h)
         shortcut = x_BTC
@@ -151,9 +161,11 @@ class ResTCN(nn.Module):
 
 def l1_mask(params: Any) -> Any:
     """True for every conv kernel (stem, units' convs and shortcuts): the leaves the L1 term covers."""
+
     def is_conv_kernel(path, _):
         names = [getattr(k, "key", str(k)) for k in path]
         return names[-1] == "kernel" and "head" not in names
+
     return jax.tree_util.tree_map_with_path(is_conv_kernel, params)
 
 
@@ -165,11 +177,22 @@ Config = ResTCNConfig
 Model = ResTCN
 
 
-def build(options: dict[str, Any], *, num_classes: int, streams: tuple[str, ...], freeze: tuple[str, ...] | None = None,
-          frame_shapes: dict[str, tuple[int, ...]] | None = None) -> Task:
+def build(
+    options: dict[str, Any],
+    *,
+    num_classes: int,
+    streams: tuple[str, ...],
+    freeze: tuple[str, ...] | None = None,
+    frame_shapes: dict[str, tuple[int, ...]] | None = None,
+) -> Task:
     """The Task of the flags' values (``FLAGS`` names) for a dataset of ``num_classes`` classes."""
-    cfg = ResTCNConfig(num_classes=num_classes, dropout=options["dropout"], split_residual=options["split_residual"],
-                       dtype=options["dtype"], label_smoothing=options["label_smoothing"])
+    cfg = ResTCNConfig(
+        num_classes=num_classes,
+        dropout=options["dropout"],
+        split_residual=options["split_residual"],
+        dtype=options["dtype"],
+        label_smoothing=options["label_smoothing"],
+    )
     return task(cfg, streams, {"l1": options["l1"]})
 
 

@@ -14,15 +14,27 @@ STREAMS = ("x3d",)
 DTYPES = ("float32", "bfloat16")
 FLAGS = (
     Flag("dropout", argtypes.fraction, 0.5, "dropout rate before every residual conv"),
-    Flag("l1", argtypes.nonnegative_float, 1e-4, "L1 weight on the conv kernels, not biases (a loss weight: sweepable as l1)"),
+    Flag(
+        "l1",
+        argtypes.nonnegative_float,
+        1e-4,
+        "L1 weight on the conv kernels, not biases (a loss weight: sweepable as l1)",
+    ),
     Flag("split_residual", bool, False, "residual units with two parallel half-width branches (thesis option)"),
     Flag("dtype", str, "float32", "compute dtype; parameters stay float32 (bfloat16 is for GPUs)", choices=DTYPES),
-    Flag("label_smoothing", argtypes.fraction, 0.0, "label smoothing of the cross-entropy targets (recipe default 0.1)"),
+    Flag(
+        "label_smoothing", argtypes.fraction, 0.0, "label smoothing of the cross-entropy targets (recipe default 0.1)"
+    ),
 )
 # TRAIN_DEFAULTS: none (the base's), TrainConfig's defaults are Kim & Reiter's recipe
 RECIPES: dict[str, dict[str, Any]] = {
-    "default": {"optimizer": "sgd", "lr": 0.01, "schedule": "cosine", "label_smoothing": 0.1,
-                "augment": "rotate,scale,shear,crop_resize"},
+    "default": {
+        "optimizer": "sgd",
+        "lr": 0.01,
+        "schedule": "cosine",
+        "label_smoothing": 0.1,
+        "augment": "rotate,scale,shear,crop_resize",
+    },
 }
 EXPORT = {"sequence": "jaxgest.serving.export:restcn_graph"}
 BACKBONE = True

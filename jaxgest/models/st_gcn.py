@@ -41,16 +41,32 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxgest.skeleton import graphs, layouts
 from jaxgest.errors import UserError
 from jaxgest.models import base, losses
 from jaxgest.models.st_gcn_spec import FLAGS, NAME, STREAMS, TRAIN_DEFAULTS  # noqa: F401 (the registry interface)
 from jaxgest.models.task import Task, count_params  # noqa: F401 (count_params: the model's API)
+from jaxgest.skeleton import graphs, layouts
 
 BLOCKS_DEFAULT: tuple[tuple[int, int], ...] = (
-    (64, 1), (64, 1), (64, 1), (64, 1), (128, 2), (128, 1), (128, 1), (256, 2), (256, 1), (256, 1),
+    (64, 1),
+    (64, 1),
+    (64, 1),
+    (64, 1),
+    (128, 2),
+    (128, 1),
+    (128, 1),
+    (256, 2),
+    (256, 1),
+    (256, 1),
 )
-MSTCN_BRANCHES: tuple[tuple[str, int], ...] = (("conv", 1), ("conv", 2), ("conv", 3), ("conv", 4), ("max", 0), ("1x1", 0))
+MSTCN_BRANCHES: tuple[tuple[str, int], ...] = (
+    ("conv", 1),
+    ("conv", 2),
+    ("conv", 3),
+    ("conv", 4),
+    ("max", 0),
+    ("1x1", 0),
+)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -73,9 +89,13 @@ class STGCNConfig:
 
     def __post_init__(self):
         if self.persons < 1 or self.joints < 1 or self.coords < 1:
-            raise UserError(f"ST-GCN++ needs persons, joints, coords >= 1, got {self.persons}, {self.joints}, {self.coords}")
+            raise UserError(
+                f"ST-GCN++ needs persons, joints, coords >= 1, got {self.persons}, {self.joints}, {self.coords}"
+            )
         if self.graph_adjacency().shape != (3, self.joints, self.joints):
-            raise UserError(f"graph {self.graph!r} has {self.graph_adjacency().shape[1]} joints, the input {self.joints}")
+            raise UserError(
+                f"graph {self.graph!r} has {self.graph_adjacency().shape[1]} joints, the input {self.joints}"
+            )
 
     @property
     def layer_names(self) -> tuple[str, ...]:
@@ -93,7 +113,9 @@ class STGCNConfig:
         """(3, J, J) initial adjacency: given, or the spatial partition of the layout's graph."""
         if self.adjacency is not None:
             return np.asarray(self.adjacency, np.float32)
-        graph = graphs.from_parents(self.parents, "custom") if self.parents is not None else graphs.layout_graph(self.graph)
+        graph = (
+            graphs.from_parents(self.parents, "custom") if self.parents is not None else graphs.layout_graph(self.graph)
+        )
         return graphs.spatial_adjacency(graph)
 
 
@@ -123,8 +145,13 @@ class _BatchNorm(nn.Module):
     @nn.compact
     def __call__(self, x: jax.Array, mask: jax.Array, *, train: bool) -> jax.Array:
         cfg = self.config
-        return nn.BatchNorm(use_running_average=not train, momentum=cfg.bn_momentum, epsilon=cfg.bn_epsilon,
-                            dtype=jnp.dtype(cfg.dtype), name="bn")(x, mask=jnp.broadcast_to(mask, x.shape).astype(bool))
+        return nn.BatchNorm(
+            use_running_average=not train,
+            momentum=cfg.bn_momentum,
+            epsilon=cfg.bn_epsilon,
+            dtype=jnp.dtype(cfg.dtype),
+            name="bn",
+        )(x, mask=jnp.broadcast_to(mask, x.shape).astype(bool))
 
 
 def temporal_conv(x_NTVC: jax.Array, kernel_KT11IO: jax.Array, stride: int = 1, dilation: int = 1) -> jax.Array:
@@ -140,7 +167,9 @@ def temporal_conv(x_NTVC: jax.Array, kernel_KT11IO: jax.Array, stride: int = 1, 
         return x_NTVC[:, ::stride] @ kernel_KT11IO[0, 0]
     pad = (taps - 1) * dilation // 2
     xp = jnp.pad(x_NTVC, ((0, 0), (pad, pad), (0, 0), (0, 0)))
-    cols = jnp.concatenate([xp[:, i * dilation:i * dilation + (t_out - 1) * stride + 1:stride] for i in range(taps)], -1)
+    cols = jnp.concatenate(
+        [xp[:, i * dilation : i * dilation + (t_out - 1) * stride + 1 : stride] for i in range(taps)], -1
+    )
     return cols @ kernel_KT11IO.reshape(taps * cin, cout)
 
 
@@ -151,7 +180,7 @@ def max_pool3(h_NTVC: jax.Array, stride: int) -> jax.Array:
     CPU; ties go to the earliest frame of the window, as select-and-scatter's."""
     t_out = (h_NTVC.shape[1] - 1) // stride + 1
     hp = jnp.pad(h_NTVC, ((0, 0), (1, 1), (0, 0), (0, 0)), constant_values=-jnp.inf)
-    a, b, c = (hp[:, i:i + (t_out - 1) * stride + 1:stride] for i in range(3))
+    a, b, c = (hp[:, i : i + (t_out - 1) * stride + 1 : stride] for i in range(3))
     ab = jnp.where(a >= b, a, b)
     return jnp.where(ab >= c, ab, c)
 
@@ -168,8 +197,9 @@ def mix_first(cin: int, cout: int) -> bool:
     return cin <= cout
 
 
-def graph_conv(x_NTVC: jax.Array, kernel_IKO: jax.Array, bias_KO: jax.Array, a_KVW: jax.Array,
-               first: bool | None = None) -> jax.Array:
+def graph_conv(
+    x_NTVC: jax.Array, kernel_IKO: jax.Array, bias_KO: jax.Array, a_KVW: jax.Array, first: bool | None = None
+) -> jax.Array:
     """``unit_gcn``'s core, ``sum_k A_k^T (x W_k + b_k)`` over the joints: a 1x1 conv to K x C_out channels (the
     kernel's columns subset-major, ``(C_in, K * C_out)``) then the joint mixing, or, the same sum in the other order
     (``mix_first``), the mixing of the C_in input channels then one ``(K * C_in, C_out)`` matmul, the bias mixed by
@@ -228,7 +258,9 @@ class _Conv(nn.Module):
     def __call__(self, x_NTVC: jax.Array) -> jax.Array:
         dtype = jnp.dtype(self.dtype)
         kernel, bias = _ConvParams(self.features, self.kernel, name="conv")(x_NTVC.shape[-1])
-        return temporal_conv(x_NTVC.astype(dtype), kernel.astype(dtype), self.stride, self.dilation) + bias.astype(dtype)
+        return temporal_conv(x_NTVC.astype(dtype), kernel.astype(dtype), self.stride, self.dilation) + bias.astype(
+            dtype
+        )
 
 
 class _MixConv(nn.Module):
@@ -258,7 +290,9 @@ class GraphConv(nn.Module):
         if x_NTVC.shape[-1] == self.features:
             res = x_NTVC
         else:
-            res = _BatchNorm(cfg, name="down_bn")(_Conv(self.features, dtype=cfg.dtype, name="down")(x_NTVC), m_NT11, train=train)
+            res = _BatchNorm(cfg, name="down_bn")(
+                _Conv(self.features, dtype=cfg.dtype, name="down")(x_NTVC), m_NT11, train=train
+            )
         y = _MixConv(self.features * k, cfg.dtype, name="conv")(x_NTVC, a_KVW)
         return nn.relu(_BatchNorm(cfg, name="bn")(y, m_NT11, train=train) + res)
 
@@ -280,16 +314,23 @@ class MultiScaleTCN(nn.Module):
         widths = [self.features - mid * (n - 1) if i == 0 else mid for i in range(n)]
         # the branches' 1x1 convs on x (the strided 1x1 branch too, at stride 1) as one matmul, split after
         fused = [i for i, (kind, _) in enumerate(MSTCN_BRANCHES) if kind != "1x1" or self.stride == 1]
-        pairs = [_ConvWeights(widths[i], 1, name=f"branch{i}_conv" if MSTCN_BRANCHES[i][0] == "1x1" else f"branch{i}_in")(
-            x_NTVC.shape[-1]) for i in fused]
+        pairs = [
+            _ConvWeights(widths[i], 1, name=f"branch{i}_conv" if MSTCN_BRANCHES[i][0] == "1x1" else f"branch{i}_in")(
+                x_NTVC.shape[-1]
+            )
+            for i in fused
+        ]
         pairs = [(k.astype(dtype), b.astype(dtype)) for k, b in pairs]
         first = dict(zip(fused, pointwise_convs(x_NTVC.astype(dtype), pairs)))
         outs = []
         for i, (kind, dilation) in enumerate(MSTCN_BRANCHES):
             c = widths[i]
             if kind == "1x1":
-                outs.append(first[i] if i in first else
-                            _Conv(c, stride=self.stride, dtype=cfg.dtype, name=f"branch{i}_conv")(x_NTVC))
+                outs.append(
+                    first[i]
+                    if i in first
+                    else _Conv(c, stride=self.stride, dtype=cfg.dtype, name=f"branch{i}_conv")(x_NTVC)
+                )
                 continue
             h = nn.relu(_BatchNorm(cfg, name=f"branch{i}_bn")(first[i], m_NT11, train=train))
             if kind == "conv":
@@ -317,15 +358,17 @@ class Block(nn.Module):
     def __call__(self, x_NTVC: jax.Array, m_NT11: jax.Array, *, train: bool) -> jax.Array:
         cfg = self.config
         y = MultiScaleTCN(self.features, self.stride, cfg, name="tcn")(
-            GraphConv(self.features, cfg, name="gcn")(x_NTVC, m_NT11, train=train) * m_NT11, m_NT11, train=train)
+            GraphConv(self.features, cfg, name="gcn")(x_NTVC, m_NT11, train=train) * m_NT11, m_NT11, train=train
+        )
         if not self.residual:
             res = 0.0
         elif x_NTVC.shape[-1] == self.features and self.stride == 1:
             res = x_NTVC
         else:
             m_out = downsample_mask(m_NT11, self.stride)
-            res = _BatchNorm(cfg, name="res_bn")(_Conv(self.features, stride=self.stride, dtype=cfg.dtype, name="res")(x_NTVC),
-                                                 m_out, train=train)
+            res = _BatchNorm(cfg, name="res_bn")(
+                _Conv(self.features, stride=self.stride, dtype=cfg.dtype, name="res")(x_NTVC), m_out, train=train
+            )
         return nn.relu(y + res)
 
 
@@ -343,10 +386,14 @@ class STGCN(nn.Module):
         b, t, f = x_BTF.shape
         m, j, d = cfg.persons, cfg.joints, cfg.coords
         if f != m * j * d:
-            raise UserError(f"ST-GCN++ configured for {m} x {j} x {d} = {m * j * d} features per frame, the input has {f}")
+            raise UserError(
+                f"ST-GCN++ configured for {m} x {j} x {d} = {m * j * d} features per frame, the input has {f}"
+            )
         mask_BT = mask_BT.astype(dtype)
         x = (x_BTF * mask_BT[..., None]).astype(dtype).reshape(b, t, m, j * d)
-        x = _BatchNorm(cfg, name="data_bn")(x, mask_BT[..., None, None], train=train)  # J*D features, persons pooled ('VC')
+        x = _BatchNorm(cfg, name="data_bn")(
+            x, mask_BT[..., None, None], train=train
+        )  # J*D features, persons pooled ('VC')
         x = x.reshape(b, t, m, j, d).transpose(0, 2, 1, 3, 4).reshape(b * m, t, j, d)
         mask_NT11 = jnp.repeat(mask_BT, m, axis=0)[:, :, None, None]
         for i, (features, stride) in enumerate(cfg.blocks):
@@ -358,7 +405,9 @@ class STGCN(nn.Module):
         frames = jnp.maximum(mask_out_BT.sum(1), 1.0)[:, None]
         pooled_BMC = x.reshape(b, m, t_out, j, c).sum((2, 3)) / (frames[:, None] * j)
         pooled_BC = nn.Dropout(cfg.dropout, deterministic=not train)(pooled_BMC.mean(1))
-        logits_BK = nn.Dense(cfg.num_classes, dtype=dtype, kernel_init=_head_init, name="head")(pooled_BC).astype(jnp.float32)
+        logits_BK = nn.Dense(cfg.num_classes, dtype=dtype, kernel_init=_head_init, name="head")(pooled_BC).astype(
+            jnp.float32
+        )
         if capture is None:
             return logits_BK
         act = x.reshape(b, m, t_out, j, c).transpose(0, 2, 1, 3, 4).reshape(b, t_out, m * j * c)
@@ -373,8 +422,14 @@ Config = STGCNConfig
 Model = STGCN
 
 
-def build(options: dict[str, Any], *, num_classes: int, streams: tuple[str, ...], freeze: tuple[str, ...] | None = None,
-          frame_shapes: dict[str, tuple[int, ...]] | None = None) -> Task:
+def build(
+    options: dict[str, Any],
+    *,
+    num_classes: int,
+    streams: tuple[str, ...],
+    freeze: tuple[str, ...] | None = None,
+    frame_shapes: dict[str, tuple[int, ...]] | None = None,
+) -> Task:
     """The Task of the flags' values; the graph and (M, J, D) from the stream's frame shape in the manifest."""
     if len(streams) != 1:
         raise UserError(f"ST-GCN++ reads one stream, got {','.join(streams)}")
@@ -382,8 +437,9 @@ def build(options: dict[str, Any], *, num_classes: int, streams: tuple[str, ...]
     shape = (frame_shapes or {}).get(stream, (2, 25, 3))
     points = layouts.point_shape(stream, shape)
     if points is None:
-        raise graphs.GraphError(f"stream {stream!r}: a graph model needs frames of (M, J, D) or (J, D) points, "
-                                f"got {list(shape)}")
+        raise graphs.GraphError(
+            f"stream {stream!r}: a graph model needs frames of (M, J, D) or (J, D) points, got {list(shape)}"
+        )
     m, j, d = points
     parents = None
     if options["graph_parents"] is not None:
@@ -392,13 +448,23 @@ def build(options: dict[str, Any], *, num_classes: int, streams: tuple[str, ...]
     elif options["graph"] == "auto":
         inferred = layouts.infer_layout(stream, j)
         if inferred is None:
-            raise graphs.GraphError(f"stream {stream!r}: no known layout has {j} joints (known: "
-                                    f"{', '.join(layouts.LAYOUTS)}); give the dataset's parent list (--graph_parents)")
+            raise graphs.GraphError(
+                f"stream {stream!r}: no known layout has {j} joints (known: "
+                f"{', '.join(layouts.LAYOUTS)}); give the dataset's parent list (--graph_parents)"
+            )
         layout = inferred.name
     else:
         layout = layouts.by_name(options["graph"]).name
-    cfg = STGCNConfig(num_classes=num_classes, persons=m, joints=j, coords=d, graph=layout, parents=parents,
-                      dropout=options["dropout"], dtype=options["dtype"])
+    cfg = STGCNConfig(
+        num_classes=num_classes,
+        persons=m,
+        joints=j,
+        coords=d,
+        graph=layout,
+        parents=parents,
+        dropout=options["dropout"],
+        dtype=options["dtype"],
+    )
     return task(cfg, streams)
 
 
@@ -415,9 +481,17 @@ def task(config: STGCNConfig, streams: str | tuple[str, ...] = STREAMS, weights:
     def predict_fn(logits_BK, batch):
         return {NAME: logits_BK.argmax(-1)}
 
-    return Task(name=NAME, model=STGCN(config), streams=streams, loss_fn=loss_fn, predict_fn=predict_fn,
-                primary=NAME, weights={}, config=config,
-                scores_fn=lambda logits_BK, batch: jax.nn.softmax(logits_BK.astype(jnp.float32), axis=-1))
+    return Task(
+        name=NAME,
+        model=STGCN(config),
+        streams=streams,
+        loss_fn=loss_fn,
+        predict_fn=predict_fn,
+        primary=NAME,
+        weights={},
+        config=config,
+        scores_fn=lambda logits_BK, batch: jax.nn.softmax(logits_BK.astype(jnp.float32), axis=-1),
+    )
 
 
 __getattr__ = base.supply(__name__)  # the rest of the contract (jaxgest.models.base)

@@ -23,5 +23,6 @@ def require(module: str, extra: str, what: str) -> ModuleType:
     try:
         return importlib.import_module(module)
     except ImportError as e:
-        raise MissingExtraError(f"{what} needs the {module.split('.')[0]} package ({e.name or module} is missing): "
-                                f"{INSTALL[extra]}") from e
+        raise MissingExtraError(
+            f"{what} needs the {module.split('.')[0]} package ({e.name or module} is missing): {INSTALL[extra]}"
+        ) from e

@@ -25,9 +25,9 @@ from typing import Any
 
 import numpy as np
 
-from jaxgest.skeleton import layouts as skeleton
 from jaxgest.pose import landmarks
 from jaxgest.pose.extra import require
+from jaxgest.skeleton import layouts as skeleton
 
 
 @dataclasses.dataclass(frozen=True)
@@ -86,9 +86,17 @@ def require_mediapipe() -> Any:
 class Estimator:
     """MediaPipe holistic on BGR frames (OpenCV's order), one stream at a time."""
 
-    def __init__(self, *, layout: str = "BODY_25", complexity: int = 1, static: bool = False,
-                 min_detection: float = 0.5, min_tracking: float = 0.5,
-                 min_visibility: float = landmarks.MIN_VISIBILITY, mirror: bool = False):
+    def __init__(
+        self,
+        *,
+        layout: str = "BODY_25",
+        complexity: int = 1,
+        static: bool = False,
+        min_detection: float = 0.5,
+        min_tracking: float = 0.5,
+        min_visibility: float = landmarks.MIN_VISIBILITY,
+        mirror: bool = False,
+    ):
         if layout not in landmarks.BODY_LAYOUTS:
             raise ValueError(f"layout must be one of {sorted(landmarks.BODY_LAYOUTS)}, got {layout!r}")
         self._cv2 = require("cv2", "video", "the pose estimator")
@@ -96,8 +104,12 @@ class Estimator:
         with _quiet_stderr():
             mp = require_mediapipe()
             self._holistic = mp.solutions.holistic.Holistic(
-                static_image_mode=static, model_complexity=complexity, smooth_landmarks=not static,
-                min_detection_confidence=min_detection, min_tracking_confidence=min_tracking)
+                static_image_mode=static,
+                model_complexity=complexity,
+                smooth_landmarks=not static,
+                min_detection_confidence=min_detection,
+                min_tracking_confidence=min_tracking,
+            )
             self._holistic.process(np.zeros((64, 64, 3), np.uint8))  # loads the models now, not on the first frame
 
     def estimate(self, image_HW3: np.ndarray) -> Keypoints:
@@ -108,8 +120,14 @@ class Estimator:
         rgb.flags.writeable = False
         res = self._holistic.process(rgb)
         body, left, right = landmarks.openpose_from_holistic(
-            _array(res.pose_landmarks), _array(res.left_hand_landmarks), _array(res.right_hand_landmarks), w, h,
-            layout=self.layout, min_visibility=self.min_visibility)
+            _array(res.pose_landmarks),
+            _array(res.left_hand_landmarks),
+            _array(res.right_hand_landmarks),
+            w,
+            h,
+            layout=self.layout,
+            min_visibility=self.min_visibility,
+        )
         if self.mirror:
             body, left, right = (landmarks.mirror_x(a, w) for a in (body, left, right))
         return Keypoints(body, left, right, 1e3 * (time.perf_counter() - t0))
@@ -122,7 +140,7 @@ class Estimator:
     def close(self) -> None:
         self._holistic.close()
 
-    def __enter__(self) -> "Estimator":
+    def __enter__(self) -> Estimator:
         return self
 
     def __exit__(self, *exc) -> None:

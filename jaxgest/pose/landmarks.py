@@ -25,22 +25,73 @@ MIN_VISIBILITY = 0.5
 HAND_CONFIDENCE = 1.0  # MediaPipe reports a hand as found or not; a found hand's points are all detected
 
 POSE33 = (
-    "nose", "left_eye_inner", "left_eye", "left_eye_outer", "right_eye_inner", "right_eye", "right_eye_outer",
-    "left_ear", "right_ear", "mouth_left", "mouth_right", "left_shoulder", "right_shoulder", "left_elbow",
-    "right_elbow", "left_wrist", "right_wrist", "left_pinky", "right_pinky", "left_index", "right_index",
-    "left_thumb", "right_thumb", "left_hip", "right_hip", "left_knee", "right_knee", "left_ankle", "right_ankle",
-    "left_heel", "right_heel", "left_foot_index", "right_foot_index",
+    "nose",
+    "left_eye_inner",
+    "left_eye",
+    "left_eye_outer",
+    "right_eye_inner",
+    "right_eye",
+    "right_eye_outer",
+    "left_ear",
+    "right_ear",
+    "mouth_left",
+    "mouth_right",
+    "left_shoulder",
+    "right_shoulder",
+    "left_elbow",
+    "right_elbow",
+    "left_wrist",
+    "right_wrist",
+    "left_pinky",
+    "right_pinky",
+    "left_index",
+    "right_index",
+    "left_thumb",
+    "right_thumb",
+    "left_hip",
+    "right_hip",
+    "left_knee",
+    "right_knee",
+    "left_ankle",
+    "right_ankle",
+    "left_heel",
+    "right_heel",
+    "left_foot_index",
+    "right_foot_index",
 )
 _P = {name: i for i, name in enumerate(POSE33)}
 
 # each OpenPose point: the MediaPipe landmarks it is the mean of (empty: no counterpart, always undetected)
-BODY25_FROM_POSE33: tuple[tuple[int, ...], ...] = tuple(tuple(_P[n] for n in names) for names in (
-    ("nose",), ("left_shoulder", "right_shoulder"), ("right_shoulder",), ("right_elbow",), ("right_wrist",),
-    ("left_shoulder",), ("left_elbow",), ("left_wrist",), ("left_hip", "right_hip"), ("right_hip",),
-    ("right_knee",), ("right_ankle",), ("left_hip",), ("left_knee",), ("left_ankle",), ("right_eye",),
-    ("left_eye",), ("right_ear",), ("left_ear",), ("left_foot_index",), (), ("left_heel",),
-    ("right_foot_index",), (), ("right_heel",),
-))
+BODY25_FROM_POSE33: tuple[tuple[int, ...], ...] = tuple(
+    tuple(_P[n] for n in names)
+    for names in (
+        ("nose",),
+        ("left_shoulder", "right_shoulder"),
+        ("right_shoulder",),
+        ("right_elbow",),
+        ("right_wrist",),
+        ("left_shoulder",),
+        ("left_elbow",),
+        ("left_wrist",),
+        ("left_hip", "right_hip"),
+        ("right_hip",),
+        ("right_knee",),
+        ("right_ankle",),
+        ("left_hip",),
+        ("left_knee",),
+        ("left_ankle",),
+        ("right_eye",),
+        ("left_eye",),
+        ("right_ear",),
+        ("left_ear",),
+        ("left_foot_index",),
+        (),
+        ("left_heel",),
+        ("right_foot_index",),
+        (),
+        ("right_heel",),
+    )
+)
 # COCO-18 is BODY_25 without MidHip (8) and the feet (19-24)
 COCO18_FROM_BODY25 = (0, 1, 2, 3, 4, 5, 6, 7, 9, 10, 11, 12, 13, 14, 15, 16, 17, 18)
 BODY_LAYOUTS = {"BODY_25": skeleton.BODY25.num_joints, "COCO": len(COCO18_FROM_BODY25)}
@@ -55,8 +106,14 @@ def _as_points(landmarks: np.ndarray | None, count: int, what: str) -> np.ndarra
     return a
 
 
-def body_from_pose33(pose_33C: np.ndarray | None, width: int, height: int, *, layout: str = "BODY_25",
-                     min_visibility: float = MIN_VISIBILITY) -> np.ndarray:
+def body_from_pose33(
+    pose_33C: np.ndarray | None,
+    width: int,
+    height: int,
+    *,
+    layout: str = "BODY_25",
+    min_visibility: float = MIN_VISIBILITY,
+) -> np.ndarray:
     """(33, 4) normalised (x, y, z, visibility) pose landmarks -> (25, 3) BODY_25 (or (18, 3) COCO) pixels + confidence.
 
     ``None`` (no person) gives all zeros. A (33, 2) or (33, 3) array without visibility counts every
@@ -89,12 +146,22 @@ def hand_from_mediapipe(hand_21C: np.ndarray | None, width: int, height: int) ->
     return out
 
 
-def openpose_from_holistic(pose_33C: np.ndarray | None, left_21C: np.ndarray | None, right_21C: np.ndarray | None,
-                           width: int, height: int, *, layout: str = "BODY_25",
-                           min_visibility: float = MIN_VISIBILITY) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def openpose_from_holistic(
+    pose_33C: np.ndarray | None,
+    left_21C: np.ndarray | None,
+    right_21C: np.ndarray | None,
+    width: int,
+    height: int,
+    *,
+    layout: str = "BODY_25",
+    min_visibility: float = MIN_VISIBILITY,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """One frame's holistic landmarks -> (body (J, 3), left hand (21, 3), right hand (21, 3)) in OpenPose's layouts."""
-    return (body_from_pose33(pose_33C, width, height, layout=layout, min_visibility=min_visibility),
-            hand_from_mediapipe(left_21C, width, height), hand_from_mediapipe(right_21C, width, height))
+    return (
+        body_from_pose33(pose_33C, width, height, layout=layout, min_visibility=min_visibility),
+        hand_from_mediapipe(left_21C, width, height),
+        hand_from_mediapipe(right_21C, width, height),
+    )
 
 
 def mirror_x(points_JC: np.ndarray, width: int) -> np.ndarray:

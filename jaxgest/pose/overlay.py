@@ -1,7 +1,7 @@
 """The on-screen overlay of the live loop: skeleton, class, probability and command over the video frame (OpenCV).
 
-    view = overlay.Overlay()               # a window where a display exists (``overlay.has_display()``)
-    keys = view.show(frame, line)          # draws, shows, returns the keys pressed ("l" land, "q" quit)
+view = overlay.Overlay()               # a window where a display exists (``overlay.has_display()``)
+keys = view.show(frame, line)          # draws, shows, returns the keys pressed ("l" land, "q" quit)
 """
 
 from __future__ import annotations
@@ -11,8 +11,8 @@ import sys
 
 import numpy as np
 
-from jaxgest.skeleton import layouts as skeleton
 from jaxgest.pose.extra import require
+from jaxgest.skeleton import layouts as skeleton
 
 _HAND_BONES = skeleton.HAND21.bones
 
@@ -27,9 +27,11 @@ def draw(image: np.ndarray, pose, text: str, command: str | None = None) -> np.n
     cv2 = require("cv2", "video", "the overlay")
     out = image.copy()
     if pose is not None:
-        for points, bones, colour in ((pose.body, skeleton.BODY25.bones if len(pose.body) == 25 else skeleton.COCO18.bones,
-                                       (0, 220, 255)), (pose.left_hand, _HAND_BONES, (255, 160, 0)),
-                                      (pose.right_hand, _HAND_BONES, (80, 255, 80))):
+        for points, bones, colour in (
+            (pose.body, skeleton.BODY25.bones if len(pose.body) == 25 else skeleton.COCO18.bones, (0, 220, 255)),
+            (pose.left_hand, _HAND_BONES, (255, 160, 0)),
+            (pose.right_hand, _HAND_BONES, (80, 255, 80)),
+        ):
             for a, b in bones:
                 if points[a, 2] > 0 and points[b, 2] > 0:
                     cv2.line(out, tuple(int(v) for v in points[a, :2]), tuple(int(v) for v in points[b, :2]), colour, 2)

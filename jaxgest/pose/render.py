@@ -16,9 +16,9 @@ from pathlib import Path
 
 import numpy as np
 
-from jaxgest.skeleton import layouts as skeleton
 from jaxgest.data import synthetic
 from jaxgest.pose.extra import require
+from jaxgest.skeleton import layouts as skeleton
 
 SKIN, SHIRT, PANTS, HAIR, SHOE = (140, 170, 220), (160, 60, 30), (60, 50, 40), (30, 30, 40), (20, 20, 20)
 BACKGROUND = (200, 205, 210)
@@ -34,7 +34,9 @@ def _limb(cv2, img, a, b, width, colour) -> None:
     cv2.circle(img, _pt(b), max(1, int(width / 2)), colour, -1, cv2.LINE_AA)
 
 
-def draw_person(img: np.ndarray, ntu_J2: np.ndarray, hands_2x21x2: np.ndarray, depth_J: np.ndarray | None = None) -> np.ndarray:
+def draw_person(
+    img: np.ndarray, ntu_J2: np.ndarray, hands_2x21x2: np.ndarray, depth_J: np.ndarray | None = None
+) -> np.ndarray:
     """Draw a person on ``img`` (BGR, in place) from NTU-25 joints and two 21-point hands in pixels (left, right)."""
     cv2 = require("cv2", "video", "drawing a person")
     j = lambda name: ntu_J2[_J[name]]  # noqa: E731
@@ -43,8 +45,10 @@ def draw_person(img: np.ndarray, ntu_J2: np.ndarray, hands_2x21x2: np.ndarray, d
         _limb(cv2, img, j(f"Hip{side}"), j(f"Knee{side}"), 1.4 * s, PANTS)
         _limb(cv2, img, j(f"Knee{side}"), j(f"Ankle{side}"), 1.1 * s, PANTS)
         cv2.ellipse(img, _pt(j(f"Foot{side}")), (int(0.9 * s), int(0.4 * s)), 0, 0, 360, SHOE, -1, cv2.LINE_AA)
-    arms = {side: (j(f"Shoulder{side}"), j(f"Elbow{side}"), j(f"Wrist{side}"), hands_2x21x2[k])
-            for k, side in enumerate(("Left", "Right"))}
+    arms = {
+        side: (j(f"Shoulder{side}"), j(f"Elbow{side}"), j(f"Wrist{side}"), hands_2x21x2[k])
+        for k, side in enumerate(("Left", "Right"))
+    }
     far_first = sorted(arms, key=lambda side: -float(depth_J[_J[f"Shoulder{side}"]]) if depth_J is not None else 0.0)
 
     def arm(side: str) -> None:
@@ -59,16 +63,29 @@ def draw_person(img: np.ndarray, ntu_J2: np.ndarray, hands_2x21x2: np.ndarray, d
     sl, sr, hl, hr = j("ShoulderLeft"), j("ShoulderRight"), j("HipLeft"), j("HipRight")
     out = lambda p, c: p + 0.25 * (p - c)  # noqa: E731
     centre = (sl + sr + hl + hr) / 4
-    cv2.fillConvexPoly(img, cv2.convexHull(np.array([out(sl, centre), out(sr, centre), out(hr, centre), out(hl, centre)],
-                                                    np.int32)), SHIRT, cv2.LINE_AA)
+    cv2.fillConvexPoly(
+        img,
+        cv2.convexHull(np.array([out(sl, centre), out(sr, centre), out(hr, centre), out(hl, centre)], np.int32)),
+        SHIRT,
+        cv2.LINE_AA,
+    )
     arm(far_first[1])
     neck, head = j("Neck"), j("Head")
     _limb(cv2, img, j("SpineShoulder"), neck, 0.9 * s, SKIN)
     up = (head - neck) / (np.linalg.norm(head - neck) + 1e-6)
     face = head + 0.2 * s * up
     cv2.ellipse(img, _pt(face), (int(1.1 * s), int(1.4 * s)), 0, 0, 360, SKIN, -1, cv2.LINE_AA)
-    cv2.ellipse(img, _pt(face - 0.5 * s * np.array([0.0, 1.0])), (int(1.15 * s), int(1.0 * s)), 0, 180, 360, HAIR, -1,
-                cv2.LINE_AA)
+    cv2.ellipse(
+        img,
+        _pt(face - 0.5 * s * np.array([0.0, 1.0])),
+        (int(1.15 * s), int(1.0 * s)),
+        0,
+        180,
+        360,
+        HAIR,
+        -1,
+        cv2.LINE_AA,
+    )
     for e in (-1, 1):
         cv2.circle(img, _pt(face + [e * 0.45 * s, 0.0]), max(2, int(0.15 * s)), (40, 30, 20), -1, cv2.LINE_AA)
     cv2.ellipse(img, _pt(face + [0, 0.8 * s]), (int(0.4 * s), int(0.12 * s)), 0, 0, 360, (60, 60, 160), -1)
@@ -111,8 +128,9 @@ def write_video(path: str | Path, frames: Sequence[np.ndarray] | np.ndarray, fps
     return path
 
 
-def synthetic_video(path: str | Path, indices: Sequence[int], *, seed: int, num_samples: int,
-                    size: tuple[int, int] = (1280, 720)) -> list[tuple[int, int, int]]:
+def synthetic_video(
+    path: str | Path, indices: Sequence[int], *, seed: int, num_samples: int, size: tuple[int, int] = (1280, 720)
+) -> list[tuple[int, int, int]]:
     """Synthetic samples ``indices`` drawn back to back into one video; returns (label, first frame, last frame) each."""
     clips, spans, t = [], [], 0
     for i in indices:

@@ -33,14 +33,14 @@ import jax.numpy as jnp
 import numpy as np
 from flax import traverse_util
 
-from jaxgest.data import pipeline as data_lib
-from jaxgest.devices import distributed
 from jaxgest import serialize as record_lib
-from jaxgest.training import steps
+from jaxgest.data import pipeline as data_lib
 from jaxgest.data.shards import atomic_write_json
+from jaxgest.devices import distributed
 from jaxgest.errors import UserError
-from jaxgest.training.steps import TrainConfig, TrainState
 from jaxgest.models.task import Params, Task
+from jaxgest.training import steps
+from jaxgest.training.steps import TrainConfig, TrainState
 
 RUN_RECORD = "run.json"
 DIGESTS = "checkpoint_digests.json"
@@ -91,10 +91,19 @@ def _check_normalizers(normalizers: Any, path: Path) -> None:
         try:
             mean, std = (np.asarray(d[k], np.float64) for k in ("mean", "std"))
         except (KeyError, TypeError, ValueError):
-            raise RunDirectoryError(f"{path}: normalizers.{stream} must hold lists 'mean' and 'std' of numbers") from None
-        if mean.ndim != 1 or mean.shape != std.shape or not np.isfinite(mean).all() or not (np.isfinite(std) & (std > 0)).all():
-            raise RunDirectoryError(f"{path}: normalizers.{stream}: 'mean' and 'std' must be equal-length lists of finite "
-                                    "numbers, std > 0 (NaN, inf or 0 found: the run record was edited or damaged)")
+            raise RunDirectoryError(
+                f"{path}: normalizers.{stream} must hold lists 'mean' and 'std' of numbers"
+            ) from None
+        if (
+            mean.ndim != 1
+            or mean.shape != std.shape
+            or not np.isfinite(mean).all()
+            or not (np.isfinite(std) & (std > 0)).all()
+        ):
+            raise RunDirectoryError(
+                f"{path}: normalizers.{stream}: 'mean' and 'std' must be equal-length lists of finite "
+                "numbers, std > 0 (NaN, inf or 0 found: the run record was edited or damaged)"
+            )
 
 
 def train_config_of(record: dict[str, Any]) -> TrainConfig:
@@ -136,8 +145,10 @@ def workdir_lock(workdir: str | Path) -> Iterator[Path]:
         if error is not None:
             raise error
         if not got:
-            raise RunDirectoryError(f"--workdir {workdir}: process 0 could not lock it (in use by another run, or "
-                                    "not writable: see process 0's error)")
+            raise RunDirectoryError(
+                f"--workdir {workdir}: process 0 could not lock it (in use by another run, or "
+                "not writable: see process 0's error)"
+            )
         yield Path(workdir)
 
 
@@ -159,8 +170,10 @@ def _lock_file(workdir: str | Path) -> Iterator[Path]:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
             holder = os.pread(fd, 64, 0).decode(errors="replace").strip() or "unknown"
-            raise RunDirectoryError(f"--workdir {workdir} is in use by another run (pid {holder}); wait for it "
-                                    "to finish or use another --workdir") from None
+            raise RunDirectoryError(
+                f"--workdir {workdir} is in use by another run (pid {holder}); wait for it "
+                "to finish or use another --workdir"
+            ) from None
         try:
             os.ftruncate(fd, 0)
             os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
@@ -187,21 +200,28 @@ def manager(workdir: Path, keep: int, *, set_aside: bool = False):
     try:
         return ocp.CheckpointManager(directory, options=options)
     except Exception as e:  # orbax reads every step's metadata when it opens the directory
-        bad = [s for s, want in _read_digests_at(Path(workdir)).items()
-               if (directory / s).is_dir() and _step_digest(directory / s) != want]
+        bad = [
+            s
+            for s, want in _read_digests_at(Path(workdir)).items()
+            if (directory / s).is_dir() and _step_digest(directory / s) != want
+        ]
         if bad and set_aside:
             aside = Path(workdir) / SET_ASIDE
             if distributed.is_primary():  # every process found the same steps bad; one moves them
                 aside.mkdir(exist_ok=True)
                 for step in bad:
                     os.replace(directory / step, _free_name(aside, step))
-                print(f"warning: {directory}: checkpoint {', '.join(bad)} failed its digest and was moved to {aside}",
-                      file=sys.stderr)
+                print(
+                    f"warning: {directory}: checkpoint {', '.join(bad)} failed its digest and was moved to {aside}",
+                    file=sys.stderr,
+                )
             distributed.barrier("checkpoint: set aside before opening")
             return manager(workdir, keep)
         where = f"checkpoint {', '.join(bad)} fails its digest" if bad else "a checkpoint's metadata is damaged"
-        raise CheckpointCorruptError(f"{directory}: orbax cannot open the checkpoints ({_one_line(e)}): {where}; "
-                                     f"move that step directory out of {directory} to resume from an older one") from e
+        raise CheckpointCorruptError(
+            f"{directory}: orbax cannot open the checkpoints ({_one_line(e)}): {where}; "
+            f"move that step directory out of {directory} to resume from an older one"
+        ) from e
 
 
 def _one_line(e: BaseException, limit: int = 300) -> str:
@@ -255,9 +275,11 @@ def save(mgr, state: TrainState, step: int) -> None:
             raise  # tensorstore reports a failed write as a ValueError; any other one is a bug
         kept = [s for s in mgr.all_steps() if s != step]
         why = e.strerror if isinstance(e, OSError) and e.strerror else str(e).rsplit(": ", 1)[-1][:120]
-        raise CheckpointWriteError(f"{mgr.directory}: cannot write checkpoint {step}: {why}; "
-                                   + (f"checkpoint {max(kept)} is kept" if kept else "no earlier checkpoint")
-                                   + ": free space and give the same command to resume") from e
+        raise CheckpointWriteError(
+            f"{mgr.directory}: cannot write checkpoint {step}: {why}; "
+            + (f"checkpoint {max(kept)} is kept" if kept else "no earlier checkpoint")
+            + ": free space and give the same command to resume"
+        ) from e
     if distributed.is_primary():
         kept = {str(s) for s in mgr.all_steps()}
         digests = {k: v for k, v in _read_digests(mgr).items() if k in kept}
@@ -328,8 +350,10 @@ def _verify(mgr, step: int) -> bool:
     if want is None:
         return False
     if _step_digest(Path(mgr.directory) / str(step)) != want:
-        raise CheckpointCorruptError(f"{mgr.directory}/{step}: checkpoint files differ from their digest in "
-                                     f"{_digests_path(mgr)} (corrupt or modified)")
+        raise CheckpointCorruptError(
+            f"{mgr.directory}/{step}: checkpoint files differ from their digest in "
+            f"{_digests_path(mgr)} (corrupt or modified)"
+        )
     return True
 
 
@@ -342,8 +366,10 @@ def _restore_step(mgr, target: TrainState, step: int) -> TrainState:
     try:
         restored = mgr.restore(step, args=ocp.args.StandardRestore(abstract))
     except Exception as e:  # orbax raises several types for a mismatched tree
-        raise CheckpointMismatchError(f"{mgr.directory}/{step}: cannot restore into this model (a checkpoint of "
-                                      f"another model, or unreadable): {_one_line(e)}") from e
+        raise CheckpointMismatchError(
+            f"{mgr.directory}/{step}: cannot restore into this model (a checkpoint of "
+            f"another model, or unreadable): {_one_line(e)}"
+        ) from e
     want, got = jax.tree_util.tree_structure(target_host), jax.tree_util.tree_structure(restored)
     if want != got:
         raise CheckpointMismatchError(f"{mgr.directory}/{step}: tree structure differs from the model's")
@@ -358,7 +384,9 @@ def _restore_step(mgr, target: TrainState, step: int) -> TrainState:
 
 def stack(trees: list[Any]) -> Any:
     """S pytrees of the same structure -> one pytree with a leading S axis (stacked on the host: no per-shape compiles)."""
-    return jax.tree_util.tree_map(lambda *xs: jnp.asarray(np.stack([np.asarray(x) for x in jax.device_get(xs)])), *trees)
+    return jax.tree_util.tree_map(
+        lambda *xs: jnp.asarray(np.stack([np.asarray(x) for x in jax.device_get(xs)])), *trees
+    )
 
 
 def template_state(task: Task, record: dict[str, Any], settings: int | None = None) -> TrainState:
@@ -370,7 +398,12 @@ def template_state(task: Task, record: dict[str, Any], settings: int | None = No
 
 
 def restore_state(
-    task: Task, workdir: str | Path, record: dict[str, Any] | None = None, step: int | None = None, *, settings: int | None = None
+    task: Task,
+    workdir: str | Path,
+    record: dict[str, Any] | None = None,
+    step: int | None = None,
+    *,
+    settings: int | None = None,
 ) -> TrainState:
     """The state of a run's latest (or given) checkpoint, validated against ``task``'s model (``settings``: a sweep's S)."""
     workdir = Path(workdir)

@@ -24,8 +24,8 @@ from pathlib import Path
 from typing import Any
 
 from jaxgest import serialize as record_lib
-from jaxgest.runs import plots as report
 from jaxgest.data import shards
+from jaxgest.runs import plots as report
 
 TENSORBOARD_DIR = "tensorboard"
 PACKAGES = ("jaxgest", "jax", "jaxlib", "flax", "optax", "orbax-checkpoint", "numpy")
@@ -33,6 +33,7 @@ PACKAGES = ("jaxgest", "jax", "jaxlib", "flax", "optax", "orbax-checkpoint", "nu
 
 def _git_commit(path: Path) -> dict[str, Any] | None:
     """The commit (and whether the tree has changes) of the git checkout holding ``path``, if any."""
+
     def git(*args: str) -> str | None:
         try:
             out = subprocess.run(["git", "-C", str(path), *args], capture_output=True, text=True, timeout=5)
@@ -61,7 +62,7 @@ def provenance(argv: list[str] | None = None) -> dict[str, Any]:
         "git": _git_commit(Path(__file__).resolve().parent),
         "versions": {"python": platform.python_version(), **{p: _version(p) for p in PACKAGES}},
         "host": socket.gethostname(),
-        "started": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+        "started": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
     }
 
 
@@ -89,8 +90,11 @@ def _scalars(record: dict[str, Any]) -> tuple[str, dict[str, float]]:
     if "setting" in record:
         group = f"setting{record['setting']}/{group}"
     skip = {"event", "step", "setting", "split", "time"}
-    values = {k: float(v) for k, v in record.items()
-              if k not in skip and isinstance(v, (int, float)) and not isinstance(v, bool)}
+    values = {
+        k: float(v)
+        for k, v in record.items()
+        if k not in skip and isinstance(v, (int, float)) and not isinstance(v, bool)
+    }
     return group, values
 
 
@@ -105,8 +109,11 @@ class MetricsLog:
     def __init__(self, path: Path, resume_step: int = 0, *, tensorboard: bool = True):
         self.path = Path(path)
         if self.path.exists():
-            kept = [r for r in report.read_metrics(self.path)
-                    if not (isinstance(r.get("step"), int) and r["step"] > resume_step)]
+            kept = [
+                r
+                for r in report.read_metrics(self.path)
+                if not (isinstance(r.get("step"), int) and r["step"] > resume_step)
+            ]
             if len(kept) != len(self.path.read_text().splitlines()):
                 shards.atomic_write_bytes(self.path, "".join(json.dumps(r) + "\n" for r in kept).encode())
         self._writer = None
@@ -114,8 +121,11 @@ class MetricsLog:
             from tensorboardX import SummaryWriter  # the import takes a second: only for a run that logs
 
             # purge_step: TensorBoard drops the earlier events from that step on (a killed run's tail)
-            self._writer = SummaryWriter(str(self.path.parent / TENSORBOARD_DIR),
-                                         purge_step=resume_step + 1 if resume_step else None, flush_secs=30)
+            self._writer = SummaryWriter(
+                str(self.path.parent / TENSORBOARD_DIR),
+                purge_step=resume_step + 1 if resume_step else None,
+                flush_secs=30,
+            )
 
     def write(self, record: dict[str, Any]) -> None:
         record = {**record_lib.jsonable(record), "time": round(time.time(), 3)}

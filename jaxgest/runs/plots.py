@@ -50,8 +50,15 @@ def plot_confusion(cm_KK: np.ndarray, classes: list[str], path: Path, title: str
         for i in range(k):
             for j in range(k):
                 if cm_KK[i, j]:
-                    ax.text(j, i, str(cm_KK[i, j]), ha="center", va="center", fontsize=7,
-                            color="white" if norm[i, j] > 0.5 else "black")
+                    ax.text(
+                        j,
+                        i,
+                        str(cm_KK[i, j]),
+                        ha="center",
+                        va="center",
+                        fontsize=7,
+                        color="white" if norm[i, j] > 0.5 else "black",
+                    )
     bar = fig.colorbar(im, ax=ax, fraction=0.046, pad=0.04)
     bar.set_label("fraction of the true class's samples")
     fig.tight_layout()
@@ -104,23 +111,39 @@ def plot_training_curves(metrics: list[dict[str, Any]], path: Path, title: str =
     ax_loss, ax_acc = axes[0], axes[-1]
     if train:
         key = "ce" if "ce" in train[0] else "loss"
-        _series(ax_loss, [m["step"] for m in train], [m[key] for m in train],
-                "train cross-entropy" if key == "ce" else "train loss", lw=1)
+        _series(
+            ax_loss,
+            [m["step"] for m in train],
+            [m[key] for m in train],
+            "train cross-entropy" if key == "ce" else "train loss",
+            lw=1,
+        )
     if evals:
         if all("ce" in m for m in evals):  # the evaluation's cross-entropy, comparable with the training one
             _series(ax_loss, [m["step"] for m in evals], [m["ce"] for m in evals], f"{split} cross-entropy")
         else:  # a run from before evaluations logged it
-            _series(ax_loss, [m["step"] for m in evals], [m["loss"] for m in evals], f"{split} loss (with the regulariser)")
+            _series(
+                ax_loss, [m["step"] for m in evals], [m["loss"] for m in evals], f"{split} loss (with the regulariser)"
+            )
         for key in sorted({k for m in evals for k in m if k.startswith("accuracy/")}):
             _series(ax_acc, [m["step"] for m in evals], [m.get(key) for m in evals], f"{split} {key.split('/', 1)[1]}")
     if train and "accuracy" in train[0]:
-        ax_acc.plot([m["step"] for m in train], [m["accuracy"] for m in train], lw=1, alpha=0.5, label="train (one batch)")
+        ax_acc.plot(
+            [m["step"] for m in train], [m["accuracy"] for m in train], lw=1, alpha=0.5, label="train (one batch)"
+        )
     ax_loss.set_yscale("log")
     ax_loss.set_ylabel("loss")
     ax_acc.set_ylabel("accuracy")
     ax_acc.set_ylim(0, 1)
     if has_reg:
-        _series(axes[1], [m["step"] for m in train], [m["l1"] for m in train], "L1 of the conv kernels", lw=1, color="tab:purple")
+        _series(
+            axes[1],
+            [m["step"] for m in train],
+            [m["l1"] for m in train],
+            "L1 of the conv kernels",
+            lw=1,
+            color="tab:purple",
+        )
         axes[1].set_ylabel("regulariser (unweighted sum |w|)")
         axes[1].legend(loc="upper right", fontsize=8)
     if train and "learning_rate" in train[0]:

@@ -37,12 +37,15 @@ def _run_only(path: str | Path, step: int | None, data: str | Path | None) -> No
     from jaxgest.errors import UserError
 
     if step is not None or data is not None:
-        raise UserError(f"{path}: an exported model is one checkpoint whose sidecar holds its dataset's specs; "
-                        "step and data apply to a run directory")
+        raise UserError(
+            f"{path}: an exported model is one checkpoint whose sidecar holds its dataset's specs; "
+            "step and data apply to a run directory"
+        )
 
 
-def load_recogniser(path: str | Path, *, step: int | None = None, data: str | Path | None = None,
-                    backend: str | None = None) -> Recogniser:
+def load_recogniser(
+    path: str | Path, *, step: int | None = None, data: str | Path | None = None, backend: str | None = None
+) -> Recogniser:
     """The live recogniser of a finished LSTM run directory (JAX, its latest or ``step``'s checkpoint; ``data``: its
     dataset when moved) or of its export (FILE.onnx / FILE.step.onnx: onnxruntime, one thread, no JAX import).
     ``backend`` ("jax", "onnx") overrides the choice by path (a CLI whose flag names the backend)."""
@@ -56,8 +59,14 @@ def load_recogniser(path: str | Path, *, step: int | None = None, data: str | Pa
     return streaming.from_run(path, step, data)
 
 
-def load_classifier(path: str | Path, *, step: int | None = None, data: str | Path | None = None,
-                    threads: int | None = None, backend: str | None = None) -> Classifier | Any:
+def load_classifier(
+    path: str | Path,
+    *,
+    step: int | None = None,
+    data: str | Path | None = None,
+    threads: int | None = None,
+    backend: str | None = None,
+) -> Classifier | Any:
     """The whole-recording classifier (``probabilities(raws) -> (N, K)``) of a finished run directory (JAX; ``step``,
     ``data`` as ``load_recogniser``) or of its export (FILE.onnx, or a multi-stream export's FILE.json: onnxruntime
     with ``threads`` per session, no JAX import); a multi-stream run or export is one ``fusion.FusedClassifier``."""

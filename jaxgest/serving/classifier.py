@@ -18,11 +18,11 @@ from typing import Any
 import numpy as np
 
 from jaxgest import models
+from jaxgest.errors import UserError
+from jaxgest.models.task import Task
 from jaxgest.runs import checkpoint
 from jaxgest.serving import onnx_runtime as runtime
 from jaxgest.serving import recogniser as protocol
-from jaxgest.errors import UserError
-from jaxgest.models.task import Task
 
 
 def restore(workdir: str | Path, step: int | None = None) -> tuple[dict[str, Any], Task, dict[str, Any]]:
@@ -43,8 +43,9 @@ def from_run(workdir: str | Path, step: int | None = None, data: str | Path | No
     if fusion.is_multistream(workdir):
         rec = fusion.read_record(workdir)
         names = [m["modality"] for m in rec["members"]]
-        return fusion.FusedClassifier([from_run(Path(workdir) / m, step, data) for m in names],
-                                      [m["weight"] for m in rec["members"]], names)
+        return fusion.FusedClassifier(
+            [from_run(Path(workdir) / m, step, data) for m in names], [m["weight"] for m in rec["members"]], names
+        )
     record, task, variables = restore(workdir, step)
     module = models.get(record["task"])
     if not hasattr(module, "predictor"):

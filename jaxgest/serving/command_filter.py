@@ -17,7 +17,6 @@ import numpy as np
 
 from jaxgest.errors import UserError
 
-
 # --------------------------------------------------------------------------- command filter
 
 
@@ -82,7 +81,9 @@ class CommandFilter:
         return None
 
 
-def filter_stream(probs_TK: np.ndarray, classes: Sequence[str], config: FilterConfig = FilterConfig()) -> list[str | None]:
+def filter_stream(
+    probs_TK: np.ndarray, classes: Sequence[str], config: FilterConfig = FilterConfig()
+) -> list[str | None]:
     """The command (or None) of every frame of a probability stream."""
     f = CommandFilter(classes, config)
     return [f.update(p) for p in np.asarray(probs_TK)]
@@ -127,5 +128,10 @@ def latency_summary(seconds: Sequence[float]) -> dict[str, float]:
     ms = 1e3 * np.asarray(seconds, np.float64)
     if ms.size == 0:
         return {"n": 0}
-    return {"n": int(ms.size), "p50_ms": float(np.percentile(ms, 50)), "p99_ms": float(np.percentile(ms, 99)),
-            "max_ms": float(ms.max()), "mean_ms": float(ms.mean())}
+    return {
+        "n": int(ms.size),
+        "p50_ms": float(np.percentile(ms, 50)),
+        "p99_ms": float(np.percentile(ms, 99)),
+        "max_ms": float(ms.max()),
+        "mean_ms": float(ms.mean()),
+    }

@@ -64,7 +64,7 @@ class Action:
 
 
 def parse_action(text: str) -> Action:
-    """"left 30" -> Action("left", 30); raises ``ActionError`` with what is wrong."""
+    """ "left 30" -> Action("left", 30); raises ``ActionError`` with what is wrong."""
     parts = text.split()
     if not parts:
         raise ActionError("empty action")
@@ -84,9 +84,17 @@ def parse_action(text: str) -> Action:
 
 
 # the thesis's nine helicopter-marshalling signals (jaxgest.data.synthetic's classes)
-MARSHALLING = {"HoldOver": "hover", "Land": "land", "LiftOff": "takeoff", "MoveDownward": "down 30",
-               "MoveForward": "forward 30", "MoveLeft": "left 30", "MoveRight": "right 30", "MoveUpward": "up 30",
-               "ReleaseSlingLoad": "hover"}
+MARSHALLING = {
+    "HoldOver": "hover",
+    "Land": "land",
+    "LiftOff": "takeoff",
+    "MoveDownward": "down 30",
+    "MoveForward": "forward 30",
+    "MoveLeft": "left 30",
+    "MoveRight": "right 30",
+    "MoveUpward": "up 30",
+    "ReleaseSlingLoad": "hover",
+}
 
 
 def read_actions(path: str | Path | None, classes: Sequence[str]) -> dict[str, Action]:
@@ -190,11 +198,17 @@ class TelloSink:
     def send(self, action: Action) -> None:
         t = self.tello
         calls: dict[str, Callable[[], Any]] = {
-            "takeoff": t.takeoff, "land": t.land, "hover": lambda: t.send_rc_control(0, 0, 0, 0),
-            "up": lambda: t.move_up(action.amount), "down": lambda: t.move_down(action.amount),
-            "left": lambda: t.move_left(action.amount), "right": lambda: t.move_right(action.amount),
-            "forward": lambda: t.move_forward(action.amount), "back": lambda: t.move_back(action.amount),
-            "cw": lambda: t.rotate_clockwise(action.amount), "ccw": lambda: t.rotate_counter_clockwise(action.amount),
+            "takeoff": t.takeoff,
+            "land": t.land,
+            "hover": lambda: t.send_rc_control(0, 0, 0, 0),
+            "up": lambda: t.move_up(action.amount),
+            "down": lambda: t.move_down(action.amount),
+            "left": lambda: t.move_left(action.amount),
+            "right": lambda: t.move_right(action.amount),
+            "forward": lambda: t.move_forward(action.amount),
+            "back": lambda: t.move_back(action.amount),
+            "cw": lambda: t.rotate_clockwise(action.amount),
+            "ccw": lambda: t.rotate_counter_clockwise(action.amount),
         }
         try:
             calls[action.name]()
@@ -233,7 +247,7 @@ def open_sink(spec: str, *, visual: bool = False, latency: bool = True) -> Sink:
     if spec == "stdout":
         return StdoutSink()
     if spec.startswith("udp://"):
-        host, _, port = spec[len("udp://"):].rpartition(":")
+        host, _, port = spec[len("udp://") :].rpartition(":")
         if not host or not port.isdigit() or not 0 < int(port) < 65536:
             raise UserError(f"--sink {spec}: expected udp://HOST:PORT")
         return UdpSink(host.strip("[]"), int(port))
@@ -247,7 +261,9 @@ def open_sink(spec: str, *, visual: bool = False, latency: bool = True) -> Sink:
             raise UserError(f"--sink tello: cannot connect to the Tello ({e}); join its Wi-Fi first") from e
         return TelloSink(tello, "tello")
     if spec == "sim":
-        os.environ.setdefault("PYGAME_HIDE_SUPPORT_PROMPT", "1")  # pygame's greeting on stdout would break the JSON lines
+        os.environ.setdefault(
+            "PYGAME_HIDE_SUPPORT_PROMPT", "1"
+        )  # pygame's greeting on stdout would break the JSON lines
         sim = require("djitellopySim", "sim", "--sink sim")
         sim.Tello.LOGGER.setLevel("WARNING")
         tello = sim.Tello(start_visual=visual)
@@ -285,8 +301,15 @@ def print_log(record: dict[str, Any]) -> None:
 class Pilot:
     """Applies ``Safety`` to every action and logs each one, sent or refused, with its reason."""
 
-    def __init__(self, sink: Sink, actions: Mapping[str, Action], safety: Safety = Safety(), *,
-                 log: Callable[[dict[str, Any]], None] = print_log, clock: Callable[[], float] = time.monotonic):
+    def __init__(
+        self,
+        sink: Sink,
+        actions: Mapping[str, Action],
+        safety: Safety = Safety(),
+        *,
+        log: Callable[[dict[str, Any]], None] = print_log,
+        clock: Callable[[], float] = time.monotonic,
+    ):
         self.sink, self.actions, self.safety, self.log, self.clock = sink, dict(actions), safety, log, clock
         self.flying = False
         self.down_reason: str | None = None  # set once the pilot has landed for good (link lost, stop)
@@ -308,7 +331,12 @@ class Pilot:
         if self.flying and not self.hovering_for_absence and now - self.last_person >= self.safety.no_person_s:
             self.hovering_for_absence = True
             self._do(frame, None, Action("hover"), f"no person seen for {now - self.last_person:.1f} s", safety=True)
-        if self.flying and self.safety.armed and self.down_reason is None and now - (self.last_sent or now) >= KEEPALIVE_S:
+        if (
+            self.flying
+            and self.safety.armed
+            and self.down_reason is None
+            and now - (self.last_sent or now) >= KEEPALIVE_S
+        ):
             self._keepalive(frame, now)
         if command is not None:
             self.command(frame, command)
@@ -330,17 +358,30 @@ class Pilot:
             return self._refuse(frame, gesture, action, "not flying (take off first)")
         now = self.clock()
         if action.name != "hover" and self.last_sent is not None and now - self.last_sent < 1.0 / self.safety.max_rate:
-            return self._refuse(frame, gesture, action, f"rate limit: {now - self.last_sent:.2f} s since the last action "
-                                                        f"(at most {self.safety.max_rate:g} per second)")
+            return self._refuse(
+                frame,
+                gesture,
+                action,
+                f"rate limit: {now - self.last_sent:.2f} s since the last action "
+                f"(at most {self.safety.max_rate:g} per second)",
+            )
         if action.name in ("up", "down"):
             h = self._height()
             to = h + action.amount if action.name == "up" else h - action.amount
             if action.name == "up" and to > self.safety.max_height_cm:
-                return self._refuse(frame, gesture, action, f"height limit: at {h} cm, up {action.amount} would reach "
-                                                            f"{to} > {self.safety.max_height_cm} cm")
+                return self._refuse(
+                    frame,
+                    gesture,
+                    action,
+                    f"height limit: at {h} cm, up {action.amount} would reach {to} > {self.safety.max_height_cm} cm",
+                )
             if action.name == "down" and to < self.safety.min_height_cm:
-                return self._refuse(frame, gesture, action, f"height limit: at {h} cm, down {action.amount} would reach "
-                                                            f"{to} < {self.safety.min_height_cm} cm")
+                return self._refuse(
+                    frame,
+                    gesture,
+                    action,
+                    f"height limit: at {h} cm, down {action.amount} would reach {to} < {self.safety.min_height_cm} cm",
+                )
         return self._do(frame, gesture, action, "gesture")
 
     def land(self, reason: str, frame: int | None = None) -> None:
@@ -371,8 +412,15 @@ class Pilot:
         return h if h is not None else (self.height if self.height is not None else TAKEOFF_HEIGHT_CM)
 
     def _record(self, frame, gesture, action, sent, reason) -> None:
-        rec = {"t": round(self.clock(), 4), "frame": frame, "gesture": gesture, "action": str(action) if action else None,
-               "sent": sent, "reason": reason, "sink": self.sink.name}
+        rec = {
+            "t": round(self.clock(), 4),
+            "frame": frame,
+            "gesture": gesture,
+            "action": str(action) if action else None,
+            "sent": sent,
+            "reason": reason,
+            "sink": self.sink.name,
+        }
         self.records.append(rec)
         self.log(rec)
 

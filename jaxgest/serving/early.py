@@ -21,13 +21,13 @@ from typing import Any
 import numpy as np
 
 from jaxgest import models
-from jaxgest.runs import checkpoint
-from jaxgest.devices import cpu
-from jaxgest.training import steps
-from jaxgest.training import loop as train
 from jaxgest.data import pipeline as data_lib
 from jaxgest.data import reader
+from jaxgest.devices import cpu
 from jaxgest.errors import UserError
+from jaxgest.runs import checkpoint
+from jaxgest.training import loop as train
+from jaxgest.training import steps
 from jaxgest.training.config import eval_crop
 
 FRACTIONS: tuple[float, ...] = tuple(round(0.1 * k, 1) for k in range(1, 11))
@@ -48,7 +48,11 @@ def prefix(r: reader.Ragged, fraction: float) -> reader.Ragged:
         raise UserError(f"fraction must be in (0, 1], got {fraction}")
     keep = np.asarray([observed_length(int(n), fraction) for n in r.lengths], np.int64)
     offsets = np.concatenate([[0], np.cumsum(keep)]).astype(np.int64)
-    rows = np.concatenate([np.arange(s, s + k) for s, k in zip(r.offsets[:-1], keep)]) if len(keep) else np.zeros(0, np.int64)
+    rows = (
+        np.concatenate([np.arange(s, s + k) for s, k in zip(r.offsets[:-1], keep)])
+        if len(keep)
+        else np.zeros(0, np.int64)
+    )
     return reader.Ragged(r.values[rows], offsets)
 
 
@@ -68,7 +72,9 @@ def early_curve(
     curve: dict[str, list[float]] = {}
     for f in fractions:
         cut = {s: prefix(r, f) for s, r in streams.items()}
-        metrics, _ = train.evaluate(eval_step, state, cut, labels, weights, batch_size=batch_size, frames=frames, crop=crop)
+        metrics, _ = train.evaluate(
+            eval_step, state, cut, labels, weights, batch_size=batch_size, frames=frames, crop=crop
+        )
         for k, v in metrics.items():
             if k.startswith("accuracy/"):
                 curve.setdefault(k.split("/", 1)[1], []).append(v)
@@ -95,18 +101,35 @@ def evaluate_runs(
         task = models.task_from_record(record)
         state = checkpoint.restore_state(task, workdir, record)
         ds = reader.open_dataset(path)
-        streams, labels, idx = data_lib.load_split_normalized(checkpoint.data_config_of(record), ds, split,
-                                                              checkpoint.normalizers_of(record), task.streams)
+        streams, labels, idx = data_lib.load_split_normalized(
+            checkpoint.data_config_of(record), ds, split, checkpoint.normalizers_of(record), task.streams
+        )
         if ids0 is None:
             ids0, out["data"], out["samples"] = ds.ids[idx], str(path), int(len(labels))
         elif not np.array_equal(ds.ids[idx], ids0):
             raise EarlyDetectionError(f"{workdir}: split {split!r} of {path} holds other samples than {out['data']}'s")
         weights = jax.tree_util.tree_map(np.asarray, record["weights"])
-        curve = early_curve(cpu.jit(steps.make_eval_step(task)), state, streams, labels, weights, batch_size=batch_size,
-                            frames=record["train_config"]["frames"], fractions=fractions,
-                            crop=eval_crop(checkpoint.train_config_of(record).crop))
-        out["runs"].append({"workdir": str(workdir), "task": task.name, "streams": list(task.streams),
-                            "primary": task.primary, "frames": record["train_config"]["frames"], "accuracy": curve})
+        curve = early_curve(
+            cpu.jit(steps.make_eval_step(task)),
+            state,
+            streams,
+            labels,
+            weights,
+            batch_size=batch_size,
+            frames=record["train_config"]["frames"],
+            fractions=fractions,
+            crop=eval_crop(checkpoint.train_config_of(record).crop),
+        )
+        out["runs"].append(
+            {
+                "workdir": str(workdir),
+                "task": task.name,
+                "streams": list(task.streams),
+                "primary": task.primary,
+                "frames": record["train_config"]["frames"],
+                "accuracy": curve,
+            }
+        )
     return out
 
 

@@ -31,12 +31,12 @@ import jax
 import numpy as np
 
 from jaxgest import __version__, models
+from jaxgest.data.format import sha256_file
+from jaxgest.errors import UserError
+from jaxgest.models import hallucination, lstm, res_tcn, st_gcn
 from jaxgest.runs import checkpoint
 from jaxgest.serving import classifier as inference
 from jaxgest.serving import onnx_runtime as runtime
-from jaxgest.errors import UserError
-from jaxgest.data.format import sha256_file
-from jaxgest.models import hallucination, lstm, res_tcn, st_gcn
 
 OPSET = 17
 
@@ -79,8 +79,13 @@ class _Graph:
     def model(self, inputs: list[Any], outputs: list[Any], doc: str) -> Any:
         h = self.onnx.helper
         graph = h.make_graph(self.nodes, "jaxgest", inputs, outputs, self.inits)
-        model = h.make_model(graph, opset_imports=[h.make_opsetid("", OPSET)], producer_name="jaxgest",
-                             producer_version=__version__, doc_string=doc)
+        model = h.make_model(
+            graph,
+            opset_imports=[h.make_opsetid("", OPSET)],
+            producer_name="jaxgest",
+            producer_version=__version__,
+            doc_string=doc,
+        )
         self.onnx.checker.check_model(model)
         return model
 
@@ -108,7 +113,9 @@ def _conv(g: _Graph, x_BCT: str, p: dict[str, Any], stride: int) -> str:
     return g.op("Conv", x_BCT, g.const(w, "w"), g.const(p["bias"], "b"), strides=[stride], auto_pad="SAME_UPPER")
 
 
-def _batch_norm(g: _Graph, x: str, p: dict[str, Any], s: dict[str, Any], eps: float, channels_last: bool = False) -> str:
+def _batch_norm(
+    g: _Graph, x: str, p: dict[str, Any], s: dict[str, Any], eps: float, channels_last: bool = False
+) -> str:
     """Inference batch norm ``(x - mean) * (scale * rsqrt(var + eps)) + bias``, flax's order of operations, over
     the channel axis of (B, C, T) frames (Res-TCN) or the last axis (``channels_last``: ST-GCN++)."""
     shape = (lambda v: v) if channels_last else (lambda v: v[:, None])  # noqa: E731
@@ -131,13 +138,23 @@ def _res_tcn(g: _Graph, x_BFT: str, m_B1T: str, cfg: res_tcn.ResTCNConfig, param
         shortcut = _conv(g, x, p["shortcut"], stride) if "shortcut" in p else x
         if stride != 1:  # the mask of output frame i is input frame i*stride's (res_tcn.downsample_mask)
             big = np.iinfo(np.int64).max
-            m = g.op("Slice", m, g.const([0], "s", np.int64), g.const([big], "e", np.int64), g.const([2], "a", np.int64),
-                     g.const([stride], "st", np.int64))
+            m = g.op(
+                "Slice",
+                m,
+                g.const([0], "s", np.int64),
+                g.const([big], "e", np.int64),
+                g.const([2], "a", np.int64),
+                g.const([stride], "st", np.int64),
+            )
         x = g.op("Mul", g.op("Add", shortcut, h), m)
     x = g.op("Mul", g.op("Relu", _batch_norm(g, x, params["bn"], stats["bn"], cfg.bn_epsilon)), m)
     count = g.op("Max", g.op("ReduceSum", m, g.const([2], "ax", np.int64), keepdims=0), g.const(1.0, "one"))
     pooled_BC = g.op("Div", g.op("ReduceSum", x, g.const([2], "ax", np.int64), keepdims=0), count)
-    return g.op("Add", g.op("MatMul", pooled_BC, g.const(params["head"]["kernel"], "head")), g.const(params["head"]["bias"], "hb"))
+    return g.op(
+        "Add",
+        g.op("MatMul", pooled_BC, g.const(params["head"]["kernel"], "head")),
+        g.const(params["head"]["bias"], "hb"),
+    )
 
 
 def _sequence_inputs(g: _Graph, normalizer: Any) -> tuple[str, str]:
@@ -149,8 +166,11 @@ def _sequence_inputs(g: _Graph, normalizer: Any) -> tuple[str, str]:
 def _classifier_model(g: _Graph, logits_BK: str, features: int, classes: int, doc: str) -> Any:
     g.op("Identity", logits_BK, out="logits")
     g.op("Softmax", logits_BK, axis=-1, out="probs")
-    return g.model([_tensor("x", ["B", "T", features]), _tensor("mask", ["B", "T"])],
-                   [_tensor("probs", ["B", classes]), _tensor("logits", ["B", classes])], doc)
+    return g.model(
+        [_tensor("x", ["B", "T", features]), _tensor("mask", ["B", "T"])],
+        [_tensor("probs", ["B", classes]), _tensor("logits", ["B", classes])],
+        doc,
+    )
 
 
 def restcn_graph(cfg: res_tcn.ResTCNConfig, variables: dict, normalizer: Any) -> Any:
@@ -164,14 +184,19 @@ def restcn_graph(cfg: res_tcn.ResTCNConfig, variables: dict, normalizer: Any) ->
 def hallucination_graph(cfg: hallucination.HallucinationConfig, variables: dict, normalizer: Any) -> Any:
     """The 2D-only predictor: softmax((net2d + hal) / 2) of x2d (B, T, F); the 3D net is not in the graph."""
     if cfg.backbone != res_tcn.NAME:
-        raise ExportError(f"no ONNX export for the hallucination net with backbone {cfg.backbone!r}; "
-                          f"exportable: {res_tcn.NAME}")
+        raise ExportError(
+            f"no ONNX export for the hallucination net with backbone {cfg.backbone!r}; exportable: {res_tcn.NAME}"
+        )
     v2d = hallucination.variables_2d(variables)
     g = _Graph()
     x_BFT, m_B1T = _sequence_inputs(g, normalizer)
-    net2d, hal = (_res_tcn(g, x_BFT, m_B1T, cfg.net2d, v2d["params"][n], v2d["batch_stats"][n]) for n in ("net2d", "hal"))
+    net2d, hal = (
+        _res_tcn(g, x_BFT, m_B1T, cfg.net2d, v2d["params"][n], v2d["batch_stats"][n]) for n in ("net2d", "hal")
+    )
     fused = g.op("Div", g.op("Add", net2d, hal), g.const(2.0, "two"))
-    return _classifier_model(g, fused, len(normalizer.mean_F), cfg.num_classes, "jaxgest hallucination 2D-only predictor")
+    return _classifier_model(
+        g, fused, len(normalizer.mean_F), cfg.num_classes, "jaxgest hallucination 2D-only predictor"
+    )
 
 
 # --------------------------------------------------------------------------- LSTM
@@ -199,13 +224,23 @@ def _scan_body(recurrent: np.ndarray, hidden: int) -> Any:
     b.op("Identity", "h_out", out="y_t")
     onnx = b.onnx
     return onnx.helper.make_graph(
-        b.nodes, "lstm_step", [_tensor("h", ["B", hidden]), _tensor("c", ["B", hidden]), _tensor("xw_t", ["B", 4 * hidden]),
-                               _tensor("m_t", ["B", 1])],
-        [_tensor("h_out", ["B", hidden]), _tensor("c_out", ["B", hidden]), _tensor("y_t", ["B", hidden])], b.inits)
+        b.nodes,
+        "lstm_step",
+        [
+            _tensor("h", ["B", hidden]),
+            _tensor("c", ["B", hidden]),
+            _tensor("xw_t", ["B", 4 * hidden]),
+            _tensor("m_t", ["B", 1]),
+        ],
+        [_tensor("h_out", ["B", hidden]), _tensor("c_out", ["B", hidden]), _tensor("y_t", ["B", hidden])],
+        b.inits,
+    )
 
 
 def _head(g: _Graph, h: str, params: dict) -> str:
-    return g.op("Add", g.op("MatMul", h, g.const(params["head"]["kernel"], "head")), g.const(params["head"]["bias"], "hb"))
+    return g.op(
+        "Add", g.op("MatMul", h, g.const(params["head"]["kernel"], "head")), g.const(params["head"]["bias"], "hb")
+    )
 
 
 def lstm_sequence_graph(cfg: lstm.LSTMConfig, variables: dict, normalizer: Any) -> Any:
@@ -214,18 +249,26 @@ def lstm_sequence_graph(cfg: lstm.LSTMConfig, variables: dict, normalizer: Any) 
     h_TBF = g.op("Transpose", _normalize(g, "x", normalizer), perm=[1, 0, 2])
     m_TB1 = g.op("Unsqueeze", g.op("Transpose", "mask", perm=[1, 0]), g.const([2], "ax", np.int64))
     batch = g.op("Gather", g.op("Shape", "x"), g.const([0], "i", np.int64), axis=0)
-    zeros_BH = g.op("ConstantOfShape", g.op("Concat", batch, g.const([H], "h", np.int64), axis=0),
-                    value=g.onnx.numpy_helper.from_array(np.zeros(1, np.float32)))
+    zeros_BH = g.op(
+        "ConstantOfShape",
+        g.op("Concat", batch, g.const([H], "h", np.int64), axis=0),
+        value=g.onnx.numpy_helper.from_array(np.zeros(1, np.float32)),
+    )
     for l in range(cfg.layers):
         p = params[f"layer_{l}"]
         body = _scan_body(_f32(p["recurrent"]), H)
-        _, _, h_TBF = g.op("Scan", zeros_BH, zeros_BH, _projection(g, h_TBF, p), m_TB1, outputs=3, body=body, num_scan_inputs=2)
+        _, _, h_TBF = g.op(
+            "Scan", zeros_BH, zeros_BH, _projection(g, h_TBF, p), m_TB1, outputs=3, body=body, num_scan_inputs=2
+        )
     logits = g.op("Transpose", _head(g, h_TBF, params), perm=[1, 0, 2])
     g.op("Identity", logits, out="logits")
     g.op("Softmax", logits, axis=-1, out="probs")
     K, F = cfg.num_classes, len(normalizer.mean_F)
-    return g.model([_tensor("x", ["B", "T", F]), _tensor("mask", ["B", "T"])],
-                   [_tensor("probs", ["B", "T", K]), _tensor("logits", ["B", "T", K])], "jaxgest LSTM, whole sequences")
+    return g.model(
+        [_tensor("x", ["B", "T", F]), _tensor("mask", ["B", "T"])],
+        [_tensor("probs", ["B", "T", K]), _tensor("logits", ["B", "T", K])],
+        "jaxgest LSTM, whole sequences",
+    )
 
 
 def lstm_step_graph(cfg: lstm.LSTMConfig, variables: dict, normalizer: Any) -> Any:
@@ -238,16 +281,23 @@ def lstm_step_graph(cfg: lstm.LSTMConfig, variables: dict, normalizer: Any) -> A
         layer = g.op("Gather", "state", g.const(l, "l", np.int64), axis=0)
         h0, c0 = (g.op("Gather", layer, g.const(k, "k", np.int64), axis=0) for k in (0, 1))
         h, c = _lstm_cell(g, _projection(g, h, p), h0, c0, _f32(p["recurrent"]))
-        new.append(g.op("Unsqueeze", g.op("Concat", *(g.op("Unsqueeze", t, g.const([0], "ax", np.int64)) for t in (h, c)), axis=0),
-                        g.const([0], "ax", np.int64)))
+        new.append(
+            g.op(
+                "Unsqueeze",
+                g.op("Concat", *(g.op("Unsqueeze", t, g.const([0], "ax", np.int64)) for t in (h, c)), axis=0),
+                g.const([0], "ax", np.int64),
+            )
+        )
     g.op("Concat", *new, axis=0, out="state_out")
     logits = _head(g, h, params)
     g.op("Identity", logits, out="logits")
     g.op("Softmax", logits, axis=-1, out="probs")
     L, H, K, F = cfg.layers, cfg.hidden, cfg.num_classes, len(normalizer.mean_F)
-    return g.model([_tensor("x", ["B", F]), _tensor("state", [L, 2, "B", H])],
-                   [_tensor("probs", ["B", K]), _tensor("logits", ["B", K]), _tensor("state_out", [L, 2, "B", H])],
-                   "jaxgest LSTM, one streaming frame")
+    return g.model(
+        [_tensor("x", ["B", F]), _tensor("state", [L, 2, "B", H])],
+        [_tensor("probs", ["B", K]), _tensor("logits", ["B", K]), _tensor("state_out", [L, 2, "B", H])],
+        "jaxgest LSTM, one streaming frame",
+    )
 
 
 # --------------------------------------------------------------------------- ST-GCN++
@@ -286,9 +336,14 @@ def _tconv(g: _Graph, x: str, p: dict[str, Any], stride: int = 1, dilation: int 
         pad = (taps - 1) * dilation // 2
         xp = _t_pad(g, x, pad)
         # tap i reads padded frames i*d, i*d + stride, ...: T_out = ceil(T / stride) of them, ending 2*pad - i*d from the end
-        cols = g.op("Concat", *(_t_slice(g, xp, i * dilation, (i * dilation - 2 * pad) or None, stride)
-                                for i in range(taps)), axis=-1)
-    return g.op("Add", g.op("MatMul", cols, g.const(kernel.reshape(taps * cin, cout), "w")), g.const(_f32(p["bias"]), "b"))
+        cols = g.op(
+            "Concat",
+            *(_t_slice(g, xp, i * dilation, (i * dilation - 2 * pad) or None, stride) for i in range(taps)),
+            axis=-1,
+        )
+    return g.op(
+        "Add", g.op("MatMul", cols, g.const(kernel.reshape(taps * cin, cout), "w")), g.const(_f32(p["bias"]), "b")
+    )
 
 
 def _graph_conv(g: _Graph, x: str, m: str, cfg: st_gcn.STGCNConfig, p: dict, s: dict, features: int) -> str:
@@ -301,8 +356,11 @@ def _graph_conv(g: _Graph, x: str, m: str, cfg: st_gcn.STGCNConfig, p: dict, s: 
     # one Einsum: measured in onnxruntime at the NTU shape, T 100, against transposes around one (K*V, W) MatMul,
     # within 5% at B = 1 and 25% faster at B = 16
     y = g.op("Einsum", y, g.const(a_KVW, "adj"), equation="bmtvkc,kvw->bmtwc")
-    res = x if "down" not in p else _bn_last(g, _tconv(g, x, p["down"]["conv"]), p["down_bn"]["bn"], s["down_bn"]["bn"],
-                                              cfg.bn_epsilon)
+    res = (
+        x
+        if "down" not in p
+        else _bn_last(g, _tconv(g, x, p["down"]["conv"]), p["down_bn"]["bn"], s["down_bn"]["bn"], cfg.bn_epsilon)
+    )
     return g.op("Relu", g.op("Add", _bn_last(g, y, p["bn"]["bn"], s["bn"]["bn"], cfg.bn_epsilon), res))
 
 
@@ -313,8 +371,12 @@ def _mstcn(g: _Graph, x: str, m: str, m_out: str, cfg: st_gcn.STGCNConfig, p: di
         if kind == "1x1":
             outs.append(_tconv(g, x, p[f"branch{i}_conv"]["conv"], stride))
             continue
-        h = g.op("Relu", _bn_last(g, _tconv(g, x, p[f"branch{i}_in"]["conv"]), p[f"branch{i}_bn"]["bn"],
-                                  s[f"branch{i}_bn"]["bn"], eps))
+        h = g.op(
+            "Relu",
+            _bn_last(
+                g, _tconv(g, x, p[f"branch{i}_in"]["conv"]), p[f"branch{i}_bn"]["bn"], s[f"branch{i}_bn"]["bn"], eps
+            ),
+        )
         if kind == "conv":
             h = _tconv(g, g.op("Mul", h, m), p[f"branch{i}_tcn"]["conv"], stride, dilation)
         else:  # a 3-frame max pool, padded frames never winning (-inf), a window of padding only back to 0
@@ -341,18 +403,39 @@ def stgcn_logits(g: _Graph, x_BTF: str, mask_BT: str, cfg: st_gcn.STGCNConfig, p
         p, s = params[f"block{i}"], stats[f"block{i}"]
         x = g.op("Mul", x, m)
         m_out = _t_slice(g, m, 0, None, stride) if stride > 1 else m
-        y = _mstcn(g, g.op("Mul", _graph_conv(g, x, m, cfg, p["gcn"], s["gcn"], features), m), m, m_out, cfg,
-                   p["tcn"], s["tcn"], stride)
+        y = _mstcn(
+            g,
+            g.op("Mul", _graph_conv(g, x, m, cfg, p["gcn"], s["gcn"], features), m),
+            m,
+            m_out,
+            cfg,
+            p["tcn"],
+            s["tcn"],
+            stride,
+        )
         if i > 0:  # the block residual: identity, or a strided 1x1 conv + BN
-            y = g.op("Add", y, x if "res" not in p else _bn_last(g, _tconv(g, x, p["res"]["conv"], stride), p["res_bn"]["bn"],
-                                                                  s["res_bn"]["bn"], cfg.bn_epsilon))
+            y = g.op(
+                "Add",
+                y,
+                x
+                if "res" not in p
+                else _bn_last(
+                    g, _tconv(g, x, p["res"]["conv"], stride), p["res_bn"]["bn"], s["res_bn"]["bn"], cfg.bn_epsilon
+                ),
+            )
         x, m = g.op("Mul", g.op("Relu", y), m_out), m_out
     frames = g.op("Max", g.op("ReduceSum", m, i64([1, 2, 3, 4], "ax"), keepdims=0), g.const(1.0, "one"))  # (B,)
     pooled_BMC = g.op("ReduceSum", x, i64([2, 3], "ax"), keepdims=0)
-    pooled_BC = g.op("Div", g.op("ReduceMean", pooled_BMC, axes=[1], keepdims=0),
-                     g.op("Mul", g.op("Unsqueeze", frames, i64([1], "ax")), g.const(float(j), "joints")))
-    return g.op("Add", g.op("MatMul", pooled_BC, g.const(params["head"]["kernel"], "head")),
-                g.const(params["head"]["bias"], "hb"))
+    pooled_BC = g.op(
+        "Div",
+        g.op("ReduceMean", pooled_BMC, axes=[1], keepdims=0),
+        g.op("Mul", g.op("Unsqueeze", frames, i64([1], "ax")), g.const(float(j), "joints")),
+    )
+    return g.op(
+        "Add",
+        g.op("MatMul", pooled_BC, g.const(params["head"]["kernel"], "head")),
+        g.const(params["head"]["bias"], "hb"),
+    )
 
 
 def stgcn_graph(cfg: st_gcn.STGCNConfig, variables: dict, normalizer: Any) -> Any:
@@ -375,8 +458,9 @@ def graphs_of(task_name: str, config: Any, variables: dict, normalizer: Any) -> 
     return {kind: fn(config, variables, normalizer) for kind, fn in exporters.items()}
 
 
-def export_run(workdir: str | Path, out: str | Path | None = None, step: int | None = None,
-               data: str | Path | None = None) -> list[Path]:
+def export_run(
+    workdir: str | Path, out: str | Path | None = None, step: int | None = None, data: str | Path | None = None
+) -> list[Path]:
     """Write a run's graphs and sidecar (default ``WORKDIR/export/model.onnx``); returns the files written.
     ``data``: the run's dataset directory (its manifest names the layout that a spatially normalised
     run's reference joints come from) when it is not at the path recorded in run.json."""
@@ -390,7 +474,11 @@ def export_run(workdir: str | Path, out: str | Path | None = None, step: int | N
         raise ExportError(f"--out {out}: the file name must end in .onnx")
     graphs = graphs_of(record["task"], task.config, variables, norm)
     files = {kind: out.name if kind == "sequence" else out.with_suffix(f".{kind}.onnx").name for kind in graphs}
-    meta = {**runtime.model_meta(record, files, workdir, data), "opset": OPSET, "jaxgest": __version__}  # before any write
+    meta = {
+        **runtime.model_meta(record, files, workdir, data),
+        "opset": OPSET,
+        "jaxgest": __version__,
+    }  # before any write
     out.parent.mkdir(parents=True, exist_ok=True)
     written = []
     for kind, model in graphs.items():

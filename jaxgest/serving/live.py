@@ -22,10 +22,10 @@ from typing import Any
 
 import numpy as np
 
-from jaxgest.skeleton import layouts as skeleton
+from jaxgest.errors import UserError
 from jaxgest.serving import recogniser as protocol
 from jaxgest.serving.command_filter import CommandFilter, latency_summary
-from jaxgest.errors import UserError
+from jaxgest.skeleton import layouts as skeleton
 
 
 @dataclasses.dataclass
@@ -59,8 +59,11 @@ class WindowRecogniser(protocol.Recogniser):
         self.classes, self.stream = classifier.classes, classifier.stream
 
     def init_state(self) -> dict[str, Any]:
-        return {"frames": collections.deque(maxlen=self.window), "count": 0,
-                "probs": np.full(len(self.classes), 1.0 / len(self.classes), np.float32)}
+        return {
+            "frames": collections.deque(maxlen=self.window),
+            "count": 0,
+            "probs": np.full(len(self.classes), 1.0 / len(self.classes), np.float32),
+        }
 
     def frame_features(self, frame: np.ndarray) -> np.ndarray:
         """The raw frame, checked against the model's stream shape by a one-frame recording (one clear error)."""
@@ -84,8 +87,14 @@ def no_person() -> np.ndarray:
     return np.zeros((skeleton.NUM_ONLINE_KEYPOINTS, 3), np.float32)
 
 
-def video_frames(spec: str | int, estimator: Any, *, max_frames: int | None = None, keep_image: bool = False,
-                 source: Iterable[Any] | None = None) -> Iterator[LiveFrame]:
+def video_frames(
+    spec: str | int,
+    estimator: Any,
+    *,
+    max_frames: int | None = None,
+    keep_image: bool = False,
+    source: Iterable[Any] | None = None,
+) -> Iterator[LiveFrame]:
     """LiveFrames of a video file, folder, camera index or URL (``jaxgest.pose.sources``) through a pose estimator."""
     from jaxgest.pose import sources
 
@@ -97,8 +106,15 @@ def video_frames(spec: str | int, estimator: Any, *, max_frames: int | None = No
         if vf is None:
             return
         kp = estimator.estimate(vf.image)
-        yield LiveFrame(k, kp.openpose(), int(kp.has_body), 1e3 * (time.perf_counter() - t0), kp.pose_ms,
-                        image=vf.image if keep_image else None, pose=kp)
+        yield LiveFrame(
+            k,
+            kp.openpose(),
+            int(kp.has_body),
+            1e3 * (time.perf_counter() - t0),
+            kp.pose_ms,
+            image=vf.image if keep_image else None,
+            pose=kp,
+        )
         k += 1
 
 
@@ -106,9 +122,17 @@ def print_json(line: dict[str, Any]) -> None:
     print(json.dumps(line), flush=True)
 
 
-def run(rec: protocol.Recogniser, frames: Iterable[LiveFrame], filt: CommandFilter, *, pilot: Any = None,
-        quiet: bool = False, fps: float | None = None, emit: Callable[[dict[str, Any]], None] = print_json,
-        keys: Callable[[LiveFrame, dict[str, Any]], str] | None = None) -> dict[str, Any]:
+def run(
+    rec: protocol.Recogniser,
+    frames: Iterable[LiveFrame],
+    filt: CommandFilter,
+    *,
+    pilot: Any = None,
+    quiet: bool = False,
+    fps: float | None = None,
+    emit: Callable[[dict[str, Any]], None] = print_json,
+    keys: Callable[[LiveFrame, dict[str, Any]], str] | None = None,
+) -> dict[str, Any]:
     """Run the recogniser over ``frames``; ``keys(frame, line)`` (an overlay, a terminal) returns the keys pressed."""
     state = rec.init_state()
     step_s, frame_s, pose_ms, fired = [], [], [], []
@@ -156,8 +180,15 @@ def run(rec: protocol.Recogniser, frames: Iterable[LiveFrame], filt: CommandFilt
             top = int(probs.argmax())
             if command:
                 fired.append({"frame": fr.number, "command": command})
-            line = {"frame": fr.number, "label": rec.classes[top], "probability": round(float(probs[top]), 5),
-                    "command": command or "none", "people": fr.people, "gap": gap, "step_ms": round(1e3 * (t2 - t1), 4)}
+            line = {
+                "frame": fr.number,
+                "label": rec.classes[top],
+                "probability": round(float(probs[top]), 5),
+                "command": command or "none",
+                "people": fr.people,
+                "gap": gap,
+                "step_ms": round(1e3 * (t2 - t1), 4),
+            }
             if late:
                 line["late"] = True
             if fr.pose_ms is not None:
@@ -178,12 +209,19 @@ def run(rec: protocol.Recogniser, frames: Iterable[LiveFrame], filt: CommandFilt
         raise
     if pilot is not None:
         pilot.land(stop)
-    summary = {**counts, "stopped": stop, "commands": fired, "step": latency_summary(step_s),
-               "per_frame": latency_summary(frame_s)}
+    summary = {
+        **counts,
+        "stopped": stop,
+        "commands": fired,
+        "step": latency_summary(step_s),
+        "per_frame": latency_summary(frame_s),
+    }
     if pose_ms:
         summary["pose"] = latency_summary(pose_ms)
     if pilot is not None:
-        summary["drone"] = {"sent": sum(r["sent"] for r in pilot.records),
-                            "refused": sum(not r["sent"] for r in pilot.records)}
+        summary["drone"] = {
+            "sent": sum(r["sent"] for r in pilot.records),
+            "refused": sum(not r["sent"] for r in pilot.records),
+        }
     emit({"summary": summary})
     return summary

@@ -63,8 +63,9 @@ class Recogniser:
         """One raw frame of the stream (e.g. (50, 3) OpenPose keypoints) -> its (F,) float32 input, checked."""
         x = self.frame_features(frame)
         if self.num_features is not None and x.shape != (self.num_features,):
-            raise UserError(f"frame of shape {np.shape(frame)} gives {x.shape} features, "
-                            f"{self.has} {self.num_features}")
+            raise UserError(
+                f"frame of shape {np.shape(frame)} gives {x.shape} features, {self.has} {self.num_features}"
+            )
         if not np.isfinite(x).all():  # a NaN fed to the step would stay in the carried state for good
             raise UserError("frame gives NaN or inf features (values beyond float32?); it is left out")
         return x
@@ -109,10 +110,14 @@ class Classifier:
 
     def features(self, raw_T: np.ndarray) -> np.ndarray:
         """(T, ...) raw recording -> (T, F) features, checked against the model's F."""
-        x_TF = sequence_features(raw_T, self.stream, self.meta["align_3d"], self.meta.get("spatial"), self.meta.get("modality"))
+        x_TF = sequence_features(
+            raw_T, self.stream, self.meta["align_3d"], self.meta.get("spatial"), self.meta.get("modality")
+        )
         if x_TF.ndim != 2 or x_TF.shape[1] != self.num_features:
-            raise UserError(f"a recording of shape {np.shape(raw_T)} gives features {x_TF.shape}; "
-                            f"the model reads {self.num_features} per frame of stream {self.stream!r}")
+            raise UserError(
+                f"a recording of shape {np.shape(raw_T)} gives features {x_TF.shape}; "
+                f"the model reads {self.num_features} per frame of stream {self.stream!r}"
+            )
         return x_TF
 
     def probabilities(self, raws: Sequence[np.ndarray]) -> np.ndarray:
@@ -130,20 +135,25 @@ def check_streamable(spatial: dict[str, Any] | None, where: Any, modality: dict[
     body rotation and its mean bone length are known only once the recording has ended. Centring each
     frame on its own root (``--center frame``) is per frame and streams exactly."""
     if modality and modality["name"] in ("motion", "bone_motion"):
-        raise UserError(f"{where}: the run's input is {modality['name']} (the next frame minus this one), which a live "
-                        "stream knows only a frame late; train the streaming model on joints or bones (--modality)")
+        raise UserError(
+            f"{where}: the run's input is {modality['name']} (the next frame minus this one), which a live "
+            "stream knows only a frame late; train the streaming model on joints or bones (--modality)"
+        )
     if spatial and (spatial["center"] == "sample" or spatial["rotate"] or spatial["scale"]):
         raise UserError(
             f"{where}: the run normalised each whole sample spatially (center={spatial['center']}, rotate={spatial['rotate']}, "
             f"scale={spatial['scale']}), which a live stream cannot know frame by frame; classify whole recordings with "
-            f"experiments.predict, or train the streaming model with {STREAMING_FLAGS}")
+            f"experiments.predict, or train the streaming model with {STREAMING_FLAGS}"
+        )
 
 
 def _check_points(raw: np.ndarray, shape: tuple[int, ...]) -> np.ndarray:
     """``raw`` if it is a (T, M, J, D) recording of the model's point shape (or (T, J, D) for one body)."""
     if raw.shape[1:] not in (shape, shape[1:] if shape[0] == 1 else shape):
-        raise UserError(f"a recording of shape {raw.shape} is not (T, {', '.join(map(str, shape))}) points (T, M, J, D), "
-                        "the model's stream")
+        raise UserError(
+            f"a recording of shape {raw.shape} is not (T, {', '.join(map(str, shape))}) points (T, M, J, D), "
+            "the model's stream"
+        )
     return raw
 
 
@@ -154,12 +164,18 @@ def spatial_features(raw_T: np.ndarray, spatial: dict[str, Any]) -> np.ndarray:
     raw = _check_points(np.asarray(raw_T, np.float32), shape)
     x_TMJD = raw.reshape(raw.shape[0], *shape)
     ref = skeleton.BodyRef.from_dict(spatial["ref"])
-    return skeleton.flatten_frames(skeleton.normalize_body(x_TMJD, ref, center=spatial["center"], rotate=spatial["rotate"],
-                                                           scale=spatial["scale"]))
+    return skeleton.flatten_frames(
+        skeleton.normalize_body(x_TMJD, ref, center=spatial["center"], rotate=spatial["rotate"], scale=spatial["scale"])
+    )
 
 
-def sequence_features(raw_T: np.ndarray, stream: str, align_3d: bool = False,
-                      spatial: dict[str, Any] | None = None, modality: dict[str, Any] | None = None) -> np.ndarray:
+def sequence_features(
+    raw_T: np.ndarray,
+    stream: str,
+    align_3d: bool = False,
+    spatial: dict[str, Any] | None = None,
+    modality: dict[str, Any] | None = None,
+) -> np.ndarray:
     """One raw recording of ``stream`` (T, ...) -> (T, F) float32 features, as the run's training data saw it
     (``spatial``: the sidecar's per-sample normalisation, over the whole recording before the window is cut;
     ``modality``: then bones / motion, as ``data.modality_features``)."""
@@ -168,8 +184,14 @@ def sequence_features(raw_T: np.ndarray, stream: str, align_3d: bool = False,
         shape = tuple(modality["point_shape"])
         if stream != "openpose":  # (T, 50, 3) keypoints, whose features are the (1, 50, 2) points
             _check_points(raw, shape)
-        return data_lib.modality_features(raw, base=lambda r: sequence_features(r, stream, align_3d, spatial), stream=stream,
-                                          shape=shape, modality=modality["name"], parents=modality["parents"])
+        return data_lib.modality_features(
+            raw,
+            base=lambda r: sequence_features(r, stream, align_3d, spatial),
+            stream=stream,
+            shape=shape,
+            modality=modality["name"],
+            parents=modality["parents"],
+        )
     if spatial:
         return spatial_features(raw, spatial)
     if align_3d and skeleton.alignable((None, *raw.shape[1:])):
@@ -177,8 +199,9 @@ def sequence_features(raw_T: np.ndarray, stream: str, align_3d: bool = False,
     return data_lib.default_features(stream)(raw)
 
 
-def frame_features(frame: np.ndarray, stream: str, spatial: dict[str, Any] | None = None,
-                   modality: dict[str, Any] | None = None) -> np.ndarray:
+def frame_features(
+    frame: np.ndarray, stream: str, spatial: dict[str, Any] | None = None, modality: dict[str, Any] | None = None
+) -> np.ndarray:
     """One raw frame (e.g. (50, 3) OpenPose keypoints) -> its (F,) float32 features; ``spatial`` and ``modality``
     only as a live stream can apply them (per-frame centring, bones; ``check_streamable`` refuses the rest)."""
     frame_1 = np.asarray(frame, np.float32)[None]

@@ -37,18 +37,26 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxgest.runs import checkpoint
-from jaxgest.devices import cpu
-from jaxgest.serving import onnx_runtime as runtime
-from jaxgest.serving import recogniser as protocol
 from jaxgest.data import pipeline as data_lib
-from jaxgest.serving.command_filter import CommandFilter, FilterConfig, PersonTracker, filter_stream, latency_summary
+from jaxgest.devices import cpu
 from jaxgest.errors import UserError
 from jaxgest.models import lstm
+from jaxgest.runs import checkpoint
+from jaxgest.serving import onnx_runtime as runtime
+from jaxgest.serving import recogniser as protocol
+from jaxgest.serving.command_filter import CommandFilter, FilterConfig, PersonTracker, filter_stream, latency_summary
 from jaxgest.training.config import streaming_problem
 
-__all__ = ["CommandFilter", "FilterConfig", "JaxRecogniser", "PersonTracker", "RunError", "filter_stream", "from_run",
-           "latency_summary"]
+__all__ = [
+    "CommandFilter",
+    "FilterConfig",
+    "JaxRecogniser",
+    "PersonTracker",
+    "RunError",
+    "filter_stream",
+    "from_run",
+    "latency_summary",
+]
 
 
 class RunError(UserError):
@@ -78,7 +86,7 @@ class JaxRecogniser(protocol.Recogniser):
         stream: str = "openpose",
         spatial: dict[str, Any] | None = None,
         modality: dict[str, Any] | None = None,
-    ) -> "JaxRecogniser":
+    ) -> JaxRecogniser:
         """Jit the one-frame step for these parameters and this training normaliser; ``spatial``: the run's
         spatial normalisation (``runtime.input_specs``), which a stream applies only per frame (``--center frame``)."""
         protocol.check_streamable(spatial, f"stream {stream!r}", modality)
@@ -122,8 +130,10 @@ def from_run(workdir: str | Path, step: int | None = None, data: str | Path | No
     workdir = Path(workdir)
     record = checkpoint.read_run(workdir)
     if record.get("task") != "lstm":
-        raise RunError(f"{workdir / 'run.json'}: a {record.get('task')!r} run; the streaming recogniser needs an LSTM run "
-                       "(experiments.online --window FRAMES runs a window model on a sliding window)")
+        raise RunError(
+            f"{workdir / 'run.json'}: a {record.get('task')!r} run; the streaming recogniser needs an LSTM run "
+            "(experiments.online --window FRAMES runs a window model on a sliding window)"
+        )
     stream = record["data_config"]["streams"][0]  # a stream dataset's second stream is its per-frame labels
     if problem := streaming_problem(record.get("train_config", {}).get("crop")):
         raise RunError(f"{workdir / 'run.json'}: {problem}")
@@ -137,5 +147,6 @@ def from_run(workdir: str | Path, step: int | None = None, data: str | Path | No
     config = lstm.config_from_dict(record["model_config"])
     state = checkpoint.restore_state(lstm.task(config, stream), workdir, record, step)
     norm = checkpoint.normalizers_of(record)[stream]
-    return JaxRecogniser.create(config, state.params, norm, classes=record["classes"], stream=stream, spatial=spatial,
-                            modality=modality)
+    return JaxRecogniser.create(
+        config, state.params, norm, classes=record["classes"], stream=stream, spatial=spatial, modality=modality
+    )

@@ -62,8 +62,9 @@ def motion(x_TMJD: np.ndarray, seen_TMJ: np.ndarray | None = None) -> np.ndarray
     return out
 
 
-def features(x_TMJD: np.ndarray, modality: str, parents: Sequence[int] | None = None,
-             seen_TMJ: np.ndarray | None = None) -> np.ndarray:
+def features(
+    x_TMJD: np.ndarray, modality: str, parents: Sequence[int] | None = None, seen_TMJ: np.ndarray | None = None
+) -> np.ndarray:
     """(T, M, J, D) points as the modality's (T, M, J, D) values; ``seen_TMJ``: which points were
     detected (default: ``skeleton.present``, the converters' rule for ``x_TMJD``)."""
     check(modality)

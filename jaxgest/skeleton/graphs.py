@@ -24,8 +24,9 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from jaxgest.skeleton import layouts as skeleton
 from jaxgest.errors import UserError
+from jaxgest.skeleton import layouts as skeleton
+
 
 class GraphError(UserError):
     """A layout or parent list that does not describe a connected skeleton tree."""
@@ -68,15 +69,17 @@ def from_parents(parents: Sequence[int], name: str = "custom", center: int | Non
     roots = [i for i, p in enumerate(parents) if i == p]
     bad = [i for i, p in enumerate(parents) if not 0 <= p < j]
     if bad or len(roots) != 1:
-        raise GraphError(f"graph {name!r}: a parent list needs every parent in 0..{j - 1} and one root (its own parent); "
-                         f"got parents out of range at {bad}, roots {roots}")
+        raise GraphError(
+            f"graph {name!r}: a parent list needs every parent in 0..{j - 1} and one root (its own parent); "
+            f"got parents out of range at {bad}, roots {roots}"
+        )
     center = roots[0] if center is None else center
     if not 0 <= center < j:
         raise GraphError(f"graph {name!r}: centre {center} is not a joint of {j}")
     return Graph(name, j, tuple((i, p) for i, p in enumerate(parents) if i != p), center)
 
 
-def layout_graph(layout: "skeleton.Layout | str") -> Graph:
+def layout_graph(layout: skeleton.Layout | str) -> Graph:
     """The graph of a layout (a ``jaxgest.skeleton.layouts.Layout`` or its name): its bones, centred on its
     ``graph_center``."""
     layout = skeleton.by_name(layout) if isinstance(layout, str) else layout
@@ -99,4 +102,6 @@ def spatial_adjacency(graph: Graph) -> np.ndarray:
         return a @ np.diag(np.where(deg > 0, 1.0 / np.maximum(deg, 1e-12), 0.0))
 
     identity = edge_matrix([(i, i) for i in range(j)])
-    return np.stack([identity, normalise(edge_matrix(inward)), normalise(edge_matrix([(b, a) for a, b in inward]))]).astype(np.float32)
+    return np.stack(
+        [identity, normalise(edge_matrix(inward)), normalise(edge_matrix([(b, a) for a, b in inward]))]
+    ).astype(np.float32)

@@ -45,7 +45,7 @@ class Layout:
         return tuple((j, p) for j, p in enumerate(self.parents) if j != p)
 
     @property
-    def ref(self) -> "BodyRef | None":
+    def ref(self) -> BodyRef | None:
         """Its reference joints for the per-sample normalisation (``BODY_REFS``), if it has them."""
         return BODY_REFS.get(self.name)
 
@@ -56,12 +56,31 @@ class Layout:
 NTU25 = Layout(
     name="NTU25",
     joints=(
-        "SpineBase", "SpineMid", "Neck", "Head",
-        "ShoulderLeft", "ElbowLeft", "WristLeft", "HandLeft",
-        "ShoulderRight", "ElbowRight", "WristRight", "HandRight",
-        "HipLeft", "KneeLeft", "AnkleLeft", "FootLeft",
-        "HipRight", "KneeRight", "AnkleRight", "FootRight",
-        "SpineShoulder", "HandTipLeft", "ThumbLeft", "HandTipRight", "ThumbRight",
+        "SpineBase",
+        "SpineMid",
+        "Neck",
+        "Head",
+        "ShoulderLeft",
+        "ElbowLeft",
+        "WristLeft",
+        "HandLeft",
+        "ShoulderRight",
+        "ElbowRight",
+        "WristRight",
+        "HandRight",
+        "HipLeft",
+        "KneeLeft",
+        "AnkleLeft",
+        "FootLeft",
+        "HipRight",
+        "KneeRight",
+        "AnkleRight",
+        "FootRight",
+        "SpineShoulder",
+        "HandTipLeft",
+        "ThumbLeft",
+        "HandTipRight",
+        "ThumbRight",
     ),
     parents=(0, 0, 20, 2, 20, 4, 5, 6, 20, 8, 9, 10, 0, 12, 13, 14, 0, 16, 17, 18, 1, 7, 7, 11, 11),
     center=20,  # SpineShoulder: PYSKL's nturgb+d graph
@@ -70,10 +89,31 @@ NTU25 = Layout(
 BODY25 = Layout(
     name="BODY_25",
     joints=(
-        "Nose", "Neck", "RShoulder", "RElbow", "RWrist", "LShoulder", "LElbow", "LWrist",
-        "MidHip", "RHip", "RKnee", "RAnkle", "LHip", "LKnee", "LAnkle",
-        "REye", "LEye", "REar", "LEar",
-        "LBigToe", "LSmallToe", "LHeel", "RBigToe", "RSmallToe", "RHeel",
+        "Nose",
+        "Neck",
+        "RShoulder",
+        "RElbow",
+        "RWrist",
+        "LShoulder",
+        "LElbow",
+        "LWrist",
+        "MidHip",
+        "RHip",
+        "RKnee",
+        "RAnkle",
+        "LHip",
+        "LKnee",
+        "LAnkle",
+        "REye",
+        "LEye",
+        "REar",
+        "LEar",
+        "LBigToe",
+        "LSmallToe",
+        "LHeel",
+        "RBigToe",
+        "RSmallToe",
+        "RHeel",
     ),
     parents=(1, 1, 1, 2, 3, 1, 5, 6, 1, 8, 9, 10, 8, 12, 13, 0, 0, 15, 16, 14, 19, 14, 11, 22, 11),
 )
@@ -81,17 +121,32 @@ BODY25 = Layout(
 COCO18 = Layout(
     name="COCO",
     joints=(
-        "Nose", "Neck", "RShoulder", "RElbow", "RWrist", "LShoulder", "LElbow", "LWrist",
-        "RHip", "RKnee", "RAnkle", "LHip", "LKnee", "LAnkle", "REye", "LEye", "REar", "LEar",
+        "Nose",
+        "Neck",
+        "RShoulder",
+        "RElbow",
+        "RWrist",
+        "LShoulder",
+        "LElbow",
+        "LWrist",
+        "RHip",
+        "RKnee",
+        "RAnkle",
+        "LHip",
+        "LKnee",
+        "LAnkle",
+        "REye",
+        "LEye",
+        "REar",
+        "LEar",
     ),
     parents=(1, 1, 1, 2, 3, 1, 5, 6, 1, 8, 9, 1, 11, 12, 0, 0, 14, 15),
 )
 
 HAND21 = Layout(
     name="HAND21",
-    joints=("Wrist",) + tuple(
-        f"{finger}{k}" for finger in ("Thumb", "Index", "Middle", "Ring", "Pinky") for k in range(1, 5)
-    ),
+    joints=("Wrist",)
+    + tuple(f"{finger}{k}" for finger in ("Thumb", "Index", "Middle", "Ring", "Pinky") for k in range(1, 5)),
     parents=(0,) + tuple(0 if k == 0 else 4 * f + k for f in range(5) for k in range(4)),
 )
 
@@ -99,8 +154,26 @@ HAND21 = Layout(
 MSR20 = Layout(
     name="MSR20",
     joints=(
-        "RShoulder", "LShoulder", "Neck", "Spine", "RHip", "LHip", "HipCenter", "RElbow", "LElbow", "RWrist",
-        "LWrist", "RHand", "LHand", "RKnee", "LKnee", "RAnkle", "LAnkle", "RFoot", "LFoot", "Head",
+        "RShoulder",
+        "LShoulder",
+        "Neck",
+        "Spine",
+        "RHip",
+        "LHip",
+        "HipCenter",
+        "RElbow",
+        "LElbow",
+        "RWrist",
+        "LWrist",
+        "RHand",
+        "LHand",
+        "RKnee",
+        "LKnee",
+        "RAnkle",
+        "LAnkle",
+        "RFoot",
+        "LFoot",
+        "Head",
     ),
     parents=(2, 2, 3, 6, 6, 6, 6, 0, 1, 7, 8, 9, 10, 4, 5, 13, 14, 15, 16, 2),
     center=2,  # Neck (ShoulderCenter)
@@ -110,15 +183,23 @@ MSR20 = Layout(
 OPENPOSE50 = Layout(
     name="OPENPOSE50",
     joints=BODY25.joints[:8] + tuple(f"{side}Hand{j}" for side in "LR" for j in HAND21.joints),
-    parents=BODY25.parents[:8] + tuple(
+    parents=BODY25.parents[:8]
+    + tuple(
         (7 if side == "L" else 4) if p == j else p + off
-        for side, off in (("L", 8), ("R", 29)) for j, p in enumerate(HAND21.parents)
+        for side, off in (("L", 8), ("R", 29))
+        for j, p in enumerate(HAND21.parents)
     ),
 )
 
 LAYOUTS = {layout.name: layout for layout in (NTU25, BODY25, COCO18, HAND21, MSR20, OPENPOSE50)}
 # the graph names of run.json files written before layouts had one vocabulary (ST-GCN++'s ``graph``): read, never written
-FORMER_NAMES = {"ntu25": "NTU25", "kinect20": "MSR20", "body25": "BODY_25", "coco18": "COCO", "openpose50": "OPENPOSE50"}
+FORMER_NAMES = {
+    "ntu25": "NTU25",
+    "kinect20": "MSR20",
+    "body25": "BODY_25",
+    "coco18": "COCO",
+    "openpose50": "OPENPOSE50",
+}
 
 
 class LayoutError(UserError):
@@ -168,6 +249,7 @@ def infer_layout(stream: str, num_joints: int) -> Layout | None:
         return {25: BODY25, 18: COCO18}.get(num_joints)
     return {25: NTU25, 20: MSR20, 18: COCO18, 50: OPENPOSE50, 21: HAND21}.get(num_joints)
 
+
 # Keypoints 0-7 (nose, neck, shoulders, elbows, wrists) are the same in BODY_25 and COCO-18:
 # the thesis's online features use them plus both 21-point hands.
 UPPER_BODY = tuple(range(8))
@@ -197,7 +279,9 @@ NUM_ONLINE_FEATURES = 2 * NUM_ONLINE_KEYPOINTS  # 100 (x, y); 150 with the 50 co
 
 def assemble_openpose(body_TJ3: np.ndarray, left_hand_T21_3: np.ndarray, right_hand_T21_3: np.ndarray) -> np.ndarray:
     """(T, 50, 3) ``openpose`` stream: body keypoints 0-7, then the left hand, then the right hand."""
-    body_TJ3, left_T21_3, right_T21_3 = (np.asarray(a, np.float32) for a in (body_TJ3, left_hand_T21_3, right_hand_T21_3))
+    body_TJ3, left_T21_3, right_T21_3 = (
+        np.asarray(a, np.float32) for a in (body_TJ3, left_hand_T21_3, right_hand_T21_3)
+    )
     if body_TJ3.ndim != 3 or body_TJ3.shape[1] < NUM_UPPER_BODY or body_TJ3.shape[2] != 3:
         raise UserError(f"body must be (T, J>=8, 3), got {body_TJ3.shape}")
     for name, hand in (("left_hand", left_T21_3), ("right_hand", right_T21_3)):
@@ -206,7 +290,9 @@ def assemble_openpose(body_TJ3: np.ndarray, left_hand_T21_3: np.ndarray, right_h
     return np.concatenate([body_TJ3[:, :NUM_UPPER_BODY], left_T21_3, right_T21_3], axis=1)
 
 
-def openpose_reference(kp_T50_3: np.ndarray, *, min_confidence: float = 0.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def openpose_reference(
+    kp_T50_3: np.ndarray, *, min_confidence: float = 0.0
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Per-frame centre (T, 2), scale (T,) and validity (T,) of the normalisation (see openpose_features)."""
     xy_T50_2 = kp_T50_3[..., :2]
     det_T50 = kp_T50_3[..., 2] > min_confidence
@@ -350,7 +436,9 @@ def align_view(x_TMJ3: np.ndarray, layout: Layout = NTU25) -> np.ndarray:
     """
     x = np.asarray(x_TMJ3)
     if x.ndim != 4 or x.shape[-1] != 3 or x.shape[2] != layout.num_joints:
-        raise AlignmentError(f"view alignment needs (T, M, {layout.num_joints}, 3) {layout.name} joints, got shape {x.shape}")
+        raise AlignmentError(
+            f"view alignment needs (T, M, {layout.num_joints}, 3) {layout.name} joints, got shape {x.shape}"
+        )
     frame = view_frame(x, layout)
     if frame is None:
         return x.astype(np.float32)
@@ -394,8 +482,9 @@ class BodyRef:
         return {k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(self).items()}
 
     @staticmethod
-    def from_dict(d: dict[str, Any]) -> "BodyRef":
+    def from_dict(d: dict[str, Any]) -> BodyRef:
         """The inverse of ``to_dict``; a joint index must be an integer, a bone two of them."""
+
         def joint(v: Any) -> bool:
             return isinstance(v, int) and not isinstance(v, bool) and v >= 0
 
@@ -403,10 +492,13 @@ class BodyRef:
             raise NormalizationError(f"a body reference holds root, up, side, scale; got {d!r}")
         out = {}
         for k, v in d.items():
-            if v is not None and not (joint(v) if k == "root" else isinstance(v, (list, tuple)) and len(v) == 2
-                                      and all(joint(j) for j in v)):
-                raise NormalizationError(f"body reference {k!r}: expected {'a joint index' if k == 'root' else '[from, to] joint indices'}"
-                                         f" or null, got {v!r}")
+            if v is not None and not (
+                joint(v) if k == "root" else isinstance(v, (list, tuple)) and len(v) == 2 and all(joint(j) for j in v)
+            ):
+                raise NormalizationError(
+                    f"body reference {k!r}: expected {'a joint index' if k == 'root' else '[from, to] joint indices'}"
+                    f" or null, got {v!r}"
+                )
             out[k] = tuple(v) if isinstance(v, (list, tuple)) else v
         return BodyRef(**{"root": None, **out})
 
@@ -448,14 +540,17 @@ def _rotation(b_TJD: np.ndarray, ok_TJ: np.ndarray, ref: BodyRef) -> np.ndarray 
     return None if up is None or side is None else body_axes(up, side)
 
 
-def normalize_body(x_TMJD: np.ndarray, ref: BodyRef, *, center: str = "sample", rotate: bool = False,
-                   scale: bool = False) -> np.ndarray:
+def normalize_body(
+    x_TMJD: np.ndarray, ref: BodyRef, *, center: str = "sample", rotate: bool = False, scale: bool = False
+) -> np.ndarray:
     """One sample's points centred on the root (``center``: 'sample' its mean, 'frame' per frame, 'none'),
     optionally rotated into the body frame and divided by the reference bone's mean length; float32."""
     x = np.asarray(x_TMJD, np.float64)
     if x.ndim != 4 or x.shape[-1] not in (2, 3):
         raise NormalizationError(f"spatial normalisation needs (T, M, J, 2 or 3) points, got shape {x.shape}")
-    used = [j for j in [ref.root] if j is not None] + [j for bone in (ref.up, ref.side, ref.scale) if bone for j in bone]
+    used = [j for j in [ref.root] if j is not None] + [
+        j for bone in (ref.up, ref.side, ref.scale) if bone for j in bone
+    ]
     if used and max(used) >= x.shape[2]:
         raise NormalizationError(f"reference joints {used} outside the stream's {x.shape[2]} joints")
     ok_TMJ = present(x)

@@ -79,8 +79,9 @@ def pair_signs(x2_NJ2: np.ndarray, x3_NJ3: np.ndarray, min_corr: float = 0.5) ->
     return tuple(float(np.sign(c)) for c in corr)
 
 
-def pairs(point_shapes: dict[str, tuple[int, int, int] | None], values: dict[str, np.ndarray],
-          max_rows: int = 20_000) -> dict[str, tuple[str, tuple[float, float]]]:
+def pairs(
+    point_shapes: dict[str, tuple[int, int, int] | None], values: dict[str, np.ndarray], max_rows: int = 20_000
+) -> dict[str, tuple[str, tuple[float, float]]]:
     """Each 2D stream's 3D partner (same bodies and joints, its projection by ``pair_signs``) among ``values``'
     (sum T, F) training features (unstandardised); at most ``max_rows`` frames are read."""
     out = {}
@@ -120,12 +121,30 @@ def _rotation_BDD(key, b: int, d: int, bound: float) -> jax.Array:
     a_B3 = _uniform(key, (b, 3), bound)
     c, s = jnp.cos(a_B3), jnp.sin(a_B3)
     one, zero = jnp.ones(b), jnp.zeros(b)
-    rx = jnp.stack([jnp.stack([one, zero, zero], -1), jnp.stack([zero, c[:, 0], -s[:, 0]], -1),
-                    jnp.stack([zero, s[:, 0], c[:, 0]], -1)], -2)
-    ry = jnp.stack([jnp.stack([c[:, 1], zero, s[:, 1]], -1), jnp.stack([zero, one, zero], -1),
-                    jnp.stack([-s[:, 1], zero, c[:, 1]], -1)], -2)
-    rz = jnp.stack([jnp.stack([c[:, 2], -s[:, 2], zero], -1), jnp.stack([s[:, 2], c[:, 2], zero], -1),
-                    jnp.stack([zero, zero, one], -1)], -2)
+    rx = jnp.stack(
+        [
+            jnp.stack([one, zero, zero], -1),
+            jnp.stack([zero, c[:, 0], -s[:, 0]], -1),
+            jnp.stack([zero, s[:, 0], c[:, 0]], -1),
+        ],
+        -2,
+    )
+    ry = jnp.stack(
+        [
+            jnp.stack([c[:, 1], zero, s[:, 1]], -1),
+            jnp.stack([zero, one, zero], -1),
+            jnp.stack([-s[:, 1], zero, c[:, 1]], -1),
+        ],
+        -2,
+    )
+    rz = jnp.stack(
+        [
+            jnp.stack([c[:, 2], -s[:, 2], zero], -1),
+            jnp.stack([s[:, 2], c[:, 2], zero], -1),
+            jnp.stack([zero, zero, one], -1),
+        ],
+        -2,
+    )
     return rz @ ry @ rx
 
 
@@ -175,12 +194,14 @@ class _Draws:
     shift: jax.Array | None
     noise: jax.Array | None
 
-    def projected(self, signs: tuple[float, float]) -> "_Draws":
+    def projected(self, signs: tuple[float, float]) -> _Draws:
         """The draws of a 2D stream that is the projection of this 3D stream (axes' signs ``signs``)."""
         f = jnp.asarray(signs, jnp.float32)
-        return _Draws(None if self.affine is None else f[:, None] * self.affine[:, :2, :2] * f[None, :],
-                      None if self.shift is None else self.shift[..., :2] * f,
-                      None if self.noise is None else self.noise[..., :2] * f.astype(self.noise.dtype))
+        return _Draws(
+            None if self.affine is None else f[:, None] * self.affine[:, :2, :2] * f[None, :],
+            None if self.shift is None else self.shift[..., :2] * f,
+            None if self.noise is None else self.noise[..., :2] * f.astype(self.noise.dtype),
+        )
 
 
 def _draws(keys: dict[str, jax.Array], cfg: AugmentConfig, shape: tuple[int, ...], in_plane: bool = False) -> _Draws:
@@ -206,8 +227,14 @@ def _draws(keys: dict[str, jax.Array], cfg: AugmentConfig, shape: tuple[int, ...
     return _Draws(affine, shift, noise)
 
 
-def _augment_points(x: jax.Array, ok: jax.Array, keys: dict[str, jax.Array], cfg: AugmentConfig,
-                    mirror: tuple[int, ...] | None, draws: _Draws) -> tuple[jax.Array, jax.Array]:
+def _augment_points(
+    x: jax.Array,
+    ok: jax.Array,
+    keys: dict[str, jax.Array],
+    cfg: AugmentConfig,
+    mirror: tuple[int, ...] | None,
+    draws: _Draws,
+) -> tuple[jax.Array, jax.Array]:
     """The spatial ops on (B, T, M, J, D) points and their (B, T, M, J) presence, with the stream's ``draws``."""
     b, d = x.shape[0], x.shape[-1]
     ops = set(cfg.ops)
@@ -232,28 +259,42 @@ def _augment_points(x: jax.Array, ok: jax.Array, keys: dict[str, jax.Array], cfg
     return x, ok
 
 
-def make_augment(cfg: AugmentConfig, geometry: dict[str, StreamGeometry]) -> Callable[[dict[str, Any], jax.Array], dict[str, Any]]:
+def make_augment(
+    cfg: AugmentConfig, geometry: dict[str, StreamGeometry]
+) -> Callable[[dict[str, Any], jax.Array], dict[str, Any]]:
     """``augment(batch, key) -> batch``: ``cfg.ops`` on every stream of ``geometry``, then its standardisation."""
     spatial = SPATIAL & set(cfg.ops)
     for name, g in geometry.items():
         if spatial and g.shape is None:
-            raise AugmentError(f"stream {name!r} has no (M, J, D) points; it takes only crop_resize, not {sorted(spatial)}")
+            raise AugmentError(
+                f"stream {name!r} has no (M, J, D) points; it takes only crop_resize, not {sorted(spatial)}"
+            )
         if "flip" in spatial and g.mirror is None:
             raise AugmentError(f"flip needs the left-right joint map of stream {name!r}'s layout (name the layout)")
 
     partners = {g.pair[0] for g in geometry.values() if g.pair is not None}
     for name, g in geometry.items():
-        if g.pair is not None and (g.shape is None or g.shape[-1] != 2 or g.pair[0] not in geometry
-                                   or geometry[g.pair[0]].shape != (*g.shape[:2], 3)):
-            raise AugmentError(f"stream {name!r} is paired with {g.pair[0]!r}: a 2D stream needs a 3D stream of the "
-                               "same bodies and joints in the batch")
+        if g.pair is not None and (
+            g.shape is None
+            or g.shape[-1] != 2
+            or g.pair[0] not in geometry
+            or geometry[g.pair[0]].shape != (*g.shape[:2], 3)
+        ):
+            raise AugmentError(
+                f"stream {name!r} is paired with {g.pair[0]!r}: a 2D stream needs a 3D stream of the "
+                "same bodies and joints in the batch"
+            )
     # partners first: their draws are the ones a paired 2D stream projects
     order = sorted(geometry, key=lambda s: (s not in partners, geometry[s].pair is not None))
 
     def augment(batch: dict[str, Any], key: jax.Array) -> dict[str, Any]:
         keys = {op: jax.random.fold_in(key, i) for i, op in enumerate(OPS)}
         mask_BT = batch["mask"]
-        crop = _materialised(crop_positions(keys["crop_resize"], mask_BT, cfg.crop_min)) if "crop_resize" in cfg.ops else None
+        crop = (
+            _materialised(crop_positions(keys["crop_resize"], mask_BT, cfg.crop_min))
+            if "crop_resize" in cfg.ops
+            else None
+        )
         out = dict(batch)
         drawn: dict[str, _Draws] = {}
         for name in order:

@@ -10,8 +10,8 @@ from __future__ import annotations
 import dataclasses
 import math
 
-from jaxgest.errors import UserError
 from jaxgest.data.pipeline import CROPS  # noqa: F401 (how a sequence fills a row: a data choice)
+from jaxgest.errors import UserError
 
 OPTIMIZERS = ("sgd", "adam", "adamw")
 SCHEDULES = ("plateau", "cosine", "step", "constant")
@@ -28,8 +28,10 @@ def streaming_problem(crop: str | None) -> str | None:
     """Why a model trained with ``crop`` cannot label a live stream frame by frame, or None (the streaming
     loader, ``jaxgest.serving.load_recogniser``, refuses with it for a run and for an export)."""
     if eval_crop(crop or "start") == "uniform":
-        return ("trained with --crop uniform, on every sequence resampled to its frames; a live stream sees each "
-                "frame once, at its own rate; train the streaming model with --crop start")
+        return (
+            "trained with --crop uniform, on every sequence resampled to its frames; a live stream sees each "
+            "frame once, at its own rate; train the streaming model with --crop start"
+        )
     return None
 
 
@@ -132,9 +134,17 @@ def rule_batch(train_samples: int) -> int:
     return int(min(MAX_BATCH, max(MIN_BATCH, b)))
 
 
-def budget_rule(train_samples: int, *, epochs: float | None = EPOCHS, min_steps: int = MIN_STEPS, steps: int | None = None,
-                batch_size: int | None = None, warmup_steps: int | None = None, eval_every: int = 200,
-                early_stop: bool = True) -> Budget:
+def budget_rule(
+    train_samples: int,
+    *,
+    epochs: float | None = EPOCHS,
+    min_steps: int = MIN_STEPS,
+    steps: int | None = None,
+    batch_size: int | None = None,
+    warmup_steps: int | None = None,
+    eval_every: int = 200,
+    early_stop: bool = True,
+) -> Budget:
     """The default budget of ``train_samples`` clips; a value given (not None) wins over the rule's.
 
     batch: a power of two in [16, 64] with at least 4 steps an epoch; steps: max(epochs x steps an
@@ -151,7 +161,21 @@ def budget_rule(train_samples: int, *, epochs: float | None = EPOCHS, min_steps:
         why = f"{total:,} steps = max({epochs:g} epochs x {train_samples:,} clips / batch {bs} = {by_epochs:,}, floor {min_steps:,})"
     warm = warmup_steps if warmup_steps is not None else round(WARMUP_FRACTION * total)
     patience = max(math.ceil(PATIENCE_FRACTION * total), MIN_PATIENCE_EVALS * eval_every) if early_stop else 0
-    given = tuple(n for n, v in (("steps", steps), ("batch_size", batch_size), ("warmup_steps", warmup_steps)) if v is not None)
-    line = f"budget: {why}; batch {bs}; warmup {warm:,}; " + (f"early stop after {patience:,} steps" if patience else "no early stop")
-    return Budget(train_samples, bs, per_epoch, None if steps is not None else epochs, 0 if steps is not None else min_steps,
-                  total, warm, patience, given, line)
+    given = tuple(
+        n for n, v in (("steps", steps), ("batch_size", batch_size), ("warmup_steps", warmup_steps)) if v is not None
+    )
+    line = f"budget: {why}; batch {bs}; warmup {warm:,}; " + (
+        f"early stop after {patience:,} steps" if patience else "no early stop"
+    )
+    return Budget(
+        train_samples,
+        bs,
+        per_epoch,
+        None if steps is not None else epochs,
+        0 if steps is not None else min_steps,
+        total,
+        warm,
+        patience,
+        given,
+        line,
+    )

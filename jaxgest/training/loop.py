@@ -22,10 +22,10 @@ predictions, and process 0 alone writes these files (docs/DISTRIBUTED.md).
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import functools
 import json
-import contextlib
 import math
 import signal
 import sys
@@ -40,23 +40,21 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from jaxgest.training import augment as augment_lib
-from jaxgest.runs import checkpoint
-from jaxgest.devices import cpu
-from jaxgest.devices import distributed
-from jaxgest.data import shards
-from jaxgest.training import steps
-from jaxgest.data import pipeline as data_lib
-from jaxgest.devices import mesh as mesh_lib
-from jaxgest.data import reader
-from jaxgest.evaluation import metrics as metrics_lib
 from jaxgest import serialize as record_lib
-from jaxgest.runs import plots as report
-from jaxgest.runs import metrics_log as runlog
+from jaxgest.data import pipeline as data_lib
+from jaxgest.data import reader, shards
+from jaxgest.devices import cpu, distributed
+from jaxgest.devices import mesh as mesh_lib
 from jaxgest.errors import TrainingInterrupted, UserError
-from jaxgest.training.steps import TrainConfig, TrainState
-from jaxgest.training.config import eval_crop
+from jaxgest.evaluation import metrics as metrics_lib
 from jaxgest.models.task import Task
+from jaxgest.runs import checkpoint
+from jaxgest.runs import metrics_log as runlog
+from jaxgest.runs import plots as report
+from jaxgest.training import augment as augment_lib
+from jaxgest.training import steps
+from jaxgest.training.config import eval_crop
+from jaxgest.training.steps import TrainConfig, TrainState
 
 
 class NonFiniteLossError(UserError, FloatingPointError):
@@ -87,8 +85,10 @@ def _stop_requests(enabled: bool):
             signal.raise_signal(signum)
             return
         asked.append(signum)
-        print(f"\n{signal.Signals(signum).name}: stopping after this step, with a checkpoint (again: at once)",
-              file=sys.stderr)
+        print(
+            f"\n{signal.Signals(signum).name}: stopping after this step, with a checkpoint (again: at once)",
+            file=sys.stderr,
+        )
 
     old = {s: signal.signal(s, on_signal) for s in (signal.SIGTERM, signal.SIGINT)}
     try:
@@ -111,14 +111,16 @@ class Program:
     settings: int | None = None
 
 
-def single_program(task: Task, tx: optax.GradientTransformation, freeze: tuple[str, ...],
-                   augment: Callable | None = None) -> Program:
+def single_program(
+    task: Task, tx: optax.GradientTransformation, freeze: tuple[str, ...], augment: Callable | None = None
+) -> Program:
     """The steps of one run (``augment``: inside the train step, see ``jaxgest.training.augment``)."""
     return Program(steps.make_train_step(task, tx, freeze, augment), steps.make_eval_step(task))
 
 
-def augmentation(cfg: TrainConfig, data: data_lib.PreparedData, streams: tuple[str, ...],
-                 modality: str = "joint") -> Callable | None:
+def augmentation(
+    cfg: TrainConfig, data: data_lib.PreparedData, streams: tuple[str, ...], modality: str = "joint"
+) -> Callable | None:
     """The run's ``augment(batch, key)`` over ``streams`` (None without ops): geometry and normalisers from ``data``.
 
     Bones and motion are differences of points: a translation does not move them, so ``translate``
@@ -127,14 +129,23 @@ def augmentation(cfg: TrainConfig, data: data_lib.PreparedData, streams: tuple[s
     if not cfg.augment.ops:
         return None
     if modality != "joint" and "translate" in cfg.augment.ops:
-        cfg = dataclasses.replace(cfg, augment=dataclasses.replace(
-            cfg.augment, ops=tuple(op for op in cfg.augment.ops if op != "translate")))
+        cfg = dataclasses.replace(
+            cfg, augment=dataclasses.replace(cfg.augment, ops=tuple(op for op in cfg.augment.ops if op != "translate"))
+        )
         if not cfg.augment.ops:
             return None
     # a 2D stream that is the projection of a 3D one (x2d, x3d) is augmented by the projection of its transform
     pair = augment_lib.pairs({s: data.point_shapes.get(s) for s in streams}, {s: data.train[s].values for s in streams})
-    geometry = {s: augment_lib.StreamGeometry(data.point_shapes.get(s), data.mirrors.get(s), data.normalizers[s].mean_F,
-                                              data.normalizers[s].std_F, pair.get(s)) for s in streams}
+    geometry = {
+        s: augment_lib.StreamGeometry(
+            data.point_shapes.get(s),
+            data.mirrors.get(s),
+            data.normalizers[s].mean_F,
+            data.normalizers[s].std_F,
+            pair.get(s),
+        )
+        for s in streams
+    }
     return augment_lib.make_augment(cfg.augment, geometry)
 
 
@@ -153,11 +164,14 @@ def _per_setting(tree: Any, settings: int | None) -> list[Any]:
 
 def _pair_of(k: str, preds: dict[str, Any]) -> bool:
     """``k`` is one half of a ``<name>/correct`` + ``<name>/count`` pair of per-sample sums in ``preds``."""
-    return (k.endswith("/correct") and f"{k[:-8]}/count" in preds) or (k.endswith("/count") and f"{k[:-6]}/correct" in preds)
+    return (k.endswith("/correct") and f"{k[:-8]}/count" in preds) or (
+        k.endswith("/count") and f"{k[:-6]}/correct" in preds
+    )
 
 
-def _head_metrics(loss_sum: float, weight_sum: float, preds: dict[str, np.ndarray], labels: np.ndarray,
-                  ce_sum: float | None = None) -> dict[str, float]:
+def _head_metrics(
+    loss_sum: float, weight_sum: float, preds: dict[str, np.ndarray], labels: np.ndarray, ce_sum: float | None = None
+) -> dict[str, float]:
     """Loss (and its cross-entropy ``ce``) and the accuracy of every head; a ``<name>/correct`` + ``<name>/count`` pair pools its sums."""
     metrics = {"loss": float(loss_sum) / max(weight_sum, 1.0), "samples": int(weight_sum)}
     if ce_sum is not None:
@@ -223,13 +237,25 @@ def evaluate(
         raise ValueError(f"clips must be >= 1, got {clips}")
     rows = mesh_lib.process_rows(batch_size, mesh)
     total = data_lib.num_eval_batches(len(labels), batch_size)
-    bar = tqdm(total=total * clips, desc="evaluate" if clips == 1 else f"evaluate ({clips} clips)", unit="batch",
-               disable=not progress, leave=False)
+    bar = tqdm(
+        total=total * clips,
+        desc="evaluate" if clips == 1 else f"evaluate ({clips} clips)",
+        unit="batch",
+        disable=not progress,
+        leave=False,
+    )
     passes = []
     for clip in range(clips):
         loss_sum, weight_sum, ce_sum, preds = np.zeros(() if settings is None else (settings,)), 0.0, None, {}
-        batches = data_lib.eval_batches(streams, labels, batch_size=batch_size, frames=frames, rows=rows, crop=crop,
-                                        clip=None if clips == 1 else (clip, clips))
+        batches = data_lib.eval_batches(
+            streams,
+            labels,
+            batch_size=batch_size,
+            frames=frames,
+            rows=rows,
+            crop=crop,
+            clip=None if clips == 1 else (clip, clips),
+        )
         for i, batch in enumerate(batches):
             out = jax.device_get(eval_step(state, mesh_lib.shard_batch(batch, mesh), weights))
             valid = data_lib.eval_positions(len(labels), batch_size, i * batch_size)[1]  # of the whole (global) batch
@@ -248,8 +274,12 @@ def evaluate(
     loss_sum, ce_sum, weight_sum, preds = passes[0] if clips == 1 else _average_clips(passes, primary)
     if settings is None:
         return _head_metrics(loss_sum, weight_sum, preds, labels, ce_sum), preds
-    return [_head_metrics(loss_sum[i], weight_sum, {k: v[i] for k, v in preds.items()}, labels, None if ce_sum is None else ce_sum[i])
-            for i in range(settings)], preds
+    return [
+        _head_metrics(
+            loss_sum[i], weight_sum, {k: v[i] for k, v in preds.items()}, labels, None if ce_sum is None else ce_sum[i]
+        )
+        for i in range(settings)
+    ], preds
 
 
 def _average_clips(passes: list[tuple], primary: str | None) -> tuple:
@@ -276,8 +306,14 @@ def _average_clips(passes: list[tuple], primary: str | None) -> tuple:
 # --------------------------------------------------------------------------- run records
 
 
-def run_record(task: Task, train_cfg: TrainConfig, data_cfg: data_lib.DataConfig, data: data_lib.PreparedData,
-               weights: Any = None, extra: dict[str, Any] | None = None) -> dict[str, Any]:
+def run_record(
+    task: Task,
+    train_cfg: TrainConfig,
+    data_cfg: data_lib.DataConfig,
+    data: data_lib.PreparedData,
+    weights: Any = None,
+    extra: dict[str, Any] | None = None,
+) -> dict[str, Any]:
     """run.json: what evaluation, resume and staged training read back (``extra``: e.g. the budget rule's record)."""
     return {
         **record_lib.jsonable(extra or {}),
@@ -299,7 +335,9 @@ RESUMABLE_FIELDS = frozenset({"steps", "eval_every", "log_every", "keep_checkpoi
 
 def check_resume_record(path: Path, record: dict[str, Any]) -> None:
     """A workdir may be resumed (and extended with more steps) only by the same experiment."""
-    old = record_lib.jsonable(checkpoint.read_run(Path(path).parent, Path(path).name))  # a run.json of float32 noise too
+    old = record_lib.jsonable(
+        checkpoint.read_run(Path(path).parent, Path(path).name)
+    )  # a run.json of float32 noise too
     # a field that a run.json predates counts as its default (the run was made with it)
     old["data_config"] = record_lib.jsonable(checkpoint.data_config_of(old))
     old["train_config"] = record_lib.jsonable(checkpoint.train_config_of(old))
@@ -314,8 +352,10 @@ def check_resume_record(path: Path, record: dict[str, Any]) -> None:
     if strip(old) != strip(record):
         diff = runlog.record_diff(strip(old), strip(record))
         shown = "; ".join(diff[:8]) + (f"; and {len(diff) - 8} more" if len(diff) > 8 else "")
-        raise ResumeMismatchError(f"{path}: workdir holds a different experiment (run.json -> this command: {shown}); "
-                                  "use a new --workdir, or repeat the run with --config")
+        raise ResumeMismatchError(
+            f"{path}: workdir holds a different experiment (run.json -> this command: {shown}); "
+            "use a new --workdir, or repeat the run with --config"
+        )
 
 
 MetricsLog = runlog.MetricsLog  # metrics.jsonl (with times) and TensorBoard events beside it
@@ -381,8 +421,9 @@ def early_stop(history: Sequence[Evaluation], step: int, rules: LoopRules) -> in
     return step if step < rules.steps and plateaued(history, rules.patience) else None
 
 
-def best_choice(best: dict[str, Any] | None, step: int, metrics: dict[str, float],
-                primary: str) -> dict[str, Any] | None:
+def best_choice(
+    best: dict[str, Any] | None, step: int, metrics: dict[str, float], primary: str
+) -> dict[str, Any] | None:
     """The best-validation record after the evaluation ``metrics`` at ``step``: this one where its accuracy beats
     ``best``'s, else ``best``."""
     acc = metrics.get(f"accuracy/{primary}")
@@ -404,17 +445,25 @@ def after_evaluation(loop: LoopState, val: Sequence[dict[str, float]], rules: Lo
     acc = first.get(f"accuracy/{rules.primary}")
     history = loop.history + ((step, acc, first["loss"]),) if rules.patience and acc is not None else loop.history
     best = best_choice(loop.best, step, first, rules.primary) if rules.keep_best else loop.best
-    return dataclasses.replace(loop, diverged=diverged_after(loop.diverged, [m["loss"] for m in val], step),
-                               history=history, best=best, new_best=best is not loop.best, val=tuple(val),
-                               stopped_at=early_stop(history, step, rules))
+    return dataclasses.replace(
+        loop,
+        diverged=diverged_after(loop.diverged, [m["loss"] for m in val], step),
+        history=history,
+        best=best,
+        new_best=best is not loop.best,
+        val=tuple(val),
+        stopped_at=early_stop(history, step, rules),
+    )
 
 
-def resumed_loop(start: int, history: Sequence[Evaluation], best: dict[str, Any] | None, settings: int | None,
-                 rules: LoopRules) -> LoopState:
+def resumed_loop(
+    start: int, history: Sequence[Evaluation], best: dict[str, Any] | None, settings: int | None, rules: LoopRules
+) -> LoopState:
     """The loop state at step ``start`` (0, or a checkpoint's): a run that had plateaued there stops at once, as the
     uninterrupted run did."""
-    return LoopState(start, (None,) * (settings or 1), tuple(history), best,
-                     stopped_at=early_stop(history, start, rules))
+    return LoopState(
+        start, (None,) * (settings or 1), tuple(history), best, stopped_at=early_stop(history, start, rules)
+    )
 
 
 # --------------------------------------------------------------------------- the loop
@@ -466,8 +515,9 @@ class _Run:
             self.best_mgr.close()
 
 
-def _holding_workdir(fit_fn: Callable[..., "Fitted"]) -> Callable[..., "Fitted"]:
+def _holding_workdir(fit_fn: Callable[..., Fitted]) -> Callable[..., Fitted]:
     """``fit`` with WORKDIR/.lock held (jaxgest.runs.checkpoint.workdir_lock): one run per workdir at a time."""
+
     @functools.wraps(fit_fn)
     def locked(task: Task, data_cfg: data_lib.DataConfig, train_cfg: TrainConfig, workdir: str | Path, *args, **kw):
         with checkpoint.workdir_lock(workdir):
@@ -517,12 +567,23 @@ def fit(
     state = mesh_lib.place(state, mesh)
     settings_here = _settings_here(state, mesh)
     train_step, eval_step = _compiled(program, mesh, group)
-    run = _Run(cfg=train_cfg, plateau_cfg=_plateau_config(train_cfg, len(data.train_labels)), workdir=workdir,
-               data=data, val_name=data.validation.get("split") or data_cfg.test_split, mesh=mesh, group=group,
-               primary=primary, settings=k, train_step=train_step, eval_step=eval_step,
-               weights=mesh_lib.place(jax.tree_util.tree_map(jnp.asarray, weights), mesh), mgr=mgr,
-               log=MetricsLog(workdir / "metrics.jsonl", resume_step=start) if primary else _NoLog(),
-               best_mgr=checkpoint.manager(workdir / "best", 1) if k is None and train_cfg.best_checkpoint else None)
+    run = _Run(
+        cfg=train_cfg,
+        plateau_cfg=_plateau_config(train_cfg, len(data.train_labels)),
+        workdir=workdir,
+        data=data,
+        val_name=data.validation.get("split") or data_cfg.test_split,
+        mesh=mesh,
+        group=group,
+        primary=primary,
+        settings=k,
+        train_step=train_step,
+        eval_step=eval_step,
+        weights=mesh_lib.place(jax.tree_util.tree_map(jnp.asarray, weights), mesh),
+        mgr=mgr,
+        log=MetricsLog(workdir / "metrics.jsonl", resume_step=start) if primary else _NoLog(),
+        best_mgr=checkpoint.manager(workdir / "best", 1) if k is None and train_cfg.best_checkpoint else None,
+    )
     if resumed_from is not None and progress:
         tqdm.write(f"resuming {workdir} from step {resumed_from} of {train_cfg.steps}", file=sys.stderr)  # by the bar
     rules = _rules(task, data_cfg, train_cfg, run)
@@ -531,10 +592,19 @@ def fit(
 
     # ---- train: metrics stay on device, fetched one log interval behind; every setting sees the same batch
     end = train_cfg.steps if loop.stopped_at is None else start
-    batches = data_lib.Prefetch(data_lib.train_batches(
-        data.train, data.train_labels, batch_size=train_cfg.batch_size, frames=train_cfg.frames, seed=train_cfg.seed,
-        start_step=start, num_steps=max(0, end - start), crop=train_cfg.crop,
-        rows=mesh_lib.process_rows(train_cfg.batch_size, mesh)))  # a process builds only its rows
+    batches = data_lib.Prefetch(
+        data_lib.train_batches(
+            data.train,
+            data.train_labels,
+            batch_size=train_cfg.batch_size,
+            frames=train_cfg.frames,
+            seed=train_cfg.seed,
+            start_step=start,
+            num_steps=max(0, end - start),
+            crop=train_cfg.crop,
+            rows=mesh_lib.process_rows(train_cfg.batch_size, mesh),
+        )
+    )  # a process builds only its rows
     bar = tqdm(total=train_cfg.steps, initial=start, desc=desc, unit="step", disable=not progress, dynamic_ncols=True)
     in_flight = cpu.InFlight(2)
     timed_since = None
@@ -565,8 +635,9 @@ def fit(
                 if loop.new_best:
                     _save_best(run, state, loop.best)
                 if loop.stopped_at is not None:
-                    run.log.write({"event": "early_stop", "step": loop.step, "patience": rules.patience,
-                                   "best": loop.best})
+                    run.log.write(
+                        {"event": "early_stop", "step": loop.step, "patience": rules.patience, "best": loop.best}
+                    )
                     bar.update(1)
                     break
             bar.update(1)
@@ -587,9 +658,12 @@ def fit(
     if loop.stopped_at is not None and run.best_mgr is not None and loop.best is not None:
         state = _restore_best(run, state, loop.best["step"])
         if progress:
-            tqdm.write(f"early stop at step {loop.stopped_at} of {train_cfg.steps} (no validation gain in "
-                       f"{rules.patience} steps); the result is the best-validation checkpoint, step "
-                       f"{loop.best['step']}", file=sys.stderr)
+            tqdm.write(
+                f"early stop at step {loop.stopped_at} of {train_cfg.steps} (no validation gain in "
+                f"{rules.patience} steps); the result is the best-validation checkpoint, step "
+                f"{loop.best['step']}",
+                file=sys.stderr,
+            )
     host, test, preds = _test(run, state, task, progress)
     run.mgr.close()
     best = _test_best(run, state, task, loop.best)
@@ -597,16 +671,33 @@ def fit(
         run.best_mgr.close()
     run.log.close()
     devices = [str(d) for d in (mesh.devices.flat if mesh is not None else jax.devices()[:1])]
-    return Fitted(host, data, test, preds, resumed_from, samples_per_s, list(loop.diverged), devices, list(loop.val),
-                  best, loop.stopped_at, settings_here)
+    return Fitted(
+        host,
+        data,
+        test,
+        preds,
+        resumed_from,
+        samples_per_s,
+        list(loop.diverged),
+        devices,
+        list(loop.val),
+        best,
+        loop.stopped_at,
+        settings_here,
+    )
 
 
 # --------------------------------------------------------------------------- the loop's sections, in their order
 
 
-def _data_and_record(data_cfg: data_lib.DataConfig, train_cfg: TrainConfig, workdir: Path,
-                     record: Callable[[data_lib.PreparedData], dict[str, Any]], record_name: str,
-                     primary: bool) -> data_lib.PreparedData:
+def _data_and_record(
+    data_cfg: data_lib.DataConfig,
+    train_cfg: TrainConfig,
+    workdir: Path,
+    record: Callable[[data_lib.PreparedData], dict[str, Any]],
+    record_name: str,
+    primary: bool,
+) -> data_lib.PreparedData:
     """The prepared data (a resumed run keeps its normalisers) and its run record, written once the workdir is
     known to hold no other experiment (``check_resume_record``)."""
     record_path = workdir / record_name
@@ -622,8 +713,14 @@ def _data_and_record(data_cfg: data_lib.DataConfig, train_cfg: TrainConfig, work
     return data
 
 
-def _first_state(task: Task, data_cfg: data_lib.DataConfig, train_cfg: TrainConfig, data: data_lib.PreparedData,
-                 make_program: Callable, init_params: Callable | None) -> tuple[Program, TrainState]:
+def _first_state(
+    task: Task,
+    data_cfg: data_lib.DataConfig,
+    train_cfg: TrainConfig,
+    data: data_lib.PreparedData,
+    make_program: Callable,
+    init_params: Callable | None,
+) -> tuple[Program, TrainState]:
     """The program and its initial state (S copies of one initialisation for a sweep), on the host."""
     bs = train_cfg.batch_size
     data_lib.check_batch_memory(data.train, max(bs, train_cfg.eval_batch_size or bs), train_cfg.frames)
@@ -644,9 +741,15 @@ def _mesh(train_cfg: TrainConfig, settings: int | None, group: bool, primary: bo
     if settings is not None and group:
         mesh = mesh_lib.settings_mesh(settings) or mesh
         if primary:
-            print(f"sweep: {settings} settings over {distributed.process_count()} processes, " + (
-                  f"{settings // distributed.process_count()} each" if mesh_lib.splits_settings(mesh) else
-                  "all of them in every process (the count does not divide over the processes)"), file=sys.stderr)
+            print(
+                f"sweep: {settings} settings over {distributed.process_count()} processes, "
+                + (
+                    f"{settings // distributed.process_count()} each"
+                    if mesh_lib.splits_settings(mesh)
+                    else "all of them in every process (the count does not divide over the processes)"
+                ),
+                file=sys.stderr,
+            )
     bs, eval_bs = train_cfg.batch_size, train_cfg.eval_batch_size or train_cfg.batch_size
     if mesh is not None and (bs % mesh.shape["data"] or eval_bs % mesh.shape["data"]):  # split settings: a process's
         raise UserError(f"batch sizes {bs}/{eval_bs} must divide over {mesh.shape['data']} devices")
@@ -679,8 +782,10 @@ def _compiled(program: Program, mesh: jax.sharding.Mesh | None, group: bool) -> 
     whole = {"out_shardings": mesh_lib.replicated(mesh)} if group else {}
     split = mesh_lib.splits_settings(mesh)
     train_out = {"out_shardings": (mesh_lib.settings_sharding(mesh), mesh_lib.replicated(mesh))} if split else whole
-    return (cpu.jit(mesh_lib.over_settings(program.train_step, mesh), donate_argnums=0, **train_out),
-            cpu.jit(mesh_lib.over_settings(program.eval_step, mesh), **whole))
+    return (
+        cpu.jit(mesh_lib.over_settings(program.train_step, mesh), donate_argnums=0, **train_out),
+        cpu.jit(mesh_lib.over_settings(program.eval_step, mesh), **whole),
+    )
 
 
 def _settings_here(state: TrainState, mesh: jax.sharding.Mesh | None) -> int | None:
@@ -696,8 +801,14 @@ def _rules(task: Task, data_cfg: data_lib.DataConfig, train_cfg: TrainConfig, ru
     has the log)."""
     one = run.settings is None
     patience = train_cfg.early_stop_patience if one and not run.group and run.val_name != data_cfg.test_split else 0
-    return LoopRules(train_cfg.steps, train_cfg.log_every, train_cfg.eval_every, task.primary, patience,
-                     keep_best=run.best_mgr is not None)
+    return LoopRules(
+        train_cfg.steps,
+        train_cfg.log_every,
+        train_cfg.eval_every,
+        task.primary,
+        patience,
+        keep_best=run.best_mgr is not None,
+    )
 
 
 def _best_so_far(run: _Run) -> dict[str, Any] | None:
@@ -712,8 +823,10 @@ def _stop_if_not_finite(run: _Run, losses: Any, step: int, what: str) -> None:
         return
     for v in np.atleast_1d(np.asarray(losses, np.float64)):
         if not math.isfinite(v):
-            raise NonFiniteLossError(f"step {step}: {what} loss is {v}; stopped. {_latest(run.mgr).capitalize()} "
-                                     f"in {run.workdir / 'checkpoints'}")
+            raise NonFiniteLossError(
+                f"step {step}: {what} loss is {v}; stopped. {_latest(run.mgr).capitalize()} "
+                f"in {run.workdir / 'checkpoints'}"
+            )
 
 
 def _interrupted(run: _Run, state: TrainState, loop: LoopState, signum: int, bar) -> TrainingInterrupted:
@@ -724,8 +837,12 @@ def _interrupted(run: _Run, state: TrainState, loop: LoopState, signum: int, bar
         checkpoint.save(run.mgr, mesh_lib.gather(state, run.mesh), loop.step)
     name = signal.Signals(signum).name
     run.log.write({"event": "interrupted", "step": loop.step, "signal": name})
-    return TrainingInterrupted(f"{name} at step {loop.step} of {run.cfg.steps}: checkpoint saved in {run.workdir}; "
-                               "give the same command again to resume", signum, loop.step)
+    return TrainingInterrupted(
+        f"{name} at step {loop.step} of {run.cfg.steps}: checkpoint saved in {run.workdir}; "
+        "give the same command again to resume",
+        signum,
+        loop.step,
+    )
 
 
 def _write_train_log(run: _Run, loop: LoopState, bar) -> LoopState:
@@ -735,13 +852,15 @@ def _write_train_log(run: _Run, loop: LoopState, bar) -> LoopState:
     step, metrics = loop.pending
     values = {name: np.asarray(v, np.float64) for name, v in jax.device_get(metrics).items()}
     if "learning_rate" in values:  # the step reports the base (plateau-scaled) rate; the schedule multiplies it
-        values["learning_rate"] = np.asarray(steps.learning_rate_at(run.cfg, values["learning_rate"], step - 1),
-                                             np.float64)
+        values["learning_rate"] = np.asarray(
+            steps.learning_rate_at(run.cfg, values["learning_rate"], step - 1), np.float64
+        )
     _stop_if_not_finite(run, values["loss"], step, "training")
     diverged = diverged_after(loop.diverged, values["loss"], step)
     for i, row in enumerate(_per_setting(values, run.settings)):
-        run.log.write({"event": "train", "step": step, **_tag(i, run.settings),
-                       **{name: float(v) for name, v in row.items()}})
+        run.log.write(
+            {"event": "train", "step": step, **_tag(i, run.settings), **{name: float(v) for name, v in row.items()}}
+        )
     bar.set_postfix(_postfix(values, diverged, run.settings), refresh=False)
     return dataclasses.replace(loop, pending=None, diverged=diverged)
 
@@ -754,20 +873,37 @@ def _tag(i: int, settings: int | None) -> dict[str, int]:
 def _postfix(values: dict[str, np.ndarray], diverged: tuple[int | None, ...], settings: int | None) -> dict[str, Any]:
     """The progress bar's summary of a train log line."""
     if settings is None:
-        return {label: f"{float(values[n]):.4g}" for n, label in (
-            ("loss", "batch loss"), ("accuracy", "batch acc"), ("learning_rate", "lr")) if n in values}
+        return {
+            label: f"{float(values[n]):.4g}"
+            for n, label in (("loss", "batch loss"), ("accuracy", "batch acc"), ("learning_rate", "lr"))
+            if n in values
+        }
     # the settings' losses weigh their terms differently: their batch accuracies compare, their losses do not
-    best = ({"best batch acc": f"{np.nanmax(values['accuracy']):.4g}"} if "accuracy" in values
-            else {"best ce": f"{np.nanmin(values['ce']):.4g}"} if "ce" in values else {})
+    best = (
+        {"best batch acc": f"{np.nanmax(values['accuracy']):.4g}"}
+        if "accuracy" in values
+        else {"best ce": f"{np.nanmin(values['ce']):.4g}"}
+        if "ce" in values
+        else {}
+    )
     return {**best, "diverged": sum(d is not None for d in diverged)}
 
 
 def _evaluate(run: _Run, state: TrainState, step: int) -> tuple[TrainState, list[dict[str, float]]]:
     """The validation metrics at ``step`` (one dict per setting), logged and checkpointed, with the state's learning
     rate reduced where the validation loss plateaued (schedule plateau)."""
-    val, _ = evaluate(run.eval_step, state, run.data.val, run.data.val_labels, run.weights,
-                      batch_size=run.cfg.eval_batch_size or run.cfg.batch_size, frames=run.cfg.frames, mesh=run.mesh,
-                      settings=run.settings, crop=eval_crop(run.cfg.crop))
+    val, _ = evaluate(
+        run.eval_step,
+        state,
+        run.data.val,
+        run.data.val_labels,
+        run.weights,
+        batch_size=run.cfg.eval_batch_size or run.cfg.batch_size,
+        frames=run.cfg.frames,
+        mesh=run.mesh,
+        settings=run.settings,
+        crop=eval_crop(run.cfg.crop),
+    )
     val = [val] if run.settings is None else val
     val_loss = np.asarray([m["loss"] for m in val]).reshape(np.shape(state.plateau.best))
     _stop_if_not_finite(run, val_loss, step, "validation")
@@ -776,19 +912,33 @@ def _evaluate(run: _Run, state: TrainState, step: int) -> tuple[TrainState, list
     scale = np.atleast_1d(np.asarray(jax.device_get(mesh_lib.gather(state.plateau.scale, run.mesh))))
     for i, m in enumerate(val):
         lr = steps.learning_rate_at(run.cfg, run.cfg.learning_rate * float(scale[i]), step - 1)
-        run.log.write({"event": "eval", "step": step, **_tag(i, run.settings), "split": run.val_name, **m,
-                       "learning_rate": float(lr)})
+        run.log.write(
+            {
+                "event": "eval",
+                "step": step,
+                **_tag(i, run.settings),
+                "split": run.val_name,
+                **m,
+                "learning_rate": float(lr),
+            }
+        )
     checkpoint.save(run.mgr, mesh_lib.gather(state, run.mesh), step)
     return state, val
 
 
 def _reduce_on_plateau(run: _Run, state: TrainState, val_loss: np.ndarray) -> TrainState:
     """``state`` with its plateau counters and learning rate after the validation loss (``steps.plateau_update``)."""
-    plateau, opt_state = steps.plateau_update(jax.device_get(mesh_lib.gather(state.plateau, run.mesh)),
-                                              jax.device_get(mesh_lib.gather(state.opt_state, run.mesh)),
-                                              val_loss, run.plateau_cfg, run.cfg.learning_rate)
-    return state.replace(plateau=mesh_lib.place(plateau, run.mesh),
-                         opt_state=mesh_lib.place(jax.tree_util.tree_map(jnp.asarray, opt_state), run.mesh))
+    plateau, opt_state = steps.plateau_update(
+        jax.device_get(mesh_lib.gather(state.plateau, run.mesh)),
+        jax.device_get(mesh_lib.gather(state.opt_state, run.mesh)),
+        val_loss,
+        run.plateau_cfg,
+        run.cfg.learning_rate,
+    )
+    return state.replace(
+        plateau=mesh_lib.place(plateau, run.mesh),
+        opt_state=mesh_lib.place(jax.tree_util.tree_map(jnp.asarray, opt_state), run.mesh),
+    )
 
 
 def _save_best(run: _Run, state: TrainState, best: dict[str, Any]) -> None:
@@ -801,8 +951,10 @@ def _save_best(run: _Run, state: TrainState, best: dict[str, Any]) -> None:
 
 def _last_logged_eval(workdir: Path, upto: int) -> tuple[dict[str, float], ...]:
     """The metrics of the last validation evaluation that metrics.jsonl holds up to step ``upto`` (none: ())."""
-    return tuple({key: v for key, v in r.items() if key not in ("event", "step", "split", "learning_rate", "time")}
-                 for r in _logged_evals(workdir / "metrics.jsonl", upto)[-1:])
+    return tuple(
+        {key: v for key, v in r.items() if key not in ("event", "step", "split", "learning_rate", "time")}
+        for r in _logged_evals(workdir / "metrics.jsonl", upto)[-1:]
+    )
 
 
 def _throughput(timed_since: float | None, timed_steps: int, samples_per_step: int) -> float | None:
@@ -818,14 +970,25 @@ def _restore_best(run: _Run, state: TrainState, step: int) -> TrainState:
     return mesh_lib.replicate(checkpoint.restore(run.best_mgr, jax.device_get(state), step), run.mesh)
 
 
-def _test(run: _Run, state: TrainState, task: Task, progress: bool) -> tuple[TrainState, list[dict[str, float]],
-                                                                             dict[str, np.ndarray]]:
+def _test(
+    run: _Run, state: TrainState, task: Task, progress: bool
+) -> tuple[TrainState, list[dict[str, float]], dict[str, np.ndarray]]:
     """(the state on the host, test metrics per setting, predictions) of the final evaluation on every test sample,
     logged; predictions.npz holds every test sample's id, label, predicted classes and (where the model has them)
     class scores."""
-    test, preds = evaluate(run.eval_step, state, run.data.test, run.data.test_labels, run.weights,
-                           batch_size=run.cfg.eval_batch_size or run.cfg.batch_size, frames=run.cfg.frames,
-                           mesh=run.mesh, settings=run.settings, progress=progress, **_test_clips(run, task))
+    test, preds = evaluate(
+        run.eval_step,
+        state,
+        run.data.test,
+        run.data.test_labels,
+        run.weights,
+        batch_size=run.cfg.eval_batch_size or run.cfg.batch_size,
+        frames=run.cfg.frames,
+        mesh=run.mesh,
+        settings=run.settings,
+        progress=progress,
+        **_test_clips(run, task),
+    )
     test = [test] if run.settings is None else test
     host = jax.device_get(mesh_lib.gather(state, run.mesh))
     for i, (m, one) in enumerate(zip(test, _per_setting(host, run.settings))):
@@ -844,9 +1007,17 @@ def _test_best(run: _Run, state: TrainState, task: Task, best: dict[str, Any] | 
     """The best-validation checkpoint's record with its test metrics (logged), where the run kept one."""
     if run.best_mgr is None or best is None:
         return None
-    best_test, _ = evaluate(run.eval_step, _restore_best(run, state, best["step"]), run.data.test, run.data.test_labels,
-                            run.weights, batch_size=run.cfg.eval_batch_size or run.cfg.batch_size,
-                            frames=run.cfg.frames, mesh=run.mesh, **_test_clips(run, task))
+    best_test, _ = evaluate(
+        run.eval_step,
+        _restore_best(run, state, best["step"]),
+        run.data.test,
+        run.data.test_labels,
+        run.weights,
+        batch_size=run.cfg.eval_batch_size or run.cfg.batch_size,
+        frames=run.cfg.frames,
+        mesh=run.mesh,
+        **_test_clips(run, task),
+    )
     run.log.write({"event": "test_best", "step": best["step"], **best_test})
     return {**best, "test": best_test}
 
@@ -855,14 +1026,20 @@ def _logged_evals(path: Path, upto: int) -> list[dict[str, Any]]:
     """The validation evaluations of one run that its metrics.jsonl holds up to step ``upto``."""
     if not path.exists():
         return []
-    return [r for r in report.read_metrics(path)
-            if r.get("event") == "eval" and "setting" not in r and isinstance(r.get("step"), int) and r["step"] <= upto]
+    return [
+        r
+        for r in report.read_metrics(path)
+        if r.get("event") == "eval" and "setting" not in r and isinstance(r.get("step"), int) and r["step"] <= upto
+    ]
 
 
 def _eval_history(path: Path, primary: str, upto: int) -> list[tuple[int, float, float]]:
     """(step, accuracy, loss) of the validation evaluations a run logged up to step ``upto`` (resume: early stop)."""
-    return [(r["step"], r[f"accuracy/{primary}"], r["loss"]) for r in _logged_evals(path, upto)
-            if f"accuracy/{primary}" in r]
+    return [
+        (r["step"], r[f"accuracy/{primary}"], r["loss"])
+        for r in _logged_evals(path, upto)
+        if f"accuracy/{primary}" in r
+    ]
 
 
 def _latest(mgr) -> str:
@@ -926,25 +1103,45 @@ def train_and_evaluate(
     carved, held_out = len(select.data.train_labels), len(select.data.val_labels)
     ran = select.stopped_at or train_cfg.steps
     refit_cfg = refit_config(train_cfg, ran, carved, held_out)
-    refit = {"selected_steps": ran, "early_stop": select.stopped_at is not None, "selection_clips": carved,
-             "validation_clips": held_out, "train_clips": carved + held_out, "steps": refit_cfg.steps,
-             "warmup_steps": refit_cfg.warmup_steps, "select_workdir": SELECT, "validation": select.data.validation,
-             # what the command asked (--config WORKDIR repeats it, selection and refit): train_config and
-             # data_config above are those of the refit itself
-             "train_config": record_lib.jsonable(train_cfg), "data_config": record_lib.jsonable(data_cfg)}
+    refit = {
+        "selected_steps": ran,
+        "early_stop": select.stopped_at is not None,
+        "selection_clips": carved,
+        "validation_clips": held_out,
+        "train_clips": carved + held_out,
+        "steps": refit_cfg.steps,
+        "warmup_steps": refit_cfg.warmup_steps,
+        "select_workdir": SELECT,
+        "validation": select.data.validation,
+        # what the command asked (--config WORKDIR repeats it, selection and refit): train_config and
+        # data_config above are those of the refit itself
+        "train_config": record_lib.jsonable(train_cfg),
+        "data_config": record_lib.jsonable(data_cfg),
+    }
     if progress:
-        print(f"refit: {refit_cfg.steps:,} steps on all {carved + held_out:,} training clips = {ran:,} steps of the "
-              f"selection run ({'early stop' if select.stopped_at else 'its budget'}) x {carved + held_out} / {carved} "
-              f"clips; warmup {refit_cfg.warmup_steps:,}", file=sys.stderr)
+        print(
+            f"refit: {refit_cfg.steps:,} steps on all {carved + held_out:,} training clips = {ran:,} steps of the "
+            f"selection run ({'early stop' if select.stopped_at else 'its budget'}) x {carved + held_out} / {carved} "
+            f"clips; warmup {refit_cfg.warmup_steps:,}",
+            file=sys.stderr,
+        )
     whole = dataclasses.replace(data_cfg, val_fraction=0.0)
     fitted = _fit_one(task, whole, refit_cfg, workdir, weights, init_params, progress, {**extra, "refit": refit})
     results = _results(task, whole, refit_cfg, fitted)
-    results["validation"] = {"split": None, "note": f"refit on the whole {data_cfg.train_split} split; its step count "
-                             f"chosen on the validation of {SELECT}/", "selection": select.data.validation}
+    results["validation"] = {
+        "split": None,
+        "note": f"refit on the whole {data_cfg.train_split} split; its step count "
+        f"chosen on the validation of {SELECT}/",
+        "selection": select.data.validation,
+    }
     results["val_accuracy"] = None
     refit = {k: v for k, v in refit.items() if k not in ("train_config", "data_config")}
-    results["refit"] = {**refit, "selection_results": {k: selected[k] for k in (
-        "test_accuracy", "val_accuracy", "best_val", "steps", "test_metrics")}}
+    results["refit"] = {
+        **refit,
+        "selection_results": {
+            k: selected[k] for k in ("test_accuracy", "val_accuracy", "best_val", "steps", "test_metrics")
+        },
+    }
     return _write_results(workdir, results)
 
 
@@ -953,18 +1150,39 @@ def refit_config(cfg: TrainConfig, ran: int, carved: int, held_out: int) -> Trai
     warmup scaled alike, one evaluation at the end, no early stop, no best checkpoint (no validation is left)."""
     steps_ = max(1, math.ceil(ran * (carved + held_out) / max(1, carved)))
     warmup = round(cfg.warmup_steps * steps_ / cfg.steps)
-    return dataclasses.replace(cfg, steps=steps_, warmup_steps=warmup, eval_every=steps_, early_stop_patience=0,
-                               best_checkpoint=False, refit=False)
+    return dataclasses.replace(
+        cfg,
+        steps=steps_,
+        warmup_steps=warmup,
+        eval_every=steps_,
+        early_stop_patience=0,
+        best_checkpoint=False,
+        refit=False,
+    )
 
 
-def _fit_one(task: Task, data_cfg: data_lib.DataConfig, train_cfg: TrainConfig, workdir: Path, weights: Any,
-             init_params: Callable | None, progress: bool, extra: dict[str, Any]) -> Fitted:
+def _fit_one(
+    task: Task,
+    data_cfg: data_lib.DataConfig,
+    train_cfg: TrainConfig,
+    workdir: Path,
+    weights: Any,
+    init_params: Callable | None,
+    progress: bool,
+    extra: dict[str, Any],
+) -> Fitted:
     """One ``fit`` of the single-run program."""
     return fit(
-        task, data_cfg, train_cfg, workdir, lambda tx, augment: single_program(task, tx, train_cfg.freeze, augment),
+        task,
+        data_cfg,
+        train_cfg,
+        workdir,
+        lambda tx, augment: single_program(task, tx, train_cfg.freeze, augment),
         task.weights if weights is None else weights,
         record=lambda data: run_record(task, train_cfg, data_cfg, data, extra=extra),
-        init_params=init_params, progress=progress, desc=f"train {task.name}",
+        init_params=init_params,
+        progress=progress,
+        desc=f"train {task.name}",
     )
 
 
@@ -985,16 +1203,28 @@ def _results(task: Task, data_cfg: data_lib.DataConfig, train_cfg: TrainConfig, 
         "validation": fitted.data.validation,
         "test_accuracy": test[f"accuracy/{task.primary}"],
         "val_accuracy": val.get(f"accuracy/{task.primary}"),
-        "best_val": None if best is None else {
-            "step": best["step"], "val_accuracy": best["val_accuracy"],
-            "test_accuracy": best["test"][f"accuracy/{task.primary}"], "test_accuracies": accuracies(best["test"])},
-        "early_stop": None if fitted.stopped_at is None else {
-            "step": fitted.stopped_at, "of": train_cfg.steps, "patience": train_cfg.early_stop_patience,
-            "result": "the best-validation checkpoint"},
+        "best_val": None
+        if best is None
+        else {
+            "step": best["step"],
+            "val_accuracy": best["val_accuracy"],
+            "test_accuracy": best["test"][f"accuracy/{task.primary}"],
+            "test_accuracies": accuracies(best["test"]),
+        },
+        "early_stop": None
+        if fitted.stopped_at is None
+        else {
+            "step": fitted.stopped_at,
+            "of": train_cfg.steps,
+            "patience": train_cfg.early_stop_patience,
+            "result": "the best-validation checkpoint",
+        },
         "test_loss": test["loss"],
         "test_ce": test.get("ce"),
-        "test_metrics": {"top1": test[f"accuracy/{task.primary}"],
-                         **{k: test[k] for k in ("top5", "mean_class") if k in test}},
+        "test_metrics": {
+            "top1": test[f"accuracy/{task.primary}"],
+            **{k: test[k] for k in ("top5", "mean_class") if k in test},
+        },
         "test_samples": test["samples"],
         "test_clips": train_cfg.test_clips,  # > 1: scores averaged over that many windows per test sample
         "accuracies": accuracies(test),

@@ -16,9 +16,9 @@ import numpy as np
 import optax
 from flax import struct, traverse_util
 
-from jaxgest.training.augment import AUGMENT_KEY
 from jaxgest.errors import UserError
 from jaxgest.models.task import Batch, Params, Task
+from jaxgest.training.augment import AUGMENT_KEY
 from jaxgest.training.config import OPTIMIZERS, SCHEDULES, TrainConfig  # noqa: F401 (re-exported; JAX-free for the CLI)
 
 SCORES = "scores"  # the eval step's output of the primary prediction's class probabilities
@@ -32,7 +32,7 @@ class Plateau(struct.PyTreeNode):
     scale: jax.Array
 
     @staticmethod
-    def create() -> "Plateau":
+    def create() -> Plateau:
         return Plateau(jnp.asarray(jnp.inf, jnp.float32), jnp.zeros((), jnp.int32), jnp.ones((), jnp.float32))
 
 
@@ -87,7 +87,9 @@ def make_schedule(cfg: TrainConfig) -> optax.Schedule | None:
     if cfg.schedule == "cosine":
         main = optax.cosine_decay_schedule(1.0, max(1, cfg.steps - cfg.warmup_steps), alpha=cfg.final_lr_fraction)
     elif cfg.schedule == "step":
-        main = optax.piecewise_constant_schedule(1.0, {int(b) - cfg.warmup_steps: cfg.decay_factor for b in cfg.decay_steps})
+        main = optax.piecewise_constant_schedule(
+            1.0, {int(b) - cfg.warmup_steps: cfg.decay_factor for b in cfg.decay_steps}
+        )
     elif cfg.warmup_steps:
         main = optax.constant_schedule(1.0)
     else:
@@ -147,7 +149,9 @@ def example_batch(streams_F: dict[str, int], frames: int) -> Batch:
     return example
 
 
-def create_state(task: Task, variables: dict[str, Any], cfg: TrainConfig, tx: optax.GradientTransformation) -> TrainState:
+def create_state(
+    task: Task, variables: dict[str, Any], cfg: TrainConfig, tx: optax.GradientTransformation
+) -> TrainState:
     params = variables["params"]
     trainable, _ = partition(params, cfg.freeze)
     return TrainState(
@@ -173,8 +177,12 @@ def _apply(task: Task, params, batch_stats, batch: Batch, *, train: bool, key=No
     return task.model.apply(variables, *inputs, batch["mask"], train=False), batch_stats
 
 
-def make_train_step(task: Task, tx: optax.GradientTransformation, freeze: tuple[str, ...] = (),
-                    augment: Callable[[Batch, jax.Array], Batch] | None = None):
+def make_train_step(
+    task: Task,
+    tx: optax.GradientTransformation,
+    freeze: tuple[str, ...] = (),
+    augment: Callable[[Batch, jax.Array], Batch] | None = None,
+):
     """``train_step(state, batch, weights) -> (state, metrics)``: pure; jit it where it is used.
 
     ``augment(batch, key)`` (``jaxgest.training.augment.make_augment``) runs first, inside the same jit
@@ -238,5 +246,7 @@ def plateau_update(plateau: Plateau, opt_state, val_loss: Any, cfg: TrainConfig,
     bad = np.where(reduce, 0, bad)
     lr_dtype = np.asarray(opt_state.hyperparams["learning_rate"]).dtype
     opt_state.hyperparams["learning_rate"] = jnp.asarray((lr0 * scale).astype(lr_dtype))
-    new = Plateau(jnp.asarray(np.minimum(val, best), jnp.float32), jnp.asarray(bad, jnp.int32), jnp.asarray(scale, jnp.float32))
+    new = Plateau(
+        jnp.asarray(np.minimum(val, best), jnp.float32), jnp.asarray(bad, jnp.int32), jnp.asarray(scale, jnp.float32)
+    )
     return new, opt_state

@@ -33,23 +33,24 @@ import numpy as np
 import optax
 from flax import traverse_util
 
-from jaxgest.runs import checkpoint
-from jaxgest.devices import distributed
-from jaxgest.models import losses
-from jaxgest.training import steps
-from jaxgest.training import loop as train
-from jaxgest.training import jaxpr_rewrites as transforms
-from jaxgest.data import pipeline as data_lib
 from jaxgest import serialize as record_lib
+from jaxgest.data import pipeline as data_lib
+from jaxgest.devices import distributed
 from jaxgest.errors import UserError
-from jaxgest.training.steps import TrainConfig, TrainState
+from jaxgest.models import losses
 from jaxgest.models.task import Task
+from jaxgest.runs import checkpoint
+from jaxgest.training import jaxpr_rewrites as transforms
+from jaxgest.training import loop as train
+from jaxgest.training import steps
+from jaxgest.training.steps import TrainConfig, TrainState
 
 SWEEP_RECORD = "sweep.json"
 
 
 class SweepError(UserError):
     """A grid, a setting or a loss-weight name that this sweep cannot run."""
+
 
 # --------------------------------------------------------------------------- settings
 
@@ -127,13 +128,22 @@ def _vmap_settings(fn: Callable, conv_batching: str | None) -> Callable:
     return jax.vmap(transforms.unroll_convolutions(fn) if conv_batching == "unroll" else fn, in_axes=(0, None, 0))
 
 
-def _split_shared(state: TrainState, freeze: tuple[str, ...], shared_stats: frozenset = frozenset()) -> tuple[TrainState, dict[str, Any]]:
+def _split_shared(
+    state: TrainState, freeze: tuple[str, ...], shared_stats: frozenset = frozenset()
+) -> tuple[TrainState, dict[str, Any]]:
     """(state without the parts every setting has in common, those parts): step, key, frozen params, ``shared_stats``."""
     _, frozen = steps.partition(state.params, freeze)
     params = {k: v for k, v in traverse_util.flatten_dict(state.params).items() if k not in frozen}
     stats = traverse_util.flatten_dict(state.batch_stats) if state.batch_stats else {}
-    rest = state.replace(step=None, key=None, params=params, batch_stats={k: v for k, v in stats.items() if k not in shared_stats})
-    return rest, {"step": state.step, "key": state.key, "params": frozen, "batch_stats": {k: stats[k] for k in shared_stats}}
+    rest = state.replace(
+        step=None, key=None, params=params, batch_stats={k: v for k, v in stats.items() if k not in shared_stats}
+    )
+    return rest, {
+        "step": state.step,
+        "key": state.key,
+        "params": frozen,
+        "batch_stats": {k: stats[k] for k in shared_stats},
+    }
 
 
 def _frozen_stats(state: TrainState, freeze: tuple[str, ...]) -> frozenset:
@@ -143,12 +153,17 @@ def _frozen_stats(state: TrainState, freeze: tuple[str, ...]) -> frozenset:
 
 
 def _join_shared(rest: TrainState, shared: dict[str, Any], had_stats: bool) -> TrainState:
-    stats = traverse_util.unflatten_dict({**rest.batch_stats, **shared["batch_stats"]}) if had_stats else rest.batch_stats
-    return rest.replace(step=shared["step"], key=shared["key"], params=steps.merge(rest.params, shared["params"]), batch_stats=stats)
+    stats = (
+        traverse_util.unflatten_dict({**rest.batch_stats, **shared["batch_stats"]}) if had_stats else rest.batch_stats
+    )
+    return rest.replace(
+        step=shared["step"], key=shared["key"], params=steps.merge(rest.params, shared["params"]), batch_stats=stats
+    )
 
 
-def make_sweep_train_step(task: Task, tx, freeze: tuple[str, ...] = (), conv_batching: str | None = None,
-                          augment: Callable | None = None) -> Callable:
+def make_sweep_train_step(
+    task: Task, tx, freeze: tuple[str, ...] = (), conv_batching: str | None = None, augment: Callable | None = None
+) -> Callable:
     """``sweep_step(state_S, batch, weights_S) -> (state_S, metrics_S)``: the generic step vmapped; batch shared.
 
     What every setting has in common is computed once, not K times: the step counter and the
@@ -179,10 +194,15 @@ def make_sweep_train_step(task: Task, tx, freeze: tuple[str, ...] = (), conv_bat
         rest_0, shared_0 = _split_shared(unstack(state_S, 0), freeze, candidates)
         weights_0 = unstack(weights_S, 0)
         closed, out_shape = jax.make_jaxpr(one_step(candidates), return_shape=True)(rest_0, shared_0, batch, weights_0)
-        per_setting = [jax.tree_util.tree_map(lambda _: True, rest_0), jax.tree_util.tree_map(lambda _: False, shared_0),
-                       jax.tree_util.tree_map(lambda _: False, batch), jax.tree_util.tree_map(lambda _: True, weights_0)]
+        per_setting = [
+            jax.tree_util.tree_map(lambda _: True, rest_0),
+            jax.tree_util.tree_map(lambda _: False, shared_0),
+            jax.tree_util.tree_map(lambda _: False, batch),
+            jax.tree_util.tree_map(lambda _: True, weights_0),
+        ]
         moved = jax.tree_util.tree_unflatten(
-            jax.tree_util.tree_structure(out_shape), transforms.tainted_outputs(closed.jaxpr, jax.tree_util.tree_leaves(per_setting))
+            jax.tree_util.tree_structure(out_shape),
+            transforms.tainted_outputs(closed.jaxpr, jax.tree_util.tree_leaves(per_setting)),
         )[1]
         shared_stats = frozenset(key for key in candidates if not moved["batch_stats"][key])
 
@@ -190,7 +210,9 @@ def make_sweep_train_step(task: Task, tx, freeze: tuple[str, ...] = (), conv_bat
         one = transforms.unroll_convolutions(one) if conv_batching == "unroll" else one
         rest_S, shared_S = _split_shared(state_S, freeze, shared_stats)
         shared = jax.tree_util.tree_map(lambda x: x[0], shared_S)
-        rest, shared, metrics = jax.vmap(one, in_axes=(0, None, None, 0), out_axes=(0, None, 0))(rest_S, shared, batch, weights_S)
+        rest, shared, metrics = jax.vmap(one, in_axes=(0, None, None, 0), out_axes=(0, None, 0))(
+            rest_S, shared, batch, weights_S
+        )
         shared = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (k, *x.shape)), shared)
         return _join_shared(rest, shared, had_stats), metrics
 
@@ -202,11 +224,20 @@ def make_sweep_eval_step(task: Task, conv_batching: str | None = None) -> Callab
     return _vmap_settings(steps.make_eval_step(task), conv_batching)
 
 
-def sweep_program(task: Task, tx: optax.GradientTransformation, freeze: tuple[str, ...], settings: int,
-                  conv_batching: str | None = None, augment: Callable | None = None) -> train.Program:
+def sweep_program(
+    task: Task,
+    tx: optax.GradientTransformation,
+    freeze: tuple[str, ...],
+    settings: int,
+    conv_batching: str | None = None,
+    augment: Callable | None = None,
+) -> train.Program:
     """The loop's program for S stacked settings: the vmapped train and eval steps."""
-    return train.Program(make_sweep_train_step(task, tx, freeze, conv_batching, augment),
-                         make_sweep_eval_step(task, conv_batching), settings)
+    return train.Program(
+        make_sweep_train_step(task, tx, freeze, conv_batching, augment),
+        make_sweep_eval_step(task, conv_batching),
+        settings,
+    )
 
 
 # --------------------------------------------------------------------------- results
@@ -228,7 +259,10 @@ def results_markdown(rows: list[dict[str, Any]], primary: str) -> str:
         cells = [str(rank), str(r["setting"]), *[f"{r['weights'][n]:g}" for n in names]]
         cells += [f"{r['accuracies'][h]:.4f}" for h in heads]
         ce = r.get("test_ce", float("nan"))  # a results.json from before test_ce: its rows have none
-        cells += [f"{ce:.4g}" + (" (diverged)" if r["diverged_at_step"] is not None else ""), f"{r['final_learning_rate']:.3g}"]
+        cells += [
+            f"{ce:.4g}" + (" (diverged)" if r["diverged_at_step"] is not None else ""),
+            f"{r['final_learning_rate']:.3g}",
+        ]
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
 
@@ -268,28 +302,47 @@ def sweep_and_evaluate(
     k = len(weights_list)
 
     def record(data: data_lib.PreparedData) -> dict[str, Any]:
-        return {**train.run_record(task, train_cfg, data_cfg, data), "settings": [weight_values(w) for w in weights_list]}
+        return {
+            **train.run_record(task, train_cfg, data_cfg, data),
+            "settings": [weight_values(w) for w in weights_list],
+        }
 
     fitted = train.fit(
-        task, data_cfg, train_cfg, workdir, lambda tx, augment: sweep_program(task, tx, train_cfg.freeze, k, conv_batching, augment),
-        stack(weights_list), record=record, record_name=SWEEP_RECORD, init_params=init_params, progress=progress,
+        task,
+        data_cfg,
+        train_cfg,
+        workdir,
+        lambda tx, augment: sweep_program(task, tx, train_cfg.freeze, k, conv_batching, augment),
+        stack(weights_list),
+        record=record,
+        record_name=SWEEP_RECORD,
+        init_params=init_params,
+        progress=progress,
         desc=f"sweep {task.name} x{k}",
     )
     rows = []
     for i, m in enumerate(fitted.test_metrics):
         one = unstack(fitted.state, i)
-        rows.append({
-            "setting": i,
-            "weights": weight_values(weights_list[i]),
-            "test_accuracy": m[f"accuracy/{task.primary}"],
-            "val_accuracy": fitted.val_metrics[i][f"accuracy/{task.primary}"] if fitted.val_metrics else float("nan"),
-            "accuracies": train.accuracies(m),
-            "test_loss": m["loss"],
-            "test_ce": m.get("ce", float("nan")),  # the primary cross-entropy: unlike the loss, free of the swept weights
-            "final_learning_rate": float(np.asarray(one.opt_state.hyperparams["learning_rate"])),
-            "diverged_at_step": fitted.diverged[i] if math.isfinite(m["loss"]) or fitted.diverged[i] is not None else int(one.step),
-            "params_sha256": checkpoint.params_sha256(one.params),
-        })
+        rows.append(
+            {
+                "setting": i,
+                "weights": weight_values(weights_list[i]),
+                "test_accuracy": m[f"accuracy/{task.primary}"],
+                "val_accuracy": fitted.val_metrics[i][f"accuracy/{task.primary}"]
+                if fitted.val_metrics
+                else float("nan"),
+                "accuracies": train.accuracies(m),
+                "test_loss": m["loss"],
+                "test_ce": m.get(
+                    "ce", float("nan")
+                ),  # the primary cross-entropy: unlike the loss, free of the swept weights
+                "final_learning_rate": float(np.asarray(one.opt_state.hyperparams["learning_rate"])),
+                "diverged_at_step": fitted.diverged[i]
+                if math.isfinite(m["loss"]) or fitted.diverged[i] is not None
+                else int(one.step),
+                "params_sha256": checkpoint.params_sha256(one.params),
+            }
+        )
     rows.sort(key=_sort_key)
     results = {
         "task": task.name,
@@ -311,13 +364,22 @@ def sweep_and_evaluate(
         (workdir / "results.md").write_text(results_markdown(rows, task.primary))
     if export_best:
         best = rows[0]["setting"]
-        export_setting(task, train_cfg, data_cfg, fitted.data, unstack(fitted.state, best), weights_list[best], workdir / "best")
+        export_setting(
+            task, train_cfg, data_cfg, fitted.data, unstack(fitted.state, best), weights_list[best], workdir / "best"
+        )
         results["best_workdir"] = str(workdir / "best")
     return results
 
 
-def export_setting(task: Task, train_cfg: TrainConfig, data_cfg: data_lib.DataConfig, data: data_lib.PreparedData,
-                   state: TrainState, weights: Any, workdir: Path) -> None:
+def export_setting(
+    task: Task,
+    train_cfg: TrainConfig,
+    data_cfg: data_lib.DataConfig,
+    data: data_lib.PreparedData,
+    state: TrainState,
+    weights: Any,
+    workdir: Path,
+) -> None:
     """One setting as an ordinary run directory (run.json + checkpoint): experiments.evaluate can load it.
 
     In a process group every process calls it (the checkpoint is saved by all of them); process 0 writes run.json.

@@ -34,7 +34,7 @@ RECIPES: dict[str, dict[str, Any]] = {
     # the cosine schedule, dropout 0.5 before the head and Res-TCN's augmentation; it still streams exactly
     "default": {"schedule": "cosine", "dropout": 0.5, "augment": "rotate,scale,shear,crop_resize"},
 }
-# the whole sequence, and one streaming frame with the carried state (jaxgest.serving.onnx_runtime.Recogniser)
+# the whole sequence, and one streaming frame with the carried state (jaxgest.serving.onnx_runtime.OnnxRecogniser)
 EXPORT = {"sequence": "jaxgest.serving.export:lstm_sequence_graph", "step": "jaxgest.serving.export:lstm_step_graph"}
 # record_flags: the base's (its flags are its config's fields; the LSTM has no loss weights)
 

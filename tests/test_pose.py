@@ -225,7 +225,7 @@ def test_video_converter_refuses_an_output_inside_its_source(tmp_path, capsys):
 
     (tmp_path / "src" / "wave").mkdir(parents=True)
     (tmp_path / "src" / "wave" / "a.mp4").write_bytes(b"x")
-    assert videos.main(["--src", str(tmp_path / "src"), "--out", str(tmp_path / "src" / "out")]) == 2
+    assert videos.main(["--src", str(tmp_path / "src"), "--out", str(tmp_path / "src" / "out")]) == 1
     assert "must lie outside the source" in capsys.readouterr().err
 
 
@@ -302,7 +302,7 @@ def test_video_converter_without_the_extra_is_one_line(tmp_path, monkeypatch, ca
     monkeypatch.setitem(sys.modules, "cv2", None)
     (tmp_path / "src" / "wave").mkdir(parents=True)
     (tmp_path / "src" / "wave" / "a.mp4").write_bytes(b"x")
-    assert videos.main(["--src", str(tmp_path / "src"), "--out", str(tmp_path / "out")]) == 2
+    assert videos.main(["--src", str(tmp_path / "src"), "--out", str(tmp_path / "out")]) == 1
     err = capsys.readouterr().err.strip().splitlines()
     assert (
         len(err) == 1

@@ -1,6 +1,6 @@
 """The cost of augmentation inside the train step: the same step without and with it, in one process; one JSON line.
 
-    python -m benchmarks.augment_step                                   # Res-TCN, MSR Action3D shape (T 80, 1 x 20 x 3), batch 32
+    python -m benchmarks.augment_step   # Res-TCN, MSR Action3D shape (T 80, 1 x 20 x 3), batch 32
     python -m benchmarks.augment_step --frames 300 --points 2,25,3 --batch 64   # NTU-25 shape
 
 Rounds alternate the plain and the augmenting step (``--rounds`` of ``--steps`` each) so a shared

@@ -11,12 +11,12 @@ seed) from the training split, the test split whole (``WORKDIR/data/``, shards h
 only the manifest's splits differ), and runs ``python -m experiments.train`` on it with nothing but
 the data flags, ``--seed`` and what follows ``--``: the defaults (the budget rule, early stop, refit).
 A ``--variants`` entry ``steps=N`` (or any ``flag=value,...`` joined by ``+``, e.g.
-``steps=3000+lr=0.03``; ``standardize=`` a switch, ``augment=rotate;scale`` a list) adds a run with that budget and ``--refit off --early_stop_patience 0``,
-to compare budgets on the carved validation. One JSON line per run: dataset, model, per_class, seed,
-variant, train_clips, steps, batch_size, test and validation accuracy, the refit's selection run, wall
-and CPU seconds, load. A run that finished (its results.json) is read back, not trained again.
-Never tune on the test split: compare variants by ``val_accuracy`` (``select_val_accuracy`` for a
-refit default).
+``steps=3000+lr=0.03``; ``standardize=`` a switch, ``augment=rotate;scale`` a list) adds a run with that
+budget and ``--refit off --early_stop_patience 0``, to compare budgets on the carved validation. One
+JSON line per run: dataset, model, per_class, seed, variant, train_clips, steps, batch_size, test and
+validation accuracy, the refit's selection run, wall and CPU seconds, load. A run that finished (its
+results.json) is read back, not trained again. Never tune on the test split: compare variants by
+``val_accuracy`` (``select_val_accuracy`` for a refit default).
 """
 
 from __future__ import annotations

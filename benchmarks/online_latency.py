@@ -12,9 +12,9 @@ the jitted JAX step (donated carry, synchronous CPU dispatch as the online CLI u
 the export extra installed it also times the Res-TCN forward of one ``--window``-frame window
 (B = 1, thesis architecture F=150, K=60, random weights) in JAX (jitted) and onnxruntime.
 With ``--stgcn`` also ST-GCN++ at the NTU shape: one window (B = 1) and a ``--stgcn_batch`` batch.
-Lines: {"benchmark": "online_latency" | "restcn_window" | "stgcn_window" | "stgcn_forward", "impl": "jax" | "onnxruntime", p50_ms,
-p99_ms, max_ms, mean_ms, frames (timed calls), ..., loadavg_1m}. Target (docs/TARGETS.md):
-online step p99 <= 0.5 ms on CPU, for both.
+Lines: {"benchmark": "online_latency" | "restcn_window" | "stgcn_window" | "stgcn_forward",
+"impl": "jax" | "onnxruntime", p50_ms, p99_ms, max_ms, mean_ms, frames (timed calls), ..., loadavg_1m}.
+Target (docs/TARGETS.md): online step p99 <= 0.5 ms on CPU, for both.
 """
 
 from __future__ import annotations
@@ -85,7 +85,7 @@ def measure(rec: Any, frames: int, warmup: int, seed: int = 0) -> list[float]:
 def measure_calls(fn: Callable[[], Any], calls: int, warmup: int) -> list[float]:
     """Seconds per call of ``fn`` (which returns host arrays) after ``warmup`` calls."""
     times = []
-    for i in range(warmup + calls):
+    for _ in range(warmup + calls):
         t0 = time.perf_counter()
         fn()
         times.append(time.perf_counter() - t0)

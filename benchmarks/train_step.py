@@ -4,12 +4,12 @@
     python benchmarks/torch_reference.py --model restcn --batch 64 --steps 10            # peer, separate process
     python benchmarks/torch_reference.py --model restcn --batch 64 --steps 10 --compile
 
-Fields: samples_per_s, step_ms, flops_per_sample (XLA cost analysis of the compiled step),
-cpu_ms and minor_faults_per_step (process CPU time and page faults per
-step: robust to other jobs on a shared machine), achieved_flops_per_s, matmul_flops_per_s (this machine's FP32 matmul rate, measured in the
-same process) and their ratio, device; cores (CPUs this process may use), cpu_defaults,
-compiler_options and xla_flags (what jaxgest.devices.cpu applied; --no_cpu_defaults measures without it), glibc_tunables
-(the process's GLIBC_TUNABLES: see benchmarks/README.md on glibc.malloc.hugetlb).
+Fields: samples_per_s, step_ms, flops_per_sample (XLA cost analysis of the compiled step), cpu_ms and
+minor_faults_per_step (process CPU time and page faults per step: robust to other jobs on a shared machine),
+achieved_flops_per_s, matmul_flops_per_s (this machine's FP32 matmul rate, measured in the same process) and
+their ratio, device; cores (CPUs this process may use), cpu_defaults, compiler_options and xla_flags (what
+jaxgest.devices.cpu applied; --no_cpu_defaults measures without it), glibc_tunables (the process's
+GLIBC_TUNABLES: see benchmarks/README.md on glibc.malloc.hugetlb).
 See benchmarks/README.md.
 """
 

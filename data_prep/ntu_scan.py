@@ -292,7 +292,7 @@ def _walk(b, n, vals, occ_t, occ_m, id_span, odd):  # noqa: ANN001, ANN202
             if p == s or (p < n and not _is_space(int(b[p]))):
                 return FAIL_ID, T, O, M, K
             e = p
-            for f in range(INFO_FIELDS - 1):
+            for _ in range(INFO_FIELDS - 1):
                 p, nl = _skip(b, p, n)
                 if nl != 0 or p == n:
                     return FAIL_LINE, T, O, M, K
@@ -403,9 +403,9 @@ def scan_skeleton(b, n):  # noqa: ANN001, ANN201
     """Parse a ``.skeleton`` file: (status, T, full (T, M, 25, 12) float32, present (T, M) bool,
     body ID byte spans (M, 2), odd tokens (K, 3): flat index into full, start, end).
 
-    ``b`` (uint8) holds the file's n bytes followed by at least ``PAD`` spaces. Status 0 is a well-formed file (odd tokens are 0 in ``full`` until the
-    caller converts them); any other status leaves the file to the strict parser (the arrays
-    are then empty).
+    ``b`` (uint8) holds the file's n bytes followed by at least ``PAD`` spaces. Status 0 is a
+    well-formed file (odd tokens are 0 in ``full`` until the caller converts them); any other
+    status leaves the file to the strict parser (the arrays are then empty).
     """
     cap = n // _MIN_OCC_BYTES + 1
     vals = np.empty((cap, NUM_JOINTS, NUM_FIELDS), np.float32)

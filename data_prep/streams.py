@@ -9,10 +9,11 @@
        one split per source split named in --splits, each built only from that split's clips.
 
 A stream's sample label is its last frame's (usually Idle), so the "last" accuracy of a run scores what a
-stream reports at its end. Each source clip is used once; a stream holds ``--clips`` clips in a seeded random order. A frame is
-labelled with its clip's class where the arms are away from the clip's rest pose (``streams.active_span``),
-``Idle`` elsewhere: the opening rest, the transitions, the clips' own rest frames. Train with
-``experiments.train --model lstm --data DIR --stream openpose,frame_label`` (docs/ONLINE.md). JAX-free.
+stream reports at its end. Each source clip is used once; a stream holds ``--clips`` clips in a seeded
+random order. A frame is labelled with its clip's class where the arms are away from the clip's rest pose
+(``streams.active_span``), ``Idle`` elsewhere: the opening rest, the transitions, the clips' own rest
+frames. Train with ``experiments.train --model lstm --data DIR --stream openpose,frame_label``
+(docs/ONLINE.md). JAX-free.
 """
 
 from __future__ import annotations

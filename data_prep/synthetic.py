@@ -233,7 +233,8 @@ def main(argv: list[str] | None = None) -> int:
             t0 = time.perf_counter()
             manifest = synthetic.write_dataset(
                 args.out, num_samples=args.samples, seed=args.seed, workers=args.workers,
-                progress=not args.no_progress, command=["python", "-m", "data_prep.synthetic", *(argv if argv is not None else sys.argv[1:])],
+                progress=not args.no_progress,
+                command=["python", "-m", "data_prep.synthetic", *(argv if argv is not None else sys.argv[1:])],
             )  # fmt: skip
             sizes = ", ".join(f"{k} {len(v)}" for k, v in manifest["splits"].items())
             print(f"wrote {manifest['num_samples']} samples ({manifest['num_frames']} frames) to {args.out} "

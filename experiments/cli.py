@@ -59,15 +59,15 @@ def training_exits():
         sys.exit(e.exit_status)
 
 
-# --------------------------------------------------------------------------- console scripts (pyproject [project.scripts])
+# --------------------------------------------------------------------------- console scripts ([project.scripts])
 # ``main()`` of an experiment returns its results (for tests and notebooks); a console script's exit
 # status must not be that dict, so each entry point calls ``main()`` and returns None (exit 0).
 
 
 def _restart_for_compute() -> None:
-    """Restart this program once with huge-page malloc where that applies (``jaxgest.devices.cpu.reexec_with_hugepages``:
-    XLA's per-step buffers then cost no page faults); not for ``-h`` / ``--help``, which computes nothing and
-    would pay its start-up twice."""
+    """Restart this program once with huge-page malloc where that applies
+    (``jaxgest.devices.cpu.reexec_with_hugepages``: XLA's per-step buffers then cost no page faults);
+    not for ``-h`` / ``--help``, which computes nothing and would pay its start-up twice."""
     if not {"-h", "--help"} & set(sys.argv[1:]):
         from jaxgest.devices import cpu
 

@@ -115,7 +115,8 @@ def add_flags(p: argparse.ArgumentParser) -> None:
         "--config",
         default=None,
         metavar="RUN_DIR|FILE",
-        help="take the flags of a run (RUN_DIR or RUN_DIR/run.json: repeat it; a sweep's directory too) or of a JSON file "
+        help="take the flags of a run (RUN_DIR or RUN_DIR/run.json: repeat it; a sweep's directory too) "
+        "or of a JSON file "
         '{"flag": value, ...}; a flag given on the command line wins (a new --model drops the '
         "file's model flags, --epochs its --steps) (default: none)",
     )
@@ -132,7 +133,7 @@ def add_flags(p: argparse.ArgumentParser) -> None:
     g.add_argument(
         "--model", default="restcn", choices=models.names(), help="recogniser to train (default: %(default)s)"
     )
-    for name, owners in _model_flags().items():
+    for _name, owners in _model_flags().items():
         flag = owners[0][1]
         defaults = ", ".join(f"{m} {_fmt(f.default)}" for m, f in owners)
         kw: dict[str, Any] = {
@@ -157,7 +158,8 @@ def add_flags(p: argparse.ArgumentParser) -> None:
         "--data",
         default=SYNTHETIC,
         metavar="synthetic|DIR",
-        help="'synthetic' (built-in, built and cached on first use) or a shard dataset directory (default: %(default)s)",
+        help="'synthetic' (built-in, built and cached on first use) or a shard dataset directory "
+        "(default: %(default)s)",
     )
     g.add_argument(
         "--synthetic_samples",

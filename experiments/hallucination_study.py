@@ -141,7 +141,8 @@ def main(argv: list[str] | None = None) -> dict:
 
 def _markdown(rows: dict[str, dict], s: int, f: int) -> str:
     lines = [
-        f"Synthetic cross-view, S={s} stage-1 steps, F={f} fine-tune steps. Test accuracy (2D-only inference for hallucination).",
+        f"Synthetic cross-view, S={s} stage-1 steps, F={f} fine-tune steps. "
+        "Test accuracy (2D-only inference for hallucination).",
         "",
         "| run | steps | test accuracy | net2d | hal | net3d | weights |",
         "|---|---|---|---|---|---|---|",
@@ -151,7 +152,8 @@ def _markdown(rows: dict[str, dict], s: int, f: int) -> str:
         cell = lambda k: f"{acc[k]:.4f}" if k in acc else ""
         weights = ",".join(f"{k}={v:g}" for k, v in r.get("weights", {}).items())
         lines.append(
-            f"| {name} | {r['steps']} | {r['test_accuracy']:.4f} | {cell('net2d')} | {cell('hal')} | {cell('net3d')} | {weights} |"
+            f"| {name} | {r['steps']} | {r['test_accuracy']:.4f} "
+            f"| {cell('net2d')} | {cell('hal')} | {cell('net3d')} | {weights} |"
         )
     return "\n".join(lines) + "\n"
 

@@ -1,6 +1,7 @@
 """Several input modalities in one command: one run per modality, then their score fusion.
 
-    python -m experiments.train --data data/msr3d --stream x --modality joint,bone,motion,bone_motion --workdir runs/msr-4s
+    python -m experiments.train --data data/msr3d --stream x --modality joint,bone,motion,bone_motion \\
+        --workdir runs/msr-4s
     python -m experiments.evaluate --workdir runs/msr-4s            # every member evaluated, then fused
     python -m experiments.export --workdir runs/msr-4s --out deploy/msr-4s.onnx   # one model: members + fusion
 
@@ -77,7 +78,8 @@ def fusion_weights(modalities: tuple[str, ...], text: str | None) -> list[float]
 
 
 def member_argv(argv: list[str], modality: str, workdir: Path) -> list[str]:
-    """The training command line of one member: ``argv`` without --modality / --workdir / --fusion_weights, plus its own."""
+    """The training command line of one member: ``argv`` without --modality / --workdir / --fusion_weights,
+    plus its own."""
     out, skip = [], False
     for a in argv:
         if skip:

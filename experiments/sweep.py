@@ -88,7 +88,8 @@ def main(argv: list[str] | None = None) -> dict:
         )
     )
     print(
-        f"{len(settings)} settings of {task.name} on {data_cfg.test_split}, {results['wall_s']:.0f} s -> {workdir}/results.{{json,md}}"
+        f"{len(settings)} settings of {task.name} on {data_cfg.test_split}, "
+        f"{results['wall_s']:.0f} s -> {workdir}/results.{{json,md}}"
     )
     return results
 

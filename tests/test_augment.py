@@ -1,4 +1,5 @@
-"""Augmentation inside the step: masks and undetected points kept, deterministic in (seed, step), flips are involutions."""
+"""Augmentation inside the step: masks and undetected points kept, deterministic in (seed, step),
+flips are involutions."""
 
 import dataclasses
 

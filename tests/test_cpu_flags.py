@@ -102,7 +102,8 @@ task = res_tcn.task(res_tcn.ResTCNConfig(num_classes=3, stem_filters=8, units=((
 rng = np.random.default_rng(0)
 mask = (np.arange(16)[None] < rng.integers(5, 17, 4)[:, None]).astype(np.float32)
 batch = {"x3d": rng.standard_normal((4, 16, 12)).astype(np.float32), "mask": mask,
-         "label": rng.integers(0, 3, 4).astype(np.int32), "weight": np.ones(4, np.float32), "index": np.arange(4, dtype=np.int32)}
+         "label": rng.integers(0, 3, 4).astype(np.int32), "weight": np.ones(4, np.float32),
+         "index": np.arange(4, dtype=np.int32)}
 cfg = steps.TrainConfig(batch_size=4, frames=16)
 tx = steps.make_optimizer(cfg)
 state = steps.create_state(task, steps.init_variables(task, batch, 0), cfg, tx)

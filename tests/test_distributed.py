@@ -356,7 +356,8 @@ def _process_of_group(launcher_pid: int, index: int) -> int:
 
 
 def _sweeps(tmp_path: Path, dataset: Path, settings: int, ref_devices: int) -> tuple[dict, dict, str]:
-    """(results of a 2-step sweep of ``settings`` in 2 processes, of the same in 1 process x ``ref_devices``, output)."""
+    """(results of a 2-step sweep of ``settings`` in 2 processes,
+    of the same in 1 process x ``ref_devices``, output)."""
     runs = [
         _start(tmp_path, f"sweep{settings}", dataset, tmp_path / name, 2, processes, ref_devices)
         for name, processes in (("sweep", 2), ("ref", 1))

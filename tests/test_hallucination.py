@@ -210,7 +210,8 @@ def test_frozen_stream_is_bit_for_bit_unchanged_and_no_recompilation():
 
 
 def _flags(*argv):
-    """CLI flags of the thesis recipe: the stage-1 runs below are written with its data pipeline (a plain DataConfig)."""
+    """CLI flags of the thesis recipe: the stage-1 runs below are written with its data pipeline
+    (a plain DataConfig)."""
     p = argparse.ArgumentParser()
     configs.add_flags(p)
     return p.parse_args(["--recipe", "thesis", *argv])

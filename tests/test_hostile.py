@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import os
+import subprocess
 import warnings
 
 import numpy as np
@@ -446,7 +447,7 @@ def test_garbage_orbax_metadata_is_one_line_and_set_aside_on_resume(tmp_path, ca
     mgr.close()
 
 
-# --------------------------------------------------------------------------- 9. a sharded step on a loaded machine (issue 26)
+# --------------------------------------------------------------------------- 9. a sharded step under load (issue 26)
 
 ROOT = DATA.parents[1]
 # a collective that waits this long aborts the process: a deadlock fails the test in seconds, not XLA's 40
@@ -456,7 +457,6 @@ SHORT_RENDEZVOUS = (
 
 
 def _beside_spinning_processes(cmd: list[str], n: int = 3) -> subprocess.CompletedProcess:
-    import subprocess
     import sys
 
     env = {**os.environ, "XLA_FLAGS": SHORT_RENDEZVOUS, "PYTHONPATH": str(ROOT)}
@@ -504,8 +504,8 @@ def test_the_default_lstm_training_is_one_device_and_finishes_beside_cpu_bound_p
     assert len(json.loads((tmp_path / "w" / "results.json").read_text())["devices"]) == 1
 
 
-# a sharded LSTM step dispatched as the training loop dispatches it (jaxgest.devices.cpu.InFlight); without the bound this
-# loop aborts with XLA's rendezvous timeout within a few hundred steps beside three spinning processes
+# a sharded LSTM step dispatched as the training loop dispatches it (jaxgest.devices.cpu.InFlight); without the bound
+# this loop aborts with XLA's rendezvous timeout within a few hundred steps beside three spinning processes
 SHARDED_LOOP = """
 import jax, jax.numpy as jnp
 from jaxgest.devices import cpu

@@ -189,7 +189,7 @@ def test_train_step_one_trace_and_learns():
     step = jax.jit(chex.assert_max_traces(steps.make_train_step(task, tx), n=1), donate_argnums=0)
     fixed = _batch(seed=7)
     first = None
-    for i in range(12):
+    for _ in range(12):
         state, metrics = step(state, fixed, task.weights)
         first = float(metrics["ce"]) if first is None else first
     assert float(metrics["ce"]) < 0.7 * first

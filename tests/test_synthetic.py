@@ -214,7 +214,8 @@ def test_move_left_and_right_are_mirror_images():
 
 
 def test_upward_and_downward_differ_in_the_palms_not_the_movement():
-    """v3: the same up-and-down movement; which stroke is the quick one is the take's habit, weakly tied to the signal."""
+    """v3: the same up-and-down movement; which stroke is the quick one is the take's habit,
+    weakly tied to the signal."""
     J = synthetic._J
     skew, height = {}, {}
     for name in ("MoveUpward", "MoveDownward"):

@@ -1,4 +1,5 @@
-"""jaxgest.training.jaxpr_rewrites: the convolution rewrite changes speed, never values; dependencies follow nested jits."""
+"""jaxgest.training.jaxpr_rewrites: the convolution rewrite changes speed, never values;
+dependencies follow nested jits."""
 
 import jax
 import jax.numpy as jnp

@@ -312,7 +312,8 @@ def point_shape(ds: Dataset, stream: str) -> tuple[int, int, int] | None:
 
 
 def layout_hint(manifest: dict[str, Any], stream: str) -> str | None:
-    """The layout a manifest names for ``stream``: ``streams[s].layout``, else ``info.layout`` (a name, or {stream: name})."""
+    """The layout a manifest names for ``stream``: ``streams[s].layout``,
+    else ``info.layout`` (a name, or {stream: name})."""
     hint = manifest["streams"][stream].get("layout") or manifest.get("info", {}).get("layout")
     return hint.get(stream) if isinstance(hint, dict) else hint
 

@@ -232,7 +232,8 @@ def open_dataset(path: str | Path, *, verify: bool = True) -> Dataset:
                         )
                     if list(shape[1:]) != list(spec["shape"][1:]) or shape[0] != off[-1]:
                         raise DatasetError(
-                            f"{spath}: stream {name!r} has shape {shape}, manifest says (T={off[-1]}, *{spec['shape'][1:]})"
+                            f"{spath}: stream {name!r} has shape {shape}, "
+                            f"manifest says (T={off[-1]}, *{spec['shape'][1:]})"
                         )
                 fields = [f for f in z.files if f.startswith("meta/")]
                 for f in fields:

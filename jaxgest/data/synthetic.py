@@ -193,7 +193,8 @@ def _wobble(
 
 
 _REPETITIVE_FREQ_HZ = {
-    "MoveDownward": 1.2, "MoveUpward": 1.2, "MoveForward": 1.0, "MoveLeft": 1.0, "MoveRight": 1.0, "ReleaseSlingLoad": 1.1,
+    "MoveDownward": 1.2, "MoveUpward": 1.2, "MoveForward": 1.0, "MoveLeft": 1.0, "MoveRight": 1.0,
+    "ReleaseSlingLoad": 1.1,
 }  # fmt: skip
 
 

@@ -135,7 +135,9 @@ def use_unrolled_threefry(enable: bool = True) -> bool:
         mlir.register_lowering(tf.threefry2x32_p, rule, platform="cpu")
         return True
     except (ImportError, AttributeError) as e:
-        warnings.warn(f"jaxgest.devices.cpu: cannot switch the Threefry lowering ({e}); dropout stays slower on CPU")
+        warnings.warn(
+            f"jaxgest.devices.cpu: cannot switch the Threefry lowering ({e}); dropout stays slower on CPU", stacklevel=2
+        )
         return False
 
 
@@ -152,7 +154,9 @@ def _set_xla_flags(flags: tuple[str, ...]) -> None:
     if merged != before.strip():
         if backend_initialized():
             warnings.warn(
-                f"jaxgest.devices.cpu.configure() ran after JAX started its backend; XLA_FLAGS {list(flags)} not applied"
+                f"jaxgest.devices.cpu.configure() ran after JAX started its backend; "
+                f"XLA_FLAGS {list(flags)} not applied",
+                stacklevel=2,
             )
         else:
             os.environ["XLA_FLAGS"] = merged

@@ -59,7 +59,8 @@ def place(tree: Any, mesh=None) -> Any:
 
 
 def gather(tree: Any, mesh=None) -> Any:
-    """``tree`` whole on every device (what ``jax.device_get`` and a checkpoint read); unchanged but on a settings mesh."""
+    """``tree`` whole on every device (what ``jax.device_get`` and a checkpoint read);
+    unchanged but on a settings mesh."""
     return _gatherer(mesh)(tree) if splits_settings(mesh) else tree
 
 
@@ -132,7 +133,8 @@ def shard_batch(batch: Batch, mesh=None) -> dict[str, Any]:
 
 
 def replicate(tree: Any, mesh=None) -> Any:
-    """``tree`` on every device of the mesh (unchanged without one); in a process group, from every process's equal copy."""
+    """``tree`` on every device of the mesh (unchanged without one); in a process group,
+    from every process's equal copy."""
     import jax
 
     if mesh is None:

@@ -345,7 +345,8 @@ def _check_same_data(
     ours = (data_cfg.train_split, data_cfg.standardize, align_3d)
     if Path(dc["path"]).resolve() != Path(data_cfg.path).resolve() or theirs != ours:
         raise InitRunError(
-            f"{flag} {workdir}: trained on {dc['path']} split {theirs[0]!r} (standardize={theirs[1]}, align_3d={theirs[2]}); "
+            f"{flag} {workdir}: trained on {dc['path']} split {theirs[0]!r} "
+            f"(standardize={theirs[1]}, align_3d={theirs[2]}); "
             f"this run uses {data_cfg.path} split {ours[0]!r} (standardize={ours[1]}, align_3d={ours[2]}): "
             "the input features or normalisers would differ"
         )

@@ -45,7 +45,8 @@ FLAGS = (
         "loss_weights",
         str,
         "",
-        "loss weights over the defaults a=1,b=1,g=1,d=1,p=2,e=2 (a=5 is the thesis's value at its normalisation), e.g. a=5,p=1",
+        "loss weights over the defaults a=1,b=1,g=1,d=1,p=2,e=2 "
+        "(a=5 is the thesis's value at its normalisation), e.g. a=5,p=1",
         metavar="NAME=V,...",
     ),
     Flag("hal_layer", str, "final", "layer of the hallucination loss: final (pre-pool), or for Res-TCN unit0..unit8"),

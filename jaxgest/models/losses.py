@@ -32,7 +32,8 @@ def cross_entropy(
 
 
 def frame_cross_entropy(logits_BTK: jax.Array, labels_B: jax.Array, mask_BT: jax.Array) -> jax.Array:
-    """Per-frame cross-entropy against the sequence label (B,), or per-frame labels (B, T), averaged over valid frames."""
+    """Per-frame cross-entropy against the sequence label (B,), or per-frame labels (B, T),
+    averaged over valid frames."""
     labels_BT = labels_B if labels_B.ndim == 2 else jnp.broadcast_to(labels_B[:, None], logits_BTK.shape[:2])
     ce_BT = optax.softmax_cross_entropy_with_integer_labels(logits_BTK.astype(jnp.float32), labels_BT)
     return _weighted_mean(ce_BT, mask_BT.astype(jnp.float32))

@@ -289,7 +289,8 @@ def build(
     freeze: tuple[str, ...] | None = None,
     frame_shapes: dict[str, tuple[int, ...]] | None = None,
 ) -> Task:
-    """The Task of the flags' values (``FLAGS`` names) on the first of ``streams`` (any stream: frames flattened to F)."""
+    """The Task of the flags' values (``FLAGS`` names) on the first of ``streams`` (any stream:
+    frames flattened to F)."""
     cfg = LSTMConfig(
         num_classes=num_classes,
         hidden=options["hidden"],
@@ -317,7 +318,8 @@ def task(config: LSTMConfig, streams: str | tuple[str, ...] = STREAMS, weights: 
         )
 
     def targets(batch):
-        """(B, T) per-frame labels where the batch has them (the argmax of the one-hot, standardised or not), else (B,)."""
+        """(B, T) per-frame labels where the batch has them (the argmax of the one-hot, standardised or not),
+        else (B,)."""
         return batch[FRAME_LABELS].argmax(-1).astype(jnp.int32) if FRAME_LABELS in batch else batch["label"]
 
     def loss_fn(logits_BTK, batch, params, weights):

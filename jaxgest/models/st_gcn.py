@@ -21,12 +21,13 @@ and its ST-GCN++ configs (``configs/stgcn++/*/j.py``: ``gcn_adaptive='init'``, `
 - head: global average pool over frames and joints, mean over persons, Linear (``GCNHead``).
 
 BatchNorm as PyTorch's (momentum 0.1, eps 1e-5); initialised as PYSKL's ST-GCN++ is: convs at
-PyTorch's default (kernel and bias U(+-1/sqrt(fan_in))), the head normal(0.01) with zero bias. Variable length through the frame mask, as in Res-TCN: padded frames are
-zeroed before every temporal convolution (what zero padding sees past a sequence's end), excluded
-from every BatchNorm's statistics, from the max pool (as -inf, PyTorch's pad value) and from the
-pool of the head, so a sequence's logits do not depend on the padding after it. Temporal
-convolutions pad symmetrically (PyTorch's ``padding=d``), so output frame i is centred on input
-frame i * stride, and the mask is downsampled the same way.
+PyTorch's default (kernel and bias U(+-1/sqrt(fan_in))), the head normal(0.01) with zero bias.
+Variable length through the frame mask, as in Res-TCN: padded frames are zeroed before every
+temporal convolution (what zero padding sees past a sequence's end), excluded from every BatchNorm's
+statistics, from the max pool (as -inf, PyTorch's pad value) and from the pool of the head, so a
+sequence's logits do not depend on the padding after it. Temporal convolutions pad symmetrically
+(PyTorch's ``padding=d``), so output frame i is centred on input frame i * stride, and the mask is
+downsampled the same way.
 
 Registered as ``stgcn`` (the interface of ``jaxgest.models.base``).
 """
@@ -174,7 +175,8 @@ def temporal_conv(x_NTVC: jax.Array, kernel_KT11IO: jax.Array, stride: int = 1, 
 
 
 def max_pool3(h_NTVC: jax.Array, stride: int) -> jax.Array:
-    """A 3-frame max pool over time, padding one frame each side with -inf (PyTorch's ``MaxPool2d((3, 1), padding=(1, 0))``).
+    """A 3-frame max pool over time, padding one frame each side with -inf
+    (PyTorch's ``MaxPool2d((3, 1), padding=(1, 0))``).
 
     As two ``where`` selections rather than ``nn.max_pool``, whose gradient (XLA's select-and-scatter) is slow on
     CPU; ties go to the earliest frame of the window, as select-and-scatter's."""
@@ -223,7 +225,8 @@ def pointwise_convs(x_NTVC: jax.Array, pairs: list[tuple[jax.Array, jax.Array]])
 
 
 class _ConvParams(nn.Module):
-    """The parameters of a (kernel, 1) ``nn.Conv`` (``kernel`` (kernel, 1, C_in, C_out), ``bias``), same names and init."""
+    """The parameters of a (kernel, 1) ``nn.Conv`` (``kernel`` (kernel, 1, C_in, C_out), ``bias``),
+    same names and init."""
 
     features: int
     kernel: int

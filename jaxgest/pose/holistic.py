@@ -65,7 +65,8 @@ def _array(landmark_list: Any) -> np.ndarray | None:
 
 @contextlib.contextmanager
 def _quiet_stderr() -> Iterator[None]:
-    """Silence file descriptor 2 (MediaPipe's C++ start-up lines: XNNPACK, absl, protobuf); Python errors still raise."""
+    """Silence file descriptor 2 (MediaPipe's C++ start-up lines: XNNPACK, absl, protobuf);
+    Python errors still raise."""
     sys.stderr.flush()
     saved = os.dup(2)
     try:

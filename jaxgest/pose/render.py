@@ -131,7 +131,8 @@ def write_video(path: str | Path, frames: Sequence[np.ndarray] | np.ndarray, fps
 def synthetic_video(
     path: str | Path, indices: Sequence[int], *, seed: int, num_samples: int, size: tuple[int, int] = (1280, 720)
 ) -> list[tuple[int, int, int]]:
-    """Synthetic samples ``indices`` drawn back to back into one video; returns (label, first frame, last frame) each."""
+    """Synthetic samples ``indices`` drawn back to back into one video; returns (label, first frame,
+    last frame) each."""
     clips, spans, t = [], [], 0
     for i in indices:
         frames = synthetic_frames(i, seed=seed, num_samples=num_samples, size=size)

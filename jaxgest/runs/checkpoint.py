@@ -84,7 +84,8 @@ def read_run(workdir: str | Path, name: str = RUN_RECORD) -> dict[str, Any]:
 
 
 def _check_normalizers(normalizers: Any, path: Path) -> None:
-    """Every stream's mean and std: equal-length lists of finite numbers, std > 0 (a NaN would reach every probability)."""
+    """Every stream's mean and std: equal-length lists of finite numbers, std > 0
+    (a NaN would reach every probability)."""
     if not isinstance(normalizers, dict):
         raise RunDirectoryError(f"{path}: 'normalizers' must be {{stream: {{mean, std}}}}")
     for stream, d in normalizers.items():
@@ -383,14 +384,16 @@ def _restore_step(mgr, target: TrainState, step: int) -> TrainState:
 
 
 def stack(trees: list[Any]) -> Any:
-    """S pytrees of the same structure -> one pytree with a leading S axis (stacked on the host: no per-shape compiles)."""
+    """S pytrees of the same structure -> one pytree with a leading S axis (stacked on the host:
+    no per-shape compiles)."""
     return jax.tree_util.tree_map(
         lambda *xs: jnp.asarray(np.stack([np.asarray(x) for x in jax.device_get(xs)])), *trees
     )
 
 
 def template_state(task: Task, record: dict[str, Any], settings: int | None = None) -> TrainState:
-    """A fresh state of the run's model and optimizer (S stacked copies for a sweep): what a checkpoint restores into."""
+    """A fresh state of the run's model and optimizer (S stacked copies for a sweep):
+    what a checkpoint restores into."""
     cfg = train_config_of(record)
     example = steps.example_batch({s: len(record["normalizers"][s]["mean"]) for s in task.streams}, cfg.frames)
     state = steps.create_state(task, steps.init_variables(task, example, cfg.seed), cfg, steps.make_optimizer(cfg))
@@ -405,7 +408,8 @@ def restore_state(
     *,
     settings: int | None = None,
 ) -> TrainState:
-    """The state of a run's latest (or given) checkpoint, validated against ``task``'s model (``settings``: a sweep's S)."""
+    """The state of a run's latest (or given) checkpoint, validated against ``task``'s model (``settings``:
+    a sweep's S)."""
     workdir = Path(workdir)
     record = record or read_run(workdir)
     state = template_state(task, record, settings)

@@ -1,7 +1,8 @@
 """The JAX-free half of online recognition: the command filter, the live person tracker, latency summaries.
 
     filt = commands.CommandFilter(classes, commands.FilterConfig(threshold=0.8, frames=5))
-    for probs_K in stream:                       # from jaxgest.serving.streaming (JAX) or jaxgest.serving.onnx_runtime (onnxruntime)
+    for probs_K in stream:                       # from jaxgest.serving.streaming (JAX)
+                                                 # or jaxgest.serving.onnx_runtime (onnxruntime)
         command = filt.update(probs_K)           # a class name, or None
 
 numpy only, so an exported recogniser (``jaxgest.serving.onnx_runtime``) runs on a machine without JAX;

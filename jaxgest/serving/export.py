@@ -3,7 +3,8 @@
     paths = export.export_run("runs/lstm", "deploy/lstm.onnx")
     # deploy/lstm.onnx        whole sequence: x (B, T, F), mask (B, T) -> probs
     # deploy/lstm.step.onnx   LSTM only: one frame x (B, F), state (L, 2, B, H) -> probs, state
-    # deploy/lstm.json        classes, stream, feature function, frames, graph names (jaxgest.serving.onnx_runtime reads it)
+    # deploy/lstm.json        classes, stream, feature function, frames, graph names
+    #                         (jaxgest.serving.onnx_runtime reads it)
 
 The graphs are written node by node with the ``onnx`` helper API from the trained parameters
 (the architectures are small and fixed): Res-TCN, ST-GCN++ (its convolutions as MatMuls over channels,
@@ -128,7 +129,7 @@ def _res_tcn(g: _Graph, x_BFT: str, m_B1T: str, cfg: res_tcn.ResTCNConfig, param
     """Res-TCN logits (B, K) of channels-first (B, F, T) frames and a (B, 1, T) mask (ResTCN.__call__, train=False)."""
     x = _conv(g, g.op("Mul", x_BFT, m_B1T), params["stem"], 1)
     m = m_B1T
-    for i, (filters, stride) in enumerate(cfg.units):
+    for i, (_filters, stride) in enumerate(cfg.units):
         p, s = params[f"unit{i}"], stats[f"unit{i}"]
         h = g.op("Mul", g.op("Relu", _batch_norm(g, x, p["bn"], s["bn"], cfg.bn_epsilon)), m)
         if cfg.split_residual:
@@ -335,7 +336,8 @@ def _tconv(g: _Graph, x: str, p: dict[str, Any], stride: int = 1, dilation: int 
     else:
         pad = (taps - 1) * dilation // 2
         xp = _t_pad(g, x, pad)
-        # tap i reads padded frames i*d, i*d + stride, ...: T_out = ceil(T / stride) of them, ending 2*pad - i*d from the end
+        # tap i reads padded frames i*d, i*d + stride, ...: T_out = ceil(T / stride) of them,
+        # ending 2*pad - i*d from the end
         cols = g.op(
             "Concat",
             *(_t_slice(g, xp, i * dilation, (i * dilation - 2 * pad) or None, stride) for i in range(taps)),

@@ -141,8 +141,10 @@ def check_streamable(spatial: dict[str, Any] | None, where: Any, modality: dict[
         )
     if spatial and (spatial["center"] == "sample" or spatial["rotate"] or spatial["scale"]):
         raise UserError(
-            f"{where}: the run normalised each whole sample spatially (center={spatial['center']}, rotate={spatial['rotate']}, "
-            f"scale={spatial['scale']}), which a live stream cannot know frame by frame; classify whole recordings with "
+            f"{where}: the run normalised each whole sample spatially "
+            f"(center={spatial['center']}, rotate={spatial['rotate']}, "
+            f"scale={spatial['scale']}), which a live stream cannot know frame by frame; "
+            "classify whole recordings with "
             f"experiments.predict, or train the streaming model with {STREAMING_FLAGS}"
         )
 

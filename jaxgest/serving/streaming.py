@@ -65,7 +65,8 @@ class RunError(UserError):
 
 @dataclasses.dataclass(frozen=True)
 class JaxRecogniser(protocol.Recogniser):
-    """A trained LSTM as a per-frame function ``step(state, features_F) -> (state, probs_K)``: the jitted step itself."""
+    """A trained LSTM as a per-frame function ``step(state, features_F) -> (state, probs_K)``:
+    the jitted step itself."""
 
     config: lstm.LSTMConfig
     classes: tuple[str, ...]

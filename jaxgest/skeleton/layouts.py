@@ -192,7 +192,8 @@ OPENPOSE50 = Layout(
 )
 
 LAYOUTS = {layout.name: layout for layout in (NTU25, BODY25, COCO18, HAND21, MSR20, OPENPOSE50)}
-# the graph names of run.json files written before layouts had one vocabulary (ST-GCN++'s ``graph``): read, never written
+# the graph names of run.json files written before layouts had one vocabulary (ST-GCN++'s ``graph``):
+# read, never written
 FORMER_NAMES = {
     "ntu25": "NTU25",
     "kinect20": "MSR20",
@@ -345,7 +346,8 @@ def openpose_features(kp_T50_3: np.ndarray, *, confidence: bool = False, min_con
 
 
 def interpolate_missing(frames_T: np.ndarray, *values_T: np.ndarray, keypoints: bool = False) -> tuple[np.ndarray, ...]:
-    """Put (T, ...) arrays sampled at increasing frame numbers onto the uniform grid first..last by linear interpolation.
+    """Put (T, ...) arrays sampled at increasing frame numbers onto the uniform grid first..last
+    by linear interpolation.
 
     Returns ``(grid_T', *values_T')``; existing frames are copied exactly. With
     ``keypoints=True`` each array's last axis is (x, y, confidence) and an interpolated
@@ -398,7 +400,8 @@ class AlignmentError(UserError):
 
 
 def alignable(shape: tuple[int | None, ...] | list[int | None], layout: Layout = NTU25) -> bool:
-    """Whether a stream of this shape (a manifest's [None, M, J, 3]) holds ``layout``'s 3D joints, so it can be aligned."""
+    """Whether a stream of this shape (a manifest's [None, M, J, 3]) holds ``layout``'s 3D joints,
+    so it can be aligned."""
     return tuple(shape[-2:]) == (layout.num_joints, 3)
 
 
@@ -464,7 +467,8 @@ def view_aligned_features(x_TMJ3: np.ndarray) -> np.ndarray:
 
 
 class NormalizationError(UserError):
-    """A spatial normalisation that does not fit the stream (unknown layout, joint out of range, 3D-only option on 2D)."""
+    """A spatial normalisation that does not fit the stream (unknown layout, joint out of range,
+    3D-only option on 2D)."""
 
 
 @dataclasses.dataclass(frozen=True)

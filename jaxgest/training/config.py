@@ -114,7 +114,8 @@ REFIT_BELOW = 1000  # refit by default below this many training clips (before ca
 
 @dataclasses.dataclass(frozen=True)
 class Budget:
-    """What the rule gave, from what: the batch, steps, warmup and early-stop patience of a run (run.json ``budget``)."""
+    """What the rule gave, from what: the batch, steps, warmup and early-stop patience of a run
+    (run.json ``budget``)."""
 
     train_samples: int  # the clips the steps go over (the training split less the carved validation)
     batch_size: int
@@ -158,7 +159,10 @@ def budget_rule(
     else:
         by_epochs = max(1, math.ceil((epochs or 0) * train_samples / bs))
         total = max(by_epochs, min_steps)
-        why = f"{total:,} steps = max({epochs:g} epochs x {train_samples:,} clips / batch {bs} = {by_epochs:,}, floor {min_steps:,})"
+        why = (
+            f"{total:,} steps = max({epochs:g} epochs x {train_samples:,} clips / batch {bs} = {by_epochs:,}, "
+            f"floor {min_steps:,})"
+        )
     warm = warmup_steps if warmup_steps is not None else round(WARMUP_FRACTION * total)
     patience = max(math.ceil(PATIENCE_FRACTION * total), MIN_PATIENCE_EVALS * eval_every) if early_stop else 0
     given = tuple(

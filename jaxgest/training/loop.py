@@ -172,7 +172,8 @@ def _pair_of(k: str, preds: dict[str, Any]) -> bool:
 def _head_metrics(
     loss_sum: float, weight_sum: float, preds: dict[str, np.ndarray], labels: np.ndarray, ce_sum: float | None = None
 ) -> dict[str, float]:
-    """Loss (and its cross-entropy ``ce``) and the accuracy of every head; a ``<name>/correct`` + ``<name>/count`` pair pools its sums."""
+    """Loss (and its cross-entropy ``ce``) and the accuracy of every head;
+    a ``<name>/correct`` + ``<name>/count`` pair pools its sums."""
     metrics = {"loss": float(loss_sum) / max(weight_sum, 1.0), "samples": int(weight_sum)}
     if ce_sum is not None:
         metrics["ce"] = float(ce_sum) / max(weight_sum, 1.0)

@@ -131,7 +131,8 @@ def _vmap_settings(fn: Callable, conv_batching: str | None) -> Callable:
 def _split_shared(
     state: TrainState, freeze: tuple[str, ...], shared_stats: frozenset = frozenset()
 ) -> tuple[TrainState, dict[str, Any]]:
-    """(state without the parts every setting has in common, those parts): step, key, frozen params, ``shared_stats``."""
+    """(state without the parts every setting has in common, those parts): step, key, frozen params,
+    ``shared_stats``."""
     _, frozen = steps.partition(state.params, freeze)
     params = {k: v for k, v in traverse_util.flatten_dict(state.params).items() if k not in frozen}
     stats = traverse_util.flatten_dict(state.batch_stats) if state.batch_stats else {}

@@ -13,7 +13,7 @@ import pytest  # noqa: E402
 
 DATA = Path(__file__).parent / "data"
 
-# The long tests (each over ~20 s on 2 cores: whole trainings through the CLIs, multi-process groups, exports
+# The long tests (each over ~5 s on 2 cores: whole trainings through the CLIs, multi-process groups, exports
 # compared with their runs): marked ``slow``, so ``pytest -m "not slow"`` is the quick loop while working and
 # the whole suite (``pytest``) what CI runs. A test file or one test (without its parameters).
 SLOW = {
@@ -40,6 +40,14 @@ SLOW = {
     "test_multistream.py::test_several_modalities_train_one_run_each_and_fuse_their_scores",
     "test_configs.py::test_train_cli_repeats_a_finished_run_from_its_directory",
     "test_test_clips.py::test_a_run_reports_its_clips_and_a_finished_run_re_tests_with_other_clips",
+    "test_export_spatial.py::test_predict_on_a_skeleton_file_both_paths_agree",
+    "test_st_gcn.py::test_whole_network_and_its_gradients_equal_the_xla_convolution_formulation",
+    "test_export.py::test_exported_runs_classify_recordings_like_the_jax_runs",
+    "test_configs.py::test_train_cli_records_the_chosen_T",
+    "test_cpu_flags.py::test_defaults_keep_barriers_and_training_values",
+    "test_model_contract.py::test_a_model_in_one_file_trains_sweeps_exports_and_predicts",
+    "test_export_stgcn.py::test_one_person_and_the_ntu_graph_export",
+    "test_budget.py::test_an_early_stop_ends_on_the_best_checkpoint_and_a_rerun_stops_there_too",
 }
 
 

@@ -106,8 +106,8 @@ def train_streams(
         "command": ["python", "-m", "experiments.train", *argv],
     }
     path = workdir / RECORD
-    if path.is_file():
-        old = read_record(workdir)
+    if path.is_file():  # a resumed command: its members may not all have started yet
+        old = read_record(workdir, members_trained=False)
         if [m["modality"] for m in old["members"]] != list(modalities):
             raise MultiStreamError(
                 f"{path}: this workdir holds modalities {[m['modality'] for m in old['members']]}, "

@@ -85,6 +85,25 @@ def test_several_modalities_train_one_run_each_and_fuse_their_scores(tiny_datase
         train.main([*argv[:-4], "--modality", "joint,bone", "--workdir", str(w)])
 
 
+def test_a_command_stopped_before_its_later_members_started_resumes(tmp_path):
+    """Stopped while the first member trained: multistream.json is there, the other members' runs are not."""
+    trained = []
+
+    def train_main(argv):  # stands for experiments.train's main: records each member it is asked to train
+        trained.append(argv[argv.index("--workdir") + 1])
+        raise KeyboardInterrupt if len(trained) == 1 else SystemExit("stop")
+
+    w = tmp_path / "ms"
+    with pytest.raises(KeyboardInterrupt):
+        multistream.train_streams(["--workdir", str(w)], ("joint", "bone"), None, w, train_main)
+    assert (w / multistream.RECORD).is_file() and not (w / "bone").exists()
+    with pytest.raises(SystemExit, match="stop"):  # the same command again: it goes on to train, not refuse
+        multistream.train_streams(["--workdir", str(w)], ("joint", "bone"), None, w, train_main)
+    assert trained == [str(w / "joint"), str(w / "joint")]
+    with pytest.raises(multistream.MultiStreamError, match="has no run"):  # evaluating it needs every member
+        multistream.read_record(w)
+
+
 def test_flags_of_several_modalities(tiny_dataset, tmp_path):
     base = ["--data", str(tiny_dataset), *TINY, "--workdir", str(tmp_path / "x")]
     with pytest.raises(SystemExit, match="2 weights for 3 modalities"):

@@ -32,8 +32,9 @@ def is_multistream(workdir: str | Path) -> bool:
     return (Path(workdir) / RECORD).is_file()
 
 
-def read_record(workdir: str | Path) -> dict[str, Any]:
-    """multistream.json, checked: version, members that exist, one weight each."""
+def read_record(workdir: str | Path, *, members_trained: bool = True) -> dict[str, Any]:
+    """multistream.json, checked: version, known modalities, one weight each, and (``members_trained``) a run of
+    every member; a command resuming the training reads it with ``members_trained=False``."""
     path = Path(workdir) / RECORD
     try:
         rec = json.loads(path.read_text())
@@ -47,7 +48,7 @@ def read_record(workdir: str | Path) -> dict[str, Any]:
         for m in members
     ):
         raise MultiStreamError(f"{path}: each member needs a known modality and a numeric weight")
-    for m in members:
+    for m in members if members_trained else ():
         if not (Path(workdir) / m["modality"] / "run.json").is_file():
             raise MultiStreamError(f"{path}: member {m['modality']!r} has no run in {Path(workdir) / m['modality']}")
     return rec

@@ -36,6 +36,7 @@ from jaxgest.devices import cpu
 from jaxgest.models import lstm, res_tcn
 from jaxgest.runs import checkpoint
 from jaxgest.serving import classifier as inference
+from jaxgest.serving import command_filter as commands
 from jaxgest.serving import streaming as online
 
 
@@ -165,7 +166,7 @@ def stgcn_window(window: int, calls: int, warmup: int, batch: int) -> list[dict]
 
 
 def _summary(seconds: list[float]) -> dict:
-    s = online.latency_summary(seconds)
+    s = commands.latency_summary(seconds)
     return {"frames": s.pop("n"), **s, "loadavg_1m": os.getloadavg()[0]}
 
 

@@ -24,7 +24,7 @@ from typing import Any, TextIO
 
 from jaxgest.data.format import MANIFEST
 from jaxgest.data.shards import ShardError
-from jaxgest.errors import EXIT_OK, EXIT_STATUS, EXIT_USER_ERROR, DatasetWarning, UserError  # noqa: F401 (EXIT_STATUS: the epilogs')
+from jaxgest.errors import EXIT_OK, EXIT_STATUS, EXIT_USER_ERROR, DatasetWarning, UserError
 
 SHOW_REJECTED = 10
 EPILOG = (

@@ -980,7 +980,7 @@ def inferred_layout_line(
     if layout is None:
         return None
     shape = data_lib.point_shape(ds, stream)
-    ref = skeleton.BODY_REFS.get(layout.name)
+    ref = layout.ref
     root = f"; root {layout.joints[ref.root]}" if ref is not None and ref.root is not None else ""
     line = (
         f"layout of {stream!r}: {layout.name} (taken from its {shape[1]} joints{root}; another: --layout "

@@ -19,6 +19,7 @@ from experiments import online as online_cli
 from jaxgest.data import pipeline as data
 from jaxgest.models import lstm
 from jaxgest.runs import checkpoint
+from jaxgest.serving import command_filter as commands
 from jaxgest.serving import streaming as online
 from jaxgest.skeleton import layouts as skeleton
 
@@ -90,44 +91,44 @@ def _stream(*segments):
     return np.stack(rows)
 
 
-def _fired(commands):
-    return [(t, c) for t, c in enumerate(commands) if c is not None]
+def _fired(fired):
+    return [(t, c) for t, c in enumerate(fired) if c is not None]
 
 
 def test_filter_needs_n_consecutive_frames_above_threshold():
-    cfg = online.FilterConfig(threshold=0.8, frames=5, release=0.5, refractory=0)
+    cfg = commands.FilterConfig(threshold=0.8, frames=5, release=0.5, refractory=0)
     probs = _stream((1, 0.9, 4), (1, 0.7, 1), (1, 0.9, 5), (0, 0.4, 3))
-    assert _fired(online.filter_stream(probs, CLASSES, cfg)) == [(9, "b")]  # the 5th frame of the second run
+    assert _fired(commands.filter_stream(probs, CLASSES, cfg)) == [(9, "b")]  # the 5th frame of the second run
     flicker = _stream(*[(k % 2, 0.95, 1) for k in range(30)])  # two classes alternating: never stable
-    assert _fired(online.filter_stream(flicker, CLASSES, cfg)) == []
-    assert _fired(online.filter_stream(_stream((2, 0.79, 50)), CLASSES, cfg)) == []  # just below threshold
+    assert _fired(commands.filter_stream(flicker, CLASSES, cfg)) == []
+    assert _fired(commands.filter_stream(_stream((2, 0.79, 50)), CLASSES, cfg)) == []  # just below threshold
 
 
 def test_filter_latches_until_release_hysteresis():
-    cfg = online.FilterConfig(threshold=0.8, frames=3, release=0.5, refractory=0)
+    cfg = commands.FilterConfig(threshold=0.8, frames=3, release=0.5, refractory=0)
     # held for long, dips to 0.6 (above release) and back: one command only
     probs = _stream((0, 0.9, 20), (0, 0.6, 4), (0, 0.9, 10))
-    assert _fired(online.filter_stream(probs, CLASSES, cfg)) == [(2, "a")]
+    assert _fired(commands.filter_stream(probs, CLASSES, cfg)) == [(2, "a")]
     # dips below release: re-armed, and 3 more frames above threshold fire again
     probs = _stream((0, 0.9, 5), (0, 0.4, 1), (0, 0.9, 3))
-    assert _fired(online.filter_stream(probs, CLASSES, cfg)) == [(2, "a"), (8, "a")]
+    assert _fired(commands.filter_stream(probs, CLASSES, cfg)) == [(2, "a"), (8, "a")]
     # while "a" is latched another class cannot fire, even above threshold, until "a" is released
-    low_release = online.FilterConfig(threshold=0.8, frames=3, release=0.05, refractory=0)
+    low_release = commands.FilterConfig(threshold=0.8, frames=3, release=0.05, refractory=0)
     probs = _stream((0, 0.9, 5), (1, 0.9, 5))  # "a" then sits at 0.05 = release: still latched
-    assert _fired(online.filter_stream(probs, CLASSES, low_release)) == [(2, "a")]
+    assert _fired(commands.filter_stream(probs, CLASSES, low_release)) == [(2, "a")]
 
 
 def test_filter_refractory_period_and_ignored_classes():
-    cfg = online.FilterConfig(threshold=0.8, frames=2, release=0.5, refractory=10)
+    cfg = commands.FilterConfig(threshold=0.8, frames=2, release=0.5, refractory=10)
     probs = _stream((0, 0.9, 3), (1, 0.9, 20))
     # "a" at frame 1; "b" holds from frame 3 on but may fire only once 10 frames have passed
-    assert _fired(online.filter_stream(probs, CLASSES, cfg)) == [(1, "a"), (12, "b")]
-    ignore = online.FilterConfig(threshold=0.8, frames=2, release=0.5, refractory=0, ignore=("a",))
-    assert _fired(online.filter_stream(probs, CLASSES, ignore)) == [(4, "b")]
+    assert _fired(commands.filter_stream(probs, CLASSES, cfg)) == [(1, "a"), (12, "b")]
+    ignore = commands.FilterConfig(threshold=0.8, frames=2, release=0.5, refractory=0, ignore=("a",))
+    assert _fired(commands.filter_stream(probs, CLASSES, ignore)) == [(4, "b")]
     with pytest.raises(ValueError, match="release"):
-        online.FilterConfig(threshold=0.5, release=0.6)
+        commands.FilterConfig(threshold=0.5, release=0.6)
     with pytest.raises(ValueError, match="unknown classes"):
-        online.CommandFilter(CLASSES, online.FilterConfig(ignore=("rest",)))
+        commands.CommandFilter(CLASSES, commands.FilterConfig(ignore=("rest",)))
 
 
 def test_person_tracker_follows_the_main_person():
@@ -136,7 +137,7 @@ def test_person_tracker_follows_the_main_person():
         b[:8] = (x, 100.0, conf)
         return b
 
-    tracker = online.PersonTracker()
+    tracker = commands.PersonTracker()
     assert tracker.select(np.zeros((0, 25, 3))) is None
     assert tracker.select(np.stack([body(100, 0.5), body(500, 0.9)])) == 1  # first: the most confident
     assert tracker.select(np.stack([body(510, 0.3), body(120, 0.95)])) == 0  # then: the nearest
@@ -299,7 +300,6 @@ def test_follow_waits_for_a_folder_not_yet_created(tmp_path):
 
 
 def test_follow_takes_a_frame_that_arrives_after_a_later_one(tmp_path):
-    from jaxgest.serving import command_filter as commands
     from jaxgest.serving import live
 
     live_dir = tmp_path / "live"

@@ -264,7 +264,7 @@ class DataConfig:
                 f"{point_shape(ds, stream)[1]}"
             )
         # an unknown layout: the mean body position, no bones unless given
-        ref = skeleton.BODY_REFS.get(layout.name) if layout is not None else None
+        ref = layout.ref if layout is not None else None
         ref = ref or skeleton.BodyRef(root=None)
         given = {"root": self.root, "up": self.up_bone, "side": self.side_bone, "scale": self.scale_bone}
         return dataclasses.replace(

@@ -8,7 +8,7 @@
 
 The protocol, its frame check and run loop are ``jaxgest.serving.recogniser.Recogniser``'s; the command filter,
 ``FilterConfig`` and ``PersonTracker`` live in ``jaxgest.serving.command_filter`` (numpy only, so the exported
-recogniser of ``jaxgest.serving.onnx_runtime`` uses them without JAX) and are importable from here.
+recogniser of ``jaxgest.serving.onnx_runtime`` uses them without JAX).
 
 ``step`` is one jitted program whose carry (``(layers, 2, hidden)`` float32) is donated, so
 the steady state allocates no new device buffers and never recompiles. The feature
@@ -44,19 +44,9 @@ from jaxgest.models import lstm
 from jaxgest.runs import checkpoint
 from jaxgest.serving import onnx_runtime as runtime
 from jaxgest.serving import recogniser as protocol
-from jaxgest.serving.command_filter import CommandFilter, FilterConfig, PersonTracker, filter_stream, latency_summary
 from jaxgest.training.config import streaming_problem
 
-__all__ = [
-    "CommandFilter",
-    "FilterConfig",
-    "JaxRecogniser",
-    "PersonTracker",
-    "RunError",
-    "filter_stream",
-    "from_run",
-    "latency_summary",
-]
+__all__ = ["JaxRecogniser", "RunError", "from_run"]
 
 
 class RunError(UserError):

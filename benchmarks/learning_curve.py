@@ -212,7 +212,7 @@ def main(argv: list[str] | None = None) -> None:
     if args.data == "synthetic":
         from jaxgest.data import synthetic
 
-        src, name = Path(synthetic.ensure_dataset(num_samples=1800, seed=0, progress=False)), args.name or "synthetic"
+        src, name = Path(synthetic.ensure_dataset(progress=False)), args.name or "synthetic"
     else:
         src, name = Path(args.data), args.name or Path(args.data).name
     train_split = args.train_split or ("xsub_train" if args.data == "synthetic" else "train")

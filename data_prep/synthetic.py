@@ -212,7 +212,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument(
         "--samples",
         type=argtypes.positive_int,
-        default=1800,
+        default=synthetic.NUM_SAMPLES,
         help="number of samples (default 1800: 40 subjects x 9 classes x 5)",
     )
     p.add_argument("--seed", type=argtypes.seed, default=0, help="generator seed (default 0)")

@@ -14,7 +14,7 @@ import dataclasses
 import json
 import math
 import sys
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -22,6 +22,7 @@ import numpy as np
 
 from experiments import multistream
 from jaxgest import argtypes, models
+from jaxgest.data import synthetic
 from jaxgest.data.pipeline import DataConfig, layout_hint
 from jaxgest.data.reader import read_manifest
 from jaxgest.errors import UserError
@@ -33,14 +34,56 @@ if TYPE_CHECKING:
 
 SYNTHETIC = "synthetic"
 
-# Named recipes: the values of flags a command line does not give (a given flag always wins).
-# "common" applies to every model; a model's own entry (its spec's RECIPES, jaxgest.models.base) on top of it.
-# thesis: the Kim & Reiter / thesis settings (docs/THESIS.md), exactly what this CLI did before recipes
-# (SGD Nesterov lr 0.01, reduce-on-plateau on the test split, dataset-wide standardisation, no
-# augmentation, 800 steps at batch 64). default: chosen by the measurements in docs/RECIPES.md, its budget
-# by the rule of jaxgest.training.config.budget_rule (batch, steps with a floor, warmup, early stop, refit).
+# Where a flag's default lives, once. A flag that sets a config field has no default of its own: where neither the
+# command line nor the recipe gives it, it is that field's default (DataConfig's; TrainConfig's under the model's
+# TRAIN_DEFAULTS; a model flag's Flag.default); a budget flag is the budget rule's (budget_lib.RULE). A named
+# recipe (RECIPES, and over its common part a model's own entry, its spec's RECIPES) gives flags other values.
+# apply_recipe resolves them in that order and --help states the result, read from here (``default_text``).
+DATA_FIELDS = {  # flag -> the DataConfig field it sets
+    "standardize": "standardize",
+    "align_3d": "align_3d",
+    "center": "center",
+    "body_rotate": "rotate",
+    "body_scale": "scale",
+    "modality": "modality",
+    "val_split": "val_split",
+    "val_fraction": "val_fraction",
+    "val_by": "val_by",
+    "val_seed": "val_seed",
+}
+TRAIN_FIELDS = (  # flags of the TrainConfig field of the same name
+    "seed",
+    "optimizer",
+    "learning_rate",
+    "weight_decay",
+    "schedule",
+    "decay_steps",
+    "clip_norm",
+    "plateau_patience",
+    "plateau_patience_epochs",
+    "augment",
+    "crop",
+    "eval_every",
+    "log_every",
+    "test_clips",
+    "refit",
+)
+# a field's value as its flag spells it (the others are spelled alike)
+AS_FLAG: dict[str, Callable[[Any], Any]] = {
+    "augment": lambda a: ",".join(a.ops) or "none",
+    "decay_steps": lambda steps: ",".join(map(str, steps)) or None,
+    "clip_norm": lambda v: v or False,  # 0: off
+    "plateau_patience_epochs": lambda v: v or False,
+    "refit": lambda v: "on" if v else "off",
+}
+# a budget flag's value where no recipe gives one and the budget rule does not decide it
+BUDGET_BASE = {"epochs": None, "min_steps": 0}
+BUDGET_FLAGS = ("steps", "epochs", "batch_size", "warmup_steps", "min_steps", "early_stop_patience", "refit")
+# thesis: the Kim & Reiter / thesis settings (docs/THESIS.md): TrainConfig's and DataConfig's defaults, on a fixed
+# budget (TrainConfig's 800 steps at batch 64, no warmup, no early stop, no refit); reduce-on-plateau on the test
+# split, dataset-wide standardisation, no augmentation. default: chosen by the measurements in docs/RECIPES.md,
+# its budget by the rule of jaxgest.training.config.budget_rule (batch, steps with a floor, warmup, early stop).
 RECIPES: dict[str, dict[str, dict[str, Any]]] = {
-    "thesis": {"common": {"steps": 800, "batch_size": 64, "warmup_steps": 0, "early_stop_patience": 0, "refit": "off"}},
     "default": {
         "common": {
             "center": "sample",
@@ -53,22 +96,83 @@ RECIPES: dict[str, dict[str, dict[str, Any]]] = {
             "refit": "auto",
         },
     },
+    "thesis": {
+        "common": {
+            flag: getattr(TrainConfig, flag) for flag in ("steps", "batch_size", "warmup_steps", "early_stop_patience")
+        }
+        | {"refit": AS_FLAG["refit"](TrainConfig.refit)}
+    },
 }
-# what a flag means when neither the command line nor the recipe gives it
-BASE = {
-    "steps": None,
-    "epochs": None,
-    "center": "none",
-    "body_rotate": False,
-    "body_scale": False,
-    "standardize": True,
-    "augment": "none",
-    "val_split": None,
-    "val_fraction": 0.0,
-    "min_steps": 0,
-    "refit": "off",
-}
-BUDGET_FLAGS = ("steps", "epochs", "batch_size", "warmup_steps", "min_steps", "early_stop_patience", "refit")
+
+
+def recipe(name: str, model: str) -> dict[str, Any]:
+    """The flag values of recipe ``name`` for ``model``: the common part, the model's own entry over it."""
+    return {**RECIPES[name].get("common", {}), **models.spec(model).RECIPES.get(name, {})}
+
+
+def field_default(config: type, field: str) -> Any:
+    """The default of a config dataclass's field."""
+    return {f.name: f.default for f in dataclasses.fields(config)}[field]
+
+
+def base(flag: str, model: str) -> Any:
+    """``flag``'s value where neither the command line nor a recipe gives it (None: the budget rule's, or unset)."""
+    if flag in DATA_FIELDS:
+        return field_default(DataConfig, DATA_FIELDS[flag])
+    if flag in TRAIN_FIELDS:
+        value = models.spec(model).TRAIN_DEFAULTS.get(flag, getattr(TrainConfig(), flag))
+        return AS_FLAG.get(flag, lambda v: v)(value)
+    if flag in BUDGET_FLAGS:
+        return BUDGET_BASE.get(flag)
+    own = {f.name: f.default for f in models.spec(model).FLAGS}
+    if flag in own:
+        return own[flag]
+    raise KeyError(f"{flag!r} is not a setting of --model {model}")
+
+
+def value(flag: str, recipe_name: str, model: str) -> Any:
+    """What ``flag`` is in a run of ``model`` under ``--recipe recipe_name`` that does not give it."""
+    given = recipe(recipe_name, model)
+    return given[flag] if flag in given else base(flag, model)
+
+
+def _fmt(value: Any) -> str:
+    if isinstance(value, bool):
+        return "on" if value else "off"
+    return "none" if value is None else f"'{value}'" if value in ("", "default") else str(value)
+
+
+def default_text(flag: str, owners: Sequence[str] | None = None) -> str:
+    """What --help says a flag defaults to, from ``recipe`` and ``base``: its value under the default recipe for
+    each model (``owners``: the models that have the flag; all by default), and where another recipe differs.
+
+    e.g. ``sample (recipe thesis: none)``; ``restcn 0.01, lstm 0.001, stgcn 0.1, hallucination 0.001``.
+    """
+    owners = list(owners or models.names())
+
+    def shown(recipe_name: str, model: str) -> str:
+        v = value(flag, recipe_name, model)
+        return budget_lib.RULE[flag] if v is None and flag in budget_lib.RULE else _fmt(v)
+
+    others = [r for r in RECIPES if r != "default"]
+    text = {}
+    for m in owners:
+        first = shown("default", m)
+        differ = [f"recipe {r}: {v}" for r in others if (v := shown(r, m)) != first]
+        text[m] = first + (f" ({', '.join(differ)})" if differ else "")
+    if len(set(text.values())) == 1:
+        return text[owners[0]]
+    return ", ".join(f"{m} {t}" for m, t in text.items())
+
+
+def _default(flag: str, owners: Sequence[str] | None = None) -> str:
+    """``default_text`` escaped for argparse's %-formatting of a help string."""
+    return default_text(flag, owners).replace("%", "%%")
+
+
+def _help(flag: str, text: str) -> str:
+    """``text`` with the flag's default as ``default_text`` states it."""
+    return f"{text} (default: {_default(flag)})"
 
 
 class FlagError(UserError):
@@ -98,15 +202,10 @@ def _model_flags() -> dict[str, list[tuple[str, models.Flag]]]:
     return out
 
 
-def _fmt(value: Any) -> str:
-    return "off" if value is False else "none" if value is None else f"'{value}'" if value == "" else str(value)
-
-
-def _per_model_default(field: str) -> str:
-    """'hallucination 0.001, lstm 0.001, restcn 0.01': a TrainConfig field's default for each model."""
-    base = getattr(TrainConfig(), field)
-    values = {m: models.spec(m).TRAIN_DEFAULTS.get(field, base) for m in models.names()}
-    return ", ".join(f"{m} {v}" for m, v in values.items())
+def _devices_text() -> str:
+    """--host_devices's default: models.default_host_devices."""
+    per_core = [m for m in models.names() if models.spec(m).DEVICE_PER_CORE]
+    return f"one per core for {', '.join(per_core)} when the batch divides over them, else 1" if per_core else "1"
 
 
 def add_flags(p: argparse.ArgumentParser) -> None:
@@ -135,10 +234,10 @@ def add_flags(p: argparse.ArgumentParser) -> None:
     )
     for _name, owners in _model_flags().items():
         flag = owners[0][1]
-        defaults = ", ".join(f"{m} {_fmt(f.default)}" for m, f in owners)
+        names = [m for m, _ in owners]
         kw: dict[str, Any] = {
             "default": argparse.SUPPRESS,
-            "help": f"{flag.help} (models {', '.join(m for m, _ in owners)}; default: {defaults})",
+            "help": f"{flag.help} (models {', '.join(names)}; default: {_default(_name, names)})",
         }
         if flag.type is bool:
             kw["action"] = "store_true"
@@ -164,7 +263,7 @@ def add_flags(p: argparse.ArgumentParser) -> None:
     g.add_argument(
         "--synthetic_samples",
         type=argtypes.positive_int,
-        default=1800,
+        default=synthetic.NUM_SAMPLES,
         metavar="N",
         help="size of the built-in synthetic set (default: %(default)s)",
     )
@@ -195,26 +294,32 @@ def add_flags(p: argparse.ArgumentParser) -> None:
         default=None,
         metavar="SPLIT",
         help="a split for validation (reduce-on-plateau, the best checkpoint, a sweep's ranking); 'test': the test "
-        "split, labelled so in the results (default: carved out of the training split, --val_fraction; "
-        "recipe thesis: test)",
+        "split, labelled so in the results (default: none: carved out of the training split by --val_fraction, "
+        "and where that is 0, as in recipe thesis, the test split)",
     )
     g.add_argument(
         "--val_fraction",
         type=argtypes.fraction,
         default=None,
         metavar="F",
-        help="fraction of the training split held out for validation: whole subjects when the samples have a "
-        "subject field, else per class; seeded by --val_seed (default: recipe default 0.2)",
+        help=_help(
+            "val_fraction",
+            "fraction of the training split held out for validation: whole subjects when the samples have a "
+            "subject field, else per class; seeded by --val_seed",
+        ),
     )
     g.add_argument(
-        "--val_by", default="auto", choices=["auto", "subject", "class"], help="how to carve it (default: %(default)s)"
+        "--val_by",
+        default=field_default(DataConfig, "val_by"),
+        choices=["auto", "subject", "class"],
+        help=_help("val_by", "how to carve it"),
     )
     g.add_argument(
         "--val_seed",
         type=int,
-        default=0,
+        default=field_default(DataConfig, "val_seed"),
         metavar="S",
-        help="seed of the carved validation split (default: %(default)s)",
+        help=_help("val_seed", "seed of the carved validation split"),
     )
     g.add_argument(
         "--frames",
@@ -222,35 +327,36 @@ def add_flags(p: argparse.ArgumentParser) -> None:
         default=None,
         metavar="T",
         help="pad/crop every sequence to T frames (default: the dataset manifest's info.frames, the longest if "
-        "it is a [min, max] range; else 128 for the built-in synthetic set, 300 otherwise)",
+        f"it is a [min, max] range; else {TrainConfig.frames})",
     )
     g.add_argument(
         "--no_standardize",
         dest="standardize",
         action="store_false",
         default=None,
-        help="feed the features without the dataset-wide per-feature standardisation (recipe default)",
+        help="feed the features without the dataset-wide per-feature standardisation",
     )
     g.add_argument(
         "--standardize",
         dest="standardize",
         action="store_true",
         default=None,
-        help="standardise every feature with the training split's mean and std (recipe thesis)",
+        help=_help("standardize", "standardise every feature with the training split's mean and std"),
     )
     g.add_argument(
         "--center",
         default=None,
         choices=["none", "sample", "frame"],
-        help="centre each sample on its root joint: its mean over the sample, or per frame (default: recipe "
-        "default sample, thesis none)",
+        help=_help("center", "centre each sample on its root joint: its mean over the sample, or per frame"),
     )
     g.add_argument(
         "--body_rotate",
         dest="body_rotate",
         action="store_true",
         default=None,
-        help="rotate each sample into its body frame (3D: up and side bones; 2D: shoulders horizontal) (default: off)",
+        help=_help(
+            "body_rotate", "rotate each sample into its body frame (3D: up and side bones; 2D: shoulders horizontal)"
+        ),
     )
     g.add_argument("--no_body_rotate", dest="body_rotate", action="store_false", default=None, help="do not")
     g.add_argument(
@@ -258,11 +364,9 @@ def add_flags(p: argparse.ArgumentParser) -> None:
         dest="body_scale",
         action="store_true",
         default=None,
-        help="divide each sample by its scale bone's mean length (recipe default)",
+        help=_help("body_scale", "divide each sample by its scale bone's mean length"),
     )
-    g.add_argument(
-        "--no_body_scale", dest="body_scale", action="store_false", default=None, help="do not (recipe thesis)"
-    )
+    g.add_argument("--no_body_scale", dest="body_scale", action="store_false", default=None, help="do not")
     g.add_argument(
         "--layout",
         default=None,
@@ -286,13 +390,16 @@ def add_flags(p: argparse.ArgumentParser) -> None:
         )
     g.add_argument(
         "--modality",
-        default="joint",
+        default=field_default(DataConfig, "modality"),
         type=multistream.modality_flag,
         metavar="M[,M...]",
-        help="the input as joints, bones (joint minus parent), joint motion (next frame minus this one) or "
-        "bone motion (joint, bone, motion, bone_motion), after the normalisation; several, comma-separated "
-        "(experiments.train only): one run per modality in WORKDIR/<modality>/ and their score fusion "
-        "in WORKDIR (--fusion_weights) (default: %(default)s)",
+        help=_help(
+            "modality",
+            "the input as joints, bones (joint minus parent), joint motion (next frame minus this one) or "
+            "bone motion (joint, bone, motion, bone_motion), after the normalisation; several, comma-separated "
+            "(experiments.train only): one run per modality in WORKDIR/<modality>/ and their score fusion "
+            "in WORKDIR (--fusion_weights)",
+        ),
     )
     g.add_argument(
         "--parents",
@@ -304,8 +411,11 @@ def add_flags(p: argparse.ArgumentParser) -> None:
     g.add_argument(
         "--align_3d",
         action="store_true",
-        help="rotate (T, M, 25, 3) NTU-25 3D streams into each sample's body-centred frame, the usual NTU "
-        "view normalisation (jaxgest.skeleton.layouts.align_view; default: off)",
+        help=_help(
+            "align_3d",
+            "rotate (T, M, 25, 3) NTU-25 3D streams into each sample's body-centred frame, the usual NTU "
+            "view normalisation (jaxgest.skeleton.layouts.align_view)",
+        ),
     )
 
     g = p.add_argument_group("training")
@@ -313,127 +423,137 @@ def add_flags(p: argparse.ArgumentParser) -> None:
         "--steps",
         type=argtypes.positive_int,
         default=None,
-        help="training steps; --steps or --epochs replaces the recipe's budget (default: recipe "
-        "default max(110 epochs, --min_steps), see docs/RECIPES.md; thesis 800 steps)",
+        help=_help("steps", "training steps; --steps or --epochs replaces the recipe's budget (docs/RECIPES.md)"),
     )
     g.add_argument(
         "--epochs",
         type=argtypes.positive_float,
         default=None,
         metavar="E",
-        help="training budget in epochs of the training split left after carving the validation; given, "
-        "it has no floor unless --min_steps is given too (default: recipe default 110, at least --min_steps)",
+        help=_help(
+            "epochs",
+            "training budget in epochs of the training split left after carving the validation; given, "
+            "it has no floor unless --min_steps is given too",
+        ),
     )
     g.add_argument(
         "--min_steps",
         type=argtypes.nonnegative_int,
         default=None,
         metavar="N",
-        help="the budget's floor: a small set trains at least N steps (0: none) (default: recipe default "
-        f"{budget_lib.MIN_STEPS}, thesis 0)",
+        help=_help("min_steps", "the budget's floor: a small set trains at least N steps (0: none)"),
     )
     g.add_argument(
         "--batch_size",
         type=argtypes.positive_int,
         default=None,
         metavar="B",
-        help=f"training batch size (default: recipe default a power of two in [{budget_lib.MIN_BATCH}, "
-        f"{budget_lib.MAX_BATCH}] that leaves {budget_lib.STEPS_PER_EPOCH} steps an epoch; thesis 64)",
+        help=_help("batch_size", "training batch size"),
     )
     g.add_argument(
         "--early_stop_patience",
         type=argtypes.nonnegative_int,
         default=None,
         metavar="STEPS",
-        help="stop when neither the validation accuracy nor its loss improved for STEPS steps, and end on "
-        "the best-validation checkpoint; 0: off (default: recipe default max(20%% of the steps, "
-        f"{budget_lib.MIN_PATIENCE_EVALS} evaluations) with a validation that is not the test split, thesis 0)",
+        help=_help(
+            "early_stop_patience",
+            "stop when neither the validation accuracy nor its loss improved for STEPS steps, and end on "
+            "the best-validation checkpoint; 0: off",
+        ),
     )
     g.add_argument(
         "--refit",
         default=None,
         choices=["auto", "on", "off"],
-        help="with a carved validation: train on the rest (WORKDIR/select/) for its step count, then again on the "
-        "whole training split for as many epochs, which is the result; auto: on below "
-        f"{budget_lib.REFIT_BELOW} training clips (default: recipe default auto, thesis off)",
+        help=_help(
+            "refit",
+            "with a carved validation: train on the rest (WORKDIR/select/) for its step count, then again on the "
+            f"whole training split for as many epochs, which is the result; auto: on below {budget_lib.REFIT_BELOW} "
+            "training clips",
+        ),
     )
     g.add_argument(
         "--seed",
         type=argtypes.seed,
-        default=0,
-        help="seed of initialisation, data order and dropout (default: %(default)s)",
+        default=TrainConfig.seed,
+        help=_help("seed", "seed of initialisation, data order and dropout"),
     )
-    g.add_argument(
-        "--optimizer", default=None, choices=OPTIMIZERS, help=f"default per model: {_per_model_default('optimizer')}"
-    )
+    g.add_argument("--optimizer", default=None, choices=OPTIMIZERS, help=_help("optimizer", "the optimiser"))
     g.add_argument(
         "--schedule",
         default=None,
         choices=SCHEDULES,
-        help="learning-rate schedule: reduce-on-plateau, per-step cosine, step decay at --decay_steps, constant "
-        "(default: recipe default cosine for restcn and lstm, else plateau)",
+        help=_help(
+            "schedule",
+            "learning-rate schedule: reduce-on-plateau, per-step cosine, step decay at --decay_steps, constant",
+        ),
     )
     g.add_argument(
         "--warmup_steps",
         type=argtypes.nonnegative_int,
         default=None,
         metavar="N",
-        help="linear warmup steps (default: recipe default 5%% of the steps, thesis 0)",
+        help=_help("warmup_steps", "linear warmup steps"),
     )
     g.add_argument(
         "--decay_steps",
         type=argtypes.step_list,
         default=None,
         metavar="S,S",
-        help="step schedule: steps where the lr is multiplied by 0.1 (default: none)",
+        help=_help("decay_steps", "step schedule: steps where the learning rate is multiplied by 0.1"),
     )
     g.add_argument(
         "--clip_norm",
         type=argtypes.positive_float,
         default=None,
         metavar="N",
-        help="clip gradients to this global norm (default: off)",
+        help=_help("clip_norm", "clip gradients to this global norm"),
     )
     g.add_argument(
         "--plateau_patience",
         type=argtypes.positive_int,
         default=None,
         metavar="N",
-        help="evaluations without improvement before x0.1 (default: 10)",
+        help=_help("plateau_patience", "evaluations without improvement before x0.1"),
     )
     g.add_argument(
         "--plateau_patience_epochs",
         type=argtypes.positive_float,
         default=None,
         metavar="E",
-        help="the same patience in epochs instead (default: off)",
+        help=_help("plateau_patience_epochs", "the same patience in epochs instead"),
     )
     g.add_argument(
         "--augment",
         default=None,
         metavar="OPS",
-        help="augmentation inside the train step: comma-separated from rotate, scale, shear, translate, jitter, "
-        "crop_resize, joint_drop, flip; 'default' (3D: rotate,scale; 2D: rotate,scale,translate,joint_drop) or "
-        "'none' (default: recipe default 'default', thesis none)",
+        help=_help(
+            "augment",
+            "augmentation inside the train step: comma-separated from rotate, scale, shear, translate, jitter, "
+            "crop_resize, joint_drop, flip; 'default' (3D: rotate,scale; 2D: rotate,scale,translate,joint_drop) or "
+            "'none'",
+        ),
     )
     g.add_argument(
+        "--learning_rate",
         "--lr",
         type=argtypes.positive_float,
         default=None,
-        help=f"initial learning rate, cut x0.1 on plateau (default per model: {_per_model_default('learning_rate')})",
+        metavar="LR",
+        help=_help("learning_rate", "initial learning rate, cut x0.1 on plateau"),
     )
     g.add_argument(
         "--weight_decay",
         type=argtypes.nonnegative_float,
         default=None,
-        help=f"default per model: {_per_model_default('weight_decay')}",
+        help=_help("weight_decay", "L2 weight decay (adamw: decoupled)"),
     )
     g.add_argument(
         "--eval_every",
         type=argtypes.positive_int,
-        default=200,
+        default=TrainConfig.eval_every,
         metavar="N",
-        help="evaluate + checkpoint every N steps (default: %(default)s)",
+        help=_help("eval_every", "evaluate + checkpoint every N steps"),
     )
     g.add_argument(
         "--crop",
@@ -442,24 +562,27 @@ def add_flags(p: argparse.ArgumentParser) -> None:
         help="a training sequence longer than --frames: a random / first / middle window of --frames frames, "
         "or uniform: one frame at a random place in each of --frames equal segments (PYSKL's "
         "UniformSample: the whole sequence at a lower frame rate; evaluation then takes the segments' "
-        "middles, --test_clips other places) (default per model: "
-        f"{_per_model_default('crop')})",
+        "middles, --test_clips other places) (default: "
+        f"{_default('crop')})",
     )
     g.add_argument(
         "--test_clips",
         type=argtypes.positive_int,
-        default=1,
+        default=TrainConfig.test_clips,
         metavar="N",
-        help="multi-clip testing: average each test sample's class probabilities over N uniformly placed "
-        "windows of --frames frames (a sequence that fits is seen whole, once); a protocol difference, "
-        "recorded in results.json; the validation evaluations use one (default: %(default)s)",
+        help=_help(
+            "test_clips",
+            "multi-clip testing: average each test sample's class probabilities over N uniformly placed "
+            "windows of --frames frames (a sequence that fits is seen whole, once); a protocol difference, "
+            "recorded in results.json; the validation evaluations use one",
+        ),
     )
     g.add_argument(
         "--log_every",
         type=argtypes.positive_int,
-        default=50,
+        default=TrainConfig.log_every,
         metavar="N",
-        help="append to metrics.jsonl every N steps (default: %(default)s)",
+        help=_help("log_every", "append to metrics.jsonl every N steps"),
     )
     g.add_argument("--data_parallel", action="store_true", help="shard each batch over all devices (jax.sharding Mesh)")
     g.add_argument(
@@ -468,7 +591,8 @@ def add_flags(p: argparse.ArgumentParser) -> None:
         default=None,
         metavar="N",
         help="on CPU: split the machine into N XLA devices and shard each batch over them (implies "
-        "--data_parallel); faster for the LSTM on an idle multi-core machine, slower beside other work (default: 1)",
+        "--data_parallel); faster for the LSTM on an idle multi-core machine, slower beside other work (default: "
+        f"{_devices_text()})",
     )
     g.add_argument("--no_progress", action="store_true", help="no progress bar")
 
@@ -596,7 +720,7 @@ def flags_from_record(record: dict[str, Any], source: str) -> dict[str, Any]:
         "frames": train.frames,
         "seed": train.seed,
         "optimizer": train.optimizer,
-        "lr": train.learning_rate,
+        "learning_rate": train.learning_rate,
         "weight_decay": train.weight_decay,
         "schedule": train.schedule,
         "warmup_steps": train.warmup_steps,
@@ -663,7 +787,7 @@ def _action(p: argparse.ArgumentParser, key: str, source: str) -> argparse.Actio
             return action
     raise ConfigError(
         f"--config {source}: {key!r} is not a flag of {p.prog}; flags are named as on the command line "
-        f'without \'--\', e.g. {{"lr": 0.01, "stream": "x2d"}}'
+        f'without \'--\', e.g. {{"learning_rate": 0.01, "stream": "x2d"}}'
     )
 
 
@@ -765,8 +889,6 @@ def check_workdir(args: argparse.Namespace, workdir: str) -> None:
 def resolve_data_path(args: argparse.Namespace) -> Path:
     """The dataset directory; builds (once) and caches the synthetic set."""
     if args.data == SYNTHETIC:
-        from jaxgest.data import synthetic
-
         return synthetic.ensure_dataset(
             num_samples=args.synthetic_samples, seed=args.synthetic_seed, progress=not args.no_progress
         )
@@ -789,17 +911,16 @@ def default_split(splits: list[str], kind: str) -> str:
     return matches[0]
 
 
-def default_frames(manifest: dict[str, Any], builtin_synthetic: bool) -> tuple[int, str]:
-    """T when --frames is not given, and why: the manifest's ``info.frames`` hint (int, or the max of [min, max])."""
+def default_frames(manifest: dict[str, Any]) -> tuple[int, str]:
+    """T when --frames is not given, and why: the manifest's ``info.frames`` hint (int, or the max of [min, max]; the
+    built-in synthetic set has one), else TrainConfig's."""
     hint = manifest.get("info", {}).get("frames")
     count = lambda v: type(v) is int and v >= 1  # not bool, not float
     if count(hint):
         return hint, "the manifest's info.frames"
     if isinstance(hint, list) and len(hint) == 2 and all(map(count, hint)) and hint[0] <= hint[1]:
         return hint[1], f"the longest of the manifest's info.frames {hint}"
-    if builtin_synthetic:
-        return 128, "the built-in synthetic set's default"
-    return 300, "the default for real data, as in Kim & Reiter"
+    return TrainConfig.frames, "the default for real data, as in Kim & Reiter"
 
 
 def resolve_streams(args: argparse.Namespace, manifest: dict[str, Any], path: Path) -> tuple[str, ...]:
@@ -829,29 +950,29 @@ def resolve_streams(args: argparse.Namespace, manifest: dict[str, Any], path: Pa
 
 
 def apply_recipe(args: argparse.Namespace) -> argparse.Namespace:
-    """``args`` with every flag that the command line did not give set from ``--recipe`` (then ``BASE``)."""
-    recipe = {**RECIPES[args.recipe].get("common", {}), **models.spec(args.model).RECIPES.get(args.recipe, {})}
+    """``args`` with every setting that the command line did not give set from ``--recipe``, else ``base``."""
+    given = recipe(args.recipe, args.model)
     out = argparse.Namespace(**vars(args))
     model_flags = {f.name for f in models.spec(args.model).FLAGS}
     if args.steps is not None or args.epochs is not None:  # a budget on the command line replaces the recipe's
-        recipe = {k: v for k, v in recipe.items() if k not in ("steps", "epochs")}
+        given = {k: v for k, v in given.items() if k not in ("steps", "epochs")}
     out.given_budget = {n: f"--{n}" for n in BUDGET_FLAGS if getattr(args, n, None) is not None}
     out.given_budget.update(
         {
             n: f"recipe {args.recipe}"
             for n in BUDGET_FLAGS
-            if n in recipe and n not in out.given_budget and n not in ("epochs", "min_steps", "refit")
+            if n in given and n not in out.given_budget and n not in ("epochs", "min_steps", "refit")
         }
     )
-    for name, value in recipe.items():
+    for name, value in given.items():
         if name in model_flags:
             if not hasattr(out, name):
                 setattr(out, name, value)
         elif getattr(out, name, None) is None:
             setattr(out, name, value)
-    for name, value in BASE.items():
-        if getattr(out, name, None) is None and name not in model_flags:
-            setattr(out, name, value)
+    for name in (*DATA_FIELDS, *TRAIN_FIELDS, *BUDGET_FLAGS):
+        if getattr(out, name, None) is None:
+            setattr(out, name, base(name, args.model))
     return out
 
 
@@ -908,14 +1029,14 @@ def training_sizes(data_cfg: DataConfig) -> tuple[int, int, bool]:
 def budget(args: argparse.Namespace, data_cfg: DataConfig) -> tuple[budget_lib.Budget, bool]:
     """The run's budget (``budget_lib.budget_rule`` of the clips it trains on; a given flag wins) and whether it refits.
 
-    Without --steps, --epochs or a recipe's either: 800 steps (what the CLI did before recipes).
+    Without --steps, --epochs or a recipe's either: TrainConfig's steps.
     """
     full, carved, validated = training_sizes(data_cfg)
     refit = args.refit == "on" or (args.refit == "auto" and full < budget_lib.REFIT_BELOW)
     refit = refit and validated  # nothing to select on, or the whole split already trains
     validates = validated or (data_cfg.val_split is not None and data_cfg.val_split != data_cfg.test_split)
     given = getattr(args, "given_budget", {})
-    steps = args.steps if args.steps is not None else None if args.epochs is not None else 800
+    steps = args.steps if args.steps is not None else None if args.epochs is not None else TrainConfig.steps
     # a given --epochs is that many epochs: the recipe's floor stays out unless --min_steps is given too
     floor = 0 if "epochs" in given and "min_steps" not in given else args.min_steps or 0
     b = budget_lib.budget_rule(
@@ -1046,30 +1167,17 @@ def build(args: argparse.Namespace) -> Experiment:
         freeze=freeze,
         frame_shapes=frame_shapes,
     )
-    overrides = dict(module.train_defaults(task.config))
-    for flag, field in (
-        ("optimizer", "optimizer"),
-        ("lr", "learning_rate"),
-        ("weight_decay", "weight_decay"),
-        ("schedule", "schedule"),
-        ("warmup_steps", "warmup_steps"),
-        ("clip_norm", "clip_norm"),
-        ("plateau_patience", "plateau_patience"),
-        ("plateau_patience_epochs", "plateau_patience_epochs"),
-        ("crop", "crop"),
-    ):
-        if getattr(args, flag) is not None:
-            overrides[field] = getattr(args, flag)
-    if args.decay_steps is not None:
-        overrides["decay_steps"] = tuple(int(v) for v in args.decay_steps.split(",") if v)
-    ops = augment_ops(args.augment, dims)
-    if ops:
-        overrides["augment"] = augment.AugmentConfig(ops=ops)
+    overrides = dict(module.train_defaults(task.config))  # and over it every TrainConfig field a flag sets
+    overrides.update({f: getattr(args, f) for f in TRAIN_FIELDS if f not in AS_FLAG})  # spelled alike
+    overrides.update(  # and those spelled otherwise (refit: the budget's)
+        decay_steps=tuple(int(v) for v in (args.decay_steps or "").split(",") if v),
+        clip_norm=args.clip_norm or 0.0,
+        plateau_patience_epochs=args.plateau_patience_epochs or 0.0,
+        augment=augment.AugmentConfig(ops=augment_ops(args.augment, dims)),
+    )
     if freeze is not None:
         overrides["freeze"] = freeze
-    frames, why = (
-        (args.frames, "--frames") if args.frames is not None else default_frames(manifest, args.data == SYNTHETIC)
-    )
+    frames, why = (args.frames, "--frames") if args.frames is not None else default_frames(manifest)
     if frames < 1:
         raise FlagError(f"--frames must be >= 1, got {frames}")
     print(f"T = {frames} frames ({why})", file=sys.stderr)  # also in WORKDIR/run.json as train_config.frames
@@ -1081,11 +1189,7 @@ def build(args: argparse.Namespace) -> Experiment:
         steps=plan.steps,
         batch_size=plan.batch_size,
         frames=frames,
-        seed=args.seed,
-        eval_every=args.eval_every,
-        log_every=args.log_every,
         data_parallel=parallel,
-        test_clips=args.test_clips,
         early_stop_patience=plan.early_stop_patience,
         refit=refit,
         **overrides,

@@ -52,7 +52,9 @@ def main(argv: list[str] | None = None) -> dict:
     p.add_argument("--per_class", type=argtypes.positive_int, default=1, help="clips of each class")
     p.add_argument("--views", default="1", help="comma-separated camera views to draw clips from (0, 1, 2)")
     p.add_argument("--seed", type=argtypes.nonnegative_int, default=0, help="the synthetic set's seed")
-    p.add_argument("--num_samples", type=argtypes.positive_int, default=1800, help="the synthetic set's size")
+    p.add_argument(
+        "--num_samples", type=argtypes.positive_int, default=synthetic.NUM_SAMPLES, help="the synthetic set's size"
+    )
     args = p.parse_args(argv)
     try:
         views = tuple(int(v) for v in args.views.split(","))

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import shutil
 
@@ -20,14 +21,87 @@ def _args(*argv: str) -> argparse.Namespace:
 
 
 def test_default_frames_rules():
-    assert configs.default_frames({"info": {"frames": 77}}, False)[0] == 77
-    assert configs.default_frames({"info": {"frames": [40, 128]}}, False)[0] == 128  # pad to the longest
-    assert configs.default_frames({"info": {"frames": [40, 128]}}, True)[0] == 128
-    assert configs.default_frames({"info": {}}, True)[0] == 128
-    assert configs.default_frames({"info": {}}, False)[0] == 300
-    assert configs.default_frames({}, False)[0] == 300
+    assert configs.default_frames({"info": {"frames": 77}})[0] == 77
+    assert configs.default_frames({"info": {"frames": [40, 128]}})[0] == 128  # pad to the longest
+    assert configs.default_frames({"info": {}})[0] == configs.TrainConfig.frames == 300
+    assert configs.default_frames({})[0] == 300
     for junk in ("64", [128, 40], [0, 5], 0, 1.5, True, None):  # not a usable hint: the fallback
-        assert configs.default_frames({"info": {"frames": junk}}, False) == configs.default_frames({}, False)
+        assert configs.default_frames({"info": {"frames": junk}}) == configs.default_frames({})
+
+
+def test_the_builtin_synthetic_set_states_its_own_T():
+    assert configs.default_frames({"info": synthetic._info()})[0] == synthetic.MAX_FRAMES
+
+
+# --------------------------------------------------------------------------- one source per setting
+
+# a model's own flags that need a value to build on the tiny dataset (its 4 joints are no known layout)
+BUILD_ON_TINY = {"lstm": ["--stream", "x3d"], "stgcn": ["--graph_parents", "0,0,1,2"]}
+
+
+@pytest.mark.parametrize("recipe", sorted(configs.RECIPES))
+@pytest.mark.parametrize("model", configs.models.names())
+def test_what_help_states_is_what_a_run_gets(tiny_dataset, model, recipe, capsys):
+    """--help's defaults come from configs.value; the run built without the flags has exactly those values."""
+    args = _args("--data", str(tiny_dataset), "--model", model, "--recipe", recipe, *BUILD_ON_TINY.get(model, []))
+    exp = configs.build(args)
+    train = dataclasses.asdict(exp.train)
+    for flag in configs.TRAIN_FIELDS:
+        stated = configs.value(flag, recipe, model)
+        got = train[flag]
+        if flag == "augment":
+            got = configs.augment_ops(stated, {3})  # 'default' names per-stream ops
+            assert exp.train.augment.ops == got, (flag, stated)
+        elif flag == "refit":
+            assert stated in ("auto", "on", "off"), stated  # decided by the budget: test_budget_rule
+        else:
+            assert configs.AS_FLAG.get(flag, lambda v: v)(getattr(exp.train, flag)) == stated, (flag, got, stated)
+    for flag, field in configs.DATA_FIELDS.items():
+        assert getattr(exp.data, field) == configs.value(flag, recipe, model), flag
+    options = configs.model_options(configs.apply_recipe(args))
+    for flag in configs.models.spec(model).FLAGS:
+        if flag.option not in BUILD_ON_TINY.get(model, []):
+            assert options[flag.name] == configs.value(flag.name, recipe, model), flag.name
+    if recipe == "thesis":  # a fixed budget: TrainConfig's
+        assert (exp.train.steps, exp.train.batch_size, exp.train.warmup_steps) == (800, 64, 0)
+
+
+def test_recipes_name_only_settings_that_they_can_set():
+    """A recipe's key is a setting of its model (one name per setting: learning_rate, not lr) whose flag is
+    unset by default: a flag with a default of its own would silently keep it."""
+    p = argparse.ArgumentParser()
+    configs.add_flags(p)
+    defaults = {a.dest: a.default for a in p._actions}
+    for model in configs.models.names():
+        own = {f.name for f in configs.models.spec(model).FLAGS}
+        for name in configs.RECIPES:
+            for key in configs.recipe(name, model):
+                assert key in {*configs.DATA_FIELDS, *configs.TRAIN_FIELDS, *configs.BUDGET_FLAGS, *own}, (model, key)
+                assert key in own or defaults[key] is None, (model, key, defaults[key])
+
+
+def test_every_setting_help_states_its_default_from_the_one_source():
+    p = argparse.ArgumentParser()
+    configs.add_flags(p)
+    settings = {*configs.DATA_FIELDS, *configs.TRAIN_FIELDS, *configs.BUDGET_FLAGS}
+    checked = set()
+    for action in p._actions:
+        if action.dest in settings - {"val_split"} and action.help and "(default:" in action.help:  # val_split: its
+            # None says what it means
+            assert action.help.endswith(f"(default: {configs._default(action.dest)})"), action.help
+            checked.add(action.dest)
+        for word in ("recipe default", "default per model", "thesis 0", "thesis 64"):  # the hand-written forms
+            assert word not in (action.help or ""), (action.option_strings, action.help)
+    assert settings - checked <= {"body_rotate", "align_3d", "val_split"}, settings - checked  # defaults said otherwise
+    assert configs.default_text("learning_rate") == "hallucination 0.001, lstm 0.001, restcn 0.01, stgcn 0.1"
+    assert configs.default_text("center") == "sample (recipe thesis: none)"
+    assert configs.default_text("warmup_steps") == "5% of the steps (recipe thesis: 0)"
+
+
+def test_the_learning_rate_has_one_name():
+    args = _args("--lr", "0.2")
+    assert args.learning_rate == 0.2 and not hasattr(args, "lr")
+    assert _args("--learning_rate", "0.3").learning_rate == 0.3
 
 
 def test_a_written_synthetic_set_gets_its_own_T(tmp_path, tiny_dataset, capsys):

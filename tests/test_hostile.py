@@ -105,7 +105,7 @@ def test_openpose_values_must_be_float32_numbers(tmp_path, value, message):
     [
         (["--batch_size", "0"], "--batch_size"),
         (["--eval_every", "0"], "--eval_every"),
-        (["--lr", "-1"], "--lr"),
+        (["--lr", "-1"], "--learning_rate/--lr"),
         (["--model", "lstm", "--dropout", "1"], "--dropout"),
         (["--host_devices", "0"], "--host_devices"),
         (["--steps", "-5"], "--steps"),

@@ -32,7 +32,7 @@ NAME = "meanpool"
 STREAMS = ("x3d",)
 FLAGS = (Flag("width", argtypes.positive_int, 8, "channels of the per-frame projection", metavar="C"),)
 TRAIN_DEFAULTS = {"optimizer": "adam"}
-RECIPES = {"default": {"lr": 0.03}}
+RECIPES = {"default": {"learning_rate": 0.03}}
 EXPORT = {"sequence": "onnx_graph"}
 BACKBONE = True
 

@@ -47,6 +47,7 @@ DATASET_NAME = "synthetic-marshalling"
 
 FPS = 30.0
 MIN_FRAMES, MAX_FRAMES = 40, 128
+NUM_SAMPLES = 1800  # the default set's size (the CLIs' --synthetic_samples, --num_samples)
 IMAGE_SIZE = (1920, 1080)  # colour image (width, height), as NTU's colorX / colorY
 FOCAL_PX = 1050.0  # Kinect v2 colour camera, fitted to NTU's colorX/Y vs x/z, y/z
 PRINCIPAL_PX = (960.0, 540.0)
@@ -949,7 +950,7 @@ def _info() -> dict[str, Any]:
 def write_dataset(
     out_dir: str | os.PathLike,
     *,
-    num_samples: int = 1800,
+    num_samples: int = NUM_SAMPLES,
     seed: int = 0,
     workers: int = 1,
     progress: bool = True,
@@ -1014,7 +1015,7 @@ def _build_lock(path: Path) -> Iterator[None]:
 
 
 def ensure_dataset(
-    num_samples: int = 1800, seed: int = 0, cache_dir: str | os.PathLike | None = None, progress: bool = True
+    num_samples: int = NUM_SAMPLES, seed: int = 0, cache_dir: str | os.PathLike | None = None, progress: bool = True
 ) -> Path:
     """The cached dataset for (generator version, seed, size), built on first use.
 

@@ -42,7 +42,9 @@ and, where it differs from the base's::
 
     config_from_dict(d) -> Config        # run.json's model_config back into a Config; base: the dataclass's
                                          # fields (jaxgest.serialize.from_dict)
-    train_defaults(config) -> dict       # base: the spec's TRAIN_DEFAULTS
+    train_defaults(config) -> dict       # TrainConfig fields for this config; base: the spec's TRAIN_DEFAULTS
+                                         # (a field that a CLI flag sets is the spec's, which --help states:
+                                         # config-dependent values only for fields no flag sets, e.g. freeze)
     predictor(config, variables) -> fn(x_BTF, mask_BT) -> probs_BK (or per frame, probs_BTK) on the run's
                                          # first stream (jaxgest.serving.classifier, experiments.predict);
                                          # base: the jitted softmax of Model(config).apply(variables, x, mask)

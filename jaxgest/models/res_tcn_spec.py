@@ -22,15 +22,11 @@ FLAGS = (
     ),
     Flag("split_residual", bool, False, "residual units with two parallel half-width branches (thesis option)"),
     Flag("dtype", str, "float32", "compute dtype; parameters stay float32 (bfloat16 is for GPUs)", choices=DTYPES),
-    Flag(
-        "label_smoothing", argtypes.fraction, 0.0, "label smoothing of the cross-entropy targets (recipe default 0.1)"
-    ),
+    Flag("label_smoothing", argtypes.fraction, 0.0, "label smoothing of the cross-entropy targets"),
 )
-# TRAIN_DEFAULTS: none (the base's), TrainConfig's defaults are Kim & Reiter's recipe
+# TRAIN_DEFAULTS: none (the base's), TrainConfig's defaults are Kim & Reiter's recipe (SGD, lr 0.01)
 RECIPES: dict[str, dict[str, Any]] = {
     "default": {
-        "optimizer": "sgd",
-        "lr": 0.01,
         "schedule": "cosine",
         "label_smoothing": 0.1,
         "augment": "rotate,scale,shear,crop_resize",

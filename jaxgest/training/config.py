@@ -61,9 +61,10 @@ class AugmentConfig:
 
 @dataclasses.dataclass(frozen=True)
 class TrainConfig:
-    """Optimisation and loop settings (defaults: the Res-TCN recipe of docs/THESIS.md)."""
+    """Optimisation and loop settings (defaults: the Res-TCN recipe of docs/THESIS.md, the CLI's ``--recipe thesis``;
+    a model's spec changes some, e.g. the LSTM's Adam 1e-3: ``TRAIN_DEFAULTS``)."""
 
-    steps: int = 2000
+    steps: int = 800
     batch_size: int = 64
     eval_batch_size: int = 0  # 0: same as batch_size
     frames: int = 300
@@ -110,6 +111,14 @@ MIN_STEPS = 1500  # the floor: a small set needs many epochs (an epoch of 60 cli
 WARMUP_FRACTION = 0.05  # of the budget: never most of it
 PATIENCE_FRACTION, MIN_PATIENCE_EVALS = 0.2, 3  # early stop: no improvement for max(20% of the budget, 3 evaluations)
 REFIT_BELOW = 1000  # refit by default below this many training clips (before carving: a validation under 200 clips)
+# what the rule gives a budget flag that neither the command line nor the recipe sets (the CLI's --help states it)
+RULE = {
+    "steps": "max(--epochs x the clips / batch, --min_steps)",
+    "batch_size": f"a power of two in [{MIN_BATCH}, {MAX_BATCH}] that leaves {STEPS_PER_EPOCH} steps an epoch",
+    "warmup_steps": f"{WARMUP_FRACTION:.0%} of the steps",
+    "early_stop_patience": f"max({PATIENCE_FRACTION:.0%} of the steps, {MIN_PATIENCE_EVALS} evaluations) with a "
+    "validation that is not the test split",
+}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -143,7 +152,7 @@ def budget_rule(
     steps: int | None = None,
     batch_size: int | None = None,
     warmup_steps: int | None = None,
-    eval_every: int = 200,
+    eval_every: int = TrainConfig.eval_every,
     early_stop: bool = True,
 ) -> Budget:
     """The default budget of ``train_samples`` clips; a value given (not None) wins over the rule's.

@@ -13,7 +13,7 @@ import pytest  # noqa: E402
 
 DATA = Path(__file__).parent / "data"
 
-# The long tests (each over ~5 s on 2 cores: whole trainings through the CLIs, multi-process groups, exports
+# The long tests (whole trainings through the CLIs, multi-process groups, exports
 # compared with their runs): marked ``slow``, so ``pytest -m "not slow"`` is the quick loop while working and
 # the whole suite (``pytest``) what CI runs. A test file or one test (without its parameters).
 SLOW = {
@@ -48,6 +48,47 @@ SLOW = {
     "test_model_contract.py::test_a_model_in_one_file_trains_sweeps_exports_and_predicts",
     "test_export_stgcn.py::test_one_person_and_the_ntu_graph_export",
     "test_budget.py::test_an_early_stop_ends_on_the_best_checkpoint_and_a_rerun_stops_there_too",
+    # over ~2 s (loaded 2-core VM, 2026-12-24), or sharing a module fixture that trains runs: the rest is the
+    # one-minute loop
+    "test_export_spatial.py",  # its fixture trains five runs
+    "test_early.py",
+    "test_export.py",
+    "test_run_outputs.py",
+    "test_budget.py::test_refit_trains_the_whole_split_for_the_selected_epochs",
+    "test_res_tcn.py::test_padding_does_not_change_outputs",
+    "test_res_tcn.py::test_bfloat16_compute_keeps_float32_params",
+    "test_augment.py::test_deterministic_in_the_key_and_different_across_steps",
+    "test_augment.py::test_a_paired_2d_stream_stays_the_projection_of_its_augmented_3d_stream",
+    "test_augment.py::test_padded_frames_and_absent_points_stay_zero",
+    "test_augment.py::test_flip_twice_is_the_identity",
+    "test_augment.py::test_crop_resize_keeps_the_mask_and_the_first_and_last_valid_frames_inside_the_sample",
+    "test_hallucination.py::test_sweep_cli_over_hallucination_weights",
+    "test_hallucination.py::test_frozen_stream_is_bit_for_bit_unchanged_and_no_recompilation",
+    "test_hallucination.py::test_staged_training_cli_freezes_3d_and_reports_2d_only",
+    "test_hallucination.py::test_stage_init_copies_the_trained_nets",
+    "test_hallucination.py::test_2d_only_inference_and_export",
+    "test_hallucination.py::test_padded_frames_do_not_change_the_loss",
+    "test_hallucination.py::test_three_streams_and_layers",
+    "test_hallucination.py::test_hallucination_loss_by_hand",
+    "test_model_contract.py::test_a_registered_backbone_carries_the_hallucination_net",
+    "test_online.py::test_window_mode_runs_any_model_on_a_sliding_window",
+    "test_online.py::test_streaming_equals_full_sequence",
+    "test_online.py::test_online_cli_on_the_real_fixture_equals_the_offline_model",
+    "test_train.py::test_golden_train_step",
+    "test_train.py::test_train_step_never_recompiles",
+    "test_recipes.py::test_validation_is_carved_by_subject_disjoint_from_train_and_test_and_recorded",
+    "test_test_clips.py::test_a_uniform_run_validates_and_tests_on_uniform_samplings",
+    "test_exit_codes.py::test_a_console_script_exits_with_the_same_status",
+    "test_streams.py::test_stream_dataset_trains_an_lstm_with_an_idle_class",
+    "test_outputs.py::test_the_evaluation_cross_entropy_does_not_move_with_the_loss_weights",
+    "test_hostile.py::test_arrays_that_would_not_fit_are_refused_from_their_headers",
+    "test_configs.py::test_what_help_states_is_what_a_run_gets",
+    "test_outputs.py::test_the_hallucination_cross_entropy_is_its_2d_only_prediction_s",
+    "test_res_tcn.py::test_training_batch_stats_ignore_padding",
+    "test_res_tcn.py::test_split_residual_option",
+    "test_train.py::test_frozen_parameters_do_not_change",
+    "test_lstm.py::test_train_step_one_trace_and_learns",
+    "test_lstm.py::test_custom_backward_matches_autodiff",
 }
 
 

@@ -1116,7 +1116,7 @@ def build(args: argparse.Namespace) -> Experiment:
     """Flags -> Experiment (Task, DataConfig, TrainConfig, init hook), converted once; ``--recipe`` fills the rest."""
     from jaxgest.data import pipeline as data_lib
     from jaxgest.data import reader
-    from jaxgest.training import augment
+    from jaxgest.training import augment, stages
 
     args = apply_recipe(args)
     module = models.get(args.model)
@@ -1194,7 +1194,5 @@ def build(args: argparse.Namespace) -> Experiment:
         refit=refit,
         **overrides,
     )
-    init = getattr(module, "init_params", None)
-    return Experiment(
-        task, data_cfg, train_cfg, init(task.config, data_cfg) if init else None, budget=dataclasses.asdict(plan)
-    )
+    init = stages.init_hook(module, task.config, data_cfg)  # the model's parts from trained runs, or None
+    return Experiment(task, data_cfg, train_cfg, init, budget=dataclasses.asdict(plan))

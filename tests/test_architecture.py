@@ -110,7 +110,7 @@ LAYERS = (
 # the known knots, each an import against the order (module -> module): keep this list short and explained
 UPWARD = {
     ("jaxgest.runs.checkpoint", "jaxgest.training.steps"): "restoring a TrainState needs its template (create_state)",
-    ("jaxgest.models.hallucination", "jaxgest.runs.checkpoint"): "--init_2d: stage-wise init reads a trained run",
+    ("jaxgest.models.hallucination", "jaxgest.runs.checkpoint"): "--init_2d: a stream takes a run's architecture",
 }
 
 
@@ -183,8 +183,8 @@ def test_the_base_supplies_what_a_model_leaves_out():
     assert res_tcn_spec.DEVICE_PER_CORE is False and res_tcn_spec.MODULE == "jaxgest.models.res_tcn"
     assert models.backbones() == ("restcn", "stgcn") and tuple(models.BACKBONES) == models.backbones()
     assert "restcn" in models.BACKBONES and "lstm" not in models.BACKBONES  # argparse's choices test
-    with pytest.raises(AttributeError, match="has no attribute 'init_params'"):
-        res_tcn.init_params  # noqa: B018 (an optional name the base does not supply: getattr(m, n, None) is None)
+    with pytest.raises(AttributeError, match="has no attribute 'init_runs'"):
+        res_tcn.init_runs  # noqa: B018 (an optional name the base does not supply: getattr(m, n, None) is None)
     assert set(base.SPEC_DEFAULTS).isdisjoint(base.MODULE_DEFAULTS)
     with pytest.raises(models.NoExporterError, match="no ONNX export for model 'restcn'"):
         _without_export("restcn")
@@ -354,7 +354,7 @@ def test_cli_prints_a_user_error_as_one_line_and_lets_bugs_through(tiny_dataset,
 
 def test_every_user_error_class_is_a_user_error():
     from jaxgest.data import reader, shards, synthetic
-    from jaxgest.models import hallucination, losses
+    from jaxgest.models import base, losses
     from jaxgest.runs import checkpoint
     from jaxgest.serving import early
     from jaxgest.serving import streaming as online
@@ -374,7 +374,7 @@ def test_every_user_error_class_is_a_user_error():
         synthetic.SyntheticError,
         train.NonFiniteLossError,
         train.ResumeMismatchError,
-        hallucination.InitRunError,
+        base.InitRunError,
         configs.FlagError,
         record.RecordError,
         models.UnknownModelError,

@@ -12,8 +12,8 @@ import pytest
 from experiments import configs
 from jaxgest import models
 from jaxgest.data import pipeline as data
+from jaxgest.models import base, losses, res_tcn
 from jaxgest.models import hallucination as hal_lib
-from jaxgest.models import losses, res_tcn
 from jaxgest.runs import checkpoint
 from jaxgest.training import loop as train
 from jaxgest.training import steps, sweep
@@ -281,9 +281,9 @@ def test_stage_init_copies_the_trained_nets(tiny_dataset, stage1):
             for a, b in zip(jax.tree_util.tree_leaves(ref), jax.tree_util.tree_leaves(variables[col][stream])):
                 np.testing.assert_array_equal(a, b)
     # runs that do not fit are refused with the reason
-    with pytest.raises(hal_lib.InitRunError, match="stream"):
+    with pytest.raises(base.InitRunError, match="stream"):
         configs.build(_flags("--model", "hallucination", "--data", str(tiny_dataset), "--init_2d", str(stage1 / "x3d")))
-    with pytest.raises(hal_lib.InitRunError, match="normalisers"):
+    with pytest.raises(base.InitRunError, match="normalisers"):
         configs.build(
             _flags(
                 "--model",

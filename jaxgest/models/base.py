@@ -49,7 +49,8 @@ and, where it differs from the base's::
                                          # first stream (jaxgest.serving.classifier, experiments.predict);
                                          # base: the jitted softmax of Model(config).apply(variables, x, mask)
 
-and optionally ``init_params(config, data_config) -> hook | None`` (stage-wise initialisation; no base).
+and optionally ``init_runs(config, streams) -> (InitRun, ...)``: the parts of its variables that trained runs
+give (stage-wise initialisation, ``jaxgest.training.stages``; no base: none).
 """
 
 from __future__ import annotations
@@ -59,6 +60,8 @@ import sys
 from collections.abc import Callable, Sequence
 from types import ModuleType
 from typing import Any
+
+from jaxgest.errors import UserError
 
 
 @dataclasses.dataclass(frozen=True)
@@ -75,6 +78,23 @@ class Flag:
     @property
     def option(self) -> str:
         return "--" + self.name
+
+
+@dataclasses.dataclass(frozen=True)
+class InitRun:
+    """A trained run that initialises parts of a model: ``workdir`` (given as ``flag``), a ``task`` run on
+    ``stream``, whose variables become the top-level parts ``targets`` (e.g. net2d and hal)."""
+
+    flag: str
+    workdir: str
+    stream: str
+    targets: tuple[str, ...]
+    task: str
+
+
+class InitRunError(UserError):
+    """A run (e.g. --init_2d / --init_3d) that cannot initialise this one: another model, stream, class count or
+    data."""
 
 
 def config_flags(flags: Sequence[Flag], model_config: dict[str, Any]) -> dict[str, Any]:

@@ -8,8 +8,8 @@ never touch the 3D net or a 3D input.
 
 Registered as ``hallucination`` (the interface of ``jaxgest.models.base``): ``HallucinationConfig``,
 ``Hallucination(config)`` with ``__call__(x2d_BTF, x3d_BTF, mask_BT, *, train)``, its flags, ``task``
-and ``init_params``. Top-level parameter names are the stream names, so ``--freeze net3d`` (or
-``net3d/unit0``) selects by path prefix.
+and ``init_runs`` (the trained runs of ``--init_2d`` / ``--init_3d``). Top-level parameter names are the
+stream names, so ``--freeze net3d`` (or ``net3d/unit0``) selects by path prefix.
 
 Staged training (docs/THESIS.md)::
 
@@ -27,8 +27,6 @@ so its parameters *and* batch statistics stay bit for bit as restored.
 from __future__ import annotations
 
 import dataclasses
-import sys
-from collections.abc import Callable
 from pathlib import Path
 from typing import Any, NamedTuple
 
@@ -38,15 +36,13 @@ import jax.numpy as jnp
 
 from jaxgest import models
 from jaxgest import serialize as record_lib
-from jaxgest.data import pipeline as data_lib
-from jaxgest.data import reader
 from jaxgest.errors import UserError
 from jaxgest.models import losses
+from jaxgest.models.base import InitRun
 from jaxgest.models.hallucination_spec import FLAGS, NAME, STREAMS, TRAIN_DEFAULTS  # noqa: F401 (the registry interface)
 from jaxgest.models.res_tcn import ResTCNConfig
 from jaxgest.models.task import Task
 from jaxgest.runs import checkpoint
-from jaxgest.skeleton import layouts as skeleton
 
 NETS = ("net2d", "hal", "net3d")
 
@@ -241,10 +237,6 @@ Config = HallucinationConfig
 Model = Hallucination
 
 
-class InitRunError(UserError):
-    """An --init_2d / --init_3d workdir that cannot initialise this hallucination run."""
-
-
 def config_from_dict(d: dict[str, Any]) -> HallucinationConfig:
     """run.json's model_config (nested dicts, lists for tuples) back into a HallucinationConfig."""
     if not isinstance(d, dict):
@@ -254,28 +246,6 @@ def config_from_dict(d: dict[str, Any]) -> HallucinationConfig:
     backbone = models.get(d.get("backbone", "restcn"))
     nets = {k: backbone.config_from_dict(d[k]) for k in ("net2d", "net3d") if k in d}
     return record_lib.from_dict(HallucinationConfig, {**d, **nets}, what="hallucination model_config")
-
-
-def read_init_run(
-    workdir: str, flag: str, stream: str, num_classes: int | None = None, backbone: str = "restcn"
-) -> dict[str, Any]:
-    """The run.json of a run of the backbone model, checked to be usable as the ``stream`` net of this run."""
-    try:
-        record = checkpoint.read_run(workdir)
-    except UserError as e:
-        raise InitRunError(f"{flag} {workdir}: {e}") from e
-    if record.get("task") != backbone:
-        raise InitRunError(
-            f"{flag} {workdir}: is a {record.get('task')!r} run; a {backbone!r} run is needed (--backbone)"
-        )
-    run_streams = tuple(record["data_config"]["streams"])
-    if run_streams != (stream,):
-        raise InitRunError(f"{flag} {workdir}: trained on stream {run_streams}, this run's stream there is {stream!r}")
-    if num_classes is not None and record["model_config"]["num_classes"] != num_classes:
-        raise InitRunError(
-            f"{flag} {workdir}: has {record['model_config']['num_classes']} classes, the dataset {num_classes}"
-        )
-    return record
 
 
 def build(
@@ -296,7 +266,8 @@ def build(
 
     def stream_config(workdir: str | None, flag: str, stream: str) -> Any:
         if workdir:
-            cfg = backbone.config_from_dict(read_init_run(workdir, flag, stream, num_classes, name)["model_config"])
+            run = InitRun(flag, workdir, stream, (), name)
+            cfg = backbone.config_from_dict(checkpoint.read_init_run(run, num_classes)["model_config"])
             # the run fixes the architecture; dropout and the compute dtype do not change the parameters
             cfg = dataclasses.replace(cfg, dtype=options["dtype"])
             return cfg if dropout is None else dataclasses.replace(cfg, dropout=dropout)
@@ -333,102 +304,13 @@ def train_defaults(config: HallucinationConfig) -> dict[str, Any]:
     return {**TRAIN_DEFAULTS, "freeze": config.freeze}
 
 
-def _check_same_data(
-    record: dict[str, Any], flag: str, workdir: str, data_cfg: data_lib.DataConfig, align_3d: bool
-) -> None:
-    """The init run's input features and normalisers come from its training split: it must be this run's.
-
-    ``align_3d`` is this run's view alignment of its stream (False for a stream it does not apply to).
-    """
-    dc = record["data_config"]
-    theirs = (dc["train_split"], dc["standardize"], dc.get("align_3d", False))
-    ours = (data_cfg.train_split, data_cfg.standardize, align_3d)
-    if Path(dc["path"]).resolve() != Path(data_cfg.path).resolve() or theirs != ours:
-        raise InitRunError(
-            f"{flag} {workdir}: trained on {dc['path']} split {theirs[0]!r} "
-            f"(standardize={theirs[1]}, align_3d={theirs[2]}); "
-            f"this run uses {data_cfg.path} split {ours[0]!r} (standardize={ours[1]}, align_3d={ours[2]}): "
-            "the input features or normalisers would differ"
-        )
-    # the per-sample normalisation and the carved validation (the normalisers' training samples) must match too
-    fields = (
-        "center",
-        "rotate",
-        "scale",
-        "layout",
-        "root",
-        "up_bone",
-        "side_bone",
-        "scale_bone",
-        "val_split",
-        "val_fraction",
-        "val_by",
-        "val_seed",
+def init_runs(config: HallucinationConfig, streams: tuple[str, ...]) -> tuple[InitRun, ...]:
+    """The trained backbone runs of the config (``init_2d`` gives net2d and hal, ``init_3d`` net3d), which
+    ``jaxgest.training.stages`` puts into the fresh variables."""
+    given = (
+        ("--init_2d", config.init_2d, streams[0], ("net2d", "hal")),
+        ("--init_3d", config.init_3d, streams[1], ("net3d",)),
     )
-    old = record_lib.jsonable(checkpoint.data_config_of(record))
-    new = record_lib.jsonable(data_cfg)
-    differ = {f: (old[f], new[f]) for f in fields if old[f] != new[f]}
-    if differ:
-        raise InitRunError(
-            f"{flag} {workdir}: its data config differs in {differ} (that run's, this run's): the input "
-            "features or normalisers would differ; train the stage-1 runs with the same flags (e.g. --recipe)"
-        )
-
-
-def init_params(
-    config: HallucinationConfig, data_cfg: data_lib.DataConfig
-) -> Callable[[dict[str, Any]], dict[str, Any]] | None:
-    """A hook that puts the trained backbone runs (``config.init_2d`` / ``init_3d``) into the fresh variables."""
-    if not (config.init_2d or config.init_3d):
-        return None
-    manifest = reader.open_dataset(data_cfg.path, verify=False).manifest
-    runs = {}
-    for flag, workdir, stream, targets in (
-        ("--init_2d", config.init_2d, data_cfg.streams[0], ("net2d", "hal")),
-        ("--init_3d", config.init_3d, data_cfg.streams[1], ("net3d",)),
-    ):
-        if workdir:
-            record = read_init_run(workdir, flag, stream, len(manifest["classes"]), config.backbone)
-            aligned = data_cfg.align_3d and skeleton.alignable(manifest["streams"][stream]["shape"])
-            _check_same_data(record, flag, workdir, data_cfg, aligned)
-            runs[flag] = (workdir, record, targets)
-
-    def hook(variables: dict[str, Any]) -> dict[str, Any]:
-        for flag, (workdir, record, targets) in runs.items():
-            restored = restore_backbone(workdir, record, config.backbone)
-            for target in targets:
-                variables = put_stream(variables, target, restored, f"{flag} {workdir}")
-        done = [f"{'+'.join(targets)} from {flag} {workdir}" for flag, (workdir, _, targets) in runs.items()]
-        fresh = [n for n in NETS if not any(n in targets for _, _, targets in runs.values())]
-        done += [f"{'+'.join(fresh)} fresh"] if fresh else []
-        print(f"initialised {'; '.join(done)}; frozen: {', '.join(config.freeze) or 'nothing'}", file=sys.stderr)
-        return variables
-
-    return hook
-
-
-def restore_backbone(workdir: str, record: dict[str, Any], backbone: str = "restcn") -> dict[str, Any]:
-    """{'params', 'batch_stats'} of a backbone run's latest checkpoint (validated against a fresh net of its config)."""
-    module = _backbone(backbone)
-    task_ = module.task(
-        module.config_from_dict(record["model_config"]), tuple(record["data_config"]["streams"]), record["weights"]
+    return tuple(
+        InitRun(flag, workdir, stream, targets, config.backbone) for flag, workdir, stream, targets in given if workdir
     )
-    state = checkpoint.restore_state(task_, workdir, record)
-    return {"params": state.params, "batch_stats": state.batch_stats}
-
-
-def put_stream(variables: dict[str, Any], stream: str, net_vars: dict[str, Any], source: str) -> dict[str, Any]:
-    """``variables`` with stream ``stream`` (net2d / hal / net3d) replaced by a trained net's variables (copied)."""
-    out = {}
-    for col, tree in variables.items():
-        fresh, new = tree[stream], net_vars.get(col, {})
-        if jax.tree_util.tree_structure(fresh) != jax.tree_util.tree_structure(new):
-            raise InitRunError(f"{source}: its {col} do not have the structure of stream {stream}")
-        for (path, a), b in zip(jax.tree_util.tree_leaves_with_path(fresh), jax.tree_util.tree_leaves(new)):
-            if a.shape != b.shape:
-                raise InitRunError(
-                    f"{source}: {col} {stream}{jax.tree_util.keystr(path)} is {b.shape}, the stream needs {a.shape}"
-                )
-        # a copy: net2d and hal start equal but must not share buffers (the train step donates its state)
-        out[col] = {**tree, stream: jax.tree_util.tree_map(lambda x: jnp.array(x, copy=True), new)}
-    return out

@@ -38,6 +38,7 @@ from jaxgest.data import pipeline as data_lib
 from jaxgest.data.shards import atomic_write_json
 from jaxgest.devices import distributed
 from jaxgest.errors import UserError
+from jaxgest.models.base import InitRun, InitRunError
 from jaxgest.models.task import Params, Task
 from jaxgest.training import steps
 from jaxgest.training.steps import TrainConfig, TrainState
@@ -80,6 +81,29 @@ def read_run(workdir: str | Path, name: str = RUN_RECORD) -> dict[str, Any]:
     if not isinstance(record, dict) or not {"task", "train_config", "data_config", "normalizers"} <= set(record):
         raise RunDirectoryError(f"{path}: not a run record (needs task, train_config, data_config, normalizers)")
     _check_normalizers(record["normalizers"], path)
+    return record
+
+
+def read_init_run(run: InitRun, num_classes: int | None = None) -> dict[str, Any]:
+    """The run.json of ``run``, checked to be usable for its parts: a ``run.task`` run of one stream, ``run.stream``,
+    and of ``num_classes`` classes (where given)."""
+    try:
+        record = read_run(run.workdir)
+    except UserError as e:
+        raise InitRunError(f"{run.flag} {run.workdir}: {e}") from e
+    if record.get("task") != run.task:
+        raise InitRunError(
+            f"{run.flag} {run.workdir}: is a {record.get('task')!r} run; a {run.task!r} run is needed (--backbone)"
+        )
+    run_streams = tuple(record["data_config"]["streams"])
+    if run_streams != (run.stream,):
+        raise InitRunError(
+            f"{run.flag} {run.workdir}: trained on stream {run_streams}, this run's stream there is {run.stream!r}"
+        )
+    if num_classes is not None and record["model_config"]["num_classes"] != num_classes:
+        raise InitRunError(
+            f"{run.flag} {run.workdir}: has {record['model_config']['num_classes']} classes, the dataset {num_classes}"
+        )
     return record
 
 

@@ -4,23 +4,22 @@ Generic over the model registry (``jaxgest.models``): every registered model's o
 added once (``FLAGS`` of its spec, which imports no JAX: building the parser and ``--help`` stay
 fast; JAX loads in ``build``), a flag that the chosen ``--model`` does not have is an
 error naming both, and ``build(args)`` converts the flags once into an ``Experiment``. Nothing
-here branches on a model's name.
+here branches on a model's name. A flag's default: ``experiments.settings``; ``--config``: ``experiments.config_file``.
 """
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 import math
 import sys
-from collections.abc import Callable, Sequence
+from collections.abc import Callable
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from experiments import multistream
+from experiments import multistream, settings
 from jaxgest import argtypes, models
 from jaxgest.data import synthetic
 from jaxgest.data.pipeline import DataConfig, layout_hint
@@ -33,146 +32,6 @@ if TYPE_CHECKING:
     from jaxgest.models.task import Task
 
 SYNTHETIC = "synthetic"
-
-# Where a flag's default lives, once. A flag that sets a config field has no default of its own: where neither the
-# command line nor the recipe gives it, it is that field's default (DataConfig's; TrainConfig's under the model's
-# TRAIN_DEFAULTS; a model flag's Flag.default); a budget flag is the budget rule's (budget_lib.RULE). A named
-# recipe (RECIPES, and over its common part a model's own entry, its spec's RECIPES) gives flags other values.
-# apply_recipe resolves them in that order and --help states the result, read from here (``default_text``).
-DATA_FIELDS = {  # flag -> the DataConfig field it sets
-    "standardize": "standardize",
-    "align_3d": "align_3d",
-    "center": "center",
-    "body_rotate": "rotate",
-    "body_scale": "scale",
-    "modality": "modality",
-    "val_split": "val_split",
-    "val_fraction": "val_fraction",
-    "val_by": "val_by",
-    "val_seed": "val_seed",
-}
-TRAIN_FIELDS = (  # flags of the TrainConfig field of the same name
-    "seed",
-    "optimizer",
-    "learning_rate",
-    "weight_decay",
-    "schedule",
-    "decay_steps",
-    "clip_norm",
-    "plateau_patience",
-    "plateau_patience_epochs",
-    "augment",
-    "crop",
-    "eval_every",
-    "log_every",
-    "test_clips",
-    "refit",
-)
-# a field's value as its flag spells it (the others are spelled alike)
-AS_FLAG: dict[str, Callable[[Any], Any]] = {
-    "augment": lambda a: ",".join(a.ops) or "none",
-    "decay_steps": lambda steps: ",".join(map(str, steps)) or None,
-    "clip_norm": lambda v: v or False,  # 0: off
-    "plateau_patience_epochs": lambda v: v or False,
-    "refit": lambda v: "on" if v else "off",
-}
-# a budget flag's value where no recipe gives one and the budget rule does not decide it
-BUDGET_BASE = {"epochs": None, "min_steps": 0}
-BUDGET_FLAGS = ("steps", "epochs", "batch_size", "warmup_steps", "min_steps", "early_stop_patience", "refit")
-# thesis: the Kim & Reiter / thesis settings (docs/THESIS.md): TrainConfig's and DataConfig's defaults, on a fixed
-# budget (TrainConfig's 800 steps at batch 64, no warmup, no early stop, no refit); reduce-on-plateau on the test
-# split, dataset-wide standardisation, no augmentation. default: chosen by the measurements in docs/RECIPES.md,
-# its budget by the rule of jaxgest.training.config.budget_rule (batch, steps with a floor, warmup, early stop).
-RECIPES: dict[str, dict[str, dict[str, Any]]] = {
-    "default": {
-        "common": {
-            "center": "sample",
-            "body_scale": True,
-            "standardize": False,
-            "augment": "default",
-            "val_fraction": 0.2,
-            "epochs": budget_lib.EPOCHS,
-            "min_steps": budget_lib.MIN_STEPS,
-            "refit": "auto",
-        },
-    },
-    "thesis": {
-        "common": {
-            flag: getattr(TrainConfig, flag) for flag in ("steps", "batch_size", "warmup_steps", "early_stop_patience")
-        }
-        | {"refit": AS_FLAG["refit"](TrainConfig.refit)}
-    },
-}
-
-
-def recipe(name: str, model: str) -> dict[str, Any]:
-    """The flag values of recipe ``name`` for ``model``: the common part, the model's own entry over it."""
-    return {**RECIPES[name].get("common", {}), **models.spec(model).RECIPES.get(name, {})}
-
-
-def field_default(config: type, field: str) -> Any:
-    """The default of a config dataclass's field."""
-    return {f.name: f.default for f in dataclasses.fields(config)}[field]
-
-
-def base(flag: str, model: str) -> Any:
-    """``flag``'s value where neither the command line nor a recipe gives it (None: the budget rule's, or unset)."""
-    if flag in DATA_FIELDS:
-        return field_default(DataConfig, DATA_FIELDS[flag])
-    if flag in TRAIN_FIELDS:
-        value = models.spec(model).TRAIN_DEFAULTS.get(flag, getattr(TrainConfig(), flag))
-        return AS_FLAG.get(flag, lambda v: v)(value)
-    if flag in BUDGET_FLAGS:
-        return BUDGET_BASE.get(flag)
-    own = {f.name: f.default for f in models.spec(model).FLAGS}
-    if flag in own:
-        return own[flag]
-    raise KeyError(f"{flag!r} is not a setting of --model {model}")
-
-
-def value(flag: str, recipe_name: str, model: str) -> Any:
-    """What ``flag`` is in a run of ``model`` under ``--recipe recipe_name`` that does not give it."""
-    given = recipe(recipe_name, model)
-    return given[flag] if flag in given else base(flag, model)
-
-
-def _fmt(value: Any) -> str:
-    if isinstance(value, bool):
-        return "on" if value else "off"
-    return "none" if value is None else f"'{value}'" if value in ("", "default") else str(value)
-
-
-def default_text(flag: str, owners: Sequence[str] | None = None) -> str:
-    """What --help says a flag defaults to, from ``recipe`` and ``base``: its value under the default recipe for
-    each model (``owners``: the models that have the flag; all by default), and where another recipe differs.
-
-    e.g. ``sample (recipe thesis: none)``; ``restcn 0.01, lstm 0.001, stgcn 0.1, hallucination 0.001``.
-    """
-    owners = list(owners or models.names())
-
-    def shown(recipe_name: str, model: str) -> str:
-        v = value(flag, recipe_name, model)
-        return budget_lib.RULE[flag] if v is None and flag in budget_lib.RULE else _fmt(v)
-
-    others = [r for r in RECIPES if r != "default"]
-    text = {}
-    for m in owners:
-        first = shown("default", m)
-        differ = [f"recipe {r}: {v}" for r in others if (v := shown(r, m)) != first]
-        text[m] = first + (f" ({', '.join(differ)})" if differ else "")
-    if len(set(text.values())) == 1:
-        return text[owners[0]]
-    return ", ".join(f"{m} {t}" for m, t in text.items())
-
-
-def _default(flag: str, owners: Sequence[str] | None = None) -> str:
-    """``default_text`` escaped for argparse's %-formatting of a help string."""
-    return default_text(flag, owners).replace("%", "%%")
-
-
-def _help(flag: str, text: str) -> str:
-    """``text`` with the flag's default as ``default_text`` states it."""
-    return f"{text} (default: {_default(flag)})"
 
 
 class FlagError(UserError):
@@ -222,7 +81,7 @@ def add_flags(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--recipe",
         default="default",
-        choices=sorted(RECIPES),
+        choices=sorted(settings.RECIPES),
         help="named settings for every flag not given: 'thesis' (the Kim & Reiter recipe, exactly: docs/THESIS.md) or "
         "'default' (the measured winner, docs/RECIPES.md) (default: %(default)s)",
     )
@@ -237,7 +96,7 @@ def add_flags(p: argparse.ArgumentParser) -> None:
         names = [m for m, _ in owners]
         kw: dict[str, Any] = {
             "default": argparse.SUPPRESS,
-            "help": f"{flag.help} (models {', '.join(names)}; default: {_default(_name, names)})",
+            "help": f"{flag.help} (models {', '.join(names)}; default: {settings.default_help(_name, names)})",
         }
         if flag.type is bool:
             kw["action"] = "store_true"
@@ -302,7 +161,7 @@ def add_flags(p: argparse.ArgumentParser) -> None:
         type=argtypes.fraction,
         default=None,
         metavar="F",
-        help=_help(
+        help=settings.with_default(
             "val_fraction",
             "fraction of the training split held out for validation: whole subjects when the samples have a "
             "subject field, else per class; seeded by --val_seed",
@@ -310,16 +169,16 @@ def add_flags(p: argparse.ArgumentParser) -> None:
     )
     g.add_argument(
         "--val_by",
-        default=field_default(DataConfig, "val_by"),
+        default=settings.field_default(DataConfig, "val_by"),
         choices=["auto", "subject", "class"],
-        help=_help("val_by", "how to carve it"),
+        help=settings.with_default("val_by", "how to carve it"),
     )
     g.add_argument(
         "--val_seed",
         type=int,
-        default=field_default(DataConfig, "val_seed"),
+        default=settings.field_default(DataConfig, "val_seed"),
         metavar="S",
-        help=_help("val_seed", "seed of the carved validation split"),
+        help=settings.with_default("val_seed", "seed of the carved validation split"),
     )
     g.add_argument(
         "--frames",
@@ -341,20 +200,22 @@ def add_flags(p: argparse.ArgumentParser) -> None:
         dest="standardize",
         action="store_true",
         default=None,
-        help=_help("standardize", "standardise every feature with the training split's mean and std"),
+        help=settings.with_default("standardize", "standardise every feature with the training split's mean and std"),
     )
     g.add_argument(
         "--center",
         default=None,
         choices=["none", "sample", "frame"],
-        help=_help("center", "centre each sample on its root joint: its mean over the sample, or per frame"),
+        help=settings.with_default(
+            "center", "centre each sample on its root joint: its mean over the sample, or per frame"
+        ),
     )
     g.add_argument(
         "--body_rotate",
         dest="body_rotate",
         action="store_true",
         default=None,
-        help=_help(
+        help=settings.with_default(
             "body_rotate", "rotate each sample into its body frame (3D: up and side bones; 2D: shoulders horizontal)"
         ),
     )
@@ -364,7 +225,7 @@ def add_flags(p: argparse.ArgumentParser) -> None:
         dest="body_scale",
         action="store_true",
         default=None,
-        help=_help("body_scale", "divide each sample by its scale bone's mean length"),
+        help=settings.with_default("body_scale", "divide each sample by its scale bone's mean length"),
     )
     g.add_argument("--no_body_scale", dest="body_scale", action="store_false", default=None, help="do not")
     g.add_argument(
@@ -390,10 +251,10 @@ def add_flags(p: argparse.ArgumentParser) -> None:
         )
     g.add_argument(
         "--modality",
-        default=field_default(DataConfig, "modality"),
+        default=settings.field_default(DataConfig, "modality"),
         type=multistream.modality_flag,
         metavar="M[,M...]",
-        help=_help(
+        help=settings.with_default(
             "modality",
             "the input as joints, bones (joint minus parent), joint motion (next frame minus this one) or "
             "bone motion (joint, bone, motion, bone_motion), after the normalisation; several, comma-separated "
@@ -411,7 +272,7 @@ def add_flags(p: argparse.ArgumentParser) -> None:
     g.add_argument(
         "--align_3d",
         action="store_true",
-        help=_help(
+        help=settings.with_default(
             "align_3d",
             "rotate (T, M, 25, 3) NTU-25 3D streams into each sample's body-centred frame, the usual NTU "
             "view normalisation (jaxgest.skeleton.layouts.align_view)",
@@ -423,14 +284,16 @@ def add_flags(p: argparse.ArgumentParser) -> None:
         "--steps",
         type=argtypes.positive_int,
         default=None,
-        help=_help("steps", "training steps; --steps or --epochs replaces the recipe's budget (docs/RECIPES.md)"),
+        help=settings.with_default(
+            "steps", "training steps; --steps or --epochs replaces the recipe's budget (docs/RECIPES.md)"
+        ),
     )
     g.add_argument(
         "--epochs",
         type=argtypes.positive_float,
         default=None,
         metavar="E",
-        help=_help(
+        help=settings.with_default(
             "epochs",
             "training budget in epochs of the training split left after carving the validation; given, "
             "it has no floor unless --min_steps is given too",
@@ -441,21 +304,21 @@ def add_flags(p: argparse.ArgumentParser) -> None:
         type=argtypes.nonnegative_int,
         default=None,
         metavar="N",
-        help=_help("min_steps", "the budget's floor: a small set trains at least N steps (0: none)"),
+        help=settings.with_default("min_steps", "the budget's floor: a small set trains at least N steps (0: none)"),
     )
     g.add_argument(
         "--batch_size",
         type=argtypes.positive_int,
         default=None,
         metavar="B",
-        help=_help("batch_size", "training batch size"),
+        help=settings.with_default("batch_size", "training batch size"),
     )
     g.add_argument(
         "--early_stop_patience",
         type=argtypes.nonnegative_int,
         default=None,
         metavar="STEPS",
-        help=_help(
+        help=settings.with_default(
             "early_stop_patience",
             "stop when neither the validation accuracy nor its loss improved for STEPS steps, and end on "
             "the best-validation checkpoint; 0: off",
@@ -465,7 +328,7 @@ def add_flags(p: argparse.ArgumentParser) -> None:
         "--refit",
         default=None,
         choices=["auto", "on", "off"],
-        help=_help(
+        help=settings.with_default(
             "refit",
             "with a carved validation: train on the rest (WORKDIR/select/) for its step count, then again on the "
             f"whole training split for as many epochs, which is the result; auto: on below {budget_lib.REFIT_BELOW} "
@@ -476,14 +339,19 @@ def add_flags(p: argparse.ArgumentParser) -> None:
         "--seed",
         type=argtypes.seed,
         default=TrainConfig.seed,
-        help=_help("seed", "seed of initialisation, data order and dropout"),
+        help=settings.with_default("seed", "seed of initialisation, data order and dropout"),
     )
-    g.add_argument("--optimizer", default=None, choices=OPTIMIZERS, help=_help("optimizer", "the optimiser"))
+    g.add_argument(
+        "--optimizer",
+        default=None,
+        choices=OPTIMIZERS,
+        help=settings.with_default("optimizer", "the optimiser"),
+    )
     g.add_argument(
         "--schedule",
         default=None,
         choices=SCHEDULES,
-        help=_help(
+        help=settings.with_default(
             "schedule",
             "learning-rate schedule: reduce-on-plateau, per-step cosine, step decay at --decay_steps, constant",
         ),
@@ -493,41 +361,41 @@ def add_flags(p: argparse.ArgumentParser) -> None:
         type=argtypes.nonnegative_int,
         default=None,
         metavar="N",
-        help=_help("warmup_steps", "linear warmup steps"),
+        help=settings.with_default("warmup_steps", "linear warmup steps"),
     )
     g.add_argument(
         "--decay_steps",
         type=argtypes.step_list,
         default=None,
         metavar="S,S",
-        help=_help("decay_steps", "step schedule: steps where the learning rate is multiplied by 0.1"),
+        help=settings.with_default("decay_steps", "step schedule: steps where the learning rate is multiplied by 0.1"),
     )
     g.add_argument(
         "--clip_norm",
         type=argtypes.positive_float,
         default=None,
         metavar="N",
-        help=_help("clip_norm", "clip gradients to this global norm"),
+        help=settings.with_default("clip_norm", "clip gradients to this global norm"),
     )
     g.add_argument(
         "--plateau_patience",
         type=argtypes.positive_int,
         default=None,
         metavar="N",
-        help=_help("plateau_patience", "evaluations without improvement before x0.1"),
+        help=settings.with_default("plateau_patience", "evaluations without improvement before x0.1"),
     )
     g.add_argument(
         "--plateau_patience_epochs",
         type=argtypes.positive_float,
         default=None,
         metavar="E",
-        help=_help("plateau_patience_epochs", "the same patience in epochs instead"),
+        help=settings.with_default("plateau_patience_epochs", "the same patience in epochs instead"),
     )
     g.add_argument(
         "--augment",
         default=None,
         metavar="OPS",
-        help=_help(
+        help=settings.with_default(
             "augment",
             "augmentation inside the train step: comma-separated from rotate, scale, shear, translate, jitter, "
             "crop_resize, joint_drop, flip; 'default' (3D: rotate,scale; 2D: rotate,scale,translate,joint_drop) or "
@@ -540,20 +408,20 @@ def add_flags(p: argparse.ArgumentParser) -> None:
         type=argtypes.positive_float,
         default=None,
         metavar="LR",
-        help=_help("learning_rate", "initial learning rate, cut x0.1 on plateau"),
+        help=settings.with_default("learning_rate", "initial learning rate, cut x0.1 on plateau"),
     )
     g.add_argument(
         "--weight_decay",
         type=argtypes.nonnegative_float,
         default=None,
-        help=_help("weight_decay", "L2 weight decay (adamw: decoupled)"),
+        help=settings.with_default("weight_decay", "L2 weight decay (adamw: decoupled)"),
     )
     g.add_argument(
         "--eval_every",
         type=argtypes.positive_int,
         default=TrainConfig.eval_every,
         metavar="N",
-        help=_help("eval_every", "evaluate + checkpoint every N steps"),
+        help=settings.with_default("eval_every", "evaluate + checkpoint every N steps"),
     )
     g.add_argument(
         "--crop",
@@ -563,14 +431,14 @@ def add_flags(p: argparse.ArgumentParser) -> None:
         "or uniform: one frame at a random place in each of --frames equal segments (PYSKL's "
         "UniformSample: the whole sequence at a lower frame rate; evaluation then takes the segments' "
         "middles, --test_clips other places) (default: "
-        f"{_default('crop')})",
+        f"{settings.default_help('crop')})",
     )
     g.add_argument(
         "--test_clips",
         type=argtypes.positive_int,
         default=TrainConfig.test_clips,
         metavar="N",
-        help=_help(
+        help=settings.with_default(
             "test_clips",
             "multi-clip testing: average each test sample's class probabilities over N uniformly placed "
             "windows of --frames frames (a sequence that fits is seen whole, once); a protocol difference, "
@@ -582,7 +450,7 @@ def add_flags(p: argparse.ArgumentParser) -> None:
         type=argtypes.positive_int,
         default=TrainConfig.log_every,
         metavar="N",
-        help=_help("log_every", "append to metrics.jsonl every N steps"),
+        help=settings.with_default("log_every", "append to metrics.jsonl every N steps"),
     )
     g.add_argument("--data_parallel", action="store_true", help="shard each batch over all devices (jax.sharding Mesh)")
     g.add_argument(
@@ -618,269 +486,6 @@ def model_options(args: argparse.Namespace) -> dict[str, Any]:
             f"(its flags: {', '.join(f.option for f in spec.FLAGS)})"
         )
     return {f.name: getattr(args, f.name, f.default) for f in spec.FLAGS}
-
-
-# --------------------------------------------------------------------------- --config: a run's or a file's flags
-
-
-class ConfigError(UserError):
-    """A --config file that is unreadable, or holds a flag that does not exist or does not parse."""
-
-
-_UNSET = object()
-# run.json's train_config fields that no flag sets: what the CLI gives them (TrainConfig's defaults, then the model's)
-NON_FLAG_FIELDS = (
-    "eval_batch_size",
-    "momentum",
-    "nesterov",
-    "final_lr_fraction",
-    "decay_factor",
-    "plateau_factor",
-    "min_learning_rate",
-    "keep_checkpoints",
-    "best_checkpoint",
-    "augment",
-)
-# (flag given on the command line, flag of the file it replaces)
-REPLACES = (
-    ("epochs", "steps"),
-    ("steps", "epochs"),
-    ("epochs", "min_steps"),
-    ("val_fraction", "val_split"),
-    ("grid", "setting"),
-    ("setting", "grid"),
-)
-
-
-def _joined(values: Any) -> str:
-    return ",".join(str(v) for v in values)
-
-
-def flags_from_record(record: dict[str, Any], source: str) -> dict[str, Any]:
-    """run.json -> {flag: value}: the flags that rebuild its model, data and training configs (``source`` names it)."""
-    from jaxgest import serialize as record_lib
-
-    refit = record.get("refit")
-    if (
-        isinstance(refit, dict) and "train_config" in refit
-    ):  # a refit's run.json: the command asked for selection + refit
-        record = {
-            **record,
-            "train_config": refit["train_config"],
-            "data_config": refit.get("data_config", record.get("data_config")),
-        }
-    try:
-        spec = models.spec(record["task"])
-        data = record_lib.from_dict(DataConfig, record["data_config"], what=f"{source} data_config")
-        train = record_lib.from_dict(TrainConfig, record["train_config"], what=f"{source} train_config")
-        model = spec.record_flags(record["model_config"] or {}, record.get("weights") or {})
-    except UserError as e:
-        raise ConfigError(f"{source}: {e}") from e
-    except (KeyError, TypeError, ValueError) as e:
-        raise ConfigError(f"{source}: not a complete run record ({type(e).__name__}: {e})") from e
-    expected = {**dataclasses.asdict(TrainConfig()), **spec.TRAIN_DEFAULTS}
-    odd = [
-        f"{k}={getattr(train, k)!r} (the CLI's: {expected[k]!r})"
-        for k in NON_FLAG_FIELDS
-        if k != "augment" and getattr(train, k) != expected[k]
-    ]
-    if dataclasses.replace(train.augment, ops=()) != type(train.augment)():
-        odd.append(f"augment ranges {dataclasses.asdict(train.augment)} (the CLI's: the defaults)")
-    if odd:
-        raise ConfigError(
-            f"{source}: the run's train_config has values that no flag sets: {'; '.join(odd)}; "
-            f"it was not made by experiments.train, repeat it from Python"
-        )
-    bone = lambda b: None if b is None else _joined(b)  # noqa: E731
-    return {
-        "model": record["task"],
-        **model,
-        "data": data.path,
-        "stream": _joined(data.streams),
-        "train_split": data.train_split,
-        "test_split": data.test_split,
-        "val_split": data.val_split,
-        "val_fraction": data.val_fraction,
-        "val_by": data.val_by,
-        "val_seed": data.val_seed,
-        "standardize": data.standardize,
-        "align_3d": data.align_3d,
-        "center": data.center,
-        "body_rotate": data.rotate,
-        "body_scale": data.scale,
-        "layout": data.layout,
-        "root": data.root,
-        "up_bone": bone(data.up_bone),
-        "side_bone": bone(data.side_bone),
-        "scale_bone": bone(data.scale_bone),
-        "modality": data.modality,
-        "parents": None if data.parents is None else _joined(data.parents),
-        "steps": train.steps,
-        "batch_size": train.batch_size,
-        "frames": train.frames,
-        "seed": train.seed,
-        "optimizer": train.optimizer,
-        "learning_rate": train.learning_rate,
-        "weight_decay": train.weight_decay,
-        "schedule": train.schedule,
-        "warmup_steps": train.warmup_steps,
-        "decay_steps": _joined(train.decay_steps),
-        "clip_norm": train.clip_norm or None,
-        "plateau_patience": train.plateau_patience,
-        "plateau_patience_epochs": train.plateau_patience_epochs or None,
-        "augment": _joined(train.augment.ops) or "none",
-        "freeze": _joined(train.freeze),
-        "eval_every": train.eval_every,
-        "log_every": train.log_every,
-        "data_parallel": train.data_parallel,
-        "test_clips": train.test_clips,
-        "crop": train.crop,
-        "early_stop_patience": train.early_stop_patience,
-        "refit": "on" if train.refit else "off",
-        "min_steps": 0,
-    }
-
-
-def _parents(text: str | None) -> tuple[int, ...] | None:
-    if text is None:
-        return None
-    try:
-        parents = tuple(int(v) for v in text.split(",") if v.strip())
-    except ValueError:
-        raise FlagError(f"--parents: expected joint indices separated by commas, got {text!r}") from None
-    if not parents or min(parents) < 0:
-        raise FlagError(f"--parents: expected non-negative joint indices, got {text!r}")
-    return parents
-
-
-def read_config(path: str | Path, settings: bool = False) -> dict[str, Any]:
-    """--config's flags: a run directory or its run.json (``flags_from_record``), or a JSON object {flag: value}.
-
-    A sweep's directory or sweep.json gives its run's flags, and with ``settings`` (experiments.sweep) its
-    settings as ``--setting`` values.
-    """
-    path = Path(path)
-    if path.is_dir():
-        path = path / (
-            "sweep.json" if (path / "sweep.json").exists() and not (path / "run.json").exists() else "run.json"
-        )
-    try:
-        value = json.loads(path.read_text())
-    except FileNotFoundError:
-        raise ConfigError(f"--config {path}: no such file (a run directory holds run.json)") from None
-    except (OSError, UnicodeDecodeError, RecursionError, json.JSONDecodeError) as e:
-        raise ConfigError(f"--config {path}: not a readable JSON file: {e}") from e
-    if not isinstance(value, dict):
-        raise ConfigError(f"--config {path}: expected a JSON object of flags or a run.json, got {type(value).__name__}")
-    if {"task", "train_config", "data_config"} <= set(value):
-        flags = flags_from_record(value, f"--config {path}")
-        if settings and isinstance(value.get("settings"), list):  # a sweep's record
-            flags["setting"] = [",".join(f"{k}={v!r}" for k, v in dict(one).items()) for one in value["settings"]]
-        return flags
-    return value
-
-
-def _action(p: argparse.ArgumentParser, key: str, source: str) -> argparse.Action:
-    option = "--" + key.removeprefix("--")
-    for action in p._actions:
-        if option in action.option_strings and option not in ("--config", "--help"):
-            return action
-    raise ConfigError(
-        f"--config {source}: {key!r} is not a flag of {p.prog}; flags are named as on the command line "
-        f'without \'--\', e.g. {{"learning_rate": 0.01, "stream": "x2d"}}'
-    )
-
-
-def _tokens(p: argparse.ArgumentParser, key: str, value: Any, action: argparse.Action, source: str) -> list[str]:
-    """One flag of the file as command-line tokens ([] for a value that means 'not given')."""
-    option = "--" + key.removeprefix("--")
-    if action.nargs == 0:  # a switch: --standardize, or its --no_ form for false
-        if not isinstance(value, bool):
-            raise ConfigError(f"--config {source}: {key!r} is a switch: true or false, got {value!r}")
-        if action.const is value:
-            return [option]
-        other = [
-            o
-            for a in p._actions
-            if a.dest == action.dest and a.nargs == 0 and a.const is value
-            for o in a.option_strings
-        ]
-        return other[:1]  # none: false is the default of a plain switch
-    if value is None:
-        return []
-    if isinstance(value, list):
-        if not isinstance(action, argparse._AppendAction):
-            raise ConfigError(f"--config {source}: {key!r} takes one value, got a list")
-        return [t for v in value for t in (option, str(v))]
-    if isinstance(value, (dict, bool)):
-        raise ConfigError(f"--config {source}: {key!r} takes a value, got {json.dumps(value)}")
-    return [option, str(value)]
-
-
-def _given(p: argparse.ArgumentParser, argv: list[str]) -> set[str]:
-    """The dests that ``argv`` sets (argparse fills in a default only where the namespace has no value)."""
-    # an appending or counting action adds to what it finds: None, which it also takes for "nothing yet"
-    adds = (argparse._AppendAction, argparse._AppendConstAction, argparse._CountAction)
-    unset = {a.dest: None if isinstance(a, adds) else _UNSET for a in p._actions if a.dest != argparse.SUPPRESS}
-    ns = p.parse_args(argv, argparse.Namespace(**unset))
-    return {k for k, v in vars(ns).items() if v is not unset.get(k, _UNSET)}
-
-
-def config_argv(p: argparse.ArgumentParser, config: str, argv: list[str]) -> list[str]:
-    """The command line ``argv`` under the flags of ``--config`` (those the command line gives are left out)."""
-    flags, source = read_config(config, settings=any("--setting" in a.option_strings for a in p._actions)), str(config)
-    given = _given(p, argv)
-    keys = {key: _action(p, key, source) for key in flags}
-    file_model = flags.get("model")
-    if "model" in given and file_model is not None:  # another model: the file's model flags are not its own
-        cli_model = p.parse_args(argv).model
-        if cli_model != file_model and file_model in models.names():
-            drop = {f.name for f in models.spec(file_model).FLAGS}
-            keys = {k: a for k, a in keys.items() if a.dest not in drop}
-    file_dests = {a.dest for a in keys.values()}
-    replaced = {old for new, old in REPLACES if new in given and old in file_dests}
-    tokens = [
-        t
-        for key, action in keys.items()
-        if action.dest not in given | replaced
-        for t in _tokens(p, key, flags[key], action, source)
-    ]
-
-    def refuse(message: str):
-        raise ConfigError(f"--config {source}: {message}")
-
-    error, p.error = p.error, refuse  # the file's own flags parse alone first, so that an error names the file
-    try:
-        p.parse_args(tokens)
-    finally:
-        p.error = error
-    return tokens + list(argv)
-
-
-def parse_args(p: argparse.ArgumentParser, argv: list[str] | None = None) -> argparse.Namespace:
-    """``p.parse_args(argv)``; with ``--config`` under that file's flags. A bad file: one 'error:' line, exit 1."""
-    argv = sys.argv[1:] if argv is None else list(argv)
-    args = p.parse_args(argv)
-    if args.config is None:
-        return args
-    try:
-        args = p.parse_args(config_argv(p, args.config, argv))
-    except UserError as e:
-        sys.exit(f"error: {e}")
-    return args
-
-
-def check_workdir(args: argparse.Namespace, workdir: str) -> None:
-    """A run repeated from --config RUN_DIR needs a workdir of its own (the default may be RUN_DIR itself)."""
-    if args.config is None or args.workdir is not None:
-        return
-    source = Path(args.config)
-    source = source if source.is_dir() else source.parent
-    if Path(workdir).resolve() == source.resolve():
-        raise FlagError(
-            f"--config {args.config}: the default --workdir {workdir} is that run's own directory; "
-            f"pass --workdir for the new run (or leave out --config to resume it)"
-        )
 
 
 # --------------------------------------------------------------------------- data
@@ -949,31 +554,16 @@ def resolve_streams(args: argparse.Namespace, manifest: dict[str, Any], path: Pa
 # --------------------------------------------------------------------------- the experiment
 
 
-def apply_recipe(args: argparse.Namespace) -> argparse.Namespace:
-    """``args`` with every setting that the command line did not give set from ``--recipe``, else ``base``."""
-    given = recipe(args.recipe, args.model)
-    out = argparse.Namespace(**vars(args))
-    model_flags = {f.name for f in models.spec(args.model).FLAGS}
-    if args.steps is not None or args.epochs is not None:  # a budget on the command line replaces the recipe's
-        given = {k: v for k, v in given.items() if k not in ("steps", "epochs")}
-    out.given_budget = {n: f"--{n}" for n in BUDGET_FLAGS if getattr(args, n, None) is not None}
-    out.given_budget.update(
-        {
-            n: f"recipe {args.recipe}"
-            for n in BUDGET_FLAGS
-            if n in given and n not in out.given_budget and n not in ("epochs", "min_steps", "refit")
-        }
-    )
-    for name, value in given.items():
-        if name in model_flags:
-            if not hasattr(out, name):
-                setattr(out, name, value)
-        elif getattr(out, name, None) is None:
-            setattr(out, name, value)
-    for name in (*DATA_FIELDS, *TRAIN_FIELDS, *BUDGET_FLAGS):
-        if getattr(out, name, None) is None:
-            setattr(out, name, base(name, args.model))
-    return out
+def _parents(text: str | None) -> tuple[int, ...] | None:
+    if text is None:
+        return None
+    try:
+        parents = tuple(int(v) for v in text.split(",") if v.strip())
+    except ValueError:
+        raise FlagError(f"--parents: expected joint indices separated by commas, got {text!r}") from None
+    if not parents or min(parents) < 0:
+        raise FlagError(f"--parents: expected non-negative joint indices, got {text!r}")
+    return parents
 
 
 def _pair(text: str | None, flag: str) -> tuple[int, int] | None:
@@ -1118,7 +708,7 @@ def build(args: argparse.Namespace) -> Experiment:
     from jaxgest.data import reader
     from jaxgest.training import augment, stages
 
-    args = apply_recipe(args)
+    args = settings.apply_recipe(args)
     module = models.get(args.model)
     options = model_options(args)
     path = resolve_data_path(args)
@@ -1168,7 +758,7 @@ def build(args: argparse.Namespace) -> Experiment:
         frame_shapes=frame_shapes,
     )
     overrides = dict(module.train_defaults(task.config))  # and over it every TrainConfig field a flag sets
-    overrides.update({f: getattr(args, f) for f in TRAIN_FIELDS if f not in AS_FLAG})  # spelled alike
+    overrides.update({f: getattr(args, f) for f in settings.TRAIN_FIELDS if f not in settings.AS_FLAG})  # spelled alike
     overrides.update(  # and those spelled otherwise (refit: the budget's)
         decay_steps=tuple(int(v) for v in (args.decay_steps or "").split(",") if v),
         clip_norm=args.clip_norm or 0.0,

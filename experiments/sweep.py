@@ -18,7 +18,7 @@ from __future__ import annotations
 import json
 import time
 
-from experiments import cli, configs
+from experiments import cli, config_file, configs
 from jaxgest.devices import cpu, distributed
 
 CONV_BATCHING = ("unroll", "vmap")  # jaxgest.training.sweep.CONV_BATCHING, named here so --help needs no JAX
@@ -46,7 +46,7 @@ def main(argv: list[str] | None = None) -> dict:
     )
     configs.add_flags(p)
     distributed.add_flags(p)
-    args = configs.parse_args(p, argv)  # --config RUN_DIR|FILE: its flags, under the command line's
+    args = config_file.parse_args(p, argv)  # --config RUN_DIR|FILE: its flags, under the command line's
     if bool(args.grid) == bool(args.setting):
         p.error("give either --grid (one or more) or --setting (one or more)")
     from jaxgest.training import sweep  # JAX and Flax load here, after the flags: --help and a flag error come at once
@@ -59,7 +59,7 @@ def main(argv: list[str] | None = None) -> dict:
         exp = configs.build(args)
         task, data_cfg = exp.task, exp.data
         workdir = args.workdir or f"runs/sweep-{args.model}-{data_cfg.train_split}-s{args.seed}"
-        configs.check_workdir(args, workdir)
+        config_file.check_workdir(args, workdir)
         results = sweep.sweep_and_evaluate(
             task,
             data_cfg,

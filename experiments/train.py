@@ -20,7 +20,7 @@ import sys
 import time
 from pathlib import Path
 
-from experiments import cli, configs, multistream
+from experiments import cli, config_file, configs, multistream
 from jaxgest.devices import cpu, distributed
 
 
@@ -39,7 +39,7 @@ def main(argv: list[str] | None = None) -> dict:
     )
     configs.add_flags(p)
     distributed.add_flags(p)
-    args = configs.parse_args(p, argv)  # --config RUN_DIR|FILE: its flags, under the command line's
+    args = config_file.parse_args(p, argv)  # --config RUN_DIR|FILE: its flags, under the command line's
     modalities = multistream.parse_modalities(args.modality)
     if len(modalities) > 1:  # one run per modality, then their fusion (experiments/multistream.py)
         return _multistream(argv, args, modalities)
@@ -56,7 +56,7 @@ def main(argv: list[str] | None = None) -> dict:
         exp = configs.build(args)
         task, data_cfg = exp.task, exp.data
         workdir = args.workdir or f"runs/{args.model}-{'+'.join(data_cfg.streams)}-{data_cfg.train_split}-s{args.seed}"
-        configs.check_workdir(args, workdir)
+        config_file.check_workdir(args, workdir)
         results = train.train_and_evaluate(
             task,
             data_cfg,

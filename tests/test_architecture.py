@@ -12,7 +12,7 @@ from pathlib import Path
 import jax
 import pytest
 
-from experiments import configs
+from experiments import configs, settings
 from jaxgest import models
 from jaxgest import serialize as record
 from jaxgest.errors import UserError
@@ -163,7 +163,7 @@ def test_registry_lists_the_models_and_each_has_the_interface():
         assert rebuilt == task.config  # run.json round trip, nested configs and tuples included
         assert spec.TRAIN_DEFAULTS.items() <= module.train_defaults(task.config).items()  # what --help shows
         assert callable(module.predictor)  # inference (experiments.predict) on the first stream
-        assert set(spec.RECIPES) <= set(configs.RECIPES), (name, spec.RECIPES)  # entries of named recipes only
+        assert set(spec.RECIPES) <= set(settings.RECIPES), (name, spec.RECIPES)  # entries of named recipes only
         assert isinstance(spec.BACKBONE, bool) and isinstance(spec.DEVICE_PER_CORE, bool)
         if spec.EXPORT:
             assert all(callable(fn) for fn in models.exporters(name).values())

@@ -9,7 +9,7 @@ import shutil
 
 import pytest
 
-from experiments import configs
+from experiments import config_file, configs, settings
 from experiments import train as train_cli
 from jaxgest.data import synthetic
 
@@ -39,15 +39,15 @@ def test_the_builtin_synthetic_set_states_its_own_T():
 BUILD_ON_TINY = {"lstm": ["--stream", "x3d"], "stgcn": ["--graph_parents", "0,0,1,2"]}
 
 
-@pytest.mark.parametrize("recipe", sorted(configs.RECIPES))
+@pytest.mark.parametrize("recipe", sorted(settings.RECIPES))
 @pytest.mark.parametrize("model", configs.models.names())
 def test_what_help_states_is_what_a_run_gets(tiny_dataset, model, recipe, capsys):
-    """--help's defaults come from configs.value; the run built without the flags has exactly those values."""
+    """--help's defaults come from settings.value; the run built without the flags has exactly those values."""
     args = _args("--data", str(tiny_dataset), "--model", model, "--recipe", recipe, *BUILD_ON_TINY.get(model, []))
     exp = configs.build(args)
     train = dataclasses.asdict(exp.train)
-    for flag in configs.TRAIN_FIELDS:
-        stated = configs.value(flag, recipe, model)
+    for flag in settings.TRAIN_FIELDS:
+        stated = settings.value(flag, recipe, model)
         got = train[flag]
         if flag == "augment":
             got = configs.augment_ops(stated, {3})  # 'default' names per-stream ops
@@ -55,13 +55,13 @@ def test_what_help_states_is_what_a_run_gets(tiny_dataset, model, recipe, capsys
         elif flag == "refit":
             assert stated in ("auto", "on", "off"), stated  # decided by the budget: test_budget_rule
         else:
-            assert configs.AS_FLAG.get(flag, lambda v: v)(getattr(exp.train, flag)) == stated, (flag, got, stated)
-    for flag, field in configs.DATA_FIELDS.items():
-        assert getattr(exp.data, field) == configs.value(flag, recipe, model), flag
-    options = configs.model_options(configs.apply_recipe(args))
+            assert settings.AS_FLAG.get(flag, lambda v: v)(getattr(exp.train, flag)) == stated, (flag, got, stated)
+    for flag, field in settings.DATA_FIELDS.items():
+        assert getattr(exp.data, field) == settings.value(flag, recipe, model), flag
+    options = configs.model_options(settings.apply_recipe(args))
     for flag in configs.models.spec(model).FLAGS:
         if flag.option not in BUILD_ON_TINY.get(model, []):
-            assert options[flag.name] == configs.value(flag.name, recipe, model), flag.name
+            assert options[flag.name] == settings.value(flag.name, recipe, model), flag.name
     if recipe == "thesis":  # a fixed budget: TrainConfig's
         assert (exp.train.steps, exp.train.batch_size, exp.train.warmup_steps) == (800, 64, 0)
 
@@ -74,28 +74,31 @@ def test_recipes_name_only_settings_that_they_can_set():
     defaults = {a.dest: a.default for a in p._actions}
     for model in configs.models.names():
         own = {f.name for f in configs.models.spec(model).FLAGS}
-        for name in configs.RECIPES:
-            for key in configs.recipe(name, model):
-                assert key in {*configs.DATA_FIELDS, *configs.TRAIN_FIELDS, *configs.BUDGET_FLAGS, *own}, (model, key)
+        for name in settings.RECIPES:
+            for key in settings.recipe(name, model):
+                assert key in {*settings.DATA_FIELDS, *settings.TRAIN_FIELDS, *settings.BUDGET_FLAGS, *own}, (
+                    model,
+                    key,
+                )
                 assert key in own or defaults[key] is None, (model, key, defaults[key])
 
 
 def test_every_setting_help_states_its_default_from_the_one_source():
     p = argparse.ArgumentParser()
     configs.add_flags(p)
-    settings = {*configs.DATA_FIELDS, *configs.TRAIN_FIELDS, *configs.BUDGET_FLAGS}
+    names = {*settings.DATA_FIELDS, *settings.TRAIN_FIELDS, *settings.BUDGET_FLAGS}
     checked = set()
     for action in p._actions:
-        if action.dest in settings - {"val_split"} and action.help and "(default:" in action.help:  # val_split: its
+        if action.dest in names - {"val_split"} and action.help and "(default:" in action.help:  # val_split: its
             # None says what it means
-            assert action.help.endswith(f"(default: {configs._default(action.dest)})"), action.help
+            assert action.help.endswith(f"(default: {settings.default_help(action.dest)})"), action.help
             checked.add(action.dest)
         for word in ("recipe default", "default per model", "thesis 0", "thesis 64"):  # the hand-written forms
             assert word not in (action.help or ""), (action.option_strings, action.help)
-    assert settings - checked <= {"body_rotate", "align_3d", "val_split"}, settings - checked  # defaults said otherwise
-    assert configs.default_text("learning_rate") == "hallucination 0.001, lstm 0.001, restcn 0.01, stgcn 0.1"
-    assert configs.default_text("center") == "sample (recipe thesis: none)"
-    assert configs.default_text("warmup_steps") == "5% of the steps (recipe thesis: 0)"
+    assert names - checked <= {"body_rotate", "align_3d", "val_split"}, names - checked  # defaults said otherwise
+    assert settings.default_text("learning_rate") == "hallucination 0.001, lstm 0.001, restcn 0.01, stgcn 0.1"
+    assert settings.default_text("center") == "sample (recipe thesis: none)"
+    assert settings.default_text("warmup_steps") == "5% of the steps (recipe thesis: 0)"
 
 
 def test_the_learning_rate_has_one_name():
@@ -211,7 +214,7 @@ def _same(a: configs.Experiment, b: configs.Experiment) -> bool:
 
 
 def _from_config(path, *argv: str) -> configs.Experiment:
-    return configs.build(configs.parse_args(_parser(), ["--config", str(path), *argv]))
+    return configs.build(config_file.parse_args(_parser(), ["--config", str(path), *argv]))
 
 
 @pytest.mark.parametrize(
@@ -399,8 +402,8 @@ def test_an_unreadable_or_invalid_config_file_is_a_user_error_naming_it(tmp_path
     path = tmp_path / "cfg.json"
     if content is not None:
         path.write_text(content)
-    with pytest.raises(configs.ConfigError, match=f"--config {path}") as e:
-        configs.config_argv(_parser(), str(path), [])
+    with pytest.raises(config_file.ConfigError, match=f"--config {path}") as e:
+        config_file.config_argv(_parser(), str(path), [])
     assert match in str(e.value)
     with pytest.raises(SystemExit, match=f"^error: --config {path}"):  # the CLI: one line, exit status 1
         train_cli.main(["--config", str(path)])
@@ -411,12 +414,12 @@ def test_a_repeated_run_needs_its_own_workdir(tiny_dataset, tmp_path):
     run.mkdir(parents=True)
     exp = configs.build(_parser().parse_args(["--data", str(tiny_dataset), "--steps", "2"]))
     (run / "run.json").write_text(json.dumps(_record(exp)))
-    args = configs.parse_args(_parser(), ["--config", str(run)])
+    args = config_file.parse_args(_parser(), ["--config", str(run)])
     with pytest.raises(configs.FlagError, match="pass --workdir for the new run"):
-        configs.check_workdir(args, str(run))
-    configs.check_workdir(args, str(tmp_path / "other"))  # another directory is fine
-    configs.check_workdir(
-        configs.parse_args(_parser(), ["--config", str(run), "--workdir", str(run)]), str(run)
+        config_file.check_workdir(args, str(run))
+    config_file.check_workdir(args, str(tmp_path / "other"))  # another directory is fine
+    config_file.check_workdir(
+        config_file.parse_args(_parser(), ["--config", str(run), "--workdir", str(run)]), str(run)
     )  # resume
 
 
@@ -425,7 +428,7 @@ def test_every_config_field_is_a_flag_or_refused(tiny_dataset):
     import dataclasses
 
     record = _record(configs.build(_parser().parse_args(["--data", str(tiny_dataset)])))
-    flags = configs.flags_from_record(record, "run.json")
+    flags = config_file.flags_from_record(record, "run.json")
     other = {
         "root": 1,
         "layout": "NTU25",
@@ -461,11 +464,11 @@ def test_every_config_field_is_a_flag_or_refused(tiny_dataset):
             if name == "augment":
                 continue
             again = {**record, section: {**record[section], name: changed(value, name)}}
-            if name in configs.NON_FLAG_FIELDS:
-                with pytest.raises(configs.ConfigError, match=name):
-                    configs.flags_from_record(again, "run.json")
+            if name in config_file.NON_FLAG_FIELDS:
+                with pytest.raises(config_file.ConfigError, match=name):
+                    config_file.flags_from_record(again, "run.json")
             else:
-                assert configs.flags_from_record(again, "run.json") != flags, (section, name)
+                assert config_file.flags_from_record(again, "run.json") != flags, (section, name)
     augment = record["train_config"]["augment"]
     for name in (f.name for f in dataclasses.fields(configs.TrainConfig().augment)):
         again = {
@@ -476,10 +479,10 @@ def test_every_config_field_is_a_flag_or_refused(tiny_dataset):
             },
         }
         if name == "ops":
-            assert configs.flags_from_record(again, "run.json")["augment"] == "flip"
+            assert config_file.flags_from_record(again, "run.json")["augment"] == "flip"
         else:
-            with pytest.raises(configs.ConfigError, match="augment ranges"):
-                configs.flags_from_record(again, "run.json")
+            with pytest.raises(config_file.ConfigError, match="augment ranges"):
+                config_file.flags_from_record(again, "run.json")
 
 
 @pytest.mark.filterwarnings("ignore:jaxgest.devices.cpu.configure")  # in-process CLI: JAX already started
@@ -548,10 +551,10 @@ def test_a_sweep_repeats_from_its_sweep_json(tiny_dataset, tmp_path):
 
     exp = configs.build(_parser().parse_args(["--data", str(tiny_dataset), "--steps", "3"]))
     (tmp_path / "sweep.json").write_text(json.dumps({**_record(exp), "settings": [{"l1": 0.0}, {"l1": 0.001}]}))
-    args = configs.parse_args(sweep_parser(), ["--config", str(tmp_path)])
+    args = config_file.parse_args(sweep_parser(), ["--config", str(tmp_path)])
     assert args.setting == ["l1=0.0", "l1=0.001"] and args.grid == [] and args.steps == 3
     assert (
-        configs.parse_args(sweep_parser(), ["--config", str(tmp_path), "--grid", "l1=0,1"]).setting == []
+        config_file.parse_args(sweep_parser(), ["--config", str(tmp_path), "--grid", "l1=0,1"]).setting == []
     )  # --grid replaces them
     assert _same(_from_config(tmp_path / "sweep.json"), exp)  # experiments.train: the sweep's run, without its settings
 

@@ -16,7 +16,7 @@ and, where it differs from the base's::
 
     MODULE = "jaxgest.models.res_tcn"    # the model module; base: the spec itself
     TRAIN_DEFAULTS = {...}               # TrainConfig fields it changes (what --help shows); base: none
-    RECIPES = {"default": {flag: value}} # its entries of experiments.configs' named recipes, over their common
+    RECIPES = {"default": {flag: value}} # its entries of experiments.settings' named recipes, over their common
                                          # part (a given flag wins); base: none
     EXPORT = "package.module:function"   # its ONNX exporter, or the name of a function of MODULE:
                                          # fn(config, variables, normalizer) -> {"sequence": ModelProto, ...}

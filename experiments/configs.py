@@ -85,6 +85,13 @@ def add_flags(p: argparse.ArgumentParser) -> None:
         help="named settings for every flag not given: 'thesis' (the Kim & Reiter recipe, exactly: docs/THESIS.md) or "
         "'default' (the measured winner, docs/RECIPES.md) (default: %(default)s)",
     )
+    _add_model_flags(p)
+    _add_data_flags(p)
+    _add_training_flags(p)
+
+
+def _add_model_flags(p: argparse.ArgumentParser) -> None:
+    """--model, and every registered model's own flags (another model's flag is an error: model_options)."""
     g = p.add_argument_group(
         "model", "flags after --model belong to the models named in their help; another model's flag is an error"
     )
@@ -111,6 +118,9 @@ def add_flags(p: argparse.ArgumentParser) -> None:
         "(default: the model's; hallucination with --init_3d: net3d)",
     )
 
+
+def _add_data_flags(p: argparse.ArgumentParser) -> None:
+    """Where the data comes from and how it becomes features."""
     g = p.add_argument_group("data")
     g.add_argument(
         "--data",
@@ -279,6 +289,9 @@ def add_flags(p: argparse.ArgumentParser) -> None:
         ),
     )
 
+
+def _add_training_flags(p: argparse.ArgumentParser) -> None:
+    """The budget, the optimiser and schedule, the augmentation, evaluation and devices."""
     g = p.add_argument_group("training")
     g.add_argument(
         "--steps",

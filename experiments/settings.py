@@ -127,7 +127,7 @@ def default_text(flag: str, owners: Sequence[str] | None = None) -> str:
     """What --help says a flag defaults to, from ``recipe`` and ``base``: its value under the default recipe for
     each model (``owners``: the models that have the flag; all by default), and where another recipe differs.
 
-    e.g. ``sample (recipe thesis: none)``; ``restcn 0.01, lstm 0.001, stgcn 0.1, hallucination 0.001``.
+    e.g. ``sample (recipe thesis: none)``; ``hallucination, lstm 0.001; restcn 0.01; stgcn 0.1``.
     """
     owners = list(owners or models.names())
 
@@ -143,7 +143,10 @@ def default_text(flag: str, owners: Sequence[str] | None = None) -> str:
         text[m] = first + (f" ({', '.join(differ)})" if differ else "")
     if len(set(text.values())) == 1:
         return text[owners[0]]
-    return ", ".join(f"{m} {t}" for m, t in text.items())
+    groups: dict[str, list[str]] = {}  # the models of one value together, in the registry's order
+    for m, t in text.items():
+        groups.setdefault(t, []).append(m)
+    return "; ".join(f"{', '.join(ms)} {t}" for t, ms in groups.items())
 
 
 def default_help(flag: str, owners: Sequence[str] | None = None) -> str:

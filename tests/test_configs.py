@@ -96,7 +96,7 @@ def test_every_setting_help_states_its_default_from_the_one_source():
         for word in ("recipe default", "default per model", "thesis 0", "thesis 64"):  # the hand-written forms
             assert word not in (action.help or ""), (action.option_strings, action.help)
     assert names - checked <= {"body_rotate", "align_3d", "val_split"}, names - checked  # defaults said otherwise
-    assert settings.default_text("learning_rate") == "hallucination 0.001, lstm 0.001, restcn 0.01, stgcn 0.1"
+    assert settings.default_text("learning_rate") == "hallucination, lstm 0.001; restcn 0.01; stgcn 0.1"
     assert settings.default_text("center") == "sample (recipe thesis: none)"
     assert settings.default_text("warmup_steps") == "5% of the steps (recipe thesis: 0)"
 

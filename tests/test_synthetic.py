@@ -391,3 +391,18 @@ def test_foreign_directory_under_the_cache_name_is_an_error(tmp_path):
     (final / "junk").write_text("x")
     with pytest.raises(synthetic.SyntheticError, match="not a complete synthetic dataset"):
         synthetic.ensure_dataset(num_samples=9, seed=0, cache_dir=tmp_path, progress=False)
+
+
+def test_a_cache_built_before_the_module_moved_is_still_the_dataset(tmp_path, monkeypatch):
+    """Its fingerprint names the module's former home ("jaxgest.synthetic"); the generator version decides the data."""
+    calls = _count_builds(monkeypatch)
+    final = synthetic.ensure_dataset(num_samples=9, seed=0, cache_dir=tmp_path, progress=False)
+    manifest = json.loads((final / "manifest.json").read_text())
+    manifest["fingerprint"]["source"] = "jaxgest.synthetic"
+    (final / "manifest.json").write_text(json.dumps(manifest))
+    assert synthetic.ensure_dataset(num_samples=9, seed=0, cache_dir=tmp_path, progress=False) == final
+    assert len(calls) == 1  # not rebuilt, not refused
+    manifest["fingerprint"]["source"] = "somewhere.else"
+    (final / "manifest.json").write_text(json.dumps(manifest))
+    with pytest.raises(synthetic.SyntheticError, match="not a complete synthetic dataset"):
+        synthetic.ensure_dataset(num_samples=9, seed=0, cache_dir=tmp_path, progress=False)

@@ -990,12 +990,20 @@ def default_cache_dir() -> Path:
     return Path(env) if env else Path.home() / ".cache" / "jaxgest"
 
 
+# what the fingerprint's "source" said before this module moved into jaxgest/data/ (the data are the same: the
+# generator version decides them); a cache built then is read, never written with it
+FORMER_SOURCES = ("jaxgest.synthetic",)
+
+
 def _is_complete(path: Path, fp: dict[str, Any]) -> bool:
     try:
         manifest = json.loads((path / MANIFEST).read_text())
     except (OSError, ValueError):
         return False
-    return manifest.get("fingerprint") == fp
+    found = manifest.get("fingerprint")
+    if isinstance(found, dict) and found.get("source") in FORMER_SOURCES:
+        found = {**found, "source": fp["source"]}
+    return found == fp
 
 
 @contextlib.contextmanager

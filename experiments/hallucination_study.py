@@ -292,12 +292,22 @@ def _read_row(run: Path) -> dict[str, Any] | None:
     return {"correct": heads, "primary": primary, "ids": ids, "labels": labels, "classes": classes, **results}
 
 
+def _steps(name: str, have: dict[int, dict[str, Any]]) -> str:
+    """A row's steps cell: "S+F" for a staged row whose seeds' stage-1 runs trained S steps."""
+    r = next(iter(have.values()))
+    stage1 = r.get("stage1_steps")
+    return f"{stage1}+{r['steps']}" if stage1 else str(r["steps"])
+
+
 def summarize(workdirs: list[str]) -> dict[str, Any]:
     """The study's table over several seeds' workdirs (see --summarize); rows missing in a workdir are left out."""
     seeds = {}
     for w in workdirs:
         study = json.loads((Path(w) / "study.json").read_text()) if (Path(w) / "study.json").exists() else {}
         runs = {name: r for name in ROWS if (r := _read_row(Path(w) / name)) is not None}
+        for name in HEADS:  # the staged rows' stage-1 budget (their --init_2d run's steps)
+            if name in runs and "restcn-2d" in runs:
+                runs[name]["stage1_steps"] = runs["restcn-2d"]["steps"]
         if not runs:
             raise UserError(f"--summarize {w}: no finished row of the study ({', '.join(ROWS[:-1])})")
         seed = study.get(
@@ -345,7 +355,7 @@ def summarize(workdirs: list[str]) -> dict[str, Any]:
                 )
             sd = f" +- {np.std(accs, ddof=1):.3f}" if len(accs) > 1 else ""
             label = name if stream is None else f"&nbsp;&nbsp; {name}: its {stream} stream alone"
-            steps = next(iter(have.values()))["steps"]
+            steps = _steps(name, have)
             md.append(
                 f"| {label} | {steps} | {' | '.join(cells)} | {np.mean(accs):.3f}{sd} "
                 f"| {np.nanmean(palm):.3f} | {np.mean(other):.3f} |"

@@ -149,11 +149,12 @@ def test_summarize_over_seeds(tmp_path):
         _fake_run(w / "hal-staged", seed, {"2d_only": hal_pred, "net2d": labels, "hal": labels}, labels)
         control = {"2d_only": [0, 1, 1, 1, 2, 1], "net2d": labels, "hal": labels}
         _fake_run(w / "hal-staged-2dteacher", seed, control, labels)
+        _fake_run(w / "restcn-2d", seed, {"restcn": labels}, labels)
     out = study.summarize([str(tmp_path / "s0"), str(tmp_path / "s1")])
     assert out["seeds"] == [0, 1]
     row = next(line for line in out["markdown"].splitlines() if line.startswith("| hal-staged |"))
     # 5/6 and 4/6 right (sd of the unrounded values); palm pair = labels 1 and 2 (4 samples): 3/4 and 2/4
-    assert row == "| hal-staged | 7 | 0.833 | 0.667 | 0.750 +- 0.118 | 0.625 | 1.000 |"
+    assert row == "| hal-staged | 7+7 | 0.833 | 0.667 | 0.750 +- 0.118 | 0.625 | 1.000 |"
     tests = [x for x in out["lines"] if x["benchmark"] == "hal_control_mcnemar"]
     # the control is right on samples 0 and 2 only; hal on 0-4 (seed 0) and 0-3 (seed 1)
     assert [(t["seed"], t["a"], t["only_a"], t["only_b"]) for t in tests] == [

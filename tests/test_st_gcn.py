@@ -272,7 +272,7 @@ def test_whole_network_and_its_gradients_equal_the_xla_convolution_formulation(m
     """The matmul convolutions, the max pool as selections, the temporal module's fused 1x1 convs and the graph conv's
     joints-first order keep the network's outputs, batch statistics and gradients those of the per-branch
     ``lax.conv_general_dilated`` / ``nn.max_pool`` / conv-then-mix formulation (with padding, strides)."""
-    cfg = dataclasses.replace(TINY, blocks=((8, 1), (12, 2), (12, 1), (16, 2)))
+    cfg = dataclasses.replace(TINY, blocks=((16, 1), (24, 2), (24, 1), (32, 2)))  # mixing of 3 and of >= 16 channels
     model = st_gcn.STGCN(cfg)
     rng = np.random.default_rng(1)
     x = jnp.asarray(rng.standard_normal((3, 11, 24)), jnp.float32)
@@ -295,15 +295,17 @@ def test_whole_network_and_its_gradients_equal_the_xla_convolution_formulation(m
         st_gcn, "pointwise_convs", lambda x, pairs: [_xla_conv(x, k) + b for k, b in pairs]
     )  # one per branch
     monkeypatch.setattr(st_gcn, "mix_first", lambda cin, cout: False)  # the 1x1 conv to K x C_out, then the mixing
+    monkeypatch.setattr(st_gcn, "BATCHED_MIX_MIN_CHANNELS", 10**9)  # as one einsum over (joint, subset)
     old = run()
     for a, b in zip(jax.tree_util.tree_leaves(new), jax.tree_util.tree_leaves(old)):
         np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-5)
 
 
-@pytest.mark.parametrize("cin, cout", [(3, 8), (8, 8), (12, 5)])
+@pytest.mark.parametrize("cin, cout", [(3, 8), (8, 8), (12, 5), (16, 20), (20, 16), (24, 24)])
 def test_graph_conv_orders_agree(cin, cout):
     """Mixing the joints before the 1x1 conv (one (K*C_in, C_out) matmul, the bias mixed by the column sums) is the
-    conv to K x C_out channels then the mixing; ``mix_first`` takes the cheaper one (before when C_in <= C_out)."""
+    conv to K x C_out channels then the mixing; ``mix_first`` takes the cheaper one (before when C_in <= C_out). From
+    ``BATCHED_MIX_MIN_CHANNELS`` mixed channels (16, 20 and 24 here) the mixing is the batched dot over frames."""
     rng = np.random.default_rng(cin * 100 + cout)
     x = jnp.asarray(rng.standard_normal((2, 5, 4, cin)), jnp.float32)
     kernel = jnp.asarray(rng.standard_normal((cin, 3 * cout)), jnp.float32)

@@ -188,8 +188,24 @@ def max_pool3(h_NTVC: jax.Array, stride: int) -> jax.Array:
 
 
 def mix_joints(y_NTVKC: jax.Array, a_KVW: jax.Array) -> jax.Array:
-    """``sum_k sum_v y[n, t, v, k, c] A[k, v, w]``: the K subsets' joint mixing as one dot."""
+    """``sum_k sum_v y[n, t, v, k, c] A[k, v, w]``: the K subsets' joint mixing as one dot (the reference order)."""
     return jnp.einsum("ntvkc,kvw->ntwc", y_NTVKC, a_KVW)
+
+
+BATCHED_MIX_MIN_CHANNELS = 16  # below it (the 3 coordinates of block 0) the plain einsum measured faster
+
+
+def mix_rows(x_NTVC: jax.Array, m_RV: jax.Array) -> jax.Array:
+    """``out[n, t, r, c] = sum_v m[r, v] x[n, t, v, c]``: one small matrix applied to every frame's (V, C) slice.
+
+    A batched dot over the N x T frames with ``m`` broadcast to each, rather than one dot over (joints) with the
+    frames and channels as free dimensions: XLA:CPU lowers that one with a transpose of the input and of the result
+    (the joint axis is neither major nor minor), two full copies of a block's activation in the forward pass and
+    more in the backward; the batched form reads and writes (N, T, V, C) in place (docs/ST_GCN.md, "The profile")."""
+    n, t, v, c = x_NTVC.shape
+    m_BRV = jnp.broadcast_to(m_RV[None], (n * t, *m_RV.shape))
+    out = jax.lax.dot_general(m_BRV, x_NTVC.reshape(n * t, v, c), (((2,), (1,)), ((0,), (0,))))
+    return out.reshape(n, t, m_RV.shape[0], c)
 
 
 def mix_first(cin: int, cout: int) -> bool:
@@ -205,16 +221,23 @@ def graph_conv(
     """``unit_gcn``'s core, ``sum_k A_k^T (x W_k + b_k)`` over the joints: a 1x1 conv to K x C_out channels (the
     kernel's columns subset-major, ``(C_in, K * C_out)``) then the joint mixing, or, the same sum in the other order
     (``mix_first``), the mixing of the C_in input channels then one ``(K * C_in, C_out)`` matmul, the bias mixed by
-    the adjacency's column sums. ``first``: force the order (None: ``mix_first``'s)."""
+    the adjacency's column sums. ``first``: force the order (None: ``mix_first``'s). The mixing is ``mix_rows``
+    (a batched dot over frames) from ``BATCHED_MIX_MIN_CHANNELS`` mixed channels, the einsum below."""
     cin, kc = kernel_IKO.shape
-    k = a_KVW.shape[0]
+    k, v, w = a_KVW.shape
     cout = kc // k
     if not (mix_first(cin, cout) if first is None else first):
         y = x_NTVC @ kernel_IKO + bias_KO
-        return mix_joints(y.reshape(*y.shape[:-1], k, cout), a_KVW)
-    z = jnp.einsum("ntvc,kvw->ntwkc", x_NTVC, a_KVW)
-    w = kernel_IKO.reshape(cin, k, cout).transpose(1, 0, 2).reshape(k * cin, cout)
-    return z.reshape(*z.shape[:-2], k * cin) @ w + a_KVW.sum(1).T @ bias_KO.reshape(k, cout)
+        if cout < BATCHED_MIX_MIN_CHANNELS:
+            return mix_joints(y.reshape(*y.shape[:-1], k, cout), a_KVW)
+        y = y.reshape(*y.shape[:-2], v * k, cout)  # rows (joint, subset)
+        return mix_rows(y, a_KVW.transpose(2, 1, 0).reshape(w, v * k))
+    wk = kernel_IKO.reshape(cin, k, cout).transpose(1, 0, 2).reshape(k * cin, cout)
+    if cin < BATCHED_MIX_MIN_CHANNELS:
+        z = jnp.einsum("ntvc,kvw->ntwkc", x_NTVC, a_KVW)
+    else:  # rows (joint w, subset k): (N, T, W, K, C_in) in place, the matmul's (K * C_in) rows contiguous
+        z = mix_rows(x_NTVC, a_KVW.transpose(2, 0, 1).reshape(w * k, v))
+    return z.reshape(*x_NTVC.shape[:2], w, k * cin) @ wk + a_KVW.sum(1).T @ bias_KO.reshape(k, cout)
 
 
 def pointwise_convs(x_NTVC: jax.Array, pairs: list[tuple[jax.Array, jax.Array]]) -> list[jax.Array]:

@@ -296,6 +296,7 @@ def test_whole_network_and_its_gradients_equal_the_xla_convolution_formulation(m
     )  # one per branch
     monkeypatch.setattr(st_gcn, "mix_first", lambda cin, cout: False)  # the 1x1 conv to K x C_out, then the mixing
     monkeypatch.setattr(st_gcn, "BATCHED_MIX_MIN_CHANNELS", 10**9)  # as one einsum over (joint, subset)
+    monkeypatch.setattr(st_gcn, "FUSED_BRANCH_BN", False)  # one nn.BatchNorm per temporal branch
     old = run()
     for a, b in zip(jax.tree_util.tree_leaves(new), jax.tree_util.tree_leaves(old)):
         np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-5)

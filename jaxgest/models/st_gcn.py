@@ -155,6 +155,62 @@ class _BatchNorm(nn.Module):
         )(x, mask=jnp.broadcast_to(mask, x.shape).astype(bool))
 
 
+class _BatchNormVariables(nn.Module):
+    """``nn.BatchNorm``'s variables (same names, shapes and init) for a caller that normalises several at once."""
+
+    features: int
+
+    @nn.compact
+    def __call__(self):
+        mean = self.variable("batch_stats", "mean", lambda s: jnp.zeros(s, jnp.float32), (self.features,))
+        var = self.variable("batch_stats", "var", lambda s: jnp.ones(s, jnp.float32), (self.features,))
+        scale = self.param("scale", nn.initializers.ones, (self.features,), jnp.float32)
+        bias = self.param("bias", nn.initializers.zeros, (self.features,), jnp.float32)
+        return scale, bias, mean, var
+
+
+class _BatchNormSlot(nn.Module):
+    """``_BatchNorm``'s variables under the same path (``<name>/bn/...``), applied by ``batch_norm_many``."""
+
+    features: int
+
+    @nn.compact
+    def __call__(self):
+        return _BatchNormVariables(self.features, name="bn")()
+
+
+def batch_norm_many(
+    x: jax.Array, mask: jax.Array, slots: list[tuple], *, train: bool, update: bool, cfg: STGCNConfig
+) -> jax.Array:
+    """Several BatchNorms over consecutive channel ranges of ``x`` (the slots' widths, in order) as one: per channel
+    it is ``nn.BatchNorm``'s arithmetic (statistics over valid positions, E[x^2] - E[x]^2 clipped at 0, the
+    running averages updated with ``cfg.bn_momentum`` unless ``update`` is False, as while initialising), in one
+    pass over ``x`` instead of one per slice. ``slots``: ``_BatchNormSlot`` results (scale, bias, mean, var)."""
+    dtype = jnp.dtype(cfg.dtype)
+    scale, bias = (jnp.concatenate([slot[i] for slot in slots]) for i in (0, 1))
+    if train:
+        xf = x.astype(jnp.promote_types(dtype, jnp.float32))
+        where = jnp.broadcast_to(mask, x.shape).astype(bool)
+        axes = tuple(range(x.ndim - 1))
+        mean, mean2 = xf.mean(axes, where=where), (xf * xf).mean(axes, where=where)
+        var = jnp.maximum(0.0, mean2 - mean * mean)
+        if update:
+            start = 0
+            for _, _, ra_mean, ra_var in slots:
+                width = ra_mean.value.shape[0]
+                m, v = mean[start : start + width], var[start : start + width]
+                ra_mean.value = cfg.bn_momentum * ra_mean.value + (1 - cfg.bn_momentum) * m
+                ra_var.value = cfg.bn_momentum * ra_var.value + (1 - cfg.bn_momentum) * v
+                start += width
+    else:
+        mean, var = (jnp.concatenate([slot[i].value for slot in slots]) for i in (2, 3))
+    y = (x - mean) * (jax.lax.rsqrt(var + cfg.bn_epsilon) * scale) + bias
+    return y.astype(dtype)
+
+
+FUSED_BRANCH_BN = True  # the temporal module's five branch BatchNorms as one (batch_norm_many); False: one each
+
+
 def temporal_conv(x_NTVC: jax.Array, kernel_KT11IO: jax.Array, stride: int = 1, dilation: int = 1) -> jax.Array:
     """A (kernel, 1) convolution over (frames, joints) with PyTorch's symmetric padding, as matmuls over channels.
 
@@ -348,6 +404,19 @@ class MultiScaleTCN(nn.Module):
         ]
         pairs = [(k.astype(dtype), b.astype(dtype)) for k, b in pairs]
         first = dict(zip(fused, pointwise_convs(x_NTVC.astype(dtype), pairs)))
+        normed = [i for i, (kind, _) in enumerate(MSTCN_BRANCHES) if kind != "1x1"]  # 0-4, consecutive in `first`
+        if FUSED_BRANCH_BN:  # one BatchNorm + ReLU pass over the five branches' channels, split after
+            slots = [_BatchNormSlot(widths[i], name=f"branch{i}_bn")() for i in normed]
+            h_all = batch_norm_many(
+                jnp.concatenate([first[i] for i in normed], -1),
+                m_NT11,
+                slots,
+                train=train,
+                update=not self.is_initializing(),
+                cfg=cfg,
+            )
+            split = jnp.split(nn.relu(h_all), np.cumsum([widths[i] for i in normed])[:-1].tolist(), -1)
+            hidden = dict(zip(normed, split))
         outs = []
         for i, (kind, dilation) in enumerate(MSTCN_BRANCHES):
             c = widths[i]
@@ -358,7 +427,10 @@ class MultiScaleTCN(nn.Module):
                     else _Conv(c, stride=self.stride, dtype=cfg.dtype, name=f"branch{i}_conv")(x_NTVC)
                 )
                 continue
-            h = nn.relu(_BatchNorm(cfg, name=f"branch{i}_bn")(first[i], m_NT11, train=train))
+            if FUSED_BRANCH_BN:
+                h = hidden[i]
+            else:
+                h = nn.relu(_BatchNorm(cfg, name=f"branch{i}_bn")(first[i], m_NT11, train=train))
             if kind == "conv":
                 h = _Conv(c, cfg.temporal_kernel, self.stride, dilation, cfg.dtype, name=f"branch{i}_tcn")(h * m_NT11)
             else:  # padded frames never win the max (PyTorch pads max pools with -inf)

@@ -5,13 +5,15 @@
 
 Shapes: NTU-60 joints, 2 persons x 25 joints x 3, T = 100 frames (PYSKL's clip length), 60 classes;
 SGD momentum 0.9 Nesterov, weight decay 5e-4, cross-entropy. Needs torch (``pip install torch==2.13.0``,
-the CPU build); not part of the library. Prints {"impl", "model", "batch", "steps", "samples_per_s", "step_ms", ...}.
+the CPU build); not part of the library. Prints {"impl", "model", "batch", "steps", "samples_per_s", "step_ms",
+"cpu_ms", "minor_faults_per_step", ...} (process CPU time and page faults per step, as benchmarks.train_step's).
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import resource
 import sys
 import time
 from pathlib import Path
@@ -148,10 +150,11 @@ def main() -> None:
     step, params = make_step(args.batch, args.compile)
     for _ in range(args.warmup):
         step()
-    t0 = time.perf_counter()
+    r0, t0 = resource.getrusage(resource.RUSAGE_SELF), time.perf_counter()
     for _ in range(args.steps):
         step()
-    dt = time.perf_counter() - t0
+    dt, r1 = time.perf_counter() - t0, resource.getrusage(resource.RUSAGE_SELF)
+    cpu_s = (r1.ru_utime - r0.ru_utime) + (r1.ru_stime - r0.ru_stime)
     print(
         json.dumps(
             {
@@ -164,6 +167,8 @@ def main() -> None:
                 "params": params,
                 "samples_per_s": args.steps * args.batch / dt,
                 "step_ms": 1e3 * dt / args.steps,
+                "cpu_ms": 1e3 * cpu_s / args.steps,  # process CPU time per step, as benchmarks.train_step's
+                "minor_faults_per_step": (r1.ru_minflt - r0.ru_minflt) / args.steps,
             }
         )
     )

@@ -155,6 +155,62 @@ class _BatchNorm(nn.Module):
         )(x, mask=jnp.broadcast_to(mask, x.shape).astype(bool))
 
 
+class _BatchNormVariables(nn.Module):
+    """``nn.BatchNorm``'s variables (same names, shapes and init) for a caller that normalises several at once."""
+
+    features: int
+
+    @nn.compact
+    def __call__(self):
+        mean = self.variable("batch_stats", "mean", lambda s: jnp.zeros(s, jnp.float32), (self.features,))
+        var = self.variable("batch_stats", "var", lambda s: jnp.ones(s, jnp.float32), (self.features,))
+        scale = self.param("scale", nn.initializers.ones, (self.features,), jnp.float32)
+        bias = self.param("bias", nn.initializers.zeros, (self.features,), jnp.float32)
+        return scale, bias, mean, var
+
+
+class _BatchNormSlot(nn.Module):
+    """``_BatchNorm``'s variables under the same path (``<name>/bn/...``), applied by ``batch_norm_many``."""
+
+    features: int
+
+    @nn.compact
+    def __call__(self):
+        return _BatchNormVariables(self.features, name="bn")()
+
+
+def batch_norm_many(
+    x: jax.Array, mask: jax.Array, slots: list[tuple], *, train: bool, update: bool, cfg: STGCNConfig
+) -> jax.Array:
+    """Several BatchNorms over consecutive channel ranges of ``x`` (the slots' widths, in order) as one: per channel
+    it is ``nn.BatchNorm``'s arithmetic (statistics over valid positions, E[x^2] - E[x]^2 clipped at 0, the
+    running averages updated with ``cfg.bn_momentum`` unless ``update`` is False, as while initialising), in one
+    pass over ``x`` instead of one per slice. ``slots``: ``_BatchNormSlot`` results (scale, bias, mean, var)."""
+    dtype = jnp.dtype(cfg.dtype)
+    scale, bias = (jnp.concatenate([slot[i] for slot in slots]) for i in (0, 1))
+    if train:
+        xf = x.astype(jnp.promote_types(dtype, jnp.float32))
+        where = jnp.broadcast_to(mask, x.shape).astype(bool)
+        axes = tuple(range(x.ndim - 1))
+        mean, mean2 = xf.mean(axes, where=where), (xf * xf).mean(axes, where=where)
+        var = jnp.maximum(0.0, mean2 - mean * mean)
+        if update:
+            start = 0
+            for _, _, ra_mean, ra_var in slots:
+                width = ra_mean.value.shape[0]
+                m, v = mean[start : start + width], var[start : start + width]
+                ra_mean.value = cfg.bn_momentum * ra_mean.value + (1 - cfg.bn_momentum) * m
+                ra_var.value = cfg.bn_momentum * ra_var.value + (1 - cfg.bn_momentum) * v
+                start += width
+    else:
+        mean, var = (jnp.concatenate([slot[i].value for slot in slots]) for i in (2, 3))
+    y = (x - mean) * (jax.lax.rsqrt(var + cfg.bn_epsilon) * scale) + bias
+    return y.astype(dtype)
+
+
+FUSED_BRANCH_BN = True  # the temporal module's five branch BatchNorms as one (batch_norm_many); False: one each
+
+
 def temporal_conv(x_NTVC: jax.Array, kernel_KT11IO: jax.Array, stride: int = 1, dilation: int = 1) -> jax.Array:
     """A (kernel, 1) convolution over (frames, joints) with PyTorch's symmetric padding, as matmuls over channels.
 
@@ -188,8 +244,24 @@ def max_pool3(h_NTVC: jax.Array, stride: int) -> jax.Array:
 
 
 def mix_joints(y_NTVKC: jax.Array, a_KVW: jax.Array) -> jax.Array:
-    """``sum_k sum_v y[n, t, v, k, c] A[k, v, w]``: the K subsets' joint mixing as one dot."""
+    """``sum_k sum_v y[n, t, v, k, c] A[k, v, w]``: the K subsets' joint mixing as one dot (the reference order)."""
     return jnp.einsum("ntvkc,kvw->ntwc", y_NTVKC, a_KVW)
+
+
+BATCHED_MIX_MIN_CHANNELS = 16  # below it (the 3 coordinates of block 0) the plain einsum measured faster
+
+
+def mix_rows(x_NTVC: jax.Array, m_RV: jax.Array) -> jax.Array:
+    """``out[n, t, r, c] = sum_v m[r, v] x[n, t, v, c]``: one small matrix applied to every frame's (V, C) slice.
+
+    A batched dot over the N x T frames with ``m`` broadcast to each, rather than one dot over (joints) with the
+    frames and channels as free dimensions: XLA:CPU lowers that one with a transpose of the input and of the result
+    (the joint axis is neither major nor minor), two full copies of a block's activation in the forward pass and
+    more in the backward; the batched form reads and writes (N, T, V, C) in place (docs/ST_GCN.md, "The profile")."""
+    n, t, v, c = x_NTVC.shape
+    m_BRV = jnp.broadcast_to(m_RV[None], (n * t, *m_RV.shape))
+    out = jax.lax.dot_general(m_BRV, x_NTVC.reshape(n * t, v, c), (((2,), (1,)), ((0,), (0,))))
+    return out.reshape(n, t, m_RV.shape[0], c)
 
 
 def mix_first(cin: int, cout: int) -> bool:
@@ -205,16 +277,23 @@ def graph_conv(
     """``unit_gcn``'s core, ``sum_k A_k^T (x W_k + b_k)`` over the joints: a 1x1 conv to K x C_out channels (the
     kernel's columns subset-major, ``(C_in, K * C_out)``) then the joint mixing, or, the same sum in the other order
     (``mix_first``), the mixing of the C_in input channels then one ``(K * C_in, C_out)`` matmul, the bias mixed by
-    the adjacency's column sums. ``first``: force the order (None: ``mix_first``'s)."""
+    the adjacency's column sums. ``first``: force the order (None: ``mix_first``'s). The mixing is ``mix_rows``
+    (a batched dot over frames) from ``BATCHED_MIX_MIN_CHANNELS`` mixed channels, the einsum below."""
     cin, kc = kernel_IKO.shape
-    k = a_KVW.shape[0]
+    k, v, w = a_KVW.shape
     cout = kc // k
     if not (mix_first(cin, cout) if first is None else first):
         y = x_NTVC @ kernel_IKO + bias_KO
-        return mix_joints(y.reshape(*y.shape[:-1], k, cout), a_KVW)
-    z = jnp.einsum("ntvc,kvw->ntwkc", x_NTVC, a_KVW)
-    w = kernel_IKO.reshape(cin, k, cout).transpose(1, 0, 2).reshape(k * cin, cout)
-    return z.reshape(*z.shape[:-2], k * cin) @ w + a_KVW.sum(1).T @ bias_KO.reshape(k, cout)
+        if cout < BATCHED_MIX_MIN_CHANNELS:
+            return mix_joints(y.reshape(*y.shape[:-1], k, cout), a_KVW)
+        y = y.reshape(*y.shape[:-2], v * k, cout)  # rows (joint, subset)
+        return mix_rows(y, a_KVW.transpose(2, 1, 0).reshape(w, v * k))
+    wk = kernel_IKO.reshape(cin, k, cout).transpose(1, 0, 2).reshape(k * cin, cout)
+    if cin < BATCHED_MIX_MIN_CHANNELS:
+        z = jnp.einsum("ntvc,kvw->ntwkc", x_NTVC, a_KVW)
+    else:  # rows (joint w, subset k): (N, T, W, K, C_in) in place, the matmul's (K * C_in) rows contiguous
+        z = mix_rows(x_NTVC, a_KVW.transpose(2, 0, 1).reshape(w * k, v))
+    return z.reshape(*x_NTVC.shape[:2], w, k * cin) @ wk + a_KVW.sum(1).T @ bias_KO.reshape(k, cout)
 
 
 def pointwise_convs(x_NTVC: jax.Array, pairs: list[tuple[jax.Array, jax.Array]]) -> list[jax.Array]:
@@ -325,6 +404,19 @@ class MultiScaleTCN(nn.Module):
         ]
         pairs = [(k.astype(dtype), b.astype(dtype)) for k, b in pairs]
         first = dict(zip(fused, pointwise_convs(x_NTVC.astype(dtype), pairs)))
+        normed = [i for i, (kind, _) in enumerate(MSTCN_BRANCHES) if kind != "1x1"]  # 0-4, consecutive in `first`
+        if FUSED_BRANCH_BN:  # one BatchNorm + ReLU pass over the five branches' channels, split after
+            slots = [_BatchNormSlot(widths[i], name=f"branch{i}_bn")() for i in normed]
+            h_all = batch_norm_many(
+                jnp.concatenate([first[i] for i in normed], -1),
+                m_NT11,
+                slots,
+                train=train,
+                update=not self.is_initializing(),
+                cfg=cfg,
+            )
+            split = jnp.split(nn.relu(h_all), np.cumsum([widths[i] for i in normed])[:-1].tolist(), -1)
+            hidden = dict(zip(normed, split))
         outs = []
         for i, (kind, dilation) in enumerate(MSTCN_BRANCHES):
             c = widths[i]
@@ -335,7 +427,10 @@ class MultiScaleTCN(nn.Module):
                     else _Conv(c, stride=self.stride, dtype=cfg.dtype, name=f"branch{i}_conv")(x_NTVC)
                 )
                 continue
-            h = nn.relu(_BatchNorm(cfg, name=f"branch{i}_bn")(first[i], m_NT11, train=train))
+            if FUSED_BRANCH_BN:
+                h = hidden[i]
+            else:
+                h = nn.relu(_BatchNorm(cfg, name=f"branch{i}_bn")(first[i], m_NT11, train=train))
             if kind == "conv":
                 h = _Conv(c, cfg.temporal_kernel, self.stride, dilation, cfg.dtype, name=f"branch{i}_tcn")(h * m_NT11)
             else:  # padded frames never win the max (PyTorch pads max pools with -inf)

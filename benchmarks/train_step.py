@@ -30,6 +30,7 @@ from experiments import cli
 from jaxgest import argtypes, models
 from jaxgest.devices import cpu
 from jaxgest.devices import mesh as mesh_lib
+from jaxgest.models import res_tcn
 from jaxgest.training import steps
 
 
@@ -39,7 +40,7 @@ def _bench_task(model: str, batch: int, dtype: str):
     shapes = BENCH_SHAPES[model]
     classes = 9 if model == "lstm" else 60
     if model == "hallucination":  # one stage: all three streams train, as the peer
-        net = module.res_tcn.ResTCNConfig(num_classes=classes, dtype=dtype)
+        net = res_tcn.ResTCNConfig(num_classes=classes, dtype=dtype)
         config = module.HallucinationConfig(net2d=net, net3d=net)
     else:  # Res-TCN, the LSTM; ST-GCN++'s defaults are NTU-60 joints (2 x 25 x 3)
         config = module.Config(num_classes=classes, dtype=dtype)

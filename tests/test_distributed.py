@@ -313,8 +313,9 @@ def test_a_killed_process_group_resumes_to_the_uninterrupted_run(two_process_run
 
 def test_a_preempted_process_group_stops_with_a_checkpoint_and_resumes(tiny_dataset, tmp_path):
     # SIGTERM to the launcher, which passes it to every process (as a cluster's preemption does): JAX's
-    # preemption service has them agree on one step; there every process saves it and exits 143
-    steps = 8
+    # preemption service has them agree on one step; there every process saves it and exits 143. Steps enough that
+    # the agreement lands before the end on a quiet machine (with 8, a run of fast steps could finish first)
+    steps = 40
     ref = _start(tmp_path, "train", tiny_dataset, tmp_path / "ref", steps, processes=1)  # = 2 processes x 1 device
     workdir = tmp_path / "run"
     launcher = _start(tmp_path, "train", tiny_dataset, workdir, steps, grace=60)

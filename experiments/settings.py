@@ -101,8 +101,8 @@ def base(flag: str, model: str) -> Any:
     if flag in DATA_FIELDS:
         return field_default(DataConfig, DATA_FIELDS[flag])
     if flag in TRAIN_FIELDS:
-        value = models.spec(model).TRAIN_DEFAULTS.get(flag, getattr(TrainConfig(), flag))
-        return AS_FLAG.get(flag, lambda v: v)(value)
+        field = models.spec(model).TRAIN_DEFAULTS.get(flag, field_default(TrainConfig, flag))
+        return AS_FLAG.get(flag, lambda v: v)(field)
     if flag in BUDGET_FLAGS:
         return BUDGET_BASE.get(flag)
     own = {f.name: f.default for f in models.spec(model).FLAGS}
@@ -174,12 +174,12 @@ def apply_recipe(args: argparse.Namespace) -> argparse.Namespace:
             if n in given and n not in out.given_budget and n not in ("epochs", "min_steps", "refit")
         }
     )
-    for name, value in given.items():
+    for name, v in given.items():  # a model flag is unset where absent (argparse.SUPPRESS), any other where None
         if name in model_flags:
             if not hasattr(out, name):
-                setattr(out, name, value)
+                setattr(out, name, v)
         elif getattr(out, name, None) is None:
-            setattr(out, name, value)
+            setattr(out, name, v)
     for name in (*DATA_FIELDS, *TRAIN_FIELDS, *BUDGET_FLAGS):
         if getattr(out, name, None) is None:
             setattr(out, name, base(name, args.model))

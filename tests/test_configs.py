@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import shutil
 
@@ -45,17 +44,17 @@ def test_what_help_states_is_what_a_run_gets(tiny_dataset, model, recipe, capsys
     """--help's defaults come from settings.value; the run built without the flags has exactly those values."""
     args = _args("--data", str(tiny_dataset), "--model", model, "--recipe", recipe, *BUILD_ON_TINY.get(model, []))
     exp = configs.build(args)
-    train = dataclasses.asdict(exp.train)
+    manifest = json.loads((tiny_dataset / "manifest.json").read_text())
+    dims = {manifest["streams"][s]["shape"][-1] for s in exp.data.streams}
     for flag in settings.TRAIN_FIELDS:
         stated = settings.value(flag, recipe, model)
-        got = train[flag]
-        if flag == "augment":
-            got = configs.augment_ops(stated, {3})  # 'default' names per-stream ops
-            assert exp.train.augment.ops == got, (flag, stated)
+        if flag == "augment":  # 'default' names the ops of the run's stream kinds
+            assert exp.train.augment.ops == configs.augment_ops(stated, dims), (flag, stated)
         elif flag == "refit":
             assert stated in ("auto", "on", "off"), stated  # decided by the budget: test_budget_rule
         else:
-            assert settings.AS_FLAG.get(flag, lambda v: v)(getattr(exp.train, flag)) == stated, (flag, got, stated)
+            got = getattr(exp.train, flag)
+            assert settings.AS_FLAG.get(flag, lambda v: v)(got) == stated, (flag, got, stated)
     for flag, field in settings.DATA_FIELDS.items():
         assert getattr(exp.data, field) == settings.value(flag, recipe, model), flag
     options = configs.model_options(settings.apply_recipe(args))

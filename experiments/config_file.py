@@ -78,7 +78,7 @@ def flags_from_record(record: dict[str, Any], source: str) -> dict[str, Any]:
         for k in NON_FLAG_FIELDS
         if k != "augment" and getattr(train, k) != expected[k]
     ]
-    if dataclasses.replace(train.augment, ops=()) != type(train.augment)():
+    if dataclasses.replace(train.augment, ops=(), paired=True) != type(train.augment)():
         odd.append(f"augment ranges {dataclasses.asdict(train.augment)} (the CLI's: the defaults)")
     if odd:
         raise ConfigError(
@@ -123,6 +123,7 @@ def flags_from_record(record: dict[str, Any], source: str) -> dict[str, Any]:
         "plateau_patience": train.plateau_patience,
         "plateau_patience_epochs": train.plateau_patience_epochs or None,
         "augment": _joined(train.augment.ops) or "none",
+        "augment_pairing": "projected" if train.augment.paired else "independent",
         "freeze": _joined(train.freeze),
         "eval_every": train.eval_every,
         "log_every": train.log_every,

@@ -416,6 +416,17 @@ def _add_training_flags(p: argparse.ArgumentParser) -> None:
         ),
     )
     g.add_argument(
+        "--augment_pairing",
+        default=None,
+        choices=("projected", "independent"),
+        help=settings.with_default(
+            "augment_pairing",
+            "a 2D stream that is the projection of a 3D one (the hallucination net's x2d with x3d): 'projected' "
+            "augments it by the projection of the 3D stream's transform (one transform per sample), 'independent' "
+            "gives each stream its own draws",
+        ),
+    )
+    g.add_argument(
         "--learning_rate",
         "--lr",
         type=argtypes.positive_float,
@@ -776,7 +787,7 @@ def build(args: argparse.Namespace) -> Experiment:
         decay_steps=tuple(int(v) for v in (args.decay_steps or "").split(",") if v),
         clip_norm=args.clip_norm or 0.0,
         plateau_patience_epochs=args.plateau_patience_epochs or 0.0,
-        augment=augment.AugmentConfig(ops=augment_ops(args.augment, dims)),
+        augment=augment.AugmentConfig(ops=augment_ops(args.augment, dims), paired=args.augment_pairing == "projected"),
     )
     if freeze is not None:
         overrides["freeze"] = freeze

@@ -18,7 +18,7 @@ from typing import Any
 from jaxgest import models
 from jaxgest.data.pipeline import DataConfig
 from jaxgest.training import config as budget_lib
-from jaxgest.training.config import TrainConfig
+from jaxgest.training.config import AugmentConfig, TrainConfig
 
 DATA_FIELDS = {  # flag -> the DataConfig field it sets
     "standardize": "standardize",
@@ -49,6 +49,7 @@ TRAIN_FIELDS = (  # flags of the TrainConfig field of the same name
     "test_clips",
     "refit",
 )
+AUGMENT_FIELDS = {"augment_pairing": "paired"}  # flag -> the AugmentConfig field it sets (TrainConfig.augment)
 # a field's value as its flag spells it (the others are spelled alike)
 AS_FLAG: dict[str, Callable[[Any], Any]] = {
     "augment": lambda a: ",".join(a.ops) or "none",
@@ -56,6 +57,7 @@ AS_FLAG: dict[str, Callable[[Any], Any]] = {
     "clip_norm": lambda v: v or False,  # 0: off
     "plateau_patience_epochs": lambda v: v or False,
     "refit": lambda v: "on" if v else "off",
+    "augment_pairing": lambda paired: "projected" if paired else "independent",
 }
 # a budget flag's value where no recipe gives one and the budget rule does not decide it
 BUDGET_BASE = {"epochs": None, "min_steps": 0}
@@ -103,6 +105,8 @@ def base(flag: str, model: str) -> Any:
     if flag in TRAIN_FIELDS:
         field = models.spec(model).TRAIN_DEFAULTS.get(flag, field_default(TrainConfig, flag))
         return AS_FLAG.get(flag, lambda v: v)(field)
+    if flag in AUGMENT_FIELDS:
+        return AS_FLAG[flag](field_default(AugmentConfig, AUGMENT_FIELDS[flag]))
     if flag in BUDGET_FLAGS:
         return BUDGET_BASE.get(flag)
     own = {f.name: f.default for f in models.spec(model).FLAGS}
@@ -180,7 +184,7 @@ def apply_recipe(args: argparse.Namespace) -> argparse.Namespace:
                 setattr(out, name, v)
         elif getattr(out, name, None) is None:
             setattr(out, name, v)
-    for name in (*DATA_FIELDS, *TRAIN_FIELDS, *BUDGET_FLAGS):
+    for name in (*DATA_FIELDS, *TRAIN_FIELDS, *AUGMENT_FIELDS, *BUDGET_FLAGS):
         if getattr(out, name, None) is None:
             setattr(out, name, base(name, args.model))
     return out

@@ -1,6 +1,7 @@
 """Augmentation inside the step: masks and undetected points kept, deterministic in (seed, step),
 flips are involutions."""
 
+import argparse
 import dataclasses
 
 import jax
@@ -185,3 +186,29 @@ def test_pairs_finds_the_projection_and_ignores_unrelated_streams():
         "other": np.random.default_rng(9).normal(size=(len(flat3), 50)),
     }
     assert augment.pairs(shapes, vals) == {"x2d": ("x3d", (1.0, -1.0))}
+
+
+@pytest.mark.parametrize("pairing", ["projected", "independent"])
+def test_the_training_cli_pairs_the_2d_stream_with_its_3d_stream_unless_told_not_to(tiny_dataset, pairing):
+    """--augment_pairing: the run's augmentation keeps x2d the projection of the augmented x3d (the tiny set's x2d is
+    x3d's x, y), or, 'independent', draws each stream's own transform."""
+    from experiments import configs
+    from jaxgest.data import pipeline
+    from jaxgest.training import loop
+
+    p = argparse.ArgumentParser()
+    configs.add_flags(p)
+    flags = ["--data", str(tiny_dataset), "--model", "hallucination", "--augment", "rotate,scale"]
+    exp = configs.build(p.parse_args([*flags, "--augment_pairing", pairing]))
+    assert exp.train.augment.paired == (pairing == "projected")
+    data_cfg = dataclasses.replace(exp.data, center="none", scale=False, standardize=False)
+    data = pipeline.prepare_data(data_cfg, standardize_train=False)
+    fn = loop.augmentation(exp.train, data, ("x2d", "x3d"))
+    x3 = data.train["x3d"].values[: B * T].reshape(B, T, -1)
+    batch = {"x3d": jnp.asarray(x3), "x2d": jnp.asarray(data.train["x2d"].values[: B * T].reshape(B, T, -1))}
+    out = jax.jit(fn)({**batch, "mask": jnp.ones((B, T))}, jax.random.key(1))
+    a3 = np.asarray(out["x3d"]).reshape(B, T, -1, 3)
+    a2 = np.asarray(out["x2d"]).reshape(B, T, -1, 2)
+    assert np.abs(a3 - x3.reshape(a3.shape)).max() > 0.01  # it did augment
+    gap = np.abs(a2 - a3[..., :2]).max()
+    assert gap < 1e-5 if pairing == "projected" else gap > 0.01

@@ -57,6 +57,8 @@ def test_what_help_states_is_what_a_run_gets(tiny_dataset, model, recipe, capsys
             assert settings.AS_FLAG.get(flag, lambda v: v)(got) == stated, (flag, got, stated)
     for flag, field in settings.DATA_FIELDS.items():
         assert getattr(exp.data, field) == settings.value(flag, recipe, model), flag
+    for flag, field in settings.AUGMENT_FIELDS.items():
+        assert settings.AS_FLAG[flag](getattr(exp.train.augment, field)) == settings.value(flag, recipe, model), flag
     options = configs.model_options(settings.apply_recipe(args))
     for flag in configs.models.spec(model).FLAGS:
         if flag.option not in BUILD_ON_TINY.get(model, []):
@@ -85,7 +87,7 @@ def test_recipes_name_only_settings_that_they_can_set():
 def test_every_setting_help_states_its_default_from_the_one_source():
     p = argparse.ArgumentParser()
     configs.add_flags(p)
-    names = {*settings.DATA_FIELDS, *settings.TRAIN_FIELDS, *settings.BUDGET_FLAGS}
+    names = {*settings.DATA_FIELDS, *settings.TRAIN_FIELDS, *settings.AUGMENT_FIELDS, *settings.BUDGET_FLAGS}
     checked = set()
     for action in p._actions:
         if action.dest in names - {"val_split"} and action.help and "(default:" in action.help:  # val_split: its
@@ -310,6 +312,10 @@ def _from_config(path, *argv: str) -> configs.Experiment:
             "a=10,p=1",
             "--hal_reduction",
             "sum",
+            "--augment",
+            "rotate,scale",
+            "--augment_pairing",
+            "independent",
             "--freeze",
             "net3d",
             "--optimizer",
@@ -479,6 +485,8 @@ def test_every_config_field_is_a_flag_or_refused(tiny_dataset):
         }
         if name == "ops":
             assert config_file.flags_from_record(again, "run.json")["augment"] == "flip"
+        elif name == "paired":
+            assert config_file.flags_from_record(again, "run.json")["augment_pairing"] == "independent"
         else:
             with pytest.raises(config_file.ConfigError, match="augment ranges"):
                 config_file.flags_from_record(again, "run.json")

@@ -52,6 +52,10 @@ class AugmentConfig:
     crop_min: float = 0.5  # shortest crop, as a fraction of the valid frames
     joint_drop: float = 0.05
     flip: float = 0.5  # probability
+    # a 2D stream that is the projection of a 3D stream of the batch (x2d with x3d) gets the projection of that
+    # stream's transform, one geometric transform per sample (jaxgest.training.augment); False: each stream draws
+    # its own (the two then describe different poses: the ablation of docs/HALLUCINATION.md)
+    paired: bool = True
 
     def __post_init__(self):
         unknown = [o for o in self.ops if o not in OPS]

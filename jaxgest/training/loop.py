@@ -135,7 +135,11 @@ def augmentation(
         if not cfg.augment.ops:
             return None
     # a 2D stream that is the projection of a 3D one (x2d, x3d) is augmented by the projection of its transform
-    pair = augment_lib.pairs({s: data.point_shapes.get(s) for s in streams}, {s: data.train[s].values for s in streams})
+    pair = (
+        augment_lib.pairs({s: data.point_shapes.get(s) for s in streams}, {s: data.train[s].values for s in streams})
+        if cfg.augment.paired
+        else {}
+    )
     geometry = {
         s: augment_lib.StreamGeometry(
             data.point_shapes.get(s),

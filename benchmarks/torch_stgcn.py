@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import resource
 import sys
 import time
@@ -25,7 +24,6 @@ import torch.nn as nn
 sys.path.insert(
     0, str(Path(__file__).resolve().parents[1])
 )  # the adjacency comes from jaxgest.skeleton.graphs (numpy only)
-from jaxgest.devices import cpu  # noqa: E402 (no JAX: the process's malloc settings)
 from jaxgest.skeleton import graphs  # noqa: E402
 
 FRAMES, PERSONS, JOINTS, COORDS, CLASSES = 100, 2, 25, 3, 60
@@ -149,9 +147,6 @@ def main() -> None:
     ap.add_argument("--warmup", type=int, default=3)
     ap.add_argument("--compile", action="store_true", help="torch.compile the forward and loss")
     args = ap.parse_args()
-    # the malloc settings jaxgest.devices.cpu.configure() gives the JAX step (freed memory stays in the process), so
-    # that both sides fault in the same way; JAXGEST_CPU_DEFAULTS=0 measures both without them
-    keep = os.environ.get(cpu.ENV_SWITCH, "1") != "0" and cpu.keep_freed_memory()
     step, params = make_step(args.batch, args.compile)
     for _ in range(args.warmup):
         step()
@@ -174,7 +169,6 @@ def main() -> None:
                 "step_ms": 1e3 * dt / args.steps,
                 "cpu_ms": 1e3 * cpu_s / args.steps,  # process CPU time per step, as benchmarks.train_step's
                 "minor_faults_per_step": (r1.ru_minflt - r0.ru_minflt) / args.steps,
-                "keep_freed_memory": keep,
             }
         )
     )

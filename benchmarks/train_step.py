@@ -9,8 +9,7 @@ minor_faults_per_step (process CPU time and page faults per step: robust to othe
 achieved_flops_per_s, matmul_flops_per_s (this machine's FP32 matmul rate, measured in the same process) and
 their ratio, device; cores (CPUs this process may use), cpu_defaults, compiler_options and xla_flags (what
 jaxgest.devices.cpu applied; --no_cpu_defaults measures without it), glibc_tunables (the process's
-GLIBC_TUNABLES: see benchmarks/README.md on glibc.malloc.hugetlb), keep_freed_memory (jaxgest.devices.cpu's
-mallopt: freed memory stays in the process, so a step's temporaries are not faulted in again).
+GLIBC_TUNABLES: see benchmarks/README.md on glibc.malloc.hugetlb).
 See benchmarks/README.md.
 """
 
@@ -176,7 +175,6 @@ def main(argv: list[str] | None = None) -> dict:
         "compiler_options": cpu.compiler_options(),
         "xla_flags": setup["xla_flags"],
         "glibc_tunables": setup["glibc_tunables"],
-        "keep_freed_memory": setup.get("keep_freed_memory", False),
     }
     if not args.no_matmul:
         peak = matmul_flops_per_s()

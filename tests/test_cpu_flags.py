@@ -201,11 +201,3 @@ def test_cli_entry_restarts_once_with_huge_pages(tmp_path):
     assert len(starts) == 1 and result["tunables"] is None  # restarted once already: never a loop
     starts, result = _run_entry_probe(tmp_path, args=("--help",))
     assert len(starts) == 1 and result["tunables"] is None  # --help computes nothing: not started twice
-
-
-def test_keep_freed_memory_leaves_a_users_malloc_tunables_alone(monkeypatch):
-    monkeypatch.setenv("GLIBC_TUNABLES", "glibc.malloc.hugetlb=1:glibc.malloc.mmap_max=65536")
-    assert cpu.keep_freed_memory() is False  # the user chose how glibc maps large blocks
-    monkeypatch.setattr(cpu.sys, "platform", "darwin")
-    monkeypatch.delenv("GLIBC_TUNABLES")
-    assert cpu.keep_freed_memory() is False  # not glibc: nothing to set

@@ -33,12 +33,11 @@ Process-wide, because they can only be (``configure()``, before JAX starts its b
 - the unrolled Threefry lowering on CPU (the one GPU and TPU use; registered for the CPU
   platform only): JAX lowers Threefry on CPU as a rolled loop, about 6x slower for dropout
   masks; the bits are identical.
-- ``keep_freed_memory()`` (glibc only): ``mallopt`` so that freed memory stays in the process (one malloc arena,
-  no ``mmap``-ed blocks, no trimming). XLA:CPU allocates a step's temporaries as one block (4.2 GB for ST-GCN++
-  at the NTU shape, batch 16) and frees it after the step; glibc hands such a block back to the kernel, and the
-  next step faults it in again, zeroing every page: 1.4-2.4 s of system time per 4.8 CPU s step even with huge
-  pages, none with this (3.2 s; docs/ST_GCN.md, "Speed on CPU, session 10"). The process keeps its peak memory
-  until it exits. Skipped where ``GLIBC_TUNABLES`` names ``arena_max``, ``mmap_max`` or ``trim_threshold``.
+- no process-wide malloc setting beyond the huge pages below: keeping freed memory in the process (glibc's
+  ``mallopt``: one arena, no ``mmap``-ed blocks, no trimming; sessions 10-11) spared one thread the page faults
+  of XLA's per-step temporary block, but with two threads the heap fragmented and grew every step (ST-GCN++ at
+  batch 16 on 2 cores: 22.4 GB resident after 20 steps against 6.1 GB) and every model trained slower
+  (docs/PERFORMANCE.md, "Malloc").
 - ``synchronous_dispatch()``: run CPU computations on the calling thread (the live recogniser:
   the thread handoff, not the arithmetic, decides its latency tail on a busy machine).
 
@@ -211,27 +210,7 @@ def configure(enable: bool = True, host_devices: int = 1) -> dict[str, object]:
     }
     if not enabled():
         return record
-    return record | {"unrolled_threefry": use_unrolled_threefry(True), "keep_freed_memory": keep_freed_memory()}
-
-
-MALLOPT = {"arena_max": -8, "mmap_max": -4, "trim_threshold": -1}  # glibc's M_ARENA_MAX, M_MMAP_MAX, M_TRIM_THRESHOLD
-MALLOPT_VALUES = {"arena_max": 1, "mmap_max": 0, "trim_threshold": -1}  # -1: SIZE_MAX, never trim
-
-
-def keep_freed_memory() -> bool:
-    """glibc: keep freed memory for reuse instead of returning it to the kernel (module docstring); True if applied.
-
-    Before JAX starts its backend, so that its worker threads share the one arena."""
-    named = {t.split("=", 1)[0].rsplit(".", 1)[-1] for t in os.environ.get("GLIBC_TUNABLES", "").split(":") if t}
-    if sys.platform != "linux" or not _glibc_version() or named & set(MALLOPT):
-        return False
-    import ctypes
-
-    try:
-        mallopt = ctypes.CDLL(None).mallopt
-    except (OSError, AttributeError):
-        return False
-    return all(mallopt(MALLOPT[k], MALLOPT_VALUES[k]) == 1 for k in MALLOPT)
+    return record | {"unrolled_threefry": use_unrolled_threefry(True)}
 
 
 def synchronous_dispatch() -> bool:

@@ -92,14 +92,16 @@ class LSTMClassifier(nn.Module):
 class Hallucination(nn.Module):
     """2D, hallucination and 3D Res-TCN streams trained with the six-term loss."""
 
-    def __init__(self, classes=60):
+    def __init__(self, classes=60, dropout=0.5):
         super().__init__()
-        self.net2d, self.hal, self.net3d = ResTCN(100, classes), ResTCN(100, classes), ResTCN(150, classes)
+        self.net2d, self.hal = ResTCN(100, classes, dropout=dropout), ResTCN(100, classes, dropout=dropout)
+        self.net3d = ResTCN(150, classes, dropout=dropout)
 
     def loss(self, x2d, x3d, y, w=(5.0, 1.0, 1.0, 1.0, 2.0, 2.0)):
         f2, fh, f3 = self.net2d.features(x2d), self.hal.features(x2d), self.net3d.features(x3d)
         l2, lh, l3 = (n.head(f.mean(-1)) for n, f in ((self.net2d, f2), (self.hal, fh), (self.net3d, f3)))
-        hal = (torch.sigmoid(fh) - torch.sigmoid(f3)).pow(2).sum(dim=(1, 2)).mean()
+        # the 3D activations are the target (jaxgest's detach_3d): the hallucination term moves the hal stream only
+        hal = (torch.sigmoid(fh) - torch.sigmoid(f3.detach())).pow(2).sum(dim=(1, 2)).mean()
         ce = F.cross_entropy
         return (
             w[0] * hal

@@ -89,6 +89,8 @@ SLOW = {
     "test_train.py::test_frozen_parameters_do_not_change",
     "test_lstm.py::test_train_step_one_trace_and_learns",
     "test_lstm.py::test_custom_backward_matches_autodiff",
+    "test_torch_peer.py::test_stgcn_inference_logits_equal_the_peers",  # XLA compiles the full ST-GCN++ 4-12 s
+    "test_torch_peer.py::test_stgcn_training_forward_gradients_and_running_statistics_equal_the_peers_in_float64",
 }
 
 

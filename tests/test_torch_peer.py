@@ -1,25 +1,27 @@
 """The JAX models equal their PyTorch peers (benchmarks/torch_reference.py, benchmarks/torch_stgcn.py).
 
 Per model, at small batch and T but the peers' real channel plans (Res-TCN and the hallucination net's 64-128-256
-units, the LSTM's 128 cells, ST-GCN++'s NTU-60 plan): the JAX model's variables are copied into the peer (every
-JAX variable and every torch parameter and buffer mapped once); then the logits in inference mode (running
-statistics, no dropout), and in one training-mode forward (batch statistics, dropout 0 on both sides) the logits,
-the loss, its gradient wrt every parameter and the updated BatchNorm running statistics must agree; for the
-hallucination net also each of the six loss terms, with the peer's weights and its reduction of the
-hallucination term (summed over channels and frames: ``--hal_reduction sum``). Needs torch
-(``pip install -e '.[test,bench]'``); skipped without it.
+units, the LSTM's 128 cells, ST-GCN++'s NTU-60 plan): the JAX model's variables (drawn at random in its own
+tree, ``draw_variables``) are copied into the peer (every JAX variable and every torch parameter and buffer
+mapped once); then the logits in inference mode (running statistics, no dropout), and in one training-mode
+forward (batch statistics, dropout 0 on both sides) the logits, the loss, its gradient wrt every parameter and
+the updated BatchNorm running statistics must agree; for the hallucination net also each of the six loss
+terms, with the peer's weights and its reduction of the hallucination term (summed over channels and frames:
+``--hal_reduction sum``). Needs torch (``pip install -e '.[test,bench]'``); skipped without it.
 
 Tolerance: ``max|jax - torch| <= rtol * max|torch|`` per tensor (gradients: or ``rtol`` x the network's largest
 gradient, for the leaves that are 0 in exact arithmetic, as a conv bias before a training-mode BatchNorm, where
 both sides give rounding noise). In float32, rtol = 1e-5, about 170 units of float32 rounding (6e-8): both sides
 sum in other orders (XLA's dots against oneDNN's convolutions and torch's BatchNorm kernels) through 10-30
 layers; the measured worst is 9e-7 (logits), 1.9e-6 (gradients, the hallucination net), 1e-7 (statistics). A
-structural difference (a transposed kernel, a missing bias, another padding or momentum) gives errors of order 1.
+structural difference gives far more (measured: 'same' padding on the other side 0.5 of the logits, the peer's
+undetached 3D stream 100% of a gradient, the running variance without Bessel's conversion 6e-5).
 ST-GCN++'s training step is compared in float64 (rtol 1e-6; measured 2e-8, bounded by the float32 logits and loss
-of the JAX task): its float32 gradients are not a function of the weights to float32 rounding (in float64 torch
-alone, the input times 1 + 1e-7 N(0, 1) moves them by up to 1.1% of a tensor's largest entry, 1 + 1e-9 N(0, 1) by
-1e-7: a ReLU or max-pool decision within rounding of its tie flips), so its float32 gradients differ between any
-two implementations (JAX against torch, and torch's float32 against its float64) by up to 4%.
+of the JAX task): its float32 gradients are not a function of the weights to float32 rounding. In float64, torch
+alone, the input times 1 + 1e-7 N(0, 1) moves them by up to 1.1% of a tensor's largest entry, times 1 + 1e-9 N(0, 1)
+by 1e-7: a jump, not a proportional response (presumably a ReLU or max-pool decision within rounding of its tie),
+so float32 gradients differ between any two implementations (JAX against torch, and torch's float32 against its
+float64) by up to 4%.
 """
 
 from __future__ import annotations
@@ -40,8 +42,8 @@ torch = pytest.importorskip("torch")
 from benchmarks import torch_reference, torch_stgcn  # noqa: E402
 from jaxgest.models import hallucination, losses, lstm, res_tcn, st_gcn  # noqa: E402
 
-RTOL = 1e-5  # float32: ~170 units of float32 rounding; measured worst 6e-7 (logits), 5e-7 (gradients)
-RTOL_FLOAT64 = 1e-6  # float64 (ST-GCN++'s training step): bounded by the float32 logits and loss; measured 3e-8
+RTOL = 1e-5  # float32: ~170 units of its rounding; measured worst 9e-7 (logits), 1.9e-6 (gradients)
+RTOL_FLOAT64 = 1e-6  # float64 (ST-GCN++'s training step): bounded by the float32 logits and loss; measured 2e-8
 
 # flax kernel layout -> torch weight layout (np.transpose's axes)
 CONV1D = (2, 1, 0)  # (K, C_in, C_out) -> (C_out, C_in, K)

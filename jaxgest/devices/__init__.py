@@ -1,2 +1,2 @@
 """Where the computation runs: CPU process and compiler settings (``cpu``), the process group (``distributed``),
-and device placement over a mesh (``mesh``)."""
+device placement over a mesh (``mesh``), and whether a step fits the host's memory (``memory``)."""

@@ -43,7 +43,7 @@ import optax
 from jaxgest import serialize as record_lib
 from jaxgest.data import pipeline as data_lib
 from jaxgest.data import reader, shards
-from jaxgest.devices import cpu, distributed
+from jaxgest.devices import cpu, distributed, memory
 from jaxgest.devices import mesh as mesh_lib
 from jaxgest.errors import TrainingInterrupted, UserError
 from jaxgest.evaluation import metrics as metrics_lib
@@ -623,7 +623,10 @@ def fit(
             if asked:
                 raise _interrupted(run, state, loop, asked[0], bar)
             # -- the train step, never far ahead of the devices (a sharded step can deadlock: jaxgest.devices.cpu)
-            state, metrics = run.train_step(state, mesh_lib.shard_batch(next(batches), mesh), run.weights)
+            batch = mesh_lib.shard_batch(next(batches), mesh)
+            if step == start:  # on CPU a step too large for the memory is killed without a word: refuse it here
+                memory.check_fits(run.train_step, state, batch, run.weights, batch_size=train_cfg.batch_size)
+            state, metrics = run.train_step(state, batch, run.weights)
             in_flight.admit(metrics["loss"])
             if step == start + 1:  # the first step compiles; time from the second on
                 jax.block_until_ready(metrics["loss"])

@@ -1,0 +1,86 @@
+"""Whether a compiled step fits the host's memory, asked before it runs.
+
+On the CPU backend a step whose buffers do not fit is not refused by XLA: the kernel's out-of-memory killer ends
+the process (SIGKILL, no message, exit -9). ``check_fits`` compiles the step (the compiled program is cached:
+the jitted call that follows reuses it), reads XLA's buffer sizes from ``memory_analysis()`` and refuses, with
+the numbers, a step whose new buffers (temporaries and unaliased outputs) exceed the memory the kernel reports
+available (``MemAvailable``). GPU and TPU backends report their own out-of-memory errors and are not checked.
+"""
+
+from __future__ import annotations
+
+import math
+import warnings
+from collections.abc import Callable
+from typing import Any
+
+from jaxgest.errors import UserError
+
+MEMINFO = "/proc/meminfo"
+WARN_FRACTION = 0.8  # a step that needs more than this share of the available memory: a warning
+
+
+class StepTooLarge(UserError):
+    """A step that does not fit the host's memory (a user error: one line at the CLI)."""
+
+
+def available_bytes(meminfo: str = MEMINFO) -> int | None:
+    """The kernel's estimate of the memory available without swapping (Linux ``MemAvailable``); None elsewhere."""
+    try:
+        with open(meminfo) as fh:
+            for line in fh:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except (OSError, ValueError, IndexError):
+        return None
+    return None
+
+
+def new_bytes(compiled: Any) -> int | None:
+    """The bytes a compiled program allocates when it runs: temporaries and the outputs not aliased to (donated)
+    inputs; None where the backend gives no memory analysis."""
+    try:
+        m = compiled.memory_analysis()
+    except (AttributeError, NotImplementedError, RuntimeError):
+        return None
+    if m is None:
+        return None
+    return int(m.temp_size_in_bytes + m.output_size_in_bytes - m.alias_size_in_bytes)
+
+
+def _gb(n: float) -> str:
+    return f"{n / 1e9:.1f} GB"
+
+
+def check_fits(fn: Callable, *args: Any, batch_size: int | None = None, available: int | None = None) -> int | None:
+    """Compile the jitted ``fn`` for ``args`` and refuse it (``StepTooLarge``) where its new buffers exceed the
+    available memory; warn above ``WARN_FRACTION`` of it. Returns the bytes it needs (None: not known, not CPU).
+
+    ``batch_size`` names the batch in the message, with the largest batch that would fit if the buffers scale
+    with it; ``available``: the bytes to measure against (default: ``available_bytes()``).
+    """
+    import jax
+
+    if jax.default_backend() != "cpu":
+        return None
+    need = new_bytes(fn.lower(*args).compile())
+    have = available if available is not None else available_bytes()
+    if need is None or have is None:
+        return need
+    what = f"the train step at batch {batch_size}" if batch_size else "the train step"
+    if need > have:
+        hint = ""
+        if batch_size and batch_size > 1:
+            fit = max(1, math.floor(batch_size * have / need))
+            hint = f": a batch of about {fit} would fit (--batch_size), or free memory"
+        raise StepTooLarge(
+            f"{what} needs {_gb(need)} of memory (XLA's temporaries and outputs), "
+            f"{_gb(have)} is available{hint or ': free memory'}"
+        )
+    if need > WARN_FRACTION * have:
+        warnings.warn(
+            f"{what} needs {_gb(need)} of the {_gb(have)} of memory available: other processes may push it out "
+            f"of memory",
+            stacklevel=2,
+        )
+    return need

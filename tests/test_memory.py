@@ -28,13 +28,38 @@ def test_check_fits_refuses_warns_or_passes_by_the_available_memory():
         assert memory.check_fits(_step(), x, available=100 * need) == need
 
 
-def test_available_bytes_reads_meminfo(tmp_path):
+def test_available_bytes_reads_meminfo_and_a_containers_limit(tmp_path, monkeypatch):
+    monkeypatch.setattr(memory, "cgroup_room", lambda: None)
     info = tmp_path / "meminfo"
     info.write_text("MemTotal:       24683712 kB\nMemFree:        14183524 kB\nMemAvailable:   17534532 kB\n")
     assert memory.available_bytes(str(info)) == 17534532 * 1024
     assert memory.available_bytes(str(tmp_path / "missing")) is None
     info.write_text("MemTotal: 1 kB\n")
     assert memory.available_bytes(str(info)) is None
+    monkeypatch.setattr(memory, "cgroup_room", lambda: 5 << 30)
+    info.write_text("MemAvailable:   17534532 kB\n")
+    assert memory.available_bytes(str(info)) == 5 << 30  # the container leaves less than the machine
+
+
+@pytest.mark.parametrize("version", ["v1", "v2"])
+def test_cgroup_room_is_the_limit_less_the_usage(tmp_path, version):
+    proc = tmp_path / "cgroup"
+    if version == "v2":
+        proc.write_text("0::/job\n")
+        files = {"job/memory.max": "8000000000", "job/memory.current": "3000000000"}
+        unlimited = {"job/memory.max": "max"}
+    else:
+        proc.write_text("5:cpu:/\n4:memory:/job\n")
+        files = {"memory/job/memory.limit_in_bytes": "8000000000", "memory/job/memory.usage_in_bytes": "3000000000"}
+        unlimited = {"memory/job/memory.limit_in_bytes": "9223372036854771712"}
+    for name, text in files.items():
+        (tmp_path / name).parent.mkdir(parents=True, exist_ok=True)
+        (tmp_path / name).write_text(text + "\n")
+    assert memory.cgroup_room(str(proc), str(tmp_path)) == 5_000_000_000
+    for name, text in unlimited.items():
+        (tmp_path / name).write_text(text + "\n")
+    assert memory.cgroup_room(str(proc), str(tmp_path)) is None
+    assert memory.cgroup_room(str(tmp_path / "missing"), str(tmp_path)) is None
 
 
 @pytest.mark.filterwarnings("ignore:jaxgest.devices.cpu.configure")  # in-process CLI: JAX already started

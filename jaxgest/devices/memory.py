@@ -3,8 +3,9 @@
 On the CPU backend a step whose buffers do not fit is not refused by XLA: the kernel's out-of-memory killer ends
 the process (SIGKILL, no message, exit -9). ``check_fits`` compiles the step (the compiled program is cached:
 the jitted call that follows reuses it), reads XLA's buffer sizes from ``memory_analysis()`` and refuses, with
-the numbers, a step whose new buffers (temporaries and unaliased outputs) exceed the memory the kernel reports
-available (``MemAvailable``). GPU and TPU backends report their own out-of-memory errors and are not checked.
+the numbers, a step whose new buffers (temporaries and unaliased outputs) exceed the memory available: the
+kernel's ``MemAvailable``, or a container's memory cgroup limit where that leaves less. GPU and TPU backends
+report their own out-of-memory errors and are not checked.
 """
 
 from __future__ import annotations
@@ -12,11 +13,13 @@ from __future__ import annotations
 import math
 import warnings
 from collections.abc import Callable
+from pathlib import Path
 from typing import Any
 
 from jaxgest.errors import UserError
 
 MEMINFO = "/proc/meminfo"
+CGROUP_ROOT = "/sys/fs/cgroup"
 WARN_FRACTION = 0.8  # a step that needs more than this share of the available memory: a warning
 
 
@@ -24,8 +27,7 @@ class StepTooLarge(UserError):
     """A step that does not fit the host's memory (a user error: one line at the CLI)."""
 
 
-def available_bytes(meminfo: str = MEMINFO) -> int | None:
-    """The kernel's estimate of the memory available without swapping (Linux ``MemAvailable``); None elsewhere."""
+def _meminfo_available(meminfo: str) -> int | None:
     try:
         with open(meminfo) as fh:
             for line in fh:
@@ -34,6 +36,42 @@ def available_bytes(meminfo: str = MEMINFO) -> int | None:
     except (OSError, ValueError, IndexError):
         return None
     return None
+
+
+def _read_int(path: Path) -> int | None:
+    try:
+        text = path.read_text().strip()
+    except OSError:
+        return None
+    return int(text) if text.isdigit() else None  # cgroup v2's "max": no limit
+
+
+def cgroup_room(proc_cgroup: str = "/proc/self/cgroup", root: str = CGROUP_ROOT) -> int | None:
+    """The bytes this process's memory cgroup still allows (limit - usage; v2 or v1), None without a limit."""
+    try:
+        lines = Path(proc_cgroup).read_text().splitlines()
+    except OSError:
+        return None
+    for line in lines:
+        _, controllers, path = (line.split(":", 2) + ["", ""])[:3]
+        if controllers == "":  # v2: one unified hierarchy
+            limit, usage = Path(root, path.lstrip("/"), "memory.max"), Path(root, path.lstrip("/"), "memory.current")
+        elif "memory" in controllers.split(","):  # v1
+            base = Path(root, "memory", path.lstrip("/"))
+            limit, usage = base / "memory.limit_in_bytes", base / "memory.usage_in_bytes"
+        else:
+            continue
+        cap, used = _read_int(limit), _read_int(usage)
+        if cap is not None and used is not None and cap < 1 << 60:  # v1 writes a huge number for "no limit"
+            return max(0, cap - used)
+    return None
+
+
+def available_bytes(meminfo: str = MEMINFO) -> int | None:
+    """The memory available to this process without swapping: the kernel's ``MemAvailable`` (Linux), or less
+    where the process's memory cgroup (a container's limit) leaves less; None where neither is known."""
+    known = [n for n in (_meminfo_available(meminfo), cgroup_room()) if n is not None]
+    return min(known) if known else None
 
 
 def new_bytes(compiled: Any) -> int | None:

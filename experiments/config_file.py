@@ -10,6 +10,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from experiments import settings
 from experiments.configs import FlagError
 from jaxgest import models
 from jaxgest.data.pipeline import DataConfig
@@ -78,7 +79,9 @@ def flags_from_record(record: dict[str, Any], source: str) -> dict[str, Any]:
         for k in NON_FLAG_FIELDS
         if k != "augment" and getattr(train, k) != expected[k]
     ]
-    if dataclasses.replace(train.augment, ops=(), paired=True) != type(train.augment)():
+    default = type(train.augment)()  # the fields no flag sets must have their defaults
+    flagged = {"ops", *settings.AUGMENT_FIELDS.values()}
+    if dataclasses.replace(train.augment, **{f: getattr(default, f) for f in flagged}) != default:
         odd.append(f"augment ranges {dataclasses.asdict(train.augment)} (the CLI's: the defaults)")
     if odd:
         raise ConfigError(
@@ -123,7 +126,7 @@ def flags_from_record(record: dict[str, Any], source: str) -> dict[str, Any]:
         "plateau_patience": train.plateau_patience,
         "plateau_patience_epochs": train.plateau_patience_epochs or None,
         "augment": _joined(train.augment.ops) or "none",
-        "augment_pairing": "projected" if train.augment.paired else "independent",
+        "augment_pairing": settings.AS_FLAG["augment_pairing"](train.augment.paired),
         "freeze": _joined(train.freeze),
         "eval_every": train.eval_every,
         "log_every": train.log_every,
@@ -131,7 +134,7 @@ def flags_from_record(record: dict[str, Any], source: str) -> dict[str, Any]:
         "test_clips": train.test_clips,
         "crop": train.crop,
         "early_stop_patience": train.early_stop_patience,
-        "refit": "on" if train.refit else "off",
+        "refit": settings.AS_FLAG["refit"](train.refit),
         "min_steps": 0,
     }
 

@@ -55,7 +55,8 @@ def cgroup_room(proc_cgroup: str = "/proc/self/cgroup", root: str = CGROUP_ROOT)
     for line in lines:
         _, controllers, path = (line.split(":", 2) + ["", ""])[:3]
         if controllers == "":  # v2: one unified hierarchy
-            limit, usage = Path(root, path.lstrip("/"), "memory.max"), Path(root, path.lstrip("/"), "memory.current")
+            base = Path(root, path.lstrip("/"))
+            limit, usage = base / "memory.max", base / "memory.current"
         elif "memory" in controllers.split(","):  # v1
             base = Path(root, "memory", path.lstrip("/"))
             limit, usage = base / "memory.limit_in_bytes", base / "memory.usage_in_bytes"
@@ -107,13 +108,12 @@ def check_fits(fn: Callable, *args: Any, batch_size: int | None = None, availabl
         return need
     what = f"the train step at batch {batch_size}" if batch_size else "the train step"
     if need > have:
-        hint = ""
+        hint = "free memory"
         if batch_size and batch_size > 1:
             fit = max(1, math.floor(batch_size * have / need))
-            hint = f": a batch of about {fit} would fit (--batch_size), or free memory"
+            hint = f"a batch of about {fit} would fit (--batch_size), or {hint}"
         raise StepTooLarge(
-            f"{what} needs {_gb(need)} of memory (XLA's temporaries and outputs), "
-            f"{_gb(have)} is available{hint or ': free memory'}"
+            f"{what} needs {_gb(need)} of memory (XLA's temporaries and outputs), {_gb(have)} is available: {hint}"
         )
     if need > WARN_FRACTION * have:
         warnings.warn(

@@ -24,6 +24,7 @@ from typing import Any, TextIO
 
 from jaxgest.data.format import MANIFEST
 from jaxgest.data.shards import ShardError
+from jaxgest.data.splits import holdout_split
 from jaxgest.errors import EXIT_OK, EXIT_STATUS, EXIT_USER_ERROR, DatasetWarning, UserError
 
 SHOW_REJECTED = 10
@@ -172,6 +173,25 @@ def warn_unheld_classes(
             DatasetWarning,
             stacklevel=2,
         )
+
+
+def holdout_splits(
+    out: str | Path, items: Sequence[Any], classes: Sequence[str], fraction: float, seed: int, remedy: str
+) -> tuple[dict[str, Any], Callable[[list[dict[str, Any]]], dict[str, list[str]]]]:
+    """(the manifest's split rule, the converter's split function) of a ``--test_fraction`` hold-out by class.
+
+    The fraction is checked now, against ``items`` (objects with ``id`` and ``label``), before anything is
+    converted; the split itself is drawn over the converted samples' records, so a rejected recording does not
+    shift the others, and a class left without a test sample is named (``warn_unheld_classes``, ``remedy``)."""
+    holdout_split([r.id for r in items], [r.label for r in items], fraction, seed)
+
+    def split_fn(records: list[dict[str, Any]]) -> dict[str, list[str]]:
+        label_of = {r["id"]: r["label"] for r in records}
+        splits = holdout_split(list(label_of), list(label_of.values()), fraction, seed)
+        warn_unheld_classes(out, splits, label_of, classes, fraction, remedy)
+        return splits
+
+    return {"test_fraction": fraction, "seed": seed}, split_fn
 
 
 def command(module: str, argv: Sequence[str] | None) -> list[str]:

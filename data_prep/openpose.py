@@ -34,7 +34,7 @@ import numpy as np
 from data_prep import cli
 from jaxgest import argtypes
 from jaxgest.data.shards import DatasetWriter, RejectSample, Sample, StreamSpec, check_apart, convert, display_name
-from jaxgest.data.splits import holdout_split, splits_by_name
+from jaxgest.data.splits import splits_by_name
 from jaxgest.errors import UserError
 from jaxgest.skeleton import layouts as skeleton
 
@@ -577,21 +577,9 @@ def convert_folders(
             done = {r["id"] for r in records}
             return {k: [i for i in v if i in done] for k, v in splits.items()}
     else:
-        split_rule = {"test_fraction": test_fraction, "seed": seed}
-        holdout_split(ids, [r.label for r in items], test_fraction, seed)  # validates the fraction early
-
-        def split_fn(records: list[dict[str, Any]]) -> dict[str, list[str]]:
-            # split over the converted samples so a rejected recording does not shift the others
-            splits = holdout_split([r["id"] for r in records], [r["label"] for r in records], test_fraction, seed)
-            cli.warn_unheld_classes(
-                out,
-                splits,
-                {r["id"]: r["label"] for r in records},
-                classes,
-                test_fraction,
-                "name the test recordings with --split_file",
-            )
-            return splits
+        split_rule, split_fn = cli.holdout_splits(
+            out, items, classes, test_fraction, seed, "name the test recordings with --split_file"
+        )
 
     return convert_recordings(
         items,

@@ -34,7 +34,7 @@ from data_prep import cli
 from data_prep.openpose import Recording, recording_id
 from jaxgest import argtypes
 from jaxgest.data.shards import DatasetWriter, RejectSample, Sample, StreamSpec, convert, display_name
-from jaxgest.data.splits import holdout_split, splits_by_name
+from jaxgest.data.splits import splits_by_name
 from jaxgest.errors import UserError
 from jaxgest.skeleton import layouts as skeleton
 
@@ -229,20 +229,9 @@ def convert_videos(
             ids = [r["id"] for r in records]
             return splits_by_name(ids, ["test" if str(subject[i]) in test_subjects else "train" for i in ids])
     else:
-        split_rule = {"test_fraction": test_fraction, "seed": seed}
-        holdout_split([r.id for r in items], [r.label for r in items], test_fraction, seed)  # validates early
-
-        def split_fn(records: list[dict[str, Any]]) -> dict[str, list[str]]:
-            splits = holdout_split([r["id"] for r in records], [r["label"] for r in records], test_fraction, seed)
-            cli.warn_unheld_classes(
-                out,
-                splits,
-                {r["id"]: r["label"] for r in records},
-                classes,
-                test_fraction,
-                "name the test subjects with --test_subjects",
-            )
-            return splits
+        split_rule, split_fn = cli.holdout_splits(
+            out, items, classes, test_fraction, seed, "name the test subjects with --test_subjects"
+        )
 
     streams = {"openpose": StreamSpec((skeleton.NUM_ONLINE_KEYPOINTS, 3))}
     if body:

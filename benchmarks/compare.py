@@ -32,8 +32,15 @@ from jaxgest import argtypes
 
 REPO = Path(__file__).resolve().parents[1]
 TORCH_SCRIPT = REPO / "benchmarks" / "torch_reference.py"  # the PyTorch peers of the three recognisers
-TARGET_RATIO = {"restcn": 2.0, "hallucination": 2.0, "lstm": 1.5, "stgcn": 1.0}  # docs/TARGETS.md ("ahead of torch")
-TARGET_MATMUL_FRACTION = {"restcn": 0.6}
+MODELS = ("hallucination", "lstm", "restcn", "stgcn")
+# docs/TARGETS.md, per platform of the JAX run: on CPU ahead of the faster torch variant (ratio > 1) and, for the
+# convolution and graph models, a fraction of the FP32 matmul ceiling; on a GPU >= 2x torch and within 2x of the
+# bf16 roofline (a fraction >= 0.5 of the bf16 matmul rate)
+TARGET_RATIO = {"cpu": 1.0, "gpu": 2.0}
+TARGET_MATMUL_FRACTION = {
+    "cpu": {"restcn": 0.85, "hallucination": 0.85, "stgcn": 0.70},
+    "gpu": {m: 0.5 for m in MODELS},
+}
 PEER_SCRIPTS = {"stgcn": REPO / "benchmarks" / "torch_stgcn.py"}  # models torch_reference.py does not have
 IMPLS = ("jax", "torch-eager", "torch-compile")
 
@@ -49,9 +56,11 @@ def commands(args: argparse.Namespace) -> dict[str, list[str]]:
         str(args.steps),
         "--warmup",
         str(args.warmup),
+        "--dtype",
+        args.dtype,
     ]
     script = PEER_SCRIPTS.get(args.model, args.torch_script) if args.torch_script == TORCH_SCRIPT else args.torch_script
-    torch = [args.torch_python, str(script), *common]
+    torch = [args.torch_python, str(script), *common, "--device", args.torch_device]
     cmds = {
         "jax": [sys.executable, "-m", "benchmarks.train_step", *common, *args.jax_args.split()],
         "torch-eager": torch,
@@ -105,17 +114,21 @@ def summarize(records: list[dict], model: str, batch: int) -> dict:
     )
     jax_best = best.get("jax")
     ratio = jax_best["samples_per_s"] / torch_best["samples_per_s"] if jax_best and torch_best else None
+    platform = "cpu" if jax_best is None or jax_best.get("platform", "cpu") == "cpu" else "gpu"
+    target = TARGET_RATIO[platform]
     out = {
         "impl": "summary",
         "model": model,
         "batch": batch,
+        "platform": platform,
         **{f"{k.replace('-', '_')}_samples_per_s": best[k]["samples_per_s"] if k in best else None for k in IMPLS},
         "faster_torch": torch_best["impl"] if torch_best else None,
         "ratio": ratio,
-        "target_ratio": TARGET_RATIO.get(model),
-        "meets_ratio": None if ratio is None or model not in TARGET_RATIO else ratio >= TARGET_RATIO[model],
+        "target_ratio": target,
+        # CPU: "ahead of" the faster torch; GPU: ">= 2x"
+        "meets_ratio": None if ratio is None else (ratio > target if platform == "cpu" else ratio >= target),
         "fraction_of_matmul": jax_best.get("fraction_of_matmul") if jax_best else None,
-        "target_fraction_of_matmul": TARGET_MATMUL_FRACTION.get(model),
+        "target_fraction_of_matmul": TARGET_MATMUL_FRACTION[platform].get(model),
         "jax_cores": jax_best.get("cores") if jax_best else None,
         "torch_threads": torch_best.get("threads") if torch_best else None,
         "loadavg_1m": [r.get("loadavg_1m") for r in records],
@@ -141,12 +154,24 @@ def _commit() -> str | None:
 
 def main(argv: list[str] | None = None) -> dict:
     p = cli.parser("benchmarks.compare", __doc__, show_defaults=True)
-    p.add_argument("--model", default="restcn", choices=sorted(TARGET_RATIO), help="recogniser to time")
+    p.add_argument("--model", default="restcn", choices=MODELS, help="recogniser to time")
     p.add_argument(
         "--batch_size", "--batch", dest="batch", type=argtypes.positive_int, default=64, help="batch size of every run"
     )
     p.add_argument("--steps", type=argtypes.positive_int, default=10, help="timed steps per run (after --warmup)")
     p.add_argument("--warmup", type=argtypes.nonnegative_int, default=3, help="steps before timing")
+    p.add_argument(
+        "--dtype",
+        default="float32",
+        choices=["float32", "bfloat16"],
+        help="compute dtype of every run (the torch peers: autocast)",
+    )
+    p.add_argument(
+        "--torch_device",
+        default="cpu",
+        choices=["cpu", "cuda"],
+        help="where the torch peers run (JAX runs on its default backend: the GPU where jax has one)",
+    )
     p.add_argument(
         "--repeats",
         type=argtypes.positive_int,

@@ -7,13 +7,18 @@ same machine, in the same run.  They are not part of the project.
     python benchmarks/torch_reference.py --model restcn --batch 64 --steps 10
 
 (add --compile for torch.compile) prints one JSON line: {"model", "batch", "steps", "samples_per_s", "step_ms", ...}.
+``--device cuda`` runs it on the GPU (timed between ``torch.cuda.synchronize()`` calls), ``--dtype bfloat16``
+under ``torch.autocast`` (bfloat16 matmuls and convolutions, float32 parameters, as jaxgest's ``--dtype``).
 Install the peer with:  pip install torch==2.13.0   (CPU build)
 """
 
 import argparse
+import contextlib
 import json
 import math
+import resource
 import time
+from collections.abc import Callable
 
 import torch
 import torch.nn as nn
@@ -113,32 +118,47 @@ class Hallucination(nn.Module):
         )
 
 
-def make_step(name, batch, compile_loss=False):
+def make_step(name, batch, compile_loss=False, device="cpu", dtype="float32"):
     torch.manual_seed(0)
     if name == "restcn":
-        model = ResTCN()
-        x, y = torch.randn(batch, 300, 150), torch.randint(0, 60, (batch,))
+        model = ResTCN().to(device)
+        x, y = torch.randn(batch, 300, 150, device=device), torch.randint(0, 60, (batch,), device=device)
         loss = lambda: F.cross_entropy(model(x), y) + l1_penalty(model)
         opt = torch.optim.SGD(model.parameters(), lr=0.01, momentum=0.9, nesterov=True)
     elif name == "lstm":
-        model = LSTMClassifier()
-        x, y = torch.randn(batch, 64, 100), torch.randint(0, 9, (batch, 64))
+        model = LSTMClassifier().to(device)
+        x, y = torch.randn(batch, 64, 100, device=device), torch.randint(0, 9, (batch, 64), device=device)
         loss = lambda: F.cross_entropy(model(x).reshape(-1, 9), y.reshape(-1))
         opt = torch.optim.Adam(model.parameters(), lr=1e-3)
     elif name == "hallucination":
-        model = Hallucination()
-        x2, x3, y = torch.randn(batch, 300, 100), torch.randn(batch, 300, 150), torch.randint(0, 60, (batch,))
+        model = Hallucination().to(device)
+        x2, x3 = torch.randn(batch, 300, 100, device=device), torch.randn(batch, 300, 150, device=device)
+        y = torch.randint(0, 60, (batch,), device=device)
         loss = lambda: model.loss(x2, x3, y)
         opt = torch.optim.SGD(model.parameters(), lr=1e-3, momentum=0.9, weight_decay=5e-4)
     else:
         raise SystemExit(f"unknown model {name!r}")
+    return peer_step(model, opt, loss, compile_loss, device, dtype)
+
+
+def on_device(device: str) -> None:
+    """Refuse a device this torch cannot use, in one line."""
+    if device == "cuda" and not torch.cuda.is_available():
+        raise SystemExit("--device cuda: this torch sees no CUDA device (the CPU build, or no GPU)")
+
+
+def peer_step(model, opt, loss, compile_loss: bool, device: str, dtype: str) -> Callable[[], torch.Tensor]:
+    """One optimiser step of ``loss`` (a closure over the model's inputs, moved to ``device`` with the model
+    and its optimiser state) under autocast to ``dtype``; torch.compile'd if asked."""
     model.train()
     if compile_loss:
         loss = torch.compile(loss)
+    cast = torch.autocast(device_type=device, dtype=torch.bfloat16) if dtype == "bfloat16" else contextlib.nullcontext()
 
     def step():
         opt.zero_grad(set_to_none=True)
-        value = loss()
+        with cast:
+            value = loss()
         value.backward()
         opt.step()
         return value
@@ -146,35 +166,64 @@ def make_step(name, batch, compile_loss=False):
     return step
 
 
-def main():
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--model", choices=["restcn", "lstm", "hallucination"], default="restcn")
+def time_steps(step: Callable[[], torch.Tensor], steps: int, warmup: int, device: str) -> dict[str, float]:
+    """samples/s-independent timings of ``steps`` steps after ``warmup``: wall seconds per step and the process's
+    CPU time and minor faults per step (on CUDA between ``torch.cuda.synchronize()`` calls)."""
+    sync = torch.cuda.synchronize if device == "cuda" else (lambda: None)
+    for _ in range(warmup):
+        step()
+    sync()
+    r0, t0 = resource.getrusage(resource.RUSAGE_SELF), time.perf_counter()
+    for _ in range(steps):
+        step()
+    sync()
+    dt, r1 = time.perf_counter() - t0, resource.getrusage(resource.RUSAGE_SELF)
+    return {
+        "seconds": dt,
+        "cpu_ms": 1e3 * ((r1.ru_utime - r0.ru_utime) + (r1.ru_stime - r0.ru_stime)) / steps,
+        "minor_faults_per_step": (r1.ru_minflt - r0.ru_minflt) / steps,
+    }
+
+
+def add_peer_args(ap: argparse.ArgumentParser) -> None:
+    """The flags every peer takes: batch, steps, warm-up, compile, device, dtype."""
     ap.add_argument("--batch", type=int, default=64)
     ap.add_argument("--steps", type=int, default=10)
     ap.add_argument("--warmup", type=int, default=3)
     ap.add_argument("--compile", action="store_true", help="torch.compile the forward and loss")
-    args = ap.parse_args()
-    step = make_step(args.model, args.batch, args.compile)
-    for _ in range(args.warmup):
-        step()
-    t0 = time.perf_counter()
-    for _ in range(args.steps):
-        step()
-    dt = time.perf_counter() - t0
-    print(
-        json.dumps(
-            {
-                "impl": "torch-compile" if args.compile else "torch-eager",
-                "torch": torch.__version__,
-                "threads": torch.get_num_threads(),
-                "model": args.model,
-                "batch": args.batch,
-                "steps": args.steps,
-                "samples_per_s": args.steps * args.batch / dt,
-                "step_ms": 1e3 * dt / args.steps,
-            }
-        )
+    ap.add_argument("--device", choices=["cpu", "cuda"], default="cpu", help="where the step runs")
+    ap.add_argument(
+        "--dtype", choices=["float32", "bfloat16"], default="float32", help="autocast dtype of the step's compute"
     )
+
+
+def record(args: argparse.Namespace, timing: dict[str, float], **extra) -> dict:
+    """The peer's JSON line."""
+    return {
+        "impl": "torch-compile" if args.compile else "torch-eager",
+        "torch": torch.__version__,
+        "threads": torch.get_num_threads(),
+        "model": args.model,
+        "batch": args.batch,
+        "steps": args.steps,
+        "device": torch.cuda.get_device_name() if args.device == "cuda" else "cpu",
+        "dtype": args.dtype,
+        **extra,
+        "samples_per_s": args.steps * args.batch / timing["seconds"],
+        "step_ms": 1e3 * timing["seconds"] / args.steps,
+        "cpu_ms": timing["cpu_ms"],  # process CPU time per step, as benchmarks.train_step's
+        "minor_faults_per_step": timing["minor_faults_per_step"],
+    }
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--model", choices=["restcn", "lstm", "hallucination"], default="restcn")
+    add_peer_args(ap)
+    args = ap.parse_args()
+    on_device(args.device)
+    step = make_step(args.model, args.batch, args.compile, args.device, args.dtype)
+    print(json.dumps(record(args, time_steps(step, args.steps, args.warmup, args.device))))
 
 
 if __name__ == "__main__":

@@ -6,16 +6,15 @@
 Shapes: NTU-60 joints, 2 persons x 25 joints x 3, T = 100 frames (PYSKL's clip length), 60 classes;
 SGD momentum 0.9 Nesterov, weight decay 5e-4, cross-entropy. Needs torch (``pip install torch==2.13.0``,
 the CPU build); not part of the library. Prints {"impl", "model", "batch", "steps", "samples_per_s", "step_ms",
-"cpu_ms", "minor_faults_per_step", ...} (process CPU time and page faults per step, as benchmarks.train_step's).
+"cpu_ms", "minor_faults_per_step", ...} (process CPU time and page faults per step, as benchmarks.train_step's);
+``--device cuda`` and ``--dtype bfloat16`` as in benchmarks/torch_reference.py.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
-import resource
 import sys
-import time
 from pathlib import Path
 
 import torch
@@ -24,6 +23,7 @@ import torch.nn as nn
 sys.path.insert(
     0, str(Path(__file__).resolve().parents[1])
 )  # the adjacency comes from jaxgest.skeleton.graphs (numpy only)
+from benchmarks.torch_reference import add_peer_args, on_device, peer_step, record, time_steps  # noqa: E402
 from jaxgest.skeleton import graphs  # noqa: E402
 
 FRAMES, PERSONS, JOINTS, COORDS, CLASSES = 100, 2, 25, 3, 60
@@ -119,59 +119,23 @@ class STGCN(nn.Module):
         return self.head(x.mean((2, 3)).view(n, m, -1).mean(1))
 
 
-def make_step(batch: int, compile_loss: bool):
-    model = STGCN()
+def make_step(batch: int, compile_loss: bool, device: str = "cpu", dtype: str = "float32"):
+    model = STGCN().to(device)
     opt = torch.optim.SGD(model.parameters(), lr=0.1, momentum=0.9, nesterov=True, weight_decay=5e-4)
-    x = torch.randn(batch, PERSONS, FRAMES, JOINTS, COORDS)
-    y = torch.randint(0, CLASSES, (batch,))
+    x = torch.randn(batch, PERSONS, FRAMES, JOINTS, COORDS, device=device)
+    y = torch.randint(0, CLASSES, (batch,), device=device)
     loss = lambda: nn.functional.cross_entropy(model(x), y)  # noqa: E731
-    model.train()
-    if compile_loss:
-        loss = torch.compile(loss)
-
-    def step():
-        opt.zero_grad(set_to_none=True)
-        value = loss()
-        value.backward()
-        opt.step()
-        return value
-
-    return step, sum(p.numel() for p in model.parameters())
+    return peer_step(model, opt, loss, compile_loss, device, dtype), sum(p.numel() for p in model.parameters())
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--model", choices=["stgcn"], default="stgcn")
-    ap.add_argument("--batch", type=int, default=64)
-    ap.add_argument("--steps", type=int, default=10)
-    ap.add_argument("--warmup", type=int, default=3)
-    ap.add_argument("--compile", action="store_true", help="torch.compile the forward and loss")
+    add_peer_args(ap)
     args = ap.parse_args()
-    step, params = make_step(args.batch, args.compile)
-    for _ in range(args.warmup):
-        step()
-    r0, t0 = resource.getrusage(resource.RUSAGE_SELF), time.perf_counter()
-    for _ in range(args.steps):
-        step()
-    dt, r1 = time.perf_counter() - t0, resource.getrusage(resource.RUSAGE_SELF)
-    cpu_s = (r1.ru_utime - r0.ru_utime) + (r1.ru_stime - r0.ru_stime)
-    print(
-        json.dumps(
-            {
-                "impl": "torch-compile" if args.compile else "torch-eager",
-                "torch": torch.__version__,
-                "threads": torch.get_num_threads(),
-                "model": args.model,
-                "batch": args.batch,
-                "steps": args.steps,
-                "params": params,
-                "samples_per_s": args.steps * args.batch / dt,
-                "step_ms": 1e3 * dt / args.steps,
-                "cpu_ms": 1e3 * cpu_s / args.steps,  # process CPU time per step, as benchmarks.train_step's
-                "minor_faults_per_step": (r1.ru_minflt - r0.ru_minflt) / args.steps,
-            }
-        )
-    )
+    on_device(args.device)
+    step, params = make_step(args.batch, args.compile, args.device, args.dtype)
+    print(json.dumps(record(args, time_steps(step, args.steps, args.warmup, args.device), params=params)))
 
 
 if __name__ == "__main__":

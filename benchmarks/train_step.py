@@ -6,10 +6,10 @@
 
 Fields: samples_per_s, step_ms, flops_per_sample (XLA cost analysis of the compiled step), cpu_ms and
 minor_faults_per_step (process CPU time and page faults per step: robust to other jobs on a shared machine),
-achieved_flops_per_s, matmul_flops_per_s (this machine's FP32 matmul rate, measured in the same process) and
-their ratio, device; cores (CPUs this process may use), cpu_defaults, compiler_options and xla_flags (what
-jaxgest.devices.cpu applied; --no_cpu_defaults measures without it), glibc_tunables (the process's
-GLIBC_TUNABLES: see benchmarks/README.md on glibc.malloc.hugetlb).
+achieved_flops_per_s, matmul_flops_per_s (this machine's matmul rate in the compute dtype, measured in the same
+process; 2048 x 2048 on CPU, 8192 x 8192 on a GPU) and their ratio, device; cores (CPUs this process may use),
+cpu_defaults, compiler_options and xla_flags (what jaxgest.devices.cpu applied; --no_cpu_defaults measures
+without it), glibc_tunables (the process's GLIBC_TUNABLES: see benchmarks/README.md on glibc.malloc.hugetlb).
 See benchmarks/README.md.
 """
 
@@ -72,9 +72,12 @@ def random_batch(streams: dict[str, tuple[int, int]], batch: int, classes: int, 
     return out
 
 
-def matmul_flops_per_s(n: int = 2048, reps: int = 10) -> float:
-    """This machine's FP32 matmul rate through XLA: the ceiling the train step is compared with."""
-    a = jnp.asarray(np.random.default_rng(0).standard_normal((n, n), dtype=np.float32))
+def matmul_flops_per_s(n: int | None = None, reps: int = 10, dtype: str = "float32") -> float:
+    """This machine's matmul rate through XLA in ``dtype``: the ceiling the train step is compared with.
+
+    ``n`` x ``n`` squares, 2048 on CPU, 8192 on an accelerator (smaller ones leave a GPU's tensor cores idle)."""
+    n = n or (2048 if jax.default_backend() == "cpu" else 8192)
+    a = jnp.asarray(np.random.default_rng(0).standard_normal((n, n), dtype=np.float32), dtype=dtype)
     f = jax.jit(lambda x: x @ x)
     f(a).block_until_ready()
     t0 = time.perf_counter()
@@ -177,8 +180,10 @@ def main(argv: list[str] | None = None) -> dict:
         "glibc_tunables": setup["glibc_tunables"],
     }
     if not args.no_matmul:
-        peak = matmul_flops_per_s()
-        out.update(matmul_flops_per_s=peak, fraction_of_matmul=out["achieved_flops_per_s"] / peak)
+        peak = matmul_flops_per_s(dtype=args.dtype)
+        out.update(
+            matmul_flops_per_s=peak, matmul_dtype=args.dtype, fraction_of_matmul=out["achieved_flops_per_s"] / peak
+        )
     print(json.dumps(out))
     return out
 

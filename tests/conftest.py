@@ -1,6 +1,8 @@
 """Test setup: 4 forced host CPU devices (for the data-parallel tests) and tiny shared fixtures."""
 
+import dataclasses
 import os
+import warnings
 
 # Must happen before JAX initialises its backend.
 os.environ.setdefault("XLA_FLAGS", "--xla_force_host_platform_device_count=4")
@@ -94,11 +96,24 @@ SLOW = {
 }
 
 
+# Under pytest-xdist (``-n 2 --dist loadgroup``, pyproject.toml) a test file runs on one worker, so its module
+# fixtures train once; these files share a group: the ones that start processes and time them (process groups,
+# signals, training beside CPU-bound processes) run one after another, never two beside each other, and the
+# ST-GCN++ files share the session's CLI run (``stgcn_cli_run``).
+XDIST_GROUPS = {
+    "test_distributed.py": "processes",
+    "test_interrupt.py": "processes",
+    "test_hostile.py": "processes",
+    "test_export_stgcn.py": "test_st_gcn.py",
+}
+
+
 def pytest_collection_modifyitems(config, items):
     for item in items:
         file, _, name = item.nodeid.rpartition("/")[2].partition("::")
         if file in SLOW or f"{file}::{name.partition('[')[0]}" in SLOW:
             item.add_marker(pytest.mark.slow)
+        item.add_marker(pytest.mark.xdist_group(XDIST_GROUPS.get(file, file)))
 
 
 def make_tiny_dataset(
@@ -147,6 +162,40 @@ def tiny_dataset(tmp_path_factory) -> Path:
     path = tmp_path_factory.mktemp("tiny")
     make_tiny_dataset(path)
     return path
+
+
+def variables_without_compiling(model, *inputs, seed: int = 0) -> dict:
+    """Variables of ``model.init``'s tree and shapes (``jax.eval_shape``: nothing compiled), drawn with numpy:
+    kernels and their biases U(+-1/sqrt(fan_in)) (PyTorch's conv default), BatchNorm scales U(0.5, 1.5) and
+    offsets N(0, 0.1), other leaves (an adjacency) N(0, 0.3), batch statistics mean 0 and variance 1. ``init``
+    itself compiles the forward pass and a threefry draw per parameter (about 30 s for a four-block ST-GCN++ on
+    2 cores), which a test that compares two computations on the same parameters does not need."""
+    import jax
+
+    rng = np.random.default_rng(seed)
+    shapes = jax.eval_shape(model.init, jax.random.key(0), *inputs)
+
+    def draw(tree: dict, collection: str) -> dict:
+        out = {}
+        fan_in = int(np.prod(tree["kernel"].shape[:-1])) if "kernel" in tree else None
+        for name, leaf in tree.items():
+            if isinstance(leaf, dict):
+                out[name] = draw(leaf, collection)
+                continue
+            if collection == "batch_stats":
+                a = np.ones(leaf.shape) if name == "var" else np.zeros(leaf.shape)
+            elif name in ("kernel", "bias") and fan_in is not None:
+                a = rng.uniform(-1, 1, leaf.shape) / np.sqrt(fan_in)
+            elif name == "scale":
+                a = rng.uniform(0.5, 1.5, leaf.shape)
+            elif name == "bias":
+                a = rng.normal(0, 0.1, leaf.shape)
+            else:
+                a = rng.normal(0, 0.3, leaf.shape)
+            out[name] = a.astype(leaf.dtype)
+        return out
+
+    return {collection: draw(tree, collection) for collection, tree in shapes.items()}
 
 
 OPENPOSE_FIXTURE = DATA / "openpose" / "psl_good"
@@ -281,3 +330,40 @@ def tiny_hallucination_run(tmp_path_factory, ntu_dataset) -> Path:
     net = res_tcn.ResTCNConfig(num_classes=2, stem_filters=8, units=TINY_UNITS)
     task = hallucination.task(hallucination.HallucinationConfig(net2d=net, net3d=net))
     return _train(task, ntu_dataset, ("x2d", "x3d"), tmp_path_factory.mktemp("hal_run"), 40)
+
+
+# The CLIs' ST-GCN++ in the tests that train it: three narrow blocks (an identity residual, a strided one with its
+# 1x1 conv, both graph-conv orders) for PYSKL's ten of 64-256 channels, whose train step and evaluation XLA compiles
+# for about half a minute on 2 cores. Those tests check flags, records, checkpoints and exports, which the size does
+# not change; run.json records the blocks, so whatever reads the run back builds the same network. The full size is
+# compiled against its PyTorch peer (test_torch_peer.py) and its parameters counted (test_st_gcn.py).
+SMALL_STGCN_BLOCKS = ((8, 1), (12, 2), (12, 1))
+
+
+def small_stgcn(monkeypatch: pytest.MonkeyPatch) -> None:
+    """``jaxgest.models.st_gcn.build`` (what the CLIs call) with ``SMALL_STGCN_BLOCKS``, until ``monkeypatch`` ends."""
+    from jaxgest.models import st_gcn
+
+    build = st_gcn.build
+
+    def small(*args, **kwargs):
+        task = build(*args, **kwargs)
+        return st_gcn.task(dataclasses.replace(task.config, blocks=SMALL_STGCN_BLOCKS), task.streams)
+
+    monkeypatch.setattr(st_gcn, "build", small)
+
+
+@pytest.fixture(scope="session")
+def stgcn_cli_run(tmp_path_factory, tiny_dataset) -> tuple[dict, Path]:
+    """(results, run directory) of ST-GCN++ (``SMALL_STGCN_BLOCKS``) trained 3 steps through the generic training
+    CLI on the tiny dataset with a custom graph (--graph_parents 0,0,1,2)."""
+    from experiments import train as train_cli
+
+    workdir = tmp_path_factory.mktemp("stgcn_cli") / "w"
+    argv = ["--model", "stgcn", "--data", str(tiny_dataset), "--graph_parents", "0,0,1,2", "--frames", "16"]
+    argv += ["--steps", "3", "--batch_size", "4", "--eval_every", "3", "--workdir", str(workdir), "--no_progress"]
+    with pytest.MonkeyPatch.context() as mp, warnings.catch_warnings():
+        small_stgcn(mp)
+        warnings.filterwarnings("ignore", "jaxgest.devices.cpu.configure")  # in-process CLI: JAX already started
+        results = train_cli.main(argv)
+    return results, workdir

@@ -10,6 +10,7 @@ import pytest
 pytest.importorskip("onnx")
 ort = pytest.importorskip("onnxruntime")
 
+from conftest import variables_without_compiling  # noqa: E402
 from jaxgest import models  # noqa: E402
 from jaxgest.data import pipeline as data  # noqa: E402
 from jaxgest.models import st_gcn  # noqa: E402
@@ -29,9 +30,10 @@ CFG = st_gcn.STGCNConfig(
 
 
 def _variables(cfg, seed=0):
-    """Initialised parameters with non-trivial batch statistics and adjacency (fresh ones are mean 0, var 1)."""
+    """Parameters drawn at ``init``'s scales (tests/conftest.py), non-trivial batch statistics (fresh ones are mean 0,
+    var 1) and the graph's adjacency moved off its initial value."""
     f = cfg.persons * cfg.joints * cfg.coords
-    v = jax.jit(st_gcn.STGCN(cfg).init)(jax.random.key(seed), jnp.zeros((1, 8, f)), jnp.ones((1, 8)))
+    v = variables_without_compiling(st_gcn.STGCN(cfg), jnp.zeros((1, 8, f)), jnp.ones((1, 8)), seed=seed)
     rng = np.random.default_rng(seed)
     stats = jax.tree_util.tree_map_with_path(
         lambda p, a: (
@@ -43,7 +45,7 @@ def _variables(cfg, seed=0):
     )
     params = jax.tree_util.tree_map_with_path(
         lambda p, a: (
-            np.asarray(a) + 0.1 * rng.standard_normal(a.shape).astype(np.float32)
+            cfg.graph_adjacency() + 0.1 * rng.standard_normal(a.shape).astype(np.float32)
             if p[-1].key == "adjacency"
             else np.asarray(a)
         ),
@@ -82,7 +84,9 @@ def test_one_person_and_the_ntu_graph_export():
         export.stgcn_graph(cfg, v, norm).SerializeToString(), providers=["CPUExecutionProvider"]
     )
     np.testing.assert_allclose(
-        sess.run(["logits"], {"x": x, "mask": mask})[0], np.asarray(st_gcn.STGCN(cfg).apply(v, x, mask)), atol=ATOL
+        sess.run(["logits"], {"x": x, "mask": mask})[0],
+        np.asarray(jax.jit(st_gcn.STGCN(cfg).apply)(v, x, mask)),
+        atol=ATOL,
     )
     assert models.exporters("stgcn") == {"sequence": export.stgcn_graph} and runtime is not None
 
@@ -95,33 +99,11 @@ def test_a_hallucination_net_of_stgcn_streams_is_refused_in_one_line():
         export.hallucination_graph(cfg, {}, None)
 
 
-def test_an_exported_stgcn_run_classifies_recordings_like_the_jax_run(tiny_dataset, tmp_path):
+def test_an_exported_stgcn_run_classifies_recordings_like_the_jax_run(stgcn_cli_run, tmp_path):
     from experiments import export as export_cli
-    from experiments import train as train_cli
     from jaxgest import serving
 
-    w = tmp_path / "w"
-    train_cli.main(
-        [
-            "--model",
-            "stgcn",
-            "--data",
-            str(tiny_dataset),
-            "--graph_parents",
-            "0,0,1,2",
-            "--frames",
-            "16",
-            "--steps",
-            "2",
-            "--batch_size",
-            "4",
-            "--eval_every",
-            "2",
-            "--workdir",
-            str(w),
-            "--no_progress",
-        ]
-    )
+    _, w = stgcn_cli_run  # trained through the CLI, its blocks those of run.json (tests/conftest.py)
     files = export_cli.main(["--workdir", str(w), "--out", str(tmp_path / "dep" / "g.onnx")])
     assert any(f.endswith("g.json") for f in files)
     raws = [np.random.default_rng(k).normal(size=(9 + 3 * k, 1, 4, 3)).astype(np.float32) for k in range(3)]

@@ -8,6 +8,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from conftest import SMALL_STGCN_BLOCKS, variables_without_compiling
 from jaxgest import models
 from jaxgest.models import st_gcn
 from jaxgest.runs import checkpoint
@@ -145,14 +146,13 @@ def test_padded_frames_do_not_change_the_logits():
     model = st_gcn.STGCN(TINY)
     rng = np.random.default_rng(0)
     x = jnp.asarray(rng.standard_normal((3, 9, 24)), jnp.float32)
-    variables = model.init(jax.random.key(0), x, jnp.ones((3, 9)))
+    variables = variables_without_compiling(model, x, jnp.ones((3, 9)))
     padded = jnp.concatenate([x, jnp.asarray(rng.standard_normal((3, 7, 24)), jnp.float32)], 1)  # junk after the end
     mask = jnp.concatenate([jnp.ones((3, 9)), jnp.zeros((3, 7))], 1)
-    np.testing.assert_allclose(
-        model.apply(variables, padded, mask), model.apply(variables, x, jnp.ones((3, 9))), atol=1e-5
-    )
-    kw = dict(train=True, mutable=["batch_stats"])
-    (a, sa), (b, sb) = model.apply(variables, padded, mask, **kw), model.apply(variables, x, jnp.ones((3, 9)), **kw)
+    infer = jax.jit(model.apply)  # jitted as training and evaluation run it (op by op is slower on 2 cores)
+    np.testing.assert_allclose(infer(variables, padded, mask), infer(variables, x, jnp.ones((3, 9))), atol=1e-5)
+    train = jax.jit(lambda v, x, mask: model.apply(v, x, mask, train=True, mutable=["batch_stats"]))
+    (a, sa), (b, sb) = train(variables, padded, mask), train(variables, x, jnp.ones((3, 9)))
     np.testing.assert_allclose(a, b, atol=1e-4)  # and the batch statistics count valid frames only
     for u, v in zip(jax.tree_util.tree_leaves(sa), jax.tree_util.tree_leaves(sb)):
         np.testing.assert_allclose(u, v, atol=1e-4)
@@ -161,41 +161,19 @@ def test_padded_frames_do_not_change_the_logits():
 def test_capture_gives_the_pre_pool_activation():
     model = st_gcn.STGCN(TINY)
     x, mask = jnp.ones((2, 8, 24)), jnp.ones((2, 8))
-    variables = model.init(jax.random.key(0), x, mask)
-    logits, (act, act_mask) = model.apply(variables, x, mask, capture="final")
+    variables = variables_without_compiling(model, x, mask)
+    logits, (act, act_mask) = jax.jit(lambda v, x, mask: model.apply(v, x, mask, capture="final"))(variables, x, mask)
     assert logits.shape == (2, 3) and act.shape == (2, 4, 2 * 4 * 12) and act_mask.shape == (2, 4)
 
 
-@pytest.mark.filterwarnings("ignore:jaxgest.devices.cpu.configure")  # in-process CLI: JAX already started
-def test_training_through_the_generic_cli_with_a_custom_graph(tiny_dataset, tmp_path):
-    from experiments import train as train_cli
-
-    results = train_cli.main(
-        [
-            "--model",
-            "stgcn",
-            "--data",
-            str(tiny_dataset),
-            "--graph_parents",
-            "0,0,1,2",
-            "--frames",
-            "16",
-            "--steps",
-            "3",
-            "--batch_size",
-            "4",
-            "--eval_every",
-            "3",
-            "--workdir",
-            str(tmp_path / "w"),
-            "--no_progress",
-        ]
-    )
+def test_training_through_the_generic_cli_with_a_custom_graph(stgcn_cli_run):
+    results, workdir = stgcn_cli_run
     assert set(results["accuracies"]) == {"stgcn"} and results["test_samples"] > 0
-    record = checkpoint.read_run(tmp_path / "w")
+    record = checkpoint.read_run(workdir)
     task = models.task_from_record(record)
     assert task.config.parents == (0, 0, 1, 2) and task.config.graph == "custom" and task.config.joints == 4
-    state = checkpoint.restore_state(task, tmp_path / "w", record)
+    assert task.config.blocks == SMALL_STGCN_BLOCKS  # the network trained is the one run.json rebuilds
+    state = checkpoint.restore_state(task, workdir, record)
     assert checkpoint.params_sha256(state.params) == results["params_sha256"]
     json.dumps(results)
 
@@ -277,7 +255,7 @@ def test_whole_network_and_its_gradients_equal_the_xla_convolution_formulation(m
     rng = np.random.default_rng(1)
     x = jnp.asarray(rng.standard_normal((3, 11, 24)), jnp.float32)
     mask = jnp.asarray(np.arange(11)[None] < np.asarray([[11], [7], [4]]), jnp.float32)
-    variables = model.init(jax.random.key(0), x, mask)
+    variables = variables_without_compiling(model, x, mask)
     labels = jnp.asarray([0, 1, 2])
 
     def run():
@@ -285,7 +263,9 @@ def test_whole_network_and_its_gradients_equal_the_xla_convolution_formulation(m
             logits, stats = model.apply({**variables, "params": params}, x, mask, train=True, mutable=["batch_stats"])
             return -jax.nn.log_softmax(logits)[jnp.arange(3), labels].sum(), (logits, stats)
 
-        (_, (logits, stats)), grads = jax.value_and_grad(loss, has_aux=True)(variables["params"])
+        # jitted as a train step is (op by op takes minutes on 2 cores); ``loss`` is a new function on each call,
+        # so the second call traces again, through the formulation patched in below
+        (_, (logits, stats)), grads = jax.jit(jax.value_and_grad(loss, has_aux=True))(variables["params"])
         return logits, stats, grads
 
     new = run()

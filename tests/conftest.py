@@ -8,6 +8,21 @@ import warnings
 os.environ.setdefault("XLA_FLAGS", "--xla_force_host_platform_device_count=4")
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
 
+import atexit  # noqa: E402
+import shutil  # noqa: E402
+import tempfile  # noqa: E402
+
+import jax  # noqa: E402
+
+# A program XLA compiled once in this test process is read back when compiled again: a refit's train step (the
+# default recipe trains twice), a resumed run's, the same tiny model trained by several tests. The cache is this
+# process's own (set through jax.config, so the processes tests start compile as users' do), made empty at start
+# and removed at exit; programs that compile in under a second are not kept.
+_XLA_CACHE = tempfile.mkdtemp(prefix="jaxgest-tests-xla-")
+atexit.register(shutil.rmtree, _XLA_CACHE, ignore_errors=True)
+jax.config.update("jax_compilation_cache_dir", _XLA_CACHE)
+jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+
 from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402
@@ -96,7 +111,7 @@ SLOW = {
 }
 
 
-# Under pytest-xdist (``-n 2 --dist loadgroup``, pyproject.toml) a test file runs on one worker, so its module
+# Under pytest-xdist (the README's ``-n 2 --dist loadgroup``) a test file runs on one worker, so its module
 # fixtures train once; these files share a group: the ones that start processes and time them (process groups,
 # signals, training beside CPU-bound processes) run one after another, never two beside each other, and the
 # ST-GCN++ files share the session's CLI run (``stgcn_cli_run``).

@@ -347,12 +347,13 @@ def tiny_hallucination_run(tmp_path_factory, ntu_dataset) -> Path:
     return _train(task, ntu_dataset, ("x2d", "x3d"), tmp_path_factory.mktemp("hal_run"), 40)
 
 
-# The CLIs' ST-GCN++ in the tests that train it: three narrow blocks (an identity residual, a strided one with its
-# 1x1 conv, both graph-conv orders) for PYSKL's ten of 64-256 channels, whose train step and evaluation XLA compiles
-# for about half a minute on 2 cores. Those tests check flags, records, checkpoints and exports, which the size does
-# not change; run.json records the blocks, so whatever reads the run back builds the same network. The full size is
-# compiled against its PyTorch peer (test_torch_peer.py) and its parameters counted (test_st_gcn.py).
-SMALL_STGCN_BLOCKS = ((8, 1), (12, 2), (12, 1))
+# The CLIs' ST-GCN++ in the tests that train it: three narrow blocks (no residual, a strided one with its 1x1 conv, an
+# identity one; the graph conv mixing 3, 8 and 16 channels, the last by the batched dot) for PYSKL's ten of 64-256
+# channels, whose train step and evaluation XLA compiles for about half a minute more on 2 cores. Those tests check
+# flags, records, checkpoints and exports, which the size does not change; run.json records the blocks, so whatever
+# reads the run back builds the same network. The full size: its parameters counted (test_st_gcn.py) and, with the
+# bench extra's torch, compiled against its PyTorch peer (test_torch_peer.py).
+SMALL_STGCN_BLOCKS = ((8, 1), (16, 2), (16, 1))
 
 
 def small_stgcn(monkeypatch: pytest.MonkeyPatch) -> None:

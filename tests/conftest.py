@@ -2,26 +2,13 @@
 
 import dataclasses
 import os
+import shutil
+import tempfile
 import warnings
 
 # Must happen before JAX initialises its backend.
 os.environ.setdefault("XLA_FLAGS", "--xla_force_host_platform_device_count=4")
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
-
-import atexit  # noqa: E402
-import shutil  # noqa: E402
-import tempfile  # noqa: E402
-
-import jax  # noqa: E402
-
-# A program XLA compiled once in this test process is read back when compiled again: a refit's train step (the
-# default recipe trains twice), a resumed run's, the same tiny model trained by several tests. The cache is this
-# process's own (set through jax.config, so the processes tests start compile as users' do), made empty at start
-# and removed at exit; programs that compile in under a second are not kept.
-_XLA_CACHE = tempfile.mkdtemp(prefix="jaxgest-tests-xla-")
-atexit.register(shutil.rmtree, _XLA_CACHE, ignore_errors=True)
-jax.config.update("jax_compilation_cache_dir", _XLA_CACHE)
-jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
 
 from pathlib import Path  # noqa: E402
 
@@ -121,6 +108,23 @@ XDIST_GROUPS = {
     "test_hostile.py": "processes",
     "test_export_stgcn.py": "test_st_gcn.py",
 }
+
+
+def pytest_configure(config):
+    """A program XLA compiled once in this test process is read back when compiled again: a refit's train step (the
+    default recipe trains twice), a resumed run's, the same tiny model trained by several tests. The cache is this
+    pytest process's own (jax.config, not the environment: the processes tests start, and those that import this
+    file as a module, compile as users' do), empty at start and removed at the end; programs that compile in
+    under a second are not kept."""
+    import jax
+
+    config.xla_cache = tempfile.mkdtemp(prefix="jaxgest-tests-xla-")
+    jax.config.update("jax_compilation_cache_dir", config.xla_cache)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+
+
+def pytest_unconfigure(config):
+    shutil.rmtree(getattr(config, "xla_cache", ""), ignore_errors=True)
 
 
 def pytest_collection_modifyitems(config, items):

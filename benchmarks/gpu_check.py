@@ -31,8 +31,6 @@ from benchmarks import compare
 from experiments import cli
 from jaxgest import argtypes
 
-REPO = Path(__file__).resolve().parents[1]
-
 
 def environment(torch_python: str) -> dict:
     """The backend, its devices and the versions, from a fresh process each (so nothing here starts a backend)."""
@@ -47,7 +45,7 @@ def environment(torch_python: str) -> dict:
     )
     out: dict = {"impl": "environment"}
     for name, python, probe in (("jax", sys.executable, jax_probe), ("torch", torch_python, torch_probe)):
-        proc = subprocess.run([python, "-c", probe], capture_output=True, text=True, cwd=REPO, timeout=300)
+        proc = subprocess.run([python, "-c", probe], capture_output=True, text=True, cwd=compare.REPO, timeout=300)
         record = compare.last_json(proc.stdout) if proc.returncode == 0 else None
         out.update(record or {f"{name}_error": (proc.stderr.strip().splitlines() or ["no output"])[-1]})
     return out
@@ -57,32 +55,17 @@ def train_smoke(steps: int, timeout: float, workdir: Path) -> dict:
     """A small synthetic set and a Res-TCN training of ``steps`` steps on it through the CLIs: their result."""
     data, run = workdir / "data", workdir / "run"
     t0 = time.perf_counter()
-    cmds = [
-        [sys.executable, "-m", "data_prep.synthetic", "--out", str(data), "--samples", "180", "--no_progress"],
-        [
-            sys.executable,
-            "-m",
-            "experiments.train",
-            "--data",
-            str(data),
-            "--steps",
-            str(steps),
-            "--batch_size",
-            "16",
-            "--no_progress",
-            "--workdir",
-            str(run),
-        ],
-    ]
-    for cmd in cmds:
-        try:
-            proc = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, timeout=timeout)
-        except subprocess.TimeoutExpired:
-            return {"impl": "train", "error": f"timed out after {timeout:.0f} s: {' '.join(cmd)}"}
-        if proc.returncode != 0:
-            tail = (proc.stderr or proc.stdout).strip().splitlines()[-3:]
-            return {"impl": "train", "error": f"exit {proc.returncode}: {' | '.join(tail)}", "command": cmd}
-    result = compare.last_json(proc.stdout) or {}
+    prep = [sys.executable, "-m", "data_prep.synthetic", "--out", str(data), "--samples", "180", "--no_progress"]
+    try:
+        made = subprocess.run(prep, cwd=compare.REPO, capture_output=True, text=True, timeout=timeout)
+    except subprocess.TimeoutExpired:
+        return {"impl": "train", "error": f"timed out after {timeout:.0f} s: {' '.join(prep)}"}
+    if made.returncode != 0:
+        tail = " | ".join(made.stderr.strip().splitlines()[-3:])
+        return {"impl": "train", "error": f"exit {made.returncode}: {tail}"}
+    train = [sys.executable, "-m", "experiments.train", "--data", str(data), "--steps", str(steps)]
+    train += ["--batch_size", "16", "--no_progress", "--workdir", str(run)]
+    result = compare.run_json("train", train, timeout)  # its JSON result line, or why there is none
     return {"impl": "train", "asked_steps": steps, "seconds": round(time.perf_counter() - t0, 1), **result}
 
 
